@@ -1,0 +1,306 @@
+"""ARPO: Alternating Resolution and Power Optimisation (§IV, Algorithm 1, Proposition 1, SPEC §6).
+
+Problem P1 at a fixed UAV pose: choose a resolution ``r_n`` and a power ``P_n`` per user to minimise
+``tau + zeta * sum_n P_n`` subject to ``T_n(r_n, P_n) <= tau``, ``A(r_n) >= A_n^min`` and ``P_n <= P_n^max``.
+
+* :func:`select_resolutions`: the smallest resolution meeting each user's accuracy (the paper's B&B result
+  for a monotone table).
+* :func:`allocate_power`: Proposition 1 for a batch of instances at once (arrays ``(..., N)``).
+* :func:`arpo`: both steps; :func:`exact_solve`: every non-dominated resolution vector with the same convex
+  power solve, the certificate for ARPO and the right answer for non-monotone tables.
+* :func:`generic_power_allocation`: P2 handed to scipy's SLSQP, the independent reference.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+
+from laenet.channel import ChannelParams, gain_at
+from laenet.errors import InfeasibleError
+from laenet.latency import static_uplink_time, total_latency
+from laenet.scenario import Scenario, UserArrays, users_to_arrays
+from laenet.vlm import VLMProfile
+
+LN2 = math.log(2.0)
+RTOL = 1e-9
+MAX_ENUMERATION = 2_000_000
+
+
+@dataclass(frozen=True)
+class ResourceProblem:
+    """P1 at one UAV pose: per-user tables over the J resolutions, SI units."""
+
+    payload_bits: np.ndarray  # (N, J)  D_n(r)
+    processing_s: np.ndarray  # (J,)    T_proc(r)
+    feasible: np.ndarray  # (N, J)  A(r) >= A_n^min
+    bandwidth_hz: np.ndarray  # (N,)
+    max_power_w: np.ndarray  # (N,)
+    downlink_s: np.ndarray  # (N,)
+    gain: np.ndarray  # (N,)    h_n = beta_bar_n at the pose (mean fading power 1)
+    sigma2: float
+    profile: VLMProfile
+
+    @classmethod
+    def at_pose(cls, users: UserArrays, profile: VLMProfile, output_tokens: float, channel: ChannelParams,
+                pose: np.ndarray) -> ResourceProblem:
+        return cls(
+            payload_bits=profile.payload_bits(users.queries),
+            processing_s=profile.processing_time(output_tokens),
+            feasible=profile.feasible(users.min_accuracy),
+            bandwidth_hz=users.bandwidth_hz,
+            max_power_w=users.max_power_w,
+            downlink_s=users.downlink_s,
+            gain=gain_at(np.asarray(pose, dtype=np.float64)[None, :], users.position, channel),
+            sigma2=channel.sigma2,
+            profile=profile,
+        )
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, users: tuple | None = None,
+                      pose: np.ndarray | None = None) -> ResourceProblem:
+        """P1 for a scenario's users (the first user set unless given) at the UAV start pose."""
+        chosen = users if users is not None else scenario.fixed_user_sets[0]
+        return cls.at_pose(users_to_arrays(chosen), scenario.profile(), scenario.vlm.output_tokens,
+                           ChannelParams.from_config(scenario.channel),
+                           np.asarray(scenario.uav.start if pose is None else pose, dtype=np.float64))
+
+    @property
+    def n(self) -> int:
+        return int(self.gain.shape[0])
+
+    def gamma(self, resolution: np.ndarray) -> np.ndarray:
+        """``Gamma_n = T_proc(r_n) + T_down_n``, the part of the latency that power cannot change."""
+        return self.processing_s[resolution] + self.downlink_s
+
+    def payload(self, resolution: np.ndarray) -> np.ndarray:
+        """``D_n(r_n)`` for a resolution vector (indices) of shape (N,)."""
+        return self.payload_bits[np.arange(self.n), resolution]
+
+
+@dataclass(frozen=True)
+class Allocation:
+    """The solution of P1 (or P2 for fixed resolutions) at one pose; arrays over the N users."""
+
+    resolution_index: np.ndarray
+    resolution_side: np.ndarray
+    power_w: np.ndarray
+    latency_s: np.ndarray  # T_n^total(r_n, P_n) at the pose, no fading
+    tau_s: float
+    objective: float
+    zeta: float
+
+    @property
+    def sum_power_w(self) -> float:
+        return float(self.power_w.sum())
+
+
+@dataclass(frozen=True)
+class PowerSolution:
+    """Proposition 1 for a batch: ``tau (...,)``, ``power (..., N)``, ``objective (...,)``."""
+
+    tau: np.ndarray
+    power: np.ndarray
+    objective: np.ndarray
+
+
+def select_resolutions(problem: ResourceProblem) -> np.ndarray:
+    """C1 with the smallest feasible resolution per user; raises InfeasibleError naming the user."""
+    feasible = problem.feasible
+    for n in np.flatnonzero(~feasible.any(axis=1)):
+        raise InfeasibleError(
+            f"user {n}: no resolution meets the required accuracy (best on offer: "
+            f"{problem.profile.accuracy.max():.4f} at {int(problem.profile.side[problem.profile.accuracy.argmax()])} px)"
+        )
+    return feasible.argmax(axis=1)
+
+
+def min_latency(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray, sigma2: float,
+                gamma: np.ndarray, max_power: np.ndarray) -> np.ndarray:
+    """``tau_min = max_n T_n(P_n^max)``: the smallest achievable worst latency, shape (...,)."""
+    return (static_uplink_time(payload, bandwidth, max_power, gain, sigma2) + gamma).max(axis=-1)
+
+
+def power_for_deadline(tau: np.ndarray, payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray,
+                       sigma2: float, gamma: np.ndarray) -> np.ndarray:
+    """``P_n(tau) = sigma^2 / h_n (2^{D_n / (B_n (tau - Gamma_n))} - 1)``: least power meeting ``tau``."""
+    return sigma2 / gain * np.expm1(LN2 * payload / (bandwidth * (tau[..., None] - gamma)))
+
+
+def _log_marginal(tau: np.ndarray, a: np.ndarray, log_c: np.ndarray, gamma: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """``L(tau) = ln(zeta sum_n |P_n'(tau)|)`` and ``dL/dtau``; L is convex and decreasing in tau."""
+    s = tau[..., None] - gamma
+    terms = log_c + LN2 * a / s - 2.0 * np.log(s)
+    peak = terms.max(axis=-1, keepdims=True)
+    weights = np.exp(terms - peak)
+    total = weights.sum(axis=-1)
+    value = peak[..., 0] + np.log(total)
+    slope = (weights * (-LN2 * a / s**2 - 2.0 / s)).sum(axis=-1) / total
+    return value, slope
+
+
+def allocate_power(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray, sigma2: float,
+                   gamma: np.ndarray, max_power: np.ndarray, zeta: float | np.ndarray,
+                   rtol: float = RTOL, max_iter: int = 200) -> PowerSolution:
+    """Proposition 1 for fixed resolutions, for a batch of instances (arrays ``(..., N)``).
+
+    ``zeta = 0`` gives ``P = P^max`` and ``tau = tau_min``.  Otherwise ``F(tau) = tau + zeta sum_n P_n(tau)``
+    is convex on ``[tau_min, inf)`` and ``tau*`` solves ``zeta sum_n |P_n'(tau)| = 1`` (the paper's
+    ``sum_n zeta / g_n = 1``), or is ``tau_min`` when the left side is already <= 1 there.  The root is
+    bracketed in ``[tau_min, hi]`` and found by bisection accelerated with Newton steps on the log of the
+    left side (convex, so a Newton step from the left never passes the root); steps that leave the bracket
+    fall back to plain bisection.  ``P* = min(P_n(tau*), P^max)``.
+    """
+    payload, bandwidth, gain, gamma, max_power = np.broadcast_arrays(
+        *(np.asarray(x, dtype=np.float64) for x in (payload, bandwidth, gain, gamma, max_power)))
+    zeta_arr = np.broadcast_to(np.asarray(zeta, dtype=np.float64), payload.shape[:-1])
+    tau_min = min_latency(payload, bandwidth, gain, sigma2, gamma, max_power)
+    positive = zeta_arr > 0
+    a = payload / bandwidth
+    log_c = np.log(np.where(positive, zeta_arr, 1.0)[..., None] * sigma2 / gain * LN2 * a)
+    tau = tau_min.copy()
+    value, slope = _log_marginal(tau, a, log_c, gamma)
+    active = positive & (value > 0)
+    lo = tau_min.copy()
+    hi = np.full_like(tau_min, np.inf)
+    for _ in range(max_iter):
+        if not active.any():
+            break
+        step = -value / slope
+        candidate = tau + step
+        midpoint = np.where(np.isfinite(hi), 0.5 * (lo + hi), 2.0 * tau - tau_min + 1e-3 * tau_min)
+        inside = np.isfinite(candidate) & (candidate > lo) & (candidate < hi)
+        new_tau = np.where(active, np.where(inside, candidate, midpoint), tau)
+        new_value, new_slope = _log_marginal(new_tau, a, log_c, gamma)
+        below = new_value > 0
+        lo = np.where(active & below, new_tau, lo)
+        hi = np.where(active & ~below, new_tau, hi)
+        converged = (np.abs(new_tau - tau) <= rtol * new_tau) | (hi - lo <= rtol * lo)
+        tau, value, slope = new_tau, new_value, new_slope
+        active = active & ~converged
+    tau = np.where(positive, tau, tau_min)
+    power = np.where(positive[..., None],
+                     np.minimum(power_for_deadline(tau, payload, bandwidth, gain, sigma2, gamma), max_power),
+                     max_power)
+    return PowerSolution(tau=tau, power=power, objective=tau + zeta_arr * power.sum(axis=-1))
+
+
+def allocate_power_single(payload: list[float], bandwidth: list[float], gain: list[float], sigma2: float,
+                          gamma: list[float], max_power: list[float], zeta: float,
+                          rtol: float = RTOL, max_iter: int = 200) -> tuple[float, list[float]]:
+    """:func:`allocate_power` for one instance on Python floats: the same bracketed Newton-bisection.
+
+    Numpy's per-call overhead dominates for a handful of users; this path solves one instance in tens of
+    microseconds and is checked against the batched one in the tests.  Returns ``(tau*, P*)``.
+    """
+    users = range(len(payload))
+    a = [payload[n] / bandwidth[n] for n in users]
+    tau_min = max(a[n] / math.log2(1.0 + max_power[n] * gain[n] / sigma2) + gamma[n] for n in users)
+    if zeta <= 0:
+        return tau_min, list(max_power)
+    log_c = [math.log(zeta * sigma2 / gain[n] * LN2 * a[n]) for n in users]
+
+    def log_marginal(tau: float) -> tuple[float, float]:
+        terms, slopes = [], []
+        for n in users:
+            s_n = tau - gamma[n]
+            terms.append(log_c[n] + LN2 * a[n] / s_n - 2.0 * math.log(s_n))
+            slopes.append(-LN2 * a[n] / (s_n * s_n) - 2.0 / s_n)
+        peak = max(terms)
+        weights = [math.exp(t - peak) for t in terms]
+        total = sum(weights)
+        return peak + math.log(total), sum(w * d for w, d in zip(weights, slopes)) / total
+
+    tau, (value, slope) = tau_min, log_marginal(tau_min)
+    lo, hi = tau_min, math.inf
+    for _ in range(max_iter if value > 0 else 0):
+        candidate = tau - value / slope
+        if not lo < candidate < hi:
+            candidate = 0.5 * (lo + hi) if hi < math.inf else 2.0 * tau - tau_min + 1e-3 * tau_min
+        new_value, new_slope = log_marginal(candidate)
+        if new_value > 0:
+            lo = candidate
+        else:
+            hi = candidate
+        converged = abs(candidate - tau) <= rtol * candidate or hi - lo <= rtol * lo
+        tau, value, slope = candidate, new_value, new_slope
+        if converged:
+            break
+    power = [min(sigma2 / gain[n] * math.expm1(LN2 * a[n] / (tau - gamma[n])), max_power[n]) for n in users]
+    return tau, power
+
+
+def _allocation(problem: ResourceProblem, resolution: np.ndarray, zeta: float) -> Allocation:
+    payload = problem.payload(resolution)
+    gamma = problem.gamma(resolution)
+    tau, power_list = allocate_power_single(payload.tolist(), problem.bandwidth_hz.tolist(), problem.gain.tolist(),
+                                            problem.sigma2, gamma.tolist(), problem.max_power_w.tolist(), zeta)
+    power = np.array(power_list)
+    latency = total_latency(
+        static_uplink_time(payload, problem.bandwidth_hz, power, problem.gain, problem.sigma2),
+        problem.processing_s[resolution], problem.downlink_s)
+    return Allocation(resolution_index=resolution, resolution_side=problem.profile.side[resolution],
+                      power_w=power, latency_s=latency, tau_s=tau,
+                      objective=tau + zeta * float(power.sum()), zeta=float(zeta))
+
+
+def arpo(problem: ResourceProblem, zeta: float) -> Allocation:
+    """Algorithm 1: smallest feasible resolutions, then Proposition 1 for the powers."""
+    return _allocation(problem, select_resolutions(problem), zeta)
+
+
+def candidate_resolutions(problem: ResourceProblem) -> list[np.ndarray]:
+    """Per user, the feasible resolutions not dominated in (payload, processing time).
+
+    The objective of P1 is non-decreasing in ``D_n`` and in ``Gamma_n``, so a resolution with no smaller
+    payload and no shorter processing than another feasible one can never be needed.
+    """
+    select_resolutions(problem)
+    keep = []
+    for n in range(problem.n):
+        idx = np.flatnonzero(problem.feasible[n])
+        d, p = problem.payload_bits[n, idx], problem.processing_s[idx]
+        dominated = [(np.any((d <= d[i]) & (p <= p[i]) & ((d < d[i]) | (p < p[i])))) for i in range(len(idx))]
+        keep.append(idx[~np.array(dominated)])
+    return keep
+
+
+def exact_solve(problem: ResourceProblem, zeta: float) -> Allocation:
+    """Global optimum of P1: every non-dominated resolution vector, each with the exact power solve."""
+    choices = candidate_resolutions(problem)
+    count = math.prod(len(c) for c in choices)
+    if count > MAX_ENUMERATION:
+        raise InfeasibleError(f"exact solver: {count} resolution vectors exceed the limit of {MAX_ENUMERATION}")
+    vectors = np.array(list(itertools.product(*choices)), dtype=np.int64).reshape(count, problem.n)
+    users = np.arange(problem.n)
+    payload = problem.payload_bits[users, vectors]
+    gamma = problem.processing_s[vectors] + problem.downlink_s
+    sol = allocate_power(payload, problem.bandwidth_hz, problem.gain, problem.sigma2, gamma,
+                         problem.max_power_w, zeta)
+    best = int(np.argmin(sol.objective))
+    return _allocation(problem, vectors[best], zeta)
+
+
+def generic_power_allocation(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray, sigma2: float,
+                             gamma: np.ndarray, max_power: np.ndarray, zeta: float) -> tuple[float, np.ndarray]:
+    """P2 solved by scipy's SLSQP on ``(P / P^max, tau)``: the independent reference for Proposition 1."""
+    n = payload.shape[0]
+    tau0 = float(min_latency(payload, bandwidth, gain, sigma2, gamma, max_power))
+
+    def latency(x: np.ndarray) -> np.ndarray:
+        return static_uplink_time(payload, bandwidth, x[:n] * max_power, gain, sigma2) + gamma
+
+    result = scipy.optimize.minimize(
+        lambda x: x[n] + zeta * float(np.dot(x[:n], max_power)),
+        np.append(np.ones(n), tau0 * 1.01),
+        method="SLSQP",
+        bounds=[(1e-9, 1.0)] * n + [(None, None)],
+        constraints=[{"type": "ineq", "fun": lambda x: x[n] - latency(x)}],
+        options={"ftol": 1e-14, "maxiter": 1000},
+    )
+    return float(result.x[n]), result.x[:n] * max_power

@@ -1,0 +1,176 @@
+"""Air-to-ground channel (eqs. 3-7, SPEC §3), written once for numpy arrays and torch tensors.
+
+Every function takes arrays of one library (numpy or torch) and returns arrays of the same library, so ARPO
+(numpy), the batched environment (torch, CPU or CUDA) and the offline planner (torch autograd) all share
+this code.  Shapes broadcast: a UAV position of shape ``(..., 1, 3)`` against users ``(..., N, 3)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, TypeVar
+
+import numpy as np
+import scipy.special
+import torch
+
+from laenet.scenario import Channel
+
+Array = TypeVar("Array", np.ndarray, torch.Tensor)
+
+REFERENCE_DISTANCE_M = 500.0  # distance whose LoS gain centres the observation's channel feature (SPEC §7)
+
+
+def xp_of(x: Any) -> Any:
+    """The array namespace of ``x``: ``torch`` for tensors, ``numpy`` otherwise."""
+    return torch if isinstance(x, torch.Tensor) else np
+
+
+@dataclass(frozen=True)
+class ChannelParams:
+    """Channel constants in linear SI units, derived from a scenario's ``channel`` section."""
+
+    los_a: float
+    los_b: float
+    exp_los: float
+    exp_nlos: float
+    excess_los: float  # 10**(-eta_los_db/10)
+    excess_nlos: float
+    beta0: float  # reference gain at d0 = 1 m, linear
+    sigma2: float  # noise power, W
+    fading: str  # rayleigh | rician | none
+    rician_k: float  # linear K factor
+
+    @classmethod
+    def from_config(cls, ch: Channel) -> ChannelParams:
+        assert ch.los_a is not None and ch.los_b is not None
+        assert ch.eta_los_db is not None and ch.eta_nlos_db is not None
+        return cls(
+            los_a=ch.los_a,
+            los_b=ch.los_b,
+            exp_los=ch.pathloss_exp_los,
+            exp_nlos=ch.pathloss_exp_nlos,
+            excess_los=10.0 ** (-ch.eta_los_db / 10.0),
+            excess_nlos=10.0 ** (-ch.eta_nlos_db / 10.0),
+            beta0=10.0 ** (ch.beta0_db / 10.0),
+            sigma2=10.0 ** (ch.noise_dbm / 10.0) / 1000.0,
+            fading=ch.fading,
+            rician_k=10.0 ** (ch.rician_k_db / 10.0),
+        )
+
+    def reference_gain_db(self) -> float:
+        """LoS large-scale gain at 500 m in dB, the centre of the observation's gain feature."""
+        return 10.0 * math.log10(self.beta0 * REFERENCE_DISTANCE_M ** (-self.exp_los) * self.excess_los)
+
+
+def geometry(uav: Array, users: Array) -> tuple[Array, Array]:
+    """Eq. 3: 3-D distance ``d_n`` (m) and elevation ``theta_n`` in degrees (Al-Hourani's fit uses degrees)."""
+    xp = xp_of(uav)
+    diff = uav - users
+    horizontal = xp.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
+    vertical = diff[..., 2]
+    distance = xp.sqrt(horizontal**2 + vertical**2)
+    elevation_deg = xp.rad2deg(xp.arctan2(vertical, horizontal))
+    return distance, elevation_deg
+
+
+def los_probability(elevation_deg: Array, a: float, b: float) -> Array:
+    """Eq. 4: ``P_LoS = 1 / (1 + a exp(-b (theta - a)))`` with theta in degrees."""
+    xp = xp_of(elevation_deg)
+    return 1.0 / (1.0 + a * xp.exp(-b * (elevation_deg - a)))
+
+
+def average_gain(distance: Array, elevation_deg: Array, p: ChannelParams) -> Array:
+    """Eqs. 5-6: LoS-averaged large-scale gain ``beta_bar = P_LoS beta_LoS + (1 - P_LoS) beta_NLoS``."""
+    p_los = los_probability(elevation_deg, p.los_a, p.los_b)
+    beta_los = p.beta0 * distance ** (-p.exp_los) * p.excess_los
+    beta_nlos = p.beta0 * distance ** (-p.exp_nlos) * p.excess_nlos
+    return p_los * beta_los + (1.0 - p_los) * beta_nlos
+
+
+def gain_at(uav: Array, users: Array, p: ChannelParams) -> Array:
+    """``beta_bar_n`` for a UAV position against every user (mean of ``|h_n|^2``, eq. 7)."""
+    distance, elevation = geometry(uav, users)
+    return average_gain(distance, elevation, p)
+
+
+def snr(power: Array, gain: Array, sigma2: float) -> Array:
+    """Eq. 9: ``SNR = P |h|^2 / sigma^2``."""
+    return power * gain / sigma2
+
+
+def rate(power: Array, gain: Array, bandwidth: Array, sigma2: float) -> Array:
+    """Eq. 10: ``R = B log2(1 + SNR)`` in bit/s, for an instantaneous power gain ``|h|^2``."""
+    xp = xp_of(gain)
+    return bandwidth * xp.log2(1.0 + snr(power, gain, sigma2))
+
+
+def sample_fading(shape: tuple[int, ...], p: ChannelParams, generator: torch.Generator,
+                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """Small-scale fading power ``g = |h_hat|^2`` with mean 1: Exp(1), normalised Rician, or 1."""
+    if p.fading == "none":
+        return torch.ones(shape, device=device, dtype=dtype)
+    if p.fading == "rayleigh":
+        return torch.empty(shape, device=device, dtype=dtype).exponential_(1.0, generator=generator)
+    los = math.sqrt(p.rician_k / (p.rician_k + 1.0))
+    scatter = math.sqrt(1.0 / (2.0 * (p.rician_k + 1.0)))
+    z = torch.randn((2, *shape), device=device, dtype=dtype, generator=generator) * scatter
+    return (los + z[0]) ** 2 + z[1] ** 2
+
+
+@lru_cache(maxsize=8)
+def _rician_nodes(k: float, order: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Hermite nodes and weights (sum 1) for the fading power of a unit-mean Rician channel."""
+    t, w = np.polynomial.hermite.hermgauss(order)
+    s = math.sqrt(1.0 / (k + 1.0))
+    re = math.sqrt(k / (k + 1.0)) + s * t[:, None]
+    im = s * t[None, :]
+    return (re**2 + im**2).ravel(), (w[:, None] * w[None, :]).ravel() / math.pi
+
+
+class _RayleighErgodic(torch.autograd.Function):
+    """``E_g[ln(1 + s g)] = e^{1/s} E1(1/s)`` for g ~ Exp(1), with its derivative, for torch tensors."""
+
+    @staticmethod
+    def forward(ctx: Any, snr_mean: torch.Tensor) -> torch.Tensor:
+        value = torch.as_tensor(_rayleigh_ln(snr_mean.detach().cpu().double().numpy()))
+        ctx.save_for_backward(snr_mean, value.to(snr_mean))
+        return value.to(snr_mean)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        s, value = ctx.saved_tensors
+        # d/ds e^{1/s}E1(1/s) = (1 - e^{1/s}E1(1/s)) / s
+        return grad * (1.0 - value) / s
+
+
+def _rayleigh_ln(s: np.ndarray) -> np.ndarray:
+    x = 1.0 / np.maximum(np.asarray(s, dtype=np.float64), 1e-300)
+    small = x < 600.0
+    exact = np.exp(np.minimum(x, 600.0)) * scipy.special.exp1(np.minimum(x, 600.0))
+    asymptotic = (1.0 - 1.0 / x + 2.0 / x**2 - 6.0 / x**3) / x
+    return np.where(small, exact, asymptotic)
+
+
+def ergodic_spectral_efficiency(snr_mean: Array, p: ChannelParams) -> Array:
+    """``E_g[log2(1 + SNR_mean g)]`` over the fading model of ``p`` (closed form for Rayleigh)."""
+    xp = xp_of(snr_mean)
+    if p.fading == "none":
+        return xp.log2(1.0 + snr_mean)
+    if p.fading == "rayleigh":
+        if xp is torch:
+            return _RayleighErgodic.apply(snr_mean) / math.log(2.0)
+        return _rayleigh_ln(snr_mean) / math.log(2.0)
+    nodes, weights = _rician_nodes(p.rician_k)
+    if xp is torch:
+        nodes_t = torch.as_tensor(nodes, dtype=snr_mean.dtype, device=snr_mean.device)
+        weights_t = torch.as_tensor(weights, dtype=snr_mean.dtype, device=snr_mean.device)
+        return (torch.log2(1.0 + snr_mean[..., None] * nodes_t) * weights_t).sum(-1)
+    return (np.log2(1.0 + np.asarray(snr_mean)[..., None] * nodes) * weights).sum(-1)
+
+
+def ergodic_rate(power: Array, mean_gain: Array, bandwidth: Array, p: ChannelParams) -> Array:
+    """``R_bar = E_g[B log2(1 + P beta_bar g / sigma^2)]`` in bit/s (SPEC §5, unfinished users)."""
+    return bandwidth * ergodic_spectral_efficiency(snr(power, mean_gain, p.sigma2), p)

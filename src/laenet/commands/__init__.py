@@ -1,0 +1,1 @@
+"""One module per ``laenet`` command, each with ``register(subparsers)``."""

@@ -1,0 +1,63 @@
+"""``laenet solve``: ARPO (or the exact solver) at the UAV start pose."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from laenet.commands.common import add_override_arguments, add_scenario_argument, emit_json, scenario_with_overrides
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("solve", help="ARPO: resolutions and powers at the start pose (no fading)",
+                       description="Algorithm 1 (ARPO) at the UAV start pose, no fading.")
+    add_scenario_argument(p)
+    add_override_arguments(p)
+    p.add_argument("--exact", action="store_true", help="enumerate resolution vectors (certifies ARPO)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the user layout for 'layout: random'")
+    p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def allocation_json(alloc: Any) -> dict[str, Any]:
+    return {
+        "tau_s": alloc.tau_s,
+        "objective": alloc.objective,
+        "sum_power_w": alloc.sum_power_w,
+        "zeta": alloc.zeta,
+        "users": [
+            {"user": n, "resolution": int(side), "power_w": float(p), "latency_s": float(t)}
+            for n, (side, p, t) in enumerate(zip(alloc.resolution_side, alloc.power_w, alloc.latency_s))
+        ],
+    }
+
+
+def run(args: argparse.Namespace) -> None:
+    import numpy as np
+    from rich.console import Console
+    from rich.table import Table
+
+    from laenet.arpo import ResourceProblem, arpo, exact_solve
+
+    sc = scenario_with_overrides(args.scenario, zeta=args.zeta, bandwidth_hz=args.bandwidth_hz,
+                                 max_power_w=args.max_power_w)
+    user_sets = sc.fixed_user_sets or [sc.sample_users(np.random.default_rng(args.seed))]
+    solver = exact_solve if args.exact else arpo
+    results = [solver(ResourceProblem.from_scenario(sc, users=users), sc.objective.zeta) for users in user_sets]
+    if args.as_json:
+        out = {"scenario": sc.name, "solver": "exact" if args.exact else "arpo", **allocation_json(results[0])}
+        if len(results) > 1:
+            out["batches"] = [allocation_json(r) for r in results]
+        emit_json(out)
+        return
+    console = Console()
+    for b, alloc in enumerate(results):
+        table = Table(title=f"{sc.name}: {'exact solver' if args.exact else 'ARPO'}"
+                      + (f", batch {b}" if len(results) > 1 else ""))
+        for col in ("user", "resolution (px)", "power (W)", "latency (s)"):
+            table.add_column(col, justify="right")
+        for n, (side, p, t) in enumerate(zip(alloc.resolution_side, alloc.power_w, alloc.latency_s)):
+            table.add_row(str(n), f"{int(side)}", f"{p:.5f}", f"{t:.4f}")
+        table.caption = (f"tau* = {alloc.tau_s:.4f} s   sum P = {alloc.sum_power_w:.5f} W   "
+                         f"objective = {alloc.objective:.4f}   (zeta = {alloc.zeta:g})")
+        console.print(table)

@@ -1,0 +1,69 @@
+"""Latency of every user: uplink with a partially used last slot, VLM processing, downlink (eqs. 11-16).
+
+Like :mod:`laenet.channel`, each function works on numpy arrays and torch tensors alike.  The batched
+environment calls :func:`slot_transmission` once per slot; :func:`uplink_time` runs the same rule over a
+whole rate sequence and is the reference the tests compare with a slot-by-slot loop.
+"""
+
+from __future__ import annotations
+
+from typing import TypeVar
+
+import numpy as np
+import torch
+
+from laenet.channel import rate, xp_of
+
+Array = TypeVar("Array", np.ndarray, torch.Tensor)
+
+
+def slot_transmission(backlog: Array, rate: Array, slot_s: float) -> tuple[Array, Array, Array]:
+    """One slot of uplink: ``bits = min(d_n[t], alpha R_n[t])`` (SPEC §5).
+
+    Returns ``(bits_sent, backlog_after, time_used)`` where ``time_used`` is the part of the slot the user
+    spends transmitting: ``alpha`` while data remain after the slot, ``d_n[t] / R_n[t]`` in the slot that
+    completes the upload (the partial last slot of eq. 11), and 0 once finished.
+    """
+    xp = xp_of(backlog)
+    capacity = slot_s * rate
+    bits_sent = xp.minimum(backlog, capacity)
+    backlog_after = backlog - bits_sent
+    done_now = backlog <= capacity
+    safe_rate = xp.where(rate > 0, rate, xp.ones_like(rate))
+    partial = xp.where(rate > 0, backlog / safe_rate, xp.zeros_like(rate))
+    time_used = xp.where(done_now, partial, xp.full_like(rate, slot_s))
+    return bits_sent, xp.where(done_now, xp.zeros_like(backlog_after), backlog_after), time_used
+
+
+def unfinished_uplink_time(backlog: Array, ergodic_rate: Array, horizon_slots: int, slot_s: float) -> Array:
+    """SPEC §5: a user still uploading at the horizon gets ``alpha T + d_n[T] / R_bar_n``."""
+    return slot_s * horizon_slots + backlog / ergodic_rate
+
+
+def uplink_time(rates: Array, payload: Array, slot_s: float, final_ergodic_rate: Array) -> tuple[Array, Array]:
+    """Eq. 11 (zero-based) over a rate sequence ``rates[..., t]``, t = 0 .. T-1.
+
+    ``T_up = alpha k + (D_n - sum_{tau<k} alpha R_n[tau]) / R_n[k]`` with k the first slot where the
+    cumulative bits reach ``D_n``; users not done by the horizon follow :func:`unfinished_uplink_time`.
+    Returns ``(T_up, finished)``.
+    """
+    xp = xp_of(rates)
+    horizon = rates.shape[-1]
+    backlog = payload + 0.0 * rates[..., 0]
+    elapsed = xp.zeros_like(backlog)
+    for t in range(horizon):
+        _, backlog, used = slot_transmission(backlog, rates[..., t], slot_s)
+        elapsed = elapsed + used
+    finished = backlog <= 0
+    tail = unfinished_uplink_time(backlog, final_ergodic_rate, horizon, slot_s)
+    return xp.where(finished, elapsed, tail), finished
+
+
+def static_uplink_time(payload: Array, bandwidth: Array, power: Array, gain: Array, sigma2: float) -> Array:
+    """Eq. 17: ``D_n / (B_n log2(1 + P_n |h_n|^2 / sigma^2))`` for a channel held constant."""
+    return payload / rate(power, gain, bandwidth, sigma2)
+
+
+def total_latency(uplink: Array, processing: Array, downlink: Array) -> Array:
+    """Eq. 16: ``T_total = T_up + T_proc + T_down``."""
+    return uplink + processing + downlink
