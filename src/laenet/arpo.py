@@ -254,6 +254,30 @@ def arpo(problem: ResourceProblem, zeta: float) -> Allocation:
     return _allocation(problem, select_resolutions(problem), zeta)
 
 
+@dataclass(frozen=True)
+class BatchAllocation:
+    """ARPO for B instances at once: resolution indices and powers ``(B, N)``, ``tau`` ``(B,)``."""
+
+    resolution_index: np.ndarray
+    power_w: np.ndarray
+    tau_s: np.ndarray
+    objective: np.ndarray
+
+
+def arpo_batch(payload_bits: np.ndarray, processing_s: np.ndarray, feasible: np.ndarray,
+               bandwidth: np.ndarray, max_power: np.ndarray, downlink: np.ndarray, gain: np.ndarray,
+               sigma2: float, zeta: float) -> BatchAllocation:
+    """Algorithm 1 for a batch: tables ``(B, N, J)``, ``processing_s (J,)``, per-user arrays ``(B, N)``.
+
+    Every user must have a feasible resolution (checked when the scenario is loaded).
+    """
+    resolution = feasible.argmax(axis=-1)
+    payload = np.take_along_axis(payload_bits, resolution[..., None], axis=-1)[..., 0]
+    gamma = processing_s[resolution] + downlink
+    sol = allocate_power(payload, bandwidth, gain, sigma2, gamma, max_power, zeta)
+    return BatchAllocation(resolution_index=resolution, power_w=sol.power, tau_s=sol.tau, objective=sol.objective)
+
+
 def candidate_resolutions(problem: ResourceProblem) -> list[np.ndarray]:
     """Per user, the feasible resolutions not dominated in (payload, processing time).
 
@@ -288,19 +312,47 @@ def exact_solve(problem: ResourceProblem, zeta: float) -> Allocation:
 
 def generic_power_allocation(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray, sigma2: float,
                              gamma: np.ndarray, max_power: np.ndarray, zeta: float) -> tuple[float, np.ndarray]:
-    """P2 solved by scipy's SLSQP on ``(P / P^max, tau)``: the independent reference for Proposition 1."""
+    """P2 solved by scipy's SLSQP: the independent reference for Proposition 1.
+
+    The variables are scaled to order one, ``x_n = P_n / P_n^max`` and ``t = tau / tau_min``, with the
+    objective divided by ``tau_min``.  The latency constraint ``T_n(P_n) <= tau`` is handed over in its
+    equivalent concave form ``ln(1 + c_n P_n) - ln2 D_n / (B_n (tau - Gamma_n)) >= 0`` (``c_n = h_n /
+    sigma^2``), divided by ``ln(1 + c_n P_n^max)``; objective and constraints come with analytic gradients.
+    ``t`` lies in ``[1, 1 + zeta sum P^max / tau_min]`` (``F(tau) >= tau`` and ``F(tau_min) <= tau_min +
+    zeta sum P^max``).  Raises ``RuntimeError`` when SLSQP fails or returns a point that violates a
+    constraint.  Returns ``(tau, P)``.
+    """
+    payload, bandwidth, gain, gamma, max_power = (np.asarray(x, dtype=np.float64)
+                                                  for x in (payload, bandwidth, gain, gamma, max_power))
     n = payload.shape[0]
     tau0 = float(min_latency(payload, bandwidth, gain, sigma2, gamma, max_power))
+    t_hi = 1.0 + zeta * float(max_power.sum()) / tau0
+    c = gain / sigma2
+    need = LN2 * payload / bandwidth  # ln(1 + c P) must reach need / (tau - Gamma)
+    scale = np.log1p(c * max_power)
+    weight = zeta * max_power / tau0
 
-    def latency(x: np.ndarray) -> np.ndarray:
-        return static_uplink_time(payload, bandwidth, x[:n] * max_power, gain, sigma2) + gamma
+    def constraint(x: np.ndarray) -> np.ndarray:
+        return (np.log1p(c * x[:n] * max_power) - need / (x[n] * tau0 - gamma)) / scale
+
+    def constraint_jac(x: np.ndarray) -> np.ndarray:
+        jac = np.zeros((n, n + 1))
+        jac[np.arange(n), np.arange(n)] = c * max_power / (1.0 + c * x[:n] * max_power) / scale
+        jac[:, n] = need * tau0 / (x[n] * tau0 - gamma) ** 2 / scale
+        return jac
 
     result = scipy.optimize.minimize(
-        lambda x: x[n] + zeta * float(np.dot(x[:n], max_power)),
-        np.append(np.ones(n), tau0 * 1.01),
+        lambda x: x[n] + float(np.dot(weight, x[:n])),
+        np.append(np.ones(n), 1.0),
+        jac=lambda x: np.append(weight, 1.0),
         method="SLSQP",
-        bounds=[(1e-9, 1.0)] * n + [(None, None)],
-        constraints=[{"type": "ineq", "fun": lambda x: x[n] - latency(x)}],
-        options={"ftol": 1e-14, "maxiter": 1000},
+        bounds=[(0.0, 1.0)] * n + [(1.0, t_hi)],
+        constraints=[{"type": "ineq", "fun": constraint, "jac": constraint_jac}],
+        options={"ftol": 1e-12, "maxiter": 2000},
     )
-    return float(result.x[n]), result.x[:n] * max_power
+    tau = float(result.x[n]) * tau0
+    power = np.clip(result.x[:n], 0.0, 1.0) * max_power
+    violation = float((static_uplink_time(payload, bandwidth, power, gain, sigma2) + gamma - tau).max()) / tau
+    if not result.success or not violation <= 1e-9:
+        raise RuntimeError(f"SLSQP failed on P2: {result.message} (relative constraint violation {violation:.3g})")
+    return tau, power

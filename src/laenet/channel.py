@@ -107,17 +107,27 @@ def rate(power: Array, gain: Array, bandwidth: Array, sigma2: float) -> Array:
     return bandwidth * xp.log2(1.0 + snr(power, gain, sigma2))
 
 
+def fading_from_uniforms(u1: torch.Tensor, u2: torch.Tensor, p: ChannelParams) -> torch.Tensor:
+    """Small-scale fading power ``g = |h_hat|^2`` (mean 1) from two independent U(0, 1) tensors.
+
+    rayleigh: ``g = -ln u1 ~ Exp(1)``; rician with factor K: ``|sqrt(K/(K+1)) + w|^2`` with
+    ``w ~ CN(0, 1/(K+1))`` by Box-Muller; none: ``g = 1``.
+    """
+    if p.fading == "none":
+        return torch.ones_like(u1)
+    if p.fading == "rayleigh":
+        return -torch.log(u1)
+    radius = torch.sqrt(-torch.log(u1) / (p.rician_k + 1.0))
+    angle = 2.0 * math.pi * u2
+    return (math.sqrt(p.rician_k / (p.rician_k + 1.0)) + radius * torch.cos(angle)) ** 2 \
+        + (radius * torch.sin(angle)) ** 2
+
+
 def sample_fading(shape: tuple[int, ...], p: ChannelParams, generator: torch.Generator,
                   device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """Small-scale fading power ``g = |h_hat|^2`` with mean 1: Exp(1), normalised Rician, or 1."""
-    if p.fading == "none":
-        return torch.ones(shape, device=device, dtype=dtype)
-    if p.fading == "rayleigh":
-        return torch.empty(shape, device=device, dtype=dtype).exponential_(1.0, generator=generator)
-    los = math.sqrt(p.rician_k / (p.rician_k + 1.0))
-    scatter = math.sqrt(1.0 / (2.0 * (p.rician_k + 1.0)))
-    z = torch.randn((2, *shape), device=device, dtype=dtype, generator=generator) * scatter
-    return (los + z[0]) ** 2 + z[1] ** 2
+    """i.i.d. fading powers of the given shape drawn from a torch generator (see fading_from_uniforms)."""
+    u = torch.rand((2, *shape), device=device, dtype=dtype, generator=generator).clamp_min(1e-300)
+    return fading_from_uniforms(u[0], u[1], p)
 
 
 @lru_cache(maxsize=8)
@@ -142,8 +152,13 @@ class _RayleighErgodic(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
         s, value = ctx.saved_tensors
-        # d/ds e^{1/s}E1(1/s) = (1 - e^{1/s}E1(1/s)) / s
-        return grad * (1.0 - value) / s
+        # d/ds E[ln(1 + s g)] = E[g / (1 + s g)] = (1 - f/s) / s with f = e^{1/s}E1(1/s); for small s
+        # (1/s >= 600, where the forward uses the asymptotic series) the series 1 - 2s + 6s^2 - 24s^3
+        # avoids the cancellation in 1 - f/s.
+        safe = torch.where(s > 0, s, torch.ones_like(s))
+        exact = (1.0 - value / safe) / safe
+        series = 1.0 - 2.0 * s + 6.0 * s**2 - 24.0 * s**3
+        return grad * torch.where(s * 600.0 > 1.0, exact, series)
 
 
 def _rayleigh_ln(s: np.ndarray) -> np.ndarray:

@@ -1,0 +1,132 @@
+"""The common evaluator (SPEC §10): every method on the same episodes, with common random numbers.
+
+Episode i uses seed ``base_seed + i`` for every method, so fading (and, for ``layout: random``, the users)
+are identical across methods.  For ``batches:`` scenarios one run serves every batch in turn from the last
+position; each batch counts as one sample of the latency.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.stats
+import torch
+from rich.progress import Progress
+
+from laenet.env.core import BatchedUAVEnv
+from laenet.errors import LaenetError
+from laenet.policies import Policy
+from laenet.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class EvaluationResult:
+    """Per-episode outcomes of one policy; arrays of shape (episodes * batches,)."""
+
+    policy: str
+    scenario: str
+    episodes: int
+    seed: int
+    latency_s: np.ndarray
+    objective: np.ndarray
+    sum_power_w: np.ndarray
+    unfinished: np.ndarray
+    uplink_s: np.ndarray  # (samples, N)
+    total_s: np.ndarray  # (samples, N)
+    batch_index: np.ndarray
+    trajectory: np.ndarray  # (slots + 1, 3) of run 0, all batches concatenated
+    users: np.ndarray  # (batches, N, 3) users of run 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def latency_mean_s(self) -> float:
+        return float(self.latency_s.mean())
+
+    @property
+    def latency_ci95_s(self) -> float:
+        return confidence_half_width(self.latency_s)
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON of ``laenet evaluate`` (SPEC §11)."""
+        return {
+            "policy": self.policy,
+            "scenario": self.scenario,
+            "episodes": self.episodes,
+            "seed": self.seed,
+            "latency_mean_s": self.latency_mean_s,
+            "latency_ci95_s": self.latency_ci95_s,
+            "objective_mean": float(self.objective.mean()),
+            "sum_power_w": float(self.sum_power_w.mean()),
+            "unfinished": int(self.unfinished.sum()),
+            "trajectory": self.trajectory.tolist(),
+            **self.extra,
+        }
+
+
+def confidence_half_width(values: np.ndarray, level: float = 0.95) -> float:
+    """Half width of the Student-t confidence interval of the mean (0 for a single sample)."""
+    n = len(values)
+    if n < 2:
+        return 0.0
+    return float(scipy.stats.t.ppf(0.5 + level / 2, n - 1) * values.std(ddof=1) / math.sqrt(n))
+
+
+def evaluate_policy(scenario: Scenario, policy: Policy, episodes: int = 100, seed: int = 0,
+                    device: str = "cpu", progress: bool = False) -> EvaluationResult:
+    """Run ``episodes`` episodes (all batches of each) of ``policy`` and collect SPEC §10's statistics."""
+    if episodes < 1:
+        raise LaenetError(f"--episodes must be at least 1, got {episodes}")
+    env = BatchedUAVEnv(scenario, episodes, seed=seed, device=device, resources=policy.resources,
+                        record_trajectory=True)
+    num_batches = len(scenario.batches) if scenario.batches is not None else 1
+    obs = env.reset(seed=seed)
+    collected: list[list[Any]] = [[] for _ in range(episodes)]
+    remaining = episodes * num_batches
+    max_steps = scenario.horizon_slots * num_batches
+    with Progress(transient=True, disable=not progress) as bar:
+        task = bar.add_task(f"evaluating {policy.name}", total=remaining)
+        with torch.no_grad():
+            for _ in range(max_steps):
+                out = env.step(policy.act(obs, env))
+                obs = out.obs
+                if out.episodes is not None:
+                    remaining -= _collect(out.episodes, collected, num_batches)
+                    bar.update(task, completed=episodes * num_batches - remaining)
+                if remaining == 0:
+                    break
+    return _result(scenario, policy, episodes, seed, collected)
+
+
+def _collect(ep: Any, collected: list[list[Any]], num_batches: int) -> int:
+    added = 0
+    for row, env_index in enumerate(ep.env_index.tolist()):
+        if len(collected[env_index]) < num_batches:
+            collected[env_index].append({
+                "latency": float(ep.latency_s[row]), "objective": float(ep.objective[row]),
+                "sum_power": float(ep.sum_power_w[row]), "unfinished": int(ep.unfinished[row]),
+                "uplink": ep.uplink_s[row].cpu().numpy(), "total": ep.total_s[row].cpu().numpy(),
+                "batch": int(ep.batch_index[row]), "users": ep.users[row].cpu().numpy(),
+                "trajectory": ep.trajectory[row].cpu().numpy(),
+            })
+            added += 1
+    return added
+
+
+def _result(scenario: Scenario, policy: Policy, episodes: int, seed: int,
+            collected: list[list[dict[str, Any]]]) -> EvaluationResult:
+    rows = [r for runs in collected for r in runs]
+    first = collected[0]
+    trajectory = np.concatenate([first[0]["trajectory"]] + [r["trajectory"][1:] for r in first[1:]])
+    return EvaluationResult(
+        policy=policy.name, scenario=scenario.name, episodes=episodes, seed=seed,
+        latency_s=np.array([r["latency"] for r in rows]),
+        objective=np.array([r["objective"] for r in rows]),
+        sum_power_w=np.array([r["sum_power"] for r in rows]),
+        unfinished=np.array([r["unfinished"] for r in rows]),
+        uplink_s=np.stack([r["uplink"] for r in rows]), total_s=np.stack([r["total"] for r in rows]),
+        batch_index=np.array([r["batch"] for r in rows]),
+        trajectory=trajectory, users=np.stack([r["users"] for r in first]),
+    )

@@ -1,0 +1,117 @@
+"""Reward API of the trajectory MDP (SPEC §8) and the built-in rewards.
+
+A reward is ``def reward(ctx: RewardContext) -> Tensor | tuple[Tensor, dict[str, Tensor]]``: it receives a
+batched step context and returns rewards of shape ``(E,)``, optionally with named components of shape
+``(E,)`` that training logs (mean per episode).  The context is public API: user and LLM-written rewards are
+written against it.  Bits are converted to Mbit and distances stay in metres in the built-ins.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Union
+
+import torch
+
+from laenet.errors import LaenetError
+
+Components = dict[str, torch.Tensor]
+RewardOutput = Union[torch.Tensor, tuple[torch.Tensor, Components]]
+RewardFn = Callable[["RewardContext"], RewardOutput]
+
+MBIT = 1.0e6
+
+
+@dataclass(frozen=True)
+class RewardContext:
+    """One slot of E parallel episodes with N users, torch tensors with a leading env dimension, SI units."""
+
+    backlog_before: torch.Tensor  # (E, N) bits still to upload at the start of the slot, d_n[t]
+    backlog_after: torch.Tensor  # (E, N) bits still to upload at the end of the slot, d_n[t+1]
+    bits_sent: torch.Tensor  # (E, N) min(d_n[t], alpha R_n[t])
+    rate: torch.Tensor  # (E, N) R_n[t], bit/s
+    payload: torch.Tensor  # (E, N) D_n, bits
+    finished: torch.Tensor  # (E, N) bool, upload complete at the end of the slot
+    uav_before: torch.Tensor  # (E, 3) UAV position at the start of the slot
+    uav_after: torch.Tensor  # (E, 3) UAV position at the end of the slot
+    users: torch.Tensor  # (E, N, 3) user positions
+    dist_before: torch.Tensor  # (E, N) 3-D UAV-user distance at the start of the slot, m
+    dist_after: torch.Tensor  # (E, N) 3-D UAV-user distance at the end of the slot, m
+    slot: torch.Tensor  # (E,) slot index t
+    slot_s: float
+    horizon_slots: int
+    max_speed_xy: float
+    max_speed_z: float
+
+
+def bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
+    """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (SPEC §8)."""
+    backlog = -ctx.backlog_after.max(dim=-1).values / MBIT
+    return backlog, {"max_backlog": backlog}
+
+
+def value_at_risk(values: torch.Tensor, q: float) -> torch.Tensor:
+    """Empirical q-quantile ``inf{tau : (1/N) sum_n 1{v_n <= tau} >= q}`` along the last axis."""
+    n = values.shape[-1]
+    k = max(1, math.ceil(q * n - 1e-12))
+    return values.sort(dim=-1).values[..., k - 1]
+
+
+def risk_aware_reward(ctx: RewardContext, q: float = 0.75, mu: float = 0.5, gamma_d: float = 0.1
+                      ) -> tuple[torch.Tensor, Components]:
+    """Eq. 35, the paper's LLM-designed reward.
+
+    ``-VaR_q(d[t+1]) + mu * sum_n min(d_n[t], alpha R_n[t]) + gamma_d * Delta dist[t]`` with backlogs in
+    Mbit and ``Delta dist`` the decrease of the 3-D distance to the user with the largest ``d_n[t]`` (m).
+    """
+    tail = -value_at_risk(ctx.backlog_after, q) / MBIT
+    throughput = mu * ctx.bits_sent.sum(dim=-1) / MBIT
+    worst = ctx.backlog_before.argmax(dim=-1, keepdim=True)
+    approach = gamma_d * (ctx.dist_before.gather(-1, worst) - ctx.dist_after.gather(-1, worst))[..., 0]
+    return tail + throughput + approach, {"tail_backlog": tail, "throughput": throughput, "approach": approach}
+
+
+BUILTIN_REWARDS: dict[str, RewardFn] = {"bottleneck": bottleneck_reward, "risk_aware": risk_aware_reward}
+
+
+def load_reward(spec: str) -> RewardFn:
+    """A built-in reward by name, or ``FILE.py:FUNC`` from a user file; errors name the problem."""
+    if spec in BUILTIN_REWARDS:
+        return BUILTIN_REWARDS[spec]
+    if ":" not in spec:
+        raise LaenetError(f"reward '{spec}': expected one of {', '.join(BUILTIN_REWARDS)} or FILE.py:FUNC")
+    file_name, func_name = spec.rsplit(":", 1)
+    path = Path(file_name)
+    if not path.is_file():
+        raise LaenetError(f"reward file '{file_name}' does not exist")
+    module_spec = importlib.util.spec_from_file_location(f"laenet_user_reward_{path.stem}", path)
+    assert module_spec is not None and module_spec.loader is not None
+    module = importlib.util.module_from_spec(module_spec)
+    try:
+        module_spec.loader.exec_module(module)
+    except Exception as exc:  # a user file may fail in any way; report it as the user's error
+        raise LaenetError(f"reward file '{file_name}' failed to load: {type(exc).__name__}: {exc}") from None
+    func = getattr(module, func_name, None)
+    if not callable(func):
+        raise LaenetError(f"reward file '{file_name}' has no function '{func_name}'")
+    return func
+
+
+def split_reward(output: RewardOutput, num_envs: int, source: str = "reward") -> tuple[torch.Tensor, Components]:
+    """Normalise a reward's output to ``(rewards, components)`` and check shapes and finiteness."""
+    rewards, components = output if isinstance(output, tuple) else (output, {})
+    if not isinstance(rewards, torch.Tensor):
+        raise LaenetError(f"{source} returned {type(rewards).__name__}, expected a torch tensor of shape ({num_envs},)")
+    if rewards.shape != (num_envs,):
+        raise LaenetError(f"{source} returned shape {tuple(rewards.shape)}, expected ({num_envs},)")
+    if not torch.isfinite(rewards).all():
+        raise LaenetError(f"{source} returned NaN or inf")
+    if not isinstance(components, dict):
+        raise LaenetError(f"{source}: components must be a dict of tensors, got {type(components).__name__}")
+    for name, value in components.items():
+        if not isinstance(value, torch.Tensor) or value.shape != (num_envs,):
+            raise LaenetError(f"{source}: component '{name}' must be a tensor of shape ({num_envs},)")
+    return rewards, components

@@ -1,0 +1,40 @@
+"""Counter-based random numbers: every draw is a pure function of (episode seed, stream, index).
+
+The environment draws fading, random layouts and random-policy resources from these streams instead of a
+stateful generator, so episode ``i`` of an evaluation sees the same fading whatever the method, the number
+of parallel environments or the device (common random numbers, SPEC §10), and a plain per-episode loop can
+reproduce the batched environment exactly.  The mixer is SplitMix64's finaliser on int64 tensors.
+"""
+
+from __future__ import annotations
+
+import torch
+
+_GOLDEN = -7046029254386353131  # 0x9E3779B97F4A7C15 as int64
+_MIX1 = -4658895280553007687  # 0xBF58476D1CE4E5B9
+_MIX2 = -7723592293110705685  # 0x94D049BB133111EB
+_STREAM = 0x632BE59BD9B4E019
+
+FADING, FADING_AUX, LAYOUT, RESOURCES = 1, 2, 3, 4
+
+
+def _shift_right(x: torch.Tensor, bits: int) -> torch.Tensor:
+    """Logical right shift of int64 (torch's ``>>`` is arithmetic)."""
+    return (x >> bits) & ((1 << (64 - bits)) - 1)
+
+
+def _mix(x: torch.Tensor) -> torch.Tensor:
+    x = x ^ _shift_right(x, 30)
+    x = x * _MIX1
+    x = x ^ _shift_right(x, 27)
+    x = x * _MIX2
+    return x ^ _shift_right(x, 31)
+
+
+def uniform(seed: torch.Tensor, stream: int, index: torch.Tensor, dtype: torch.dtype = torch.float64
+            ) -> torch.Tensor:
+    """Uniform numbers in (0, 1) for integer tensors ``seed`` and ``index`` (broadcast together)."""
+    offset = (stream * _STREAM + (1 << 63)) % (1 << 64) - (1 << 63)  # wrapped to int64
+    key = _mix(seed.to(torch.int64) * _GOLDEN + offset) + index.to(torch.int64) * _GOLDEN
+    bits = _shift_right(_mix(key), 11)
+    return (bits.to(dtype) + 0.5) * (2.0**-53)
