@@ -111,10 +111,11 @@ class PowerSolution:
 def select_resolutions(problem: ResourceProblem) -> np.ndarray:
     """C1 with the smallest feasible resolution per user; raises InfeasibleError naming the user."""
     feasible = problem.feasible
+    best = int(problem.profile.accuracy.argmax())
     for n in np.flatnonzero(~feasible.any(axis=1)):
         raise InfeasibleError(
             f"user {n}: no resolution meets the required accuracy (best on offer: "
-            f"{problem.profile.accuracy.max():.4f} at {int(problem.profile.side[problem.profile.accuracy.argmax()])} px)"
+            f"{problem.profile.accuracy[best]:.4f} at {int(problem.profile.side[best])} px)"
         )
     return feasible.argmax(axis=1)
 
@@ -162,7 +163,8 @@ def allocate_power(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray,
     tau_min = min_latency(payload, bandwidth, gain, sigma2, gamma, max_power)
     positive = zeta_arr > 0
     a = payload / bandwidth
-    log_c = np.log(np.where(positive, zeta_arr, 1.0)[..., None] * sigma2 / gain * LN2 * a)
+    # the log of zeta apart: zeta * sigma2 underflows to 0 for a tiny (but positive) zeta
+    log_c = np.log(np.where(positive, zeta_arr, 1.0))[..., None] + np.log(sigma2 / gain * LN2 * a)
     tau = tau_min.copy()
     value, slope = _log_marginal(tau, a, log_c, gamma)
     active = positive & (value > 0)
@@ -203,7 +205,7 @@ def allocate_power_single(payload: list[float], bandwidth: list[float], gain: li
     tau_min = max(a[n] / math.log2(1.0 + max_power[n] * gain[n] / sigma2) + gamma[n] for n in users)
     if zeta <= 0:
         return tau_min, list(max_power)
-    log_c = [math.log(zeta * sigma2 / gain[n] * LN2 * a[n]) for n in users]
+    log_c = [math.log(zeta) + math.log(sigma2 / gain[n] * LN2 * a[n]) for n in users]
 
     def log_marginal(tau: float) -> tuple[float, float]:
         terms, slopes = [], []
@@ -314,45 +316,79 @@ def generic_power_allocation(payload: np.ndarray, bandwidth: np.ndarray, gain: n
                              gamma: np.ndarray, max_power: np.ndarray, zeta: float) -> tuple[float, np.ndarray]:
     """P2 solved by scipy's SLSQP: the independent reference for Proposition 1.
 
-    The variables are scaled to order one, ``x_n = P_n / P_n^max`` and ``t = tau / tau_min``, with the
-    objective divided by ``tau_min``.  The latency constraint ``T_n(P_n) <= tau`` is handed over in its
-    equivalent concave form ``ln(1 + c_n P_n) - ln2 D_n / (B_n (tau - Gamma_n)) >= 0`` (``c_n = h_n /
-    sigma^2``), divided by ``ln(1 + c_n P_n^max)``; objective and constraints come with analytic gradients.
-    ``t`` lies in ``[1, 1 + zeta sum P^max / tau_min]`` (``F(tau) >= tau`` and ``F(tau_min) <= tau_min +
-    zeta sum P^max``).  Raises ``RuntimeError`` when SLSQP fails or returns a point that violates a
-    constraint.  Returns ``(tau, P)``.
+    Optimal powers span many orders of magnitude, so the variables are ``u_n = ln(P_n / P_n^max)`` and
+    ``t = tau / tau_min``, with the objective divided by ``tau_min``.  The latency constraint ``T_n(P_n) <=
+    tau`` is handed over in the equivalent relative form ``ln ln(1 + c_n P_n) + ln(tau - Gamma_n) - ln(ln2
+    D_n / B_n) >= 0`` (``c_n = h_n / sigma^2``), which is concave in ``(u, t)``, so the problem stays convex.
+    Objective and constraints come with analytic gradients.  ``t`` lies in ``[t_lo, 1 + zeta sum P^max /
+    tau_min]`` (``F(tau) >= tau`` and ``F(tau_min) <= tau_min + zeta sum P^max``; ``t_lo < 1`` keeps
+    ``tau > Gamma_n``).  Raises ``RuntimeError`` when SLSQP fails or returns a point that violates a
+    latency constraint by more than 1e-6 relative; otherwise tau is raised to ``max_n T_n(P_n)`` (at most
+    that 1e-6), so the returned ``(tau, P)`` is feasible and its objective bounds the optimum from above.
     """
     payload, bandwidth, gain, gamma, max_power = (np.asarray(x, dtype=np.float64)
                                                   for x in (payload, bandwidth, gain, gamma, max_power))
     n = payload.shape[0]
     tau0 = float(min_latency(payload, bandwidth, gain, sigma2, gamma, max_power))
-    t_hi = 1.0 + zeta * float(max_power.sum()) / tau0
-    c = gain / sigma2
-    need = LN2 * payload / bandwidth  # ln(1 + c P) must reach need / (tau - Gamma)
-    scale = np.log1p(c * max_power)
+    t_lo = float((gamma + 0.5 * (tau0 - gamma).min()).max()) / tau0
+    t_hi = 2.0 + zeta * float(max_power.sum()) / tau0  # generous: never active, even at zeta = 0
+    k = gain * max_power / sigma2  # SNR at full power
+    log_need = np.log(LN2 * payload / bandwidth)
     weight = zeta * max_power / tau0
 
-    def constraint(x: np.ndarray) -> np.ndarray:
-        return (np.log1p(c * x[:n] * max_power) - need / (x[n] * tau0 - gamma)) / scale
+    def constraint(y: np.ndarray) -> np.ndarray:
+        return np.log(np.log1p(k * np.exp(y[:n]))) + np.log(y[n] * tau0 - gamma) - log_need
 
-    def constraint_jac(x: np.ndarray) -> np.ndarray:
+    def constraint_jac(y: np.ndarray) -> np.ndarray:
+        snr_now = k * np.exp(y[:n])
         jac = np.zeros((n, n + 1))
-        jac[np.arange(n), np.arange(n)] = c * max_power / (1.0 + c * x[:n] * max_power) / scale
-        jac[:, n] = need * tau0 / (x[n] * tau0 - gamma) ** 2 / scale
+        jac[np.arange(n), np.arange(n)] = snr_now / ((1.0 + snr_now) * np.log1p(snr_now))
+        jac[:, n] = tau0 / (y[n] * tau0 - gamma)
         return jac
 
-    result = scipy.optimize.minimize(
-        lambda x: x[n] + float(np.dot(weight, x[:n])),
-        np.append(np.ones(n), 1.0),
-        jac=lambda x: np.append(weight, 1.0),
-        method="SLSQP",
-        bounds=[(0.0, 1.0)] * n + [(1.0, t_hi)],
-        constraints=[{"type": "ineq", "fun": constraint, "jac": constraint_jac}],
-        options={"ftol": 1e-12, "maxiter": 2000},
-    )
+    def solve(start: np.ndarray) -> scipy.optimize.OptimizeResult:
+        return scipy.optimize.minimize(
+            lambda y: y[n] + float(np.dot(weight, np.exp(y[:n]))),
+            start,
+            jac=lambda y: np.append(weight * np.exp(y[:n]), 1.0),
+            method="SLSQP",
+            bounds=[(-100.0, 0.0)] * n + [(t_lo, t_hi)],
+            constraints=[{"type": "ineq", "fun": constraint, "jac": constraint_jac}],
+            options={"ftol": 1e-12, "maxiter": 2000},
+        )
+
+    # SLSQP statuses accepted when the point it stops at is feasible: 0 (converged), 8 ("positive
+    # directional derivative in line search": out of precision at the optimum) and 4 ("inequality
+    # constraints incompatible": the linearised subproblem is degenerate, e.g. at the corner tau = tau_min
+    # with several users tied on the bottleneck, where a power bound and a latency constraint are active
+    # for each).  The returned point is feasible either way, so its objective bounds the optimum from above.
+    accepted = (0, 4, 8)
+    result = solve(np.append(np.zeros(n), 1.01))  # strictly feasible start
+    if result.status in accepted:  # one restart from the first answer polishes it (fresh quasi-Newton matrix)
+        polished = solve(result.x)
+        if polished.status in accepted:
+            result = polished
     tau = float(result.x[n]) * tau0
-    power = np.clip(result.x[:n], 0.0, 1.0) * max_power
-    violation = float((static_uplink_time(payload, bandwidth, power, gain, sigma2) + gamma - tau).max()) / tau
-    if not result.success or not violation <= 1e-9:
+    power = np.exp(np.minimum(result.x[:n], 0.0)) * max_power
+
+    # Polish: for the found tau each user needs only the least power meeting its own deadline (the
+    # objective grows with every P_n), found by root bracketing on T_n(P) = tau.  In log variables the
+    # objective is flat for tiny powers, and SLSQP leaves such users with a little slack.
+    def latency(m: int, p: float) -> float:
+        return float(payload[m] / (bandwidth[m] * math.log2(1.0 + p * gain[m] / sigma2)) + gamma[m])
+
+    for m in range(n):
+        if power[m] > 0 and latency(m, power[m]) < tau:
+            lo = power[m]
+            for _ in range(400):
+                lo /= 16.0
+                if latency(m, lo) > tau:
+                    power[m] = scipy.optimize.brentq(lambda p: latency(m, p) - tau, lo, power[m],
+                                                     xtol=1e-300, rtol=1e-15)
+                    break
+    worst = float((static_uplink_time(payload, bandwidth, power, gain, sigma2) + gamma).max())
+    violation = (worst - tau) / tau
+    if result.status not in accepted or not violation <= 1e-6:
         raise RuntimeError(f"SLSQP failed on P2: {result.message} (relative constraint violation {violation:.3g})")
-    return tau, power
+    # repair: the returned point is exactly feasible, so its objective bounds the optimum from above
+    return max(tau, worst), power

@@ -10,16 +10,16 @@ from __future__ import annotations
 
 import importlib.util
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Union
 
 import torch
 
 from laenet.errors import LaenetError
 
 Components = dict[str, torch.Tensor]
-RewardOutput = Union[torch.Tensor, tuple[torch.Tensor, Components]]
+RewardOutput = torch.Tensor | tuple[torch.Tensor, Components]
 RewardFn = Callable[["RewardContext"], RewardOutput]
 
 MBIT = 1.0e6

@@ -202,18 +202,19 @@ class Scenario(_Model):
             data["user_defaults"] = {**base, **user_fields}
         return Scenario.model_validate(data)
 
-    def sample_users(self, rng: np.random.Generator) -> tuple[User, ...]:
-        """Users of one episode of a ``layout: random`` scenario, uniform in the area (SPEC §2)."""
-        assert self.num_users is not None
-        n_high = int(round(self.high_demand_fraction * self.num_users))
-        defaults = (self.user_defaults or User(position=(0.0, 0.0, 0.0))).model_dump()
-        users = []
-        for i in range(self.num_users):
-            x = rng.uniform(*self.area.x)
-            y = rng.uniform(*self.area.y)
-            demand = HIGH_DEMAND if i < n_high else LOW_DEMAND
-            users.append(User(**{**defaults, **demand, "position": (x, y, 0.0)}))
-        return tuple(users)
+    def episode_users(self, seed: int = 0) -> tuple[User, ...]:
+        """The users of one episode: the first fixed user set, or the random layout of episode ``seed``."""
+        if self.layout != "random":
+            return self.fixed_user_sets[0]
+        import torch
+
+        from laenet.env.core import random_layout
+
+        layout = random_layout(self, torch.tensor([seed]))
+        fields = ("queries", "min_accuracy", "bandwidth_hz", "max_power_w", "downlink_s")
+        return tuple(
+            User(position=tuple(layout["position"][0, n].tolist()), **{f: layout[f][0, n].item() for f in fields})
+            for n in range(layout["position"].shape[1]))
 
 
 @dataclass(frozen=True)

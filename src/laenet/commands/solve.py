@@ -33,7 +33,6 @@ def allocation_json(alloc: Any) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> None:
-    import numpy as np
     from rich.console import Console
     from rich.table import Table
 
@@ -41,7 +40,7 @@ def run(args: argparse.Namespace) -> None:
 
     sc = scenario_with_overrides(args.scenario, zeta=args.zeta, bandwidth_hz=args.bandwidth_hz,
                                  max_power_w=args.max_power_w)
-    user_sets = sc.fixed_user_sets or [sc.sample_users(np.random.default_rng(args.seed))]
+    user_sets = sc.fixed_user_sets or [sc.episode_users(args.seed)]
     solver = exact_solve if args.exact else arpo
     results = [solver(ResourceProblem.from_scenario(sc, users=users), sc.objective.zeta) for users in user_sets]
     if args.as_json:
