@@ -1,0 +1,176 @@
+"""A scripted OpenAI-compatible chat-completions server for tests, plus a library of candidate answers.
+
+``OpenAIStub`` is a real HTTP server (``ThreadingHTTPServer`` on 127.0.0.1, a free port) that answers
+``POST /v1/chat/completions`` from a queue of answer texts: a request for ``n`` choices takes the next ``n``
+(fewer when ``max_choices`` is set, like a server that ignores ``n``).  ``fail_next(status)`` makes the next
+requests fail with an HTTP error, ``delay_s`` delays every answer.  Every request body is recorded in
+``requests`` and its headers (lower-case names) in ``headers``.
+
+``CANDIDATES`` holds LLM answers with reward code: good ones and one per way a candidate can be bad.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import deque
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
+
+
+def _fenced(code: str, prose: str = "Reasoning: the worst user's backlog drives the latency.") -> str:
+    return f"{prose}\n\n```python\n{code.strip()}\n```\n"
+
+
+GOOD_MAX_BACKLOG = '''
+import torch
+
+MBIT = 1.0e6
+
+
+def reward(ctx):
+    """Negative largest backlog plus progress toward the user with the most data left."""
+    backlog = -ctx.backlog_after.max(dim=-1).values / MBIT
+    worst = ctx.backlog_before.argmax(dim=-1, keepdim=True)
+    approach = 0.01 * (ctx.dist_before.gather(-1, worst) - ctx.dist_after.gather(-1, worst)).squeeze(-1)
+    return backlog + approach, {"max_backlog": backlog, "approach": approach}
+'''
+
+GOOD_THROUGHPUT = '''
+import math
+from torch import Tensor
+
+
+def share(sent: Tensor, payload: Tensor) -> Tensor:
+    return sent / payload.clamp_min(1.0)
+
+
+def reward(ctx):
+    progress = share(ctx.bits_sent, ctx.payload).min(dim=-1).values
+    time_cost = -0.1 * math.log(2.0) * (ctx.slot >= 0).to(ctx.rate.dtype)
+    return progress + time_cost, {"progress": progress, "time": time_cost}
+'''
+
+# The same kind of reward given as JSON and returning the bare tensor.
+GOOD_JSON_TENSOR = json.dumps({"code": "import torch\n\ndef reward(ctx):\n"
+                                       "    return -ctx.backlog_after.sum(dim=-1) / 1e6\n"})
+
+CANDIDATES: dict[str, str] = {
+    "good_max_backlog": _fenced(GOOD_MAX_BACKLOG),
+    "good_throughput": _fenced(GOOD_THROUGHPUT),
+    "good_json": GOOD_JSON_TENSOR,
+    "syntax_error": _fenced("import torch\n\ndef reward(ctx):\n    return -ctx.backlog_after.max(dim=-1.values\n"),
+    "imports_os": _fenced("import os\nimport torch\n\ndef reward(ctx):\n    os.system('true')\n"
+                          "    return -ctx.backlog_after.sum(dim=-1)\n"),
+    "infinite_loop": _fenced("import torch\n\ndef reward(ctx):\n    x = 0\n    while True:\n        x += 1\n"
+                             "    return ctx.rate.sum(dim=-1)\n"),
+    "memory_bomb": _fenced("import torch\n\ndef reward(ctx):\n    hoard = []\n    while True:\n"
+                           "        hoard.append(torch.ones(2 ** 25))\n    return ctx.rate.sum(dim=-1)\n"),
+    "nan": _fenced("import torch\n\ndef reward(ctx):\n"
+                   "    r = -(ctx.backlog_after / ctx.backlog_after.sum(dim=-1, keepdim=True)).max(dim=-1).values\n"
+                   "    return r, {'share': r}\n"),
+    "wrong_shape": _fenced("import torch\n\ndef reward(ctx):\n    return -ctx.backlog_after / 1e6\n"),
+}
+
+
+class StubFailure:
+    """A scripted HTTP error answer; ``html`` answers a web page instead of JSON."""
+
+    def __init__(self, status: int, message: str, html: bool = False) -> None:
+        self.status = status
+        self.message = message
+        self.html = html
+
+
+class OpenAIStub:
+    """The server; use as a context manager. ``base_url`` ends in ``/v1`` like the real API."""
+
+    def __init__(self, answers: list[str] | None = None, max_choices: int | None = None,
+                 delay_s: float = 0.0) -> None:
+        self.answers: deque[str] = deque(answers or [])
+        self.failures: deque[StubFailure] = deque()
+        self.max_choices = max_choices
+        self.delay_s = delay_s
+        self.requests: list[dict[str, Any]] = []
+        self.headers: list[dict[str, str]] = []
+        self._lock = threading.Lock()
+        self._server = ThreadingHTTPServer(("127.0.0.1", 0), self._handler_class())
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self._server.server_address[1]}/v1"
+
+    def __enter__(self) -> OpenAIStub:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._server.shutdown()
+        self._server.server_close()
+        self._thread.join()
+
+    def script(self, *answers: str) -> None:
+        """Queue more answer texts."""
+        with self._lock:
+            self.answers.extend(answers)
+
+    def fail_next(self, status: int, times: int = 1, message: str = "scripted failure", html: bool = False) -> None:
+        """Make the next ``times`` requests fail with HTTP ``status`` (a web page instead of JSON if ``html``)."""
+        with self._lock:
+            self.failures.extend(StubFailure(status, message, html) for _ in range(times))
+
+    def _reply(self, body: dict[str, Any]) -> tuple[int, dict[str, Any] | str]:
+        with self._lock:
+            self.requests.append(body)
+            if self.failures:
+                failure = self.failures.popleft()
+                if failure.html:
+                    return failure.status, f"<html><body>{failure.message}</body></html>"
+                return failure.status, {"error": {"message": failure.message, "type": "stub_error", "code": None}}
+            n = int(body.get("n") or 1)
+            if self.max_choices is not None:
+                n = min(n, self.max_choices)
+            if not self.answers:
+                return 400, {"error": {"message": "stub: no scripted answer left", "type": "stub_error",
+                                       "code": None}}
+            contents = [self.answers.popleft() for _ in range(min(n, len(self.answers)))]
+        prompt_tokens = sum(len(str(m.get("content", "")).split()) for m in body.get("messages", []))
+        completion_tokens = sum(len(c.split()) for c in contents)
+        return 200, {
+            "id": f"chatcmpl-stub-{len(self.requests)}",
+            "object": "chat.completion",
+            "created": int(time.time()),
+            "model": body.get("model", "stub"),
+            "choices": [{"index": i, "message": {"role": "assistant", "content": c}, "finish_reason": "stop",
+                         "logprobs": None} for i, c in enumerate(contents)],
+            "usage": {"prompt_tokens": prompt_tokens, "completion_tokens": completion_tokens,
+                      "total_tokens": prompt_tokens + completion_tokens},
+        }
+
+    def _handler_class(self) -> type[BaseHTTPRequestHandler]:
+        stub = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def do_POST(self) -> None:  # noqa: N802 (http.server's naming)
+                length = int(self.headers.get("Content-Length") or 0)
+                raw = self.rfile.read(length)
+                if self.path.rstrip("/") != "/v1/chat/completions":
+                    status, payload = 404, {"error": {"message": f"no route {self.path}", "type": "not_found"}}
+                else:
+                    stub.headers.append({k.lower(): v for k, v in self.headers.items()})
+                    status, payload = stub._reply(json.loads(raw or b"{}"))
+                    time.sleep(stub.delay_s)
+                is_page = isinstance(payload, str)
+                data = (payload if is_page else json.dumps(payload)).encode("utf-8")
+                self.send_response(status)
+                self.send_header("Content-Type", "text/html" if is_page else "application/json")
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+
+            def log_message(self, format: str, *args: object) -> None:  # keep test output clean
+                pass
+
+        return Handler

@@ -1,0 +1,416 @@
+"""LLM-side infrastructure of reward design: prompts, the OpenAI-compatible client, the candidate checker."""
+
+from __future__ import annotations
+
+import multiprocessing
+import re
+import socket
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
+
+from laenet.design.llm import LLMBudgetError, LLMClient, LLMConfig, LLMEndpointError
+from laenet.design.prompting import (
+    CandidateFeedback,
+    describe_scenario,
+    initial_messages,
+    load_prompts,
+    refinement_messages,
+)
+from laenet.design.samples import sample_contexts
+from laenet.design.sandbox import (
+    SandboxLimits,
+    check_code,
+    check_response,
+    check_responses,
+    extract_code,
+    run_check,
+    static_check,
+    write_reward_module,
+)
+from laenet.errors import LaenetError
+from laenet.rewards import RewardContext, load_reward, split_reward
+from laenet.scenario import load_scenario
+
+HI = [{"role": "user", "content": "write a reward"}]
+LIMITS = SandboxLimits(time_s=1.0, memory_mb=256)
+
+
+def config(stub: OpenAIStub, **changes: object) -> LLMConfig:
+    return LLMConfig(**{"base_url": stub.base_url, "model": "stub-model", "backoff_s": 0.01, **changes})
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario("dist-i")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def warm_sandbox() -> None:
+    """Start the forkserver (it imports torch) once, so the timings below measure the candidates."""
+    assert run_check("def reward(ctx):\n    return ctx.rate.sum(dim=-1)\n", LIMITS) == ""
+
+
+# ------------------------------------------------------------------------------------------------ LLM
+def test_k_samples_in_one_request_with_usage_and_api_key(monkeypatch):
+    monkeypatch.setenv("MY_KEY", "sk-test")
+    with OpenAIStub(["a", "b", "c"]) as stub:
+        client = LLMClient(config(stub, api_key_env="MY_KEY", temperature=0.7))
+        assert client.sample(HI, 3) == ["a", "b", "c"]
+    assert len(stub.requests) == 1
+    assert stub.requests[0]["n"] == 3 and stub.requests[0]["temperature"] == 0.7
+    assert stub.requests[0]["model"] == "stub-model" and stub.requests[0]["messages"] == HI
+    assert stub.headers[0]["authorization"] == "Bearer sk-test"
+    assert client.usage.calls == 1 and client.usage.completion_tokens == 3 and client.usage.prompt_tokens == 3
+
+
+def test_placeholder_key_without_env(monkeypatch):
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    with OpenAIStub(["a"]) as stub:
+        LLMClient(config(stub)).sample(HI, 1)
+    assert stub.headers[0]["authorization"] == "Bearer not-needed"
+
+
+def test_server_that_ignores_n_is_asked_once_per_sample():
+    with OpenAIStub(["a", "b", "c", "d"], max_choices=1) as stub:
+        client = LLMClient(config(stub))
+        assert client.sample(HI, 3) == ["a", "b", "c"]
+        assert client.sample(HI + [{"role": "user", "content": "again"}], 1) == ["d"]
+    assert [r["n"] for r in stub.requests] == [3, 1, 1, 1]
+    assert client.usage.calls == 4
+
+
+def test_server_that_rejects_n_is_asked_once_per_sample():
+    with OpenAIStub(["a", "b"]) as stub:
+        stub.fail_next(400, message="n must be 1")
+        assert LLMClient(config(stub)).sample(HI, 2) == ["a", "b"]
+    assert [r["n"] for r in stub.requests] == [2, 1, 1]
+
+
+def test_cache_replays_without_calls(tmp_path):
+    with OpenAIStub(["a", "b", "c"]) as stub:
+        first = LLMClient(config(stub, cache_dir=tmp_path / "cache")).sample(HI, 2)
+        replay = LLMClient(config(stub, cache_dir=tmp_path / "cache"))
+        assert replay.sample(HI, 2) == first == ["a", "b"]
+        assert len(stub.requests) == 1 and replay.usage.calls == 0 and replay.usage.cache_hits == 2
+        assert replay.sample(HI, 3) == ["a", "b", "c"]  # only the new sample index is asked for
+        assert stub.requests[-1]["n"] == 1
+        other = LLMClient(config(stub, cache_dir=tmp_path / "cache", temperature=0.2))
+        with pytest.raises(LLMEndpointError, match="no scripted answer"):  # another temperature: a miss
+            other.sample(HI, 1)
+
+
+def test_budget_of_calls_and_tokens():
+    with OpenAIStub(["a", "b", "c"]) as stub:
+        client = LLMClient(config(stub, budget_calls=1))
+        client.sample(HI, 1)
+        with pytest.raises(LLMBudgetError, match="1 calls made, the budget is 1"):
+            client.sample(HI + HI, 1)
+        assert len(stub.requests) == 1
+        tokens = LLMClient(config(stub, budget_tokens=4))
+        tokens.sample(HI, 1)  # 3 prompt + 1 completion tokens
+        with pytest.raises(LaenetError, match="4 tokens used, the budget is 4"):
+            tokens.sample(HI + HI, 1)
+        assert len(stub.requests) == 2
+
+
+def test_unreachable_endpoint_fails_fast_with_one_line():
+    url = f"http://127.0.0.1:{free_port()}/v1"
+    start = time.monotonic()
+    with pytest.raises(LaenetError) as info:
+        LLMClient(LLMConfig(url, "m", max_retries=2, backoff_s=0.01)).sample(HI, 1)
+    assert time.monotonic() - start < 5.0
+    message = str(info.value)
+    assert message.startswith(f"LLM endpoint {url} unreachable: ") and "\n" not in message
+
+
+def test_retry_on_5xx_and_429_then_success():
+    with OpenAIStub(["ok"]) as stub:
+        stub.fail_next(500)
+        stub.fail_next(429)
+        client = LLMClient(config(stub))
+        assert client.sample(HI, 1) == ["ok"]
+    assert len(stub.requests) == 3 and client.usage.calls == 1
+
+
+def test_retries_exhausted_and_client_errors():
+    with OpenAIStub(["never"]) as stub:
+        stub.fail_next(503, times=3, message="overloaded")
+        with pytest.raises(LLMEndpointError, match=r"answered HTTP 503: overloaded"):
+            LLMClient(config(stub, max_retries=2)).sample(HI, 1)
+        assert len(stub.requests) == 3
+        stub.fail_next(401, message="bad key")
+        with pytest.raises(LLMEndpointError, match=r"HTTP 401: bad key \(check the API key in \$OPENAI_API_KEY\)"):
+            LLMClient(config(stub)).sample(HI, 1)
+        assert len(stub.requests) == 4  # no retry
+
+
+def test_answers_that_are_not_chat_completions():
+    with OpenAIStub(["never"]) as stub:
+        with pytest.raises(LLMEndpointError, match=r"HTTP 404: no route /chat/completions \(check the model name"):
+            LLMClient(config(stub, base_url=stub.base_url.removesuffix("/v1"))).sample(HI, 1)
+        stub.fail_next(200, message="a login page", html=True)
+        with pytest.raises(LLMEndpointError, match="did not answer with chat-completion choices"):
+            LLMClient(config(stub)).sample(HI, 1)
+
+
+def test_timeout_is_reported():
+    with OpenAIStub(["slow"], delay_s=1.0) as stub:
+        with pytest.raises(LLMEndpointError, match="did not answer within 0.2 s"):
+            LLMClient(config(stub, timeout_s=0.2, max_retries=0)).sample(HI, 1)
+
+
+def test_bad_settings_are_user_errors():
+    with pytest.raises(LaenetError, match="budget of calls"):
+        LLMConfig("http://x/v1", "m", budget_calls=0)
+    with pytest.raises(LaenetError, match="timeout"):
+        LLMConfig("http://x/v1", "m", timeout_s=0)
+
+
+# ------------------------------------------------------------------------------------------- checking
+@pytest.mark.parametrize("name", ["good_max_backlog", "good_throughput", "good_json"])
+def test_good_candidates_pass(name):
+    result = check_response(CANDIDATES[name], LIMITS)
+    assert result.ok and result.stage == "passed" and result.reason == "" and "def reward" in result.code
+
+
+@pytest.mark.parametrize("name, stage, reason", [
+    ("syntax_error", "static", "syntax error line 4: "),
+    ("imports_os", "static", "forbidden import 'os'"),
+    ("nan", "runtime", "returned NaN on the 'last uploads' sample"),
+    ("wrong_shape", "runtime", "returned shape (8, 4), expected (8,)"),
+])
+def test_bad_candidates_are_rejected_with_the_reason(name, stage, reason):
+    result = check_response(CANDIDATES[name], LIMITS)
+    assert not result.ok and result.stage == stage and reason in result.reason, result.reason
+
+
+def test_infinite_loop_is_killed_within_the_limit():
+    start = time.monotonic()
+    result = check_response(CANDIDATES["infinite_loop"], LIMITS)
+    elapsed = time.monotonic() - start
+    assert (result.stage, result.reason) == ("runtime", "timed out after 1 s")
+    assert LIMITS.time_s <= elapsed < LIMITS.time_s + 5.0
+    assert multiprocessing.active_children() == []
+
+
+def test_memory_bomb_is_stopped_and_the_limit_leaves_room_below_it():
+    limits = SandboxLimits(time_s=30.0, memory_mb=128)
+    result = check_response(CANDIDATES["memory_bomb"], limits)
+    assert (result.stage, result.reason) == ("runtime", "exceeded the memory limit of 128 MB")
+    modest = "import torch\n\ndef reward(ctx):\n    scratch = torch.ones(2 ** 22)\n" \
+             "    return ctx.rate.sum(dim=-1) * scratch[0]\n"  # 16 MB, well below the limit
+    assert run_check(modest, limits) == ""
+
+
+@pytest.mark.parametrize("code, reason", [
+    ("import torch.hub\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden attribute 'hub'"),
+    ("from os import path\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden import 'os'"),
+    ("from . import x\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden import '.'"),
+    ("from torch import *\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "star import"),
+    ("from torch import load\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden attribute 'load'"),
+    ("import torch\ndef reward(ctx):\n    torch.save(ctx.rate, 'x')\n    return ctx.rate.sum(-1)",
+     "forbidden attribute 'save' (line 3)"),
+    ("import torch\ndef reward(ctx):\n    torch.set_default_dtype(torch.float32)\n    return ctx.rate.sum(-1)",
+     "forbidden attribute 'set_default_dtype'"),
+    ("import torch\ndef reward(ctx):\n    return ctx.rate.sum(-1) + torch.rand(1)", "random numbers ('rand'"),
+    ("def reward(ctx):\n    return eval('ctx.rate.sum(-1)')", "forbidden name 'eval'"),
+    ("def reward(ctx):\n    f = open\n    return ctx.rate.sum(-1)", "forbidden name 'open'"),
+    ("def reward(ctx):\n    print(ctx.rate)\n    return ctx.rate.sum(-1)", "forbidden name 'print'"),
+    ("def reward(ctx):\n    return getattr(ctx, 'rate').sum(-1)", "forbidden name 'getattr'"),
+    ("def reward(ctx):\n    return ctx.__class__", "private or dunder attribute '__class__'"),
+    ("def reward(ctx):\n    return ctx.rate._values()", "private or dunder attribute '_values'"),
+    ("def reward(ctx):\n    return __builtins__", "dunder name '__builtins__'"),
+    ("X = 1\ndef reward(ctx):\n    global X\n    return ctx.rate.sum(-1)", "'global' statement (line 3)"),
+    ("def reward(ctx):\n    return ctx.rate.sum(-1)\nwhile True:\n    pass", "top-level 'While' statement"),
+    ("if __name__ == '__main__':\n    pass\ndef reward(ctx):\n    return 0", "dunder name '__name__'"),
+    ("def score(ctx):\n    return ctx.rate.sum(-1)", "no top-level function named 'reward'"),
+    ("def reward(ctx, scale):\n    return ctx.rate.sum(-1)", "exactly one argument"),
+    ("def reward():\n    return 0", "exactly one argument"),
+    ("reward = 3", "no top-level function named 'reward'"),
+])
+def test_static_rules(code, reason):
+    problem = static_check(code)
+    assert problem is not None and reason in problem, problem
+
+
+def test_static_rules_accept_ordinary_reward_code():
+    code = ('"""A reward."""\nfrom __future__ import annotations\nimport math\nimport torch\n'
+            'import torch.nn.functional as F\nfrom torch import Tensor\nSCALE: float = 1.0e-6\n\n'
+            'def helper(x: Tensor) -> Tensor:\n    return F.relu(x)\n\n'
+            'def reward(ctx: RewardContext, weight: float = 0.5) -> tuple[Tensor, dict[str, Tensor]]:\n'
+            '    _eps = 1e-9\n    r = -helper(ctx.backlog_after).max(dim=-1).values * SCALE * weight\n'
+            '    return r + math.log(1.0) + _eps, {"r": r}\n')
+    assert static_check(code) is None
+    assert check_code(code, LIMITS).ok
+
+
+@pytest.mark.parametrize("code, reason", [
+    ("def reward(ctx):\n    return ctx.rate.sum(-1).long()", "returned dtype torch.int64"),
+    ("def reward(ctx):\n    return 1.0", "returned float, expected a torch tensor of shape (8,)"),
+    ("def reward(ctx):\n    return ctx.rate.sum(-1).squeeze()", "returned shape (), expected (1,) on the 'single env'"),
+    ("def reward(ctx):\n    return (ctx.rate.sum(-1), {'x': ctx.rate})", "component 'x' returned shape (8, 4)"),
+    ("def reward(ctx):\n    r = ctx.rate.sum(-1)\n    return r, {'x': r / 0}", "component 'x' returned inf"),
+    ("def reward(ctx):\n    return ctx.rate.sum(-1), [1]", "returned components of type list"),
+    ("def reward(ctx):\n    return ctx.rate.sum(-1), {}, 1", "returned a tuple of 3 items"),
+    ("def reward(ctx):\n    ctx.backlog_after.clamp_(min=1.0)\n    return ctx.rate.sum(-1)",
+     "modified ctx.backlog_after in place"),
+    ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.missing", "raised AttributeError: "),
+    ("def reward(ctx):\n    x = [1]\n    return x[3]", "raised IndexError: list index out of range (line 3)"),
+    ("import torch\nT = torch.ones(2)[5]\ndef reward(ctx):\n    return ctx.rate.sum(-1)",
+     "failed when its module ran: IndexError"),
+])
+def test_runtime_output_checks(code, reason):
+    result = check_code(code, LIMITS)
+    assert not result.ok and result.stage == "runtime" and reason in result.reason, result.reason
+
+
+def test_extract_code_from_the_answer_formats():
+    code = "def reward(ctx):\n    return ctx.rate.sum(-1)\n"
+    assert extract_code(f"Some thoughts.\n```python\n{code}```\nDone.") == code
+    two = f"```python\nx = 1\n```\nand the reward:\n```py\n{code}```"
+    assert extract_code(two) == code
+    assert extract_code('{"code": "def reward(ctx):\\n    return ctx.rate.sum(-1)"}') == code
+    fenced_json = 'Here you go:\n```json\n{"code": "def reward(ctx):\\n    return ctx.rate.sum(-1)"}\n```'
+    assert extract_code(fenced_json) == code
+    assert extract_code(f'{{"code": "```python\\n{code.encode("unicode_escape").decode()}```"}}') == code
+    assert extract_code(f"```python\n{code}") == code  # an answer cut off before the closing fence
+    json_after_example = 'For instance ```python\nx = ctx.rate\n``` and the answer: {"code": "def reward(ctx): pass"}'
+    assert extract_code(json_after_example) == "def reward(ctx): pass\n"
+    assert extract_code("I cannot help with that.") is None
+    result = check_response("I cannot help with that.", LIMITS)
+    assert (result.ok, result.stage, result.code) == (False, "extract", "") and "no code found" in result.reason
+
+
+def test_check_responses_keeps_the_order():
+    names = ["good_max_backlog", "imports_os", "wrong_shape", "good_json"]
+    results = check_responses([CANDIDATES[n] for n in names], LIMITS, workers=2)
+    assert [r.ok for r in results] == [True, False, False, True]
+    assert results[1].stage == "static" and results[2].stage == "runtime"
+
+
+def test_write_reward_module_is_loadable(tmp_path):
+    path = write_reward_module(extract_code(CANDIDATES["good_max_backlog"]), tmp_path / "best" / "best_reward.py",
+                               header="LLM-designed reward r1c0\nmean episode latency 20.1 s")
+    text = path.read_text()
+    assert text.startswith("# LLM-designed reward r1c0\n# mean episode latency 20.1 s\n\nimport torch")
+    ctx = sample_contexts(num_envs=5, num_users=3)["mid-episode"]
+    rewards, components = split_reward(load_reward(f"{path}:reward")(ctx), 5)
+    assert rewards.shape == (5,) and set(components) == {"max_backlog", "approach"}
+    with pytest.raises(LaenetError, match="forbidden import 'os'"):
+        write_reward_module("import os\ndef reward(ctx):\n    return 0\n", tmp_path / "bad.py")
+
+
+# -------------------------------------------------------------------------------------------- samples
+def test_sample_contexts_are_consistent_and_reproducible():
+    contexts = sample_contexts(num_envs=6, num_users=3, seed=4)
+    assert list(contexts) == ["first slot", "mid-episode", "last uploads"]
+    for ctx in contexts.values():
+        assert isinstance(ctx, RewardContext)
+        assert ctx.backlog_after.shape == (6, 3) and ctx.users.shape == (6, 3, 3) and ctx.slot.shape == (6,)
+        assert torch.allclose(ctx.backlog_before - ctx.bits_sent, ctx.backlog_after)
+        assert torch.equal(ctx.finished, ctx.backlog_after <= 0)
+        assert (ctx.backlog_before > 0).any(dim=-1).all()  # a running episode has data left
+        assert torch.allclose((ctx.uav_after[:, None] - ctx.users).norm(dim=-1), ctx.dist_after)
+        assert (ctx.uav_after[:, 2] >= 50).all() and (ctx.uav_after[:, :2].abs() <= 500).all()
+        assert ((ctx.uav_after - ctx.uav_before)[:, :2].norm(dim=-1) <= ctx.max_speed_xy * ctx.slot_s + 1e-9).all()
+    assert torch.equal(contexts["first slot"].backlog_before, contexts["first slot"].payload)
+    assert (contexts["last uploads"].backlog_after == 0).all()
+    assert torch.equal(sample_contexts(6, 3, seed=4)["mid-episode"].rate, contexts["mid-episode"].rate)
+    assert not torch.equal(sample_contexts(6, 3, seed=5)["mid-episode"].rate, contexts["mid-episode"].rate)
+
+
+# -------------------------------------------------------------------------------------------- prompts
+def test_initial_messages_embed_the_real_sources(scenario):
+    system, user = initial_messages(scenario)
+    assert system["role"] == "system" and "professional reward designer" in system["content"]
+    text = user["content"]
+    assert "class RewardContext:" in text and "backlog_before: torch.Tensor" in text
+    assert "def bottleneck_reward(ctx: RewardContext)" in text
+    assert "max_n T_total_n" in text and "def reward(ctx)" in text and "{\"code\":" in text
+    assert "user 0: position (-400, 350, 0) m, 2 image(s) at 1024 px -> D = 50.33 Mbit" in text
+    assert "$" not in text.replace("$$", "")
+
+
+def test_describe_other_layouts():
+    assert "3 batches" in describe_scenario(load_scenario("multi-batch"))
+    assert "placed uniformly at random" in describe_scenario(load_scenario("random"))
+
+
+def test_refinement_reports_scores_statistics_errors_and_insights(scenario):
+    feedback = [
+        CandidateFeedback("r0c0", "def reward(ctx):\n    return -ctx.backlog_after.sum(-1)", latency_s=31.5,
+                          components={"total": [-100.0, -50.0, -10.0]}),
+        CandidateFeedback("r0c1", GOOD_MAX_BACKLOG, latency_s=22.25,
+                          components={"max_backlog": [float(v) for v in range(-40, 0)], "approach": [0.5] * 40},
+                          latency_curve=[45.0, 30.0, 22.25]),
+        CandidateFeedback("r0c2", "x", error="syntax error line 4: invalid decimal literal"),
+        CandidateFeedback("r0c3", "y", error="training diverged"),
+    ]
+    _, user = refinement_messages(scenario, feedback, round_index=1, top_k=1, insights="Fly low near the users.")
+    text = user["content"]
+    assert "class RewardContext:" in text and "# Feedback on round 1" in text
+    assert text.index("1. r0c1: 22.250 s") < text.index("2. r0c0: 31.500 s")
+    assert "## Candidate r0c1: rank 1, mean episode latency 22.250 s" in text and "gather(-1, worst)" in text
+    assert "## Candidate r0c0" not in text  # only the top_k candidates are shown with their code
+    stats = re.search(r"- max_backlog: \[(.*?)\] \(min -40, mean -20.5, max -1, last -1\)", text)
+    assert stats is not None and len(stats.group(1).split(", ")) == 10
+    assert "- episode latency (s): [45, 30, 22.25]" in text
+    assert "- r0c2: syntax error line 4: invalid decimal literal" in text and "- r0c3: training diverged" in text
+    assert "## Human insights\nFly low near the users." in text and "Refine the top 1 candidates" in text
+    _, plain = refinement_messages(scenario, feedback[:2], round_index=2)
+    assert "Human insights" not in plain["content"] and "Rejected" not in plain["content"]
+
+
+def test_candidate_feedback_needs_a_score_or_an_error():
+    with pytest.raises(ValueError, match="exactly one of"):
+        CandidateFeedback("r0c0", "code")
+
+
+def test_prompt_overrides(tmp_path, scenario):
+    folder = tmp_path / "prompts"
+    folder.mkdir()
+    (folder / "role.txt").write_text("You design rewards; costs are in $$.")
+    (folder / "task.txt").write_text("Scenario:\n$scenario\nContext:\n$context_source\n")
+    prompts = load_prompts(folder)
+    assert prompts.requirements == load_prompts().requirements
+    system, user = initial_messages(scenario, prompts)
+    assert system["content"] == "You design rewards; costs are in $.\n"
+    assert user["content"].startswith("Scenario:\n- Area:") and "def bottleneck_reward" not in user["content"]
+    (folder / "task.txt").write_text("Scenario: $scenery")
+    with pytest.raises(LaenetError, match=r"task.txt: unknown placeholder \$scenery"):
+        load_prompts(folder)
+    (folder / "task.txt").write_text("costs 5 $ each")
+    with pytest.raises(LaenetError, match=r"task.txt: line 1: a '\$' must start a placeholder"):
+        load_prompts(folder)
+    (folder / "task.txt").unlink()
+    (folder / "roles.txt").write_text("typo")
+    with pytest.raises(LaenetError, match="unknown file 'roles.txt'"):
+        load_prompts(folder)
+    with pytest.raises(LaenetError, match="does not exist"):
+        load_prompts(tmp_path / "nowhere")
+
+
+# --------------------------------------------------------------------------------------- one round
+def test_a_round_trip_feeds_rejection_reasons_into_the_next_request(scenario, tmp_path: Path):
+    answers = [CANDIDATES[n] for n in ("good_max_backlog", "syntax_error", "nan", "good_json")]
+    with OpenAIStub(answers + [CANDIDATES["good_throughput"]] * 2) as stub:
+        client = LLMClient(config(stub, cache_dir=tmp_path / "cache"))
+        results = check_responses(client.sample(initial_messages(scenario), 4), LIMITS)
+        feedback = [CandidateFeedback(f"r0c{i}", r.code, latency_s=20.0 + i) if r.ok
+                    else CandidateFeedback(f"r0c{i}", r.code, error=r.reason) for i, r in enumerate(results)]
+        refined = client.sample(refinement_messages(scenario, feedback, round_index=0), 2)
+    assert [r.ok for r in results] == [True, False, False, True]
+    assert refined == [CANDIDATES["good_throughput"]] * 2 and [r["n"] for r in stub.requests] == [4, 2]
+    prompt = stub.requests[-1]["messages"][-1]["content"]
+    assert results[1].reason in prompt and results[2].reason in prompt
+    assert "returned NaN on the 'last uploads' sample" in prompt and "syntax error line 4" in prompt
