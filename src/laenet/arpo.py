@@ -145,6 +145,48 @@ def _log_marginal(tau: np.ndarray, a: np.ndarray, log_c: np.ndarray, gamma: np.n
     return value, slope
 
 
+def _single_term_root(a: np.ndarray, log_c: np.ndarray, shift: float) -> np.ndarray:
+    """``s`` solving ``log_c + ln2 a / s - 2 ln s + shift = 0`` in closed form: ``s = a ln2 / (2 W(z))``
+    with ``z = (a ln2 / 2) exp(-(log_c + shift) / 2)`` and W the principal Lambert function, computed
+    from ``ln z`` by Newton's method on ``w + ln w = ln z`` so that huge z cannot overflow."""
+    log_z = np.log(0.5 * LN2 * a) - 0.5 * (log_c + shift)
+    w = np.where(log_z > 1.0, log_z - np.log(np.maximum(log_z, 1.0)), np.exp(np.minimum(log_z, 1.0)))
+    for _ in range(8):
+        w = w - (w + np.log(w) - log_z) / (1.0 + 1.0 / w)
+    return 0.5 * LN2 * a / w
+
+
+def _root_of_log_marginal(a: np.ndarray, log_c: np.ndarray, gamma: np.ndarray, tau_min: np.ndarray,
+                          rtol: float, max_iter: int) -> np.ndarray:
+    """``tau`` with ``L(tau) = 0`` for instances ``(B, N)`` where ``L(tau_min) > 0``.
+
+    Each term of the log-sum-exp bounds L: ``max_n term_n <= L <= max_n term_n + ln N``, so the
+    single-term roots (closed form, :func:`_single_term_root`) bracket ``tau*``.  Newton steps from the
+    left end (L is convex, so they never pass the root) with bisection as the safeguard, iterating only on
+    the instances not yet converged.
+    """
+    lo = np.maximum(tau_min, (gamma + _single_term_root(a, log_c, 0.0)).max(axis=-1))
+    hi = (gamma + _single_term_root(a, log_c, math.log(a.shape[-1]))).max(axis=-1) * (1.0 + 4.0 * rtol)
+    tau = lo.copy()
+    value, slope = _log_marginal(tau, a, log_c, gamma)
+    active = np.flatnonzero(value > 0)
+    for _ in range(max_iter):
+        if not active.size:
+            break
+        t, v, d, lo_a, hi_a = tau[active], value[active], slope[active], lo[active], hi[active]
+        candidate = t - v / d
+        candidate = np.where(np.isfinite(candidate) & (candidate > lo_a) & (candidate < hi_a),
+                             candidate, 0.5 * (lo_a + hi_a))
+        new_value, new_slope = _log_marginal(candidate, a[active], log_c[active], gamma[active])
+        below = new_value > 0
+        lo[active] = np.where(below, candidate, lo_a)
+        hi[active] = np.where(below, hi_a, candidate)
+        tau[active], value[active], slope[active] = candidate, new_value, new_slope
+        converged = (np.abs(candidate - t) <= rtol * candidate) | (hi[active] - lo[active] <= rtol * lo[active])
+        active = active[~converged]
+    return tau
+
+
 def allocate_power(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray, sigma2: float,
                    gamma: np.ndarray, max_power: np.ndarray, zeta: float | np.ndarray,
                    rtol: float = RTOL, max_iter: int = 200) -> PowerSolution:
@@ -153,9 +195,9 @@ def allocate_power(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray,
     ``zeta = 0`` gives ``P = P^max`` and ``tau = tau_min``.  Otherwise ``F(tau) = tau + zeta sum_n P_n(tau)``
     is convex on ``[tau_min, inf)`` and ``tau*`` solves ``zeta sum_n |P_n'(tau)| = 1`` (the paper's
     ``sum_n zeta / g_n = 1``), or is ``tau_min`` when the left side is already <= 1 there.  The root is
-    bracketed in ``[tau_min, hi]`` and found by bisection accelerated with Newton steps on the log of the
-    left side (convex, so a Newton step from the left never passes the root); steps that leave the bracket
-    fall back to plain bisection.  ``P* = min(P_n(tau*), P^max)``.
+    bracketed (see :func:`_root_of_log_marginal`) and found by bisection accelerated with Newton steps on
+    the log of the left side (convex, so a Newton step from the left never passes the root); steps that
+    leave the bracket fall back to plain bisection.  ``P* = min(P_n(tau*), P^max)``.
     """
     payload, bandwidth, gain, gamma, max_power = np.broadcast_arrays(
         *(np.asarray(x, dtype=np.float64) for x in (payload, bandwidth, gain, gamma, max_power)))
@@ -166,25 +208,14 @@ def allocate_power(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray,
     # the log of zeta apart: zeta * sigma2 underflows to 0 for a tiny (but positive) zeta
     log_c = np.log(np.where(positive, zeta_arr, 1.0))[..., None] + np.log(sigma2 / gain * LN2 * a)
     tau = tau_min.copy()
-    value, slope = _log_marginal(tau, a, log_c, gamma)
-    active = positive & (value > 0)
-    lo = tau_min.copy()
-    hi = np.full_like(tau_min, np.inf)
-    for _ in range(max_iter):
-        if not active.any():
-            break
-        step = -value / slope
-        candidate = tau + step
-        midpoint = np.where(np.isfinite(hi), 0.5 * (lo + hi), 2.0 * tau - tau_min + 1e-3 * tau_min)
-        inside = np.isfinite(candidate) & (candidate > lo) & (candidate < hi)
-        new_tau = np.where(active, np.where(inside, candidate, midpoint), tau)
-        new_value, new_slope = _log_marginal(new_tau, a, log_c, gamma)
-        below = new_value > 0
-        lo = np.where(active & below, new_tau, lo)
-        hi = np.where(active & ~below, new_tau, hi)
-        converged = (np.abs(new_tau - tau) <= rtol * new_tau) | (hi - lo <= rtol * lo)
-        tau, value, slope = new_tau, new_value, new_slope
-        active = active & ~converged
+    value, _ = _log_marginal(tau, a, log_c, gamma)
+    todo = np.flatnonzero(positive & (value > 0))
+    flat = tau.reshape(-1)
+    if todo.size:
+        shape = (-1, a.shape[-1])
+        flat[todo] = _root_of_log_marginal(a.reshape(shape)[todo], log_c.reshape(shape)[todo],
+                                           gamma.reshape(shape)[todo], flat[todo], rtol, max_iter)
+    tau = flat.reshape(tau_min.shape)
     tau = np.where(positive, tau, tau_min)
     power = np.where(positive[..., None],
                      np.minimum(power_for_deadline(tau, payload, bandwidth, gain, sigma2, gamma), max_power),
@@ -320,11 +351,12 @@ def generic_power_allocation(payload: np.ndarray, bandwidth: np.ndarray, gain: n
     ``t = tau / tau_min``, with the objective divided by ``tau_min``.  The latency constraint ``T_n(P_n) <=
     tau`` is handed over in the equivalent relative form ``ln ln(1 + c_n P_n) + ln(tau - Gamma_n) - ln(ln2
     D_n / B_n) >= 0`` (``c_n = h_n / sigma^2``), which is concave in ``(u, t)``, so the problem stays convex.
-    Objective and constraints come with analytic gradients.  ``t`` lies in ``[t_lo, 1 + zeta sum P^max /
-    tau_min]`` (``F(tau) >= tau`` and ``F(tau_min) <= tau_min + zeta sum P^max``; ``t_lo < 1`` keeps
-    ``tau > Gamma_n``).  Raises ``RuntimeError`` when SLSQP fails or returns a point that violates a
-    latency constraint by more than 1e-6 relative; otherwise tau is raised to ``max_n T_n(P_n)`` (at most
-    that 1e-6), so the returned ``(tau, P)`` is feasible and its objective bounds the optimum from above.
+    Objective and constraints come with analytic gradients.  ``t`` lies in ``[t_lo, 2 + zeta sum P^max /
+    tau_min]`` (``F(tau) >= tau`` and ``F(tau_min) <= tau_min + zeta sum P^max``, so the upper bound is
+    never active; ``t_lo < 1`` keeps ``tau > Gamma_n``).  SLSQP runs from two starts; each answer has its
+    powers lowered to the least power meeting its tau and tau raised to ``max_n T_n(P_n)``, so every
+    candidate is feasible and its objective bounds the optimum from above; the best one is returned.
+    Raises ``RuntimeError`` when no start ends within 1e-6 (relative) of feasible.  Returns ``(tau, P)``.
     """
     payload, bandwidth, gain, gamma, max_power = (np.asarray(x, dtype=np.float64)
                                                   for x in (payload, bandwidth, gain, gamma, max_power))
@@ -357,38 +389,41 @@ def generic_power_allocation(payload: np.ndarray, bandwidth: np.ndarray, gain: n
             options={"ftol": 1e-12, "maxiter": 2000},
         )
 
+    def finish(y: np.ndarray) -> tuple[float, np.ndarray, float]:
+        """``(tau, P, relative violation)`` of an SLSQP point, polished and repaired."""
+        tau = float(y[n]) * tau0
+        power = np.exp(np.minimum(y[:n], 0.0)) * max_power
+        # Polish: for the found tau each user needs only the least power meeting its own deadline (the
+        # objective grows with every P_n): the inverse of T_n(P) = tau, P = sigma^2/h (2^{D/(B(tau-Gamma))} - 1).
+        # In log variables the objective is flat for tiny powers, and SLSQP leaves such users a little slack.
+        least = sigma2 / gain * np.expm1(LN2 * payload / (bandwidth * (tau - gamma)))
+        power = np.minimum(power, np.where(least > 0, least, power))
+        worst = float((static_uplink_time(payload, bandwidth, power, gain, sigma2) + gamma).max())
+        # repair: raise tau to the worst latency, so the point is exactly feasible
+        return max(tau, worst), power, (worst - tau) / tau
+
     # SLSQP statuses accepted when the point it stops at is feasible: 0 (converged), 8 ("positive
     # directional derivative in line search": out of precision at the optimum) and 4 ("inequality
     # constraints incompatible": the linearised subproblem is degenerate, e.g. at the corner tau = tau_min
     # with several users tied on the bottleneck, where a power bound and a latency constraint are active
-    # for each).  The returned point is feasible either way, so its objective bounds the optimum from above.
+    # for each).  Degenerate instances (duplicated users) can also stall SLSQP at its start, so it runs from
+    # two starts, each followed by one restart from its answer (a fresh quasi-Newton matrix polishes it),
+    # and the best feasible point wins.  Every returned point is feasible, so its objective bounds the
+    # optimum from above.
     accepted = (0, 4, 8)
-    result = solve(np.append(np.zeros(n), 1.01))  # strictly feasible start
-    if result.status in accepted:  # one restart from the first answer polishes it (fresh quasi-Newton matrix)
-        polished = solve(result.x)
-        if polished.status in accepted:
-            result = polished
-    tau = float(result.x[n]) * tau0
-    power = np.exp(np.minimum(result.x[:n], 0.0)) * max_power
-
-    # Polish: for the found tau each user needs only the least power meeting its own deadline (the
-    # objective grows with every P_n), found by root bracketing on T_n(P) = tau.  In log variables the
-    # objective is flat for tiny powers, and SLSQP leaves such users with a little slack.
-    def latency(m: int, p: float) -> float:
-        return float(payload[m] / (bandwidth[m] * math.log2(1.0 + p * gain[m] / sigma2)) + gamma[m])
-
-    for m in range(n):
-        if power[m] > 0 and latency(m, power[m]) < tau:
-            lo = power[m]
-            for _ in range(400):
-                lo /= 16.0
-                if latency(m, lo) > tau:
-                    power[m] = scipy.optimize.brentq(lambda p: latency(m, p) - tau, lo, power[m],
-                                                     xtol=1e-300, rtol=1e-15)
-                    break
-    worst = float((static_uplink_time(payload, bandwidth, power, gain, sigma2) + gamma).max())
-    violation = (worst - tau) / tau
-    if result.status not in accepted or not violation <= 1e-6:
-        raise RuntimeError(f"SLSQP failed on P2: {result.message} (relative constraint violation {violation:.3g})")
-    # repair: the returned point is exactly feasible, so its objective bounds the optimum from above
-    return max(tau, worst), power
+    best: tuple[float, np.ndarray] | None = None
+    messages = []
+    for u0, t0 in ((0.0, 1.01), (-0.1, 1.2)):
+        result = solve(np.append(np.full(n, u0), t0))
+        if result.status in accepted:
+            polished = solve(result.x)
+            if polished.status in accepted:
+                result = polished
+        tau, power, violation = finish(result.x)
+        messages.append(f"{result.message} (relative constraint violation {violation:.3g})")
+        if result.status in accepted and violation <= 1e-6:
+            if best is None or tau + zeta * power.sum() < best[0] + zeta * best[1].sum():
+                best = (tau, power)
+    if best is None:
+        raise RuntimeError(f"SLSQP failed on P2: {'; '.join(messages)}")
+    return best
