@@ -1,0 +1,464 @@
+"""Offline near-optimal trajectory and a latency lower bound: the reference every learned policy is measured
+against (issue 7, docs/model.md "Offline planner and lower bound").
+
+The planner fixes ARPO's ``(r, P)`` at the start pose, exactly as the environment does with
+``resources="arpo"``, and optimises the whole waypoint sequence in advance to minimise the worst user's
+completion time ``max_n T_total_n`` under C2-C4 and the area, with every slot's rate replaced by its ergodic
+value ``E_g[B log2(1 + P beta_bar g / sigma^2)]`` (fading-aware but open loop):
+
+* moves are unconstrained variables squashed into the speed limits (xy: tanh of the radius onto the disc of
+  radius ``alpha V_xy``; z: tanh onto ``[-alpha V_z, alpha V_z]``), and positions follow by the
+  environment's own move-then-clip rule, so a plan is an action sequence the environment replays exactly;
+* each user's completion time is computed exactly from the cumulative ergodic bits (eq. 11's partial last
+  slot is the piecewise-linear interpolation of the cumulative curve, continuous and differentiable almost
+  everywhere), with SPEC §5's rule for users unfinished at the horizon;
+* the max over users is a log-sum-exp whose temperature is annealed toward the hard max; Adam runs on all
+  starts at once (hover, gh's path, the high-demand centroid, the best static hover point, the best
+  fly-there-and-hover point, and above each user), and the best iterate by the exact objective wins.
+
+:func:`latency_bound` is a per-episode lower bound on the evaluated latency of any trajectory and any
+feasible ``(r, P)``: every user served, in every slot, with the best mean gain of any position the UAV can
+have reached by then (directly above at ``h_min`` once it can be there), with that episode's own fading
+draws and full power.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import time
+from collections.abc import Iterator
+from typing import ClassVar
+
+import numpy as np
+import torch
+
+from laenet import streams
+from laenet.arpo import ResourceProblem, arpo
+from laenet.channel import ChannelParams, average_gain, ergodic_rate, fading_from_uniforms, los_probability, rate
+from laenet.env.core import BatchedUAVEnv, ResourceMode, random_layout
+from laenet.errors import LaenetError
+from laenet.latency import uplink_time
+from laenet.scenario import Scenario, User, users_to_arrays
+
+DTYPE = torch.float64
+INIT_SPEED_FRACTION = 0.99  # starts are squashed from at most this fraction of full speed (tanh stays responsive)
+HORIZONTAL_EPS_M2 = 1e-9  # smooths |q - w_n| directly above a user so that gradients exist there
+STATIC_GRID = (41, 41, 6)  # x, y, z points of the hover-point searches; the fly-and-hover one scores whole
+TRAVEL_GRID = (21, 21, 3)  # paths (costly with Rician quadrature) and only seeds the optimiser
+GAIN_CELLS = 64  # altitude cells of the lower bound's gain envelope
+BOUND_ROUNDING = 1e-12  # relative: a plan that attains the bound (full speed at the bottleneck user) stays above it
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanProblem:
+    """One batch to plan: ARPO's ``(r, P)`` at the start pose and the scenario's motion limits (tensors)."""
+
+    users: torch.Tensor  # (N, 3)
+    power_w: torch.Tensor  # (N,)
+    bandwidth_hz: torch.Tensor  # (N,)
+    payload_bits: torch.Tensor  # (N,) D_n(r_n)
+    gamma_s: torch.Tensor  # (N,) T_proc(r_n) + T_down_n
+    start: torch.Tensor  # (3,)
+    lo: torch.Tensor  # (3,) area and altitude minima
+    hi: torch.Tensor  # (3,)
+    step_xy: float  # alpha V_xy^max
+    step_z: float  # alpha V_z^max
+    slot_s: float
+    horizon: int
+    channel: ChannelParams
+    high_demand: torch.Tensor  # (N,) bool: payload at least half the largest
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, users: tuple[User, ...], start: np.ndarray) -> PlanProblem:
+        problem = ResourceProblem.from_scenario(scenario, users=users, pose=start)
+        alloc = arpo(problem, scenario.objective.zeta)
+        payload = problem.payload(alloc.resolution_index)
+
+        def t(x: object) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=DTYPE)
+
+        return cls(
+            users=t(users_to_arrays(users).position), power_w=t(alloc.power_w), bandwidth_hz=t(problem.bandwidth_hz),
+            payload_bits=t(payload), gamma_s=t(problem.gamma(alloc.resolution_index)), start=t(start),
+            lo=t([scenario.area.x[0], scenario.area.y[0], scenario.uav.altitude[0]]),
+            hi=t([scenario.area.x[1], scenario.area.y[1], scenario.uav.altitude[1]]),
+            step_xy=scenario.slot_s * scenario.uav.max_speed_xy, step_z=scenario.slot_s * scenario.uav.max_speed_z,
+            slot_s=scenario.slot_s, horizon=scenario.horizon_slots, channel=ChannelParams.from_config(scenario.channel),
+            high_demand=torch.as_tensor(payload >= 0.5 * payload.max()),
+        )
+
+
+# ------------------------------------------------------------------------------ plan -> positions -> latency
+def squash(w: torch.Tensor) -> torch.Tensor:
+    """Unconstrained ``(..., 3)`` to actions: xy radius through tanh onto the unit disc, z through tanh."""
+    radius = torch.sqrt(w[..., 0] ** 2 + w[..., 1] ** 2 + 1e-12)
+    a_xy = w[..., :2] * (torch.tanh(radius) / radius)[..., None]
+    return torch.cat([a_xy, torch.tanh(w[..., 2:])], dim=-1)
+
+
+def unsquash(actions: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`squash`, with speeds capped at ``INIT_SPEED_FRACTION`` so that tanh is not flat."""
+    norm = actions[..., :2].norm(dim=-1, keepdim=True)
+    radius = torch.atanh(norm.clamp(max=INIT_SPEED_FRACTION))
+    w_xy = torch.where(norm > 0, actions[..., :2] / norm.clamp_min(1e-300) * radius, torch.zeros_like(norm))
+    w_z = torch.atanh(actions[..., 2:].clamp(-INIT_SPEED_FRACTION, INIT_SPEED_FRACTION))
+    return torch.cat([w_xy, w_z], dim=-1)
+
+
+def rollout(actions: torch.Tensor, problem: PlanProblem) -> torch.Tensor:
+    """Positions ``(S, T+1, 3)`` of action sequences ``(S, T, 3)``, by :meth:`BatchedUAVEnv.step`'s own
+    arithmetic (actions clipped, xy scaled onto the disc, move, then clip to the area and altitudes)."""
+    a = actions.clamp(-1.0, 1.0)
+    a_xy = a[..., :2] / a[..., :2].norm(dim=-1, keepdim=True).clamp_min(1.0)
+    move = torch.cat([a_xy * problem.step_xy, a[..., 2:] * problem.step_z], dim=-1)
+    pos = problem.start.expand(actions.shape[0], 3)
+    positions = [pos]
+    for t in range(actions.shape[1]):
+        pos = torch.clamp(pos + move[:, t], problem.lo, problem.hi)
+        positions.append(pos)
+    return torch.stack(positions, dim=1)
+
+
+def mean_gain(positions: torch.Tensor, problem: PlanProblem) -> torch.Tensor:
+    """``beta_bar`` ``(..., N)`` of positions ``(..., 3)`` (eq. 3 with a smoothed horizontal distance)."""
+    diff = positions[..., None, :] - problem.users
+    horizontal = torch.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2 + HORIZONTAL_EPS_M2)
+    distance = torch.sqrt(horizontal**2 + diff[..., 2] ** 2)
+    return average_gain(distance, torch.rad2deg(torch.atan2(diff[..., 2], horizontal)), problem.channel)
+
+
+def user_latency(positions: torch.Tensor, problem: PlanProblem) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each user's ``T_total`` ``(S, N)`` along positions ``(S, T+1, 3)`` with ergodic per-slot rates, and
+    the slot ``k`` ``(S, N)`` in which the upload completes (``T`` when unfinished at the horizon).
+
+    ``C[t]`` are the ergodic bits sent before slot t; with k the first slot where ``C[k+1] >= D``,
+    ``T_up = alpha k + (D - C[k]) / R[k]`` (eq. 11); k = T uses the ergodic rate at the final position
+    (SPEC §5), so ``rates[:, T]`` serves both cases.
+    """
+    rates = ergodic_rate(problem.power_w, mean_gain(positions, problem), problem.bandwidth_hz, problem.channel)
+    sent = torch.cumsum(problem.slot_s * rates[:, :-1], dim=1)
+    before = torch.cat([torch.zeros_like(sent[:, :1]), sent], dim=1)  # (S, T+1, N)
+    k = (sent < problem.payload_bits).sum(dim=1)
+    bits_before = before.gather(1, k[:, None]).squeeze(1)
+    rate_k = rates.gather(1, k[:, None]).squeeze(1)
+    uplink = problem.slot_s * k + (problem.payload_bits - bits_before) / rate_k
+    return uplink + problem.gamma_s, k
+
+
+def worst_latency(actions: torch.Tensor, problem: PlanProblem) -> torch.Tensor:
+    """The exact (hard max) planning objective ``max_n T_total_n`` of action sequences ``(S, T, 3)``."""
+    return user_latency(rollout(actions, problem), problem)[0].max(dim=-1).values
+
+
+# ------------------------------------------------------------------------------------------------ starts
+def straight_paths(problem: PlanProblem, targets: torch.Tensor) -> torch.Tensor:
+    """Actions ``(G, T, 3)`` flying at full speed straight to each target ``(G, 3)`` (xy and z independently,
+    the last move stopping on the target, as gh does) and hovering there."""
+    slots = torch.arange(problem.horizon + 1, dtype=DTYPE)
+    offset = targets - problem.start
+    dist_xy = offset[:, :2].norm(dim=-1, keepdim=True)
+    heading = offset[:, :2] / dist_xy.clamp_min(1e-300)
+    along = torch.minimum(slots * problem.step_xy, dist_xy)  # (G, T+1)
+    climb = torch.minimum(slots * problem.step_z, offset[:, 2:].abs()) * torch.sign(offset[:, 2:])
+    positions = torch.cat([problem.start[:2] + along[..., None] * heading[:, None, :],
+                           problem.start[2] + climb[..., None]], dim=-1)
+    moves = positions.diff(dim=1)
+    a_xy = moves[..., :2] / problem.step_xy
+    a_xy = a_xy / a_xy.norm(dim=-1, keepdim=True).clamp_min(1.0)
+    return torch.cat([a_xy, (moves[..., 2:] / problem.step_z).clamp(-1.0, 1.0)], dim=-1)
+
+
+def _grid(problem: PlanProblem, sizes: tuple[int, int, int]) -> torch.Tensor:
+    """Candidate hover points ``(G, 3)``: a regular grid over the area and the altitude range."""
+    axes = [torch.linspace(float(problem.lo[i]), float(problem.hi[i]), size, dtype=DTYPE)
+            for i, size in enumerate(sizes)]
+    return torch.cartesian_prod(*axes)
+
+
+def static_hover_point(problem: PlanProblem) -> torch.Tensor:
+    """The grid point with the least worst static latency ``max_n D_n / R_bar_n + Gamma_n``."""
+    grid = _grid(problem, STATIC_GRID)
+    rates = ergodic_rate(problem.power_w, mean_gain(grid, problem), problem.bandwidth_hz, problem.channel)
+    return grid[(problem.payload_bits / rates + problem.gamma_s).max(dim=-1).values.argmin()]
+
+
+def fly_and_hover_point(problem: PlanProblem) -> torch.Tensor:
+    """The grid point whose fly-there-at-full-speed-and-hover path has the least worst latency."""
+    grid = _grid(problem, TRAVEL_GRID)
+    return grid[worst_latency(straight_paths(problem, grid), problem).argmin()]
+
+
+def start_targets(problem: PlanProblem) -> dict[str, torch.Tensor]:
+    """Named targets of the straight-path starts (all but the fly-and-hover point, which needs a horizon)."""
+    h_min = problem.lo[2:]
+    users_xy = problem.users[:, :2]
+    return {
+        "hover": problem.start,
+        "gh": torch.cat([users_xy.mean(dim=0), h_min]),
+        "high-demand centroid": torch.cat([users_xy[problem.high_demand].mean(dim=0), h_min]),
+        "best static hover point": static_hover_point(problem),
+        **{f"above user {n}": torch.cat([users_xy[n], h_min]) for n in range(users_xy.shape[0])},
+    }
+
+
+def planning_horizon(problem: PlanProblem, latency_s: float) -> int:
+    """Slots that can matter to a plan no worse than ``latency_s``: every upload of such a plan ends within
+    ``latency_s - min_n Gamma_n``, and moves after the last upload's slot change nothing."""
+    slots = math.ceil((latency_s - float(problem.gamma_s.min())) / problem.slot_s) + 1
+    return min(problem.horizon, max(slots, 1))
+
+
+# ------------------------------------------------------------------------------------------------ optimiser
+@dataclasses.dataclass(frozen=True)
+class OptimiserSettings:
+    iterations: int = 300
+    learning_rate: float = 0.1  # in the unconstrained move variables
+    temperature_start_s: float = 1.0  # log-sum-exp temperature, annealed geometrically ...
+    temperature_end_s: float = 0.005  # ... toward the hard max
+
+
+def optimise(problem: PlanProblem, initial: torch.Tensor, settings: OptimiserSettings = OptimiserSettings()
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Adam on all starts ``(S, T, 3)`` at once; returns every start's best iterate by the exact objective
+    (the starts themselves included) as ``(actions (S, T, 3), worst latency (S,))``."""
+    best_actions = initial.clone()
+    with torch.no_grad():
+        best = worst_latency(initial, problem)
+    w = unsquash(initial).requires_grad_(True)
+    optimiser = torch.optim.Adam([w], lr=settings.learning_rate)
+    ratio = settings.temperature_end_s / settings.temperature_start_s
+    for i in range(settings.iterations):
+        temperature = settings.temperature_start_s * ratio ** (i / max(settings.iterations - 1, 1))
+        actions = squash(w)
+        total, _ = user_latency(rollout(actions, problem), problem)
+        with torch.no_grad():
+            exact = total.max(dim=-1).values
+            better = exact < best
+            best = torch.where(better, exact, best)
+            best_actions[better] = actions[better]
+        loss = (temperature * torch.logsumexp(total / temperature, dim=-1)).sum()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    return best_actions, best
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchPlan:
+    """The plan of one batch: actions ``(T, 3)``, waypoints ``(T+1, 3)``, planned (ergodic) latencies."""
+
+    actions: torch.Tensor
+    positions: torch.Tensor
+    planned_latency_s: float  # max_n T_total_n with ergodic rates
+    user_latency_s: torch.Tensor  # (N,)
+    completion_slot: int  # slot in which the last upload completes (T when unfinished)
+    start_name: str  # the start the winning plan grew from
+
+    @property
+    def end_position(self) -> torch.Tensor:
+        """Where the UAV is when the planned episode ends (after the move of the last upload's slot)."""
+        return self.positions[min(self.completion_slot + 1, self.positions.shape[0] - 1)]
+
+
+def plan_batch(problem: PlanProblem, settings: OptimiserSettings = OptimiserSettings()) -> BatchPlan:
+    """Optimise from every start, keep the best by the exact objective, hover once every upload is done.
+
+    The optimisation runs on the first :func:`planning_horizon` slots of the best straight-path start; the
+    plan hovers after them, and the tail rule of SPEC §5 at that shorter horizon is exactly the latency of
+    hovering on (the ergodic rate stays constant), so nothing is lost.
+    """
+    targets = start_targets(problem)
+    with torch.no_grad():
+        latency_s = float(worst_latency(straight_paths(problem, torch.stack(list(targets.values()))), problem).min())
+        short = dataclasses.replace(problem, horizon=planning_horizon(problem, latency_s))
+        targets["best fly-and-hover point"] = fly_and_hover_point(short)
+    actions, objective = optimise(short, straight_paths(short, torch.stack(list(targets.values()))), settings)
+    best = int(objective.argmin())
+    chosen = torch.cat([actions[best], torch.zeros(problem.horizon - short.horizon, 3, dtype=DTYPE)])
+    with torch.no_grad():
+        total, k = user_latency(rollout(chosen[None], problem), problem)
+        last = int(k.max())
+        chosen[last:] = 0.0  # moves from the last upload's slot on change no rate of the plan
+        positions = rollout(chosen[None], problem)[0]
+    return BatchPlan(actions=chosen, positions=positions, planned_latency_s=float(total.max()),
+                     user_latency_s=total[0], completion_slot=last, start_name=list(targets)[best])
+
+
+# ------------------------------------------------------------------------------------------------ policy
+@contextlib.contextmanager
+def single_thread() -> Iterator[None]:
+    """Run torch on one thread: the planner's tensors are tiny, and extra intra-op threads only contend
+    (ten times slower on two shared cores)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+class OfflinePolicy:
+    """The offline plan as a :class:`laenet.policies.Policy`: ARPO's ``(r, P)`` and an open-loop trajectory.
+
+    In slot t of batch b the action is the plan's move of slot t whenever the UAV is on the plan (always,
+    for single layouts and for the first batch).  A later batch starts wherever the previous episode ended,
+    which depends on the fading; there the action steers toward the planned waypoint of slot t+1 at up to
+    full speed, which rejoins the plan within a slot or two.
+    """
+
+    name = "offline"
+    resources: ResourceMode = "arpo"
+    _cache: ClassVar[dict[str, OfflinePolicy]] = {}  # per scenario and settings: evaluate + report plan once
+
+    def __init__(self, batches: list[BatchPlan], runtime_s: float) -> None:
+        self.batches = batches
+        self.runtime_s = runtime_s
+        self._actions = torch.stack([b.actions for b in batches])  # (B, T, 3)
+        self._positions = torch.stack([b.positions for b in batches])  # (B, T+1, 3)
+
+    @classmethod
+    def plan(cls, scenario: Scenario, settings: OptimiserSettings = OptimiserSettings()) -> OfflinePolicy:
+        """Plan every batch (each from the previous plan's end position), cached per scenario."""
+        if scenario.layout == "random":
+            raise LaenetError(f"{scenario.name}: the offline planner needs a fixed layout, but this scenario draws "
+                              "new users every episode ('layout: random'); fix one layout first "
+                              "(laenet optimize-trajectory --layout-seed S)")
+        key = scenario.model_dump_json() + repr(settings)
+        if key not in cls._cache:
+            began = time.perf_counter()
+            start = np.asarray(scenario.uav.start, dtype=np.float64)
+            batches = []
+            with single_thread():
+                for users in scenario.fixed_user_sets:
+                    batches.append(plan_batch(PlanProblem.from_scenario(scenario, users, start), settings))
+                    start = batches[-1].end_position.numpy()
+            cls._cache[key] = cls(batches, time.perf_counter() - began)
+        return cls._cache[key]
+
+    @property
+    def planned_latency_s(self) -> float:
+        """The plan's ergodic objective, averaged over batches as the evaluator averages samples."""
+        return float(np.mean([b.planned_latency_s for b in self.batches]))
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        """Planned waypoints up to each batch's planned end, batches concatenated, ``(slots + 1, 3)``."""
+        parts = [b.positions[: min(b.completion_slot + 1, b.positions.shape[0] - 1) + 1] for b in self.batches]
+        return torch.cat([parts[0]] + [p[1:] for p in parts[1:]]).numpy()
+
+    def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
+        batch = env.batch.cpu()
+        slot = env.t.cpu()
+        planned = self._actions[batch, slot].to(env.device, env.dtype)
+        on_plan = torch.isclose(env.pos, self._positions[batch, slot].to(env.device, env.dtype),
+                                rtol=0.0, atol=1e-9).all(dim=1, keepdim=True)
+        offset = self._positions[batch, slot + 1].to(env.device, env.dtype) - env.pos
+        a_xy = offset[:, :2] / env.scenario.slot_s / env.scenario.uav.max_speed_xy
+        a_xy = a_xy / a_xy.norm(dim=1, keepdim=True).clamp_min(1.0)
+        a_z = (offset[:, 2:] / env.scenario.slot_s / env.scenario.uav.max_speed_z).clamp(-1.0, 1.0)
+        return torch.where(on_plan, planned, torch.cat([a_xy, a_z], dim=1))
+
+
+# ------------------------------------------------------------------------------------------------ lower bound
+def reachable_gain_bound(channel: ChannelParams, users: np.ndarray, start: np.ndarray, elapsed_s: np.ndarray,
+                         max_speed_xy: float, max_speed_z: float, altitude: tuple[float, float],
+                         cells: int = GAIN_CELLS) -> np.ndarray:
+    """An upper bound on ``beta_bar_n`` over every UAV position reachable from ``start`` within ``elapsed_s``.
+
+    Users ``(..., N, 3)``, ``elapsed_s`` broadcasting against ``(..., N, S)`` (``inf``: anywhere in the
+    altitude range); returns ``(..., N, S)``.  The UAV is at least ``rho_min = max(0, rho_0 - V_xy t)``
+    away horizontally, at an altitude in ``[max(h_min, z_0 - V_z t), min(h_max, z_0 + V_z t)]``; the
+    altitude range is cut into ``cells`` intervals ``[z_a, z_b]``, and on each the elevation is at most
+    ``theta(z_b, rho_min)`` and the distance at least ``d(z_a, rho_min)``.  ``beta_bar`` is linear in
+    ``P_LoS`` and both gains decrease with distance, so ``max(beta_NLoS(d_lo), P_hi beta_LoS(d_lo) +
+    (1 - P_hi) beta_NLoS(d_lo))`` bounds the cell.
+    """
+    height = users[..., 2:]
+    if np.any(height >= altitude[0]):
+        raise LaenetError("lower bound: every user must lie below the lowest UAV altitude h_min")
+    rho = np.maximum(np.linalg.norm(users[..., :2] - start[..., None, :2], axis=-1, keepdims=True)
+                     - max_speed_xy * elapsed_s, 0.0)
+    z_lo = np.maximum(altitude[0], start[..., None, 2:] - max_speed_z * elapsed_s)
+    z_hi = np.minimum(altitude[1], start[..., None, 2:] + max_speed_z * elapsed_s)
+    edges = z_lo[..., None] + (z_hi - z_lo)[..., None] * np.linspace(0.0, 1.0, cells + 1)
+    rho, height = rho[..., None], height[..., None]
+    d_lo = np.sqrt(rho**2 + (edges[..., :-1] - height) ** 2)
+    p_hi = los_probability(np.degrees(np.arctan2(edges[..., 1:] - height, rho)), channel.los_a, channel.los_b)
+    los = channel.beta0 * d_lo ** (-channel.exp_los) * channel.excess_los
+    nlos = channel.beta0 * d_lo ** (-channel.exp_nlos) * channel.excess_nlos
+    return np.maximum(nlos, p_hi * los + (1.0 - p_hi) * nlos).max(axis=-1)
+
+
+def evaluation_samples(scenario: Scenario, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Episode seed and batch index of every sample of :func:`laenet.evaluate.evaluate_policy`, in its
+    order: run i's batch b is env i's (b+1)-th episode, whose seed is ``seed + i + b * episodes``."""
+    num_batches = max(len(scenario.fixed_user_sets), 1)
+    run, batch = np.divmod(np.arange(episodes * num_batches), num_batches)
+    return seed + run + batch * episodes, batch
+
+
+def latency_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndarray:
+    """Per evaluation sample, a latency no trajectory and no feasible ``(r, P)`` can beat (docs/model.md).
+
+    In slot t user n's rate is at most ``B log2(1 + P^max G_n[t] g_n[t] / sigma^2)``: ``G_n[t]`` bounds the
+    mean gain over the positions reachable by slot t (:func:`reachable_gain_bound`; from the scenario start,
+    and from anywhere for later batches, whose start depends on the method) and ``g_n[t]`` is the episode's
+    own fading draw, keyed by (episode seed, ``t N + n``) whatever the trajectory.  More rate in every slot
+    never completes an upload later, so eq. 11 on these rates (SPEC §5's tail with ``G_n[T]``), minimised
+    over the feasible resolutions, bounds ``T_total_n``, and its max over users bounds the episode latency.
+    """
+    sample_seeds, batch = evaluation_samples(scenario, episodes, seed)
+    if scenario.layout == "random":
+        fields = random_layout(scenario, torch.as_tensor(sample_seeds))
+    else:
+        sets = [vars(users_to_arrays(users)) for users in scenario.fixed_user_sets]
+        fields = {name: np.stack([sets[b][name] for b in batch]) for name in sets[0]}
+    channel = ChannelParams.from_config(scenario.channel)
+    profile = scenario.profile()
+    n, horizon = fields["position"].shape[1], scenario.horizon_slots
+    slots = np.arange(horizon + 1)
+    elapsed = np.where(batch[:, None, None] == 0, scenario.slot_s * slots, np.inf)  # (K, 1, T+1)
+    gain = reachable_gain_bound(channel, fields["position"], np.asarray(scenario.uav.start, dtype=np.float64),
+                                elapsed, scenario.uav.max_speed_xy, scenario.uav.max_speed_z,
+                                scenario.uav.altitude)  # (K, N, T+1)
+    index = torch.arange(horizon)[None, :] * n + torch.arange(n)[:, None]  # (N, T): slot * N + user
+    seeds = torch.as_tensor(sample_seeds)[:, None, None]
+    u1 = streams.uniform(seeds, streams.FADING, index[None])
+    u2 = streams.uniform(seeds, streams.FADING_AUX, index[None]) if channel.fading == "rician" else u1
+    fading = fading_from_uniforms(u1, u2, channel).numpy()  # (K, N, T)
+    power, bandwidth = fields["max_power_w"][..., None], fields["bandwidth_hz"][..., None]
+    rates = rate(power, gain[..., :horizon] * fading, bandwidth, channel.sigma2)
+    tail_rate = ergodic_rate(power[..., 0], gain[..., horizon], bandwidth[..., 0], channel)
+    feasible = profile.feasible(fields["min_accuracy"].ravel()).reshape(*fields["min_accuracy"].shape, -1)
+    processing = profile.processing_time(scenario.vlm.output_tokens)
+    best = np.full(gain.shape[:2], np.inf)
+    for j in range(profile.num_resolutions):
+        uplink, _ = uplink_time(rates, 8.0 * fields["queries"] * profile.payload_bytes[j], scenario.slot_s,
+                                tail_rate)
+        total = uplink + processing[j] + fields["downlink_s"]
+        best = np.where(feasible[..., j], np.minimum(best, total), best)
+    return best.max(axis=1) * (1.0 - BOUND_ROUNDING)
+
+
+# ------------------------------------------------------------------------------------------------ reporting
+def gap_to_offline(method_latency_s: float, offline_latency_s: float) -> float:
+    """How much longer a method's mean latency is than the offline plan's, as a fraction (0.1 = 10 % longer;
+    negative when the method beats the open-loop plan, which closed-loop policies may)."""
+    return method_latency_s / offline_latency_s - 1.0
+
+
+def gap_to_bound(method_latency_s: float, bound_s: float) -> float:
+    """How much longer a method's mean latency is than the lower bound, as a fraction (never negative)."""
+    return method_latency_s / bound_s - 1.0
+
+
+def fixed_layout(scenario: Scenario, seed: int) -> Scenario:
+    """A ``layout: random`` scenario turned into a fixed one: the users of episode ``seed`` every episode."""
+    if scenario.layout != "random":
+        return scenario
+    data = scenario.model_dump()
+    data.update(layout="fixed", num_users=None, user_defaults=None, name=f"{scenario.name}-layout{seed}",
+                users=[u.model_dump() for u in scenario.episode_users(seed)])
+    return Scenario.model_validate(data)
