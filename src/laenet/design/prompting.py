@@ -1,15 +1,16 @@
-"""Prompts of LLM-augmented reward design (paper §V-B): role, task, requirements and refinement.
+"""Prompts of LLM-augmented reward design (paper §V-B): role, task, requirements, refinement and repair.
 
 The texts live in ``laenet/design/prompts/*.txt`` as :class:`string.Template` templates (``$name``
 placeholders, ``$$`` for a literal dollar sign).  A user can replace any of them by putting a file of the same
-name (``role.txt``, ``task.txt``, ``requirements.txt``, ``refinement.txt``) in a folder passed to
-:func:`load_prompts`; the placeholders an override may use are those of :data:`PLACEHOLDERS`.
+name (``role.txt``, ``task.txt``, ``requirements.txt``, ``refinement.txt``, ``repair.txt``) in a folder passed
+to :func:`load_prompts`; the placeholders an override may use are those of :data:`PLACEHOLDERS`.
 
 The initial prompt is ``[system: role, user: task + requirements]`` (:func:`initial_messages`); a refinement
 prompt is ``[system: role, user: task + requirements + feedback]`` (:func:`refinement_messages`), one user
-message so that servers whose chat templates demand alternating roles accept it.  The task embeds the real
-source of :class:`~laenet.rewards.RewardContext` and of the built-in ``bottleneck`` reward, read with
-:func:`inspect.getsource`.
+message so that servers whose chat templates demand alternating roles accept it.  A rejected answer is asked
+again by continuing its conversation with ``[assistant: answer, user: repair]`` (:func:`repair_messages`).
+The task embeds the real source of :class:`~laenet.rewards.RewardContext` and of the built-in ``bottleneck``
+reward, read with :func:`inspect.getsource`.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ PLACEHOLDERS: dict[str, frozenset[str]] = {
     "task": frozenset({"scenario", "context_source", "example_source"}),
     "requirements": frozenset(),
     "refinement": frozenset({"round", "scores", "top_candidates", "rejected", "insights", "top_k"}),
+    "repair": frozenset({"reason"}),
 }
 MAX_SERIES_POINTS = 10
 MBIT = 1.0e6
@@ -50,6 +52,7 @@ class PromptSet:
     task: str
     requirements: str
     refinement: str
+    repair: str
 
 
 @dataclass(frozen=True)
@@ -59,7 +62,8 @@ class CandidateFeedback:
     Exactly one of ``latency_s`` (the trained policy's mean episode latency, lower is better) and ``error``
     (why the candidate was rejected or why its training failed) is set.  ``components`` maps each reward
     component to its per-episode mean sampled over training (first to last); ``latency_curve`` is the mean
-    episode latency at the same points, when the trainer measures it.
+    episode latency at the same points, when the trainer measures it; ``notes`` are findings about those
+    statistics (a component's share of the reward, a constant or dominating component), one line each.
     """
 
     name: str
@@ -68,6 +72,7 @@ class CandidateFeedback:
     error: str | None = None
     components: Mapping[str, Sequence[float]] = field(default_factory=dict)
     latency_curve: Sequence[float] = ()
+    notes: Sequence[str] = ()
 
     def __post_init__(self) -> None:
         if (self.latency_s is None) == (self.error is None):
@@ -222,6 +227,9 @@ def _candidate_block(rank: int, candidate: CandidateFeedback) -> str:
         lines.extend(f"- {name}: {_series(values)}" for name, values in candidate.components.items() if values)
         if candidate.latency_curve:
             lines.append(f"- episode latency (s): {_series(candidate.latency_curve)}")
+    if candidate.notes:
+        lines.append("Analysis:")
+        lines.extend(f"- {note}" for note in candidate.notes)
     return "\n".join(lines)
 
 
@@ -255,3 +263,11 @@ def refinement_messages(scenario: Scenario, feedback: Sequence[CandidateFeedback
     refinement = _fill(prompts.refinement, values)
     return [{"role": "system", "content": _fill(prompts.role, {})},
             {"role": "user", "content": _task(prompts, scenario) + "\n" + refinement}]
+
+
+def repair_messages(messages: Sequence[Message], answer: str, reason: str,
+                    prompts: PromptSet | None = None) -> list[Message]:
+    """The conversation that asks again for a rejected ``answer`` to ``messages``, telling why it was rejected."""
+    prompts = prompts or load_prompts()
+    return [*messages, {"role": "assistant", "content": answer},
+            {"role": "user", "content": _fill(prompts.repair, {"reason": reason})}]

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import ast
 import json
+import math
 import multiprocessing
 import os
 import re
@@ -61,6 +62,7 @@ RANDOM_ATTRIBUTES = frozenset({
     "multinomial", "normal", "poisson", "random", "distributions", "Generator", "uniform_", "normal_",
     "random_", "exponential_", "geometric_", "cauchy_", "log_normal_", "bernoulli_",
 })
+FORKSERVER_PRELOAD = ("laenet.design.sandbox", "laenet.design.evaluation")
 TOP_LEVEL = (ast.Import, ast.ImportFrom, ast.FunctionDef, ast.Assign, ast.AnnAssign)
 CANDIDATE_FILE = "<candidate>"
 _FENCE = re.compile(r"```[ \t]*([\w+-]*)[^\n]*\n(.*?)(?:```|\Z)", re.S)
@@ -291,12 +293,16 @@ def _exercise(code: str, contexts: dict[str, RewardContext]) -> str:
     return ""
 
 
-def _limit_resources(memory_mb: int) -> None:
-    """Cap the address space at its current size plus ``memory_mb``; no core files, no file writes."""
+def _limit_resources(memory_mb: int, time_s: float) -> None:
+    """Cap the address space at its current size plus ``memory_mb``, and the CPU time a little above ``time_s``
+    (which ends the process should its parent die before killing it); no core files, no file writes."""
     with open("/proc/self/statm") as statm:
         current = int(statm.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
     limit = current + memory_mb * 2**20
     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_s = math.ceil(usage.ru_utime + usage.ru_stime + time_s) + 1
+    resource.setrlimit(resource.RLIMIT_CPU, (cpu_s, cpu_s + 1))
     resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write then fails with an error instead of a kill
     resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0))
@@ -309,7 +315,7 @@ def _child_main(conn: Connection, code: str, limits: SandboxLimits) -> None:
     os.dup2(devnull, 2)
     torch.set_num_threads(1)
     contexts = _check_contexts(limits)
-    _limit_resources(limits.memory_mb)
+    _limit_resources(limits.memory_mb, limits.time_s)
     conn.send("ready")
     try:
         verdict = _exercise(code, contexts)
@@ -319,10 +325,11 @@ def _child_main(conn: Connection, code: str, limits: SandboxLimits) -> None:
 
 
 @lru_cache(maxsize=1)
-def _process_context() -> multiprocessing.context.BaseContext:
-    """``forkserver`` with torch preloaded, so each check forks in milliseconds instead of importing torch."""
+def forkserver_context() -> multiprocessing.context.BaseContext:
+    """``forkserver`` with torch, this module and the training worker of :mod:`laenet.design.evaluation`
+    preloaded, so that each check and each training process forks in milliseconds instead of importing them."""
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload([__name__])
+    context.set_forkserver_preload(list(FORKSERVER_PRELOAD))
     return context
 
 
@@ -339,7 +346,7 @@ def run_check(code: str, limits: SandboxLimits = SandboxLimits()) -> str:
 
     Raises :class:`LaenetError` only when the sandbox itself cannot start.
     """
-    context = _process_context()
+    context = forkserver_context()
     receiver, sender = context.Pipe(duplex=False)
     process = context.Process(target=_child_main, args=(sender, code, limits), daemon=True)
     ready = False

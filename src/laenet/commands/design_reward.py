@@ -1,0 +1,203 @@
+"""``laenet design-reward``: LLM-augmented reward design (LLaRA, Algorithm 2) or its evolutionary baseline."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from laenet.commands.common import add_scenario_argument, emit_json, positive_int
+from laenet.errors import LaenetError
+
+BASE_URL_ENV = "OPENAI_BASE_URL"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "design-reward", help="design a reward with an LLM (LLaRA) or the evolutionary baseline",
+        description="Algorithm 2 of the paper: rounds of candidate rewards, each checked in a sandbox, trained "
+                    "with PPO and scored by the policy's mean latency on held-out episodes, refined from the "
+                    "scores; the best of the archive is retrained on several seeds and written as "
+                    "DIR/best_reward.py (train with: laenet train SCENARIO --reward DIR/best_reward.py:reward). "
+                    "The designer is an OpenAI-compatible model (--designer llm) or an evolutionary search over "
+                    "weighted built-in reward terms (--designer evolve, the default without an endpoint).")
+    add_scenario_argument(p)
+    p.add_argument("--out", required=True, help="output folder for the journal and the best reward (new or empty)")
+    p.add_argument("--designer", choices=("llm", "evolve"), default=None,
+                   help=f"default: llm when an endpoint is given (--base-url or ${BASE_URL_ENV}), else evolve")
+    llm = p.add_argument_group("LLM endpoint (--designer llm)")
+    llm.add_argument("--base-url", default=None,
+                     help=f"OpenAI-compatible endpoint ending in /v1 (default ${BASE_URL_ENV})")
+    llm.add_argument("--model", default=None, help="model name the endpoint serves, e.g. qwen2.5-coder:7b")
+    llm.add_argument("--api-key-env", default="OPENAI_API_KEY",
+                     help="environment variable holding the API key (default OPENAI_API_KEY; local servers need none)")
+    llm.add_argument("--temperature", type=float, default=1.0, help="sampling temperature (default 1.0)")
+    llm.add_argument("--llm-retries", type=int, default=4,
+                     help="retries of a failed request, with exponential backoff (default 4)")
+    llm.add_argument("--insights", default=None,
+                     help="human insights for the refinement prompts: a text, or a file holding it")
+    llm.add_argument("--prompts-dir", default=None,
+                     help="folder with replacements for role.txt, task.txt, requirements.txt, refinement.txt, "
+                          "repair.txt")
+    loop = p.add_argument_group("loop")
+    loop.add_argument("--candidates", type=positive_int, default=4, help="K, candidates per round (default 4)")
+    loop.add_argument("--rounds", type=positive_int, default=2, help="I, rounds (default 2)")
+    loop.add_argument("--retries", type=int, default=1,
+                      help="re-asks of a rejected candidate with the reason, per candidate (default 1)")
+    loop.add_argument("--finalists", type=positive_int, default=2,
+                      help="best candidates retrained on every final seed (default 2)")
+    loop.add_argument("--final-seeds", type=positive_int, default=3,
+                      help="training seeds of the final selection (default 3)")
+    loop.add_argument("--seed", type=int, default=0, help="training seed of the rounds, first final seed (default 0)")
+    loop.add_argument("--check-timeout", type=float, default=2.0,
+                      help="seconds a candidate may run on the sample contexts of the sandbox check (default 2)")
+    ev = p.add_argument_group("evaluation of a candidate")
+    ev.add_argument("--train-steps", type=positive_int, default=16_384,
+                    help="PPO environment steps per training (default 16384)")
+    ev.add_argument("--envs", type=positive_int, default=32, help="parallel episodes of PPO (default 32)")
+    ev.add_argument("--eval-episodes", type=positive_int, default=100,
+                    help="held-out episodes that score a policy (default 100)")
+    ev.add_argument("--train-timeout", type=float, default=1800.0,
+                    help="seconds one training may take before it counts as failed (default 1800)")
+    ev.add_argument("--workers", type=positive_int, default=None,
+                    help="trainings at a time on this machine (default: number of CPUs)")
+    ev.add_argument("--ray-address", default=None,
+                    help="train on the Ray cluster at this address ('local' starts one; default $RAY_ADDRESS)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
+    p.set_defaults(func=run)
+
+
+def insights_text(value: str | None) -> str | None:
+    """``--insights``: the contents of the file it names, or the text itself."""
+    if value is None:
+        return None
+    path = Path(value)
+    if path.is_file():
+        try:
+            return path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise LaenetError(f"--insights {value}: cannot read the file ({exc})") from None
+    return value
+
+
+def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path) -> Any:
+    """The designer the options ask for: an LLM at an endpoint, or the evolutionary search."""
+    from laenet.design.evolve import EvolveDesigner
+    from laenet.design.llm import LLMClient, LLMConfig
+    from laenet.design.loop import LLM_CACHE_DIR, LLMDesigner
+    from laenet.design.prompting import load_prompts
+
+    base_url = args.base_url or os.environ.get(BASE_URL_ENV)
+    designer = args.designer or ("llm" if base_url else "evolve")
+    if designer == "evolve":
+        return EvolveDesigner(seed=args.seed)
+    if not base_url:
+        raise LaenetError(f"--designer llm needs an endpoint: --base-url URL (or ${BASE_URL_ENV})")
+    if not args.model:
+        raise LaenetError("--designer llm needs --model (the name the endpoint serves, e.g. qwen2.5-coder:7b)")
+    if args.llm_retries < 0:
+        raise LaenetError(f"--llm-retries must be >= 0, got {args.llm_retries}")
+    config = LLMConfig(base_url=base_url, model=args.model, api_key_env=args.api_key_env,
+                       temperature=args.temperature, max_retries=args.llm_retries, cache_dir=out_dir / LLM_CACHE_DIR)
+    return LLMDesigner(LLMClient(config), scenario, load_prompts(args.prompts_dir),
+                       insights=insights_text(args.insights))
+
+
+class RichProgress:
+    """The loop's progress as a rich bar per stage and a line per finished step, on stderr."""
+
+    def __init__(self) -> None:
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.console = Console(stderr=True)
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                            console=self.console, transient=True)
+        self.task: Any = None
+
+    def __enter__(self) -> RichProgress:
+        self.bar.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.stop()
+
+    def begin(self, title: str, total: int) -> None:
+        if self.task is not None:
+            self.bar.remove_task(self.task)
+        self.task = self.bar.add_task(title, total=total)
+
+    def step(self, text: str) -> None:
+        self.bar.advance(self.task)
+        self.console.print(f"  {text}", highlight=False, markup=False)
+
+    def message(self, text: str) -> None:
+        self.console.print(text, highlight=False, markup=False)
+
+
+def _seconds(value: float | None) -> str:
+    return "failed" if value is None else f"{value:.3f}"
+
+
+def print_report(result: Any) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    rounds = Table(title="candidates (mean episode latency on held-out episodes, s; lower is better)")
+    for column in ("round", "candidate", "result"):
+        rounds.add_column(column)
+    for index, rows in enumerate(result.rounds):
+        for row in rows:
+            text = f"{row['latency_s']:.3f}" if row["latency_s"] is not None else f"{row['stage']}: {row['error']}"
+            rounds.add_row(str(index), row["candidate"], text)
+    console.print(rounds)
+    final = Table(title="final selection (retrained on every final seed)")
+    seeds = list(result.baseline.per_seed)
+    for column in ("reward", *[f"seed {s}" for s in seeds], "mean"):
+        final.add_column(column, justify="right")
+    for finalist in [*result.finalists, result.baseline]:
+        final.add_row(finalist.name, *[_seconds(finalist.per_seed[s]) for s in seeds], _seconds(finalist.latency_s))
+    console.print(final)
+    usage = result.usage
+    tokens = (f"; LLM: {usage.get('calls', 0)} calls, {usage.get('prompt_tokens', 0)} prompt + "
+              f"{usage.get('completion_tokens', 0)} completion tokens" if usage else "")
+    console.print(f"best: {result.best.name} with {result.best.latency_s:.3f} s against "
+                  f"{_seconds(result.baseline.latency_s)} s for the bottleneck reward ({result.trainings} trainings"
+                  f"{tokens})\n"
+                  f"written to {result.best_file}", highlight=False)
+
+
+def run(args: argparse.Namespace) -> None:
+    from contextlib import nullcontext
+
+    from laenet.commands.common import scenario_with_overrides
+    from laenet.design.evaluation import EvaluationConfig, make_runner
+    from laenet.design.loop import DesignConfig, design_reward
+
+    out_dir = Path(args.out)
+    scenario = scenario_with_overrides(args.scenario)
+    evaluation = EvaluationConfig(train_steps=args.train_steps, num_envs=args.envs, eval_episodes=args.eval_episodes,
+                                  train_timeout_s=args.train_timeout)
+    config = DesignConfig(candidates=args.candidates, rounds=args.rounds, retries=args.retries,
+                          finalists=args.finalists, final_seeds=args.final_seeds, seed=args.seed,
+                          check_time_s=args.check_timeout, evaluation=evaluation)
+    designer = make_designer(args, scenario, out_dir)
+    runner = make_runner(args.workers or os.cpu_count() or 1, args.ray_address)
+    progress = RichProgress() if not args.quiet else None
+    try:
+        with progress or nullcontext():
+            result = design_reward(scenario, designer, config, out_dir, runner, resume=args.resume,
+                                   progress=progress)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"laenet: interrupted; finished work is kept in {out_dir} "
+                         "(run the same command with --resume to continue)\n")
+        sys.exit(130)
+    if args.as_json:
+        emit_json(result.summary())
+    else:
+        print_report(result)

@@ -1,0 +1,524 @@
+"""LLM-augmented reward design (paper §V-B, Algorithm 2): generate, check, train, score, refine, select.
+
+:func:`design_reward` runs Algorithm 2 with any :class:`Designer`: :class:`LLMDesigner` (an OpenAI-compatible
+model, eqs. 27 and 29) or :class:`laenet.design.evolve.EvolveDesigner` (the LLM-free baseline).
+
+1. Round 0 asks the designer for K candidates (``F_Gen``, eq. 27); round i > 0 shows it the scores of the
+   previous round, the errors of its rejected candidates and the archive of the best so far (``F_Ref``,
+   eq. 29).
+2. Every answer is checked (:mod:`laenet.design.sandbox`); a rejected one is asked again, with the reason,
+   up to ``retries`` times.
+3. Every accepted candidate trains PPO on the training seed and is scored by its policy's mean latency on
+   held-out episodes (``F_Eval``, eq. 28, :mod:`laenet.design.evaluation`); a training that fails rejects it.
+4. After the last round the ``finalists`` best of the archive are retrained on ``final_seeds`` seeds and the
+   lowest mean latency wins (eq. 30); the built-in ``bottleneck`` reward is trained with the same budget and
+   seeds as the baseline.  The winner is written as ``DIR/best_reward.py`` (function ``reward``).
+
+The output folder holds the journal: ``journal.jsonl`` (one JSON event a line: the settings, every request,
+check, training and the result), ``prompts/<key>.json`` (each prompt with its answers), ``candidates/<id>.py``
+(each candidate's code), ``runs/<id>-s<seed>/`` (the PPO runs) and ``llm_cache/``.  Every step first looks
+for its event in the journal, so a run resumed after a crash or Ctrl-C repeats no finished work and, since
+every step is deterministic given the journal, ends with the same result as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any, Protocol
+
+from laenet.design.evaluation import EvaluationConfig, Runner, TrainingJob, TrainingOutcome, reflection_notes
+from laenet.design.llm import LLMClient
+from laenet.design.prompting import (
+    CandidateFeedback,
+    PromptSet,
+    initial_messages,
+    refinement_messages,
+    repair_messages,
+)
+from laenet.design.sandbox import CheckResult, SandboxLimits, check_responses, write_reward_module
+from laenet.errors import LaenetError
+from laenet.scenario import Scenario
+
+JOURNAL_FILE = "journal.jsonl"
+BEST_FILE = "best_reward.py"
+SUMMARY_FILE = "summary.json"
+LLM_CACHE_DIR = "llm_cache"
+BASELINE = "bottleneck"
+JOURNAL_FORMAT = "laenet-reward-design/1"
+
+
+# ------------------------------------------------------------------------------------------ designers
+@dataclass(frozen=True)
+class Proposal:
+    """What a designer was asked (a JSON-able record of its prompt) and its answers, one per candidate."""
+
+    prompt: dict[str, Any]
+    responses: list[str]
+
+
+class Designer(Protocol):
+    """Writes candidate rewards as answers that :func:`laenet.design.sandbox.check_response` can read.
+
+    ``key`` names the request in the journal (``r0``, ``r1c2a1``, ...); a designer that draws random numbers
+    seeds them with it, so that a resumed run gets the same answers.
+    """
+
+    name: str
+
+    def identity(self) -> dict[str, Any]:
+        """What decides the answers (compared when a run is resumed)."""
+        ...
+
+    def initial(self, key: str, k: int) -> Proposal: ...
+
+    def refine(self, key: str, round_index: int, feedback: Sequence[CandidateFeedback], k: int) -> Proposal: ...
+
+    def repair(self, key: str, prompt: Mapping[str, Any], answer: str, reason: str) -> Proposal: ...
+
+    def usage(self) -> dict[str, int]: ...
+
+
+class LLMDesigner:
+    """Candidates from an OpenAI-compatible model: initial, refinement and repair prompts of §V-B."""
+
+    name = "llm"
+
+    def __init__(self, client: LLMClient, scenario: Scenario, prompts: PromptSet, top_k: int = 2,
+                 insights: str | None = None) -> None:
+        self.client = client
+        self.scenario = scenario
+        self.prompts = prompts
+        self.top_k = top_k
+        self.insights = insights
+
+    def identity(self) -> dict[str, Any]:
+        texts = json.dumps(asdict(self.prompts), sort_keys=True).encode("utf-8")
+        return {"designer": self.name, "model": self.client.config.model,
+                "temperature": self.client.config.temperature, "top_k": self.top_k, "insights": self.insights,
+                "prompts_sha256": hashlib.sha256(texts).hexdigest()}
+
+    def _ask(self, messages: list[dict[str, str]], k: int) -> Proposal:
+        return Proposal({"model": self.client.config.model, "temperature": self.client.config.temperature,
+                         "messages": messages}, self.client.sample(messages, k))
+
+    def initial(self, key: str, k: int) -> Proposal:
+        return self._ask(initial_messages(self.scenario, self.prompts), k)
+
+    def refine(self, key: str, round_index: int, feedback: Sequence[CandidateFeedback], k: int) -> Proposal:
+        return self._ask(refinement_messages(self.scenario, feedback, round_index, self.top_k, self.insights,
+                                             self.prompts), k)
+
+    def repair(self, key: str, prompt: Mapping[str, Any], answer: str, reason: str) -> Proposal:
+        return self._ask(repair_messages(prompt["messages"], answer, reason, self.prompts), 1)
+
+    def usage(self) -> dict[str, int]:
+        used = self.client.usage
+        return {"calls": used.calls, "prompt_tokens": used.prompt_tokens,
+                "completion_tokens": used.completion_tokens, "cache_hits": used.cache_hits}
+
+
+# ------------------------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class DesignConfig:
+    """The loop's settings: I rounds of K candidates, retries, archive, final selection, evaluation."""
+
+    candidates: int = 4  # K
+    rounds: int = 2  # I
+    retries: int = 1  # re-asks of a rejected answer, per candidate
+    archive_size: int = 4  # best candidates kept in view of the refinement
+    finalists: int = 2  # best of the archive retrained on every final seed
+    final_seeds: int = 3
+    seed: int = 0  # training seed of the rounds; the final seeds are seed, seed + 1, ...
+    check_time_s: float = SandboxLimits.time_s  # wall time of a candidate's run in the sandbox
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("candidates", "rounds", "archive_size", "finalists", "final_seeds"):
+            if getattr(self, name) < 1:
+                raise LaenetError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.retries < 0:
+            raise LaenetError(f"--retries must be >= 0, got {self.retries}")
+        if self.check_time_s <= 0:
+            raise LaenetError(f"--check-timeout must be positive, got {self.check_time_s}")
+
+    @property
+    def final_seed_list(self) -> list[int]:
+        return [self.seed + i for i in range(self.final_seeds)]
+
+
+# ---------------------------------------------------------------------------------------------- journal
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _normalised(data: Any) -> Any:
+    return json.loads(json.dumps(data))
+
+
+def _differences(old: Any, new: Any, path: str = "") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        return [d for key in sorted(set(old) | set(new), key=str)
+                for d in _differences(old.get(key), new.get(key), f"{path}.{key}" if path else str(key))]
+    return [] if old == new else [f"{path or 'settings'}: {json.dumps(old)[:60]} then, {json.dumps(new)[:60]} now"]
+
+
+class Journal:
+    """The append-only event log of a design run and the files it refers to, relative to ``folder``."""
+
+    def __init__(self, folder: Path, settings: dict[str, Any], resume: bool) -> None:
+        self.folder = folder
+        self.path = folder / JOURNAL_FILE
+        self.events: dict[tuple[str, str], dict[str, Any]] = {}
+        settings = _normalised(settings)
+        if resume:
+            if not self.path.is_file():
+                raise LaenetError(f"{folder}: nothing to resume ({JOURNAL_FILE} missing)")
+            self._load()
+            saved = self.events.get(("run", "settings"), {}).get("settings")
+            if saved != settings:
+                changes = _differences(saved, settings)
+                raise LaenetError(f"--resume continues {folder} with the settings it was started with; "
+                                  f"these differ: {'; '.join(changes[:3])}")
+        else:
+            if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+                raise LaenetError(f"{folder} already exists and is not empty (use --resume to continue it, "
+                                  "or choose another --out)")
+            folder.mkdir(parents=True, exist_ok=True)
+            self.add("run", "settings", format=JOURNAL_FORMAT, settings=settings)
+
+    def _load(self) -> None:
+        text = self.path.read_text(encoding="utf-8")
+        complete = text[:text.rfind("\n") + 1]
+        if complete != text:  # the last line of a run killed while writing it: drop it before appending
+            _atomic_write(self.path, complete)
+        for number, line in enumerate(complete.splitlines(), 1):
+            try:
+                event = json.loads(line)
+            except ValueError:
+                event = None
+            if not isinstance(event, dict) or "event" not in event or "key" not in event:
+                raise LaenetError(f"{self.path}: line {number} is not a journal event")
+            self.events[(event["event"], event["key"])] = event
+
+    def find(self, kind: str, key: str) -> dict[str, Any] | None:
+        return self.events.get((kind, key))
+
+    def add(self, kind: str, key: str, **data: Any) -> dict[str, Any]:
+        event = _normalised({"event": kind, "key": key, **data})
+        with open(self.path, "a", encoding="utf-8") as handle:
+            handle.write(json.dumps(event) + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+        self.events[(kind, key)] = event
+        return event
+
+    def of_kind(self, kind: str) -> list[dict[str, Any]]:
+        return [event for (k, _), event in self.events.items() if k == kind]
+
+    def write(self, relative: str, text: str) -> str:
+        _atomic_write(self.folder / relative, text)
+        return relative
+
+    def read(self, relative: str) -> str:
+        try:
+            return (self.folder / relative).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise LaenetError(f"{self.folder}: the journal refers to {relative}, which cannot be read "
+                              f"({exc.strerror or exc})") from None
+
+
+# ----------------------------------------------------------------------------------------------- result
+@dataclass(frozen=True)
+class Finalist:
+    """A reward retrained on every final seed: its mean latency (None when a training failed)."""
+
+    name: str
+    latency_s: float | None
+    per_seed: dict[int, float | None]
+    error: str | None = None
+
+
+@dataclass(frozen=True)
+class DesignResult:
+    """The outcome of :func:`design_reward`."""
+
+    out_dir: Path
+    designer: str
+    best: Finalist
+    baseline: Finalist
+    finalists: list[Finalist]
+    rounds: list[list[dict[str, Any]]]  # per round: {candidate, stage, latency_s, error} per attempt
+    usage: dict[str, int]
+    trainings: int
+
+    @property
+    def best_file(self) -> Path:
+        return self.out_dir / BEST_FILE
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON report: best and baseline scores, per-round scores, finalists, token usage."""
+        best, base = self.best, self.baseline
+        return {
+            "out_dir": str(self.out_dir), "designer": self.designer, "best_reward": str(self.best_file),
+            "best": asdict(best), "baseline": {"reward": BASELINE, **asdict(base)},
+            "improvement_s": None if base.latency_s is None or best.latency_s is None
+            else base.latency_s - best.latency_s,
+            "finalists": [asdict(f) for f in self.finalists],
+            "rounds": [{"round": i, "candidates": rows,
+                        "best_latency_s": min((r["latency_s"] for r in rows if r["latency_s"] is not None),
+                                              default=None)} for i, rows in enumerate(self.rounds)],
+            "usage": self.usage, "trainings": self.trainings,
+        }
+
+
+class Progress:
+    """What the loop reports while it runs; the default reports nothing."""
+
+    def begin(self, title: str, total: int) -> None:
+        """A stage of ``total`` steps starts (e.g. the trainings of a round)."""
+
+    def step(self, text: str) -> None:
+        """One step of the current stage is done."""
+
+    def message(self, text: str) -> None:
+        """A line worth showing (a round's scores, the winner)."""
+
+
+# ------------------------------------------------------------------------------------------------ loop
+def _candidate_id(round_index: int, slot: int, attempt: int) -> str:
+    return f"r{round_index}c{slot}" + (f"a{attempt}" if attempt else "")
+
+
+def _feedback(name: str, code: str, outcome: TrainingOutcome) -> CandidateFeedback:
+    if outcome.latency_s is None:
+        return CandidateFeedback(name, code, error=outcome.error or "training failed")
+    return CandidateFeedback(name, code, latency_s=outcome.latency_s, components=outcome.components,
+                             latency_curve=outcome.latency_curve, notes=reflection_notes(outcome.components))
+
+
+def _row(name: str, stage: str, latency_s: float | None = None, error: str | None = None) -> dict[str, Any]:
+    return {"candidate": name, "stage": stage, "latency_s": latency_s, "error": error}
+
+
+class _DesignRun:
+    """One run of Algorithm 2 over a journal; every step is recalled from the journal when it is there."""
+
+    def __init__(self, scenario: Scenario, designer: Designer, config: DesignConfig, journal: Journal,
+                 runner: Runner, progress: Progress, check_workers: int | None) -> None:
+        self.scenario = scenario
+        self.designer = designer
+        self.config = config
+        self.journal = journal
+        self.runner = runner
+        self.progress = progress
+        self.check_workers = check_workers
+        self.limits = SandboxLimits(time_s=config.check_time_s, num_users=scenario.num_users_per_episode)
+        self.scenario_json = scenario.model_dump(mode="json")
+        self.codes: dict[str, str] = {}
+
+    # ---------------------------------------------------------------------------------------- steps
+    def ask(self, key: str, make: Callable[[], Proposal]) -> Proposal:
+        """The designer's answers to request ``key``, from the journal or asked now and journaled."""
+        event = self.journal.find("request", key)
+        if event is not None:
+            data = json.loads(self.journal.read(event["file"]))
+            return Proposal(data["prompt"], data["responses"])
+        before = self.designer.usage()
+        proposal = make()
+        after = self.designer.usage()
+        file = self.journal.write(f"prompts/{key}.json", json.dumps(
+            {"key": key, "designer": self.designer.name, "prompt": proposal.prompt,
+             "responses": proposal.responses}, indent=1) + "\n")
+        self.journal.add("request", key, file=file, responses=len(proposal.responses),
+                         usage={k: after[k] - before.get(k, 0) for k in after})
+        return proposal
+
+    def check(self, answers: Sequence[tuple[str, str]]) -> dict[str, CheckResult]:
+        """Check ``(candidate id, answer)`` pairs (in parallel), recording each verdict and code file."""
+        results: dict[str, CheckResult] = {}
+        todo = []
+        for name, answer in answers:
+            event = self.journal.find("check", name)
+            if event is None:
+                todo.append((name, answer))
+                continue
+            code = self.journal.read(event["file"]) if event["file"] else ""
+            results[name] = CheckResult(event["ok"], event["reason"], code, event["stage"])
+        if todo:
+            self.progress.begin(f"checking {len(todo)} candidate(s)", len(todo))
+        for (name, _), result in zip(todo, check_responses([a for _, a in todo], self.limits, self.check_workers)):
+            file = self.journal.write(f"candidates/{name}.py", result.code) if result.code else None
+            self.journal.add("check", name, ok=result.ok, stage=result.stage, reason=result.reason, file=file)
+            results[name] = result
+            self.progress.step(f"{name}: " + ("accepted" if result.ok else f"rejected ({result.reason})"))
+        for name, result in results.items():
+            self.codes[name] = result.code
+        return results
+
+    def job(self, candidate: str, seed: int) -> TrainingJob:
+        """The training of a checked candidate (loaded from its file) or of the baseline on ``seed``."""
+        code = None if candidate == BASELINE else self.codes[candidate]
+        file = (self.journal.folder / "candidates" / f"{candidate}.py").resolve()
+        reward = BASELINE if code is None else f"{file}:reward"
+        key = f"{candidate}/s{seed}"
+        return TrainingJob(key=key, candidate=candidate, seed=seed, reward=reward, scenario=self.scenario_json,
+                           config=self.config.evaluation, code=code,
+                           run_dir=str((self.journal.folder / "runs" / f"{candidate}-s{seed}").resolve()))
+
+    def train(self, jobs: Sequence[TrainingJob], title: str) -> dict[str, TrainingOutcome]:
+        """Outcomes of ``jobs``, from the journal or trained now (each journaled as it finishes)."""
+        outcomes = {}
+        for job in jobs:
+            event = self.journal.find("training", job.key)
+            if event is not None:
+                outcomes[job.key] = TrainingOutcome.from_json(event["outcome"])
+        todo = [job for job in jobs if job.key not in outcomes]
+        if not todo:
+            return outcomes
+        self.progress.begin(f"{title}: training {len(todo)} reward(s)", len(todo))
+
+        def done(outcome: TrainingOutcome) -> None:
+            self.journal.add("training", outcome.key, outcome=outcome.to_json())
+            score = f"{outcome.latency_s:.3f} s" if outcome.latency_s is not None else outcome.error
+            self.progress.step(f"{outcome.key}: {score}")
+
+        outcomes.update(self.runner.run(todo, done))
+        return outcomes
+
+    # ---------------------------------------------------------------------------------------- rounds
+    def round(self, index: int, feedback: Sequence[CandidateFeedback]) -> tuple[list[CandidateFeedback],
+                                                                                 list[dict[str, Any]]]:
+        """One round: ask for K candidates, check them (with repairs), train and score the accepted ones."""
+        cfg, key = self.config, f"r{index}"
+        proposal = self.ask(key, partial(self.designer.initial, key, cfg.candidates) if index == 0
+                            else partial(self.designer.refine, key, index - 1, feedback, cfg.candidates))
+        if len(proposal.responses) != cfg.candidates:
+            raise LaenetError(f"request {key} gave {len(proposal.responses)} answers, expected {cfg.candidates}")
+        latest = {slot: (_candidate_id(index, slot, 0), proposal.prompt, answer)
+                  for slot, answer in enumerate(proposal.responses)}
+        verdicts = self.check([(name, answer) for name, _, answer in latest.values()])
+        attempts = [name for name, _, _ in latest.values()]
+        for attempt in range(1, cfg.retries + 1):
+            rejected = [slot for slot, (name, _, _) in latest.items() if not verdicts[name].ok]
+            if not rejected:
+                break
+            for slot in rejected:
+                name, prompt, answer = latest[slot]
+                new = _candidate_id(index, slot, attempt)
+                repaired = self.ask(new, partial(self.designer.repair, new, prompt, answer, verdicts[name].reason))
+                latest[slot] = (new, repaired.prompt, repaired.responses[0])
+                attempts.append(new)
+            verdicts.update(self.check([(latest[slot][0], latest[slot][2]) for slot in rejected]))
+        accepted = [name for name in attempts if verdicts[name].ok]
+        outcomes = self.train([self.job(name, cfg.seed) for name in accepted], f"round {index}")
+        results, rows = [], []
+        for name in sorted(attempts, key=_attempt_order):
+            verdict = verdicts[name]
+            if not verdict.ok:
+                results.append(CandidateFeedback(name, verdict.code, error=f"rejected: {verdict.reason}"))
+                rows.append(_row(name, verdict.stage, error=verdict.reason))
+                continue
+            outcome = outcomes[f"{name}/s{cfg.seed}"]
+            results.append(_feedback(name, verdict.code, outcome))
+            rows.append(_row(name, "trained" if outcome.latency_s is not None else "training",
+                             outcome.latency_s, outcome.error))
+        return results, rows
+
+    def finalists(self, archive: Sequence[CandidateFeedback]) -> tuple[list[Finalist], Finalist]:
+        """The top of the archive and the baseline, trained on every final seed (eq. 30's scores)."""
+        cfg = self.config
+        names = [c.name for c in archive[:cfg.finalists]]
+        seeds = cfg.final_seed_list
+        jobs = [self.job(name, seed) for name in [*names, BASELINE] for seed in seeds]
+        outcomes = self.train(jobs, "final selection")
+
+        def scored(name: str) -> Finalist:
+            runs = [outcomes[f"{name}/s{seed}"] for seed in seeds]
+            per_seed = {run.seed: run.latency_s for run in runs}
+            failed = next((run for run in runs if run.latency_s is None), None)
+            if failed is not None:
+                return Finalist(name, None, per_seed, f"seed {failed.seed}: {failed.error}")
+            return Finalist(name, sum(r.latency_s for r in runs if r.latency_s is not None) / len(runs), per_seed)
+
+        return [scored(name) for name in names], scored(BASELINE)
+
+    def run(self) -> DesignResult:
+        cfg = self.config
+        scored: dict[str, CandidateFeedback] = {}
+        archive: list[CandidateFeedback] = []
+        feedback: list[CandidateFeedback] = []
+        rounds = []
+        for index in range(cfg.rounds):
+            results, rows = self.round(index, feedback)
+            rounds.append(rows)
+            scored.update({c.name: c for c in results if c.latency_s is not None})
+            archive = sorted(scored.values(), key=lambda c: (c.latency_s, c.name))[:cfg.archive_size]
+            in_round = {c.name for c in results}
+            feedback = results + [c for c in archive if c.name not in in_round]
+            best = min((r["latency_s"] for r in rows if r["latency_s"] is not None), default=None)
+            self.progress.message(f"round {index}: {sum(r['latency_s'] is not None for r in rows)} of {len(rows)} "
+                                  "candidate(s) scored" + (f", best {best:.3f} s" if best is not None else ""))
+        if not archive:
+            raise LaenetError(f"no candidate could be trained in {cfg.rounds} round(s); the reasons are in "
+                              f"{self.journal.path}")
+        finalists, baseline = self.finalists(archive)
+        ranked = [f for f in finalists if f.latency_s is not None]
+        if not ranked:
+            raise LaenetError(f"every finalist failed on a final seed ({finalists[0].error}); see {self.journal.path}")
+        best = min(ranked, key=lambda f: f.latency_s or 0.0)  # ties: the higher archive rank
+        self.write_best(best, baseline)
+        usage: dict[str, int] = {}
+        for event in self.journal.of_kind("request"):
+            for name, value in event["usage"].items():
+                usage[name] = usage.get(name, 0) + value
+        result = DesignResult(out_dir=self.journal.folder, designer=self.designer.name, best=best,
+                              baseline=baseline, finalists=finalists, rounds=rounds, usage=usage,
+                              trainings=len(self.journal.of_kind("training")))
+        summary = result.summary()
+        self.journal.write(SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
+        if self.journal.find("result", "final") is None:
+            self.journal.add("result", "final", best=asdict(best), baseline=asdict(baseline))
+        return result
+
+    def write_best(self, best: Finalist, baseline: Finalist) -> None:
+        seeds = ", ".join(f"{s}: {v:.3f} s" for s, v in best.per_seed.items() if v is not None)
+        header = (f"Reward {best.name} selected by 'laenet design-reward' (designer {self.designer.name}) on "
+                  f"{self.scenario.name}.\n"
+                  f"Mean episode latency {best.latency_s:.3f} s over training seeds ({seeds}); the bottleneck "
+                  f"reward gets {baseline.latency_s if baseline.latency_s is not None else float('nan'):.3f} s "
+                  f"with the same budget ({self.config.evaluation.train_steps} steps, "
+                  f"{self.config.evaluation.num_envs} envs).\n"
+                  f"Use it with: laenet train SCENARIO --reward {self.journal.folder / BEST_FILE}:reward")
+        write_reward_module(self.codes[best.name], self.journal.folder / BEST_FILE, header=header)
+
+
+def _attempt_order(name: str) -> tuple[int, int]:
+    """``r1c2`` < ``r1c2a1`` < ``r1c3``: by slot, then attempt."""
+    slot, _, attempt = name.split("c", 1)[1].partition("a")
+    return int(slot), int(attempt or 0)
+
+
+def design_reward(scenario: Scenario, designer: Designer, config: DesignConfig, out_dir: str | Path,
+                  runner: Runner, resume: bool = False, progress: Progress | None = None,
+                  check_workers: int | None = None) -> DesignResult:
+    """Run Algorithm 2 into ``out_dir`` (new or empty, or an earlier run of the same settings with ``resume``).
+
+    ``runner`` trains the candidates (see :func:`laenet.design.evaluation.make_runner`) and is closed here;
+    ``check_workers`` sandbox processes check answers at a time (default: one per CPU).
+    """
+    settings = {"scenario": scenario.model_dump(mode="json"), "designer": designer.identity(),
+                "config": asdict(config), "ppo": config.evaluation.ppo_config(config.seed).to_dict()}
+    journal = Journal(Path(out_dir), settings, resume)
+    try:
+        return _DesignRun(scenario, designer, config, journal, runner, progress or Progress(), check_workers).run()
+    finally:
+        runner.close()

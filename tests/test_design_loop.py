@@ -1,0 +1,432 @@
+"""The reward-design loop (Algorithm 2): LLM designer against the HTTP stub, evolve designer, journal, resume."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
+
+from laenet.cli import main
+from laenet.design.evaluation import (
+    WATCH_MAIN_S,
+    EvaluationConfig,
+    LocalRunner,
+    TrainingJob,
+    make_runner,
+    reflection_notes,
+    train_candidate,
+)
+from laenet.design.evolve import (
+    BOTTLENECK,
+    RISK_AWARE,
+    EvolveDesigner,
+    Genome,
+    crossover,
+    genome_of,
+    mutate,
+    random_genome,
+    render,
+)
+from laenet.design.llm import LLMClient, LLMConfig
+from laenet.design.loop import BEST_FILE, JOURNAL_FILE, DesignConfig, LLMDesigner, Progress, design_reward
+from laenet.design.prompting import CandidateFeedback, load_prompts
+from laenet.design.samples import sample_contexts
+from laenet.design.sandbox import static_check
+from laenet.errors import LaenetError
+from laenet.rewards import bottleneck_reward, load_reward, risk_aware_reward, split_reward
+from laenet.scenario import load_scenario
+
+TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)  # one PPO iteration per training
+# a check time far above what the bad candidates need, so that their verdicts do not depend on the machine's load
+CONFIG = DesignConfig(candidates=8, rounds=2, retries=1, finalists=1, final_seeds=2, check_time_s=5.0,
+                      evaluation=TINY)
+NO_CODE = "I cannot help with that."
+
+# passes the sandbox (8 and 1 envs) and PPO's one-step check (2 envs), breaks on the 16 envs of training
+CRASHES_IN_TRAINING = ("```python\nimport torch\n\ndef reward(ctx):\n    e = ctx.rate.shape[0]\n"
+                       "    return -ctx.backlog_after.sum(dim=-1)[: min(e, 8)] / 1e6\n```\n")
+GOOD_VARIANT = "```python\n" + GOOD_MAX_BACKLOG.replace("0.01 *", "0.05 *").strip() + "\n```\n"
+ROUND0 = ["good_max_backlog", "syntax_error", "imports_os", "infinite_loop", "memory_bomb", "nan", "wrong_shape",
+          "good_throughput"]
+ROUND0_REASONS = {
+    "r0c1": ("static", "syntax error line 4"),
+    "r0c2": ("static", "forbidden import 'os'"),
+    "r0c3": ("runtime", "timed out after 5 s"),
+    "r0c4": ("runtime", "exceeded the memory limit of 512 MB"),
+    "r0c5": ("runtime", "returned NaN on the 'last uploads' sample"),
+    "r0c6": ("runtime", "returned shape (8, 4), expected (8,)"),
+}
+# round 0: 8 answers, then one repair per rejected slot (1..6): slot 1 is fixed, the others answer without code;
+# round 1: 8 answers, 6 rejected, each repaired without code
+SCRIPT = ([CANDIDATES[n] for n in ROUND0] + [CANDIDATES["good_json"]] + [NO_CODE] * 5
+          + [GOOD_VARIANT, CRASHES_IN_TRAINING] + [CANDIDATES[n] for n in ("syntax_error", "imports_os", "nan",
+                                                                         "wrong_shape", "infinite_loop")]
+          + [NO_CODE] + [NO_CODE] * 6)
+STUB_MODEL = "stub-model"
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario("dist-i")
+
+
+def llm_designer(stub: OpenAIStub, scenario, out_dir: Path) -> LLMDesigner:
+    config = LLMConfig(base_url=stub.base_url, model=STUB_MODEL, backoff_s=0.01, cache_dir=out_dir / "llm_cache")
+    return LLMDesigner(LLMClient(config), scenario, load_prompts())
+
+
+def comparable(summary: dict) -> dict:
+    """A run's summary without what names its folder."""
+    return {k: v for k, v in summary.items() if k not in ("out_dir", "best_reward")}
+
+
+def decisions(summary: dict) -> dict:
+    """What a run decided: scores, verdict stages, finalists, winner (not the wording of wall-clock verdicts
+    such as "timed out" against "exceeded the memory limit", which two separate runs may word differently)."""
+    rounds = [[(c["candidate"], c["stage"], c["latency_s"]) for c in r["candidates"]] for r in summary["rounds"]]
+    return {"best": summary["best"], "baseline": summary["baseline"], "finalists": summary["finalists"],
+            "rounds": rounds, "trainings": summary["trainings"], "calls": summary["usage"]["calls"]}
+
+
+def journal_events(out_dir: Path, kind: str) -> dict[str, dict]:
+    events = [json.loads(line) for line in (out_dir / JOURNAL_FILE).read_text().splitlines()]
+    return {e["key"]: e for e in events if e["event"] == kind}
+
+
+@pytest.fixture(scope="module")
+def llm_run(scenario, tmp_path_factory):
+    out_dir = tmp_path_factory.mktemp("llm") / "design"
+    with OpenAIStub(list(SCRIPT)) as stub:
+        result = design_reward(scenario, llm_designer(stub, scenario, out_dir), CONFIG, out_dir, LocalRunner(2))
+    return result, stub.requests, out_dir
+
+
+# --------------------------------------------------------------------------------------- LLM designer
+def test_the_loop_rejects_each_bad_candidate_with_its_reason(llm_run):
+    result, _, out_dir = llm_run
+    checks = journal_events(out_dir, "check")
+    for name, (stage, reason) in ROUND0_REASONS.items():
+        assert not checks[name]["ok"] and checks[name]["stage"] == stage and reason in checks[name]["reason"], name
+    assert checks["r0c1a1"]["ok"]  # the syntax error was repaired with the reason fed back
+    assert checks["r0c2a1"]["stage"] == "extract"
+    rows = {row["candidate"]: row for rows in result.rounds for row in rows}
+    assert rows["r1c1"]["stage"] == "training" and "returned shape (8,), expected (16,)" in rows["r1c1"]["error"]
+    scored = [name for name, row in rows.items() if row["latency_s"] is not None]
+    assert sorted(scored) == ["r0c0", "r0c1a1", "r0c7", "r1c0"]
+    assert all(rows[name]["latency_s"] > 0 for name in scored)
+
+
+def test_the_reasons_are_fed_back_in_the_next_requests(llm_run):
+    _, requests, _ = llm_run
+    assert [r["n"] for r in requests] == [8] + [1] * 6 + [8] + [1] * 6
+    repair = requests[1]["messages"]
+    assert [m["role"] for m in repair] == ["system", "user", "assistant", "user"]
+    assert repair[2]["content"] == CANDIDATES["syntax_error"] and "syntax error line 4" in repair[3]["content"]
+    refinement = requests[7]["messages"][-1]["content"]
+    assert "# Feedback on round 0" in refinement
+    for name, (_, reason) in ROUND0_REASONS.items():
+        assert f"- {name}: rejected: " in refinement and reason in refinement
+    for name in ("r0c0", "r0c1a1", "r0c7"):
+        assert f"{name}: " in refinement.split("## Scores of all candidates")[1].split("##")[0]
+    assert "Training statistics" in refinement and "of the reward's magnitude" in refinement
+    assert "- episode latency (s): [" in refinement
+
+
+def test_a_good_candidate_is_selected_on_several_seeds_against_the_baseline(llm_run, tmp_path):
+    result, requests, out_dir = llm_run
+    assert result.best.name in {"r0c0", "r0c1a1", "r0c7", "r1c0"}
+    assert set(result.best.per_seed) == {0, 1} and result.best.latency_s == pytest.approx(
+        sum(result.best.per_seed.values()) / 2)
+    assert result.baseline.name == "bottleneck" and result.baseline.latency_s is not None
+    summary = result.summary()
+    assert summary["best"]["latency_s"] == result.best.latency_s
+    assert summary["baseline"]["reward"] == "bottleneck" and len(summary["rounds"]) == 2
+    assert summary["usage"]["calls"] == len(requests) and summary["usage"]["completion_tokens"] > 0
+    assert summary["trainings"] == 4 + 1 + 1 + 2  # round 0, round 1, second seed of the finalist, baseline
+    assert json.loads((out_dir / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    # the winner is a standalone module that 'laenet train' uses directly
+    best = out_dir / BEST_FILE
+    assert best.read_text().startswith(f"# Reward {result.best.name} selected by 'laenet design-reward'")
+    rewards, _ = split_reward(load_reward(f"{best}:reward")(sample_contexts(3, 4)["mid-episode"]), 3)
+    assert rewards.shape == (3,)
+    main(["train", "dist-i", "--reward", f"{best}:reward", "--steps", "1024", "--envs", "16", "--quiet",
+          "--out", str(tmp_path / "run")])
+    assert (tmp_path / "run" / "policy.pt").is_file()
+
+
+def test_the_journal_holds_every_prompt_answer_candidate_and_score(llm_run):
+    _, requests, out_dir = llm_run
+    prompts = sorted(p.stem for p in (out_dir / "prompts").glob("*.json"))
+    assert len(prompts) == len(requests) and "r0" in prompts and "r0c1a1" in prompts
+    r0 = json.loads((out_dir / "prompts" / "r0.json").read_text())
+    assert r0["prompt"]["messages"] == requests[0]["messages"] and r0["responses"] == SCRIPT[:8]
+    assert (out_dir / "candidates" / "r0c1.py").read_text().startswith("import torch")
+    assert not (out_dir / "candidates" / "r0c2a1.py").exists()  # an answer without code
+    trainings = journal_events(out_dir, "training")
+    assert {"r0c0/s0", "bottleneck/s0", "bottleneck/s1"} <= set(trainings)
+    outcome = trainings["r0c0/s0"]["outcome"]
+    assert outcome["seed"] == 0 and set(outcome["components"]) == {"max_backlog", "approach"}
+    assert len(outcome["latency_curve"]) == 2  # before and after the single iteration
+
+
+def test_killed_mid_round_and_resumed_gives_the_same_result(llm_run, tmp_path):
+    result, _, _ = llm_run
+    out_dir = tmp_path / "design"
+    with OpenAIStub(list(SCRIPT)) as stub:
+        command = [sys.executable, "-m", "laenet.cli", "design-reward", "dist-i", "--out", str(out_dir),
+                   "--base-url", stub.base_url, "--model", STUB_MODEL, "--candidates", "8", "--rounds", "2",
+                   "--retries", "1", "--finalists", "1", "--final-seeds", "2", "--train-steps", "1024",
+                   "--envs", "16", "--eval-episodes", "16", "--check-timeout", "5", "--workers", "2", "--quiet",
+                   "--json"]
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        journal = out_dir / JOURNAL_FILE
+        deadline = time.monotonic() + 300
+        while '"event": "training"' not in (journal.read_text() if journal.exists() else ""):
+            assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+            time.sleep(0.2)
+        workers = descendants(process.pid)
+        process.kill()
+        process.wait()
+        assert len(journal_events(out_dir, "training")) < 3  # killed in the middle of round 0's trainings
+        asked_before = len(stub.requests)
+        deadline = time.monotonic() + 10 * WATCH_MAIN_S
+        while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert workers and not [pid for pid in workers if alive(pid)], "orphaned training workers"
+        finished = subprocess.run(command + ["--resume"], capture_output=True, text=True, timeout=600)
+    assert finished.returncode == 0, finished.stderr
+    assert asked_before == 7 and len(stub.requests) == 14  # nothing answered before the kill is asked again
+    assert decisions(json.loads(finished.stdout)) == decisions(json.loads(json.dumps(result.summary())))
+    lines = [json.loads(line) for line in journal.read_text().splitlines()]
+    assert len({(e["event"], e["key"]) for e in lines}) == len(lines)  # no step was done twice
+    assert (out_dir / BEST_FILE).read_text().split("\n", 3)[3] == (result.best_file).read_text().split("\n", 3)[3]
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (from /proc)."""
+    parents = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents[int(stat.parent.name)] = int(fields[1])
+    found, frontier = [], [pid]
+    while frontier:
+        children = [child for child, parent in parents.items() if parent in frontier]
+        found += children
+        frontier = children
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+# ------------------------------------------------------------------------------------ evolve designer
+EVOLVE = DesignConfig(candidates=2, rounds=2, retries=0, finalists=1, final_seeds=1, evaluation=TINY)
+
+
+class InterruptAfter(Progress):
+    """Ctrl-C after ``trainings`` finished trainings."""
+
+    def __init__(self, trainings: int) -> None:
+        self.left = trainings
+
+    def step(self, text: str) -> None:
+        if "/s" in text.split(":")[0]:
+            self.left -= 1
+            if self.left == 0:
+                raise KeyboardInterrupt
+
+
+def test_evolve_designer_runs_the_loop_offline_and_survives_ctrl_c(scenario, tmp_path):
+    uninterrupted = design_reward(scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "a", LocalRunner(2))
+    assert uninterrupted.designer == "evolve" and uninterrupted.usage == {}
+    rows = uninterrupted.rounds
+    assert [r["candidate"] for r in rows[0]] == ["r0c0", "r0c1"] and all(r["latency_s"] for r in rows[1])
+    # round 0 is seeded with the bottleneck reward: same code path, same seed, same score as the baseline
+    assert rows[0][0]["latency_s"] == uninterrupted.baseline.per_seed[0]
+    assert genome_of((tmp_path / "a" / "candidates" / "r0c1.py").read_text()) == RISK_AWARE
+
+    with pytest.raises(KeyboardInterrupt):
+        design_reward(scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "b", LocalRunner(2),
+                      progress=InterruptAfter(3))
+    assert len(journal_events(tmp_path / "b", "training")) == 3
+    resumed = design_reward(scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "b", LocalRunner(2), resume=True)
+    assert comparable(resumed.summary()) == comparable(uninterrupted.summary())
+
+
+def test_evolve_genomes_render_to_checked_code_and_back():
+    ctx = sample_contexts(num_envs=5, num_users=4)["mid-episode"]
+    namespace: dict = {}
+    exec(render(BOTTLENECK), namespace)
+    assert torch.equal(namespace["reward"](ctx)[0], bottleneck_reward(ctx)[0])
+    exec(render(RISK_AWARE), namespace)
+    assert torch.allclose(namespace["reward"](ctx)[0], risk_aware_reward(ctx)[0])
+    rng = np.random.default_rng(3)
+    for _ in range(30):
+        genome = mutate(crossover(random_genome(rng), random_genome(rng), rng), rng)
+        code = render(genome)
+        assert static_check(code) is None and genome_of(code) == genome
+        rewards, components = split_reward(load_reward_from(code)(ctx), 5)
+        assert set(components) == set(genome.active) and torch.isfinite(rewards).all()
+    assert genome_of(GOOD_MAX_BACKLOG) is None
+    assert Genome.of({"max_backlog": 1.23456, "approach": 0.0}, q=0.5) == Genome((("max_backlog", 1.23),), 0.75)
+
+
+def load_reward_from(code: str):
+    namespace: dict = {}
+    exec(code, namespace)
+    return namespace["reward"]
+
+
+def test_evolve_offspring_are_new_and_reproducible():
+    designer = EvolveDesigner(seed=7)
+    first = designer.initial("r0", 4)
+    assert first.responses[0].startswith("seed: the hand-made bottleneck reward")
+    feedback = [CandidateFeedback(f"r0c{i}", genome_of_answer(a), latency_s=20.0 - i)
+                for i, a in enumerate(first.responses)]
+    one = designer.refine("r1", 0, feedback, 4)
+    assert one == EvolveDesigner(seed=7).refine("r1", 0, feedback, 4)
+    assert one != EvolveDesigner(seed=8).refine("r1", 0, feedback, 4)
+    assert [p["name"] for p in one.prompt["pool"]] == ["r0c3", "r0c2", "r0c1", "r0c0"]  # best first
+    parents = {genome_of(genome_of_answer(a)) for a in first.responses}
+    children = [genome_of(genome_of_answer(a)) for a in one.responses]
+    assert len(set(children)) == 4 and not parents & set(children)
+    repaired = designer.repair("r1c0a1", one.prompt, one.responses[0], "training failed")
+    assert len(repaired.responses) == 1 and "replacement" in repaired.prompt["operator"]
+
+
+def genome_of_answer(answer: str) -> str:
+    return answer.split("```python\n", 1)[1].rsplit("```", 1)[0]
+
+
+# ------------------------------------------------------------------------------ evaluation, reflection
+def test_reflection_reports_shares_and_flags():
+    notes = reflection_notes({"backlog": [-100.0, -90.0, -80.0], "bonus": [1.0, 1.0, 1.0]})
+    assert notes[0].startswith("backlog: 99% of the reward's magnitude") and "dominates" in notes[0]
+    assert notes[1].startswith("bonus: 1%") and "nearly constant" in notes[1]
+    assert "dominates" not in reflection_notes({"a": [1.0, 2.0, 3.0], "b": [-2.0, -1.0, -3.0]})[0]
+    assert "nearly constant" not in reflection_notes({"a": [1.0, 1.0]})[0]  # too few points to tell
+    assert "no components" in reflection_notes({})[0]
+
+
+def write_reward(folder: Path, name: str, body: str) -> str:
+    path = folder / f"{name}.py"
+    path.write_text("import os\nimport signal\nimport time\nimport torch\n\n\ndef reward(ctx):\n" + body)
+    return f"{path}:reward"
+
+
+def job(scenario, key: str, reward: str, config: EvaluationConfig = TINY, code: str | None = None) -> TrainingJob:
+    return TrainingJob(key=key, candidate=key.split("/")[0], seed=0, reward=reward,
+                       scenario=scenario.model_dump(mode="json"), config=config, code=code)
+
+
+def test_a_training_that_kills_its_process_is_a_failure_and_spares_the_others(scenario, tmp_path):
+    killer = write_reward(tmp_path, "killer", "    if ctx.rate.shape[0] == 16:\n"
+                                              "        os.kill(os.getpid(), signal.SIGKILL)\n"
+                                              "    return -ctx.backlog_after.max(dim=-1).values / 1e6\n")
+    seen = []
+    outcomes = LocalRunner(2).run([job(scenario, "killer/s0", killer), job(scenario, "bottleneck/s0", "bottleneck")],
+                                  seen.append)
+    assert "its process died (signal SIGKILL" in outcomes["killer/s0"].error
+    assert outcomes["killer/s0"].latency_s is None
+    assert outcomes["bottleneck/s0"].latency_s is not None and len(seen) == 2
+
+
+def test_training_time_limit_and_remote_code(scenario, tmp_path):
+    slow = write_reward(tmp_path, "slow", "    time.sleep(0.05)\n    return -ctx.backlog_after.sum(dim=-1)\n")
+    # in a process of its own: the time limit interrupts whatever runs, even an import
+    limited = EvaluationConfig(1024, 16, 16, train_timeout_s=0.5)
+    outcome = LocalRunner(1).run([job(scenario, "slow/s0", slow, limited)], lambda outcome: None)["slow/s0"]
+    assert outcome.error == "training failed: exceeded the time limit of 0.5 s"
+    # a worker that cannot read the file (another machine) trains the code the job carries
+    code = "import torch\n\ndef reward(ctx):\n    return -ctx.backlog_after.max(dim=-1).values / 1e6\n"
+    remote = train_candidate(job(scenario, "remote/s0", str(tmp_path / "elsewhere" / "r.py") + ":reward",
+                                 EvaluationConfig(1024, 16, 4), code=code))
+    assert remote.error is None and remote.latency_s is not None
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cli(capsys, *argv: str) -> tuple[int, str, str]:
+    try:
+        main(list(argv))
+        code = 0
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_unreachable_endpoint_is_one_line_and_exit_2(capsys, tmp_path, monkeypatch):
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    url = f"http://127.0.0.1:{free_port()}/v1"
+    code, out, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "d"), "--base-url", url,
+                         "--model", "m", "--llm-retries", "0", "--quiet")
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert err.startswith(f"laenet: error: LLM endpoint {url} unreachable")
+    assert journal_events(tmp_path / "d", "run")  # the folder keeps what was done: here, the settings
+
+
+def test_cli_choices_and_user_errors(capsys, tmp_path, monkeypatch):
+    monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
+    code, _, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "d"), "--designer", "llm")
+    assert code == 2 and "needs an endpoint" in err
+    monkeypatch.setenv("OPENAI_BASE_URL", "http://127.0.0.1:9/v1")
+    code, _, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "d"))
+    assert code == 2 and "needs --model" in err  # an endpoint in the environment selects the LLM designer
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    code, _, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "full"), "--designer", "evolve")
+    assert code == 2 and "not empty (use --resume" in err
+    code, _, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "none"), "--designer", "evolve",
+                       "--resume")
+    assert code == 2 and "nothing to resume" in err
+
+
+def test_resume_with_other_settings_is_refused(scenario, tmp_path):
+    runner = make_runner(1, None)
+    with pytest.raises(LaenetError, match="no candidate could be trained"):
+        design_reward(scenario, NoCodeDesigner(), DesignConfig(candidates=1, rounds=1, retries=0), tmp_path, runner)
+    with pytest.raises(LaenetError, match=r"these differ: config.candidates: 1 then, 2 now"):
+        design_reward(scenario, NoCodeDesigner(), DesignConfig(candidates=2, rounds=1, retries=0), tmp_path,
+                      make_runner(1, None), resume=True)
+
+
+class NoCodeDesigner(EvolveDesigner):
+    """Answers without code: every candidate is rejected before training."""
+
+    def initial(self, key, k):
+        proposal = super().initial(key, k)
+        return type(proposal)(proposal.prompt, [NO_CODE] * k)
+
+
+@pytest.mark.slow
+def test_ray_runner_trains_on_a_local_cluster(scenario, tmp_path, monkeypatch):
+    pytest.importorskip("ray")
+    monkeypatch.setenv("RAY_ADDRESS", "local")
+    runner = make_runner(1, None)
+    config = DesignConfig(candidates=1, rounds=1, retries=0, finalists=1, final_seeds=1, evaluation=TINY)
+    local = design_reward(scenario, EvolveDesigner(), config, tmp_path / "local", LocalRunner(1))
+    on_ray = design_reward(scenario, EvolveDesigner(), config, tmp_path / "ray", runner)
+    assert comparable(on_ray.summary()) == comparable(local.summary())
+
