@@ -1,0 +1,115 @@
+"""``laenet train``: GAE-PPO on a scenario with a built-in or user reward (ARPO-PPO, ARPO-LLaRA)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from laenet.commands.common import add_scenario_argument, emit_json, positive_int
+from laenet.errors import LaenetError
+
+TRAINING_OPTIONS = {"steps": "total_steps", "envs": "num_envs", "seed": "seed", "device": "device",
+                    "eval_every": "eval_every"}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a PPO trajectory policy with a reward (ARPO-PPO / ARPO-LLaRA)",
+                       description="GAE-PPO for the UAV trajectory with ARPO's (r, P). The run directory gets "
+                                   "config.json, metrics.csv, checkpoint.pt and policy.pt "
+                                   "(use it as 'laenet evaluate SCENARIO --policy RUN_DIR').")
+    add_scenario_argument(p)
+    p.add_argument("--reward", default=None,
+                   help="bottleneck (ARPO-PPO), risk_aware (eq. 35, ARPO-LLaRA) or FILE.py:FUNC")
+    p.add_argument("--steps", type=positive_int, default=None, help="environment steps in total (default 200000)")
+    p.add_argument("--envs", type=positive_int, default=None, help="parallel episodes (default 64)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the networks, noise and training episodes")
+    p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
+    p.add_argument("--eval-every", type=positive_int, default=None,
+                   help="iterations between deterministic evaluations (default 10)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
+    p.add_argument("--out", required=True, help="run directory (created; must be new or empty)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
+    p.set_defaults(func=run)
+
+
+def reward_label(spec: str) -> str:
+    """The name of a reward spec in reports: the built-in name, or ``FILE.py:FUNC`` without directories."""
+    if ":" not in spec:
+        return spec
+    file_name, func = spec.rsplit(":", 1)
+    return f"{Path(file_name).name}:{func}"
+
+
+def absolute_reward_spec(spec: str) -> str:
+    """A user reward ``FILE.py:FUNC`` with an absolute file path, so ``--resume`` works from anywhere."""
+    if ":" not in spec:
+        return spec
+    file_name, func = spec.rsplit(":", 1)
+    return f"{Path(file_name).resolve()}:{func}"
+
+
+def saved_run(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / "config.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise LaenetError(f"{run_dir}: cannot resume, {path.name} is missing or unreadable ({exc})") from None
+
+
+def run(args: argparse.Namespace) -> None:
+    import torch
+
+    from laenet.commands.common import scenario_with_overrides
+    from laenet.ppo import PPOConfig, train
+    from laenet.rewards import load_reward
+    from laenet.scenario import parse_scenario
+
+    torch.set_num_threads(args.threads)
+    run_dir = Path(args.out)
+    given = {field: getattr(args, option) for option, field in TRAINING_OPTIONS.items()
+             if getattr(args, option) is not None}
+    if args.resume:
+        saved = saved_run(run_dir)
+        config = PPOConfig.from_dict(saved["ppo"])
+        changed = [f"--{option.replace('_', '-')}" for option, field in TRAINING_OPTIONS.items()
+                   if field in given and given[field] != getattr(config, field)]
+        if changed:
+            raise LaenetError(f"--resume continues {run_dir} with its saved settings; "
+                              f"{', '.join(changed)} differ from them")
+        if args.reward is not None and absolute_reward_spec(args.reward) != saved["reward"]:
+            raise LaenetError(f"--resume continues {run_dir} with reward {saved['reward']}, not {args.reward}")
+        reward_spec = saved["reward"]
+        reward_fn = load_reward(reward_spec)
+        scenario = parse_scenario(saved["scenario"], str(run_dir / "config.json"))
+    else:
+        if args.reward is None:
+            raise LaenetError("--reward is required (bottleneck, risk_aware or FILE.py:FUNC)")
+        reward_fn = load_reward(args.reward)
+        reward_spec = absolute_reward_spec(args.reward)
+        config = PPOConfig(**given)
+        scenario = scenario_with_overrides(args.scenario)
+    if config.device == "cuda" and not torch.cuda.is_available():
+        raise LaenetError("--device cuda: no CUDA device is available")
+    label = reward_label(reward_spec)
+    try:
+        result = train(scenario, reward_fn, config, out_dir=run_dir, progress=not args.quiet, resume=args.resume,
+                       run_info={"reward": reward_spec, "scenario_spec": args.scenario}, label=label)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
+                         "(continue with --resume)\n")
+        sys.exit(130)
+    summary = {"run_dir": str(run_dir), "policy": result.policy.name, "reward": label,
+               "iterations": result.iterations, "steps": result.global_step, "wall_s": result.wall_s,
+               "initial_eval_latency_s": result.initial_eval_latency_s,
+               "final_eval_latency_s": result.final_eval_latency_s}
+    if args.as_json:
+        emit_json(summary)
+    else:
+        sys.stdout.write(f"trained {result.policy.name} on {scenario.name}: evaluation latency "
+                         f"{result.initial_eval_latency_s:.3f} s -> {result.final_eval_latency_s:.3f} s after "
+                         f"{result.global_step} steps ({result.wall_s:.0f} s); policy in {run_dir}/policy.pt\n")

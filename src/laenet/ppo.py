@@ -1,0 +1,755 @@
+"""GAE-PPO for the trajectory MDP with a pluggable reward: ARPO-PPO (``bottleneck``) and ARPO-LLaRA
+(``risk_aware``, eq. 35), in the style of CleanRL's single-file ``ppo_continuous_action.py``.
+
+Every step of the algorithm is in this file: separate 64-64 tanh actor and critic with orthogonal init, a
+state-independent log-std, observation normalisation and reward scaling by running statistics, rollouts of
+``num_steps`` slots in ``num_envs`` batched episodes (:class:`laenet.env.core.BatchedUAVEnv`, no per-env
+Python loop), GAE (:func:`compute_gae`) with bootstrapping on truncation, and ``update_epochs`` epochs of the
+clipped surrogate (:func:`ppo_loss`) over shuffled minibatches with Adam, linear learning-rate decay and
+gradient-norm clipping.
+
+All randomness of training comes from one ``torch.Generator`` (action noise, minibatch order) and the
+environment's counter-based streams, so the same seed on the same device gives bitwise the same policy,
+and a run resumed from a checkpoint continues exactly the curve of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import importlib.util
+import io
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from torch import nn
+from torch.distributions import Normal
+
+from laenet.env.core import BatchedUAVEnv, ResourceMode
+from laenet.errors import LaenetError
+from laenet.evaluate import evaluate_policy
+from laenet.rewards import BUILTIN_REWARDS, RewardContext, RewardFn, RewardOutput, split_reward
+from laenet.scenario import Scenario
+
+POLICY_FILE = "policy.pt"
+CHECKPOINT_FILE = "checkpoint.pt"
+METRICS_FILE = "metrics.csv"
+CONFIG_FILE = "config.json"
+POLICY_FORMAT = "laenet-ppo-policy/1"
+CHECKPOINT_FORMAT = "laenet-ppo-checkpoint/1"
+TRAIN_SEED_OFFSET = 1 << 32  # training episodes never share a seed with evaluation episodes (small seeds)
+POLICY_NAMES = {"bottleneck": "ppo", "risk_aware": "llara"}
+
+
+# ------------------------------------------------------------------------------------------------ config
+@dataclass(frozen=True)
+class PPOConfig:
+    """Hyper-parameters (SPEC §10 defaults; ``num_envs``/``num_steps``/``total_steps`` from the budget study)."""
+
+    total_steps: int = 200_000  # environment slots over all envs
+    num_envs: int = 64
+    num_steps: int = 64  # slots per env and iteration; batch = num_envs * num_steps
+    learning_rate: float = 3e-4
+    anneal_lr: bool = True
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    num_minibatches: int = 8
+    update_epochs: int = 10
+    norm_adv: bool = True
+    clip_coef: float = 0.2
+    clip_vloss: bool = True
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: int = 64
+    init_log_std: float = 0.0
+    norm_obs: bool = True
+    obs_clip: float = 10.0
+    norm_reward: bool = True
+    reward_clip: float = 10.0
+    seed: int = 0
+    device: str = "cpu"
+    eval_every: int = 10  # iterations between evaluations (and after the last one)
+    eval_episodes: int = 32
+    eval_seed: int = 10_000
+    checkpoint_every: int = 10  # iterations between checkpoints written to the run directory
+
+    def __post_init__(self) -> None:
+        positive = ("total_steps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden",
+                    "eval_every", "eval_episodes", "checkpoint_every")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise LaenetError(f"PPO setting {name} must be at least 1, got {getattr(self, name)}")
+        if self.batch_size % self.num_minibatches:
+            raise LaenetError(f"num_envs * num_steps = {self.batch_size} is not divisible by "
+                              f"num_minibatches = {self.num_minibatches}")
+        if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
+            raise LaenetError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
+        if self.learning_rate <= 0:
+            raise LaenetError(f"learning_rate must be > 0, got {self.learning_rate}")
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.total_steps // self.batch_size)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> PPOConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise LaenetError(f"unknown PPO settings: {', '.join(unknown)}")
+        return cls(**data)
+
+
+# ------------------------------------------------------------------------------------------ normalisers
+class RunningMeanStd:
+    """Running mean and variance of a stream of batches (parallel Welford, as Gymnasium's wrappers)."""
+
+    def __init__(self, shape: tuple[int, ...], device: torch.device) -> None:
+        self.mean = torch.zeros(shape, dtype=torch.float64, device=device)
+        self.var = torch.ones(shape, dtype=torch.float64, device=device)
+        self.count = 1e-4
+
+    def update(self, x: torch.Tensor) -> None:
+        """Fold in a batch ``(B, *shape)``."""
+        x = x.to(torch.float64)
+        batch_mean, batch_var, batch_count = x.mean(dim=0), x.var(dim=0, unbiased=False), x.shape[0]
+        delta = batch_mean - self.mean
+        total = self.count + batch_count
+        self.mean = self.mean + delta * batch_count / total
+        m2 = self.var * self.count + batch_var * batch_count + delta.square() * self.count * batch_count / total
+        self.var = m2 / total
+        self.count = total
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"mean": self.mean.clone(), "var": self.var.clone(), "count": self.count}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.mean = state["mean"].to(self.mean.device)
+        self.var = state["var"].to(self.var.device)
+        self.count = float(state["count"])
+
+
+def normalize_obs(obs: torch.Tensor, rms: RunningMeanStd | None, clip: float) -> torch.Tensor:
+    """``clip((obs - mean) / sqrt(var + 1e-8))`` in float32; the identity without statistics."""
+    if rms is None:
+        return obs
+    scaled = (obs.to(torch.float64) - rms.mean) / torch.sqrt(rms.var + 1e-8)
+    return scaled.clamp(-clip, clip).to(torch.float32)
+
+
+class RewardScaler:
+    """Divide rewards by the running std of the discounted return (Gymnasium's ``NormalizeReward``)."""
+
+    def __init__(self, num_envs: int, gamma: float, clip: float, device: torch.device) -> None:
+        self.gamma = gamma
+        self.clip = clip
+        self.returns = torch.zeros(num_envs, dtype=torch.float64, device=device)
+        self.rms = RunningMeanStd((), device)
+
+    def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+        """Scale one step's rewards; the discounted return restarts where an episode ended."""
+        self.returns = self.returns * self.gamma + reward.to(torch.float64)
+        self.rms.update(self.returns)
+        self.returns = torch.where(done, torch.zeros_like(self.returns), self.returns)
+        return (reward.to(torch.float64) / torch.sqrt(self.rms.var + 1e-8)).clamp(-self.clip, self.clip)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"returns": self.returns.clone(), "rms": self.rms.state_dict()}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.returns = state["returns"].to(self.returns.device)
+        self.rms.load_state_dict(state["rms"])
+
+
+# ---------------------------------------------------------------------------------------------- networks
+def layer_init(layer: nn.Linear, std: float, generator: torch.Generator) -> nn.Linear:
+    """Orthogonal weights with gain ``std`` and zero bias (CleanRL's ``layer_init``)."""
+    nn.init.orthogonal_(layer.weight, std, generator=generator)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def mlp(in_dim: int, hidden: int, out_dim: int, out_std: float, generator: torch.Generator) -> nn.Sequential:
+    """``in -> hidden -> hidden -> out`` with tanh, orthogonal init (sqrt(2) hidden, ``out_std`` output)."""
+    gain = math.sqrt(2.0)
+    return nn.Sequential(
+        layer_init(nn.Linear(in_dim, hidden), gain, generator), nn.Tanh(),
+        layer_init(nn.Linear(hidden, hidden), gain, generator), nn.Tanh(),
+        layer_init(nn.Linear(hidden, out_dim), out_std, generator),
+    )
+
+
+class Agent(nn.Module):
+    """Separate actor (Gaussian mean, state-independent log-std) and critic."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64, init_log_std: float = 0.0,
+                 seed: int = 0) -> None:
+        super().__init__()
+        generator = torch.Generator().manual_seed(seed)
+        self.critic = mlp(obs_dim, hidden, 1, 1.0, generator)
+        self.actor_mean = mlp(obs_dim, hidden, act_dim, 0.01, generator)
+        self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs)[:, 0]
+
+    def distribution(self, obs: torch.Tensor) -> Normal:
+        mean = self.actor_mean(obs)
+        return Normal(mean, self.actor_logstd.expand_as(mean).exp())
+
+    def get_action_and_value(self, obs: torch.Tensor, action: torch.Tensor | None = None,
+                             generator: torch.Generator | None = None
+                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample (or score) actions: ``(action, log_prob, entropy, value)``; noise from ``generator``."""
+        dist = self.distribution(obs)
+        if action is None:
+            noise = torch.randn(dist.loc.shape, generator=generator, device=obs.device, dtype=obs.dtype)
+            action = dist.loc + dist.scale * noise
+        return action, dist.log_prob(action).sum(dim=1), dist.entropy().sum(dim=1), self.get_value(obs)
+
+
+# ------------------------------------------------------------------------------------- GAE and the loss
+def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
+                gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalised advantage estimation over a rollout of shape ``(T, E)``.
+
+    ``dones[t]`` marks that the transition of step t ended its episode (terminated or truncated; a
+    truncated step's reward already holds ``gamma * V(final_obs)``), so nothing is bootstrapped across it.
+    ``next_value`` is ``V`` of the observation after the last step.  Returns ``(advantages, returns)`` with
+    ``delta_t = r_t + gamma (1 - done_t) V_{t+1} - V_t``, ``A_t = delta_t + gamma lam (1 - done_t) A_{t+1}``
+    and ``returns = A + V``.
+    """
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(next_value)
+    for t in reversed(range(rewards.shape[0])):
+        next_values = next_value if t == rewards.shape[0] - 1 else values[t + 1]
+        not_done = 1.0 - dones[t].to(rewards.dtype)
+        delta = rewards[t] + gamma * next_values * not_done - values[t]
+        last = delta + gamma * lam * not_done * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+@dataclass(frozen=True)
+class LossTerms:
+    """The PPO loss of one minibatch and its diagnostics."""
+
+    loss: torch.Tensor
+    policy_loss: torch.Tensor
+    value_loss: torch.Tensor
+    entropy: torch.Tensor
+    ratio: torch.Tensor  # (minibatch,) pi_new / pi_old
+    approx_kl: torch.Tensor
+    clip_fraction: torch.Tensor
+
+
+def ppo_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprobs: torch.Tensor,
+             advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
+             config: PPOConfig) -> LossTerms:
+    """Clipped surrogate + (clipped) value loss - entropy bonus on one minibatch."""
+    _, logprob, entropy, value = agent.get_action_and_value(obs, actions)
+    logratio = logprob - old_logprobs
+    ratio = logratio.exp()
+    if config.norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    policy_loss = torch.max(-advantages * ratio,
+                            -advantages * ratio.clamp(1.0 - config.clip_coef, 1.0 + config.clip_coef)).mean()
+    if config.clip_vloss:
+        clipped = old_values + (value - old_values).clamp(-config.clip_coef, config.clip_coef)
+        value_loss = 0.5 * torch.max((value - returns).square(), (clipped - returns).square()).mean()
+    else:
+        value_loss = 0.5 * (value - returns).square().mean()
+    entropy_mean = entropy.mean()
+    loss = policy_loss - config.ent_coef * entropy_mean + config.vf_coef * value_loss
+    with torch.no_grad():
+        approx_kl = ((ratio - 1.0) - logratio).mean()
+        clip_fraction = ((ratio - 1.0).abs() > config.clip_coef).float().mean()
+    return LossTerms(loss, policy_loss, value_loss, entropy_mean, ratio.detach(), approx_kl, clip_fraction)
+
+
+# ------------------------------------------------------------------------------------------ the policy
+class PPOPolicy:
+    """A trained actor as a :class:`laenet.policies.Policy`: the mean action on normalised observations,
+    with ARPO's ``(r, P)``."""
+
+    resources: ResourceMode = "arpo"
+
+    def __init__(self, name: str, actor_mean: nn.Module, obs_rms: RunningMeanStd | None, obs_clip: float,
+                 obs_dim: int) -> None:
+        self.name = name
+        self.actor_mean = actor_mean
+        self.obs_rms = obs_rms
+        self.obs_clip = obs_clip
+        self.obs_dim = obs_dim
+        self.device = next(actor_mean.parameters()).device
+
+    def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
+        if obs.shape[-1] != self.obs_dim:
+            raise LaenetError(f"policy '{self.name}' was trained on observations of size {self.obs_dim} "
+                              f"but this scenario gives {obs.shape[-1]} ({env.num_users} users)")
+        with torch.no_grad():
+            mean = self.actor_mean(normalize_obs(obs.to(self.device), self.obs_rms, self.obs_clip))
+        return mean.clamp(-1.0, 1.0).to(obs.device)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "format": POLICY_FORMAT, "name": self.name, "obs_dim": self.obs_dim,
+            "act_dim": int(self.actor_mean[-1].out_features), "hidden": int(self.actor_mean[0].out_features),
+            "actor_mean": {k: v.detach().cpu().clone() for k, v in self.actor_mean.state_dict().items()},
+            "obs_rms": None if self.obs_rms is None else {k: (v.cpu() if isinstance(v, torch.Tensor) else v)
+                                                          for k, v in self.obs_rms.state_dict().items()},
+            "obs_clip": self.obs_clip,
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, Any], device: str | torch.device = "cpu") -> PPOPolicy:
+        device = torch.device(device)
+        actor = mlp(state["obs_dim"], state["hidden"], state["act_dim"], 0.01, torch.Generator())
+        actor.load_state_dict(state["actor_mean"])
+        actor.to(device)
+        rms = None
+        if state["obs_rms"] is not None:
+            rms = RunningMeanStd((state["obs_dim"],), device)
+            rms.load_state_dict(state["obs_rms"])
+        return cls(state["name"], actor, rms, float(state["obs_clip"]), int(state["obs_dim"]))
+
+
+def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> PPOPolicy:
+    """The trained policy of a run directory (``RUN_DIR/policy.pt``)."""
+    path = Path(run_dir) / POLICY_FILE
+    if not path.is_file():
+        raise LaenetError(f"{run_dir}: no policy found (expected {POLICY_FILE}; train one with "
+                          f"'laenet train SCENARIO --out {run_dir}')")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # any unreadable file is the user's to fix
+        raise LaenetError(f"{path}: cannot read the policy ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or state.get("format") != POLICY_FORMAT:
+        raise LaenetError(f"{path}: not a laenet PPO policy file")
+    return PPOPolicy.from_state_dict(state, device)
+
+
+# ----------------------------------------------------------------------------------------- the rewards
+def policy_name(reward_fn: RewardFn, label: str = "") -> str:
+    """``ppo`` for the bottleneck reward, ``llara`` for eq. 35, otherwise ``label`` or the function's name."""
+    for builtin, fn in BUILTIN_REWARDS.items():
+        if reward_fn is fn:
+            return POLICY_NAMES.get(builtin, builtin)
+    return label or getattr(reward_fn, "__name__", "custom")
+
+
+def checked_reward(reward_fn: RewardFn, label: str) -> RewardFn:
+    """``reward_fn`` whose failures, wrong shapes and NaNs become one-line :class:`LaenetError`s."""
+
+    def reward(ctx: RewardContext) -> RewardOutput:
+        try:
+            output = reward_fn(ctx)
+        except LaenetError:
+            raise
+        except Exception as exc:  # a user reward may fail in any way
+            raise LaenetError(f"reward {label} raised {type(exc).__name__}: {exc}") from None
+        return split_reward(output, ctx.slot.shape[0], source=f"reward {label}")
+
+    return reward
+
+
+def validate_reward(scenario: Scenario, reward_fn: RewardFn, label: str) -> None:
+    """Call the reward on one step of two episodes; a LaenetError names what is wrong with it."""
+    env = BatchedUAVEnv(scenario, 2, seed=0, reward_fn=checked_reward(reward_fn, label))
+    env.step(torch.zeros(2, env.act_dim, dtype=env.dtype))
+
+
+# ----------------------------------------------------------------------------------------- the trainer
+@dataclass
+class Rollout:
+    """One iteration's data, tensors of shape ``(num_steps, num_envs, ...)``."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    rewards: torch.Tensor
+    dones: torch.Tensor
+    values: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    episode_stats: dict[str, float]
+
+
+class PPOTrainer:
+    """The state of one PPO run (agent, optimiser, normalisers, generator, environments) and its steps."""
+
+    def __init__(self, scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, label: str = "") -> None:
+        self.scenario = scenario
+        self.config = config
+        self.device = torch.device(config.device)
+        self.name = policy_name(reward_fn, label)
+        self.env = BatchedUAVEnv(scenario, config.num_envs, seed=(config.seed + 1) * TRAIN_SEED_OFFSET,
+                                 device=self.device, reward_fn=checked_reward(reward_fn, self.name))
+        self.agent = Agent(self.env.obs_dim, self.env.act_dim, config.hidden, config.init_log_std,
+                           config.seed).to(self.device)
+        self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=config.learning_rate, eps=1e-5)
+        self.generator = torch.Generator(device=self.device).manual_seed(config.seed)
+        self.obs_rms = RunningMeanStd((self.env.obs_dim,), self.device) if config.norm_obs else None
+        self.reward_scaler = RewardScaler(config.num_envs, config.gamma, config.reward_clip, self.device) \
+            if config.norm_reward else None
+        self.iteration = 0
+        self.global_step = 0
+        self.raw_obs = self.env.reset()
+        if self.obs_rms is not None:
+            self.obs_rms.update(self.raw_obs)
+        self.episode_sums: dict[str, torch.Tensor] = {"return": self._zeros()}
+
+    def _zeros(self) -> torch.Tensor:
+        return torch.zeros(self.config.num_envs, dtype=torch.float64, device=self.device)
+
+    def observe(self, raw: torch.Tensor, update: bool) -> torch.Tensor:
+        """Normalised observation; ``update`` folds the batch into the running statistics first."""
+        if update and self.obs_rms is not None:
+            self.obs_rms.update(raw)
+        return normalize_obs(raw, self.obs_rms, self.config.obs_clip)
+
+    def policy(self) -> PPOPolicy:
+        """The current actor as a deterministic policy (a copy, unaffected by further training)."""
+        rms = None
+        if self.obs_rms is not None:
+            rms = RunningMeanStd((self.env.obs_dim,), self.device)
+            rms.load_state_dict(self.obs_rms.state_dict())
+        return PPOPolicy(self.name, copy.deepcopy(self.agent.actor_mean), rms, self.config.obs_clip,
+                         self.env.obs_dim)
+
+    def collect_rollout(self) -> Rollout:
+        """``num_steps`` slots of every env with the stochastic policy, then GAE."""
+        cfg, env = self.config, self.env
+        shape = (cfg.num_steps, cfg.num_envs)
+        obs_buf = torch.zeros(*shape, env.obs_dim, device=self.device)
+        actions = torch.zeros(*shape, env.act_dim, device=self.device)
+        logprobs, rewards, values = (torch.zeros(shape, device=self.device) for _ in range(3))
+        dones = torch.zeros(shape, dtype=torch.bool, device=self.device)
+        finished: dict[str, torch.Tensor] = {}
+        episodes = torch.zeros((), device=self.device)
+        latency_sum = torch.zeros((), dtype=torch.float64, device=self.device)
+        length_sum = torch.zeros((), dtype=torch.float64, device=self.device)
+        unfinished_sum = torch.zeros((), dtype=torch.float64, device=self.device)
+        obs = normalize_obs(self.raw_obs, self.obs_rms, cfg.obs_clip)
+        for step in range(cfg.num_steps):
+            obs_buf[step] = obs
+            with torch.no_grad():
+                action, logprob, _, value = self.agent.get_action_and_value(obs, generator=self.generator)
+            out = env.step(action)
+            done = out.terminated | out.truncated
+            reward = out.reward.to(torch.float64)
+            for name, part in {"return": reward, **out.components}.items():
+                self.episode_sums[name] = self.episode_sums.get(name, self._zeros()) + part.to(torch.float64)
+            scaled = self.reward_scaler(reward, done) if self.reward_scaler is not None else reward
+            scaled = scaled.to(torch.float32)
+            if bool(out.truncated.any()):
+                with torch.no_grad():
+                    final_value = self.agent.get_value(self.observe(out.final_obs, update=False))
+                scaled = scaled + cfg.gamma * final_value * out.truncated
+            if out.episodes is not None:
+                episodes = episodes + len(out.episodes)
+                latency_sum = latency_sum + out.episodes.latency_s.sum()
+                length_sum = length_sum + out.episodes.length.to(torch.float64).sum()
+                unfinished_sum = unfinished_sum + out.episodes.unfinished.to(torch.float64).sum()
+            for name, total in self.episode_sums.items():
+                finished[name] = finished.get(name, torch.zeros((), dtype=torch.float64, device=self.device)) \
+                    + torch.where(done, total, 0.0).sum()
+                self.episode_sums[name] = torch.where(done, 0.0, total)
+            actions[step], logprobs[step], values[step] = action, logprob, value
+            rewards[step], dones[step] = scaled, done
+            self.raw_obs = out.obs
+            obs = self.observe(out.obs, update=True)
+        with torch.no_grad():
+            next_value = self.agent.get_value(obs)
+        advantages, returns = compute_gae(rewards, values, dones, next_value, cfg.gamma, cfg.gae_lambda)
+        self.global_step += cfg.batch_size
+        count = float(episodes)
+        stats = {"episodes": count}
+        if count:
+            stats.update({"episode_latency_s": float(latency_sum) / count, "episode_length": float(length_sum) / count,
+                          "episode_unfinished": float(unfinished_sum) / count})
+            stats.update({f"episode_{name}" if name == "return" else f"reward/{name}": float(total) / count
+                          for name, total in finished.items()})
+        return Rollout(obs_buf, actions, logprobs, rewards, dones, values, advantages, returns, stats)
+
+    def update(self, rollout: Rollout) -> dict[str, float]:
+        """``update_epochs`` epochs of Adam on shuffled minibatches of the clipped PPO loss."""
+        cfg = self.config
+        b_obs = rollout.obs.reshape(cfg.batch_size, -1)
+        b_actions = rollout.actions.reshape(cfg.batch_size, -1)
+        b_logprobs, b_advantages = rollout.logprobs.reshape(-1), rollout.advantages.reshape(-1)
+        b_returns, b_values = rollout.returns.reshape(-1), rollout.values.reshape(-1)
+        sums = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clip_fraction": 0.0}
+        updates = 0
+        for _ in range(cfg.update_epochs):
+            order = torch.randperm(cfg.batch_size, generator=self.generator, device=self.device)
+            for start in range(0, cfg.batch_size, cfg.minibatch_size):
+                mb = order[start:start + cfg.minibatch_size]
+                terms = ppo_loss(self.agent, b_obs[mb], b_actions[mb], b_logprobs[mb], b_advantages[mb],
+                                 b_returns[mb], b_values[mb], cfg)
+                self.optimizer.zero_grad()
+                terms.loss.backward()
+                nn.utils.clip_grad_norm_(self.agent.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+                for key in sums:
+                    sums[key] += float(getattr(terms, key).detach())
+                updates += 1
+        stats = {key: value / updates for key, value in sums.items()}
+        var_returns = b_returns.var()
+        stats["explained_variance"] = float("nan") if float(var_returns) == 0 else \
+            float(1.0 - (b_returns - b_values).var() / var_returns)
+        stats["log_std"] = float(self.agent.actor_logstd.mean().detach())
+        return stats
+
+    def set_learning_rate(self) -> float:
+        """Linear decay from ``learning_rate`` (iteration 1) towards 0 (after the last one)."""
+        lr = self.config.learning_rate
+        if self.config.anneal_lr:
+            lr *= 1.0 - self.iteration / self.config.num_iterations
+        self.optimizer.param_groups[0]["lr"] = lr
+        return lr
+
+    def evaluate(self) -> float:
+        """Mean latency of the deterministic policy on the fixed evaluation episodes."""
+        result = evaluate_policy(self.scenario, self.policy(), self.config.eval_episodes, self.config.eval_seed,
+                                 device=str(self.device))
+        return result.latency_mean_s
+
+    def run_iteration(self) -> dict[str, float]:
+        """One PPO iteration: learning rate, rollout, update; returns its metrics."""
+        lr = self.set_learning_rate()
+        t0 = time.perf_counter()
+        rollout = self.collect_rollout()
+        t1 = time.perf_counter()
+        stats = self.update(rollout)
+        t2 = time.perf_counter()
+        self.iteration += 1
+        return {"iteration": self.iteration, "global_step": self.global_step, "learning_rate": lr,
+                **rollout.episode_stats, **stats, "rollout_s": t1 - t0, "update_s": t2 - t1,
+                "steps_per_s": self.config.batch_size / (t2 - t0)}
+
+    # ------------------------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue bitwise where this iteration ended (tensors cloned)."""
+        env_state = {k: v.clone() for k, v in vars(self.env).items() if isinstance(v, torch.Tensor)}
+        return {
+            "format": CHECKPOINT_FORMAT, "config": self.config.to_dict(), "iteration": self.iteration,
+            "global_step": self.global_step, "agent": copy.deepcopy(self.agent.state_dict()),
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()), "generator": self.generator.get_state(),
+            "obs_rms": None if self.obs_rms is None else self.obs_rms.state_dict(),
+            "reward_scaler": None if self.reward_scaler is None else self.reward_scaler.state_dict(),
+            "env": env_state, "raw_obs": self.raw_obs.clone(),
+            "episode_sums": {k: v.clone() for k, v in self.episode_sums.items()},
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if state["config"] != self.config.to_dict():
+            changed = sorted(k for k, v in self.config.to_dict().items() if state["config"].get(k) != v)
+            raise LaenetError(f"checkpoint was written with other PPO settings ({', '.join(changed)})")
+        self.iteration, self.global_step = int(state["iteration"]), int(state["global_step"])
+        self.agent.load_state_dict(state["agent"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"].cpu())
+        if self.obs_rms is not None:
+            self.obs_rms.load_state_dict(state["obs_rms"])
+        if self.reward_scaler is not None:
+            self.reward_scaler.load_state_dict(state["reward_scaler"])
+        for name, value in state["env"].items():
+            setattr(self.env, name, value.to(self.device))
+        self.raw_obs = state["raw_obs"].to(self.device)
+        self.episode_sums = {k: v.to(self.device) for k, v in state["episode_sums"].items()}
+
+
+# ---------------------------------------------------------------------------------------------- output
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``path`` via a temporary file and a rename, so readers never see half a file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as handle:
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def metrics_csv(history: list[dict[str, Any]]) -> bytes:
+    """The metrics history as CSV (columns: the union of every row's keys, in order of appearance)."""
+    columns: list[str] = []
+    for row in history:
+        columns.extend(k for k in row if k not in columns)
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=columns, restval="", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(history)
+    return text.getvalue().encode()
+
+
+@dataclass
+class TrainResult:
+    policy: PPOPolicy
+    history: list[dict[str, Any]]
+    final_eval_latency_s: float
+    initial_eval_latency_s: float
+    iterations: int
+    global_step: int
+    wall_s: float
+    config: PPOConfig
+    run_dir: Path | None = None
+
+
+class _RunWriter:
+    """The files of a run directory: config, metrics, checkpoint, policy (and TensorBoard if installed)."""
+
+    def __init__(self, run_dir: Path, purge_step: int) -> None:
+        self.run_dir = run_dir
+        self.tensorboard = None
+        if importlib.util.find_spec("tensorboard") is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tensorboard = SummaryWriter(str(run_dir / "tensorboard"), purge_step=purge_step)
+
+    def metrics(self, history: list[dict[str, Any]]) -> None:
+        atomic_write_bytes(self.run_dir / METRICS_FILE, metrics_csv(history))
+        if self.tensorboard is not None and history:
+            row = history[-1]
+            for key, value in row.items():
+                if key not in ("iteration", "global_step") and isinstance(value, float) and math.isfinite(value):
+                    self.tensorboard.add_scalar(key, value, int(row["global_step"]))
+
+    def checkpoint(self, state: dict[str, Any]) -> None:
+        atomic_torch_save(state, self.run_dir / CHECKPOINT_FILE)
+
+    def policy(self, policy: PPOPolicy) -> None:
+        atomic_torch_save(policy.state_dict(), self.run_dir / POLICY_FILE)
+
+    def close(self) -> None:
+        if self.tensorboard is not None:
+            self.tensorboard.close()
+
+
+def prepare_run_dir(run_dir: Path, resume: bool) -> dict[str, Any] | None:
+    """Check the run directory; with ``resume``, return its checkpoint."""
+    if resume:
+        path = run_dir / CHECKPOINT_FILE
+        if not path.is_file():
+            raise LaenetError(f"{run_dir}: no checkpoint to resume ({CHECKPOINT_FILE} missing)")
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # a truncated or foreign file
+            raise LaenetError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
+        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+            raise LaenetError(f"{path}: not a laenet PPO checkpoint")
+        return state
+    if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
+        raise LaenetError(f"{run_dir} already exists and is not empty (use --resume to continue it, "
+                          "or choose another --out)")
+    return None
+
+
+def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: str | Path | None = None,
+          progress: bool = True, resume: bool = False, run_info: Mapping[str, Any] | None = None,
+          on_iteration: Callable[[dict[str, Any]], None] | None = None, label: str = "") -> TrainResult:
+    """Train a PPO policy with ``reward_fn`` on ``scenario``.
+
+    With ``out_dir`` the run directory receives ``config.json`` (``config`` plus ``run_info``),
+    ``metrics.csv``, ``checkpoint.pt`` every ``checkpoint_every`` iterations and at the end, and the final
+    ``policy.pt``; ``resume`` continues from its checkpoint.  The reward is checked on one step before
+    anything is written.  On KeyboardInterrupt the last completed iteration is checkpointed and the
+    interrupt re-raised.  ``on_iteration`` receives each iteration's metrics row.
+    """
+    validate_reward(scenario, reward_fn, policy_name(reward_fn, label))
+    run_dir = Path(out_dir) if out_dir is not None else None
+    checkpoint = prepare_run_dir(run_dir, resume) if run_dir is not None else None
+    trainer = PPOTrainer(scenario, reward_fn, config, label)
+    history: list[dict[str, Any]] = []
+    wall_before = 0.0
+    if checkpoint is not None:
+        trainer.load_state_dict(checkpoint)
+        history = list(checkpoint["history"])
+        wall_before = float(checkpoint["wall_s"])
+    writer = None
+    if run_dir is not None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        info = {"scenario": scenario.model_dump(mode="json"), "policy_name": trainer.name, **(run_info or {}),
+                "ppo": config.to_dict()}
+        atomic_write_bytes(run_dir / CONFIG_FILE, (json.dumps(info, indent=2) + "\n").encode())
+        writer = _RunWriter(run_dir, purge_step=trainer.global_step + 1)
+    start = time.perf_counter()
+
+    def snapshot() -> dict[str, Any]:
+        return {**trainer.state_dict(), "history": list(history),
+                "wall_s": wall_before + time.perf_counter() - start}
+
+    last = snapshot()
+    columns = (TextColumn(f"training {trainer.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn(), TextColumn("{task.fields[status]}"))
+    try:
+        if not history:
+            history.append({"iteration": 0, "global_step": 0, "wall_s": 0.0, "eval_latency_s": trainer.evaluate()})
+            last = snapshot()
+            if writer is not None:
+                writer.metrics(history)
+        with Progress(*columns, disable=not progress, console=Console(stderr=True)) as bar:
+            task = bar.add_task("train", total=config.num_iterations, completed=trainer.iteration,
+                                status=_status(history))
+            while trainer.iteration < config.num_iterations:
+                row: dict[str, Any] = trainer.run_iteration()
+                if trainer.iteration % config.eval_every == 0 or trainer.iteration == config.num_iterations:
+                    row["eval_latency_s"] = trainer.evaluate()
+                row["wall_s"] = wall_before + time.perf_counter() - start
+                history.append(row)
+                last = snapshot()
+                if writer is not None:
+                    writer.metrics(history)
+                    if trainer.iteration % config.checkpoint_every == 0:
+                        writer.checkpoint(last)
+                if on_iteration is not None:
+                    on_iteration(row)
+                bar.update(task, completed=trainer.iteration, status=_status(history))
+    except KeyboardInterrupt:
+        if writer is not None:
+            writer.checkpoint(last)
+            writer.close()
+        raise
+    policy = trainer.policy()
+    if writer is not None:
+        writer.checkpoint(last)
+        writer.policy(policy)
+        writer.close()
+    evaluated = [r["eval_latency_s"] for r in history if "eval_latency_s" in r]
+    return TrainResult(policy=policy, history=history, final_eval_latency_s=evaluated[-1],
+                       initial_eval_latency_s=evaluated[0], iterations=trainer.iteration,
+                       global_step=trainer.global_step, wall_s=float(last["wall_s"]), config=config,
+                       run_dir=run_dir)
+
+
+def _status(history: list[dict[str, Any]]) -> str:
+    latency = next((r["eval_latency_s"] for r in reversed(history) if "eval_latency_s" in r), float("nan"))
+    ret = next((r["episode_return"] for r in reversed(history) if "episode_return" in r), float("nan"))
+    return f"eval latency {latency:.2f} s  episode return {ret:.1f}"

@@ -1,0 +1,314 @@
+"""GAE-PPO trainer, rewards and ``laenet train`` (issue 4)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from laenet.cli import main
+from laenet.env.core import BatchedUAVEnv
+from laenet.errors import LaenetError
+from laenet.evaluate import evaluate_policy
+from laenet.policies import make_policy
+from laenet.ppo import (
+    CHECKPOINT_FILE,
+    POLICY_FILE,
+    PPOConfig,
+    PPOPolicy,
+    PPOTrainer,
+    compute_gae,
+    load_policy,
+    ppo_loss,
+    train,
+)
+from laenet.rewards import RewardContext, bottleneck_reward, risk_aware_reward, value_at_risk
+from laenet.scenario import load_scenario
+
+TINY = PPOConfig(total_steps=4 * 8 * 16, num_envs=8, num_steps=16, num_minibatches=4, update_epochs=2,
+                 eval_every=2, eval_episodes=8, checkpoint_every=1)
+TIMING_KEYS = {"wall_s", "rollout_s", "update_s", "steps_per_s"}
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def dist_i():
+    return load_scenario("dist-i")
+
+
+def curve(history: list[dict]) -> list[dict]:
+    return [{k: v for k, v in row.items() if k not in TIMING_KEYS} for row in history]
+
+
+def assert_same_parameters(a: torch.nn.Module, b: torch.nn.Module) -> None:
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    for key in sa:
+        assert torch.equal(sa[key], sb[key]), key
+
+
+# ---------------------------------------------------------------------------------------------- GAE
+GAMMA, LAM = 0.9, 0.8
+REWARDS = [1.0, 2.0, 3.0]
+VALUES = [0.5, 1.0, 1.5]
+
+
+def gae(rewards: list[float], dones: list[bool], next_value: float) -> tuple[torch.Tensor, torch.Tensor]:
+    column = lambda xs, dtype=torch.float64: torch.tensor(xs, dtype=dtype)[:, None]  # noqa: E731
+    return compute_gae(column(rewards), column(VALUES), column(dones, torch.bool),
+                       torch.tensor([next_value], dtype=torch.float64), GAMMA, LAM)
+
+
+def test_gae_terminal_chain_does_not_bootstrap() -> None:
+    # delta2 = 3 - 1.5 = 1.5 (terminal: next_value 10 ignored)      A2 = 1.5
+    # delta1 = 2 + 0.9 * 1.5 - 1.0 = 2.35                           A1 = 2.35 + 0.72 * 1.5 = 3.43
+    # delta0 = 1 + 0.9 * 1.0 - 0.5 = 1.4                            A0 = 1.4 + 0.72 * 3.43 = 3.8696
+    adv, ret = gae(REWARDS, [False, False, True], next_value=10.0)
+    torch.testing.assert_close(adv[:, 0], torch.tensor([3.8696, 3.43, 1.5], dtype=torch.float64))
+    torch.testing.assert_close(ret[:, 0], torch.tensor([4.3696, 4.43, 3.0], dtype=torch.float64))
+
+
+def test_gae_truncated_chain_bootstraps_through_the_reward() -> None:
+    # truncated at step 2 with V(final_obs) = 2: the trainer's reward is 3 + 0.9 * 2 = 4.8
+    # delta2 = 4.8 - 1.5 = 3.3                                      A2 = 3.3
+    # delta1 = 2.35                                                 A1 = 2.35 + 0.72 * 3.3 = 4.726
+    # delta0 = 1.4                                                  A0 = 1.4 + 0.72 * 4.726 = 4.80272
+    adv, ret = gae([1.0, 2.0, 3.0 + GAMMA * 2.0], [False, False, True], next_value=10.0)
+    torch.testing.assert_close(adv[:, 0], torch.tensor([4.80272, 4.726, 3.3], dtype=torch.float64))
+    torch.testing.assert_close(ret[:, 0], torch.tensor([5.30272, 5.726, 4.8], dtype=torch.float64))
+
+
+def test_gae_episode_boundary_inside_the_rollout() -> None:
+    # episode ends after step 0; steps 1-2 continue into next_value = 2
+    # delta2 = 3 + 0.9 * 2 - 1.5 = 3.3  A2 = 3.3;  A1 = 2.35 + 0.72 * 3.3 = 4.726;  A0 = delta0 = 1 - 0.5 = 0.5
+    adv, _ = gae(REWARDS, [True, False, False], next_value=2.0)
+    torch.testing.assert_close(adv[:, 0], torch.tensor([0.5, 4.726, 3.3], dtype=torch.float64))
+
+
+def test_rollout_bootstraps_truncated_and_not_terminated_episodes(dist_i) -> None:
+    scenario = dist_i.with_updates(horizon_slots=17)  # some episodes end before slot 17, others are cut
+    config = PPOConfig(num_envs=16, num_steps=40, num_minibatches=4, norm_reward=False)
+    trainer = PPOTrainer(scenario, lambda ctx: torch.ones(ctx.slot.shape[0], dtype=torch.float64), config)
+    value_head = trainer.agent.critic[-1]
+    with torch.no_grad():  # V == 0.25 everywhere
+        value_head.weight.zero_()
+        value_head.bias.fill_(0.25)
+    rollout = trainer.collect_rollout()
+    bootstrapped = rollout.rewards == torch.tensor(1.0 + config.gamma * 0.25, dtype=torch.float32)
+    assert bool(((rollout.rewards == 1.0) | bootstrapped).all())
+    assert bool(rollout.dones[bootstrapped].all())
+    assert int(bootstrapped.sum()) > 0 and int((rollout.dones & ~bootstrapped).sum()) > 0
+
+
+def test_ratio_is_exactly_one_on_the_first_minibatch(dist_i) -> None:
+    config = PPOConfig(num_envs=16, num_steps=32, num_minibatches=4)
+    trainer = PPOTrainer(dist_i, bottleneck_reward, config)
+    rollout = trainer.collect_rollout()
+    order = torch.randperm(config.batch_size, generator=torch.Generator().set_state(trainer.generator.get_state()))
+    mb = order[:config.minibatch_size]
+    flat = lambda x: x.reshape(config.batch_size, *x.shape[2:])[mb]  # noqa: E731
+    terms = ppo_loss(trainer.agent, flat(rollout.obs), flat(rollout.actions), flat(rollout.logprobs),
+                     flat(rollout.advantages), flat(rollout.returns), flat(rollout.values), config)
+    assert bool((terms.ratio == 1.0).all())
+    assert float(terms.approx_kl) == 0.0 and float(terms.clip_fraction) == 0.0
+
+
+# ------------------------------------------------------------------------------------------- rewards
+def tiny_context() -> RewardContext:
+    """E = 2 episodes, N = 4 users, backlogs in Mbit, distances in m."""
+    mbit = 1.0e6
+    before = torch.tensor([[10.0, 20.0, 30.0, 40.0], [5.0, 0.0, 12.0, 3.0]], dtype=torch.float64) * mbit
+    sent = torch.tensor([[2.0, 4.0, 6.0, 8.0], [5.0, 0.0, 2.0, 1.0]], dtype=torch.float64) * mbit
+    dist_before = torch.tensor([[100.0, 200.0, 300.0, 500.0], [400.0, 50.0, 300.0, 80.0]], dtype=torch.float64)
+    dist_after = torch.tensor([[90.0, 210.0, 280.0, 420.0], [390.0, 60.0, 310.0, 70.0]], dtype=torch.float64)
+    zeros2 = torch.zeros(2, 4, dtype=torch.float64)
+    return RewardContext(
+        backlog_before=before, backlog_after=before - sent, bits_sent=sent, rate=sent, payload=before.max() + zeros2,
+        finished=(before - sent) <= 0, uav_before=torch.zeros(2, 3, dtype=torch.float64),
+        uav_after=torch.zeros(2, 3, dtype=torch.float64), users=torch.zeros(2, 4, 3, dtype=torch.float64),
+        dist_before=dist_before, dist_after=dist_after, slot=torch.zeros(2, dtype=torch.int64), slot_s=1.0,
+        horizon_slots=50, max_speed_xy=100.0, max_speed_z=20.0)
+
+
+def test_value_at_risk_is_the_empirical_quantile() -> None:
+    values = torch.tensor([[32.0, 8.0, 24.0, 16.0]])
+    # inf{tau: #{v <= tau} / 4 >= q}: the ceil(4 q)-th smallest value
+    for q, expected in [(0.25, 8.0), (0.26, 16.0), (0.5, 16.0), (0.75, 24.0), (0.76, 32.0), (1.0, 32.0)]:
+        assert float(value_at_risk(values, q)[0]) == expected, q
+
+
+def test_risk_aware_reward_by_hand() -> None:
+    reward, parts = risk_aware_reward(tiny_context())
+    # env 0: after = [8, 16, 24, 32] -> VaR_0.75 = 24; 0.5 * (2+4+6+8) = 10; worst before = user 3: 0.1 * (500-420) = 8
+    # env 1: after = [0, 0, 10, 2]   -> VaR_0.75 = 2;  0.5 * (5+0+2+1) = 4;  worst before = user 2: 0.1 * (300-310) = -1
+    torch.testing.assert_close(parts["tail_backlog"], torch.tensor([-24.0, -2.0], dtype=torch.float64))
+    torch.testing.assert_close(parts["throughput"], torch.tensor([10.0, 4.0], dtype=torch.float64))
+    torch.testing.assert_close(parts["approach"], torch.tensor([8.0, -1.0], dtype=torch.float64))
+    torch.testing.assert_close(reward, torch.tensor([-6.0, 1.0], dtype=torch.float64))
+
+
+def test_bottleneck_reward_by_hand() -> None:
+    reward, _ = bottleneck_reward(tiny_context())
+    torch.testing.assert_close(reward, torch.tensor([-32.0, -10.0], dtype=torch.float64))
+
+
+# ------------------------------------------------------------------------------------------ training
+def test_short_training_beats_the_untrained_policy(dist_i) -> None:
+    config = PPOConfig(total_steps=8 * 32 * 64, num_envs=32, num_steps=64, num_minibatches=8, eval_every=8)
+    result = train(dist_i, bottleneck_reward, config, progress=False)
+    assert result.iterations == 8
+    assert result.final_eval_latency_s < result.initial_eval_latency_s - 2.0
+    assert result.policy.name == "ppo"
+
+
+def test_same_seed_gives_the_same_policy_and_another_seed_does_not(dist_i) -> None:
+    a = train(dist_i, risk_aware_reward, TINY, progress=False)
+    b = train(dist_i, risk_aware_reward, TINY, progress=False)
+    assert_same_parameters(a.policy.actor_mean, b.policy.actor_mean)
+    assert torch.equal(a.policy.obs_rms.mean, b.policy.obs_rms.mean)
+    assert curve(a.history) == curve(b.history)
+    c = train(dist_i, risk_aware_reward, PPOConfig(**{**TINY.to_dict(), "seed": 1}), progress=False)
+    assert not torch.equal(a.policy.actor_mean[0].weight, c.policy.actor_mean[0].weight)
+    assert a.policy.name == "llara"
+    assert {"reward/tail_backlog", "reward/throughput", "reward/approach"} <= set(a.history[1])
+
+
+def test_resume_continues_the_same_curve(dist_i, tmp_path: Path) -> None:
+    straight = train(dist_i, bottleneck_reward, TINY, out_dir=tmp_path / "straight", progress=False)
+
+    def stop_after_two(row: dict) -> None:
+        if row["iteration"] == 2:
+            raise KeyboardInterrupt
+
+    run_dir = tmp_path / "interrupted"
+    with pytest.raises(KeyboardInterrupt):
+        train(dist_i, bottleneck_reward, TINY, out_dir=run_dir, progress=False, on_iteration=stop_after_two)
+    assert torch.load(run_dir / CHECKPOINT_FILE, weights_only=True)["iteration"] == 2
+    assert not (run_dir / POLICY_FILE).exists()
+    resumed = train(dist_i, bottleneck_reward, TINY, out_dir=run_dir, progress=False, resume=True)
+    assert resumed.iterations == straight.iterations == 4
+    assert_same_parameters(straight.policy.actor_mean, resumed.policy.actor_mean)
+    assert curve(straight.history) == curve(resumed.history)
+    assert (run_dir / "metrics.csv").read_text().count("\n") == 1 + 5
+    with pytest.raises(LaenetError, match="other PPO settings"):
+        train(dist_i, bottleneck_reward, PPOConfig(**{**TINY.to_dict(), "seed": 3}), out_dir=run_dir,
+              progress=False, resume=True)
+
+
+def test_trained_policy_is_a_policy_for_the_evaluator(dist_i, tmp_path: Path) -> None:
+    train(dist_i, bottleneck_reward, TINY, out_dir=tmp_path, progress=False)
+    policy = make_policy(str(tmp_path), dist_i)
+    assert isinstance(policy, PPOPolicy) and policy.name == "ppo" and policy.resources == "arpo"
+    result = evaluate_policy(dist_i, policy, episodes=4, seed=10_000)
+    assert result.latency_s.shape == (4,)
+    env = BatchedUAVEnv(dist_i, 3)
+    action = policy.act(env.reset(), env)
+    assert action.shape == (3, 3) and float(action.abs().max()) <= 1.0
+    three_users = dist_i.with_updates(users=[u.model_dump() for u in dist_i.users[:3]])
+    small = BatchedUAVEnv(three_users, 2)
+    with pytest.raises(LaenetError, match="observations of size 29"):
+        policy.act(small.reset(), small)
+
+
+def test_load_policy_without_a_policy_is_one_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(LaenetError, match="no policy"):
+        load_policy(tmp_path)
+
+
+def test_training_on_a_random_layout(tmp_path: Path) -> None:
+    result = train(load_scenario("random"), risk_aware_reward, TINY, progress=False)
+    assert result.iterations == 4 and result.final_eval_latency_s > 0
+
+
+# ----------------------------------------------------------------------------------------------- CLI
+def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+        raise SystemExit(0)
+    out, err = capsys.readouterr()
+    return int(exc.value.code or 0), out, err
+
+
+@pytest.mark.parametrize("body, message", [
+    (None, "does not exist"),
+    ("def other(ctx):\n    return ctx.slot * 1.0\n", "has no function 'reward'"),
+    ("def reward(ctx):\n    return ctx.backlog_after\n", "shape (2, 4), expected (2,)"),
+    ("def reward(ctx):\n    return ctx.slot * float('nan')\n", "NaN"),
+    ("def reward(ctx):\n    return ctx.no_such_field\n", "raised AttributeError"),
+])
+def test_cli_bad_reward_exits_2_and_writes_nothing(body: str | None, message: str, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture) -> None:
+    reward_file = tmp_path / "my_reward.py"
+    if body is not None:
+        reward_file.write_text(body)
+    run_dir = tmp_path / "run"
+    code, out, err = run_cli(["train", "dist-i", "--reward", f"{reward_file}:reward", "--out", str(run_dir)], capsys)
+    assert code == 2
+    assert err.count("\n") == 1 and message in err
+    assert not run_dir.exists()
+
+
+def test_cli_train_resume_and_interrupt(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    run_dir = tmp_path / "run"
+    args = ["train", "dist-i", "--reward", "risk_aware", "--steps", "1536", "--envs", "8", "--eval-every", "1",
+            "--out", str(run_dir), "--quiet"]
+    original = PPOTrainer.run_iteration
+    calls = {"n": 0}
+
+    def interrupt_second(self: PPOTrainer) -> dict:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return original(self)
+
+    monkeypatch.setattr(PPOTrainer, "run_iteration", interrupt_second)
+    code, _, err = run_cli(args, capsys)
+    assert code == 130 and err.count("\n") == 1 and "--resume" in err
+    assert torch.load(run_dir / CHECKPOINT_FILE, weights_only=True)["iteration"] == 1
+    monkeypatch.setattr(PPOTrainer, "run_iteration", original)
+
+    code, _, err = run_cli(args, capsys)
+    assert code == 2 and "not empty" in err
+    code, _, err = run_cli([*args, "--resume", "--steps", "1024"], capsys)
+    assert code == 2 and "--steps" in err
+
+    code, out, _ = run_cli([*args, "--resume", "--json"], capsys)
+    assert code == 0
+    summary = json.loads(out)
+    assert summary["policy"] == "llara" and summary["iterations"] == 3
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["reward"] == "risk_aware" and config["ppo"]["num_envs"] == 8
+    assert load_policy(run_dir).name == "llara"
+
+
+def test_cli_resume_needs_a_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    (tmp_path / "config.json").write_text(json.dumps({"ppo": PPOConfig().to_dict(), "reward": "bottleneck",
+                                                      "scenario": load_scenario("dist-i").model_dump(mode="json")}))
+    code, _, err = run_cli(["train", "dist-i", "--out", str(tmp_path), "--resume"], capsys)
+    assert code == 2 and "no checkpoint" in err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario_name, reward", [("dist-i", bottleneck_reward), ("dist-i", risk_aware_reward),
+                                                    ("dist-ii", bottleneck_reward), ("dist-ii", risk_aware_reward)])
+def test_budget_training_beats_gh(scenario_name: str, reward, tmp_path: Path) -> None:
+    scenario = load_scenario(scenario_name)
+    result = train(scenario, reward, PPOConfig(), progress=False)
+    gh = evaluate_policy(scenario, make_policy("gh", scenario), episodes=200, seed=0).latency_mean_s
+    assert evaluate_policy(scenario, result.policy, episodes=200, seed=0).latency_mean_s < gh
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_training_on_cuda_is_deterministic(dist_i) -> None:
+    config = PPOConfig(**{**TINY.to_dict(), "device": "cuda"})
+    a = train(dist_i, bottleneck_reward, config, progress=False)
+    b = train(dist_i, bottleneck_reward, config, progress=False)
+    assert_same_parameters(a.policy.actor_mean, b.policy.actor_mean)
+    assert a.policy.device.type == "cuda"
