@@ -20,7 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=positive_int, default=200, help="number of episodes (default 200)")
     p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
     p.add_argument("--fading", choices=("rayleigh", "rician", "none"), default=None, help="override the fading")
-    p.add_argument("--device", default="cpu", help="torch device of the environment (cpu, cuda)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device of the environment")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
                    help="draw the horizontal trajectory of episode 0 over the user layout")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object")
@@ -31,6 +31,11 @@ def run(args: argparse.Namespace) -> None:
     from laenet.evaluate import evaluate_policy
     from laenet.policies import make_policy
 
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise LaenetError("--device cuda: no CUDA device is available to torch")
     if args.plot is not None and not args.plot.resolve().parent.is_dir():
         raise LaenetError(f"--plot {args.plot}: the folder {args.plot.resolve().parent} does not exist")
     scenario = scenario_with_overrides(args.scenario, fading=args.fading)

@@ -72,6 +72,10 @@ class BatchedUAVEnv:
     ``resources="arpo"`` fixes ``(r, P)`` per episode by ARPO at the start pose (every method but RP);
     ``"random"`` draws them as the Random Policy does (SPEC §9).  ``reward_fn`` is any reward of
     :mod:`laenet.rewards`; without one the reward is zero.  ``record_trajectory`` keeps every position.
+
+    A step never writes into a tensor that its :class:`RewardContext` or outputs refer to: the state of
+    the new slot is made of new tensors, and automatic resets replace rows with ``index_copy``.  ``dtype``
+    ``torch.float32`` is faster and about 1e-6 accurate; the default float64 is the reference.
     """
 
     def __init__(self, scenario: Scenario, num_envs: int, *, seed: int = 0, device: str | torch.device = "cpu",
@@ -96,18 +100,28 @@ class BatchedUAVEnv:
         self.act_dim = 3
         self._processing = self.profile.processing_time(scenario.vlm.output_tokens)
         self._gain_ref_db = self.channel.reference_gain_db()
+        self._j_max = max(self.profile.num_resolutions - 1, 1)
         lo = [scenario.area.x[0], scenario.area.y[0], scenario.uav.altitude[0]]
         hi = [scenario.area.x[1], scenario.area.y[1], scenario.uav.altitude[1]]
         self._lo = self._tensor(lo)
         self._hi = self._tensor(hi)
         self._start = self._tensor(scenario.uav.start)
-        self._step_max = self._tensor([scenario.slot_s * scenario.uav.max_speed_xy,
-                                       scenario.slot_s * scenario.uav.max_speed_z])
+        step_xy, step_z = scenario.slot_s * scenario.uav.max_speed_xy, scenario.slot_s * scenario.uav.max_speed_z
+        self._step_max = self._tensor([step_xy, step_xy, step_z])
+        self._xy_axes = torch.tensor([True, True, False], device=self.device)
+        self._obs_scale = self._tensor([scenario.area.size, scenario.area.size, scenario.uav.altitude[1]])
+        self._origin = self._tensor(0.0)
+        self._env_index = torch.arange(num_envs, device=self.device)
+        self._user_index = torch.arange(self.num_users, device=self.device)
         self._user_sets = [users_to_arrays(users) for users in scenario.fixed_user_sets]
         self._stacked_users = {k: np.stack([vars(u)[k] for u in self._user_sets]) for k in vars(self._user_sets[0])} \
             if self._user_sets else {}
+        self._num_batches = len(self._user_sets) if scenario.batches is not None else 1
         self._base_seed = seed
         self._cached = self._fixed_resources()
+        # One fixed layout with ARPO's (r, P) from the fixed start: every episode has the same users and
+        # resources, so an automatic reset only changes the seed and the dynamic state.
+        self._same_episodes = self._cached is not None
         self.reset(seed=seed)
 
     # ----------------------------------------------------------------------------------------- helpers
@@ -154,117 +168,136 @@ class BatchedUAVEnv:
             return random_layout(self.scenario, torch.as_tensor(seeds))
         return {k: v[batch] for k, v in self._stacked_users.items()}
 
+    def _episode_parameters(self, seeds: torch.Tensor, batch: torch.Tensor, start: torch.Tensor | None
+                            ) -> dict[str, torch.Tensor]:
+        """What stays fixed during k new episodes (:data:`_EPISODE_PARAMETERS`): the users, ``(r, P)`` (ARPO
+        at ``start`` (k, 3), by default the scenario start) and the observation's resource features."""
+        k = int(seeds.shape[0])
+        seeds_np = seeds.cpu().numpy()
+        users = self._draw_users(seeds_np, batch.cpu().numpy())
+        if self._cached is not None and start is None:
+            res = self._cached
+        else:
+            start_np = np.broadcast_to(np.asarray(self.scenario.uav.start), (k, 3)) if start is None \
+                else start.cpu().numpy()
+            res = self._allocate(users, start_np, seeds_np)
+
+        def rows(value: np.ndarray, dtype: torch.dtype | None = None, shape: tuple[int, ...] = ()) -> torch.Tensor:
+            return self._tensor(np.broadcast_to(value, (k, self.num_users, *shape)).copy(), dtype)
+
+        resolution, power, max_power = rows(res["resolution"], torch.int64), rows(res["power"]), \
+            rows(users["max_power_w"])
+        return {
+            "users": rows(users["position"], shape=(3,)),
+            "payload": rows(res["payload"]),
+            "power": power,
+            "max_power": max_power,
+            "bandwidth": rows(users["bandwidth_hz"]),
+            "processing": rows(res["processing"]),
+            "downlink": rows(users["downlink_s"]),
+            "resolution": resolution,
+            "obs_resources": torch.stack([resolution.to(self.dtype) / self._j_max, power / max_power], dim=-1),
+        }
+
     # ------------------------------------------------------------------------------------------- reset
     def reset(self, seed: int | None = None) -> torch.Tensor:
         """Start E new episodes; episode i of env i gets seed ``seed + i`` (default: the constructor's seed)."""
         if seed is not None:
             self._base_seed = seed
-        e, n = self.num_envs, self.num_users
-        self.seed = torch.zeros(e, dtype=torch.int64, device=self.device)
+        e = self.num_envs
+        self.seed = self._env_index + self._base_seed
         self.batch = torch.zeros(e, dtype=torch.int64, device=self.device)
+        for name, value in self._episode_parameters(self.seed, self.batch, start=None).items():
+            setattr(self, name, value)
+        self._per_user = torch.stack([getattr(self, name) for name in _PER_USER])  # one gather when episodes end
+        for i, name in enumerate(_PER_USER):
+            setattr(self, name, self._per_user[i])
         self.pos = self._start.expand(e, 3).clone()
         self.t = torch.zeros(e, dtype=torch.int64, device=self.device)
-        self.users = torch.zeros(e, n, 3, dtype=self.dtype, device=self.device)
-        for name in ("payload", "backlog", "elapsed", "power", "max_power", "bandwidth", "processing",
-                     "downlink"):
-            setattr(self, name, torch.zeros(e, n, dtype=self.dtype, device=self.device))
-        self.resolution = torch.zeros(e, n, dtype=torch.int64, device=self.device)
+        self.backlog = self.payload.clone()
+        self.elapsed = torch.zeros_like(self.payload)
+        self._users_soa = (self.users[:1] if self._same_episodes else self.users).permute(2, 0, 1).contiguous()
+        offset = self._offsets(self.pos, self._users_soa)
+        self.dist, self.mean_gain, self.gain = self._slot_channel(offset, self.seed, self.t)
         self.trajectory = torch.zeros(e, self.horizon + 1, 3, dtype=self.dtype, device=self.device) \
             if self.record_trajectory else None
-        self._reset_envs(torch.arange(e, device=self.device), start=None, first=True)
-        self._refresh_channel()
-        return self._observe()
-
-    def _reset_envs(self, index: torch.Tensor, start: torch.Tensor | None, first: bool = False) -> None:
-        """Begin new episodes in the envs ``index``, from ``start`` (k, 3) or the scenario start.
-
-        Env e plays the episodes with seeds ``seed + e``, ``seed + e + E``, ``seed + e + 2E``, ... whatever
-        the order in which its episodes end, so every method sees the same episodes.
-        """
-        k = int(index.shape[0])
-        seeds = (index.cpu().numpy() + self._base_seed) if first else (self.seed[index].cpu().numpy() + self.num_envs)
-        batch = self.batch[index].cpu().numpy()
-        users = self._draw_users(seeds, batch)
-        start_np = np.broadcast_to(np.asarray(self.scenario.uav.start), (k, 3)) if start is None \
-            else start.cpu().numpy()
-        res = self._cached if self._cached is not None and start is None else self._allocate(users, start_np, seeds)
-        self.seed[index] = torch.as_tensor(seeds, device=self.device)
-        self.pos[index] = self._start if start is None else start
-        self.t[index] = 0
-        self.users[index] = self._tensor(users["position"])
-        self.max_power[index] = self._tensor(users["max_power_w"])
-        self.bandwidth[index] = self._tensor(users["bandwidth_hz"])
-        self.downlink[index] = self._tensor(users["downlink_s"])
-        self.resolution[index] = self._tensor(res["resolution"], torch.int64)
-        self.power[index] = self._tensor(res["power"])
-        self.payload[index] = self._tensor(res["payload"])
-        self.processing[index] = self._tensor(res["processing"])
-        self.backlog[index] = self.payload[index]
-        self.elapsed[index] = 0.0
         if self.trajectory is not None:
-            self.trajectory[index, 0] = self.pos[index]
+            self.trajectory[:, 0] = self.pos
+        return self._observe(offset, self.obs_resources, self.gain, self.backlog, self.payload, self.t)
 
     # ----------------------------------------------------------------------------------------- channel
-    def _refresh_channel(self, index: torch.Tensor | None = None) -> None:
-        """Distance, mean gain and the fading of the current slot at the current positions (of ``index``)."""
-        rows = slice(None) if index is None else index
-        dist, elevation = geometry(self.pos[rows, None, :], self.users[rows])
+    @staticmethod
+    def _offsets(pos: torch.Tensor, users_soa: torch.Tensor) -> torch.Tensor:
+        """UAV-user offsets ``(q - w_n, z - h_n)`` ``(R, N, 3)`` of positions ``(R, 3)`` and users stored
+        coordinate-major ``(3, R or 1, N)``; the result is a view of a coordinate-major tensor, so the channel
+        code works on contiguous ``(R, N)`` coordinates."""
+        return (pos.t().contiguous()[:, :, None] - users_soa).permute(1, 2, 0)
+
+    def _slot_channel(self, offset: torch.Tensor, seed: torch.Tensor, slot: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Distance, mean gain ``beta_bar`` and ``|h_n[t]|^2 = beta_bar g_n[t]`` (eqs. 3-7) of slot ``slot``
+        at the UAV-user offsets ``offset``; the fading is keyed by (episode seed, ``slot * N + n``), only Rician
+        needs a second stream."""
+        dist, elevation = geometry(offset, self._origin)  # eq. 3 depends on the offset only
         mean_gain = average_gain(dist, elevation, self.channel)
-        slot_index = self.t[rows, None] * self.num_users + torch.arange(self.num_users, device=self.device)
-        gain = mean_gain * self._fading(self.seed[rows, None], slot_index)
-        if index is None:
-            self.dist, self.mean_gain, self.gain = dist, mean_gain, gain
-        else:
-            self.dist[index], self.mean_gain[index], self.gain[index] = dist, mean_gain, gain
-
-    def _fading(self, seed: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-        """Fading powers of the given (episode seed, slot * N + user) keys; only Rician needs two streams."""
         if self.channel.fading == "none":
-            return torch.ones(index.shape, dtype=self.dtype, device=self.device).expand(seed.shape[0], -1)
-        u1 = streams.uniform(seed, streams.FADING, index, self.dtype)
-        u2 = streams.uniform(seed, streams.FADING_AUX, index, self.dtype) if self.channel.fading == "rician" else u1
-        return fading_from_uniforms(u1, u2, self.channel)
+            return dist, mean_gain, mean_gain
+        index = slot[:, None] * self.num_users + self._user_index
+        u1 = streams.uniform(seed[:, None], streams.FADING, index, self.dtype)
+        u2 = streams.uniform(seed[:, None], streams.FADING_AUX, index, self.dtype) \
+            if self.channel.fading == "rician" else u1
+        return dist, mean_gain, mean_gain * fading_from_uniforms(u1, u2, self.channel)
 
-    def _observe(self, index: torch.Tensor | slice = slice(None)) -> torch.Tensor:
-        """SPEC §7 observation, per user then ``t / T``, float32."""
-        rel = self.pos[index, None, :] - self.users[index]
-        size = self.scenario.area.size
-        j_max = max(self.profile.num_resolutions - 1, 1)
-        features = torch.stack([
-            rel[..., 0] / size,
-            rel[..., 1] / size,
-            rel[..., 2] / self.scenario.uav.altitude[1],
-            self.resolution[index].to(self.dtype) / j_max,
-            self.power[index] / self.max_power[index],
-            (10.0 * torch.log10(self.gain[index].clamp_min(1e-30)) - self._gain_ref_db) / 10.0,
-            self.backlog[index] / self.payload[index],
-        ], dim=-1)
-        flat = features.flatten(start_dim=1)
-        progress = (self.t[index].to(self.dtype) / self.horizon)[:, None]
-        return torch.cat([flat, progress], dim=1).to(torch.float32)
+    def _observe(self, offset: torch.Tensor, obs_resources: torch.Tensor, gain: torch.Tensor,
+                 backlog: torch.Tensor, payload: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """SPEC §7 observation of R episodes from their UAV-user offsets, per user then ``t / T``, float32."""
+        rel = offset / self._obs_scale
+        gain_db = (10.0 * torch.log10(gain.clamp_min(1e-30)) - self._gain_ref_db) / 10.0
+        per_user = torch.cat([rel, obs_resources.expand(rel.shape[0], -1, -1), gain_db[..., None],
+                              (backlog / payload)[..., None]], dim=-1)
+        progress = t.to(self.dtype)[:, None] / self.horizon
+        return torch.cat([per_user.flatten(start_dim=1), progress], dim=1).to(torch.float32)
 
     # -------------------------------------------------------------------------------------------- step
     def step(self, action: torch.Tensor) -> StepOutput:
-        """Advance every episode by one slot with actions ``(E, 3)`` in [-1, 1] (clipped)."""
-        a = torch.as_tensor(action, device=self.device).to(self.dtype).clamp(-1.0, 1.0)
-        a_xy = a[:, :2] / a[:, :2].norm(dim=1, keepdim=True).clamp_min(1.0)
-        move = torch.cat([a_xy * self._step_max[0], a[:, 2:] * self._step_max[1]], dim=1)
+        """Advance every episode by one slot with actions ``(E, 3)`` in [-1, 1] (clipped).
 
-        backlog_before, dist_before, uav_before = self.backlog, self.dist, self.pos
+        The channel and observation of slot t+1 and, for the episodes that end, the first slot of the next
+        episode are computed together, on E + k rows.
+        """
+        a = torch.as_tensor(action, dtype=self.dtype, device=self.device).clamp(-1.0, 1.0)
+        xy_norm = a[:, :2].norm(dim=1, keepdim=True).clamp_min(1.0)
+        move = a / torch.where(self._xy_axes, xy_norm, 1.0) * self._step_max  # a_xy onto the disc (C3, C4)
+
+        backlog_before, dist_before, uav_before, slot = self.backlog, self.dist, self.pos, self.t
         slot_rate = rate(self.power, self.gain, self.bandwidth, self.channel.sigma2)
         bits_sent, backlog_after, used = slot_transmission(backlog_before, slot_rate, self.slot_s)
-        self.elapsed = self.elapsed + used
-        self.backlog = backlog_after
-        self.pos = torch.minimum(torch.maximum(uav_before + move, self._lo), self._hi)
-        slot = self.t
-        self.t = self.t + 1
-        if self.trajectory is not None:
-            self.trajectory[torch.arange(self.num_envs, device=self.device), self.t] = self.pos
-        self._refresh_channel()
-
+        self.backlog, self.elapsed = backlog_after, self.elapsed + used
+        self.pos, self.t = torch.clamp(uav_before + move, self._lo, self._hi), slot + 1
         finished = backlog_after <= 0
         terminated = finished.all(dim=1)
         truncated = (self.t >= self.horizon) & ~terminated
+        index = (terminated | truncated).nonzero()[:, 0]
+        new = self._next_episodes(index) if index.shape[0] > 0 else None
+        pos, seed, t, backlog = self.pos, self.seed, self.t, backlog_after
+        users_soa, payload, obs_resources = self._users_soa, self.payload, self.obs_resources
+        if self._same_episodes:  # the same in every row: broadcast one
+            payload, obs_resources = payload[:1], obs_resources[:1]
+        if new is not None:
+            pos, seed, t, backlog = (torch.cat([value, new[name]]) for name, value in
+                                     (("pos", pos), ("seed", seed), ("t", t), ("backlog", backlog)))
+            if not self._same_episodes:
+                users_soa = torch.cat([users_soa, new["users"].permute(2, 0, 1)], dim=1)
+                payload = torch.cat([payload, new["payload"]])
+                obs_resources = torch.cat([obs_resources, new["obs_resources"]])
+        offset = self._offsets(pos, users_soa)
+        dist, mean_gain, gain = self._slot_channel(offset, seed, t)
+        obs_rows = self._observe(offset, obs_resources, gain, backlog, payload, t)
+        e = self.num_envs
+        self.dist, self.mean_gain, self.gain, obs = dist[:e], mean_gain[:e], gain[:e], obs_rows[:e]
+        if self.trajectory is not None:
+            self.trajectory[self._env_index, self.t] = self.pos
+
         ctx = RewardContext(
             backlog_before=backlog_before, backlog_after=backlog_after, bits_sent=bits_sent, rate=slot_rate,
             payload=self.payload, finished=finished, uav_before=uav_before, uav_after=self.pos,
@@ -276,56 +309,92 @@ class BatchedUAVEnv:
         else:
             reward, components = split_reward(self.reward_fn(ctx), self.num_envs)
 
-        done = terminated | truncated
-        episodes = None
-        obs = self._observe()
-        final_obs = obs
-        if bool(done.any()):
-            index = done.nonzero()[:, 0]
+        final_obs, episodes = obs, None
+        if new is not None:
             episodes = self._finish(index)
-            final_obs = obs.clone()
-            self._start_next(index)
-            obs[index] = self._observe(index)
+            obs = obs.index_copy(0, index, obs_rows[e:])
+            self._start_next(index, new, dist[e:], mean_gain[e:], gain[e:])
         return StepOutput(obs=obs, reward=reward, components=components, terminated=terminated,
                           truncated=truncated, final_obs=final_obs, ctx=ctx, episodes=episodes)
 
     def _finish(self, index: torch.Tensor) -> EpisodeResults:
         """Per-user latencies of the episodes ``index`` (eq. 16 and the unfinished rule of SPEC §5)."""
-        backlog = self.backlog[index]
+        backlog = self.backlog.index_select(0, index)
         finished = backlog <= 0
-        ergodic = ergodic_rate(self.power[index], self.mean_gain[index], self.bandwidth[index], self.channel)
+        power, bandwidth, processing, downlink = self._per_user.index_select(1, index).unbind(0)
+        mean_gain = self.mean_gain.index_select(0, index)
+        ergodic = torch.as_tensor(  # numpy: the same function without the torch path's autograd wrapper
+            ergodic_rate(power.cpu().numpy(), mean_gain.cpu().numpy(), bandwidth.cpu().numpy(), self.channel),
+            dtype=self.dtype, device=self.device)
         tail = unfinished_uplink_time(backlog, ergodic, self.horizon, self.slot_s)
-        uplink = torch.where(finished, self.elapsed[index], tail)
-        total = total_latency(uplink, self.processing[index], self.downlink[index])
+        uplink = torch.where(finished, self.elapsed.index_select(0, index), tail)
+        total = total_latency(uplink, processing, downlink)
         latency = total.max(dim=1).values
-        sum_power = self.power[index].sum(dim=1)
-        length = self.t[index]
+        sum_power = power.sum(dim=1)
+        length = self.t.index_select(0, index)
         trajectory = None
         if self.trajectory is not None:
             trajectory = [self.trajectory[i, : int(n) + 1].clone() for i, n in zip(index.tolist(), length.tolist())]
         return EpisodeResults(
-            env_index=index, seed=self.seed[index], batch_index=self.batch[index], latency_s=latency,
-            uplink_s=uplink, total_s=total, finished=finished, unfinished=(~finished).sum(dim=1),
+            env_index=index, seed=self.seed.index_select(0, index), batch_index=self.batch.index_select(0, index),
+            latency_s=latency, uplink_s=uplink, total_s=total, finished=finished, unfinished=(~finished).sum(dim=1),
             sum_power_w=sum_power, objective=latency + self.zeta * sum_power,
-            resolution_index=self.resolution[index], power_w=self.power[index], users=self.users[index],
-            length=length, trajectory=trajectory)
+            resolution_index=self.resolution.index_select(0, index), power_w=power,
+            users=self.users.index_select(0, index), length=length, trajectory=trajectory)
 
-    def _start_next(self, index: torch.Tensor) -> None:
-        """Automatic reset; with ``batches:``, the next batch is served from the last position."""
-        num_batches = len(self._user_sets) if self.scenario.batches is not None else 1
+    def _next_episodes(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
+        """First state of the episodes that follow the ones ending in the envs ``index`` (k rows).
+
+        Env e plays the episodes with seeds ``seed + e``, ``seed + e + E``, ``seed + e + 2E``, ... whatever
+        the order in which its episodes end, so every method sees the same episodes.  With ``batches:``, the
+        next batch is served from the last position.
+        """
+        k = int(index.shape[0])
+        seed = self.seed.index_select(0, index) + self.num_envs
+        new = {"seed": seed, "t": torch.zeros_like(seed)}
         start = None
-        if num_batches > 1:
-            next_batch = (self.batch[index] + 1) % num_batches
-            self.batch[index] = next_batch
-            if bool((next_batch > 0).any()):
-                start = torch.where((next_batch > 0)[:, None], self.pos[index], self._start)
-        for name in _STATE_IN_CONTEXT:  # the step's RewardContext still refers to these tensors
-            setattr(self, name, getattr(self, name).clone())
-        self._reset_envs(index, start)
-        self._refresh_channel(index)
+        if self._same_episodes:
+            new["payload"] = self.payload[:1].expand(k, -1)
+        else:
+            batch = self.batch.index_select(0, index)
+            if self._num_batches > 1:
+                batch = (batch + 1) % self._num_batches
+                if bool((batch > 0).any()):
+                    start = torch.where((batch > 0)[:, None], self.pos.index_select(0, index), self._start)
+            new["batch"] = batch
+            new.update(self._episode_parameters(seed, batch, start))
+        new["pos"] = self._start.expand(k, 3) if start is None else start
+        new["backlog"] = new["payload"]
+        return new
+
+    def _start_next(self, index: torch.Tensor, new: dict[str, torch.Tensor], dist: torch.Tensor,
+                    mean_gain: torch.Tensor, gain: torch.Tensor) -> None:
+        """Automatic reset: the envs ``index`` continue with the episodes ``new`` at their first slot."""
+        self.seed.index_copy_(0, index, new["seed"])
+        if not self._same_episodes:
+            self.batch.index_copy_(0, index, new["batch"])
+            for name in _EPISODE_PARAMETERS:
+                if name in _PARAMETERS_IN_CONTEXT:
+                    setattr(self, name, getattr(self, name).index_copy(0, index, new[name]))
+                elif name not in _PER_USER:
+                    getattr(self, name).index_copy_(0, index, new[name])
+            self._per_user.index_copy_(1, index, torch.stack([new[name] for name in _PER_USER]))
+            self._users_soa.index_copy_(1, index, new["users"].permute(2, 0, 1))
+        self.pos = self.pos.index_copy(0, index, new["pos"])
+        self.backlog = self.backlog.index_copy(0, index, new["payload"])
+        self.dist = self.dist.index_copy(0, index, dist)
+        self.mean_gain.index_copy_(0, index, mean_gain)
+        self.gain.index_copy_(0, index, gain)
+        self.t.index_fill_(0, index, 0)
+        self.elapsed.index_fill_(0, index, 0.0)
+        if self.trajectory is not None:
+            self.trajectory[index, 0] = new["pos"]
 
 
-_STATE_IN_CONTEXT = ("pos", "users", "payload", "backlog", "dist")
+_EPISODE_PARAMETERS = ("users", "payload", "power", "max_power", "bandwidth", "processing", "downlink", "resolution",
+                       "obs_resources")
+_PARAMETERS_IN_CONTEXT = ("users", "payload")  # episode parameters that a step's RewardContext refers to
+_PER_USER = ("power", "bandwidth", "processing", "downlink")  # views of one (4, E, N) tensor
 
 
 def random_layout(scenario: Scenario, seeds: torch.Tensor) -> dict[str, np.ndarray]:
