@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cli_runner import run_cli as cli
 from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
 
 from laenet.cli import main
@@ -365,16 +366,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def cli(capsys, *argv: str) -> tuple[int, str, str]:
-    try:
-        main(list(argv))
-        code = 0
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_unreachable_endpoint_is_one_line_and_exit_2(capsys, tmp_path, monkeypatch):
