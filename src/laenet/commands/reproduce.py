@@ -1,0 +1,105 @@
+"""``laenet reproduce``: every figure, CSV and the report of the paper's experiments (§VI-VII)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from laenet.commands.common import emit_json, positive_int
+from laenet.experiments import EXPERIMENTS
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "reproduce", help="run the paper's experiments: figures, CSVs and a report",
+        description="Run the paper's experiments (Figs. 4-10, §VI) into --out: per experiment a CSV and a figure "
+                    "(PNG and PDF), plus report.md and a self-contained report.html putting the paper's numbers "
+                    "next to ours. Finished runs are cached in --out/cache, so an interrupted reproduction "
+                    "resumes where it stopped. Budgets: full (default), quick (--quick, minutes on a laptop), "
+                    "tiny (--budget tiny: seconds, for tests; the numbers mean nothing).")
+    p.add_argument("--out", required=True, help="output folder (created; reused runs are read from it)")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="the quick budget (same as --budget quick)")
+    size.add_argument("--budget", choices=("tiny", "quick", "full"), default=None,
+                      help="how much work: tiny (for tests: seconds, meaningless numbers), quick, full (default)")
+    p.add_argument("--only", nargs="+", choices=EXPERIMENTS, metavar="NAME",
+                   help=f"run only these experiments ({', '.join(EXPERIMENTS)})")
+    p.add_argument("--seeds", type=positive_int, default=None, help="training seeds (default: 2 quick, 5 full)")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="local worker processes (default: all cores; 1 runs everything in this process)")
+    p.add_argument("--ray-address", default=None,
+                   help="run on a Ray cluster (e.g. 'auto' or ray://HOST:10001); needs pip install 'laenet[ray]'")
+    p.add_argument("--llara-reward", default="risk_aware",
+                   help="ARPO-LLaRA's reward: risk_aware (eq. 35, default) or FILE.py:FUNC "
+                        "(e.g. DIR/best_reward.py:reward from design-reward)")
+    p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
+    p.set_defaults(func=run)
+
+
+class RichProgress:
+    """One bar per experiment: runs done of runs submitted, the run that finished last, cache hits."""
+
+    def __init__(self, bar: Any) -> None:
+        self.bar = bar
+        self.task: Any = None
+        self.done = 0
+        self.total = 0
+        self.hits = 0
+
+    def begin(self, name: str) -> None:
+        self.done = self.total = self.hits = 0
+        self.task = self.bar.add_task(name, total=None, last="starting")
+
+    def submitted(self, runs: Sequence[Any]) -> None:
+        self.total += len({r.key for r in runs})
+        self.bar.update(self.task, total=self.total, last=f"{self.total - self.done} to go, e.g. {runs[0].label}"
+                        if runs else "")
+
+    def run_done(self, run: Any, cached: bool) -> None:
+        self.done += 1
+        self.hits += cached
+        hits = f" ({self.hits} cached)" if self.hits else ""
+        self.bar.update(self.task, completed=self.done, last=f"{'cached' if cached else 'done'}: {run.label}{hits}")
+
+    def finish(self, status: str) -> None:
+        self.bar.update(self.task, total=max(self.total, 1), completed=max(self.total, 1), last=status)
+
+
+def run(args: argparse.Namespace) -> None:
+    from pathlib import Path
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from laenet.experiments import runner
+
+    budget = args.budget or ("quick" if args.quick else "full")
+    console = Console(stderr=True)
+    columns = (TextColumn("{task.description:<16}"), BarColumn(bar_width=20), MofNCompleteColumn(),
+               TimeElapsedColumn(), TextColumn("{task.fields[last]}"))
+    with Progress(*columns, console=console, disable=args.as_json or not console.is_terminal) as bar:
+        progress = RichProgress(bar)
+        result = runner.reproduce(Path(args.out), budget=budget, only=args.only, seeds=args.seeds,
+                                  workers=args.workers, ray_address=args.ray_address,
+                                  llara_reward=args.llara_reward, progress=progress,
+                                  command="laenet " + shlex.join(sys.argv[1:]) if sys.argv[1:] else "")
+    summary = {
+        "out": str(result.out), "budget": budget, "seconds": result.seconds, "executed": result.executed,
+        "cached": result.cached, "report_md": str(result.report_md), "report_html": str(result.report_html),
+        "experiments": {r.name: {"status": r.status, "error": r.error, "seconds": r.seconds,
+                                 "figures": r.figures, "csvs": r.csvs} for r in result.results},
+    }
+    if args.as_json:
+        emit_json(summary)
+    else:
+        for r in result.results:
+            console.print(f"{r.name:<16} {r.status:<7} {r.seconds:6.0f} s  {r.error}")
+        console.print(f"report: {result.report_md} and {result.report_html} ({result.seconds:.0f} s, "
+                      f"{result.executed} runs executed, {result.cached} from the cache)")
+    for r in result.failed:
+        sys.stderr.write(f"laenet: {r.name} not reproduced: {r.error}\n")
+    if result.failed:
+        sys.exit(1)

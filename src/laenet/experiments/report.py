@@ -1,0 +1,185 @@
+"""``DIR/report.md`` and a self-contained ``DIR/report.html`` (figures embedded as base64 PNG) from the
+``result.json`` of every experiment found in DIR: the paper's numbers next to ours, settings, notes."""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+from typing import Any
+
+from laenet.experiments.common import ExperimentResult
+from laenet.experiments.executor import atomic_write_text
+
+PAPER = ("Efficient Onboard Vision-Language Inference in UAV-Enabled Low-Altitude Economy Networks via "
+         "LLM-Enhanced Optimization")
+ORDER = ("convergence", "trajectories", "zeta", "multi_round", "power_bandwidth", "resolution", "complexity")
+
+AGREES = ("'agrees' is yes when the direction matches (the sign of a gain, the sense of a trend) and, for an "
+          "absolute number, when ours is within the tolerance stated with it (10 % of the paper's value unless "
+          "said otherwise); '—' where no verdict applies.")
+
+DIFFERENCES = (
+    "The paper leaves the model partly open (user coordinates, RP's exact definition, where ARPO is solved, the "
+    "fading, the PPO budget); SPEC.md fixes these choices and docs/model.md explains them. Every number here "
+    "comes from that fixed model, so agreement in trends matters more than agreement in digits.",
+    "ARPO fixes (r, P) once per episode at the UAV start pose (SPEC §6); the paper does not say where it "
+    "solves. There, 300-870 m from the users, a watt buys little rate, so ARPO spends little power for a given "
+    "ζ: the ζ sweep has the paper's shape on a compressed ζ axis (see its notes).",
+    "RP draws a random feasible resolution and a random power in (0, P^max] and flies a random walk (SPEC §9), "
+    "so users often do not finish within T = 50 slots; SPEC §5 then charges the remaining data at the ergodic "
+    "rate of the final position. RP is therefore much worse here than the paper's RP, and every gain over RP "
+    "is larger than the paper's.",
+    "The learned methods: PPO with SPEC §10's settings, the budget shown and several seeds. In our quick and "
+    "full runs ARPO-PPO, trained long enough, matches the offline near-optimal plan and comes within about 1 % "
+    "of the latency lower bound on distribution I, so no method can beat it by the paper's 11.7-13.7 %; the "
+    "paper reports one training run per method and no reference optimum. Fig. 5's comparisons show what is "
+    "left of LLaRA's edge (speed and stability of learning); the notes of Figs. 6-7 give every method's gap "
+    "to the offline plan and to the bound.",
+    "Latencies include Rayleigh fading drawn per slot and user (SPEC §3), averaged over the evaluator's "
+    "episodes with 95 % confidence intervals (SPEC §10); the paper gives no intervals.",
+)
+
+
+def load_results(out: Path) -> list[ExperimentResult]:
+    found = {p.parent.name: ExperimentResult.load(p) for p in out.glob("*/result.json")}
+    return [found[name] for name in ORDER if name in found]
+
+
+def _verdict(agrees: bool | None) -> str:
+    return {True: "yes", False: "no", None: "—"}[agrees]
+
+
+def _md_table(columns: list[str], rows: list[list[str]]) -> list[str]:
+    def cell(text: str) -> str:
+        return str(text).replace("|", "\\|").replace("\n", " ")
+
+    lines = ["| " + " | ".join(cell(c) for c in columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(cell(c) for c in row) + " |" for row in rows]
+    return lines
+
+
+def figure_ref(result: ExperimentResult) -> str:
+    """``Fig. 5`` from ``Convergence (Fig. 5)``: the short name of an experiment in the summary table."""
+    return result.title.rsplit("(", 1)[-1].rstrip(")") if "(" in result.title else result.title
+
+
+def comparison_rows(results: list[ExperimentResult]) -> list[list[str]]:
+    return [[figure_ref(r), c.quantity, c.paper, c.ours, _verdict(c.agrees),
+             c.setting + (f" ({c.note})" if c.note else "")] for r in results for c in r.comparisons]
+
+
+COMPARISON_COLUMNS = ["figure", "quantity", "paper", "ours", "agrees", "setting"]
+
+
+HISTORY_COLUMNS = ["finished", "command", "wall time", "runs"]
+
+
+def _meta_lines(meta: dict[str, Any]) -> list[str]:
+    return [f"- {key}: {value}" for key, value in meta.items()]
+
+
+def _history_rows(history: list[dict[str, Any]]) -> list[list[str]]:
+    return [[str(h.get(c, "")) for c in HISTORY_COLUMNS] for h in history]
+
+
+def write_markdown(out: Path, results: list[ExperimentResult], history: list[dict[str, Any]]) -> Path:
+    lines = [f"# Reproduction of “{PAPER}”", "", "Last invocation:", "", *_meta_lines(history[-1]), "",
+             "Every invocation into this folder (each experiment section says which budget made it):", "",
+             *_md_table(HISTORY_COLUMNS, _history_rows(history)), "",
+             "## The paper's numbers next to ours", "", AGREES, "",
+             *_md_table(COMPARISON_COLUMNS, comparison_rows(results)), "",
+             "## Where and why the numbers differ", "", *[f"- {d}" for d in DIFFERENCES], ""]
+    for r in results:
+        lines += [f"## {r.title}", ""]
+        if r.status != "ok":
+            lines += [f"**Not reproduced**: {r.error}", ""]
+            continue
+        lines += [f"Ran in {r.seconds:.0f} s. Settings: " + ", ".join(f"{k} = {v}" for k, v in r.settings.items()), ""]
+        lines += [f"![{Path(f).name}]({f}.png)" for f in r.figures] + [""]
+        lines += ["Figures as PDF: " + ", ".join(f"[{Path(f).name}.pdf]({f}.pdf)" for f in r.figures),
+                  "CSV: " + ", ".join(f"[{Path(c).name}]({c})" for c in r.csvs), ""]
+        for table in r.tables:
+            lines += [f"**{table['title']}**", "", *_md_table(table["columns"], table["rows"]), ""]
+        lines += [f"- {n}" for n in r.notes] + ([""] if r.notes else [])
+    path = out / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+STYLE = """
+body { font-family: system-ui, sans-serif; max-width: 60rem; margin: 2rem auto; padding: 0 1rem; color: #222; }
+table { border-collapse: collapse; margin: 0.5rem 0 1rem; font-size: 0.9rem; }
+th, td { border: 1px solid #ccc; padding: 0.25rem 0.5rem; text-align: left; vertical-align: top; }
+th { background: #f3f3f3; }
+img { max-width: 100%; display: block; margin: 0.5rem 0; }
+.failed { color: #b00; font-weight: bold; }
+td.yes { color: #060; } td.no { color: #b00; }
+"""
+
+# Sets <body data-figures="ok"> once every <img> has decoded (data-figures="missing N" otherwise): the
+# browser test reads it from the DOM.
+CHECK_SCRIPT = """
+window.addEventListener('load', function () {
+  var images = Array.prototype.slice.call(document.images);
+  var broken = images.filter(function (img) { return !(img.complete && img.naturalWidth > 0); });
+  document.body.setAttribute('data-figures', broken.length === 0 ? 'ok' : 'missing ' + broken.length);
+  document.body.setAttribute('data-figure-count', String(images.length));
+});
+"""
+
+
+def _html_table(columns: list[str], rows: list[list[str]], verdict_column: int | None = None) -> str:
+    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in columns)
+    body = []
+    for row in rows:
+        cells = []
+        for i, value in enumerate(row):
+            cls = f' class="{value}"' if i == verdict_column and value in ("yes", "no") else ""
+            cells.append(f"<td{cls}>{html.escape(str(value))}</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return f"<table><tr>{head}</tr>{''.join(body)}</table>"
+
+
+def write_html(out: Path, results: list[ExperimentResult], history: list[dict[str, Any]]) -> Path:
+    esc = html.escape
+    parts = [f"<h1>Reproduction of “{esc(PAPER)}”</h1>", "<p>Last invocation:</p>",
+             "<ul>" + "".join(f"<li>{esc(k)}: {esc(str(v))}</li>" for k, v in history[-1].items()) + "</ul>",
+             "<p>Every invocation into this folder (each experiment section says which budget made it):</p>",
+             _html_table(HISTORY_COLUMNS, _history_rows(history)),
+             "<h2>The paper's numbers next to ours</h2>", f"<p>{esc(AGREES)}</p>",
+             _html_table(COMPARISON_COLUMNS, comparison_rows(results), verdict_column=4),
+             "<h2>Where and why the numbers differ</h2>",
+             "<ul>" + "".join(f"<li>{esc(d)}</li>" for d in DIFFERENCES) + "</ul>"]
+    for r in results:
+        parts.append(f"<h2>{esc(r.title)}</h2>")
+        if r.status != "ok":
+            parts.append(f'<p class="failed">Not reproduced: {esc(r.error)}</p>')
+            continue
+        parts.append(f"<p>Ran in {r.seconds:.0f} s. Settings: "
+                     + esc(", ".join(f"{k} = {v}" for k, v in r.settings.items())) + "</p>")
+        for fig in r.figures:
+            data = base64.b64encode((out / f"{fig}.png").read_bytes()).decode()
+            parts.append(f'<img alt="{esc(Path(fig).name)}" src="data:image/png;base64,{data}">')
+        for table in r.tables:
+            parts.append(f"<h3>{esc(table['title'])}</h3>" + _html_table(table["columns"], table["rows"]))
+        if r.notes:
+            parts.append("<ul>" + "".join(f"<li>{esc(n)}</li>" for n in r.notes) + "</ul>")
+        parts.append("<p>CSV: " + esc(", ".join(r.csvs)) + "</p>")
+    page = (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>laenet reproduction</title>'
+            f"<style>{STYLE}</style><script>{CHECK_SCRIPT}</script></head><body>{''.join(parts)}</body></html>\n")
+    path = out / "report.html"
+    atomic_write_text(path, page)
+    return path
+
+
+def write_report(out: Path, meta: dict[str, Any]) -> tuple[Path, Path]:
+    """Both reports from every experiment result in ``out``; ``meta`` describes this invocation and is added
+    to the invocation history in ``out/reproduce.json``."""
+    path = out / "reproduce.json"
+    history = json.loads(path.read_text()) if path.is_file() else []
+    history.append(meta)
+    atomic_write_text(path, json.dumps(history, indent=2))
+    results = load_results(out)
+    return write_markdown(out, results, history), write_html(out, results, history)

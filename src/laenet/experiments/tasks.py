@@ -1,0 +1,180 @@
+"""The task functions the executor runs: evaluate a policy, train one, time ARPO.
+
+Each is ``task(params, attachments) -> dict`` with JSON parameters and a JSON result, importable at top
+level (the process pool spawns fresh interpreters, Ray pickles by reference).  Scenarios travel as their
+full ``model_dump`` so that every setting is part of a run's cache key.
+"""
+
+from __future__ import annotations
+
+import base64
+import itertools
+import platform
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from laenet.scenario import Scenario, parse_scenario
+
+POLICY_FILES = ("policy.pt", "config.json", "metrics.csv")
+HISTORY_FIELDS = ("iteration", "global_step", "episodes", "episode_latency_s", "eval_latency_s",
+                  "episode_return", "wall_s")
+
+
+def scenario_params(scenario: Scenario) -> dict[str, Any]:
+    return scenario.model_dump(mode="json")
+
+
+def _scenario(params: dict[str, Any]) -> Scenario:
+    return parse_scenario(params, f"scenario '{params.get('name', '?')}'")
+
+
+def pack_dir(path: Path, names: tuple[str, ...]) -> dict[str, str]:
+    """Files of a run directory as base64 text (what travels back from a worker or a Ray node)."""
+    return {name: base64.b64encode((path / name).read_bytes()).decode() for name in names if (path / name).is_file()}
+
+
+def unpack_dir(files: dict[str, str], path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    for name, data in files.items():
+        (path / name).write_bytes(base64.b64decode(data))
+    return path
+
+
+def _reward(params: dict[str, Any], workdir: Path) -> Any:
+    from laenet.rewards import load_reward
+
+    source = params.get("reward_source")
+    if source is None:
+        return load_reward(params["reward"])
+    file = workdir / "reward.py"
+    file.write_text(source)
+    return load_reward(f"{file}:{params['reward_function']}")
+
+
+def _evaluation_json(result: Any) -> dict[str, Any]:
+    return {
+        "policy": result.policy, "episodes": result.episodes, "seed": result.seed,
+        "latency_s": result.latency_s.tolist(), "objective": result.objective.tolist(),
+        "sum_power_w": result.sum_power_w.tolist(), "unfinished": result.unfinished.tolist(),
+        "batch_index": result.batch_index.tolist(), "trajectory": result.trajectory.tolist(),
+        "users": result.users.tolist(),
+    }
+
+
+def evaluate_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
+    """The common evaluator on ``params['episodes']`` episodes from ``params['seed']``.
+
+    ``policy`` is a built-in name (``rp``, ``gh``, ``hover``), ``offline`` (planned here with
+    ``offline_iterations`` Adam steps) or ``trained`` (the files in ``attachments['policy_files']``).
+    """
+    from laenet.evaluate import evaluate_policy
+    from laenet.policies import make_policy
+
+    scenario = _scenario(params["scenario"])
+    extra: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="laenet-eval-") as tmp:
+        if params["policy"] == "trained":
+            from laenet.ppo import load_policy
+
+            policy = load_policy(unpack_dir(attachments["policy_files"], Path(tmp) / "run"))
+        elif params["policy"] == "offline":
+            from laenet.offline import OfflinePolicy, OptimiserSettings
+
+            policy = OfflinePolicy.plan(scenario, OptimiserSettings(iterations=params["offline_iterations"]))
+            extra = {"planned_latency_s": policy.planned_latency_s, "planning_s": policy.runtime_s}
+        else:
+            policy = make_policy(params["policy"], scenario)
+        result = evaluate_policy(scenario, policy, episodes=params["episodes"], seed=params["seed"])
+    return {**_evaluation_json(result), **extra}
+
+
+def bound_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
+    """The per-episode latency lower bound of :mod:`laenet.offline` on the evaluation episodes."""
+    from laenet.offline import latency_bound
+
+    scenario = _scenario(params["scenario"])
+    return {"bound_s": np.asarray(latency_bound(scenario, params["episodes"], params["seed"])).tolist()}
+
+
+def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
+    """Train PPO with a reward; return the metrics history, the policy files and the evaluation of the final
+    policy (``params['evaluate']``: episodes and seed) on the training scenario.
+
+    With ``attachments['run_dir']`` (local executors) the run checkpoints there and an interrupted training
+    continues from its last checkpoint; the folder is removed once the result is packed.
+    """
+    from laenet.evaluate import evaluate_policy
+    from laenet.ppo import CHECKPOINT_FILE, PPOConfig, train
+
+    scenario = _scenario(params["scenario"])
+    config = PPOConfig.from_dict(params["ppo"])
+    with tempfile.TemporaryDirectory(prefix="laenet-train-") as tmp:
+        run_dir = Path(attachments.get("run_dir", Path(tmp) / "run"))
+        resume = (run_dir / CHECKPOINT_FILE).is_file()
+        if run_dir.exists() and not resume:
+            shutil.rmtree(run_dir)  # an attempt that died before its first checkpoint
+        result = train(scenario, _reward(params, Path(tmp)), config, out_dir=run_dir, progress=False,
+                       resume=resume, run_info={"reward": params.get("reward", "reward.py")}, label=params["label"])
+        files = pack_dir(run_dir, POLICY_FILES)
+        shutil.rmtree(run_dir)
+    evaluation = evaluate_policy(scenario, result.policy, episodes=params["evaluate"]["episodes"],
+                                 seed=params["evaluate"]["seed"])
+    return {"policy": result.policy.name, "wall_s": result.wall_s, "resumed": resume, "files": files,
+            "history": [{k: row[k] for k in HISTORY_FIELDS if k in row} for row in result.history],
+            "evaluation": _evaluation_json(evaluation)}
+
+
+def _median_time(call: Any, repeats: int) -> tuple[float, list[float]]:
+    times = []
+    for _ in range(repeats):
+        began = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - began)
+    return statistics.median(times), times
+
+
+def timing_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
+    """Solve time of ARPO for ``users`` users: one instance at a time (:func:`laenet.arpo.arpo`) and a
+    batch of instances at once (:func:`laenet.arpo.allocate_power` after the resolution step)."""
+    from laenet.arpo import ResourceProblem, allocate_power, arpo, select_resolutions
+
+    n, zeta = params["users"], params["zeta"]
+    base = _scenario(params["scenario"]).with_updates(num_users=n)
+    problems = [ResourceProblem.from_scenario(base, users=base.episode_users(params["seed"] + i))
+                for i in range(params["instances"])]
+    cycle = itertools.cycle(problems)
+
+    def one() -> None:
+        arpo(next(cycle), zeta)
+
+    for _ in range(2):  # warm caches and lazy imports
+        one()
+    single_s, single_all = _median_time(one, params["repeats"])
+    res = [select_resolutions(p) for p in problems]
+    stack = {
+        "payload": np.stack([p.payload(r) for p, r in zip(problems, res)]),
+        "bandwidth": np.stack([p.bandwidth_hz for p in problems]),
+        "gain": np.stack([p.gain for p in problems]),
+        "gamma": np.stack([p.gamma(r) for p, r in zip(problems, res)]),
+        "max_power": np.stack([p.max_power_w for p in problems]),
+    }
+    reps = max(1, params["batch"] // len(problems))
+    batch = {k: np.tile(v, (reps, 1)) for k, v in stack.items()}
+    sigma2 = problems[0].sigma2
+
+    def batched() -> None:
+        allocate_power(batch["payload"], batch["bandwidth"], batch["gain"], sigma2, batch["gamma"],
+                       batch["max_power"], zeta)
+
+    batched()
+    batch_s, _ = _median_time(batched, max(3, params["repeats"] // 4))
+    instances = batch["payload"].shape[0]
+    return {"users": n, "arpo_s": single_s, "arpo_s_min": min(single_all), "batch_instances": instances,
+            "batch_s": batch_s, "batch_per_instance_s": batch_s / instances,
+            "machine": f"{platform.node()} / {platform.processor() or platform.machine()}"}
