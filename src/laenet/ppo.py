@@ -21,7 +21,6 @@ import importlib.util
 import io
 import json
 import math
-import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, fields
@@ -37,6 +36,7 @@ from torch.distributions import Normal
 from laenet.env.core import BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
+from laenet.files import atomic_write_bytes
 from laenet.rewards import BUILTIN_REWARDS, RewardContext, RewardFn, RewardOutput, split_reward
 from laenet.scenario import Scenario
 
@@ -582,16 +582,6 @@ class PPOTrainer:
 
 
 # ---------------------------------------------------------------------------------------------- output
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``path`` via a temporary file and a rename, so readers never see half a file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-
-
 def atomic_torch_save(obj: Any, path: Path) -> None:
     buffer = io.BytesIO()
     torch.save(obj, buffer)

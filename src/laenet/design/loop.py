@@ -43,6 +43,7 @@ from laenet.design.prompting import (
 )
 from laenet.design.sandbox import CheckResult, SandboxLimits, check_responses, write_reward_module
 from laenet.errors import LaenetError
+from laenet.files import atomic_write_text
 from laenet.scenario import Scenario
 
 JOURNAL_FILE = "journal.jsonl"
@@ -153,13 +154,6 @@ class DesignConfig:
 
 
 # ---------------------------------------------------------------------------------------------- journal
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def _normalised(data: Any) -> Any:
     return json.loads(json.dumps(data))
 
@@ -199,7 +193,7 @@ class Journal:
         text = self.path.read_text(encoding="utf-8")
         complete = text[:text.rfind("\n") + 1]
         if complete != text:  # the last line of a run killed while writing it: drop it before appending
-            _atomic_write(self.path, complete)
+            atomic_write_text(self.path, complete)
         for number, line in enumerate(complete.splitlines(), 1):
             try:
                 event = json.loads(line)
@@ -225,7 +219,7 @@ class Journal:
         return [event for (k, _), event in self.events.items() if k == kind]
 
     def write(self, relative: str, text: str) -> str:
-        _atomic_write(self.folder / relative, text)
+        atomic_write_text(self.folder / relative, text)
         return relative
 
     def read(self, relative: str) -> str:

@@ -19,8 +19,9 @@ import numpy as np  # noqa: E402
 
 from laenet.errors import LaenetError  # noqa: E402
 from laenet.evaluate import confidence_half_width  # noqa: E402
-from laenet.experiments.executor import Executor, Run, RunListener, atomic_write_text  # noqa: E402
+from laenet.experiments.executor import Executor, Run, RunListener  # noqa: E402
 from laenet.experiments.tasks import evaluate_task, scenario_params, train_task, unpack_dir  # noqa: E402
+from laenet.files import atomic_write_text  # noqa: E402
 from laenet.scenario import Scenario, load_scenario  # noqa: E402
 
 SINGLE_COLUMN_IN = 3.5

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from laenet.errors import LaenetError
+from laenet.files import atomic_write_text
 
 Task = Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]]
 Outcome = Callable[[], tuple[dict[str, Any], float]]  # the result of a run and its seconds, or its exception
@@ -99,16 +100,6 @@ def _execute(task: Task, params: dict[str, Any], attachments: dict[str, Any]) ->
 def _execute_on_ray(task: Task, params: dict[str, Any], attachments: dict[str, Any]) -> tuple[dict[str, Any], float]:
     _init_worker()
     return _execute(task, params, attachments)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write via a temporary file in the same directory and a rename: readers never see half a file."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
 
 
 class Executor:

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from laenet.experiments.common import ExperimentResult
-from laenet.experiments.executor import atomic_write_text
+from laenet.files import atomic_write_text
 
 PAPER = ("Efficient Onboard Vision-Language Inference in UAV-Enabled Low-Altitude Economy Networks via "
          "LLM-Enhanced Optimization")
