@@ -89,6 +89,8 @@ def run(ctx: Context) -> ExperimentResult:
         if len(ys) > 1:
             ax.fill_between(x, mean - std, mean + std, color=METHOD_COLORS[method], alpha=0.2, lw=0)
     ax.set_xlim(0, x_max)
+    if x_max >= 10_000:
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value / 1000:g}k" if value else "0"))
     ax.set_xlabel("Training episodes")
     ax.set_ylabel("Latency (s)")
     ax.set_yscale("log")

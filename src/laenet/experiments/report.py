@@ -32,8 +32,8 @@ DIFFERENCES = (
     "rate of the final position. RP is therefore much worse here than the paper's RP, and every gain over RP "
     "is larger than the paper's.",
     "The learned methods: PPO with SPEC §10's settings, the budget shown and several seeds. In our quick and "
-    "full runs ARPO-PPO, trained long enough, matches the offline near-optimal plan and comes within about 1 % "
-    "of the latency lower bound on distribution I, so no method can beat it by the paper's 11.7-13.7 %; the "
+    "full runs ARPO-PPO, trained long enough, matches the offline near-optimal plan and comes within 1-2 % of "
+    "the latency lower bound on distribution I, so no method can beat it by the paper's 11.7-13.7 %; the "
     "paper reports one training run per method and no reference optimum. Fig. 5's comparisons show what is "
     "left of LLaRA's edge (speed and stability of learning); the notes of Figs. 6-7 give every method's gap "
     "to the offline plan and to the bound.",
