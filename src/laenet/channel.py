@@ -16,6 +16,7 @@ import numpy as np
 import scipy.special
 import torch
 
+from laenet import streams
 from laenet.scenario import Channel
 
 Array = TypeVar("Array", np.ndarray, torch.Tensor)
@@ -121,6 +122,17 @@ def fading_from_uniforms(u1: torch.Tensor, u2: torch.Tensor, p: ChannelParams) -
     angle = 2.0 * math.pi * u2
     return (math.sqrt(p.rician_k / (p.rician_k + 1.0)) + radius * torch.cos(angle)) ** 2 \
         + (radius * torch.sin(angle)) ** 2
+
+
+def episode_fading(seed: torch.Tensor, key: torch.Tensor, p: ChannelParams,
+                   dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """Fading power of the episodes ``seed`` at ``key = t * N + n`` (slot t, user n), from the counter-based
+    streams: the same numbers for every method, batch size and device (common random numbers, SPEC §10)."""
+    if p.fading == "none":
+        return torch.ones(torch.broadcast_shapes(seed.shape, key.shape), dtype=dtype, device=key.device)
+    u1 = streams.uniform(seed, streams.FADING, key, dtype)
+    u2 = streams.uniform(seed, streams.FADING_AUX, key, dtype) if p.fading == "rician" else u1
+    return fading_from_uniforms(u1, u2, p)
 
 
 def sample_fading(shape: tuple[int, ...], p: ChannelParams, generator: torch.Generator,

@@ -33,13 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                        "onboard VLM inference (ARPO + LLaRA).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"laenet.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"laenet.commands.{name}":
-                raise
-            continue
-        module.register(sub)
+        importlib.import_module(f"laenet.commands.{name}").register(sub)
     return parser
 
 

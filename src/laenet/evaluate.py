@@ -8,7 +8,7 @@ position; each batch counts as one sample of the latency.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -39,7 +39,6 @@ class EvaluationResult:
     batch_index: np.ndarray
     trajectory: np.ndarray  # (slots + 1, 3) of run 0, all batches concatenated
     users: np.ndarray  # (batches, N, 3) users of run 0
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def latency_mean_s(self) -> float:
@@ -62,7 +61,6 @@ class EvaluationResult:
             "sum_power_w": float(self.sum_power_w.mean()),
             "unfinished": int(self.unfinished.sum()),
             "trajectory": self.trajectory.tolist(),
-            **self.extra,
         }
 
 

@@ -34,9 +34,8 @@ from typing import ClassVar
 import numpy as np
 import torch
 
-from laenet import streams
 from laenet.arpo import ResourceProblem, arpo
-from laenet.channel import ChannelParams, average_gain, ergodic_rate, fading_from_uniforms, los_probability, rate
+from laenet.channel import ChannelParams, average_gain, episode_fading, ergodic_rate, los_probability, rate
 from laenet.env.core import BatchedUAVEnv, ResourceMode, random_layout
 from laenet.errors import LaenetError
 from laenet.latency import uplink_time
@@ -425,9 +424,7 @@ def latency_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndarra
                                 scenario.uav.altitude)  # (K, N, T+1)
     index = torch.arange(horizon)[None, :] * n + torch.arange(n)[:, None]  # (N, T): slot * N + user
     seeds = torch.as_tensor(sample_seeds)[:, None, None]
-    u1 = streams.uniform(seeds, streams.FADING, index[None])
-    u2 = streams.uniform(seeds, streams.FADING_AUX, index[None]) if channel.fading == "rician" else u1
-    fading = fading_from_uniforms(u1, u2, channel).numpy()  # (K, N, T)
+    fading = episode_fading(seeds, index[None], channel).numpy()  # (K, N, T)
     power, bandwidth = fields["max_power_w"][..., None], fields["bandwidth_hz"][..., None]
     rates = rate(power, gain[..., :horizon] * fading, bandwidth, channel.sigma2)
     tail_rate = ergodic_rate(power[..., 0], gain[..., horizon], bandwidth[..., 0], channel)

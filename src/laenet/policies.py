@@ -18,8 +18,6 @@ from laenet.env.core import BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError
 from laenet.scenario import Scenario
 
-ACTION_STREAM = 5
-
 
 @runtime_checkable
 class Policy(Protocol):
@@ -43,7 +41,7 @@ class RandomPolicy:
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         index = env.t[:, None] * 3 + torch.arange(3, device=env.device)
-        return 2.0 * streams.uniform(env.seed[:, None], ACTION_STREAM, index, env.dtype) - 1.0
+        return 2.0 * streams.uniform(env.seed[:, None], streams.ACTIONS, index, env.dtype) - 1.0
 
 
 class HoverPolicy:

@@ -21,7 +21,7 @@ import torch
 
 from laenet import streams
 from laenet.arpo import arpo_batch
-from laenet.channel import ChannelParams, average_gain, ergodic_rate, fading_from_uniforms, gain_at, geometry, rate
+from laenet.channel import ChannelParams, average_gain, episode_fading, ergodic_rate, gain_at, geometry, rate
 from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
 from laenet.rewards import RewardContext, RewardFn, split_reward
 from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, users_to_arrays
@@ -243,10 +243,7 @@ class BatchedUAVEnv:
         if self.channel.fading == "none":
             return dist, mean_gain, mean_gain
         index = slot[:, None] * self.num_users + self._user_index
-        u1 = streams.uniform(seed[:, None], streams.FADING, index, self.dtype)
-        u2 = streams.uniform(seed[:, None], streams.FADING_AUX, index, self.dtype) \
-            if self.channel.fading == "rician" else u1
-        return dist, mean_gain, mean_gain * fading_from_uniforms(u1, u2, self.channel)
+        return dist, mean_gain, mean_gain * episode_fading(seed[:, None], index, self.channel, self.dtype)
 
     def _observe(self, offset: torch.Tensor, obs_resources: torch.Tensor, gain: torch.Tensor,
                  backlog: torch.Tensor, payload: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
