@@ -56,8 +56,8 @@ def scenario():
 
 @pytest.fixture(scope="module", autouse=True)
 def warm_sandbox() -> None:
-    """Start the forkserver (it imports torch) once, so the timings below measure the candidates."""
-    assert run_check("def reward(ctx):\n    return ctx.rate.sum(dim=-1)\n", LIMITS) == ""
+    """Check an honest candidate once (the first start of a child reads torch from disk)."""
+    assert run_check("def reward(ctx):\n    return ctx.rate.sum(dim=-1)\n", LIMITS) == ("passed", "")
 
 
 # ------------------------------------------------------------------------------------------------ LLM
@@ -196,10 +196,13 @@ def test_bad_candidates_are_rejected_with_the_reason(name, stage, reason):
 
 def test_infinite_loop_is_killed_within_the_limit():
     start = time.monotonic()
+    assert check_response(CANDIDATES["good_max_backlog"], LIMITS).ok
+    startup = time.monotonic() - start  # a child's start (importing torch) is not charged to the candidate
+    start = time.monotonic()
     result = check_response(CANDIDATES["infinite_loop"], LIMITS)
     elapsed = time.monotonic() - start
     assert (result.stage, result.reason) == ("runtime", "timed out after 1 s")
-    assert LIMITS.time_s <= elapsed < LIMITS.time_s + 5.0
+    assert LIMITS.time_s <= elapsed < startup + LIMITS.time_s + 5.0
     assert multiprocessing.active_children() == []
 
 
@@ -209,7 +212,7 @@ def test_memory_bomb_is_stopped_and_the_limit_leaves_room_below_it():
     assert (result.stage, result.reason) == ("runtime", "exceeded the memory limit of 128 MB")
     modest = "import torch\n\ndef reward(ctx):\n    scratch = torch.ones(2 ** 22)\n" \
              "    return ctx.rate.sum(dim=-1) * scratch[0]\n"  # 16 MB, well below the limit
-    assert run_check(modest, limits) == ""
+    assert run_check(modest, limits) == ("passed", "")
 
 
 @pytest.mark.parametrize("code, reason", [
@@ -237,6 +240,7 @@ def test_memory_bomb_is_stopped_and_the_limit_leaves_room_below_it():
     ("def reward(ctx, scale):\n    return ctx.rate.sum(-1)", "exactly one argument"),
     ("def reward():\n    return 0", "exactly one argument"),
     ("reward = 3", "no top-level function named 'reward'"),
+    ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.missing", "forbidden attribute 'missing' (line 2)"),
 ])
 def test_static_rules(code, reason):
     problem = static_check(code)
@@ -264,7 +268,7 @@ def test_static_rules_accept_ordinary_reward_code():
     ("def reward(ctx):\n    return ctx.rate.sum(-1), {}, 1", "returned a tuple of 3 items"),
     ("def reward(ctx):\n    ctx.backlog_after.clamp_(min=1.0)\n    return ctx.rate.sum(-1)",
      "modified ctx.backlog_after in place"),
-    ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.missing", "raised AttributeError: "),
+    ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.slot_s.shape", "raised AttributeError: "),
     ("def reward(ctx):\n    x = [1]\n    return x[3]", "raised IndexError: list index out of range (line 3)"),
     ("import torch\nT = torch.ones(2)[5]\ndef reward(ctx):\n    return ctx.rate.sum(-1)",
      "failed when its module ran: IndexError"),

@@ -17,7 +17,6 @@ from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
 
 from laenet.cli import main
 from laenet.design.evaluation import (
-    WATCH_MAIN_S,
     EvaluationConfig,
     LocalRunner,
     TrainingJob,
@@ -198,7 +197,7 @@ def test_killed_mid_round_and_resumed_gives_the_same_result(llm_run, tmp_path):
         process.wait()
         assert len(journal_events(out_dir, "training")) < 3  # killed in the middle of round 0's trainings
         asked_before = len(stub.requests)
-        deadline = time.monotonic() + 10 * WATCH_MAIN_S
+        deadline = time.monotonic() + 10.0  # children die with their parent (bubblewrap --die-with-parent)
         while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
             time.sleep(0.2)
         assert workers and not [pid for pid in workers if alive(pid)], "orphaned training workers"

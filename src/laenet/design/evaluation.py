@@ -2,14 +2,18 @@
 
 A candidate is scored by what the paper optimises, never by its own reward: PPO is trained with it for a
 fixed budget (:class:`EvaluationConfig`), and the trained policy's mean episode latency ``max_n T_total_n``
-on held-out episodes (SPEC §10: ``eval_episodes`` episodes from ``eval_seed``, far from the training seeds)
-is its score, lower is better.  :func:`train_candidate` does one such training; it runs in a worker process
-and loads the candidate from its file with :func:`laenet.rewards.load_reward`.  A reward that breaks
-training (an exception, NaN, a timeout) yields an outcome with ``error`` instead of a score.
+on held-out episodes (``eval_episodes`` episodes from ``eval_seed``, far from the training seeds) is its
+score, lower is better.  :func:`train_candidate` does one such training with :func:`train_isolated`: PPO
+runs in an isolated child (:mod:`laenet.design.isolation`) whose only writable folder is the run folder,
+and the policy file it leaves there is scored by a fresh isolated process that never imports the reward
+and loads the file as plain tensors (docs/model.md#trust-boundary).  The score is that process's number;
+what the training child reports (its reward components and evaluation curve) is validated and only shown
+to the designer.  A reward that breaks training (an exception, NaN, a timeout, a dead process) yields an
+outcome with ``error`` instead of a score.
 
-Trainings run on a :class:`LocalRunner` (a process per training forked from the sandbox's preloaded
-forkserver, ``workers`` at a time, one torch thread each, ending themselves when the main process dies) or a
-:class:`RayRunner` (one Ray task per training), both behind :func:`make_runner`.
+Trainings run on a :class:`LocalRunner` (``workers`` at a time, each in children of its own) or a
+:class:`RayRunner` (one Ray task per training, running the same children on its node), both behind
+:func:`make_runner`.
 
 :func:`reflection_notes` turns the per-component statistics of a training into the findings the refinement
 prompt reports: each component's share of the reward, and flags for a constant or a dominating component.
@@ -17,34 +21,34 @@ prompt reports: each component's share of the reward, and flags for a constant o
 
 from __future__ import annotations
 
-import math
 import os
 import shutil
-import signal
+import stat
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
-from multiprocessing.connection import Connection, wait
-from multiprocessing.process import BaseProcess
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
-import torch
-
-from laenet.design.sandbox import forkserver_context
+from laenet.design.isolation import ChildLimits, Isolation, Mode, finite_number, plain_text
+from laenet.design.sandbox import MAX_ANSWER_CHARS, default_isolation
 from laenet.errors import LaenetError
-from laenet.evaluate import evaluate_policy
-from laenet.ppo import CHECKPOINT_FILE, PPOConfig, TrainResult, train
-from laenet.rewards import RewardFn, load_reward
+from laenet.ppo import CHECKPOINT_FILE, POLICY_FILE, PPOConfig
 from laenet.scenario import Scenario, parse_scenario
 
 ROLLOUT_SLOTS = PPOConfig().num_steps  # slots per env and PPO iteration
 CONSTANT_SPREAD = 0.02  # a component whose range over training is below 2 % of its mean magnitude is constant
 DOMINANT_SHARE = 0.8  # a component with 80 % of the reward's magnitude dominates it
 MIN_POINTS_FOR_TREND = 3
-WATCH_MAIN_S = 1.0
+MAX_CODE_CHARS = MAX_ANSWER_CHARS  # a reward file longer than an accepted answer is refused
+MAX_COMPONENTS = 32  # statistics a training child may report back
+MAX_SERIES = 10_000
+MAX_NAME_CHARS = 64
+MAX_POLICY_BYTES = 16 << 20
+TRAIN_MEMORY_MB = 4096  # address space a training may add to its ready process
+TRAIN_FILE_MB = 256  # largest file a training may write (checkpoints, metrics)
 
 
 @dataclass(frozen=True)
@@ -82,7 +86,7 @@ class TrainingJob:
     reward: str  # a built-in reward name or an absolute "FILE.py:reward"
     scenario: dict[str, Any]  # Scenario.model_dump(mode="json")
     config: EvaluationConfig
-    code: str | None = None  # the candidate's source, for a worker that cannot read FILE (a remote Ray node)
+    code: str | None = None  # the candidate's source (else FILE is read); the child trains this code
     run_dir: str | None = None  # checkpoints go here, and a training found here is continued
 
 
@@ -107,76 +111,158 @@ class TrainingOutcome:
         return cls(**{name: data[name] for name in cls.__dataclass_fields__ if name in data})
 
 
-class TrainingTimeout(LaenetError):
-    """A training ran past ``train_timeout_s``."""
+# ------------------------------------------------------------------------------------ isolated training
+@dataclass(frozen=True)
+class IsolatedTraining:
+    """What came of a training in an isolated child: the scoring process's latency (trusted), or an error,
+    and the child's own statistics (validated, but only ever shown to the designer)."""
+
+    latency_s: float | None
+    error: str | None
+    components: dict[str, list[float]]
+    latency_curve: list[float]
 
 
-# ------------------------------------------------------------------------------------------- the worker
-def _reward_fn(job: TrainingJob) -> RewardFn:
-    """The job's reward, from its file, or from its code where the file is not on this machine."""
-    if ":" not in job.reward or job.code is None or Path(job.reward.rsplit(":", 1)[0]).is_file():
-        return load_reward(job.reward)
-    file_name, func = job.reward.rsplit(":", 1)
-    with tempfile.TemporaryDirectory(prefix="laenet-reward-") as folder:
-        path = Path(folder) / Path(file_name).name
-        path.write_text(job.code, encoding="utf-8")
-        return load_reward(f"{path}:{func}")
+def reward_source(reward: str, code: str | None) -> tuple[str | None, str]:
+    """``(code, function)`` of a reward spec: None for a built-in, else the code (read from ``FILE.py``
+    unless given, at most :data:`MAX_CODE_CHARS` long) and the function name."""
+    if ":" not in reward:
+        return None, reward
+    file_name, function = reward.rsplit(":", 1)
+    if code is None:
+        path = Path(file_name)
+        try:
+            with open(path, encoding="utf-8") as handle:
+                code = handle.read(MAX_CODE_CHARS + 1)
+        except (OSError, UnicodeDecodeError) as exc:
+            raise LaenetError(f"reward file '{file_name}' cannot be read ({exc})") from None
+    if len(code) > MAX_CODE_CHARS:
+        raise LaenetError(f"reward file '{file_name}' is longer than {MAX_CODE_CHARS} characters")
+    return code, function
 
 
-def _alarm(seconds: float) -> None:
-    """Raise :class:`TrainingTimeout` in ``seconds`` (0 cancels); only the main thread can take signals."""
-    if threading.current_thread() is not threading.main_thread():
-        return
-
-    def expire(signum: int, frame: object) -> None:
-        raise TrainingTimeout(f"exceeded the time limit of {seconds:g} s")
-
-    if seconds > 0:
-        signal.signal(signal.SIGALRM, expire)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-
-
-def _train(job: TrainingJob, scenario: Scenario, reward_fn: RewardFn) -> TrainResult:
-    """PPO in the job's run directory, continuing the training found there."""
-    run_dir = Path(job.run_dir) if job.run_dir is not None else None
-    resume = run_dir is not None and (run_dir / CHECKPOINT_FILE).is_file()
-    if run_dir is not None and not resume and run_dir.exists():
-        shutil.rmtree(run_dir)  # a start that died before its first checkpoint
-    return train(scenario, reward_fn, job.config.ppo_config(job.seed), out_dir=run_dir, progress=False,
-                 resume=resume, run_info={"reward": job.reward, "candidate": job.candidate}, label=job.candidate)
+def _components(value: Any) -> dict[str, list[float]] | None:
+    if not isinstance(value, dict) or len(value) > MAX_COMPONENTS:
+        return None
+    series = {}
+    for name, values in value.items():
+        label = plain_text(name, MAX_NAME_CHARS)
+        if not label or not isinstance(values, list) or len(values) > MAX_SERIES:
+            return None
+        numbers = [finite_number(v) for v in values]
+        if any(v is None for v in numbers):
+            return None
+        series[label] = [float(v) for v in numbers if v is not None]
+    return series
 
 
-def component_series(history: Sequence[Mapping[str, Any]]) -> dict[str, list[float]]:
-    """Each reward component's per-episode sum, one value per training iteration that finished episodes."""
-    names = list(dict.fromkeys(key[len("reward/"):] for row in history for key in row if key.startswith("reward/")))
-    return {name: [float(row[f"reward/{name}"]) for row in history if f"reward/{name}" in row] for name in names}
+def _numbers(value: Any) -> list[float] | None:
+    if not isinstance(value, list) or len(value) > MAX_SERIES:
+        return None
+    numbers = [finite_number(v) for v in value]
+    return None if any(v is None for v in numbers) else [float(v) for v in numbers if v is not None]
 
 
-def train_candidate(job: TrainingJob) -> TrainingOutcome:
-    """Train PPO with the job's reward and score the policy on the held-out episodes (eq. 28)."""
+def _copy_policy(run_dir: Path, folder: Path) -> Path | None:
+    """A copy of the run's ``policy.pt`` in ``folder`` (a regular file, not followed through a link, at
+    most :data:`MAX_POLICY_BYTES`), or None where there is none."""
+    try:
+        fd = os.open(run_dir / POLICY_FILE, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError:
+        return None
+    with os.fdopen(fd, "rb") as source:
+        if not stat.S_ISREG(os.fstat(source.fileno()).st_mode):
+            return None
+        data = source.read(MAX_POLICY_BYTES + 1)
+    if len(data) > MAX_POLICY_BYTES:
+        return None
+    target = folder / POLICY_FILE
+    target.write_bytes(data)
+    return target
+
+
+def train_isolated(scenario: Scenario, reward: str, code: str | None, ppo: PPOConfig, run_dir: Path,
+                   isolation: Isolation, eval_episodes: int, eval_seed: int, timeout_s: float, label: str,
+                   run_info: Mapping[str, Any], resume: bool = False) -> IsolatedTraining:
+    """PPO with ``reward`` in an isolated child writing into ``run_dir`` (its only writable folder), then
+    the policy it left there scored on ``eval_episodes`` held-out episodes from ``eval_seed`` by a fresh
+    isolated process that never imports the reward."""
+    code, function = reward_source(reward, code)
+    scenario_json = scenario.model_dump(mode="json")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    limits = ChildLimits(time_s=timeout_s, memory_mb=TRAIN_MEMORY_MB, file_mb=TRAIN_FILE_MB)
+    request = {"scenario": scenario_json, "ppo": ppo.to_dict(), "reward": reward, "code": code,
+               "function": function, "label": label, "resume": resume, "run_dir": str(run_dir),
+               "run_info": dict(run_info)}
+    end = isolation.run("train", request, limits, writable=run_dir)
+    if not end.ready:
+        raise LaenetError(f"the training process did not start ({end.cause()}): "
+                          f"{(end.log_tail.strip().splitlines() or [''])[-1][:200]}")
+    if end.timed_out:
+        return IsolatedTraining(None, f"training failed: exceeded the time limit of {timeout_s:g} s", {}, [])
+    answer = end.answer if isinstance(end.answer, dict) else {}
+    if set(answer) == {"error"} and plain_text(answer["error"]) is not None:
+        return IsolatedTraining(None, plain_text(answer["error"]), {}, [])
+    components = _components(answer.get("components"))
+    curve = _numbers(answer.get("latency_curve"))
+    if set(answer) != {"components", "latency_curve"} or components is None or curve is None:
+        how = end.cause() if end.returncode != 0 else (end.answer_problem or "an answer of unknown form")
+        return IsolatedTraining(None, f"training failed: its process died ({how}; e.g. killed by the system "
+                                      "for using too much memory)" if end.returncode != 0
+                                else f"training failed: its process gave {how}", {}, [])
+    with tempfile.TemporaryDirectory(prefix="laenet-score-") as folder:
+        policy = _copy_policy(run_dir, Path(folder))
+        if policy is None:
+            return IsolatedTraining(None, "training failed: it left no policy file of at most "
+                                          f"{MAX_POLICY_BYTES >> 20} MB", components, curve)
+        latency, error = score_policy(scenario_json, policy, ppo, eval_episodes, eval_seed, label, isolation,
+                                      timeout_s)
+    return IsolatedTraining(latency, error, components, curve)
+
+
+def score_policy(scenario: Mapping[str, Any], policy: Path, ppo: PPOConfig, eval_episodes: int, eval_seed: int,
+                 label: str, isolation: Isolation, timeout_s: float) -> tuple[float | None, str | None]:
+    """``(latency_s, None)`` of the policy file on the held-out episodes, from a fresh scoring process, or
+    ``(None, why not)``."""
+    request = {"scenario": dict(scenario), "eval_episodes": eval_episodes, "eval_seed": eval_seed,
+               "hidden": ppo.hidden, "norm_obs": ppo.norm_obs, "obs_clip": ppo.obs_clip, "name": label}
+    end = isolation.run("score", request, ChildLimits(time_s=timeout_s, memory_mb=TRAIN_MEMORY_MB, file_mb=1),
+                        files=[(policy, POLICY_FILE)])
+    if not end.ready:
+        raise LaenetError(f"the scoring process did not start ({end.cause()}): "
+                          f"{(end.log_tail.strip().splitlines() or [''])[-1][:200]}")
+    answer = end.answer if isinstance(end.answer, dict) else {}
+    latency = finite_number(answer.get("latency_s"))
+    if set(answer) == {"latency_s"} and latency is not None and latency > 0:
+        return latency, None
+    if set(answer) == {"error"} and plain_text(answer["error"]) is not None:
+        return None, f"scoring failed: {plain_text(answer['error'])}"
+    how = "timed out" if end.timed_out else end.cause()
+    return None, f"scoring failed: its process gave no score ({how})"
+
+
+def train_candidate(job: TrainingJob, isolation: Isolation | None = None) -> TrainingOutcome:
+    """Train PPO with the job's reward in an isolated child and score the policy on the held-out episodes
+    (eq. 28) in a fresh one; an interrupted training found in the job's run folder is continued."""
     started = time.perf_counter()
     cfg = job.config
-    _alarm(cfg.train_timeout_s)
     try:
         scenario = parse_scenario(job.scenario, f"scenario of training {job.key}")
-        result = _train(job, scenario, _reward_fn(job))
-        latency = evaluate_policy(scenario, result.policy, cfg.eval_episodes, cfg.eval_seed).latency_mean_s
+        with tempfile.TemporaryDirectory(prefix="laenet-run-") as scratch:
+            run_dir = Path(job.run_dir) if job.run_dir is not None else Path(scratch) / "run"
+            resume = (run_dir / CHECKPOINT_FILE).is_file()
+            if not resume and run_dir.exists():
+                shutil.rmtree(run_dir)  # a start that died before its first checkpoint
+            done = train_isolated(scenario, job.reward, job.code, cfg.ppo_config(job.seed), run_dir,
+                                  isolation or default_isolation(),
+                                  cfg.eval_episodes, cfg.eval_seed, cfg.train_timeout_s, job.candidate,
+                                  {"reward": job.reward, "candidate": job.candidate}, resume=resume)
     except LaenetError as exc:
         return TrainingOutcome(job.key, job.candidate, job.seed, error=f"training failed: {exc}",
                                wall_s=time.perf_counter() - started)
-    except Exception as exc:  # a reward can break training anywhere (e.g. huge values that turn into NaN)
-        message = (str(exc).strip().splitlines() or [""])[0][:300]
-        return TrainingOutcome(job.key, job.candidate, job.seed,
-                               error=f"training failed: {type(exc).__name__}: {message}",
-                               wall_s=time.perf_counter() - started)
-    finally:
-        _alarm(0)
-    if not math.isfinite(latency):
-        return TrainingOutcome(job.key, job.candidate, job.seed, error="the trained policy's latency is not finite",
-                               wall_s=time.perf_counter() - started)
-    curve = [float(row["eval_latency_s"]) for row in result.history if "eval_latency_s" in row]
-    return TrainingOutcome(job.key, job.candidate, job.seed, latency_s=latency,
-                           components=component_series(result.history), latency_curve=curve,
+    return TrainingOutcome(job.key, job.candidate, job.seed, latency_s=done.latency_s, error=done.error,
+                           components=done.components if done.latency_s is not None else {},
+                           latency_curve=done.latency_curve if done.latency_s is not None else [],
                            wall_s=time.perf_counter() - started)
 
 
@@ -213,110 +299,51 @@ class Runner(Protocol):
     def close(self) -> None: ...
 
 
-def _running(pid: int) -> bool:
-    """Whether process ``pid`` exists and is not a zombie (Linux ``/proc``)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state not in ("Z", "X")
-
-
-def _watch_main(pid: int) -> None:
-    """End this worker once the main process is gone (a killed ``design-reward``): the forkserver it was
-    forked from outlives the main process while any of its children lives, so the parent tells nothing."""
-    while _running(pid):
-        time.sleep(WATCH_MAIN_S)
-    os._exit(1)
-
-
-def _init_worker(main_pid: int) -> None:
-    """One torch thread per worker; Ctrl-C is the main process's to handle (it kills the workers)."""
-    torch.set_num_threads(1)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    threading.Thread(target=_watch_main, args=(main_pid,), daemon=True).start()
-
-
 class LocalRunner:
-    """Trainings on this machine, at most ``workers`` at a time, each in a process of its own forked from the
-    sandbox's preloaded forkserver (milliseconds, no re-import of torch).
+    """Trainings on this machine, at most ``workers`` at a time, each in isolated children of its own
+    (:func:`train_candidate`): a training stopped by its time limit, killed for memory or crashed in native
+    code is a failure of exactly that candidate, and an interrupt kills the running children (their last
+    checkpoints stay)."""
 
-    A process per training means that a training stopped by its time limit in the middle of anything leaves
-    no half-initialised state behind, that a training whose process dies (killed for memory, a crash in
-    native code) is a failure of exactly that candidate, and that an interrupt ends the running trainings
-    by killing their processes (their last checkpoints stay).
-    """
-
-    def __init__(self, workers: int) -> None:
+    def __init__(self, workers: int, isolation: Isolation | None = None) -> None:
         if workers < 1:
             raise LaenetError(f"--workers must be at least 1, got {workers}")
         self.workers = workers
-        self._running: dict[Connection, tuple[BaseProcess, TrainingJob]] = {}
+        self.isolation = isolation or default_isolation()
 
     def run(self, jobs: Sequence[TrainingJob], on_done: OnDone) -> dict[str, TrainingOutcome]:
-        context = forkserver_context()
-        waiting = list(jobs)
         outcomes: dict[str, TrainingOutcome] = {}
+        pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="laenet-training")
         try:
-            while waiting or self._running:
-                while waiting and len(self._running) < self.workers:
-                    job = waiting.pop(0)
-                    receiver, sender = context.Pipe(duplex=False)
-                    process = context.Process(target=_worker_main, args=(sender, job, os.getpid()), daemon=True,
-                                              name=f"laenet-training-{job.key}")
-                    process.start()
-                    sender.close()
-                    self._running[receiver] = (process, job)
-                for receiver in wait(list(self._running)):
-                    process, job = self._running.pop(receiver)
-                    outcome = _receive(receiver, process, job)
-                    outcomes[job.key] = outcome
-                    on_done(outcome)
+            futures = [pool.submit(train_candidate, job, self.isolation) for job in jobs]
+            for future in as_completed(futures):
+                outcome = future.result()
+                outcomes[outcome.key] = outcome
+                on_done(outcome)
         except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
             self.close()
             raise
+        pool.shutdown()
         return outcomes
 
     def close(self) -> None:
         """Kill the trainings still running."""
-        running, self._running = self._running, {}
-        for process, _ in running.values():
-            process.kill()
-        for receiver, (process, _) in running.items():
-            process.join()
-            receiver.close()
-
-
-def _worker_main(conn: Connection, job: TrainingJob, main_pid: int) -> None:
-    """Body of a training process."""
-    _init_worker(main_pid)
-    conn.send(train_candidate(job))
-
-
-def _receive(receiver: Connection, process: BaseProcess, job: TrainingJob) -> TrainingOutcome:
-    """The outcome a training process sent, or the failure of one that died without sending it."""
-    try:
-        outcome = receiver.recv()
-    except EOFError:
-        process.join()
-        code = process.exitcode
-        how = f"signal {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
-        outcome = TrainingOutcome(job.key, job.candidate, job.seed,
-                                  error=f"training failed: its process died ({how}; e.g. killed by the system "
-                                        "for using too much memory)")
-    receiver.close()
-    process.join()
-    return outcome
+        self.isolation.close()
 
 
 class RayRunner:
     """Trainings as Ray tasks (one CPU each) on the cluster at ``address`` (``local`` starts one here).
 
-    Workers need ``laenet`` installed; a job carries the candidate's code, so no shared file system is needed.
-    Ray trainings keep no checkpoints: an interrupted one starts again when resumed.
+    Workers need ``laenet`` (and bubblewrap, unless ``isolation`` is ``"none"``) installed; a job carries the
+    candidate's code, so no shared file system is needed.  A Ray task runs :func:`train_candidate`, the same
+    isolated children as a local training, and never imports the candidate itself, so that what it returns
+    (through Ray's own serialisation) comes from laenet's code.  Ray trainings keep no checkpoints: an
+    interrupted one starts again when resumed.
     """
 
-    def __init__(self, address: str) -> None:
+    def __init__(self, address: str, isolation: Isolation | None = None) -> None:
+        self._mode = (isolation or default_isolation()).mode
         try:
             import ray
         except ImportError:
@@ -331,7 +358,7 @@ class RayRunner:
 
     def run(self, jobs: Sequence[TrainingJob], on_done: OnDone) -> dict[str, TrainingOutcome]:
         ray = self._ray
-        refs = {self._task.remote(job): job for job in jobs}
+        refs = {self._task.remote(replace(job, run_dir=None), self._mode): job for job in jobs}
         self._pending = list(refs)
         outcomes: dict[str, TrainingOutcome] = {}
         try:
@@ -360,12 +387,11 @@ class RayRunner:
         self._ray.shutdown()
 
 
-def _train_on_ray(job: TrainingJob) -> TrainingOutcome:
-    torch.set_num_threads(1)
-    return train_candidate(job)
+def _train_on_ray(job: TrainingJob, mode: Mode) -> TrainingOutcome:
+    return train_candidate(job, Isolation(mode))
 
 
-def make_runner(workers: int, ray_address: str | None) -> Runner:
+def make_runner(workers: int, ray_address: str | None, isolation: Isolation | None = None) -> Runner:
     """A :class:`RayRunner` when an address is given (or ``RAY_ADDRESS`` is set), else a :class:`LocalRunner`."""
     address = ray_address or os.environ.get("RAY_ADDRESS")
-    return RayRunner(address) if address else LocalRunner(workers)
+    return RayRunner(address, isolation) if address else LocalRunner(workers, isolation)

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from laenet.design.evaluation import EvaluationConfig, Runner, TrainingJob, TrainingOutcome, reflection_notes
+from laenet.design.isolation import Isolation
 from laenet.design.llm import LLMClient
 from laenet.design.prompting import (
     CandidateFeedback,
@@ -41,7 +42,13 @@ from laenet.design.prompting import (
     refinement_messages,
     repair_messages,
 )
-from laenet.design.sandbox import CheckResult, SandboxLimits, check_responses, write_reward_module
+from laenet.design.sandbox import (
+    CheckResult,
+    SandboxLimits,
+    check_responses,
+    default_isolation,
+    write_reward_module,
+)
 from laenet.errors import LaenetError
 from laenet.files import atomic_write_text
 from laenet.scenario import Scenario
@@ -307,7 +314,7 @@ class _DesignRun:
     """One run of Algorithm 2 over a journal; every step is recalled from the journal when it is there."""
 
     def __init__(self, scenario: Scenario, designer: Designer, config: DesignConfig, journal: Journal,
-                 runner: Runner, progress: Progress, check_workers: int | None) -> None:
+                 runner: Runner, progress: Progress, check_workers: int | None, isolation: Isolation) -> None:
         self.scenario = scenario
         self.designer = designer
         self.config = config
@@ -315,6 +322,7 @@ class _DesignRun:
         self.runner = runner
         self.progress = progress
         self.check_workers = check_workers
+        self.isolation = isolation
         self.limits = SandboxLimits(time_s=config.check_time_s, num_users=scenario.num_users_per_episode)
         self.scenario_json = scenario.model_dump(mode="json")
         self.codes: dict[str, str] = {}
@@ -349,7 +357,8 @@ class _DesignRun:
             results[name] = CheckResult(event["ok"], event["reason"], code, event["stage"])
         if todo:
             self.progress.begin(f"checking {len(todo)} candidate(s)", len(todo))
-        for (name, _), result in zip(todo, check_responses([a for _, a in todo], self.limits, self.check_workers)):
+        for (name, _), result in zip(todo, check_responses([a for _, a in todo], self.limits, self.check_workers,
+                                                             self.isolation)):
             file = self.journal.write(f"candidates/{name}.py", result.code) if result.code else None
             self.journal.add("check", name, ok=result.ok, stage=result.stage, reason=result.reason, file=file)
             results[name] = result
@@ -503,16 +512,18 @@ def _attempt_order(name: str) -> tuple[int, int]:
 
 def design_reward(scenario: Scenario, designer: Designer, config: DesignConfig, out_dir: str | Path,
                   runner: Runner, resume: bool = False, progress: Progress | None = None,
-                  check_workers: int | None = None) -> DesignResult:
+                  check_workers: int | None = None, isolation: Isolation | None = None) -> DesignResult:
     """Run Algorithm 2 into ``out_dir`` (new or empty, or an earlier run of the same settings with ``resume``).
 
     ``runner`` trains the candidates (see :func:`laenet.design.evaluation.make_runner`) and is closed here;
-    ``check_workers`` sandbox processes check answers at a time (default: one per CPU).
+    ``check_workers`` check processes check answers at a time (default: one per CPU), isolated by
+    ``isolation`` (default: bubblewrap, required).
     """
     settings = {"scenario": scenario.model_dump(mode="json"), "designer": designer.identity(),
                 "config": asdict(config), "ppo": config.evaluation.ppo_config(config.seed).to_dict()}
     journal = Journal(Path(out_dir), settings, resume)
     try:
-        return _DesignRun(scenario, designer, config, journal, runner, progress or Progress(), check_workers).run()
+        return _DesignRun(scenario, designer, config, journal, runner, progress or Progress(), check_workers,
+                          isolation or default_isolation()).run()
     finally:
         runner.close()

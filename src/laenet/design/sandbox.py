@@ -2,21 +2,26 @@
 
 A candidate goes through three stages, and the first problem ends it with a reason written for the LLM:
 
-1. ``extract``: :func:`extract_code` takes the code from a fenced ```` ```python ```` block (the one that
-   defines ``reward``) or from a JSON object ``{"code": ...}``.
-2. ``static``: :func:`static_check` parses it with :mod:`ast` and applies the rules: imports of ``math`` and
-   ``torch`` only, no file, network, process or global-state access (``torch.load``, ``torch.hub``,
-   ``set_*``, ...), no random numbers, no ``exec``/``eval``/``open``/``getattr``/... , no dunder names and no
-   private attributes, no ``global``/``nonlocal``, only imports, constants and functions at the top level,
-   and a function ``reward`` with one argument.
-3. ``runtime``: :func:`run_check` runs the module and calls ``reward`` on the synthetic contexts of
-   :func:`laenet.design.samples.sample_contexts` in a separate process with a wall-time limit and an
-   address-space limit, and checks the output: a float tensor of shape ``(E,)`` (or ``(rewards, components)``
-   with components of that shape), finite, and the context left unmodified.
+1. ``extract`` (in this process): an answer longer than :data:`MAX_ANSWER_CHARS` is refused unread;
+   :func:`extract_code` takes the code from a fenced ```` ```python ```` block (the one that defines
+   ``reward``) or from a JSON object ``{"code": ...}``.
+2. ``static``: :func:`static_check` parses it with :mod:`ast` and applies an allow-list: imports of
+   ``math``, ``torch`` and ``torch.nn.functional`` only; attributes of those modules only from explicit
+   lists of functions and constants; attributes of anything else only from the tensor methods, the
+   :class:`~laenet.rewards.RewardContext` fields and a few result fields; of the builtins only
+   :data:`ALLOWED_BUILTINS`; no dunder names, no private attributes, no assignment to attributes, no
+   classes, lambdas, ``try``/``with``, generators' ``yield``, f-strings, ``global``/``nonlocal``; only
+   imports, constants and functions at the top level, and a function ``reward`` with one argument.
+3. ``runtime``: the module is run and ``reward`` is called on the synthetic contexts of
+   :func:`laenet.design.samples.sample_contexts` (a copy each, so it cannot change them), and the output
+   checked: a float tensor of shape ``(E,)`` (or ``(rewards, components)`` with components of that shape),
+   finite, and the context left unmodified.
 
-The rules stop the accidents an LLM makes and the obvious ways out of the process; they are not a security
-boundary against code written to escape (Python cannot be sandboxed by inspection alone).  The separate
-process needs Linux (``forkserver`` start method, ``/proc``, ``RLIMIT_AS``).
+Stages 2 and 3 run in an isolated child (:mod:`laenet.design.isolation`, task ``check`` of
+:mod:`laenet.design.child`): this process never parses the candidate, and it takes from the child only a
+verdict of fixed form (``ok``, ``stage``, a reason of at most :data:`MAX_REASON_CHARS` printable
+characters), or its own view of how the child ended (timed out, killed by a signal).  The static rules are
+the first, cheap filter with precise feedback for the model; the isolation is the security boundary.
 
 :func:`check_response` / :func:`check_responses` run all three stages and return :class:`CheckResult`;
 :func:`write_reward_module` saves an accepted candidate so that ``load_reward("FILE.py:reward")`` loads it.
@@ -25,60 +30,99 @@ process needs Linux (``forkserver`` start method, ``/proc``, ``RLIMIT_AS``).
 from __future__ import annotations
 
 import ast
+import builtins
 import json
-import math
-import multiprocessing
 import os
 import re
-import resource
-import signal
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from functools import lru_cache
-from multiprocessing.connection import Connection
 from pathlib import Path
 
 import torch
 
+from laenet.design.isolation import ChildLimits, Isolation, plain_text
 from laenet.design.samples import sample_contexts
 from laenet.errors import LaenetError
 from laenet.rewards import RewardContext
 
-ALLOWED_MODULES = frozenset({"math", "torch"})
-FORBIDDEN_NAMES = frozenset({
-    "exec", "eval", "compile", "open", "__import__", "globals", "locals", "getattr", "setattr", "delattr",
-    "vars", "dir", "input", "breakpoint", "exit", "quit", "help", "print",
+MAX_ANSWER_CHARS = 65_536  # an answer (and so its code) beyond this is refused before it is parsed
+MAX_REASON_CHARS = 300
+CANDIDATE_FILE = "<candidate>"
+STAGES = ("static", "runtime", "passed")
+ALLOWED_IMPORTS = {"math": "math", "torch": "torch", "torch.nn": "torch.nn", "torch.nn.functional": "F"}
+TORCH_NAMES = frozenset({
+    "abs", "amax", "amin", "arange", "argmax", "argmin", "argsort", "as_tensor", "atan2", "broadcast_to", "cat",
+    "ceil", "clamp", "clamp_max", "clamp_min", "clip", "cos", "count_nonzero", "cummax", "cumsum", "diff", "div",
+    "exp", "expm1", "finfo", "flatten", "floor", "full", "full_like", "gather", "hypot", "isfinite", "isinf",
+    "isnan", "linspace", "log", "log10", "log1p", "log2", "logical_and", "logical_not", "logical_or",
+    "logsumexp", "max", "maximum", "mean", "median", "min", "minimum", "nan_to_num", "norm", "ones",
+    "ones_like", "pow", "prod", "quantile", "reciprocal", "relu", "remainder", "round", "rsqrt", "sigmoid",
+    "sign", "sin", "softmax", "sort", "sqrt", "square", "stack", "std", "sub", "sum", "tanh", "tensor", "topk",
+    "var", "where", "zeros", "zeros_like", "Tensor", "bool", "float", "float16", "float32", "float64", "double",
+    "int32", "int64", "long", "pi", "e", "inf", "nn",
 })
-# torch (and tensor) attributes that reach files, the network, other processes, devices or global state
-FORBIDDEN_ATTRIBUTES = frozenset({
-    "load", "save", "from_file", "hub", "distributed", "multiprocessing", "utils", "ops", "jit", "compile",
-    "classes", "library", "backends", "cuda", "mps", "xpu", "package", "onnx", "export", "fx", "profiler",
-    "serialization", "storage", "untyped_storage", "numpy", "tofile", "manual_seed", "seed", "initial_seed",
-    "use_deterministic_algorithms",
+NN_NAMES = frozenset({"functional"})
+FUNCTIONAL_NAMES = frozenset({
+    "elu", "gelu", "hardtanh", "leaky_relu", "log_softmax", "logsigmoid", "normalize", "relu", "relu6",
+    "sigmoid", "silu", "softmax", "softplus", "softsign", "tanh",
 })
-RANDOM_ATTRIBUTES = frozenset({
+MATH_NAMES = frozenset({
+    "atan2", "ceil", "copysign", "cos", "e", "erf", "exp", "expm1", "fabs", "floor", "hypot", "inf", "isclose",
+    "isfinite", "isinf", "isnan", "log", "log10", "log1p", "log2", "pi", "pow", "sin", "sqrt", "tan", "tanh",
+    "tau",
+})
+TENSOR_NAMES = frozenset({
+    "T", "abs", "add", "all", "amax", "amin", "any", "argmax", "argmin", "argsort", "bool", "ceil", "clamp",
+    "clamp_max", "clamp_min", "clip", "clone", "cos", "count_nonzero", "cumsum", "detach", "device", "diff",
+    "dim", "div", "double", "dtype", "eq", "exp", "expand", "expand_as", "expm1", "fill_", "flatten", "float",
+    "floor", "gather", "ge", "gt", "int", "is_floating_point", "isfinite", "isinf", "isnan", "item", "le",
+    "log", "log10", "log1p", "log2", "logical_and", "logical_not", "logical_or", "logsumexp", "long", "lt",
+    "masked_fill", "max", "maximum", "mean", "median", "min", "minimum", "mul", "nan_to_num", "ndim", "ne",
+    "neg", "new_full", "new_ones", "new_tensor", "new_zeros", "norm", "numel", "pow", "prod", "quantile",
+    "reciprocal", "relu", "remainder", "reshape", "round", "rsqrt", "shape", "sigmoid", "sign", "sin", "size",
+    "softmax", "sort", "sqrt", "square", "squeeze", "std", "sub", "sum", "tanh", "to", "tolist", "topk",
+    "type_as", "unsqueeze", "var", "view", "where",
+    "values", "indices", "eps", "tiny", "items", "keys", "get", "append",  # results, finfo, dicts and lists
+})
+CONTEXT_FIELDS = frozenset(f.name for f in fields(RewardContext))
+ALLOWED_BUILTINS = frozenset({
+    "abs", "all", "any", "bool", "dict", "divmod", "enumerate", "float", "int", "len", "list", "map", "max",
+    "min", "pow", "range", "reversed", "round", "sorted", "str", "sum", "tuple", "zip", "True", "False", "None",
+})
+RANDOM_NAMES = frozenset({
     "rand", "rand_like", "randn", "randn_like", "randint", "randint_like", "randperm", "bernoulli",
     "multinomial", "normal", "poisson", "random", "distributions", "Generator", "uniform_", "normal_",
-    "random_", "exponential_", "geometric_", "cauchy_", "log_normal_", "bernoulli_",
+    "random_", "exponential_", "geometric_", "cauchy_", "log_normal_", "bernoulli_", "manual_seed", "seed",
 })
-FORKSERVER_PRELOAD = ("laenet.design.sandbox", "laenet.design.evaluation")
+ALLOWED_NODES = (
+    ast.Module, ast.Expr, ast.Import, ast.ImportFrom, ast.alias, ast.FunctionDef, ast.arguments, ast.arg,
+    ast.Return, ast.Assign, ast.AugAssign, ast.AnnAssign, ast.For, ast.While, ast.If, ast.Pass, ast.Break,
+    ast.Continue, ast.Assert, ast.BoolOp, ast.BinOp, ast.UnaryOp, ast.Compare, ast.Call, ast.keyword, ast.IfExp,
+    ast.Attribute, ast.Subscript, ast.Slice, ast.Name, ast.Constant, ast.List, ast.Tuple, ast.Dict, ast.Set,
+    ast.ListComp, ast.DictComp, ast.SetComp, ast.GeneratorExp, ast.comprehension, ast.Starred,
+    ast.expr_context, ast.boolop, ast.operator, ast.unaryop, ast.cmpop,
+)
 TOP_LEVEL = (ast.Import, ast.ImportFrom, ast.FunctionDef, ast.Assign, ast.AnnAssign)
-CANDIDATE_FILE = "<candidate>"
 _FENCE = re.compile(r"```[ \t]*([\w+-]*)[^\n]*\n(.*?)(?:```|\Z)", re.S)
 _DEFINES_REWARD = re.compile(r"^def\s+reward\s*\(", re.M)
 
 
 @dataclass(frozen=True)
 class SandboxLimits:
-    """Limits and sample sizes of the runtime check; ``num_users`` should be the scenario's N."""
+    """Limits and sample sizes of the runtime check; ``num_users`` should be the scenario's N.
 
-    time_s: float = 2.0  # wall time for running the module and every call, after the process is ready
+    ``static_rules=False`` skips stage 2, so that tests can show that the isolation holds on its own.
+    """
+
+    time_s: float = 2.0  # wall time for the static rules, running the module and every call, once ready
     memory_mb: int = 512  # address space the candidate may add to the ready process
-    startup_s: float = 120.0  # for starting the process (importing torch), not charged to the candidate
+    startup_s: float = 300.0  # for starting the process (importing torch), not charged to the candidate
     num_envs: int = 8
     num_users: int = 4
     seed: int = 0
+    static_rules: bool = True
 
 
 @dataclass(frozen=True)
@@ -127,51 +171,119 @@ def _is_dunder(name: str) -> bool:
     return name.startswith("__") and name.endswith("__") and len(name) > 4
 
 
-def _import_problem(node: ast.Import | ast.ImportFrom) -> str | None:
-    if isinstance(node, ast.ImportFrom):
-        if node.module == "__future__":
-            return None
-        module = "." * node.level + (node.module or "")
-        if node.level or module.split(".")[0] not in ALLOWED_MODULES:
-            return f"forbidden import '{module}' (line {node.lineno}): only math and torch may be imported"
-        parts = module.split(".")[1:] + [alias.name for alias in node.names]
-    else:
-        for alias in node.names:
-            if alias.name.split(".")[0] not in ALLOWED_MODULES:
-                return f"forbidden import '{alias.name}' (line {node.lineno}): only math and torch may be imported"
-        parts = [part for alias in node.names for part in alias.name.split(".")[1:]]
-    for part in parts:
-        if part == "*":
-            return f"star import (line {node.lineno}): import the names you use"
-        if problem := _attribute_problem(part, node.lineno):
-            return problem
-    return None
-
-
-def _attribute_problem(attr: str, line: int | str) -> str | None:
+def _names_problem(names: frozenset[str], attr: str, owner: str, line: int | str) -> str | None:
+    """Why ``owner.attr`` is not allowed, or None: private, random, or not in the owner's list."""
     if attr.startswith("_"):
         return f"private or dunder attribute '{attr}' (line {line}) is not allowed"
-    if attr in FORBIDDEN_ATTRIBUTES or attr.startswith("set_"):
-        return f"forbidden attribute '{attr}' (line {line}): no file, network, process, device or global-state access"
-    if attr in RANDOM_ATTRIBUTES:
+    if attr in RANDOM_NAMES:
         return f"random numbers ('{attr}', line {line}): the reward must be deterministic"
+    allowed = attr in names or (attr.endswith("_") and attr[:-1] in names and owner == "a tensor")
+    if not allowed:
+        return (f"forbidden attribute '{attr}' (line {line}): only listed functions of math, torch and "
+                f"torch.nn.functional, tensor methods and ctx fields may be used, and '{attr}' is not one of "
+                f"them for {owner}")
     return None
 
 
-def _node_problem(node: ast.AST) -> str | None:
-    line = getattr(node, "lineno", "?")
-    if isinstance(node, (ast.Import, ast.ImportFrom)):
-        return _import_problem(node)
-    if isinstance(node, (ast.Global, ast.Nonlocal)):
-        return f"'{type(node).__name__.lower()}' statement (line {line}) is not allowed"
-    if isinstance(node, ast.Attribute):
-        return _attribute_problem(node.attr, line)
-    if isinstance(node, ast.Name) and node.id in FORBIDDEN_NAMES:
-        return f"forbidden name '{node.id}' (line {line})"
-    for name in (getattr(node, key, None) for key in ("id", "name", "arg", "asname")):
-        if isinstance(name, str) and _is_dunder(name):
-            return f"dunder name '{name}' (line {line}) is not allowed"
-    return None
+class _Rules(ast.NodeVisitor):
+    """The allow-list; ``modules`` maps the names the code binds to a module (``torch``, ``F``, ...)."""
+
+    OWNERS = {"torch": (TORCH_NAMES, "torch"), "torch.nn": (NN_NAMES, "torch.nn"),
+              "F": (FUNCTIONAL_NAMES, "torch.nn.functional"), "math": (MATH_NAMES, "math")}
+
+    def __init__(self) -> None:
+        self.modules: dict[str, str] = {}
+        self.problem: str | None = None
+
+    def fail(self, problem: str) -> None:
+        if self.problem is None:
+            self.problem = problem
+
+    def module_of(self, node: ast.expr) -> str | None:
+        """The module an expression names (``torch``, ``torch.nn``, ``F``, ``math``), or None."""
+        if isinstance(node, ast.Name):
+            return self.modules.get(node.id)
+        if isinstance(node, ast.Attribute):
+            parent = self.module_of(node.value)
+            if parent == "torch" and node.attr == "nn":
+                return "torch.nn"
+            if parent == "torch.nn" and node.attr == "functional":
+                return "F"
+        return None
+
+    def generic_visit(self, node: ast.AST) -> None:
+        if self.problem is not None:
+            return
+        line = getattr(node, "lineno", "?")
+        if not isinstance(node, ALLOWED_NODES):
+            what = {ast.Global: "'global' statement", ast.Nonlocal: "'nonlocal' statement",
+                    ast.JoinedStr: "f-string", ast.Lambda: "lambda", ast.ClassDef: "class definition",
+                    ast.Yield: "yield", ast.YieldFrom: "yield", ast.Try: "try statement",
+                    ast.With: "with statement"}.get(type(node), f"'{type(node).__name__}'")
+            return self.fail(f"{what} (line {line}) is not allowed in a reward")
+        for name in (getattr(node, key, None) for key in ("id", "name", "arg", "asname")):
+            if isinstance(name, str) and _is_dunder(name):
+                return self.fail(f"dunder name '{name}' (line {line}) is not allowed")
+        super().generic_visit(node)
+
+    def visit_Import(self, node: ast.Import) -> None:  # noqa: N802 (ast.NodeVisitor's naming)
+        for alias in node.names:
+            if alias.name not in ALLOWED_IMPORTS:
+                self._forbidden_import(alias.name, node.lineno)
+                return
+            if alias.asname is not None:
+                self.modules[alias.asname] = ALLOWED_IMPORTS[alias.name]
+            else:
+                self.modules[alias.name.split(".")[0]] = ALLOWED_IMPORTS[alias.name.split(".")[0]]
+        self.generic_visit(node)
+
+    def visit_ImportFrom(self, node: ast.ImportFrom) -> None:  # noqa: N802
+        if node.module == "__future__" and node.level == 0:
+            return
+        module = "." * node.level + (node.module or "")
+        if node.level or module not in ALLOWED_IMPORTS:
+            self._forbidden_import(module, node.lineno)
+            return
+        names, owner = self.OWNERS[ALLOWED_IMPORTS[module]]
+        for alias in node.names:
+            if alias.name == "*":
+                return self.fail(f"star import (line {node.lineno}): import the names you use")
+            if problem := _names_problem(names, alias.name, owner, node.lineno):
+                return self.fail(problem)
+            bound = alias.asname or alias.name
+            submodule = {("torch", "nn"): "torch.nn", ("torch.nn", "functional"): "F"}.get(
+                (ALLOWED_IMPORTS[module], alias.name))
+            if submodule is not None:
+                self.modules[bound] = submodule
+        self.generic_visit(node)
+
+    def _forbidden_import(self, module: str, line: int) -> None:
+        top = module.split(".")[0]
+        if top in ("torch", "math") and module not in ALLOWED_IMPORTS:
+            names, owner = self.OWNERS["torch" if top == "torch" else "math"]
+            attr = module.split(".")[1] if "." in module else module
+            self.fail(_names_problem(names, attr, owner, line)
+                      or f"forbidden import '{module}' (line {line}): import math, torch or torch.nn.functional")
+            return
+        self.fail(f"forbidden import '{module}' (line {line}): only math and torch may be imported")
+
+    def visit_Name(self, node: ast.Name) -> None:  # noqa: N802
+        if _is_dunder(node.id):
+            return self.fail(f"dunder name '{node.id}' (line {node.lineno}) is not allowed")
+        builtin = hasattr(builtins, node.id) and node.id not in self.modules
+        if builtin and node.id not in ALLOWED_BUILTINS and isinstance(node.ctx, ast.Load):
+            return self.fail(f"forbidden name '{node.id}' (line {node.lineno}): of the builtins only "
+                             f"{', '.join(sorted(ALLOWED_BUILTINS - {'True', 'False', 'None'}))} may be used")
+        self.generic_visit(node)
+
+    def visit_Attribute(self, node: ast.Attribute) -> None:  # noqa: N802
+        if not isinstance(node.ctx, ast.Load):
+            return self.fail(f"assignment to attribute '{node.attr}' (line {node.lineno}) is not allowed")
+        self.generic_visit(node)  # the innermost attribute of a chain first
+        module = self.module_of(node.value)
+        names, owner = self.OWNERS[module] if module else (TENSOR_NAMES | CONTEXT_FIELDS, "a tensor")
+        if problem := _names_problem(names, node.attr, owner, node.lineno):
+            self.fail(problem)
 
 
 def _reward_problem(tree: ast.Module) -> str | None:
@@ -179,8 +291,6 @@ def _reward_problem(tree: ast.Module) -> str | None:
     if not defs:
         return "no top-level function named 'reward'"
     func = defs[-1]
-    if isinstance(func, ast.AsyncFunctionDef):
-        return "'reward' must be a plain function, not async"
     args = func.args
     positional = len(args.posonlyargs) + len(args.args)
     required = positional - len(args.defaults)
@@ -191,15 +301,21 @@ def _reward_problem(tree: ast.Module) -> str | None:
 
 def static_check(code: str) -> str | None:
     """The first rule the code breaks, as a reason for the LLM, or None if it passes."""
+    if len(code) > MAX_ANSWER_CHARS:
+        return f"the code is {len(code)} characters long, more than the limit of {MAX_ANSWER_CHARS}"
     try:
         tree = ast.parse(code, filename=CANDIDATE_FILE)
     except SyntaxError as exc:
         return f"syntax error line {exc.lineno}: {exc.msg}"
     except (ValueError, RecursionError, MemoryError) as exc:
         return f"cannot be parsed: {type(exc).__name__}: {exc}"
-    for node in ast.walk(tree):
-        if problem := _node_problem(node):
-            return problem
+    rules = _Rules()
+    try:
+        rules.visit(tree)
+    except RecursionError:
+        return "the code is nested too deeply"
+    if rules.problem:
+        return rules.problem
     for statement in tree.body:
         is_docstring = isinstance(statement, ast.Expr) and isinstance(statement.value, ast.Constant)
         if not isinstance(statement, TOP_LEVEL) and not is_docstring:
@@ -209,7 +325,13 @@ def static_check(code: str) -> str | None:
 
 
 # --------------------------------------------------------------------------------------------- runtime
-def _check_contexts(limits: SandboxLimits) -> dict[str, RewardContext]:
+def read_only_copy(ctx: RewardContext) -> RewardContext:
+    """The context with a clone of every tensor: what a reward does to it cannot reach the simulation."""
+    return replace(ctx, **{f.name: getattr(ctx, f.name).clone() for f in fields(ctx)
+                           if isinstance(getattr(ctx, f.name), torch.Tensor)})
+
+
+def check_contexts(limits: SandboxLimits) -> dict[str, RewardContext]:
     contexts = sample_contexts(limits.num_envs, limits.num_users, limits.seed)
     contexts["single env"] = sample_contexts(1, limits.num_users, limits.seed + 1)["mid-episode"]
     return contexts
@@ -265,7 +387,7 @@ def _raise_if_out_of_memory(exc: BaseException) -> None:
         raise MemoryError from None
 
 
-def _exercise(code: str, contexts: dict[str, RewardContext]) -> str:
+def exercise(code: str, contexts: dict[str, RewardContext]) -> str:
     """Run the module and call ``reward`` on every context; the first problem, or ``""``."""
     namespace: dict[str, object] = {"__name__": "laenet_candidate"}
     try:
@@ -278,133 +400,90 @@ def _exercise(code: str, contexts: dict[str, RewardContext]) -> str:
         return "'reward' is not a function"
     for label, ctx in contexts.items():
         num_envs, num_users = ctx.backlog_after.shape
-        before = {f.name: getattr(ctx, f.name).clone() for f in fields(ctx)
-                  if isinstance(getattr(ctx, f.name), torch.Tensor)}
+        given = read_only_copy(ctx)
         try:
-            output = func(ctx)
+            output = func(given)
         except BaseException as exc:
             _raise_if_out_of_memory(exc)
             return f"raised {_describe(exc)} on the '{label}' sample (E={num_envs}, N={num_users})"
         if problem := _output_problem(output, num_envs):
             return f"{problem} on the '{label}' sample (E={num_envs}, N={num_users})"
-        for name, value in before.items():
-            if not torch.equal(value, getattr(ctx, name)):
-                return f"modified ctx.{name} in place"
+        for f in fields(ctx):
+            if isinstance(getattr(ctx, f.name), torch.Tensor) and not torch.equal(getattr(ctx, f.name),
+                                                                                   getattr(given, f.name)):
+                return f"modified ctx.{f.name} in place"
     return ""
 
 
-def _limit_resources(memory_mb: int, time_s: float) -> None:
-    """Cap the address space at its current size plus ``memory_mb``, and the CPU time a little above ``time_s``
-    (which ends the process should its parent die before killing it); no core files, no file writes."""
-    with open("/proc/self/statm") as statm:
-        current = int(statm.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
-    limit = current + memory_mb * 2**20
-    resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    cpu_s = math.ceil(usage.ru_utime + usage.ru_stime + time_s) + 1
-    resource.setrlimit(resource.RLIMIT_CPU, (cpu_s, cpu_s + 1))
-    resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
-    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write then fails with an error instead of a kill
-    resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0))
-
-
-def _child_main(conn: Connection, code: str, limits: SandboxLimits) -> None:
-    """Body of the sandbox process: prepare, report ready, then run the candidate and send the verdict."""
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
-    os.dup2(devnull, 2)
-    torch.set_num_threads(1)
-    contexts = _check_contexts(limits)
-    _limit_resources(limits.memory_mb, limits.time_s)
-    conn.send("ready")
-    try:
-        verdict = _exercise(code, contexts)
-    except MemoryError:  # leaving the handler frees the candidate's frames and their memory
-        verdict = None
-    conn.send(f"exceeded the memory limit of {limits.memory_mb} MB" if verdict is None else verdict)
+def run_check(code: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None
+              ) -> tuple[str, str]:
+    """The static rules and the runtime check of ``code`` in an isolated child: ``("passed", "")`` or the
+    rejecting stage and why.  Raises :class:`LaenetError` only when the child itself cannot start."""
+    isolation = isolation or default_isolation()
+    child = ChildLimits(time_s=limits.time_s, memory_mb=limits.memory_mb, file_mb=1, startup_s=limits.startup_s)
+    request = {"code": code, "num_envs": limits.num_envs, "num_users": limits.num_users, "seed": limits.seed,
+               "static_rules": limits.static_rules}
+    end = isolation.run("check", request, child)
+    if not end.ready:
+        raise LaenetError(f"the reward check process did not start ({end.cause()}): "
+                          f"{(end.log_tail.strip().splitlines() or [''])[-1][:200]}")
+    if end.timed_out:
+        return "runtime", f"timed out after {limits.time_s:g} s"
+    answer = end.answer
+    if isinstance(answer, dict) and set(answer) == {"stage", "reason"} and answer["stage"] in STAGES:
+        reason = plain_text(answer["reason"], MAX_REASON_CHARS)
+        if reason is not None and (answer["stage"] == "passed") == (reason == ""):
+            return answer["stage"], reason
+    cause = end.cause()
+    hint = f" (possibly the memory limit of {limits.memory_mb} MB)" if cause in (
+        "signal SIGABRT", "signal SIGKILL", "signal SIGSEGV") else ""
+    if end.returncode == 0:
+        return "runtime", f"its check process gave no valid verdict ({end.answer_problem or 'unknown fields'})"
+    return "runtime", f"crashed with {cause}{hint}"
 
 
 @lru_cache(maxsize=1)
-def forkserver_context() -> multiprocessing.context.BaseContext:
-    """``forkserver`` with torch, this module and the training worker of :mod:`laenet.design.evaluation`
-    preloaded, so that each check and each training process forks in milliseconds instead of importing them."""
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(list(FORKSERVER_PRELOAD))
-    return context
-
-
-def _crash_reason(exitcode: int | None, memory_mb: int) -> str:
-    if exitcode is not None and exitcode < 0:
-        name = signal.Signals(-exitcode).name
-        hint = f" (possibly the memory limit of {memory_mb} MB)" if name in ("SIGABRT", "SIGKILL", "SIGSEGV") else ""
-        return f"crashed with signal {name}{hint}"
-    return f"crashed with exit code {exitcode}"
-
-
-def run_check(code: str, limits: SandboxLimits = SandboxLimits()) -> str:
-    """Run ``code`` in a separate limited process on the sample contexts; ``""`` if it passes, else why not.
-
-    Raises :class:`LaenetError` only when the sandbox itself cannot start.
-    """
-    context = forkserver_context()
-    receiver, sender = context.Pipe(duplex=False)
-    process = context.Process(target=_child_main, args=(sender, code, limits), daemon=True)
-    ready = False
-    try:
-        process.start()
-        sender.close()
-        if not receiver.poll(limits.startup_s):
-            raise LaenetError(f"the reward sandbox did not start within {limits.startup_s:g} s")
-        ready = receiver.recv() == "ready"
-        if not receiver.poll(limits.time_s):
-            return f"timed out after {limits.time_s:g} s"
-        return str(receiver.recv())
-    except EOFError:
-        process.join(5.0)
-        if not ready:
-            raise LaenetError(f"the reward sandbox process failed to start (exit code {process.exitcode})") from None
-        return _crash_reason(process.exitcode, limits.memory_mb)
-    finally:
-        if process.is_alive():
-            process.kill()
-        process.join()
-        receiver.close()
+def default_isolation() -> Isolation:
+    """bubblewrap isolation, required (a LaenetError says how to install it)."""
+    return Isolation.require()
 
 
 # ------------------------------------------------------------------------------------------- combined
-def check_code(code: str, limits: SandboxLimits = SandboxLimits()) -> CheckResult:
-    """Static rules, then the runtime check, for code that has already been extracted."""
-    if problem := static_check(code):
-        return CheckResult(False, problem, code, "static")
-    if problem := run_check(code, limits):
-        return CheckResult(False, problem, code, "runtime")
-    return CheckResult(True, "", code, "passed")
+def check_code(code: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None
+               ) -> CheckResult:
+    """Static rules, then the runtime check, for code that has already been extracted (both isolated)."""
+    stage, reason = run_check(code, limits, isolation)
+    return CheckResult(stage == "passed", reason, code, stage)
 
 
-def check_response(response: str, limits: SandboxLimits = SandboxLimits()) -> CheckResult:
+def check_response(response: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None
+                   ) -> CheckResult:
     """All three stages for one LLM answer."""
+    if len(response) > MAX_ANSWER_CHARS:
+        return CheckResult(False, f"the answer is {len(response)} characters long, more than the limit of "
+                                  f"{MAX_ANSWER_CHARS}: write only the reward", "", "extract")
     code = extract_code(response)
     if code is None:
         return CheckResult(False, 'no code found: expected one ```python block or a JSON object {"code": ...}',
                            "", "extract")
-    return check_code(code, limits)
+    return check_code(code, limits, isolation)
 
 
 def check_responses(responses: Sequence[str], limits: SandboxLimits = SandboxLimits(),
-                    workers: int | None = None) -> list[CheckResult]:
-    """:func:`check_response` for a round of answers, ``workers`` sandbox processes at a time (default: CPUs)."""
+                    workers: int | None = None, isolation: Isolation | None = None) -> list[CheckResult]:
+    """:func:`check_response` for a round of answers, ``workers`` check processes at a time (default: CPUs)."""
     if not responses:
         return []
     workers = workers or min(len(responses), os.cpu_count() or 1)
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(lambda response: check_response(response, limits), responses))
+        return list(pool.map(lambda response: check_response(response, limits, isolation), responses))
 
 
 def write_reward_module(code: str, path: str | Path, header: str = "") -> Path:
     """Save checked code as a standalone module (``header`` as comment lines); returns the path.
 
     The file is loadable with ``laenet.rewards.load_reward(f"{path}:reward")``.  Code that breaks a static
-    rule is refused.
+    rule is refused (the code is at most :data:`MAX_ANSWER_CHARS` long, so parsing it here is bounded).
     """
     if problem := static_check(code):
         raise LaenetError(f"refusing to write a reward that fails the checks: {problem}")
