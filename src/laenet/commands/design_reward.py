@@ -65,6 +65,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="trainings at a time on this machine (default: number of CPUs)")
     ev.add_argument("--ray-address", default=None,
                     help="train on the Ray cluster at this address ('local' starts one; default $RAY_ADDRESS)")
+    p.add_argument("--no-isolation", action="store_true",
+                   help="UNSAFE: run candidate code in plain child processes where bubblewrap is missing (the "
+                        "children keep a cleared environment, limits and the JSON boundary, but can read your files "
+                        "and reach the network); never with a model you do not control")
     p.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
@@ -177,6 +181,7 @@ def run(args: argparse.Namespace) -> None:
 
     from laenet.commands.common import scenario_with_overrides
     from laenet.design.evaluation import EvaluationConfig, make_runner
+    from laenet.design.isolation import Isolation
     from laenet.design.loop import DesignConfig, design_reward
 
     out_dir = Path(args.out)
@@ -187,12 +192,13 @@ def run(args: argparse.Namespace) -> None:
                           finalists=args.finalists, final_seeds=args.final_seeds, seed=args.seed,
                           check_time_s=args.check_timeout, evaluation=evaluation)
     designer = make_designer(args, scenario, out_dir)
-    runner = make_runner(args.workers or os.cpu_count() or 1, args.ray_address)
+    isolation = Isolation.require(unsafe_ok=args.no_isolation or designer.name == "evolve")
+    runner = make_runner(args.workers or os.cpu_count() or 1, args.ray_address, isolation)
     progress = RichProgress() if not args.quiet else None
     try:
         with progress or nullcontext():
             result = design_reward(scenario, designer, config, out_dir, runner, resume=args.resume,
-                                   progress=progress)
+                                   progress=progress, isolation=isolation)
     except KeyboardInterrupt:
         sys.stderr.write(f"laenet: interrupted; finished work is kept in {out_dir} "
                          "(run the same command with --resume to continue)\n")

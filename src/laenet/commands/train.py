@@ -11,6 +11,7 @@ from typing import Any
 from laenet.commands.common import add_scenario_argument, emit_json, positive_int
 from laenet.errors import LaenetError
 
+ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
 TRAINING_OPTIONS = {"steps": "total_steps", "envs": "num_envs", "seed": "seed", "device": "device",
                     "eval_every": "eval_every"}
 
@@ -22,7 +23,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "(use it as 'laenet evaluate SCENARIO --policy RUN_DIR').")
     add_scenario_argument(p)
     p.add_argument("--reward", default=None,
-                   help="bottleneck (ARPO-PPO), risk_aware (eq. 35, ARPO-LLaRA) or FILE.py:FUNC")
+                   help="bottleneck (ARPO-PPO), risk_aware (eq. 35, ARPO-LLaRA) or FILE.py:FUNC; a file is your "
+                        "own, trusted code and runs in this process, unless --isolated")
+    p.add_argument("--isolated", action="store_true",
+                   help="train in a bubblewrap-isolated child, as design-reward does (for a reward file written by a "
+                        "model, e.g. a best_reward.py), and score the policy in a fresh process that never imports "
+                        "the reward; final_eval_latency_s is that process's number")
     p.add_argument("--steps", type=positive_int, default=None, help="environment steps in total (default 200000)")
     p.add_argument("--envs", type=positive_int, default=None, help="parallel episodes (default 64)")
     p.add_argument("--seed", type=int, default=None, help="seed of the networks, noise and training episodes")
@@ -84,19 +90,23 @@ def run(args: argparse.Namespace) -> None:
         if args.reward is not None and absolute_reward_spec(args.reward) != saved["reward"]:
             raise LaenetError(f"--resume continues {run_dir} with reward {saved['reward']}, not {args.reward}")
         reward_spec = saved["reward"]
-        reward_fn = load_reward(reward_spec)
+        reward_fn = None if args.isolated else load_reward(reward_spec)
         scenario = parse_scenario(saved["scenario"], str(run_dir / "config.json"))
     else:
         if args.reward is None:
             raise LaenetError("--reward is required (bottleneck, risk_aware or FILE.py:FUNC)")
-        reward_fn = load_reward(args.reward)
+        reward_fn = None if args.isolated else load_reward(args.reward)
         reward_spec = absolute_reward_spec(args.reward)
         config = PPOConfig(**given)
         scenario = scenario_with_overrides(args.scenario)
     if config.device == "cuda" and not torch.cuda.is_available():
         raise LaenetError("--device cuda: no CUDA device is available")
     label = reward_label(reward_spec)
+    if args.isolated:
+        run_isolated(args, scenario, reward_spec, config, run_dir, label)
+        return
     try:
+        assert reward_fn is not None
         result = train(scenario, reward_fn, config, out_dir=run_dir, progress=not args.quiet, resume=args.resume,
                        run_info={"reward": reward_spec, "scenario_spec": args.scenario}, label=label)
     except KeyboardInterrupt:
@@ -113,3 +123,33 @@ def run(args: argparse.Namespace) -> None:
         sys.stdout.write(f"trained {result.policy.name} on {scenario.name}: evaluation latency "
                          f"{result.initial_eval_latency_s:.3f} s -> {result.final_eval_latency_s:.3f} s after "
                          f"{result.global_step} steps ({result.wall_s:.0f} s); policy in {run_dir}/policy.pt\n")
+
+
+def run_isolated(args: argparse.Namespace, scenario: Any, reward_spec: str, config: Any, run_dir: Path,
+                 label: str) -> None:
+    """``--isolated``: training and scoring in isolated children (laenet.design.evaluation.train_isolated)."""
+    from laenet.design.evaluation import train_isolated
+    from laenet.design.isolation import Isolation
+    from laenet.ppo import prepare_run_dir
+
+    if config.device != "cpu":
+        raise LaenetError("--isolated trains on the CPU (--device cpu)")
+    prepare_run_dir(run_dir, args.resume)
+    try:
+        done = train_isolated(scenario, reward_spec, None, config, run_dir.resolve(), Isolation.require(),
+                              config.eval_episodes, config.eval_seed, ISOLATED_TIMEOUT_S, label,
+                              {"reward": reward_spec, "scenario_spec": args.scenario, "isolated": True},
+                              resume=args.resume)
+    except KeyboardInterrupt:
+        sys.stderr.write(f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
+                         "(continue with --resume --isolated)\n")
+        sys.exit(130)
+    if done.latency_s is None:
+        raise LaenetError(f"isolated training of {label}: {done.error}")
+    summary = {"run_dir": str(run_dir), "reward": label, "isolated": True, "steps": config.total_steps,
+               "final_eval_latency_s": done.latency_s}
+    if args.as_json:
+        emit_json(summary)
+    else:
+        sys.stdout.write(f"trained {label} on {scenario.name} in isolation: evaluation latency {done.latency_s:.3f} s "
+                         f"(scored in a fresh process); policy in {run_dir}/policy.pt\n")
