@@ -6,10 +6,12 @@ model, eqs. 27 and 29) or :class:`laenet.design.evolve.EvolveDesigner` (the LLM-
 1. Round 0 asks the designer for K candidates (``F_Gen``, eq. 27); round i > 0 shows it the scores of the
    previous round, the errors of its rejected candidates and the archive of the best so far (``F_Ref``,
    eq. 29).
-2. Every answer is checked (:mod:`laenet.design.sandbox`); a rejected one is asked again, with the reason,
-   up to ``retries`` times.
-3. Every accepted candidate trains PPO on the training seed and is scored by its policy's mean latency on
-   held-out episodes (``F_Eval``, eq. 28, :mod:`laenet.design.evaluation`); a training that fails rejects it.
+2. Every answer is checked (:mod:`laenet.design.sandbox`, in an isolated child); a rejected one is asked
+   again, with the reason, up to ``retries`` times.
+3. Every accepted candidate trains PPO on the training seed in an isolated child and is scored by its
+   policy's mean latency on held-out episodes, computed by a fresh process that never imported it
+   (``F_Eval``, eq. 28, :mod:`laenet.design.evaluation`); a training that fails rejects it.  Nothing a
+   candidate's child reports is trusted (docs/model.md#trust-boundary).
 4. After the last round the ``finalists`` best of the archive are retrained on ``final_seeds`` seeds and the
    lowest mean latency wins (eq. 30); the built-in ``bottleneck`` reward is trained with the same budget and
    seeds as the baseline.  The winner is written as ``DIR/best_reward.py`` (function ``reward``).
@@ -144,6 +146,7 @@ class DesignConfig:
     final_seeds: int = 3
     seed: int = 0  # training seed of the rounds; the final seeds are seed, seed + 1, ...
     check_time_s: float = SandboxLimits.time_s  # wall time of a candidate's run in the sandbox
+    static_rules: bool = True  # False only to show that the isolation holds without them (tests)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
     def __post_init__(self) -> None:
@@ -323,7 +326,8 @@ class _DesignRun:
         self.progress = progress
         self.check_workers = check_workers
         self.isolation = isolation
-        self.limits = SandboxLimits(time_s=config.check_time_s, num_users=scenario.num_users_per_episode)
+        self.limits = SandboxLimits(time_s=config.check_time_s, num_users=scenario.num_users_per_episode,
+                                    static_rules=config.static_rules)
         self.scenario_json = scenario.model_dump(mode="json")
         self.codes: dict[str, str] = {}
 

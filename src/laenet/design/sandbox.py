@@ -83,7 +83,7 @@ TENSOR_NAMES = frozenset({
     "neg", "new_full", "new_ones", "new_tensor", "new_zeros", "norm", "numel", "pow", "prod", "quantile",
     "reciprocal", "relu", "remainder", "reshape", "round", "rsqrt", "shape", "sigmoid", "sign", "sin", "size",
     "softmax", "sort", "sqrt", "square", "squeeze", "std", "sub", "sum", "tanh", "to", "tolist", "topk",
-    "type_as", "unsqueeze", "var", "view", "where",
+    "type_as", "unsqueeze", "var", "view", "where", "zero_",
     "values", "indices", "eps", "tiny", "items", "keys", "get", "append",  # results, finfo, dicts and lists
 })
 CONTEXT_FIELDS = frozenset(f.name for f in fields(RewardContext))
