@@ -43,6 +43,7 @@ CHILD_MODULE = "laenet.design.child"
 REQUEST_PATH = "/laenet-request.json"  # where a bwrap child sees its request
 READY = b"R"
 MAX_RESULT_BYTES = 1 << 20  # a child's JSON answer beyond this is not read
+EXIT_GRACE_S = 5.0  # how long a child that closed its answer pipe may take to exit before it is killed
 MAX_LOG_BYTES = 4096  # the tail of a child's log shown when the child itself fails to start
 INSTALL_HINT = "install bubblewrap (Debian/Ubuntu: apt-get install bubblewrap)"
 SYSTEM_DIRS = ("/usr", "/bin", "/sbin", "/lib", "/lib32", "/lib64", "/libx32")
@@ -199,6 +200,10 @@ class Isolation:
             self._running.add(process)
         try:
             ready, timed_out, data, too_long = _converse(read_end, limits)
+            if not timed_out:
+                process.wait(EXIT_GRACE_S)  # a child that has answered exits on its own
+        except subprocess.TimeoutExpired:
+            pass
         finally:
             _kill_group(process)
             process.wait()
