@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from properties import examples
 
 from laenet.arpo import (
     ResourceProblem,
@@ -64,7 +65,7 @@ def unpack(users: list[tuple[float, ...]]) -> tuple[np.ndarray, ...]:
     return payload, bandwidth, gain, gamma, max_power
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(instances)
 def test_proposition_1_matches_slsqp(instance: tuple[list[tuple[float, ...]], float]) -> None:
     users, zeta = instance
@@ -85,7 +86,7 @@ def test_proposition_1_matches_slsqp(instance: tuple[list[tuple[float, ...]], fl
     assert tau == pytest.approx(ref_tau, rel=1e-6)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(st.integers(1, 6), st.integers(0, 2**32 - 1))
 def test_batched_allocation_equals_single(n: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
@@ -122,7 +123,14 @@ def test_zeta_zero_gives_full_power_and_tau_min() -> None:
     assert float(sol.tau) == pytest.approx(tau, rel=1e-14)
 
 
-@settings(max_examples=40, deadline=None)
+def power_slope(payload: float, bandwidth: float, gain: float, gamma: float, tau: float) -> float:
+    """``|P_n'(tau)|`` of the least power meeting deadline tau, ``P_n(tau) = sigma^2/h (2^(a/s) - 1)``,
+    ``a = D/B``, ``s = tau - Gamma`` (eq. 18 solved for P), differentiated by hand."""
+    a, s = payload / bandwidth, tau - gamma
+    return SIGMA2 / gain * math.log(2.0) * 2.0 ** (a / s) * a / s**2
+
+
+@settings(max_examples=examples(40), deadline=None)
 @given(st.lists(user_strategy, min_size=1, max_size=6))
 def test_larger_zeta_lowers_every_power_and_raises_tau(users: list[tuple[float, ...]]) -> None:
     payload, bandwidth, gain, gamma, max_power = unpack(users)
@@ -132,8 +140,17 @@ def test_larger_zeta_lowers_every_power_and_raises_tau(users: list[tuple[float, 
     assert np.all(np.diff(sol.tau) >= -1e-9 * sol.tau[1:])
     assert np.all(np.diff(sol.power, axis=0) <= 1e-9 * sol.power[1:])
     assert np.all(sol.power <= max_power)
-    # a weight large enough always moves tau off tau_min and every power strictly below P^max
-    assert sol.tau[-1] > sol.tau[0] and np.all(sol.power[-1] < max_power)
+    # F(tau) = tau + zeta sum_n P_n(tau) is convex with F'(tau_min) = 1 - zeta S, S = sum_n |P_n'(tau_min)|:
+    # tau leaves tau_min (and every power drops strictly below P^max) exactly when zeta S > 1; on the
+    # boundary zeta S = 1 neither claim is decided, so a band of 1e-6 around it is left out
+    tau_min = sol.tau[0]
+    slope = sum(power_slope(*args, tau_min) for args in zip(payload, bandwidth, gain, gamma))
+    for zeta, tau, power in zip(zetas, sol.tau, sol.power):
+        if zeta * slope > 1.0 + 1e-6:
+            assert tau > tau_min and np.all(power < max_power)
+        elif zeta * slope < 1.0 - 1e-6:
+            assert tau == pytest.approx(tau_min, rel=1e-12)
+            assert np.any(np.isclose(power, max_power, rtol=1e-12, atol=0.0))  # the bottleneck keeps full power
 
 
 def test_paper_example_power_decreases_strictly_with_zeta() -> None:
@@ -146,7 +163,7 @@ def test_paper_example_power_decreases_strictly_with_zeta() -> None:
     assert np.all(np.diff(powers, axis=0) < 0)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(instances)
 def test_kkt_condition_at_interior_solution(instance: tuple[list[tuple[float, ...]], float]) -> None:
     users, zeta = instance

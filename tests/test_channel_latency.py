@@ -15,6 +15,7 @@ import scipy.special
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from properties import examples
 
 from laenet.channel import (
     ChannelParams,
@@ -183,7 +184,7 @@ def test_slot_transmission_partial_slot() -> None:
 rate_lists = st.lists(st.one_of(st.just(0.0), st.floats(1e3, 2e7)), min_size=1, max_size=12)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(
     users=st.lists(st.tuples(rate_lists, st.floats(1e4, 1e8), st.floats(1e3, 1e7)), min_size=1, max_size=5),
     slot_s=st.sampled_from([0.1, 0.5, 1.0, 1.7]),

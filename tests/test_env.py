@@ -15,6 +15,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from properties import examples
 
 from laenet import streams
 from laenet.arpo import ResourceProblem, arpo
@@ -240,7 +241,7 @@ def test_results_do_not_depend_on_num_envs(name: str) -> None:
 finite_or_wild = st.floats(min_value=-50.0, max_value=50.0) | st.sampled_from([math.inf, -math.inf, 1e300, -1e300])
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(actions=st.lists(st.tuples(finite_or_wild, finite_or_wild, finite_or_wild), min_size=60, max_size=60),
        name=st.sampled_from(["dist-i", "multi-batch", "random"]))
 def test_no_trajectory_breaks_c2_c4_or_leaves_the_area(actions: list[tuple[float, float, float]], name: str) -> None:
