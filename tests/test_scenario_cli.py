@@ -98,8 +98,9 @@ BROKEN_CSV = "side,accuracy,tokens_per_s,payload_bytes\n384,0.6,23.8,442368\n768
 
 # name -> (scenario mapping or raw text, extra files, substrings the error line must contain)
 BAD_INPUTS: dict[str, tuple[Any, dict[str, str], list[str]]] = {
-    "unknown-key": ({**base(), "horizon": 30}, {}, ["horizon", "Extra inputs are not permitted"]),
-    "unknown-nested-key": (edit(["channel", "fadding"], "rician"), {}, ["channel.fadding"]),
+    "unknown-key": ({**base(), "horizon": 30}, {}, ["unknown field 'horizon' (did you mean 'horizon_slots'?)"]),
+    "unknown-nested-key": (edit(["channel", "fadding"], "rician"), {},
+                           ["channel: unknown field 'fadding' (did you mean 'fading'?)"]),
     "wrong-type": (edit(["slot_s"], "fast"), {}, ["slot_s", "valid number"]),
     "wrong-type-user": (edit(["users", 0, "queries"], "two"), {}, ["users[0].queries", "integer"]),
     "negative-bandwidth": (edit(["users", 1, "bandwidth_hz"], -1.0e6), {}, ["users[1].bandwidth_hz", "greater than 0"]),

@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> None:
             return
         args.func(args)
     except LaenetError as exc:
-        sys.stderr.write(f"laenet: error: {exc}\n")
+        sys.stderr.writelines(f"laenet: error: {line}\n" for line in str(exc).splitlines() or [""])
         sys.exit(2)
     except KeyboardInterrupt:
         sys.stderr.write("laenet: interrupted (finished work is kept; rerun with --resume where offered)\n")

@@ -15,7 +15,7 @@ import torch
 
 from laenet import streams
 from laenet.env.core import BatchedUAVEnv, ResourceMode
-from laenet.errors import LaenetError
+from laenet.errors import LaenetError, did_you_mean
 from laenet.scenario import Scenario
 
 
@@ -87,5 +87,6 @@ def make_policy(spec: str, scenario: Scenario) -> Policy:
         from laenet.ppo import load_policy
 
         return load_policy(path)
-    raise LaenetError(f"unknown policy '{spec}' (built-in: {', '.join([*BUILTIN_POLICIES, 'offline'])}, "
+    hint = did_you_mean(spec, [*BUILTIN_POLICIES, "offline"])
+    raise LaenetError(f"unknown policy '{spec}'{hint} (built-in: {', '.join([*BUILTIN_POLICIES, 'offline'])}, "
                       "or a training run directory)")

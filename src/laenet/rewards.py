@@ -16,7 +16,8 @@ from pathlib import Path
 
 import torch
 
-from laenet.errors import LaenetError
+from laenet.errors import LaenetError, did_you_mean
+from laenet.files import read_text_file
 
 Components = dict[str, torch.Tensor]
 RewardOutput = torch.Tensor | tuple[torch.Tensor, Components]
@@ -82,11 +83,13 @@ def load_reward(spec: str) -> RewardFn:
     if spec in BUILTIN_REWARDS:
         return BUILTIN_REWARDS[spec]
     if ":" not in spec:
-        raise LaenetError(f"reward '{spec}': expected one of {', '.join(BUILTIN_REWARDS)} or FILE.py:FUNC")
+        raise LaenetError(f"reward '{spec}'{did_you_mean(spec, BUILTIN_REWARDS)}: expected one of "
+                          f"{', '.join(BUILTIN_REWARDS)} or FILE.py:FUNC")
     file_name, func_name = spec.rsplit(":", 1)
     path = Path(file_name)
     if not path.is_file():
         raise LaenetError(f"reward file '{file_name}' does not exist")
+    read_text_file(path, f"reward file '{file_name}'")  # size cap and UTF-8 before Python reads it
     module_spec = importlib.util.spec_from_file_location(f"laenet_user_reward_{path.stem}", path)
     assert module_spec is not None and module_spec.loader is not None
     module = importlib.util.module_from_spec(module_spec)

@@ -1,28 +1,36 @@
 """Scenario files (SPEC §2): a validated description of one LAENet instance.
 
 A scenario is loaded from YAML with :func:`load_scenario`, which raises :class:`ScenarioError` with one line
-naming the file, the field and the reason for every mistake a user can make.  Numerical code never reads
+per mistake, each naming the file, the field path and the reason: wrong types, NaN or infinite numbers,
+values out of range, unknown fields (with the closest valid name), users outside the area, unreachable
+accuracies; the file itself is read by :func:`laenet.files.read_text_file` and :func:`laenet.files.parse_yaml`
+(size cap, UTF-8, no duplicate keys, no aliases).  Numerical code never reads
 the pydantic models directly: :meth:`Scenario.user_batches` and :func:`users_to_arrays` turn them into the
 plain arrays of :class:`UserArrays`.
 """
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from laenet.errors import LaenetError, ScenarioError
+from laenet.errors import LaenetError, ScenarioError, did_you_mean
+from laenet.files import parse_yaml, read_text_file
 from laenet.vlm import VLMProfile, load_profile
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+MAX_USERS = 1000  # users per episode (and batches per scenario)
+MAX_COORDINATE_M = 1.0e7  # |x|, |y| of the area, metres
 
 
 def _interval(value: tuple[float, float], what: str) -> tuple[float, float]:
@@ -38,7 +46,12 @@ class Area(_Model):
     @field_validator("x", "y")
     @classmethod
     def _ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if max(abs(v[0]), abs(v[1])) > MAX_COORDINATE_M:
+            raise ValueError(f"area bounds must lie within +-{MAX_COORDINATE_M:g} m, got {list(v)}")
         return _interval(v, "area bounds")
+
+    def contains(self, x: float, y: float) -> bool:
+        return self.x[0] <= x <= self.x[1] and self.y[0] <= y <= self.y[1]
 
     @property
     def size(self) -> float:
@@ -49,14 +62,14 @@ class Area(_Model):
 class UAV(_Model):
     start: tuple[float, float, float] = (-500.0, -500.0, 150.0)
     altitude: tuple[float, float] = (50.0, 300.0)
-    max_speed_xy: float = Field(100.0, gt=0)
-    max_speed_z: float = Field(20.0, gt=0)
+    max_speed_xy: float = Field(100.0, gt=0, le=1e5)
+    max_speed_z: float = Field(20.0, gt=0, le=1e5)
 
     @field_validator("altitude")
     @classmethod
     def _ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
-        if v[0] < 0:
-            raise ValueError(f"h_min must be >= 0, got {v[0]}")
+        if v[0] < 0 or v[1] > 1e5:
+            raise ValueError(f"need 0 <= h_min and h_max <= 100000 m, got {list(v)}")
         return _interval(v, "altitude (h_min, h_max)")
 
     @model_validator(mode="after")
@@ -82,16 +95,16 @@ FadingName = Literal["rayleigh", "rician", "none"]
 
 class Channel(_Model):
     preset: Literal["paper", "suburban", "urban", "dense_urban", "highrise"] = "paper"
-    los_a: float | None = Field(None, gt=0)
-    los_b: float | None = Field(None, gt=0)
-    pathloss_exp_los: float = Field(2.0, gt=0)
-    pathloss_exp_nlos: float = Field(2.0, gt=0)
-    eta_los_db: float | None = Field(None, ge=0)
-    eta_nlos_db: float | None = Field(None, ge=0)
-    beta0_db: float = -50.0
-    noise_dbm: float = -100.0
+    los_a: float | None = Field(None, gt=0, le=1e3)
+    los_b: float | None = Field(None, gt=0, le=1e3)
+    pathloss_exp_los: float = Field(2.0, gt=0, le=10)
+    pathloss_exp_nlos: float = Field(2.0, gt=0, le=10)
+    eta_los_db: float | None = Field(None, ge=0, le=300)
+    eta_nlos_db: float | None = Field(None, ge=0, le=300)
+    beta0_db: float = Field(-50.0, ge=-300, le=300)
+    noise_dbm: float = Field(-100.0, ge=-300, le=300)
     fading: FadingName = "rayleigh"
-    rician_k_db: float = 10.0
+    rician_k_db: float = Field(10.0, ge=-100, le=100)
 
     @model_validator(mode="after")
     def _fill_preset(self) -> Channel:
@@ -103,7 +116,7 @@ class Channel(_Model):
 
 class VLM(_Model):
     profile: str = "llava-hr-paper"
-    output_tokens: float = Field(10.0, gt=0)
+    output_tokens: float = Field(10.0, gt=0, le=1e9)
 
 
 class Objective(_Model):
@@ -112,11 +125,11 @@ class Objective(_Model):
 
 class User(_Model):
     position: tuple[float, float, float]
-    queries: int = Field(1, ge=1)
+    queries: int = Field(1, ge=1, le=1_000_000)
     min_accuracy: float = Field(0.60, ge=0, le=1)
-    bandwidth_hz: float = Field(1.0e6, gt=0)
-    max_power_w: float = Field(0.1, gt=0)
-    downlink_s: float = Field(0.1, ge=0)
+    bandwidth_hz: float = Field(1.0e6, gt=0, le=1e15)
+    max_power_w: float = Field(0.1, gt=0, le=1e6)
+    downlink_s: float = Field(0.1, ge=0, le=1e6)
 
 
 HIGH_DEMAND = {"queries": 2, "min_accuracy": 0.67}
@@ -129,15 +142,15 @@ class Scenario(_Model):
     name: str = "scenario"
     area: Area = Area()
     uav: UAV = UAV()
-    slot_s: float = Field(1.0, gt=0)
-    horizon_slots: int = Field(50, ge=1)
+    slot_s: float = Field(1.0, gt=0, le=1e4)
+    horizon_slots: int = Field(50, ge=1, le=100_000)
     channel: Channel = Channel()
     vlm: VLM = VLM()
     objective: Objective = Objective()
-    users: tuple[User, ...] | None = None
-    batches: tuple[tuple[User, ...], ...] | None = None
+    users: tuple[User, ...] | None = Field(None, max_length=MAX_USERS)
+    batches: tuple[tuple[User, ...], ...] | None = Field(None, max_length=MAX_USERS)
     layout: Literal["fixed", "random"] = "fixed"
-    num_users: int | None = Field(None, ge=1)
+    num_users: int | None = Field(None, ge=1, le=MAX_USERS)
     high_demand_fraction: float = Field(0.5, ge=0, le=1)
     user_defaults: User | None = None
 
@@ -154,10 +167,14 @@ class Scenario(_Model):
             for i, batch in enumerate(self.batches):
                 if len(batch) == 0:
                     raise ValueError(f"batch {i} has no users")
+                if len(batch) > MAX_USERS:
+                    raise ValueError(f"batch {i} has {len(batch)} users, at most {MAX_USERS} are supported")
+            sizes = sorted({len(batch) for batch in self.batches})
+            if len(sizes) > 1:
+                raise ValueError(f"every batch needs the same number of users, got sizes {sizes}")
         if self.layout == "random" and self.num_users is None:
             raise ValueError("'layout: random' needs 'num_users'")
-        ux, uy = self.uav.start[0], self.uav.start[1]
-        if not (self.area.x[0] <= ux <= self.area.x[1] and self.area.y[0] <= uy <= self.area.y[1]):
+        if not self.area.contains(self.uav.start[0], self.uav.start[1]):
             raise ValueError(f"UAV start {list(self.uav.start[:2])} is outside the area")
         return self
 
@@ -175,10 +192,7 @@ class Scenario(_Model):
         if self.layout == "random":
             assert self.num_users is not None
             return self.num_users
-        sizes = {len(s) for s in self.fixed_user_sets}
-        if len(sizes) != 1:
-            raise ScenarioError(f"{self.name}: batches must all have the same number of users")
-        return sizes.pop()
+        return len(self.fixed_user_sets[0])  # every batch has as many users (checked on validation)
 
     def profile(self) -> VLMProfile:
         return load_profile(self.vlm.profile)
@@ -260,7 +274,8 @@ def resolve_scenario_path(spec: str | Path) -> Path:
     builtin = BUILTIN_DIR / f"{name}.yaml"
     if builtin.is_file() and (len(path.parts) == 1 or path.parent.name == "scenarios"):
         return Path(str(builtin))
-    raise ScenarioError(f"{spec}: file not found (built-in scenarios: {', '.join(builtin_scenarios())})")
+    hint = did_you_mean(name, builtin_scenarios()) if len(path.parts) == 1 else ""
+    raise ScenarioError(f"{spec}: file not found{hint} (built-in scenarios: {', '.join(builtin_scenarios())})")
 
 
 def _format_loc(loc: tuple[object, ...]) -> str:
@@ -273,58 +288,107 @@ def _format_loc(loc: tuple[object, ...]) -> str:
     return "".join(parts) or "(top level)"
 
 
+def _inner_model(annotation: object) -> type[BaseModel] | None:
+    """The model class inside an annotation such as ``tuple[User, ...] | None``."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in typing.get_args(annotation):
+        model = _inner_model(arg)
+        if model is not None:
+            return model
+    return None
+
+
+def _fields_at(loc: tuple[object, ...]) -> list[str]:
+    """The valid field names of the mapping at ``loc`` (list indices skipped), for "did you mean"."""
+    model: type[BaseModel] | None = Scenario
+    for item in loc:
+        if isinstance(item, int):
+            continue
+        field = model.model_fields.get(str(item)) if model is not None else None
+        model = _inner_model(field.annotation) if field is not None else None
+        if model is None:
+            return []
+    return list(model.model_fields) if model is not None else []
+
+
+def _describe(error: Any) -> str:
+    """One pydantic error as ``field.path: reason``."""
+    loc = tuple(x for x in error["loc"] if not (isinstance(x, str) and x.startswith("function-after")))
+    if error["type"] == "extra_forbidden":
+        key, parent = (str(loc[-1]), loc[:-1]) if loc else ("?", ())
+        where = f"{_format_loc(parent)}: " if parent else ""
+        return f"{where}unknown field '{key}'{did_you_mean(key, _fields_at(parent))}"
+    msg = str(error["msg"]).removeprefix("Value error, ")
+    value = error.get("input")
+    if isinstance(value, (bool, int, float, str)) and error["type"] not in ("value_error", "assertion_error") \
+            and len(repr(value)) <= 40:
+        msg = f"{msg}, got {value!r}"
+    return f"{_format_loc(loc)}: {msg}"
+
+
 def parse_scenario(data: object, source: str) -> Scenario:
-    """Validate a scenario mapping; every problem becomes one ScenarioError line naming ``source``."""
+    """Validate a scenario mapping; every problem becomes one line of a ScenarioError naming ``source``."""
     if not isinstance(data, dict):
         raise ScenarioError(f"{source}: the file must hold a mapping of scenario fields, got {type(data).__name__}")
     try:
         scenario = Scenario.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = tuple(x for x in err["loc"] if not (isinstance(x, str) and x.startswith("function-after")))
-        msg = str(err["msg"]).removeprefix("Value error, ")
-        more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
-        raise ScenarioError(f"{source}: {_format_loc(loc)}: {msg}{more}") from None
+        raise ScenarioError("\n".join(f"{source}: {_describe(err)}" for err in exc.errors())) from None
     try:
         profile = scenario.profile()
     except LaenetError as exc:
-        raise ScenarioError(f"{source}: vlm.profile: {exc}") from None
-    _check_accuracy(scenario, profile, source)
+        raise ScenarioError("\n".join(f"{source}: vlm.profile: {line}" for line in str(exc).splitlines())) from None
+    problems = [*_users_outside(scenario), *_unreachable_accuracy(scenario, profile)]
+    if problems:
+        raise ScenarioError("\n".join(f"{source}: {problem}" for problem in problems))
     return scenario
 
 
-def _check_accuracy(scenario: Scenario, profile: VLMProfile, source: str) -> None:
+def _user_paths(scenario: Scenario) -> list[tuple[str, User]]:
+    """Every fixed user with its field path (``users[i]`` or ``batches[b][i]``)."""
+    if scenario.users is not None:
+        return [(f"users[{i}]", user) for i, user in enumerate(scenario.users)]
+    return [(f"batches[{b}][{i}]", user) for b, users in enumerate(scenario.batches or ()) for i, user in
+            enumerate(users)]
+
+
+def _users_outside(scenario: Scenario) -> list[str]:
+    """Users outside the area, or not between the ground and the UAV's lowest altitude."""
+    h_min = scenario.uav.altitude[0]
+    problems = []
+    for where, user in _user_paths(scenario):
+        x, y, z = user.position
+        if not scenario.area.contains(x, y):
+            problems.append(f"{where}.position: ({x:g}, {y:g}) is outside the area x {list(scenario.area.x)}, "
+                            f"y {list(scenario.area.y)}")
+        if not 0 <= z < h_min:
+            problems.append(f"{where}.position: height {z:g} m must be >= 0 and below the UAV's lowest altitude "
+                            f"{h_min:g} m")
+    return problems
+
+
+def _unreachable_accuracy(scenario: Scenario, profile: VLMProfile) -> list[str]:
     best = float(profile.accuracy.max())
-    for b, users in enumerate(scenario.fixed_user_sets):
-        for i, user in enumerate(users):
-            if user.min_accuracy > best + 1e-12:
-                where = f"users[{i}]" if scenario.users is not None else f"batches[{b}][{i}]"
-                raise ScenarioError(
-                    f"{source}: {where}.min_accuracy: {user.min_accuracy} is not reached by any resolution "
-                    f"(best accuracy of profile '{scenario.vlm.profile}' is {best:.4f})"
-                )
+    problems = [f"{where}.min_accuracy: {user.min_accuracy} is not reached by any resolution (best accuracy of "
+                f"profile '{scenario.vlm.profile}' is {best:.4f})"
+                for where, user in _user_paths(scenario) if user.min_accuracy > best + 1e-12]
     if scenario.layout == "random" and max(HIGH_DEMAND["min_accuracy"], LOW_DEMAND["min_accuracy"]) > best:
-        raise ScenarioError(f"{source}: vlm.profile: random layouts need accuracy 0.67, profile reaches {best:.4f}")
+        problems.append(f"vlm.profile: random layouts need accuracy 0.67, profile reaches {best:.4f}")
+    return problems
 
 
 def load_scenario(spec: str | Path) -> Scenario:
     """Load and validate a scenario file (a path or a built-in name such as ``dist-i``)."""
     path = resolve_scenario_path(spec)
     try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ScenarioError(f"{spec}: cannot read file ({exc.strerror})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}" if mark is not None else "file"
-        problem = getattr(exc, "problem", None) or "malformed YAML"
-        raise ScenarioError(f"{spec}: {where}: malformed YAML ({problem})") from None
+        data = parse_yaml(read_text_file(path, str(spec)), str(spec))
+    except ScenarioError:
+        raise
+    except LaenetError as exc:
+        raise ScenarioError(str(exc)) from None
     if isinstance(data, dict) and isinstance(data.get("vlm"), dict):
         profile = data["vlm"].get("profile")
         if isinstance(profile, str) and profile.endswith((".yaml", ".yml", ".csv")):
             data["vlm"] = {**data["vlm"], "profile": str((path.parent / profile).resolve())}
     return parse_scenario(data, str(spec))
-
-

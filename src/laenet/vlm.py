@@ -9,13 +9,15 @@ accuracy, tokens_per_s, payload_bytes`` and need not be monotone.
 from __future__ import annotations
 
 import csv
+import io
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from laenet.errors import LaenetError
+from laenet.errors import LaenetError, did_you_mean
+from laenet.files import parse_yaml, read_text_file
 
 BYTES_PER_PIXEL = 3  # raw 24-bit RGB (SPEC §4)
 
@@ -64,13 +66,17 @@ BUILTIN_PROFILES = {
 }
 
 _COLUMNS = ("side", "accuracy", "tokens_per_s", "payload_bytes")
+MAX_RESOLUTIONS = 1000
 
 
 def _rows_from_file(path: Path) -> list[dict[str, object]]:
+    text = read_text_file(path)
     if path.suffix == ".csv":
-        with path.open(newline="") as fh:
-            return list(csv.DictReader(fh))
-    data = yaml.safe_load(path.read_text())
+        try:
+            return list(csv.DictReader(io.StringIO(text)))
+        except csv.Error as exc:
+            raise ValueError(f"malformed CSV ({exc})") from None
+    data = parse_yaml(text, str(path))
     if isinstance(data, dict):
         data = data.get("resolutions")
     if not isinstance(data, list):
@@ -78,30 +84,41 @@ def _rows_from_file(path: Path) -> list[dict[str, object]]:
     return data
 
 
+def _row_problems(i: int, row: object) -> list[str]:
+    """What is wrong with row ``i`` of a table, one entry per problem."""
+    if not isinstance(row, dict):
+        return [f"row {i} is not a mapping"]
+    problems = [f"row {i} lacks {c}" for c in _COLUMNS if c not in row]
+    problems += [f"row {i}: unknown column '{c}'{did_you_mean(str(c), _COLUMNS)}"
+                 for c in row if c not in _COLUMNS]
+    for c in _COLUMNS:
+        if c not in row:
+            continue
+        try:
+            value = float(row[c])  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            problems.append(f"row {i}: {c} = {row[c]!r} is not a number")
+            continue
+        if not math.isfinite(value):
+            problems.append(f"row {i}: {c} = {row[c]!r} is not a finite number")
+        elif c == "accuracy" and not 0 <= value <= 1:
+            problems.append(f"row {i}: accuracy = {value:g} must lie in [0, 1]")
+        elif c != "accuracy" and value <= 0:
+            problems.append(f"row {i}: {c} = {value:g} must be positive")
+    return problems
+
+
 def profile_from_rows(rows: list[dict[str, object]], name: str) -> VLMProfile:
-    """Build a profile from rows with the keys ``side, accuracy, tokens_per_s, payload_bytes``."""
+    """Build a profile from rows with the keys ``side, accuracy, tokens_per_s, payload_bytes``; a ValueError
+    lists every problem, one per line."""
     if not rows:
         raise ValueError("the table has no rows")
-    table: dict[str, list[float]] = {c: [] for c in _COLUMNS}
-    for i, row in enumerate(rows):
-        if not isinstance(row, dict):
-            raise ValueError(f"row {i} is not a mapping")
-        missing = [c for c in _COLUMNS if c not in row]
-        if missing:
-            raise ValueError(f"row {i} lacks {', '.join(missing)}")
-        unknown = sorted(set(row) - set(_COLUMNS))
-        if unknown:
-            raise ValueError(f"row {i} has unknown column(s) {', '.join(unknown)}")
-        for c in _COLUMNS:
-            try:
-                table[c].append(float(row[c]))  # type: ignore[arg-type]
-            except (TypeError, ValueError):
-                raise ValueError(f"row {i}: {c} = {row[c]!r} is not a number") from None
-    arr = {c: np.array(v) for c, v in table.items()}
-    if np.any(arr["side"] <= 0) or np.any(arr["tokens_per_s"] <= 0) or np.any(arr["payload_bytes"] <= 0):
-        raise ValueError("side, tokens_per_s and payload_bytes must be positive")
-    if np.any((arr["accuracy"] < 0) | (arr["accuracy"] > 1)):
-        raise ValueError("accuracy must lie in [0, 1]")
+    if len(rows) > MAX_RESOLUTIONS:
+        raise ValueError(f"the table has {len(rows)} rows, at most {MAX_RESOLUTIONS} are supported")
+    problems = [problem for i, row in enumerate(rows) for problem in _row_problems(i, row)]
+    if problems:
+        raise ValueError("\n".join(problems))
+    arr = {c: np.array([float(row[c]) for row in rows]) for c in _COLUMNS}  # type: ignore[arg-type]
     if len(set(arr["side"].tolist())) != len(arr["side"]):
         raise ValueError("each side may appear only once")
     order = np.argsort(arr["side"])
@@ -111,14 +128,15 @@ def profile_from_rows(rows: list[dict[str, object]], name: str) -> VLMProfile:
 def load_profile(spec: str) -> VLMProfile:
     """A built-in profile by name or a user table from a YAML/CSV file.
 
-    Raises :class:`laenet.scenario.LaenetError` with the reason when the table cannot be used.
+    Raises :class:`laenet.errors.LaenetError` with the reasons (one line each) when the table cannot be used.
     """
     if spec in BUILTIN_PROFILES:
         return BUILTIN_PROFILES[spec]
     path = Path(spec)
     if not path.is_file():
-        raise LaenetError(f"'{spec}' is neither a built-in profile ({', '.join(BUILTIN_PROFILES)}) nor a file")
+        raise LaenetError(f"'{spec}' is neither a built-in profile ({', '.join(BUILTIN_PROFILES)}) nor a file"
+                          f"{did_you_mean(spec, BUILTIN_PROFILES)}")
     try:
         return profile_from_rows(_rows_from_file(path), name=path.stem)
-    except (ValueError, yaml.YAMLError, csv.Error) as exc:
-        raise LaenetError(f"{path}: {exc}") from None
+    except ValueError as exc:
+        raise LaenetError("\n".join(f"{path}: {line}" for line in str(exc).splitlines())) from None

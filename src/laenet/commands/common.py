@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from typing import Any
 
+from laenet import seeds
 from laenet.errors import LaenetError
 from laenet.scenario import Scenario, load_scenario
 
@@ -20,20 +22,58 @@ def add_scenario_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", help="scenario YAML file or built-in name (dist-i, dist-ii, multi-batch, random)")
 
 
+class Bounded:
+    """An argparse ``type``: a whole or real number within limits (finite), the limits in :meth:`__str__`."""
+
+    def __init__(self, kind: type, low: float, high: float = math.inf, low_open: bool = False) -> None:
+        self.kind, self.low, self.high, self.low_open = kind, low, high, low_open
+        self.__name__ = "whole number" if kind is int else "number"
+
+    def __call__(self, text: str) -> Any:
+        try:
+            value = self.kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {self.__name__}, got '{text}'") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be a finite number, got '{text}'")
+        if value < self.low or (self.low_open and value == self.low) or value > self.high:
+            raise argparse.ArgumentTypeError(f"must be {self}, got {text}")
+        return value
+
+    def __str__(self) -> str:
+        low = f"{'>' if self.low_open else '>='} {self.low:g}" if self.kind is float else f"{self.low}"
+        if self.high == math.inf:
+            return low if self.kind is float else f">= {self.low}"
+        return f"{self.low} to {self.high}" if self.kind is int else f"{low} and <= {self.high:g}"
+
+
+MAX_EPISODES = 100_000
+MAX_ENVS = 16_384
+MAX_STEPS = 2**28
+MAX_COUNT = 1_000_000
+
+positive_int = Bounded(int, 1, MAX_COUNT)
+episodes_int = Bounded(int, 1, MAX_EPISODES)
+envs_int = Bounded(int, 1, MAX_ENVS)
+steps_int = Bounded(int, 1, MAX_STEPS)
+retries_int = Bounded(int, 0, 100)
+threads_int = Bounded(int, 1, 1024)
+workers_int = Bounded(int, 1, 1024)
+episode_seed = Bounded(int, seeds.EPISODE_SEED_MIN, seeds.EPISODE_SEED_MAX)
+training_seed = Bounded(int, seeds.TRAINING_SEED_MIN, seeds.TRAINING_SEED_MAX)
+non_negative_float = Bounded(float, 0.0)
+positive_float = Bounded(float, 0.0, low_open=True)
+seconds_float = Bounded(float, 0.0, 1e7, low_open=True)
+temperature_float = Bounded(float, 0.0, 2.0)
+
+
 def add_override_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--zeta", type=float, default=None, help="weight of the sum of powers (overrides the file)")
-    parser.add_argument("--bandwidth-hz", type=float, default=None, help="bandwidth of every user, Hz")
-    parser.add_argument("--max-power-w", type=float, default=None, help="maximum transmit power of every user, W")
-
-
-def positive_int(value: str) -> int:
-    try:
-        number = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got '{value}'") from None
-    if number < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {number}")
-    return number
+    parser.add_argument("--zeta", type=non_negative_float, default=None,
+                        help=f"weight of the sum of powers ({non_negative_float}; overrides the file)")
+    parser.add_argument("--bandwidth-hz", type=positive_float, default=None,
+                        help=f"bandwidth of every user, Hz ({positive_float})")
+    parser.add_argument("--max-power-w", type=positive_float, default=None,
+                        help=f"maximum transmit power of every user, W ({positive_float})")
 
 
 def scenario_with_overrides(path: str, zeta: float | None = None, bandwidth_hz: float | None = None,
@@ -57,4 +97,30 @@ def scenario_with_overrides(path: str, zeta: float | None = None, bandwidth_hz: 
         scenario = scenario.with_users(**user_fields)
     if fading is not None:
         scenario = scenario.with_updates(channel={**scenario.channel.model_dump(), "fading": fading})
+    warn_if_unservable(scenario, path)
     return scenario
+
+
+def unservable_users(scenario: Scenario) -> list[tuple[str, float]]:
+    """The fixed users whose latency at full power from the UAV start (ARPO's resolutions, no fading) exceeds
+    the horizon ``alpha T``, with that latency: ``("user 2", 61.2)`` or ``("batch 1 user 0", ...)``."""
+    from laenet.arpo import ResourceProblem, arpo
+
+    horizon_s = scenario.slot_s * scenario.horizon_slots
+    sets = scenario.fixed_user_sets
+    late = []
+    for b, users in enumerate(sets):
+        latency = arpo(ResourceProblem.from_scenario(scenario, users=users), 0.0).latency_s
+        prefix = f"batch {b} " if len(sets) > 1 else ""
+        late += [(f"{prefix}user {n}", float(t)) for n, t in enumerate(latency) if t > horizon_s]
+    return late
+
+
+def warn_if_unservable(scenario: Scenario, source: str) -> None:
+    """One warning line on stderr (not an error) when :func:`unservable_users` finds users."""
+    late = unservable_users(scenario)
+    if late:
+        names = ", ".join(f"{name} ({t:.1f} s)" for name, t in late)
+        sys.stderr.write(f"laenet: warning: {source}: {names} cannot be served within the horizon "
+                         f"({scenario.horizon_slots} slots x {scenario.slot_s:g} s) at full power from the UAV "
+                         "start; they finish only if the UAV flies towards them\n")

@@ -8,7 +8,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from laenet.commands.common import add_scenario_argument, emit_json, positive_int
+from laenet.commands.common import (
+    add_scenario_argument,
+    emit_json,
+    envs_int,
+    episodes_int,
+    positive_int,
+    retries_int,
+    seconds_float,
+    steps_int,
+    temperature_float,
+    training_seed,
+    workers_int,
+)
 from laenet.errors import LaenetError
 
 BASE_URL_ENV = "OPENAI_BASE_URL"
@@ -33,36 +45,40 @@ def register(sub: argparse._SubParsersAction) -> None:
     llm.add_argument("--model", default=None, help="model name the endpoint serves, e.g. qwen2.5-coder:7b")
     llm.add_argument("--api-key-env", default="OPENAI_API_KEY",
                      help="environment variable holding the API key (default OPENAI_API_KEY; local servers need none)")
-    llm.add_argument("--temperature", type=float, default=1.0, help="sampling temperature (default 1.0)")
-    llm.add_argument("--llm-retries", type=int, default=4,
-                     help="retries of a failed request, with exponential backoff (default 4)")
+    llm.add_argument("--temperature", type=temperature_float, default=1.0,
+                     help=f"sampling temperature ({temperature_float}, default 1.0)")
+    llm.add_argument("--llm-retries", type=retries_int, default=4,
+                     help=f"retries of a failed request, with exponential backoff ({retries_int}, default 4)")
     llm.add_argument("--insights", default=None,
                      help="human insights for the refinement prompts: a text, or a file holding it")
     llm.add_argument("--prompts-dir", default=None,
                      help="folder with replacements for role.txt, task.txt, requirements.txt, refinement.txt, "
                           "repair.txt")
     loop = p.add_argument_group("loop")
-    loop.add_argument("--candidates", type=positive_int, default=4, help="K, candidates per round (default 4)")
-    loop.add_argument("--rounds", type=positive_int, default=2, help="I, rounds (default 2)")
-    loop.add_argument("--retries", type=int, default=1,
-                      help="re-asks of a rejected candidate with the reason, per candidate (default 1)")
+    loop.add_argument("--candidates", type=positive_int, default=4,
+                      help=f"K, candidates per round ({positive_int}, default 4)")
+    loop.add_argument("--rounds", type=positive_int, default=2, help=f"I, rounds ({positive_int}, default 2)")
+    loop.add_argument("--retries", type=retries_int, default=1,
+                      help=f"re-asks of a rejected candidate with the reason, per candidate ({retries_int}, default 1)")
     loop.add_argument("--finalists", type=positive_int, default=2,
-                      help="best candidates retrained on every final seed (default 2)")
+                      help=f"best candidates retrained on every final seed ({positive_int}, default 2)")
     loop.add_argument("--final-seeds", type=positive_int, default=3,
-                      help="training seeds of the final selection (default 3)")
-    loop.add_argument("--seed", type=int, default=0, help="training seed of the rounds, first final seed (default 0)")
-    loop.add_argument("--check-timeout", type=float, default=2.0,
-                      help="seconds a candidate may run on the sample contexts of the sandbox check (default 2)")
+                      help=f"training seeds of the final selection ({positive_int}, default 3)")
+    loop.add_argument("--seed", type=training_seed, default=0,
+                      help=f"training seed of the rounds, first final seed ({training_seed}, default 0)")
+    loop.add_argument("--check-timeout", type=seconds_float, default=2.0,
+                      help="seconds a candidate may run on the sample contexts of the sandbox check "
+                           f"({seconds_float}, default 2)")
     ev = p.add_argument_group("evaluation of a candidate")
-    ev.add_argument("--train-steps", type=positive_int, default=16_384,
-                    help="PPO environment steps per training (default 16384)")
-    ev.add_argument("--envs", type=positive_int, default=32, help="parallel episodes of PPO (default 32)")
-    ev.add_argument("--eval-episodes", type=positive_int, default=100,
-                    help="held-out episodes that score a policy (default 100)")
-    ev.add_argument("--train-timeout", type=float, default=1800.0,
-                    help="seconds one training may take before it counts as failed (default 1800)")
-    ev.add_argument("--workers", type=positive_int, default=None,
-                    help="trainings at a time on this machine (default: number of CPUs)")
+    ev.add_argument("--train-steps", type=steps_int, default=16_384,
+                    help=f"PPO environment steps per training ({steps_int}, default 16384)")
+    ev.add_argument("--envs", type=envs_int, default=32, help=f"parallel episodes of PPO ({envs_int}, default 32)")
+    ev.add_argument("--eval-episodes", type=episodes_int, default=100,
+                    help=f"held-out episodes that score a policy ({episodes_int}, default 100)")
+    ev.add_argument("--train-timeout", type=seconds_float, default=1800.0,
+                    help=f"seconds one training may take before it counts as failed ({seconds_float}, default 1800)")
+    ev.add_argument("--workers", type=workers_int, default=None,
+                    help=f"trainings at a time on this machine ({workers_int}, default: number of CPUs)")
     ev.add_argument("--ray-address", default=None,
                     help="train on the Ray cluster at this address ('local' starts one; default $RAY_ADDRESS)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped")
@@ -99,8 +115,6 @@ def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path) -> Any
         raise LaenetError(f"--designer llm needs an endpoint: --base-url URL (or ${BASE_URL_ENV})")
     if not args.model:
         raise LaenetError("--designer llm needs --model (the name the endpoint serves, e.g. qwen2.5-coder:7b)")
-    if args.llm_retries < 0:
-        raise LaenetError(f"--llm-retries must be >= 0, got {args.llm_retries}")
     config = LLMConfig(base_url=base_url, model=args.model, api_key_env=args.api_key_env,
                        temperature=args.temperature, max_retries=args.llm_retries, cache_dir=out_dir / LLM_CACHE_DIR)
     return LLMDesigner(LLMClient(config), scenario, load_prompts(args.prompts_dir),

@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from laenet.commands.common import add_scenario_argument, emit_json, positive_int, scenario_with_overrides
+from laenet.commands.common import (
+    add_scenario_argument,
+    emit_json,
+    episode_seed,
+    episodes_int,
+    scenario_with_overrides,
+)
 from laenet.errors import LaenetError
 
 PROGRESS_FROM_EPISODES = 500
@@ -17,8 +23,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "sum of powers and the unfinished users, on episodes with seeds seed..seed+N-1.")
     add_scenario_argument(p)
     p.add_argument("--policy", required=True, help="rp, gh, hover, offline, or a training run directory")
-    p.add_argument("--episodes", type=positive_int, default=200, help="number of episodes (default 200)")
-    p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
+    p.add_argument("--episodes", type=episodes_int, default=200,
+                   help=f"number of episodes ({episodes_int}, default 200)")
+    p.add_argument("--seed", type=episode_seed, default=0, help=f"seed of episode 0 ({episode_seed}, default 0)")
     p.add_argument("--fading", choices=("rayleigh", "rician", "none"), default=None, help="override the fading")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device of the environment")
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
@@ -28,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> None:
+    scenario = scenario_with_overrides(args.scenario, fading=args.fading)
     from laenet.evaluate import evaluate_policy
     from laenet.policies import make_policy
 
@@ -38,7 +46,6 @@ def run(args: argparse.Namespace) -> None:
             raise LaenetError("--device cuda: no CUDA device is available to torch")
     if args.plot is not None and not args.plot.resolve().parent.is_dir():
         raise LaenetError(f"--plot {args.plot}: the folder {args.plot.resolve().parent} does not exist")
-    scenario = scenario_with_overrides(args.scenario, fading=args.fading)
     policy = make_policy(args.policy, scenario)
     result = evaluate_policy(scenario, policy, episodes=args.episodes, seed=args.seed, device=args.device,
                              progress=not args.as_json and args.episodes >= PROGRESS_FROM_EPISODES)

@@ -10,6 +10,8 @@ from laenet.commands.common import (
     add_override_arguments,
     add_scenario_argument,
     emit_json,
+    episode_seed,
+    episodes_int,
     positive_int,
     scenario_with_overrides,
 )
@@ -27,11 +29,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_override_arguments(p)
     p.add_argument("--fading", choices=("rayleigh", "rician", "none"), default=None,
                    help="fading model (overrides the file)")
-    p.add_argument("--episodes", type=positive_int, default=100, help="evaluation episodes (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the first evaluation episode (default 0)")
-    p.add_argument("--layout-seed", type=int, default=None, metavar="K",
-                   help="for 'layout: random': plan for the users of episode seed K, kept fixed in every episode")
-    p.add_argument("--iterations", type=positive_int, default=None, help="Adam steps per start (default 300)")
+    p.add_argument("--episodes", type=episodes_int, default=100,
+                   help=f"evaluation episodes ({episodes_int}, default 100)")
+    p.add_argument("--seed", type=episode_seed, default=0,
+                   help=f"seed of the first evaluation episode ({episode_seed}, default 0)")
+    p.add_argument("--layout-seed", type=episode_seed, default=None, metavar="K",
+                   help="for 'layout: random': plan for the users of episode seed K, kept fixed in every episode "
+                        f"({episode_seed})")
+    p.add_argument("--iterations", type=positive_int, default=None,
+                   help=f"Adam steps per start ({positive_int}, default 300)")
     p.add_argument("--compare", action="store_true",
                    help="also evaluate rp, gh, hover (and --policy-dir runs) on the same episodes")
     p.add_argument("--policy-dir", action="append", default=[], metavar="RUN_DIR",
@@ -42,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> None:
+    scenario = scenario_with_overrides(args.scenario, zeta=args.zeta, bandwidth_hz=args.bandwidth_hz,
+                                       max_power_w=args.max_power_w, fading=args.fading)
     import numpy as np
 
     from laenet.errors import LaenetError
@@ -56,8 +64,6 @@ def run(args: argparse.Namespace) -> None:
     )
     from laenet.policies import make_policy
 
-    scenario = scenario_with_overrides(args.scenario, zeta=args.zeta, bandwidth_hz=args.bandwidth_hz,
-                                       max_power_w=args.max_power_w, fading=args.fading)
     if args.layout_seed is not None:
         if scenario.layout != "random":
             raise LaenetError(f"--layout-seed applies to 'layout: random' scenarios only; {scenario.name} has a "

@@ -8,7 +8,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from laenet.commands.common import emit_json, positive_int
+from laenet.commands.common import emit_json, positive_int, workers_int
 from laenet.experiments import EXPERIMENTS
 
 
@@ -27,9 +27,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                       help="how much work: tiny (for tests: seconds, meaningless numbers), quick, full (default)")
     p.add_argument("--only", nargs="+", choices=EXPERIMENTS, metavar="NAME",
                    help=f"run only these experiments ({', '.join(EXPERIMENTS)})")
-    p.add_argument("--seeds", type=positive_int, default=None, help="training seeds (default: 2 quick, 5 full)")
-    p.add_argument("--workers", type=positive_int, default=None,
-                   help="local worker processes (default: all cores; 1 runs everything in this process)")
+    p.add_argument("--seeds", type=positive_int, default=None,
+                   help=f"training seeds ({positive_int}, default: 2 quick, 5 full)")
+    p.add_argument("--workers", type=workers_int, default=None,
+                   help=f"local worker processes ({workers_int}, default: all cores; 1 runs everything in this "
+                        "process)")
     p.add_argument("--ray-address", default=None,
                    help="run on a Ray cluster (e.g. 'auto' or ray://HOST:10001); needs pip install 'laenet[ray]'")
     p.add_argument("--llara-reward", default="risk_aware",

@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from laenet.commands.common import add_override_arguments, add_scenario_argument, emit_json, scenario_with_overrides
+from laenet.commands.common import (
+    add_override_arguments,
+    add_scenario_argument,
+    emit_json,
+    episode_seed,
+    scenario_with_overrides,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -14,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_scenario_argument(p)
     add_override_arguments(p)
     p.add_argument("--exact", action="store_true", help="enumerate resolution vectors (certifies ARPO)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the user layout for 'layout: random'")
+    p.add_argument("--seed", type=episode_seed, default=0,
+                   help=f"seed of the user layout for 'layout: random' ({episode_seed}, default 0)")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -33,13 +40,13 @@ def allocation_json(alloc: Any) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> None:
+    sc = scenario_with_overrides(args.scenario, zeta=args.zeta, bandwidth_hz=args.bandwidth_hz,
+                                 max_power_w=args.max_power_w)
     from rich.console import Console
     from rich.table import Table
 
     from laenet.arpo import ResourceProblem, arpo, exact_solve
 
-    sc = scenario_with_overrides(args.scenario, zeta=args.zeta, bandwidth_hz=args.bandwidth_hz,
-                                 max_power_w=args.max_power_w)
     user_sets = sc.fixed_user_sets or [sc.episode_users(args.seed)]
     solver = exact_solve if args.exact else arpo
     results = [solver(ResourceProblem.from_scenario(sc, users=users), sc.objective.zeta) for users in user_sets]

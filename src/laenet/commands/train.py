@@ -8,7 +8,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from laenet.commands.common import add_scenario_argument, emit_json, positive_int
+from laenet.commands.common import (
+    add_scenario_argument,
+    emit_json,
+    envs_int,
+    positive_int,
+    steps_int,
+    threads_int,
+    training_seed,
+)
 from laenet.errors import LaenetError
 
 TRAINING_OPTIONS = {"steps": "total_steps", "envs": "num_envs", "seed": "seed", "device": "device",
@@ -23,13 +31,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_scenario_argument(p)
     p.add_argument("--reward", default=None,
                    help="bottleneck (ARPO-PPO), risk_aware (eq. 35, ARPO-LLaRA) or FILE.py:FUNC")
-    p.add_argument("--steps", type=positive_int, default=None, help="environment steps in total (default 200000)")
-    p.add_argument("--envs", type=positive_int, default=None, help="parallel episodes (default 64)")
-    p.add_argument("--seed", type=int, default=None, help="seed of the networks, noise and training episodes")
+    p.add_argument("--steps", type=steps_int, default=None,
+                   help=f"environment steps in total ({steps_int}, default 200000)")
+    p.add_argument("--envs", type=envs_int, default=None, help=f"parallel episodes ({envs_int}, default 64)")
+    p.add_argument("--seed", type=training_seed, default=None,
+                   help=f"seed of the networks, noise and training episodes ({training_seed}, default 0; training "
+                        "episodes never coincide with evaluation episodes, docs/model.md#seeds)")
     p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
     p.add_argument("--eval-every", type=positive_int, default=None,
-                   help="iterations between deterministic evaluations (default 10)")
-    p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
+                   help=f"iterations between deterministic evaluations ({positive_int}, default 10)")
+    p.add_argument("--threads", type=threads_int, default=1, help=f"torch CPU threads ({threads_int}, default 1)")
     p.add_argument("--out", required=True, help="run directory (created; must be new or empty)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
