@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from laenet.cli import main
+from laenet.commands.common import MAX_EPISODES
 from laenet.env.core import BatchedUAVEnv
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
@@ -26,6 +27,13 @@ from laenet.ppo import (
 )
 from laenet.rewards import RewardContext, bottleneck_reward, risk_aware_reward, value_at_risk
 from laenet.scenario import load_scenario
+from laenet.seeds import (
+    EPISODE_SEED_MAX,
+    TRAINING_EPISODES_PER_SEED,
+    TRAINING_SEED_MAX,
+    TRAINING_SEED_MIN,
+    training_episode_seed,
+)
 
 TINY = PPOConfig(total_steps=4 * 8 * 16, num_envs=8, num_steps=16, num_minibatches=4, update_epochs=2,
                  eval_every=2, eval_episodes=8, checkpoint_every=1)
@@ -201,6 +209,50 @@ def test_resume_continues_the_same_curve(dist_i, tmp_path: Path) -> None:
               progress=False, resume=True)
 
 
+def interrupted_then_resumed(scenario, config: PPOConfig, run_dir: Path, stop_at: int):
+    """Train until iteration ``stop_at``, interrupt (Ctrl-C), resume from the checkpoint to the end."""
+
+    def stop(row: dict) -> None:
+        if row["iteration"] == stop_at:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(scenario, bottleneck_reward, config, out_dir=run_dir, progress=False, on_iteration=stop)
+    return train(scenario, bottleneck_reward, config, out_dir=run_dir, progress=False, resume=True)
+
+
+@pytest.mark.parametrize("name, zeta", [("dist-i", 200.0), ("random", 0.0), ("random", 200.0),
+                                        ("multi-batch", 0.0), ("multi-batch", 200.0)])
+def test_resume_is_bitwise_on_every_layout(name: str, zeta: float, tmp_path: Path) -> None:
+    # a horizon of 12 slots ends and restarts episodes inside every rollout of 16 slots, so the resets after the
+    # resume write the per-user parameters (random layouts, batches, ARPO powers) that the checkpoint restored
+    scenario = load_scenario(name).with_updates(objective={"zeta": zeta}, horizon_slots=12)
+    config = PPOConfig(**{**TINY.to_dict(), "checkpoint_every": 3})
+    straight = train(scenario, bottleneck_reward, config, progress=False)
+    resumed = interrupted_then_resumed(scenario, config, tmp_path / "run", stop_at=2)
+    assert_same_parameters(straight.policy.actor_mean, resumed.policy.actor_mean)
+    assert torch.equal(straight.policy.obs_rms.mean, resumed.policy.obs_rms.mean)
+    assert curve(straight.history) == curve(resumed.history)
+
+
+def test_env_state_dict_restores_the_views_of_the_per_user_parameters() -> None:
+    scenario = load_scenario("random").with_updates(objective={"zeta": 200.0})
+    env = BatchedUAVEnv(scenario, 4, seed=5)
+    twin = BatchedUAVEnv(scenario, 4, seed=99)
+    for _ in range(7):
+        env.step(torch.ones(4, 3, dtype=env.dtype))
+    twin.load_state_dict(env.state_dict())
+    for name in ("power", "bandwidth", "processing", "downlink"):
+        assert getattr(twin, name).data_ptr() != getattr(env, name).data_ptr()
+        assert getattr(twin, name)._base is twin._per_user  # a view again, updated by automatic resets
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(60):  # several automatic resets (horizon 50) with new random layouts and ARPO powers
+        action = torch.rand(4, 3, generator=generator, dtype=env.dtype) * 2 - 1
+        a, b = env.step(action), twin.step(action)
+        assert torch.equal(a.obs, b.obs) and torch.equal(a.reward, b.reward)
+        assert torch.equal(env.power, twin.power) and torch.equal(env.users, twin.users)
+
+
 def test_trained_policy_is_a_policy_for_the_evaluator(dist_i, tmp_path: Path) -> None:
     train(dist_i, bottleneck_reward, TINY, out_dir=tmp_path, progress=False)
     policy = make_policy(str(tmp_path), dist_i)
@@ -286,6 +338,63 @@ def test_cli_train_resume_and_interrupt(tmp_path: Path, capsys: pytest.CaptureFi
     config = json.loads((run_dir / "config.json").read_text())
     assert config["reward"] == "risk_aware" and config["ppo"]["num_envs"] == 8
     assert load_policy(run_dir).name == "llara"
+
+
+class Killed(BaseException):
+    """A kill -9: no handler runs, nothing more is written."""
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_afresh(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    run_dir = tmp_path / "run"
+    args = ["train", "dist-i", "--reward", "bottleneck", "--steps", "1024", "--envs", "8", "--out", str(run_dir),
+            "--quiet"]
+    original = PPOTrainer.run_iteration
+
+    def killed(self: PPOTrainer) -> dict:
+        raise Killed
+
+    monkeypatch.setattr(PPOTrainer, "run_iteration", killed)
+    with pytest.raises(Killed):
+        main(args)
+    assert (run_dir / "config.json").is_file() and not (run_dir / CHECKPOINT_FILE).exists()
+    monkeypatch.setattr(PPOTrainer, "run_iteration", original)
+    code, _, err = run_cli(args, capsys)
+    assert code == 0
+    assert err.count("\n") == 1 and "stopped before its first checkpoint; starting afresh" in err
+    assert load_policy(run_dir).name == "ppo"
+    code, _, err = run_cli(args, capsys)  # a finished run is kept ...
+    assert code == 2 and "not empty" in err and "--overwrite" in err
+    code, _, err = run_cli([*args, "--overwrite"], capsys)  # ... unless asked
+    assert code == 0 and "(--overwrite); starting afresh" in err
+    (run_dir / "notes.txt").write_text("mine")  # a folder with files of the user's is never emptied
+    code, _, err = run_cli([*args, "--overwrite"], capsys)
+    assert code == 2 and "not empty" in err and (run_dir / "notes.txt").exists()
+
+
+def test_the_first_checkpoint_follows_the_first_iteration(dist_i, tmp_path: Path) -> None:
+    config = PPOConfig(**{**TINY.to_dict(), "checkpoint_every": 10})
+
+    def kill_in_second(row: dict) -> None:
+        if row["iteration"] == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(dist_i, bottleneck_reward, config, out_dir=tmp_path, progress=False, on_iteration=kill_in_second)
+    assert torch.load(tmp_path / CHECKPOINT_FILE, weights_only=True)["iteration"] == 1
+
+
+def test_training_never_plays_an_evaluation_episode() -> None:
+    # the lowest training episode seed of any run is above every seed an evaluation can name plus its episodes
+    lowest = training_episode_seed(TRAINING_SEED_MIN)
+    assert lowest == 2**62 > EPISODE_SEED_MAX + MAX_EPISODES
+    assert training_episode_seed(-1) + TRAINING_EPISODES_PER_SEED == training_episode_seed(0)
+    highest = training_episode_seed(TRAINING_SEED_MAX) + TRAINING_EPISODES_PER_SEED - 1
+    assert highest < 2**63  # int64 episode seeds
+    trainer = PPOTrainer(load_scenario("dist-i"), bottleneck_reward, PPOConfig(**{**TINY.to_dict(), "seed": -1}))
+    assert int(trainer.env.seed.min()) == training_episode_seed(-1) >= 2**62
+    with pytest.raises(LaenetError, match="PPO seed must lie in"):
+        PPOConfig(seed=2**31)
 
 
 def test_cli_resume_needs_a_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

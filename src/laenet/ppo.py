@@ -21,6 +21,8 @@ import importlib.util
 import io
 import json
 import math
+import shutil
+import sys
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, fields
@@ -33,6 +35,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch import nn
 from torch.distributions import Normal
 
+from laenet import seeds
 from laenet.env.core import BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
@@ -45,8 +48,8 @@ CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.json"
 POLICY_FORMAT = "laenet-ppo-policy/1"
-CHECKPOINT_FORMAT = "laenet-ppo-checkpoint/1"
-TRAIN_SEED_OFFSET = 1 << 32  # training episodes never share a seed with evaluation episodes (small seeds)
+CHECKPOINT_FORMAT = "laenet-ppo-checkpoint/2"  # /2: the environment's own state_dict
+RUN_FILES = (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, POLICY_FILE, "tensorboard")
 POLICY_NAMES = {"bottleneck": "ppo", "risk_aware": "llara"}
 
 
@@ -96,6 +99,9 @@ class PPOConfig:
             raise LaenetError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
         if self.learning_rate <= 0:
             raise LaenetError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if not seeds.TRAINING_SEED_MIN <= self.seed <= seeds.TRAINING_SEED_MAX:
+            raise LaenetError(f"PPO seed must lie in [{seeds.TRAINING_SEED_MIN}, {seeds.TRAINING_SEED_MAX}], "
+                              f"got {self.seed}")
 
     @property
     def batch_size(self) -> int:
@@ -404,7 +410,7 @@ class PPOTrainer:
         self.config = config
         self.device = torch.device(config.device)
         self.name = policy_name(reward_fn, label)
-        self.env = BatchedUAVEnv(scenario, config.num_envs, seed=(config.seed + 1) * TRAIN_SEED_OFFSET,
+        self.env = BatchedUAVEnv(scenario, config.num_envs, seed=seeds.training_episode_seed(config.seed),
                                  device=self.device, reward_fn=checked_reward(reward_fn, self.name))
         self.agent = Agent(self.env.obs_dim, self.env.act_dim, config.hidden, config.init_log_std,
                            config.seed).to(self.device)
@@ -552,14 +558,13 @@ class PPOTrainer:
     # ------------------------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue bitwise where this iteration ended (tensors cloned)."""
-        env_state = {k: v.clone() for k, v in vars(self.env).items() if isinstance(v, torch.Tensor)}
         return {
             "format": CHECKPOINT_FORMAT, "config": self.config.to_dict(), "iteration": self.iteration,
             "global_step": self.global_step, "agent": copy.deepcopy(self.agent.state_dict()),
             "optimizer": copy.deepcopy(self.optimizer.state_dict()), "generator": self.generator.get_state(),
             "obs_rms": None if self.obs_rms is None else self.obs_rms.state_dict(),
             "reward_scaler": None if self.reward_scaler is None else self.reward_scaler.state_dict(),
-            "env": env_state, "raw_obs": self.raw_obs.clone(),
+            "env": self.env.state_dict(), "raw_obs": self.raw_obs.clone(),
             "episode_sums": {k: v.clone() for k, v in self.episode_sums.items()},
         }
 
@@ -575,8 +580,7 @@ class PPOTrainer:
             self.obs_rms.load_state_dict(state["obs_rms"])
         if self.reward_scaler is not None:
             self.reward_scaler.load_state_dict(state["reward_scaler"])
-        for name, value in state["env"].items():
-            setattr(self.env, name, value.to(self.device))
+        self.env.load_state_dict(state["env"])
         self.raw_obs = state["raw_obs"].to(self.device)
         self.episode_sums = {k: v.to(self.device) for k, v in state["episode_sums"].items()}
 
@@ -643,38 +647,66 @@ class _RunWriter:
             self.tensorboard.close()
 
 
+def clear_run_dir(run_dir: Path, overwrite: bool = False) -> bool:
+    """Empty a run directory left by a run stopped before its first checkpoint (with ``overwrite``: by any
+    run), so that a new run can start there; True if files were removed.  A folder holding anything but a
+    run's files is left alone (and :func:`prepare_run_dir` refuses it)."""
+    if not run_dir.is_dir():
+        return False
+    entries = list(run_dir.iterdir())
+    names = {p.name for p in entries}
+    is_run = all(name in RUN_FILES or (name.startswith(".") and name.endswith(".tmp")) for name in names)
+    if not names or not is_run or (not overwrite and names & {CHECKPOINT_FILE, POLICY_FILE}):
+        return False
+    for entry in entries:
+        if entry.is_dir():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
+    return True
+
+
 def prepare_run_dir(run_dir: Path, resume: bool) -> dict[str, Any] | None:
     """Check the run directory; with ``resume``, return its checkpoint."""
     if resume:
         path = run_dir / CHECKPOINT_FILE
         if not path.is_file():
-            raise LaenetError(f"{run_dir}: no checkpoint to resume ({CHECKPOINT_FILE} missing)")
+            raise LaenetError(f"{run_dir}: no checkpoint to resume ({CHECKPOINT_FILE} missing; a run stopped before "
+                              "its first checkpoint starts afresh without --resume)")
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # a truncated or foreign file
             raise LaenetError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
         if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-            raise LaenetError(f"{path}: not a laenet PPO checkpoint")
+            found = state.get("format") if isinstance(state, dict) else None
+            raise LaenetError(f"{path}: not a laenet PPO checkpoint of this version"
+                              + (f" (format {found}, this laenet reads {CHECKPOINT_FORMAT})" if found else ""))
         return state
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
-        raise LaenetError(f"{run_dir} already exists and is not empty (use --resume to continue it, "
-                          "or choose another --out)")
+        raise LaenetError(f"{run_dir} already exists and is not empty (use --resume to continue it, --overwrite "
+                          "to replace a run in it, or choose another --out)")
     return None
 
 
 def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: str | Path | None = None,
           progress: bool = True, resume: bool = False, run_info: Mapping[str, Any] | None = None,
-          on_iteration: Callable[[dict[str, Any]], None] | None = None, label: str = "") -> TrainResult:
+          on_iteration: Callable[[dict[str, Any]], None] | None = None, label: str = "",
+          overwrite: bool = False) -> TrainResult:
     """Train a PPO policy with ``reward_fn`` on ``scenario``.
 
     With ``out_dir`` the run directory receives ``config.json`` (``config`` plus ``run_info``),
-    ``metrics.csv``, ``checkpoint.pt`` every ``checkpoint_every`` iterations and at the end, and the final
-    ``policy.pt``; ``resume`` continues from its checkpoint.  The reward is checked on one step before
+    ``metrics.csv``, ``checkpoint.pt`` after the first iteration, every ``checkpoint_every`` iterations and at
+    the end, and the final ``policy.pt``; ``resume`` continues from its checkpoint.  A run directory left by a
+    run stopped before its first checkpoint (with ``overwrite``: by any run) is emptied first, with a notice
+    on stderr.  The reward is checked on one step before
     anything is written.  On KeyboardInterrupt the last completed iteration is checkpointed and the
     interrupt re-raised.  ``on_iteration`` receives each iteration's metrics row.
     """
     validate_reward(scenario, reward_fn, policy_name(reward_fn, label))
     run_dir = Path(out_dir) if out_dir is not None else None
+    if run_dir is not None and not resume and clear_run_dir(run_dir, overwrite):
+        what = "the previous run (--overwrite)" if overwrite else "a run stopped before its first checkpoint"
+        sys.stderr.write(f"laenet: notice: {run_dir} held {what}; starting afresh\n")
     checkpoint = prepare_run_dir(run_dir, resume) if run_dir is not None else None
     trainer = PPOTrainer(scenario, reward_fn, config, label)
     history: list[dict[str, Any]] = []
@@ -717,7 +749,7 @@ def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: s
                 last = snapshot()
                 if writer is not None:
                     writer.metrics(history)
-                    if trainer.iteration % config.checkpoint_every == 0:
+                    if trainer.iteration % config.checkpoint_every == 0 or trainer.iteration == 1:
                         writer.checkpoint(last)
                 if on_iteration is not None:
                     on_iteration(row)

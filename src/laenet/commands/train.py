@@ -43,6 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=threads_int, default=1, help=f"torch CPU threads ({threads_int}, default 1)")
     p.add_argument("--out", required=True, help="run directory (created; must be new or empty)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run in --out (a run stopped before its first checkpoint is replaced anyway)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=run)
@@ -84,6 +86,8 @@ def run(args: argparse.Namespace) -> None:
     run_dir = Path(args.out)
     given = {field: getattr(args, option) for option, field in TRAINING_OPTIONS.items()
              if getattr(args, option) is not None}
+    if args.resume and args.overwrite:
+        raise LaenetError("--resume continues the run in --out and --overwrite replaces it; give one of them")
     if args.resume:
         saved = saved_run(run_dir)
         config = PPOConfig.from_dict(saved["ppo"])
@@ -109,7 +113,8 @@ def run(args: argparse.Namespace) -> None:
     label = reward_label(reward_spec)
     try:
         result = train(scenario, reward_fn, config, out_dir=run_dir, progress=not args.quiet, resume=args.resume,
-                       run_info={"reward": reward_spec, "scenario_spec": args.scenario}, label=label)
+                       overwrite=args.overwrite, run_info={"reward": reward_spec, "scenario_spec": args.scenario},
+                       label=label)
     except KeyboardInterrupt:
         sys.stderr.write(f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
                          "(continue with --resume)\n")

@@ -199,6 +199,28 @@ class BatchedUAVEnv:
             "obs_resources": torch.stack([resolution.to(self.dtype) / self._j_max, power / max_power], dim=-1),
         }
 
+    # ------------------------------------------------------------------------------------------- state
+    def state_dict(self) -> dict[str, torch.Tensor | int | None]:
+        """The dynamic state (episodes under way, their parameters, the last slot's channel), tensors cloned;
+        with :meth:`load_state_dict` an env built from the same scenario and settings continues bitwise."""
+        state: dict[str, torch.Tensor | int | None] = {"base_seed": self._base_seed}
+        for name in _STATE:
+            value = getattr(self, name)
+            state[name] = None if value is None else value.clone()
+        return state
+
+    def load_state_dict(self, state: dict[str, torch.Tensor | int | None]) -> None:
+        """Restore :meth:`state_dict`; the per-user parameters become views of ``_per_user`` again."""
+        missing = sorted({"base_seed", *_STATE} - set(state))
+        if missing:
+            raise ValueError(f"environment state lacks {', '.join(missing)}")
+        self._base_seed = int(state["base_seed"])  # type: ignore[arg-type]
+        for name in _STATE:
+            value = state[name]
+            setattr(self, name, None if value is None else value.to(self.device).clone())  # type: ignore[union-attr]
+        for i, name in enumerate(_PER_USER):
+            setattr(self, name, self._per_user[i])
+
     # ------------------------------------------------------------------------------------------- reset
     def reset(self, seed: int | None = None) -> torch.Tensor:
         """Start E new episodes; episode i of env i gets seed ``seed + i`` (default: the constructor's seed)."""
@@ -392,6 +414,8 @@ _EPISODE_PARAMETERS = ("users", "payload", "power", "max_power", "bandwidth", "p
                        "obs_resources")
 _PARAMETERS_IN_CONTEXT = ("users", "payload")  # episode parameters that a step's RewardContext refers to
 _PER_USER = ("power", "bandwidth", "processing", "downlink")  # views of one (4, E, N) tensor
+_STATE = ("seed", "batch", *(name for name in _EPISODE_PARAMETERS if name not in _PER_USER), "_per_user", "pos",
+          "t", "backlog", "elapsed", "_users_soa", "dist", "mean_gain", "gain", "trajectory")
 
 
 def random_layout(scenario: Scenario, seeds: torch.Tensor) -> dict[str, np.ndarray]:
