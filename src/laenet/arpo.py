@@ -353,7 +353,7 @@ def generic_power_allocation(payload: np.ndarray, bandwidth: np.ndarray, gain: n
     D_n / B_n) >= 0`` (``c_n = h_n / sigma^2``), which is concave in ``(u, t)``, so the problem stays convex.
     Objective and constraints come with analytic gradients.  ``t`` lies in ``[t_lo, 2 + zeta sum P^max /
     tau_min]`` (``F(tau) >= tau`` and ``F(tau_min) <= tau_min + zeta sum P^max``, so the upper bound is
-    never active; ``t_lo < 1`` keeps ``tau > Gamma_n``).  SLSQP runs from two starts; each answer has its
+    never active; ``t_lo < 1`` keeps ``tau > Gamma_n``).  SLSQP runs from eight starts; each answer has its
     powers lowered to the least power meeting its tau and tau raised to ``max_n T_n(P_n)``, so every
     candidate is feasible and its objective bounds the optimum from above; the best one is returned.
     Raises ``RuntimeError`` when no start ends within 1e-6 (relative) of feasible.  Returns ``(tau, P)``.
@@ -410,11 +410,20 @@ def generic_power_allocation(payload: np.ndarray, bandwidth: np.ndarray, gain: n
     # two starts, each followed by one restart from its answer (a fresh quasi-Newton matrix polishes it),
     # and the best feasible point wins.  Every returned point is feasible, so its objective bounds the
     # optimum from above.
+    # With a large weight (zeta sum P^max >> tau_min) the optimum lies far out in t, where the two starts near
+    # t = 1 can stall; further starts along t, each at the least powers meeting its deadline (feasible),
+    # cover the whole range of t.
+    def least_power_start(t: float) -> np.ndarray:
+        least = sigma2 / gain * np.expm1(LN2 * payload / (bandwidth * (t * tau0 - gamma)))
+        return np.append(np.clip(np.log(least / max_power), -100.0, 0.0), t)
+
+    starts = [np.append(np.full(n, u0), t0) for u0, t0 in ((0.0, 1.01), (-0.1, 1.2))]
+    starts += [least_power_start(t) for t in np.geomspace(2.0, max(t_hi / 2, 4.0), 6)]
     accepted = (0, 4, 8)
     best: tuple[float, np.ndarray] | None = None
     messages = []
-    for u0, t0 in ((0.0, 1.01), (-0.1, 1.2)):
-        result = solve(np.append(np.full(n, u0), t0))
+    for start in starts:
+        result = solve(start)
         if result.status in accepted:
             polished = solve(result.x)
             if polished.status in accepted:

@@ -176,6 +176,9 @@ class Scenario(_Model):
             raise ValueError("'layout: random' needs 'num_users'")
         if not self.area.contains(self.uav.start[0], self.uav.start[1]):
             raise ValueError(f"UAV start {list(self.uav.start[:2])} is outside the area")
+        outside = _users_outside(self)
+        if outside:
+            raise ValueError("\n".join(outside))
         return self
 
     @property
@@ -324,7 +327,7 @@ def _describe(error: Any) -> str:
     if isinstance(value, (bool, int, float, str)) and error["type"] not in ("value_error", "assertion_error") \
             and len(repr(value)) <= 40:
         msg = f"{msg}, got {value!r}"
-    return f"{_format_loc(loc)}: {msg}"
+    return f"{_format_loc(loc)}: {msg}" if loc else msg
 
 
 def parse_scenario(data: object, source: str) -> Scenario:
@@ -334,12 +337,13 @@ def parse_scenario(data: object, source: str) -> Scenario:
     try:
         scenario = Scenario.model_validate(data)
     except ValidationError as exc:
-        raise ScenarioError("\n".join(f"{source}: {_describe(err)}" for err in exc.errors())) from None
+        lines = [line for err in exc.errors() for line in _describe(err).splitlines()]
+        raise ScenarioError("\n".join(f"{source}: {line}" for line in lines)) from None
     try:
         profile = scenario.profile()
     except LaenetError as exc:
         raise ScenarioError("\n".join(f"{source}: vlm.profile: {line}" for line in str(exc).splitlines())) from None
-    problems = [*_users_outside(scenario), *_unreachable_accuracy(scenario, profile)]
+    problems = _unreachable_accuracy(scenario, profile)
     if problems:
         raise ScenarioError("\n".join(f"{source}: {problem}" for problem in problems))
     return scenario

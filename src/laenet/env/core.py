@@ -28,6 +28,7 @@ from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, users_to_ar
 
 ResourceMode = Literal["arpo", "random"]
 FEATURES_PER_USER = 7
+GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/model.md#spaces)
 
 
 @dataclass(frozen=True)
@@ -271,7 +272,8 @@ class BatchedUAVEnv:
                  backlog: torch.Tensor, payload: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """SPEC §7 observation of R episodes from their UAV-user offsets, per user then ``t / T``, float32."""
         rel = offset / self._obs_scale
-        gain_db = (10.0 * torch.log10(gain.clamp_min(1e-30)) - self._gain_ref_db) / 10.0
+        gain_db = ((10.0 * torch.log10(gain.clamp_min(1e-30)) - self._gain_ref_db) / 10.0).clamp(
+            -GAIN_FEATURE_BOUND, GAIN_FEATURE_BOUND)
         per_user = torch.cat([rel, obs_resources.expand(rel.shape[0], -1, -1), gain_db[..., None],
                               (backlog / payload)[..., None]], dim=-1)
         progress = t.to(self.dtype)[:, None] / self.horizon

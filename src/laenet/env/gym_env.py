@@ -7,8 +7,7 @@ episode (``StepOutput.final_obs``) and hands out the core's already started next
 of a batched run with seed ``s - i`` plays first), a plain ``reset()`` the next one, ``s + 1``.
 
 Gymnasium 1.x no longer loads the ``gymnasium.envs`` entry points, so ``laenet/UAVInference-v0`` is
-registered when :mod:`laenet.env` is imported: ``import laenet.env`` first, or name the module in the id,
-``gymnasium.make("laenet.env:laenet/UAVInference-v0")``.
+registered by ``import laenet`` (:func:`laenet.register_envs`, by its entry-point string).
 """
 
 from __future__ import annotations
@@ -21,11 +20,11 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from laenet.env.core import BatchedUAVEnv, ResourceMode, StepOutput
+from laenet import ENV_ID
+from laenet.env.core import FEATURES_PER_USER, GAIN_FEATURE_BOUND, BatchedUAVEnv, ResourceMode, StepOutput
 from laenet.rewards import RewardFn, load_reward
 from laenet.scenario import Scenario, load_scenario
 
-ENV_ID = "laenet/UAVInference-v0"
 SEED_BOUND = 2**31
 EPISODE_KEYS = ("latency_s", "unfinished", "sum_power_w", "objective", "length", "episode_seed")
 
@@ -44,8 +43,15 @@ def resolve_reward(reward: str | RewardFn | None) -> RewardFn | None:
 
 
 def observation_space(env: BatchedUAVEnv) -> spaces.Box:
-    """SPEC §7 observation: 7 normalised features per user and ``t / T`` (the gain feature is unbounded)."""
-    return spaces.Box(-np.inf, np.inf, shape=(env.obs_dim,), dtype=np.float32)
+    """SPEC §7 observation: per user the UAV-user offset over the area size and ``h_max`` (in [-1, 1]: both
+    lie in the area, the users below the UAV), ``r_n / (J - 1)`` and ``P_n / P_n^max`` (in [0, 1]), the gain
+    feature (clipped to +-:data:`GAIN_FEATURE_BOUND`), ``d_n / D_n`` (in [0, 1]); then ``t / T`` (in [0, 1])."""
+    per_user_low = [-1.0, -1.0, -1.0, 0.0, 0.0, -GAIN_FEATURE_BOUND, 0.0]
+    per_user_high = [1.0, 1.0, 1.0, 1.0, 1.0, GAIN_FEATURE_BOUND, 1.0]
+    assert len(per_user_low) == FEATURES_PER_USER
+    low = np.array(per_user_low * env.num_users + [0.0], dtype=np.float32)
+    high = np.array(per_user_high * env.num_users + [1.0], dtype=np.float32)
+    return spaces.Box(low, high, dtype=np.float32)
 
 
 def action_space() -> spaces.Box:
@@ -193,7 +199,4 @@ class UAVInferenceEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
-def register_envs() -> None:
-    """Register ``laenet/UAVInference-v0`` with Gymnasium (idempotent)."""
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="laenet.env.gym_env:UAVInferenceEnv")
+__all__ = ["ENV_ID", "UAVInferenceEnv"]
