@@ -40,8 +40,8 @@ def _interval(value: tuple[float, float], what: str) -> tuple[float, float]:
 
 
 class Area(_Model):
-    x: tuple[float, float] = (-500.0, 500.0)
-    y: tuple[float, float] = (-500.0, 500.0)
+    x: tuple[float, float] = Field((-500.0, 500.0), description="[x_min, x_max] of the service area, m")
+    y: tuple[float, float] = Field((-500.0, 500.0), description="[y_min, y_max] of the service area, m")
 
     @field_validator("x", "y")
     @classmethod
@@ -60,10 +60,11 @@ class Area(_Model):
 
 
 class UAV(_Model):
-    start: tuple[float, float, float] = (-500.0, -500.0, 150.0)
-    altitude: tuple[float, float] = (50.0, 300.0)
-    max_speed_xy: float = Field(100.0, gt=0, le=1e5)
-    max_speed_z: float = Field(20.0, gt=0, le=1e5)
+    start: tuple[float, float, float] = Field((-500.0, -500.0, 150.0),
+                                              description="UAV position (x, y, z) at slot 0, m")
+    altitude: tuple[float, float] = Field((50.0, 300.0), description="[h_min, h_max] of the flight altitude (C2), m")
+    max_speed_xy: float = Field(100.0, gt=0, le=1e5, description="horizontal speed limit V_xy^max (C3), m/s")
+    max_speed_z: float = Field(20.0, gt=0, le=1e5, description="vertical speed limit V_z^max (C4), m/s")
 
     @field_validator("altitude")
     @classmethod
@@ -94,17 +95,19 @@ FadingName = Literal["rayleigh", "rician", "none"]
 
 
 class Channel(_Model):
-    preset: Literal["paper", "suburban", "urban", "dense_urban", "highrise"] = "paper"
-    los_a: float | None = Field(None, gt=0, le=1e3)
-    los_b: float | None = Field(None, gt=0, le=1e3)
-    pathloss_exp_los: float = Field(2.0, gt=0, le=10)
-    pathloss_exp_nlos: float = Field(2.0, gt=0, le=10)
-    eta_los_db: float | None = Field(None, ge=0, le=300)
-    eta_nlos_db: float | None = Field(None, ge=0, le=300)
-    beta0_db: float = Field(-50.0, ge=-300, le=300)
-    noise_dbm: float = Field(-100.0, ge=-300, le=300)
-    fading: FadingName = "rayleigh"
-    rician_k_db: float = Field(10.0, ge=-100, le=100)
+    preset: Literal["paper", "suburban", "urban", "dense_urban", "highrise"] = Field(
+        "paper", description="environment of the LoS model; fills los_a, los_b, eta_los_db, eta_nlos_db not given")
+    los_a: float | None = Field(None, gt=0, le=1e3, description="a of the LoS probability (eq. 4); default: preset")
+    los_b: float | None = Field(None, gt=0, le=1e3, description="b of the LoS probability (eq. 4); default: preset")
+    pathloss_exp_los: float = Field(2.0, gt=0, le=10, description="path-loss exponent of LoS links (eq. 5)")
+    pathloss_exp_nlos: float = Field(2.0, gt=0, le=10, description="path-loss exponent of NLoS links (eq. 5)")
+    eta_los_db: float | None = Field(None, ge=0, le=300, description="excess loss of LoS links, dB; default: preset")
+    eta_nlos_db: float | None = Field(None, ge=0, le=300,
+                                      description="excess loss of NLoS links, dB; default: preset")
+    beta0_db: float = Field(-50.0, ge=-300, le=300, description="channel gain beta_0 at 1 m, dB")
+    noise_dbm: float = Field(-100.0, ge=-300, le=300, description="noise power sigma^2, dBm")
+    fading: FadingName = Field("rayleigh", description="small-scale fading g_n[t], mean power 1")
+    rician_k_db: float = Field(10.0, ge=-100, le=100, description="Rician K factor, dB (fading: rician)")
 
     @model_validator(mode="after")
     def _fill_preset(self) -> Channel:
@@ -115,21 +118,22 @@ class Channel(_Model):
 
 
 class VLM(_Model):
-    profile: str = "llava-hr-paper"
-    output_tokens: float = Field(10.0, gt=0, le=1e9)
+    profile: str = Field("llava-hr-paper",
+                         description="built-in VLM profile or a YAML/CSV table (relative to the file)")
+    output_tokens: float = Field(10.0, gt=0, le=1e9, description="expected answer length E[|A_pred|], tokens (eq. 15)")
 
 
 class Objective(_Model):
-    zeta: float = Field(0.0, ge=0)
+    zeta: float = Field(0.0, ge=0, description="weight zeta of the sum of powers in the objective (P0)")
 
 
 class User(_Model):
-    position: tuple[float, float, float]
-    queries: int = Field(1, ge=1, le=1_000_000)
-    min_accuracy: float = Field(0.60, ge=0, le=1)
-    bandwidth_hz: float = Field(1.0e6, gt=0, le=1e15)
-    max_power_w: float = Field(0.1, gt=0, le=1e6)
-    downlink_s: float = Field(0.1, ge=0, le=1e6)
+    position: tuple[float, float, float] = Field(description="user position (x, y, z), m; in the area, below h_min")
+    queries: int = Field(1, ge=1, le=1_000_000, description="images M_n the user uploads (eq. 8)")
+    min_accuracy: float = Field(0.60, ge=0, le=1, description="required accuracy A_n^min (C1)")
+    bandwidth_hz: float = Field(1.0e6, gt=0, le=1e15, description="uplink bandwidth B_n, Hz")
+    max_power_w: float = Field(0.1, gt=0, le=1e6, description="maximum transmit power P_n^max, W")
+    downlink_s: float = Field(0.1, ge=0, le=1e6, description="time to send the answer back T_down_n, s")
 
 
 HIGH_DEMAND = {"queries": 2, "min_accuracy": 0.67}
@@ -139,20 +143,22 @@ LOW_DEMAND = {"queries": 1, "min_accuracy": 0.60}
 class Scenario(_Model):
     """One LAENet scenario (SPEC §2). Exactly one of ``users``, ``batches`` or ``layout: random``."""
 
-    name: str = "scenario"
+    name: str = Field("scenario", description="name shown in reports")
     area: Area = Area()
     uav: UAV = UAV()
-    slot_s: float = Field(1.0, gt=0, le=1e4)
-    horizon_slots: int = Field(50, ge=1, le=100_000)
+    slot_s: float = Field(1.0, gt=0, le=1e4, description="slot length alpha, s")
+    horizon_slots: int = Field(50, ge=1, le=100_000, description="horizon T, slots")
     channel: Channel = Channel()
     vlm: VLM = VLM()
     objective: Objective = Objective()
-    users: tuple[User, ...] | None = Field(None, max_length=MAX_USERS)
-    batches: tuple[tuple[User, ...], ...] | None = Field(None, max_length=MAX_USERS)
-    layout: Literal["fixed", "random"] = "fixed"
-    num_users: int | None = Field(None, ge=1, le=MAX_USERS)
-    high_demand_fraction: float = Field(0.5, ge=0, le=1)
-    user_defaults: User | None = None
+    users: tuple[User, ...] | None = Field(None, max_length=MAX_USERS, description="the users of a fixed layout")
+    batches: tuple[tuple[User, ...], ...] | None = Field(
+        None, max_length=MAX_USERS, description="user batches served one after the other (Fig. 9), same size each")
+    layout: Literal["fixed", "random"] = Field("fixed", description="random: new uniform users every episode")
+    num_users: int | None = Field(None, ge=1, le=MAX_USERS, description="users per episode of a random layout")
+    high_demand_fraction: float = Field(0.5, ge=0, le=1,
+                                        description="share of high-demand users in a random layout")
+    user_defaults: User | None = Field(None, description="bandwidth, power and downlink of random-layout users")
 
     @model_validator(mode="after")
     def _one_layout(self) -> Scenario:

@@ -28,7 +28,7 @@ from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, users_to_ar
 
 ResourceMode = Literal["arpo", "random"]
 FEATURES_PER_USER = 7
-GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/model.md#spaces)
+GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/model.md#choices)
 
 
 @dataclass(frozen=True)
