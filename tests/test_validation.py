@@ -122,6 +122,16 @@ def test_every_class_of_bad_flag_fails_fast_in_bounded_memory(name: str, tmp_pat
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("args", [["evaluate", "crowd.yaml", "--policy", "gh", "--episodes", "100000"],
+                                  ["train", "crowd.yaml", "--reward", "bottleneck", "--out", "run", "--envs", "16384"]])
+def test_flags_within_limits_that_would_not_fit_in_memory_are_refused(args: list[str], tmp_path: Path) -> None:
+    (tmp_path / "crowd.yaml").write_text(scenario_text(["num_users"], 1000, name="random"))
+    proc = run_bounded(args, tmp_path)
+    assert proc.returncode == 2
+    assert_error_lines(proc.stderr, 1, args[-2], "GB for 1000 users")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["crowd.yaml"]
+
+
 def test_a_character_device_is_capped_not_read_whole(tmp_path: Path) -> None:
     proc = run_bounded(["solve", "/dev/zero"], tmp_path)
     assert proc.returncode == 2

@@ -76,6 +76,21 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"maximum transmit power of every user, W ({positive_float})")
 
 
+MEMORY_BUDGET_BYTES = 4 * 1024**3
+
+
+def check_memory(count: int, flag: str, scenario: Scenario, rollout_slots: int = 0) -> None:
+    """Refuse ``count`` parallel episodes (``--episodes``/``--envs``) whose state would not fit
+    :data:`MEMORY_BUDGET_BYTES`: per episode about 40 float64 per user, the recorded trajectory and, when
+    training, ``rollout_slots`` float32 observations (an estimate, meant to stop 8 GB allocations)."""
+    users, slots = scenario.num_users_per_episode, scenario.horizon_slots
+    per_episode = 8 * (40 * users + 3 * (slots + 1)) + 4 * 3 * rollout_slots * (7 * users + 1)
+    need = count * per_episode
+    if need > MEMORY_BUDGET_BYTES:
+        raise LaenetError(f"{flag} {count} needs about {need / 1024**3:.0f} GB for {users} users and {slots} slots "
+                          f"(budget {MEMORY_BUDGET_BYTES // 1024**3} GB); lower {flag}")
+
+
 def scenario_with_overrides(path: str, zeta: float | None = None, bandwidth_hz: float | None = None,
                             max_power_w: float | None = None, fading: str | None = None) -> Scenario:
     """Load a scenario and apply the command-line overrides shared by several commands."""

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from laenet.commands.common import (
     add_scenario_argument,
+    check_memory,
     emit_json,
     episode_seed,
     episodes_int,
@@ -36,6 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> None:
     scenario = scenario_with_overrides(args.scenario, fading=args.fading)
+    check_memory(args.episodes, "--episodes", scenario)
     from laenet.evaluate import evaluate_policy
     from laenet.policies import make_policy
 

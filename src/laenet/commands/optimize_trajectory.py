@@ -9,6 +9,7 @@ from typing import Any
 from laenet.commands.common import (
     add_override_arguments,
     add_scenario_argument,
+    check_memory,
     emit_json,
     episode_seed,
     episodes_int,
@@ -50,6 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> None:
     scenario = scenario_with_overrides(args.scenario, zeta=args.zeta, bandwidth_hz=args.bandwidth_hz,
                                        max_power_w=args.max_power_w, fading=args.fading)
+    check_memory(args.episodes, "--episodes", scenario)
     import numpy as np
 
     from laenet.errors import LaenetError

@@ -10,6 +10,7 @@ from typing import Any
 
 from laenet.commands.common import (
     add_scenario_argument,
+    check_memory,
     emit_json,
     envs_int,
     positive_int,
@@ -108,6 +109,7 @@ def run(args: argparse.Namespace) -> None:
         reward_spec = absolute_reward_spec(args.reward)
         config = PPOConfig(**given)
         scenario = scenario_with_overrides(args.scenario)
+    check_memory(config.num_envs, "--envs", scenario, rollout_slots=config.num_steps)
     if config.device == "cuda" and not torch.cuda.is_available():
         raise LaenetError("--device cuda: no CUDA device is available")
     label = reward_label(reward_spec)
