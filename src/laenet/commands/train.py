@@ -8,7 +8,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from laenet.commands.common import add_scenario_argument, emit_json, positive_int
+from laenet.commands.common import (
+    add_scenario_argument,
+    check_memory,
+    emit_json,
+    envs_int,
+    positive_int,
+    steps_int,
+    threads_int,
+    training_seed,
+)
 from laenet.errors import LaenetError
 
 ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
@@ -29,15 +38,20 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="train in a bubblewrap-isolated child, as design-reward does (for a reward file written by a "
                         "model, e.g. a best_reward.py), and score the policy in a fresh process that never imports "
                         "the reward; final_eval_latency_s is that process's number")
-    p.add_argument("--steps", type=positive_int, default=None, help="environment steps in total (default 200000)")
-    p.add_argument("--envs", type=positive_int, default=None, help="parallel episodes (default 64)")
-    p.add_argument("--seed", type=int, default=None, help="seed of the networks, noise and training episodes")
+    p.add_argument("--steps", type=steps_int, default=None,
+                   help=f"environment steps in total ({steps_int}, default 200000)")
+    p.add_argument("--envs", type=envs_int, default=None, help=f"parallel episodes ({envs_int}, default 64)")
+    p.add_argument("--seed", type=training_seed, default=None,
+                   help=f"seed of the networks, noise and training episodes ({training_seed}, default 0; training "
+                        "episodes never coincide with evaluation episodes, docs/model.md#seeds)")
     p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
     p.add_argument("--eval-every", type=positive_int, default=None,
-                   help="iterations between deterministic evaluations (default 10)")
-    p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
+                   help=f"iterations between deterministic evaluations ({positive_int}, default 10)")
+    p.add_argument("--threads", type=threads_int, default=1, help=f"torch CPU threads ({threads_int}, default 1)")
     p.add_argument("--out", required=True, help="run directory (created; must be new or empty)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run in --out (a run stopped before its first checkpoint is replaced anyway)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=run)
@@ -79,6 +93,8 @@ def run(args: argparse.Namespace) -> None:
     run_dir = Path(args.out)
     given = {field: getattr(args, option) for option, field in TRAINING_OPTIONS.items()
              if getattr(args, option) is not None}
+    if args.resume and args.overwrite:
+        raise LaenetError("--resume continues the run in --out and --overwrite replaces it; give one of them")
     if args.resume:
         saved = saved_run(run_dir)
         config = PPOConfig.from_dict(saved["ppo"])
@@ -99,6 +115,7 @@ def run(args: argparse.Namespace) -> None:
         reward_spec = absolute_reward_spec(args.reward)
         config = PPOConfig(**given)
         scenario = scenario_with_overrides(args.scenario)
+    check_memory(config.num_envs, "--envs", scenario, rollout_slots=config.num_steps)
     if config.device == "cuda" and not torch.cuda.is_available():
         raise LaenetError("--device cuda: no CUDA device is available")
     label = reward_label(reward_spec)
@@ -108,7 +125,8 @@ def run(args: argparse.Namespace) -> None:
     try:
         assert reward_fn is not None
         result = train(scenario, reward_fn, config, out_dir=run_dir, progress=not args.quiet, resume=args.resume,
-                       run_info={"reward": reward_spec, "scenario_spec": args.scenario}, label=label)
+                       overwrite=args.overwrite, run_info={"reward": reward_spec, "scenario_spec": args.scenario},
+                       label=label)
     except KeyboardInterrupt:
         sys.stderr.write(f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
                          "(continue with --resume)\n")
@@ -130,11 +148,11 @@ def run_isolated(args: argparse.Namespace, scenario: Any, reward_spec: str, conf
     """``--isolated``: training and scoring in isolated children (laenet.design.evaluation.train_isolated)."""
     from laenet.design.evaluation import train_isolated
     from laenet.design.isolation import Isolation
-    from laenet.ppo import prepare_run_dir
+    from laenet.ppo import open_run_dir
 
     if config.device != "cpu":
         raise LaenetError("--isolated trains on the CPU (--device cpu)")
-    prepare_run_dir(run_dir, args.resume)
+    open_run_dir(run_dir, args.resume, args.overwrite)
     try:
         done = train_isolated(scenario, reward_spec, None, config, run_dir.resolve(), Isolation.require(),
                               config.eval_episodes, config.eval_seed, ISOLATED_TIMEOUT_S, label,
