@@ -102,8 +102,11 @@ def _bind_args(paths: Sequence[str]) -> list[str]:
 
 @lru_cache(maxsize=1)
 def _python_paths() -> tuple[str, ...]:
-    """The folders this interpreter and its packages live in: its prefixes and every entry of ``sys.path``."""
-    paths = [sys.prefix, sys.base_prefix, *sys.path, os.path.dirname(os.path.realpath(sys.executable))]
+    """The folders this interpreter and its packages live in: its prefixes and the ``sys.path`` that an
+    isolated-mode child (``-I``: no ``PYTHONPATH``, no current folder) of it gets."""
+    probe = subprocess.run([sys.executable, "-I", "-c", "import json, sys; print(json.dumps(sys.path))"],
+                           capture_output=True, text=True, timeout=60, env=dict(CHILD_ENV), check=True)
+    paths = [sys.prefix, sys.base_prefix, *json.loads(probe.stdout), os.path.dirname(os.path.realpath(sys.executable))]
     return tuple(sorted({os.path.realpath(p) for p in paths if p and os.path.isdir(p)} | {sys.prefix}))
 
 
