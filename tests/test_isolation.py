@@ -17,15 +17,19 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import torch
 from cli_runner import run_cli as cli
 from openai_stub import GOOD_MAX_BACKLOG, OpenAIStub
 
-from laenet.design.evaluation import EvaluationConfig, LocalRunner
+from laenet.design.evaluation import EvaluationConfig, LocalRunner, score_policy
 from laenet.design.isolation import Isolation, bwrap_problem
 from laenet.design.llm import LLMClient, LLMConfig
 from laenet.design.loop import BEST_FILE, JOURNAL_FILE, DesignConfig, DesignResult, LLMDesigner, design_reward
 from laenet.design.prompting import load_prompts
 from laenet.design.sandbox import MAX_ANSWER_CHARS
+from laenet.evaluate import evaluate_policy
+from laenet.ppo import POLICY_FILE, PPOConfig, load_policy, train
+from laenet.rewards import bottleneck_reward
 from laenet.scenario import load_scenario
 
 SECRET = "sk-laenet-canary-7f3a9c"
@@ -331,3 +335,50 @@ def test_llm_design_and_isolated_training_refuse_without_bubblewrap(no_bwrap, ca
     code, out, err = cli(capsys, "train", "dist-i", "--reward", f"{reward}:reward", "--isolated", "--steps", "1024",
                          "--envs", "16", "--out", str(tmp_path / "t"), "--quiet")
     assert code == 2 and err.count("\n") == 1 and "apt-get install bubblewrap" in err
+
+
+# --------------------------------------------------------------------------- scoring and train --isolated
+class Touch:
+    """A pickle that runs ``touch`` when it is unpickled without ``weights_only``."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.path}",))
+
+
+def test_the_scoring_process_refuses_forged_policy_files(isolation, tmp_path):
+    scenario = load_scenario("dist-i")
+    config = PPOConfig(total_steps=1024, num_envs=16)
+    train(scenario, bottleneck_reward, config, out_dir=tmp_path / "run", progress=False)
+    state = torch.load(tmp_path / "run" / POLICY_FILE, weights_only=True)
+    canary = tmp_path / "canary"
+    nan = {**state, "actor_mean": {k: v * float("nan") for k, v in state["actor_mean"].items()}}
+    actor = state["actor_mean"]
+    wide = {**state, "actor_mean": {k: torch.zeros(v.shape[0] + 1, *v.shape[1:]) for k, v in actor.items()}}
+    expected = {"rce": (Touch(canary), "cannot be read (UnpicklingError)"), "nan": (nan, "is not finite"),
+                "wide": (wide, "is not a float tensor of shape")}
+    for name, (content, reason) in expected.items():
+        path = tmp_path / f"{name}.pt"
+        torch.save(content, path)
+        latency, error = score_policy(scenario.model_dump(mode="json"), path, config, 16, 1_000_000, name,
+                                      isolation, 300.0)
+        assert latency is None and reason in error, (name, error)
+    assert not canary.exists()
+    honest, error = score_policy(scenario.model_dump(mode="json"), tmp_path / "run" / POLICY_FILE, config, 16,
+                                 1_000_000, "honest", isolation, 300.0)
+    assert error is None and honest == evaluate_policy(scenario, load_policy(tmp_path / "run"), 16,
+                                                       1_000_000).latency_mean_s
+
+
+def test_train_isolated_scores_the_policy_as_the_in_process_training_does(isolation, capsys, tmp_path):
+    reward = tmp_path / "best_reward.py"
+    reward.write_text(TWIN)
+    common = ["dist-i", "--reward", f"{reward}:reward", "--steps", "1024", "--envs", "16", "--quiet", "--json"]
+    code, out, err = cli(capsys, "train", *common, "--out", str(tmp_path / "plain"))
+    assert code == 0, err
+    code, isolated, err = cli(capsys, "train", *common, "--isolated", "--out", str(tmp_path / "isolated"))
+    assert code == 0, err
+    assert json.loads(isolated)["final_eval_latency_s"] == json.loads(out)["final_eval_latency_s"]
+    assert (tmp_path / "isolated" / POLICY_FILE).is_file()
