@@ -61,7 +61,7 @@ class ChildLimits:
     time_s: float
     memory_mb: int = 1024
     file_mb: int = 64
-    processes: int = 64
+    processes: int = 1024  # counted per user over the whole machine, so not tight
     startup_s: float = 300.0
 
     def to_json(self) -> dict[str, Any]:
