@@ -59,6 +59,21 @@ def uplink_time(rates: Array, payload: Array, slot_s: float, final_ergodic_rate:
     return xp.where(finished, elapsed, tail), finished
 
 
+def delivered_bits(rates: Array, tail_rate: Array, elapsed_s: Array, slot_s: float) -> Array:
+    """Bits sent in the first ``elapsed_s`` seconds at rates ``rates[..., t]`` (then ``tail_rate`` past the
+    horizon): ``sum_t clip(elapsed - alpha t, 0, alpha) R[t] + max(elapsed - alpha T, 0) R_tail``.
+
+    The inverse view of :func:`uplink_time`: an upload of ``D`` bits ends by ``elapsed_s`` exactly when this is
+    at least ``D`` (the rates being positive); path-aware ARPO searches powers with it.
+    """
+    xp = xp_of(rates)
+    horizon = rates.shape[-1]
+    start = slot_s * xp.arange(horizon)
+    weight = xp.clip(elapsed_s[..., None] - start, 0.0, slot_s)
+    tail = xp.clip(elapsed_s - slot_s * horizon, 0.0, None)
+    return (weight * rates).sum(-1) + tail * tail_rate
+
+
 def static_uplink_time(payload: Array, bandwidth: Array, power: Array, gain: Array, sigma2: float) -> Array:
     """Eq. 17: ``D_n / (B_n log2(1 + P_n |h_n|^2 / sigma^2))`` for a channel held constant."""
     return payload / rate(power, gain, bandwidth, sigma2)
