@@ -78,7 +78,7 @@ def evaluate_policy(scenario: Scenario, policy: Policy, episodes: int = 100, see
     if episodes < 1:
         raise LaenetError(f"--episodes must be at least 1, got {episodes}")
     env = BatchedUAVEnv(scenario, episodes, seed=seed, device=device, resources=policy.resources,
-                        record_trajectory=True)
+                        record_trajectory=True, allocator=getattr(policy, "allocator", None))
     num_batches = len(scenario.batches) if scenario.batches is not None else 1
     obs = env.reset(seed=seed)
     collected: list[list[Any]] = [[] for _ in range(episodes)]

@@ -36,9 +36,11 @@ import torch
 
 from laenet.arpo import ResourceProblem, arpo
 from laenet.channel import ChannelParams, average_gain, episode_fading, ergodic_rate, los_probability, rate
-from laenet.env.core import BatchedUAVEnv, ResourceMode, random_layout
+from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode, random_layout
 from laenet.errors import LaenetError
+from laenet.evaluate import evaluate_policy
 from laenet.latency import uplink_time
+from laenet.resources import allocate_on_path
 from laenet.scenario import Scenario, User, users_to_arrays
 
 DTYPE = torch.float64
@@ -68,6 +70,11 @@ class PlanProblem:
     horizon: int
     channel: ChannelParams
     high_demand: torch.Tensor  # (N,) bool: payload at least half the largest
+    resolution_index: torch.Tensor  # (N,) int
+
+    def with_power(self, power_w: np.ndarray) -> PlanProblem:
+        """The same problem for other powers (path-aware ARPO keeps the start's smallest feasible resolutions)."""
+        return dataclasses.replace(self, power_w=torch.as_tensor(np.asarray(power_w), dtype=DTYPE))
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, users: tuple[User, ...], start: np.ndarray) -> PlanProblem:
@@ -86,6 +93,7 @@ class PlanProblem:
             step_xy=scenario.slot_s * scenario.uav.max_speed_xy, step_z=scenario.slot_s * scenario.uav.max_speed_z,
             slot_s=scenario.slot_s, horizon=scenario.horizon_slots, channel=ChannelParams.from_config(scenario.channel),
             high_demand=torch.as_tensor(payload >= 0.5 * payload.max()),
+            resolution_index=torch.as_tensor(alloc.resolution_index),
         )
 
 
@@ -254,6 +262,12 @@ class BatchPlan:
     user_latency_s: torch.Tensor  # (N,)
     completion_slot: int  # slot in which the last upload completes (T when unfinished)
     start_name: str  # the start the winning plan grew from
+    power_w: torch.Tensor  # (N,) the powers the plan was made for
+    resolution_index: torch.Tensor  # (N,)
+
+    def planned_objective(self, zeta: float) -> float:
+        """``max_n T_total_n + zeta sum_n P_n`` with ergodic rates."""
+        return self.planned_latency_s + zeta * float(self.power_w.sum())
 
     @property
     def end_position(self) -> torch.Tensor:
@@ -261,19 +275,28 @@ class BatchPlan:
         return self.positions[min(self.completion_slot + 1, self.positions.shape[0] - 1)]
 
 
-def plan_batch(problem: PlanProblem, settings: OptimiserSettings = OptimiserSettings()) -> BatchPlan:
+def plan_batch(problem: PlanProblem, settings: OptimiserSettings = OptimiserSettings(),
+               previous: BatchPlan | None = None) -> BatchPlan:
     """Optimise from every start, keep the best by the exact objective, hover once every upload is done.
 
     The optimisation runs on the first :func:`planning_horizon` slots of the best straight-path start; the
     plan hovers after them, and the tail rule of SPEC §5 at that shorter horizon is exactly the latency of
-    hovering on (the ergodic rate stays constant), so nothing is lost.
+    hovering on (the ergodic rate stays constant), so nothing is lost.  ``previous`` (a plan for other
+    powers) is one more start, so that alternating with the resources never loses what it had.
     """
     targets = start_targets(problem)
     with torch.no_grad():
         latency_s = float(worst_latency(straight_paths(problem, torch.stack(list(targets.values()))), problem).min())
+        if previous is not None:
+            latency_s = max(latency_s, float(worst_latency(previous.actions[None], problem)[0]))
         short = dataclasses.replace(problem, horizon=planning_horizon(problem, latency_s))
         targets["best fly-and-hover point"] = fly_and_hover_point(short)
-    actions, objective = optimise(short, straight_paths(short, torch.stack(list(targets.values()))), settings)
+    initial = straight_paths(short, torch.stack(list(targets.values())))
+    names = list(targets)
+    if previous is not None:
+        initial = torch.cat([initial, previous.actions[None, : short.horizon]])
+        names.append(f"previous plan ({previous.start_name})")
+    actions, objective = optimise(short, initial, settings)
     best = int(objective.argmin())
     chosen = torch.cat([actions[best], torch.zeros(problem.horizon - short.horizon, 3, dtype=DTYPE)])
     with torch.no_grad():
@@ -282,7 +305,52 @@ def plan_batch(problem: PlanProblem, settings: OptimiserSettings = OptimiserSett
         chosen[last:] = 0.0  # moves from the last upload's slot on change no rate of the plan
         positions = rollout(chosen[None], problem)[0]
     return BatchPlan(actions=chosen, positions=positions, planned_latency_s=float(total.max()),
-                     user_latency_s=total[0], completion_slot=last, start_name=list(targets)[best])
+                     user_latency_s=total[0], completion_slot=last, start_name=names[best],
+                     power_w=problem.power_w, resolution_index=problem.resolution_index)
+
+
+ALTERNATION_ROUNDS = 4  # at most this many re-solves of (r, P) on the planned path
+ALTERNATION_RTOL = 1e-4  # stop when an alternation round gains less than this (relative)
+SELECTION_EPISODES = 64  # fading draws on which the iterates are compared ...
+SELECTION_SEED = 1_000_000_000  # ... with seeds far from any evaluation's
+
+
+def plan_jointly(scenario: Scenario, users: tuple[User, ...], start: np.ndarray,
+                 settings: OptimiserSettings = OptimiserSettings()) -> tuple[BatchPlan, list[float]]:
+    """Block coordinate descent on trajectory and resources (``resources: path``, docs/model.md).
+
+    Plan the trajectory for ARPO's ``(r, P)`` at the start; then, while the planned objective ``max_n
+    T_total_n + zeta sum P`` (ergodic rates) falls by more than ``ALTERNATION_RTOL``: re-solve ``(r, P)`` by
+    path-aware ARPO on the planned path and re-plan the trajectory for them (the previous plan among the
+    starts).  The ergodic model is certainty-equivalent: under fading, powers that make every user finish
+    at the same planned time can lose on the realised maximum, so the iterate returned is the one with the
+    least mean objective on ``SELECTION_EPISODES`` fading draws of their own (the first iterate, the
+    paper's resources, among them; without fading this is the least planned objective).  Returns it and
+    the planned objective of every iterate.
+    """
+    zeta = scenario.objective.zeta
+    problem = PlanProblem.from_scenario(scenario, users, start)
+    iterates = [plan_batch(problem, settings)]
+    history = [iterates[0].planned_objective(zeta)]
+    fields = {k: v[None] for k, v in vars(users_to_arrays(users)).items()}
+    for _ in range(ALTERNATION_ROUNDS if zeta > 0 else 0):
+        alloc = allocate_on_path(scenario, fields, iterates[-1].positions[None].numpy())
+        assert np.array_equal(alloc.resolution_index[0], problem.resolution_index.numpy())
+        problem = problem.with_power(alloc.power_w[0])
+        iterates.append(plan_batch(problem, settings, previous=iterates[-1]))
+        history.append(iterates[-1].planned_objective(zeta))
+        if history[-1] >= history[-2] * (1.0 - ALTERNATION_RTOL):
+            break
+    if len(iterates) == 1:
+        return iterates[0], history
+    single = scenario.with_updates(users=[u.model_dump() for u in users], batches=None,
+                                   uav={**scenario.uav.model_dump(), "start": tuple(float(x) for x in start)})
+    if single.channel.fading == "none":
+        return iterates[int(np.argmin(history))], history
+    sampled = [float(evaluate_policy(single, OfflinePolicy([plan], 0.0, allocator_from_plans=True),
+                                     episodes=SELECTION_EPISODES, seed=SELECTION_SEED).objective.mean())
+               for plan in iterates]
+    return iterates[int(np.argmin(sampled))], history
 
 
 # ------------------------------------------------------------------------------------------------ policy
@@ -311,9 +379,12 @@ class OfflinePolicy:
     resources: ResourceMode = "arpo"
     _cache: ClassVar[dict[str, OfflinePolicy]] = {}  # per scenario and settings: evaluate + report plan once
 
-    def __init__(self, batches: list[BatchPlan], runtime_s: float) -> None:
+    def __init__(self, batches: list[BatchPlan], runtime_s: float, allocator_from_plans: bool = False) -> None:
         self.batches = batches
         self.runtime_s = runtime_s
+        # path mode: the (r, P) each batch's plan was made for; start mode: ARPO at the start, in the env
+        self.allocator: Allocator | None = self.planned_resources if allocator_from_plans else None
+        self.histories: list[list[float]] = []  # planned objective of every alternation iterate, per batch
         self._actions = torch.stack([b.actions for b in batches])  # (B, T, 3)
         self._positions = torch.stack([b.positions for b in batches])  # (B, T+1, 3)
 
@@ -329,12 +400,32 @@ class OfflinePolicy:
             began = time.perf_counter()
             start = np.asarray(scenario.uav.start, dtype=np.float64)
             batches = []
+            histories = []
             with single_thread():
                 for users in scenario.fixed_user_sets:
-                    batches.append(plan_batch(PlanProblem.from_scenario(scenario, users, start), settings))
+                    if scenario.objective.resources == "path":
+                        plan, history = plan_jointly(scenario, users, start, settings)
+                    else:
+                        plan = plan_batch(PlanProblem.from_scenario(scenario, users, start), settings)
+                        history = [plan.planned_objective(scenario.objective.zeta)]
+                    batches.append(plan)
+                    histories.append(history)
                     start = batches[-1].end_position.numpy()
-            cls._cache[key] = cls(batches, time.perf_counter() - began)
+            policy = cls(batches, time.perf_counter() - began,
+                         allocator_from_plans=scenario.objective.resources == "path")
+            policy.histories = histories
+            cls._cache[key] = policy
         return cls._cache[key]
+
+    def planned_resources(self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray,
+                          batch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The environment's allocator in path mode: the ``(r, P)`` each batch's plan was made for."""
+        return (torch.stack([b.resolution_index for b in self.batches])[batch].numpy(),
+                torch.stack([b.power_w for b in self.batches])[batch].numpy())
+
+    def planned_objective(self, zeta: float) -> float:
+        """The plan's ergodic objective ``latency + zeta sum P``, averaged over batches."""
+        return float(np.mean([b.planned_objective(zeta) for b in self.batches]))
 
     @property
     def planned_latency_s(self) -> float:

@@ -11,11 +11,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
+import numpy as np
 import torch
 
 from laenet import streams
-from laenet.env.core import BatchedUAVEnv, ResourceMode
+from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError
+from laenet.resources import PathAllocator
 from laenet.scenario import Scenario
 
 
@@ -44,22 +46,53 @@ class RandomPolicy:
         return 2.0 * streams.uniform(env.seed[:, None], streams.ACTIONS, index, env.dtype) - 1.0
 
 
+def straight_path(start: np.ndarray, target: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """Positions ``(k, T+1, 3)`` of flying from ``start`` ``(k, 3)`` at full speed straight to ``target``
+    (xy and z independently, the last move stopping on it) and hovering there: gh's path."""
+    slots = np.arange(scenario.horizon_slots + 1)[:, None]
+    offset = target - start
+    dist_xy = np.linalg.norm(offset[:, :2], axis=-1)[:, None, None]
+    heading = offset[:, None, :2] / np.maximum(dist_xy, 1e-300)
+    along = np.minimum(slots * scenario.slot_s * scenario.uav.max_speed_xy, dist_xy)
+    climb = np.minimum(slots * scenario.slot_s * scenario.uav.max_speed_z, np.abs(offset[:, None, 2:])) \
+        * np.sign(offset[:, None, 2:])
+    return np.concatenate([start[:, None, :2] + along * heading, start[:, None, 2:] + climb], axis=-1)
+
+
 class HoverPolicy:
-    """``hover``: ARPO's ``(r, P)``; the UAV stays at its start."""
+    """``hover``: ARPO's ``(r, P)`` (at the start, or path-aware with ``allocator``); the UAV stays put."""
 
     name = "hover"
     resources: ResourceMode = "arpo"
+
+    def __init__(self, scenario: Scenario | None = None) -> None:
+        self.allocator: Allocator | None = None
+        if scenario is not None and scenario.objective.resources == "path":
+            self.allocator = PathAllocator(scenario, self.path)
+        self.scenario = scenario
+
+    def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray) -> np.ndarray:
+        """The positions of every slot, known in advance: the start."""
+        assert self.scenario is not None
+        return np.repeat(start[:, None, :], self.scenario.horizon_slots + 1, axis=1)
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         return torch.zeros(env.num_envs, 3, dtype=env.dtype, device=env.device)
 
 
-class GeometricHeuristicPolicy:
+class GeometricHeuristicPolicy(HoverPolicy):
     """ARPO-GH: full speed toward the users' horizontal centroid (the last move stops on it), descending
     at full vertical speed to ``h_min``, then hovering."""
 
     name = "gh"
     resources: ResourceMode = "arpo"
+
+    def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray) -> np.ndarray:
+        """The positions of every slot, known in advance: :func:`straight_path` to (centroid, ``h_min``)."""
+        assert self.scenario is not None
+        target = np.concatenate([users[..., :2].mean(axis=1),
+                                 np.full((users.shape[0], 1), self.scenario.uav.altitude[0])], axis=-1)
+        return straight_path(start, target, self.scenario)
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         centroid = env.users[..., :2].mean(dim=1)
@@ -76,8 +109,10 @@ BUILTIN_POLICIES = {"rp": RandomPolicy, "gh": GeometricHeuristicPolicy, "hover":
 
 def make_policy(spec: str, scenario: Scenario) -> Policy:
     """A policy by name (``rp``, ``gh``, ``hover``, ``offline``) or a training run directory."""
+    if spec == "rp":
+        return RandomPolicy()
     if spec in BUILTIN_POLICIES:
-        return BUILTIN_POLICIES[spec]()
+        return BUILTIN_POLICIES[spec](scenario)
     if spec == "offline":
         from laenet.offline import OfflinePolicy
 

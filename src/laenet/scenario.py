@@ -108,6 +108,8 @@ class VLM(_Model):
 
 class Objective(_Model):
     zeta: float = Field(0.0, ge=0)
+    # (r, P) fixed at the start pose (the paper) or chosen for the path flown (docs/model.md "Path-aware ARPO")
+    resources: Literal["start", "path"] = "start"
 
 
 class User(_Model):

@@ -13,6 +13,7 @@ The channel, latency and reward maths are those of :mod:`laenet.channel`, :mod:`
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -27,6 +28,9 @@ from laenet.rewards import RewardContext, RewardFn, split_reward
 from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, users_to_arrays
 
 ResourceMode = Literal["arpo", "random"]
+# (users (k, N) fields, start (k, 3), seeds (k,), batch (k,)) -> (resolution (k, N), power (k, N)): resources
+# chosen outside the environment, e.g. path-aware ARPO for a path known in advance (docs/model.md)
+Allocator = Callable[[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 FEATURES_PER_USER = 7
 
 
@@ -80,7 +84,8 @@ class BatchedUAVEnv:
 
     def __init__(self, scenario: Scenario, num_envs: int, *, seed: int = 0, device: str | torch.device = "cpu",
                  resources: ResourceMode = "arpo", reward_fn: RewardFn | None = None,
-                 record_trajectory: bool = False, dtype: torch.dtype = torch.float64) -> None:
+                 record_trajectory: bool = False, dtype: torch.dtype = torch.float64,
+                 allocator: Allocator | None = None) -> None:
         if num_envs < 1:
             raise ValueError("num_envs must be >= 1")
         self.scenario = scenario
@@ -88,6 +93,7 @@ class BatchedUAVEnv:
         self.device = torch.device(device)
         self.dtype = dtype
         self.resources: ResourceMode = resources
+        self.allocator = allocator
         self.reward_fn = reward_fn
         self.record_trajectory = record_trajectory
         self.channel = ChannelParams.from_config(scenario.channel)
@@ -134,13 +140,16 @@ class BatchedUAVEnv:
             return None
         users = self._user_sets[0]
         return self._allocate({k: v[None] for k, v in vars(users).items()}, np.asarray([self.scenario.uav.start]),
-                              seeds=np.zeros(1, dtype=np.int64))
+                              seeds=np.zeros(1, dtype=np.int64), batch=np.zeros(1, dtype=np.int64))
 
-    def _allocate(self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray) -> dict[str, np.ndarray]:
+    def _allocate(self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray, batch: np.ndarray
+                  ) -> dict[str, np.ndarray]:
         """``(r, P)`` for k episodes: user fields ``(k, N)``, positions ``(k, N, 3)``, start ``(k, 3)``."""
         payload = 8.0 * users["queries"][..., None] * self.profile.payload_bytes
         feasible = self.profile.accuracy >= users["min_accuracy"][..., None] - 1e-12
-        if self.resources == "arpo":
+        if self.allocator is not None and self.resources == "arpo":
+            resolution, power = self.allocator(users, start, seeds, batch)
+        elif self.resources == "arpo":
             gain = gain_at(start[:, None, :], users["position"], self.channel)
             alloc = arpo_batch(payload, self._processing, feasible, users["bandwidth_hz"], users["max_power_w"],
                                users["downlink_s"], gain, self.channel.sigma2, self.zeta)
@@ -180,7 +189,7 @@ class BatchedUAVEnv:
         else:
             start_np = np.broadcast_to(np.asarray(self.scenario.uav.start), (k, 3)) if start is None \
                 else start.cpu().numpy()
-            res = self._allocate(users, start_np, seeds_np)
+            res = self._allocate(users, start_np, seeds_np, batch.cpu().numpy())
 
         def rows(value: np.ndarray, dtype: torch.dtype | None = None, shape: tuple[int, ...] = ()) -> torch.Tensor:
             return self._tensor(np.broadcast_to(value, (k, self.num_users, *shape)).copy(), dtype)
