@@ -34,13 +34,13 @@ from typing import ClassVar
 import numpy as np
 import torch
 
-from laenet.arpo import ResourceProblem, arpo
-from laenet.channel import ChannelParams, average_gain, episode_fading, ergodic_rate, los_probability, rate
+from laenet.arpo import ResourceProblem, SlotRates, arpo, least_power, minimise_deadline_objective
+from laenet.channel import ChannelParams, average_gain, episode_fading, ergodic_rate, los_probability
 from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode, random_layout
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
-from laenet.latency import uplink_time
-from laenet.resources import allocate_on_path
+from laenet.policies import Policy
+from laenet.resources import PathAllocator, allocate_on_path, gh_path
 from laenet.scenario import Scenario, User, users_to_arrays
 
 DTYPE = torch.float64
@@ -322,7 +322,8 @@ def plan_jointly(scenario: Scenario, users: tuple[User, ...], start: np.ndarray,
     Plan the trajectory for ARPO's ``(r, P)`` at the start; then, while the planned objective ``max_n
     T_total_n + zeta sum P`` (ergodic rates) falls by more than ``ALTERNATION_RTOL``: re-solve ``(r, P)`` by
     path-aware ARPO on the planned path and re-plan the trajectory for them (the previous plan among the
-    starts).  The ergodic model is certainty-equivalent: under fading, powers that make every user finish
+    starts); one more candidate is planned for the powers that path-aware ARPO gives gh's path.  The
+    ergodic model is certainty-equivalent: under fading, powers that make every user finish
     at the same planned time can lose on the realised maximum, so the iterate returned is the one with the
     least mean objective on ``SELECTION_EPISODES`` fading draws of their own (the first iterate, the
     paper's resources, among them; without fading this is the least planned objective).  Returns it and
@@ -341,6 +342,11 @@ def plan_jointly(scenario: Scenario, users: tuple[User, ...], start: np.ndarray,
         history.append(iterates[-1].planned_objective(zeta))
         if history[-1] >= history[-2] * (1.0 - ALTERNATION_RTOL):
             break
+    if zeta > 0:  # one more candidate: the powers path-aware ARPO gives gh's straight path
+        gh_path = straight_paths(problem, start_targets(problem)["gh"][None])
+        alloc = allocate_on_path(scenario, fields, rollout(gh_path, problem).numpy())
+        iterates.append(plan_batch(problem.with_power(alloc.power_w[0]), settings))
+        history.append(iterates[-1].planned_objective(zeta))
     if len(iterates) == 1:
         return iterates[0], history
     single = scenario.with_updates(users=[u.model_dump() for u in users], batches=None,
@@ -489,6 +495,54 @@ def evaluation_samples(scenario: Scenario, episodes: int, seed: int) -> tuple[np
     return seed + run + batch * episodes, batch
 
 
+@dataclasses.dataclass(frozen=True)
+class BoundChannel:
+    """The envelope of every evaluation sample: user fields ``(K, N)`` and :class:`SlotRates` on the best
+    reachable mean gains times the sample's own fading draws (docs/model.md)."""
+
+    fields: dict[str, np.ndarray]
+    rates: SlotRates
+
+
+def bound_channel(scenario: Scenario, episodes: int, seed: int) -> BoundChannel:
+    """The channel of :func:`latency_bound` and :func:`objective_bound` for the evaluation samples."""
+    sample_seeds, batch = evaluation_samples(scenario, episodes, seed)
+    if scenario.layout == "random":
+        fields = random_layout(scenario, torch.as_tensor(sample_seeds))
+    else:
+        sets = [vars(users_to_arrays(users)) for users in scenario.fixed_user_sets]
+        fields = {name: np.stack([sets[b][name] for b in batch]) for name in sets[0]}
+    channel = ChannelParams.from_config(scenario.channel)
+    n, horizon = fields["position"].shape[1], scenario.horizon_slots
+    slots = np.arange(horizon + 1)
+    elapsed = np.where(batch[:, None, None] == 0, scenario.slot_s * slots, np.inf)  # (K, 1, T+1)
+    gain = reachable_gain_bound(channel, fields["position"], np.asarray(scenario.uav.start, dtype=np.float64),
+                                elapsed, scenario.uav.max_speed_xy, scenario.uav.max_speed_z,
+                                scenario.uav.altitude)  # (K, N, T+1)
+    index = torch.arange(horizon)[None, :] * n + torch.arange(n)[:, None]  # (N, T): slot * N + user
+    seeds = torch.as_tensor(sample_seeds)[:, None, None]
+    fading = episode_fading(seeds, index[None], channel).numpy()  # (K, N, T)
+    return BoundChannel(fields=fields, rates=SlotRates(
+        slot_gain=gain[..., :horizon] * fading, tail_gain=gain[..., horizon], bandwidth=fields["bandwidth_hz"],
+        channel=channel, slot_s=scenario.slot_s, ergodic=False))
+
+
+def _resolution_tables(scenario: Scenario, fields: dict[str, np.ndarray]) -> list[tuple[np.ndarray, ...]]:
+    """Per resolution not dominated by a no less accurate one with no larger payload and processing time:
+    ``(payload (K, N), Gamma (K, N), feasible (K, N))``; the bound's minimum over resolutions needs no other."""
+    profile = scenario.profile()
+    processing = profile.processing_time(scenario.vlm.output_tokens)
+    feasible = profile.feasible(fields["min_accuracy"].ravel()).reshape(*fields["min_accuracy"].shape, -1)
+    acc, size = profile.accuracy, profile.payload_bytes
+    tables = []
+    for j in range(profile.num_resolutions):
+        dominated = np.any((acc >= acc[j]) & (size <= size[j]) & (processing <= processing[j])
+                           & ((acc > acc[j]) | (size < size[j]) | (processing < processing[j])))
+        if not dominated:
+            tables.append((8.0 * fields["queries"] * size[j], processing[j] + fields["downlink_s"], feasible[..., j]))
+    return tables
+
+
 def latency_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndarray:
     """Per evaluation sample, a latency no trajectory and no feasible ``(r, P)`` can beat (docs/model.md).
 
@@ -499,35 +553,42 @@ def latency_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndarra
     never completes an upload later, so eq. 11 on these rates (SPEC §5's tail with ``G_n[T]``), minimised
     over the feasible resolutions, bounds ``T_total_n``, and its max over users bounds the episode latency.
     """
-    sample_seeds, batch = evaluation_samples(scenario, episodes, seed)
-    if scenario.layout == "random":
-        fields = random_layout(scenario, torch.as_tensor(sample_seeds))
-    else:
-        sets = [vars(users_to_arrays(users)) for users in scenario.fixed_user_sets]
-        fields = {name: np.stack([sets[b][name] for b in batch]) for name in sets[0]}
-    channel = ChannelParams.from_config(scenario.channel)
-    profile = scenario.profile()
-    n, horizon = fields["position"].shape[1], scenario.horizon_slots
-    slots = np.arange(horizon + 1)
-    elapsed = np.where(batch[:, None, None] == 0, scenario.slot_s * slots, np.inf)  # (K, 1, T+1)
-    gain = reachable_gain_bound(channel, fields["position"], np.asarray(scenario.uav.start, dtype=np.float64),
-                                elapsed, scenario.uav.max_speed_xy, scenario.uav.max_speed_z,
-                                scenario.uav.altitude)  # (K, N, T+1)
-    index = torch.arange(horizon)[None, :] * n + torch.arange(n)[:, None]  # (N, T): slot * N + user
-    seeds = torch.as_tensor(sample_seeds)[:, None, None]
-    fading = episode_fading(seeds, index[None], channel).numpy()  # (K, N, T)
-    power, bandwidth = fields["max_power_w"][..., None], fields["bandwidth_hz"][..., None]
-    rates = rate(power, gain[..., :horizon] * fading, bandwidth, channel.sigma2)
-    tail_rate = ergodic_rate(power[..., 0], gain[..., horizon], bandwidth[..., 0], channel)
-    feasible = profile.feasible(fields["min_accuracy"].ravel()).reshape(*fields["min_accuracy"].shape, -1)
-    processing = profile.processing_time(scenario.vlm.output_tokens)
-    best = np.full(gain.shape[:2], np.inf)
-    for j in range(profile.num_resolutions):
-        uplink, _ = uplink_time(rates, 8.0 * fields["queries"] * profile.payload_bytes[j], scenario.slot_s,
-                                tail_rate)
-        total = uplink + processing[j] + fields["downlink_s"]
-        best = np.where(feasible[..., j], np.minimum(best, total), best)
+    env = bound_channel(scenario, episodes, seed)
+    p_max = env.fields["max_power_w"]
+    best = np.full(p_max.shape, np.inf)
+    for payload, gamma, feasible in _resolution_tables(scenario, env.fields):
+        best = np.where(feasible, np.minimum(best, env.rates.uplink_time(p_max, payload) + gamma), best)
     return best.max(axis=1) * (1.0 - BOUND_ROUNDING)
+
+
+def objective_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndarray:
+    """Per evaluation sample, an objective ``latency + zeta sum_n P_n`` no trajectory and no feasible
+    ``(r, P)`` can beat: ``min_tau [tau + zeta sum_n P_n^LB(tau)]`` (docs/model.md "Objective bound").
+
+    ``P_n^LB(tau)`` is the least power with which user n could finish by tau on :func:`bound_channel`'s
+    envelope (the least over its feasible resolutions): a method with latency L and powers P has
+    ``T_n(P_n) <= L`` on rates no higher than the envelope's, so ``P_n >= P_n^LB(L)``.  The minimum over tau
+    is the certified lower end of :func:`laenet.arpo.minimise_deadline_objective`.  ``zeta = 0`` gives
+    :func:`latency_bound`.
+    """
+    zeta = scenario.objective.zeta
+    latency = latency_bound(scenario, episodes, seed)
+    if zeta <= 0:
+        return latency
+    env = bound_channel(scenario, episodes, seed)
+    p_max = env.fields["max_power_w"]
+    tables = _resolution_tables(scenario, env.fields)
+    tau_min = latency / (1.0 - BOUND_ROUNDING)
+
+    def power_of(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lo = hi = np.full((*tau.shape, p_max.shape[-1]), np.inf)
+        for payload, gamma, feasible in tables:
+            lo_j, hi_j = least_power(env.rates, payload, tau[..., None] - gamma, p_max)
+            lo, hi = np.where(feasible, np.minimum(lo, lo_j), lo), np.where(feasible, np.minimum(hi, hi_j), hi)
+        return lo, hi
+
+    search = minimise_deadline_objective(power_of, tau_min, tau_min * (1.0 + 1e-9) + zeta * p_max.sum(axis=-1), zeta)
+    return search.bound * (1.0 - BOUND_ROUNDING)
 
 
 # ------------------------------------------------------------------------------------------------ reporting
@@ -550,3 +611,26 @@ def fixed_layout(scenario: Scenario, seed: int) -> Scenario:
     data.update(layout="fixed", num_users=None, user_defaults=None, name=f"{scenario.name}-layout{seed}",
                 users=[u.model_dump() for u in scenario.episode_users(seed)])
     return Scenario.model_validate(data)
+
+
+def learned_path_resources(policy: Policy, scenario: Scenario) -> dict[str, float]:
+    """``resources: path`` for a learned policy, whose path is not known in advance: the better, by the mean
+    objective on ``SELECTION_EPISODES`` draws of its own, of path-aware ARPO on the policy's own path over the
+    mean channel (no fading; fixed layouts), on gh's path, and the joint offline plan's ``(r, P)`` (fixed
+    single layouts).  Sets ``policy.allocator`` and returns every candidate's sampled objective."""
+    candidates: dict[str, Allocator] = {"gh path": PathAllocator(scenario, lambda u, s, b: gh_path(scenario, u, s))}
+    if scenario.layout != "random":
+        mean = scenario.with_updates(channel={**scenario.channel.model_dump(), "fading": "none"},
+                                     objective={**scenario.objective.model_dump(), "resources": "start"})
+        flown = evaluate_policy(mean, policy, episodes=1, seed=SELECTION_SEED).trajectory
+        own = np.concatenate([flown, np.repeat(flown[-1:], max(scenario.horizon_slots + 1 - len(flown), 0), axis=0)])
+        if len(scenario.fixed_user_sets) == 1:
+            candidates["own mean path"] = PathAllocator(scenario, lambda u, s, b: own[None])
+            candidates["joint plan"] = OfflinePolicy.plan(scenario).planned_resources
+    scores = {}
+    for name, allocator in candidates.items():
+        policy.allocator = allocator
+        scores[name] = float(evaluate_policy(scenario, policy, episodes=SELECTION_EPISODES,
+                                             seed=SELECTION_SEED).objective.mean())
+    policy.allocator = candidates[min(scores, key=scores.__getitem__)]
+    return scores

@@ -17,7 +17,7 @@ import torch
 from laenet import streams
 from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError
-from laenet.resources import PathAllocator
+from laenet.resources import PathAllocator, gh_path, hover_path
 from laenet.scenario import Scenario
 
 
@@ -46,19 +46,6 @@ class RandomPolicy:
         return 2.0 * streams.uniform(env.seed[:, None], streams.ACTIONS, index, env.dtype) - 1.0
 
 
-def straight_path(start: np.ndarray, target: np.ndarray, scenario: Scenario) -> np.ndarray:
-    """Positions ``(k, T+1, 3)`` of flying from ``start`` ``(k, 3)`` at full speed straight to ``target``
-    (xy and z independently, the last move stopping on it) and hovering there: gh's path."""
-    slots = np.arange(scenario.horizon_slots + 1)[:, None]
-    offset = target - start
-    dist_xy = np.linalg.norm(offset[:, :2], axis=-1)[:, None, None]
-    heading = offset[:, None, :2] / np.maximum(dist_xy, 1e-300)
-    along = np.minimum(slots * scenario.slot_s * scenario.uav.max_speed_xy, dist_xy)
-    climb = np.minimum(slots * scenario.slot_s * scenario.uav.max_speed_z, np.abs(offset[:, None, 2:])) \
-        * np.sign(offset[:, None, 2:])
-    return np.concatenate([start[:, None, :2] + along * heading, start[:, None, 2:] + climb], axis=-1)
-
-
 class HoverPolicy:
     """``hover``: ARPO's ``(r, P)`` (at the start, or path-aware with ``allocator``); the UAV stays put."""
 
@@ -74,7 +61,7 @@ class HoverPolicy:
     def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray) -> np.ndarray:
         """The positions of every slot, known in advance: the start."""
         assert self.scenario is not None
-        return np.repeat(start[:, None, :], self.scenario.horizon_slots + 1, axis=1)
+        return hover_path(self.scenario, users, start)
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         return torch.zeros(env.num_envs, 3, dtype=env.dtype, device=env.device)
@@ -88,11 +75,9 @@ class GeometricHeuristicPolicy(HoverPolicy):
     resources: ResourceMode = "arpo"
 
     def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray) -> np.ndarray:
-        """The positions of every slot, known in advance: :func:`straight_path` to (centroid, ``h_min``)."""
+        """The positions of every slot, known in advance: straight to (centroid, ``h_min``)."""
         assert self.scenario is not None
-        target = np.concatenate([users[..., :2].mean(axis=1),
-                                 np.full((users.shape[0], 1), self.scenario.uav.altitude[0])], axis=-1)
-        return straight_path(start, target, self.scenario)
+        return gh_path(self.scenario, users, start)
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         centroid = env.users[..., :2].mean(dim=1)
@@ -121,6 +106,11 @@ def make_policy(spec: str, scenario: Scenario) -> Policy:
     if path.is_dir():
         from laenet.ppo import load_policy
 
-        return load_policy(path)
+        policy = load_policy(path)
+        if scenario.objective.resources == "path":
+            from laenet.offline import learned_path_resources
+
+            policy.resource_candidates = learned_path_resources(policy, scenario)
+        return policy
     raise LaenetError(f"unknown policy '{spec}' (built-in: {', '.join([*BUILTIN_POLICIES, 'offline'])}, "
                       "or a training run directory)")

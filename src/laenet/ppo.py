@@ -37,6 +37,7 @@ from laenet.env.core import BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.files import atomic_write_bytes
+from laenet.resources import training_allocator
 from laenet.rewards import BUILTIN_REWARDS, RewardContext, RewardFn, RewardOutput, split_reward
 from laenet.scenario import Scenario
 
@@ -405,7 +406,8 @@ class PPOTrainer:
         self.device = torch.device(config.device)
         self.name = policy_name(reward_fn, label)
         self.env = BatchedUAVEnv(scenario, config.num_envs, seed=(config.seed + 1) * TRAIN_SEED_OFFSET,
-                                 device=self.device, reward_fn=checked_reward(reward_fn, self.name))
+                                 device=self.device, reward_fn=checked_reward(reward_fn, self.name),
+                                 allocator=training_allocator(scenario))
         self.agent = Agent(self.env.obs_dim, self.env.act_dim, config.hidden, config.init_log_std,
                            config.seed).to(self.device)
         self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=config.learning_rate, eps=1e-5)

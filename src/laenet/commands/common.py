@@ -58,3 +58,15 @@ def scenario_with_overrides(path: str, zeta: float | None = None, bandwidth_hz: 
     if fading is not None:
         scenario = scenario.with_updates(channel={**scenario.channel.model_dump(), "fading": fading})
     return scenario
+
+
+def add_resources_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--resources", choices=("start", "path"), default=None,
+                        help="(r, P) at the start pose (the paper) or path-aware (docs/model.md); overrides the file")
+
+
+def with_resources(scenario: Scenario, resources: str | None) -> Scenario:
+    """The scenario with ``objective.resources`` set from ``--resources`` (unchanged without it)."""
+    if resources is None:
+        return scenario
+    return scenario.with_updates(objective={**scenario.objective.model_dump(), "resources": resources})

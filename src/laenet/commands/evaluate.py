@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from laenet.commands.common import add_scenario_argument, emit_json, positive_int, scenario_with_overrides
+from laenet.commands.common import (
+    add_resources_argument,
+    add_scenario_argument,
+    emit_json,
+    positive_int,
+    scenario_with_overrides,
+    with_resources,
+)
 from laenet.errors import LaenetError
 
 PROGRESS_FROM_EPISODES = 500
@@ -21,6 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
     p.add_argument("--fading", choices=("rayleigh", "rician", "none"), default=None, help="override the fading")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device of the environment")
+    add_resources_argument(p)
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
                    help="draw the horizontal trajectory of episode 0 over the user layout")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object")
@@ -38,11 +46,13 @@ def run(args: argparse.Namespace) -> None:
             raise LaenetError("--device cuda: no CUDA device is available to torch")
     if args.plot is not None and not args.plot.resolve().parent.is_dir():
         raise LaenetError(f"--plot {args.plot}: the folder {args.plot.resolve().parent} does not exist")
-    scenario = scenario_with_overrides(args.scenario, fading=args.fading)
+    scenario = with_resources(scenario_with_overrides(args.scenario, fading=args.fading), args.resources)
     policy = make_policy(args.policy, scenario)
     result = evaluate_policy(scenario, policy, episodes=args.episodes, seed=args.seed, device=args.device,
                              progress=not args.as_json and args.episodes >= PROGRESS_FROM_EPISODES)
-    summary = result.summary()
+    summary = {**result.summary(), "resources": scenario.objective.resources}
+    if getattr(policy, "resource_candidates", None):
+        summary["resource_candidates"] = policy.resource_candidates
     if args.plot is not None:
         plot_episode(scenario, result, args.plot, args.seed)
     if args.as_json:

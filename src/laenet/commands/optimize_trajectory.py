@@ -8,10 +8,12 @@ from typing import Any
 
 from laenet.commands.common import (
     add_override_arguments,
+    add_resources_argument,
     add_scenario_argument,
     emit_json,
     positive_int,
     scenario_with_overrides,
+    with_resources,
 )
 
 BASELINES = ("rp", "gh", "hover")
@@ -27,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_override_arguments(p)
     p.add_argument("--fading", choices=("rayleigh", "rician", "none"), default=None,
                    help="fading model (overrides the file)")
+    add_resources_argument(p)
     p.add_argument("--episodes", type=positive_int, default=100, help="evaluation episodes (default 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first evaluation episode (default 0)")
     p.add_argument("--layout-seed", type=int, default=None, metavar="K",
@@ -53,11 +56,13 @@ def run(args: argparse.Namespace) -> None:
         gap_to_bound,
         gap_to_offline,
         latency_bound,
+        objective_bound,
     )
     from laenet.policies import make_policy
 
     scenario = scenario_with_overrides(args.scenario, zeta=args.zeta, bandwidth_hz=args.bandwidth_hz,
                                        max_power_w=args.max_power_w, fading=args.fading)
+    scenario = with_resources(scenario, args.resources)
     if args.layout_seed is not None:
         if scenario.layout != "random":
             raise LaenetError(f"--layout-seed applies to 'layout: random' scenarios only; {scenario.name} has a "
@@ -71,12 +76,18 @@ def run(args: argparse.Namespace) -> None:
     plan = OfflinePolicy.plan(scenario, settings)
     result = evaluate_policy(scenario, plan, episodes=args.episodes, seed=args.seed)
     bound = latency_bound(scenario, args.episodes, args.seed)
+    objective_lb = objective_bound(scenario, args.episodes, args.seed)
     out: dict[str, Any] = {
         "scenario": scenario.name, "policy": plan.name, "episodes": args.episodes, "seed": args.seed,
         "latency_s": result.latency_mean_s, "latency_ci95_s": result.latency_ci95_s,
         "bound_s": float(bound.mean()), "bound_ci95_s": confidence_half_width(bound),
         "planned_latency_s": plan.planned_latency_s, "runtime_s": plan.runtime_s,
         "unfinished": int(result.unfinished.sum()), "objective_mean": float(result.objective.mean()),
+        "objective": float(result.objective.mean()), "objective_ci95": confidence_half_width(result.objective),
+        "objective_bound": float(objective_lb.mean()), "objective_bound_ci95": confidence_half_width(objective_lb),
+        "resources": scenario.objective.resources,
+        "planned_objective": plan.planned_objective(scenario.objective.zeta),
+        "alternation": plan.histories,
         "sum_power_w": float(result.sum_power_w.mean()),
         "batches": [{"planned_latency_s": b.planned_latency_s, "completion_slot": b.completion_slot,
                      "start": b.start_name} for b in plan.batches],
@@ -91,6 +102,8 @@ def run(args: argparse.Namespace) -> None:
         "gap_to_bound": gap_to_bound(r.latency_mean_s, out["bound_s"]),
         "unfinished": int(r.unfinished.sum()),
         "bound_violations": int(np.sum(r.latency_s < bound)),
+        "objective_mean": float(r.objective.mean()),
+        "objective_bound_violations": int(np.sum(r.objective < objective_lb)),
     } for spec, r in [*evaluated, ("offline", result)]]
     if args.compare:
         out["compare"] = rows

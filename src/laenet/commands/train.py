@@ -8,7 +8,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from laenet.commands.common import add_scenario_argument, emit_json, positive_int
+from laenet.commands.common import (
+    add_resources_argument,
+    add_scenario_argument,
+    emit_json,
+    positive_int,
+    with_resources,
+)
 from laenet.errors import LaenetError
 
 TRAINING_OPTIONS = {"steps": "total_steps", "envs": "num_envs", "seed": "seed", "device": "device",
@@ -29,6 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
     p.add_argument("--eval-every", type=positive_int, default=None,
                    help="iterations between deterministic evaluations (default 10)")
+    add_resources_argument(p)
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
     p.add_argument("--out", required=True, help="run directory (created; must be new or empty)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
@@ -92,7 +99,10 @@ def run(args: argparse.Namespace) -> None:
         reward_fn = load_reward(args.reward)
         reward_spec = absolute_reward_spec(args.reward)
         config = PPOConfig(**given)
-        scenario = scenario_with_overrides(args.scenario)
+        scenario = with_resources(scenario_with_overrides(args.scenario), args.resources)
+        if scenario.objective.resources == "path" and scenario.layout == "random":
+            raise LaenetError("--resources path: training needs a fixed layout (path-aware ARPO would run for every "
+                              "new random episode)")
     if config.device == "cuda" and not torch.cuda.is_available():
         raise LaenetError("--device cuda: no CUDA device is available")
     label = reward_label(reward_spec)
