@@ -14,7 +14,7 @@ import sys
 
 from laenet.errors import LaenetError
 
-COMMAND_MODULES = ("solve", "evaluate", "train", "design_reward", "optimize_trajectory", "reproduce")
+COMMAND_MODULES = ("solve", "evaluate", "train", "design_reward", "optimize_trajectory", "reproduce", "sweep")
 
 
 class UsageError(LaenetError):

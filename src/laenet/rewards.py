@@ -75,6 +75,30 @@ def risk_aware_reward(ctx: RewardContext, q: float = 0.75, mu: float = 0.5, gamm
 
 
 BUILTIN_REWARDS: dict[str, RewardFn] = {"bottleneck": bottleneck_reward, "risk_aware": risk_aware_reward}
+# the parameters of the built-in rewards (``reward.q`` etc. in ``laenet sweep``) and their admissible ranges
+REWARD_PARAMETERS: dict[str, dict[str, tuple[float, float]]] = {
+    "risk_aware": {"q": (1e-9, 1.0), "mu": (0.0, math.inf), "gamma_d": (0.0, math.inf)},
+}
+
+
+def with_parameters(name: str, **parameters: float) -> RewardFn:
+    """A built-in reward with some parameters changed (eq. 35's ``q``, ``mu``, ``gamma_d``), checked."""
+    allowed = REWARD_PARAMETERS.get(name, {})
+    for key, value in parameters.items():
+        if key not in allowed:
+            raise LaenetError(f"reward '{name}' has no parameter '{key}' (parameters: {', '.join(allowed) or 'none'})")
+        low, high = allowed[key]
+        if not (isinstance(value, int | float) and low <= value <= high):
+            raise LaenetError(f"reward '{name}': {key} must be a number in [{low:g}, {high:g}], got {value!r}")
+    base = BUILTIN_REWARDS[name]
+    if not parameters:
+        return base
+
+    def reward(ctx: RewardContext) -> RewardOutput:
+        return base(ctx, **parameters)
+
+    reward.__name__ = f"{name}({', '.join(f'{k}={v:g}' for k, v in sorted(parameters.items()))})"
+    return reward
 
 
 def load_reward(spec: str) -> RewardFn:

@@ -47,9 +47,11 @@ def unpack_dir(files: dict[str, str], path: Path) -> Path:
 
 
 def _reward(params: dict[str, Any], workdir: Path) -> Any:
-    from laenet.rewards import load_reward
+    from laenet.rewards import load_reward, with_parameters
 
     source = params.get("reward_source")
+    if params.get("reward_parameters"):
+        return with_parameters(params["reward"], **params["reward_parameters"])
     if source is None:
         return load_reward(params["reward"])
     file = workdir / "reward.py"
@@ -96,10 +98,11 @@ def evaluate_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[s
 
 def bound_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
     """The per-episode latency lower bound of :mod:`laenet.offline` on the evaluation episodes."""
-    from laenet.offline import latency_bound
+    from laenet.offline import latency_bound, objective_bound
 
     scenario = _scenario(params["scenario"])
-    return {"bound_s": np.asarray(latency_bound(scenario, params["episodes"], params["seed"])).tolist()}
+    return {"bound_s": np.asarray(latency_bound(scenario, params["episodes"], params["seed"])).tolist(),
+            "objective_bound": np.asarray(objective_bound(scenario, params["episodes"], params["seed"])).tolist()}
 
 
 def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
@@ -123,6 +126,10 @@ def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str,
                        resume=resume, run_info={"reward": params.get("reward", "reward.py")}, label=params["label"])
         files = pack_dir(run_dir, POLICY_FILES)
         shutil.rmtree(run_dir)
+    if scenario.objective.resources == "path":
+        from laenet.offline import learned_path_resources
+
+        learned_path_resources(result.policy, scenario)
     evaluation = evaluate_policy(scenario, result.policy, episodes=params["evaluate"]["episodes"],
                                  seed=params["evaluate"]["seed"])
     return {"policy": result.policy.name, "wall_s": result.wall_s, "resumed": resume, "files": files,
