@@ -40,7 +40,7 @@ from laenet.experiments.executor import Executor, Run
 from laenet.experiments.tasks import bound_task, evaluate_task, pack_dir, scenario_params
 from laenet.files import atomic_write_text
 from laenet.rewards import REWARD_PARAMETERS
-from laenet.scenario import Scenario, parse_scenario
+from laenet.scenario import PRESETS, Scenario, parse_scenario
 
 BUILTIN_METHODS = ("rp", "gh", "hover", "offline")
 LEARNED_METHODS = ("ppo", "llara")
@@ -49,6 +49,7 @@ METRICS = ("latency_mean_s", "latency_ci95_s", "objective_mean", "objective_ci95
            "bound_s", "objective_bound")
 PLOTTED = (("objective_mean", "objective_ci95", "objective"), ("latency_mean_s", "latency_ci95_s", "latency (s)"),
            ("sum_power_w", None, "sum of powers (W)"))
+COLORS = {**METHOD_COLORS, "hover": "#8c564b"}
 _STEP = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)(?:\[(\*|\d+)\])?")
 
 
@@ -135,6 +136,9 @@ def _set_path(data: dict[str, Any], path: str, value: Any) -> None:
 def point_scenario(base: Scenario, assignment: dict[str, Any]) -> Scenario:
     """The validated scenario of one grid point (reward settings are not part of it)."""
     data = base.model_dump(mode="json")
+    if "channel.preset" in assignment:  # a new preset brings its own LoS parameters (unless also swept)
+        for key in PRESETS["paper"]:
+            data["channel"][key] = None
     for path, value in assignment.items():
         if not path.startswith("reward."):
             _set_path(data, path, copy.deepcopy(value))
@@ -289,10 +293,10 @@ def _figures(out: Path, spec: SweepSpec, rows: list[dict[str, Any]]) -> list[str
                         cis.append(confidence_half_width(vals))
                     else:
                         cis.append(sel[0][ci] if sel and ci else 0.0)
-                base = method if method in METHOD_COLORS else Path(method).name
+                base = method if method in COLORS else Path(method).name
                 label = METHOD_LABELS.get(base, base) + (f" ({', '.join(rest)})" if rest else "")
                 ax.errorbar(xs, means, yerr=cis, marker="o", ms=3, capsize=2, lw=1.0, label=label,
-                            color=METHOD_COLORS.get(base) if not rest else None)
+                            color=COLORS.get(base) if not rest else None)
             if metric == "objective_mean":
                 bounds = [np.mean([r["objective_bound"] for r in rows if _label(r[setting.path]) == _label(v)])
                           for v in setting.values]
