@@ -9,8 +9,8 @@ import json
 
 import numpy as np
 import pytest
-
 from cli_runner import run_cli
+
 from laenet.evaluate import evaluate_policy
 from laenet.offline import OfflinePolicy, OptimiserSettings, objective_bound
 from laenet.policies import make_policy
@@ -80,7 +80,8 @@ def test_optimize_trajectory_path_strictly_better_far_users(tmp_path, capsys: py
 def test_evaluate_gh_path_no_worse(capsys: pytest.CaptureFixture[str], zeta: float, fading: str) -> None:
     results = {}
     for mode in ("start", "path"):
-        code, out, err = run_cli(capsys, "evaluate", "random", "--policy", "gh", "--episodes", "12", "--resources", mode,
+        code, out, err = run_cli(capsys, "evaluate", "random", "--policy", "gh", "--episodes", "12",
+                                 "--resources", mode,
                                  "--fading", fading, "--json")
         assert code == 0, err
         results[mode] = json.loads(out)

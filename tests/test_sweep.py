@@ -8,8 +8,8 @@ import json
 from pathlib import Path
 
 import pytest
-
 from cli_runner import run_cli
+
 from laenet.errors import LaenetError
 from laenet.experiments.sweep import parse_setting, point_scenario
 from laenet.scenario import load_scenario
