@@ -40,7 +40,7 @@ from laenet.experiments.executor import Executor, Run
 from laenet.experiments.tasks import bound_task, evaluate_task, pack_dir, scenario_params
 from laenet.files import atomic_write_text
 from laenet.rewards import REWARD_PARAMETERS
-from laenet.scenario import PRESETS, Scenario, parse_scenario
+from laenet.scenario import PRESETS, Scenario, User, parse_scenario
 
 BUILTIN_METHODS = ("rp", "gh", "hover", "offline")
 LEARNED_METHODS = ("ppo", "llara")
@@ -136,6 +136,8 @@ def _set_path(data: dict[str, Any], path: str, value: Any) -> None:
 def point_scenario(base: Scenario, assignment: dict[str, Any]) -> Scenario:
     """The validated scenario of one grid point (reward settings are not part of it)."""
     data = base.model_dump(mode="json")
+    if data.get("user_defaults") is None and any(p.startswith("user_defaults.") for p in assignment):
+        data["user_defaults"] = User(position=(0.0, 0.0, 0.0)).model_dump(mode="json")  # a random layout's users
     if "channel.preset" in assignment:  # a new preset brings its own LoS parameters (unless also swept)
         for key in PRESETS["paper"]:
             data["channel"][key] = None
