@@ -46,6 +46,14 @@ class RandomPolicy:
         return 2.0 * streams.uniform(env.seed[:, None], streams.ACTIONS, index, env.dtype) - 1.0
 
 
+class RandomWalkPolicy(RandomPolicy):
+    """``rp-arpo``: RP's random walk with ARPO's ``(r, P)`` (a reading of RP that randomises only the
+    trajectory; at zeta = 0 this is full power at the smallest feasible resolution)."""
+
+    name = "rp-arpo"
+    resources: ResourceMode = "arpo"
+
+
 class HoverPolicy:
     """``hover``: ARPO's ``(r, P)`` (at the start, or path-aware with ``allocator``); the UAV stays put."""
 
@@ -89,13 +97,14 @@ class GeometricHeuristicPolicy(HoverPolicy):
         return torch.cat([a_xy, a_z[:, None]], dim=1)
 
 
-BUILTIN_POLICIES = {"rp": RandomPolicy, "gh": GeometricHeuristicPolicy, "hover": HoverPolicy}
+BUILTIN_POLICIES = {"rp": RandomPolicy, "rp-arpo": RandomWalkPolicy, "gh": GeometricHeuristicPolicy,
+                    "hover": HoverPolicy}
 
 
 def make_policy(spec: str, scenario: Scenario) -> Policy:
     """A policy by name (``rp``, ``gh``, ``hover``, ``offline``) or a training run directory."""
-    if spec == "rp":
-        return RandomPolicy()
+    if spec in ("rp", "rp-arpo"):
+        return BUILTIN_POLICIES[spec]()
     if spec in BUILTIN_POLICIES:
         return BUILTIN_POLICIES[spec](scenario)
     if spec == "offline":

@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Mean and 95 %% CI of the episode latency max_n T_total_n, the objective, the "
                                    "sum of powers and the unfinished users, on episodes with seeds seed..seed+N-1.")
     add_scenario_argument(p)
-    p.add_argument("--policy", required=True, help="rp, gh, hover, offline, or a training run directory")
+    p.add_argument("--policy", required=True, help="rp, rp-arpo, gh, hover, offline, or a training run directory")
     p.add_argument("--episodes", type=positive_int, default=200, help="number of episodes (default 200)")
     p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
     p.add_argument("--fading", choices=("rayleigh", "rician", "none"), default=None, help="override the fading")

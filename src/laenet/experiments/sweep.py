@@ -42,7 +42,7 @@ from laenet.files import atomic_write_text
 from laenet.rewards import REWARD_PARAMETERS
 from laenet.scenario import PRESETS, Scenario, User, parse_scenario
 
-BUILTIN_METHODS = ("rp", "gh", "hover", "offline")
+BUILTIN_METHODS = ("rp", "rp-arpo", "gh", "hover", "offline")
 LEARNED_METHODS = ("ppo", "llara")
 POLICY_FILES = ("policy.pt", "config.json", "metrics.csv")
 METRICS = ("latency_mean_s", "latency_ci95_s", "objective_mean", "objective_ci95", "sum_power_w", "unfinished",
