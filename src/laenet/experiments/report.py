@@ -20,6 +20,17 @@ AGREES = ("'agrees' is yes when the direction matches (the sign of a gain, the s
           "absolute number, when ours is within the tolerance stated with it (10 % of the paper's value unless "
           "said otherwise); '—' where no verdict applies.")
 
+# headlines of the studies of docs/results.md "Beyond the paper" (laenet sweep, modest budgets)
+BEYOND_THE_PAPER = (
+    "Path-aware resources (laenet sweep, Fig. 8 settings at 2 MHz, 50 episodes): with (r, P) chosen for the "
+    "path flown, ARPO-GH's objective falls by 34-40 % on distribution I and 24-32 % on distribution II at "
+    "ζ = 500-1000, and gh is no longer worse than hover; the open-loop offline plan gains little under fading. "
+    "The new objective bound lies below every method in every episode, 60-80 % below the best.",
+    "RP readings (laenet sweep, 100 episodes, ζ = 0): GH beats our RP (random power and resolution) by 78 %, "
+    "but RP's random walk with ARPO's full-power resources by 25.9 % on distribution I (paper: 27.4 %) and "
+    "5.0 % on distribution II; a longer horizon instead of the tail rule changes RP by < 2 %.",
+)
+
 DIFFERENCES = (
     "The paper leaves the model partly open (user coordinates, RP's exact definition, where ARPO is solved, the "
     "fading, the PPO budget); SPEC.md fixes these choices and docs/model.md explains them. Every number here "
@@ -39,6 +50,7 @@ DIFFERENCES = (
     "to the offline plan and to the bound.",
     "Latencies include Rayleigh fading drawn per slot and user (SPEC §3), averaged over the evaluator's "
     "episodes with 95 % confidence intervals (SPEC §10); the paper gives no intervals.",
+    *BEYOND_THE_PAPER,
 )
 
 
