@@ -29,6 +29,9 @@ BEYOND_THE_PAPER = (
     "RP readings (laenet sweep, 100 episodes, ζ = 0): GH beats our RP (random power and resolution) by 78 %, "
     "but RP's random walk with ARPO's full-power resources by 25.9 % on distribution I (paper: 27.4 %) and "
     "5.0 % on distribution II; a longer horizon instead of the tail rule changes RP by < 2 %.",
+    "Eq. 35's weights (reduced grid q in {0.5, 1}, mu in {0, 2}, gamma_d in {0, 1}, distribution I, one seed of "
+    "8192 steps): no weight makes LLaRA beat ARPO-PPO significantly; the best (q = 1, mu = 2, gamma_d = 0) is "
+    "0.3 s ahead, inside the CIs, and q = 1, mu = gamma_d = 0 reproduces ARPO-PPO exactly.",
 )
 
 DIFFERENCES = (
