@@ -32,6 +32,9 @@ BEYOND_THE_PAPER = (
     "Eq. 35's weights (reduced grid q in {0.5, 1}, mu in {0, 2}, gamma_d in {0, 1}, distribution I, one seed of "
     "8192 steps): no weight makes LLaRA beat ARPO-PPO significantly; the best (q = 1, mu = 2, gamma_d = 0) is "
     "0.3 s ahead, inside the CIs, and q = 1, mu = gamma_d = 0 reproduces ARPO-PPO exactly.",
+    "Calibration of Fig. 8 (beta0 in {-60, -50, -40} dB, fading on/off, P in W or mW): no reading gives both "
+    "magnitudes; beta0 = -60 dB matches the power (0.18 W at zeta = 100) with 33-36 s latency, beta0 = -40 dB "
+    "the latency (8.6 s) with 0.023 W; the mW reading is far off everywhere.",
 )
 
 DIFFERENCES = (
