@@ -25,7 +25,8 @@ BEYOND_THE_PAPER = (
     "Path-aware resources (laenet sweep, Fig. 8 settings at 2 MHz, 50 episodes): with (r, P) chosen for the "
     "path flown, ARPO-GH's objective falls by 34-40 % on distribution I and 24-32 % on distribution II at "
     "ζ = 500-1000, and gh is no longer worse than hover; the open-loop offline plan gains little under fading. "
-    "The new objective bound lies below every method in every episode, 60-80 % below the best.",
+    "The new objective bound lies below every method in every episode; the best method stays 61-105 % above it "
+    "at ζ = 500-1000.",
     "RP readings (laenet sweep, 100 episodes, ζ = 0): GH beats our RP (random power and resolution) by 78 %, "
     "but RP's random walk with ARPO's full-power resources by 25.9 % on distribution I (paper: 27.4 %) and "
     "5.0 % on distribution II; a longer horizon instead of the tail rule changes RP by < 2 %.",
