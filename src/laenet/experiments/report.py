@@ -24,7 +24,7 @@ AGREES = ("'agrees' is yes when the direction matches (the sign of a gain, the s
 BEYOND_THE_PAPER = (
     "Path-aware resources (laenet sweep, Fig. 8 settings at 2 MHz, 50 episodes): with (r, P) chosen for the "
     "path flown, ARPO-GH's objective falls by 34-40 % on distribution I and 24-32 % on distribution II at "
-    "ζ = 500-1000, and gh is no longer worse than hover; the open-loop offline plan gains little under fading. "
+    "ζ = 500-1000; the open-loop offline plan gains little under fading. "
     "The new objective bound lies below every method in every episode; the best method stays 61-105 % above it "
     "at ζ = 500-1000.",
     "RP readings (laenet sweep, 100 episodes, ζ = 0): GH beats our RP (random power and resolution) by 78 %, "
