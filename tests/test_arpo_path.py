@@ -132,3 +132,16 @@ def test_path_gains_are_the_channel_at_each_slot() -> None:
         expected = gain_at(torch.as_tensor(positions[0, t])[None], torch.as_tensor(fields["position"][0]), channel)
         np.testing.assert_allclose(rates.slot_gain[0, :, t], expected.numpy(), rtol=1e-12)
     assert rates.slot_gain.shape == (1, 4, scenario.horizon_slots)
+
+
+def test_rp_arpo_flies_rp_with_arpo_resources() -> None:
+    from laenet.evaluate import evaluate_policy
+    from laenet.policies import make_policy
+
+    scenario = load_scenario("dist-i")
+    rp = evaluate_policy(scenario, make_policy("rp", scenario), episodes=4)
+    walk = evaluate_policy(scenario, make_policy("rp-arpo", scenario), episodes=4)
+    np.testing.assert_allclose(walk.sum_power_w, 0.4)  # zeta = 0: ARPO's full power
+    assert np.all(rp.sum_power_w < 0.4)
+    slots = min(len(rp.trajectory), len(walk.trajectory))
+    np.testing.assert_allclose(walk.trajectory[:slots], rp.trajectory[:slots])  # the same random walk
