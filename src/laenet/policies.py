@@ -11,11 +11,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
+import numpy as np
 import torch
 
 from laenet import streams
-from laenet.env.core import BatchedUAVEnv, ResourceMode
+from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError, did_you_mean
+from laenet.resources import PathAllocator, gh_path, hover_path
 from laenet.scenario import Scenario
 
 
@@ -44,22 +46,46 @@ class RandomPolicy:
         return 2.0 * streams.uniform(env.seed[:, None], streams.ACTIONS, index, env.dtype) - 1.0
 
 
+class RandomWalkPolicy(RandomPolicy):
+    """``rp-arpo``: RP's random walk with ARPO's ``(r, P)`` (a reading of RP that randomises only the
+    trajectory; at zeta = 0 this is full power at the smallest feasible resolution)."""
+
+    name = "rp-arpo"
+    resources: ResourceMode = "arpo"
+
+
 class HoverPolicy:
-    """``hover``: ARPO's ``(r, P)``; the UAV stays at its start."""
+    """``hover``: ARPO's ``(r, P)`` (at the start, or path-aware with ``allocator``); the UAV stays put."""
 
     name = "hover"
     resources: ResourceMode = "arpo"
+
+    def __init__(self, scenario: Scenario | None = None) -> None:
+        self.allocator: Allocator | None = None
+        if scenario is not None and scenario.objective.resources == "path":
+            self.allocator = PathAllocator(scenario, self.path)
+        self.scenario = scenario
+
+    def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray) -> np.ndarray:
+        """The positions of every slot, known in advance: the start."""
+        assert self.scenario is not None
+        return hover_path(self.scenario, users, start)
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         return torch.zeros(env.num_envs, 3, dtype=env.dtype, device=env.device)
 
 
-class GeometricHeuristicPolicy:
+class GeometricHeuristicPolicy(HoverPolicy):
     """ARPO-GH: full speed toward the users' horizontal centroid (the last move stops on it), descending
     at full vertical speed to ``h_min``, then hovering."""
 
     name = "gh"
     resources: ResourceMode = "arpo"
+
+    def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray) -> np.ndarray:
+        """The positions of every slot, known in advance: straight to (centroid, ``h_min``)."""
+        assert self.scenario is not None
+        return gh_path(self.scenario, users, start)
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         centroid = env.users[..., :2].mean(dim=1)
@@ -71,13 +97,16 @@ class GeometricHeuristicPolicy:
         return torch.cat([a_xy, a_z[:, None]], dim=1)
 
 
-BUILTIN_POLICIES = {"rp": RandomPolicy, "gh": GeometricHeuristicPolicy, "hover": HoverPolicy}
+BUILTIN_POLICIES = {"rp": RandomPolicy, "rp-arpo": RandomWalkPolicy, "gh": GeometricHeuristicPolicy,
+                    "hover": HoverPolicy}
 
 
 def make_policy(spec: str, scenario: Scenario) -> Policy:
     """A policy by name (``rp``, ``gh``, ``hover``, ``offline``) or a training run directory."""
-    if spec in BUILTIN_POLICIES:
+    if spec in ("rp", "rp-arpo"):
         return BUILTIN_POLICIES[spec]()
+    if spec in BUILTIN_POLICIES:
+        return BUILTIN_POLICIES[spec](scenario)
     if spec == "offline":
         from laenet.offline import OfflinePolicy
 
@@ -86,7 +115,12 @@ def make_policy(spec: str, scenario: Scenario) -> Policy:
     if path.is_dir():
         from laenet.ppo import load_policy
 
-        return load_policy(path)
+        policy = load_policy(path)
+        if scenario.objective.resources == "path":
+            from laenet.offline import learned_path_resources
+
+            policy.resource_candidates = learned_path_resources(policy, scenario)
+        return policy
     hint = did_you_mean(spec, [*BUILTIN_POLICIES, "offline"])
     raise LaenetError(f"unknown policy '{spec}'{hint} (built-in: {', '.join([*BUILTIN_POLICIES, 'offline'])}, "
                       "or a training run directory)")

@@ -125,6 +125,9 @@ class VLM(_Model):
 
 class Objective(_Model):
     zeta: float = Field(0.0, ge=0, description="weight zeta of the sum of powers in the objective (P0)")
+    resources: Literal["start", "path"] = Field(
+        "start", description="(r, P) fixed at the start pose (the paper) or chosen for the path flown "
+                             "(docs/model.md#path-aware-arpo)")
 
 
 class User(_Model):

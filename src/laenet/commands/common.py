@@ -139,3 +139,13 @@ def warn_if_unservable(scenario: Scenario, source: str) -> None:
         sys.stderr.write(f"laenet: warning: {source}: {names} cannot be served within the horizon "
                          f"({scenario.horizon_slots} slots x {scenario.slot_s:g} s) at full power from the UAV "
                          "start; they finish only if the UAV flies towards them\n")
+def add_resources_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--resources", choices=("start", "path"), default=None,
+                        help="(r, P) at the start pose (the paper) or path-aware (docs/model.md); overrides the file")
+
+
+def with_resources(scenario: Scenario, resources: str | None) -> Scenario:
+    """The scenario with ``objective.resources`` set from ``--resources`` (unchanged without it)."""
+    if resources is None:
+        return scenario
+    return scenario.with_updates(objective={**scenario.objective.model_dump(), "resources": resources})

@@ -6,12 +6,14 @@ import argparse
 from pathlib import Path
 
 from laenet.commands.common import (
+    add_resources_argument,
     add_scenario_argument,
     check_memory,
     emit_json,
     episode_seed,
     episodes_int,
     scenario_with_overrides,
+    with_resources,
 )
 from laenet.errors import LaenetError
 
@@ -23,12 +25,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Mean and 95 %% CI of the episode latency max_n T_total_n, the objective, the "
                                    "sum of powers and the unfinished users, on episodes with seeds seed..seed+N-1.")
     add_scenario_argument(p)
-    p.add_argument("--policy", required=True, help="rp, gh, hover, offline, or a training run directory")
+    p.add_argument("--policy", required=True, help="rp, rp-arpo, gh, hover, offline, or a training run directory")
     p.add_argument("--episodes", type=episodes_int, default=200,
                    help=f"number of episodes ({episodes_int}, default 200)")
     p.add_argument("--seed", type=episode_seed, default=0, help=f"seed of episode 0 ({episode_seed}, default 0)")
     p.add_argument("--fading", choices=("rayleigh", "rician", "none"), default=None, help="override the fading")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="torch device of the environment")
+    add_resources_argument(p)
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
                    help="draw the horizontal trajectory of episode 0 over the user layout")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object")
@@ -36,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> None:
-    scenario = scenario_with_overrides(args.scenario, fading=args.fading)
+    scenario = with_resources(scenario_with_overrides(args.scenario, fading=args.fading), args.resources)
     check_memory(args.episodes, "--episodes", scenario)
     from laenet.evaluate import evaluate_policy
     from laenet.policies import make_policy
@@ -51,7 +54,9 @@ def run(args: argparse.Namespace) -> None:
     policy = make_policy(args.policy, scenario)
     result = evaluate_policy(scenario, policy, episodes=args.episodes, seed=args.seed, device=args.device,
                              progress=not args.as_json and args.episodes >= PROGRESS_FROM_EPISODES)
-    summary = result.summary()
+    summary = {**result.summary(), "resources": scenario.objective.resources}
+    if getattr(policy, "resource_candidates", None):
+        summary["resource_candidates"] = policy.resource_candidates
     if args.plot is not None:
         plot_episode(scenario, result, args.plot, args.seed)
     if args.as_json:

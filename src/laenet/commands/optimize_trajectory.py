@@ -8,6 +8,7 @@ from typing import Any
 
 from laenet.commands.common import (
     add_override_arguments,
+    add_resources_argument,
     add_scenario_argument,
     check_memory,
     emit_json,
@@ -15,6 +16,7 @@ from laenet.commands.common import (
     episodes_int,
     positive_int,
     scenario_with_overrides,
+    with_resources,
 )
 
 BASELINES = ("rp", "gh", "hover")
@@ -30,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_override_arguments(p)
     p.add_argument("--fading", choices=("rayleigh", "rician", "none"), default=None,
                    help="fading model (overrides the file)")
+    add_resources_argument(p)
     p.add_argument("--episodes", type=episodes_int, default=100,
                    help=f"evaluation episodes ({episodes_int}, default 100)")
     p.add_argument("--seed", type=episode_seed, default=0,
@@ -51,6 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> None:
     scenario = scenario_with_overrides(args.scenario, zeta=args.zeta, bandwidth_hz=args.bandwidth_hz,
                                        max_power_w=args.max_power_w, fading=args.fading)
+    scenario = with_resources(scenario, args.resources)
     check_memory(args.episodes, "--episodes", scenario)
     import numpy as np
 
@@ -63,6 +67,7 @@ def run(args: argparse.Namespace) -> None:
         gap_to_bound,
         gap_to_offline,
         latency_bound,
+        objective_bound,
     )
     from laenet.policies import make_policy
 
@@ -79,12 +84,18 @@ def run(args: argparse.Namespace) -> None:
     plan = OfflinePolicy.plan(scenario, settings)
     result = evaluate_policy(scenario, plan, episodes=args.episodes, seed=args.seed)
     bound = latency_bound(scenario, args.episodes, args.seed)
+    objective_lb = objective_bound(scenario, args.episodes, args.seed)
     out: dict[str, Any] = {
         "scenario": scenario.name, "policy": plan.name, "episodes": args.episodes, "seed": args.seed,
         "latency_s": result.latency_mean_s, "latency_ci95_s": result.latency_ci95_s,
         "bound_s": float(bound.mean()), "bound_ci95_s": confidence_half_width(bound),
         "planned_latency_s": plan.planned_latency_s, "runtime_s": plan.runtime_s,
         "unfinished": int(result.unfinished.sum()), "objective_mean": float(result.objective.mean()),
+        "objective": float(result.objective.mean()), "objective_ci95": confidence_half_width(result.objective),
+        "objective_bound": float(objective_lb.mean()), "objective_bound_ci95": confidence_half_width(objective_lb),
+        "resources": scenario.objective.resources,
+        "planned_objective": plan.planned_objective(scenario.objective.zeta),
+        "alternation": plan.histories,
         "sum_power_w": float(result.sum_power_w.mean()),
         "batches": [{"planned_latency_s": b.planned_latency_s, "completion_slot": b.completion_slot,
                      "start": b.start_name} for b in plan.batches],
@@ -99,6 +110,8 @@ def run(args: argparse.Namespace) -> None:
         "gap_to_bound": gap_to_bound(r.latency_mean_s, out["bound_s"]),
         "unfinished": int(r.unfinished.sum()),
         "bound_violations": int(np.sum(r.latency_s < bound)),
+        "objective_mean": float(r.objective.mean()),
+        "objective_bound_violations": int(np.sum(r.objective < objective_lb)),
     } for spec, r in [*evaluated, ("offline", result)]]
     if args.compare:
         out["compare"] = rows

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from laenet.commands.common import (
+    add_resources_argument,
     add_scenario_argument,
     check_memory,
     emit_json,
@@ -17,6 +18,7 @@ from laenet.commands.common import (
     steps_int,
     threads_int,
     training_seed,
+    with_resources,
 )
 from laenet.errors import LaenetError
 
@@ -47,6 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
     p.add_argument("--eval-every", type=positive_int, default=None,
                    help=f"iterations between deterministic evaluations ({positive_int}, default 10)")
+    add_resources_argument(p)
     p.add_argument("--threads", type=threads_int, default=1, help=f"torch CPU threads ({threads_int}, default 1)")
     p.add_argument("--out", required=True, help="run directory (created; must be new or empty)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
@@ -114,7 +117,10 @@ def run(args: argparse.Namespace) -> None:
         reward_fn = None if args.isolated else load_reward(args.reward)
         reward_spec = absolute_reward_spec(args.reward)
         config = PPOConfig(**given)
-        scenario = scenario_with_overrides(args.scenario)
+        scenario = with_resources(scenario_with_overrides(args.scenario), args.resources)
+        if scenario.objective.resources == "path" and scenario.layout == "random":
+            raise LaenetError("--resources path: training needs a fixed layout (path-aware ARPO would run for every "
+                              "new random episode)")
     check_memory(config.num_envs, "--envs", scenario, rollout_slots=config.num_steps)
     if config.device == "cuda" and not torch.cuda.is_available():
         raise LaenetError("--device cuda: no CUDA device is available")
