@@ -287,7 +287,8 @@ def test_bad_vlm_tables_list_every_problem(table: str, suffix: str, count: int, 
 
 COMMAND_ARGS = {"solve": ["dist-i"], "evaluate": ["dist-i", "--policy", "gh"],
                 "train": ["dist-i", "--out", "run"], "design-reward": ["dist-i", "--out", "d"],
-                "optimize-trajectory": ["dist-i"], "reproduce": ["--out", "r"]}
+                "optimize-trajectory": ["dist-i"], "reproduce": ["--out", "r"],
+                "sweep": ["dist-i", "--methods", "gh", "--out", "s"]}
 
 
 def numeric_flags() -> list[tuple[str, str, Bounded]]:

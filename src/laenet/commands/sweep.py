@@ -7,7 +7,15 @@ import shlex
 import sys
 from pathlib import Path
 
-from laenet.commands.common import add_scenario_argument, emit_json, positive_int
+from laenet.commands.common import (
+    add_scenario_argument,
+    check_memory,
+    emit_json,
+    episodes_int,
+    positive_int,
+    steps_int,
+    workers_int,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,16 +30,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a swept field and its values (repeatable; the grid is the product)")
     p.add_argument("--methods", required=True,
                    help="comma-separated: gh, hover, rp, offline, ppo, llara, or training run directories")
-    p.add_argument("--episodes", type=positive_int, default=100, help="evaluation episodes per run (default 100)")
-    p.add_argument("--seeds", type=positive_int, default=1, help="training seeds of ppo/llara (default 1)")
+    p.add_argument("--episodes", type=episodes_int, default=100,
+                   help=f"evaluation episodes per run ({episodes_int}, default 100)")
+    p.add_argument("--seeds", type=positive_int, default=1,
+                   help=f"training seeds of ppo/llara ({positive_int}, default 1)")
     p.add_argument("--resources", default=None, metavar="start,path",
                    help="resource modes to sweep (objective.resources): start, path or start,path")
-    p.add_argument("--train-steps", type=positive_int, default=20_000,
-                   help="PPO environment steps per training of ppo/llara (default 20000)")
+    p.add_argument("--train-steps", type=steps_int, default=20_000,
+                   help=f"PPO environment steps per training of ppo/llara ({steps_int}, default 20000)")
     p.add_argument("--offline-iterations", type=positive_int, default=150,
-                   help="Adam steps of the offline planner (default 150)")
+                   help=f"Adam steps of the offline planner ({positive_int}, default 150)")
     p.add_argument("--out", required=True, type=Path, help="output folder (its cache/ is reused)")
-    p.add_argument("--workers", type=positive_int, default=1, help="local worker processes (default 1)")
+    p.add_argument("--workers", type=workers_int, default=1,
+                   help=f"local worker processes ({workers_int}, default 1)")
     p.add_argument("--ray-address", default=None, help="run on a Ray cluster (e.g. 'auto')")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=run)
@@ -42,6 +53,7 @@ def run(args: argparse.Namespace) -> None:
     from laenet.experiments.sweep import build_spec, run_sweep
 
     scenario = scenario_with_overrides(args.scenario)
+    check_memory(args.episodes, "--episodes", scenario)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     resources = [r.strip() for r in args.resources.split(",")] if args.resources else None
     spec = build_spec(scenario, args.sets, methods, resources, args.episodes, args.seeds, args.train_steps,
