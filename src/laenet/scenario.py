@@ -32,8 +32,14 @@ def _interval(value: tuple[float, float], what: str) -> tuple[float, float]:
 
 
 class Area(_Model):
-    x: tuple[float, float] = (-500.0, 500.0)
-    y: tuple[float, float] = (-500.0, 500.0)
+    x: tuple[float, float] = Field(
+        (-500.0, 500.0),
+        description="[low, high] of the x coordinate of the service area; low < high",
+        json_schema_extra={"unit": "m"})
+    y: tuple[float, float] = Field(
+        (-500.0, 500.0),
+        description="[low, high] of the y coordinate of the service area; low < high",
+        json_schema_extra={"unit": "m"})
 
     @field_validator("x", "y")
     @classmethod
@@ -47,10 +53,19 @@ class Area(_Model):
 
 
 class UAV(_Model):
-    start: tuple[float, float, float] = (-500.0, -500.0, 150.0)
-    altitude: tuple[float, float] = (50.0, 300.0)
-    max_speed_xy: float = Field(100.0, gt=0)
-    max_speed_z: float = Field(20.0, gt=0)
+    start: tuple[float, float, float] = Field(
+        (-500.0, -500.0, 150.0),
+        description="UAV pose (x, y, z) at slot 0; (x, y) inside the area, z inside `altitude`; ARPO is solved "
+                    "here",
+        json_schema_extra={"unit": "m"})
+    altitude: tuple[float, float] = Field(
+        (50.0, 300.0),
+        description="[h_min, h_max] of the flight altitude (C2, eq. 1); 0 <= h_min < h_max",
+        json_schema_extra={"unit": "m"})
+    max_speed_xy: float = Field(
+        100.0, gt=0, description="horizontal speed limit V_xy^max (C3, eq. 2a)", json_schema_extra={"unit": "m/s"})
+    max_speed_z: float = Field(
+        20.0, gt=0, description="vertical speed limit V_z^max (C4, eq. 2b)", json_schema_extra={"unit": "m/s"})
 
     @field_validator("altitude")
     @classmethod
@@ -81,17 +96,38 @@ FadingName = Literal["rayleigh", "rician", "none"]
 
 
 class Channel(_Model):
-    preset: Literal["paper", "suburban", "urban", "dense_urban", "highrise"] = "paper"
-    los_a: float | None = Field(None, gt=0)
-    los_b: float | None = Field(None, gt=0)
-    pathloss_exp_los: float = Field(2.0, gt=0)
-    pathloss_exp_nlos: float = Field(2.0, gt=0)
-    eta_los_db: float | None = Field(None, ge=0)
-    eta_nlos_db: float | None = Field(None, ge=0)
-    beta0_db: float = -50.0
-    noise_dbm: float = -100.0
-    fading: FadingName = "rayleigh"
-    rician_k_db: float = 10.0
+    preset: Literal["paper", "suburban", "urban", "dense_urban", "highrise"] = Field(
+        "paper",
+        description="environment preset filling `los_a`, `los_b`, `eta_los_db`, `eta_nlos_db` where they are not "
+                    "given (Al-Hourani et al., 2 GHz)")
+    los_a: float | None = Field(
+        None, gt=0,
+        description="a of the LoS probability 1/(1 + a exp(-b(theta - a))), theta in degrees (eq. 4a); default: "
+                    "the preset's")
+    los_b: float | None = Field(
+        None, gt=0,
+        description="b of the LoS probability (eq. 4a); default: the preset's",
+        json_schema_extra={"unit": "1/degree"})
+    pathloss_exp_los: float = Field(2.0, gt=0, description="path-loss exponent gamma_LoS of the LoS link")
+    pathloss_exp_nlos: float = Field(2.0, gt=0, description="path-loss exponent gamma_NLoS of the NLoS link")
+    eta_los_db: float | None = Field(
+        None, ge=0,
+        description="excess loss of the LoS link; default: the preset's (0 dB for `paper`)",
+        json_schema_extra={"unit": "dB"})
+    eta_nlos_db: float | None = Field(
+        None, ge=0,
+        description="excess loss of the NLoS link; default: the preset's (0 dB for `paper`)",
+        json_schema_extra={"unit": "dB"})
+    beta0_db: float = Field(
+        -50.0, description="channel gain beta0 at the reference distance of 1 m", json_schema_extra={"unit": "dB"})
+    noise_dbm: float = Field(
+        -100.0, description="noise power sigma^2 of every user's band (eq. 8)", json_schema_extra={"unit": "dBm"})
+    fading: FadingName = Field(
+        "rayleigh",
+        description="small-scale fading |h_hat|^2, i.i.d. over users and slots: Exp(1), Rician with "
+                    "`rician_k_db`, or none")
+    rician_k_db: float = Field(
+        10.0, description="Rician K factor (used with `fading: rician` only)", json_schema_extra={"unit": "dB"})
 
     @model_validator(mode="after")
     def _fill_preset(self) -> Channel:
@@ -102,21 +138,42 @@ class Channel(_Model):
 
 
 class VLM(_Model):
-    profile: str = "llava-hr-paper"
-    output_tokens: float = Field(10.0, gt=0)
+    profile: str = Field(
+        "llava-hr-paper",
+        description="VLM lookup table: `llava-hr-paper`, `llava-hr-table1`, or a YAML/CSV file (columns side, "
+                    "accuracy, tokens_per_s, payload_bytes; relative to the scenario file)")
+    output_tokens: float = Field(
+        10.0, gt=0,
+        description="expected answer length E[|A_pred|] that sets T_proc = E[|A_pred|] / v(r) (eq. 15)",
+        json_schema_extra={"unit": "tokens"})
 
 
 class Objective(_Model):
-    zeta: float = Field(0.0, ge=0)
+    zeta: float = Field(
+        0.0, ge=0,
+        description="weight zeta of the sum of transmit powers in the objective max_n T_total_n + zeta sum_n P_n "
+                    "(eq. 21)",
+        json_schema_extra={"unit": "s/W"})
 
 
 class User(_Model):
-    position: tuple[float, float, float]
-    queries: int = Field(1, ge=1)
-    min_accuracy: float = Field(0.60, ge=0, le=1)
-    bandwidth_hz: float = Field(1.0e6, gt=0)
-    max_power_w: float = Field(0.1, gt=0)
-    downlink_s: float = Field(0.1, ge=0)
+    position: tuple[float, float, float] = Field(
+        description="user position (x, y, h); required for fixed layouts, ignored in `user_defaults`",
+        json_schema_extra={"unit": "m"})
+    queries: int = Field(
+        1, ge=1, description="M_n, images (queries) the user uploads; M_n > 1 marks a high-demand user in plots")
+    min_accuracy: float = Field(
+        0.60, ge=0, le=1,
+        description="A_n^min, the least VLM accuracy the user accepts (C1); must be reached by some resolution of"
+                    " the profile")
+    bandwidth_hz: float = Field(
+        1.0e6, gt=0, description="B_n, the user's own uplink band (eq. 9)", json_schema_extra={"unit": "Hz"})
+    max_power_w: float = Field(
+        0.1, gt=0, description="P_n^max, the user's transmit power cap (C5)", json_schema_extra={"unit": "W"})
+    downlink_s: float = Field(
+        0.1, ge=0,
+        description="T_down, the constant time to send the answer back (eq. 18)",
+        json_schema_extra={"unit": "s"})
 
 
 HIGH_DEMAND = {"queries": 2, "min_accuracy": 0.67}
@@ -126,20 +183,36 @@ LOW_DEMAND = {"queries": 1, "min_accuracy": 0.60}
 class Scenario(_Model):
     """One LAENet scenario (SPEC §2). Exactly one of ``users``, ``batches`` or ``layout: random``."""
 
-    name: str = "scenario"
-    area: Area = Area()
-    uav: UAV = UAV()
-    slot_s: float = Field(1.0, gt=0)
-    horizon_slots: int = Field(50, ge=1)
-    channel: Channel = Channel()
-    vlm: VLM = VLM()
-    objective: Objective = Objective()
-    users: tuple[User, ...] | None = None
-    batches: tuple[tuple[User, ...], ...] | None = None
-    layout: Literal["fixed", "random"] = "fixed"
-    num_users: int | None = Field(None, ge=1)
-    high_demand_fraction: float = Field(0.5, ge=0, le=1)
-    user_defaults: User | None = None
+    name: str = Field("scenario", description="label used in tables, plots and reports")
+    area: Area = Field(Area(), description="service area, see `area`")
+    uav: UAV = Field(UAV(), description="UAV start pose and flight limits, see `uav`")
+    slot_s: float = Field(1.0, gt=0, description="slot length alpha (eqs. 2, 10-11)", json_schema_extra={"unit": "s"})
+    horizon_slots: int = Field(
+        50, ge=1,
+        description="T, slots per episode; data left after T is charged at the ergodic rate of the final position",
+        json_schema_extra={"unit": "slots"})
+    channel: Channel = Field(Channel(), description="air-to-ground channel, see `channel`")
+    vlm: VLM = Field(VLM(), description="onboard VLM, see `vlm`")
+    objective: Objective = Field(Objective(), description="objective weights, see `objective`")
+    users: tuple[User, ...] | None = Field(
+        None,
+        description="fixed layout: the list of users (see `users[i]`); one of `users`, `batches`, `layout: "
+                    "random`")
+    batches: tuple[tuple[User, ...], ...] | None = Field(
+        None,
+        description="multi-round layout: a list of user lists of equal size, served in turn, each from the last "
+                    "position")
+    layout: Literal["fixed", "random"] = Field(
+        "fixed", description="`random`: new users drawn uniformly in the area for every episode (needs `num_users`)")
+    num_users: int | None = Field(None, ge=1, description="users per episode of `layout: random`")
+    high_demand_fraction: float = Field(
+        0.5, ge=0, le=1,
+        description="`layout: random`: the first round(fraction * num_users) users are high-demand (2 queries, "
+                    "accuracy 0.67), the others low-demand (1 query, 0.60)")
+    user_defaults: User | None = Field(
+        None,
+        description="`layout: random`: bandwidth_hz, max_power_w and downlink_s of every drawn user (a full "
+                    "`users[i]` entry; `position` is ignored, give [0, 0, 0])")
 
     @model_validator(mode="after")
     def _one_layout(self) -> Scenario:
