@@ -37,11 +37,13 @@ from laenet.env.core import BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.files import atomic_write_bytes
+from laenet.progress import ProgressLines, is_terminal
 from laenet.rewards import BUILTIN_REWARDS, RewardContext, RewardFn, RewardOutput, split_reward
 from laenet.scenario import Scenario
 
 POLICY_FILE = "policy.pt"
 CHECKPOINT_FILE = "checkpoint.pt"
+PROGRESS_EVERY_S = 10.0  # seconds between progress lines when stderr is not a terminal
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.json"
 POLICY_FORMAT = "laenet-ppo-policy/1"
@@ -705,7 +707,11 @@ def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: s
             last = snapshot()
             if writer is not None:
                 writer.metrics(history)
-        with Progress(*columns, disable=not progress, console=Console(stderr=True)) as bar:
+        live = progress and is_terminal()
+        lines = ProgressLines(f"train {trainer.name}", every_s=PROGRESS_EVERY_S) if progress and not live else None
+        if lines is not None:
+            lines.begin("iterations", config.num_iterations, done=trainer.iteration)
+        with Progress(*columns, disable=not live, console=Console(stderr=True)) as bar:
             task = bar.add_task("train", total=config.num_iterations, completed=trainer.iteration,
                                 status=_status(history))
             while trainer.iteration < config.num_iterations:
@@ -722,6 +728,8 @@ def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: s
                 if on_iteration is not None:
                     on_iteration(row)
                 bar.update(task, completed=trainer.iteration, status=_status(history))
+                if lines is not None:
+                    lines.update(trainer.iteration, f"step {trainer.global_step}, {_status(history)}")
     except KeyboardInterrupt:
         if writer is not None:
             writer.checkpoint(last)

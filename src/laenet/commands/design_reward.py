@@ -10,6 +10,7 @@ from typing import Any
 
 from laenet.commands.common import add_scenario_argument, emit_json, positive_int
 from laenet.errors import LaenetError
+from laenet.progress import ProgressLines, is_terminal
 
 BASE_URL_ENV = "OPENAI_BASE_URL"
 
@@ -139,6 +140,28 @@ class RichProgress:
         self.console.print(text, highlight=False, markup=False)
 
 
+class LineProgress:
+    """The same events as :class:`RichProgress` as plain lines on stderr (for logs), with counts and an ETA."""
+
+    def __init__(self) -> None:
+        self.lines = ProgressLines("design-reward")
+
+    def __enter__(self) -> LineProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def begin(self, title: str, total: int) -> None:
+        self.lines.begin(title, total)
+
+    def step(self, text: str) -> None:
+        self.lines.update(text=text)
+
+    def message(self, text: str) -> None:
+        self.lines.write(text, in_stage=False)
+
+
 def _seconds(value: float | None) -> str:
     return "failed" if value is None else f"{value:.3f}"
 
@@ -188,7 +211,7 @@ def run(args: argparse.Namespace) -> None:
                           check_time_s=args.check_timeout, evaluation=evaluation)
     designer = make_designer(args, scenario, out_dir)
     runner = make_runner(args.workers or os.cpu_count() or 1, args.ray_address)
-    progress = RichProgress() if not args.quiet else None
+    progress = None if args.quiet else RichProgress() if is_terminal() else LineProgress()
     try:
         with progress or nullcontext():
             result = design_reward(scenario, designer, config, out_dir, runner, resume=args.resume,

@@ -13,6 +13,7 @@ from laenet.commands.common import (
     positive_int,
     scenario_with_overrides,
 )
+from laenet.progress import ProgressLines, is_terminal
 
 BASELINES = ("rp", "gh", "hover")
 
@@ -68,9 +69,19 @@ def run(args: argparse.Namespace) -> None:
     if args.plot is not None and not args.plot.resolve().parent.is_dir():
         raise LaenetError(f"--plot {args.plot}: the folder {args.plot.resolve().parent} does not exist")
     settings = OptimiserSettings() if args.iterations is None else OptimiserSettings(iterations=args.iterations)
+    compared = (*BASELINES, *args.policy_dir) if args.compare else ()
+    lines = None if is_terminal() else ProgressLines("optimize-trajectory")
+    if lines is not None:
+        lines.begin("steps", 3 + len(compared))
     plan = OfflinePolicy.plan(scenario, settings)
+    if lines is not None:
+        lines.update(text=f"planned in {plan.runtime_s:.1f} s, planned latency {plan.planned_latency_s:.3f} s")
     result = evaluate_policy(scenario, plan, episodes=args.episodes, seed=args.seed)
+    if lines is not None:
+        lines.update(text=f"evaluated the plan on {args.episodes} episodes: {result.latency_mean_s:.3f} s")
     bound = latency_bound(scenario, args.episodes, args.seed)
+    if lines is not None:
+        lines.update(text=f"lower bound {bound.mean():.3f} s")
     out: dict[str, Any] = {
         "scenario": scenario.name, "policy": plan.name, "episodes": args.episodes, "seed": args.seed,
         "latency_s": result.latency_mean_s, "latency_ci95_s": result.latency_ci95_s,
@@ -82,9 +93,12 @@ def run(args: argparse.Namespace) -> None:
                      "start": b.start_name} for b in plan.batches],
         "trajectory": plan.trajectory.tolist(),
     }
-    evaluated = [(spec, evaluate_policy(scenario, make_policy(spec, scenario), episodes=args.episodes,
-                                        seed=args.seed))
-                 for spec in ((*BASELINES, *args.policy_dir) if args.compare else ())]
+    evaluated = []
+    for spec in compared:
+        evaluated.append((spec, evaluate_policy(scenario, make_policy(spec, scenario), episodes=args.episodes,
+                                                seed=args.seed)))
+        if lines is not None:
+            lines.update(text=f"evaluated {spec}: {evaluated[-1][1].latency_mean_s:.3f} s")
     rows = [{
         "policy": spec, "latency_mean_s": r.latency_mean_s, "latency_ci95_s": r.latency_ci95_s,
         "gap_to_offline": gap_to_offline(r.latency_mean_s, result.latency_mean_s),

@@ -10,6 +10,7 @@ from typing import Any
 
 from laenet.commands.common import emit_json, positive_int
 from laenet.experiments import EXPERIMENTS
+from laenet.progress import ProgressLines
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -68,6 +69,31 @@ class RichProgress:
         self.bar.update(self.task, total=max(self.total, 1), completed=max(self.total, 1), last=status)
 
 
+class LineProgress:
+    """The same events as :class:`RichProgress` as plain lines (for logs): a line per finished run with the
+    runs done of runs submitted, the cache hits and an ETA, and a line per finished experiment."""
+
+    def __init__(self) -> None:
+        self.lines = ProgressLines("reproduce")
+        self.hits = 0
+
+    def begin(self, name: str) -> None:
+        self.lines.begin(name, 0)
+        self.hits = 0
+        self.lines.write("starting")
+
+    def submitted(self, runs: Sequence[Any]) -> None:
+        self.lines.set_total((self.lines.total or 0) + len({r.key for r in runs}))
+
+    def run_done(self, run: Any, cached: bool) -> None:
+        self.hits += cached
+        hits = f" ({self.hits} cached)" if self.hits else ""
+        self.lines.update(text=f"{'cached' if cached else 'done'}: {run.label}{hits}", instant=cached)
+
+    def finish(self, status: str) -> None:
+        self.lines.write(status)
+
+
 def run(args: argparse.Namespace) -> None:
     from pathlib import Path
 
@@ -80,8 +106,9 @@ def run(args: argparse.Namespace) -> None:
     console = Console(stderr=True)
     columns = (TextColumn("{task.description:<16}"), BarColumn(bar_width=20), MofNCompleteColumn(),
                TimeElapsedColumn(), TextColumn("{task.fields[last]}"))
-    with Progress(*columns, console=console, disable=args.as_json or not console.is_terminal) as bar:
-        progress = RichProgress(bar)
+    live = console.is_terminal and not args.as_json
+    with Progress(*columns, console=console, disable=not live) as bar:
+        progress = RichProgress(bar) if live else None if console.is_terminal else LineProgress()
         result = runner.reproduce(Path(args.out), budget=budget, only=args.only, seeds=args.seeds,
                                   workers=args.workers, ray_address=args.ray_address,
                                   llara_reward=args.llara_reward, progress=progress,

@@ -107,6 +107,10 @@ def run(args: argparse.Namespace) -> None:
                "iterations": result.iterations, "steps": result.global_step, "wall_s": result.wall_s,
                "initial_eval_latency_s": result.initial_eval_latency_s,
                "final_eval_latency_s": result.final_eval_latency_s}
+    if result.global_step != config.total_steps:
+        sys.stderr.write(f"laenet: note: --steps {config.total_steps} is rounded to {config.num_iterations} "
+                         f"iteration(s) of {config.num_envs} envs x {config.num_steps} slots = "
+                         f"{result.global_step} steps\n")
     if args.as_json:
         emit_json(summary)
     else:
