@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -135,6 +136,28 @@ def test_report_puts_every_paper_number_next_to_ours(reproduced: tuple[Path, dic
     assert "<img" in page and 'src="convergence/' not in page  # self-contained
 
 
+def test_report_verdicts_contents_run_time_and_csv_links(reproduced: tuple[Path, dict[str, dict]]) -> None:
+    out = reproduced[0]
+    report = (out / "report.md").read_text()
+    header = next(line for line in report.splitlines() if line.startswith("| figure |"))
+    assert "| trend agrees | value within tolerance | tolerance |" in header
+    gain = next(line for line in report.splitlines() if "latency gain of ARPO-LLaRA over RP" in line).split(" | ")
+    assert gain[6] == "±10 % of the paper's value"  # a gain has a trend verdict and a value verdict
+    headings = {line[3:] for line in report.splitlines() if line.startswith("## ")}
+    links = re.findall(r"^- \[(.+)\]\(#([^)]+)\)$", report, flags=re.M)
+    assert {title for title, _ in links} == headings - {"Contents"}
+    for name, csv_path in CSVS.items():
+        assert f"[{Path(csv_path).name}]({csv_path})" in report and (out / csv_path).is_file()
+        result = json.loads((out / name / "result.json").read_text())
+        assert (result["runs"] >= 1 and result["run_seconds"] > 0) or name in ("resolution", "complexity"), name
+    assert "its 10 runs took" in report  # the ζ sweep: 10 points, each with its own run time
+    page = (out / "report.html").read_text()
+    for _, target in links:
+        assert f'id="{target}"' in page and f'href="#{target}"' in page
+    first = json.loads((out / "reproduce.json").read_text())[0]
+    assert "0 from the cache of earlier invocations" in first["runs"]  # a fresh folder has no cache hits
+
+
 def test_interrupted_run_resumes_from_the_cache(reproduced: tuple[Path, dict[str, dict]]) -> None:
     out, summaries = reproduced
     assert summaries["zeta"]["executed"] == 10 and summaries["zeta"]["cached"] == 0
@@ -209,7 +232,7 @@ def test_pool_matches_in_process_and_caches(tmp_path: Path) -> None:
         assert [r["latency_s"] for r in parallel] == [r["latency_s"] for r in serial]
         assert parallel[0]["latency_s"] != parallel[1]["latency_s"]
         again = pool.map(sweep_runs())
-        assert pool.executed == 2 and pool.cached == 2 and again == parallel
+        assert pool.executed == 2 and pool.reused == 2 and pool.cached == 0 and again == parallel
     finally:
         pool.close()
     assert len(list((tmp_path / "pool").glob("*.json"))) == 2
@@ -227,7 +250,12 @@ def test_a_failing_run_does_not_cost_the_others(tmp_path: Path) -> None:
         executor.map([good[0], Run(failing_task, {"point": 3}, "broken"), good[1]])
     assert executor.executed == 2
     executor.map(good)
-    assert executor.cached == 2 and executor.executed == 2
+    assert executor.reused == 2 and executor.cached == 0 and executor.executed == 2
+    assert Executor(tmp_path, workers=1).map(good) and len(list(tmp_path.glob("*.json"))) == 2
+    later = Executor(tmp_path, workers=1)  # a later invocation finds them in the cache
+    later.map(good)
+    assert later.cached == 2 and later.executed == 0 and later.reused == 0
+    assert set(later.used) == {r.key for r in good} and all(s > 0 for s in later.used.values())
 
 
 def test_run_key_covers_parameters_and_model_code(monkeypatch: pytest.MonkeyPatch) -> None:

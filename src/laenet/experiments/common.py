@@ -89,7 +89,9 @@ class Comparison:
     paper: str
     ours: str
     setting: str
-    agrees: bool | None = None  # None: no verdict (e.g. a different model setting)
+    trend: bool | None = None  # the direction matches (sign of a gain, sense of a trend); None: not judged
+    value: bool | None = None  # ours within ``tolerance`` of the paper's number; None: no number to match
+    tolerance: str = ""  # what "within" means for ``value``, e.g. "±10 %"
     note: str = ""
 
 
@@ -107,7 +109,9 @@ class ExperimentResult:
     notes: list[str] = field(default_factory=list)
     status: str = "ok"  # ok | failed
     error: str = ""
-    seconds: float = 0.0
+    seconds: float = 0.0  # wall time of the experiment itself (its prefetched trainings ran before)
+    run_seconds: float = 0.0  # seconds the runs it used took when they were executed (now or earlier)
+    runs: int = 0
 
     def save(self, out: Path) -> None:
         (out / self.name).mkdir(parents=True, exist_ok=True)
@@ -247,7 +251,11 @@ def mean_ci(values: Sequence[float] | np.ndarray) -> tuple[float, float]:
     return float(array.mean()), confidence_half_width(array)
 
 
-def within(ours: float, paper: float, tolerance: float = 0.1) -> bool:
+TOLERANCE = 0.1  # relative tolerance of the report's "value within tolerance"
+TOLERANCE_TEXT = f"±{100 * TOLERANCE:g} % of the paper's value"
+
+
+def within(ours: float, paper: float, tolerance: float = TOLERANCE) -> bool:
     """Ours within ``tolerance`` (relative) of the paper's value: the report's test for absolute numbers."""
     return abs(ours - paper) <= tolerance * abs(paper)
 

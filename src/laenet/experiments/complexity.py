@@ -59,7 +59,8 @@ def run(ctx: Context) -> ExperimentResult:
         "growth of ARPO's solve time with N", "O((log(1/ε) + L + 1) N), linear",
         f"∝ N^{slope:.2f} (one instance), N^{slope_batch:.2f} (batched), fitted for N ≥ {FIT_FROM_USERS}",
         f"random layouts, ζ = {ZETA:g}, median of {b.complexity_repeats} solves; {rows[0]['machine']}",
-        agrees=bool(abs(slope - 1.0) <= 0.3) if np.isfinite(slope) else None))
+        trend=bool(slope > 0) if np.isfinite(slope) else None,
+        value=bool(abs(slope - 1.0) <= 0.3) if np.isfinite(slope) else None, tolerance="exponent 1 ± 0.3"))
     result.tables.append({
         "title": "Solve time", "columns": ["N", "one instance (ms)", "batched, per instance (µs)"],
         "rows": [[str(r["users"]), f"{1e3 * r['arpo_s']:.3f}", f"{1e6 * r['batch_per_instance_s']:.1f}"]

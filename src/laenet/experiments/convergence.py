@@ -15,6 +15,7 @@ from matplotlib.ticker import FuncFormatter
 from laenet.experiments.common import (
     METHOD_COLORS,
     METHOD_LABELS,
+    TOLERANCE_TEXT,
     Comparison,
     Context,
     ExperimentResult,
@@ -23,6 +24,7 @@ from laenet.experiments.common import (
     mean_ci,
     reduction_percent,
     save_figure,
+    within,
     write_csv,
 )
 from laenet.experiments.executor import Run
@@ -53,6 +55,18 @@ def final_latency(curve: np.ndarray) -> float:
 
 def prefetch(ctx: Context) -> list[Run]:
     return list(ctx.training_runs(load_scenario("dist-i")).values())
+
+
+def seed_comparison(quantity: str, per_seed: dict[str, np.ndarray], digits: int, setting: str) -> Comparison:
+    """"LLaRA below PPO" judged over training seeds: the trend agrees (or not) only when the 95 % CI of the
+    difference of the means excludes zero; with one seed or overlapping seeds there is no verdict."""
+    (llara, llara_ci), (ppo, ppo_ci) = (mean_ci(per_seed["llara"]), mean_ci(per_seed["ppo"]))
+    half = float(np.hypot(llara_ci, ppo_ci))
+    resolved = len(per_seed["llara"]) > 1 and len(per_seed["ppo"]) > 1 and abs(llara - ppo) > half
+    ours = (f"LLaRA {llara:.{digits}f} ± {llara_ci:.{digits}f} s, PPO {ppo:.{digits}f} ± {ppo_ci:.{digits}f} s "
+            f"(95 % CI over {len(per_seed['llara'])} seeds)")
+    return Comparison(quantity, "LLaRA below PPO", ours, setting, trend=bool(llara < ppo) if resolved else None,
+                      note="" if resolved else "not resolved: the 95 % CI of the difference includes 0")
 
 
 def run(ctx: Context) -> ExperimentResult:
@@ -111,16 +125,13 @@ def run(ctx: Context) -> ExperimentResult:
         ours = reduction_percent(latency[baseline], latency["llara"])
         result.comparisons.append(Comparison(
             f"latency gain of ARPO-LLaRA over {METHOD_LABELS[baseline]}", f"≈ {paper:g} %", f"{ours:.1f} %",
-            setting, agrees=ours > 0))
-    early = {m: float(curves[m][1][:, early_index(curves[m][1].shape[1])].mean()) for m in ("ppo", "llara")}
-    wobble = {m: float(np.mean([y[len(y) // 2:].std() for y in curves[m][1]])) for m in ("ppo", "llara")}
+            setting, trend=ours > 0, value=within(ours, paper), tolerance=TOLERANCE_TEXT))
+    early = {m: curves[m][1][:, early_index(curves[m][1].shape[1])] for m in ("ppo", "llara")}
+    wobble = {m: np.array([y[len(y) // 2:].std() for y in curves[m][1]]) for m in ("ppo", "llara")}
     result.comparisons += [
-        Comparison(f"faster convergence: latency after {int(EARLY * 100)} % of the training", "LLaRA below PPO",
-                   f"LLaRA {fmt(early['llara'], 's')}, PPO {fmt(early['ppo'], 's')}", setting,
-                   agrees=early["llara"] < early["ppo"]),
-        Comparison("stability: std of the curve over the second half of the training", "LLaRA below PPO",
-                   f"LLaRA {fmt(wobble['llara'], 's', 3)}, PPO {fmt(wobble['ppo'], 's', 3)}", setting,
-                   agrees=wobble["llara"] < wobble["ppo"]),
+        seed_comparison(f"faster convergence: latency after {int(EARLY * 100)} % of the training", early, 2,
+                        setting),
+        seed_comparison("stability: std of the curve over the second half of the training", wobble, 3, setting),
     ]
     result.tables.append({
         "title": "Final latency per method",

@@ -103,7 +103,9 @@ def _execute_on_ray(task: Task, params: dict[str, Any], attachments: dict[str, A
 
 
 class Executor:
-    """Runs :class:`Run` s with caching; ``executed`` and ``cached`` count what happened."""
+    """Runs :class:`Run` s with caching; ``executed`` and ``cached`` count what happened (``cached``: runs
+    finished by an earlier invocation; ``reused``: runs this invocation executed and was asked for again).
+    ``used`` maps the key of every run asked for since it was last cleared to the seconds that run took."""
 
     def __init__(self, cache_dir: Path, workers: int = 1, ray_address: str | None = None) -> None:
         if workers < 1:
@@ -114,7 +116,10 @@ class Executor:
         self.ray_address = ray_address
         self.executed = 0
         self.cached = 0
+        self.reused = 0
         self.run_seconds = 0.0
+        self.used: dict[str, float] = {}
+        self._done_here: set[str] = set()
         self._pool: concurrent.futures.ProcessPoolExecutor | None = None
         self._ray_task: Any = None
 
@@ -128,12 +133,17 @@ class Executor:
         return self.cache_dir / f"{run.key}.json"
 
     def cached_result(self, run: Run) -> dict[str, Any] | None:
+        entry = self._cached_entry(run)
+        return None if entry is None else entry["result"]
+
+    def _cached_entry(self, run: Run) -> dict[str, Any] | None:
         path = self.cache_path(run)
         if not path.is_file():
             return None
         try:
-            return json.loads(path.read_text())["result"]
-        except (OSError, ValueError, KeyError):
+            entry = json.loads(path.read_text())
+            return {"result": entry["result"], "seconds": float(entry.get("seconds", 0.0))}
+        except (OSError, ValueError, KeyError, TypeError):
             return None  # a damaged entry is recomputed
 
     def _store(self, run: Run, result: dict[str, Any], seconds: float) -> None:
@@ -142,6 +152,8 @@ class Executor:
         atomic_write_text(self.cache_path(run), json.dumps(entry))
         self.executed += 1
         self.run_seconds += seconds
+        self.used[run.key] = seconds
+        self._done_here.add(run.key)
 
     def map(self, runs: Sequence[Run], listener: RunListener | None = None) -> list[dict[str, Any]]:
         """Results of ``runs`` in their order; cached ones are read, the others executed in parallel."""
@@ -150,10 +162,14 @@ class Executor:
         for run in runs:
             if run.key in results or run.key in pending:
                 continue
-            hit = self.cached_result(run)
+            hit = self._cached_entry(run)
             if hit is not None:
-                results[run.key] = hit
-                self.cached += 1
+                results[run.key] = hit["result"]
+                self.used[run.key] = hit["seconds"]
+                if run.key in self._done_here:
+                    self.reused += 1
+                else:
+                    self.cached += 1
                 if listener is not None:
                     listener.run_done(run, cached=True)
             else:

@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 
 from laenet.experiments.common import (
+    TOLERANCE_TEXT,
     Comparison,
     Context,
     ExperimentResult,
@@ -74,14 +75,14 @@ def run(ctx: Context) -> ExperimentResult:
                        for p in POWERS_W)
     result.comparisons += [
         Comparison("latency at B = 3 MHz, P^max = 0.1 W", "6.48 s", fmt(wide, "s"), setting,
-                   agrees=within(wide, 6.48)),
+                   value=within(wide, 6.48), tolerance=TOLERANCE_TEXT),
         Comparison("latency at B = 1 MHz, P^max = 0.5 W", "10.29 s", fmt(strong, "s"), setting,
-                   agrees=within(strong, 10.29)),
+                   value=within(strong, 10.29), tolerance=TOLERANCE_TEXT),
         Comparison("bandwidth dominates: 3 MHz / 0.1 W beats 1 MHz / 0.5 W", "yes", "yes" if wide < strong else "no",
-                   setting, agrees=wide < strong),
+                   setting, trend=wide < strong),
         Comparison("latency falls with P^max and with B", "yes",
                    f"with P^max: {'yes' if by_power else 'no'}, with B: {'yes' if by_bandwidth else 'no'}", setting,
-                   agrees=by_power and by_bandwidth),
+                   trend=by_power and by_bandwidth),
     ]
     result.notes.append(
         f"Ours are {reduction_percent(6.48, wide):.0f} % and {reduction_percent(10.29, strong):.0f} % below the "

@@ -16,27 +16,35 @@ PAPER = ("Efficient Onboard Vision-Language Inference in UAV-Enabled Low-Altitud
          "LLM-Enhanced Optimization")
 ORDER = ("convergence", "trajectories", "zeta", "multi_round", "power_bandwidth", "resolution", "complexity")
 
-AGREES = ("'agrees' is yes when the direction matches (the sign of a gain, the sense of a trend) and, for an "
-          "absolute number, when ours is within the tolerance stated with it (10 % of the paper's value unless "
-          "said otherwise); '—' where no verdict applies.")
+AGREES = ("Two verdicts per row. 'trend agrees': the direction matches (the sign of a gain, the sense of a "
+          "trend; for the learning-speed rows, only when the 95 % CI over training seeds of the difference "
+          "excludes 0). 'value within tolerance': our number is within the tolerance given in the last column "
+          "of the paper's number (±10 % unless said otherwise). '—': no verdict of that kind applies (no "
+          "direction to compare, no number to match, or not resolved).")
 
 DIFFERENCES = (
     "The paper leaves the model partly open (user coordinates, RP's exact definition, where ARPO is solved, the "
     "fading, the PPO budget); SPEC.md fixes these choices and docs/model.md explains them. Every number here "
     "comes from that fixed model, so agreement in trends matters more than agreement in digits.",
-    "ARPO fixes (r, P) once per episode at the UAV start pose (SPEC §6); the paper does not say where it "
-    "solves. There, 300-870 m from the users, a watt buys little rate, so ARPO spends little power for a given "
-    "ζ: the ζ sweep has the paper's shape on a compressed ζ axis (see its notes).",
-    "RP draws a random feasible resolution and a random power in (0, P^max] and flies a random walk (SPEC §9), "
-    "so users often do not finish within T = 50 slots; SPEC §5 then charges the remaining data at the ergodic "
-    "rate of the final position. RP is therefore much worse here than the paper's RP, and every gain over RP "
-    "is larger than the paper's.",
+    "ARPO fixes (r, P) once per episode at the UAV's initial position, as §IV of the paper does (\"given the "
+    "initial UAV position at the start of the uplink session, ARPO chooses slot-invariant (r, P)\"). The ζ "
+    "sweep has the paper's shape on a compressed ζ axis, and the cause is not identified. Ruled out by "
+    "recomputation with laenet solve (dist-i at 2 MHz, 0.1 W): the pose (solving ARPO at the users' "
+    "centroid at 50 m lowers ΣP, 0.031 W against 0.061 W at the start at ζ = 100; a farther pose raises it, "
+    "0.083 W from (500, -500, 300)), the payload (3 queries per user raise it, 0.078 W) and the ζ scale (for "
+    "every ζ > 0, ΣP at the start pose is at most 0.178 W, below the paper's ≈ 0.20 W at ζ = 100).",
+    "RP draws a random feasible resolution and a uniform random power in (0, P^max] and flies a random walk. "
+    "Its numbers are driven by the random power with the rule for unfinished uploads (data left at the "
+    "horizon is charged at the ergodic rate of the final position, docs/model.md): on the same random walk "
+    "with P = P^max, RP takes 29.38 ± 1.16 s on dist-i with no unfinished user (200 episodes), against "
+    "57.77 ± 7.63 s and 70 unfinished users with the random power. Every gain over RP is therefore larger "
+    "than the paper's.",
     "The learned methods: PPO with SPEC §10's settings, the budget shown and several seeds. In our quick and "
     "full runs ARPO-PPO, trained long enough, matches the offline near-optimal plan and comes within 1-2 % of "
     "the latency lower bound on distribution I, so no method can beat it by the paper's 11.7-13.7 %; the "
-    "paper reports one training run per method and no reference optimum. Fig. 5's comparisons show what is "
-    "left of LLaRA's edge (speed and stability of learning); the notes of Figs. 6-7 give every method's gap "
-    "to the offline plan and to the bound.",
+    "paper reports one training run per method and no reference optimum. Fig. 5's last two rows judge "
+    "learning speed and stability with 95 % CIs over the training seeds; the notes of Figs. 6-7 give every "
+    "method's gap to the offline plan and to the bound.",
     "Latencies include Rayleigh fading drawn per slot and user (SPEC §3), averaged over the evaluator's "
     "episodes with 95 % confidence intervals (SPEC §10); the paper gives no intervals.",
 )
@@ -48,6 +56,7 @@ def load_results(out: Path) -> list[ExperimentResult]:
 
 
 def _verdict(agrees: bool | None) -> str:
+    """``yes`` / ``no`` / ``—`` for a verdict that holds, fails or does not apply."""
     return {True: "yes", False: "no", None: "—"}[agrees]
 
 
@@ -66,11 +75,40 @@ def figure_ref(result: ExperimentResult) -> str:
 
 
 def comparison_rows(results: list[ExperimentResult]) -> list[list[str]]:
-    return [[figure_ref(r), c.quantity, c.paper, c.ours, _verdict(c.agrees),
-             c.setting + (f" ({c.note})" if c.note else "")] for r in results for c in r.comparisons]
+    return [[figure_ref(r), c.quantity, c.paper, c.ours, _verdict(c.trend), _verdict(c.value),
+             c.tolerance if c.value is not None else "—", c.setting + (f" ({c.note})" if c.note else "")]
+            for r in results for c in r.comparisons]
 
 
-COMPARISON_COLUMNS = ["figure", "quantity", "paper", "ours", "agrees", "setting"]
+COMPARISON_COLUMNS = ["figure", "quantity", "paper", "ours", "trend agrees", "value within tolerance", "tolerance",
+                      "setting"]
+VERDICT_COLUMNS = (4, 5)
+
+
+def ran_line(r: ExperimentResult) -> str:
+    """Wall time of the experiment and the run time of the runs it used (its trainings ran before it)."""
+    return (f"Ran in {r.seconds:.0f} s of wall time after its prefetched runs; its {r.runs} runs took "
+            f"{r.run_seconds:.0f} s of run time when they were executed.")
+
+
+NUMBERS_TITLE = "The paper's numbers next to ours"
+DIFFERENCES_TITLE = "Where and why the numbers differ"
+
+
+def _html_heading(title: str) -> str:
+    return f'<h2 id="{anchor(title)}">{html.escape(title)}</h2>'
+
+
+def anchor(title: str) -> str:
+    """GitHub's anchor of a heading."""
+    kept = "".join(ch for ch in title.lower() if ch.isalnum() or ch in " -_")
+    return kept.replace(" ", "-")
+
+
+def contents(results: list[ExperimentResult]) -> list[tuple[str, str]]:
+    """(title, anchor) of every section of the report, for the table of contents."""
+    titles = [NUMBERS_TITLE, DIFFERENCES_TITLE, *[r.title for r in results]]
+    return [(t, anchor(t)) for t in titles]
 
 
 HISTORY_COLUMNS = ["finished", "command", "wall time", "runs"]
@@ -88,15 +126,16 @@ def write_markdown(out: Path, results: list[ExperimentResult], history: list[dic
     lines = [f"# Reproduction of “{PAPER}”", "", "Last invocation:", "", *_meta_lines(history[-1]), "",
              "Every invocation into this folder (each experiment section says which budget made it):", "",
              *_md_table(HISTORY_COLUMNS, _history_rows(history)), "",
-             "## The paper's numbers next to ours", "", AGREES, "",
+             "Contents:", "", *[f"- [{t}](#{a})" for t, a in contents(results)], "",
+             f"## {NUMBERS_TITLE}", "", AGREES, "",
              *_md_table(COMPARISON_COLUMNS, comparison_rows(results)), "",
-             "## Where and why the numbers differ", "", *[f"- {d}" for d in DIFFERENCES], ""]
+             f"## {DIFFERENCES_TITLE}", "", *[f"- {d}" for d in DIFFERENCES], ""]
     for r in results:
         lines += [f"## {r.title}", ""]
         if r.status != "ok":
             lines += [f"**Not reproduced**: {r.error}", ""]
             continue
-        lines += [f"Ran in {r.seconds:.0f} s. Settings: " + ", ".join(f"{k} = {v}" for k, v in r.settings.items()), ""]
+        lines += [ran_line(r) + " Settings: " + ", ".join(f"{k} = {v}" for k, v in r.settings.items()), ""]
         lines += [f"![{Path(f).name}]({f}.png)" for f in r.figures] + [""]
         lines += ["Figures as PDF: " + ", ".join(f"[{Path(f).name}.pdf]({f}.pdf)" for f in r.figures),
                   "CSV: " + ", ".join(f"[{Path(c).name}]({c})" for c in r.csvs), ""]
@@ -130,13 +169,13 @@ window.addEventListener('load', function () {
 """
 
 
-def _html_table(columns: list[str], rows: list[list[str]], verdict_column: int | None = None) -> str:
+def _html_table(columns: list[str], rows: list[list[str]], verdict_columns: tuple[int, ...] = ()) -> str:
     head = "".join(f"<th>{html.escape(str(c))}</th>" for c in columns)
     body = []
     for row in rows:
         cells = []
         for i, value in enumerate(row):
-            cls = f' class="{value}"' if i == verdict_column and value in ("yes", "no") else ""
+            cls = f' class="{value}"' if i in verdict_columns and value in ("yes", "no") else ""
             cells.append(f"<td{cls}>{html.escape(str(value))}</td>")
         body.append("<tr>" + "".join(cells) + "</tr>")
     return f"<table><tr>{head}</tr>{''.join(body)}</table>"
@@ -148,16 +187,18 @@ def write_html(out: Path, results: list[ExperimentResult], history: list[dict[st
              "<ul>" + "".join(f"<li>{esc(k)}: {esc(str(v))}</li>" for k, v in history[-1].items()) + "</ul>",
              "<p>Every invocation into this folder (each experiment section says which budget made it):</p>",
              _html_table(HISTORY_COLUMNS, _history_rows(history)),
-             "<h2>The paper's numbers next to ours</h2>", f"<p>{esc(AGREES)}</p>",
-             _html_table(COMPARISON_COLUMNS, comparison_rows(results), verdict_column=4),
-             "<h2>Where and why the numbers differ</h2>",
+             "<p>Contents:</p><ul>" + "".join(f'<li><a href="#{a}">{esc(t)}</a></li>'
+                                              for t, a in contents(results)) + "</ul>",
+             _html_heading(NUMBERS_TITLE), f"<p>{esc(AGREES)}</p>",
+             _html_table(COMPARISON_COLUMNS, comparison_rows(results), verdict_columns=VERDICT_COLUMNS),
+             _html_heading(DIFFERENCES_TITLE),
              "<ul>" + "".join(f"<li>{esc(d)}</li>" for d in DIFFERENCES) + "</ul>"]
     for r in results:
-        parts.append(f"<h2>{esc(r.title)}</h2>")
+        parts.append(_html_heading(r.title))
         if r.status != "ok":
             parts.append(f'<p class="failed">Not reproduced: {esc(r.error)}</p>')
             continue
-        parts.append(f"<p>Ran in {r.seconds:.0f} s. Settings: "
+        parts.append(f"<p>{esc(ran_line(r))} Settings: "
                      + esc(", ".join(f"{k} = {v}" for k, v in r.settings.items())) + "</p>")
         for fig in r.figures:
             data = base64.b64encode((out / f"{fig}.png").read_bytes()).decode()
@@ -166,7 +207,8 @@ def write_html(out: Path, results: list[ExperimentResult], history: list[dict[st
             parts.append(f"<h3>{esc(table['title'])}</h3>" + _html_table(table["columns"], table["rows"]))
         if r.notes:
             parts.append("<ul>" + "".join(f"<li>{esc(n)}</li>" for n in r.notes) + "</ul>")
-        parts.append("<p>CSV: " + esc(", ".join(r.csvs)) + "</p>")
+        parts.append("<p>CSV (next to this report): " + ", ".join(f'<a href="{esc(c)}">{esc(c)}</a>' for c in r.csvs)
+                     + "</p>")
     page = (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>laenet reproduction</title>'
             f"<style>{STYLE}</style><script>{CHECK_SCRIPT}</script></head><body>{''.join(parts)}</body></html>\n")
     path = out / "report.html"

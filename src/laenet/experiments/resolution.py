@@ -42,11 +42,14 @@ def run(ctx: Context) -> ExperimentResult:
     first, last = rows[0], rows[-1]
     result.comparisons += [
         Comparison("accuracy 384 px → 1536 px", "59.63 % → 67.96 %",
-                   f"{100 * first['accuracy']:.2f} % → {100 * last['accuracy']:.2f} %", setting, agrees=True),
+                   f"{100 * first['accuracy']:.2f} % → {100 * last['accuracy']:.2f} %", setting,
+                   value=True, tolerance="same table"),
         Comparison("speed 384 px → 1536 px", "23.8 → 12.6 tokens/s",
-                   f"{first['tokens_per_s']:.1f} → {last['tokens_per_s']:.1f} tokens/s", setting, agrees=True),
+                   f"{first['tokens_per_s']:.1f} → {last['tokens_per_s']:.1f} tokens/s", setting, value=True,
+                   tolerance="same table"),
         Comparison("input size 384 px → 1536 px", "0.42 MB → 6.74 MB",
-                   f"{first['payload_mib']:.2f} MiB → {last['payload_mib']:.2f} MiB", setting, agrees=True,
+                   f"{first['payload_mib']:.2f} MiB → {last['payload_mib']:.2f} MiB", setting, value=True,
+                   tolerance="0.01 MB (rounding)",
                    note="3·1536² B = 6.75 MiB exactly; the paper's 6.74 is that number truncated"),
     ]
     result.tables.append({"title": "Profile", "columns": ["side (px)", "accuracy", "tokens/s", "payload (MiB)",

@@ -124,7 +124,8 @@ def reproduce(out: Path, budget: str | Budget = "full", only: Sequence[str] | No
         "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "wall time": f"{seconds:.0f} s ({seconds / 60:.1f} min)",
         "runs": f"{executor.executed} executed ({executor.run_seconds:.0f} s of run time), "
-                f"{executor.cached} from the cache",
+                f"{executor.cached} from the cache of earlier invocations"
+                + (f", {executor.reused} reused within this one" if executor.reused else ""),
         "experiments in this invocation": ", ".join(names),
     }
     md, page = write_report(out, meta)
@@ -135,6 +136,7 @@ def run_experiment(ctx: Context, name: str) -> ExperimentResult:
     """One experiment; a failure becomes a failed result with a one-line reason (details in its log)."""
     module = importlib.import_module(f"laenet.experiments.{name}")
     began = time.perf_counter()
+    ctx.executor.used.clear()
     try:
         result = module.run(ctx)
     except MissingComponent as exc:
@@ -145,6 +147,8 @@ def run_experiment(ctx: Context, name: str) -> ExperimentResult:
         result = ExperimentResult(name, module.TITLE, status="failed",
                                   error=f"{type(exc).__name__}: {exc} (traceback in {log.relative_to(ctx.out)})")
     result.seconds = time.perf_counter() - began
+    result.run_seconds = sum(ctx.executor.used.values())
+    result.runs = len(ctx.executor.used)
     result.settings = {"budget": ctx.budget.name, **result.settings}
     result.save(ctx.out)
     return result

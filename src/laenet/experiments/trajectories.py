@@ -16,6 +16,7 @@ from laenet.experiments.common import (
     EVAL_SEED,
     METHOD_COLORS,
     METHOD_LABELS,
+    TOLERANCE_TEXT,
     Comparison,
     Context,
     ExperimentResult,
@@ -26,6 +27,7 @@ from laenet.experiments.common import (
     pm,
     reduction_percent,
     save_figure,
+    within,
     write_csv,
 )
 from laenet.experiments.drawing import draw_layout, draw_path
@@ -118,12 +120,13 @@ def run(ctx: Context) -> ExperimentResult:
             ours = reduction_percent(latency[baseline], latency[method])
             result.comparisons.append(Comparison(
                 f"distribution {roman}: latency reduction of {METHOD_LABELS[method]} vs {METHOD_LABELS[baseline]}",
-                f"{paper:g} %", f"{ours:.1f} %", setting, agrees=ours > 0))
+                f"{paper:g} %", f"{ours:.1f} %", setting, trend=ours > 0, value=within(ours, paper),
+                tolerance=TOLERANCE_TEXT))
         if name == "dist-ii":
             result.comparisons.append(Comparison(
                 "distribution II: ARPO-GH below RP, ARPO-PPO below ARPO-GH", "yes (no numbers given)",
                 f"GH {fmt(latency['gh'], 's')} vs RP {fmt(latency['rp'], 's')}; PPO {fmt(latency['ppo'], 's')}",
-                setting, agrees=latency["gh"] < latency["rp"] and latency["ppo"] < latency["gh"]))
+                setting, trend=latency["gh"] < latency["rp"] and latency["ppo"] < latency["gh"]))
         if bound is not None:
             gap = {m: 100 * (latency[m] / latency["offline"] - 1) for m in ("gh", "ppo", "llara")}
             result.notes.append(

@@ -13,6 +13,7 @@ import numpy as np
 
 from laenet.arpo import ResourceProblem, arpo
 from laenet.experiments.common import (
+    TOLERANCE_TEXT,
     Comparison,
     Context,
     ExperimentResult,
@@ -93,16 +94,16 @@ def run(ctx: Context) -> ExperimentResult:
     setting = f"dist-i at 2 MHz, 0.1 W; {policy.description}; {ctx.budget.episodes} episodes per point"
     result.comparisons += [
         Comparison("sum of powers at ζ = 100", "≈ 0.20 W", fmt(at[100]["sum_power_w"], "W", 3), setting,
-                   agrees=within(at[100]["sum_power_w"], 0.20)),
+                   value=within(at[100]["sum_power_w"], 0.20), tolerance=TOLERANCE_TEXT),
         Comparison("sum of powers at ζ = 1000", "< 0.07 W", fmt(at[1000]["sum_power_w"], "W", 3), setting,
-                   agrees=at[1000]["sum_power_w"] < 0.07),
+                   value=at[1000]["sum_power_w"] < 0.07, tolerance="below the paper's bound"),
         Comparison("latency at ζ = 100", "≈ 8.5 s", fmt(at[100]["latency_mean_s"], "s"), setting,
-                   agrees=within(at[100]["latency_mean_s"], 8.5)),
+                   value=within(at[100]["latency_mean_s"], 8.5), tolerance=TOLERANCE_TEXT),
         Comparison("latency at ζ = 700", "≈ 10 s", fmt(at[700]["latency_mean_s"], "s"), setting,
-                   agrees=within(at[700]["latency_mean_s"], 10.0)),
+                   value=within(at[700]["latency_mean_s"], 10.0), tolerance=TOLERANCE_TEXT),
         Comparison("power falls and latency rises with ζ", "yes",
                    "yes" if bool(np.all(np.diff(power) < 0) and np.all(np.diff(latency) > 0)) else "no", setting,
-                   agrees=bool(np.all(np.diff(power) < 0) and np.all(np.diff(latency) > 0))),
+                   trend=bool(np.all(np.diff(power) < 0) and np.all(np.diff(latency) > 0))),
     ]
     result.tables.append({
         "title": "Flown latency and ARPO's static optimum at the start pose",
