@@ -66,19 +66,19 @@ def plot_episode(scenario: object, result: object, path: Path, seed: int) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from laenet.experiments.drawing import draw_layout, draw_path
+    from laenet.experiments.drawing import draw_layout, draw_path, legend_below
 
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    fig, ax = plt.subplots(figsize=(4.5, 5.0))
     user_sets = scenario.fixed_user_sets or [scenario.episode_users(seed)]
     for users in user_sets:
         draw_layout(ax, users, scenario.area, scenario.uav.start)
     draw_path(ax, result.trajectory, label=f"{result.policy} (episode 0)", color="k")
     ax.scatter([result.trajectory[-1, 0]], [result.trajectory[-1, 1]], marker="s", s=30, color="#9467bd",
                zorder=6, label="end")
-    handles, labels = ax.get_legend_handles_labels()
-    unique = dict(zip(labels, handles))
-    ax.legend(unique.values(), unique.keys(), fontsize=7, loc="best")
-    ax.set_title(f"{scenario.name}: {result.policy}, latency {result.latency_s[0]:.2f} s", fontsize=9)
+    legend_below(ax)
+    ax.set_title(f"{scenario.name}: {result.policy}, mean latency {result.latency_mean_s:.2f} ± "
+                 f"{result.latency_ci95_s:.2f} s over {result.episodes} episodes\n(path of episode 0: "
+                 f"{result.latency_s[0]:.2f} s)", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     plt.close(fig)

@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> None:
     if args.compare:
         out["compare"] = rows
     if args.plot is not None:
-        _plot(scenario, plan, args.plot)
+        _plot(scenario, plan, result, args.plot)
     if args.as_json:
         emit_json(out)
         return
@@ -138,8 +138,9 @@ def _print(out: dict[str, Any], rows: list[dict[str, Any]]) -> None:
     console.print(table)
 
 
-def _plot(scenario: Any, plan: Any, path: Path) -> None:
-    """Top view of the users and the planned path, and the planned altitude over the slots."""
+def _plot(scenario: Any, plan: Any, result: Any, path: Path) -> None:
+    """Top view of the users and the planned path (the colours of ``laenet evaluate --plot``), and the planned
+    altitude over the slots."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -147,23 +148,20 @@ def _plot(scenario: Any, plan: Any, path: Path) -> None:
     import numpy as np
 
     from laenet.errors import LaenetError
+    from laenet.experiments.drawing import draw_layout, draw_path, legend_below
 
     trajectory = plan.trajectory
-    fig, (top, side) = plt.subplots(1, 2, figsize=(10, 4.5), gridspec_kw={"width_ratios": [1.2, 1]})
-    for b, users in enumerate(scenario.fixed_user_sets):
-        xy = np.array([u.position[:2] for u in users])
-        high = np.array([u.queries > 1 for u in users])
-        label = f"batch {b} " if len(scenario.fixed_user_sets) > 1 else ""
-        top.scatter(xy[high, 0], xy[high, 1], marker="*", s=110, edgecolor="k", lw=0.4, label=f"{label}high demand")
-        top.scatter(xy[~high, 0], xy[~high, 1], marker="^", s=50, edgecolor="k", lw=0.4, label=f"{label}low demand")
-    top.plot(trajectory[:, 0], trajectory[:, 1], "-", marker=".", color="#2ca02c", label="offline plan")
-    top.scatter(*trajectory[0, :2], marker="o", s=50, color="k", zorder=5, label="start")
-    top.set(xlim=scenario.area.x, ylim=scenario.area.y, xlabel="x (m)", ylabel="y (m)", aspect="equal",
-            title=f"{scenario.name}: planned latency {plan.planned_latency_s:.2f} s")
-    top.grid(alpha=0.3)
-    top.legend(fontsize=7, loc="best")
-    side.plot(np.arange(len(trajectory)) * scenario.slot_s, trajectory[:, 2], "-", marker=".", color="#2ca02c")
-    side.set(xlabel="time (s)", ylabel="altitude (m)", ylim=scenario.uav.altitude, title="altitude")
+    fig, (top, side) = plt.subplots(1, 2, figsize=(10, 5.0), gridspec_kw={"width_ratios": [1.2, 1]})
+    for users in scenario.fixed_user_sets:
+        draw_layout(top, users, scenario.area, scenario.uav.start)
+    draw_path(top, trajectory, label="offline plan", color="k")
+    legend_below(top, ncol=4)
+    top.set_title(f"{scenario.name}: mean latency {result.latency_mean_s:.2f} ± {result.latency_ci95_s:.2f} s over "
+                  f"{result.episodes} episodes\n(planned, ergodic: {plan.planned_latency_s:.2f} s)", fontsize=9)
+    side.plot(np.arange(len(trajectory)) * scenario.slot_s, trajectory[:, 2], "-", marker=".", color="k")
+    pad = 0.05 * (scenario.uav.altitude[1] - scenario.uav.altitude[0])
+    side.set(xlabel="time (s)", ylabel="altitude (m)", title="planned altitude",
+             ylim=(scenario.uav.altitude[0] - pad, scenario.uav.altitude[1] + pad))
     side.grid(alpha=0.3)
     fig.tight_layout()
     try:

@@ -62,8 +62,8 @@ def run(ctx: Context) -> ExperimentResult:
         trend=bool(slope > 0) if np.isfinite(slope) else None,
         value=bool(abs(slope - 1.0) <= 0.3) if np.isfinite(slope) else None, tolerance="exponent 1 ± 0.3"))
     result.tables.append({
-        "title": "Solve time", "columns": ["N", "one instance (ms)", "batched, per instance (µs)"],
-        "rows": [[str(r["users"]), f"{1e3 * r['arpo_s']:.3f}", f"{1e6 * r['batch_per_instance_s']:.1f}"]
+        "title": "Solve time (µs)", "columns": ["N", "one instance (µs)", "batched, per instance (µs)"],
+        "rows": [[str(r["users"]), f"{1e6 * r['arpo_s']:.1f}", f"{1e6 * r['batch_per_instance_s']:.1f}"]
                  for r in rows]})
     result.settings = {"users": list(b.complexity_users), "zeta": ZETA, "repeats": b.complexity_repeats,
                        "batch": b.complexity_batch, "machine": rows[0]["machine"]}

@@ -24,7 +24,7 @@ from laenet.experiments.common import (
     save_figure,
     write_csv,
 )
-from laenet.experiments.drawing import draw_layout
+from laenet.experiments.drawing import draw_layout, legend_below
 from laenet.experiments.executor import Run
 from laenet.scenario import load_scenario
 
@@ -68,7 +68,7 @@ def run(ctx: Context) -> ExperimentResult:
 
     trajectory = np.asarray(evaluations[shown]["trajectory"])
     fig = blank_figure("double", 3.0)
-    ax_top = fig.add_subplot(1, 2, 1)
+    ax_top = fig.add_axes((0.07, 0.3, 0.36, 0.62))
     for b, users in enumerate(scenario.fixed_user_sets):
         draw_layout(ax_top, users, scenario.area, scenario.uav.start, marker_color=BATCH_COLORS[b],
                     label=f"batch {b + 1}")
@@ -76,12 +76,10 @@ def run(ctx: Context) -> ExperimentResult:
                 label=METHOD_LABELS[shown])
     ax_top.scatter([trajectory[-1, 0]], [trajectory[-1, 1]], color="#d62728", edgecolor="k", lw=0.4, s=40,
                    zorder=6, label="final position")
-    handles, labels = ax_top.get_legend_handles_labels()
-    unique = dict(zip(labels, handles))
-    ax_top.legend(unique.values(), unique.keys(), loc="upper left", fontsize=6)
+    legend_below(ax_top)
     ax_top.set_title("(a) Top view of the UAV horizontal trajectory")
 
-    ax_3d = fig.add_subplot(1, 2, 2, projection="3d")
+    ax_3d = fig.add_axes((0.45, 0.06, 0.44, 0.88), projection="3d")
     slots = np.arange(len(trajectory))
     ax_3d.plot(trajectory[:, 0], trajectory[:, 1], trajectory[:, 2], color="0.6", lw=0.8)
     points = ax_3d.scatter(trajectory[:, 0], trajectory[:, 1], trajectory[:, 2], c=slots, cmap="viridis", s=6)
@@ -97,7 +95,11 @@ def run(ctx: Context) -> ExperimentResult:
     ax_3d.set_ylabel("y (m)")
     ax_3d.set_zlabel("z (m)")
     ax_3d.set_title("(b) 3-D trajectory")
-    fig.colorbar(points, ax=ax_3d, shrink=0.6, pad=0.3, label="Time slot")
+    ax_3d.set_box_aspect((1, 1, 0.6))
+    ax_3d.tick_params(labelsize=6, pad=0)
+    colorbar = fig.colorbar(points, cax=fig.add_axes((0.96, 0.25, 0.012, 0.5)))
+    colorbar.set_label("Time slot", fontsize=7)
+    colorbar.ax.tick_params(labelsize=6)
     result = ExperimentResult(NAME, TITLE, figures=[save_figure(fig, ctx.out, f"{NAME}/fig9_multi_round")],
                               csvs=[write_csv(ctx.out, f"{NAME}/multi_round.csv", rows)], notes=notes)
     result.tables.append({

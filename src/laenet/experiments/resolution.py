@@ -23,10 +23,10 @@ def run(ctx: Context) -> ExperimentResult:
     fig, ax = figure("single", 2.4)
     x = np.arange(profile.num_resolutions)
     bars = ax.bar(x, 100 * profile.accuracy, color="#1f77b4", width=0.55, label="TextVQA accuracy")
-    for bar, d in zip(bars, payload_mib):
-        ax.text(bar.get_x() + bar.get_width() / 2, bar.get_height() + 0.3, f"{d:.2f} MiB", ha="center",
-                va="bottom", fontsize=6)
-    ax.set_ylim(55, 71)
+    for bar, d, a in zip(bars, payload_mib, profile.accuracy):
+        ax.text(bar.get_x() + bar.get_width() / 2, bar.get_height() / 2, f"{100 * a:.1f} %\n{d:.2f} MiB",
+                ha="center", va="center", fontsize=6, color="white")
+    ax.set_ylim(0, 100)  # from 0: the bars' heights compare as the accuracies do
     ax.set_xticks(x, [f"{int(s)}" for s in profile.side])
     ax.set_xlabel("Input resolution (px per side)")
     ax.set_ylabel("Accuracy (%)", color="#1f77b4")
@@ -35,10 +35,11 @@ def run(ctx: Context) -> ExperimentResult:
     twin.set_ylabel("Speed (tokens/s)", color="#d62728")
     twin.set_ylim(0, 30)
     lines = ax.get_legend_handles_labels(), twin.get_legend_handles_labels()
-    ax.legend(lines[0][0] + lines[1][0], lines[0][1] + lines[1][1], loc="upper left")
+    ax.legend(lines[0][0] + lines[1][0], lines[0][1] + lines[1][1], loc="upper center", ncol=2,
+              bbox_to_anchor=(0.5, 1.2), frameon=False)
     result = ExperimentResult(NAME, TITLE, figures=[save_figure(fig, ctx.out, f"{NAME}/fig4_resolution")],
                               csvs=[write_csv(ctx.out, f"{NAME}/profile.csv", rows)])
-    setting = f"profile '{PROFILE}' (SPEC §4); payload 3 bytes per pixel (raw RGB), labels above the bars"
+    setting = f"profile '{PROFILE}' (SPEC §4); payload 3 bytes per pixel (raw RGB), labels inside the bars"
     first, last = rows[0], rows[-1]
     result.comparisons += [
         Comparison("accuracy 384 px → 1536 px", "59.63 % → 67.96 %",

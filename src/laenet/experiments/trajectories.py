@@ -30,7 +30,7 @@ from laenet.experiments.common import (
     within,
     write_csv,
 )
-from laenet.experiments.drawing import draw_layout, draw_path
+from laenet.experiments.drawing import draw_layout, draw_path, legend_below
 from laenet.experiments.executor import Run
 from laenet.experiments.tasks import bound_task, scenario_params
 from laenet.scenario import Scenario, load_scenario
@@ -89,7 +89,7 @@ def run(ctx: Context) -> ExperimentResult:
             if method in evaluations:
                 draw_path(ax_path, np.asarray(evaluations[method][0]["trajectory"]), METHOD_LABELS[method],
                           METHOD_COLORS[method], dashed=method == "offline")
-        ax_path.legend(loc="lower right", fontsize=6)
+        legend_below(ax_path)
         ax_path.set_title(f"(a) UAV horizontal trajectory, distribution {roman}")
         shown = [m for m in (*METHODS, "offline") if m in stats]
         positions = np.arange(len(shown))
