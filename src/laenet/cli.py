@@ -12,6 +12,7 @@ import argparse
 import importlib
 import sys
 
+from laenet import __version__
 from laenet.errors import LaenetError
 
 COMMAND_MODULES = ("solve", "evaluate", "train", "design_reward", "optimize_trajectory", "reproduce")
@@ -25,12 +26,14 @@ class OneLineParser(argparse.ArgumentParser):
     """argparse that reports a usage mistake as one line (and exit status 2) instead of usage + error."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        raise UsageError(f"{self.prog}: {message}")
+        """The subcommand's name before the message (``main`` adds the leading ``laenet: error:``)."""
+        raise UsageError(message if self.prog == "laenet" else f"{self.prog.removeprefix('laenet ')}: {message}")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="laenet", description="Simulate and optimise UAV-enabled LAENets with "
                                                        "onboard VLM inference (ARPO + LLaRA).")
+    parser.add_argument("--version", action="version", version=f"laenet {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     for name in COMMAND_MODULES:
         importlib.import_module(f"laenet.commands.{name}").register(sub)

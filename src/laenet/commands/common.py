@@ -3,17 +3,31 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from typing import Any
 
+from laenet import __version__
 from laenet.errors import LaenetError
 from laenet.scenario import Scenario, load_scenario
 
 
-def emit_json(payload: dict[str, Any]) -> None:
-    """Print one JSON object on stdout (the ``--json`` contract)."""
-    sys.stdout.write(json.dumps(payload, indent=2) + "\n")
+def emit_json(payload: dict[str, Any], scenario: Scenario | None = None, seed: int | None = None) -> None:
+    """Print one JSON object on stdout (the ``--json`` contract), led by the laenet version and, where the
+    command has them, the hash of the scenario it ran and its seed."""
+    provenance: dict[str, Any] = {"laenet_version": __version__}
+    if scenario is not None:
+        provenance["scenario_hash"] = scenario_hash(scenario)
+    if seed is not None:
+        provenance["seed"] = seed
+    sys.stdout.write(json.dumps({**provenance, **payload}, indent=2) + "\n")
+
+
+def scenario_hash(scenario: Scenario) -> str:
+    """The first 16 hex digits of the SHA-256 of the scenario's canonical JSON (after overrides)."""
+    text = json.dumps(scenario.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def add_scenario_argument(parser: argparse.ArgumentParser) -> None:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 from pathlib import Path
+from typing import Any
 
 from laenet.commands.common import add_scenario_argument, emit_json, positive_int, scenario_with_overrides
 from laenet.errors import LaenetError
@@ -13,7 +16,7 @@ PROGRESS_FROM_EPISODES = 500
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="evaluate a policy on common random episodes",
-                       description="Mean and 95 %% CI of the episode latency max_n T_total_n, the objective, the "
+                       description="Mean and 95 % CI of the episode latency max_n T_total_n, the objective, the "
                                    "sum of powers and the unfinished users, on episodes with seeds seed..seed+N-1.")
     add_scenario_argument(p)
     p.add_argument("--policy", required=True, help="rp, gh, hover, offline, or a training run directory")
@@ -40,13 +43,14 @@ def run(args: argparse.Namespace) -> None:
         raise LaenetError(f"--plot {args.plot}: the folder {args.plot.resolve().parent} does not exist")
     scenario = scenario_with_overrides(args.scenario, fading=args.fading)
     policy = make_policy(args.policy, scenario)
+    warn_if_trained_elsewhere(Path(args.policy), scenario)
     result = evaluate_policy(scenario, policy, episodes=args.episodes, seed=args.seed, device=args.device,
                              progress=not args.as_json and args.episodes >= PROGRESS_FROM_EPISODES)
     summary = result.summary()
     if args.plot is not None:
         plot_episode(scenario, result, args.plot, args.seed)
     if args.as_json:
-        emit_json(summary)
+        emit_json({**summary, **details_json(result)}, scenario=scenario, seed=args.seed)
         return
     from rich.console import Console
     from rich.table import Table
@@ -57,6 +61,47 @@ def run(args: argparse.Namespace) -> None:
     table.add_row(f"{summary['latency_mean_s']:.3f}", f"± {summary['latency_ci95_s']:.3f}",
                   f"{summary['objective_mean']:.3f}", f"{summary['sum_power_w']:.4f}", str(summary["unfinished"]))
     Console().print(table)
+
+
+PERCENTILES = (5, 25, 50, 75, 95)
+
+
+def details_json(result: Any) -> dict[str, Any]:
+    """What ``--json`` adds to the evaluator's summary: spread, percentiles, per-user means and every episode.
+    The trajectory of the summary is the one of the first episode (seed ``seed``), batches concatenated."""
+    import numpy as np
+
+    latency = result.latency_s
+    episodes = np.repeat(np.arange(result.episodes), len(latency) // result.episodes)
+    return {
+        "latency_std_s": float(latency.std(ddof=1)) if len(latency) > 1 else 0.0,
+        "latency_percentiles_s": {f"p{q}": float(np.percentile(latency, q)) for q in PERCENTILES},
+        "per_user": [{"user": n, "uplink_mean_s": float(result.uplink_s[:, n].mean()),
+                      "total_mean_s": float(result.total_s[:, n].mean())} for n in range(result.total_s.shape[1])],
+        "trajectory_episode": 0,
+        "trajectory_episode_seed": result.seed,
+        "per_episode": [{"episode": int(e), "episode_seed": result.seed + int(e), "batch": int(b),
+                         "latency_s": float(t), "objective": float(o), "sum_power_w": float(p),
+                         "unfinished": int(u)}
+                        for e, b, t, o, p, u in zip(episodes, result.batch_index, latency, result.objective,
+                                                    result.sum_power_w, result.unfinished)],
+    }
+
+
+def warn_if_trained_elsewhere(run_dir: Path, scenario: Any) -> None:
+    """One warning line on stderr when a run directory's policy was trained on another scenario."""
+    config = run_dir / "config.json"
+    if not run_dir.is_dir() or not config.is_file():
+        return
+    try:
+        trained = json.loads(config.read_text())["scenario"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    current = scenario.model_dump(mode="json")
+    differ = [key for key in current if key != "name" and trained.get(key) != current[key]]
+    if differ:
+        sys.stderr.write(f"laenet: warning: the policy in {run_dir} was trained on scenario "
+                         f"'{trained.get('name')}', which differs from '{scenario.name}' in: {', '.join(differ)}\n")
 
 
 def plot_episode(scenario: object, result: object, path: Path, seed: int) -> None:

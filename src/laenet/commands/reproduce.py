@@ -12,6 +12,20 @@ from laenet.commands.common import emit_json, positive_int
 from laenet.experiments import EXPERIMENTS
 from laenet.progress import ProgressLines
 
+FIGURE_EXPERIMENTS = {"fig4": "resolution", "fig5": "convergence", "fig6": "trajectories", "fig7": "trajectories",
+                      "fig8": "zeta", "fig9": "multi_round", "fig10": "power_bandwidth"}
+
+
+def experiment_name(value: str) -> str:
+    """``--only``: an experiment's name, or a figure's (``fig8``, ``Fig. 8``) for the experiment drawing it."""
+    key = value.lower().replace(" ", "").replace(".", "")
+    if value in EXPERIMENTS:
+        return value
+    if key in FIGURE_EXPERIMENTS:
+        return FIGURE_EXPERIMENTS[key]
+    raise argparse.ArgumentTypeError(f"unknown experiment or figure '{value}' (choose from {', '.join(EXPERIMENTS)}, "
+                                     f"{', '.join(FIGURE_EXPERIMENTS)})")
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -26,8 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     size.add_argument("--quick", action="store_true", help="the quick budget (same as --budget quick)")
     size.add_argument("--budget", choices=("tiny", "quick", "full"), default=None,
                       help="how much work: tiny (for tests: seconds, meaningless numbers), quick, full (default)")
-    p.add_argument("--only", nargs="+", choices=EXPERIMENTS, metavar="NAME",
-                   help=f"run only these experiments ({', '.join(EXPERIMENTS)})")
+    p.add_argument("--only", nargs="+", type=experiment_name, metavar="NAME",
+                   help=f"run only these experiments ({', '.join(EXPERIMENTS)}) or the ones of these figures "
+                        f"({', '.join(FIGURE_EXPERIMENTS)})")
     p.add_argument("--seeds", type=positive_int, default=None, help="training seeds (default: 2 quick, 5 full)")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="local worker processes (default: all cores; 1 runs everything in this process)")
@@ -109,7 +124,8 @@ def run(args: argparse.Namespace) -> None:
     live = console.is_terminal and not args.as_json
     with Progress(*columns, console=console, disable=not live) as bar:
         progress = RichProgress(bar) if live else None if console.is_terminal else LineProgress()
-        result = runner.reproduce(Path(args.out), budget=budget, only=args.only, seeds=args.seeds,
+        result = runner.reproduce(Path(args.out), budget=budget, only=list(dict.fromkeys(args.only or [])) or None,
+                                  seeds=args.seeds,
                                   workers=args.workers, ray_address=args.ray_address,
                                   llara_reward=args.llara_reward, progress=progress,
                                   command="laenet " + shlex.join(sys.argv[1:]) if sys.argv[1:] else "")

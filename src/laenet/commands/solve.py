@@ -19,6 +19,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def inputs_json(users: Any, scenario: Any) -> dict[str, Any]:
+    """The inputs ARPO solved for: the pose, zeta and every user's fields (the drawn ones for a random layout)."""
+    return {"uav_start": list(scenario.uav.start), "zeta": scenario.objective.zeta,
+            "users": [{"user": n, **u.model_dump(mode="json")} for n, u in enumerate(users)]}
+
+
 def allocation_json(alloc: Any) -> dict[str, Any]:
     return {
         "tau_s": alloc.tau_s,
@@ -44,10 +50,12 @@ def run(args: argparse.Namespace) -> None:
     solver = exact_solve if args.exact else arpo
     results = [solver(ResourceProblem.from_scenario(sc, users=users), sc.objective.zeta) for users in user_sets]
     if args.as_json:
-        out = {"scenario": sc.name, "solver": "exact" if args.exact else "arpo", **allocation_json(results[0])}
+        out = {"scenario": sc.name, "solver": "exact" if args.exact else "arpo", **allocation_json(results[0]),
+               "inputs": inputs_json(user_sets[0], sc)}
         if len(results) > 1:
-            out["batches"] = [allocation_json(r) for r in results]
-        emit_json(out)
+            out["batches"] = [{**allocation_json(r), "inputs": inputs_json(u, sc)}
+                              for r, u in zip(results, user_sets)]
+        emit_json(out, scenario=sc, seed=args.seed if sc.layout == "random" else None)
         return
     console = Console()
     for b, alloc in enumerate(results):
@@ -57,6 +65,6 @@ def run(args: argparse.Namespace) -> None:
             table.add_column(col, justify="right")
         for n, (side, p, t) in enumerate(zip(alloc.resolution_side, alloc.power_w, alloc.latency_s)):
             table.add_row(str(n), f"{int(side)}", f"{p:.5f}", f"{t:.4f}")
-        table.caption = (f"tau* = {alloc.tau_s:.4f} s   sum P = {alloc.sum_power_w:.5f} W   "
-                         f"objective = {alloc.objective:.4f}   (zeta = {alloc.zeta:g})")
         console.print(table)
+        console.print(f"tau* = {alloc.tau_s:.4f} s   sum P = {alloc.sum_power_w:.5f} W   "
+                      f"objective = {alloc.objective:.4f}   (zeta = {alloc.zeta:g})", soft_wrap=True)
