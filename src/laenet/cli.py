@@ -15,7 +15,7 @@ import sys
 from laenet import __version__
 from laenet.errors import LaenetError
 
-COMMAND_MODULES = ("solve", "evaluate", "train", "design_reward", "optimize_trajectory", "reproduce")
+COMMAND_MODULES = ("solve", "evaluate", "train", "design_reward", "optimize_trajectory", "reproduce", "plot")
 
 
 class UsageError(LaenetError):
