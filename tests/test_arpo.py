@@ -1,4 +1,4 @@
-"""ARPO (paper §IV, Algorithm 1, Proposition 1; SPEC §6) against independent references.
+"""ARPO (paper §IV, Algorithm 1, Proposition 1) against independent references.
 
 References: scipy's SLSQP on P2 (:func:`laenet.arpo.generic_power_allocation`), the paper's own KKT
 expression ``sum_n zeta / g_n(P_n) = 1``, closed-form latencies written out with ``math``, and brute-force

@@ -1,4 +1,4 @@
-"""Channel, rate and latency (paper eqs. 3-17, SPEC §3-5) against numbers worked out by hand.
+"""Channel, rate and latency (paper eqs. 3-17, docs/model.md#2-system-model-iii) against numbers worked out by hand.
 
 Every expected value here is computed independently of :mod:`laenet.channel` / :mod:`laenet.latency`:
 with ``math`` from the formulas, by a plain slot-by-slot loop, by numerical integration or by Monte Carlo.
@@ -144,13 +144,15 @@ def test_numpy_and_torch_agree(preset: str) -> None:
 
 
 # --------------------------------------------------------------------------------------------------
-# Uplink time with a partially used last slot (eq. 11, zero-based; SPEC §5)
+# Uplink time with a partially used last slot (eq. 11, zero-based;
+# docs/model.md#23-uplink-iii-c-uplink-transmission-time)
 # --------------------------------------------------------------------------------------------------
 
 
 def loop_uplink_time(rates: list[float], payload: float, slot_s: float, final_ergodic_rate: float
                      ) -> tuple[float, bool, float]:
-    """The slot-by-slot rule of SPEC §5 written as plainly as possible: (T_up, finished, bits sent)."""
+    """The slot-by-slot rule of docs/model.md#23-uplink-iii-c-uplink-transmission-time written as plainly as possible:
+    (T_up, finished, bits sent)."""
     sent = 0.0
     for k, r in enumerate(rates):
         if sent + slot_s * r >= payload:

@@ -69,7 +69,8 @@ def test_run_directory_without_policy(capsys: pytest.CaptureFixture[str], tmp_pa
 @pytest.mark.parametrize("scenario", ["dist-i", "dist-ii"])
 def test_hover_without_fading_is_the_arpo_latency_at_the_start(capsys: pytest.CaptureFixture[str],
                                                               scenario: str) -> None:
-    """With the UAV at its start and no fading every episode is ARPO's static problem (SPEC §5, §6)."""
+    """With the UAV at its start and no fading every episode is ARPO's static problem (docs/model.md sections 2.3 and
+    3)."""
     code, out, err = run_cli(capsys, "solve", scenario, "--json")
     assert code == 0, err
     tau = json.loads(out)["tau_s"]

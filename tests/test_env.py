@@ -1,4 +1,5 @@
-"""The batched environment (SPEC §5, §7, §9-10) against a plain per-episode loop, closed forms and bounds.
+"""The batched environment (docs/model.md sections 2.3, the MDP and the evaluator) against a plain per-episode loop,
+closed forms and bounds.
 
 The reference loop below plays one episode with Python floats, slot by slot: the channel of
 :mod:`laenet.channel` on single values, the fading from :func:`laenet.streams.uniform` with the documented
@@ -50,7 +51,7 @@ class Episode:
 
 
 def reference_users(scenario: Scenario, seed: int, batch: int) -> list[User]:
-    """SPEC §2: the fixed users, or for ``layout: random`` users uniform in the area from the LAYOUT stream."""
+    """docs/scenario.md: the fixed users, or for ``layout: random`` users uniform in the area from the LAYOUT stream."""
     if scenario.layout != "random":
         return list(scenario.fixed_user_sets[batch])
     n = scenario.num_users
@@ -67,7 +68,8 @@ def reference_users(scenario: Scenario, seed: int, batch: int) -> list[User]:
 
 def reference_resources(scenario: Scenario, users: list[User], start: tuple[float, float, float], seed: int,
                         resources: str) -> tuple[list[int], list[float]]:
-    """ARPO at the start pose, or RP's uniform feasible resolution and power in (0, P_max] (SPEC §9)."""
+    """ARPO at the start pose, or RP's uniform feasible resolution and power in (0, P_max]
+    (docs/model.md#policies-and-the-evaluator)."""
     if resources == "arpo":
         alloc = arpo(ResourceProblem.from_scenario(scenario, users=tuple(users), pose=np.array(start)),
                      scenario.objective.zeta)
@@ -93,7 +95,7 @@ def reference_fading(channel: ChannelParams, seed: int, key: int) -> float:
 
 def reference_episode(scenario: Scenario, seed: int, start: tuple[float, float, float], batch: int = 0,
                       resources: str = "arpo") -> Episode:
-    """One episode played slot by slot with scalars (SPEC §5 and §7)."""
+    """One episode played slot by slot with scalars (docs/model.md sections 2.3 and the MDP)."""
     channel = ChannelParams.from_config(scenario.channel)
     profile = scenario.profile()
     users = reference_users(scenario, seed, batch)
@@ -125,7 +127,7 @@ def reference_episode(scenario: Scenario, seed: int, start: tuple[float, float, 
         slot += 1
     finished = [t is not None for t in uplink]
     for n, user in enumerate(users):
-        if uplink[n] is None:  # SPEC §5: alpha T + d_n[T] / R_bar_n at the final position
+        if uplink[n] is None:  # docs/model.md section 2.3: alpha T + d_n[T] / R_bar_n at the final position
             mean_gain = float(gain_at(np.array([x, y, z]), np.array(user.position), channel))
             ergodic = float(ergodic_rate(np.array(power[n]), np.array(mean_gain), user.bandwidth_hz, channel))
             uplink[n] = alpha * horizon + remaining[n] / ergodic
@@ -198,7 +200,8 @@ def test_multi_batch_chains_batches_from_the_last_position(fading: str) -> None:
 
 
 def test_hover_without_fading_is_the_closed_form() -> None:
-    """SPEC §5 with the UAV at its start and no fading: ``T_up = D / R``, ``T_total = T_up + T_proc + T_down``."""
+    """docs/model.md#23-uplink-iii-c-uplink-transmission-time with the UAV at its start and no fading: ``T_up = D /
+    R``, ``T_total = T_up + T_proc + T_down``."""
     for name in ("dist-i", "dist-ii"):
         scenario = with_fading(load_scenario(name), "none")
         env = BatchedUAVEnv(scenario, 2, seed=0)

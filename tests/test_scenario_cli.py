@@ -1,4 +1,4 @@
-"""Scenario files (SPEC §2) and the ``laenet solve`` command line (SPEC §11): built-ins load, every bad
+"""Scenario files (docs/scenario.md) and the ``laenet solve`` command line: built-ins load, every bad
 input is one line on stderr with exit status 2 and no output, and the JSON numbers are the model's."""
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ LAENET = Path(sys.executable).parent / "laenet"
 
 H = {"queries": 2, "min_accuracy": 0.67}
 L = {"queries": 1, "min_accuracy": 0.60}
-# SPEC §2, "Named scenarios"
+# the built-in scenarios (docs/scenario.md)
 EXPECTED_USERS = {
     "dist-i": [[((-400, 350), H), ((-250, 450), H), ((-350, -300), L), ((-200, -400), L)]],
     "dist-ii": [[((-350, -300), H), ((-200, -400), H), ((300, 400), L), ((400, 250), L)]],
@@ -274,7 +274,7 @@ def test_multi_batch_reports_every_batch(capsys: pytest.CaptureFixture[str]) -> 
 
 
 def test_scenario_file_round_trip_keeps_defaults(tmp_path: Path) -> None:
-    # a scenario that gives only users gets the SPEC §2 defaults everywhere else
+    # a scenario that gives only users gets the defaults of docs/scenario.md everywhere else
     path = tmp_path / "minimal.yaml"
     path.write_text(yaml.safe_dump({"users": [{"position": [0, 0, 0]}]}))
     sc = load_scenario(path)

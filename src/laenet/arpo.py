@@ -1,4 +1,5 @@
-"""ARPO: Alternating Resolution and Power Optimisation (§IV, Algorithm 1, Proposition 1, SPEC §6).
+"""ARPO: Alternating Resolution and Power Optimisation (§IV, Algorithm 1, Proposition 1,
+docs/model.md#3-arpo-iv-algorithm-1-proposition-1).
 
 Problem P1 at a fixed UAV pose: choose a resolution ``r_n`` and a power ``P_n`` per user to minimise
 ``tau + zeta * sum_n P_n`` subject to ``T_n(r_n, P_n) <= tau``, ``A(r_n) >= A_n^min`` and ``P_n <= P_n^max``.

@@ -1,4 +1,5 @@
-"""Air-to-ground channel (eqs. 3-7, SPEC §3), written once for numpy arrays and torch tensors.
+"""Air-to-ground channel (eqs. 3-7, docs/model.md#22-channel-iii-c-channel-modeling), written once for numpy arrays
+and torch tensors.
 
 Every function takes arrays of one library (numpy or torch) and returns arrays of the same library, so ARPO
 (numpy), the batched environment (torch, CPU or CUDA) and the offline planner (torch autograd) all share
@@ -21,7 +22,8 @@ from laenet.scenario import Channel
 
 Array = TypeVar("Array", np.ndarray, torch.Tensor)
 
-REFERENCE_DISTANCE_M = 500.0  # distance whose LoS gain centres the observation's channel feature (SPEC §7)
+REFERENCE_DISTANCE_M = 500.0  # distance whose LoS gain centres the observation's channel feature
+# (docs/model.md#trajectory-mdp-and-environment)
 
 
 def xp_of(x: Any) -> Any:
@@ -127,7 +129,8 @@ def fading_from_uniforms(u1: torch.Tensor, u2: torch.Tensor, p: ChannelParams) -
 def episode_fading(seed: torch.Tensor, key: torch.Tensor, p: ChannelParams,
                    dtype: torch.dtype = torch.float64) -> torch.Tensor:
     """Fading power of the episodes ``seed`` at ``key = t * N + n`` (slot t, user n), from the counter-based
-    streams: the same numbers for every method, batch size and device (common random numbers, SPEC §10)."""
+    streams: the same numbers for every method, batch size and device (common random numbers,
+    docs/model.md#policies-and-the-evaluator)."""
     if p.fading == "none":
         return torch.ones(torch.broadcast_shapes(seed.shape, key.shape), dtype=dtype, device=key.device)
     u1 = streams.uniform(seed, streams.FADING, key, dtype)
@@ -199,5 +202,6 @@ def ergodic_spectral_efficiency(snr_mean: Array, p: ChannelParams) -> Array:
 
 
 def ergodic_rate(power: Array, mean_gain: Array, bandwidth: Array, p: ChannelParams) -> Array:
-    """``R_bar = E_g[B log2(1 + P beta_bar g / sigma^2)]`` in bit/s (SPEC §5, unfinished users)."""
+    """``R_bar = E_g[B log2(1 + P beta_bar g / sigma^2)]`` in bit/s
+    (docs/model.md#23-uplink-iii-c-uplink-transmission-time, unfinished users)."""
     return bandwidth * ergodic_spectral_efficiency(snr(power, mean_gain, p.sigma2), p)

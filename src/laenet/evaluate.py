@@ -1,4 +1,5 @@
-"""The common evaluator (SPEC §10): every method on the same episodes, with common random numbers.
+"""The common evaluator (docs/model.md#policies-and-the-evaluator): every method on the same episodes, with common
+random numbers.
 
 Episode i uses seed ``base_seed + i`` for every method, so fading (and, for ``layout: random``, the users)
 are identical across methods.  For ``batches:`` scenarios one run serves every batch in turn from the last
@@ -49,7 +50,7 @@ class EvaluationResult:
         return confidence_half_width(self.latency_s)
 
     def summary(self) -> dict[str, Any]:
-        """The JSON of ``laenet evaluate`` (SPEC §11)."""
+        """The JSON of ``laenet evaluate`` (docs/model.md#policies-and-the-evaluator)."""
         return {
             "policy": self.policy,
             "scenario": self.scenario,
@@ -74,7 +75,8 @@ def confidence_half_width(values: np.ndarray, level: float = 0.95) -> float:
 
 def evaluate_policy(scenario: Scenario, policy: Policy, episodes: int = 100, seed: int = 0,
                     device: str = "cpu", progress: bool = False) -> EvaluationResult:
-    """Run ``episodes`` episodes (all batches of each) of ``policy`` and collect SPEC §10's statistics."""
+    """Run ``episodes`` episodes (all batches of each) of ``policy`` and collect the evaluator's statistics
+    (docs/model.md#policies-and-the-evaluator)."""
     if episodes < 1:
         raise LaenetError(f"--episodes must be at least 1, got {episodes}")
     env = BatchedUAVEnv(scenario, episodes, seed=seed, device=device, resources=policy.resources,

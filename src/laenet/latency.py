@@ -18,7 +18,8 @@ Array = TypeVar("Array", np.ndarray, torch.Tensor)
 
 
 def slot_transmission(backlog: Array, rate: Array, slot_s: float) -> tuple[Array, Array, Array]:
-    """One slot of uplink: ``bits = min(d_n[t], alpha R_n[t])`` (SPEC §5).
+    """One slot of uplink: ``bits = min(d_n[t], alpha R_n[t])``
+    (docs/model.md#23-uplink-iii-c-uplink-transmission-time).
 
     Returns ``(bits_sent, backlog_after, time_used)`` where ``time_used`` is the part of the slot the user
     spends transmitting: ``alpha`` while data remain after the slot, ``d_n[t] / R_n[t]`` in the slot that
@@ -36,7 +37,8 @@ def slot_transmission(backlog: Array, rate: Array, slot_s: float) -> tuple[Array
 
 
 def unfinished_uplink_time(backlog: Array, ergodic_rate: Array, horizon_slots: int, slot_s: float) -> Array:
-    """SPEC §5: a user still uploading at the horizon gets ``alpha T + d_n[T] / R_bar_n``."""
+    """docs/model.md#23-uplink-iii-c-uplink-transmission-time: a user still uploading at the horizon gets ``alpha T +
+    d_n[T] / R_bar_n``."""
     return slot_s * horizon_slots + backlog / ergodic_rate
 
 

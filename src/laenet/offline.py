@@ -11,7 +11,7 @@ value ``E_g[B log2(1 + P beta_bar g / sigma^2)]`` (fading-aware but open loop):
   environment's own move-then-clip rule, so a plan is an action sequence the environment replays exactly;
 * each user's completion time is computed exactly from the cumulative ergodic bits (eq. 11's partial last
   slot is the piecewise-linear interpolation of the cumulative curve, continuous and differentiable almost
-  everywhere), with SPEC §5's rule for users unfinished at the horizon;
+  everywhere), with docs/model.md#23-uplink-iii-c-uplink-transmission-time's rule for users unfinished at the horizon;
 * the max over users is a log-sum-exp whose temperature is annealed toward the hard max; Adam runs on all
   starts at once (hover, gh's path, the high-demand centroid, the best static hover point, the best
   fly-there-and-hover point, and above each user), and the best iterate by the exact objective wins.
@@ -134,7 +134,7 @@ def user_latency(positions: torch.Tensor, problem: PlanProblem) -> tuple[torch.T
 
     ``C[t]`` are the ergodic bits sent before slot t; with k the first slot where ``C[k+1] >= D``,
     ``T_up = alpha k + (D - C[k]) / R[k]`` (eq. 11); k = T uses the ergodic rate at the final position
-    (SPEC §5), so ``rates[:, T]`` serves both cases.
+    (docs/model.md#23-uplink-iii-c-uplink-transmission-time), so ``rates[:, T]`` serves both cases.
     """
     rates = ergodic_rate(problem.power_w, mean_gain(positions, problem), problem.bandwidth_hz, problem.channel)
     sent = torch.cumsum(problem.slot_s * rates[:, :-1], dim=1)
@@ -265,7 +265,8 @@ def plan_batch(problem: PlanProblem, settings: OptimiserSettings = OptimiserSett
     """Optimise from every start, keep the best by the exact objective, hover once every upload is done.
 
     The optimisation runs on the first :func:`planning_horizon` slots of the best straight-path start; the
-    plan hovers after them, and the tail rule of SPEC §5 at that shorter horizon is exactly the latency of
+    plan hovers after them, and the tail rule of docs/model.md#23-uplink-iii-c-uplink-transmission-time at that
+    shorter horizon is exactly the latency of
     hovering on (the ergodic rate stays constant), so nothing is lost.
     """
     targets = start_targets(problem)
@@ -405,7 +406,8 @@ def latency_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndarra
     mean gain over the positions reachable by slot t (:func:`reachable_gain_bound`; from the scenario start,
     and from anywhere for later batches, whose start depends on the method) and ``g_n[t]`` is the episode's
     own fading draw, keyed by (episode seed, ``t N + n``) whatever the trajectory.  More rate in every slot
-    never completes an upload later, so eq. 11 on these rates (SPEC §5's tail with ``G_n[T]``), minimised
+    never completes an upload later, so eq. 11 on these rates
+    (docs/model.md#23-uplink-iii-c-uplink-transmission-time's tail with ``G_n[T]``), minimised
     over the feasible resolutions, bounds ``T_total_n``, and its max over users bounds the episode latency.
     """
     sample_seeds, batch = evaluation_samples(scenario, episodes, seed)

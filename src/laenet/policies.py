@@ -1,4 +1,5 @@
-"""Trajectory policies behind one interface (SPEC §9): ``rp``, ``gh``, ``hover`` and learned ones.
+"""Trajectory policies behind one interface (docs/model.md#policies-and-the-evaluator): ``rp``, ``gh``, ``hover`` and
+learned ones.
 
 A policy declares how ``(r, P)`` are fixed per episode (``resources``: ``"arpo"`` or ``"random"``) and maps
 the batched observation (plus read access to the environment's state) to actions ``(E, 3)`` in [-1, 1].

@@ -55,7 +55,8 @@ POLICY_NAMES = {"bottleneck": "ppo", "risk_aware": "llara"}
 # ------------------------------------------------------------------------------------------------ config
 @dataclass(frozen=True)
 class PPOConfig:
-    """Hyper-parameters (SPEC §10 defaults; ``num_envs``/``num_steps``/``total_steps`` from the budget study)."""
+    """Hyper-parameters (defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy;
+    ``num_envs``/``num_steps``/``total_steps`` from the budget study)."""
 
     total_steps: int = 200_000  # environment slots over all envs
     num_envs: int = 64

@@ -1,4 +1,4 @@
-"""Reward API of the trajectory MDP (SPEC §8) and the built-in rewards.
+"""Reward API of the trajectory MDP (docs/model.md#rewards-v-c-eq-35) and the built-in rewards.
 
 A reward is ``def reward(ctx: RewardContext) -> Tensor | tuple[Tensor, dict[str, Tensor]]``: it receives a
 batched step context and returns rewards of shape ``(E,)``, optionally with named components of shape
@@ -48,7 +48,7 @@ class RewardContext:
 
 
 def bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
-    """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (SPEC §8)."""
+    """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (docs/model.md#rewards-v-c-eq-35)."""
     backlog = -ctx.backlog_after.max(dim=-1).values / MBIT
     return backlog, {"max_backlog": backlog}
 

@@ -1,4 +1,4 @@
-"""Scenario files (SPEC §2): a validated description of one LAENet instance.
+"""Scenario files (docs/scenario.md): a validated description of one LAENet instance.
 
 A scenario is loaded from YAML with :func:`load_scenario`, which raises :class:`ScenarioError` with one line
 naming the file, the field and the reason for every mistake a user can make.  Numerical code never reads
@@ -181,7 +181,7 @@ LOW_DEMAND = {"queries": 1, "min_accuracy": 0.60}
 
 
 class Scenario(_Model):
-    """One LAENet scenario (SPEC §2). Exactly one of ``users``, ``batches`` or ``layout: random``."""
+    """One LAENet scenario (docs/scenario.md). Exactly one of ``users``, ``batches`` or ``layout: random``."""
 
     name: str = Field("scenario", description="label used in tables, plots and reports")
     area: Area = Field(Area(), description="service area, see `area`")

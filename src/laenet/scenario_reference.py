@@ -25,8 +25,9 @@ SECTIONS: tuple[tuple[str, type[BaseModel], str], ...] = (
     ("area", Area, "The rectangle the users live in and the UAV flies over (observations are normalised by its "
                    "larger side)."),
     ("uav", UAV, "Where the UAV starts and how fast it may fly; every slot's move is clipped to these limits."),
-    ("channel", Channel, "The air-to-ground channel of eqs. 3-10 (see [docs/model.md](model.md#22-channel-iii-c-"
-                         "channel-modeling)). A field given as `null` or left out takes the preset's value."),
+    ("channel", Channel, "The air-to-ground channel of eqs. 3-10 (see [docs/model.md]"
+                         "(model.md#22-channel-iii-c-channel-modeling)). A field given as `null` or left out takes "
+                         "the preset's value."),
     ("vlm", VLM, "The onboard vision-language model, entering only through its lookup tables (eqs. 15-17)."),
     ("objective", Objective, "The weights of problem P0 (eq. 21)."),
     ("users[i]", User, "One ground user. The same fields describe `batches[b][i]` and `user_defaults`."),

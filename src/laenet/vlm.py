@@ -1,4 +1,5 @@
-"""VLM profiles: accuracy, decoding speed and payload per input resolution (eqs. 13-15, SPEC §4).
+"""VLM profiles: accuracy, decoding speed and payload per input resolution (eqs. 13-15,
+docs/model.md#24-vlm-inference-iii-d).
 
 A profile is a lookup table over the supported resolutions ``R^res = {r^(1), ..., r^(J)}``, sorted by
 side.  The built-in ``llava-hr-paper`` is the table the paper prints (§VII-B); ``llava-hr-table1`` uses the
@@ -17,7 +18,7 @@ import yaml
 
 from laenet.errors import LaenetError
 
-BYTES_PER_PIXEL = 3  # raw 24-bit RGB (SPEC §4)
+BYTES_PER_PIXEL = 3  # raw 24-bit RGB (docs/model.md#24-vlm-inference-iii-d)
 
 
 @dataclass(frozen=True)

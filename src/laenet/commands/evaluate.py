@@ -1,4 +1,4 @@
-"""``laenet evaluate``: one policy on the common evaluation episodes (SPEC §10-11)."""
+"""``laenet evaluate``: one policy on the common evaluation episodes (docs/model.md#policies-and-the-evaluator)."""
 
 from __future__ import annotations
 

@@ -2,7 +2,8 @@
 
 A candidate is scored by what the paper optimises, never by its own reward: PPO is trained with it for a
 fixed budget (:class:`EvaluationConfig`), and the trained policy's mean episode latency ``max_n T_total_n``
-on held-out episodes (SPEC §10: ``eval_episodes`` episodes from ``eval_seed``, far from the training seeds)
+on held-out episodes (docs/model.md#policies-and-the-evaluator: ``eval_episodes`` episodes from ``eval_seed``, far
+from the training seeds)
 is its score, lower is better.  :func:`train_candidate` does one such training; it runs in a worker process
 and loads the candidate from its file with :func:`laenet.rewards.load_reward`.  A reward that breaks
 training (an exception, NaN, a timeout) yields an outcome with ``error`` instead of a score.
@@ -66,7 +67,8 @@ class EvaluationConfig:
             raise LaenetError(f"the training time limit must be positive, got {self.train_timeout_s} s")
 
     def ppo_config(self, seed: int) -> PPOConfig:
-        """PPO with the SPEC §10 defaults and this budget; a checkpoint after every iteration."""
+        """PPO with the defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy and this budget; a checkpoint after
+        every iteration."""
         iterations = max(1, self.train_steps // (self.num_envs * ROLLOUT_SLOTS))
         return PPOConfig(total_steps=self.train_steps, num_envs=self.num_envs, seed=seed,
                          eval_every=max(1, iterations // self.curve_points), checkpoint_every=1)

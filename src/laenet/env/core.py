@@ -1,6 +1,7 @@
 """The trajectory MDP of §V-C as a batched environment: E independent episodes stepped at once as tensors.
 
-Slot order (SPEC §7): observe (UAV position, fading of slot t) -> act -> users transmit at the slot-t
+Slot order (docs/model.md#trajectory-mdp-and-environment): observe (UAV position, fading of slot t) -> act -> users
+transmit at the slot-t
 position with the fixed ``(r_n, P_n)`` -> UAV moves.  An episode terminates when every user has uploaded
 and is truncated at the horizon; finished episodes are reset automatically and reported in
 :class:`EpisodeResults`.  All randomness (fading, random layouts, random-policy resources) comes from the
@@ -70,7 +71,8 @@ class BatchedUAVEnv:
     """E parallel episodes of one scenario.
 
     ``resources="arpo"`` fixes ``(r, P)`` per episode by ARPO at the start pose (every method but RP);
-    ``"random"`` draws them as the Random Policy does (SPEC §9).  ``reward_fn`` is any reward of
+    ``"random"`` draws them as the Random Policy does (docs/model.md#policies-and-the-evaluator).  ``reward_fn`` is
+    any reward of
     :mod:`laenet.rewards`; without one the reward is zero.  ``record_trajectory`` keeps every position.
 
     A step never writes into a tensor that its :class:`RewardContext` or outputs refer to: the state of
@@ -247,7 +249,8 @@ class BatchedUAVEnv:
 
     def _observe(self, offset: torch.Tensor, obs_resources: torch.Tensor, gain: torch.Tensor,
                  backlog: torch.Tensor, payload: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """SPEC §7 observation of R episodes from their UAV-user offsets, per user then ``t / T``, float32."""
+        """The observation (docs/model.md#trajectory-mdp-and-environment) of R episodes from their UAV-user offsets,
+        per user then ``t / T``, float32."""
         rel = offset / self._obs_scale
         gain_db = (10.0 * torch.log10(gain.clamp_min(1e-30)) - self._gain_ref_db) / 10.0
         per_user = torch.cat([rel, obs_resources.expand(rel.shape[0], -1, -1), gain_db[..., None],
@@ -315,7 +318,8 @@ class BatchedUAVEnv:
                           truncated=truncated, final_obs=final_obs, ctx=ctx, episodes=episodes)
 
     def _finish(self, index: torch.Tensor) -> EpisodeResults:
-        """Per-user latencies of the episodes ``index`` (eq. 16 and the unfinished rule of SPEC §5)."""
+        """Per-user latencies of the episodes ``index`` (eq. 16 and the unfinished rule of
+        docs/model.md#23-uplink-iii-c-uplink-transmission-time)."""
         backlog = self.backlog.index_select(0, index)
         finished = backlog <= 0
         power, bandwidth, processing, downlink = self._per_user.index_select(1, index).unbind(0)
@@ -395,7 +399,7 @@ _PER_USER = ("power", "bandwidth", "processing", "downlink")  # views of one (4,
 
 
 def random_layout(scenario: Scenario, seeds: torch.Tensor) -> dict[str, np.ndarray]:
-    """Users of ``layout: random`` episodes (SPEC §2): uniform in the area, the first
+    """Users of ``layout: random`` episodes (docs/scenario.md): uniform in the area, the first
     ``round(high_demand_fraction * N)`` high-demand; fields ``(k, N)``, positions ``(k, N, 3)``."""
     assert scenario.num_users is not None
     n = scenario.num_users

@@ -1,4 +1,4 @@
-"""Gymnasium view of the trajectory MDP (§V-C, SPEC §7): one episode at a time.
+"""Gymnasium view of the trajectory MDP (§V-C, docs/model.md#trajectory-mdp-and-environment): one episode at a time.
 
 :class:`UAVInferenceEnv` is :class:`laenet.env.core.BatchedUAVEnv` with one env, numpy in and out.  The
 core resets an episode as soon as it ends; this wrapper returns the terminal observation of the finished
@@ -39,28 +39,32 @@ def resolve_scenario(scenario: str | Path | Scenario, fading: str | None = None)
 
 
 def resolve_reward(reward: str | RewardFn | None) -> RewardFn | None:
-    """A reward function from a built-in name, ``FILE.py:FUNC`` or a callable (SPEC §8)."""
+    """A reward function from a built-in name, ``FILE.py:FUNC`` or a callable (docs/model.md#rewards-v-c-eq-35)."""
     return load_reward(reward) if isinstance(reward, str) else reward
 
 
 def observation_space(env: BatchedUAVEnv) -> spaces.Box:
-    """SPEC §7 observation: 7 normalised features per user and ``t / T`` (the gain feature is unbounded)."""
+    """docs/model.md#trajectory-mdp-and-environment observation: 7 normalised features per user and ``t / T`` (the
+    gain feature is unbounded)."""
     return spaces.Box(-np.inf, np.inf, shape=(env.obs_dim,), dtype=np.float32)
 
 
 def action_space() -> spaces.Box:
-    """SPEC §7 action ``a in [-1, 1]^3`` (values outside are clipped by the environment)."""
+    """docs/model.md#trajectory-mdp-and-environment action ``a in [-1, 1]^3`` (values outside are clipped by the
+    environment)."""
     return spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
 
 
 def step_info(env: BatchedUAVEnv, out: StepOutput) -> dict[str, np.ndarray]:
-    """Per-env numpy arrays describing the slot just played (SPEC §7); ``ended`` flags the envs whose
+    """Per-env numpy arrays describing the slot just played (docs/model.md#trajectory-mdp-and-environment); ``ended``
+    flags the envs whose
     episode ended in it.
 
     Per user ``(E, N)``: ``finished``, ``backlog_bits`` (``d_n[t+1]``), ``uplink_s`` and ``total_s``: ``T_up``
     and ``T_total = T_up + T_proc + T_down`` of the users done uploading, and for the users still uploading
     the time spent so far (``alpha (t+1)``, so ``total_s`` is a lower bound); in an env whose episode ended
-    they are final (SPEC §5's rule for users not done by the horizon included).  Per env ``(E,)``: ``slot``,
+    they are final (docs/model.md#23-uplink-iii-c-uplink-transmission-time's rule for users not done by the horizon
+    included).  Per env ``(E,)``: ``slot``,
     the reward components ``reward_<name>`` and the episode keys (0 unless ``ended``): ``latency_s``
     (``max_n T_total_n``), ``unfinished``, ``sum_power_w``, ``objective``, ``length``, ``episode_seed``.
     """
@@ -99,7 +103,8 @@ class UAVInferenceEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     ``scenario``: a path, a built-in name (``dist-i``, ...) or a :class:`Scenario`; ``reward``: a built-in
     reward name, ``FILE.py:FUNC`` or a callable (default ``bottleneck``); ``fading`` overrides the
-    scenario's fading model; ``resources``: ``"arpo"`` or ``"random"`` (RP's ``(r, P)``, SPEC §9).
+    scenario's fading model; ``resources``: ``"arpo"`` or ``"random"`` (RP's ``(r, P)``,
+    docs/model.md#policies-and-the-evaluator).
     ``render_mode="ansi"`` describes the slot in text, ``"rgb_array"`` draws the trajectory so far.
     """
 
@@ -147,7 +152,8 @@ class UAVInferenceEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return self.core.reset(seed=seed)[0].cpu().numpy()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """One slot (SPEC §7); the info carries :func:`step_info`'s keys, the episode keys when it ends."""
+        """One slot (docs/model.md#trajectory-mdp-and-environment); the info carries :func:`step_info`'s keys, the
+        episode keys when it ends."""
         if self._episode_seed is None or self._ended:
             raise gymnasium.error.ResetNeeded("call reset() before step() and after an episode ends")
         out = self.core.step(torch.as_tensor(np.asarray(action, dtype=np.float64).reshape(1, 3)))

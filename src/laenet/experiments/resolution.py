@@ -39,7 +39,8 @@ def run(ctx: Context) -> ExperimentResult:
               bbox_to_anchor=(0.5, 1.2), frameon=False)
     result = ExperimentResult(NAME, TITLE, figures=[save_figure(fig, ctx.out, f"{NAME}/fig4_resolution")],
                               csvs=[write_csv(ctx.out, f"{NAME}/profile.csv", rows)])
-    setting = f"profile '{PROFILE}' (SPEC §4); payload 3 bytes per pixel (raw RGB), labels inside the bars"
+    setting = (f"profile '{PROFILE}' (docs/model.md#24-vlm-inference-iii-d); payload 3 bytes per pixel (raw RGB), "
+               "labels inside the bars")
     first, last = rows[0], rows[-1]
     result.comparisons += [
         Comparison("accuracy 384 px → 1536 px", "59.63 % → 67.96 %",

@@ -122,5 +122,5 @@ def run(ctx: Context) -> ExperimentResult:
         f"ζ > 0 (τ* = τ_min = {near_zero.tau_s:.2f} s; the users far from the UAV get nearly all of it) and falls to "
         f"0.07 W already at ζ ≈ {z07:.0f} (τ* = {arpo(problem, z07).tau_s:.2f} s), where the paper needs ζ ≈ 1000. "
         "The shape (power falling, latency rising and flattening) is the paper's; the ζ axis is compressed because "
-        "a watt buys less latency here (start-pose channel, raw-RGB payloads, SPEC §4 and §6).")
+        "a watt buys less latency here (start-pose channel, raw-RGB payloads, docs/model.md sections 2.3 and 3).")
     return result
