@@ -1,0 +1,54 @@
+"""The repository stands on its own: every reference to its docs resolves, and none points outside it."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+OUTSIDE = (re.compile(r"\bSPEC\b"), re.compile(r"\.\./\.\./shared|shared/paper|shared/SPEC"))
+
+
+def tracked_text_files() -> list[Path]:
+    names = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    return [ROOT / n for n in names if n.endswith((".py", ".md", ".yaml", ".txt", ".toml", ".cfg")) or "/" not in n]
+
+
+def slug(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading."""
+    kept = "".join(ch for ch in heading.strip().lower() if ch.isalnum() or ch in " -_")
+    return kept.replace(" ", "-")
+
+
+def anchors(doc: Path) -> set[str]:
+    return {slug(m.group(1)) for m in re.finditer(r"^#+ (.+)$", doc.read_text(), flags=re.M)}
+
+
+def test_no_reference_to_a_document_outside_the_repository() -> None:
+    this = Path(__file__).resolve()
+    for path in tracked_text_files():
+        if path.resolve() == this or not path.is_file():
+            continue
+        text = path.read_text(errors="replace")
+        for pattern in OUTSIDE:
+            match = pattern.search(text)
+            assert match is None, f"{path.relative_to(ROOT)}: '{match.group(0)}' refers outside the repository"
+
+
+def test_every_docs_anchor_resolves() -> None:
+    docs = {name: anchors(ROOT / "docs" / name) for name in ("model.md", "scenario.md", "results.md")}
+    checked = 0
+    for path in tracked_text_files():
+        if not path.is_file():
+            continue
+        text = path.read_text(errors="replace")
+        here = path.name if path.parent == ROOT / "docs" else None
+        for doc, anchor in re.findall(r"(?:docs/)?\b(model\.md|scenario\.md|results\.md)#([\w\-.%ζ]+)", text):
+            assert anchor.rstrip(".") in docs[doc], f"{path.relative_to(ROOT)}: {doc}#{anchor} is not a heading"
+            checked += 1
+        if here is not None:
+            for anchor in re.findall(r"\]\(#([^)]+)\)", text):
+                assert anchor in docs[here], f"{path.name}: #{anchor} is not a heading"
+                checked += 1
+    assert checked > 40
