@@ -121,6 +121,7 @@ def run(ctx: Context) -> ExperimentResult:
         f"Scale of ζ: with ARPO at the start pose the sum of powers is at most {near_zero.sum_power_w:.3f} W for any "
         f"ζ > 0 (τ* = τ_min = {near_zero.tau_s:.2f} s; the users far from the UAV get nearly all of it) and falls to "
         f"0.07 W already at ζ ≈ {z07:.0f} (τ* = {arpo(problem, z07).tau_s:.2f} s), where the paper needs ζ ≈ 1000. "
-        "The shape (power falling, latency rising and flattening) is the paper's; the ζ axis is compressed because "
-        "a watt buys less latency here (start-pose channel, raw-RGB payloads, docs/model.md sections 2.3 and 3).")
+        "The shape (power falling, latency rising and flattening) is the paper's; why the ζ axis is compressed is "
+        "not identified: solving ARPO nearer the users lowers ΣP, a farther pose or a larger payload raises it, and "
+        "no ζ > 0 reaches the paper's ≈ 0.20 W at the start pose (docs/results.md#the-ζ-axis-what-was-ruled-out).")
     return result
