@@ -63,3 +63,18 @@ def test_sb3_on_the_adapter() -> None:
 def test_custom_scenario_is_valid() -> None:
     scenario = load_scenario(EXAMPLES / "custom_scenario.yaml")
     assert scenario.channel.preset == "urban" and scenario.channel.los_a == 9.61  # the preset filled it in
+
+
+def test_readme_python_snippet_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The README's Python API snippet, with one PPO iteration and five evaluation episodes."""
+    text = (EXAMPLES.parent / "README.md").read_text()
+    code = re.search(r"## Python API.*?```python\n(.*?)```", text, flags=re.S).group(1)
+    small = (code.replace("PPOConfig(total_steps=65_536)", "PPOConfig(total_steps=4096, eval_episodes=4)")
+             .replace("episodes=200", "episodes=5"))
+    assert small.count("4096") == 1 and small.count("episodes=5") == 2
+    monkeypatch.chdir(EXAMPLES.parent)
+    namespace: dict = {}
+    exec(compile(small.replace('out_dir="runs/custom"', f'out_dir="{tmp_path / "custom"}"'), "README.md", "exec"),
+         namespace)
+    assert (tmp_path / "custom" / "policy.pt").is_file()
+    assert namespace["result"].global_step == 4096
