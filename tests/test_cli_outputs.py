@@ -84,3 +84,9 @@ def test_only_accepts_figure_names(capsys: pytest.CaptureFixture[str], tmp_path:
         ["zeta", "multi_round", "resolution", "zeta"]
     code, _, err = run_cli(capsys, "reproduce", "--only", "fig11", "--out", str(tmp_path / "out"))
     assert code == 2 and "unknown experiment or figure 'fig11'" in err and err.count("\n") == 1
+
+
+def test_train_usage_shows_the_reward_as_required(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run_cli(capsys, "train", "--help")
+    usage = out.split("\n\n")[0]
+    assert code == 0 and "--reward REWARD" in usage and "[--reward REWARD]" not in usage and "--resume" in usage

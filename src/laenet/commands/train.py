@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "(use it as 'laenet evaluate SCENARIO --policy RUN_DIR').")
     add_scenario_argument(p)
     p.add_argument("--reward", default=None,
-                   help="bottleneck (ARPO-PPO), risk_aware (eq. 35, ARPO-LLaRA) or FILE.py:FUNC")
+                   help="bottleneck (ARPO-PPO), risk_aware (eq. 35, ARPO-LLaRA) or FILE.py:FUNC (required, "
+                        "except with --resume)")
     p.add_argument("--steps", type=positive_int, default=None, help="environment steps in total (default 200000)")
     p.add_argument("--envs", type=positive_int, default=None, help="parallel episodes (default 64)")
     p.add_argument("--seed", type=int, default=None, help="seed of the networks, noise and training episodes")
@@ -35,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=run)
+    # --reward is required except with --resume, which argparse cannot say: show it as required in the usage
+    p.usage = p.format_usage().removeprefix("usage: ").rstrip().replace("[--reward REWARD]", "--reward REWARD")
 
 
 def reward_label(spec: str) -> str:
