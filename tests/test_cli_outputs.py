@@ -90,3 +90,17 @@ def test_train_usage_shows_the_reward_as_required(capsys: pytest.CaptureFixture[
     code, out, _ = run_cli(capsys, "train", "--help")
     usage = out.split("\n\n")[0]
     assert code == 0 and "--reward REWARD" in usage and "[--reward REWARD]" not in usage and "--resume" in usage
+
+
+def test_train_and_optimize_json_carry_version_hash_and_seed(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run_cli(capsys, "train", "dist-i", "--reward", "bottleneck", "--steps", "256", "--envs", "4",
+                           "--seed", "5", "--out", str(tmp_path / "run"), "--json")
+    trained = json.loads(out)
+    code2, out2, _ = run_cli(capsys, "optimize-trajectory", "dist-i", "--iterations", "2", "--episodes", "2",
+                             "--seed", "9", "--json")
+    planned = json.loads(out2)
+    assert code == 0 and code2 == 0
+    assert trained["laenet_version"] == planned["laenet_version"] == __version__
+    assert trained["scenario_hash"] == planned["scenario_hash"]  # the same scenario, the same hash
+    assert (trained["seed"], planned["seed"]) == (5, 9)

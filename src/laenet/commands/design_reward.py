@@ -227,6 +227,6 @@ def run(args: argparse.Namespace) -> None:
                          "(run the same command with --resume to continue)\n")
         sys.exit(130)
     if args.as_json:
-        emit_json(result.summary())
+        emit_json(result.summary(), scenario=scenario, seed=args.seed)
     else:
         print_report(result)

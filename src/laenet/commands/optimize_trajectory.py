@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> None:
     if args.plot is not None:
         _plot(scenario, plan, result, args.plot)
     if args.as_json:
-        emit_json(out)
+        emit_json(out, scenario=scenario, seed=args.seed)
         return
     _print(out, rows)
 

@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> None:
                          f"iteration(s) of {config.num_envs} envs x {config.num_steps} slots = "
                          f"{result.global_step} steps\n")
     if args.as_json:
-        emit_json(summary)
+        emit_json(summary, scenario=scenario, seed=config.seed)
     else:
         sys.stdout.write(f"trained {result.policy.name} on {scenario.name}: evaluation latency "
                          f"{result.initial_eval_latency_s:.3f} s -> {result.final_eval_latency_s:.3f} s after "
@@ -155,7 +155,7 @@ def run_isolated(args: argparse.Namespace, scenario: Any, reward_spec: str, conf
     summary = {"run_dir": str(run_dir), "reward": label, "isolated": True, "steps": config.total_steps,
                "final_eval_latency_s": done.latency_s}
     if args.as_json:
-        emit_json(summary)
+        emit_json(summary, scenario=scenario, seed=config.seed)
     else:
         sys.stdout.write(f"trained {label} on {scenario.name} in isolation: evaluation latency {done.latency_s:.3f} s "
                          f"(scored in a fresh process); policy in {run_dir}/policy.pt\n")
