@@ -22,6 +22,7 @@ from laenet.commands.common import (
     workers_int,
 )
 from laenet.errors import LaenetError
+from laenet.progress import ProgressLines, is_terminal
 
 BASE_URL_ENV = "OPENAI_BASE_URL"
 
@@ -157,6 +158,28 @@ class RichProgress:
         self.console.print(text, highlight=False, markup=False)
 
 
+class LineProgress:
+    """The same events as :class:`RichProgress` as plain lines on stderr (for logs), with counts and an ETA."""
+
+    def __init__(self) -> None:
+        self.lines = ProgressLines("design-reward")
+
+    def __enter__(self) -> LineProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        pass
+
+    def begin(self, title: str, total: int) -> None:
+        self.lines.begin(title, total)
+
+    def step(self, text: str) -> None:
+        self.lines.update(text=text)
+
+    def message(self, text: str) -> None:
+        self.lines.write(text, in_stage=False)
+
+
 def _seconds(value: float | None) -> str:
     return "failed" if value is None else f"{value:.3f}"
 
@@ -208,7 +231,7 @@ def run(args: argparse.Namespace) -> None:
     designer = make_designer(args, scenario, out_dir)
     isolation = Isolation.require(unsafe_ok=args.no_isolation or designer.name == "evolve")
     runner = make_runner(args.workers or os.cpu_count() or 1, args.ray_address, isolation)
-    progress = RichProgress() if not args.quiet else None
+    progress = None if args.quiet else RichProgress() if is_terminal() else LineProgress()
     try:
         with progress or nullcontext():
             result = design_reward(scenario, designer, config, out_dir, runner, resume=args.resume,
@@ -218,6 +241,6 @@ def run(args: argparse.Namespace) -> None:
                          "(run the same command with --resume to continue)\n")
         sys.exit(130)
     if args.as_json:
-        emit_json(result.summary())
+        emit_json(result.summary(), scenario=scenario, seed=args.seed)
     else:
         print_report(result)

@@ -1,9 +1,12 @@
-"""``laenet evaluate``: one policy on the common evaluation episodes (SPEC §10-11)."""
+"""``laenet evaluate``: one policy on the common evaluation episodes (docs/model.md#policies-and-the-evaluator)."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 from pathlib import Path
+from typing import Any
 
 from laenet.commands.common import (
     add_resources_argument,
@@ -22,7 +25,7 @@ PROGRESS_FROM_EPISODES = 500
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="evaluate a policy on common random episodes",
-                       description="Mean and 95 %% CI of the episode latency max_n T_total_n, the objective, the "
+                       description="Mean and 95 % CI of the episode latency max_n T_total_n, the objective, the "
                                    "sum of powers and the unfinished users, on episodes with seeds seed..seed+N-1.")
     add_scenario_argument(p)
     p.add_argument("--policy", required=True, help="rp, rp-arpo, gh, hover, offline, or a training run directory")
@@ -52,6 +55,7 @@ def run(args: argparse.Namespace) -> None:
     if args.plot is not None and not args.plot.resolve().parent.is_dir():
         raise LaenetError(f"--plot {args.plot}: the folder {args.plot.resolve().parent} does not exist")
     policy = make_policy(args.policy, scenario)
+    warn_if_trained_elsewhere(Path(args.policy), scenario)
     result = evaluate_policy(scenario, policy, episodes=args.episodes, seed=args.seed, device=args.device,
                              progress=not args.as_json and args.episodes >= PROGRESS_FROM_EPISODES)
     summary = {**result.summary(), "resources": scenario.objective.resources}
@@ -60,7 +64,7 @@ def run(args: argparse.Namespace) -> None:
     if args.plot is not None:
         plot_episode(scenario, result, args.plot, args.seed)
     if args.as_json:
-        emit_json(summary)
+        emit_json({**summary, **details_json(result)}, scenario=scenario, seed=args.seed)
         return
     from rich.console import Console
     from rich.table import Table
@@ -73,6 +77,47 @@ def run(args: argparse.Namespace) -> None:
     Console().print(table)
 
 
+PERCENTILES = (5, 25, 50, 75, 95)
+
+
+def details_json(result: Any) -> dict[str, Any]:
+    """What ``--json`` adds to the evaluator's summary: spread, percentiles, per-user means and every episode.
+    The trajectory of the summary is the one of the first episode (seed ``seed``), batches concatenated."""
+    import numpy as np
+
+    latency = result.latency_s
+    episodes = np.repeat(np.arange(result.episodes), len(latency) // result.episodes)
+    return {
+        "latency_std_s": float(latency.std(ddof=1)) if len(latency) > 1 else 0.0,
+        "latency_percentiles_s": {f"p{q}": float(np.percentile(latency, q)) for q in PERCENTILES},
+        "per_user": [{"user": n, "uplink_mean_s": float(result.uplink_s[:, n].mean()),
+                      "total_mean_s": float(result.total_s[:, n].mean())} for n in range(result.total_s.shape[1])],
+        "trajectory_episode": 0,
+        "trajectory_episode_seed": result.seed,
+        "per_episode": [{"episode": int(e), "episode_seed": result.seed + int(e), "batch": int(b),
+                         "latency_s": float(t), "objective": float(o), "sum_power_w": float(p),
+                         "unfinished": int(u)}
+                        for e, b, t, o, p, u in zip(episodes, result.batch_index, latency, result.objective,
+                                                    result.sum_power_w, result.unfinished)],
+    }
+
+
+def warn_if_trained_elsewhere(run_dir: Path, scenario: Any) -> None:
+    """One warning line on stderr when a run directory's policy was trained on another scenario."""
+    config = run_dir / "config.json"
+    if not run_dir.is_dir() or not config.is_file():
+        return
+    try:
+        trained = json.loads(config.read_text())["scenario"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return
+    current = scenario.model_dump(mode="json")
+    differ = [key for key in current if key != "name" and trained.get(key) != current[key]]
+    if differ:
+        sys.stderr.write(f"laenet: warning: the policy in {run_dir} was trained on scenario "
+                         f"'{trained.get('name')}', which differs from '{scenario.name}' in: {', '.join(differ)}\n")
+
+
 def plot_episode(scenario: object, result: object, path: Path, seed: int) -> None:
     """Top view of episode 0: the UAV path over the users (stars: high demand, triangles: low demand)."""
     import matplotlib
@@ -80,19 +125,19 @@ def plot_episode(scenario: object, result: object, path: Path, seed: int) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from laenet.experiments.drawing import draw_layout, draw_path
+    from laenet.experiments.drawing import draw_layout, draw_path, legend_below
 
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    fig, ax = plt.subplots(figsize=(4.5, 5.0))
     user_sets = scenario.fixed_user_sets or [scenario.episode_users(seed)]
     for users in user_sets:
         draw_layout(ax, users, scenario.area, scenario.uav.start)
     draw_path(ax, result.trajectory, label=f"{result.policy} (episode 0)", color="k")
     ax.scatter([result.trajectory[-1, 0]], [result.trajectory[-1, 1]], marker="s", s=30, color="#9467bd",
                zorder=6, label="end")
-    handles, labels = ax.get_legend_handles_labels()
-    unique = dict(zip(labels, handles))
-    ax.legend(unique.values(), unique.keys(), fontsize=7, loc="best")
-    ax.set_title(f"{scenario.name}: {result.policy}, latency {result.latency_s[0]:.2f} s", fontsize=9)
+    legend_below(ax)
+    ax.set_title(f"{scenario.name}: {result.policy}, mean latency {result.latency_mean_s:.2f} ± "
+                 f"{result.latency_ci95_s:.2f} s over {result.episodes} episodes\n(path of episode 0: "
+                 f"{result.latency_s[0]:.2f} s)", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     plt.close(fig)

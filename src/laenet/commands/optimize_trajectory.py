@@ -18,6 +18,7 @@ from laenet.commands.common import (
     scenario_with_overrides,
     with_resources,
 )
+from laenet.progress import ProgressLines, is_terminal
 
 BASELINES = ("rp", "gh", "hover")
 
@@ -81,10 +82,20 @@ def run(args: argparse.Namespace) -> None:
     if args.plot is not None and not args.plot.resolve().parent.is_dir():
         raise LaenetError(f"--plot {args.plot}: the folder {args.plot.resolve().parent} does not exist")
     settings = OptimiserSettings() if args.iterations is None else OptimiserSettings(iterations=args.iterations)
+    compared = (*BASELINES, *args.policy_dir) if args.compare else ()
+    lines = None if is_terminal() else ProgressLines("optimize-trajectory")
+    if lines is not None:
+        lines.begin("steps", 3 + len(compared))
     plan = OfflinePolicy.plan(scenario, settings)
+    if lines is not None:
+        lines.update(text=f"planned in {plan.runtime_s:.1f} s, planned latency {plan.planned_latency_s:.3f} s")
     result = evaluate_policy(scenario, plan, episodes=args.episodes, seed=args.seed)
+    if lines is not None:
+        lines.update(text=f"evaluated the plan on {args.episodes} episodes: {result.latency_mean_s:.3f} s")
     bound = latency_bound(scenario, args.episodes, args.seed)
     objective_lb = objective_bound(scenario, args.episodes, args.seed)
+    if lines is not None:
+        lines.update(text=f"lower bound {bound.mean():.3f} s")
     out: dict[str, Any] = {
         "scenario": scenario.name, "policy": plan.name, "episodes": args.episodes, "seed": args.seed,
         "latency_s": result.latency_mean_s, "latency_ci95_s": result.latency_ci95_s,
@@ -101,9 +112,12 @@ def run(args: argparse.Namespace) -> None:
                      "start": b.start_name} for b in plan.batches],
         "trajectory": plan.trajectory.tolist(),
     }
-    evaluated = [(spec, evaluate_policy(scenario, make_policy(spec, scenario), episodes=args.episodes,
-                                        seed=args.seed))
-                 for spec in ((*BASELINES, *args.policy_dir) if args.compare else ())]
+    evaluated = []
+    for spec in compared:
+        evaluated.append((spec, evaluate_policy(scenario, make_policy(spec, scenario), episodes=args.episodes,
+                                                seed=args.seed)))
+        if lines is not None:
+            lines.update(text=f"evaluated {spec}: {evaluated[-1][1].latency_mean_s:.3f} s")
     rows = [{
         "policy": spec, "latency_mean_s": r.latency_mean_s, "latency_ci95_s": r.latency_ci95_s,
         "gap_to_offline": gap_to_offline(r.latency_mean_s, result.latency_mean_s),
@@ -116,9 +130,9 @@ def run(args: argparse.Namespace) -> None:
     if args.compare:
         out["compare"] = rows
     if args.plot is not None:
-        _plot(scenario, plan, args.plot)
+        _plot(scenario, plan, result, args.plot)
     if args.as_json:
-        emit_json(out)
+        emit_json(out, scenario=scenario, seed=args.seed)
         return
     _print(out, rows)
 
@@ -145,8 +159,9 @@ def _print(out: dict[str, Any], rows: list[dict[str, Any]]) -> None:
     console.print(table)
 
 
-def _plot(scenario: Any, plan: Any, path: Path) -> None:
-    """Top view of the users and the planned path, and the planned altitude over the slots."""
+def _plot(scenario: Any, plan: Any, result: Any, path: Path) -> None:
+    """Top view of the users and the planned path (the colours of ``laenet evaluate --plot``), and the planned
+    altitude over the slots."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -154,23 +169,20 @@ def _plot(scenario: Any, plan: Any, path: Path) -> None:
     import numpy as np
 
     from laenet.errors import LaenetError
+    from laenet.experiments.drawing import draw_layout, draw_path, legend_below
 
     trajectory = plan.trajectory
-    fig, (top, side) = plt.subplots(1, 2, figsize=(10, 4.5), gridspec_kw={"width_ratios": [1.2, 1]})
-    for b, users in enumerate(scenario.fixed_user_sets):
-        xy = np.array([u.position[:2] for u in users])
-        high = np.array([u.queries > 1 for u in users])
-        label = f"batch {b} " if len(scenario.fixed_user_sets) > 1 else ""
-        top.scatter(xy[high, 0], xy[high, 1], marker="*", s=110, edgecolor="k", lw=0.4, label=f"{label}high demand")
-        top.scatter(xy[~high, 0], xy[~high, 1], marker="^", s=50, edgecolor="k", lw=0.4, label=f"{label}low demand")
-    top.plot(trajectory[:, 0], trajectory[:, 1], "-", marker=".", color="#2ca02c", label="offline plan")
-    top.scatter(*trajectory[0, :2], marker="o", s=50, color="k", zorder=5, label="start")
-    top.set(xlim=scenario.area.x, ylim=scenario.area.y, xlabel="x (m)", ylabel="y (m)", aspect="equal",
-            title=f"{scenario.name}: planned latency {plan.planned_latency_s:.2f} s")
-    top.grid(alpha=0.3)
-    top.legend(fontsize=7, loc="best")
-    side.plot(np.arange(len(trajectory)) * scenario.slot_s, trajectory[:, 2], "-", marker=".", color="#2ca02c")
-    side.set(xlabel="time (s)", ylabel="altitude (m)", ylim=scenario.uav.altitude, title="altitude")
+    fig, (top, side) = plt.subplots(1, 2, figsize=(10, 5.0), gridspec_kw={"width_ratios": [1.2, 1]})
+    for users in scenario.fixed_user_sets:
+        draw_layout(top, users, scenario.area, scenario.uav.start)
+    draw_path(top, trajectory, label="offline plan", color="k")
+    legend_below(top, ncol=4)
+    top.set_title(f"{scenario.name}: mean latency {result.latency_mean_s:.2f} ± {result.latency_ci95_s:.2f} s over "
+                  f"{result.episodes} episodes\n(planned, ergodic: {plan.planned_latency_s:.2f} s)", fontsize=9)
+    side.plot(np.arange(len(trajectory)) * scenario.slot_s, trajectory[:, 2], "-", marker=".", color="k")
+    pad = 0.05 * (scenario.uav.altitude[1] - scenario.uav.altitude[0])
+    side.set(xlabel="time (s)", ylabel="altitude (m)", title="planned altitude",
+             ylim=(scenario.uav.altitude[0] - pad, scenario.uav.altitude[1] + pad))
     side.grid(alpha=0.3)
     fig.tight_layout()
     try:

@@ -10,6 +10,21 @@ from typing import Any
 
 from laenet.commands.common import emit_json, positive_int, workers_int
 from laenet.experiments import EXPERIMENTS
+from laenet.progress import ProgressLines
+
+FIGURE_EXPERIMENTS = {"fig4": "resolution", "fig5": "convergence", "fig6": "trajectories", "fig7": "trajectories",
+                      "fig8": "zeta", "fig9": "multi_round", "fig10": "power_bandwidth"}
+
+
+def experiment_name(value: str) -> str:
+    """``--only``: an experiment's name, or a figure's (``fig8``, ``Fig. 8``) for the experiment drawing it."""
+    key = value.lower().replace(" ", "").replace(".", "")
+    if value in EXPERIMENTS:
+        return value
+    if key in FIGURE_EXPERIMENTS:
+        return FIGURE_EXPERIMENTS[key]
+    raise argparse.ArgumentTypeError(f"unknown experiment or figure '{value}' (choose from {', '.join(EXPERIMENTS)}, "
+                                     f"{', '.join(FIGURE_EXPERIMENTS)})")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,8 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     size.add_argument("--quick", action="store_true", help="the quick budget (same as --budget quick)")
     size.add_argument("--budget", choices=("tiny", "quick", "full"), default=None,
                       help="how much work: tiny (for tests: seconds, meaningless numbers), quick, full (default)")
-    p.add_argument("--only", nargs="+", choices=EXPERIMENTS, metavar="NAME",
-                   help=f"run only these experiments ({', '.join(EXPERIMENTS)})")
+    p.add_argument("--only", nargs="+", type=experiment_name, metavar="NAME",
+                   help=f"run only these experiments ({', '.join(EXPERIMENTS)}) or the ones of these figures "
+                        f"({', '.join(FIGURE_EXPERIMENTS)})")
     p.add_argument("--seeds", type=positive_int, default=None,
                    help=f"training seeds ({positive_int}, default: 2 quick, 5 full)")
     p.add_argument("--workers", type=workers_int, default=None,
@@ -70,6 +86,31 @@ class RichProgress:
         self.bar.update(self.task, total=max(self.total, 1), completed=max(self.total, 1), last=status)
 
 
+class LineProgress:
+    """The same events as :class:`RichProgress` as plain lines (for logs): a line per finished run with the
+    runs done of runs submitted, the cache hits and an ETA, and a line per finished experiment."""
+
+    def __init__(self) -> None:
+        self.lines = ProgressLines("reproduce")
+        self.hits = 0
+
+    def begin(self, name: str) -> None:
+        self.lines.begin(name, 0)
+        self.hits = 0
+        self.lines.write("starting")
+
+    def submitted(self, runs: Sequence[Any]) -> None:
+        self.lines.set_total((self.lines.total or 0) + len({r.key for r in runs}))
+
+    def run_done(self, run: Any, cached: bool) -> None:
+        self.hits += cached
+        hits = f" ({self.hits} cached)" if self.hits else ""
+        self.lines.update(text=f"{'cached' if cached else 'done'}: {run.label}{hits}", instant=cached)
+
+    def finish(self, status: str) -> None:
+        self.lines.write(status)
+
+
 def run(args: argparse.Namespace) -> None:
     from pathlib import Path
 
@@ -82,9 +123,11 @@ def run(args: argparse.Namespace) -> None:
     console = Console(stderr=True)
     columns = (TextColumn("{task.description:<16}"), BarColumn(bar_width=20), MofNCompleteColumn(),
                TimeElapsedColumn(), TextColumn("{task.fields[last]}"))
-    with Progress(*columns, console=console, disable=args.as_json or not console.is_terminal) as bar:
-        progress = RichProgress(bar)
-        result = runner.reproduce(Path(args.out), budget=budget, only=args.only, seeds=args.seeds,
+    live = console.is_terminal and not args.as_json
+    with Progress(*columns, console=console, disable=not live) as bar:
+        progress = RichProgress(bar) if live else None if console.is_terminal else LineProgress()
+        result = runner.reproduce(Path(args.out), budget=budget, only=list(dict.fromkeys(args.only or [])) or None,
+                                  seeds=args.seeds,
                                   workers=args.workers, ray_address=args.ray_address,
                                   llara_reward=args.llara_reward, progress=progress,
                                   command="laenet " + shlex.join(sys.argv[1:]) if sys.argv[1:] else "")

@@ -34,8 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "(use it as 'laenet evaluate SCENARIO --policy RUN_DIR').")
     add_scenario_argument(p)
     p.add_argument("--reward", default=None,
-                   help="bottleneck (ARPO-PPO), risk_aware (eq. 35, ARPO-LLaRA) or FILE.py:FUNC; a file is your "
-                        "own, trusted code and runs in this process, unless --isolated")
+                   help="bottleneck (ARPO-PPO), risk_aware (eq. 35, ARPO-LLaRA) or FILE.py:FUNC (required, except with "
+                        "--resume); a file is your own, trusted code and runs in this process, unless --isolated")
     p.add_argument("--isolated", action="store_true",
                    help="train in a bubblewrap-isolated child, as design-reward does (for a reward file written by a "
                         "model, e.g. a best_reward.py), and score the policy in a fresh process that never imports "
@@ -58,6 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=run)
+    # --reward is required except with --resume, which argparse cannot say: show it as required in the usage
+    p.usage = p.format_usage().removeprefix("usage: ").rstrip().replace("[--reward REWARD]", "--reward REWARD")
 
 
 def reward_label(spec: str) -> str:
@@ -141,8 +143,12 @@ def run(args: argparse.Namespace) -> None:
                "iterations": result.iterations, "steps": result.global_step, "wall_s": result.wall_s,
                "initial_eval_latency_s": result.initial_eval_latency_s,
                "final_eval_latency_s": result.final_eval_latency_s}
+    if result.global_step != config.total_steps:
+        sys.stderr.write(f"laenet: note: --steps {config.total_steps} is rounded to {config.num_iterations} "
+                         f"iteration(s) of {config.num_envs} envs x {config.num_steps} slots = "
+                         f"{result.global_step} steps\n")
     if args.as_json:
-        emit_json(summary)
+        emit_json(summary, scenario=scenario, seed=config.seed)
     else:
         sys.stdout.write(f"trained {result.policy.name} on {scenario.name}: evaluation latency "
                          f"{result.initial_eval_latency_s:.3f} s -> {result.final_eval_latency_s:.3f} s after "
@@ -173,7 +179,7 @@ def run_isolated(args: argparse.Namespace, scenario: Any, reward_spec: str, conf
     summary = {"run_dir": str(run_dir), "reward": label, "isolated": True, "steps": config.total_steps,
                "final_eval_latency_s": done.latency_s}
     if args.as_json:
-        emit_json(summary)
+        emit_json(summary, scenario=scenario, seed=config.seed)
     else:
         sys.stdout.write(f"trained {label} on {scenario.name} in isolation: evaluation latency {done.latency_s:.3f} s "
                          f"(scored in a fresh process); policy in {run_dir}/policy.pt\n")

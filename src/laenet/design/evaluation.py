@@ -70,7 +70,8 @@ class EvaluationConfig:
             raise LaenetError(f"the training time limit must be positive, got {self.train_timeout_s} s")
 
     def ppo_config(self, seed: int) -> PPOConfig:
-        """PPO with the SPEC §10 defaults and this budget; a checkpoint after every iteration."""
+        """PPO with the defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy and this budget; a checkpoint after
+        every iteration."""
         iterations = max(1, self.train_steps // (self.num_envs * ROLLOUT_SLOTS))
         return PPOConfig(total_steps=self.train_steps, num_envs=self.num_envs, seed=seed,
                          eval_every=max(1, iterations // self.curve_points), checkpoint_every=1)

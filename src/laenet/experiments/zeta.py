@@ -13,6 +13,7 @@ import numpy as np
 
 from laenet.arpo import ResourceProblem, arpo
 from laenet.experiments.common import (
+    TOLERANCE_TEXT,
     Comparison,
     Context,
     ExperimentResult,
@@ -93,16 +94,16 @@ def run(ctx: Context) -> ExperimentResult:
     setting = f"dist-i at 2 MHz, 0.1 W; {policy.description}; {ctx.budget.episodes} episodes per point"
     result.comparisons += [
         Comparison("sum of powers at ζ = 100", "≈ 0.20 W", fmt(at[100]["sum_power_w"], "W", 3), setting,
-                   agrees=within(at[100]["sum_power_w"], 0.20)),
+                   value=within(at[100]["sum_power_w"], 0.20), tolerance=TOLERANCE_TEXT),
         Comparison("sum of powers at ζ = 1000", "< 0.07 W", fmt(at[1000]["sum_power_w"], "W", 3), setting,
-                   agrees=at[1000]["sum_power_w"] < 0.07),
+                   value=at[1000]["sum_power_w"] < 0.07, tolerance="below the paper's bound"),
         Comparison("latency at ζ = 100", "≈ 8.5 s", fmt(at[100]["latency_mean_s"], "s"), setting,
-                   agrees=within(at[100]["latency_mean_s"], 8.5)),
+                   value=within(at[100]["latency_mean_s"], 8.5), tolerance=TOLERANCE_TEXT),
         Comparison("latency at ζ = 700", "≈ 10 s", fmt(at[700]["latency_mean_s"], "s"), setting,
-                   agrees=within(at[700]["latency_mean_s"], 10.0)),
+                   value=within(at[700]["latency_mean_s"], 10.0), tolerance=TOLERANCE_TEXT),
         Comparison("power falls and latency rises with ζ", "yes",
                    "yes" if bool(np.all(np.diff(power) < 0) and np.all(np.diff(latency) > 0)) else "no", setting,
-                   agrees=bool(np.all(np.diff(power) < 0) and np.all(np.diff(latency) > 0))),
+                   trend=bool(np.all(np.diff(power) < 0) and np.all(np.diff(latency) > 0))),
     ]
     result.tables.append({
         "title": "Flown latency and ARPO's static optimum at the start pose",
@@ -120,6 +121,7 @@ def run(ctx: Context) -> ExperimentResult:
         f"Scale of ζ: with ARPO at the start pose the sum of powers is at most {near_zero.sum_power_w:.3f} W for any "
         f"ζ > 0 (τ* = τ_min = {near_zero.tau_s:.2f} s; the users far from the UAV get nearly all of it) and falls to "
         f"0.07 W already at ζ ≈ {z07:.0f} (τ* = {arpo(problem, z07).tau_s:.2f} s), where the paper needs ζ ≈ 1000. "
-        "The shape (power falling, latency rising and flattening) is the paper's; the ζ axis is compressed because "
-        "a watt buys less latency here (start-pose channel, raw-RGB payloads, SPEC §4 and §6).")
+        "The shape (power falling, latency rising and flattening) is the paper's; why the ζ axis is compressed is "
+        "not identified: solving ARPO nearer the users lowers ΣP, a farther pose or a larger payload raises it, and "
+        "no ζ > 0 reaches the paper's ≈ 0.20 W at the start pose (docs/results.md#the-ζ-axis-what-was-ruled-out).")
     return result
