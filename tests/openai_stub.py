@@ -6,15 +6,24 @@
 requests fail with an HTTP error, ``delay_s`` delays every answer.  Every request body is recorded in
 ``requests`` and its headers (lower-case names) in ``headers``.
 
+Like a real server, a token is a word here: ``stop`` cuts an answer before the first stop sequence,
+``max_tokens`` after that many words (finish reason ``length``), and ``usage`` counts words.  ``stream``
+requests are answered as server-sent events, a word a chunk, ``chunk_delay_s`` apart; a client that closes
+the stream stops the answer (counted in ``cancelled``; ``streamed`` holds the chunks sent of each).
+``serial=True`` answers one request at a time, like llama-cpp-python's server; ``tokenizer=True`` adds its
+``POST /extras/tokenize/count``.
+
 ``CANDIDATES`` holds LLM answers with reward code: good ones and one per way a candidate can be bad.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import threading
 import time
 from collections import deque
+from contextlib import nullcontext as _no_lock
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
 
@@ -74,6 +83,20 @@ CANDIDATES: dict[str, str] = {
 }
 
 
+def _generate(answer: str, body: dict[str, Any]) -> tuple[str, str]:
+    """The scripted ``answer`` as the server gives it: cut before a stop sequence, at most ``max_tokens``
+    words; and its finish reason."""
+    stops = body.get("stop") or []
+    cut = min((answer.find(stop) for stop in ([stops] if isinstance(stops, str) else stops) if stop in answer),
+              default=len(answer))
+    text = answer[:cut]
+    limit = body.get("max_tokens")
+    words = list(re.finditer(r"\S+", text))
+    if limit is not None and len(words) > limit:
+        return text[:words[limit - 1].end()], "length"
+    return text, "stop"
+
+
 class StubFailure:
     """A scripted HTTP error answer; ``html`` answers a web page instead of JSON."""
 
@@ -87,14 +110,21 @@ class OpenAIStub:
     """The server; use as a context manager. ``base_url`` ends in ``/v1`` like the real API."""
 
     def __init__(self, answers: list[str] | None = None, max_choices: int | None = None,
-                 delay_s: float = 0.0) -> None:
+                 delay_s: float = 0.0, chunk_delay_s: float = 0.0, serial: bool = False,
+                 tokenizer: bool = False) -> None:
         self.answers: deque[str] = deque(answers or [])
         self.failures: deque[StubFailure] = deque()
         self.max_choices = max_choices
         self.delay_s = delay_s
+        self.chunk_delay_s = chunk_delay_s
+        self.tokenizer = tokenizer
         self.requests: list[dict[str, Any]] = []
         self.headers: list[dict[str, str]] = []
+        self.cancelled = 0
+        self.streamed: list[tuple[int, int]] = []  # per streamed answer: chunks sent, chunks it had
+        self.tokenized: list[str] = []
         self._lock = threading.Lock()
+        self._serial = threading.Lock() if serial else None
         self._server = ThreadingHTTPServer(("127.0.0.1", 0), self._handler_class())
         self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
 
@@ -135,7 +165,8 @@ class OpenAIStub:
             if not self.answers:
                 return 400, {"error": {"message": "stub: no scripted answer left", "type": "stub_error",
                                        "code": None}}
-            contents = [self.answers.popleft() for _ in range(min(n, len(self.answers)))]
+            generated = [_generate(self.answers.popleft(), body) for _ in range(min(n, len(self.answers)))]
+        contents = [text for text, _ in generated]
         prompt_tokens = sum(len(str(m.get("content", "")).split()) for m in body.get("messages", []))
         completion_tokens = sum(len(c.split()) for c in contents)
         return 200, {
@@ -143,8 +174,8 @@ class OpenAIStub:
             "object": "chat.completion",
             "created": int(time.time()),
             "model": body.get("model", "stub"),
-            "choices": [{"index": i, "message": {"role": "assistant", "content": c}, "finish_reason": "stop",
-                         "logprobs": None} for i, c in enumerate(contents)],
+            "choices": [{"index": i, "message": {"role": "assistant", "content": c}, "finish_reason": finish,
+                         "logprobs": None} for i, (c, finish) in enumerate(generated)],
             "usage": {"prompt_tokens": prompt_tokens, "completion_tokens": completion_tokens,
                       "total_tokens": prompt_tokens + completion_tokens},
         }
@@ -156,19 +187,59 @@ class OpenAIStub:
             def do_POST(self) -> None:  # noqa: N802 (http.server's naming)
                 length = int(self.headers.get("Content-Length") or 0)
                 raw = self.rfile.read(length)
-                if self.path.rstrip("/") != "/v1/chat/completions":
+                if stub.tokenizer and self.path == "/extras/tokenize/count":
+                    text = str(json.loads(raw or b"{}").get("input", ""))
+                    stub.tokenized.append(text)
+                    status, payload = 200, {"count": len(text.split())}
+                elif self.path.rstrip("/") != "/v1/chat/completions":
                     status, payload = 404, {"error": {"message": f"no route {self.path}", "type": "not_found"}}
                 else:
                     stub.headers.append({k.lower(): v for k, v in self.headers.items()})
-                    status, payload = stub._reply(json.loads(raw or b"{}"))
-                    time.sleep(stub.delay_s)
+                    with stub._serial or _no_lock():
+                        body = json.loads(raw or b"{}")
+                        status, payload = stub._reply(body)
+                        time.sleep(stub.delay_s)
+                        if body.get("stream") and status == 200 and isinstance(payload, dict):
+                            self._stream(payload)
+                            return
+                self._send(status, payload)
+
+            def _stream(self, completion: dict[str, Any]) -> None:
+                choice = completion["choices"][0]
+                self.send_response(200)
+                self.send_header("Content-Type", "text/event-stream")
+                self.end_headers()
+                base = {k: completion[k] for k in ("id", "created", "model")} | {"object": "chat.completion.chunk"}
+                pieces = re.findall(r"\s*\S+", choice["message"]["content"])
+                deltas = [{"role": "assistant", "content": ""}] + [{"content": p} for p in pieces] + [{}]
+                sent = 0
+                try:
+                    for i, delta in enumerate(deltas):
+                        finish = choice["finish_reason"] if i == len(deltas) - 1 else None
+                        chunk = base | {"choices": [{"index": 0, "delta": delta, "finish_reason": finish}]}
+                        self.wfile.write(f"data: {json.dumps(chunk)}\n\n".encode())
+                        self.wfile.flush()
+                        sent += 1
+                        time.sleep(stub.chunk_delay_s)
+                    self.wfile.write(b"data: [DONE]\n\n")
+                    self.wfile.flush()
+                except (BrokenPipeError, ConnectionResetError):
+                    with stub._lock:
+                        stub.cancelled += 1
+                with stub._lock:
+                    stub.streamed.append((sent, len(deltas)))
+
+            def _send(self, status: int, payload: dict[str, Any] | str) -> None:
                 is_page = isinstance(payload, str)
                 data = (payload if is_page else json.dumps(payload)).encode("utf-8")
-                self.send_response(status)
-                self.send_header("Content-Type", "text/html" if is_page else "application/json")
-                self.send_header("Content-Length", str(len(data)))
-                self.end_headers()
-                self.wfile.write(data)
+                try:
+                    self.send_response(status)
+                    self.send_header("Content-Type", "text/html" if is_page else "application/json")
+                    self.send_header("Content-Length", str(len(data)))
+                    self.end_headers()
+                    self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError):  # the client gave up waiting
+                    pass
 
             def log_message(self, format: str, *args: object) -> None:  # keep test output clean
                 pass

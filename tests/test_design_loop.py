@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -395,12 +396,12 @@ def test_cli_choices_and_user_errors(capsys, tmp_path, monkeypatch):
 
 
 def test_resume_with_other_settings_is_refused(scenario, tmp_path):
-    runner = make_runner(1, None)
-    with pytest.raises(LaenetError, match="no candidate could be trained"):
-        design_reward(scenario, NoCodeDesigner(), DesignConfig(candidates=1, rounds=1, retries=0), tmp_path, runner)
+    config = DesignConfig(candidates=1, rounds=1, retries=0, final_seeds=1, evaluation=TINY)
+    result = design_reward(scenario, NoCodeDesigner(), config, tmp_path, make_runner(1, None))
+    assert result.best.name == "bottleneck"  # no candidate survived: the baseline stands
     with pytest.raises(LaenetError, match=r"these differ: config.candidates: 1 then, 2 now"):
-        design_reward(scenario, NoCodeDesigner(), DesignConfig(candidates=2, rounds=1, retries=0), tmp_path,
-                      make_runner(1, None), resume=True)
+        design_reward(scenario, NoCodeDesigner(), replace(config, candidates=2), tmp_path, make_runner(1, None),
+                      resume=True)
 
 
 class NoCodeDesigner(EvolveDesigner):

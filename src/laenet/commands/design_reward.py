@@ -12,6 +12,11 @@ from laenet.commands.common import add_scenario_argument, emit_json, positive_in
 from laenet.errors import LaenetError
 
 BASE_URL_ENV = "OPENAI_BASE_URL"
+LOCAL_CONTEXT = 8192  # SmolLM2's training context; llama-cpp-python's own default of 2048 is too small
+LOCAL_MAX_TOKENS = 1024  # a reward with a short reasoning takes 150-500 tokens (docs/results.md)
+REMOTE_MAX_TOKENS = 2048  # room for the full prompt's step-by-step reasoning
+REMOTE_TIMEOUT_S = 120.0
+STOP_AFTER_CODE = ("\n```\n",)  # the end of the first fenced block (the opening fence names the language)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -40,7 +45,26 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help="human insights for the refinement prompts: a text, or a file holding it")
     llm.add_argument("--prompts-dir", default=None,
                      help="folder with replacements for role.txt, task.txt, requirements.txt, refinement.txt, "
-                          "repair.txt")
+                          "repair.txt, task_compact.txt, requirements_compact.txt")
+    llm.add_argument("--prompt", choices=("full", "compact"), default=None,
+                     help="full: the system model and the sources of the reward API; compact: a short task, the "
+                          "context's fields and a one-shot example, for small models (default: compact with "
+                          "--local-model, else full)")
+    llm.add_argument("--max-tokens", type=positive_int, default=None,
+                     help=f"cap on the tokens of one answer (default {LOCAL_MAX_TOKENS} with --local-model, "
+                          f"{REMOTE_MAX_TOKENS} otherwise)")
+    llm.add_argument("--llm-timeout", type=float, default=None,
+                     help="seconds one request may take (default: derived from the measured speed with "
+                          f"--local-model, {REMOTE_TIMEOUT_S:g} otherwise)")
+    local = p.add_argument_group("local model (--local-model, needs the extra local-llm)")
+    local.add_argument("--local-model", default=None, metavar="FILE.gguf",
+                       help="serve this GGUF model with llama-cpp-python on a free loopback port for the run "
+                            "(its log in --out) and design with it")
+    local.add_argument("--threads", type=positive_int, default=None,
+                       help="CPU threads of the local model (default: llama-cpp-python's choice)")
+    local.add_argument("--context", type=positive_int, default=None,
+                       help=f"the model's context in tokens; a prompt that does not fit with --max-tokens is "
+                            f"refused (default {LOCAL_CONTEXT} with --local-model, unchecked otherwise)")
     loop = p.add_argument_group("loop")
     loop.add_argument("--candidates", type=positive_int, default=4, help="K, candidates per round (default 4)")
     loop.add_argument("--rounds", type=positive_int, default=2, help="I, rounds (default 2)")
@@ -84,27 +108,56 @@ def insights_text(value: str | None) -> str | None:
     return value
 
 
-def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path) -> Any:
-    """The designer the options ask for: an LLM at an endpoint, or the evolutionary search."""
+def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path,
+                  server: Any = None) -> Any:
+    """The designer the options ask for: an LLM at an endpoint or on the local ``server``, or the evolutionary
+    search."""
     from laenet.design.evolve import EvolveDesigner
     from laenet.design.llm import LLMClient, LLMConfig
     from laenet.design.loop import LLM_CACHE_DIR, LLMDesigner
     from laenet.design.prompting import load_prompts
 
     base_url = args.base_url or os.environ.get(BASE_URL_ENV)
-    designer = args.designer or ("llm" if base_url else "evolve")
+    designer = args.designer or ("llm" if base_url or server else "evolve")
     if designer == "evolve":
+        if server is not None:
+            raise LaenetError("--local-model designs with the LLM designer; drop --designer evolve")
         return EvolveDesigner(seed=args.seed)
-    if not base_url:
-        raise LaenetError(f"--designer llm needs an endpoint: --base-url URL (or ${BASE_URL_ENV})")
-    if not args.model:
-        raise LaenetError("--designer llm needs --model (the name the endpoint serves, e.g. qwen2.5-coder:7b)")
     if args.llm_retries < 0:
         raise LaenetError(f"--llm-retries must be >= 0, got {args.llm_retries}")
-    config = LLMConfig(base_url=base_url, model=args.model, api_key_env=args.api_key_env,
-                       temperature=args.temperature, max_retries=args.llm_retries, cache_dir=out_dir / LLM_CACHE_DIR)
-    return LLMDesigner(LLMClient(config), scenario, load_prompts(args.prompts_dir),
+    if args.llm_timeout is not None and args.llm_timeout <= 0:
+        raise LaenetError(f"--llm-timeout must be positive, got {args.llm_timeout}")
+    settings: dict[str, Any] = {
+        "api_key_env": args.api_key_env, "temperature": args.temperature, "max_retries": args.llm_retries,
+        "cache_dir": out_dir / LLM_CACHE_DIR, "stop": STOP_AFTER_CODE,
+        "max_tokens": args.max_tokens or (LOCAL_MAX_TOKENS if server else REMOTE_MAX_TOKENS)}
+    if server is not None:
+        client = LLMClient(server.config(**settings), before_first_request=server.before_first_request)
+    else:
+        if not base_url:
+            raise LaenetError(f"--designer llm needs an endpoint: --base-url URL (or ${BASE_URL_ENV}), "
+                              "or --local-model FILE.gguf")
+        if not args.model:
+            raise LaenetError("--designer llm needs --model (the name the endpoint serves, e.g. qwen2.5-coder:7b)")
+        client = LLMClient(LLMConfig(base_url=base_url, model=args.model, context_tokens=args.context,
+                                     timeout_s=args.llm_timeout or REMOTE_TIMEOUT_S, **settings))
+    compact = (args.prompt or ("compact" if server else "full")) == "compact"
+    return LLMDesigner(client, scenario, load_prompts(args.prompts_dir, compact=compact),
                        insights=insights_text(args.insights))
+
+
+def make_local_server(args: argparse.Namespace, out_dir: Path) -> Any:
+    """The local model server ``--local-model`` asks for (not started yet), or None."""
+    if args.local_model is None:
+        if args.threads is not None:
+            raise LaenetError("--threads applies to --local-model only")
+        return None
+    from laenet.design.local_server import LocalModelServer
+
+    if args.base_url:
+        raise LaenetError("give either --local-model or --base-url, not both")
+    return LocalModelServer(args.local_model, out_dir, args.context or LOCAL_CONTEXT, threads=args.threads,
+                            timeout_s=args.llm_timeout)
 
 
 class RichProgress:
@@ -166,6 +219,8 @@ def print_report(result: Any) -> None:
     usage = result.usage
     tokens = (f"; LLM: {usage.get('calls', 0)} calls, {usage.get('prompt_tokens', 0)} prompt + "
               f"{usage.get('completion_tokens', 0)} completion tokens" if usage else "")
+    if usage.get("seconds"):
+        tokens += (f" in {usage['seconds']:.0f} s, {usage.get('truncated', 0)} answer(s) cut at --max-tokens")
     console.print(f"best: {result.best.name} with {result.best.latency_s:.3f} s against "
                   f"{_seconds(result.baseline.latency_s)} s for the bottleneck reward ({result.trainings} trainings"
                   f"{tokens})\n"
@@ -186,11 +241,12 @@ def run(args: argparse.Namespace) -> None:
     config = DesignConfig(candidates=args.candidates, rounds=args.rounds, retries=args.retries,
                           finalists=args.finalists, final_seeds=args.final_seeds, seed=args.seed,
                           check_time_s=args.check_timeout, evaluation=evaluation)
-    designer = make_designer(args, scenario, out_dir)
+    server = make_local_server(args, out_dir)
+    designer = make_designer(args, scenario, out_dir, server)
     runner = make_runner(args.workers or os.cpu_count() or 1, args.ray_address)
     progress = RichProgress() if not args.quiet else None
     try:
-        with progress or nullcontext():
+        with server or nullcontext(), progress or nullcontext():
             result = design_reward(scenario, designer, config, out_dir, runner, resume=args.resume,
                                    progress=progress)
     except KeyboardInterrupt:

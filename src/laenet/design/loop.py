@@ -37,6 +37,7 @@ from laenet.design.llm import LLMClient
 from laenet.design.prompting import (
     CandidateFeedback,
     PromptSet,
+    baseline_code,
     initial_messages,
     refinement_messages,
     repair_messages,
@@ -118,10 +119,8 @@ class LLMDesigner:
     def repair(self, key: str, prompt: Mapping[str, Any], answer: str, reason: str) -> Proposal:
         return self._ask(repair_messages(prompt["messages"], answer, reason, self.prompts), 1)
 
-    def usage(self) -> dict[str, int]:
-        used = self.client.usage
-        return {"calls": used.calls, "prompt_tokens": used.prompt_tokens,
-                "completion_tokens": used.completion_tokens, "cache_hits": used.cache_hits}
+    def usage(self) -> dict[str, float]:
+        return asdict(self.client.usage)
 
 
 # ------------------------------------------------------------------------------------------- settings
@@ -462,13 +461,16 @@ class _DesignRun:
             self.progress.message(f"round {index}: {sum(r['latency_s'] is not None for r in rows)} of {len(rows)} "
                                   "candidate(s) scored" + (f", best {best:.3f} s" if best is not None else ""))
         if not archive:
-            raise LaenetError(f"no candidate could be trained in {cfg.rounds} round(s); the reasons are in "
-                              f"{self.journal.path}")
+            self.progress.message(f"no candidate could be trained in {cfg.rounds} round(s); the baseline stands "
+                                  f"(the reasons are in {self.journal.path})")
         finalists, baseline = self.finalists(archive)
         ranked = [f for f in finalists if f.latency_s is not None]
-        if not ranked:
+        if archive and not ranked:
             raise LaenetError(f"every finalist failed on a final seed ({finalists[0].error}); see {self.journal.path}")
-        best = min(ranked, key=lambda f: f.latency_s or 0.0)  # ties: the higher archive rank
+        if not ranked and baseline.latency_s is None:
+            raise LaenetError(f"no candidate could be trained and the baseline failed ({baseline.error}); "
+                              f"see {self.journal.path}")
+        best = min(ranked, key=lambda f: f.latency_s or 0.0) if ranked else baseline  # ties: the higher archive rank
         self.write_best(best, baseline)
         usage: dict[str, int] = {}
         for event in self.journal.of_kind("request"):
@@ -492,7 +494,8 @@ class _DesignRun:
                   f"with the same budget ({self.config.evaluation.train_steps} steps, "
                   f"{self.config.evaluation.num_envs} envs).\n"
                   f"Use it with: laenet train SCENARIO --reward {self.journal.folder / BEST_FILE}:reward")
-        write_reward_module(self.codes[best.name], self.journal.folder / BEST_FILE, header=header)
+        code = baseline_code() if best.name == BASELINE else self.codes[best.name]
+        write_reward_module(code, self.journal.folder / BEST_FILE, header=header)
 
 
 def _attempt_order(name: str) -> tuple[int, int]:

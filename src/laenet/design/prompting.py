@@ -2,8 +2,14 @@
 
 The texts live in ``laenet/design/prompts/*.txt`` as :class:`string.Template` templates (``$name``
 placeholders, ``$$`` for a literal dollar sign).  A user can replace any of them by putting a file of the same
-name (``role.txt``, ``task.txt``, ``requirements.txt``, ``refinement.txt``, ``repair.txt``) in a folder passed
-to :func:`load_prompts`; the placeholders an override may use are those of :data:`PLACEHOLDERS`.
+name (``role.txt``, ``task.txt``, ``requirements.txt``, ``refinement.txt``, ``repair.txt``,
+``task_compact.txt``, ``requirements_compact.txt``) in a folder passed to :func:`load_prompts`; the
+placeholders an override may use are those of :data:`PLACEHOLDERS`.
+
+The compact prompt (``load_prompts(compact=True)``, for small models with a short context, see
+docs/model.md#llm-requests) replaces the task and the requirements by ``task_compact.txt`` and
+``requirements_compact.txt``: a short background, the fields of the reward context one line each, and a
+one-shot example of a complete answer (:func:`baseline_code`) instead of the system model and the sources.
 
 The initial prompt is ``[system: role, user: task + requirements]`` (:func:`initial_messages`); a refinement
 prompt is ``[system: role, user: task + requirements + feedback]`` (:func:`refinement_messages`), one user
@@ -15,9 +21,11 @@ reward, read with :func:`inspect.getsource`.
 
 from __future__ import annotations
 
+import ast
 import inspect
 import math
 import re
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -28,25 +36,30 @@ import numpy as np
 
 from laenet.arpo import ResourceProblem, arpo
 from laenet.errors import LaenetError
+from laenet.rewards import MBIT as REWARD_MBIT
 from laenet.rewards import RewardContext, bottleneck_reward
 from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User
 
 Message = dict[str, str]
 
+TASK_PLACEHOLDERS = frozenset({"scenario", "context_source", "example_source", "context_fields", "example_answer"})
 PLACEHOLDERS: dict[str, frozenset[str]] = {
     "role": frozenset(),
-    "task": frozenset({"scenario", "context_source", "example_source"}),
+    "task": TASK_PLACEHOLDERS,
     "requirements": frozenset(),
     "refinement": frozenset({"round", "scores", "top_candidates", "rejected", "insights", "top_k"}),
     "repair": frozenset({"reason"}),
+    "task_compact": TASK_PLACEHOLDERS,
+    "requirements_compact": frozenset(),
 }
+COMPACT = {"task": "task_compact", "requirements": "requirements_compact"}  # the compact prompt's templates
 MAX_SERIES_POINTS = 10
 MBIT = 1.0e6
 
 
 @dataclass(frozen=True)
 class PromptSet:
-    """The four prompt templates (raw text with ``$placeholders``)."""
+    """The prompt templates in use (raw text with ``$placeholders``)."""
 
     role: str
     task: str
@@ -105,8 +118,9 @@ def _validated(name: str, text: str, source: str) -> str:
     return text
 
 
-def load_prompts(override_dir: str | Path | None = None) -> PromptSet:
-    """The built-in prompts, each replaced by ``override_dir/<name>.txt`` where that file exists."""
+def load_prompts(override_dir: str | Path | None = None, compact: bool = False) -> PromptSet:
+    """The built-in prompts, each replaced by ``override_dir/<name>.txt`` where that file exists; with
+    ``compact``, the compact task and requirements."""
     builtin = resources.files("laenet.design") / "prompts"
     texts = {name: (builtin / f"{name}.txt").read_text(encoding="utf-8") for name in PLACEHOLDERS}
     if override_dir is not None:
@@ -122,7 +136,9 @@ def load_prompts(override_dir: str | Path | None = None) -> PromptSet:
                 texts[path.stem] = _validated(path.stem, path.read_text(encoding="utf-8"), str(path))
             except (OSError, UnicodeDecodeError) as exc:
                 raise LaenetError(f"prompt file {path}: cannot read it ({exc})") from None
-    return PromptSet(**texts)
+    chosen = {name: texts[COMPACT.get(name, name) if compact else name] for name in ("role", "task", "requirements",
+                                                                                     "refinement", "repair")}
+    return PromptSet(**chosen)
 
 
 def _fmt(value: float) -> str:
@@ -192,11 +208,37 @@ def _fill(template: str, values: Mapping[str, object]) -> str:
     return re.sub(r"\n{3,}", "\n\n", text).strip() + "\n"
 
 
+def baseline_code() -> str:
+    """The built-in ``bottleneck`` reward as a standalone module defining ``reward(ctx)`` that passes the
+    checks (the compact prompt's example, and the design's result when no candidate survives)."""
+    function = ast.parse(textwrap.dedent(inspect.getsource(bottleneck_reward))).body[0]
+    assert isinstance(function, ast.FunctionDef)
+    function.name, function.returns = "reward", None
+    for argument in function.args.args:
+        argument.annotation = None
+    if ast.get_docstring(function) is not None:
+        function.body = function.body[1:]
+    return f"import torch\n\nMBIT = {REWARD_MBIT!r}\n\n{ast.unparse(function)}\n"
+
+
+def context_fields() -> str:
+    """The fields of :class:`RewardContext`, one line each with the comment of its source."""
+    lines = []
+    for line in inspect.getsource(RewardContext).splitlines():
+        match = re.match(r"\s+(\w+): ([\w.]+)\s*(?:#\s*(.*))?$", line)
+        if match:
+            lines.append(f"- ctx.{match[1]}: {match[3] or match[2]}")
+    return "\n".join(lines)
+
+
 def _task(prompts: PromptSet, scenario: Scenario) -> str:
     task = _fill(prompts.task, {
         "scenario": describe_scenario(scenario),
         "context_source": inspect.getsource(RewardContext).strip(),
         "example_source": inspect.getsource(bottleneck_reward).strip(),
+        "context_fields": context_fields(),
+        "example_answer": "The worst user's remaining data decides the latency, so the reward is minus the "
+                          f"largest backlog, in Mbit.\n\n```python\n{baseline_code()}```",
     })
     return task + "\n" + _fill(prompts.requirements, {})
 
