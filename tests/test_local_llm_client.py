@@ -7,11 +7,15 @@ real model through llama-cpp-python's server is in ``test_local_llm.py`` (marker
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 from cli_runner import run_cli as cli
 from openai_stub import GOOD_MAX_BACKLOG, OpenAIStub
+from test_design_loop import alive
 
 from laenet.design import local_server
 from laenet.design.evaluation import EvaluationConfig, LocalRunner
@@ -271,3 +275,19 @@ def test_settings_of_the_request_sizing_are_checked():
         LLMConfig("http://x/v1", "m", max_tokens=0)
     with pytest.raises(LaenetError, match="--context must be at least 1"):
         LLMConfig("http://x/v1", "m", context_tokens=0)
+
+
+def test_the_server_launcher_dies_with_its_parent(tmp_path):
+    """A laenet killed with SIGKILL cannot stop its server; the kernel then sends the server SIGTERM."""
+    parent = ("import os, subprocess, sys\n"
+              "child = subprocess.Popen([sys.executable, '-c', sys.argv[1], str(os.getpid()), '-c',\n"
+              "                          'import time; time.sleep(60)'], stdout=subprocess.DEVNULL,\n"
+              "                         stderr=subprocess.DEVNULL)\n"
+              "print(child.pid, flush=True)\n")
+    started = subprocess.run([sys.executable, "-c", parent, local_server.WITH_PARENT], capture_output=True,
+                             text=True, timeout=60)
+    pid = int(started.stdout)
+    deadline = time.monotonic() + 30
+    while alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not alive(pid)

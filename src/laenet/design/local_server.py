@@ -13,7 +13,6 @@ The server is started lazily, before the first request that the cache cannot ans
 
 from __future__ import annotations
 
-import ctypes
 import importlib.util
 import logging
 import os
@@ -71,12 +70,17 @@ def server_installed() -> bool:
         return False
 
 
-def _die_with_parent() -> None:
-    """In the server's process, before exec: SIGTERM when the parent dies (Linux; elsewhere nothing)."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):
-        pass
+# ``python -c WITH_PARENT PARENT_PID ARGS...`` runs ``python ARGS...`` after asking the kernel for SIGTERM when
+# the parent dies (Linux's PR_SET_PDEATHSIG, kept across exec; elsewhere nothing), and exits at once if the
+# parent is already gone; a fresh interpreter does it because a preexec_fn is unsafe in a process with threads
+WITH_PARENT = ("import ctypes, os, signal, sys\n"
+               "try:\n"
+               f"    ctypes.CDLL(None).prctl({PR_SET_PDEATHSIG}, signal.SIGTERM)\n"
+               "except (OSError, AttributeError):\n"
+               "    pass\n"
+               "if os.getppid() != int(sys.argv[1]):\n"
+               "    sys.exit(1)\n"
+               "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])\n")
 
 
 class LocalModelServer:
@@ -134,9 +138,9 @@ class LocalModelServer:
         self._log = open(self.log_path, "ab")
         self._log.write(f"$ {' '.join(self.command())}\n".encode())
         self._log.flush()
-        self._process = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL, stdout=self._log,
-                                         stderr=subprocess.STDOUT, start_new_session=True,
-                                         preexec_fn=_die_with_parent)
+        self._process = subprocess.Popen([sys.executable, "-c", WITH_PARENT, str(os.getpid()), *self.command()[1:]],
+                                         stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
+                                         start_new_session=True)
         deadline = time.monotonic() + self.startup_s
         while not self._answers():
             if self._process.poll() is not None:
