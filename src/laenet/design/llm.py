@@ -238,7 +238,8 @@ class LLMClient:
         full context and ``max_tokens`` take at that speed, plus :data:`TIMEOUT_SLACK_S`."""
         cfg = self.config
         words = " ".join(f"w{i}" for i in range(CALIBRATION_WORDS))
-        messages = [{"role": "user", "content": f"{words}\nRepeat the words above, separated by spaces."}]
+        nonce = time.time_ns()  # first, so that no cached prompt prefix shortens the measurement
+        messages = [{"role": "user", "content": f"{nonce} {words}\nRepeat the words above, separated by spaces."}]
         prompt = self.estimate_tokens(messages)
         start = time.monotonic()
         first = last = None
