@@ -8,7 +8,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from laenet.commands.common import add_scenario_argument, emit_json, positive_int
+from laenet.commands.common import (
+    add_scenario_argument,
+    emit_json,
+    envs_int,
+    episodes_int,
+    positive_int,
+    retries_int,
+    seconds_float,
+    steps_int,
+    temperature_float,
+    training_seed,
+    workers_int,
+)
 from laenet.errors import LaenetError
 
 BASE_URL_ENV = "OPENAI_BASE_URL"
@@ -38,9 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     llm.add_argument("--model", default=None, help="model name the endpoint serves, e.g. qwen2.5-coder:7b")
     llm.add_argument("--api-key-env", default="OPENAI_API_KEY",
                      help="environment variable holding the API key (default OPENAI_API_KEY; local servers need none)")
-    llm.add_argument("--temperature", type=float, default=1.0, help="sampling temperature (default 1.0)")
-    llm.add_argument("--llm-retries", type=int, default=4,
-                     help="retries of a failed request, with exponential backoff (default 4)")
+    llm.add_argument("--temperature", type=temperature_float, default=1.0,
+                     help=f"sampling temperature ({temperature_float}, default 1.0)")
+    llm.add_argument("--llm-retries", type=retries_int, default=4,
+                     help=f"retries of a failed request, with exponential backoff ({retries_int}, default 4)")
     llm.add_argument("--insights", default=None,
                      help="human insights for the refinement prompts: a text, or a file holding it")
     llm.add_argument("--prompts-dir", default=None,
@@ -66,29 +79,36 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help=f"the model's context in tokens; a prompt that does not fit with --max-tokens is "
                             f"refused (default {LOCAL_CONTEXT} with --local-model, unchecked otherwise)")
     loop = p.add_argument_group("loop")
-    loop.add_argument("--candidates", type=positive_int, default=4, help="K, candidates per round (default 4)")
-    loop.add_argument("--rounds", type=positive_int, default=2, help="I, rounds (default 2)")
-    loop.add_argument("--retries", type=int, default=1,
-                      help="re-asks of a rejected candidate with the reason, per candidate (default 1)")
+    loop.add_argument("--candidates", type=positive_int, default=4,
+                      help=f"K, candidates per round ({positive_int}, default 4)")
+    loop.add_argument("--rounds", type=positive_int, default=2, help=f"I, rounds ({positive_int}, default 2)")
+    loop.add_argument("--retries", type=retries_int, default=1,
+                      help=f"re-asks of a rejected candidate with the reason, per candidate ({retries_int}, default 1)")
     loop.add_argument("--finalists", type=positive_int, default=2,
-                      help="best candidates retrained on every final seed (default 2)")
+                      help=f"best candidates retrained on every final seed ({positive_int}, default 2)")
     loop.add_argument("--final-seeds", type=positive_int, default=3,
-                      help="training seeds of the final selection (default 3)")
-    loop.add_argument("--seed", type=int, default=0, help="training seed of the rounds, first final seed (default 0)")
-    loop.add_argument("--check-timeout", type=float, default=2.0,
-                      help="seconds a candidate may run on the sample contexts of the sandbox check (default 2)")
+                      help=f"training seeds of the final selection ({positive_int}, default 3)")
+    loop.add_argument("--seed", type=training_seed, default=0,
+                      help=f"training seed of the rounds, first final seed ({training_seed}, default 0)")
+    loop.add_argument("--check-timeout", type=seconds_float, default=2.0,
+                      help="seconds a candidate may run on the sample contexts of the sandbox check "
+                           f"({seconds_float}, default 2)")
     ev = p.add_argument_group("evaluation of a candidate")
-    ev.add_argument("--train-steps", type=positive_int, default=16_384,
-                    help="PPO environment steps per training (default 16384)")
-    ev.add_argument("--envs", type=positive_int, default=32, help="parallel episodes of PPO (default 32)")
-    ev.add_argument("--eval-episodes", type=positive_int, default=100,
-                    help="held-out episodes that score a policy (default 100)")
-    ev.add_argument("--train-timeout", type=float, default=1800.0,
-                    help="seconds one training may take before it counts as failed (default 1800)")
-    ev.add_argument("--workers", type=positive_int, default=None,
-                    help="trainings at a time on this machine (default: number of CPUs)")
+    ev.add_argument("--train-steps", type=steps_int, default=16_384,
+                    help=f"PPO environment steps per training ({steps_int}, default 16384)")
+    ev.add_argument("--envs", type=envs_int, default=32, help=f"parallel episodes of PPO ({envs_int}, default 32)")
+    ev.add_argument("--eval-episodes", type=episodes_int, default=100,
+                    help=f"held-out episodes that score a policy ({episodes_int}, default 100)")
+    ev.add_argument("--train-timeout", type=seconds_float, default=1800.0,
+                    help=f"seconds one training may take before it counts as failed ({seconds_float}, default 1800)")
+    ev.add_argument("--workers", type=workers_int, default=None,
+                    help=f"trainings at a time on this machine ({workers_int}, default: number of CPUs)")
     ev.add_argument("--ray-address", default=None,
                     help="train on the Ray cluster at this address ('local' starts one; default $RAY_ADDRESS)")
+    p.add_argument("--no-isolation", action="store_true",
+                   help="UNSAFE: run candidate code in plain child processes where bubblewrap is missing (the "
+                        "children keep a cleared environment, limits and the JSON boundary, but can read your files "
+                        "and reach the network); never with a model you do not control")
     p.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
@@ -123,8 +143,6 @@ def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path,
         if server is not None:
             raise LaenetError("--local-model designs with the LLM designer; drop --designer evolve")
         return EvolveDesigner(seed=args.seed)
-    if args.llm_retries < 0:
-        raise LaenetError(f"--llm-retries must be >= 0, got {args.llm_retries}")
     if args.llm_timeout is not None and args.llm_timeout <= 0:
         raise LaenetError(f"--llm-timeout must be positive, got {args.llm_timeout}")
     settings: dict[str, Any] = {
@@ -232,6 +250,7 @@ def run(args: argparse.Namespace) -> None:
 
     from laenet.commands.common import scenario_with_overrides
     from laenet.design.evaluation import EvaluationConfig, make_runner
+    from laenet.design.isolation import Isolation
     from laenet.design.loop import DesignConfig, design_reward
 
     out_dir = Path(args.out)
@@ -243,12 +262,13 @@ def run(args: argparse.Namespace) -> None:
                           check_time_s=args.check_timeout, evaluation=evaluation)
     server = make_local_server(args, out_dir)
     designer = make_designer(args, scenario, out_dir, server)
-    runner = make_runner(args.workers or os.cpu_count() or 1, args.ray_address)
+    isolation = Isolation.require(unsafe_ok=args.no_isolation or designer.name == "evolve")
+    runner = make_runner(args.workers or os.cpu_count() or 1, args.ray_address, isolation)
     progress = RichProgress() if not args.quiet else None
     try:
         with server or nullcontext(), progress or nullcontext():
             result = design_reward(scenario, designer, config, out_dir, runner, resume=args.resume,
-                                   progress=progress)
+                                   progress=progress, isolation=isolation)
     except KeyboardInterrupt:
         sys.stderr.write(f"laenet: interrupted; finished work is kept in {out_dir} "
                          "(run the same command with --resume to continue)\n")

@@ -41,7 +41,7 @@ from laenet.errors import LaenetError
 log = logging.getLogger(__name__)
 
 PLACEHOLDER_API_KEY = "not-needed"  # local servers ignore the key, the client library insists on one
-CHARS_PER_TOKEN = 3.0  # estimate for servers without a tokenizer; the prompts measure 3.2-3.4 (docs/results.md)
+CHARS_PER_TOKEN = 2.8  # estimate without a tokenizer: SmolLM2 reads the prompts at 2.9-3.1 (docs/results.md)
 MESSAGE_TOKENS = 8  # what a chat template adds per message (role markers), on top of its content
 TOKENIZE_PATH = "/extras/tokenize/count"  # llama-cpp-python's tokenizer, beside /v1
 CALIBRATION_WORDS = 300  # the speed probe's prompt (about 300 tokens) ...
