@@ -421,3 +421,34 @@ def test_training_on_cuda_is_deterministic(dist_i) -> None:
     b = train(dist_i, bottleneck_reward, config, progress=False)
     assert_same_parameters(a.policy.actor_mean, b.policy.actor_mean)
     assert a.policy.device.type == "cuda"
+
+
+def test_cli_tensorboard_without_the_package_exits_2_before_writing(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tensorboard" else real(name, *a))
+    run_dir = tmp_path / "run"
+    code, out, err = run_cli(["train", "dist-i", "--reward", "bottleneck", "--steps", "256", "--envs", "4",
+                              "--out", str(run_dir), "--tensorboard"], capsys)
+    assert (code, out) == (2, "")
+    assert err.count("\n") == 1 and "pip install 'laenet[tensorboard]'" in err
+    assert not run_dir.exists()
+
+
+def test_tensorboard_event_files_hold_the_metrics_rows(tmp_path: Path) -> None:
+    pytest.importorskip("tensorboard", reason="the optional tensorboard package is not installed")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    config = PPOConfig(total_steps=512, num_envs=4, num_steps=64, eval_every=1, eval_episodes=4)
+    train(load_scenario("dist-i"), bottleneck_reward, config, out_dir=tmp_path, progress=False, tensorboard=True)
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    header, *rows = [line.split(",") for line in (tmp_path / "metrics.csv").read_text().splitlines()]
+    for name in ("eval_latency_s", "policy_loss", "steps_per_s"):
+        logged = {event.step: event.value for event in events.Scalars(name)}
+        column = header.index(name)
+        expected = {int(row[1]): float(row[column]) for row in rows if row[column]}
+        assert logged.keys() == expected.keys() and expected
+        assert all(abs(logged[step] - value) <= 1e-6 * max(1.0, abs(value)) for step, value in expected.items())

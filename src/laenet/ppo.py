@@ -622,13 +622,21 @@ class TrainResult:
     run_dir: Path | None = None
 
 
-class _RunWriter:
-    """The files of a run directory: config, metrics, checkpoint, policy (and TensorBoard if installed)."""
+def require_tensorboard() -> None:
+    """Refuse ``--tensorboard`` with one line where the optional ``tensorboard`` package is missing."""
+    if importlib.util.find_spec("tensorboard") is None:
+        raise LaenetError("--tensorboard needs the tensorboard package: pip install 'laenet[tensorboard]'")
 
-    def __init__(self, run_dir: Path, purge_step: int) -> None:
+
+class _RunWriter:
+    """The files of a run directory: config, metrics, checkpoint, policy (and TensorBoard event files in
+    ``tensorboard/`` when asked for)."""
+
+    def __init__(self, run_dir: Path, purge_step: int, tensorboard: bool) -> None:
         self.run_dir = run_dir
         self.tensorboard = None
-        if importlib.util.find_spec("tensorboard") is not None:
+        if tensorboard:
+            require_tensorboard()
             from torch.utils.tensorboard import SummaryWriter
 
             self.tensorboard = SummaryWriter(str(run_dir / "tensorboard"), purge_step=purge_step)
@@ -705,7 +713,7 @@ def open_run_dir(run_dir: Path, resume: bool, overwrite: bool = False) -> dict[s
 def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: str | Path | None = None,
           progress: bool = True, resume: bool = False, run_info: Mapping[str, Any] | None = None,
           on_iteration: Callable[[dict[str, Any]], None] | None = None, label: str = "",
-          overwrite: bool = False) -> TrainResult:
+          overwrite: bool = False, tensorboard: bool = False) -> TrainResult:
     """Train a PPO policy with ``reward_fn`` on ``scenario``.
 
     With ``out_dir`` the run directory receives ``config.json`` (``config`` plus ``run_info``),
@@ -714,8 +722,11 @@ def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: s
     run stopped before its first checkpoint (with ``overwrite``: by any run) is emptied first, with a notice
     on stderr.  The reward is checked on one step before
     anything is written.  On KeyboardInterrupt the last completed iteration is checkpointed and the
-    interrupt re-raised.  ``on_iteration`` receives each iteration's metrics row.
+    interrupt re-raised.  ``on_iteration`` receives each iteration's metrics row.  ``tensorboard`` also writes
+    every metrics row as TensorBoard scalars to ``out_dir/tensorboard`` (needs the ``tensorboard`` package).
     """
+    if tensorboard:
+        require_tensorboard()
     validate_reward(scenario, reward_fn, policy_name(reward_fn, label))
     run_dir = Path(out_dir) if out_dir is not None else None
     checkpoint = open_run_dir(run_dir, resume, overwrite) if run_dir is not None else None
@@ -732,7 +743,7 @@ def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: s
         info = {"scenario": scenario.model_dump(mode="json"), "policy_name": trainer.name, **(run_info or {}),
                 "ppo": config.to_dict()}
         atomic_write_bytes(run_dir / CONFIG_FILE, (json.dumps(info, indent=2) + "\n").encode())
-        writer = _RunWriter(run_dir, purge_step=trainer.global_step + 1)
+        writer = _RunWriter(run_dir, purge_step=trainer.global_step + 1, tensorboard=tensorboard)
     start = time.perf_counter()
 
     def snapshot() -> dict[str, Any]:

@@ -18,6 +18,7 @@ from laenet.commands.common import (
     seconds_float,
     steps_int,
     temperature_float,
+    threads_int,
     training_seed,
     workers_int,
 )
@@ -65,19 +66,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "context's fields and a one-shot example, for small models (default: compact with "
                           "--local-model, else full)")
     llm.add_argument("--max-tokens", type=positive_int, default=None,
-                     help=f"cap on the tokens of one answer (default {LOCAL_MAX_TOKENS} with --local-model, "
+                     help=f"cap on the tokens of one answer ({positive_int}; default {LOCAL_MAX_TOKENS} with "
+                          "--local-model, "
                           f"{REMOTE_MAX_TOKENS} otherwise)")
-    llm.add_argument("--llm-timeout", type=float, default=None,
-                     help="seconds one request may take (default: derived from the measured speed with "
-                          f"--local-model, {REMOTE_TIMEOUT_S:g} otherwise)")
+    llm.add_argument("--llm-timeout", type=seconds_float, default=None,
+                     help=f"seconds one request may take ({seconds_float}; default: derived from the measured "
+                          f"speed with --local-model, {REMOTE_TIMEOUT_S:g} otherwise)")
     local = p.add_argument_group("local model (--local-model, needs the extra local-llm)")
     local.add_argument("--local-model", default=None, metavar="FILE.gguf",
                        help="serve this GGUF model with llama-cpp-python on a free loopback port for the run "
                             "(its log in --out) and design with it")
-    local.add_argument("--threads", type=positive_int, default=None,
-                       help="CPU threads of the local model (default: llama-cpp-python's choice)")
+    local.add_argument("--threads", type=threads_int, default=None,
+                       help=f"CPU threads of the local model ({threads_int}; default: llama-cpp-python's choice)")
     local.add_argument("--context", type=positive_int, default=None,
-                       help=f"the model's context in tokens; a prompt that does not fit with --max-tokens is "
+                       help=f"the model's context in tokens ({positive_int}); a prompt that does not fit with "
+                            "--max-tokens is "
                             f"refused (default {LOCAL_CONTEXT} with --local-model, unchecked otherwise)")
     loop = p.add_argument_group("loop")
     loop.add_argument("--candidates", type=positive_int, default=4,
@@ -144,8 +147,6 @@ def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path,
         if server is not None:
             raise LaenetError("--local-model designs with the LLM designer; drop --designer evolve")
         return EvolveDesigner(seed=args.seed)
-    if args.llm_timeout is not None and args.llm_timeout <= 0:
-        raise LaenetError(f"--llm-timeout must be positive, got {args.llm_timeout}")
     settings: dict[str, Any] = {
         "api_key_env": args.api_key_env, "temperature": args.temperature, "max_retries": args.llm_retries,
         "cache_dir": out_dir / LLM_CACHE_DIR, "stop": STOP_AFTER_CODE,

@@ -55,6 +55,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run in --out (a run stopped before its first checkpoint is replaced anyway)")
+    p.add_argument("--tensorboard", action="store_true",
+                   help="also write TensorBoard event files to RUN_DIR/tensorboard (pip install 'laenet[tensorboard]')")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=run)
@@ -133,8 +135,8 @@ def run(args: argparse.Namespace) -> None:
     try:
         assert reward_fn is not None
         result = train(scenario, reward_fn, config, out_dir=run_dir, progress=not args.quiet, resume=args.resume,
-                       overwrite=args.overwrite, run_info={"reward": reward_spec, "scenario_spec": args.scenario},
-                       label=label)
+                       overwrite=args.overwrite, tensorboard=args.tensorboard,
+                       run_info={"reward": reward_spec, "scenario_spec": args.scenario}, label=label)
     except KeyboardInterrupt:
         sys.stderr.write(f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
                          "(continue with --resume)\n")
@@ -164,6 +166,9 @@ def run_isolated(args: argparse.Namespace, scenario: Any, reward_spec: str, conf
 
     if config.device != "cpu":
         raise LaenetError("--isolated trains on the CPU (--device cpu)")
+    if args.tensorboard:
+        raise LaenetError("--tensorboard is not available with --isolated (the policy is scored in a fresh process; "
+                          "plot metrics.csv with laenet plot)")
     open_run_dir(run_dir, args.resume, args.overwrite)
     try:
         done = train_isolated(scenario, reward_spec, None, config, run_dir.resolve(), Isolation.require(),
