@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from laenet.evaluate import evaluate_policy
+from laenet.methods import make_policy
 from laenet.offline import OfflinePolicy, fixed_layout, gap_to_bound, gap_to_offline, latency_bound
-from laenet.policies import make_policy
 from laenet.scenario import Scenario, load_scenario
 
 METHODS = ("rp", "gh", "hover", "offline")

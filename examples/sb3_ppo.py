@@ -18,7 +18,7 @@ from stable_baselines3 import PPO
 from laenet.env.core import BatchedUAVEnv
 from laenet.env.sb3 import SB3UAVVecEnv
 from laenet.evaluate import evaluate_policy
-from laenet.policies import make_policy
+from laenet.methods import make_policy
 
 
 class SB3Policy:

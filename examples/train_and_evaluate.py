@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 
 from laenet.evaluate import evaluate_policy
-from laenet.policies import make_policy
+from laenet.methods import make_policy
 from laenet.ppo import PPOConfig, load_policy, train
 from laenet.rewards import bottleneck_reward
 from laenet.scenario import load_scenario

@@ -136,7 +136,7 @@ def test_path_gains_are_the_channel_at_each_slot() -> None:
 
 def test_rp_arpo_flies_rp_with_arpo_resources() -> None:
     from laenet.evaluate import evaluate_policy
-    from laenet.policies import make_policy
+    from laenet.methods import make_policy
 
     scenario = load_scenario("dist-i")
     rp = evaluate_policy(scenario, make_policy("rp", scenario), episodes=4)

@@ -12,8 +12,8 @@ import pytest
 from cli_runner import run_cli
 
 from laenet.evaluate import evaluate_policy
+from laenet.methods import make_policy
 from laenet.offline import OfflinePolicy, OptimiserSettings, objective_bound
-from laenet.policies import make_policy
 from laenet.ppo import PPOConfig, train
 from laenet.rewards import bottleneck_reward
 from laenet.scenario import load_scenario

@@ -13,6 +13,7 @@ import torch
 from laenet.cli import main
 from laenet.env.core import BatchedUAVEnv
 from laenet.evaluate import evaluate_policy
+from laenet.methods import make_policy
 from laenet.offline import (
     OfflinePolicy,
     OptimiserSettings,
@@ -31,7 +32,6 @@ from laenet.offline import (
     user_latency,
     worst_latency,
 )
-from laenet.policies import make_policy
 from laenet.scenario import Scenario, load_scenario
 
 EPISODES = 50

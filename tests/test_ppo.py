@@ -13,7 +13,7 @@ from laenet.commands.common import MAX_EPISODES
 from laenet.env.core import BatchedUAVEnv
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
-from laenet.policies import make_policy
+from laenet.methods import make_policy
 from laenet.ppo import (
     CHECKPOINT_FILE,
     POLICY_FILE,

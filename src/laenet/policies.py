@@ -9,7 +9,6 @@ evaluator treats every method alike.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -17,7 +16,6 @@ import torch
 
 from laenet import streams
 from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode
-from laenet.errors import LaenetError, did_you_mean
 from laenet.resources import PathAllocator, gh_path, hover_path
 from laenet.scenario import Scenario
 
@@ -100,28 +98,3 @@ class GeometricHeuristicPolicy(HoverPolicy):
 
 BUILTIN_POLICIES = {"rp": RandomPolicy, "rp-arpo": RandomWalkPolicy, "gh": GeometricHeuristicPolicy,
                     "hover": HoverPolicy}
-
-
-def make_policy(spec: str, scenario: Scenario) -> Policy:
-    """A policy by name (``rp``, ``gh``, ``hover``, ``offline``) or a training run directory."""
-    if spec in ("rp", "rp-arpo"):
-        return BUILTIN_POLICIES[spec]()
-    if spec in BUILTIN_POLICIES:
-        return BUILTIN_POLICIES[spec](scenario)
-    if spec == "offline":
-        from laenet.offline import OfflinePolicy
-
-        return OfflinePolicy.plan(scenario)
-    path = Path(spec)
-    if path.is_dir():
-        from laenet.ppo import load_policy
-
-        policy = load_policy(path)
-        if scenario.objective.resources == "path":
-            from laenet.offline import learned_path_resources
-
-            policy.resource_candidates = learned_path_resources(policy, scenario)
-        return policy
-    hint = did_you_mean(spec, [*BUILTIN_POLICIES, "offline"])
-    raise LaenetError(f"unknown policy '{spec}'{hint} (built-in: {', '.join([*BUILTIN_POLICIES, 'offline'])}, "
-                      "or a training run directory)")

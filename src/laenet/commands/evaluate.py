@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> None:
     scenario = with_resources(scenario_with_overrides(args.scenario, fading=args.fading), args.resources)
     check_memory(args.episodes, "--episodes", scenario)
     from laenet.evaluate import evaluate_policy
-    from laenet.policies import make_policy
+    from laenet.methods import make_policy
 
     if args.device == "cuda":
         import torch

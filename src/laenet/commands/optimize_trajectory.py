@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> None:
 
     from laenet.errors import LaenetError
     from laenet.evaluate import confidence_half_width, evaluate_policy
+    from laenet.methods import make_policy
     from laenet.offline import (
         OfflinePolicy,
         OptimiserSettings,
@@ -70,7 +71,6 @@ def run(args: argparse.Namespace) -> None:
         latency_bound,
         objective_bound,
     )
-    from laenet.policies import make_policy
 
     if args.layout_seed is not None:
         if scenario.layout != "random":

@@ -76,7 +76,7 @@ def evaluate_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[s
     ``offline_iterations`` Adam steps) or ``trained`` (the files in ``attachments['policy_files']``).
     """
     from laenet.evaluate import evaluate_policy
-    from laenet.policies import make_policy
+    from laenet.methods import make_policy
 
     scenario = _scenario(params["scenario"])
     extra: dict[str, Any] = {}
