@@ -20,15 +20,16 @@ FADING, FADING_AUX, LAYOUT, RESOURCES, ACTIONS = 1, 2, 3, 4, 5
 
 def _shift_right(x: torch.Tensor, bits: int) -> torch.Tensor:
     """Logical right shift of int64 (torch's ``>>`` is arithmetic)."""
-    return (x >> bits) & ((1 << (64 - bits)) - 1)
+    return (x >> bits).bitwise_and_((1 << (64 - bits)) - 1)
 
 
 def _mix(x: torch.Tensor) -> torch.Tensor:
+    """SplitMix64's finaliser; after the first operation it works in place on its own temporary."""
     x = x ^ _shift_right(x, 30)
-    x = x * _MIX1
-    x = x ^ _shift_right(x, 27)
-    x = x * _MIX2
-    return x ^ _shift_right(x, 31)
+    x.mul_(_MIX1)
+    x.bitwise_xor_(_shift_right(x, 27))
+    x.mul_(_MIX2)
+    return x.bitwise_xor_(_shift_right(x, 31))
 
 
 def uniform(seed: torch.Tensor, stream: int, index: torch.Tensor, dtype: torch.dtype = torch.float64
@@ -37,4 +38,4 @@ def uniform(seed: torch.Tensor, stream: int, index: torch.Tensor, dtype: torch.d
     offset = (stream * _STREAM + (1 << 63)) % (1 << 64) - (1 << 63)  # wrapped to int64
     key = _mix(seed.to(torch.int64) * _GOLDEN + offset) + index.to(torch.int64) * _GOLDEN
     bits = _shift_right(_mix(key), 11)
-    return (bits.to(dtype) + 0.5) * (2.0**-53)
+    return bits.to(dtype).add_(0.5).mul_(2.0**-53)

@@ -271,13 +271,17 @@ class BatchedUAVEnv:
     def _observe(self, offset: torch.Tensor, obs_resources: torch.Tensor, gain: torch.Tensor,
                  backlog: torch.Tensor, payload: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """SPEC §7 observation of R episodes from their UAV-user offsets, per user then ``t / T``, float32."""
-        rel = offset / self._obs_scale
-        gain_db = ((10.0 * torch.log10(gain.clamp_min(1e-30)) - self._gain_ref_db) / 10.0).clamp(
+        rows, n = offset.shape[0], self.num_users
+        gain_db = gain.clamp_min(1e-30).log10_().mul_(10.0).sub_(self._gain_ref_db).div_(10.0).clamp_(
             -GAIN_FEATURE_BOUND, GAIN_FEATURE_BOUND)
-        per_user = torch.cat([rel, obs_resources.expand(rel.shape[0], -1, -1), gain_db[..., None],
-                              (backlog / payload)[..., None]], dim=-1)
-        progress = t.to(self.dtype)[:, None] / self.horizon
-        return torch.cat([per_user.flatten(start_dim=1), progress], dim=1).to(torch.float32)
+        obs = torch.empty(rows, self.obs_dim, dtype=torch.float32, device=self.device)
+        per_user = obs[:, :-1].view(rows, n, FEATURES_PER_USER)  # each feature rounded once to float32
+        per_user[..., :3] = offset / self._obs_scale
+        per_user[..., 3:5] = obs_resources
+        per_user[..., 5] = gain_db
+        per_user[..., 6] = backlog / payload
+        obs[:, -1] = t.to(self.dtype) / self.horizon
+        return obs
 
     # -------------------------------------------------------------------------------------------- step
     def step(self, action: torch.Tensor) -> StepOutput:
