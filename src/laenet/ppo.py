@@ -506,7 +506,8 @@ class PPOTrainer:
         b_actions = rollout.actions.reshape(cfg.batch_size, -1)
         b_logprobs, b_advantages = rollout.logprobs.reshape(-1), rollout.advantages.reshape(-1)
         b_returns, b_values = rollout.returns.reshape(-1), rollout.values.reshape(-1)
-        sums = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clip_fraction": 0.0}
+        keys = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
+        sums = torch.zeros(len(keys), device=self.device)  # one read-back per update, not per minibatch
         updates = 0
         for _ in range(cfg.update_epochs):
             order = torch.randperm(cfg.batch_size, generator=self.generator, device=self.device)
@@ -518,10 +519,9 @@ class PPOTrainer:
                 terms.loss.backward()
                 nn.utils.clip_grad_norm_(self.agent.parameters(), cfg.max_grad_norm)
                 self.optimizer.step()
-                for key in sums:
-                    sums[key] += float(getattr(terms, key).detach())
+                sums += torch.stack([getattr(terms, key).detach() for key in keys])
                 updates += 1
-        stats = {key: value / updates for key, value in sums.items()}
+        stats = dict(zip(keys, (sums / updates).tolist()))
         var_returns = b_returns.var()
         stats["explained_variance"] = float("nan") if float(var_returns) == 0 else \
             float(1.0 - (b_returns - b_values).var() / var_returns)
