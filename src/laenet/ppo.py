@@ -189,6 +189,8 @@ class RewardScaler:
 
 
 # ---------------------------------------------------------------------------------------------- networks
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))  # the constants of torch.distributions.Normal
+_ENTROPY_CONSTANT = 0.5 + 0.5 * math.log(2 * math.pi)
 def layer_init(layer: nn.Linear, std: float, generator: torch.Generator) -> nn.Linear:
     """Orthogonal weights with gain ``std`` and zero bias (CleanRL's ``layer_init``)."""
     nn.init.orthogonal_(layer.weight, std, generator=generator)
@@ -227,12 +229,21 @@ class Agent(nn.Module):
     def get_action_and_value(self, obs: torch.Tensor, action: torch.Tensor | None = None,
                              generator: torch.Generator | None = None
                              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sample (or score) actions: ``(action, log_prob, entropy, value)``; noise from ``generator``."""
-        dist = self.distribution(obs)
+        """Sample (or score) actions: ``(action, log_prob, entropy, value)``; noise from ``generator``.
+
+        The Gaussian's log-density and entropy are written out as :class:`torch.distributions.Normal`
+        computes them (the same operations, so the same numbers) without building the distribution and
+        checking its arguments on every minibatch.
+        """
+        mean = self.actor_mean(obs)
+        log_std = self.actor_logstd.expand_as(mean)
+        std = log_std.exp()
         if action is None:
-            noise = torch.randn(dist.loc.shape, generator=generator, device=obs.device, dtype=obs.dtype)
-            action = dist.loc + dist.scale * noise
-        return action, dist.log_prob(action).sum(dim=1), dist.entropy().sum(dim=1), self.get_value(obs)
+            noise = torch.randn(mean.shape, generator=generator, device=obs.device, dtype=obs.dtype)
+            action = mean + std * noise
+        log_prob = -((action - mean) ** 2) / (2 * std**2) - std.log() - _LOG_SQRT_2PI
+        entropy = _ENTROPY_CONSTANT + std.log()
+        return action, log_prob.sum(dim=1), entropy.sum(dim=1), self.get_value(obs)
 
 
 # ------------------------------------------------------------------------------------- GAE and the loss
