@@ -312,3 +312,25 @@ def test_float32_matches_float64() -> None:
         (a, i), (b, j) = single[e][0], double[e][0]
         assert a.latency_s.dtype == torch.float32
         assert float(a.latency_s[i]) == pytest.approx(float(b.latency_s[j]), rel=1e-4)
+
+
+def splitmix64_uniform(seed: int, stream: int, index: int) -> float:
+    """:func:`laenet.streams.uniform` on Python integers modulo 2**64 (SplitMix64's finaliser)."""
+    mask = (1 << 64) - 1
+    golden = 0x9E3779B97F4A7C15
+
+    def mix(x: int) -> int:
+        x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9 & mask
+        x = (x ^ (x >> 27)) * 0x94D049BB133111EB & mask
+        return x ^ (x >> 31)
+
+    key = (mix((seed * golden + stream * 0x632BE59BD9B4E019) & mask) + index * golden) & mask
+    return ((mix(key) >> 11) + 0.5) * 2.0**-53
+
+
+def test_streams_are_splitmix64_on_unsigned_integers() -> None:
+    seeds, index = torch.tensor([[0], [1], [123_456_789], [2**40 + 7]]), torch.arange(6)[None, :]
+    values = streams.uniform(seeds, streams.FADING, index)
+    for row, seed in enumerate(seeds[:, 0].tolist()):
+        for i in range(6):
+            assert float(values[row, i]) == splitmix64_uniform(seed, streams.FADING, i)

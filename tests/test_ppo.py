@@ -17,6 +17,7 @@ from laenet.policies import make_policy
 from laenet.ppo import (
     CHECKPOINT_FILE,
     POLICY_FILE,
+    Agent,
     PPOConfig,
     PPOPolicy,
     PPOTrainer,
@@ -421,3 +422,15 @@ def test_training_on_cuda_is_deterministic(dist_i) -> None:
     b = train(dist_i, bottleneck_reward, config, progress=False)
     assert_same_parameters(a.policy.actor_mean, b.policy.actor_mean)
     assert a.policy.device.type == "cuda"
+
+
+def test_log_prob_and_entropy_are_those_of_the_normal_distribution() -> None:
+    agent = Agent(29, 3, seed=3)
+    with torch.no_grad():
+        agent.actor_logstd.copy_(torch.tensor([[-0.5, 0.0, 0.7]]))
+    obs = torch.randn(16, 29, generator=torch.Generator().manual_seed(0))
+    action, log_prob, entropy, value = agent.get_action_and_value(obs, generator=torch.Generator().manual_seed(1))
+    dist = agent.distribution(obs)
+    assert torch.equal(log_prob, dist.log_prob(action).sum(dim=1))
+    assert torch.equal(entropy, dist.entropy().sum(dim=1))
+    assert torch.equal(value, agent.get_value(obs))
