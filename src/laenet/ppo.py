@@ -56,11 +56,12 @@ POLICY_NAMES = {"bottleneck": "ppo", "risk_aware": "llara"}
 # ------------------------------------------------------------------------------------------------ config
 @dataclass(frozen=True)
 class PPOConfig:
-    """Hyper-parameters (SPEC §10 defaults; ``num_envs``/``num_steps``/``total_steps`` from the budget study)."""
+    """Hyper-parameters (the standard PPO details; ``total_steps`` from the budget study, ``num_envs`` and
+    ``num_steps`` from the time-to-target study, docs/model.md#gae-ppo-v-a-gae-ppo-strategy)."""
 
     total_steps: int = 200_000  # environment slots over all envs
-    num_envs: int = 64
-    num_steps: int = 64  # slots per env and iteration; batch = num_envs * num_steps
+    num_envs: int = 256
+    num_steps: int = 16  # slots per env and iteration; batch = num_envs * num_steps
     learning_rate: float = 3e-4
     anneal_lr: bool = True
     gamma: float = 0.99

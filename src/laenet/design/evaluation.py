@@ -38,7 +38,7 @@ from laenet.errors import LaenetError
 from laenet.ppo import CHECKPOINT_FILE, POLICY_FILE, PPOConfig
 from laenet.scenario import Scenario, parse_scenario
 
-ROLLOUT_SLOTS = PPOConfig().num_steps  # slots per env and PPO iteration
+ROLLOUT_SLOTS = 64  # slots per env and PPO iteration (batches of num_envs * 64 for the short design trainings)
 CONSTANT_SPREAD = 0.02  # a component whose range over training is below 2 % of its mean magnitude is constant
 DOMINANT_SHARE = 0.8  # a component with 80 % of the reward's magnitude dominates it
 MIN_POINTS_FOR_TREND = 3
@@ -72,7 +72,7 @@ class EvaluationConfig:
     def ppo_config(self, seed: int) -> PPOConfig:
         """PPO with the SPEC §10 defaults and this budget; a checkpoint after every iteration."""
         iterations = max(1, self.train_steps // (self.num_envs * ROLLOUT_SLOTS))
-        return PPOConfig(total_steps=self.train_steps, num_envs=self.num_envs, seed=seed,
+        return PPOConfig(total_steps=self.train_steps, num_envs=self.num_envs, num_steps=ROLLOUT_SLOTS, seed=seed,
                          eval_every=max(1, iterations // self.curve_points), checkpoint_every=1)
 
 
