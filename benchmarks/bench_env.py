@@ -84,6 +84,8 @@ def main() -> None:
     sync = bench_sync(args.scenario, SYNC_SIZE, args.seconds, args.rounds)
     ratios = {f"core_E{e}_over_sync_E{SYNC_SIZE}": round(core[str(e)]["steps_per_s_cpu"] / sync["steps_per_s_cpu"], 1)
               for e in CORE_SIZES}  # best rounds by process time
+    ratios32 = {f"core_float32_E{e}_over_sync_E{SYNC_SIZE}":
+                round(core32[str(e)]["steps_per_s_cpu"] / sync["steps_per_s_cpu"], 1) for e in (1024, 4096)}
     print(json.dumps({
         "scenario": args.scenario,
         "reward": "bottleneck",
@@ -94,8 +96,12 @@ def main() -> None:
         "core_float32": core32,
         f"sync_vector_env_E{SYNC_SIZE}": sync,
         "ratios_by_cpu_time": ratios,
+        "ratios_float32_by_cpu_time": ratios32,
         "targets": {"core_E1024_over_sync_E64_at_least_100": ratios[f"core_E1024_over_sync_E{SYNC_SIZE}"] >= 100,
-                    "core_E1024_at_least_1e6_steps_per_s": core["1024"]["steps_per_s_cpu"] >= 1e6},
+                    "core_E1024_at_least_1e6_steps_per_s": core["1024"]["steps_per_s_cpu"] >= 1e6,
+                    "core_float32_E1024_at_least_1e6_steps_per_s": core32["1024"]["steps_per_s_cpu"] >= 1e6,
+                    "core_float32_E4096_at_least_3e6_steps_per_s": core32["4096"]["steps_per_s_cpu"] >= 3e6},
+        "load_average": os.getloadavg(),
     }, indent=2))
 
 
