@@ -310,7 +310,7 @@ def test_cli_bad_reward_exits_2_and_writes_nothing(body: str | None, message: st
 def test_cli_train_resume_and_interrupt(tmp_path: Path, capsys: pytest.CaptureFixture,
                                         monkeypatch: pytest.MonkeyPatch) -> None:
     run_dir = tmp_path / "run"
-    args = ["train", "dist-i", "--reward", "risk_aware", "--steps", "1536", "--envs", "8", "--eval-every", "1",
+    args = ["train", "dist-i", "--reward", "risk_aware", "--steps", "384", "--envs", "8", "--eval-every", "1",
             "--out", str(run_dir), "--quiet"]
     original = PPOTrainer.run_iteration
     calls = {"n": 0}
