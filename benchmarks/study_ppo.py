@@ -46,6 +46,9 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "e256_t16_mb8_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 8, "update_epochs": 10},
     "e256_t16_mb16_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 16, "update_epochs": 5},
     "e1024_t4_mb8_ep10": {"num_envs": 1024, "num_steps": 4, "num_minibatches": 8, "update_epochs": 10},
+    "e256_t16_mb4_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5},
+    "e256_t16_mb8_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 8, "update_epochs": 5},
+    "e256_t16_mb4_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 10},
 }
 
 
