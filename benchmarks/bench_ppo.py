@@ -44,7 +44,7 @@ from laenet.scenario import Scenario, load_scenario
 
 FINAL_EPISODES, FINAL_SEED = 200, 0
 TARGET_MARGIN = 0.02
-SB3_GRID = ("64:64:512:10", "256:16:1024:10", "256:32:2048:4", "1024:16:4096:4", "1024:16:4096:2")
+SB3_GRID = ("64:64:512:10", "256:16:512:10", "256:32:1024:10", "256:16:1024:5", "1024:16:4096:4")
 SB3_GYM_ENVS = 64
 
 
@@ -237,7 +237,7 @@ def main() -> None:
     parser.add_argument("--reward", default="bottleneck")
     parser.add_argument("--steps", type=int, default=PPOConfig.total_steps, help="environment steps per trainer")
     parser.add_argument("--envs", type=int, default=None, help="laenet's parallel episodes (default: its own)")
-    parser.add_argument("--eval-steps", type=int, default=16_384, help="environment steps between curve points")
+    parser.add_argument("--eval-steps", type=int, default=8192, help="environment steps between curve points")
     parser.add_argument("--curve-episodes", type=int, default=32)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=2, help="runs of each trainer; the fastest is reported")
