@@ -17,6 +17,7 @@ from laenet.methods import make_policy
 from laenet.ppo import (
     CHECKPOINT_FILE,
     POLICY_FILE,
+    Agent,
     PPOConfig,
     PPOPolicy,
     PPOTrainer,
@@ -452,3 +453,13 @@ def test_tensorboard_event_files_hold_the_metrics_rows(tmp_path: Path) -> None:
         expected = {int(row[1]): float(row[column]) for row in rows if row[column]}
         assert logged.keys() == expected.keys() and expected
         assert all(abs(logged[step] - value) <= 1e-6 * max(1.0, abs(value)) for step, value in expected.items())
+def test_log_prob_and_entropy_are_those_of_the_normal_distribution() -> None:
+    agent = Agent(29, 3, seed=3)
+    with torch.no_grad():
+        agent.actor_logstd.copy_(torch.tensor([[-0.5, 0.0, 0.7]]))
+    obs = torch.randn(16, 29, generator=torch.Generator().manual_seed(0))
+    action, log_prob, entropy, value = agent.get_action_and_value(obs, generator=torch.Generator().manual_seed(1))
+    dist = agent.distribution(obs)
+    assert torch.equal(log_prob, dist.log_prob(action).sum(dim=1))
+    assert torch.equal(entropy, dist.entropy().sum(dim=1))
+    assert torch.equal(value, agent.get_value(obs))

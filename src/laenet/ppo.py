@@ -63,8 +63,8 @@ class PPOConfig:
     ``num_envs``/``num_steps``/``total_steps`` from the budget study)."""
 
     total_steps: int = 200_000  # environment slots over all envs
-    num_envs: int = 64
-    num_steps: int = 64  # slots per env and iteration; batch = num_envs * num_steps
+    num_envs: int = 256
+    num_steps: int = 16  # slots per env and iteration; batch = num_envs * num_steps
     learning_rate: float = 3e-4
     anneal_lr: bool = True
     gamma: float = 0.99
@@ -193,6 +193,8 @@ class RewardScaler:
 
 
 # ---------------------------------------------------------------------------------------------- networks
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))  # the constants of torch.distributions.Normal
+_ENTROPY_CONSTANT = 0.5 + 0.5 * math.log(2 * math.pi)
 def layer_init(layer: nn.Linear, std: float, generator: torch.Generator) -> nn.Linear:
     """Orthogonal weights with gain ``std`` and zero bias (CleanRL's ``layer_init``)."""
     nn.init.orthogonal_(layer.weight, std, generator=generator)
@@ -231,12 +233,21 @@ class Agent(nn.Module):
     def get_action_and_value(self, obs: torch.Tensor, action: torch.Tensor | None = None,
                              generator: torch.Generator | None = None
                              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sample (or score) actions: ``(action, log_prob, entropy, value)``; noise from ``generator``."""
-        dist = self.distribution(obs)
+        """Sample (or score) actions: ``(action, log_prob, entropy, value)``; noise from ``generator``.
+
+        The Gaussian's log-density and entropy are written out as :class:`torch.distributions.Normal`
+        computes them (the same operations, so the same numbers) without building the distribution and
+        checking its arguments on every minibatch.
+        """
+        mean = self.actor_mean(obs)
+        log_std = self.actor_logstd.expand_as(mean)
+        std = log_std.exp()
         if action is None:
-            noise = torch.randn(dist.loc.shape, generator=generator, device=obs.device, dtype=obs.dtype)
-            action = dist.loc + dist.scale * noise
-        return action, dist.log_prob(action).sum(dim=1), dist.entropy().sum(dim=1), self.get_value(obs)
+            noise = torch.randn(mean.shape, generator=generator, device=obs.device, dtype=obs.dtype)
+            action = mean + std * noise
+        log_prob = -((action - mean) ** 2) / (2 * std**2) - std.log() - _LOG_SQRT_2PI
+        entropy = _ENTROPY_CONSTANT + std.log()
+        return action, log_prob.sum(dim=1), entropy.sum(dim=1), self.get_value(obs)
 
 
 # ------------------------------------------------------------------------------------- GAE and the loss
@@ -511,7 +522,8 @@ class PPOTrainer:
         b_actions = rollout.actions.reshape(cfg.batch_size, -1)
         b_logprobs, b_advantages = rollout.logprobs.reshape(-1), rollout.advantages.reshape(-1)
         b_returns, b_values = rollout.returns.reshape(-1), rollout.values.reshape(-1)
-        sums = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clip_fraction": 0.0}
+        keys = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
+        sums = torch.zeros(len(keys), device=self.device)  # one read-back per update, not per minibatch
         updates = 0
         for _ in range(cfg.update_epochs):
             order = torch.randperm(cfg.batch_size, generator=self.generator, device=self.device)
@@ -523,10 +535,9 @@ class PPOTrainer:
                 terms.loss.backward()
                 nn.utils.clip_grad_norm_(self.agent.parameters(), cfg.max_grad_norm)
                 self.optimizer.step()
-                for key in sums:
-                    sums[key] += float(getattr(terms, key).detach())
+                sums += torch.stack([getattr(terms, key).detach() for key in keys])
                 updates += 1
-        stats = {key: value / updates for key, value in sums.items()}
+        stats = dict(zip(keys, (sums / updates).tolist()))
         var_returns = b_returns.var()
         stats["explained_variance"] = float("nan") if float(var_returns) == 0 else \
             float(1.0 - (b_returns - b_values).var() / var_returns)
