@@ -63,8 +63,8 @@ class PPOConfig:
     ``num_envs``/``num_steps``/``total_steps`` from the budget study)."""
 
     total_steps: int = 200_000  # environment slots over all envs
-    num_envs: int = 256
-    num_steps: int = 16  # slots per env and iteration; batch = num_envs * num_steps
+    num_envs: int = 64
+    num_steps: int = 64  # slots per env and iteration; batch = num_envs * num_steps
     learning_rate: float = 3e-4
     anneal_lr: bool = True
     gamma: float = 0.99
