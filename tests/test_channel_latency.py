@@ -26,9 +26,9 @@ from laenet.channel import (
     geometry,
     los_probability,
     rate,
-    sample_fading,
     snr,
 )
+from laenet.fading import sample_fading
 from laenet.latency import slot_transmission, static_uplink_time, total_latency, uplink_time
 from laenet.scenario import Channel
 

@@ -20,8 +20,9 @@ from properties import examples
 
 from laenet import streams
 from laenet.arpo import ResourceProblem, arpo
-from laenet.channel import ChannelParams, average_gain, ergodic_rate, fading_from_uniforms, gain_at, geometry, rate
+from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, geometry, rate
 from laenet.env.core import BatchedUAVEnv
+from laenet.fading import fading_from_uniforms
 from laenet.rewards import load_reward
 from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, load_scenario, users_to_arrays
 

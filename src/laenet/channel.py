@@ -4,31 +4,40 @@ and torch tensors.
 Every function takes arrays of one library (numpy or torch) and returns arrays of the same library, so ARPO
 (numpy), the batched environment (torch, CPU or CUDA) and the offline planner (torch autograd) all share
 this code.  Shapes broadcast: a UAV position of shape ``(..., 1, 3)`` against users ``(..., N, 3)``.
+The module does not import torch (ARPO and ``laenet solve`` run without it): :func:`xp_of` recognises a tensor
+through the torch that made it, and the torch-only fading draws live in :mod:`laenet.fading`.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, TypeVar
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import scipy.special
-import torch
 
-from laenet import streams
 from laenet.scenario import Channel
 
-Array = TypeVar("Array", np.ndarray, torch.Tensor)
+if TYPE_CHECKING:
+    import torch
+
+Array = TypeVar("Array", np.ndarray, "torch.Tensor")
 
 REFERENCE_DISTANCE_M = 500.0  # distance whose LoS gain centres the observation's channel feature
 # (docs/model.md#trajectory-mdp-and-environment)
 
 
-def xp_of(x: Any) -> Any:
-    """The array namespace of ``x``: ``torch`` for tensors, ``numpy`` otherwise."""
-    return torch if isinstance(x, torch.Tensor) else np
+def xp_of(x: Any) -> ModuleType:
+    """The array namespace of ``x``: ``torch`` for tensors, ``numpy`` otherwise.
+
+    A tensor exists only once torch is imported, so torch is looked up among the loaded modules, not imported.
+    """
+    torch = sys.modules.get("torch")
+    return torch if torch is not None and isinstance(x, torch.Tensor) else np
 
 
 @dataclass(frozen=True)
@@ -110,41 +119,6 @@ def rate(power: Array, gain: Array, bandwidth: Array, sigma2: float) -> Array:
     return bandwidth * xp.log2(1.0 + snr(power, gain, sigma2))
 
 
-def fading_from_uniforms(u1: torch.Tensor, u2: torch.Tensor, p: ChannelParams) -> torch.Tensor:
-    """Small-scale fading power ``g = |h_hat|^2`` (mean 1) from two independent U(0, 1) tensors.
-
-    rayleigh: ``g = -ln u1 ~ Exp(1)``; rician with factor K: ``|sqrt(K/(K+1)) + w|^2`` with
-    ``w ~ CN(0, 1/(K+1))`` by Box-Muller; none: ``g = 1``.
-    """
-    if p.fading == "none":
-        return torch.ones_like(u1)
-    if p.fading == "rayleigh":
-        return -torch.log(u1)
-    radius = torch.sqrt(-torch.log(u1) / (p.rician_k + 1.0))
-    angle = 2.0 * math.pi * u2
-    return (math.sqrt(p.rician_k / (p.rician_k + 1.0)) + radius * torch.cos(angle)) ** 2 \
-        + (radius * torch.sin(angle)) ** 2
-
-
-def episode_fading(seed: torch.Tensor, key: torch.Tensor, p: ChannelParams,
-                   dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """Fading power of the episodes ``seed`` at ``key = t * N + n`` (slot t, user n), from the counter-based
-    streams: the same numbers for every method, batch size and device (common random numbers,
-    docs/model.md#policies-and-the-evaluator)."""
-    if p.fading == "none":
-        return torch.ones(torch.broadcast_shapes(seed.shape, key.shape), dtype=dtype, device=key.device)
-    u1 = streams.uniform(seed, streams.FADING, key, dtype)
-    u2 = streams.uniform(seed, streams.FADING_AUX, key, dtype) if p.fading == "rician" else u1
-    return fading_from_uniforms(u1, u2, p)
-
-
-def sample_fading(shape: tuple[int, ...], p: ChannelParams, generator: torch.Generator,
-                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """i.i.d. fading powers of the given shape drawn from a torch generator (see fading_from_uniforms)."""
-    u = torch.rand((2, *shape), device=device, dtype=dtype, generator=generator).clamp_min(1e-300)
-    return fading_from_uniforms(u[0], u[1], p)
-
-
 @lru_cache(maxsize=8)
 def _rician_nodes(k: float, order: int = 24) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Hermite nodes and weights (sum 1) for the fading power of a unit-mean Rician channel."""
@@ -155,25 +129,30 @@ def _rician_nodes(k: float, order: int = 24) -> tuple[np.ndarray, np.ndarray]:
     return (re**2 + im**2).ravel(), (w[:, None] * w[None, :]).ravel() / math.pi
 
 
-class _RayleighErgodic(torch.autograd.Function):
-    """``E_g[ln(1 + s g)] = e^{1/s} E1(1/s)`` for g ~ Exp(1), with its derivative, for torch tensors."""
+@lru_cache(maxsize=1)
+def _rayleigh_autograd(torch: ModuleType) -> Any:
+    """The autograd function ``E_g[ln(1 + s g)] = e^{1/s} E1(1/s)`` for g ~ Exp(1), with its derivative, built on
+    the torch module of the tensors it is handed (so this module never imports torch)."""
 
-    @staticmethod
-    def forward(ctx: Any, snr_mean: torch.Tensor) -> torch.Tensor:
-        value = torch.as_tensor(_rayleigh_ln(snr_mean.detach().cpu().double().numpy()))
-        ctx.save_for_backward(snr_mean, value.to(snr_mean))
-        return value.to(snr_mean)
+    class RayleighErgodic(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx: Any, snr_mean: torch.Tensor) -> torch.Tensor:
+            value = snr_mean.new_tensor(_rayleigh_ln(snr_mean.detach().cpu().double().numpy()))
+            ctx.save_for_backward(snr_mean, value)
+            return value
 
-    @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
-        s, value = ctx.saved_tensors
-        # d/ds E[ln(1 + s g)] = E[g / (1 + s g)] = (1 - f/s) / s with f = e^{1/s}E1(1/s); for small s
-        # (1/s >= 600, where the forward uses the asymptotic series) the series 1 - 2s + 6s^2 - 24s^3
-        # avoids the cancellation in 1 - f/s.
-        safe = torch.where(s > 0, s, torch.ones_like(s))
-        exact = (1.0 - value / safe) / safe
-        series = 1.0 - 2.0 * s + 6.0 * s**2 - 24.0 * s**3
-        return grad * torch.where(s * 600.0 > 1.0, exact, series)
+        @staticmethod
+        def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+            s, value = ctx.saved_tensors
+            # d/ds E[ln(1 + s g)] = E[g / (1 + s g)] = (1 - f/s) / s with f = e^{1/s}E1(1/s); for small s
+            # (1/s >= 600, where the forward uses the asymptotic series) the series 1 - 2s + 6s^2 - 24s^3
+            # avoids the cancellation in 1 - f/s.
+            safe = torch.where(s > 0, s, torch.ones_like(s))
+            exact = (1.0 - value / safe) / safe
+            series = 1.0 - 2.0 * s + 6.0 * s**2 - 24.0 * s**3
+            return grad * torch.where(s * 600.0 > 1.0, exact, series)
+
+    return RayleighErgodic
 
 
 def _rayleigh_ln(s: np.ndarray) -> np.ndarray:
@@ -190,15 +169,15 @@ def ergodic_spectral_efficiency(snr_mean: Array, p: ChannelParams) -> Array:
     if p.fading == "none":
         return xp.log2(1.0 + snr_mean)
     if p.fading == "rayleigh":
-        if xp is torch:
-            return _RayleighErgodic.apply(snr_mean) / math.log(2.0)
+        if xp is not np:
+            return _rayleigh_autograd(xp).apply(snr_mean) / math.log(2.0)
         return _rayleigh_ln(snr_mean) / math.log(2.0)
     nodes, weights = _rician_nodes(p.rician_k)
-    if xp is torch:
-        nodes_t = torch.as_tensor(nodes, dtype=snr_mean.dtype, device=snr_mean.device)
-        weights_t = torch.as_tensor(weights, dtype=snr_mean.dtype, device=snr_mean.device)
-        return (torch.log2(1.0 + snr_mean[..., None] * nodes_t) * weights_t).sum(-1)
-    return (np.log2(1.0 + np.asarray(snr_mean)[..., None] * nodes) * weights).sum(-1)
+    if xp is np:
+        snr_mean = np.asarray(snr_mean)
+    else:  # the rule in the tensor's dtype and on its device
+        nodes, weights = snr_mean.new_tensor(nodes), snr_mean.new_tensor(weights)
+    return (xp.log2(1.0 + snr_mean[..., None] * nodes) * weights).sum(-1)
 
 
 def ergodic_rate(power: Array, mean_gain: Array, bandwidth: Array, p: ChannelParams) -> Array:

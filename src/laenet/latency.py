@@ -7,14 +7,16 @@ whole rate sequence and is the reference the tests compare with a slot-by-slot l
 
 from __future__ import annotations
 
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
-import torch
 
 from laenet.channel import rate, xp_of
 
-Array = TypeVar("Array", np.ndarray, torch.Tensor)
+if TYPE_CHECKING:
+    import torch
+
+Array = TypeVar("Array", np.ndarray, "torch.Tensor")
 
 
 def slot_transmission(backlog: Array, rate: Array, slot_s: float) -> tuple[Array, Array, Array]:

@@ -35,10 +35,11 @@ import numpy as np
 import torch
 
 from laenet.arpo import ResourceProblem, SlotRates, arpo, least_power, minimise_deadline_objective
-from laenet.channel import ChannelParams, average_gain, episode_fading, ergodic_rate, los_probability
+from laenet.channel import ChannelParams, average_gain, ergodic_rate, los_probability
 from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode, random_layout
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
+from laenet.fading import episode_fading
 from laenet.policies import Policy
 from laenet.resources import PathAllocator, allocate_on_path, gh_path
 from laenet.scenario import Scenario, User, users_to_arrays

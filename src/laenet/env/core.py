@@ -23,7 +23,8 @@ import torch
 
 from laenet import streams
 from laenet.arpo import arpo_batch
-from laenet.channel import ChannelParams, average_gain, episode_fading, ergodic_rate, gain_at, geometry, rate
+from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, geometry, rate
+from laenet.fading import episode_fading
 from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
 from laenet.rewards import RewardContext, RewardFn, split_reward
 from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, users_to_arrays
