@@ -184,7 +184,7 @@ def test_bad_command_line_is_one_line_exit_2(args: list[str], needles: list[str]
 
 
 def test_bad_input_in_a_real_process(tmp_path: Path) -> None:
-    # the one subprocess of this file (the installed console script; it pays the torch import)
+    # the installed console script in a process of its own
     scenario = write_case(tmp_path, "h-min-above-h-max")
     proc = subprocess.run([str(LAENET), "solve", scenario.name, "--json"], cwd=tmp_path, capture_output=True,
                           text=True, timeout=120)
@@ -259,6 +259,23 @@ def test_exact_solver_from_the_command_line(capsys: pytest.CaptureFixture[str]) 
     exact_out = solve_json(["dist-ii", "--zeta", "300", "--exact"], capsys)
     assert exact_out["objective"] == pytest.approx(arpo_out["objective"], rel=1e-12)
     assert [u["resolution"] for u in exact_out["users"]] == [u["resolution"] for u in arpo_out["users"]]
+
+
+SOLVE_WITHOUT_TORCH = """
+import json, sys
+from laenet.cli import main
+main(["solve", "dist-i", "--json"])
+sys.stderr.write(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] == "torch")))
+"""
+
+
+def test_solve_runs_without_importing_torch() -> None:
+    # ARPO is numpy/scipy: a fresh process solves dist-i and has loaded no torch module at the end
+    proc = subprocess.run([sys.executable, "-c", SOLVE_WITHOUT_TORCH], capture_output=True, text=True, timeout=120,
+                          check=True)
+    out = json.loads(proc.stdout)
+    assert [u["latency_s"] for u in out["users"]] == pytest.approx(hand_latencies_dist_i(), rel=1e-12)
+    assert json.loads(proc.stderr) == []
 
 
 def test_solve_human_table(capsys: pytest.CaptureFixture[str]) -> None:
