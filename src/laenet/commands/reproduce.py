@@ -53,6 +53,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--llara-reward", default="risk_aware",
                    help="ARPO-LLaRA's reward: risk_aware (eq. 35, default) or FILE.py:FUNC "
                         "(e.g. DIR/best_reward.py:reward from design-reward)")
+    p.add_argument("--resources", choices=("start", "path"), default="start",
+                   help="(r, P) of every experiment: start (default, the paper: ARPO at the start pose) or path "
+                        "(path-aware ARPO for the path flown, docs/model.md#resource-modes; Fig. 4 and the ARPO "
+                        "timing are about ARPO itself and do not change)")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=run)
 
@@ -129,11 +133,12 @@ def run(args: argparse.Namespace) -> None:
         result = runner.reproduce(Path(args.out), budget=budget, only=list(dict.fromkeys(args.only or [])) or None,
                                   seeds=args.seeds,
                                   workers=args.workers, ray_address=args.ray_address,
-                                  llara_reward=args.llara_reward, progress=progress,
+                                  llara_reward=args.llara_reward, progress=progress, resources=args.resources,
                                   command="laenet " + shlex.join(sys.argv[1:]) if sys.argv[1:] else "")
     summary = {
-        "out": str(result.out), "budget": budget, "seconds": result.seconds, "executed": result.executed,
-        "cached": result.cached, "report_md": str(result.report_md), "report_html": str(result.report_html),
+        "out": str(result.out), "budget": budget, "resources": args.resources, "seconds": result.seconds,
+        "executed": result.executed, "cached": result.cached, "report_md": str(result.report_md),
+        "report_html": str(result.report_html),
         "experiments": {r.name: {"status": r.status, "error": r.error, "seconds": r.seconds,
                                  "figures": r.figures, "csvs": r.csvs} for r in result.results},
     }

@@ -145,6 +145,7 @@ class Context:
     seeds: int
     llara_reward: str = "risk_aware"  # a built-in name or FILE.py:FUNC (e.g. design-reward's best_reward.py)
     progress: Progress | None = None
+    resources: str = "start"  # (r, P) of every run: start (the paper) or path (docs/model.md#resource-modes)
 
     def map(self, runs: Sequence[Run]) -> list[dict[str, Any]]:
         if self.progress is not None:
@@ -165,6 +166,17 @@ class Context:
         return path
 
     # ---------------------------------------------------------------------------------------- runs
+    def with_resources(self, scenario: Scenario) -> Scenario:
+        """``scenario`` with the reproduction's resource mode (unchanged, so the same cache key, when it has it)."""
+        if scenario.objective.resources == self.resources:
+            return scenario
+        return scenario.with_updates(objective={**scenario.objective.model_dump(), "resources": self.resources})
+
+    def training_resources(self, scenario: Scenario) -> Scenario:
+        """The scenario a learner trains on: with the resource mode, but path resources only on fixed layouts
+        (on a random layout they would need a path-aware ARPO solve per new episode; it trains at the start)."""
+        return scenario if scenario.layout == "random" else self.with_resources(scenario)
+
     def reward_params(self, method: str) -> dict[str, Any]:
         """The reward of ``ppo`` / ``llara`` as run parameters (a user file travels as its source)."""
         spec = REWARDS[method] if method == "ppo" else self.llara_reward
@@ -197,6 +209,7 @@ class Context:
         final policy is evaluated on the evaluator's episodes of the same scenario.  ``label`` names the
         run in the progress display (default: method, scenario and seed)."""
         require("laenet.ppo", f"training {METHOD_LABELS[method]}")
+        scenario = self.training_resources(scenario)
         params: dict[str, Any] = {"scenario": scenario_params(scenario), **self.reward_params(method),
                                   "label": method, "ppo": self.ppo_config(seed),
                                   "evaluate": {"episodes": self.budget.episodes, "seed": EVAL_SEED}}
@@ -226,7 +239,7 @@ class Context:
     def eval_run(self, scenario: Scenario, policy: str, label: str,
                  trained: tuple[Run, dict[str, Any]] | None = None) -> Run:
         """The common evaluator for a built-in policy, ``offline`` or a trained policy ``(run, result)``."""
-        params: dict[str, Any] = {"scenario": scenario_params(scenario), "policy": policy,
+        params: dict[str, Any] = {"scenario": scenario_params(self.with_resources(scenario)), "policy": policy,
                                   "episodes": self.budget.episodes, "seed": EVAL_SEED}
         attachments: dict[str, Any] = {}
         if policy == "offline":

@@ -25,6 +25,11 @@ from laenet.experiments import EXPERIMENTS
 from laenet.experiments.common import BUDGETS, Budget, Context, ExperimentResult, MissingComponent, Progress
 from laenet.experiments.executor import Executor, Run
 from laenet.experiments.report import write_report
+from laenet.resources import RESOURCE_CHOICES
+
+RESOURCE_MODES = {"start": "start: (r, P) by ARPO at the start pose (the paper)",
+                  "path": "path: (r, P) by path-aware ARPO for the path flown (beyond the paper, "
+                          "docs/model.md#resource-modes)"}
 
 
 @dataclass
@@ -80,9 +85,10 @@ def machine_description() -> str:
 
 def reproduce(out: Path, budget: str | Budget = "full", only: Sequence[str] | None = None, seeds: int | None = None,
               workers: int | None = None, ray_address: str | None = None, llara_reward: str = "risk_aware",
-              progress: Progress | None = None, command: str = "") -> Reproduction:
-    """Run the experiments ``only`` (default: all) with ``budget`` (a name or a :class:`Budget`) into ``out``
-    and write the report."""
+              progress: Progress | None = None, command: str = "", resources: str = "start") -> Reproduction:
+    """Run the experiments ``only`` (default: all) with ``budget`` (a name or a :class:`Budget`) and the resource
+    mode ``resources`` (``start``: the paper; ``path``: docs/model.md#resource-modes) into ``out`` and write the
+    report."""
     if isinstance(budget, str) and budget not in BUDGETS:
         raise LaenetError(f"unknown budget '{budget}' (choose from {', '.join(BUDGETS)})")
     plan = BUDGETS[budget] if isinstance(budget, str) else budget
@@ -92,10 +98,12 @@ def reproduce(out: Path, budget: str | Budget = "full", only: Sequence[str] | No
         raise LaenetError(f"unknown experiment(s) {', '.join(unknown)} (choose from {', '.join(EXPERIMENTS)})")
     if seeds is not None and seeds < 1:
         raise LaenetError(f"--seeds must be at least 1, got {seeds}")
+    if resources not in RESOURCE_CHOICES:
+        raise LaenetError(f"--resources: expected {' or '.join(RESOURCE_CHOICES)}, got '{resources}'")
     out.mkdir(parents=True, exist_ok=True)
     executor = Executor(out / "cache", workers=workers or os.cpu_count() or 1, ray_address=ray_address)
     ctx = Context(out=out, budget=plan, executor=executor, seeds=seeds or plan.seeds, llara_reward=llara_reward,
-                  progress=progress)
+                  progress=progress, resources=resources)
     load = os.getloadavg()[0]
     began = time.perf_counter()
     results = []
@@ -118,7 +126,7 @@ def reproduce(out: Path, budget: str | Budget = "full", only: Sequence[str] | No
     seconds = time.perf_counter() - began
     meta: dict[str, Any] = {
         "command": command or f"laenet reproduce --budget {plan.name} --out {out}",
-        "budget": plan.name, "seeds": ctx.seeds, "llara_reward": llara_reward,
+        "budget": plan.name, "seeds": ctx.seeds, "llara_reward": llara_reward, "resources": RESOURCE_MODES[resources],
         "executor": executor.backend, "machine": machine_description(),
         "load average at start (1 min)": f"{load:.1f}",
         "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
@@ -149,6 +157,6 @@ def run_experiment(ctx: Context, name: str) -> ExperimentResult:
     result.seconds = time.perf_counter() - began
     result.run_seconds = sum(ctx.executor.used.values())
     result.runs = len(ctx.executor.used)
-    result.settings = {"budget": ctx.budget.name, **result.settings}
+    result.settings = {"budget": ctx.budget.name, "resources": ctx.resources, **result.settings}
     result.save(ctx.out)
     return result

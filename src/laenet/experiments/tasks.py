@@ -81,10 +81,8 @@ def evaluate_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[s
     scenario = _scenario(params["scenario"])
     extra: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="laenet-eval-") as tmp:
-        if params["policy"] == "trained":
-            from laenet.ppo import load_policy
-
-            policy = load_policy(unpack_dir(attachments["policy_files"], Path(tmp) / "run"))
+        if params["policy"] == "trained":  # a run directory, with its path resources in path mode
+            policy = make_policy(str(unpack_dir(attachments["policy_files"], Path(tmp) / "run")), scenario)
         elif params["policy"] == "offline":
             from laenet.offline import OfflinePolicy, OptimiserSettings
 
