@@ -65,7 +65,8 @@ def run(ctx: Context) -> ExperimentResult:
         "title": "Solve time (µs)", "columns": ["N", "one instance (µs)", "batched, per instance (µs)"],
         "rows": [[str(r["users"]), f"{1e6 * r['arpo_s']:.1f}", f"{1e6 * r['batch_per_instance_s']:.1f}"]
                  for r in rows]})
-    result.settings = {"users": list(b.complexity_users), "zeta": ZETA, "repeats": b.complexity_repeats,
+    result.settings = {"resources": "start whatever --resources (the solve time of the paper's ARPO at one pose)",
+                       "users": list(b.complexity_users), "zeta": ZETA, "repeats": b.complexity_repeats,
                        "batch": b.complexity_batch, "machine": rows[0]["machine"]}
     result.notes.append("Timings run in the executor's workers, in parallel with each other; they are cached "
                         "with the other runs, so a resumed reproduction shows the times of the first machine.")

@@ -108,7 +108,13 @@ def run(ctx: Context) -> ExperimentResult:
         "rows": [[METHOD_LABELS[m], *[pm(r) for r in rows if r["method"] == m]] for m in evaluations],
     })
     result.settings = {"scenario": "multi-batch", "trajectory_shown": METHOD_LABELS[shown],
-                       "training_scenario": "random.yaml with num_users = 3", "episodes": ctx.budget.episodes}
+                       "training_scenario": "random.yaml with num_users = 3",
+                       "training_resources": ctx.training_resources(random_three_users()).objective.resources,
+                       "episodes": ctx.budget.episodes}
+    if ctx.resources == "path" and "llara" in evaluations:
+        result.notes.append("Resources: path-aware on multi-batch for every method, but ARPO-LLaRA trained with ARPO "
+                            "at the start pose: its random training layouts would need a path-aware ARPO solve for "
+                            "every new episode (laenet train refuses path resources on random layouts).")
     result.notes.append("The paper states no numbers for this figure; it shows that the UAV serves the batches in "
                         "turn and moves on from where each batch ended.")
     return result

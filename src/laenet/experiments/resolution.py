@@ -58,5 +58,5 @@ def run(ctx: Context) -> ExperimentResult:
                                                           "T_proc for 10 tokens (s)"],
                           "rows": [[str(r["side_px"]), f"{r['accuracy']:.4f}", f"{r['tokens_per_s']:.1f}",
                                     f"{r['payload_mib']:.2f}", f"{r['processing_s_10_tokens']:.3f}"] for r in rows]})
-    result.settings = {"profile": PROFILE}
+    result.settings = {"profile": PROFILE, "resources": "not applicable (the VLM profile involves no (r, P))"}
     return result

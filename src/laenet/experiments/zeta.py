@@ -91,7 +91,8 @@ def run(ctx: Context) -> ExperimentResult:
                               csvs=[write_csv(ctx.out, f"{NAME}/zeta.csv", rows)])
 
     at = {r["zeta"]: r for r in rows}
-    setting = f"dist-i at 2 MHz, 0.1 W; {policy.description}; {ctx.budget.episodes} episodes per point"
+    setting = (f"dist-i at 2 MHz, 0.1 W; {policy.description}; {ctx.budget.episodes} episodes per point; "
+               f"{ctx.resources} resources")
     result.comparisons += [
         Comparison("sum of powers at ζ = 100", "≈ 0.20 W", fmt(at[100]["sum_power_w"], "W", 3), setting,
                    value=within(at[100]["sum_power_w"], 0.20), tolerance=TOLERANCE_TEXT),
@@ -114,6 +115,10 @@ def run(ctx: Context) -> ExperimentResult:
     })
     result.settings = {"scenario": "dist-i", "bandwidth_hz": BANDWIDTH_HZ, "zeta": list(ZETAS),
                        "policy": policy.description, "episodes": ctx.budget.episodes}
+    if ctx.resources == "path":
+        result.notes.append("Resources: the flown latency and sum of powers are those of path-aware ARPO on the path "
+                            "flown (--resources path); the two ARPO columns of the table stay the paper's ARPO at "
+                            "the start pose, for reference.")
     problem = ResourceProblem.from_scenario(base_scenario())
     near_zero = arpo(problem, ZETA_NEAR_ZERO)
     z07 = zeta_for_power(problem, 0.07)
