@@ -174,6 +174,58 @@ def test_interrupted_run_resumes_from_the_cache(reproduced: tuple[Path, dict[str
     assert read_csv(out / CSVS["zeta"]) == before
 
 
+def test_start_resources_are_the_default_and_reuse_its_cache(reproduced: tuple[Path, dict[str, dict]]) -> None:
+    out, summaries = reproduced
+    assert summaries["zeta"]["resources"] == "start"
+    before = read_csv(out / CSVS["zeta"])
+    start = reproduce("--only", "zeta", "--resources", "start", "--out", str(out))
+    assert start["resources"] == "start" and (start["executed"], start["cached"]) == (0, 10)  # the same keys
+    assert read_csv(out / CSVS["zeta"]) == before
+    assert json.loads((out / "zeta" / "result.json").read_text())["settings"]["resources"] == "start"
+
+
+def test_path_resources_change_the_zeta_sweep(reproduced: tuple[Path, dict[str, dict]], tmp_path: Path) -> None:
+    summary = reproduce("--only", "fig8", "--resources", "path", "--out", str(tmp_path))
+    assert summary["resources"] == "path" and summary["experiments"]["zeta"]["status"] == "ok"
+    assert (summary["executed"], summary["cached"]) == (10, 0)
+    start = {r["zeta"]: r for r in read_csv(reproduced[0] / CSVS["zeta"])}
+    path = {r["zeta"]: r for r in read_csv(tmp_path / CSVS["zeta"])}
+    assert set(path) == set(start)
+    for z in start:  # ζ > 0 everywhere: ARPO-GH's powers for its own path beat the start pose's on the objective
+        assert float(path[z]["objective_mean"]) < float(start[z]["objective_mean"]), z
+        assert float(path[z]["sum_power_w"]) != float(start[z]["sum_power_w"]), z
+        assert path[z]["arpo_tau_s"] == start[z]["arpo_tau_s"]  # the table's reference: ARPO at the start pose
+    report = (tmp_path / "report.md").read_text()
+    assert "- resources: path: (r, P) by path-aware ARPO" in report
+    assert "Settings: budget = tiny, resources = path," in report
+    assert "Settings: budget = tiny, resources = start," in (reproduced[0] / "report.md").read_text()
+
+
+def test_context_gives_runs_the_resource_mode(tmp_path: Path) -> None:
+    from laenet.experiments.common import BUDGETS, Context, random_three_users
+
+    dist_i = load_scenario("dist-i")
+    contexts = {mode: Context(out=tmp_path, budget=BUDGETS["tiny"], executor=Executor(tmp_path / "cache"), seeds=1,
+                              resources=mode) for mode in ("start", "path")}
+    start = contexts["start"].eval_run(dist_i, "gh", "gh")
+    assert start.params["scenario"] == scenario_params(dist_i)  # the paper's runs: the parameters of before
+    path = contexts["path"].eval_run(dist_i, "gh", "gh")
+    assert path.params["scenario"]["objective"]["resources"] == "path" and path.key != start.key
+    assert {k: v for k, v in path.params["scenario"].items() if k != "objective"} == \
+        {k: v for k, v in start.params["scenario"].items() if k != "objective"}
+    assert contexts["path"].train_run(dist_i, "llara", 0).params["scenario"]["objective"]["resources"] == "path"
+    random_layouts = contexts["path"].train_run(random_three_users(), "llara", 0)  # trains at the start pose
+    assert random_layouts.key == contexts["start"].train_run(random_three_users(), "llara", 0).key
+
+
+def test_multi_round_with_path_resources_says_how_it_trained(tmp_path: Path) -> None:
+    summary = reproduce("--only", "fig9", "--resources", "path", "--out", str(tmp_path))
+    assert summary["experiments"]["multi_round"]["status"] == "ok", summary["experiments"]["multi_round"]["error"]
+    result = json.loads((tmp_path / "multi_round" / "result.json").read_text())
+    assert result["settings"]["resources"] == "path" and result["settings"]["training_resources"] == "start"
+    assert any(n.startswith("Resources: path-aware on multi-batch") for n in result["notes"])
+
+
 def test_missing_component_fails_only_that_experiment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                                      capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.setitem(sys.modules, "laenet.ppo", None)  # as if ppo.py were not there
@@ -211,6 +263,10 @@ def test_sweeps_can_train_llara_at_every_point(tmp_path: Path, monkeypatch: pyte
 def test_user_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exit_info:
         main(["reproduce", "--budget", "tiny", "--out", str(tmp_path), "--llara-reward", "missing.py:reward"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    with pytest.raises(SystemExit) as exit_info:
+        main(["reproduce", "--budget", "tiny", "--out", str(tmp_path), "--resources", "flown"])
     assert exit_info.value.code == 2
     assert capsys.readouterr().err.count("\n") == 1
 
