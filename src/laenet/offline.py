@@ -623,8 +623,8 @@ def learned_path_resources(policy: Policy, scenario: Scenario) -> dict[str, floa
     single layouts).  Sets ``policy.allocator`` and returns every candidate's sampled objective."""
     candidates: dict[str, Allocator] = {"gh path": PathAllocator(scenario, lambda u, s, b: gh_path(scenario, u, s))}
     if scenario.layout != "random":
-        mean = scenario.with_updates(channel={**scenario.channel.model_dump(), "fading": "none"},
-                                     objective={**scenario.objective.model_dump(), "resources": "start"})
+        no_fading = {**scenario.channel.model_dump(), "fading": "none"}
+        mean = scenario.with_updates(channel=no_fading).with_resources("start")
         flown = evaluate_policy(mean, policy, episodes=1, seed=SELECTION_SEED).trajectory
         own = np.concatenate([flown, np.repeat(flown[-1:], max(scenario.horizon_slots + 1 - len(flown), 0), axis=0)])
         if len(scenario.fixed_user_sets) == 1:

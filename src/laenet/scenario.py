@@ -291,6 +291,12 @@ class Scenario(_Model):
             data[key] = value.model_dump() if isinstance(value, BaseModel) else value
         return Scenario.model_validate(data)
 
+    def with_resources(self, resources: str) -> Scenario:
+        """A copy with ``objective.resources`` set (``self`` when it already has it, so cache keys stay)."""
+        if self.objective.resources == resources:
+            return self
+        return self.with_updates(objective={**self.objective.model_dump(), "resources": resources})
+
     def with_users(self, **user_fields: float) -> Scenario:
         """A copy where every user (in every batch) has the given fields replaced, e.g. bandwidth."""
         data = self.model_dump()

@@ -159,6 +159,4 @@ def add_resources_argument(parser: argparse.ArgumentParser) -> None:
 
 def with_resources(scenario: Scenario, resources: str | None) -> Scenario:
     """The scenario with ``objective.resources`` set from ``--resources`` (unchanged without it)."""
-    if resources is None:
-        return scenario
-    return scenario.with_updates(objective={**scenario.objective.model_dump(), "resources": resources})
+    return scenario if resources is None else scenario.with_resources(resources)

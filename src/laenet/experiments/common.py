@@ -168,9 +168,7 @@ class Context:
     # ---------------------------------------------------------------------------------------- runs
     def with_resources(self, scenario: Scenario) -> Scenario:
         """``scenario`` with the reproduction's resource mode (unchanged, so the same cache key, when it has it)."""
-        if scenario.objective.resources == self.resources:
-            return scenario
-        return scenario.with_updates(objective={**scenario.objective.model_dump(), "resources": self.resources})
+        return scenario.with_resources(self.resources)
 
     def training_resources(self, scenario: Scenario) -> Scenario:
         """The scenario a learner trains on: with the resource mode, but path resources only on fixed layouts
