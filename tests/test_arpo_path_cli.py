@@ -5,15 +5,28 @@ every method in every episode, in both modes."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
+import torch
 from cli_runner import run_cli
 
 from laenet.evaluate import evaluate_policy
 from laenet.methods import make_policy
-from laenet.offline import OfflinePolicy, OptimiserSettings, objective_bound
+from laenet.offline import (
+    POWER_GRID,
+    SELECTION_EPISODES,
+    SELECTION_SEED,
+    OfflinePolicy,
+    OptimiserSettings,
+    PlanProblem,
+    SampledChannel,
+    fixed_layout,
+    objective_bound,
+    plan_batch,
+)
 from laenet.ppo import PPOConfig, train
 from laenet.rewards import bottleneck_reward
 from laenet.scenario import load_scenario
@@ -124,3 +137,57 @@ def test_objective_bound_below_every_method(brief_ppo, zeta: float, mode: str) -
         result = evaluate_policy(scenario, policy, episodes=EPISODES)
         assert np.all(result.objective >= bound), policy.name
     brief_ppo.allocator = None
+
+
+# ------------------------------------------------------------------ the joint offline plan under fading
+def two_mhz_path(scenario, zeta: float):
+    return scenario.with_updates(users=[{**u.model_dump(), "bandwidth_hz": 2e6} for u in scenario.users],
+                                 objective={"zeta": zeta, "resources": "path"})
+
+
+def test_sampled_objective_is_what_the_evaluator_measures() -> None:
+    """The planner's closed-form objective on its own draws equals the environment's, episode for episode."""
+    scenario = two_mhz_path(load_scenario("dist-i"), 500.0)
+    users, start = scenario.fixed_user_sets[0], np.asarray(scenario.uav.start, dtype=np.float64)
+    plan = plan_batch(PlanProblem.from_scenario(scenario, users, start), OptimiserSettings(iterations=10))
+    draws = SampledChannel.draw(scenario, users)
+    result = evaluate_policy(scenario, OfflinePolicy([plan], 0.0, allocator_from_plans=True),
+                             episodes=SELECTION_EPISODES, seed=SELECTION_SEED)
+    times = draws.user_times(plan, plan.power_w.numpy()[None])
+    assert times.max(axis=-1) == pytest.approx(result.latency_s, rel=1e-9)
+    assert draws.objective(plan) == pytest.approx(result.objective.mean(), rel=1e-9)
+
+
+def test_sampled_power_search_is_coordinatewise_optimal() -> None:
+    """No candidate beats the search's powers, and no single user's grid power does (each checked with the
+    whole-vector objective)."""
+    scenario = two_mhz_path(load_scenario("dist-ii"), 300.0)
+    users, start = scenario.fixed_user_sets[0], np.asarray(scenario.uav.start, dtype=np.float64)
+    plan = plan_batch(PlanProblem.from_scenario(scenario, users, start), OptimiserSettings(iterations=10))
+    draws = SampledChannel.draw(scenario, users)
+    p_max = draws.fields["max_power_w"][0]
+    candidates = [plan.power_w.numpy(), 0.5 * p_max]
+    best = draws.best_power(plan, candidates)
+
+    def objective(power: np.ndarray) -> float:
+        return draws.objective(dataclasses.replace(plan, power_w=torch.as_tensor(power)))
+
+    value = objective(best)
+    assert all(value <= objective(c) for c in candidates)
+    for n in range(len(users)):
+        for p in p_max[n] * np.logspace(-5.0, 0.0, POWER_GRID)[::10]:
+            assert value <= objective(np.where(np.arange(len(users)) == n, p, best)) * (1 + 1e-12)
+
+
+@pytest.mark.parametrize(("layout", "zeta"), [(11, 100.0), (12, 1000.0), ("dist-i", 500.0)])
+def test_offline_path_beats_gh_path_and_the_start_plan_under_fading(layout: int | str, zeta: float) -> None:
+    """Hidden-like layouts under Rayleigh fading: the joint plan no worse than path-aware gh (which it
+    contains as an iterate) nor than the plan with the paper's resources, on the evaluation episodes."""
+    base = load_scenario(layout) if isinstance(layout, str) else fixed_layout(load_scenario("random"), layout)
+    scenario = two_mhz_path(base, zeta)
+    settings = OptimiserSettings(iterations=25)
+    offline = evaluate_policy(scenario, OfflinePolicy.plan(scenario, settings), episodes=EPISODES).objective
+    gh = evaluate_policy(scenario, make_policy("gh", scenario), episodes=EPISODES).objective
+    start = scenario.with_resources("start")
+    paper = evaluate_policy(start, OfflinePolicy.plan(start, settings), episodes=EPISODES).objective
+    assert offline.mean() <= gh.mean() and offline.mean() <= paper.mean()

@@ -41,7 +41,7 @@ from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.fading import episode_fading
 from laenet.policies import Policy
-from laenet.resources import PathAllocator, allocate_on_path, gh_path
+from laenet.resources import PathAllocator, allocate_on_path, gh_path, path_rates
 from laenet.scenario import Scenario, User, users_to_arrays
 
 DTYPE = torch.float64
@@ -301,64 +301,141 @@ def plan_batch(problem: PlanProblem, settings: OptimiserSettings = OptimiserSett
     actions, objective = optimise(short, initial, settings)
     best = int(objective.argmin())
     chosen = torch.cat([actions[best], torch.zeros(problem.horizon - short.horizon, 3, dtype=DTYPE)])
+    return plan_of_actions(problem, chosen, names[best])
+
+
+def plan_of_actions(problem: PlanProblem, actions: torch.Tensor, start_name: str) -> BatchPlan:
+    """The plan that flies ``actions`` ``(T, 3)`` for the problem's ``(r, P)`` and hovers once every upload
+    is done (moves from the last upload's slot on change no rate of the plan)."""
+    chosen = actions.clone()
     with torch.no_grad():
         total, k = user_latency(rollout(chosen[None], problem), problem)
         last = int(k.max())
-        chosen[last:] = 0.0  # moves from the last upload's slot on change no rate of the plan
+        chosen[last:] = 0.0
         positions = rollout(chosen[None], problem)[0]
     return BatchPlan(actions=chosen, positions=positions, planned_latency_s=float(total.max()),
-                     user_latency_s=total[0], completion_slot=last, start_name=names[best],
+                     user_latency_s=total[0], completion_slot=last, start_name=start_name,
                      power_w=problem.power_w, resolution_index=problem.resolution_index)
 
 
 ALTERNATION_ROUNDS = 4  # at most this many re-solves of (r, P) on the planned path
 ALTERNATION_RTOL = 1e-4  # stop when an alternation round gains less than this (relative)
-SELECTION_EPISODES = 64  # fading draws on which the iterates are compared ...
+SELECTION_EPISODES = 64  # fading draws on which powers and iterates are chosen ...
 SELECTION_SEED = 1_000_000_000  # ... with seeds far from any evaluation's
+POWER_GRID = 121  # log-spaced powers per user, P^max 1e-5 ... P^max, of the sampled power search
+POWER_SWEEPS = 20  # at most this many coordinate sweeps over the users
+
+
+@dataclasses.dataclass(frozen=True)
+class SampledChannel:
+    """Episode-independent fading draws for one batch's plans: ``fading`` ``(D, N, T)`` keyed as the
+    evaluator's (seed ``SELECTION_SEED + d``, key ``t N + n``), with the users' fields ``(1, N)``."""
+
+    scenario: Scenario
+    fields: dict[str, np.ndarray]
+    fading: np.ndarray
+
+    @classmethod
+    def draw(cls, scenario: Scenario, users: tuple[User, ...]) -> SampledChannel:
+        fields = {k: v[None] for k, v in vars(users_to_arrays(users)).items()}
+        n, horizon = len(users), scenario.horizon_slots
+        index = torch.arange(horizon)[None, :] * n + torch.arange(n)[:, None]
+        seeds = SELECTION_SEED + torch.arange(SELECTION_EPISODES)[:, None, None]
+        fading = episode_fading(seeds, index[None], ChannelParams.from_config(scenario.channel)).numpy()
+        return cls(scenario=scenario, fields=fields, fading=fading)
+
+    def user_times(self, plan: BatchPlan, power_w: np.ndarray) -> np.ndarray:
+        """Each user's realised ``T_total`` ``(..., D, N)`` on the plan's path for powers ``(..., 1, N)``:
+        eq. 11 on the draws' instantaneous rates, the tail rule at the final position."""
+        mean = path_rates(self.scenario, self.fields, plan.positions[None].numpy())
+        rates = SlotRates(slot_gain=mean.slot_gain * self.fading,
+                          tail_gain=np.broadcast_to(mean.tail_gain, self.fading.shape[:2]),
+                          bandwidth=self.fields["bandwidth_hz"], channel=mean.channel, slot_s=mean.slot_s,
+                          ergodic=False)
+        index = plan.resolution_index.numpy()
+        profile = self.scenario.profile()
+        payload = 8.0 * self.fields["queries"][0] * profile.payload_bytes[index]
+        gamma = profile.processing_time(self.scenario.vlm.output_tokens)[index] + self.fields["downlink_s"][0]
+        return rates.uplink_time(power_w, payload) + gamma
+
+    def objective(self, plan: BatchPlan) -> float:
+        """The plan's mean objective ``max_n T_total_n + zeta sum P`` on the draws: what the evaluator
+        measures on such episodes (the plan is open loop)."""
+        power = plan.power_w.numpy()
+        times = self.user_times(plan, power[None])
+        return float(times.max(axis=-1).mean() + self.scenario.objective.zeta * power.sum())
+
+    def best_power(self, plan: BatchPlan, candidates: list[np.ndarray]) -> np.ndarray:
+        """Powers ``(N,)`` for the plan's path that minimise the sampled objective: the best of
+        ``candidates``, improved by coordinate descent over a log grid of every user's power (each sweep
+        never raises the objective; a user's time depends on its own power only)."""
+        p_max = self.fields["max_power_w"][0]
+        grid = np.concatenate([p_max * np.logspace(-5.0, 0.0, POWER_GRID)[:, None], np.stack(candidates)])
+        times = self.user_times(plan, grid[:, None, :])  # (G, D, N)
+        zeta = self.scenario.objective.zeta
+        first = POWER_GRID + np.arange(len(candidates))
+        scores = [times[c, :, np.arange(grid.shape[1])].max(axis=0).mean() + zeta * grid[c].sum() for c in first]
+        choice = np.full(grid.shape[1], first[int(np.argmin(scores))])
+        users = np.arange(grid.shape[1])
+        for _ in range(POWER_SWEEPS):
+            before = choice.copy()
+            for n in users:
+                others = users != n
+                rest = times[choice[others], :, users[others]].max(axis=0, initial=-np.inf)  # (D,)
+                value = np.maximum(times[:, :, n], rest).mean(axis=1) + zeta * grid[:, n]
+                if value.min() < value[choice[n]]:
+                    choice[n] = int(value.argmin())
+            if np.array_equal(choice, before):
+                break
+        return grid[choice, users]
 
 
 def plan_jointly(scenario: Scenario, users: tuple[User, ...], start: np.ndarray,
                  settings: OptimiserSettings = OptimiserSettings()) -> tuple[BatchPlan, list[float]]:
     """Block coordinate descent on trajectory and resources (``resources: path``, docs/model.md).
 
-    Plan the trajectory for ARPO's ``(r, P)`` at the start; then, while the planned objective ``max_n
-    T_total_n + zeta sum P`` (ergodic rates) falls by more than ``ALTERNATION_RTOL``: re-solve ``(r, P)`` by
-    path-aware ARPO on the planned path and re-plan the trajectory for them (the previous plan among the
-    starts); one more candidate is planned for the powers that path-aware ARPO gives gh's path.  The
-    ergodic model is certainty-equivalent: under fading, powers that make every user finish
-    at the same planned time can lose on the realised maximum, so the iterate returned is the one with the
-    least mean objective on ``SELECTION_EPISODES`` fading draws of their own (the first iterate, the
-    paper's resources, among them; without fading this is the least planned objective).  Returns it and
-    the planned objective of every iterate.
+    The ergodic model is certainty-equivalent: powers that make every user finish at the same planned time
+    lose on the realised maximum under fading (a user still uploading when the plan flies on is left
+    with a far weaker channel).  So the resource block is chosen on the objective the evaluator measures, on
+    ``SELECTION_EPISODES`` fading draws of the planner's own (:class:`SampledChannel`; without fading the
+    draws are the mean channel): plan the trajectory for ARPO's ``(r, P)`` at the start; then, while the
+    sampled objective falls by more than ``ALTERNATION_RTOL``, choose the powers for the planned path
+    (:meth:`SampledChannel.best_power`, from path-aware ARPO's and the current ones) and re-plan the
+    trajectory for them (the previous plan among the starts).  gh's straight path with its sampled best
+    powers (path-aware ARPO's among the candidates) is one more iterate.  The iterate of least sampled
+    objective is returned (the paper's resources among them), with the sampled objective of every iterate.
     """
     zeta = scenario.objective.zeta
     problem = PlanProblem.from_scenario(scenario, users, start)
-    iterates = [plan_batch(problem, settings)]
-    history = [iterates[0].planned_objective(zeta)]
-    fields = {k: v[None] for k, v in vars(users_to_arrays(users)).items()}
-    for _ in range(ALTERNATION_ROUNDS if zeta > 0 else 0):
-        alloc = allocate_on_path(scenario, fields, iterates[-1].positions[None].numpy())
-        assert np.array_equal(alloc.resolution_index[0], problem.resolution_index.numpy())
-        problem = problem.with_power(alloc.power_w[0])
-        iterates.append(plan_batch(problem, settings, previous=iterates[-1]))
-        history.append(iterates[-1].planned_objective(zeta))
-        if history[-1] >= history[-2] * (1.0 - ALTERNATION_RTOL):
+    first = plan_batch(problem, settings)
+    if zeta <= 0:
+        return first, [first.planned_objective(zeta)]
+    draws = SampledChannel.draw(scenario, users)
+
+    def powers_for(plan: BatchPlan) -> np.ndarray:
+        arpo_power = allocate_on_path(scenario, draws.fields, plan.positions[None].numpy())
+        assert np.array_equal(arpo_power.resolution_index[0], problem.resolution_index.numpy())
+        return draws.best_power(plan, [arpo_power.power_w[0], plan.power_w.numpy()])
+
+    iterates = [first]
+    history = [draws.objective(first)]
+    current = first
+    for _ in range(ALTERNATION_ROUNDS):
+        power = powers_for(current)
+        repowered = plan_of_actions(problem.with_power(power), current.actions, current.start_name)
+        replanned = plan_batch(problem.with_power(power), settings, previous=repowered)
+        scores = [draws.objective(repowered), draws.objective(replanned)]
+        if scores[1] >= min(scores[0], *history) * (1.0 - ALTERNATION_RTOL):
+            iterates.append(repowered)  # the trajectory block gained nothing: the powers are the path's best
+            history.append(scores[0])
             break
-    if zeta > 0:  # one more candidate: the powers path-aware ARPO gives gh's straight path
-        gh_path = straight_paths(problem, start_targets(problem)["gh"][None])
-        alloc = allocate_on_path(scenario, fields, rollout(gh_path, problem).numpy())
-        iterates.append(plan_batch(problem.with_power(alloc.power_w[0]), settings))
-        history.append(iterates[-1].planned_objective(zeta))
-    if len(iterates) == 1:
-        return iterates[0], history
-    single = scenario.with_updates(users=[u.model_dump() for u in users], batches=None,
-                                   uav={**scenario.uav.model_dump(), "start": tuple(float(x) for x in start)})
-    if single.channel.fading == "none":
-        return iterates[int(np.argmin(history))], history
-    sampled = [float(evaluate_policy(single, OfflinePolicy([plan], 0.0, allocator_from_plans=True),
-                                     episodes=SELECTION_EPISODES, seed=SELECTION_SEED).objective.mean())
-               for plan in iterates]
-    return iterates[int(np.argmin(sampled))], history
+        iterates += [repowered, replanned]
+        history += scores
+        current = replanned
+    gh = plan_of_actions(problem, straight_paths(problem, start_targets(problem)["gh"][None])[0], "gh path")
+    iterates.append(plan_of_actions(problem.with_power(powers_for(gh)), gh.actions, "gh path"))
+    history.append(draws.objective(iterates[-1]))
+    return iterates[int(np.argmin(history))], history
 
 
 # ------------------------------------------------------------------------------------------------ policy
@@ -392,7 +469,7 @@ class OfflinePolicy:
         self.runtime_s = runtime_s
         # path mode: the (r, P) each batch's plan was made for; start mode: ARPO at the start, in the env
         self.allocator: Allocator | None = self.planned_resources if allocator_from_plans else None
-        self.histories: list[list[float]] = []  # planned objective of every alternation iterate, per batch
+        self.histories: list[list[float]] = []  # objective of every alternation iterate, per batch
         self._actions = torch.stack([b.actions for b in batches])  # (B, T, 3)
         self._positions = torch.stack([b.positions for b in batches])  # (B, T+1, 3)
 
