@@ -11,7 +11,9 @@ import pytest
 from cli_runner import run_cli
 
 from laenet.errors import LaenetError
+from laenet.evaluate import evaluate_policy
 from laenet.experiments.sweep import parse_setting, point_scenario
+from laenet.methods import make_policy
 from laenet.scenario import load_scenario
 
 
@@ -49,6 +51,21 @@ def test_zeta_sweep_writes_rows_figures_report_and_caches(tmp_path: Path, capsys
     assert second["executed"] == 0 and second["cached"] == 6
     assert read_rows(out / "results.csv") == rows
 
+
+
+def test_resource_modes_reach_the_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--resources start,path``: each row is the evaluator's result in its own mode (path-aware gh spends
+    less power at zeta 500 on dist-i and is better)."""
+    out = tmp_path / "modes"
+    code, _, err = run_cli(capsys, "sweep", "dist-i", "--set", "objective.zeta=500", "--resources", "start,path",
+                           "--methods", "gh", "--episodes", "8", "--out", str(out))
+    assert code == 0, err
+    rows = {r["objective.resources"]: r for r in read_rows(out / "results.csv")}
+    for mode, row in rows.items():
+        scenario = load_scenario("dist-i").with_updates(objective={"zeta": 500.0, "resources": mode})
+        expected = evaluate_policy(scenario, make_policy("gh", scenario), episodes=8)
+        assert float(row["objective_mean"]) == pytest.approx(expected.objective.mean(), rel=1e-6)
+    assert float(rows["path"]["objective_mean"]) < float(rows["start"]["objective_mean"])
 
 def test_paths_into_lists_and_presets() -> None:
     base = load_scenario("dist-i")

@@ -145,7 +145,8 @@ class Context:
     seeds: int
     llara_reward: str = "risk_aware"  # a built-in name or FILE.py:FUNC (e.g. design-reward's best_reward.py)
     progress: Progress | None = None
-    resources: str = "start"  # (r, P) of every run: start (the paper) or path (docs/model.md#resource-modes)
+    resources: str | None = "start"  # (r, P) of every run: start (the paper) or path (docs/model.md#resource-modes);
+    # None: every scenario keeps its own mode (a sweep, whose points set objective.resources)
 
     def map(self, runs: Sequence[Run]) -> list[dict[str, Any]]:
         if self.progress is not None:
@@ -168,12 +169,12 @@ class Context:
     # ---------------------------------------------------------------------------------------- runs
     def with_resources(self, scenario: Scenario) -> Scenario:
         """``scenario`` with the reproduction's resource mode (unchanged, so the same cache key, when it has it)."""
-        return scenario.with_resources(self.resources)
+        return scenario if self.resources is None else scenario.with_resources(self.resources)
 
     def training_resources(self, scenario: Scenario) -> Scenario:
         """The scenario a learner trains on: with the resource mode, but path resources only on fixed layouts
         (on a random layout they would need a path-aware ARPO solve per new episode; it trains at the start)."""
-        return scenario if scenario.layout == "random" else self.with_resources(scenario)
+        return scenario.with_resources("start") if scenario.layout == "random" else self.with_resources(scenario)
 
     def reward_params(self, method: str) -> dict[str, Any]:
         """The reward of ``ppo`` / ``llara`` as run parameters (a user file travels as its source)."""

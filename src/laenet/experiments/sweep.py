@@ -346,7 +346,7 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int = 1, ray_address: str | N
     budget = BUDGETS["quick"].__class__(**{**vars(BUDGETS["quick"]), "name": "sweep", "train_steps": spec.train_steps,
                                            "episodes": spec.episodes, "offline_iterations": spec.offline_iterations,
                                            "eval_every": max(spec.train_steps // 4096, 1), "curve_episodes": 8})
-    ctx = Context(out=out, budget=budget, executor=executor, seeds=spec.seeds)
+    ctx = Context(out=out, budget=budget, executor=executor, seeds=spec.seeds, resources=None)
     table = _runs(ctx, spec)
     runs = [run for *_, run, _ in table] + [bound for *_, bound in table]
     progress = LineProgress(len({r.key for r in runs}))
