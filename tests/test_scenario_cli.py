@@ -12,12 +12,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
 from laenet.cli import main
 from laenet.errors import ScenarioError
+from laenet.evaluate import evaluate_policy
+from laenet.methods import make_policy
 from laenet.scenario import builtin_scenarios, load_scenario
+from laenet.vlm import load_profile
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO_DIR = REPO / "scenarios"
@@ -113,6 +117,8 @@ BAD_INPUTS: dict[str, tuple[Any, dict[str, str], list[str]]] = {
     "broken-profile-csv": (edit(["vlm", "profile"], "table.csv"), {"table.csv": BROKEN_CSV},
                            ["vlm.profile", "table.csv", "accuracy", "high"]),
     "missing-profile-csv": (edit(["vlm", "profile"], "nowhere.csv"), {}, ["vlm.profile", "nowhere.csv"]),
+    "compression-below-one": (edit(["vlm", "compression_ratio"], 0.5), {},
+                              ["vlm.compression_ratio", "greater than or equal to 1"]),
 }
 
 
@@ -303,3 +309,21 @@ def test_scenario_file_round_trip_keeps_defaults(tmp_path: Path) -> None:
     data = copy.deepcopy(base())
     (tmp_path / "copy.yaml").write_text(yaml.safe_dump(data))
     assert load_scenario(tmp_path / "copy.yaml") == load_scenario("dist-i")
+
+
+def test_compression_ratio_is_a_profile_with_smaller_payloads(tmp_path: Path) -> None:
+    """``vlm.compression_ratio: c`` gives what a profile file with every payload divided by c gives (ARPO and
+    the evaluated gh episodes), and 1 is the raw profile itself."""
+    raw = load_scenario("dist-i")
+    assert raw.vlm.compression_ratio == 1.0 and raw.profile() == load_profile(raw.vlm.profile)
+    table = load_profile(raw.vlm.profile)
+    rows = "\n".join(f"{int(s)},{a},{v},{d / 8.0}" for s, a, v, d in
+                     zip(table.side, table.accuracy, table.tokens_per_s, table.payload_bytes))
+    (tmp_path / "eighth.csv").write_text("side,accuracy,tokens_per_s,payload_bytes\n" + rows + "\n")
+    by_file = raw.with_updates(vlm={**raw.vlm.model_dump(), "profile": str(tmp_path / "eighth.csv")},
+                               objective={"zeta": 100.0})
+    by_ratio = raw.with_updates(vlm={**raw.vlm.model_dump(), "compression_ratio": 8.0}, objective={"zeta": 100.0})
+    assert np.array_equal(by_ratio.profile().payload_bytes, by_file.profile().payload_bytes)
+    results = [evaluate_policy(sc, make_policy("gh", sc), episodes=4) for sc in (by_file, by_ratio, raw)]
+    assert np.array_equal(results[0].objective, results[1].objective)
+    assert results[1].latency_mean_s < results[2].latency_mean_s

@@ -163,6 +163,10 @@ class VLM(_Model):
         10.0, gt=0, le=1e9,
         description="expected answer length E[|A_pred|] that sets T_proc = E[|A_pred|] / v(r) (eq. 15)",
         json_schema_extra={"unit": "tokens"})
+    compression_ratio: float = Field(
+        1.0, ge=1, le=1e6,
+        description="the image is sent compressed, payload_bytes / compression_ratio bytes (1: the raw 24-bit RGB "
+                    "image; docs/model.md#23-uplink-iii-c-uplink-transmission-time)")
 
 
 class Objective(_Model):
@@ -282,7 +286,7 @@ class Scenario(_Model):
         return len(self.fixed_user_sets[0])  # every batch has as many users (checked on validation)
 
     def profile(self) -> VLMProfile:
-        return load_profile(self.vlm.profile)
+        return load_profile(self.vlm.profile).compressed(self.vlm.compression_ratio)
 
     def with_updates(self, **changes: object) -> Scenario:
         """A validated copy with top-level fields replaced (e.g. ``objective=Objective(zeta=100)``)."""

@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import io
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,10 @@ class VLMProfile:
     def processing_time(self, output_tokens: float) -> np.ndarray:
         """Eq. 15: ``T_proc(r) = E[|A_pred|] / v(r)`` for every resolution, seconds, shape (J,)."""
         return output_tokens / self.tokens_per_s
+
+    def compressed(self, ratio: float) -> VLMProfile:
+        """The profile with every image sent ``ratio`` times smaller than its table payload (1: itself)."""
+        return self if ratio == 1 else replace(self, payload_bytes=self.payload_bytes / ratio)
 
     def payload_bits(self, queries: np.ndarray) -> np.ndarray:
         """Eq. 8: ``D_n(r) = 8 * payload_bytes(r) * M_n`` bits, shape (N, J) for queries of shape (N,)."""
