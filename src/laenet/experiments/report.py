@@ -26,18 +26,22 @@ AGREES = ("Two verdicts per row. 'trend agrees': the direction matches (the sign
 BEYOND_THE_PAPER = (
     "Path-aware resources (laenet sweep, Fig. 8 settings at 2 MHz, 50 episodes): with (r, P) chosen for the "
     "path flown, ARPO-GH's objective falls by 34-40 % on distribution I and 24-32 % on distribution II at "
-    "ζ = 500-1000; the open-loop offline plan gains little under fading. "
-    "The new objective bound lies below every method in every episode; the best method stays 61-105 % above it "
-    "at ζ = 500-1000.",
+    "ζ = 500-1000; the joint offline plan, its powers chosen on fading draws of its own, is lower still (23 % "
+    "below path-aware ARPO-GH on distribution I, 7-8 % on distribution II, 10-12 % on average over 10 random "
+    "layouts at ζ = 500-1000). The new objective bound lies below every method in every episode; the best method "
+    "stays 39-76 % above it at ζ = 500-1000. The quick budget's Fig. 8 in path mode: ARPO-GH's objective 19-40 % "
+    "lower, with both latency and power lower.",
     "RP readings (laenet sweep, 100 episodes, ζ = 0): GH beats our RP (random power and resolution) by 78 %, "
     "but RP's random walk with ARPO's full-power resources by 25.9 % on distribution I (paper: 27.4 %) and "
     "5.0 % on distribution II; a longer horizon instead of the tail rule changes RP by < 2 %.",
     "Eq. 35's weights (reduced grid q in {0.5, 1}, mu in {0, 2}, gamma_d in {0, 1}, distribution I, one seed of "
     "8192 steps): no weight makes LLaRA beat ARPO-PPO significantly; the best (q = 1, mu = 2, gamma_d = 0) is "
     "0.3 s ahead, inside the CIs, and q = 1, mu = gamma_d = 0 reproduces ARPO-PPO exactly.",
-    "Calibration of Fig. 8 (beta0 in {-60, -50, -40} dB, fading on/off, P in W or mW): no reading gives both "
-    "magnitudes; beta0 = -60 dB matches the power (0.18 W at zeta = 100) with 33-36 s latency, beta0 = -40 dB "
-    "the latency (8.6 s) with 0.023 W; the mW reading is far off everywhere.",
+    "Calibration of Figs. 8 and 10 (beta0 in {-60, -50, -40} dB, fading on/off, P in W or mW, payload "
+    "compression 1-30x, ζ = 100-1000): no reading reproduces Fig. 8; compression shortens the latency but lowers "
+    "ΣP too, only raw images at beta0 = -60 dB reach its 0.20 W (with 36 s of latency), and its latency grows "
+    "1.3-3.6x from ζ = 100 to 700 in every reading (paper: 1.18x). Fig. 10 is closest with the default reading "
+    "(raw RGB, -50 dB, Rayleigh: 13-14 % below the paper, with its ratio 0.63); every compression moves it away.",
 )
 
 DIFFERENCES = (
