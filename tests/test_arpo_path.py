@@ -9,7 +9,15 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from laenet.arpo import ResourceProblem, SlotRates, allocate_power, least_power, path_power, select_resolutions
+from laenet.arpo import (
+    SEARCH_RTOL,
+    ResourceProblem,
+    SlotRates,
+    allocate_power,
+    least_power,
+    path_power,
+    select_resolutions,
+)
 from laenet.channel import ChannelParams, gain_at
 from laenet.env.core import BatchedUAVEnv
 from laenet.latency import delivered_bits, uplink_time
@@ -56,7 +64,8 @@ def test_constant_path_is_proposition_1(zeta: float, scale: float) -> None:
        queries=st.lists(st.integers(1, 3), min_size=4, max_size=4))
 def test_moving_path_against_dense_grid(zeta: float, fading: str, queries: list[int]) -> None:
     """On gh's path the objective is not convex in tau (slot boundaries); the search must be no worse than a
-    dense grid of 3000 deadlines (up to the grid's own resolution) and its bound no higher than the grid."""
+    dense grid of 3000 deadlines up to its stopping tolerance (it stops once its certified lower bound is within
+    SEARCH_RTOL of its best value) and its bound no higher than the grid."""
     scenario = no_fading()
     scenario = scenario.with_updates(channel={**scenario.channel.model_dump(), "fading": fading},
                                      users=[{**u.model_dump(), "queries": q} for u, q in zip(scenario.users, queries)])
@@ -71,7 +80,7 @@ def test_moving_path_against_dense_grid(zeta: float, fading: str, queries: list[
     taus = np.linspace(tau_min, tau_min + zeta * float(p_max.sum()), 3_000)
     _, hi = least_power(rates, payload, taus[:, None, None] - gamma, p_max)
     grid = taus + zeta * hi.sum(axis=-1)[:, 0]
-    assert found.objective[0] <= grid.min() * (1 + 1e-9)
+    assert found.objective[0] <= grid.min() * (1 + SEARCH_RTOL)
     assert found.bound[0] <= grid.min()
     # the returned powers meet the returned deadline on eq. 11 itself
     assert np.all(rates.uplink_time(found.power, payload) + gamma <= found.tau[:, None] * (1 + 1e-9))
