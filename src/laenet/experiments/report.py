@@ -35,10 +35,11 @@ BEYOND_THE_PAPER = (
     "but RP's random walk with ARPO's full-power resources by 25.9 % on distribution I (paper: 27.4 %) and "
     "5.0 % on distribution II; a longer horizon instead of the tail rule changes RP by < 2 %.",
     "Eq. 35's weights (q in {0.5, 0.75, 1}, mu in {0, 0.5, 2}, gamma_d in {0, 0.1, 1} on distributions I, II "
-    "and random layouts, 3 seeds of 12 288 steps): the paper's weights do not beat ARPO-PPO anywhere; with "
-    "gamma_d = 1 (a strong pull toward the most backlogged user) LLaRA is 4.5-5.6 % faster on random layouts "
-    "(95 % CI over seeds below 0) and 1.1-1.6 s faster on distribution I (CIs too wide), at a budget where "
-    "neither learner has converged; q = 1, mu = gamma_d = 0 reproduces ARPO-PPO exactly.",
+    "and random layouts, 3 seeds of 12 288 steps; 8 of them again at 65 536 steps): with gamma_d = 1 (a strong "
+    "pull toward the most backlogged user) LLaRA beats ARPO-PPO by 4.5-5.6 % on random layouts at 12 288 steps "
+    "and by 5 % on distribution I and 8 % on random layouts at 65 536 (95 % CIs over seeds below 0); the "
+    "paper's weights only on random layouts at 65 536 steps (6 %). An advantage in learning speed: both reach "
+    "the offline plan at the quick budget's 200 000 steps; q = 1, mu = gamma_d = 0 reproduces ARPO-PPO exactly.",
     "Calibration of Figs. 8 and 10 (beta0 in {-60, -50, -40} dB, fading on/off, P in W or mW, payload "
     "compression 1-30x, ζ = 100-1000): no reading reproduces Fig. 8; compression shortens the latency but lowers "
     "ΣP too, only raw images at beta0 = -60 dB reach its 0.20 W (with 36 s of latency), and its latency grows "
