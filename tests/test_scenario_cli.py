@@ -51,6 +51,8 @@ def test_every_builtin_scenario_is_shipped_and_loads() -> None:
         by_path = load_scenario(SCENARIO_DIR / f"{name}.yaml")
         assert by_name == by_path  # the packaged copy is the repository's file
         assert by_name.name == name
+        if name.startswith("fleet-"):
+            continue  # the fleets (beyond the paper) are checked in tests/test_fleet.py
         assert by_name.uav.start == (-500.0, -500.0, 150.0)
         assert by_name.uav.altitude == (50.0, 300.0)
         assert (by_name.slot_s, by_name.horizon_slots) == (1.0, 50)
@@ -94,6 +96,10 @@ def edit(path: list[str | int], value: Any) -> dict[str, Any]:
     return data
 
 
+def fleet(**changes: Any) -> dict[str, Any]:
+    return {**yaml.safe_load((SCENARIO_DIR / "fleet-2.yaml").read_text()), **changes}
+
+
 BROKEN_CSV = "side,accuracy,tokens_per_s,payload_bytes\n384,0.6,23.8,442368\n768,high,19.9,1769472\n"
 
 # name -> (scenario mapping or raw text, extra files, substrings the error line must contain)
@@ -113,6 +119,17 @@ BAD_INPUTS: dict[str, tuple[Any, dict[str, str], list[str]]] = {
     "broken-profile-csv": (edit(["vlm", "profile"], "table.csv"), {"table.csv": BROKEN_CSV},
                            ["vlm.profile", "table.csv", "accuracy", "high"]),
     "missing-profile-csv": (edit(["vlm", "profile"], "nowhere.csv"), {}, ["vlm.profile", "nowhere.csv"]),
+    "fleet-empty": (fleet(uavs=[]), {}, ["uavs", "at least one UAV"]),
+    "fleet-uav-outside": (fleet(uavs=[{"start": [-500, -500, 150]}, {"start": [900, 0, 150]}]), {},
+                          ["uavs[1].start", "outside the area"]),
+    "fleet-uav-altitude": (fleet(uavs=[{"start": [-500, -500, 400]}]), {}, ["uavs[0]", "start altitude", "400"]),
+    "association-wrong-length": (fleet(association=[0, 1]), {}, ["association", "2 UAV indices for 8 users"]),
+    "association-out-of-range": (fleet(association=[0, 1, 2, 0, 0, 0, 0, 0]), {},
+                                 ["association", "UAV index 2", "fleet of 2"]),
+    "association-list-random": ({**yaml.safe_load((SCENARIO_DIR / "fleet-random.yaml").read_text()),
+                                 "association": [0] * 16}, {}, ["association", "fixed layout"]),
+    "association-unknown": (fleet(association="kmean"), {}, ["association", "did you mean 'kmeans'"]),
+    "min-separation-negative": (fleet(min_separation_m=-1), {}, ["min_separation_m", "greater than or equal to 0"]),
 }
 
 

@@ -30,6 +30,8 @@ class _Model(BaseModel):
 
 
 MAX_USERS = 1000  # users per episode (and batches per scenario)
+MAX_UAVS = 64  # UAVs of a fleet
+ASSOCIATIONS = ("kmeans", "nearest")
 MAX_COORDINATE_M = 1.0e7  # |x|, |y| of the area, metres
 
 
@@ -95,6 +97,21 @@ class UAV(_Model):
                 f"start altitude {self.start[2]} m is outside the altitude range {list(self.altitude)}"
             )
         return self
+
+
+class FleetUAV(_Model):
+    """One UAV of ``uavs:``: the fields of ``uav:``, each taken from ``uav:`` where it is left out."""
+
+    start: tuple[float, float, float] | None = Field(
+        None, description="this UAV's pose (x, y, z) at slot 0; default: `uav.start`", json_schema_extra={"unit": "m"})
+    altitude: tuple[float, float] | None = Field(
+        None, description="this UAV's [h_min, h_max]; default: `uav.altitude`", json_schema_extra={"unit": "m"})
+    max_speed_xy: float | None = Field(
+        None, gt=0, le=1e5, description="this UAV's V_xy^max; default: `uav.max_speed_xy`",
+        json_schema_extra={"unit": "m/s"})
+    max_speed_z: float | None = Field(
+        None, gt=0, le=1e5, description="this UAV's V_z^max; default: `uav.max_speed_z`",
+        json_schema_extra={"unit": "m/s"})
 
 
 PRESETS: dict[str, dict[str, float]] = {
@@ -209,6 +226,19 @@ class Scenario(_Model):
     name: str = Field("scenario", description="label used in tables, plots and reports")
     area: Area = Field(Area(), description="service area, see `area`")
     uav: UAV = Field(UAV(), description="UAV start pose and flight limits, see `uav`")
+    uavs: tuple[FleetUAV, ...] | None = Field(
+        None, max_length=MAX_UAVS,
+        description="a fleet of K UAVs (see `uavs[k]`), each field defaulting to `uav`'s; without it the fleet is "
+                    "the single `uav` (docs/model.md#fleet-k-uavs-beyond-the-paper)")
+    min_separation_m: float = Field(
+        10.0, ge=0, le=1e5,
+        description="least 3-D distance between two UAVs; every pair closer after a slot's move counts one "
+                    "separation violation", json_schema_extra={"unit": "m"})
+    association: Literal["kmeans", "nearest"] | tuple[int, ...] = Field(
+        "kmeans",
+        description="which UAV serves each user for the whole session: `kmeans` (demand-weighted k-means, clusters "
+                    "matched to the nearest starts), `nearest` (the UAV nearest at the start) or a list of UAV "
+                    "indices, one per user (fixed layouts)")
     slot_s: float = Field(1.0, gt=0, le=1e4, description="slot length alpha (eqs. 2, 10-11)",
                           json_schema_extra={"unit": "s"})
     horizon_slots: int = Field(
@@ -238,6 +268,18 @@ class Scenario(_Model):
         description="`layout: random`: bandwidth_hz, max_power_w and downlink_s of every drawn user (a full "
                     "`users[i]` entry; `position` is ignored, give [0, 0, 0])")
 
+    @field_validator("association", mode="before")
+    @classmethod
+    def _association_kind(cls, v: object) -> object:
+        if isinstance(v, str) and v not in ASSOCIATIONS:
+            raise ValueError(f"must be {' or '.join(ASSOCIATIONS)} or a list of UAV indices, got {v!r}"
+                             f"{did_you_mean(v, ASSOCIATIONS)}")
+        if isinstance(v, (list, tuple)) and not all(isinstance(k, int) and not isinstance(k, bool) for k in v):
+            raise ValueError(f"a list of UAV indices must hold integers only, got {list(v)}")
+        if not isinstance(v, (str, list, tuple)):
+            raise ValueError(f"must be {' or '.join(ASSOCIATIONS)} or a list of UAV indices, got {v!r}")
+        return v
+
     @model_validator(mode="after")
     def _one_layout(self) -> Scenario:
         given = [self.users is not None, self.batches is not None, self.layout == "random"]
@@ -258,8 +300,11 @@ class Scenario(_Model):
                 raise ValueError(f"every batch needs the same number of users, got sizes {sizes}")
         if self.layout == "random" and self.num_users is None:
             raise ValueError("'layout: random' needs 'num_users'")
-        if not self.area.contains(self.uav.start[0], self.uav.start[1]):
+        if self.uavs is None and not self.area.contains(self.uav.start[0], self.uav.start[1]):
             raise ValueError(f"UAV start {list(self.uav.start[:2])} is outside the area")
+        fleet_problems = _fleet_problems(self)
+        if fleet_problems:
+            raise ValueError("\n".join(fleet_problems))
         outside = _users_outside(self)
         if outside:
             raise ValueError("\n".join(outside))
@@ -273,6 +318,18 @@ class Scenario(_Model):
         if self.batches is not None:
             return list(self.batches)
         return []
+
+    @property
+    def fleet(self) -> tuple[UAV, ...]:
+        """The K UAVs: ``uavs:`` with every omitted field taken from ``uav:``, or the single ``uav:``."""
+        if self.uavs is None:
+            return (self.uav,)
+        base = self.uav.model_dump()
+        return tuple(UAV.model_validate({**base, **entry.model_dump(exclude_none=True)}) for entry in self.uavs)
+
+    @property
+    def num_uavs(self) -> int:
+        return 1 if self.uavs is None else len(self.uavs)
 
     @property
     def num_users_per_episode(self) -> int:
@@ -447,9 +504,42 @@ def _user_paths(scenario: Scenario) -> list[tuple[str, User]]:
             enumerate(users)]
 
 
+def _fleet_problems(scenario: Scenario) -> list[str]:
+    """``uavs[k]`` that are not valid UAVs or start outside the area, and association lists that do not fit."""
+    if scenario.uavs is None:
+        fleet_size = 1
+    else:
+        fleet_size = len(scenario.uavs)
+        if fleet_size == 0:
+            return ["'uavs' is empty: a fleet needs at least one UAV"]
+    problems = []
+    base = scenario.uav.model_dump()
+    for k, entry in enumerate(scenario.uavs or ()):
+        try:
+            uav = UAV.model_validate({**base, **entry.model_dump(exclude_none=True)})
+        except ValidationError as exc:
+            problems += [f"uavs[{k}]: {str(err['msg']).removeprefix('Value error, ')}" for err in exc.errors()]
+            continue
+        if not scenario.area.contains(uav.start[0], uav.start[1]):
+            problems.append(f"uavs[{k}].start: ({uav.start[0]:g}, {uav.start[1]:g}) is outside the area "
+                            f"x {list(scenario.area.x)}, y {list(scenario.area.y)}")
+    if isinstance(scenario.association, tuple):
+        if scenario.layout == "random":
+            problems.append("association: a list of UAV indices needs a fixed layout ('users' or 'batches'), not "
+                            "'layout: random'")
+        elif len(scenario.association) != len(scenario.fixed_user_sets[0]):
+            problems.append(f"association: {len(scenario.association)} UAV indices for "
+                            f"{len(scenario.fixed_user_sets[0])} users per episode (one index per user)")
+        bad = [k for k in scenario.association if not 0 <= k < fleet_size]
+        if bad:
+            problems.append(f"association: UAV index {bad[0]} is out of range for a fleet of {fleet_size} "
+                            f"(indices 0 to {fleet_size - 1})")
+    return problems
+
+
 def _users_outside(scenario: Scenario) -> list[str]:
-    """Users outside the area, or not between the ground and the UAV's lowest altitude."""
-    h_min = scenario.uav.altitude[0]
+    """Users outside the area, or not between the ground and the fleet's lowest altitude."""
+    h_min = min(uav.altitude[0] for uav in scenario.fleet)
     problems = []
     for where, user in _user_paths(scenario):
         x, y, z = user.position

@@ -15,7 +15,19 @@ import annotated_types
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
-from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, PRESETS, UAV, VLM, Area, Channel, Objective, Scenario, User
+from laenet.scenario import (
+    HIGH_DEMAND,
+    LOW_DEMAND,
+    PRESETS,
+    UAV,
+    VLM,
+    Area,
+    Channel,
+    FleetUAV,
+    Objective,
+    Scenario,
+    User,
+)
 from laenet.vlm import BUILTIN_PROFILES
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "custom_scenario.yaml"
@@ -25,6 +37,8 @@ SECTIONS: tuple[tuple[str, type[BaseModel], str], ...] = (
     ("area", Area, "The rectangle the users live in and the UAV flies over (observations are normalised by its "
                    "larger side)."),
     ("uav", UAV, "Where the UAV starts and how fast it may fly; every slot's move is clipped to these limits."),
+    ("uavs[k]", FleetUAV, "One UAV of a fleet (docs/model.md#fleet-k-uavs-beyond-the-paper): a field left out is "
+                          "taken from `uav`. Without `uavs` the fleet is the single `uav`."),
     ("channel", Channel, "The air-to-ground channel of eqs. 3-10 (see [docs/model.md]"
                          "(model.md#22-channel-iii-c-channel-modeling)). A field given as `null` or left out takes "
                          "the preset's value."),
@@ -140,7 +154,8 @@ def render() -> str:
              "src/laenet/scenario.py; do not edit by hand. -->", "",
              "A scenario is a YAML mapping that describes one LAENet instance: the area, the UAV, the channel, "
              "the VLM, the objective and the users. Commands take a path or the name of a built-in scenario "
-             "(`dist-i`, `dist-ii`, `multi-batch`, `random`; their files are in `scenarios/`). Every field "
+             "(`dist-i`, `dist-ii`, `multi-batch`, `random`, and the fleets `fleet-2`, `fleet-random`; their files are "
+             "in `scenarios/`). Every field "
              "below has a default except the users' positions; a mistake ends with exit status 2 and one line "
              "naming the file, the field and the reason. Units are SI unless the table says otherwise "
              "(positions in metres, powers in watts, bandwidths in hertz, times in seconds).", "",
