@@ -17,6 +17,7 @@ _MIX2 = -7723592293110705685  # 0x94D049BB133111EB
 _STREAM = 0x632BE59BD9B4E019
 
 FADING, FADING_AUX, LAYOUT, RESOURCES, ACTIONS = 1, 2, 3, 4, 5
+ASSOCIATION = 6  # the k-means seeding of a fleet's association (laenet.association)
 
 
 def _shift_right(x: torch.Tensor, bits: int) -> torch.Tensor:

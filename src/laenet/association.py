@@ -1,0 +1,124 @@
+"""Which UAV of a fleet serves each user (docs/model.md#fleet-k-uavs-beyond-the-paper), batched over episodes.
+
+Every user is served by one UAV for the whole session, fixed at session start together with ``(r, P)``:
+
+- ``kmeans``: demand-weighted k-means of the users' horizontal positions (weights ``D_n``, the payload in
+  bits) into K clusters, each cluster matched to one UAV so that the total horizontal distance from the UAVs'
+  starts to their clusters' centroids is least (:func:`scipy.optimize.linear_sum_assignment`).  The seeding
+  (weighted k-means++, several restarts, the one of least weighted inertia kept) draws from
+  :mod:`laenet.streams`, so the result is a pure function of the episode seed.
+- ``nearest``: the UAV whose start is nearest (3-D) to the user.
+- a list of UAV indices, one per user.
+
+Arrays carry a leading episode dimension k: user positions ``(k, N, 3)``, weights ``(k, N)``, starts
+``(k, K, 3)``; the result is ``(k, N)`` int64.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.optimize
+import torch
+
+from laenet import streams
+
+RESTARTS = 4  # k-means++ seedings per episode
+MAX_ITERATIONS = 100  # Lloyd iterations per seeding (stops earlier when no label changes)
+
+
+def _draw(probability: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Index drawn from each row of ``probability`` (k, N), unnormalised, by uniforms ``u`` (k,)."""
+    cumulative = np.cumsum(probability, axis=-1)
+    return np.minimum((cumulative < (u * cumulative[:, -1])[:, None]).sum(axis=-1), probability.shape[-1] - 1)
+
+
+def _seeding(points: np.ndarray, weights: np.ndarray, num_clusters: int, u: np.ndarray) -> np.ndarray:
+    """Weighted k-means++ centres ``(k, K, 2)``: the first drawn by weight, each next one by weight times the
+    squared distance to the nearest centre so far (by weight alone when every point is a centre already)."""
+    rows = np.arange(points.shape[0])
+    centres = np.empty((points.shape[0], num_clusters, 2))
+    centres[:, 0] = points[rows, _draw(weights, u[:, 0])]
+    nearest = ((points - centres[:, :1]) ** 2).sum(axis=-1)
+    for c in range(1, num_clusters):
+        score = weights * nearest
+        score = np.where((score.sum(axis=-1) > 0)[:, None], score, weights)
+        centres[:, c] = points[rows, _draw(score, u[:, c])]
+        nearest = np.minimum(nearest, ((points - centres[:, c:c + 1]) ** 2).sum(axis=-1))
+    return centres
+
+
+def _lloyd(points: np.ndarray, weights: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted Lloyd iterations from ``centres``: (centres, labels, weighted inertia); a cluster that loses
+    every point keeps its centre."""
+    num_clusters = centres.shape[1]
+    labels = np.full(points.shape[:2], -1)
+    for _ in range(MAX_ITERATIONS):
+        sq = ((points[:, :, None, :] - centres[:, None, :, :]) ** 2).sum(axis=-1)  # (k, N, K)
+        new_labels = sq.argmin(axis=-1)
+        if np.array_equal(new_labels, labels):
+            break
+        labels = new_labels
+        member = (labels[..., None] == np.arange(num_clusters)) * weights[..., None]  # (k, N, K)
+        mass = member.sum(axis=1)  # (k, K)
+        sums = np.einsum("knc,knd->kcd", member, points)
+        centres = np.where(mass[..., None] > 0, sums / np.maximum(mass, 1e-300)[..., None], centres)
+    sq = ((points[:, :, None, :] - centres[:, None, :, :]) ** 2).sum(axis=-1)
+    labels = sq.argmin(axis=-1)
+    inertia = (weights * np.take_along_axis(sq, labels[..., None], axis=-1)[..., 0]).sum(axis=-1)
+    return centres, labels, inertia
+
+
+def weighted_kmeans(points: np.ndarray, weights: np.ndarray, num_clusters: int, seeds: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Demand-weighted k-means of ``points`` ``(k, N, 2)`` with ``weights`` ``(k, N)`` into ``num_clusters``
+    clusters: centroids ``(k, K, 2)`` (weighted means of their points) and labels ``(k, N)``; the best of
+    :data:`RESTARTS` k-means++ seedings drawn from episode ``seeds`` ``(k,)``."""
+    points, weights = np.asarray(points, dtype=np.float64), np.asarray(weights, dtype=np.float64)
+    index = torch.arange(RESTARTS * num_clusters).reshape(1, RESTARTS, num_clusters)
+    u = streams.uniform(torch.as_tensor(np.asarray(seeds, dtype=np.int64))[:, None, None], streams.ASSOCIATION,
+                        index).numpy()
+    best: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    for r in range(RESTARTS):
+        centres, labels, inertia = _lloyd(points, weights, _seeding(points, weights, num_clusters, u[:, r]))
+        if best is None:
+            best = (centres, labels, inertia)
+        else:
+            better = inertia < best[2] * (1.0 - 1e-12)
+            best = (np.where(better[:, None, None], centres, best[0]), np.where(better[:, None], labels, best[1]),
+                    np.where(better, inertia, best[2]))
+    assert best is not None
+    return best[0], best[1]
+
+
+def match_clusters(centroids: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """The UAV of each cluster ``(k, K)``: the one-to-one matching of least total horizontal distance from the
+    UAV starts ``(k, K, 3)`` to the centroids ``(k, K, 2)``."""
+    cost = np.linalg.norm(centroids[:, :, None, :] - starts[:, None, :, :2], axis=-1)  # (k, cluster, UAV)
+    uav_of = np.empty(cost.shape[:2], dtype=np.int64)
+    for i in range(cost.shape[0]):
+        rows, cols = scipy.optimize.linear_sum_assignment(cost[i])
+        uav_of[i, rows] = cols
+    return uav_of
+
+
+def nearest_uav(positions: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """The UAV whose start is nearest (3-D) to each user ``(k, N)`` (the lower index on a tie)."""
+    return np.linalg.norm(positions[:, :, None, :] - starts[:, None, :, :], axis=-1).argmin(axis=-1)
+
+
+def associate(method: str | tuple[int, ...], positions: np.ndarray, weights: np.ndarray, starts: np.ndarray,
+              seeds: np.ndarray) -> np.ndarray:
+    """The serving UAV of every user ``(k, N)`` int64 for ``method`` (``kmeans``, ``nearest`` or a list)."""
+    k, n = positions.shape[:2]
+    num_uavs = starts.shape[1]
+    if num_uavs == 1:
+        return np.zeros((k, n), dtype=np.int64)
+    if isinstance(method, tuple | list):
+        return np.broadcast_to(np.asarray(method, dtype=np.int64), (k, n)).copy()
+    if method == "nearest":
+        return nearest_uav(positions, starts)
+    if method != "kmeans":
+        raise ValueError(f"unknown association '{method}'")
+    centroids, labels = weighted_kmeans(positions[..., :2], weights, num_uavs, seeds)
+    uav_of = match_clusters(centroids, starts)
+    return np.take_along_axis(uav_of, labels, axis=-1)
