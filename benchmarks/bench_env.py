@@ -3,7 +3,9 @@
 Prints one JSON object.  Every configuration plays random actions in [-1, 1]^3 with the ``bottleneck``
 reward on CPU, one torch thread, and is timed for several short rounds; each reports its best and median
 round by process time (CPU seconds of this process: steadier when other jobs share the cores) and its best
-round by wall-clock time.
+round by wall-clock time.  The fleet rows play ``fleet-random`` (random layouts, re-associated every episode)
+with N = 32 users and K = 4 UAVs next to its first UAV alone (K = 1, the same users): env steps/s and
+UAV-steps/s (env steps times K).
 
     python benchmarks/bench_env.py [--scenario dist-i] [--seconds 0.4] [--rounds 9]
 """
@@ -25,10 +27,12 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from laenet.env.core import BatchedUAVEnv
 from laenet.env.gym_env import UAVInferenceEnv
 from laenet.rewards import load_reward
-from laenet.scenario import load_scenario
+from laenet.scenario import Scenario, load_scenario
 
 CORE_SIZES = (1, 64, 1024, 4096)
 SYNC_SIZE = 64
+FLEET_SIZES = (1024, 4096)
+FLEET_USERS = 32
 ACTION_BANK = 64  # distinct random action batches cycled through
 
 
@@ -63,6 +67,22 @@ def bench_core(scenario_name: str, num_envs: int, seconds: float, rounds: int,
         return timed(lambda i: env.step(actions[i % ACTION_BANK]), num_envs, seconds, rounds)
 
 
+def fleet_scenario(num_uavs: int) -> Scenario:
+    """``fleet-random`` with :data:`FLEET_USERS` users and its first ``num_uavs`` UAVs."""
+    data = load_scenario("fleet-random").model_dump()
+    data["num_users"], data["uavs"] = FLEET_USERS, data["uavs"][:num_uavs]
+    return Scenario.model_validate(data)
+
+
+def bench_fleet(num_uavs: int, num_envs: int, seconds: float, rounds: int) -> dict[str, float]:
+    env = BatchedUAVEnv(fleet_scenario(num_uavs), num_envs, reward_fn=load_reward("bottleneck"))
+    gen = torch.Generator().manual_seed(0)
+    actions = 2.0 * torch.rand(ACTION_BANK, num_envs, num_uavs, 3, generator=gen, dtype=torch.float64) - 1.0
+    with torch.no_grad():
+        result = timed(lambda i: env.step(actions[i % ACTION_BANK]), num_envs, seconds, rounds)
+    return {**result, "uav_steps_per_s_cpu": result["steps_per_s_cpu"] * num_uavs}
+
+
 def bench_sync(scenario_name: str, num_envs: int, seconds: float, rounds: int) -> dict[str, float]:
     scenario = load_scenario(scenario_name)
     envs = SyncVectorEnv([lambda: UAVInferenceEnv(scenario) for _ in range(num_envs)],
@@ -82,6 +102,8 @@ def main() -> None:
     core = {str(e): bench_core(args.scenario, e, args.seconds, args.rounds) for e in CORE_SIZES}
     core32 = {str(e): bench_core(args.scenario, e, args.seconds, args.rounds, torch.float32) for e in (1024, 4096)}
     sync = bench_sync(args.scenario, SYNC_SIZE, args.seconds, args.rounds)
+    fleet = {f"K{k}_N{FLEET_USERS}_E{e}": bench_fleet(k, e, args.seconds, args.rounds)
+             for e in FLEET_SIZES for k in (1, 4)}
     ratios = {f"core_E{e}_over_sync_E{SYNC_SIZE}": round(core[str(e)]["steps_per_s_cpu"] / sync["steps_per_s_cpu"], 1)
               for e in CORE_SIZES}  # best rounds by process time
     ratios32 = {f"core_float32_E{e}_over_sync_E{SYNC_SIZE}":
@@ -97,6 +119,7 @@ def main() -> None:
         f"sync_vector_env_E{SYNC_SIZE}": sync,
         "ratios_by_cpu_time": ratios,
         "ratios_float32_by_cpu_time": ratios32,
+        "fleet_random_float64": fleet,
         "targets": {"core_E1024_over_sync_E64_at_least_100": ratios[f"core_E1024_over_sync_E{SYNC_SIZE}"] >= 100,
                     "core_E1024_at_least_1e6_steps_per_s": core["1024"]["steps_per_s_cpu"] >= 1e6,
                     "core_float32_E1024_at_least_1e6_steps_per_s": core32["1024"]["steps_per_s_cpu"] >= 1e6,

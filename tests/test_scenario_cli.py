@@ -130,6 +130,7 @@ BAD_INPUTS: dict[str, tuple[Any, dict[str, str], list[str]]] = {
                                  "association": [0] * 16}, {}, ["association", "fixed layout"]),
     "association-unknown": (fleet(association="kmean"), {}, ["association", "did you mean 'kmeans'"]),
     "min-separation-negative": (fleet(min_separation_m=-1), {}, ["min_separation_m", "greater than or equal to 0"]),
+    "separation-penalty-negative": (fleet(separation_penalty=-2), {}, ["separation_penalty", "greater than or equal"]),
 }
 
 

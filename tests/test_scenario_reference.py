@@ -54,6 +54,6 @@ def test_the_worked_example_is_complete_and_loads() -> None:
     scenario = load_scenario(EXAMPLE)
     data = yaml.safe_load(EXAMPLE.read_text())
     top = set(Scenario.model_fields) - {"batches", "layout", "num_users", "high_demand_fraction", "user_defaults",
-                                        "uavs", "min_separation_m", "association"}
+                                        "uavs", "min_separation_m", "separation_penalty", "association"}
     assert top <= set(data), "the example spells out every field of a fixed single-UAV layout"
     assert scenario.name == "urban-block" and len(scenario.users or ()) == 6

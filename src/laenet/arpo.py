@@ -51,6 +51,8 @@ class ResourceProblem:
     @classmethod
     def at_pose(cls, users: UserArrays, profile: VLMProfile, output_tokens: float, channel: ChannelParams,
                 pose: np.ndarray) -> ResourceProblem:
+        """P1 with the gains at ``pose`` ``(3,)``, or at one pose per user ``(N, 3)`` (a fleet's serving UAVs)."""
+        pose = np.asarray(pose, dtype=np.float64)
         return cls(
             payload_bits=profile.payload_bits(users.queries),
             processing_s=profile.processing_time(output_tokens),
@@ -58,7 +60,7 @@ class ResourceProblem:
             bandwidth_hz=users.bandwidth_hz,
             max_power_w=users.max_power_w,
             downlink_s=users.downlink_s,
-            gain=gain_at(np.asarray(pose, dtype=np.float64)[None, :], users.position, channel),
+            gain=gain_at(pose[None, :] if pose.ndim == 1 else pose, users.position, channel),
             sigma2=channel.sigma2,
             profile=profile,
         )
@@ -66,7 +68,10 @@ class ResourceProblem:
     @classmethod
     def from_scenario(cls, scenario: Scenario, users: tuple | None = None,
                       pose: np.ndarray | None = None) -> ResourceProblem:
-        """P1 for a scenario's users (the first user set unless given) at the UAV start pose."""
+        """P1 for a scenario's users (the first user set unless given) at the UAV start pose, or at ``pose``; a
+        fleet needs ``pose`` ``(N, 3)``, each user's serving UAV start (:func:`laenet.association.serving_starts`)."""
+        if pose is None and scenario.num_uavs > 1:
+            raise ValueError(f"{scenario.name}: a fleet's resource problem needs every user's serving UAV pose")
         chosen = users if users is not None else scenario.fixed_user_sets[0]
         return cls.at_pose(users_to_arrays(chosen), scenario.profile(), scenario.vlm.output_tokens,
                            ChannelParams.from_config(scenario.channel),

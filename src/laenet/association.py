@@ -21,6 +21,8 @@ import scipy.optimize
 import torch
 
 from laenet import streams
+from laenet.scenario import Scenario, User, users_to_arrays
+from laenet.vlm import VLMProfile
 
 RESTARTS = 4  # k-means++ seedings per episode
 MAX_ITERATIONS = 100  # Lloyd iterations per seeding (stops earlier when no label changes)
@@ -38,13 +40,20 @@ def _seeding(points: np.ndarray, weights: np.ndarray, num_clusters: int, u: np.n
     rows = np.arange(points.shape[0])
     centres = np.empty((points.shape[0], num_clusters, 2))
     centres[:, 0] = points[rows, _draw(weights, u[:, 0])]
-    nearest = ((points - centres[:, :1]) ** 2).sum(axis=-1)
+    nearest = _squared_distances(points, centres[:, :1])[..., 0]
     for c in range(1, num_clusters):
         score = weights * nearest
         score = np.where((score.sum(axis=-1) > 0)[:, None], score, weights)
         centres[:, c] = points[rows, _draw(score, u[:, c])]
-        nearest = np.minimum(nearest, ((points - centres[:, c:c + 1]) ** 2).sum(axis=-1))
+        nearest = np.minimum(nearest, _squared_distances(points, centres[:, c:c + 1])[..., 0])
     return centres
+
+
+def _squared_distances(points: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """``|w_n - c_j|^2`` ``(k, N, K)`` of points ``(k, N, 2)`` and centres ``(k, K, 2)``, coordinate by coordinate."""
+    dx = points[:, :, None, 0] - centres[:, None, :, 0]
+    dy = points[:, :, None, 1] - centres[:, None, :, 1]
+    return dx * dx + dy * dy
 
 
 def _lloyd(points: np.ndarray, weights: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -53,16 +62,15 @@ def _lloyd(points: np.ndarray, weights: np.ndarray, centres: np.ndarray) -> tupl
     num_clusters = centres.shape[1]
     labels = np.full(points.shape[:2], -1)
     for _ in range(MAX_ITERATIONS):
-        sq = ((points[:, :, None, :] - centres[:, None, :, :]) ** 2).sum(axis=-1)  # (k, N, K)
-        new_labels = sq.argmin(axis=-1)
+        new_labels = _squared_distances(points, centres).argmin(axis=-1)
         if np.array_equal(new_labels, labels):
             break
         labels = new_labels
         member = (labels[..., None] == np.arange(num_clusters)) * weights[..., None]  # (k, N, K)
         mass = member.sum(axis=1)  # (k, K)
-        sums = np.einsum("knc,knd->kcd", member, points)
+        sums = np.matmul(member.transpose(0, 2, 1), points)  # (k, K, 2)
         centres = np.where(mass[..., None] > 0, sums / np.maximum(mass, 1e-300)[..., None], centres)
-    sq = ((points[:, :, None, :] - centres[:, None, :, :]) ** 2).sum(axis=-1)
+    sq = _squared_distances(points, centres)
     labels = sq.argmin(axis=-1)
     inertia = (weights * np.take_along_axis(sq, labels[..., None], axis=-1)[..., 0]).sum(axis=-1)
     return centres, labels, inertia
@@ -74,20 +82,20 @@ def weighted_kmeans(points: np.ndarray, weights: np.ndarray, num_clusters: int, 
     clusters: centroids ``(k, K, 2)`` (weighted means of their points) and labels ``(k, N)``; the best of
     :data:`RESTARTS` k-means++ seedings drawn from episode ``seeds`` ``(k,)``."""
     points, weights = np.asarray(points, dtype=np.float64), np.asarray(weights, dtype=np.float64)
+    k, n = weights.shape
     index = torch.arange(RESTARTS * num_clusters).reshape(1, RESTARTS, num_clusters)
     u = streams.uniform(torch.as_tensor(np.asarray(seeds, dtype=np.int64))[:, None, None], streams.ASSOCIATION,
                         index).numpy()
-    best: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-    for r in range(RESTARTS):
-        centres, labels, inertia = _lloyd(points, weights, _seeding(points, weights, num_clusters, u[:, r]))
-        if best is None:
-            best = (centres, labels, inertia)
-        else:
-            better = inertia < best[2] * (1.0 - 1e-12)
-            best = (np.where(better[:, None, None], centres, best[0]), np.where(better[:, None], labels, best[1]),
-                    np.where(better, inertia, best[2]))
-    assert best is not None
-    return best[0], best[1]
+    # every seeding of every episode in one batch of k * RESTARTS rows, episode-major
+    rep_points, rep_weights = np.repeat(points, RESTARTS, axis=0), np.repeat(weights, RESTARTS, axis=0)
+    seeded = _seeding(rep_points, rep_weights, num_clusters, u.reshape(k * RESTARTS, num_clusters))
+    centres, labels, inertia = _lloyd(rep_points, rep_weights, seeded)
+    inertia = inertia.reshape(k, RESTARTS)
+    best = np.zeros(k, dtype=np.int64)  # the first seeding of least inertia (relative ties kept by the earlier)
+    for r in range(1, RESTARTS):
+        best = np.where(inertia[:, r] < inertia[np.arange(k), best] * (1.0 - 1e-12), r, best)
+    rows = np.arange(k) * RESTARTS + best
+    return centres[rows], labels[rows]
 
 
 def match_clusters(centroids: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -122,3 +130,24 @@ def associate(method: str | tuple[int, ...], positions: np.ndarray, weights: np.
     centroids, labels = weighted_kmeans(positions[..., :2], weights, num_uavs, seeds)
     uav_of = match_clusters(centroids, starts)
     return np.take_along_axis(uav_of, labels, axis=-1)
+
+
+def session_association(scenario: Scenario, profile: VLMProfile, queries: np.ndarray, min_accuracy: np.ndarray,
+                        positions: np.ndarray, starts: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """The scenario's association for k sessions (user fields ``(k, N)``, fleet starts ``(k, K, 3)``): users
+    weighed by their payload ``D_n`` at ARPO's resolution (the smallest meeting ``A_min``), k-means keyed by
+    the episode seed for random layouts and by 0 for fixed ones (a fixed layout has one association)."""
+    payload = 8.0 * queries[..., None] * profile.payload_bytes
+    feasible = profile.accuracy >= min_accuracy[..., None] - 1e-12
+    demand = np.take_along_axis(payload, feasible.argmax(axis=-1)[..., None], axis=-1)[..., 0]
+    layout_seeds = seeds if scenario.layout == "random" else np.zeros_like(seeds)
+    return associate(scenario.association, positions, demand, starts, layout_seeds)
+
+
+def serving_starts(scenario: Scenario, users: tuple[User, ...] | list[User], seed: int = 0) -> np.ndarray:
+    """The start pose of every user's serving UAV ``(N, 3)`` in the session of episode ``seed`` (ARPO's pose)."""
+    arrays = users_to_arrays(users)
+    starts = np.asarray([uav.start for uav in scenario.fleet], dtype=np.float64)
+    serving = session_association(scenario, scenario.profile(), arrays.queries[None], arrays.min_accuracy[None],
+                                  arrays.position[None], starts[None], np.array([seed]))[0]
+    return starts[serving]

@@ -3,7 +3,8 @@ random numbers.
 
 Episode i uses seed ``base_seed + i`` for every method, so fading (and, for ``layout: random``, the users)
 are identical across methods.  For ``batches:`` scenarios one run serves every batch in turn from the last
-position; each batch counts as one sample of the latency.
+position; each batch counts as one sample of the latency.  Fleets (docs/model.md#fleet-k-uavs-beyond-the-paper)
+add the separation violations and per-UAV statistics.
 """
 
 from __future__ import annotations
@@ -38,8 +39,12 @@ class EvaluationResult:
     uplink_s: np.ndarray  # (samples, N)
     total_s: np.ndarray  # (samples, N)
     batch_index: np.ndarray
-    trajectory: np.ndarray  # (slots + 1, 3) of run 0, all batches concatenated
+    trajectory: np.ndarray  # (slots + 1, 3) of run 0 ((slots + 1, K, 3) for a fleet), all batches concatenated
     users: np.ndarray  # (batches, N, 3) users of run 0
+    separation_violations: np.ndarray  # (samples,) pairs of UAVs closer than min_separation_m, over all slots
+    uav_latency_s: np.ndarray  # (samples, K) max T_total over each UAV's users (0 for a UAV serving nobody)
+    uav_users: np.ndarray  # (samples, K) users served by each UAV
+    uav_distance_m: np.ndarray  # (samples, K) 3-D distance each UAV flew
 
     @property
     def latency_mean_s(self) -> float:
@@ -61,6 +66,12 @@ class EvaluationResult:
             "objective_mean": float(self.objective.mean()),
             "sum_power_w": float(self.sum_power_w.mean()),
             "unfinished": int(self.unfinished.sum()),
+            "num_uavs": int(self.uav_users.shape[1]),
+            "separation_violations": int(self.separation_violations.sum()),
+            "per_uav": [{"uav": k, "latency_mean_s": float(self.uav_latency_s[:, k].mean()),
+                         "users_mean": float(self.uav_users[:, k].mean()),
+                         "distance_mean_m": float(self.uav_distance_m[:, k].mean())}
+                        for k in range(self.uav_users.shape[1])],
             "trajectory": self.trajectory.tolist(),
         }
 
@@ -104,12 +115,16 @@ def _collect(ep: Any, collected: list[list[Any]], num_batches: int) -> int:
     added = 0
     for row, env_index in enumerate(ep.env_index.tolist()):
         if len(collected[env_index]) < num_batches:
+            path = ep.trajectory[row].cpu().numpy()
+            flown = np.linalg.norm(np.diff(path, axis=0), axis=-1).sum(axis=0)
             collected[env_index].append({
                 "latency": float(ep.latency_s[row]), "objective": float(ep.objective[row]),
                 "sum_power": float(ep.sum_power_w[row]), "unfinished": int(ep.unfinished[row]),
                 "uplink": ep.uplink_s[row].cpu().numpy(), "total": ep.total_s[row].cpu().numpy(),
                 "batch": int(ep.batch_index[row]), "users": ep.users[row].cpu().numpy(),
-                "trajectory": ep.trajectory[row].cpu().numpy(),
+                "trajectory": path, "violations": int(ep.separation_violations[row]),
+                "uav_latency": ep.uav_latency_s[row].cpu().numpy(), "uav_users": ep.uav_users[row].cpu().numpy(),
+                "uav_distance": np.atleast_1d(flown),
             })
             added += 1
     return added
@@ -129,4 +144,7 @@ def _result(scenario: Scenario, policy: Policy, episodes: int, seed: int,
         uplink_s=np.stack([r["uplink"] for r in rows]), total_s=np.stack([r["total"] for r in rows]),
         batch_index=np.array([r["batch"] for r in rows]),
         trajectory=trajectory, users=np.stack([r["users"] for r in first]),
+        separation_violations=np.array([r["violations"] for r in rows]),
+        uav_latency_s=np.stack([r["uav_latency"] for r in rows]), uav_users=np.stack([r["uav_users"] for r in rows]),
+        uav_distance_m=np.stack([r["uav_distance"] for r in rows]),
     )

@@ -2,7 +2,8 @@
 learned ones.
 
 A policy declares how ``(r, P)`` are fixed per episode (``resources``: ``"arpo"`` or ``"random"``) and maps
-the batched observation (plus read access to the environment's state) to actions ``(E, 3)`` in [-1, 1].
+the batched observation (plus read access to the environment's state) to actions ``(E, 3)`` in [-1, 1], for a
+fleet of K UAVs ``(E, K, 3)`` (docs/model.md#fleet-k-uavs-beyond-the-paper); the built-ins work for any K.
 Learned policies (PPO, LLaRA) and the offline planner implement the same :class:`Policy` protocol, so the
 evaluator treats every method alike.
 """
@@ -26,23 +27,31 @@ class Policy(Protocol):
     resources: ResourceMode
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
-        """Actions ``(E, 3)`` in [-1, 1] for the current slot of every episode."""
+        """Actions ``(E, 3)`` (a fleet: ``(E, K, 3)``) in [-1, 1] for the current slot of every episode."""
         ...
 
 
-class RandomPolicy:
-    """RP: random ``(r, P)`` per episode and an action uniform in ``[-1, 1]^3`` every slot.
+def single_or_fleet(actions: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
+    """Joint actions ``(E, K, 3)`` as the policy contract gives them: ``(E, 3)`` for one UAV."""
+    return actions[:, 0] if env.num_uavs == 1 else actions
 
-    Actions come from the counter-based streams keyed by the episode seed and slot, so RP is reproducible
-    and shares common random numbers with the environment's fading.
+
+class RandomPolicy:
+    """RP: random ``(r, P)`` per episode and an action uniform in ``[-1, 1]^3`` every slot, for each UAV.
+
+    Actions come from the counter-based streams keyed by the episode seed and (slot, UAV, axis), so RP is
+    reproducible and shares common random numbers with the environment's fading.
     """
 
     name = "rp"
     resources: ResourceMode = "random"
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
-        index = env.t[:, None] * 3 + torch.arange(3, device=env.device)
-        return 2.0 * streams.uniform(env.seed[:, None], streams.ACTIONS, index, env.dtype) - 1.0
+        k = env.num_uavs
+        uav = torch.arange(k, device=env.device)[:, None]
+        index = (env.t[:, None, None] * k + uav) * 3 + torch.arange(3, device=env.device)
+        return single_or_fleet(2.0 * streams.uniform(env.seed[:, None, None], streams.ACTIONS, index, env.dtype) - 1.0,
+                               env)
 
 
 class RandomWalkPolicy(RandomPolicy):
@@ -71,12 +80,13 @@ class HoverPolicy:
         return hover_path(self.scenario, users, start)
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
-        return torch.zeros(env.num_envs, 3, dtype=env.dtype, device=env.device)
+        return single_or_fleet(torch.zeros(env.num_envs, env.num_uavs, 3, dtype=env.dtype, device=env.device), env)
 
 
 class GeometricHeuristicPolicy(HoverPolicy):
     """ARPO-GH: full speed toward the users' horizontal centroid (the last move stops on it), descending
-    at full vertical speed to ``h_min``, then hovering."""
+    at full vertical speed to ``h_min``, then hovering.  In a fleet each UAV flies so to the centroid of its own
+    users; a UAV that serves nobody hovers."""
 
     name = "gh"
     resources: ResourceMode = "arpo"
@@ -87,13 +97,24 @@ class GeometricHeuristicPolicy(HoverPolicy):
         return gh_path(self.scenario, users, start)
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
-        centroid = env.users[..., :2].mean(dim=1)
-        offset = centroid - env.pos[:, :2]
-        a_xy = offset / env.scenario.slot_s / env.scenario.uav.max_speed_xy
-        a_xy = a_xy / a_xy.norm(dim=1, keepdim=True).clamp_min(1.0)
-        h_min = env.scenario.uav.altitude[0]
-        a_z = ((h_min - env.pos[:, 2]) / (env.scenario.slot_s * env.scenario.uav.max_speed_z)).clamp(-1.0, 1.0)
-        return torch.cat([a_xy, a_z[:, None]], dim=1)
+        k, fleet, slot_s = env.num_uavs, env.fleet_pos, env.scenario.slot_s
+        if k == 1:
+            centroid, served = env.users[..., :2].mean(dim=1)[:, None], None
+        else:
+            member = (env.serving[..., None] == torch.arange(k, device=env.device)).to(env.dtype)  # (E, N, K)
+            count = member.sum(dim=1)
+            centroid = torch.einsum("enk,end->ekd", member, env.users[..., :2]) / count.clamp_min(1.0)[..., None]
+            served = count > 0
+        speed_xy, speed_z, h_min = (torch.tensor([[getattr(uav, name) if name != "altitude" else uav.altitude[0]]
+                                                  for uav in env.fleet], dtype=env.dtype, device=env.device)
+                                    for name in ("max_speed_xy", "max_speed_z", "altitude"))
+        a_xy = (centroid - fleet[..., :2]) / slot_s / speed_xy
+        a_xy = a_xy / a_xy.norm(dim=-1, keepdim=True).clamp_min(1.0)
+        a_z = ((h_min - fleet[..., 2:]) / (slot_s * speed_z)).clamp(-1.0, 1.0)
+        action = torch.cat([a_xy, a_z], dim=-1)
+        if served is not None:
+            action = torch.where(served[..., None], action, 0.0)
+        return single_or_fleet(action, env)
 
 
 BUILTIN_POLICIES = {"rp": RandomPolicy, "rp-arpo": RandomWalkPolicy, "gh": GeometricHeuristicPolicy,

@@ -24,11 +24,17 @@ RewardOutput = torch.Tensor | tuple[torch.Tensor, Components]
 RewardFn = Callable[["RewardContext"], RewardOutput]
 
 MBIT = 1.0e6
+NO_TENSOR = torch.empty(0)  # default of the fleet fields; replaced by their single-UAV values on construction
 
 
 @dataclass(frozen=True)
 class RewardContext:
-    """One slot of E parallel episodes with N users, torch tensors with a leading env dimension, SI units."""
+    """One slot of E parallel episodes with N users, torch tensors with a leading env dimension, SI units.
+
+    A fleet of K > 1 UAVs (docs/model.md#fleet-k-uavs-beyond-the-paper) gives ``uav_before`` / ``uav_after``
+    a UAV axis, ``(E, K, 3)``; ``fleet_before`` / ``fleet_after`` are ``(E, K, 3)`` for every K.  The user
+    fields stay per user, ``dist_*`` to the serving UAV.
+    """
 
     backlog_before: torch.Tensor  # (E, N) bits still to upload at the start of the slot, d_n[t]
     backlog_after: torch.Tensor  # (E, N) bits still to upload at the end of the slot, d_n[t+1]
@@ -46,12 +52,42 @@ class RewardContext:
     horizon_slots: int
     max_speed_xy: float
     max_speed_z: float
+    num_uavs: int = 1  # K, UAVs in the fleet; uav_before / uav_after are (E, 3) for K = 1, (E, K, 3) for K > 1
+    min_separation_m: float = 10.0  # least allowed 3-D distance between two UAVs, m
+    separation_penalty: float = 1.0  # what the built-in rewards subtract per separation violation
+    serving: torch.Tensor = NO_TENSOR  # (E, N) long, index of the UAV serving each user (all 0 for K = 1)
+    uav_gap: torch.Tensor = NO_TENSOR  # (E, K, K) 3-D distance between every two UAVs at the end of the slot, m
+    separation_violations: torch.Tensor = NO_TENSOR  # (E,) pairs of UAVs closer than min_separation_m after the move
+
+    def __post_init__(self) -> None:
+        e, n = self.backlog_after.shape
+        device = self.backlog_after.device
+        if self.serving is NO_TENSOR:
+            object.__setattr__(self, "serving", torch.zeros(e, n, dtype=torch.int64, device=device))
+        if self.uav_gap is NO_TENSOR:
+            object.__setattr__(self, "uav_gap", torch.zeros(e, 1, 1, dtype=self.backlog_after.dtype, device=device))
+        if self.separation_violations is NO_TENSOR:
+            object.__setattr__(self, "separation_violations", torch.zeros(e, dtype=torch.int64, device=device))
+
+    @property
+    def fleet_before(self) -> torch.Tensor:
+        """(E, K, 3) positions of every UAV at the start of the slot, for every K."""
+        return self.uav_before if self.uav_before.ndim == 3 else self.uav_before[:, None, :]
+
+    @property
+    def fleet_after(self) -> torch.Tensor:
+        """(E, K, 3) positions of every UAV at the end of the slot, for every K."""
+        return self.uav_after if self.uav_after.ndim == 3 else self.uav_after[:, None, :]
 
 
 def bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
-    """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (docs/model.md#rewards-v-c-eq-35)."""
+    """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (docs/model.md#rewards-v-c-eq-35); a fleet
+    subtracts ``ctx.separation_penalty`` per separation violation (docs/model.md#fleet-k-uavs-beyond-the-paper)."""
     backlog = -ctx.backlog_after.max(dim=-1).values / MBIT
-    return backlog, {"max_backlog": backlog}
+    if ctx.num_uavs == 1:
+        return backlog, {"max_backlog": backlog}
+    separation = -ctx.separation_penalty * ctx.separation_violations.to(backlog.dtype)
+    return backlog + separation, {"max_backlog": backlog, "separation": separation}
 
 
 def value_at_risk(values: torch.Tensor, q: float) -> torch.Tensor:
@@ -66,13 +102,18 @@ def risk_aware_reward(ctx: RewardContext, q: float = 0.75, mu: float = 0.5, gamm
     """Eq. 35, the paper's LLM-designed reward.
 
     ``-VaR_q(d[t+1]) + mu * sum_n min(d_n[t], alpha R_n[t]) + gamma_d * Delta dist[t]`` with backlogs in
-    Mbit and ``Delta dist`` the decrease of the 3-D distance to the user with the largest ``d_n[t]`` (m).
+    Mbit and ``Delta dist`` the decrease of the 3-D distance to the user with the largest ``d_n[t]`` (m, to
+    its serving UAV); a fleet subtracts ``ctx.separation_penalty`` per separation violation.
     """
     tail = -value_at_risk(ctx.backlog_after, q) / MBIT
     throughput = mu * ctx.bits_sent.sum(dim=-1) / MBIT
     worst = ctx.backlog_before.argmax(dim=-1, keepdim=True)
     approach = gamma_d * (ctx.dist_before.gather(-1, worst) - ctx.dist_after.gather(-1, worst))[..., 0]
-    return tail + throughput + approach, {"tail_backlog": tail, "throughput": throughput, "approach": approach}
+    components = {"tail_backlog": tail, "throughput": throughput, "approach": approach}
+    if ctx.num_uavs == 1:
+        return tail + throughput + approach, components
+    separation = -ctx.separation_penalty * ctx.separation_violations.to(tail.dtype)
+    return tail + throughput + approach + separation, {**components, "separation": separation}
 
 
 BUILTIN_REWARDS: dict[str, RewardFn] = {"bottleneck": bottleneck_reward, "risk_aware": risk_aware_reward}
@@ -127,18 +168,22 @@ def load_reward(spec: str) -> RewardFn:
     return func
 
 
-def split_reward(output: RewardOutput, num_envs: int, source: str = "reward") -> tuple[torch.Tensor, Components]:
-    """Normalise a reward's output to ``(rewards, components)`` and check shapes and finiteness."""
+def split_reward(output: RewardOutput, num_envs: int, source: str = "reward", num_uavs: int = 1
+                 ) -> tuple[torch.Tensor, Components]:
+    """Normalise a reward's output to ``(rewards, components)`` and check shapes and finiteness: team rewards
+    ``(E,)``, or per UAV ``(E, K)`` for a fleet of K > 1 (components likewise)."""
+    shapes = [(num_envs,)] + ([(num_envs, num_uavs)] if num_uavs > 1 else [])
+    expected = " or ".join(str(shape) for shape in shapes)
     rewards, components = output if isinstance(output, tuple) else (output, {})
     if not isinstance(rewards, torch.Tensor):
-        raise LaenetError(f"{source} returned {type(rewards).__name__}, expected a torch tensor of shape ({num_envs},)")
-    if rewards.shape != (num_envs,):
-        raise LaenetError(f"{source} returned shape {tuple(rewards.shape)}, expected ({num_envs},)")
+        raise LaenetError(f"{source} returned {type(rewards).__name__}, expected a torch tensor of shape {expected}")
+    if tuple(rewards.shape) not in shapes:
+        raise LaenetError(f"{source} returned shape {tuple(rewards.shape)}, expected {expected}")
     if not torch.isfinite(rewards).all():
         raise LaenetError(f"{source} returned NaN or inf")
     if not isinstance(components, dict):
         raise LaenetError(f"{source}: components must be a dict of tensors, got {type(components).__name__}")
     for name, value in components.items():
-        if not isinstance(value, torch.Tensor) or value.shape != (num_envs,):
-            raise LaenetError(f"{source}: component '{name}' must be a tensor of shape ({num_envs},)")
+        if not isinstance(value, torch.Tensor) or tuple(value.shape) not in shapes:
+            raise LaenetError(f"{source}: component '{name}' must be a tensor of shape {expected}")
     return rewards, components

@@ -234,6 +234,10 @@ class Scenario(_Model):
         10.0, ge=0, le=1e5,
         description="least 3-D distance between two UAVs; every pair closer after a slot's move counts one "
                     "separation violation", json_schema_extra={"unit": "m"})
+    separation_penalty: float = Field(
+        1.0, ge=0, le=1e9,
+        description="what the built-in rewards subtract per separation violation (the reward context carries it)",
+        json_schema_extra={"unit": "reward / violation"})
     association: Literal["kmeans", "nearest"] | tuple[int, ...] = Field(
         "kmeans",
         description="which UAV serves each user for the whole session: `kmeans` (demand-weighted k-means, clusters "

@@ -7,11 +7,14 @@ import hashlib
 import json
 import math
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from laenet import __version__, seeds
 from laenet.errors import LaenetError
-from laenet.scenario import Scenario, load_scenario
+from laenet.scenario import Scenario, User, load_scenario
+
+if TYPE_CHECKING:
+    from laenet.arpo import ResourceProblem
 
 
 def emit_json(payload: dict[str, Any], scenario: Scenario | None = None, seed: int | None = None) -> None:
@@ -129,16 +132,29 @@ def scenario_with_overrides(path: str, zeta: float | None = None, bandwidth_hz: 
     return scenario
 
 
+def start_problem(scenario: Scenario, users: tuple[User, ...], seed: int = 0) -> ResourceProblem:
+    """ARPO's problem at the start: the UAV start pose, for a fleet each user's serving UAV start in the session
+    of episode ``seed`` (torch, which the association draws from, is loaded for fleets only)."""
+    from laenet.arpo import ResourceProblem
+
+    pose = None
+    if scenario.num_uavs > 1:
+        from laenet.association import serving_starts
+
+        pose = serving_starts(scenario, users, seed)
+    return ResourceProblem.from_scenario(scenario, users=users, pose=pose)
+
+
 def unservable_users(scenario: Scenario) -> list[tuple[str, float]]:
     """The fixed users whose latency at full power from the UAV start (ARPO's resolutions, no fading) exceeds
     the horizon ``alpha T``, with that latency: ``("user 2", 61.2)`` or ``("batch 1 user 0", ...)``."""
-    from laenet.arpo import ResourceProblem, arpo
+    from laenet.arpo import arpo
 
     horizon_s = scenario.slot_s * scenario.horizon_slots
     sets = scenario.fixed_user_sets
     late = []
     for b, users in enumerate(sets):
-        latency = arpo(ResourceProblem.from_scenario(scenario, users=users), 0.0).latency_s
+        latency = arpo(start_problem(scenario, users), 0.0).latency_s
         prefix = f"batch {b} " if len(sets) > 1 else ""
         late += [(f"{prefix}user {n}", float(t)) for n, t in enumerate(latency) if t > horizon_s]
     return late

@@ -131,9 +131,12 @@ def plot_episode(scenario: object, result: object, path: Path, seed: int) -> Non
     user_sets = scenario.fixed_user_sets or [scenario.episode_users(seed)]
     for users in user_sets:
         draw_layout(ax, users, scenario.area, scenario.uav.start)
-    draw_path(ax, result.trajectory, label=f"{result.policy} (episode 0)", color="k")
-    ax.scatter([result.trajectory[-1, 0]], [result.trajectory[-1, 1]], marker="s", s=30, color="#9467bd",
-               zorder=6, label="end")
+    paths = [result.trajectory] if result.trajectory.ndim == 2 else list(result.trajectory.swapaxes(0, 1))
+    for k, uav_path in enumerate(paths):  # one path per UAV of a fleet
+        label = f"{result.policy} (episode 0)" + (f", UAV {k}" if len(paths) > 1 else "")
+        draw_path(ax, uav_path, label=label, color="k" if len(paths) == 1 else f"C{k}")
+        ax.scatter([uav_path[-1, 0]], [uav_path[-1, 1]], marker="s", s=30, color="#9467bd", zorder=6,
+                   label="end" if k == 0 else None)
     legend_below(ax)
     ax.set_title(f"{scenario.name}: {result.policy}, mean latency {result.latency_mean_s:.2f} ± "
                  f"{result.latency_ci95_s:.2f} s over {result.episodes} episodes\n(path of episode 0: "

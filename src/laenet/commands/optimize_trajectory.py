@@ -60,6 +60,10 @@ def run(args: argparse.Namespace) -> None:
     import numpy as np
 
     from laenet.errors import LaenetError
+
+    if scenario.num_uavs > 1:
+        raise LaenetError(f"{scenario.name}: the offline planner plans one UAV; it is not available for a fleet of "
+                          f"{scenario.num_uavs} yet")
     from laenet.evaluate import confidence_half_width, evaluate_policy
     from laenet.methods import make_policy
     from laenet.offline import (

@@ -11,6 +11,7 @@ from laenet.commands.common import (
     emit_json,
     episode_seed,
     scenario_with_overrides,
+    start_problem,
 )
 
 
@@ -27,8 +28,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def inputs_json(users: Any, scenario: Any) -> dict[str, Any]:
-    """The inputs ARPO solved for: the pose, zeta and every user's fields (the drawn ones for a random layout)."""
-    return {"uav_start": list(scenario.uav.start), "zeta": scenario.objective.zeta,
+    """The inputs ARPO solved for: the pose (a fleet: every UAV's), zeta and every user's fields (the drawn ones
+    for a random layout)."""
+    fleet = {} if scenario.num_uavs == 1 else {"uav_starts": [list(uav.start) for uav in scenario.fleet]}
+    return {"uav_start": list(scenario.uav.start), **fleet, "zeta": scenario.objective.zeta,
             "users": [{"user": n, **u.model_dump(mode="json")} for n, u in enumerate(users)]}
 
 
@@ -51,11 +54,11 @@ def run(args: argparse.Namespace) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from laenet.arpo import ResourceProblem, arpo, exact_solve
+    from laenet.arpo import arpo, exact_solve
 
     user_sets = sc.fixed_user_sets or [sc.episode_users(args.seed)]
     solver = exact_solve if args.exact else arpo
-    results = [solver(ResourceProblem.from_scenario(sc, users=users), sc.objective.zeta) for users in user_sets]
+    results = [solver(start_problem(sc, users, args.seed), sc.objective.zeta) for users in user_sets]
     if args.as_json:
         out = {"scenario": sc.name, "solver": "exact" if args.exact else "arpo", **allocation_json(results[0]),
                "inputs": inputs_json(user_sets[0], sc)}

@@ -225,7 +225,7 @@ def context_fields() -> str:
     """The fields of :class:`RewardContext`, one line each with the comment of its source."""
     lines = []
     for line in inspect.getsource(RewardContext).splitlines():
-        match = re.match(r"\s+(\w+): ([\w.]+)\s*(?:#\s*(.*))?$", line)
+        match = re.match(r"\s+(\w+): ([\w.]+)(?: = [\w.]+)?\s*(?:#\s*(.*))?$", line)
         if match:
             lines.append(f"- ctx.{match[1]}: {match[3] or match[2]}")
     return "\n".join(lines)

@@ -8,6 +8,11 @@ and is truncated at the horizon; finished episodes are reset automatically and r
 counter-based :mod:`laenet.streams`, keyed by each episode's seed, so episode ``i`` is the same whatever E,
 the device or the method (common random numbers).
 
+A fleet of K UAVs (docs/model.md#fleet-k-uavs-beyond-the-paper) is the same environment with a UAV axis:
+joint actions ``(E, K, 3)``, each user served by the UAV :mod:`laenet.association` assigns it, one observation
+per UAV ``(E, K, obs_dim)`` and a global state ``(E, state_dim)`` for a centralised critic.  With K = 1 every
+shape and number is the single-UAV one (observations ``(E, 7N + 1)``, actions ``(E, 3)``).
+
 The channel, latency and reward maths are those of :mod:`laenet.channel`, :mod:`laenet.latency` and
 :mod:`laenet.rewards`; nothing is re-implemented here.
 """
@@ -23,7 +28,9 @@ import torch
 
 from laenet import streams
 from laenet.arpo import arpo_batch
+from laenet.association import session_association
 from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, geometry, rate
+from laenet.errors import LaenetError
 from laenet.fading import episode_fading
 from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
 from laenet.rewards import RewardContext, RewardFn, split_reward
@@ -31,7 +38,8 @@ from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, users_to_ar
 
 ResourceMode = Literal["arpo", "random"]
 # (users (k, N) fields, start (k, 3), seeds (k,), batch (k,)) -> (resolution (k, N), power (k, N)): resources
-# chosen outside the environment, e.g. path-aware ARPO for a path known in advance (docs/model.md)
+# chosen outside the environment, e.g. path-aware ARPO for a path known in advance (docs/model.md); for a fleet
+# of K > 1 the start is (k, K, 3) and the users carry "serving" (k, N), the index of each user's UAV
 Allocator = Callable[[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 FEATURES_PER_USER = 7
 GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/model.md#choices)
@@ -55,7 +63,11 @@ class EpisodeResults:
     power_w: torch.Tensor  # (k, N)
     users: torch.Tensor  # (k, N, 3)
     length: torch.Tensor  # (k,) slots played
-    trajectory: list[torch.Tensor] | None  # k tensors (length + 1, 3) when recording
+    trajectory: list[torch.Tensor] | None  # k tensors (length + 1, 3), for K > 1 (length + 1, K, 3), if recording
+    separation_violations: torch.Tensor  # (k,) pairs of UAVs closer than min_separation_m, summed over slots
+    serving: torch.Tensor  # (k, N) long, the UAV serving each user
+    uav_latency_s: torch.Tensor  # (k, K) max T_total over each UAV's users (0 for a UAV serving nobody)
+    uav_users: torch.Tensor  # (k, K) long, users served by each UAV
 
     def __len__(self) -> int:
         return int(self.env_index.shape[0])
@@ -63,14 +75,16 @@ class EpisodeResults:
 
 @dataclass(frozen=True)
 class StepOutput:
-    obs: torch.Tensor  # (E, obs_dim) float32, after automatic resets
-    reward: torch.Tensor  # (E,)
+    obs: torch.Tensor  # (E, obs_dim) float32 ((E, K, obs_dim) for K > 1), after automatic resets
+    reward: torch.Tensor  # (E,) team rewards, or (E, K) per UAV when the reward gives them
     components: dict[str, torch.Tensor]
     terminated: torch.Tensor  # (E,) bool
     truncated: torch.Tensor  # (E,) bool
-    final_obs: torch.Tensor  # (E, obs_dim): the last observation of episodes that ended (else = obs)
+    final_obs: torch.Tensor  # the last observation of episodes that ended (else = obs)
     ctx: RewardContext
     episodes: EpisodeResults | None
+    state: torch.Tensor  # (E, state_dim) float32 global state after automatic resets (= obs for K = 1)
+    final_state: torch.Tensor  # (E, state_dim): the last global state of episodes that ended (else = state)
 
 
 class BatchedUAVEnv:
@@ -84,6 +98,10 @@ class BatchedUAVEnv:
     A step never writes into a tensor that its :class:`RewardContext` or outputs refer to: the state of
     the new slot is made of new tensors, and automatic resets replace rows with ``index_copy``.  ``dtype``
     ``torch.float32`` is faster and about 1e-6 accurate; the default float64 is the reference.
+
+    A fleet (``num_uavs`` K > 1) takes actions ``(E, K, 3)``, observes ``(E, K, obs_dim)`` and keeps the global
+    state ``global_state`` ``(E, state_dim)``; ``fleet_pos`` is ``(E, K, 3)`` for every K, ``pos`` is ``(E, 3)``
+    for K = 1 and ``(E, K, 3)`` otherwise (docs/model.md#fleet-k-uavs-beyond-the-paper).
     """
 
     def __init__(self, scenario: Scenario, num_envs: int, *, seed: int = 0, device: str | torch.device = "cpu",
@@ -92,6 +110,9 @@ class BatchedUAVEnv:
                  allocator: Allocator | None = None) -> None:
         if num_envs < 1:
             raise ValueError("num_envs must be >= 1")
+        if scenario.num_uavs > 1 and scenario.objective.resources == "path":
+            raise LaenetError(f"{scenario.name}: path-aware resources ('resources: path') are not available for a "
+                              "fleet yet; use 'resources: start'")
         self.scenario = scenario
         self.num_envs = num_envs
         self.device = torch.device(device)
@@ -103,26 +124,40 @@ class BatchedUAVEnv:
         self.channel = ChannelParams.from_config(scenario.channel)
         self.profile = scenario.profile()
         self.num_users = scenario.num_users_per_episode
+        self.fleet = scenario.fleet
+        self.num_uavs = len(self.fleet)
         self.horizon = scenario.horizon_slots
         self.slot_s = scenario.slot_s
         self.zeta = scenario.objective.zeta
-        self.obs_dim = FEATURES_PER_USER * self.num_users + 1
+        n, k = self.num_users, self.num_uavs
+        self.obs_dim = FEATURES_PER_USER * n + 1 if k == 1 else (FEATURES_PER_USER + 1) * n + 3 * (k - 1) + 1
+        self.state_dim = self.obs_dim if k == 1 else (FEATURES_PER_USER + k) * n + 3 * k + 1
         self.act_dim = 3
         self._processing = self.profile.processing_time(scenario.vlm.output_tokens)
         self._gain_ref_db = self.channel.reference_gain_db()
         self._j_max = max(self.profile.num_resolutions - 1, 1)
-        lo = [scenario.area.x[0], scenario.area.y[0], scenario.uav.altitude[0]]
-        hi = [scenario.area.x[1], scenario.area.y[1], scenario.uav.altitude[1]]
-        self._lo = self._tensor(lo)
-        self._hi = self._tensor(hi)
-        self._start = self._tensor(scenario.uav.start)
-        step_xy, step_z = scenario.slot_s * scenario.uav.max_speed_xy, scenario.slot_s * scenario.uav.max_speed_z
-        self._step_max = self._tensor([step_xy, step_xy, step_z])
+        area = scenario.area
+        self._lo = self._tensor([[area.x[0], area.y[0], uav.altitude[0]] for uav in self.fleet])  # (K, 3)
+        self._hi = self._tensor([[area.x[1], area.y[1], uav.altitude[1]] for uav in self.fleet])
+        self._start_np = np.asarray([uav.start for uav in self.fleet], dtype=np.float64)
+        self._start = self._tensor(self._start_np)
+        self._step_max = self._tensor([[scenario.slot_s * uav.max_speed_xy, scenario.slot_s * uav.max_speed_xy,
+                                        scenario.slot_s * uav.max_speed_z] for uav in self.fleet])
         self._xy_axes = torch.tensor([True, True, False], device=self.device)
-        self._obs_scale = self._tensor([scenario.area.size, scenario.area.size, scenario.uav.altitude[1]])
+        self._obs_scale = self._tensor([[area.size, area.size, uav.altitude[1]] for uav in self.fleet])
+        self._centre = self._tensor([(area.x[0] + area.x[1]) / 2, (area.y[0] + area.y[1]) / 2, 0.0])
         self._origin = self._tensor(0.0)
         self._env_index = torch.arange(num_envs, device=self.device)
         self._user_index = torch.arange(self.num_users, device=self.device)
+        self._uav_index = torch.arange(k, device=self.device)
+        self._others = torch.tensor([[j for j in range(k) if j != i] for i in range(k)], dtype=torch.int64,
+                                    device=self.device).reshape(k, k - 1)
+        self._pairs = torch.ones(k, k, dtype=torch.bool, device=self.device).triu(1)
+        self.max_speed_xy = max(uav.max_speed_xy for uav in self.fleet)
+        self.max_speed_z = max(uav.max_speed_z for uav in self.fleet)
+        self.min_separation_m = scenario.min_separation_m
+        self._no_gap = torch.zeros(num_envs, 1, 1, dtype=dtype, device=self.device)
+        self._no_violations = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
         self._user_sets = [users_to_arrays(users) for users in scenario.fixed_user_sets]
         self._stacked_users = {k: np.stack([vars(u)[k] for u in self._user_sets]) for k in vars(self._user_sets[0])} \
             if self._user_sets else {}
@@ -143,18 +178,23 @@ class BatchedUAVEnv:
         if self.scenario.layout != "fixed" or len(self._user_sets) != 1 or self.resources != "arpo":
             return None
         users = self._user_sets[0]
-        return self._allocate({k: v[None] for k, v in vars(users).items()}, np.asarray([self.scenario.uav.start]),
+        return self._allocate({k: v[None] for k, v in vars(users).items()}, self._start_np[None],
                               seeds=np.zeros(1, dtype=np.int64), batch=np.zeros(1, dtype=np.int64))
 
     def _allocate(self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray, batch: np.ndarray
                   ) -> dict[str, np.ndarray]:
-        """``(r, P)`` for k episodes: user fields ``(k, N)``, positions ``(k, N, 3)``, start ``(k, 3)``."""
+        """The serving UAVs (:func:`laenet.association.session_association`) and ``(r, P)`` for k episodes: user
+        fields ``(k, N)``, positions ``(k, N, 3)``, fleet start ``(k, K, 3)``."""
         payload = 8.0 * users["queries"][..., None] * self.profile.payload_bytes
         feasible = self.profile.accuracy >= users["min_accuracy"][..., None] - 1e-12
+        serving = session_association(self.scenario, self.profile, users["queries"], users["min_accuracy"],
+                                      users["position"], start, seeds)
         if self.allocator is not None and self.resources == "arpo":
-            resolution, power = self.allocator(users, start, seeds, batch)
+            resolution, power = self.allocator(users, start[:, 0], seeds, batch) if self.num_uavs == 1 else \
+                self.allocator({**users, "serving": serving}, start, seeds, batch)
         elif self.resources == "arpo":
-            gain = gain_at(start[:, None, :], users["position"], self.channel)
+            pose = start[:, :1] if self.num_uavs == 1 else np.take_along_axis(start, serving[..., None], axis=1)
+            gain = gain_at(pose, users["position"], self.channel)
             alloc = arpo_batch(payload, self._processing, feasible, users["bandwidth_hz"], users["max_power_w"],
                                users["downlink_s"], gain, self.channel.sigma2, self.zeta)
             resolution, power = alloc.resolution_index, alloc.power_w
@@ -173,6 +213,7 @@ class BatchedUAVEnv:
             "power": power,
             "payload": np.take_along_axis(payload, resolution[..., None], axis=-1)[..., 0],
             "processing": self._processing[resolution],
+            "serving": serving,
         }
 
     def _draw_users(self, seeds: np.ndarray, batch: np.ndarray) -> dict[str, np.ndarray]:
@@ -183,15 +224,16 @@ class BatchedUAVEnv:
 
     def _episode_parameters(self, seeds: torch.Tensor, batch: torch.Tensor, start: torch.Tensor | None
                             ) -> dict[str, torch.Tensor]:
-        """What stays fixed during k new episodes (:data:`_EPISODE_PARAMETERS`): the users, ``(r, P)`` (ARPO
-        at ``start`` (k, 3), by default the scenario start) and the observation's resource features."""
+        """What stays fixed during k new episodes (:data:`_EPISODE_PARAMETERS`): the users, their serving UAVs,
+        ``(r, P)`` (ARPO at ``start`` (k, K, 3), by default the scenario's starts) and the observation's resource
+        features."""
         k = int(seeds.shape[0])
         seeds_np = seeds.cpu().numpy()
         users = self._draw_users(seeds_np, batch.cpu().numpy())
         if self._cached is not None and start is None:
             res = self._cached
         else:
-            start_np = np.broadcast_to(np.asarray(self.scenario.uav.start), (k, 3)) if start is None \
+            start_np = np.broadcast_to(self._start_np, (k, *self._start_np.shape)) if start is None \
                 else start.cpu().numpy()
             res = self._allocate(users, start_np, seeds_np, batch.cpu().numpy())
 
@@ -210,6 +252,7 @@ class BatchedUAVEnv:
             "downlink": rows(users["downlink_s"]),
             "resolution": resolution,
             "obs_resources": torch.stack([resolution.to(self.dtype) / self._j_max, power / max_power], dim=-1),
+            "serving": rows(res["serving"], torch.int64),
         }
 
     # ------------------------------------------------------------------------------------------- state
@@ -224,6 +267,11 @@ class BatchedUAVEnv:
 
     def load_state_dict(self, state: dict[str, torch.Tensor | int | None]) -> None:
         """Restore :meth:`state_dict`; the per-user parameters become views of ``_per_user`` again."""
+        if "fleet_pos" not in state and "pos" in state:  # saved before fleets: one UAV, no violations yet
+            pos = state["pos"]
+            assert isinstance(pos, torch.Tensor)
+            state = {**state, "fleet_pos": pos[:, None, :], "violations": torch.zeros(pos.shape[0], dtype=torch.int64),
+                     "serving": torch.zeros(pos.shape[0], self.num_users, dtype=torch.int64), "global_state": None}
         missing = sorted({"base_seed", *_STATE} - set(state))
         if missing:
             raise ValueError(f"environment state lacks {', '.join(missing)}")
@@ -247,26 +295,43 @@ class BatchedUAVEnv:
         self._per_user = torch.stack([getattr(self, name) for name in _PER_USER])  # one gather when episodes end
         for i, name in enumerate(_PER_USER):
             setattr(self, name, self._per_user[i])
-        self.pos = self._start.expand(e, 3).clone()
+        self.fleet_pos = self._start.expand(e, self.num_uavs, 3).clone()
+        self.violations = torch.zeros(e, dtype=torch.int64, device=self.device)
         self.t = torch.zeros(e, dtype=torch.int64, device=self.device)
         self.backlog = self.payload.clone()
         self.elapsed = torch.zeros_like(self.payload)
         self._users_soa = (self.users[:1] if self._same_episodes else self.users).permute(2, 0, 1).contiguous()
-        offset = self._offsets(self.pos, self._users_soa)
+        offset_all = self._offsets(self.fleet_pos, self._users_soa)
+        offset = self._serving_offset(offset_all, self.serving)
         self.dist, self.mean_gain, self.gain = self._slot_channel(offset, self.seed, self.t)
-        self.trajectory = torch.zeros(e, self.horizon + 1, 3, dtype=self.dtype, device=self.device) \
+        self.trajectory = torch.zeros(e, self.horizon + 1, *self.pos.shape[1:], dtype=self.dtype, device=self.device) \
             if self.record_trajectory else None
         if self.trajectory is not None:
             self.trajectory[:, 0] = self.pos
-        return self._observe(offset, self.obs_resources, self.gain, self.backlog, self.payload, self.t)
+        obs, self.global_state = self._observe(offset_all, offset, self.fleet_pos, self.serving, self.obs_resources,
+                                               self.gain, self.backlog, self.payload, self.t)
+        return obs
+
+    @property
+    def pos(self) -> torch.Tensor:
+        """UAV positions: ``(E, 3)`` for one UAV (the single-UAV state), ``(E, K, 3)`` for a fleet."""
+        return self.fleet_pos[:, 0] if self.num_uavs == 1 else self.fleet_pos
 
     # ----------------------------------------------------------------------------------------- channel
     @staticmethod
-    def _offsets(pos: torch.Tensor, users_soa: torch.Tensor) -> torch.Tensor:
-        """UAV-user offsets ``(q - w_n, z - h_n)`` ``(R, N, 3)`` of positions ``(R, 3)`` and users stored
-        coordinate-major ``(3, R or 1, N)``; the result is a view of a coordinate-major tensor, so the channel
-        code works on contiguous ``(R, N)`` coordinates."""
-        return (pos.t().contiguous()[:, :, None] - users_soa).permute(1, 2, 0)
+    def _offsets(fleet_pos: torch.Tensor, users_soa: torch.Tensor) -> torch.Tensor:
+        """UAV-user offsets ``(q_k - w_n, z_k - h_n)`` ``(R, K, N, 3)`` of UAV positions ``(R, K, 3)`` and users
+        stored coordinate-major ``(3, R or 1, N)``; the result is a view of a coordinate-major tensor, so the
+        channel code works on contiguous ``(R, N)`` coordinates."""
+        return (fleet_pos.permute(2, 0, 1).contiguous()[..., None] - users_soa[:, :, None, :]).permute(1, 2, 3, 0)
+
+    def _serving_offset(self, offset_all: torch.Tensor, serving: torch.Tensor) -> torch.Tensor:
+        """Each user's offset ``(R, N, 3)`` from its serving UAV (``serving`` ``(R or 1, N)``), coordinate-major."""
+        if self.num_uavs == 1:
+            return offset_all[:, 0]
+        rows = offset_all.shape[0]
+        index = serving.expand(rows, self.num_users)[None, :, None, :].expand(3, rows, 1, self.num_users)
+        return offset_all.permute(3, 0, 1, 2).gather(2, index)[:, :, 0].permute(1, 2, 0)
 
     def _slot_channel(self, offset: torch.Tensor, seed: torch.Tensor, slot: torch.Tensor
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -280,80 +345,143 @@ class BatchedUAVEnv:
         index = slot[:, None] * self.num_users + self._user_index
         return dist, mean_gain, mean_gain * episode_fading(seed[:, None], index, self.channel, self.dtype)
 
-    def _observe(self, offset: torch.Tensor, obs_resources: torch.Tensor, gain: torch.Tensor,
-                 backlog: torch.Tensor, payload: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """The observation (docs/model.md#trajectory-mdp-and-environment) of R episodes from their UAV-user
-        offsets, per user then ``t / T``, float32."""
-        rows, n = offset.shape[0], self.num_users
+    def _observe(self, offset_all: torch.Tensor, offset: torch.Tensor, fleet_pos: torch.Tensor,
+                 serving: torch.Tensor, obs_resources: torch.Tensor, gain: torch.Tensor, backlog: torch.Tensor,
+                 payload: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Observations and global states (docs/model.md#trajectory-mdp-and-environment,
+        docs/model.md#fleet-k-uavs-beyond-the-paper) of R episodes from their UAV-user offsets, float32.
+
+        One UAV: per user then ``t / T``, and the state is the observation.  A fleet: UAV k sees every user
+        relative to itself with a served-by-me flag, the other UAVs relative to itself and ``t / T``; the state
+        holds every user relative to its serving UAV with a one-hot of that UAV, every UAV's position and ``t / T``.
+        """
+        rows, n, k = offset.shape[0], self.num_users, self.num_uavs
         gain_db = gain.clamp_min(1e-30).log10_().mul_(10.0).sub_(self._gain_ref_db).div_(10.0).clamp_(
             -GAIN_FEATURE_BOUND, GAIN_FEATURE_BOUND)
-        obs = torch.empty(rows, self.obs_dim, dtype=torch.float32, device=self.device)
-        per_user = obs[:, :-1].view(rows, n, FEATURES_PER_USER)  # each feature rounded once to float32
-        per_user[..., :3] = offset / self._obs_scale
+        progress = t.to(self.dtype) / self.horizon
+        if k == 1:
+            obs = torch.empty(rows, self.obs_dim, dtype=torch.float32, device=self.device)
+            per_user = obs[:, :-1].view(rows, n, FEATURES_PER_USER)  # each feature rounded once to float32
+            per_user[..., :3] = offset / self._obs_scale[0]
+            per_user[..., 3:5] = obs_resources
+            per_user[..., 5] = gain_db
+            per_user[..., 6] = backlog / payload
+            obs[:, -1] = progress
+            return obs, obs
+        remaining = backlog / payload
+        f = FEATURES_PER_USER + 1
+        obs = torch.empty(rows, k, self.obs_dim, dtype=torch.float32, device=self.device)
+        per_user = obs[..., :f * n].view(rows, k, n, f)
+        per_user[..., :3] = offset_all / self._obs_scale[:, None, :]
+        per_user[..., 3:5] = obs_resources[:, None]
+        per_user[..., 5] = gain_db[:, None]
+        per_user[..., 6] = remaining[:, None]
+        per_user[..., 7] = serving[:, None, :] == self._uav_index[:, None]
+        others = fleet_pos[:, self._others] - fleet_pos[:, :, None, :]  # (R, K, K-1, 3)
+        obs[..., f * n:-1] = (others / self._obs_scale[:, None, :]).reshape(rows, k, 3 * (k - 1))
+        obs[..., -1] = progress[:, None]
+        g = FEATURES_PER_USER + k
+        state = torch.empty(rows, self.state_dim, dtype=torch.float32, device=self.device)
+        per_user = state[:, :g * n].view(rows, n, g)
+        serving_rows = serving.expand(rows, n)
+        per_user[..., :3] = offset / self._obs_scale[serving_rows]
         per_user[..., 3:5] = obs_resources
         per_user[..., 5] = gain_db
-        per_user[..., 6] = backlog / payload
-        obs[:, -1] = t.to(self.dtype) / self.horizon
-        return obs
+        per_user[..., 6] = remaining
+        per_user[..., 7:] = serving_rows[..., None] == self._uav_index
+        state[:, g * n:-1] = ((fleet_pos - self._centre) / self._obs_scale).reshape(rows, 3 * k)
+        state[:, -1] = progress
+        return obs, state
 
     # -------------------------------------------------------------------------------------------- step
+    def _joint_action(self, action: torch.Tensor) -> torch.Tensor:
+        """Actions as ``(E, K, 3)``; one UAV also takes ``(E, 3)``."""
+        a = torch.as_tensor(action, dtype=self.dtype, device=self.device)
+        e, k = self.num_envs, self.num_uavs
+        if k == 1 and a.shape == (e, 3):
+            return a[:, None, :]
+        if a.shape != (e, k, 3):
+            accepted = f"({e}, 3) or ({e}, 1, 3)" if k == 1 else f"({e}, {k}, 3)"
+            raise ValueError(f"actions must have shape {accepted}, got {tuple(a.shape)}")
+        return a
+
+    def _separation(self, fleet_pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pairwise 3-D UAV distances ``(E, K, K)`` and the pairs closer than ``min_separation_m`` ``(E,)``."""
+        if self.num_uavs == 1:
+            return self._no_gap, self._no_violations
+        gap = (fleet_pos[:, :, None, :] - fleet_pos[:, None, :, :]).norm(dim=-1)
+        return gap, ((gap < self.min_separation_m) & self._pairs).sum(dim=(1, 2))
+
     def step(self, action: torch.Tensor) -> StepOutput:
-        """Advance every episode by one slot with actions ``(E, 3)`` in [-1, 1] (clipped).
+        """Advance every episode by one slot with actions ``(E, K, 3)`` (``(E, 3)`` for one UAV) in [-1, 1]
+        (clipped), each UAV's move clipped to the area and its altitude range.
 
         The channel and observation of slot t+1 and, for the episodes that end, the first slot of the next
         episode are computed together, on E + k rows.
         """
-        a = torch.as_tensor(action, dtype=self.dtype, device=self.device).clamp(-1.0, 1.0)
-        xy_norm = a[:, :2].norm(dim=1, keepdim=True).clamp_min(1.0)
+        a = self._joint_action(action).clamp(-1.0, 1.0)
+        xy_norm = a[..., :2].norm(dim=-1, keepdim=True).clamp_min(1.0)
         move = a / torch.where(self._xy_axes, xy_norm, 1.0) * self._step_max  # a_xy onto the disc (C3, C4)
 
-        backlog_before, dist_before, uav_before, slot = self.backlog, self.dist, self.pos, self.t
+        backlog_before, dist_before, fleet_before, slot = self.backlog, self.dist, self.fleet_pos, self.t
         slot_rate = rate(self.power, self.gain, self.bandwidth, self.channel.sigma2)
         bits_sent, backlog_after, used = slot_transmission(backlog_before, slot_rate, self.slot_s)
         self.backlog, self.elapsed = backlog_after, self.elapsed + used
-        self.pos, self.t = torch.clamp(uav_before + move, self._lo, self._hi), slot + 1
+        self.fleet_pos, self.t = torch.clamp(fleet_before + move, self._lo, self._hi), slot + 1
+        gap, violations = self._separation(self.fleet_pos)
+        if self.num_uavs > 1:
+            self.violations = self.violations + violations
         finished = backlog_after <= 0
         terminated = finished.all(dim=1)
         truncated = (self.t >= self.horizon) & ~terminated
         index = (terminated | truncated).nonzero()[:, 0]
         new = self._next_episodes(index) if index.shape[0] > 0 else None
-        pos, seed, t, backlog = self.pos, self.seed, self.t, backlog_after
-        users_soa, payload, obs_resources = self._users_soa, self.payload, self.obs_resources
+        fleet_pos, seed, t, backlog = self.fleet_pos, self.seed, self.t, backlog_after
+        users_soa, payload, obs_resources, serving = self._users_soa, self.payload, self.obs_resources, self.serving
         if self._same_episodes:  # the same in every row: broadcast one
-            payload, obs_resources = payload[:1], obs_resources[:1]
+            payload, obs_resources, serving = payload[:1], obs_resources[:1], serving[:1]
         if new is not None:
-            pos, seed, t, backlog = (torch.cat([value, new[name]]) for name, value in
-                                     (("pos", pos), ("seed", seed), ("t", t), ("backlog", backlog)))
+            fleet_pos, seed, t, backlog = (torch.cat([value, new[name]]) for name, value in
+                                           (("fleet_pos", fleet_pos), ("seed", seed), ("t", t), ("backlog", backlog)))
             if not self._same_episodes:
                 users_soa = torch.cat([users_soa, new["users"].permute(2, 0, 1)], dim=1)
                 payload = torch.cat([payload, new["payload"]])
                 obs_resources = torch.cat([obs_resources, new["obs_resources"]])
-        offset = self._offsets(pos, users_soa)
+                serving = torch.cat([serving, new["serving"]])
+        offset_all = self._offsets(fleet_pos, users_soa)
+        offset = self._serving_offset(offset_all, serving)
         dist, mean_gain, gain = self._slot_channel(offset, seed, t)
-        obs_rows = self._observe(offset, obs_resources, gain, backlog, payload, t)
+        obs_rows, state_rows = self._observe(offset_all, offset, fleet_pos, serving, obs_resources, gain, backlog,
+                                             payload, t)
         e = self.num_envs
-        self.dist, self.mean_gain, self.gain, obs = dist[:e], mean_gain[:e], gain[:e], obs_rows[:e]
+        self.dist, self.mean_gain, self.gain, obs, state = dist[:e], mean_gain[:e], gain[:e], obs_rows[:e], \
+            state_rows[:e]
         if self.trajectory is not None:
             self.trajectory[self._env_index, self.t] = self.pos
 
         ctx = RewardContext(
             backlog_before=backlog_before, backlog_after=backlog_after, bits_sent=bits_sent, rate=slot_rate,
-            payload=self.payload, finished=finished, uav_before=uav_before, uav_after=self.pos,
-            users=self.users, dist_before=dist_before, dist_after=self.dist, slot=slot, slot_s=self.slot_s,
-            horizon_slots=self.horizon, max_speed_xy=self.scenario.uav.max_speed_xy,
-            max_speed_z=self.scenario.uav.max_speed_z)
+            payload=self.payload, finished=finished, uav_before=fleet_before[:, 0] if self.num_uavs == 1
+            else fleet_before, uav_after=self.pos, users=self.users, dist_before=dist_before, dist_after=self.dist,
+            slot=slot, slot_s=self.slot_s, horizon_slots=self.horizon, max_speed_xy=self.max_speed_xy,
+            max_speed_z=self.max_speed_z, num_uavs=self.num_uavs, min_separation_m=self.min_separation_m,
+            separation_penalty=self.scenario.separation_penalty, serving=self.serving, uav_gap=gap,
+            separation_violations=violations)
         if self.reward_fn is None:
             reward, components = torch.zeros(self.num_envs, dtype=self.dtype, device=self.device), {}
         else:
-            reward, components = split_reward(self.reward_fn(ctx), self.num_envs)
+            reward, components = split_reward(self.reward_fn(ctx), self.num_envs, num_uavs=self.num_uavs)
 
-        final_obs, episodes = obs, None
+        final_obs, final_state, episodes = obs, state, None
         if new is not None:
             episodes = self._finish(index)
             obs = obs.index_copy(0, index, obs_rows[e:])
+            state = obs if self.num_uavs == 1 else state.index_copy(0, index, state_rows[e:])
             self._start_next(index, new, dist[e:], mean_gain[e:], gain[e:])
+        self.global_state = state
         return StepOutput(obs=obs, reward=reward, components=components, terminated=terminated,
-                          truncated=truncated, final_obs=final_obs, ctx=ctx, episodes=episodes)
+                          truncated=truncated, final_obs=final_obs, ctx=ctx, episodes=episodes, state=state,
+                          final_state=final_state)
 
     def _finish(self, index: torch.Tensor) -> EpisodeResults:
         """Per-user latencies of the episodes ``index`` (eq. 16 and the unfinished rule of
@@ -374,12 +502,17 @@ class BatchedUAVEnv:
         trajectory = None
         if self.trajectory is not None:
             trajectory = [self.trajectory[i, : int(n) + 1].clone() for i, n in zip(index.tolist(), length.tolist())]
+        serving = self.serving.index_select(0, index)
+        per_uav = torch.zeros(serving.shape[0], self.num_uavs, dtype=total.dtype, device=self.device)
         return EpisodeResults(
             env_index=index, seed=self.seed.index_select(0, index), batch_index=self.batch.index_select(0, index),
             latency_s=latency, uplink_s=uplink, total_s=total, finished=finished, unfinished=(~finished).sum(dim=1),
             sum_power_w=sum_power, objective=latency + self.zeta * sum_power,
             resolution_index=self.resolution.index_select(0, index), power_w=power,
-            users=self.users.index_select(0, index), length=length, trajectory=trajectory)
+            users=self.users.index_select(0, index), length=length, trajectory=trajectory,
+            separation_violations=self.violations.index_select(0, index), serving=serving,
+            uav_latency_s=per_uav.scatter_reduce(1, serving, total, "amax"),
+            uav_users=per_uav.to(torch.int64).scatter_add(1, serving, torch.ones_like(serving)))
 
     def _next_episodes(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
         """First state of the episodes that follow the ones ending in the envs ``index`` (k rows).
@@ -399,10 +532,11 @@ class BatchedUAVEnv:
             if self._num_batches > 1:
                 batch = (batch + 1) % self._num_batches
                 if bool((batch > 0).any()):
-                    start = torch.where((batch > 0)[:, None], self.pos.index_select(0, index), self._start)
+                    start = torch.where((batch > 0)[:, None, None], self.fleet_pos.index_select(0, index),
+                                        self._start)
             new["batch"] = batch
             new.update(self._episode_parameters(seed, batch, start))
-        new["pos"] = self._start.expand(k, 3) if start is None else start
+        new["fleet_pos"] = self._start.expand(k, self.num_uavs, 3) if start is None else start
         new["backlog"] = new["payload"]
         return new
 
@@ -419,7 +553,8 @@ class BatchedUAVEnv:
                     getattr(self, name).index_copy_(0, index, new[name])
             self._per_user.index_copy_(1, index, torch.stack([new[name] for name in _PER_USER]))
             self._users_soa.index_copy_(1, index, new["users"].permute(2, 0, 1))
-        self.pos = self.pos.index_copy(0, index, new["pos"])
+        self.fleet_pos = self.fleet_pos.index_copy(0, index, new["fleet_pos"])
+        self.violations.index_fill_(0, index, 0)
         self.backlog = self.backlog.index_copy(0, index, new["payload"])
         self.dist = self.dist.index_copy(0, index, dist)
         self.mean_gain.index_copy_(0, index, mean_gain)
@@ -427,15 +562,16 @@ class BatchedUAVEnv:
         self.t.index_fill_(0, index, 0)
         self.elapsed.index_fill_(0, index, 0.0)
         if self.trajectory is not None:
-            self.trajectory[index, 0] = new["pos"]
+            self.trajectory[index, 0] = new["fleet_pos"][:, 0] if self.num_uavs == 1 else new["fleet_pos"]
 
 
 _EPISODE_PARAMETERS = ("users", "payload", "power", "max_power", "bandwidth", "processing", "downlink", "resolution",
-                       "obs_resources")
-_PARAMETERS_IN_CONTEXT = ("users", "payload")  # episode parameters that a step's RewardContext refers to
+                       "obs_resources", "serving")
+_PARAMETERS_IN_CONTEXT = ("users", "payload", "serving")  # episode parameters that a step's RewardContext refers to
 _PER_USER = ("power", "bandwidth", "processing", "downlink")  # views of one (4, E, N) tensor
-_STATE = ("seed", "batch", *(name for name in _EPISODE_PARAMETERS if name not in _PER_USER), "_per_user", "pos",
-          "t", "backlog", "elapsed", "_users_soa", "dist", "mean_gain", "gain", "trajectory")
+_STATE = ("seed", "batch", *(name for name in _EPISODE_PARAMETERS if name not in _PER_USER), "_per_user",
+          "fleet_pos", "violations", "t", "backlog", "elapsed", "_users_soa", "dist", "mean_gain", "gain", "trajectory",
+          "global_state")
 
 
 def random_layout(scenario: Scenario, seeds: torch.Tensor) -> dict[str, np.ndarray]:

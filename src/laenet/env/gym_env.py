@@ -22,6 +22,7 @@ from gymnasium import spaces
 
 from laenet import ENV_ID
 from laenet.env.core import FEATURES_PER_USER, GAIN_FEATURE_BOUND, BatchedUAVEnv, ResourceMode, StepOutput
+from laenet.errors import LaenetError
 from laenet.rewards import RewardFn, load_reward
 from laenet.scenario import Scenario, load_scenario
 
@@ -35,6 +36,15 @@ def resolve_scenario(scenario: str | Path | Scenario, fading: str | None = None)
     if fading is not None:
         sc = sc.with_updates(channel={**sc.channel.model_dump(), "fading": fading})
     return sc
+
+
+def require_single_uav(scenario: Scenario, adapter: str) -> Scenario:
+    """``scenario`` if it has one UAV; a fleet is refused with a pointer to the multi-agent adapter."""
+    if scenario.num_uavs > 1:
+        raise LaenetError(f"{scenario.name}: {adapter} drives one UAV, the scenario has a fleet of "
+                          f"{scenario.num_uavs}; use the PettingZoo adapter "
+                          "laenet.env.pettingzoo.parallel_env(scenario=...)")
+    return scenario
 
 
 def resolve_reward(reward: str | RewardFn | None) -> RewardFn | None:
@@ -121,7 +131,7 @@ class UAVInferenceEnv(gymnasium.Env[np.ndarray, np.ndarray]):
                  device: str = "cpu") -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.scenario = resolve_scenario(scenario, fading)
+        self.scenario = require_single_uav(resolve_scenario(scenario, fading), "the Gymnasium environment")
         self.render_mode = render_mode
         self.core = BatchedUAVEnv(self.scenario, 1, resources=resources, reward_fn=resolve_reward(reward),
                                   device=device)

@@ -21,7 +21,15 @@ import torch
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from laenet.env.core import BatchedUAVEnv, ResourceMode
-from laenet.env.gym_env import action_space, observation_space, resolve_reward, resolve_scenario, row_info, step_info
+from laenet.env.gym_env import (
+    action_space,
+    observation_space,
+    require_single_uav,
+    resolve_reward,
+    resolve_scenario,
+    row_info,
+    step_info,
+)
 from laenet.rewards import RewardFn
 from laenet.scenario import Scenario
 
@@ -38,7 +46,7 @@ class SB3UAVVecEnv(VecEnv):
     def __init__(self, scenario: str | Path | Scenario = "dist-i", num_envs: int = 8,
                  reward: str | RewardFn | None = "bottleneck", fading: str | None = None,
                  resources: ResourceMode = "arpo", seed: int | None = None, device: str = "cpu") -> None:
-        self.scenario = resolve_scenario(scenario, fading)
+        self.scenario = require_single_uav(resolve_scenario(scenario, fading), "the Stable-Baselines3 VecEnv")
         self.core = BatchedUAVEnv(self.scenario, num_envs, resources=resources, reward_fn=resolve_reward(reward),
                                   device=device)
         self.render_mode: str | None = None

@@ -26,6 +26,7 @@ from laenet.env.gym_env import (
     SEED_BOUND,
     action_space,
     observation_space,
+    require_single_uav,
     resolve_reward,
     resolve_scenario,
     step_info,
@@ -56,7 +57,7 @@ class UAVVectorEnv(VectorEnv):
     def __init__(self, scenario: str | Path | Scenario = "dist-i", num_envs: int = 8,
                  reward: str | RewardFn | None = "bottleneck", fading: str | None = None,
                  resources: ResourceMode = "arpo", device: str = "cpu", dtype: torch.dtype = torch.float64) -> None:
-        self.scenario = resolve_scenario(scenario, fading)
+        self.scenario = require_single_uav(resolve_scenario(scenario, fading), "the Gymnasium vector environment")
         self.core = BatchedUAVEnv(self.scenario, num_envs, resources=resources, reward_fn=resolve_reward(reward),
                                   device=device, dtype=dtype)
         self.num_envs = num_envs
