@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,7 @@ from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, g
 from laenet.env.core import BatchedUAVEnv
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
+from laenet.offline import OfflinePolicy, OptimiserSettings, latency_bound, plan_fleet
 from laenet.policies import GeometricHeuristicPolicy, HoverPolicy, RandomPolicy
 from laenet.rewards import load_reward, split_reward
 from laenet.scenario import Scenario, load_scenario, users_to_arrays
@@ -359,3 +361,39 @@ def test_single_uav_adapters_refuse_a_fleet_and_point_to_pettingzoo() -> None:
     env = gymnasium.make("laenet/UAVInference-v0", scenario=one)
     obs, _ = env.reset(seed=3)
     assert obs.shape == (29,)
+
+
+# ------------------------------------------------------------------------------------ offline plan, bound
+def test_fleet_bound_holds_for_every_method_and_sample() -> None:
+    for scenario in (load_scenario("fleet-2"), crowded_fleet()):
+        bound = latency_bound(scenario, 12, seed=3)
+        for policy in (GeometricHeuristicPolicy(scenario), HoverPolicy(scenario), RandomPolicy()):
+            result = evaluate_policy(scenario, policy, episodes=12, seed=3)
+            assert (bound <= result.latency_s).all()
+    alone = latency_bound(first_uav_only(load_scenario("fleet-2")), 12, seed=3)
+    assert not np.array_equal(alone, latency_bound(load_scenario("fleet-2"), 12, seed=3))
+
+
+def converging_fleet() -> Scenario:
+    """Two UAVs 600 m apart, each serving one of two users 10 m apart under a 60 m rule: apart, each would end
+    right above its own user."""
+    data = load_scenario("fleet-2").model_dump()
+    far = {"queries": 2, "min_accuracy": 0.67, "bandwidth_hz": 1e6, "max_power_w": 0.1, "downlink_s": 0.1}
+    data.update(uavs=[{"start": (-300.0, 0.0, 150.0)}, {"start": (300.0, 0.0, 150.0)}], association=[0, 1],
+                users=[{"position": (-5.0, 0.0, 0.0), **far}, {"position": (5.0, 0.0, 0.0), **far}],
+                min_separation_m=60.0, horizon_slots=30, channel={**data["channel"], "fading": "none"})
+    return Scenario.model_validate(data)
+
+
+def test_fleet_offline_plan_replays_in_the_env_and_refines_the_separation() -> None:
+    scenario = converging_fleet()
+    settings = OptimiserSettings(iterations=40)
+    plan = plan_fleet(scenario, scenario.users or (), settings)
+    assert plan.positions.shape == (scenario.horizon_slots + 1, 2, 3) and plan.actions.shape[1:] == (2, 3)
+    before, after = (int(v) for v in re.search(r"refinement \((\d+) -> (\d+) violations\)", plan.start_name).groups())
+    assert after == plan.separation_violations and after < before
+    policy = OfflinePolicy([plan], 0.0)
+    result = evaluate_policy(scenario, policy, episodes=1, seed=0)
+    np.testing.assert_allclose(result.trajectory, plan.positions[: len(result.trajectory)].numpy(), atol=1e-9)
+    assert int(result.separation_violations[0]) == plan.separation_violations
+    assert result.latency_s[0] == pytest.approx(plan.planned_latency_s, rel=1e-6)  # no fading: the plan's own

@@ -21,9 +21,6 @@ def make_policy(spec: str, scenario: Scenario) -> Policy:
     if spec in BUILTIN_POLICIES:
         return BUILTIN_POLICIES[spec](scenario)
     if spec == "offline":
-        if scenario.num_uavs > 1:
-            raise LaenetError(f"{scenario.name}: the offline planner plans one UAV; it is not available for a fleet of "
-                              f"{scenario.num_uavs} yet")
         return OfflinePolicy.plan(scenario)
     path = Path(spec)
     if path.is_dir():

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from laenet.arpo import ResourceProblem, SlotRates, arpo, least_power, minimise_deadline_objective
+from laenet.association import session_association
 from laenet.channel import ChannelParams, average_gain, ergodic_rate, los_probability
 from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode, random_layout
 from laenet.errors import LaenetError
@@ -265,6 +266,7 @@ class BatchPlan:
     start_name: str  # the start the winning plan grew from
     power_w: torch.Tensor  # (N,) the powers the plan was made for
     resolution_index: torch.Tensor  # (N,)
+    separation_violations: int = 0  # a fleet's plan: pairs of UAVs closer than min_separation_m, over the slots
 
     def planned_objective(self, zeta: float) -> float:
         """``max_n T_total_n + zeta sum_n P_n`` with ergodic rates."""
@@ -438,6 +440,117 @@ def plan_jointly(scenario: Scenario, users: tuple[User, ...], start: np.ndarray,
     return iterates[int(np.argmin(history))], history
 
 
+# ------------------------------------------------------------------------------------------------ fleets
+def _own_scenario(scenario: Scenario, uav: int, users: tuple[User, ...]) -> Scenario:
+    """UAV ``uav`` of a fleet alone with ``users`` (its own): the single-UAV scenario its plan is made in."""
+    data = scenario.model_dump()
+    data.update(uav=scenario.fleet[uav].model_dump(), uavs=None, association="kmeans",
+                users=[u.model_dump() for u in users], batches=None)
+    return Scenario.model_validate(data)
+
+
+def _separation(positions: torch.Tensor, completion: torch.Tensor, min_separation_m: float
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Violations (pairs closer than ``min_separation_m`` after each move of the episode, which ends with the
+    slot of the last upload, ``completion`` ``(S,)``) and their smooth surrogate ``sum relu(1 - gap /
+    min_separation_m)``, of fleet positions ``(S, T+1, K, 3)``; both ``(S,)``."""
+    k = positions.shape[2]
+    pairs = torch.ones(k, k, dtype=torch.bool).triu(1)
+    gap = (positions[:, 1:, :, None, :] - positions[:, 1:, None, :, :]).norm(dim=-1)[..., pairs]  # (S, T, pairs)
+    played = (torch.arange(gap.shape[1]) <= completion[:, None])[..., None]
+    shortfall = torch.relu(1.0 - gap / max(min_separation_m, 1e-9)) * played
+    return ((gap < min_separation_m) & played).sum(dim=(1, 2)), shortfall.sum(dim=(1, 2))
+
+
+def plan_fleet(scenario: Scenario, users: tuple[User, ...], settings: OptimiserSettings = OptimiserSettings()
+               ) -> BatchPlan:
+    """The offline plan of a fleet (docs/model.md#fleet-k-uavs-beyond-the-paper): the association and ARPO of
+    the environment (every user's gain at its serving UAV's start, one deadline), each UAV planned for its own
+    users by :func:`plan_batch` (the fleet's objective is the largest of theirs), then, when the plans break
+    the separation rule, all K action sequences refined jointly by Adam on the log-sum-exp latency plus
+    ``separation_penalty`` seconds per violation (a smooth hinge in the distance), the best iterate kept by
+    latency plus the penalty.  A UAV that serves nobody hovers."""
+    fleet, n = scenario.fleet, len(users)
+    starts = np.asarray([uav.start for uav in fleet], dtype=np.float64)
+    arrays = users_to_arrays(users)
+    serving = session_association(scenario, scenario.profile(), arrays.queries[None], arrays.min_accuracy[None],
+                                  arrays.position[None], starts[None], np.zeros(1, dtype=np.int64))[0]
+    alloc = arpo(ResourceProblem.from_scenario(scenario, users=users, pose=starts[serving]), scenario.objective.zeta)
+    problems: dict[int, tuple[np.ndarray, PlanProblem]] = {}  # UAV -> (its users, its plan problem)
+    actions, names = [], []
+    for k in range(len(fleet)):
+        mine = np.flatnonzero(serving == k)
+        if len(mine) == 0:
+            actions.append(torch.zeros(scenario.horizon_slots, 3, dtype=DTYPE))
+            names.append(f"UAV {k}: hover (no users)")
+            continue
+        own = _own_scenario(scenario, k, tuple(users[i] for i in mine))
+        problem = PlanProblem.from_scenario(own, own.users or (), starts[k]).with_power(alloc.power_w[mine])
+        assert np.array_equal(problem.resolution_index.numpy(), alloc.resolution_index[mine])
+        plan = plan_batch(problem, settings)
+        problems[k] = (mine, problem)
+        actions.append(plan.actions)
+        names.append(f"UAV {k}: {plan.start_name}")
+    limits = {k: problems[k][1] if k in problems else  # an idle UAV's problem serves for its motion limits only
+              PlanProblem.from_scenario(_own_scenario(scenario, k, users[:1]), users[:1], starts[k])
+              for k in range(len(fleet))}
+
+    def fly(joint: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Positions ``(S, T+1, K, 3)``, every user's T_total ``(S, N)`` and completion slot ``(S, N)``."""
+        flown = [rollout(joint[:, :, k], limits[k]) for k in range(len(fleet))]
+        total = torch.zeros(joint.shape[0], n, dtype=DTYPE)
+        slot = torch.zeros(joint.shape[0], n, dtype=torch.int64)
+        for k, (mine, problem) in problems.items():
+            t_k, s_k = user_latency(flown[k], problem)
+            index = torch.as_tensor(mine)
+            total = total.index_copy(1, index, t_k)  # out of place: autograd flows through every UAV's part
+            slot[:, index] = s_k
+        return torch.stack(flown, dim=2), total, slot
+
+    joint = torch.stack(actions, dim=1)[None]  # (1, T, K, 3)
+    penalty = scenario.separation_penalty
+    with torch.no_grad():
+        positions, total, slot = fly(joint)
+        violations, _ = _separation(positions, slot.max(dim=1).values, scenario.min_separation_m)
+    name = "; ".join(names)
+    if int(violations[0]) > 0 and len(fleet) > 1:
+        best_value = float(total.max() + penalty * violations[0])
+        best_actions = joint[0].clone()
+        w = unsquash(joint.clone()).requires_grad_(True)
+        optimiser = torch.optim.Adam([w], lr=settings.learning_rate)
+        ratio = settings.temperature_end_s / settings.temperature_start_s
+        for i in range(settings.iterations):
+            temperature = settings.temperature_start_s * ratio ** (i / max(settings.iterations - 1, 1))
+            candidate = squash(w)
+            positions, total, slot = fly(candidate)
+            count, shortfall = _separation(positions, slot.max(dim=1).values, scenario.min_separation_m)
+            with torch.no_grad():
+                value = float(total.max() + penalty * count[0])
+                if value < best_value:
+                    best_value, best_actions = value, candidate[0].detach().clone()
+            loss = (temperature * torch.logsumexp(total / temperature, dim=-1) + penalty * shortfall).sum()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        joint = best_actions[None]
+        with torch.no_grad():
+            positions, _, slot = fly(joint)
+            refined, _ = _separation(positions, slot.max(dim=1).values, scenario.min_separation_m)
+        name += f"; joint separation refinement ({int(violations[0])} -> {int(refined[0])} violations)"
+    with torch.no_grad():
+        _, _, slot = fly(joint)
+        last = int(slot.max())
+        chosen = joint[0].clone()
+        chosen[last:] = 0.0
+        positions, total, slot = fly(chosen[None])
+        violations, _ = _separation(positions, slot.max(dim=1).values, scenario.min_separation_m)
+    return BatchPlan(actions=chosen, positions=positions[0], planned_latency_s=float(total.max()),
+                     user_latency_s=total[0], completion_slot=last, start_name=name,
+                     power_w=torch.as_tensor(alloc.power_w, dtype=DTYPE),
+                     resolution_index=torch.as_tensor(alloc.resolution_index),
+                     separation_violations=int(violations[0]))
+
+
 # ------------------------------------------------------------------------------------------------ policy
 @contextlib.contextmanager
 def single_thread() -> Iterator[None]:
@@ -480,6 +593,8 @@ class OfflinePolicy:
             raise LaenetError(f"{scenario.name}: the offline planner needs a fixed layout, but this scenario draws "
                               "new users every episode ('layout: random'); fix one layout first "
                               "(laenet optimize-trajectory --layout-seed S)")
+        if scenario.num_uavs > 1 and len(scenario.fixed_user_sets) > 1:
+            raise LaenetError(f"{scenario.name}: the offline planner plans a fleet for one user set, not 'batches'")
         key = scenario.model_dump_json() + repr(settings)
         if key not in cls._cache:
             began = time.perf_counter()
@@ -488,7 +603,10 @@ class OfflinePolicy:
             histories = []
             with single_thread():
                 for users in scenario.fixed_user_sets:
-                    if scenario.objective.resources == "path":
+                    if scenario.num_uavs > 1:
+                        plan = plan_fleet(scenario, users, settings)
+                        history = [plan.planned_objective(scenario.objective.zeta)]
+                    elif scenario.objective.resources == "path":
                         plan, history = plan_jointly(scenario, users, start, settings)
                     else:
                         plan = plan_batch(PlanProblem.from_scenario(scenario, users, start), settings)
@@ -519,7 +637,8 @@ class OfflinePolicy:
 
     @property
     def trajectory(self) -> np.ndarray:
-        """Planned waypoints up to each batch's planned end, batches concatenated, ``(slots + 1, 3)``."""
+        """Planned waypoints up to each batch's planned end, batches concatenated, ``(slots + 1, 3)`` (a fleet:
+        ``(slots + 1, K, 3)``)."""
         parts = [b.positions[: min(b.completion_slot + 1, b.positions.shape[0] - 1) + 1] for b in self.batches]
         return torch.cat([parts[0]] + [p[1:] for p in parts[1:]]).numpy()
 
@@ -527,6 +646,8 @@ class OfflinePolicy:
         batch = env.batch.cpu()
         slot = env.t.cpu()
         planned = self._actions[batch, slot].to(env.device, env.dtype)
+        if env.num_uavs > 1:  # a fleet's plan has one batch: every UAV is on the plan in every slot
+            return planned
         on_plan = torch.isclose(env.pos, self._positions[batch, slot].to(env.device, env.dtype),
                                 rtol=0.0, atol=1e-9).all(dim=1, keepdim=True)
         offset = self._positions[batch, slot + 1].to(env.device, env.dtype) - env.pos
@@ -566,6 +687,28 @@ def reachable_gain_bound(channel: ChannelParams, users: np.ndarray, start: np.nd
     return np.maximum(nlos, p_hi * los + (1.0 - p_hi) * nlos).max(axis=-1)
 
 
+def fleet_gain_bound(scenario: Scenario, channel: ChannelParams, fields: dict[str, np.ndarray],
+                     elapsed_s: np.ndarray, sample_seeds: np.ndarray, batch: np.ndarray) -> np.ndarray:
+    """:func:`reachable_gain_bound` ``(K, N, T+1)`` of every sample's users, each from the UAV that serves it.
+
+    One UAV: from the scenario start.  A fleet (docs/model.md#fleet-k-uavs-beyond-the-paper): a first batch's
+    users are associated at the fleet's starts as the environment does, and each user's envelope is its serving
+    UAV's (that UAV's start, speeds and altitudes); a later batch's association depends on where the method's
+    UAVs ended, so its users get the largest envelope of any UAV (from anywhere, as for one UAV)."""
+    fleet = scenario.fleet
+    envelopes = np.stack([reachable_gain_bound(channel, fields["position"], np.asarray(uav.start, dtype=np.float64),
+                                               elapsed_s, uav.max_speed_xy, uav.max_speed_z, uav.altitude)
+                          for uav in fleet])  # (UAVs, K, N, T+1)
+    if len(fleet) == 1:
+        return envelopes[0]
+    starts = np.broadcast_to(np.asarray([uav.start for uav in fleet], dtype=np.float64),
+                             (len(sample_seeds), len(fleet), 3))
+    serving = session_association(scenario, scenario.profile(), fields["queries"], fields["min_accuracy"],
+                                  fields["position"], starts, np.asarray(sample_seeds))
+    own = np.take_along_axis(envelopes, serving[None, ..., None], axis=0)[0]
+    return np.where((batch == 0)[:, None, None], own, envelopes.max(axis=0))
+
+
 def evaluation_samples(scenario: Scenario, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Episode seed and batch index of every sample of :func:`laenet.evaluate.evaluate_policy`, in its
     order: run i's batch b is env i's (b+1)-th episode, whose seed is ``seed + i + b * episodes``."""
@@ -595,9 +738,7 @@ def bound_channel(scenario: Scenario, episodes: int, seed: int) -> BoundChannel:
     n, horizon = fields["position"].shape[1], scenario.horizon_slots
     slots = np.arange(horizon + 1)
     elapsed = np.where(batch[:, None, None] == 0, scenario.slot_s * slots, np.inf)  # (K, 1, T+1)
-    gain = reachable_gain_bound(channel, fields["position"], np.asarray(scenario.uav.start, dtype=np.float64),
-                                elapsed, scenario.uav.max_speed_xy, scenario.uav.max_speed_z,
-                                scenario.uav.altitude)  # (K, N, T+1)
+    gain = fleet_gain_bound(scenario, channel, fields, elapsed, sample_seeds, batch)  # (K, N, T+1)
     index = torch.arange(horizon)[None, :] * n + torch.arange(n)[:, None]  # (N, T): slot * N + user
     seeds = torch.as_tensor(sample_seeds)[:, None, None]
     fading = episode_fading(seeds, index[None], channel).numpy()  # (K, N, T)

@@ -60,10 +60,6 @@ def run(args: argparse.Namespace) -> None:
     import numpy as np
 
     from laenet.errors import LaenetError
-
-    if scenario.num_uavs > 1:
-        raise LaenetError(f"{scenario.name}: the offline planner plans one UAV; it is not available for a fleet of "
-                          f"{scenario.num_uavs} yet")
     from laenet.evaluate import confidence_half_width, evaluate_policy
     from laenet.methods import make_policy
     from laenet.offline import (
@@ -113,7 +109,9 @@ def run(args: argparse.Namespace) -> None:
         "alternation": plan.histories,
         "sum_power_w": float(result.sum_power_w.mean()),
         "batches": [{"planned_latency_s": b.planned_latency_s, "completion_slot": b.completion_slot,
-                     "start": b.start_name} for b in plan.batches],
+                     "start": b.start_name, "separation_violations": b.separation_violations}
+                    for b in plan.batches],
+        "separation_violations": int(result.separation_violations.sum()),
         "trajectory": plan.trajectory.tolist(),
     }
     evaluated = []
@@ -176,17 +174,20 @@ def _plot(scenario: Any, plan: Any, result: Any, path: Path) -> None:
     from laenet.experiments.drawing import draw_layout, draw_path, legend_below
 
     trajectory = plan.trajectory
+    paths = [trajectory] if trajectory.ndim == 2 else list(trajectory.swapaxes(0, 1))  # one per UAV of a fleet
     fig, (top, side) = plt.subplots(1, 2, figsize=(10, 5.0), gridspec_kw={"width_ratios": [1.2, 1]})
     for users in scenario.fixed_user_sets:
         draw_layout(top, users, scenario.area, scenario.uav.start)
-    draw_path(top, trajectory, label="offline plan", color="k")
+    for k, uav_path in enumerate(paths):
+        color = "k" if len(paths) == 1 else f"C{k}"
+        draw_path(top, uav_path, label="offline plan" + (f", UAV {k}" if len(paths) > 1 else ""), color=color)
+        side.plot(np.arange(len(uav_path)) * scenario.slot_s, uav_path[:, 2], "-", marker=".", color=color)
     legend_below(top, ncol=4)
     top.set_title(f"{scenario.name}: mean latency {result.latency_mean_s:.2f} ± {result.latency_ci95_s:.2f} s over "
                   f"{result.episodes} episodes\n(planned, ergodic: {plan.planned_latency_s:.2f} s)", fontsize=9)
-    side.plot(np.arange(len(trajectory)) * scenario.slot_s, trajectory[:, 2], "-", marker=".", color="k")
-    pad = 0.05 * (scenario.uav.altitude[1] - scenario.uav.altitude[0])
-    side.set(xlabel="time (s)", ylabel="altitude (m)", title="planned altitude",
-             ylim=(scenario.uav.altitude[0] - pad, scenario.uav.altitude[1] + pad))
+    low, high = min(u.altitude[0] for u in scenario.fleet), max(u.altitude[1] for u in scenario.fleet)
+    pad = 0.05 * (high - low)
+    side.set(xlabel="time (s)", ylabel="altitude (m)", title="planned altitude", ylim=(low - pad, high + pad))
     side.grid(alpha=0.3)
     fig.tight_layout()
     try:
