@@ -21,6 +21,7 @@ from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.offline import OfflinePolicy, OptimiserSettings, latency_bound, plan_fleet
 from laenet.policies import GeometricHeuristicPolicy, HoverPolicy, RandomPolicy
+from laenet.resources import gh_path, path_rates
 from laenet.rewards import load_reward, split_reward
 from laenet.scenario import Scenario, load_scenario, users_to_arrays
 
@@ -397,3 +398,27 @@ def test_fleet_offline_plan_replays_in_the_env_and_refines_the_separation() -> N
     np.testing.assert_allclose(result.trajectory, plan.positions[: len(result.trajectory)].numpy(), atol=1e-9)
     assert int(result.separation_violations[0]) == plan.separation_violations
     assert result.latency_s[0] == pytest.approx(plan.planned_latency_s, rel=1e-6)  # no fading: the plan's own
+
+
+def test_path_aware_resources_for_a_fleet() -> None:
+    scenario = load_scenario("fleet-2").with_updates(objective={"zeta": 500.0})
+    arrays = users_to_arrays(scenario.users or ())
+    users = {name: value[None] for name, value in vars(arrays).items()}
+    starts = np.array([[u.start for u in scenario.fleet]])
+    serving = BatchedUAVEnv(scenario, 1).serving.numpy()
+    path = gh_path(scenario, users["position"], starts, serving=serving)
+    assert path.shape == (1, scenario.horizon_slots + 1, 2, 3)
+    for k in range(2):
+        centroid = arrays.position[serving[0] == k, :2].mean(axis=0)
+        np.testing.assert_allclose(path[0, -1, k], [*centroid, scenario.fleet[k].altitude[0]], atol=1e-9)
+    rates = path_rates(scenario, {**users, "serving": serving}, path)
+    channel = ChannelParams.from_config(scenario.channel)
+    for n in range(arrays.n):
+        for t in (0, 3, scenario.horizon_slots):
+            gain = float(gain_at(path[0, t, serving[0, n]][None], arrays.position[n:n + 1], channel)[0])
+            got = rates.slot_gain[0, n, t] if t < scenario.horizon_slots else rates.tail_gain[0, n]
+            assert got == pytest.approx(gain, rel=1e-12)
+    calm = scenario.with_updates(channel={**scenario.channel.model_dump(), "fading": "none"})
+    objective = {mode: evaluate_policy(calm.with_resources(mode), GeometricHeuristicPolicy(calm.with_resources(mode)),
+                                       episodes=1, seed=0).objective[0] for mode in ("start", "path")}
+    assert objective["path"] < objective["start"]  # (r, P) for the path gh flies beat those of the start

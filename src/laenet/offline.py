@@ -839,14 +839,15 @@ def learned_path_resources(policy: Policy, scenario: Scenario) -> dict[str, floa
     objective on ``SELECTION_EPISODES`` draws of its own, of path-aware ARPO on the policy's own path over the
     mean channel (no fading; fixed layouts), on gh's path, and the joint offline plan's ``(r, P)`` (fixed
     single layouts).  Sets ``policy.allocator`` and returns every candidate's sampled objective."""
-    candidates: dict[str, Allocator] = {"gh path": PathAllocator(scenario, lambda u, s, b: gh_path(scenario, u, s))}
+    candidates: dict[str, Allocator] = {"gh path": PathAllocator(
+        scenario, lambda u, s, b, serving=None: gh_path(scenario, u, s, serving=serving))}
     if scenario.layout != "random":
         no_fading = {**scenario.channel.model_dump(), "fading": "none"}
         mean = scenario.with_updates(channel=no_fading).with_resources("start")
         flown = evaluate_policy(mean, policy, episodes=1, seed=SELECTION_SEED).trajectory
         own = np.concatenate([flown, np.repeat(flown[-1:], max(scenario.horizon_slots + 1 - len(flown), 0), axis=0)])
         if len(scenario.fixed_user_sets) == 1:
-            candidates["own mean path"] = PathAllocator(scenario, lambda u, s, b: own[None])
+            candidates["own mean path"] = PathAllocator(scenario, lambda u, s, b, serving=None: own[None])
             candidates["joint plan"] = OfflinePolicy.plan(scenario).planned_resources
     scores = {}
     for name, allocator in candidates.items():

@@ -74,7 +74,8 @@ class HoverPolicy:
             self.allocator = PathAllocator(scenario, self.path)
         self.scenario = scenario
 
-    def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray) -> np.ndarray:
+    def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray, serving: np.ndarray | None = None
+             ) -> np.ndarray:
         """The positions of every slot, known in advance: the start."""
         assert self.scenario is not None
         return hover_path(self.scenario, users, start)
@@ -91,10 +92,12 @@ class GeometricHeuristicPolicy(HoverPolicy):
     name = "gh"
     resources: ResourceMode = "arpo"
 
-    def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray) -> np.ndarray:
-        """The positions of every slot, known in advance: straight to (centroid, ``h_min``)."""
+    def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray, serving: np.ndarray | None = None
+             ) -> np.ndarray:
+        """The positions of every slot, known in advance: straight to (centroid, ``h_min``), each UAV of a fleet
+        to its own users'."""
         assert self.scenario is not None
-        return gh_path(self.scenario, users, start)
+        return gh_path(self.scenario, users, start, serving=serving)
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         k, fleet, slot_s = env.num_uavs, env.fleet_pos, env.scenario.slot_s

@@ -30,7 +30,6 @@ from laenet import streams
 from laenet.arpo import arpo_batch
 from laenet.association import session_association
 from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, geometry, rate
-from laenet.errors import LaenetError
 from laenet.fading import episode_fading
 from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
 from laenet.rewards import RewardContext, RewardFn, split_reward
@@ -110,9 +109,6 @@ class BatchedUAVEnv:
                  allocator: Allocator | None = None) -> None:
         if num_envs < 1:
             raise ValueError("num_envs must be >= 1")
-        if scenario.num_uavs > 1 and scenario.objective.resources == "path":
-            raise LaenetError(f"{scenario.name}: path-aware resources ('resources: path') are not available for a "
-                              "fleet yet; use 'resources: start'")
         self.scenario = scenario
         self.num_envs = num_envs
         self.device = torch.device(device)
