@@ -422,3 +422,24 @@ def test_path_aware_resources_for_a_fleet() -> None:
     objective = {mode: evaluate_policy(calm.with_resources(mode), GeometricHeuristicPolicy(calm.with_resources(mode)),
                                        episodes=1, seed=0).objective[0] for mode in ("start", "path")}
     assert objective["path"] < objective["start"]  # (r, P) for the path gh flies beat those of the start
+
+
+def test_fleet_batches_continue_from_where_every_uav_ended() -> None:
+    data = load_scenario("multi-batch").model_dump()
+    data["uavs"] = [{"start": (-500.0, -500.0, 150.0)}, {"start": (500.0, 500.0, 150.0)}]
+    data["association"] = "nearest"
+    scenario = Scenario.model_validate(data)
+    env = BatchedUAVEnv(scenario, 2, seed=0, record_trajectory=True)
+    runs: dict[int, list[Any]] = {0: [], 1: []}
+    for _ in range(4 * scenario.horizon_slots):
+        out = env.step(fleet_actions(env))
+        if out.episodes is not None:
+            for row, e in enumerate(out.episodes.env_index.tolist()):
+                runs[e].append((out.episodes.trajectory[row], out.episodes.serving[row], out.episodes.users[row]))
+        if min(len(r) for r in runs.values()) >= 3:
+            break
+    for episodes in runs.values():
+        for (path, _, _), (next_path, serving, users) in zip(episodes, episodes[1:3]):
+            assert torch.equal(next_path[0], path[-1])  # the next batch starts where every UAV ended
+            nearest = (users[:, None, :] - path[-1][None]).norm(dim=-1).argmin(dim=1)
+            assert torch.equal(serving, nearest)  # and is associated from there
