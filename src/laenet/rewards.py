@@ -173,17 +173,20 @@ def split_reward(output: RewardOutput, num_envs: int, source: str = "reward", nu
     """Normalise a reward's output to ``(rewards, components)`` and check shapes and finiteness: team rewards
     ``(E,)``, or per UAV ``(E, K)`` for a fleet of K > 1 (components likewise)."""
     shapes = [(num_envs,)] + ([(num_envs, num_uavs)] if num_uavs > 1 else [])
-    expected = " or ".join(str(shape) for shape in shapes)
+
+    def expected() -> str:
+        return " or ".join(str(shape) for shape in shapes)
+
     rewards, components = output if isinstance(output, tuple) else (output, {})
     if not isinstance(rewards, torch.Tensor):
-        raise LaenetError(f"{source} returned {type(rewards).__name__}, expected a torch tensor of shape {expected}")
+        raise LaenetError(f"{source} returned {type(rewards).__name__}, expected a torch tensor of shape {expected()}")
     if tuple(rewards.shape) not in shapes:
-        raise LaenetError(f"{source} returned shape {tuple(rewards.shape)}, expected {expected}")
+        raise LaenetError(f"{source} returned shape {tuple(rewards.shape)}, expected {expected()}")
     if not torch.isfinite(rewards).all():
         raise LaenetError(f"{source} returned NaN or inf")
     if not isinstance(components, dict):
         raise LaenetError(f"{source}: components must be a dict of tensors, got {type(components).__name__}")
     for name, value in components.items():
         if not isinstance(value, torch.Tensor) or tuple(value.shape) not in shapes:
-            raise LaenetError(f"{source}: component '{name}' must be a tensor of shape {expected}")
+            raise LaenetError(f"{source}: component '{name}' must be a tensor of shape {expected()}")
     return rewards, components

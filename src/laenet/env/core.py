@@ -141,6 +141,7 @@ class BatchedUAVEnv:
                                         scenario.slot_s * uav.max_speed_z] for uav in self.fleet])
         self._xy_axes = torch.tensor([True, True, False], device=self.device)
         self._obs_scale = self._tensor([[area.size, area.size, uav.altitude[1]] for uav in self.fleet])
+        self._obs_scale_first = self._obs_scale[0]  # one UAV's observation scale, (3,)
         self._centre = self._tensor([(area.x[0] + area.x[1]) / 2, (area.y[0] + area.y[1]) / 2, 0.0])
         self._origin = self._tensor(0.0)
         self._env_index = torch.arange(num_envs, device=self.device)
@@ -358,7 +359,7 @@ class BatchedUAVEnv:
         if k == 1:
             obs = torch.empty(rows, self.obs_dim, dtype=torch.float32, device=self.device)
             per_user = obs[:, :-1].view(rows, n, FEATURES_PER_USER)  # each feature rounded once to float32
-            per_user[..., :3] = offset / self._obs_scale[0]
+            per_user[..., :3] = offset / self._obs_scale_first
             per_user[..., 3:5] = obs_resources
             per_user[..., 5] = gain_db
             per_user[..., 6] = backlog / payload
