@@ -3,21 +3,26 @@
 All trainers use the same network (separate 64-64 tanh actor and critic, state-independent log-std), the
 same PPO settings (laenet's :class:`~laenet.ppo.PPOConfig`: clipping, GAE, learning rate and its linear
 decay, observation and reward normalisation) and the same number of environment steps; each has its own
-batch layout (parallel episodes, rollout length, minibatch size, epochs):
+batch layout (parallel episodes, rollout length, minibatch size, epochs) and learning rate:
 
-* ``laenet``: :func:`laenet.ppo.train` with laenet's default layout on the batched tensor environment;
+* ``laenet``: laenet's PPO (:class:`laenet.ppo.PPOTrainer`, what ``laenet train`` runs) with its default
+  configuration on the batched tensor environment;
 * ``sb3_batched``: SB3 PPO on :mod:`laenet.env.sb3`, the SB3 ``VecEnv`` adapter over the same batched env,
-  with the layout of ``--sb3-grid`` (``n_envs``, ``n_steps``, ``batch_size``, ``n_epochs``; each tried once,
-  reported under ``sb3_grid``) that came soonest within 2 % of laenet's final curve latency;
+  with the layout of ``--sb3-grid`` (``n_envs``, ``n_steps``, ``batch_size``, ``n_epochs`` and optionally the
+  learning rate; each tried once with seed 0, reported under ``sb3_grid``) that came soonest, in CPU
+  seconds, within 2 % of laenet's seed-0 final curve latency;
 * ``sb3_gym``: SB3 PPO on 64 copies of the single Gymnasium env ``laenet/UAVInference-v0`` in a
-  ``DummyVecEnv`` (64 x 64 steps, minibatches of 512, 10 epochs).
+  ``DummyVecEnv`` (64 x 64 steps, minibatches of 512, 10 epochs), seed 0 only.
 
-The learning curve of each is the common evaluator (mean action, ``--curve-episodes`` episodes from seed
-10 000) about every ``--eval-steps`` environment steps; evaluation time is excluded from the training wall
-time.  Reported per trainer: its settings, training env-steps/s, the final curve latency, the latency on 200
-evaluator episodes (seed 0) and the training wall time until the curve first comes within 2 % of laenet's
-final latency (``time_to_target_s``).  laenet and the chosen SB3 layout run ``--repeats`` times,
-interleaved; the fastest repeat is reported (the machine may be shared), with every repeat's training time.
+laenet and the chosen SB3 layout are trained with ``--seeds`` seeds, interleaved (seed by seed), so that
+load from other jobs hits both alike.  The learning curve of each run is the common evaluator (mean
+action, ``--curve-episodes`` episodes from seed 10 000) about every ``--eval-steps`` environment steps;
+evaluation time is excluded from the training time, which is measured both as wall time and as this
+process's CPU time (steadier on a shared machine).  The converged latency is the lower of the two trainers'
+mean final curve latencies; the target is ``--margin`` above it.  Reported per trainer, as mean and 95 %
+t-interval over the seeds that reached the target: environment steps, CPU seconds and wall seconds to the
+target (``time_to_target_s`` is the mean wall time), and over all seeds the final curve latency and the
+latency on 200 evaluator episodes (seed 0); ``laenet_over_sb3`` gives the ratios.
 ``laenet_iteration_split`` times one laenet iteration: env steps and policy work in the rollout, and the
 update.  ``load_at_start``/``load_at_end`` are the machine's load averages.
 """
@@ -29,23 +34,27 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from study_ppo import mean_ci, timed_training, to_target
 
 from laenet.env.core import BatchedUAVEnv
 from laenet.evaluate import evaluate_policy
-from laenet.ppo import PPOConfig, PPOTrainer, train
+from laenet.ppo import PPOConfig, PPOTrainer
 from laenet.rewards import load_reward
 from laenet.scenario import Scenario, load_scenario
 
 FINAL_EPISODES, FINAL_SEED = 200, 0
 TARGET_MARGIN = 0.02
-SB3_GRID = ("64:64:512:10", "256:16:512:10", "256:32:1024:10", "256:16:1024:5", "1024:16:4096:4")
+SB3_GRID = ("64:64:512:10:3e-4", "256:16:512:10:3e-4", "256:32:1024:10:3e-4", "256:16:1024:5:3e-4",
+            "1024:16:4096:4:3e-4", "256:16:1024:5:6e-4", "256:16:1024:5:1e-3", "256:16:1024:5:2e-3")
 SB3_GYM_ENVS = 64
+Curve = list[tuple[int, float, float, float]]  # (env steps, CPU s, wall s, latency) of training so far
 
 
 class SB3Policy:
@@ -75,44 +84,35 @@ def machine() -> str:
     return f"{model}, {os.cpu_count()} cores, {torch.get_num_threads()} torch thread(s)"
 
 
-def time_to_target(curve: list[tuple[int, float, float]], target: float) -> float | None:
-    """Training wall time of the first curve point at or below ``target`` (None if never)."""
-    return next((wall for _, wall, latency in curve if latency <= target), None)
-
-
-def fastest(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """The repeat with the least training time (the one least disturbed by other jobs), with every
-    repeat's time and whether the repeats learned the same curve."""
-    best = dict(min(results, key=lambda r: r["train_s"]))
-    best["train_s_repeats"] = [r["train_s"] for r in results]
-    best["same_curve_every_repeat"] = all([p[2] for p in r["curve"]] == [p[2] for p in best["curve"]]
-                                          for r in results)
-    return best
+def finish(scenario: Scenario, policy: Any, curve: Curve, settings: dict[str, Any], seed: int) -> dict[str, Any]:
+    steps, cpu, wall, latency = curve[-1]
+    final = evaluate_policy(scenario, policy, FINAL_EPISODES, FINAL_SEED).latency_mean_s
+    return {"settings": settings, "seed": seed, "steps": steps, "train_cpu_s": cpu, "train_s": wall,
+            "steps_per_s": steps / wall, "final_curve_latency_s": latency, "latency_200_s": final, "curve": curve}
 
 
 def run_laenet(scenario: Scenario, reward: str, config: PPOConfig) -> dict[str, Any]:
-    result = train(scenario, load_reward(reward), config, progress=False)
-    curve, wall = [], 0.0
-    for row in result.history:
-        wall += row.get("rollout_s", 0.0) + row.get("update_s", 0.0)
-        if "eval_latency_s" in row:
-            curve.append((int(row["global_step"]), wall, float(row["eval_latency_s"])))
-    final = evaluate_policy(scenario, result.policy, FINAL_EPISODES, FINAL_SEED).latency_mean_s
-    return {"steps": result.global_step, "train_s": wall, "steps_per_s": result.global_step / wall,
-            "final_curve_latency_s": curve[-1][2], "latency_200_s": final, "curve": curve}
+    """laenet's trainer (the loop of :func:`laenet.ppo.train` without its files), timed per iteration."""
+    trainer = PPOTrainer(scenario, load_reward(reward), config)
+    curve = timed_training(trainer, config.eval_every)
+    settings = {k: getattr(config, k) for k in ("num_envs", "num_steps", "num_minibatches", "minibatch_size",
+                                                 "update_epochs", "learning_rate")}
+    return finish(scenario, trainer.policy(), curve, settings, config.seed)
 
 
 def sb3_settings(config: PPOConfig, n_envs: int | None = None, n_steps: int | None = None,
-                 batch_size: int | None = None, n_epochs: int | None = None) -> dict[str, int]:
-    """SB3's batch layout: laenet's (``config``) where not given."""
+                 batch_size: int | None = None, n_epochs: int | None = None,
+                 learning_rate: float | None = None) -> dict[str, Any]:
+    """SB3's batch layout and learning rate: laenet's (``config``) where not given."""
     return {"n_envs": n_envs or config.num_envs, "n_steps": n_steps or config.num_steps,
-            "batch_size": batch_size or config.minibatch_size, "n_epochs": n_epochs or config.update_epochs}
+            "batch_size": batch_size or config.minibatch_size, "n_epochs": n_epochs or config.update_epochs,
+            "learning_rate": learning_rate or config.learning_rate}
 
 
-def run_sb3(scenario: Scenario, venv: Any, name: str, config: PPOConfig, layout: dict[str, int],
+def run_sb3(scenario: Scenario, venv: Any, name: str, config: PPOConfig, layout: dict[str, Any],
             eval_steps: int) -> dict[str, Any]:
-    """SB3 PPO with laenet's settings but the batch ``layout`` (:func:`sb3_settings`) on ``venv``; curve
-    points from a rollout-end callback about every ``eval_steps`` environment steps."""
+    """SB3 PPO with laenet's settings but the batch ``layout`` and learning rate (:func:`sb3_settings`) on
+    ``venv``; curve points from a rollout-end callback about every ``eval_steps`` environment steps."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecNormalize
@@ -122,7 +122,8 @@ def run_sb3(scenario: Scenario, venv: Any, name: str, config: PPOConfig, layout:
     batch = layout["n_envs"] * layout["n_steps"]
     iterations = max(1, config.total_steps // batch)
     eval_every = max(1, eval_steps // batch)
-    model = PPO("MlpPolicy", env, learning_rate=lambda progress: config.learning_rate * progress,
+    lr = layout["learning_rate"]
+    model = PPO("MlpPolicy", env, learning_rate=lambda progress: lr * progress,
                 n_steps=layout["n_steps"], batch_size=layout["batch_size"], n_epochs=layout["n_epochs"],
                 gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_coef,
                 clip_range_vf=config.clip_coef, ent_coef=config.ent_coef, vf_coef=config.vf_coef,
@@ -131,20 +132,20 @@ def run_sb3(scenario: Scenario, venv: Any, name: str, config: PPOConfig, layout:
                                              "activation_fn": torch.nn.Tanh, "log_std_init": config.init_log_std,
                                              "ortho_init": True})
     policy = SB3Policy(name, model, env)
-    curve: list[tuple[int, float, float]] = []
+    curve: Curve = []
 
     def evaluate() -> float:
         return evaluate_policy(scenario, policy, config.eval_episodes, config.eval_seed).latency_mean_s
 
-    class Curve(BaseCallback):
+    class CurveCallback(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
             self.iteration = 0
-            self.eval_s = 0.0
-            self.began = 0.0
+            self.eval_cpu = self.eval_wall = 0.0
+            self.began_cpu = self.began_wall = 0.0
 
         def _on_training_start(self) -> None:
-            self.began = time.perf_counter()
+            self.began_cpu, self.began_wall = time.process_time(), time.perf_counter()
 
         def _on_step(self) -> bool:
             return True
@@ -154,22 +155,23 @@ def run_sb3(scenario: Scenario, venv: Any, name: str, config: PPOConfig, layout:
                 self.record()
             self.iteration += 1
 
-        def record(self) -> None:
-            t0 = time.perf_counter()
-            wall = t0 - self.began - self.eval_s
-            curve.append((int(self.num_timesteps), wall, evaluate()))
-            self.eval_s += time.perf_counter() - t0
+        def elapsed(self) -> tuple[float, float]:
+            return (time.process_time() - self.began_cpu - self.eval_cpu,
+                    time.perf_counter() - self.began_wall - self.eval_wall)
 
-    callback = Curve()
-    curve.append((0, 0.0, evaluate()))
-    began = time.perf_counter()
+        def record(self) -> None:
+            c0, w0 = time.process_time(), time.perf_counter()
+            cpu, wall = self.elapsed()
+            curve.append((int(self.num_timesteps), cpu, wall, evaluate()))
+            self.eval_cpu += time.process_time() - c0
+            self.eval_wall += time.perf_counter() - w0
+
+    callback = CurveCallback()
+    curve.append((0, 0.0, 0.0, evaluate()))
     model.learn(total_timesteps=iterations * batch, callback=callback)
-    train_s = time.perf_counter() - began - callback.eval_s
-    curve.append((int(model.num_timesteps), train_s, evaluate()))
-    final = evaluate_policy(scenario, policy, FINAL_EPISODES, FINAL_SEED).latency_mean_s
-    return {"settings": layout, "steps": int(model.num_timesteps), "train_s": train_s,
-            "steps_per_s": model.num_timesteps / train_s, "final_curve_latency_s": curve[-1][2],
-            "latency_200_s": final, "curve": curve}
+    cpu, wall = callback.elapsed()
+    curve.append((int(model.num_timesteps), cpu, wall, evaluate()))
+    return finish(scenario, policy, curve, {**layout, "minibatches": batch // layout["batch_size"]}, config.seed)
 
 
 def sb3_batched_venv(scenario: Scenario, reward: str, config: PPOConfig, num_envs: int) -> Any:
@@ -223,12 +225,43 @@ def iteration_split(scenario: Scenario, reward: str, config: PPOConfig, iteratio
             "env_fraction": spent["env"] / total}
 
 
-def parse_layout(text: str) -> dict[str, int]:
-    """``N_ENVS:N_STEPS:BATCH_SIZE:N_EPOCHS`` as an SB3 batch layout."""
-    values = [int(v) for v in text.split(":")]
-    if len(values) != 4 or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected N_ENVS:N_STEPS:BATCH_SIZE:N_EPOCHS, got {text!r}")
-    return dict(zip(("n_envs", "n_steps", "batch_size", "n_epochs"), values))
+def parse_layout(text: str) -> dict[str, Any]:
+    """``N_ENVS:N_STEPS:BATCH_SIZE:N_EPOCHS[:LEARNING_RATE]`` as an SB3 batch layout."""
+    parts = text.split(":")
+    try:
+        values = [int(v) for v in parts[:4]]
+        lr = float(parts[4]) if len(parts) == 5 else None
+    except ValueError:
+        values, lr = [], None
+    if len(values) != 4 or len(parts) > 5 or min(values) < 1 or (lr is not None and lr <= 0):
+        raise argparse.ArgumentTypeError(f"expected N_ENVS:N_STEPS:BATCH_SIZE:N_EPOCHS[:LR], got {text!r}")
+    layout: dict[str, Any] = dict(zip(("n_envs", "n_steps", "batch_size", "n_epochs"), values))
+    if lr is not None:
+        layout["learning_rate"] = lr
+    return layout
+
+
+def summarise(runs: list[dict[str, Any]], target: float) -> dict[str, Any]:
+    """Mean and 95 % t-interval over seeds of the steps, CPU and wall seconds to ``target`` (over the seeds
+    that reached it) and of the final latencies; the runs themselves without their curves' timings."""
+    hits = [to_target(r["curve"], target) for r in runs]
+    reached = [h for h in hits if h is not None]
+    wall = mean_ci([h[2] for h in reached])
+    return {
+        "settings": runs[0]["settings"], "seeds": [r["seed"] for r in runs],
+        "reached": f"{len(reached)}/{len(runs)}",
+        "steps_to_target": mean_ci([float(h[0]) for h in reached]),
+        "cpu_s_to_target": mean_ci([h[1] for h in reached]), "wall_s_to_target": wall,
+        "time_to_target_s": wall["mean"] if reached else None,
+        "final_curve_latency_s": mean_ci([r["final_curve_latency_s"] for r in runs]),
+        "latency_200_s": mean_ci([r["latency_200_s"] for r in runs])["mean"],
+        "latency_200": mean_ci([r["latency_200_s"] for r in runs]),
+        "train_s": mean_ci([r["train_s"] for r in runs]), "train_cpu_s": mean_ci([r["train_cpu_s"] for r in runs]),
+        "steps_per_s": statistics.fmean(r["steps_per_s"] for r in runs),
+        "per_seed": [{k: v for k, v in r.items() if k not in ("curve", "settings")} | {"to_target": h}
+                     for r, h in zip(runs, hits)],
+        "curves": {r["seed"]: r["curve"] for r in runs},
+    }
 
 
 def main() -> None:
@@ -236,69 +269,67 @@ def main() -> None:
     parser.add_argument("--scenario", default="dist-i")
     parser.add_argument("--reward", default="bottleneck")
     parser.add_argument("--steps", type=int, default=PPOConfig.total_steps, help="environment steps per trainer")
-    parser.add_argument("--envs", type=int, default=None, help="laenet's parallel episodes (default: its own)")
+    parser.add_argument("--seeds", type=int, default=5, help="seeds of laenet and of SB3's chosen layout")
     parser.add_argument("--eval-steps", type=int, default=8192, help="environment steps between curve points")
     parser.add_argument("--curve-episodes", type=int, default=32)
+    parser.add_argument("--margin", type=float, default=TARGET_MARGIN)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--repeats", type=int, default=2, help="runs of each trainer; the fastest is reported")
     parser.add_argument("--sb3-grid", nargs="*", type=parse_layout, default=[parse_layout(g) for g in SB3_GRID],
-                        help="SB3 layouts N_ENVS:N_STEPS:BATCH_SIZE:N_EPOCHS tried once each; the one soonest "
-                             "at the target is sb3_batched")
+                        help="SB3 layouts N_ENVS:N_STEPS:BATCH_SIZE:N_EPOCHS[:LR] tried once each (seed 0); the "
+                             "one soonest at the target in CPU seconds is sb3_batched")
     parser.add_argument("--skip", nargs="*", default=[], choices=("sb3_batched", "sb3_gym"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     scenario = load_scenario(args.scenario)
-    layout = {"total_steps": args.steps, "eval_episodes": args.curve_episodes}
-    if args.envs is not None:
-        layout["num_envs"] = args.envs
-    config = PPOConfig(**layout)
+    config = PPOConfig(total_steps=args.steps, eval_episodes=args.curve_episodes)
     config = PPOConfig(**{**config.to_dict(), "eval_every": max(1, args.eval_steps // config.batch_size)})
+    seeds = range(args.seeds)
     report: dict[str, Any] = {
         "scenario": scenario.name, "reward": args.reward, "steps": config.num_iterations * config.batch_size,
         "config": config.to_dict(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
         "machine": machine(), "load_at_start": os.getloadavg(),
     }
-    runs: dict[str, list[dict[str, Any]]] = {"laenet": [run_laenet(scenario, args.reward, config)]}
-    target = runs["laenet"][0]["final_curve_latency_s"] * (1.0 + TARGET_MARGIN)
+    seeded = lambda seed: PPOConfig(**{**config.to_dict(), "seed": seed})  # noqa: E731
+    runs: dict[str, list[dict[str, Any]]] = {"laenet": [run_laenet(scenario, args.reward, seeded(0))]}
+    provisional = runs["laenet"][0]["final_curve_latency_s"] * (1.0 + args.margin)
     best = sb3_settings(config)
-    if "sb3_batched" not in args.skip and args.sb3_grid:
+    if "sb3_batched" not in args.skip:
         grid = [run_sb3(scenario, sb3_batched_venv(scenario, args.reward, config, g["n_envs"]), "sb3_batched",
-                        config, g, args.eval_steps) for g in args.sb3_grid]
+                        config, sb3_settings(config, **g), args.eval_steps) for g in args.sb3_grid]
         for result in grid:
-            result["time_to_target_s"] = time_to_target(result["curve"], target)
+            result["cpu_s_to_target"] = (to_target(result["curve"], provisional) or (None, None))[1]
         report["sb3_grid"] = [{k: v for k, v in r.items() if k != "curve"} for r in grid]
-        reached = [r for r in grid if r["time_to_target_s"] is not None]
-        best = min(reached, key=lambda r: r["time_to_target_s"])["settings"] if reached else \
-            min(grid, key=lambda r: r["final_curve_latency_s"])["settings"]
-    venvs = {"sb3_batched": (lambda: sb3_batched_venv(scenario, args.reward, config, best["n_envs"]), best),
-             "sb3_gym": (lambda: sb3_gym_venv(args.scenario, args.reward, config, SB3_GYM_ENVS),
-                         sb3_settings(config, SB3_GYM_ENVS, 64, 512, 10))}
-    runs.update({name: [] for name in venvs})
-    for repeat in range(args.repeats):  # interleaved, so that load from other jobs hits every trainer alike
-        if repeat:
-            runs["laenet"].append(run_laenet(scenario, args.reward, config))
-        for name, (make_venv, settings) in venvs.items():
-            if name in args.skip:
-                report[name] = {"unavailable": "skipped (--skip)"}
-                continue
-            try:
-                venv = make_venv()
-            except Exception as exc:  # the adapter is missing or its interface differs: report, go on
-                report[name] = {"unavailable": f"{type(exc).__name__}: {exc}"}
-                continue
-            runs[name].append(run_sb3(scenario, venv, name, config, settings, args.eval_steps))
+        reached = [r for r in grid if r["cpu_s_to_target"] is not None]
+        chosen = min(reached, key=lambda r: r["cpu_s_to_target"]) if reached else \
+            min(grid, key=lambda r: r["final_curve_latency_s"])
+        best = {k: v for k, v in chosen["settings"].items() if k != "minibatches"}
+        runs["sb3_batched"] = [chosen]
+        for seed in seeds[1:]:  # interleaved, so that load from other jobs hits both trainers alike
+            runs["laenet"].append(run_laenet(scenario, args.reward, seeded(seed)))
+            runs["sb3_batched"].append(run_sb3(scenario, sb3_batched_venv(scenario, args.reward, seeded(seed),
+                                                                          best["n_envs"]),
+                                               "sb3_batched", seeded(seed), best, args.eval_steps))
+    else:
+        report["sb3_batched"] = {"unavailable": "skipped (--skip)"}
+        runs["laenet"] += [run_laenet(scenario, args.reward, seeded(seed)) for seed in seeds[1:]]
+    if "sb3_gym" in args.skip:
+        report["sb3_gym"] = {"unavailable": "skipped (--skip)"}
+    else:
+        runs["sb3_gym"] = [run_sb3(scenario, sb3_gym_venv(args.scenario, args.reward, config, SB3_GYM_ENVS),
+                                   "sb3_gym", config, sb3_settings(config, SB3_GYM_ENVS, 64, 512, 10),
+                                   args.eval_steps)]
+    converged = min(statistics.fmean(r["final_curve_latency_s"] for r in runs[name])
+                    for name in ("laenet", "sb3_batched") if name in runs)
+    target = converged * (1.0 + args.margin)
+    report.update({"converged_latency_s": converged, "target_latency_s": target})
     for name, results in runs.items():
-        if results:
-            report[name] = fastest(results)
-    target = report["laenet"]["final_curve_latency_s"] * (1.0 + TARGET_MARGIN)
-    report["target_latency_s"] = target
-    for name in runs:
-        if "curve" in report[name]:
-            report[name]["time_to_target_s"] = time_to_target(report[name]["curve"], target)
-    laenet, sb3 = report["laenet"], report.get("sb3_batched", {})
-    if laenet.get("time_to_target_s") and sb3.get("time_to_target_s"):
-        report["sb3_batched_over_laenet_time_to_target"] = sb3["time_to_target_s"] / laenet["time_to_target_s"]
-    if "latency_200_s" in sb3:
+        report[name] = summarise(results, target)
+    laenet, sb3 = report["laenet"], report["sb3_batched"]
+    if "settings" in sb3:
+        report["laenet_over_sb3"] = {
+            f"{what}_to_target": sb3[f"{what}_to_target"]["mean"] / laenet[f"{what}_to_target"]["mean"]
+            for what in ("steps", "cpu_s", "wall_s")}
+        report["sb3_batched_over_laenet_time_to_target"] = report["laenet_over_sb3"]["wall_s_to_target"]
         report["laenet_latency_200_minus_sb3_s"] = laenet["latency_200_s"] - sb3["latency_200_s"]
     report["laenet_iteration_split"] = iteration_split(scenario, args.reward, config, iterations=5)
     report["load_at_end"] = os.getloadavg()

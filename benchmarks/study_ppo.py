@@ -10,7 +10,8 @@ reference configuration (``--reference``) over the seeds; a seed that never reac
 reached (the mean is then over the seeds that did, and ``reached`` says how many).  CPU seconds are this
 process's, so steadier than wall seconds when other jobs share the cores.
 
-    python benchmarks/study_ppo.py [--scenario dist-i] [--steps 393216] [--seeds 3] [--configs a b ...]
+    python benchmarks/study_ppo.py [--scenario dist-i] [--steps 393216] [--seeds 3] [--first-seed 0]
+                                   [--configs a b ...]
 """
 
 from __future__ import annotations
@@ -35,20 +36,56 @@ from laenet.scenario import load_scenario
 FINAL_EPISODES, FINAL_SEED = 200, 0
 
 CONFIGS: dict[str, dict[str, Any]] = {
-    "e64_t64_mb8_ep10": {"num_envs": 64, "num_steps": 64, "num_minibatches": 8, "update_epochs": 10},
-    "e256_t16_mb2_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 2, "update_epochs": 10},
-    "e1024_t16_mb4_ep4": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 4, "update_epochs": 4},
-    "e1024_t16_mb4_ep2": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 4, "update_epochs": 2},
-    "e1024_t16_mb2_ep2": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 2, "update_epochs": 2},
-    "e1024_t16_mb8_ep1": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 8, "update_epochs": 1},
-    "e4096_t4_mb4_ep2": {"num_envs": 4096, "num_steps": 4, "num_minibatches": 4, "update_epochs": 2},
-    "e256_t32_mb4_ep4": {"num_envs": 256, "num_steps": 32, "num_minibatches": 4, "update_epochs": 4},
-    "e256_t16_mb8_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 8, "update_epochs": 10},
-    "e256_t16_mb16_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 16, "update_epochs": 5},
-    "e1024_t4_mb8_ep10": {"num_envs": 1024, "num_steps": 4, "num_minibatches": 8, "update_epochs": 10},
-    "e256_t16_mb4_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5},
-    "e256_t16_mb8_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 8, "update_epochs": 5},
-    "e256_t16_mb4_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 10},
+    "e64_t64_mb8_ep10": {"num_envs": 64, "num_steps": 64, "num_minibatches": 8, "update_epochs": 10,
+                         "learning_rate": 3e-4},
+    "e256_t16_mb2_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 2, "update_epochs": 10,
+                          "learning_rate": 3e-4},
+    "e1024_t16_mb4_ep4": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 4, "update_epochs": 4,
+                          "learning_rate": 3e-4},
+    "e1024_t16_mb4_ep2": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 4, "update_epochs": 2,
+                          "learning_rate": 3e-4},
+    "e1024_t16_mb2_ep2": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 2, "update_epochs": 2,
+                          "learning_rate": 3e-4},
+    "e1024_t16_mb8_ep1": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 8, "update_epochs": 1,
+                          "learning_rate": 3e-4},
+    "e4096_t4_mb4_ep2": {"num_envs": 4096, "num_steps": 4, "num_minibatches": 4, "update_epochs": 2,
+                         "learning_rate": 3e-4},
+    "e256_t32_mb4_ep4": {"num_envs": 256, "num_steps": 32, "num_minibatches": 4, "update_epochs": 4,
+                         "learning_rate": 3e-4},
+    "e256_t16_mb8_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 8, "update_epochs": 10,
+                          "learning_rate": 3e-4},
+    "e256_t16_mb16_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 16, "update_epochs": 5,
+                          "learning_rate": 3e-4},
+    "e1024_t4_mb8_ep10": {"num_envs": 1024, "num_steps": 4, "num_minibatches": 8, "update_epochs": 10,
+                          "learning_rate": 3e-4},
+    "e256_t16_mb4_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5,
+                         "learning_rate": 3e-4},
+    "e256_t16_mb8_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 8, "update_epochs": 5,
+                         "learning_rate": 3e-4},
+    "e256_t16_mb4_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 10,
+                          "learning_rate": 3e-4},
+    "e256_t16_mb4_ep5_lr6e-4": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5,
+                                "learning_rate": 6e-4},
+    "e256_t16_mb4_ep5_lr1e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5,
+                                "learning_rate": 1e-3},
+    "e256_t16_mb8_ep5_lr6e-4": {"num_envs": 256, "num_steps": 16, "num_minibatches": 8, "update_epochs": 5,
+                                "learning_rate": 6e-4},
+    "e256_t16_mb4_ep10_lr6e-4": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 10,
+                                 "learning_rate": 6e-4},
+    "e256_t16_mb2_ep5_lr1e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 2, "update_epochs": 5,
+                                "learning_rate": 1e-3},
+    "e256_t16_mb4_ep3_lr1e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 3,
+                                "learning_rate": 1e-3},
+    "e256_t16_mb4_ep5_lr2e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5,
+                                "learning_rate": 2e-3},
+    "e512_t16_mb4_ep5_lr1e-3": {"num_envs": 512, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5,
+                                "learning_rate": 1e-3},
+    "e256_t16_mb4_ep3_lr2e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 3,
+                                "learning_rate": 2e-3},
+    "e256_t16_mb4_ep4_lr2e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 4,
+                                "learning_rate": 2e-3},
+    "e256_t16_mb4_ep3_lr3e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 3,
+                                "learning_rate": 3e-3},
 }
 
 
@@ -63,20 +100,30 @@ def mean_ci(values: list[float]) -> dict[str, float | int]:
     return {"mean": mean, "ci95": half, "n": len(values)}
 
 
+def timed_training(trainer: PPOTrainer, eval_every: int = 1) -> list[tuple[int, float, float, float]]:
+    """Train to the end; the curve (steps, CPU s, wall s, latency) before training, every ``eval_every``
+    iterations and after the last, the evaluation time not counted."""
+    curve = [(0, 0.0, 0.0, trainer.evaluate())]
+    cpu = wall = 0.0
+    iterations = trainer.config.num_iterations
+    while trainer.iteration < iterations:
+        c0, w0 = time.process_time(), time.perf_counter()
+        trainer.run_iteration()
+        cpu += time.process_time() - c0
+        wall += time.perf_counter() - w0
+        if trainer.iteration % eval_every == 0 or trainer.iteration == iterations:
+            curve.append((trainer.global_step, cpu, wall, trainer.evaluate()))
+    return curve
+
+
 def run(scenario_name: str, reward: str, overrides: dict[str, Any], steps: int, seed: int,
         curve_episodes: int) -> dict[str, Any]:
     """One training run; the curve is (steps, CPU s, wall s, latency) after every iteration."""
     scenario = load_scenario(scenario_name)
     config = PPOConfig(**{**overrides, "total_steps": steps, "seed": seed, "eval_episodes": curve_episodes})
     trainer = PPOTrainer(scenario, load_reward(reward), config)
-    curve = [(0, 0.0, 0.0, trainer.evaluate())]
-    cpu = wall = 0.0
-    while trainer.iteration < config.num_iterations:
-        c0, w0 = time.process_time(), time.perf_counter()
-        trainer.run_iteration()
-        cpu += time.process_time() - c0
-        wall += time.perf_counter() - w0
-        curve.append((trainer.global_step, cpu, wall, trainer.evaluate()))
+    curve = timed_training(trainer)
+    cpu, wall = curve[-1][1], curve[-1][2]
     final = evaluate_policy(scenario, trainer.policy(), FINAL_EPISODES, FINAL_SEED).latency_mean_s
     return {"seed": seed, "curve": curve, "final_curve_latency_s": curve[-1][3], "latency_200_s": final,
             "train_cpu_s": cpu, "train_wall_s": wall}
@@ -92,6 +139,7 @@ def main() -> None:
     parser.add_argument("--reward", default="bottleneck")
     parser.add_argument("--steps", type=int, default=393_216)
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed, first-seed + 1, ...")
     parser.add_argument("--curve-episodes", type=int, default=32)
     parser.add_argument("--margin", type=float, default=0.02)
     parser.add_argument("--reference", default="e64_t64_mb8_ep10")
@@ -107,7 +155,7 @@ def main() -> None:
     for name in args.configs:
         if name not in runs:
             runs[name] = [run(args.scenario, args.reward, CONFIGS[name], args.steps, seed, args.curve_episodes)
-                          for seed in range(args.seeds)]
+                          for seed in range(args.first_seed, args.first_seed + args.seeds)]
             if args.raw:  # after every configuration, so that an interrupted study keeps what it finished
                 Path(args.raw).write_text(json.dumps(runs))
     if args.reference not in runs:

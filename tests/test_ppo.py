@@ -16,6 +16,7 @@ from laenet.evaluate import evaluate_policy
 from laenet.methods import make_policy
 from laenet.ppo import (
     CHECKPOINT_FILE,
+    DIAGNOSTICS,
     POLICY_FILE,
     Agent,
     PPOConfig,
@@ -23,6 +24,7 @@ from laenet.ppo import (
     PPOTrainer,
     compute_gae,
     load_policy,
+    ppo_gradients,
     ppo_loss,
     train,
 )
@@ -310,7 +312,7 @@ def test_cli_bad_reward_exits_2_and_writes_nothing(body: str | None, message: st
 def test_cli_train_resume_and_interrupt(tmp_path: Path, capsys: pytest.CaptureFixture,
                                         monkeypatch: pytest.MonkeyPatch) -> None:
     run_dir = tmp_path / "run"
-    args = ["train", "dist-i", "--reward", "risk_aware", "--steps", "1536", "--envs", "8", "--eval-every", "1",
+    args = ["train", "dist-i", "--reward", "risk_aware", "--steps", "384", "--envs", "8", "--eval-every", "1",
             "--out", str(run_dir), "--quiet"]
     original = PPOTrainer.run_iteration
     calls = {"n": 0}
@@ -463,3 +465,27 @@ def test_log_prob_and_entropy_are_those_of_the_normal_distribution() -> None:
     assert torch.equal(log_prob, dist.log_prob(action).sum(dim=1))
     assert torch.equal(entropy, dist.entropy().sum(dim=1))
     assert torch.equal(value, agent.get_value(obs))
+
+
+@pytest.mark.parametrize("clip_vloss, ent_coef", [(True, 0.0), (False, 0.01)])
+def test_hand_written_gradient_is_autograds_gradient_of_the_loss(dist_i, clip_vloss: bool, ent_coef: float) -> None:
+    config = PPOConfig(num_envs=16, num_steps=32, num_minibatches=2, clip_vloss=clip_vloss, ent_coef=ent_coef)
+    trainer = PPOTrainer(dist_i, bottleneck_reward, config)
+    rollout = trainer.collect_rollout()
+    flat = lambda x: x.reshape(config.batch_size, *x.shape[2:]).to(torch.float64)  # noqa: E731
+    agent = trainer.agent.to(torch.float64)
+    with torch.no_grad():  # move the policy away from the rollout's, so that ratios are clipped on both sides
+        for param in agent.parameters():
+            param.add_(0.02 * torch.randn(param.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64))
+    batch = [flat(x) for x in (rollout.obs, rollout.actions, rollout.logprobs, rollout.advantages,
+                               rollout.returns, rollout.values)]
+    terms = ppo_loss(agent, *batch, config)
+    assert 0.05 < float(terms.clip_fraction) < 0.95  # both branches of the clipped surrogate are exercised
+    agent.zero_grad()
+    terms.loss.backward()
+    with torch.no_grad():
+        grads, diagnostics = ppo_gradients(agent, *batch, config)
+    for (name, param), grad in zip(agent.named_parameters(), grads, strict=True):
+        torch.testing.assert_close(grad, param.grad, rtol=1e-9, atol=1e-12, msg=name)
+    expected = torch.stack([getattr(terms, key).detach() for key in DIAGNOSTICS])
+    torch.testing.assert_close(diagnostics, expected, rtol=1e-12, atol=1e-14)

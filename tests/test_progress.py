@@ -57,11 +57,11 @@ def run_to_file(tmp_path: Path, *argv: str) -> str:
 
 
 def test_train_prints_progress_lines_to_a_file(tmp_path: Path) -> None:
-    text = run_to_file(tmp_path, "train", "dist-i", "--reward", "bottleneck", "--steps", "2500", "--envs", "16",
+    text = run_to_file(tmp_path, "train", "dist-i", "--reward", "bottleneck", "--steps", "600", "--envs", "16",
                        "--out", str(tmp_path / "run"))
-    assert "--steps 2500 is rounded to 2 iteration(s) of 16 envs x 64 slots = 2048 steps" in text
+    assert "--steps 600 is rounded to 2 iteration(s) of 16 envs x 16 slots = 512 steps" in text
     found = re.findall(LINE.format(job="train ppo", stage="iterations") + r": step (\d+), eval latency", text)
-    assert found[0][:2] == ("1", "2") and found[-1][:3] == ("2", "2", "100") and found[-1][4] == "2048"
+    assert found[0][:2] == ("1", "2") and found[-1][:3] == ("2", "2", "100") and found[-1][4] == "512"
     assert "trained ppo on dist-i" in text
 
 

@@ -51,7 +51,7 @@ PROGRESS_EVERY_S = 10.0  # seconds between progress lines when stderr is not a t
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.json"
 POLICY_FORMAT = "laenet-ppo-policy/1"
-CHECKPOINT_FORMAT = "laenet-ppo-checkpoint/2"  # /2: the environment's own state_dict
+CHECKPOINT_FORMAT = "laenet-ppo-checkpoint/3"  # /2: the environment's own state_dict; /3: Adam on one vector
 RUN_FILES = (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, POLICY_FILE, "tensorboard")
 POLICY_NAMES = {"bottleneck": "ppo", "risk_aware": "llara"}
 
@@ -59,18 +59,18 @@ POLICY_NAMES = {"bottleneck": "ppo", "risk_aware": "llara"}
 # ------------------------------------------------------------------------------------------------ config
 @dataclass(frozen=True)
 class PPOConfig:
-    """Hyper-parameters (defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy;
-    ``num_envs``/``num_steps``/``total_steps`` from the budget study)."""
+    """Hyper-parameters (defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy; ``total_steps`` from the
+    budget study, the batch layout, epochs and learning rate from the time-to-target study)."""
 
     total_steps: int = 200_000  # environment slots over all envs
-    num_envs: int = 64
-    num_steps: int = 64  # slots per env and iteration; batch = num_envs * num_steps
-    learning_rate: float = 3e-4
+    num_envs: int = 256
+    num_steps: int = 16  # slots per env and iteration; batch = num_envs * num_steps
+    learning_rate: float = 2e-3
     anneal_lr: bool = True
     gamma: float = 0.99
     gae_lambda: float = 0.95
-    num_minibatches: int = 8
-    update_epochs: int = 10
+    num_minibatches: int = 4
+    update_epochs: int = 5
     norm_adv: bool = True
     clip_coef: float = 0.2
     clip_vloss: bool = True
@@ -223,6 +223,18 @@ class Agent(nn.Module):
         self.actor_mean = mlp(obs_dim, hidden, act_dim, 0.01, generator)
         self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
 
+    def flatten_parameters(self) -> torch.Tensor:
+        """Move every parameter into one contiguous vector, in ``parameters()`` order, and return it; the
+        parameters become views of it, so that the optimiser and the gradient clipping act on one tensor."""
+        flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in self.parameters()]))
+        offset = 0
+        for module in self.modules():
+            for name, param in list(module.named_parameters(recurse=False)):
+                size = param.numel()
+                setattr(module, name, nn.Parameter(flat.detach()[offset:offset + size].view_as(param)))
+                offset += size
+        return flat
+
     def get_value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs)[:, 0]
 
@@ -307,6 +319,74 @@ def ppo_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprob
         approx_kl = ((ratio - 1.0) - logratio).mean()
         clip_fraction = ((ratio - 1.0).abs() > config.clip_coef).float().mean()
     return LossTerms(loss, policy_loss, value_loss, entropy_mean, ratio.detach(), approx_kl, clip_fraction)
+
+
+DIAGNOSTICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
+
+
+def _mlp_forward(net: nn.Sequential, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The two tanh layers and the output of an :func:`mlp`: ``(h1, h2, out)``."""
+    h1 = torch.addmm(net[0].bias, x, net[0].weight.t()).tanh_()
+    h2 = torch.addmm(net[2].bias, h1, net[2].weight.t()).tanh_()
+    return h1, h2, torch.addmm(net[4].bias, h2, net[4].weight.t())
+
+
+def _mlp_backward(net: nn.Sequential, x: torch.Tensor, h1: torch.Tensor, h2: torch.Tensor,
+                  grad_out: torch.Tensor) -> list[torch.Tensor]:
+    """Gradients of an :func:`mlp`'s parameters (in ``net.parameters()`` order) given ``d loss / d out``."""
+    grad_h2 = torch.ops.aten.tanh_backward(grad_out @ net[4].weight, h2)
+    grad_h1 = torch.ops.aten.tanh_backward(grad_h2 @ net[2].weight, h1)
+    return [grad_h1.t() @ x, grad_h1.sum(0), grad_h2.t() @ h1, grad_h2.sum(0), grad_out.t() @ h2, grad_out.sum(0)]
+
+
+def ppo_gradients(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprobs: torch.Tensor,
+                  advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
+                  config: PPOConfig) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """The gradient of :func:`ppo_loss` with respect to ``agent.parameters()`` (in that order), back-propagated
+    by hand through the two tanh MLPs, and the loss's diagnostics (:data:`DIAGNOSTICS`) as one tensor.
+
+    The same numbers as autograd on :func:`ppo_loss` up to float rounding (at an exact tie of the two clipped
+    terms autograd splits the gradient in half, this takes the unclipped one), in about half the operations
+    and without building a graph: the update's cost on a CPU is mostly the number of operations.
+    """
+    n = obs.shape[0]
+    a1, a2, mean = _mlp_forward(agent.actor_mean, obs)
+    c1, c2, value = _mlp_forward(agent.critic, obs)
+    value = value[:, 0]
+    log_std = agent.actor_logstd[0]
+    inv_var = torch.exp(-2.0 * log_std)
+    diff = actions - mean
+    scaled_sq = diff.square() * inv_var  # ((a - mu) / sigma)^2
+    logprob = scaled_sq.sum(1).mul_(-0.5) - (log_std.sum() + mean.shape[1] * _LOG_SQRT_2PI)
+    logratio = logprob - old_logprobs
+    ratio = logratio.exp()
+    if config.norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    unclipped = -advantages * ratio
+    clipped = -advantages * ratio.clamp(1.0 - config.clip_coef, 1.0 + config.clip_coef)
+    # d L / d logprob_i = d max(unclipped, clipped) / d ratio * ratio / n (the clipped term is flat where active)
+    grad_logprob = torch.where(unclipped >= clipped, unclipped, 0.0).div_(n)
+    grad_mean = (grad_logprob[:, None] * diff) * inv_var
+    grad_log_std = (grad_logprob[:, None] * (scaled_sq - 1.0)).sum(0, keepdim=True) - config.ent_coef
+    error = value - returns
+    if config.clip_vloss:
+        delta = value - old_values
+        error_clipped = old_values + delta.clamp(-config.clip_coef, config.clip_coef) - returns
+        sq, sq_clipped = error.square(), error_clipped.square()
+        value_sq = torch.maximum(sq, sq_clipped)
+        grad_value = torch.where(sq >= sq_clipped, error,
+                                 torch.where(delta.abs() <= config.clip_coef, error_clipped, 0.0))
+    else:
+        value_sq = error.square()
+        grad_value = error
+    grad_value = grad_value.mul_(config.vf_coef / n)[:, None]
+    grads = [grad_log_std, *_mlp_backward(agent.critic, obs, c1, c2, grad_value),
+             *_mlp_backward(agent.actor_mean, obs, a1, a2, grad_mean)]
+    entropy = (_ENTROPY_CONSTANT + log_std).sum()
+    diagnostics = torch.stack([torch.maximum(unclipped, clipped).mean(), 0.5 * value_sq.mean(), entropy,
+                               ((ratio - 1.0) - logratio).mean(),
+                               ((ratio - 1.0).abs() > config.clip_coef).float().mean()])
+    return grads, diagnostics
 
 
 # ------------------------------------------------------------------------------------------ the policy
@@ -430,7 +510,9 @@ class PPOTrainer:
                                  allocator=training_allocator(scenario))
         self.agent = Agent(self.env.obs_dim, self.env.act_dim, config.hidden, config.init_log_std,
                            config.seed).to(self.device)
-        self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=config.learning_rate, eps=1e-5)
+        self.flat_params = self.agent.flatten_parameters()
+        self.optimizer = torch.optim.Adam([self.flat_params], lr=config.learning_rate, eps=1e-5,
+                                          fused=self.device.type in ("cpu", "cuda"))
         self.generator = torch.Generator(device=self.device).manual_seed(config.seed)
         self.obs_rms = RunningMeanStd((self.env.obs_dim,), self.device) if config.norm_obs else None
         self.reward_scaler = RewardScaler(config.num_envs, config.gamma, config.reward_clip, self.device) \
@@ -516,26 +598,30 @@ class PPOTrainer:
         return Rollout(obs_buf, actions, logprobs, rewards, dones, values, advantages, returns, stats)
 
     def update(self, rollout: Rollout) -> dict[str, float]:
-        """``update_epochs`` epochs of Adam on shuffled minibatches of the clipped PPO loss."""
+        """``update_epochs`` epochs of Adam on shuffled minibatches of the clipped PPO loss (its gradient by
+        :func:`ppo_gradients`, clipped to ``max_grad_norm``)."""
         cfg = self.config
-        b_obs = rollout.obs.reshape(cfg.batch_size, -1)
-        b_actions = rollout.actions.reshape(cfg.batch_size, -1)
-        b_logprobs, b_advantages = rollout.logprobs.reshape(-1), rollout.advantages.reshape(-1)
         b_returns, b_values = rollout.returns.reshape(-1), rollout.values.reshape(-1)
-        keys = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
+        # one gather per minibatch: obs | actions | logprob | advantage | return | value, side by side
+        batch = torch.cat([rollout.obs.reshape(cfg.batch_size, -1), rollout.actions.reshape(cfg.batch_size, -1),
+                           torch.stack([rollout.logprobs.reshape(-1), rollout.advantages.reshape(-1),
+                                        b_returns, b_values], dim=1)], dim=1)
+        obs_dim, act_dim = rollout.obs.shape[-1], rollout.actions.shape[-1]
+        keys = DIAGNOSTICS
         sums = torch.zeros(len(keys), device=self.device)  # one read-back per update, not per minibatch
         updates = 0
         for _ in range(cfg.update_epochs):
             order = torch.randperm(cfg.batch_size, generator=self.generator, device=self.device)
             for start in range(0, cfg.batch_size, cfg.minibatch_size):
-                mb = order[start:start + cfg.minibatch_size]
-                terms = ppo_loss(self.agent, b_obs[mb], b_actions[mb], b_logprobs[mb], b_advantages[mb],
-                                 b_returns[mb], b_values[mb], cfg)
-                self.optimizer.zero_grad()
-                terms.loss.backward()
-                nn.utils.clip_grad_norm_(self.agent.parameters(), cfg.max_grad_norm)
+                mb = batch.index_select(0, order[start:start + cfg.minibatch_size])
+                obs, actions, rest = mb[:, :obs_dim], mb[:, obs_dim:obs_dim + act_dim], mb[:, obs_dim + act_dim:]
+                with torch.no_grad():
+                    grads, diagnostics = ppo_gradients(self.agent, obs, actions, rest[:, 0], rest[:, 1], rest[:, 2],
+                                                       rest[:, 3], cfg)
+                self.flat_params.grad = torch.cat([grad.reshape(-1) for grad in grads])
+                nn.utils.clip_grad_norm_(self.flat_params, cfg.max_grad_norm)
                 self.optimizer.step()
-                sums += torch.stack([getattr(terms, key).detach() for key in keys])
+                sums += diagnostics
                 updates += 1
         stats = dict(zip(keys, (sums / updates).tolist()))
         var_returns = b_returns.var()

@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "the reward; final_eval_latency_s is that process's number")
     p.add_argument("--steps", type=steps_int, default=None,
                    help=f"environment steps in total ({steps_int}, default 200000)")
-    p.add_argument("--envs", type=envs_int, default=None, help=f"parallel episodes ({envs_int}, default 64)")
+    p.add_argument("--envs", type=envs_int, default=None, help=f"parallel episodes ({envs_int}, default 256)")
     p.add_argument("--seed", type=training_seed, default=None,
                    help=f"seed of the networks, noise and training episodes ({training_seed}, default 0; training "
                         "episodes never coincide with evaluation episodes, docs/model.md#seeds)")

@@ -38,7 +38,10 @@ from laenet.errors import LaenetError
 from laenet.ppo import CHECKPOINT_FILE, POLICY_FILE, PPOConfig
 from laenet.scenario import Scenario, parse_scenario
 
-ROLLOUT_SLOTS = PPOConfig().num_steps  # slots per env and PPO iteration
+# the candidates' trainings keep the layout they were calibrated with (64 slots per env and iteration, 8
+# minibatches, 10 epochs, learning rate 3e-4), not laenet train's default (docs/model.md#gae-ppo-v-a-gae-ppo-strategy)
+TRAINING_LAYOUT = {"num_steps": 64, "num_minibatches": 8, "update_epochs": 10, "learning_rate": 3e-4}
+ROLLOUT_SLOTS = TRAINING_LAYOUT["num_steps"]  # slots per env and PPO iteration
 CONSTANT_SPREAD = 0.02  # a component whose range over training is below 2 % of its mean magnitude is constant
 DOMINANT_SHARE = 0.8  # a component with 80 % of the reward's magnitude dominates it
 MIN_POINTS_FOR_TREND = 3
@@ -70,10 +73,10 @@ class EvaluationConfig:
             raise LaenetError(f"the training time limit must be positive, got {self.train_timeout_s} s")
 
     def ppo_config(self, seed: int) -> PPOConfig:
-        """PPO with the defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy and this budget; a checkpoint after
-        every iteration."""
+        """PPO with :data:`TRAINING_LAYOUT`, the other defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy and
+        this budget; a checkpoint after every iteration."""
         iterations = max(1, self.train_steps // (self.num_envs * ROLLOUT_SLOTS))
-        return PPOConfig(total_steps=self.train_steps, num_envs=self.num_envs, seed=seed,
+        return PPOConfig(total_steps=self.train_steps, num_envs=self.num_envs, seed=seed, **TRAINING_LAYOUT,
                          eval_every=max(1, iterations // self.curve_points), checkpoint_every=1)
 
 
