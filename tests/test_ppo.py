@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -29,7 +30,7 @@ from laenet.ppo import (
     train,
 )
 from laenet.rewards import RewardContext, bottleneck_reward, risk_aware_reward, value_at_risk
-from laenet.scenario import load_scenario
+from laenet.scenario import Scenario, load_scenario
 from laenet.seeds import (
     EPISODE_SEED_MAX,
     TRAINING_EPISODES_PER_SEED,
@@ -489,3 +490,77 @@ def test_hand_written_gradient_is_autograds_gradient_of_the_loss(dist_i, clip_vl
         torch.testing.assert_close(grad, param.grad, rtol=1e-9, atol=1e-12, msg=name)
     expected = torch.stack([getattr(terms, key).detach() for key in DIAGNOSTICS])
     torch.testing.assert_close(diagnostics, expected, rtol=1e-12, atol=1e-14)
+
+
+# ------------------------------------------------------------------------------------------------- MAPPO
+@pytest.mark.parametrize("value_dim", [1, 2])
+def test_mappo_gradient_is_autograds_gradient_of_the_loss(value_dim: int) -> None:
+    # K = 2 UAVs share the actor (one row per UAV), the centralised critic sees a state of another size
+    n, k, obs_dim, state_dim = 64, 2, 11, 7
+    gen = torch.Generator().manual_seed(3)
+    randn = lambda *shape: torch.randn(*shape, generator=gen, dtype=torch.float64)  # noqa: E731
+    agent = Agent(obs_dim, 3, seed=5, state_dim=state_dim, value_dim=value_dim).to(torch.float64)
+    obs, state, actions = randn(n * k, obs_dim), randn(n, state_dim), randn(n * k, 3)
+    with torch.no_grad():
+        old_logprobs = agent.get_action_and_value(obs, actions, state=state)[1] + 0.3 * randn(n * k)
+        old_values = agent.get_value(state) + 0.3 * randn(*agent.get_value(state).shape)
+    returns = old_values + randn(*old_values.shape)
+    advantages = randn(n * k)
+    config = PPOConfig()
+    terms = ppo_loss(agent, obs, actions, old_logprobs, advantages, returns, old_values, config, state=state)
+    assert 0.05 < float(terms.clip_fraction) < 0.95
+    agent.zero_grad()
+    terms.loss.backward()
+    with torch.no_grad():
+        grads, diagnostics = ppo_gradients(agent, obs, actions, old_logprobs, advantages, returns, old_values,
+                                           config, state=state)
+    for (name, param), grad in zip(agent.named_parameters(), grads, strict=True):
+        torch.testing.assert_close(grad, param.grad, rtol=1e-9, atol=1e-12, msg=name)
+    expected = torch.stack([getattr(terms, key).detach() for key in DIAGNOSTICS])
+    torch.testing.assert_close(diagnostics, expected, rtol=1e-12, atol=1e-14)
+
+
+def test_one_uav_written_as_a_fleet_trains_bit_for_bit_the_single_uav_policy(dist_i) -> None:
+    data = dist_i.model_dump()
+    data["uavs"] = [dict(data["uav"])]
+    fleet_of_one = Scenario.model_validate(data)
+    assert fleet_of_one.num_uavs == 1
+    a = train(dist_i, bottleneck_reward, TINY, progress=False)
+    b = train(fleet_of_one, bottleneck_reward, TINY, progress=False)
+    assert_same_parameters(a.policy.actor_mean, b.policy.actor_mean)
+    assert curve(a.history) == curve(b.history)
+
+
+def test_mappo_on_fleet_2_shares_one_actor_and_resumes_bitwise(tmp_path: Path) -> None:
+    fleet = load_scenario("fleet-2")
+    config = PPOConfig(**{**TINY.to_dict(), "checkpoint_every": 3})
+    trainer = PPOTrainer(fleet, bottleneck_reward, config)
+    assert trainer.agent.actor_mean[0].in_features == trainer.env.obs_dim  # one UAV's observation
+    assert trainer.agent.critic[0].in_features == trainer.env.state_dim != trainer.env.obs_dim
+    rollout = trainer.collect_rollout()
+    assert rollout.logprobs.shape == (config.num_steps, config.num_envs, 2)
+    assert rollout.states.shape == (config.num_steps, config.num_envs, trainer.env.state_dim)
+    assert rollout.values.shape == rollout.rewards.shape == (config.num_steps, config.num_envs)  # team reward
+    straight = train(fleet, bottleneck_reward, config, progress=False)
+    resumed = interrupted_then_resumed(fleet, config, tmp_path / "run", stop_at=2)
+    assert_same_parameters(straight.policy.actor_mean, resumed.policy.actor_mean)
+    assert curve(straight.history) == curve(resumed.history)
+    env = BatchedUAVEnv(fleet, 3, seed=0)
+    action = resumed.policy.act(env.reset(), env)
+    assert action.shape == (3, 2, 3)  # the one saved actor acts for every UAV
+    policy = load_policy(tmp_path / "run")
+    assert torch.equal(policy.act(env.reset(), env), action)
+
+
+def test_mappo_with_rewards_per_uav_has_a_value_per_uav() -> None:
+    fleet = load_scenario("fleet-2")
+
+    def per_uav(ctx: RewardContext) -> torch.Tensor:
+        return -ctx.backlog_after.max(dim=1).values[:, None].expand(-1, ctx.num_uavs) / 1e6
+
+    trainer = PPOTrainer(fleet, per_uav, TINY, label="per_uav")
+    assert trainer.agent.critic[-1].out_features == 2
+    rollout = trainer.collect_rollout()
+    assert rollout.values.shape == rollout.advantages.shape == (TINY.num_steps, TINY.num_envs, 2)
+    stats = trainer.update(rollout)
+    assert all(math.isfinite(v) for v in stats.values())

@@ -171,17 +171,18 @@ def normalize_obs(obs: torch.Tensor, rms: RunningMeanStd | None, clip: float) ->
 class RewardScaler:
     """Divide rewards by the running std of the discounted return (Gymnasium's ``NormalizeReward``)."""
 
-    def __init__(self, num_envs: int, gamma: float, clip: float, device: torch.device) -> None:
+    def __init__(self, shape: int | tuple[int, ...], gamma: float, clip: float, device: torch.device) -> None:
         self.gamma = gamma
         self.clip = clip
-        self.returns = torch.zeros(num_envs, dtype=torch.float64, device=device)
-        self.rms = RunningMeanStd((), device)
+        self.returns = torch.zeros(shape, dtype=torch.float64, device=device)  # (E,) or (E, W) reward columns
+        self.rms = RunningMeanStd((), device)  # one scale for every column
 
     def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
-        """Scale one step's rewards; the discounted return restarts where an episode ended."""
+        """Scale one step's rewards; the discounted return restarts where an episode ended (``done`` (E,))."""
         self.returns = self.returns * self.gamma + reward.to(torch.float64)
-        self.rms.update(self.returns)
-        self.returns = torch.where(done, torch.zeros_like(self.returns), self.returns)
+        self.rms.update(self.returns.reshape(-1))
+        ended = done if self.returns.ndim == 1 else done[:, None]
+        self.returns = torch.where(ended, torch.zeros_like(self.returns), self.returns)
         return (reward.to(torch.float64) / torch.sqrt(self.rms.var + 1e-8)).clamp(-self.clip, self.clip)
 
     def state_dict(self) -> dict[str, Any]:
@@ -213,13 +214,19 @@ def mlp(in_dim: int, hidden: int, out_dim: int, out_std: float, generator: torch
 
 
 class Agent(nn.Module):
-    """Separate actor (Gaussian mean, state-independent log-std) and critic."""
+    """Separate actor (Gaussian mean, state-independent log-std) and critic.
+
+    For a fleet (MAPPO) the actor is shared by the UAVs and acts on each UAV's observation, the critic is
+    centralised: it sees the global state (``state_dim``) and gives one value per reward column
+    (``value_dim``: 1 for a team reward, K for rewards per UAV).  By default both see the observation and
+    the critic gives one value, the single-UAV agent.
+    """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64, init_log_std: float = 0.0,
-                 seed: int = 0) -> None:
+                 seed: int = 0, state_dim: int | None = None, value_dim: int = 1) -> None:
         super().__init__()
         generator = torch.Generator().manual_seed(seed)
-        self.critic = mlp(obs_dim, hidden, 1, 1.0, generator)
+        self.critic = mlp(obs_dim if state_dim is None else state_dim, hidden, value_dim, 1.0, generator)
         self.actor_mean = mlp(obs_dim, hidden, act_dim, 0.01, generator)
         self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
 
@@ -235,17 +242,20 @@ class Agent(nn.Module):
                 offset += size
         return flat
 
-    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.critic(obs)[:, 0]
+    def get_value(self, state: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` values with one reward column, ``(B, value_dim)`` with several."""
+        value = self.critic(state)
+        return value[:, 0] if value.shape[1] == 1 else value
 
     def distribution(self, obs: torch.Tensor) -> Normal:
         mean = self.actor_mean(obs)
         return Normal(mean, self.actor_logstd.expand_as(mean).exp())
 
     def get_action_and_value(self, obs: torch.Tensor, action: torch.Tensor | None = None,
-                             generator: torch.Generator | None = None
+                             generator: torch.Generator | None = None, state: torch.Tensor | None = None
                              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Sample (or score) actions: ``(action, log_prob, entropy, value)``; noise from ``generator``.
+        """Sample (or score) actions: ``(action, log_prob, entropy, value)``; noise from ``generator``; the
+        value of ``state`` (default: of ``obs``).
 
         The Gaussian's log-density and entropy are written out as :class:`torch.distributions.Normal`
         computes them (the same operations, so the same numbers) without building the distribution and
@@ -259,13 +269,14 @@ class Agent(nn.Module):
             action = mean + std * noise
         log_prob = -((action - mean) ** 2) / (2 * std**2) - std.log() - _LOG_SQRT_2PI
         entropy = _ENTROPY_CONSTANT + std.log()
-        return action, log_prob.sum(dim=1), entropy.sum(dim=1), self.get_value(obs)
+        return action, log_prob.sum(dim=1), entropy.sum(dim=1), self.get_value(obs if state is None else state)
 
 
 # ------------------------------------------------------------------------------------- GAE and the loss
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
                 gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Generalised advantage estimation over a rollout of shape ``(T, E)``.
+    """Generalised advantage estimation over a rollout of shape ``(T, E)`` (or ``(T, E, W)``: W reward columns
+    of each env, e.g. one per UAV, sharing the env's ``dones`` ``(T, E)``).
 
     ``dones[t]`` marks that the transition of step t ended its episode (terminated or truncated; a
     truncated step's reward already holds ``gamma * V(final_obs)``), so nothing is bootstrapped across it.
@@ -277,7 +288,7 @@ def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor
     last = torch.zeros_like(next_value)
     for t in reversed(range(rewards.shape[0])):
         next_values = next_value if t == rewards.shape[0] - 1 else values[t + 1]
-        not_done = 1.0 - dones[t].to(rewards.dtype)
+        not_done = (1.0 - dones[t].to(rewards.dtype)).reshape(last.shape[:1] + (1,) * (last.ndim - 1))
         delta = rewards[t] + gamma * next_values * not_done - values[t]
         last = delta + gamma * lam * not_done * last
         advantages[t] = last
@@ -299,9 +310,14 @@ class LossTerms:
 
 def ppo_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprobs: torch.Tensor,
              advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
-             config: PPOConfig) -> LossTerms:
-    """Clipped surrogate + (clipped) value loss - entropy bonus on one minibatch."""
-    _, logprob, entropy, value = agent.get_action_and_value(obs, actions)
+             config: PPOConfig, state: torch.Tensor | None = None) -> LossTerms:
+    """Clipped surrogate + (clipped) value loss - entropy bonus on one minibatch.
+
+    The surrogate is over the actor's rows (``obs``, ``actions``, ``old_logprobs``, ``advantages``: one per
+    UAV and step for a fleet), the value loss over the critic's (``state``, default ``obs``; ``returns`` and
+    ``old_values`` ``(B,)`` or ``(B, W)``).
+    """
+    _, logprob, entropy, value = agent.get_action_and_value(obs, actions, state=state)
     logratio = logprob - old_logprobs
     ratio = logratio.exp()
     if config.norm_adv:
@@ -341,18 +357,21 @@ def _mlp_backward(net: nn.Sequential, x: torch.Tensor, h1: torch.Tensor, h2: tor
 
 def ppo_gradients(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprobs: torch.Tensor,
                   advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
-                  config: PPOConfig) -> tuple[list[torch.Tensor], torch.Tensor]:
-    """The gradient of :func:`ppo_loss` with respect to ``agent.parameters()`` (in that order), back-propagated
-    by hand through the two tanh MLPs, and the loss's diagnostics (:data:`DIAGNOSTICS`) as one tensor.
+                  config: PPOConfig, state: torch.Tensor | None = None) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """The gradient of :func:`ppo_loss` (same arguments) with respect to ``agent.parameters()`` (in that
+    order), back-propagated by hand through the two tanh MLPs, and the loss's diagnostics
+    (:data:`DIAGNOSTICS`) as one tensor.
 
     The same numbers as autograd on :func:`ppo_loss` up to float rounding (at an exact tie of the two clipped
     terms autograd splits the gradient in half, this takes the unclipped one), in about half the operations
     and without building a graph: the update's cost on a CPU is mostly the number of operations.
     """
     n = obs.shape[0]
+    critic_in = obs if state is None else state
     a1, a2, mean = _mlp_forward(agent.actor_mean, obs)
-    c1, c2, value = _mlp_forward(agent.critic, obs)
-    value = value[:, 0]
+    c1, c2, value = _mlp_forward(agent.critic, critic_in)
+    columns = value.shape[1]
+    value = value[:, 0] if columns == 1 else value
     log_std = agent.actor_logstd[0]
     inv_var = torch.exp(-2.0 * log_std)
     diff = actions - mean
@@ -379,8 +398,8 @@ def ppo_gradients(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_lo
     else:
         value_sq = error.square()
         grad_value = error
-    grad_value = grad_value.mul_(config.vf_coef / n)[:, None]
-    grads = [grad_log_std, *_mlp_backward(agent.critic, obs, c1, c2, grad_value),
+    grad_value = grad_value.mul_(config.vf_coef / value.numel())
+    grads = [grad_log_std, *_mlp_backward(agent.critic, critic_in, c1, c2, grad_value.reshape(-1, columns)),
              *_mlp_backward(agent.actor_mean, obs, a1, a2, grad_mean)]
     entropy = (_ENTROPY_CONSTANT + log_std).sum()
     diagnostics = torch.stack([torch.maximum(unclipped, clipped).mean(), 0.5 * value_sq.mean(), entropy,
@@ -470,21 +489,27 @@ def checked_reward(reward_fn: RewardFn, label: str) -> RewardFn:
             raise
         except Exception as exc:  # a user reward may fail in any way
             raise LaenetError(f"reward {label} raised {type(exc).__name__}: {exc}") from None
-        return split_reward(output, ctx.slot.shape[0], source=f"reward {label}")
+        return split_reward(output, ctx.slot.shape[0], source=f"reward {label}", num_uavs=ctx.num_uavs)
 
     return reward
 
 
-def validate_reward(scenario: Scenario, reward_fn: RewardFn, label: str) -> None:
-    """Call the reward on one step of two episodes; a LaenetError names what is wrong with it."""
+def validate_reward(scenario: Scenario, reward_fn: RewardFn, label: str) -> int:
+    """Call the reward on one step of two episodes; a LaenetError names what is wrong with it.  Returns its
+    number of columns: 1 for a team reward ``(E,)``, K for rewards per UAV ``(E, K)``."""
     env = BatchedUAVEnv(scenario, 2, seed=0, reward_fn=checked_reward(reward_fn, label))
-    env.step(torch.zeros(2, env.act_dim, dtype=env.dtype))
+    fleet = (env.num_uavs,) if env.num_uavs > 1 else ()
+    reward = env.step(torch.zeros(2, *fleet, env.act_dim, dtype=env.dtype)).reward
+    return 1 if reward.ndim == 1 else reward.shape[1]
 
 
 # ----------------------------------------------------------------------------------------- the trainer
 @dataclass
 class Rollout:
-    """One iteration's data, tensors of shape ``(num_steps, num_envs, ...)``."""
+    """One iteration's data, tensors of shape ``(num_steps, num_envs, ...)``: per UAV ``obs`` ``(.., K * obs_dim)``,
+    ``actions`` ``(.., K * act_dim)``, ``logprobs`` ``(.., K)``; per env ``states`` ``(.., state_dim)`` (None for
+    one UAV, whose critic sees ``obs``), ``dones``, and ``rewards``, ``values``, ``advantages``, ``returns``
+    ``(T, E)`` for a team reward or ``(T, E, K)`` for rewards per UAV."""
 
     obs: torch.Tensor
     actions: torch.Tensor
@@ -495,10 +520,17 @@ class Rollout:
     advantages: torch.Tensor
     returns: torch.Tensor
     episode_stats: dict[str, float]
+    states: torch.Tensor | None = None
 
 
 class PPOTrainer:
-    """The state of one PPO run (agent, optimiser, normalisers, generator, environments) and its steps."""
+    """The state of one PPO run (agent, optimiser, normalisers, generator, environments) and its steps.
+
+    With a fleet of K > 1 UAVs this is MAPPO (docs/model.md#mappo): the actor is shared by the UAVs (one row
+    per UAV and env, on the UAV's own observation), the critic is centralised (the env's global state, one
+    row per env) and GAE runs on the team reward, or on each UAV's reward when the reward gives one per UAV.
+    With one UAV every tensor and operation is the single-agent PPO's.
+    """
 
     def __init__(self, scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, label: str = "") -> None:
         self.scenario = scenario
@@ -508,30 +540,52 @@ class PPOTrainer:
         self.env = BatchedUAVEnv(scenario, config.num_envs, seed=seeds.training_episode_seed(config.seed),
                                  device=self.device, reward_fn=checked_reward(reward_fn, self.name),
                                  allocator=training_allocator(scenario))
-        self.agent = Agent(self.env.obs_dim, self.env.act_dim, config.hidden, config.init_log_std,
-                           config.seed).to(self.device)
+        self.num_uavs = self.env.num_uavs
+        fleet = self.num_uavs > 1
+        self.reward_columns = validate_reward(scenario, reward_fn, self.name) if fleet else 1
+        self.agent = Agent(self.env.obs_dim, self.env.act_dim, config.hidden, config.init_log_std, config.seed,
+                           state_dim=self.env.state_dim if fleet else None,
+                           value_dim=self.reward_columns).to(self.device)
         self.flat_params = self.agent.flatten_parameters()
         self.optimizer = torch.optim.Adam([self.flat_params], lr=config.learning_rate, eps=1e-5,
                                           fused=self.device.type in ("cpu", "cuda"))
         self.generator = torch.Generator(device=self.device).manual_seed(config.seed)
         self.obs_rms = RunningMeanStd((self.env.obs_dim,), self.device) if config.norm_obs else None
-        self.reward_scaler = RewardScaler(config.num_envs, config.gamma, config.reward_clip, self.device) \
+        self.state_rms = RunningMeanStd((self.env.state_dim,), self.device) if config.norm_obs and fleet else None
+        returns_shape = (config.num_envs,) if self.reward_columns == 1 else (config.num_envs, self.reward_columns)
+        self.reward_scaler = RewardScaler(returns_shape, config.gamma, config.reward_clip, self.device) \
             if config.norm_reward else None
         self.iteration = 0
         self.global_step = 0
         self.raw_obs = self.env.reset()
+        self.raw_state = self.env.global_state if fleet else None
         if self.obs_rms is not None:
-            self.obs_rms.update(self.raw_obs)
+            self.obs_rms.update(self._rows(self.raw_obs))
+        if self.state_rms is not None:
+            self.state_rms.update(self.raw_state)
         self.episode_sums: dict[str, torch.Tensor] = {"return": self._zeros()}
+
+    def _rows(self, obs: torch.Tensor) -> torch.Tensor:
+        """Observations ``(E, obs_dim)`` or ``(E, K, obs_dim)`` as the actor's rows ``(E * K, obs_dim)``."""
+        return obs.reshape(-1, self.env.obs_dim)
 
     def _zeros(self) -> torch.Tensor:
         return torch.zeros(self.config.num_envs, dtype=torch.float64, device=self.device)
 
     def observe(self, raw: torch.Tensor, update: bool) -> torch.Tensor:
-        """Normalised observation; ``update`` folds the batch into the running statistics first."""
+        """Normalised actor rows ``(E * K, obs_dim)``; ``update`` folds them into the running statistics first."""
+        rows = self._rows(raw)
         if update and self.obs_rms is not None:
-            self.obs_rms.update(raw)
-        return normalize_obs(raw, self.obs_rms, self.config.obs_clip)
+            self.obs_rms.update(rows)
+        return normalize_obs(rows, self.obs_rms, self.config.obs_clip)
+
+    def observe_state(self, raw: torch.Tensor | None, update: bool) -> torch.Tensor | None:
+        """Normalised global state ``(E, state_dim)`` of a fleet (None for one UAV)."""
+        if raw is None:
+            return None
+        if update and self.state_rms is not None:
+            self.state_rms.update(raw)
+        return normalize_obs(raw, self.state_rms, self.config.obs_clip)
 
     def policy(self) -> PPOPolicy:
         """The current actor as a deterministic policy (a copy, unaffected by further training)."""
@@ -544,33 +598,45 @@ class PPOTrainer:
 
     def collect_rollout(self) -> Rollout:
         """``num_steps`` slots of every env with the stochastic policy, then GAE."""
-        cfg, env = self.config, self.env
+        cfg, env, k = self.config, self.env, self.num_uavs
         shape = (cfg.num_steps, cfg.num_envs)
-        obs_buf = torch.zeros(*shape, env.obs_dim, device=self.device)
-        actions = torch.zeros(*shape, env.act_dim, device=self.device)
-        logprobs, rewards, values = (torch.zeros(shape, device=self.device) for _ in range(3))
+        value_shape = shape if self.reward_columns == 1 else (*shape, self.reward_columns)
+        obs_buf = torch.zeros(*shape, k * env.obs_dim, device=self.device)
+        actions = torch.zeros(*shape, k * env.act_dim, device=self.device)
+        logprobs = torch.zeros(*shape, *((k,) if k > 1 else ()), device=self.device)
+        states = torch.zeros(*shape, env.state_dim, device=self.device) if k > 1 else None
+        rewards, values = torch.zeros(value_shape, device=self.device), torch.zeros(value_shape, device=self.device)
         dones = torch.zeros(shape, dtype=torch.bool, device=self.device)
         finished: dict[str, torch.Tensor] = {}
         episodes = torch.zeros((), device=self.device)
         latency_sum = torch.zeros((), dtype=torch.float64, device=self.device)
         length_sum = torch.zeros((), dtype=torch.float64, device=self.device)
         unfinished_sum = torch.zeros((), dtype=torch.float64, device=self.device)
-        obs = normalize_obs(self.raw_obs, self.obs_rms, cfg.obs_clip)
+        obs = self.observe(self.raw_obs, update=False)
+        state = self.observe_state(self.raw_state, update=False)
         for step in range(cfg.num_steps):
-            obs_buf[step] = obs
+            obs_buf[step] = obs.reshape(cfg.num_envs, -1)
+            if states is not None:
+                states[step] = state
             with torch.no_grad():
-                action, logprob, _, value = self.agent.get_action_and_value(obs, generator=self.generator)
-            out = env.step(action)
+                action, logprob, _, value = self.agent.get_action_and_value(obs, generator=self.generator,
+                                                                            state=state)
+            out = env.step(action if k == 1 else action.reshape(cfg.num_envs, k, env.act_dim))
             done = out.terminated | out.truncated
             reward = out.reward.to(torch.float64)
             for name, part in {"return": reward, **out.components}.items():
-                self.episode_sums[name] = self.episode_sums.get(name, self._zeros()) + part.to(torch.float64)
+                part = part.to(torch.float64)  # a team's episode return sums its UAVs' rewards
+                self.episode_sums[name] = self.episode_sums.get(name, self._zeros()) + \
+                    (part if part.ndim == 1 else part.sum(dim=1))
             scaled = self.reward_scaler(reward, done) if self.reward_scaler is not None else reward
             scaled = scaled.to(torch.float32)
             if bool(out.truncated.any()):
                 with torch.no_grad():
-                    final_value = self.agent.get_value(self.observe(out.final_obs, update=False))
-                scaled = scaled + cfg.gamma * final_value * out.truncated
+                    final = self.observe(out.final_obs, update=False) if k == 1 else \
+                        self.observe_state(out.final_state, update=False)
+                    final_value = self.agent.get_value(final)
+                truncated = out.truncated if scaled.ndim == 1 else out.truncated[:, None]
+                scaled = scaled + cfg.gamma * final_value * truncated
             if out.episodes is not None:
                 episodes = episodes + len(out.episodes)
                 latency_sum = latency_sum + out.episodes.latency_s.sum()
@@ -580,12 +646,14 @@ class PPOTrainer:
                 finished[name] = finished.get(name, torch.zeros((), dtype=torch.float64, device=self.device)) \
                     + torch.where(done, total, 0.0).sum()
                 self.episode_sums[name] = torch.where(done, 0.0, total)
-            actions[step], logprobs[step], values[step] = action, logprob, value
+            actions[step] = action.reshape(cfg.num_envs, -1)
+            logprobs[step], values[step] = logprob if k == 1 else logprob.reshape(cfg.num_envs, k), value
             rewards[step], dones[step] = scaled, done
-            self.raw_obs = out.obs
+            self.raw_obs, self.raw_state = out.obs, (out.state if k > 1 else None)
             obs = self.observe(out.obs, update=True)
+            state = self.observe_state(self.raw_state, update=True)
         with torch.no_grad():
-            next_value = self.agent.get_value(obs)
+            next_value = self.agent.get_value(obs if state is None else state)
         advantages, returns = compute_gae(rewards, values, dones, next_value, cfg.gamma, cfg.gae_lambda)
         self.global_step += cfg.batch_size
         count = float(episodes)
@@ -595,18 +663,23 @@ class PPOTrainer:
                           "episode_unfinished": float(unfinished_sum) / count})
             stats.update({f"episode_{name}" if name == "return" else f"reward/{name}": float(total) / count
                           for name, total in finished.items()})
-        return Rollout(obs_buf, actions, logprobs, rewards, dones, values, advantages, returns, stats)
+        return Rollout(obs_buf, actions, logprobs, rewards, dones, values, advantages, returns, stats, states)
 
     def update(self, rollout: Rollout) -> dict[str, float]:
         """``update_epochs`` epochs of Adam on shuffled minibatches of the clipped PPO loss (its gradient by
-        :func:`ppo_gradients`, clipped to ``max_grad_norm``)."""
-        cfg = self.config
+        :func:`ppo_gradients`, clipped to ``max_grad_norm``).  A minibatch is a set of (slot, env) pairs with
+        all their UAVs; a team advantage is shared by the UAVs of its env."""
+        cfg, k, w = self.config, self.num_uavs, self.reward_columns
+        obs_dim, act_dim = self.env.obs_dim, self.env.act_dim
+        flat = lambda x: x.reshape(cfg.batch_size, -1)  # noqa: E731  (slot, env) pairs as rows
         b_returns, b_values = rollout.returns.reshape(-1), rollout.values.reshape(-1)
-        # one gather per minibatch: obs | actions | logprob | advantage | return | value, side by side
-        batch = torch.cat([rollout.obs.reshape(cfg.batch_size, -1), rollout.actions.reshape(cfg.batch_size, -1),
-                           torch.stack([rollout.logprobs.reshape(-1), rollout.advantages.reshape(-1),
-                                        b_returns, b_values], dim=1)], dim=1)
-        obs_dim, act_dim = rollout.obs.shape[-1], rollout.actions.shape[-1]
+        # one gather per minibatch: obs | actions | logprobs | state | advantages | returns | values, side by side
+        blocks = [rollout.obs, rollout.actions, rollout.logprobs] + ([] if rollout.states is None else [rollout.states])
+        batch = torch.cat([flat(x) for x in blocks + [rollout.advantages, rollout.returns, rollout.values]], dim=1)
+        edges = torch.tensor([0, k * obs_dim, k * act_dim, k, 0 if rollout.states is None else self.env.state_dim,
+                              w, w, w]).cumsum(0).tolist()
+        columns = lambda mb, i: mb[:, edges[i]:edges[i + 1]]  # noqa: E731
+        per_env = (lambda x: x[:, 0]) if w == 1 else (lambda x: x)  # noqa: E731
         keys = DIAGNOSTICS
         sums = torch.zeros(len(keys), device=self.device)  # one read-back per update, not per minibatch
         updates = 0
@@ -614,10 +687,14 @@ class PPOTrainer:
             order = torch.randperm(cfg.batch_size, generator=self.generator, device=self.device)
             for start in range(0, cfg.batch_size, cfg.minibatch_size):
                 mb = batch.index_select(0, order[start:start + cfg.minibatch_size])
-                obs, actions, rest = mb[:, :obs_dim], mb[:, obs_dim:obs_dim + act_dim], mb[:, obs_dim + act_dim:]
+                advantages = columns(mb, 4)
+                if w == 1:
+                    advantages = advantages[:, 0] if k == 1 else advantages.repeat_interleave(k)
                 with torch.no_grad():
-                    grads, diagnostics = ppo_gradients(self.agent, obs, actions, rest[:, 0], rest[:, 1], rest[:, 2],
-                                                       rest[:, 3], cfg)
+                    grads, diagnostics = ppo_gradients(
+                        self.agent, columns(mb, 0).reshape(-1, obs_dim), columns(mb, 1).reshape(-1, act_dim),
+                        columns(mb, 2).reshape(-1), advantages.reshape(-1), per_env(columns(mb, 5)),
+                        per_env(columns(mb, 6)), cfg, state=None if rollout.states is None else columns(mb, 3))
                 self.flat_params.grad = torch.cat([grad.reshape(-1) for grad in grads])
                 nn.utils.clip_grad_norm_(self.flat_params, cfg.max_grad_norm)
                 self.optimizer.step()
@@ -665,8 +742,10 @@ class PPOTrainer:
             "global_step": self.global_step, "agent": copy.deepcopy(self.agent.state_dict()),
             "optimizer": copy.deepcopy(self.optimizer.state_dict()), "generator": self.generator.get_state(),
             "obs_rms": None if self.obs_rms is None else self.obs_rms.state_dict(),
+            "state_rms": None if self.state_rms is None else self.state_rms.state_dict(),
             "reward_scaler": None if self.reward_scaler is None else self.reward_scaler.state_dict(),
             "env": self.env.state_dict(), "raw_obs": self.raw_obs.clone(),
+            "raw_state": None if self.raw_state is None else self.raw_state.clone(),
             "episode_sums": {k: v.clone() for k, v in self.episode_sums.items()},
         }
 
@@ -680,10 +759,13 @@ class PPOTrainer:
         self.generator.set_state(state["generator"].cpu())
         if self.obs_rms is not None:
             self.obs_rms.load_state_dict(state["obs_rms"])
+        if self.state_rms is not None:
+            self.state_rms.load_state_dict(state["state_rms"])
         if self.reward_scaler is not None:
             self.reward_scaler.load_state_dict(state["reward_scaler"])
         self.env.load_state_dict(state["env"])
         self.raw_obs = state["raw_obs"].to(self.device)
+        self.raw_state = None if state["raw_state"] is None else state["raw_state"].to(self.device)
         self.episode_sums = {k: v.to(self.device) for k, v in state["episode_sums"].items()}
 
 
