@@ -13,27 +13,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-from scipy import stats
+from study_ppo import mean_ci
 
 from laenet.evaluate import EvaluationResult, evaluate_policy
 from laenet.methods import make_policy
 from laenet.ppo import PPOConfig, load_policy, train
 from laenet.rewards import load_reward
 from laenet.scenario import load_scenario
-
-
-def half_width(values: np.ndarray) -> float:
-    """Half-width of the 95 % t-interval of the mean of ``values``."""
-    return float(stats.t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values)))
 
 
 def described(result: EvaluationResult) -> dict[str, Any]:
@@ -67,9 +60,9 @@ def main() -> None:
                   progress=False, overwrite=True)
             cpu, wall = time.process_time() - c0, time.perf_counter() - w0
             mappo = evaluate_policy(scenario, load_policy(run_dir), args.episodes, 0)
-            difference = mappo.latency_s - gh.latency_s
+            difference = mean_ci((mappo.latency_s - gh.latency_s).tolist())
             report["mappo"].append({"seed": seed, "train_cpu_s": cpu, "train_wall_s": wall, **described(mappo),
-                                    "minus_gh_s": float(difference.mean()), "minus_gh_ci95": half_width(difference)})
+                                    "minus_gh_s": difference["mean"], "minus_gh_ci95": difference["ci95"]})
     report["load_at_end"] = os.getloadavg()
     print(json.dumps(report, indent=2))
 
