@@ -19,6 +19,7 @@ from laenet.ppo import (
     CHECKPOINT_FILE,
     DIAGNOSTICS,
     POLICY_FILE,
+    POLICY_NAMES,
     Agent,
     PPOConfig,
     PPOPolicy,
@@ -564,3 +565,16 @@ def test_mappo_with_rewards_per_uav_has_a_value_per_uav() -> None:
     assert rollout.values.shape == rollout.advantages.shape == (TINY.num_steps, TINY.num_envs, 2)
     stats = trainer.update(rollout)
     assert all(math.isfinite(v) for v in stats.values())
+
+
+@pytest.mark.parametrize("reward", ["bottleneck", "risk_aware"])
+def test_cli_trains_mappo_on_fleet_2_and_its_run_directory_is_a_policy(reward: str, tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture) -> None:
+    run_dir = tmp_path / "run"
+    code, out, _ = run_cli(["train", "fleet-2", "--reward", reward, "--steps", "256", "--envs", "8", "--out",
+                            str(run_dir), "--quiet", "--json"], capsys)
+    assert code == 0 and json.loads(out)["policy"] == POLICY_NAMES[reward]
+    code, out, _ = run_cli(["evaluate", "fleet-2", "--policy", str(run_dir), "--episodes", "4", "--json"], capsys)
+    summary = json.loads(out)
+    assert code == 0 and summary["num_uavs"] == 2 and len(summary["per_uav"]) == 2
+    assert summary["separation_violations"] >= 0 and math.isfinite(summary["latency_mean_s"])
