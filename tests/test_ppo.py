@@ -104,6 +104,17 @@ def test_gae_episode_boundary_inside_the_rollout() -> None:
     torch.testing.assert_close(adv[:, 0], torch.tensor([0.5, 4.726, 3.3], dtype=torch.float64))
 
 
+def test_gae_on_reward_columns_is_gae_of_each_column() -> None:
+    # per-UAV rewards (T, E, W) share their env's dones: each column is the single-reward GAE of that column
+    gen = torch.Generator().manual_seed(0)
+    rewards, values = torch.randn(6, 3, 2, generator=gen), torch.randn(6, 3, 2, generator=gen)
+    dones, next_value = torch.rand(6, 3, generator=gen) < 0.3, torch.randn(3, 2, generator=gen)
+    adv, ret = compute_gae(rewards, values, dones, next_value, GAMMA, LAM)
+    for w in range(2):
+        adv_w, ret_w = compute_gae(rewards[..., w], values[..., w], dones, next_value[:, w], GAMMA, LAM)
+        assert torch.equal(adv[..., w], adv_w) and torch.equal(ret[..., w], ret_w)
+
+
 def test_rollout_bootstraps_truncated_and_not_terminated_episodes(dist_i) -> None:
     scenario = dist_i.with_updates(horizon_slots=17)  # some episodes end before slot 17, others are cut
     config = PPOConfig(num_envs=16, num_steps=40, num_minibatches=4, norm_reward=False)
