@@ -26,7 +26,8 @@ def run_example(name: str, *args: str) -> str:
 
 
 def test_every_example_is_covered() -> None:
-    tested = {"custom_scenario.yaml", "train_and_evaluate.py", "custom_reward.py", "sb3_ppo.py", "gymnasium_env.py"}
+    tested = {"custom_scenario.yaml", "train_and_evaluate.py", "custom_reward.py", "sb3_ppo.py", "gymnasium_env.py",
+              "pettingzoo_fleet.py"}
     assert {p.name for p in EXAMPLES.iterdir() if p.suffix in (".py", ".yaml")} == tested
 
 
@@ -78,3 +79,11 @@ def test_readme_python_snippet_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPa
          namespace)
     assert (tmp_path / "custom" / "policy.pt").is_file()
     assert namespace["result"].global_step == 4096
+
+
+def test_pettingzoo_fleet() -> None:
+    out = run_example("pettingzoo_fleet.py")
+    assert "agents: uav_0, uav_1;" in out and "Passed Parallel API test" in out
+    match = re.search(r"episode 7: latency (\d+\.\d+) s, team return (-?\d+\.\d+), (\d+) unfinished users, "
+                      r"(\d+) separation violations, (\d+) slots", out)
+    assert match and float(match.group(1)) > 0 and 1 <= int(match.group(5)) <= 80

@@ -28,6 +28,10 @@ from laenet.scenario import Scenario, load_scenario
 
 SEED_BOUND = 2**31
 EPISODE_KEYS = ("latency_s", "unfinished", "sum_power_w", "objective", "length", "episode_seed")
+# bounds of the features of one user in the observation (in the order of :func:`observation_space`)
+USER_FEATURES_LOW = [-1.0, -1.0, -1.0, 0.0, 0.0, -GAIN_FEATURE_BOUND, 0.0]
+USER_FEATURES_HIGH = [1.0, 1.0, 1.0, 1.0, 1.0, GAIN_FEATURE_BOUND, 1.0]
+assert len(USER_FEATURES_LOW) == len(USER_FEATURES_HIGH) == FEATURES_PER_USER
 
 
 def resolve_scenario(scenario: str | Path | Scenario, fading: str | None = None) -> Scenario:
@@ -57,11 +61,8 @@ def observation_space(env: BatchedUAVEnv) -> spaces.Box:
     and ``h_max`` (in [-1, 1]: both lie in the area, the users below the UAV), ``r_n / (J - 1)`` and
     ``P_n / P_n^max`` (in [0, 1]), the gain feature (clipped to +-:data:`GAIN_FEATURE_BOUND`), ``d_n / D_n`` (in
     [0, 1]); then ``t / T`` (in [0, 1])."""
-    per_user_low = [-1.0, -1.0, -1.0, 0.0, 0.0, -GAIN_FEATURE_BOUND, 0.0]
-    per_user_high = [1.0, 1.0, 1.0, 1.0, 1.0, GAIN_FEATURE_BOUND, 1.0]
-    assert len(per_user_low) == FEATURES_PER_USER
-    low = np.array(per_user_low * env.num_users + [0.0], dtype=np.float32)
-    high = np.array(per_user_high * env.num_users + [1.0], dtype=np.float32)
+    low = np.array(USER_FEATURES_LOW * env.num_users + [0.0], dtype=np.float32)
+    high = np.array(USER_FEATURES_HIGH * env.num_users + [1.0], dtype=np.float32)
     return spaces.Box(low, high, dtype=np.float32)
 
 
