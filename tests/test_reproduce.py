@@ -37,11 +37,12 @@ FIGURES = {
     "power_bandwidth": ["power_bandwidth/fig10_power_bandwidth"],
     "resolution": ["resolution/fig4_resolution"],
     "complexity": ["complexity/complexity"],
+    "fleet": ["fleet/fleet_latency"],
 }
 CSVS = {
     "convergence": "convergence/convergence.csv", "trajectories": "trajectories/latency.csv", "zeta": "zeta/zeta.csv",
     "multi_round": "multi_round/multi_round.csv", "power_bandwidth": "power_bandwidth/power_bandwidth.csv",
-    "resolution": "resolution/profile.csv", "complexity": "complexity/complexity.csv",
+    "resolution": "resolution/profile.csv", "complexity": "complexity/complexity.csv", "fleet": "fleet/fleet.csv",
 }
 PAPER_NUMBERS = ("45 %", "25 %", "13.7 %", "27.4 %", "10.8 %", "11.7 %", "0.20 W", "0.07 W", "8.5 s", "10 s",
                  "6.48 s", "10.29 s")
@@ -121,6 +122,21 @@ def test_resolution_and_complexity_tables(reproduced: tuple[Path, dict[str, dict
     timing = read_csv(reproduced[0] / CSVS["complexity"])
     assert [int(r["users"]) for r in timing] == [2, 16, 32]
     assert all(float(r["arpo_s"]) > 0 and float(r["batch_per_instance_s"]) > 0 for r in timing)
+
+
+def test_fleet_sweeps_uavs_and_users(reproduced: tuple[Path, dict[str, dict]]) -> None:
+    rows = read_csv(reproduced[0] / CSVS["fleet"])
+    points = {(r["sweep"], int(r["uavs"]), int(r["users"])) for r in rows}
+    assert points == {("uavs", k, 16) for k in (1, 2, 3, 4)} | {("users", 4, n) for n in (4, 8, 16, 32, 64)}
+    assert {r["method"] for r in rows} >= {"rp", "hover", "gh"}
+    gh = {(r["sweep"], int(r["uavs"]), int(r["users"])): float(r["latency_mean_s"])
+          for r in rows if r["method"] == "gh"}
+    assert gh[("uavs", 4, 16)] < gh[("uavs", 1, 16)]  # four UAVs from the corners beat one on the same users
+    same = [r for r in rows if (int(r["uavs"]), int(r["users"])) == (4, 16)]  # on both sweeps, run once
+    assert {r["method"]: r["latency_mean_s"] for r in same if r["sweep"] == "uavs"} == \
+        {r["method"]: r["latency_mean_s"] for r in same if r["sweep"] == "users"}
+    result = json.loads((reproduced[0] / "fleet" / "result.json").read_text())
+    assert "beyond the paper" in result["title"] and not result["comparisons"]
 
 
 def test_report_puts_every_paper_number_next_to_ours(reproduced: tuple[Path, dict[str, dict]]) -> None:

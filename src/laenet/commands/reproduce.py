@@ -30,7 +30,9 @@ def experiment_name(value: str) -> str:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "reproduce", help="run the paper's experiments: figures, CSVs and a report",
-        description="Run the paper's experiments (Figs. 4-10, §VI) into --out: per experiment a CSV and a figure "
+        description="Run the paper's experiments (Figs. 4-10, §VI) and the fleet experiment beyond the paper "
+                    "(latency against the number of UAVs and of users; --only fleet) into --out: per experiment a "
+                    "CSV and a figure "
                     "(PNG and PDF), plus report.md and a self-contained report.html putting the paper's numbers "
                     "next to ours. Finished runs are cached in --out/cache, so an interrupted reproduction "
                     "resumes where it stopped. Budgets: full (default), quick (--quick, minutes on a laptop), "

@@ -14,7 +14,7 @@ from laenet.files import atomic_write_text
 
 PAPER = ("Efficient Onboard Vision-Language Inference in UAV-Enabled Low-Altitude Economy Networks via "
          "LLM-Enhanced Optimization")
-ORDER = ("convergence", "trajectories", "zeta", "multi_round", "power_bandwidth", "resolution", "complexity")
+ORDER = ("convergence", "trajectories", "zeta", "multi_round", "power_bandwidth", "resolution", "complexity", "fleet")
 
 AGREES = ("Two verdicts per row. 'trend agrees': the direction matches (the sign of a gain, the sense of a "
           "trend; for the learning-speed rows, only when the 95 % CI over training seeds of the difference "

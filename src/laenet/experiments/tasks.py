@@ -65,7 +65,8 @@ def _evaluation_json(result: Any) -> dict[str, Any]:
         "latency_s": result.latency_s.tolist(), "objective": result.objective.tolist(),
         "sum_power_w": result.sum_power_w.tolist(), "unfinished": result.unfinished.tolist(),
         "batch_index": result.batch_index.tolist(), "trajectory": result.trajectory.tolist(),
-        "users": result.users.tolist(),
+        "users": result.users.tolist(), "separation_violations": result.separation_violations.tolist(),
+        "uav_latency_s": result.uav_latency_s.tolist(), "uav_users": result.uav_users.tolist(),
     }
 
 

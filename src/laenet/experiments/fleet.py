@@ -1,0 +1,203 @@
+"""Beyond the paper: a fleet of K UAVs serving N users on random layouts of the 2 km area (``fleet-random``).
+
+Two sweeps on the evaluator's episodes (common random numbers: the same layouts and fading for every method):
+the latency against the number of UAVs K = 1 ... 4 at N = 16 users, and against N = 4 ... 64 at K = 4.  A
+fleet of K takes the first K UAVs of ``fleet-random`` (150 m above the corners of the area); every user is
+served by one UAV for the whole session (docs/model.md#fleet-k-uavs-beyond-the-paper).  Methods: RP, hover,
+ARPO-GH (each UAV to the centroid of its own users), the shared-actor MAPPO policy trained at every point, the
+offline plan and the per-episode latency lower bound where they have a UAV dimension.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from matplotlib import ticker
+
+from laenet.experiments.common import (
+    EVAL_SEED,
+    METHOD_COLORS,
+    Context,
+    ExperimentResult,
+    MissingComponent,
+    figure,
+    mean_ci,
+    pm,
+    require,
+    save_figure,
+    write_csv,
+)
+from laenet.experiments.executor import Run
+from laenet.experiments.tasks import bound_task, scenario_params
+from laenet.scenario import Scenario, load_scenario
+
+NAME = "fleet"
+TITLE = "Fleet: latency against the number of UAVs and of users (beyond the paper)"
+BASE = "fleet-random"
+UAV_COUNTS = (1, 2, 3, 4)
+USERS_AT_UAV_SWEEP = 16
+USER_COUNTS = (4, 8, 16, 32, 64)
+UAVS_AT_USER_SWEEP = 4
+BASELINES = ("rp", "hover", "gh")
+TRAIN_SEED = 0  # one MAPPO training per point, as the sweeps of the paper's figures train one policy per point
+LABELS = {"rp": "RP", "hover": "Hover", "gh": "ARPO-GH", "mappo": "ARPO-MAPPO", "offline": "Offline",
+          "bound": "lower bound"}
+COLORS = {**METHOD_COLORS, "hover": "#8c564b", "mappo": METHOD_COLORS["ppo"]}
+SWEEPS = {"uavs": "K (UAVs)", "users": "N (users)"}
+MAPPO_FOR_FLEETS = False  # laenet.ppo trains one actor shared by K > 1 UAVs
+
+
+def fleet_scenario(uavs: int, users: int) -> Scenario:
+    """``fleet-random`` with its first ``uavs`` UAVs and ``users`` users per episode."""
+    base = load_scenario(BASE)
+    return base.with_updates(uavs=base.model_dump()["uavs"][:uavs], num_users=users,
+                             name=f"{BASE}-k{uavs}-n{users}")
+
+
+def sweep_points() -> dict[str, list[tuple[int, int]]]:
+    """``(K, N)`` of each sweep; (4, 16) lies on both and is run once."""
+    return {"uavs": [(k, USERS_AT_UAV_SWEEP) for k in UAV_COUNTS],
+            "users": [(UAVS_AT_USER_SWEEP, n) for n in USER_COUNTS]}
+
+
+def all_points() -> list[tuple[int, int]]:
+    return list(dict.fromkeys(p for points in sweep_points().values() for p in points))
+
+
+def point_label(point: tuple[int, int]) -> str:
+    return f"K = {point[0]}, N = {point[1]}"
+
+
+def bound_covers(scenario: Scenario) -> bool:
+    """Whether :func:`laenet.offline.latency_bound` bounds this scenario: it bounds the reachable gains from one
+    start, so one UAV only."""
+    return scenario.num_uavs == 1
+
+
+def mappo_runs(ctx: Context) -> dict[tuple[int, int], Run]:
+    """The MAPPO training of every point (bottleneck reward, the fleet's team reward)."""
+    require("laenet.ppo", "the shared MAPPO policy")
+    if not MAPPO_FOR_FLEETS:
+        raise MissingComponent("the PPO trainer drives one UAV; the shared-actor MAPPO trainer is not part of "
+                               "this build")
+    return {p: ctx.train_run(fleet_scenario(*p), "ppo", TRAIN_SEED, label=f"train ARPO-MAPPO at {point_label(p)}")
+            for p in all_points()}
+
+
+def prefetch(ctx: Context) -> list[Run]:
+    return list(mappo_runs(ctx).values())  # MissingComponent: the experiment says so itself
+
+
+def _statistics(evaluation: dict[str, Any], bound: dict[str, Any] | None) -> dict[str, Any]:
+    latency, ci = mean_ci(evaluation["latency_s"])
+    objective, objective_ci = mean_ci(evaluation["objective"])
+    return {"latency_mean_s": latency, "latency_ci95_s": ci, "objective_mean": objective,
+            "objective_ci95": objective_ci, "sum_power_w": float(np.mean(evaluation["sum_power_w"])),
+            "unfinished": int(np.sum(evaluation["unfinished"])),
+            "separation_violations": int(np.sum(evaluation["separation_violations"])),
+            "bound_s": "" if bound is None else float(np.mean(bound["bound_s"]))}
+
+
+def evaluate_points(ctx: Context) -> tuple[dict[tuple[tuple[int, int], str], dict[str, Any]], list[str]]:
+    """Every method's evaluation and the bound (where it covers the fleet) at every point, all submitted at
+    once: ``{(point, method): result}`` and notes on what was left out."""
+    notes: list[str] = []
+    runs: dict[tuple[tuple[int, int], str], Run] = {}
+    for point in all_points():
+        scenario = fleet_scenario(*point)
+        for method in BASELINES:
+            runs[(point, method)] = ctx.eval_run(scenario, method, f"evaluate {LABELS[method]} at {point_label(point)}")
+        if bound_covers(scenario):
+            runs[(point, "bound")] = Run(bound_task, {"scenario": scenario_params(ctx.with_resources(scenario)),
+                                                      "episodes": ctx.budget.episodes, "seed": EVAL_SEED},
+                                         f"latency lower bound at {point_label(point)}")
+    try:
+        trained = mappo_runs(ctx)
+    except MissingComponent as exc:
+        trained = {}
+        notes.append(f"ARPO-MAPPO left out: {exc}.")
+    runs.update({(p, "mappo"): r for p, r in trained.items()})
+    results = dict(zip(runs, ctx.map(list(runs.values()))))
+    for p, run in trained.items():
+        ctx.policy_dir(run, results[(p, "mappo")])
+    notes.append("The lower bound is drawn where it covers the fleet: it bounds the gains reachable from one start, "
+                 "so one UAV (K = 1) only. The offline plan is left out: it plans one fixed layout, and these "
+                 "layouts are drawn anew for every episode.")
+    return {key: r.get("evaluation", r) for key, r in results.items()}, notes
+
+
+def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
+    """(a) latency against K at N = 16, (b) against N at K = 4; mean and 95 % CI per method, the bound dotted."""
+    fig, axes = figure("double", 2.6, ncols=2)
+    for ax, (sweep, axis_name), panel in zip(axes, SWEEPS.items(), "ab"):
+        chosen = [r for r in rows if r["sweep"] == sweep]
+        for method in methods:
+            line = [r for r in chosen if r["method"] == method]
+            ax.errorbar([r[sweep] for r in line], [r["latency_mean_s"] for r in line],
+                        yerr=[r["latency_ci95_s"] for r in line], marker="o", ms=3, capsize=2, lw=1.0,
+                        color=COLORS[method], label=LABELS[method])
+        bound = [r for r in chosen if r["method"] == methods[0] and r["bound_s"] != ""]
+        if bound:
+            ax.plot([r[sweep] for r in bound], [r["bound_s"] for r in bound], ls="none", marker="_", ms=10,
+                    color="k", label=LABELS["bound"])
+        if sweep == "users":
+            ax.set_xscale("log", base=2)
+        xs = sorted({r[sweep] for r in chosen})
+        ax.set_xticks(xs, [str(x) for x in xs])
+        ax.set_yscale("log")  # RP lies an order of magnitude above the others
+        ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda value, _: f"{value:g}"))
+        ax.yaxis.set_minor_formatter(ticker.NullFormatter())
+        ax.set(xlabel=axis_name, ylabel="Latency (s)")
+        ax.set_title(f"({panel}) " + (f"N = {USERS_AT_UAV_SWEEP} users" if sweep == "uavs"
+                                      else f"K = {UAVS_AT_USER_SWEEP} UAVs"))
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=6)
+    fig.tight_layout()
+    return save_figure(fig, ctx.out, f"{NAME}/fleet_latency")
+
+
+def tables(rows: list[dict[str, Any]], methods: list[str]) -> list[dict[str, Any]]:
+    """Per sweep: every method's latency (mean ± 95 % CI), the bound and the separation violations."""
+    out = []
+    for sweep, points in sweep_points().items():
+        table_rows = []
+        for point in points:
+            cells = {r["method"]: r for r in rows if r["sweep"] == sweep and (r["uavs"], r["users"]) == point}
+            bound = cells[methods[0]]["bound_s"]
+            table_rows.append([str(point[0] if sweep == "uavs" else point[1]), *[pm(cells[m]) for m in methods],
+                               f"{bound:.2f}" if bound != "" else "—",
+                               " / ".join(str(cells[m]["separation_violations"]) for m in methods)])
+        out.append({
+            "title": f"Latency (s, mean ± 95 % CI) against {SWEEPS[sweep]}"
+                     + (f" at N = {USERS_AT_UAV_SWEEP}" if sweep == "uavs" else f" at K = {UAVS_AT_USER_SWEEP}"),
+            "columns": [SWEEPS[sweep], *[LABELS[m] for m in methods], LABELS["bound"],
+                        "separation violations (" + " / ".join(LABELS[m] for m in methods) + ")"],
+            "rows": table_rows})
+    return out
+
+
+def run(ctx: Context) -> ExperimentResult:
+    evaluations, notes = evaluate_points(ctx)
+    methods = [m for m in (*BASELINES, "mappo") if any(key[1] == m for key in evaluations)]
+    rows = [{"sweep": sweep, "uavs": point[0], "users": point[1], "method": method,
+             **_statistics(evaluations[(point, method)], evaluations.get((point, "bound")))}
+            for sweep, points in sweep_points().items() for point in points for method in methods]
+    result = ExperimentResult(NAME, TITLE, figures=[draw(ctx, rows, methods)],
+                              csvs=[write_csv(ctx.out, f"{NAME}/fleet.csv", rows)], tables=tables(rows, methods))
+    gh = {(r["uavs"], r["users"]): r["latency_mean_s"] for r in rows if r["method"] == "gh"}
+    one, four = gh[(1, USERS_AT_UAV_SWEEP)], gh[(UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)]
+    result.notes += [
+        "Beyond the paper: the paper serves four users with one UAV; these fleets are laenet's extension "
+        "(docs/model.md#fleet-k-uavs-beyond-the-paper), on random layouts drawn for every episode, the same "
+        "episodes for every method.",
+        f"ARPO-GH at N = {USERS_AT_UAV_SWEEP}: {one:.2f} s with one UAV, {four:.2f} s with "
+        f"{UAVS_AT_USER_SWEEP} ({100 * (one - four) / one:.0f} % lower).",
+        *notes]
+    result.settings = {"scenario": BASE, "uav_counts": list(UAV_COUNTS), "users_at_uav_sweep": USERS_AT_UAV_SWEEP,
+                       "user_counts": list(USER_COUNTS), "uavs_at_user_sweep": UAVS_AT_USER_SWEEP,
+                       "methods": [LABELS[m] for m in methods], "episodes": ctx.budget.episodes}
+    if "mappo" in methods:
+        result.settings["mappo_training"] = (f"one training per point (seed {TRAIN_SEED}), {ctx.train_steps:,} "
+                                             "steps, bottleneck reward")
+    return result
