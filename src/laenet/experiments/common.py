@@ -47,6 +47,7 @@ class Budget:
     complexity_users: tuple[int, ...]
     complexity_repeats: int
     complexity_batch: int  # instances solved at once by the batched ARPO
+    fleet_offline_episodes: int = 5  # episodes planned one by one for the offline reference on random fleet layouts
     sweep_policy: str = "gh"  # trajectory policy of the ζ and (P^max, B) sweeps: gh, or llara (trained on dist-i)
     ppo: dict[str, Any] = field(default_factory=dict)  # other PPOConfig fields; PPOConfig's defaults otherwise
 
@@ -55,11 +56,13 @@ ALL_USERS = tuple(2**k for k in range(1, 11))
 BUDGETS = {
     "tiny": Budget("tiny", train_steps=512, eval_every=1, curve_episodes=4, episodes=8, seeds=1,
                    offline_iterations=5, complexity_users=(2, 16, 32), complexity_repeats=3, complexity_batch=16,
+                   fleet_offline_episodes=1,
                    ppo={"num_envs": 8, "num_steps": 32, "num_minibatches": 2, "update_epochs": 2}),
     "quick": Budget("quick", train_steps=None, eval_every=1, curve_episodes=64, episodes=200, seeds=2,
                     offline_iterations=400, complexity_users=ALL_USERS, complexity_repeats=20, complexity_batch=256),
     "full": Budget("full", train_steps=500_000, eval_every=2, curve_episodes=100, episodes=1000, seeds=5,
                    offline_iterations=400, complexity_users=ALL_USERS, complexity_repeats=100, complexity_batch=1024,
+                   fleet_offline_episodes=20,
                    sweep_policy="llara"),
 }
 

@@ -5,7 +5,8 @@ the latency against the number of UAVs K = 1 ... 4 at N = 16 users, and against 
 fleet of K takes the first K UAVs of ``fleet-random`` (150 m above the corners of the area); every user is
 served by one UAV for the whole session (docs/model.md#fleet-k-uavs-beyond-the-paper).  Methods: RP, hover,
 ARPO-GH (each UAV to the centroid of its own users), the shared-actor MAPPO policy trained at every point, the
-offline plan and the per-episode latency lower bound where they have a UAV dimension.
+per-episode latency lower bound, and the offline plan of the first few episodes (a plan is for one layout, so
+each episode is planned on its own).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Any
 import numpy as np
 from matplotlib import ticker
 
+from laenet.env.core import BatchedUAVEnv
 from laenet.experiments.common import (
     EVAL_SEED,
     METHOD_COLORS,
@@ -30,6 +32,7 @@ from laenet.experiments.common import (
 )
 from laenet.experiments.executor import Run
 from laenet.experiments.tasks import bound_task, scenario_params
+from laenet.offline import fixed_layout
 from laenet.scenario import Scenario, load_scenario
 
 NAME = "fleet"
@@ -69,10 +72,22 @@ def point_label(point: tuple[int, int]) -> str:
     return f"K = {point[0]}, N = {point[1]}"
 
 
-def bound_covers(scenario: Scenario) -> bool:
-    """Whether :func:`laenet.offline.latency_bound` bounds this scenario: it bounds the reachable gains from one
-    start, so one UAV only."""
-    return scenario.num_uavs == 1
+def episode_layout(scenario: Scenario, seed: int) -> Scenario:
+    """Episode ``seed`` of a random-layout fleet as a fixed layout: its users and their association to the UAVs
+    (a fixed layout's k-means would draw its own), so that a plan for it flies the evaluator's episode ``seed``."""
+    serving = BatchedUAVEnv(scenario, 1, seed=seed).serving[0].tolist()
+    return fixed_layout(scenario, seed).with_updates(association=serving)
+
+
+def offline_runs(ctx: Context, point: tuple[int, int]) -> list[Run]:
+    """The offline plan of each of the first ``fleet_offline_episodes`` evaluation episodes, planned one by one
+    (a plan is for one layout) and flown on that episode's fading."""
+    runs = []
+    for seed in range(EVAL_SEED, EVAL_SEED + min(ctx.budget.fleet_offline_episodes, ctx.budget.episodes)):
+        label = f"plan and evaluate Offline at {point_label(point)}, episode {seed}"
+        run = ctx.eval_run(episode_layout(fleet_scenario(*point), seed), "offline", label)
+        runs.append(Run(run.task, {**run.params, "episodes": 1, "seed": seed}, label))
+    return runs
 
 
 def mappo_runs(ctx: Context) -> dict[tuple[int, int], Run]:
@@ -89,42 +104,52 @@ def prefetch(ctx: Context) -> list[Run]:
     return list(mappo_runs(ctx).values())  # MissingComponent: the experiment says so itself
 
 
-def _statistics(evaluation: dict[str, Any], bound: dict[str, Any] | None) -> dict[str, Any]:
+def _statistics(evaluation: dict[str, Any], bound: dict[str, Any]) -> dict[str, Any]:
+    """Mean and 95 % CI over the episodes evaluated (the first ones of the evaluator's), and the mean bound on
+    the same episodes."""
+    episodes = len(evaluation["latency_s"])
     latency, ci = mean_ci(evaluation["latency_s"])
     objective, objective_ci = mean_ci(evaluation["objective"])
-    return {"latency_mean_s": latency, "latency_ci95_s": ci, "objective_mean": objective,
+    return {"episodes": episodes, "latency_mean_s": latency, "latency_ci95_s": ci, "objective_mean": objective,
             "objective_ci95": objective_ci, "sum_power_w": float(np.mean(evaluation["sum_power_w"])),
             "unfinished": int(np.sum(evaluation["unfinished"])),
             "separation_violations": int(np.sum(evaluation["separation_violations"])),
-            "bound_s": "" if bound is None else float(np.mean(bound["bound_s"]))}
+            "bound_s": float(np.mean(bound["bound_s"][:episodes]))}
+
+
+POOLED = ("latency_s", "objective", "sum_power_w", "unfinished", "separation_violations")
+
+
+def pooled(evaluations: list[dict[str, Any]]) -> dict[str, Any]:
+    """Evaluations of single episodes as one evaluation of them all."""
+    return {key: [v for e in evaluations for v in e[key]] for key in POOLED}
 
 
 def evaluate_points(ctx: Context) -> tuple[dict[tuple[tuple[int, int], str], dict[str, Any]], list[str]]:
-    """Every method's evaluation and the bound (where it covers the fleet) at every point, all submitted at
-    once: ``{(point, method): result}`` and notes on what was left out."""
+    """Every method's evaluation and the bound at every point, all submitted at once: ``{(point, method):
+    result}`` (``offline``: the episodes planned) and notes on what was left out."""
     notes: list[str] = []
-    runs: dict[tuple[tuple[int, int], str], Run] = {}
+    groups: dict[tuple[tuple[int, int], str], list[Run]] = {}
     for point in all_points():
         scenario = fleet_scenario(*point)
         for method in BASELINES:
-            runs[(point, method)] = ctx.eval_run(scenario, method, f"evaluate {LABELS[method]} at {point_label(point)}")
-        if bound_covers(scenario):
-            runs[(point, "bound")] = Run(bound_task, {"scenario": scenario_params(ctx.with_resources(scenario)),
-                                                      "episodes": ctx.budget.episodes, "seed": EVAL_SEED},
-                                         f"latency lower bound at {point_label(point)}")
-    try:
-        trained = mappo_runs(ctx)
-    except MissingComponent as exc:
-        trained = {}
-        notes.append(f"ARPO-MAPPO left out: {exc}.")
-    runs.update({(p, "mappo"): r for p, r in trained.items()})
-    results = dict(zip(runs, ctx.map(list(runs.values()))))
-    for p, run in trained.items():
-        ctx.policy_dir(run, results[(p, "mappo")])
-    notes.append("The lower bound is drawn where it covers the fleet: it bounds the gains reachable from one start, "
-                 "so one UAV (K = 1) only. The offline plan is left out: it plans one fixed layout, and these "
-                 "layouts are drawn anew for every episode.")
-    return {key: r.get("evaluation", r) for key, r in results.items()}, notes
+            groups[(point, method)] = [ctx.eval_run(scenario, method, f"evaluate {LABELS[method]} at "
+                                                                      f"{point_label(point)}")]
+        groups[(point, "bound")] = [Run(bound_task, {"scenario": scenario_params(ctx.with_resources(scenario)),
+                                                     "episodes": ctx.budget.episodes, "seed": EVAL_SEED},
+                                        f"latency lower bound at {point_label(point)}")]
+    for method, make in (("offline", lambda: {p: offline_runs(ctx, p) for p in all_points()}),
+                         ("mappo", lambda: {p: [r] for p, r in mappo_runs(ctx).items()})):
+        try:
+            groups.update({(p, method): runs for p, runs in make().items()})
+        except MissingComponent as exc:
+            notes.append(f"{LABELS[method]} left out: {exc}.")
+    results = ctx.map_groups(groups)
+    for (point, method), runs in groups.items():
+        if method == "mappo":
+            ctx.policy_dir(runs[0], results[(point, method)][0])
+    return {key: pooled(r) if key[1] == "offline" else r[0].get("evaluation", r[0]) for key, r in results.items()}, \
+        notes
 
 
 def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
@@ -137,10 +162,9 @@ def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
             ax.errorbar([r[sweep] for r in line], [r["latency_mean_s"] for r in line],
                         yerr=[r["latency_ci95_s"] for r in line], marker="o", ms=3, capsize=2, lw=1.0,
                         color=COLORS[method], label=LABELS[method])
-        bound = [r for r in chosen if r["method"] == methods[0] and r["bound_s"] != ""]
-        if bound:
-            ax.plot([r[sweep] for r in bound], [r["bound_s"] for r in bound], ls="none", marker="_", ms=10,
-                    color="k", label=LABELS["bound"])
+        bound = [r for r in chosen if r["method"] == methods[0]]
+        ax.plot([r[sweep] for r in bound], [r["bound_s"] for r in bound], ls=":", marker="_", ms=8, lw=1.0,
+                color="k", label=LABELS["bound"])
         if sweep == "users":
             ax.set_xscale("log", base=2)
         xs = sorted({r[sweep] for r in chosen})
@@ -158,15 +182,15 @@ def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
 
 
 def tables(rows: list[dict[str, Any]], methods: list[str]) -> list[dict[str, Any]]:
-    """Per sweep: every method's latency (mean ± 95 % CI), the bound and the separation violations."""
+    """Per sweep: every method's latency (mean ± 95 % CI), the bound and the separation violations; then the
+    offline plans against ARPO-GH and the bound on the episodes planned."""
     out = []
     for sweep, points in sweep_points().items():
         table_rows = []
         for point in points:
             cells = {r["method"]: r for r in rows if r["sweep"] == sweep and (r["uavs"], r["users"]) == point}
-            bound = cells[methods[0]]["bound_s"]
             table_rows.append([str(point[0] if sweep == "uavs" else point[1]), *[pm(cells[m]) for m in methods],
-                               f"{bound:.2f}" if bound != "" else "—",
+                               f"{cells[methods[0]]['bound_s']:.2f}",
                                " / ".join(str(cells[m]["separation_violations"]) for m in methods)])
         out.append({
             "title": f"Latency (s, mean ± 95 % CI) against {SWEEPS[sweep]}"
@@ -174,15 +198,30 @@ def tables(rows: list[dict[str, Any]], methods: list[str]) -> list[dict[str, Any
             "columns": [SWEEPS[sweep], *[LABELS[m] for m in methods], LABELS["bound"],
                         "separation violations (" + " / ".join(LABELS[m] for m in methods) + ")"],
             "rows": table_rows})
+    planned = [r for r in rows if r["method"] == "offline-gh"]
+    if planned:
+        offline = {(r["sweep"], r["uavs"], r["users"]): r for r in rows if r["method"] == "offline"}
+        out.append({
+            "title": f"Offline plan of the first {planned[0]['episodes']} episodes against ARPO-GH on the same "
+                     "episodes (latency in s, mean ± 95 % CI)",
+            "columns": ["K", "N", "Offline", "ARPO-GH", LABELS["bound"], "separation violations (Offline)"],
+            "rows": [[str(r["uavs"]), str(r["users"]), pm(offline[(r["sweep"], r["uavs"], r["users"])]), pm(r),
+                      f"{r['bound_s']:.2f}", str(offline[(r["sweep"], r["uavs"], r["users"])]["separation_violations"])]
+                     for r in planned if r["sweep"] == "uavs" or (r["uavs"], r["users"]) != (4, 16)]})
     return out
 
 
 def run(ctx: Context) -> ExperimentResult:
     evaluations, notes = evaluate_points(ctx)
     methods = [m for m in (*BASELINES, "mappo") if any(key[1] == m for key in evaluations)]
+    if any(key[1] == "offline" for key in evaluations):  # ARPO-GH on the episodes planned, for the comparison
+        planned = len(next(e for key, e in evaluations.items() if key[1] == "offline")["latency_s"])
+        evaluations.update({(p, "offline-gh"): {k: evaluations[(p, "gh")][k][:planned] for k in POOLED}
+                            for p in all_points()})
+    shown = [*methods, *(m for m in ("offline", "offline-gh") if any(key[1] == m for key in evaluations))]
     rows = [{"sweep": sweep, "uavs": point[0], "users": point[1], "method": method,
-             **_statistics(evaluations[(point, method)], evaluations.get((point, "bound")))}
-            for sweep, points in sweep_points().items() for point in points for method in methods]
+             **_statistics(evaluations[(point, method)], evaluations[(point, "bound")])}
+            for sweep, points in sweep_points().items() for point in points for method in shown]
     result = ExperimentResult(NAME, TITLE, figures=[draw(ctx, rows, methods)],
                               csvs=[write_csv(ctx.out, f"{NAME}/fleet.csv", rows)], tables=tables(rows, methods))
     gh = {(r["uavs"], r["users"]): r["latency_mean_s"] for r in rows if r["method"] == "gh"}
@@ -197,6 +236,9 @@ def run(ctx: Context) -> ExperimentResult:
     result.settings = {"scenario": BASE, "uav_counts": list(UAV_COUNTS), "users_at_uav_sweep": USERS_AT_UAV_SWEEP,
                        "user_counts": list(USER_COUNTS), "uavs_at_user_sweep": UAVS_AT_USER_SWEEP,
                        "methods": [LABELS[m] for m in methods], "episodes": ctx.budget.episodes}
+    if "offline" in shown:
+        result.settings["offline"] = (f"the first {min(ctx.budget.fleet_offline_episodes, ctx.budget.episodes)} "
+                                      f"episodes planned one by one, {ctx.budget.offline_iterations} Adam steps")
     if "mappo" in methods:
         result.settings["mappo_training"] = (f"one training per point (seed {TRAIN_SEED}), {ctx.train_steps:,} "
                                              "steps, bottleneck reward")
