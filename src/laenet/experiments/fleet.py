@@ -48,7 +48,7 @@ LABELS = {"rp": "RP", "hover": "Hover", "gh": "ARPO-GH", "mappo": "ARPO-MAPPO", 
           "bound": "lower bound"}
 COLORS = {**METHOD_COLORS, "hover": "#8c564b", "mappo": METHOD_COLORS["ppo"]}
 SWEEPS = {"uavs": "K (UAVs)", "users": "N (users)"}
-MAPPO_FOR_FLEETS = False  # laenet.ppo trains one actor shared by K > 1 UAVs
+FINAL_EVALUATION_ONLY = 10**9  # PPO's eval_every: evaluate after the last iteration only
 
 
 def fleet_scenario(uavs: int, users: int) -> Scenario:
@@ -90,14 +90,19 @@ def offline_runs(ctx: Context, point: tuple[int, int]) -> list[Run]:
     return runs
 
 
+def mappo_run(ctx: Context, point: tuple[int, int]) -> Run:
+    """MAPPO at ``point`` (the bottleneck reward: the fleet's team reward), evaluated once at the end of its
+    training (no learning curve: this experiment compares final policies)."""
+    run = ctx.train_run(fleet_scenario(*point), "ppo", TRAIN_SEED, label=f"train ARPO-MAPPO at {point_label(point)}")
+    params = {**run.params, "ppo": {**run.params["ppo"], "eval_every": FINAL_EVALUATION_ONLY}}
+    return Run(run.task, params, run.label, {k: v.replace(run.key, Run(run.task, params, "").key)
+                                             for k, v in run.attachments.items()})
+
+
 def mappo_runs(ctx: Context) -> dict[tuple[int, int], Run]:
-    """The MAPPO training of every point (bottleneck reward, the fleet's team reward)."""
+    """The MAPPO training of every point."""
     require("laenet.ppo", "the shared MAPPO policy")
-    if not MAPPO_FOR_FLEETS:
-        raise MissingComponent("the PPO trainer drives one UAV; the shared-actor MAPPO trainer is not part of "
-                               "this build")
-    return {p: ctx.train_run(fleet_scenario(*p), "ppo", TRAIN_SEED, label=f"train ARPO-MAPPO at {point_label(p)}")
-            for p in all_points()}
+    return {p: mappo_run(ctx, p) for p in all_points()}
 
 
 def prefetch(ctx: Context) -> list[Run]:
