@@ -12,6 +12,8 @@ from pettingzoo.test.state_test import test_parallel_env as check_parallel_state
 from laenet.env.core import BatchedUAVEnv
 from laenet.env.gym_env import UAVInferenceEnv
 from laenet.env.pettingzoo import FleetParallelEnv, parallel_env
+from laenet.evaluate import evaluate_policy
+from laenet.ppo import PPOConfig, train
 from laenet.rewards import RewardContext, load_reward
 from laenet.scenario import load_scenario
 
@@ -112,3 +114,25 @@ def test_bad_actions_are_refused() -> None:
         env.step({"uav_0": np.zeros(3), "uav_1": np.zeros(3), "uav_7": np.zeros(3)})
     with pytest.raises(KeyError, match="no agent"):
         env.observation_space("uav_2")
+
+
+def test_a_short_mappo_run_flies_through_the_adapter() -> None:
+    """MAPPO (one actor shared by the UAVs, a centralised critic) trained for two iterations on fleet-2, then
+    flown through the adapter, the actor applied to every agent's observation: the episode is the evaluator's
+    episode of the same seed, to the last digit."""
+    scenario = load_scenario("fleet-2")
+    config = PPOConfig(total_steps=2 * 8 * 16, num_envs=8, num_steps=16, num_minibatches=2, update_epochs=2,
+                       eval_every=100, eval_episodes=2)
+    result = train(scenario, load_reward("bottleneck"), config, progress=False)
+    assert result.history[-1]["iteration"] == 2
+    expected = evaluate_policy(scenario, result.policy, episodes=1, seed=4)
+    env = FleetParallelEnv(scenario)
+    obs, _ = env.reset(seed=4)
+    moves = []
+    while env.agents:
+        joint = result.policy.act(torch.as_tensor(np.stack([obs[a] for a in env.possible_agents]))[None], env.core)
+        moves.append(joint[0].numpy())
+        obs, _, _, _, infos = env.step(dict(zip(env.possible_agents, joint[0].numpy())))
+    assert infos["uav_0"]["latency_s"] == expected.latency_s[0]
+    assert infos["uav_0"]["separation_violations"] == expected.separation_violations[0]
+    assert not np.array_equal(moves[0][0], moves[0][1])  # one actor, but each UAV acts on its own view
