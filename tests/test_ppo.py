@@ -19,6 +19,7 @@ from laenet.ppo import (
     CHECKPOINT_FILE,
     DIAGNOSTICS,
     POLICY_FILE,
+    POLICY_NAMES,
     Agent,
     PPOConfig,
     PPOPolicy,
@@ -101,6 +102,17 @@ def test_gae_episode_boundary_inside_the_rollout() -> None:
     # delta2 = 3 + 0.9 * 2 - 1.5 = 3.3  A2 = 3.3;  A1 = 2.35 + 0.72 * 3.3 = 4.726;  A0 = delta0 = 1 - 0.5 = 0.5
     adv, _ = gae(REWARDS, [True, False, False], next_value=2.0)
     torch.testing.assert_close(adv[:, 0], torch.tensor([0.5, 4.726, 3.3], dtype=torch.float64))
+
+
+def test_gae_on_reward_columns_is_gae_of_each_column() -> None:
+    # per-UAV rewards (T, E, W) share their env's dones: each column is the single-reward GAE of that column
+    gen = torch.Generator().manual_seed(0)
+    rewards, values = torch.randn(6, 3, 2, generator=gen), torch.randn(6, 3, 2, generator=gen)
+    dones, next_value = torch.rand(6, 3, generator=gen) < 0.3, torch.randn(3, 2, generator=gen)
+    adv, ret = compute_gae(rewards, values, dones, next_value, GAMMA, LAM)
+    for w in range(2):
+        adv_w, ret_w = compute_gae(rewards[..., w], values[..., w], dones, next_value[:, w], GAMMA, LAM)
+        assert torch.equal(adv[..., w], adv_w) and torch.equal(ret[..., w], ret_w)
 
 
 def test_rollout_bootstraps_truncated_and_not_terminated_episodes(dist_i) -> None:
@@ -564,3 +576,16 @@ def test_mappo_with_rewards_per_uav_has_a_value_per_uav() -> None:
     assert rollout.values.shape == rollout.advantages.shape == (TINY.num_steps, TINY.num_envs, 2)
     stats = trainer.update(rollout)
     assert all(math.isfinite(v) for v in stats.values())
+
+
+@pytest.mark.parametrize("reward", ["bottleneck", "risk_aware"])
+def test_cli_trains_mappo_on_fleet_2_and_its_run_directory_is_a_policy(reward: str, tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture) -> None:
+    run_dir = tmp_path / "run"
+    code, out, _ = run_cli(["train", "fleet-2", "--reward", reward, "--steps", "256", "--envs", "8", "--out",
+                            str(run_dir), "--quiet", "--json"], capsys)
+    assert code == 0 and json.loads(out)["policy"] == POLICY_NAMES[reward]
+    code, out, _ = run_cli(["evaluate", "fleet-2", "--policy", str(run_dir), "--episodes", "4", "--json"], capsys)
+    summary = json.loads(out)
+    assert code == 0 and summary["num_uavs"] == 2 and len(summary["per_uav"]) == 2
+    assert summary["separation_violations"] >= 0 and math.isfinite(summary["latency_mean_s"])
