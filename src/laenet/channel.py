@@ -79,27 +79,57 @@ class ChannelParams:
 
 def geometry(uav: Array, users: Array) -> tuple[Array, Array]:
     """Eq. 3: 3-D distance ``d_n`` (m) and elevation ``theta_n`` in degrees (Al-Hourani's fit uses degrees)."""
-    xp = xp_of(uav)
-    diff = uav - users
-    horizontal = xp.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
-    vertical = diff[..., 2]
-    distance = xp.sqrt(horizontal**2 + vertical**2)
+    return offset_geometry(uav - users)
+
+
+def offset_geometry(offset: Array) -> tuple[Array, Array]:
+    """:func:`geometry` of the UAV-user offsets ``(q - w_n, z - h_n)`` (..., 3).
+
+    The sums of squares are accumulated in place (``+=`` works on arrays, tensors and scalars alike), so the
+    step of the batched environment makes fewer temporaries; the arithmetic is the same.
+    """
+    xp = xp_of(offset)
+    horizontal = offset[..., 0] ** 2
+    horizontal += offset[..., 1] ** 2
+    horizontal = xp.sqrt(horizontal)
+    vertical = offset[..., 2]
+    distance = horizontal**2
+    distance += vertical**2
     elevation_deg = xp.rad2deg(xp.arctan2(vertical, horizontal))
-    return distance, elevation_deg
+    return xp.sqrt(distance), elevation_deg
 
 
 def los_probability(elevation_deg: Array, a: float, b: float) -> Array:
-    """Eq. 4: ``P_LoS = 1 / (1 + a exp(-b (theta - a)))`` with theta in degrees."""
+    """Eq. 4: ``P_LoS = 1 / (1 + a exp(-b (theta - a)))`` with theta in degrees (in place on its temporaries)."""
     xp = xp_of(elevation_deg)
-    return 1.0 / (1.0 + a * xp.exp(-b * (elevation_deg - a)))
+    exponent = elevation_deg - a
+    exponent *= -b
+    denominator = a * xp.exp(exponent)
+    denominator += 1.0
+    return xp.reciprocal(denominator)
 
 
 def average_gain(distance: Array, elevation_deg: Array, p: ChannelParams) -> Array:
-    """Eqs. 5-6: LoS-averaged large-scale gain ``beta_bar = P_LoS beta_LoS + (1 - P_LoS) beta_NLoS``."""
+    """Eqs. 5-6: LoS-averaged large-scale gain ``beta_bar = P_LoS beta_LoS + (1 - P_LoS) beta_NLoS``.
+
+    ``beta_NLoS`` reuses ``beta_LoS`` when both links have the same exponent and excess loss (the paper's preset),
+    and a factor of 1 (0 dB excess loss) is not multiplied: the values are the same, with fewer operations.
+    """
     p_los = los_probability(elevation_deg, p.los_a, p.los_b)
-    beta_los = p.beta0 * distance ** (-p.exp_los) * p.excess_los
-    beta_nlos = p.beta0 * distance ** (-p.exp_nlos) * p.excess_nlos
-    return p_los * beta_los + (1.0 - p_los) * beta_nlos
+    beta_los = _large_scale_gain(distance, p.beta0, p.exp_los, p.excess_los)
+    beta_nlos = beta_los if (p.exp_nlos, p.excess_nlos) == (p.exp_los, p.excess_los) \
+        else _large_scale_gain(distance, p.beta0, p.exp_nlos, p.excess_nlos)
+    mean = p_los * beta_los
+    mean += (1.0 - p_los) * beta_nlos
+    return mean
+
+
+def _large_scale_gain(distance: Array, beta0: float, exponent: float, excess: float) -> Array:
+    """Eq. 5's ``beta0 d^-gamma eta`` of one link, evaluated left to right."""
+    gain = beta0 * distance ** (-exponent)
+    if excess != 1.0:
+        gain *= excess
+    return gain
 
 
 def gain_at(uav: Array, users: Array, p: ChannelParams) -> Array:

@@ -25,11 +25,13 @@ def fading_from_uniforms(u1: torch.Tensor, u2: torch.Tensor, p: ChannelParams) -
     if p.fading == "none":
         return torch.ones_like(u1)
     if p.fading == "rayleigh":
-        return -torch.log(u1)
-    radius = torch.sqrt(-torch.log(u1) / (p.rician_k + 1.0))
+        return torch.log(u1).neg_()
+    radius = torch.log(u1).neg_().div_(p.rician_k + 1.0).sqrt_()
     angle = 2.0 * math.pi * u2
-    return (math.sqrt(p.rician_k / (p.rician_k + 1.0)) + radius * torch.cos(angle)) ** 2 \
-        + (radius * torch.sin(angle)) ** 2
+    in_phase = radius * torch.cos(angle)
+    in_phase += math.sqrt(p.rician_k / (p.rician_k + 1.0))
+    quadrature = angle.sin_().mul_(radius)
+    return in_phase.square_().add_(quadrature.square_())
 
 
 def episode_fading(seed: torch.Tensor, key: torch.Tensor, p: ChannelParams,
@@ -39,9 +41,11 @@ def episode_fading(seed: torch.Tensor, key: torch.Tensor, p: ChannelParams,
     docs/model.md#policies-and-the-evaluator)."""
     if p.fading == "none":
         return torch.ones(torch.broadcast_shapes(seed.shape, key.shape), dtype=dtype, device=key.device)
+    if p.fading == "rician":
+        u1, u2 = streams.uniforms(seed, (streams.FADING, streams.FADING_AUX), key, dtype)
+        return fading_from_uniforms(u1, u2, p)
     u1 = streams.uniform(seed, streams.FADING, key, dtype)
-    u2 = streams.uniform(seed, streams.FADING_AUX, key, dtype) if p.fading == "rician" else u1
-    return fading_from_uniforms(u1, u2, p)
+    return fading_from_uniforms(u1, u1, p)
 
 
 def sample_fading(shape: tuple[int, ...], p: ChannelParams, generator: torch.Generator,

@@ -25,17 +25,16 @@ def slot_transmission(backlog: Array, rate: Array, slot_s: float) -> tuple[Array
 
     Returns ``(bits_sent, backlog_after, time_used)`` where ``time_used`` is the part of the slot the user
     spends transmitting: ``alpha`` while data remain after the slot, ``d_n[t] / R_n[t]`` in the slot that
-    completes the upload (the partial last slot of eq. 11), and 0 once finished.
+    completes the upload (the partial last slot of eq. 11), and 0 once finished.  Backlogs are bits, so
+    ``>= 0``: a user done in this slot has ``backlog_after = backlog - backlog = 0`` exactly, and one that sends
+    nothing at rate 0 has ``backlog = 0`` and uses ``0 / 1 = 0`` s.
     """
     xp = xp_of(backlog)
     capacity = slot_s * rate
     bits_sent = xp.minimum(backlog, capacity)
-    backlog_after = backlog - bits_sent
     done_now = backlog <= capacity
-    safe_rate = xp.where(rate > 0, rate, xp.ones_like(rate))
-    partial = xp.where(rate > 0, backlog / safe_rate, xp.zeros_like(rate))
-    time_used = xp.where(done_now, partial, xp.full_like(rate, slot_s))
-    return bits_sent, xp.where(done_now, xp.zeros_like(backlog_after), backlog_after), time_used
+    partial = backlog / xp.where(rate > 0, rate, 1.0)
+    return bits_sent, backlog - bits_sent, xp.where(done_now, partial, slot_s)
 
 
 def unfinished_uplink_time(backlog: Array, ergodic_rate: Array, horizon_slots: int, slot_s: float) -> Array:

@@ -50,7 +50,7 @@ class RewardContext:
 
 def bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
     """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (docs/model.md#rewards-v-c-eq-35)."""
-    backlog = -ctx.backlog_after.max(dim=-1).values / MBIT
+    backlog = ctx.backlog_after.amax(dim=-1).neg_().div_(MBIT)
     return backlog, {"max_backlog": backlog}
 
 

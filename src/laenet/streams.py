@@ -24,19 +24,37 @@ def _shift_right(x: torch.Tensor, bits: int) -> torch.Tensor:
     return (x >> bits).bitwise_and_((1 << (64 - bits)) - 1)
 
 
-def _mix(x: torch.Tensor) -> torch.Tensor:
-    """SplitMix64's finaliser; after the first operation it works in place on its own temporary."""
-    x = x ^ _shift_right(x, 30)
+def _mix_(x: torch.Tensor) -> torch.Tensor:
+    """SplitMix64's finaliser, in place on ``x`` (a temporary of the caller's own)."""
+    x.bitwise_xor_(_shift_right(x, 30))
     x.mul_(_MIX1)
     x.bitwise_xor_(_shift_right(x, 27))
     x.mul_(_MIX2)
     return x.bitwise_xor_(_shift_right(x, 31))
 
 
+def _stream_offset(stream: int) -> int:
+    return (stream * _STREAM + (1 << 63)) % (1 << 64) - (1 << 63)  # wrapped to int64
+
+
+def _uniform_from_key(seed_key: torch.Tensor, index: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """The uniforms of the mixed (seed, stream) keys ``seed_key`` at the counters ``index``: 53 bits of
+    ``mix(seed_key + index * golden)``, centred in (0, 1)."""
+    key = _mix_(seed_key + index.to(torch.int64) * _GOLDEN)
+    bits = key.bitwise_right_shift_(11).bitwise_and_((1 << 53) - 1)
+    return bits.to(dtype).add_(0.5).mul_(2.0**-53)
+
+
 def uniform(seed: torch.Tensor, stream: int, index: torch.Tensor, dtype: torch.dtype = torch.float64
             ) -> torch.Tensor:
     """Uniform numbers in (0, 1) for integer tensors ``seed`` and ``index`` (broadcast together)."""
-    offset = (stream * _STREAM + (1 << 63)) % (1 << 64) - (1 << 63)  # wrapped to int64
-    key = _mix(seed.to(torch.int64) * _GOLDEN + offset) + index.to(torch.int64) * _GOLDEN
-    bits = _shift_right(_mix(key), 11)
-    return bits.to(dtype).add_(0.5).mul_(2.0**-53)
+    return _uniform_from_key(_mix_(seed.to(torch.int64) * _GOLDEN + _stream_offset(stream)), index, dtype)
+
+
+def uniforms(seed: torch.Tensor, stream_ids: tuple[int, ...], index: torch.Tensor,
+             dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """:func:`uniform` of several streams, stacked ``(len(stream_ids), *broadcast shape)`` and drawn in one pass
+    of the mixer (Box-Muller's two uniforms of Rician fading, say)."""
+    offsets = torch.tensor([_stream_offset(s) for s in stream_ids], dtype=torch.int64, device=seed.device)
+    seed_key = seed.to(torch.int64)[None] * _GOLDEN + offsets.view(-1, *(1,) * seed.dim())
+    return _uniform_from_key(_mix_(seed_key), index, dtype)

@@ -23,7 +23,7 @@ import torch
 
 from laenet import streams
 from laenet.arpo import arpo_batch
-from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, geometry, rate
+from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, offset_geometry, rate
 from laenet.fading import episode_fading
 from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
 from laenet.rewards import RewardContext, RewardFn, split_reward
@@ -120,7 +120,6 @@ class BatchedUAVEnv:
         self._step_max = self._tensor([step_xy, step_xy, step_z])
         self._xy_axes = torch.tensor([True, True, False], device=self.device)
         self._obs_scale = self._tensor([scenario.area.size, scenario.area.size, scenario.uav.altitude[1]])
-        self._origin = self._tensor(0.0)
         self._env_index = torch.arange(num_envs, device=self.device)
         self._user_index = torch.arange(self.num_users, device=self.device)
         self._user_sets = [users_to_arrays(users) for users in scenario.fixed_user_sets]
@@ -273,7 +272,7 @@ class BatchedUAVEnv:
         """Distance, mean gain ``beta_bar`` and ``|h_n[t]|^2 = beta_bar g_n[t]`` (eqs. 3-7) of slot ``slot``
         at the UAV-user offsets ``offset``; the fading is keyed by (episode seed, ``slot * N + n``), only Rician
         needs a second stream."""
-        dist, elevation = geometry(offset, self._origin)  # eq. 3 depends on the offset only
+        dist, elevation = offset_geometry(offset)  # eq. 3 depends on the offset only
         mean_gain = average_gain(dist, elevation, self.channel)
         if self.channel.fading == "none":
             return dist, mean_gain, mean_gain
@@ -289,8 +288,10 @@ class BatchedUAVEnv:
             -GAIN_FEATURE_BOUND, GAIN_FEATURE_BOUND)
         obs = torch.empty(rows, self.obs_dim, dtype=torch.float32, device=self.device)
         per_user = obs[:, :-1].view(rows, n, FEATURES_PER_USER)  # each feature rounded once to float32
-        per_user[..., :3] = offset / self._obs_scale
-        per_user[..., 3:5] = obs_resources
+        for axis in range(3):  # one (rows, N) feature at a time: copies with a short inner axis are slow
+            per_user[..., axis] = offset[..., axis] / self._obs_scale[axis]
+        per_user[..., 3] = obs_resources[..., 0]
+        per_user[..., 4] = obs_resources[..., 1]
         per_user[..., 5] = gain_db
         per_user[..., 6] = backlog / payload
         obs[:, -1] = t.to(self.dtype) / self.horizon
