@@ -188,7 +188,10 @@ def _rayleigh_autograd(torch: ModuleType) -> Any:
 def _rayleigh_ln(s: np.ndarray) -> np.ndarray:
     x = 1.0 / np.maximum(np.asarray(s, dtype=np.float64), 1e-300)
     small = x < 600.0
-    exact = np.exp(np.minimum(x, 600.0)) * scipy.special.exp1(np.minimum(x, 600.0))
+    clipped = np.minimum(x, 600.0)
+    exact = np.exp(clipped) * scipy.special.exp1(clipped)
+    if small.all():  # the usual case: no SNR below 1/600, the series is not needed
+        return np.asarray(exact)
     asymptotic = (1.0 - 1.0 / x + 2.0 / x**2 - 6.0 / x**3) / x
     return np.where(small, exact, asymptotic)
 

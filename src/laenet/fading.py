@@ -41,11 +41,21 @@ def episode_fading(seed: torch.Tensor, key: torch.Tensor, p: ChannelParams,
     docs/model.md#policies-and-the-evaluator)."""
     if p.fading == "none":
         return torch.ones(torch.broadcast_shapes(seed.shape, key.shape), dtype=dtype, device=key.device)
-    if p.fading == "rician":
-        u1, u2 = streams.uniforms(seed, (streams.FADING, streams.FADING_AUX), key, dtype)
-        return fading_from_uniforms(u1, u2, p)
     u1 = streams.uniform(seed, streams.FADING, key, dtype)
-    return fading_from_uniforms(u1, u1, p)
+    u2 = streams.uniform(seed, streams.FADING_AUX, key, dtype) if p.fading == "rician" else u1
+    return fading_from_uniforms(u1, u2, p)
+
+
+def slot_fading(seed: torch.Tensor, slot: torch.Tensor, num_users: int, p: ChannelParams,
+                dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """:func:`episode_fading` of the episodes ``seed`` (R,) at their slots ``slot`` (R,), all ``num_users`` users:
+    ``(R, num_users)`` at the keys ``slot * N + n``, drawn as one block of the streams (Rician's two uniforms
+    together)."""
+    if p.fading == "none":
+        return torch.ones(*seed.shape, num_users, dtype=dtype, device=seed.device)
+    stream_ids = (streams.FADING, streams.FADING_AUX) if p.fading == "rician" else (streams.FADING,)
+    u = streams.uniform_block(seed, stream_ids, slot * num_users, num_users, dtype)
+    return fading_from_uniforms(u[0], u[-1], p)
 
 
 def sample_fading(shape: tuple[int, ...], p: ChannelParams, generator: torch.Generator,

@@ -134,7 +134,7 @@ def split_reward(output: RewardOutput, num_envs: int, source: str = "reward") ->
         raise LaenetError(f"{source} returned {type(rewards).__name__}, expected a torch tensor of shape ({num_envs},)")
     if rewards.shape != (num_envs,):
         raise LaenetError(f"{source} returned shape {tuple(rewards.shape)}, expected ({num_envs},)")
-    if not torch.isfinite(rewards).all():
+    if not _all_finite(rewards):
         raise LaenetError(f"{source} returned NaN or inf")
     if not isinstance(components, dict):
         raise LaenetError(f"{source}: components must be a dict of tensors, got {type(components).__name__}")
@@ -142,3 +142,9 @@ def split_reward(output: RewardOutput, num_envs: int, source: str = "reward") ->
         if not isinstance(value, torch.Tensor) or value.shape != (num_envs,):
             raise LaenetError(f"{source}: component '{name}' must be a tensor of shape ({num_envs},)")
     return rewards, components
+
+
+def _all_finite(values: torch.Tensor) -> bool:
+    """Whether every value is finite: a finite sum proves it (a NaN or an infinity makes the sum NaN or
+    infinite), and only a sum that overflows needs the elementwise test."""
+    return math.isfinite(values.sum().item()) or bool(torch.isfinite(values).all())

@@ -37,24 +37,35 @@ def _stream_offset(stream: int) -> int:
     return (stream * _STREAM + (1 << 63)) % (1 << 64) - (1 << 63)  # wrapped to int64
 
 
-def _uniform_from_key(seed_key: torch.Tensor, index: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """The uniforms of the mixed (seed, stream) keys ``seed_key`` at the counters ``index``: 53 bits of
-    ``mix(seed_key + index * golden)``, centred in (0, 1)."""
-    key = _mix_(seed_key + index.to(torch.int64) * _GOLDEN)
-    bits = key.bitwise_right_shift_(11).bitwise_and_((1 << 53) - 1)
+def _seed_key(seed: torch.Tensor, stream_ids: tuple[int, ...]) -> torch.Tensor:
+    """The mixed (seed, stream) keys, ``(len(stream_ids), *seed.shape)``."""
+    seed = seed.to(torch.int64)
+    if len(stream_ids) == 1:
+        return _mix_(seed * _GOLDEN + _stream_offset(stream_ids[0]))[None]
+    offsets = torch.tensor([_stream_offset(s) for s in stream_ids], dtype=torch.int64, device=seed.device)
+    return _mix_(seed[None] * _GOLDEN + offsets.view(-1, *(1,) * seed.dim()))
+
+
+def _to_unit(key: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``key = seed_key + index * golden`` (a temporary, mixed in place) to its uniform: 53 bits, centred in (0, 1)."""
+    bits = _mix_(key).bitwise_right_shift_(11).bitwise_and_((1 << 53) - 1)
     return bits.to(dtype).add_(0.5).mul_(2.0**-53)
 
 
 def uniform(seed: torch.Tensor, stream: int, index: torch.Tensor, dtype: torch.dtype = torch.float64
             ) -> torch.Tensor:
     """Uniform numbers in (0, 1) for integer tensors ``seed`` and ``index`` (broadcast together)."""
-    return _uniform_from_key(_mix_(seed.to(torch.int64) * _GOLDEN + _stream_offset(stream)), index, dtype)
+    return _to_unit(_seed_key(seed, (stream,))[0] + index.to(torch.int64) * _GOLDEN, dtype)
 
 
-def uniforms(seed: torch.Tensor, stream_ids: tuple[int, ...], index: torch.Tensor,
-             dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """:func:`uniform` of several streams, stacked ``(len(stream_ids), *broadcast shape)`` and drawn in one pass
-    of the mixer (Box-Muller's two uniforms of Rician fading, say)."""
-    offsets = torch.tensor([_stream_offset(s) for s in stream_ids], dtype=torch.int64, device=seed.device)
-    seed_key = seed.to(torch.int64)[None] * _GOLDEN + offsets.view(-1, *(1,) * seed.dim())
-    return _uniform_from_key(_mix_(seed_key), index, dtype)
+def uniform_block(seed: torch.Tensor, stream_ids: tuple[int, ...], first: torch.Tensor, width: int,
+                  dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """:func:`uniform` of the streams ``stream_ids`` at the counters ``first + j``, ``j < width``, for ``seed`` and
+    ``first`` of one shape ``S``: ``(len(stream_ids), *S, width)``, all streams in one pass of the mixer.
+
+    ``(first + j) * golden = first * golden + j * golden`` modulo 2**64, so the per-row part is computed on ``S``
+    and only one addition and the mixer run on the whole block (the fading of all users of a slot, say).
+    """
+    row_key = _seed_key(seed, stream_ids) + first.to(torch.int64) * _GOLDEN
+    column = torch.arange(width, dtype=torch.int64, device=first.device) * _GOLDEN
+    return _to_unit(row_key[..., None] + column, dtype)

@@ -24,7 +24,7 @@ import torch
 from laenet import streams
 from laenet.arpo import arpo_batch
 from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, offset_geometry, rate
-from laenet.fading import episode_fading
+from laenet.fading import slot_fading
 from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
 from laenet.rewards import RewardContext, RewardFn, split_reward
 from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, users_to_arrays
@@ -121,7 +121,6 @@ class BatchedUAVEnv:
         self._xy_axes = torch.tensor([True, True, False], device=self.device)
         self._obs_scale = self._tensor([scenario.area.size, scenario.area.size, scenario.uav.altitude[1]])
         self._env_index = torch.arange(num_envs, device=self.device)
-        self._user_index = torch.arange(self.num_users, device=self.device)
         self._user_sets = [users_to_arrays(users) for users in scenario.fixed_user_sets]
         self._stacked_users = {k: np.stack([vars(u)[k] for u in self._user_sets]) for k in vars(self._user_sets[0])} \
             if self._user_sets else {}
@@ -276,8 +275,7 @@ class BatchedUAVEnv:
         mean_gain = average_gain(dist, elevation, self.channel)
         if self.channel.fading == "none":
             return dist, mean_gain, mean_gain
-        index = slot[:, None] * self.num_users + self._user_index
-        return dist, mean_gain, mean_gain * episode_fading(seed[:, None], index, self.channel, self.dtype)
+        return dist, mean_gain, slot_fading(seed, slot, self.num_users, self.channel, self.dtype).mul_(mean_gain)
 
     def _observe(self, offset: torch.Tensor, obs_resources: torch.Tensor, gain: torch.Tensor,
                  backlog: torch.Tensor, payload: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
