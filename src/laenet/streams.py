@@ -9,12 +9,17 @@ reproduce the batched environment exactly.  The mixer is SplitMix64's finaliser 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
 import torch
 
 _GOLDEN = -7046029254386353131  # 0x9E3779B97F4A7C15 as int64
 _MIX1 = -4658895280553007687  # 0xBF58476D1CE4E5B9
 _MIX2 = -7723592293110705685  # 0x94D049BB133111EB
 _STREAM = 0x632BE59BD9B4E019
+_MIX1_U64, _MIX2_U64 = np.uint64(_MIX1 % (1 << 64)), np.uint64(_MIX2 % (1 << 64))
 
 FADING, FADING_AUX, LAYOUT, RESOURCES, ACTIONS = 1, 2, 3, 4, 5
 
@@ -24,13 +29,39 @@ def _shift_right(x: torch.Tensor, bits: int) -> torch.Tensor:
     return (x >> bits).bitwise_and_((1 << (64 - bits)) - 1)
 
 
+def _splitmix64_(x: Any, shift_right: Callable[[Any, int], Any], mix1: Any, mix2: Any) -> Any:
+    """SplitMix64's finaliser, in place on ``x``, with the arithmetic of its library."""
+    x ^= shift_right(x, 30)
+    x *= mix1
+    x ^= shift_right(x, 27)
+    x *= mix2
+    x ^= shift_right(x, 31)
+    return x
+
+
 def _mix_(x: torch.Tensor) -> torch.Tensor:
-    """SplitMix64's finaliser, in place on ``x`` (a temporary of the caller's own)."""
-    x.bitwise_xor_(_shift_right(x, 30))
-    x.mul_(_MIX1)
-    x.bitwise_xor_(_shift_right(x, 27))
-    x.mul_(_MIX2)
-    return x.bitwise_xor_(_shift_right(x, 31))
+    """SplitMix64's finaliser, in place on the int64 tensor ``x`` (a temporary of the caller's own).
+
+    On the CPU it runs on a uint64 numpy view of the same memory: numpy's ``>>`` of unsigned integers is the
+    logical shift, so each step is one operation fewer, each at a fraction of torch's per-call cost.  The bits
+    are the same (integer arithmetic modulo 2**64 either way).
+    """
+    if x.device.type == "cpu":
+        _splitmix64_(x.numpy().view(np.uint64), _shift_right_unsigned, _MIX1_U64, _MIX2_U64)
+        return x
+    return _splitmix64_(x, _shift_right, _MIX1, _MIX2)
+
+
+def _shift_right_unsigned(x: np.ndarray, bits: int) -> np.ndarray:
+    return x >> np.uint64(bits)
+
+
+def _keep_bits_(x: torch.Tensor) -> torch.Tensor:
+    """The top 53 of the 64 bits, in place (a logical shift by 11)."""
+    if x.device.type == "cpu":
+        x.numpy().view(np.uint64).__irshift__(np.uint64(11))
+        return x
+    return x.bitwise_right_shift_(11).bitwise_and_((1 << 53) - 1)
 
 
 def _stream_offset(stream: int) -> int:
@@ -48,7 +79,7 @@ def _seed_key(seed: torch.Tensor, stream_ids: tuple[int, ...]) -> torch.Tensor:
 
 def _to_unit(key: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """``key = seed_key + index * golden`` (a temporary, mixed in place) to its uniform: 53 bits, centred in (0, 1)."""
-    bits = _mix_(key).bitwise_right_shift_(11).bitwise_and_((1 << 53) - 1)
+    bits = _keep_bits_(_mix_(key))
     return bits.to(dtype).add_(0.5).mul_(2.0**-53)
 
 
