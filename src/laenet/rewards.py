@@ -83,7 +83,7 @@ class RewardContext:
 def bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
     """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (docs/model.md#rewards-v-c-eq-35); a fleet
     subtracts ``ctx.separation_penalty`` per separation violation (docs/model.md#fleet-k-uavs-beyond-the-paper)."""
-    backlog = -ctx.backlog_after.max(dim=-1).values / MBIT
+    backlog = ctx.backlog_after.amax(dim=-1).neg_().div_(MBIT)
     if ctx.num_uavs == 1:
         return backlog, {"max_backlog": backlog}
     separation = -ctx.separation_penalty * ctx.separation_violations.to(backlog.dtype)
@@ -182,7 +182,7 @@ def split_reward(output: RewardOutput, num_envs: int, source: str = "reward", nu
         raise LaenetError(f"{source} returned {type(rewards).__name__}, expected a torch tensor of shape {expected()}")
     if tuple(rewards.shape) not in shapes:
         raise LaenetError(f"{source} returned shape {tuple(rewards.shape)}, expected {expected()}")
-    if not torch.isfinite(rewards).all():
+    if not _all_finite(rewards):
         raise LaenetError(f"{source} returned NaN or inf")
     if not isinstance(components, dict):
         raise LaenetError(f"{source}: components must be a dict of tensors, got {type(components).__name__}")
@@ -190,3 +190,9 @@ def split_reward(output: RewardOutput, num_envs: int, source: str = "reward", nu
         if not isinstance(value, torch.Tensor) or tuple(value.shape) not in shapes:
             raise LaenetError(f"{source}: component '{name}' must be a tensor of shape {expected()}")
     return rewards, components
+
+
+def _all_finite(values: torch.Tensor) -> bool:
+    """Whether every value is finite: a finite sum proves it (a NaN or an infinity makes the sum NaN or
+    infinite), and only a sum that overflows needs the elementwise test."""
+    return math.isfinite(values.sum().item()) or bool(torch.isfinite(values).all())

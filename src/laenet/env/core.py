@@ -29,8 +29,8 @@ import torch
 from laenet import streams
 from laenet.arpo import arpo_batch
 from laenet.association import session_association
-from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, geometry, rate
-from laenet.fading import episode_fading
+from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, offset_geometry, rate
+from laenet.fading import slot_fading
 from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
 from laenet.rewards import RewardContext, RewardFn, split_reward
 from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, users_to_arrays
@@ -143,9 +143,7 @@ class BatchedUAVEnv:
         self._obs_scale = self._tensor([[area.size, area.size, uav.altitude[1]] for uav in self.fleet])
         self._obs_scale_first = self._obs_scale[0]  # one UAV's observation scale, (3,)
         self._centre = self._tensor([(area.x[0] + area.x[1]) / 2, (area.y[0] + area.y[1]) / 2, 0.0])
-        self._origin = self._tensor(0.0)
         self._env_index = torch.arange(num_envs, device=self.device)
-        self._user_index = torch.arange(self.num_users, device=self.device)
         self._uav_index = torch.arange(k, device=self.device)
         self._others = torch.tensor([[j for j in range(k) if j != i] for i in range(k)], dtype=torch.int64,
                                     device=self.device).reshape(k, k - 1)
@@ -335,12 +333,11 @@ class BatchedUAVEnv:
         """Distance, mean gain ``beta_bar`` and ``|h_n[t]|^2 = beta_bar g_n[t]`` (eqs. 3-7) of slot ``slot``
         at the UAV-user offsets ``offset``; the fading is keyed by (episode seed, ``slot * N + n``), only Rician
         needs a second stream."""
-        dist, elevation = geometry(offset, self._origin)  # eq. 3 depends on the offset only
+        dist, elevation = offset_geometry(offset)  # eq. 3 depends on the offset only
         mean_gain = average_gain(dist, elevation, self.channel)
         if self.channel.fading == "none":
             return dist, mean_gain, mean_gain
-        index = slot[:, None] * self.num_users + self._user_index
-        return dist, mean_gain, mean_gain * episode_fading(seed[:, None], index, self.channel, self.dtype)
+        return dist, mean_gain, slot_fading(seed, slot, self.num_users, self.channel, self.dtype).mul_(mean_gain)
 
     def _observe(self, offset_all: torch.Tensor, offset: torch.Tensor, fleet_pos: torch.Tensor,
                  serving: torch.Tensor, obs_resources: torch.Tensor, gain: torch.Tensor, backlog: torch.Tensor,
@@ -359,8 +356,10 @@ class BatchedUAVEnv:
         if k == 1:
             obs = torch.empty(rows, self.obs_dim, dtype=torch.float32, device=self.device)
             per_user = obs[:, :-1].view(rows, n, FEATURES_PER_USER)  # each feature rounded once to float32
-            per_user[..., :3] = offset / self._obs_scale_first
-            per_user[..., 3:5] = obs_resources
+            for axis in range(3):  # one (rows, N) feature at a time: copies with a short inner axis are slow
+                per_user[..., axis] = offset[..., axis] / self._obs_scale_first[axis]
+            per_user[..., 3] = obs_resources[..., 0]
+            per_user[..., 4] = obs_resources[..., 1]
             per_user[..., 5] = gain_db
             per_user[..., 6] = backlog / payload
             obs[:, -1] = progress
