@@ -29,7 +29,7 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
-MAX_USERS = 1000  # users per episode (and batches per scenario)
+MAX_USERS = 4096  # users per episode (and batches per scenario): the complexity study goes to 1024
 MAX_UAVS = 64  # UAVs of a fleet
 ASSOCIATIONS = ("kmeans", "nearest")
 MAX_COORDINATE_M = 1.0e7  # |x|, |y| of the area, metres
