@@ -31,11 +31,6 @@ class Policy(Protocol):
         ...
 
 
-def single_or_fleet(actions: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
-    """Joint actions ``(E, K, 3)`` as the policy contract gives them: ``(E, 3)`` for one UAV."""
-    return actions[:, 0] if env.num_uavs == 1 else actions
-
-
 class RandomPolicy:
     """RP: random ``(r, P)`` per episode and an action uniform in ``[-1, 1]^3`` every slot, for each UAV.
 
@@ -50,8 +45,8 @@ class RandomPolicy:
         k = env.num_uavs
         uav = torch.arange(k, device=env.device)[:, None]
         index = (env.t[:, None, None] * k + uav) * 3 + torch.arange(3, device=env.device)
-        return single_or_fleet(2.0 * streams.uniform(env.seed[:, None, None], streams.ACTIONS, index, env.dtype) - 1.0,
-                               env)
+        return env.single_or_fleet(2.0 * streams.uniform(env.seed[:, None, None], streams.ACTIONS, index, env.dtype)
+                                   - 1.0)
 
 
 class RandomWalkPolicy(RandomPolicy):
@@ -81,7 +76,7 @@ class HoverPolicy:
         return hover_path(self.scenario, users, start)
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
-        return single_or_fleet(torch.zeros(env.num_envs, env.num_uavs, 3, dtype=env.dtype, device=env.device), env)
+        return env.single_or_fleet(torch.zeros(env.num_envs, env.num_uavs, 3, dtype=env.dtype, device=env.device))
 
 
 class GeometricHeuristicPolicy(HoverPolicy):
@@ -117,7 +112,7 @@ class GeometricHeuristicPolicy(HoverPolicy):
         action = torch.cat([a_xy, a_z], dim=-1)
         if served is not None:
             action = torch.where(served[..., None], action, 0.0)
-        return single_or_fleet(action, env)
+        return env.single_or_fleet(action)
 
 
 BUILTIN_POLICIES = {"rp": RandomPolicy, "rp-arpo": RandomWalkPolicy, "gh": GeometricHeuristicPolicy,

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeVar
 
 import numpy as np
 import torch
@@ -40,6 +40,7 @@ ResourceMode = Literal["arpo", "random"]
 # chosen outside the environment, e.g. path-aware ARPO for a path known in advance (docs/model.md); for a fleet
 # of K > 1 the start is (k, K, 3) and the users carry "serving" (k, N), the index of each user's UAV
 Allocator = Callable[[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+ArrayT = TypeVar("ArrayT", torch.Tensor, np.ndarray)
 FEATURES_PER_USER = 7
 GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/model.md#choices)
 
@@ -185,8 +186,8 @@ class BatchedUAVEnv:
         serving = session_association(self.scenario, self.profile, users["queries"], users["min_accuracy"],
                                       users["position"], start, seeds)
         if self.allocator is not None and self.resources == "arpo":
-            resolution, power = self.allocator(users, start[:, 0], seeds, batch) if self.num_uavs == 1 else \
-                self.allocator({**users, "serving": serving}, start, seeds, batch)
+            fleet_users = users if self.num_uavs == 1 else {**users, "serving": serving}
+            resolution, power = self.allocator(fleet_users, self.single_or_fleet(start), seeds, batch)
         elif self.resources == "arpo":
             pose = start[:, :1] if self.num_uavs == 1 else np.take_along_axis(start, serving[..., None], axis=1)
             gain = gain_at(pose, users["position"], self.channel)
@@ -307,10 +308,15 @@ class BatchedUAVEnv:
                                                self.gain, self.backlog, self.payload, self.t)
         return obs
 
+    def single_or_fleet(self, fleet: ArrayT) -> ArrayT:
+        """Per-UAV rows ``(E, K, ...)`` as the single-UAV contract has them: ``(E, ...)`` for one UAV, unchanged for
+        a fleet (docs/model.md#fleet-k-uavs-beyond-the-paper)."""
+        return fleet[:, 0] if self.num_uavs == 1 else fleet
+
     @property
     def pos(self) -> torch.Tensor:
         """UAV positions: ``(E, 3)`` for one UAV (the single-UAV state), ``(E, K, 3)`` for a fleet."""
-        return self.fleet_pos[:, 0] if self.num_uavs == 1 else self.fleet_pos
+        return self.single_or_fleet(self.fleet_pos)
 
     # ----------------------------------------------------------------------------------------- channel
     @staticmethod
@@ -457,8 +463,8 @@ class BatchedUAVEnv:
 
         ctx = RewardContext(
             backlog_before=backlog_before, backlog_after=backlog_after, bits_sent=bits_sent, rate=slot_rate,
-            payload=self.payload, finished=finished, uav_before=fleet_before[:, 0] if self.num_uavs == 1
-            else fleet_before, uav_after=self.pos, users=self.users, dist_before=dist_before, dist_after=self.dist,
+            payload=self.payload, finished=finished, uav_before=self.single_or_fleet(fleet_before),
+            uav_after=self.pos, users=self.users, dist_before=dist_before, dist_after=self.dist,
             slot=slot, slot_s=self.slot_s, horizon_slots=self.horizon, max_speed_xy=self.max_speed_xy,
             max_speed_z=self.max_speed_z, num_uavs=self.num_uavs, min_separation_m=self.min_separation_m,
             separation_penalty=self.scenario.separation_penalty, serving=self.serving, uav_gap=gap,
@@ -558,7 +564,7 @@ class BatchedUAVEnv:
         self.t.index_fill_(0, index, 0)
         self.elapsed.index_fill_(0, index, 0.0)
         if self.trajectory is not None:
-            self.trajectory[index, 0] = new["fleet_pos"][:, 0] if self.num_uavs == 1 else new["fleet_pos"]
+            self.trajectory[index, 0] = self.single_or_fleet(new["fleet_pos"])
 
 
 _EPISODE_PARAMETERS = ("users", "payload", "power", "max_power", "bandwidth", "processing", "downlink", "resolution",
