@@ -137,8 +137,8 @@ def session_association(scenario: Scenario, profile: VLMProfile, queries: np.nda
     """The scenario's association for k sessions (user fields ``(k, N)``, fleet starts ``(k, K, 3)``): users
     weighed by their payload ``D_n`` at ARPO's resolution (the smallest meeting ``A_min``), k-means keyed by
     the episode seed for random layouts and by 0 for fixed ones (a fixed layout has one association)."""
-    payload = 8.0 * queries[..., None] * profile.payload_bytes
-    feasible = profile.accuracy >= min_accuracy[..., None] - 1e-12
+    payload = profile.payload_bits(queries)
+    feasible = profile.feasible(min_accuracy)
     demand = np.take_along_axis(payload, feasible.argmax(axis=-1)[..., None], axis=-1)[..., 0]
     layout_seeds = seeds if scenario.layout == "random" else np.zeros_like(seeds)
     return associate(scenario.association, positions, demand, starts, layout_seeds)

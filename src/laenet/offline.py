@@ -752,7 +752,7 @@ def _resolution_tables(scenario: Scenario, fields: dict[str, np.ndarray]) -> lis
     ``(payload (K, N), Gamma (K, N), feasible (K, N))``; the bound's minimum over resolutions needs no other."""
     profile = scenario.profile()
     processing = profile.processing_time(scenario.vlm.output_tokens)
-    feasible = profile.feasible(fields["min_accuracy"].ravel()).reshape(*fields["min_accuracy"].shape, -1)
+    feasible = profile.feasible(fields["min_accuracy"])
     acc, size = profile.accuracy, profile.payload_bytes
     tables = []
     for j in range(profile.num_resolutions):

@@ -95,8 +95,8 @@ def path_rates(scenario: Scenario, users: dict[str, np.ndarray], positions: np.n
 def allocate_on_path(scenario: Scenario, users: dict[str, np.ndarray], positions: np.ndarray) -> BatchAllocation:
     """Path-aware ARPO for k episodes whose UAV positions ``(k, T+1, 3)`` are known in advance."""
     profile = scenario.profile()
-    payload = 8.0 * users["queries"][..., None] * profile.payload_bytes
-    feasible = profile.accuracy >= users["min_accuracy"][..., None] - 1e-12
+    payload = profile.payload_bits(users["queries"])
+    feasible = profile.feasible(users["min_accuracy"])
     return path_arpo(payload, profile.processing_time(scenario.vlm.output_tokens), feasible, users["max_power_w"],
                      users["downlink_s"], path_rates(scenario, users, positions), scenario.objective.zeta)
 

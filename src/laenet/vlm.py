@@ -46,12 +46,13 @@ class VLMProfile:
         return self if ratio == 1 else replace(self, payload_bytes=self.payload_bytes / ratio)
 
     def payload_bits(self, queries: np.ndarray) -> np.ndarray:
-        """Eq. 8: ``D_n(r) = 8 * payload_bytes(r) * M_n`` bits, shape (N, J) for queries of shape (N,)."""
-        return 8.0 * np.asarray(queries, dtype=np.float64)[:, None] * self.payload_bytes[None, :]
+        """Eq. 8: ``D_n(r) = 8 * payload_bytes(r) * M_n`` bits, shape (..., J) for queries of any shape (...),
+        e.g. (N,) or (episodes, N)."""
+        return 8.0 * np.asarray(queries, dtype=np.float64)[..., None] * self.payload_bytes
 
     def feasible(self, min_accuracy: np.ndarray) -> np.ndarray:
-        """C1: mask (N, J) of the resolutions whose accuracy meets each user's ``A_n^min``."""
-        return self.accuracy[None, :] >= np.asarray(min_accuracy, dtype=np.float64)[:, None] - 1e-12
+        """C1: mask (..., J) of the resolutions whose accuracy meets each user's ``A_n^min`` (any shape (...))."""
+        return self.accuracy >= np.asarray(min_accuracy, dtype=np.float64)[..., None] - 1e-12
 
 
 def _paper_table(speed_768: float, name: str) -> VLMProfile:

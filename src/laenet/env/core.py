@@ -181,8 +181,8 @@ class BatchedUAVEnv:
                   ) -> dict[str, np.ndarray]:
         """The serving UAVs (:func:`laenet.association.session_association`) and ``(r, P)`` for k episodes: user
         fields ``(k, N)``, positions ``(k, N, 3)``, fleet start ``(k, K, 3)``."""
-        payload = 8.0 * users["queries"][..., None] * self.profile.payload_bytes
-        feasible = self.profile.accuracy >= users["min_accuracy"][..., None] - 1e-12
+        payload = self.profile.payload_bits(users["queries"])
+        feasible = self.profile.feasible(users["min_accuracy"])
         serving = session_association(self.scenario, self.profile, users["queries"], users["min_accuracy"],
                                       users["position"], start, seeds)
         if self.allocator is not None and self.resources == "arpo":
