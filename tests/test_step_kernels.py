@@ -12,7 +12,7 @@ import torch
 from laenet import streams
 from laenet.channel import ChannelParams
 from laenet.errors import LaenetError
-from laenet.fading import episode_fading, slot_fading
+from laenet.fading import episode_fading, fading_keys, slot_fading
 from laenet.rewards import split_reward
 from laenet.scenario import load_scenario
 
@@ -38,7 +38,9 @@ def test_slot_fading_is_the_fading_at_slot_times_n_plus_user(fading: str, dtype:
     seed = torch.arange(9) * 13 + 2
     slot = torch.tensor([0, 1, 2, 49, 3, 17, 0, 8, 30])
     key = slot[:, None] * 4 + torch.arange(4)
-    assert torch.equal(slot_fading(seed, slot, 4, channel, dtype), episode_fading(seed[:, None], key, channel, dtype))
+    keys = fading_keys(seed, channel)
+    assert keys.shape == ({"none": 0, "rayleigh": 1, "rician": 2}[fading], 9)
+    assert torch.equal(slot_fading(keys, slot, 4, channel, dtype), episode_fading(seed[:, None], key, channel, dtype))
 
 
 def test_reward_check_rejects_nan_and_inf_but_not_a_sum_that_overflows() -> None:

@@ -46,16 +46,24 @@ def episode_fading(seed: torch.Tensor, key: torch.Tensor, p: ChannelParams,
     return fading_from_uniforms(u1, u2, p)
 
 
-def slot_fading(seed: torch.Tensor, slot: torch.Tensor, num_users: int, p: ChannelParams,
+def fading_keys(seed: torch.Tensor, p: ChannelParams) -> torch.Tensor:
+    """The per-episode part of the fading streams of the episodes ``seed`` (R,): :func:`laenet.streams.seed_keys`
+    ``(streams, R)`` of the streams the fading model draws from (none without fading, two for Rician)."""
+    return streams.seed_keys(seed, _FADING_STREAMS[p.fading])
+
+
+def slot_fading(keys: torch.Tensor, slot: torch.Tensor, num_users: int, p: ChannelParams,
                 dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """:func:`episode_fading` of the episodes ``seed`` (R,) at their slots ``slot`` (R,), all ``num_users`` users:
-    ``(R, num_users)`` at the keys ``slot * N + n``, drawn as one block of the streams (Rician's two uniforms
-    together)."""
+    """:func:`episode_fading` at their slots ``slot`` (R,) of the episodes whose :func:`fading_keys` are ``keys``,
+    all ``num_users`` users: ``(R, num_users)`` at the keys ``slot * N + n``, drawn as one block of the streams
+    (Rician's two uniforms together)."""
     if p.fading == "none":
-        return torch.ones(*seed.shape, num_users, dtype=dtype, device=seed.device)
-    stream_ids = (streams.FADING, streams.FADING_AUX) if p.fading == "rician" else (streams.FADING,)
-    u = streams.uniform_block(seed, stream_ids, slot * num_users, num_users, dtype)
+        return torch.ones(*slot.shape, num_users, dtype=dtype, device=slot.device)
+    u = streams.uniform_block_at(keys, slot * num_users, num_users, dtype)
     return fading_from_uniforms(u[0], u[-1], p)
+
+
+_FADING_STREAMS = {"none": (), "rayleigh": (streams.FADING,), "rician": (streams.FADING, streams.FADING_AUX)}
 
 
 def sample_fading(shape: tuple[int, ...], p: ChannelParams, generator: torch.Generator,

@@ -213,6 +213,13 @@ def mlp(in_dim: int, hidden: int, out_dim: int, out_std: float, generator: torch
     )
 
 
+def _mlp_forward(net: nn.Sequential, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The two tanh layers and the output of an :func:`mlp`: ``(h1, h2, out)``."""
+    h1 = torch.addmm(net[0].bias, x, net[0].weight.t()).tanh_()
+    h2 = torch.addmm(net[2].bias, h1, net[2].weight.t()).tanh_()
+    return h1, h2, torch.addmm(net[4].bias, h2, net[4].weight.t())
+
+
 class Agent(nn.Module):
     """Separate actor (Gaussian mean, state-independent log-std) and critic.
 
@@ -244,11 +251,11 @@ class Agent(nn.Module):
 
     def get_value(self, state: torch.Tensor) -> torch.Tensor:
         """``(B,)`` values with one reward column, ``(B, value_dim)`` with several."""
-        value = self.critic(state)
+        value = _mlp_forward(self.critic, state)[2]
         return value[:, 0] if value.shape[1] == 1 else value
 
     def distribution(self, obs: torch.Tensor) -> Normal:
-        mean = self.actor_mean(obs)
+        mean = _mlp_forward(self.actor_mean, obs)[2]
         return Normal(mean, self.actor_logstd.expand_as(mean).exp())
 
     def get_action_and_value(self, obs: torch.Tensor, action: torch.Tensor | None = None,
@@ -261,7 +268,7 @@ class Agent(nn.Module):
         computes them (the same operations, so the same numbers) without building the distribution and
         checking its arguments on every minibatch.
         """
-        mean = self.actor_mean(obs)
+        mean = _mlp_forward(self.actor_mean, obs)[2]
         log_std = self.actor_logstd.expand_as(mean)
         std = log_std.exp()
         if action is None:
@@ -338,13 +345,6 @@ def ppo_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprob
 
 
 DIAGNOSTICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
-
-
-def _mlp_forward(net: nn.Sequential, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The two tanh layers and the output of an :func:`mlp`: ``(h1, h2, out)``."""
-    h1 = torch.addmm(net[0].bias, x, net[0].weight.t()).tanh_()
-    h2 = torch.addmm(net[2].bias, h1, net[2].weight.t()).tanh_()
-    return h1, h2, torch.addmm(net[4].bias, h2, net[4].weight.t())
 
 
 def _mlp_backward(net: nn.Sequential, x: torch.Tensor, h1: torch.Tensor, h2: torch.Tensor,

@@ -69,8 +69,10 @@ def _stream_offset(stream: int) -> int:
     return (stream * _STREAM + (1 << 63)) % (1 << 64) - (1 << 63)  # wrapped to int64
 
 
-def _seed_key(seed: torch.Tensor, stream_ids: tuple[int, ...]) -> torch.Tensor:
-    """The mixed (seed, stream) keys, ``(len(stream_ids), *seed.shape)``."""
+def seed_keys(seed: torch.Tensor, stream_ids: tuple[int, ...]) -> torch.Tensor:
+    """The mixed (seed, stream) keys, ``(len(stream_ids), *seed.shape)``: the part of a draw that depends on the
+    episode only, so a caller drawing every slot of long-lived episodes (the batched environment) computes it
+    once per episode and hands it to :func:`uniform_block_at`."""
     seed = seed.to(torch.int64)
     if len(stream_ids) == 1:
         return _mix_(seed * _GOLDEN + _stream_offset(stream_ids[0]))[None]
@@ -87,7 +89,7 @@ def _to_unit(key: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
 def uniform(seed: torch.Tensor, stream: int, index: torch.Tensor, dtype: torch.dtype = torch.float64
             ) -> torch.Tensor:
     """Uniform numbers in (0, 1) for integer tensors ``seed`` and ``index`` (broadcast together)."""
-    return _to_unit(_seed_key(seed, (stream,))[0] + index.to(torch.int64) * _GOLDEN, dtype)
+    return _to_unit(seed_keys(seed, (stream,))[0] + index.to(torch.int64) * _GOLDEN, dtype)
 
 
 def uniform_block(seed: torch.Tensor, stream_ids: tuple[int, ...], first: torch.Tensor, width: int,
@@ -98,6 +100,12 @@ def uniform_block(seed: torch.Tensor, stream_ids: tuple[int, ...], first: torch.
     ``(first + j) * golden = first * golden + j * golden`` modulo 2**64, so the per-row part is computed on ``S``
     and only one addition and the mixer run on the whole block (the fading of all users of a slot, say).
     """
-    row_key = _seed_key(seed, stream_ids) + first.to(torch.int64) * _GOLDEN
+    return uniform_block_at(seed_keys(seed, stream_ids), first, width, dtype)
+
+
+def uniform_block_at(keys: torch.Tensor, first: torch.Tensor, width: int, dtype: torch.dtype = torch.float64
+                     ) -> torch.Tensor:
+    """:func:`uniform_block` from the episodes' :func:`seed_keys` ``keys`` ``(streams, *S)`` instead of their seeds."""
+    row_key = keys + first.to(torch.int64) * _GOLDEN
     column = torch.arange(width, dtype=torch.int64, device=first.device) * _GOLDEN
     return _to_unit(row_key[..., None] + column, dtype)

@@ -30,7 +30,7 @@ from laenet import streams
 from laenet.arpo import arpo_batch
 from laenet.association import session_association
 from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, offset_geometry, rate
-from laenet.fading import slot_fading
+from laenet.fading import fading_keys, slot_fading
 from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
 from laenet.rewards import RewardContext, RewardFn, split_reward
 from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, users_to_arrays
@@ -277,6 +277,7 @@ class BatchedUAVEnv:
             setattr(self, name, None if value is None else value.to(self.device).clone())  # type: ignore[union-attr]
         for i, name in enumerate(_PER_USER):
             setattr(self, name, self._per_user[i])
+        self._fading_keys = fading_keys(self.seed, self.channel)
 
     # ------------------------------------------------------------------------------------------- reset
     def reset(self, seed: int | None = None) -> torch.Tensor:
@@ -285,6 +286,7 @@ class BatchedUAVEnv:
             self._base_seed = seed
         e = self.num_envs
         self.seed = self._env_index + self._base_seed
+        self._fading_keys = fading_keys(self.seed, self.channel)
         self.batch = torch.zeros(e, dtype=torch.int64, device=self.device)
         for name, value in self._episode_parameters(self.seed, self.batch, start=None).items():
             setattr(self, name, value)
@@ -299,7 +301,7 @@ class BatchedUAVEnv:
         self._users_soa = (self.users[:1] if self._same_episodes else self.users).permute(2, 0, 1).contiguous()
         offset_all = self._offsets(self.fleet_pos, self._users_soa)
         offset = self._serving_offset(offset_all, self.serving)
-        self.dist, self.mean_gain, self.gain = self._slot_channel(offset, self.seed, self.t)
+        self.dist, self.mean_gain, self.gain = self._slot_channel(offset, self._fading_keys, self.t)
         self.trajectory = torch.zeros(e, self.horizon + 1, *self.pos.shape[1:], dtype=self.dtype, device=self.device) \
             if self.record_trajectory else None
         if self.trajectory is not None:
@@ -334,16 +336,16 @@ class BatchedUAVEnv:
         index = serving.expand(rows, self.num_users)[None, :, None, :].expand(3, rows, 1, self.num_users)
         return offset_all.permute(3, 0, 1, 2).gather(2, index)[:, :, 0].permute(1, 2, 0)
 
-    def _slot_channel(self, offset: torch.Tensor, seed: torch.Tensor, slot: torch.Tensor
+    def _slot_channel(self, offset: torch.Tensor, keys: torch.Tensor, slot: torch.Tensor
                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Distance, mean gain ``beta_bar`` and ``|h_n[t]|^2 = beta_bar g_n[t]`` (eqs. 3-7) of slot ``slot``
-        at the UAV-user offsets ``offset``; the fading is keyed by (episode seed, ``slot * N + n``), only Rician
-        needs a second stream."""
+        at the UAV-user offsets ``offset``; the fading is keyed by (episode seed, ``slot * N + n``), the episodes'
+        part of the key (``keys``, :func:`laenet.fading.fading_keys`) computed once per episode."""
         dist, elevation = offset_geometry(offset)  # eq. 3 depends on the offset only
         mean_gain = average_gain(dist, elevation, self.channel)
         if self.channel.fading == "none":
             return dist, mean_gain, mean_gain
-        return dist, mean_gain, slot_fading(seed, slot, self.num_users, self.channel, self.dtype).mul_(mean_gain)
+        return dist, mean_gain, slot_fading(keys, slot, self.num_users, self.channel, self.dtype).mul_(mean_gain)
 
     def _observe(self, offset_all: torch.Tensor, offset: torch.Tensor, fleet_pos: torch.Tensor,
                  serving: torch.Tensor, obs_resources: torch.Tensor, gain: torch.Tensor, backlog: torch.Tensor,
@@ -438,13 +440,14 @@ class BatchedUAVEnv:
         truncated = (self.t >= self.horizon) & ~terminated
         index = (terminated | truncated).nonzero()[:, 0]
         new = self._next_episodes(index) if index.shape[0] > 0 else None
-        fleet_pos, seed, t, backlog = self.fleet_pos, self.seed, self.t, backlog_after
+        fleet_pos, keys, t, backlog = self.fleet_pos, self._fading_keys, self.t, backlog_after
         users_soa, payload, obs_resources, serving = self._users_soa, self.payload, self.obs_resources, self.serving
         if self._same_episodes:  # the same in every row: broadcast one
             payload, obs_resources, serving = payload[:1], obs_resources[:1], serving[:1]
         if new is not None:
-            fleet_pos, seed, t, backlog = (torch.cat([value, new[name]]) for name, value in
-                                           (("fleet_pos", fleet_pos), ("seed", seed), ("t", t), ("backlog", backlog)))
+            fleet_pos, t, backlog = (torch.cat([value, new[name]]) for name, value in
+                                     (("fleet_pos", fleet_pos), ("t", t), ("backlog", backlog)))
+            keys = torch.cat([keys, new["fading_keys"]], dim=1)
             if not self._same_episodes:
                 users_soa = torch.cat([users_soa, new["users"].permute(2, 0, 1)], dim=1)
                 payload = torch.cat([payload, new["payload"]])
@@ -452,7 +455,7 @@ class BatchedUAVEnv:
                 serving = torch.cat([serving, new["serving"]])
         offset_all = self._offsets(fleet_pos, users_soa)
         offset = self._serving_offset(offset_all, serving)
-        dist, mean_gain, gain = self._slot_channel(offset, seed, t)
+        dist, mean_gain, gain = self._slot_channel(offset, keys, t)
         obs_rows, state_rows = self._observe(offset_all, offset, fleet_pos, serving, obs_resources, gain, backlog,
                                              payload, t)
         e = self.num_envs
@@ -491,12 +494,13 @@ class BatchedUAVEnv:
         backlog = self.backlog.index_select(0, index)
         finished = backlog <= 0
         power, bandwidth, processing, downlink = self._per_user.index_select(1, index).unbind(0)
-        mean_gain = self.mean_gain.index_select(0, index)
-        ergodic = torch.as_tensor(  # numpy: the same function without the torch path's autograd wrapper
-            ergodic_rate(power.cpu().numpy(), mean_gain.cpu().numpy(), bandwidth.cpu().numpy(), self.channel),
-            dtype=self.dtype, device=self.device)
-        tail = unfinished_uplink_time(backlog, ergodic, self.horizon, self.slot_s)
-        uplink = torch.where(finished, self.elapsed.index_select(0, index), tail)
+        uplink = self.elapsed.index_select(0, index)
+        if not bool(finished.all()):  # the ergodic tail only when some user has data left
+            mean_gain = self.mean_gain.index_select(0, index)
+            ergodic = torch.as_tensor(  # numpy: the same function without the torch path's autograd wrapper
+                ergodic_rate(power.cpu().numpy(), mean_gain.cpu().numpy(), bandwidth.cpu().numpy(), self.channel),
+                dtype=self.dtype, device=self.device)
+            uplink = torch.where(finished, uplink, unfinished_uplink_time(backlog, ergodic, self.horizon, self.slot_s))
         total = total_latency(uplink, processing, downlink)
         latency = total.max(dim=1).values
         sum_power = power.sum(dim=1)
@@ -505,7 +509,12 @@ class BatchedUAVEnv:
         if self.trajectory is not None:
             trajectory = [self.trajectory[i, : int(n) + 1].clone() for i, n in zip(index.tolist(), length.tolist())]
         serving = self.serving.index_select(0, index)
-        per_uav = torch.zeros(serving.shape[0], self.num_uavs, dtype=total.dtype, device=self.device)
+        if self.num_uavs == 1:  # the one UAV serves everyone: its latency is the episode's
+            uav_latency, uav_users = latency[:, None], torch.full_like(serving[:, :1], self.num_users)
+        else:
+            per_uav = torch.zeros(serving.shape[0], self.num_uavs, dtype=total.dtype, device=self.device)
+            uav_latency = per_uav.scatter_reduce(1, serving, total, "amax")
+            uav_users = per_uav.to(torch.int64).scatter_add(1, serving, torch.ones_like(serving))
         return EpisodeResults(
             env_index=index, seed=self.seed.index_select(0, index), batch_index=self.batch.index_select(0, index),
             latency_s=latency, uplink_s=uplink, total_s=total, finished=finished, unfinished=(~finished).sum(dim=1),
@@ -513,8 +522,7 @@ class BatchedUAVEnv:
             resolution_index=self.resolution.index_select(0, index), power_w=power,
             users=self.users.index_select(0, index), length=length, trajectory=trajectory,
             separation_violations=self.violations.index_select(0, index), serving=serving,
-            uav_latency_s=per_uav.scatter_reduce(1, serving, total, "amax"),
-            uav_users=per_uav.to(torch.int64).scatter_add(1, serving, torch.ones_like(serving)))
+            uav_latency_s=uav_latency, uav_users=uav_users)
 
     def _next_episodes(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
         """First state of the episodes that follow the ones ending in the envs ``index`` (k rows).
@@ -525,7 +533,7 @@ class BatchedUAVEnv:
         """
         k = int(index.shape[0])
         seed = self.seed.index_select(0, index) + self.num_envs
-        new = {"seed": seed, "t": torch.zeros_like(seed)}
+        new = {"seed": seed, "fading_keys": fading_keys(seed, self.channel), "t": torch.zeros_like(seed)}
         start = None
         if self._same_episodes:
             new["payload"] = self.payload[:1].expand(k, -1)
@@ -546,6 +554,7 @@ class BatchedUAVEnv:
                     mean_gain: torch.Tensor, gain: torch.Tensor) -> None:
         """Automatic reset: the envs ``index`` continue with the episodes ``new`` at their first slot."""
         self.seed.index_copy_(0, index, new["seed"])
+        self._fading_keys.index_copy_(1, index, new["fading_keys"])
         if not self._same_episodes:
             self.batch.index_copy_(0, index, new["batch"])
             for name in _EPISODE_PARAMETERS:
