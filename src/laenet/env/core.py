@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal, TypeVar
 
 import numpy as np
@@ -75,16 +76,32 @@ class EpisodeResults:
 
 @dataclass(frozen=True)
 class StepOutput:
+    """One step of every env.  ``final_obs`` and ``final_state`` are built when first read, from the last
+    observations of the episodes that ended (most steps' readers never need them)."""
+
     obs: torch.Tensor  # (E, obs_dim) float32 ((E, K, obs_dim) for K > 1), after automatic resets
     reward: torch.Tensor  # (E,) team rewards, or (E, K) per UAV when the reward gives them
     components: dict[str, torch.Tensor]
     terminated: torch.Tensor  # (E,) bool
     truncated: torch.Tensor  # (E,) bool
-    final_obs: torch.Tensor  # the last observation of episodes that ended (else = obs)
     ctx: RewardContext
     episodes: EpisodeResults | None
     state: torch.Tensor  # (E, state_dim) float32 global state after automatic resets (= obs for K = 1)
-    final_state: torch.Tensor  # (E, state_dim): the last global state of episodes that ended (else = state)
+    ended: torch.Tensor | None = None  # (k,) the envs whose episode ended, None if none did
+    last_obs: torch.Tensor | None = None  # (k, ...) their episodes' last observations
+    last_state: torch.Tensor | None = None  # (k, state_dim) and global states
+
+    @cached_property
+    def final_obs(self) -> torch.Tensor:
+        """The last observation of episodes that ended (else = obs)."""
+        return self.obs if self.ended is None else self.obs.index_copy(0, self.ended, self.last_obs)
+
+    @cached_property
+    def final_state(self) -> torch.Tensor:
+        """``(E, state_dim)``: the last global state of episodes that ended (else = state)."""
+        if self.ended is None:
+            return self.state
+        return self.final_obs if self.last_state is None else self.state.index_copy(0, self.ended, self.last_state)
 
 
 class BatchedUAVEnv:
@@ -477,16 +494,20 @@ class BatchedUAVEnv:
         else:
             reward, components = split_reward(self.reward_fn(ctx), self.num_envs, num_uavs=self.num_uavs)
 
-        final_obs, final_state, episodes = obs, state, None
+        episodes = last_obs = last_state = ended = None
         if new is not None:
-            episodes = self._finish(index)
-            obs = obs.index_copy(0, index, obs_rows[e:])
-            state = obs if self.num_uavs == 1 else state.index_copy(0, index, state_rows[e:])
+            episodes, ended = self._finish(index), index
+            # obs and state are rows of this step's own new tensors: the next episodes' first rows go in place
+            last_obs = obs.index_select(0, index)
+            obs.index_copy_(0, index, obs_rows[e:])
+            if self.num_uavs > 1:
+                last_state = state.index_select(0, index)
+                state.index_copy_(0, index, state_rows[e:])
             self._start_next(index, new, dist[e:], mean_gain[e:], gain[e:])
         self.global_state = state
         return StepOutput(obs=obs, reward=reward, components=components, terminated=terminated,
-                          truncated=truncated, final_obs=final_obs, ctx=ctx, episodes=episodes, state=state,
-                          final_state=final_state)
+                          truncated=truncated, ctx=ctx, episodes=episodes, state=state, ended=ended,
+                          last_obs=last_obs, last_state=last_state)
 
     def _finish(self, index: torch.Tensor) -> EpisodeResults:
         """Per-user latencies of the episodes ``index`` (eq. 16 and the unfinished rule of
