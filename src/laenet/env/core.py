@@ -343,7 +343,10 @@ class BatchedUAVEnv:
         """UAV-user offsets ``(q_k - w_n, z_k - h_n)`` ``(R, K, N, 3)`` of UAV positions ``(R, K, 3)`` and users
         stored coordinate-major ``(3, R or 1, N)``; the result is a view of a coordinate-major tensor, so the
         channel code works on contiguous ``(R, N)`` coordinates."""
-        return (fleet_pos.permute(2, 0, 1).contiguous()[..., None] - users_soa[:, :, None, :]).permute(1, 2, 3, 0)
+        coords = fleet_pos.permute(2, 0, 1).contiguous()  # (3, R, K)
+        if coords.shape[2] == 1:  # one UAV: a 3-D broadcast, cheaper than the 4-D one
+            return (coords - users_soa).unsqueeze(2).permute(1, 2, 3, 0)
+        return (coords[..., None] - users_soa[:, :, None, :]).permute(1, 2, 3, 0)
 
     def _serving_offset(self, offset_all: torch.Tensor, serving: torch.Tensor) -> torch.Tensor:
         """Each user's offset ``(R, N, 3)`` from its serving UAV (``serving`` ``(R or 1, N)``), coordinate-major."""
