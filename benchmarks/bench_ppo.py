@@ -53,7 +53,7 @@ FINAL_EPISODES, FINAL_SEED = 200, 0
 TARGET_MARGIN = 0.02
 SB3_GRID = ("64:64:512:10:3e-4", "256:16:512:10:3e-4", "256:32:1024:10:3e-4", "256:16:1024:5:3e-4",
             "1024:16:4096:4:3e-4", "256:16:1024:5:6e-4", "256:16:1024:5:1e-3", "256:16:1024:5:2e-3",
-            "256:16:1024:3:3e-3")
+            "256:16:1024:3:3e-3", "256:16:2048:3:3e-3", "256:16:2048:2:5e-3")
 SB3_GYM_ENVS = 64
 Curve = list[tuple[int, float, float, float]]  # (env steps, CPU s, wall s, latency) of training so far
 
