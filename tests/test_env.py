@@ -308,6 +308,24 @@ def test_final_obs_is_the_terminal_observation() -> None:
                                                       / out.ctx.payload[ended[0]]).tolist())
 
 
+@pytest.mark.parametrize("name", ["dist-i", "fleet-2"])
+def test_final_obs_read_late_is_the_one_read_at_once(name: str) -> None:
+    """``final_obs`` / ``final_state`` are assembled when first read: reading them steps later gives what an
+    identical env gives when they are read in the step itself."""
+    scenario = load_scenario(name)
+    late, prompt = BatchedUAVEnv(scenario, 6, seed=2), BatchedUAVEnv(scenario, 6, seed=2)
+    kept, read, generator = [], [], torch.Generator().manual_seed(0)
+    for _ in range(3 * scenario.horizon_slots):
+        action = 2.0 * torch.rand(6, late.num_uavs, 3, generator=generator, dtype=torch.float64) - 1.0
+        out, ref = late.step(action), prompt.step(action)
+        read.append((ref.final_obs.clone(), ref.final_state.clone(), ref.obs.clone()))
+        kept.append(out)
+    assert any(out.ended is not None for out in kept)
+    for out, (final_obs, final_state, obs) in zip(kept, read):
+        assert torch.equal(out.final_obs, final_obs) and torch.equal(out.final_state, final_state)
+        assert torch.equal(out.obs, obs)
+
+
 def test_float32_matches_float64() -> None:
     scenario = load_scenario("dist-i")
     single = batched_episodes(scenario, 4, seed=0, count=1, dtype=torch.float32)

@@ -46,6 +46,9 @@ def episode_fading(seed: torch.Tensor, key: torch.Tensor, p: ChannelParams,
     return fading_from_uniforms(u1, u2, p)
 
 
+_FADING_STREAMS = {"none": (), "rayleigh": (streams.FADING,), "rician": (streams.FADING, streams.FADING_AUX)}
+
+
 def fading_keys(seed: torch.Tensor, p: ChannelParams) -> torch.Tensor:
     """The per-episode part of the fading streams of the episodes ``seed`` (R,): :func:`laenet.streams.seed_keys`
     ``(streams, R)`` of the streams the fading model draws from (none without fading, two for Rician)."""
@@ -61,9 +64,6 @@ def slot_fading(keys: torch.Tensor, slot: torch.Tensor, num_users: int, p: Chann
         return torch.ones(*slot.shape, num_users, dtype=dtype, device=slot.device)
     u = streams.uniform_block_at(keys, slot * num_users, num_users, dtype)
     return fading_from_uniforms(u[0], u[-1], p)
-
-
-_FADING_STREAMS = {"none": (), "rayleigh": (streams.FADING,), "rician": (streams.FADING, streams.FADING_AUX)}
 
 
 def sample_fading(shape: tuple[int, ...], p: ChannelParams, generator: torch.Generator,
