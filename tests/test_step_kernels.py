@@ -21,7 +21,8 @@ from laenet.scenario import load_scenario
 def test_stream_block_is_uniform_at_first_plus_j(dtype: torch.dtype) -> None:
     seed = torch.tensor([0, 1, 7, 2**40 + 3, -5])
     first = torch.tensor([0, 4, 196, 12, 2**35])
-    block = streams.uniform_block(seed, (streams.FADING, streams.FADING_AUX, streams.LAYOUT), first, 6, dtype)
+    keys = streams.seed_keys(seed, (streams.FADING, streams.FADING_AUX, streams.LAYOUT))
+    block = streams.uniform_block(keys, first, 6, dtype)
     assert block.shape == (3, 5, 6) and block.dtype == dtype
     for s, stream in enumerate((streams.FADING, streams.FADING_AUX, streams.LAYOUT)):
         for row in range(5):

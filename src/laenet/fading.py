@@ -62,7 +62,7 @@ def slot_fading(keys: torch.Tensor, slot: torch.Tensor, num_users: int, p: Chann
     (Rician's two uniforms together)."""
     if p.fading == "none":
         return torch.ones(*slot.shape, num_users, dtype=dtype, device=slot.device)
-    u = streams.uniform_block_at(keys, slot * num_users, num_users, dtype)
+    u = streams.uniform_block(keys, slot * num_users, num_users, dtype)
     return fading_from_uniforms(u[0], u[-1], p)
 
 

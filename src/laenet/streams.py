@@ -72,7 +72,7 @@ def _stream_offset(stream: int) -> int:
 def seed_keys(seed: torch.Tensor, stream_ids: tuple[int, ...]) -> torch.Tensor:
     """The mixed (seed, stream) keys, ``(len(stream_ids), *seed.shape)``: the part of a draw that depends on the
     episode only, so a caller drawing every slot of long-lived episodes (the batched environment) computes it
-    once per episode and hands it to :func:`uniform_block_at`."""
+    once per episode and hands it to :func:`uniform_block`."""
     seed = seed.to(torch.int64)
     if len(stream_ids) == 1:
         return _mix_(seed * _GOLDEN + _stream_offset(stream_ids[0]))[None]
@@ -92,20 +92,15 @@ def uniform(seed: torch.Tensor, stream: int, index: torch.Tensor, dtype: torch.d
     return _to_unit(seed_keys(seed, (stream,))[0] + index.to(torch.int64) * _GOLDEN, dtype)
 
 
-def uniform_block(seed: torch.Tensor, stream_ids: tuple[int, ...], first: torch.Tensor, width: int,
-                  dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """:func:`uniform` of the streams ``stream_ids`` at the counters ``first + j``, ``j < width``, for ``seed`` and
-    ``first`` of one shape ``S``: ``(len(stream_ids), *S, width)``, all streams in one pass of the mixer.
+def uniform_block(keys: torch.Tensor, first: torch.Tensor, width: int, dtype: torch.dtype = torch.float64
+                  ) -> torch.Tensor:
+    """:func:`uniform` at the counters ``first + j``, ``j < width``, of the episodes whose :func:`seed_keys` (for
+    some streams) are ``keys`` ``(streams, *S)``, ``first`` of shape ``S``: ``(streams, *S, width)``, all streams
+    in one pass of the mixer.
 
     ``(first + j) * golden = first * golden + j * golden`` modulo 2**64, so the per-row part is computed on ``S``
     and only one addition and the mixer run on the whole block (the fading of all users of a slot, say).
     """
-    return uniform_block_at(seed_keys(seed, stream_ids), first, width, dtype)
-
-
-def uniform_block_at(keys: torch.Tensor, first: torch.Tensor, width: int, dtype: torch.dtype = torch.float64
-                     ) -> torch.Tensor:
-    """:func:`uniform_block` from the episodes' :func:`seed_keys` ``keys`` ``(streams, *S)`` instead of their seeds."""
     row_key = keys + first.to(torch.int64) * _GOLDEN
     column = torch.arange(width, dtype=torch.int64, device=first.device) * _GOLDEN
     return _to_unit(row_key[..., None] + column, dtype)
