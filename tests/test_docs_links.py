@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import re
 import subprocess
 from pathlib import Path
@@ -52,3 +53,35 @@ def test_every_docs_anchor_resolves() -> None:
                 assert anchor in docs[here], f"{path.name}: #{anchor} is not a heading"
                 checked += 1
     assert checked > 40
+
+
+def _resolves(dotted: str) -> bool:
+    """Whether ``laenet.a.b.c`` names a module, or an attribute or dataclass field reached from one."""
+    parts = dotted.split(".")
+    for split in range(len(parts), 0, -1):
+        try:
+            obj: object = importlib.import_module(".".join(parts[:split]))
+        except ImportError:
+            continue
+        for name in parts[split:]:
+            fields = getattr(obj, "__dataclass_fields__", {}) or getattr(obj, "model_fields", {})
+            if hasattr(obj, name):
+                obj = getattr(obj, name)
+            elif name in fields:
+                obj = fields[name]
+            else:
+                return False
+        return True
+    return False
+
+
+def test_every_named_laenet_object_resolves() -> None:
+    named = 0
+    for path in tracked_text_files():
+        if path.suffix != ".md" and path.parent != ROOT / "examples":
+            continue
+        for dotted in sorted(set(re.findall(r"\blaenet(?:\.[A-Za-z_]\w*)+", path.read_text(errors="replace")))):
+            dotted = dotted.removesuffix(".py").removesuffix(".md")
+            assert _resolves(dotted), f"{path.relative_to(ROOT)}: {dotted} does not resolve"
+            named += 1
+    assert named > 50
