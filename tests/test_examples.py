@@ -27,7 +27,7 @@ def run_example(name: str, *args: str) -> str:
 
 def test_every_example_is_covered() -> None:
     tested = {"custom_scenario.yaml", "train_and_evaluate.py", "custom_reward.py", "sb3_ppo.py", "gymnasium_env.py",
-              "pettingzoo_fleet.py"}
+              "pettingzoo_fleet.py", "torchrl_ppo.py"}
     assert {p.name for p in EXAMPLES.iterdir() if p.suffix in (".py", ".yaml")} == tested
 
 
@@ -87,3 +87,10 @@ def test_pettingzoo_fleet() -> None:
     match = re.search(r"episode 7: latency (\d+\.\d+) s, team return (-?\d+\.\d+), (\d+) unfinished users, "
                       r"(\d+) separation violations, (\d+) slots", out)
     assert match and float(match.group(1)) > 0 and 1 <= int(match.group(5)) <= 80
+
+
+def test_torchrl_ppo() -> None:
+    pytest.importorskip("torchrl", reason="the optional torchrl extra is not installed")
+    out = run_example("torchrl_ppo.py", "--steps", "1024", "--episodes", "5")
+    assert "rollout: batch [8, 50]" in out and "TorchRL PPO: 1024 steps in 1 iterations" in out
+    assert [r[0] for r in re.findall(r"(\S+): " + LATENCY, out)] == ["torchrl-ppo", "gh"]
