@@ -32,6 +32,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -109,7 +110,7 @@ class LaenetTorchRLEnv(EnvBase):
                                    shape=(e,), device=device)
 
     @property
-    def observation_key(self) -> tuple[str, ...] | str:
+    def observation_key(self) -> NestedKey:
         return (GROUP, "observation") if self.fleet else "observation"
 
     # ------------------------------------------------------------------------------------- the MDP
@@ -249,20 +250,19 @@ def ppo_modules(env: LaenetTorchRLEnv, hidden: int = 64) -> tuple[ProbabilisticA
         net = nn.Sequential(MultiAgentMLP(obs_dim, 2 * act_dim, k, centralized=False, share_params=True,
                                           depth=2, num_cells=hidden, activation_class=nn.Tanh, device=env.device),
                             _NormalParamSplit())
-        keys = [(GROUP, "loc"), (GROUP, "scale")]
+        keys: list[NestedKey] = [(GROUP, "loc"), (GROUP, "scale")]
         policy = TensorDictModule(net, in_keys=[(GROUP, "observation")], out_keys=keys)
         critic_net = nn.Sequential(_mlp(env.core.state_dim, hidden, 1, env.device), _Expand(k))
         critic = TensorDictModule(critic_net, in_keys=["state"], out_keys=[(GROUP, "state_value")])
-        action_key: tuple[str, str] | str = (GROUP, "action")
     else:
         policy = TensorDictModule(nn.Sequential(_mlp(env.core.obs_dim, hidden, 2 * act_dim, env.device),
                                                 _NormalParamSplit()),
                                   in_keys=["observation"], out_keys=["loc", "scale"])
         critic = TensorDictModule(_mlp(env.core.obs_dim, hidden, 1, env.device), in_keys=["observation"],
                                   out_keys=["state_value"])
-        keys, action_key = ["loc", "scale"], "action"
-    spec = env.full_action_spec_unbatched[action_key]
-    actor = ProbabilisticActor(policy, in_keys=keys, out_keys=[action_key], spec=env.full_action_spec_unbatched,
+        keys = ["loc", "scale"]
+    spec = env.full_action_spec_unbatched[env.action_key]
+    actor = ProbabilisticActor(policy, in_keys=keys, out_keys=[env.action_key], spec=env.full_action_spec_unbatched,
                                distribution_class=TanhNormal,
                                distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
                                return_log_prob=True,
