@@ -135,6 +135,9 @@ def test_partial_reset_of_a_running_env_is_refused() -> None:
     reset = torch.tensor([[True], [False], [False]])
     with pytest.raises(ValueError, match="only when its episode ends"):
         env.reset(TensorDict({"_reset": reset}, batch_size=[3]))
+    seeds = env.core.seed.clone()
+    env.reset(TensorDict({"_reset": torch.zeros(3, 1, dtype=torch.bool)}, batch_size=[3]))  # nothing to restart
+    assert torch.equal(env.core.seed, seeds) and int(env.core.t.min()) == 1
 
 
 def test_torchrl_ppo_runs_and_changes_its_policy() -> None:

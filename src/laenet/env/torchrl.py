@@ -70,7 +70,9 @@ class LaenetTorchRLEnv(EnvBase):
         self.num_uavs = core.num_uavs
         self.fleet = core.num_uavs > 1
         self.last_step: StepOutput | None = None
-        self._pending: torch.Tensor | None = None  # (E,) envs whose next episode's first observation is unread
+        self._pending = torch.zeros(core.num_envs, dtype=torch.bool, device=core.device)  # (E,) envs whose next
+        # episode's first observation is unread
+        self._current: tuple[torch.Tensor, torch.Tensor] | None = None  # observation and state after the last step
         self._next_base: int | None = seed  # base seed of the next full reset (None: after the last ones)
         self._make_specs()
 
@@ -136,8 +138,8 @@ class LaenetTorchRLEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get((GROUP, "action") if self.fleet else "action")
         out = self.core.step(action)
-        self.last_step = out
-        self._pending = None if out.ended is None else out.terminated | out.truncated
+        self.last_step, self._current = out, (out.obs, out.state)
+        self._pending = out.terminated | out.truncated
         final_state = out.final_state if self.fleet else out.final_obs
         return self._data(out.final_obs, final_state, out.terminated, out.truncated, out.reward.to(torch.float32))
 
@@ -147,11 +149,10 @@ class LaenetTorchRLEnv(EnvBase):
             group = tensordict.get((GROUP, "_reset"), None)
             reset = None if group is None else group.reshape(self.core.num_envs, -1).any(-1)
         reset = None if reset is None else reset.reshape(-1)
-        pending, out = self._pending, self.last_step
-        if reset is not None and pending is not None and out is not None and bool((pending | ~reset).all()):
+        if reset is not None and self._current is not None and bool((self._pending | ~reset).all()):
             # the episodes that ended: the core has begun their successors, hand out their first observations
-            self._pending = pending & ~reset
-            obs, state = out.obs, out.state
+            self._pending = self._pending & ~reset
+            obs, state = self._current
         elif reset is None or bool(reset.all()):
             obs, state = self._full_reset()
         else:
@@ -164,9 +165,10 @@ class LaenetTorchRLEnv(EnvBase):
         """New episodes in every env: seed ``S + i`` after :meth:`set_seed` (or construction), else the E
         seeds after the largest one begun."""
         base = self._next_base if self._next_base is not None else int(self.core.seed.max()) + 1
-        self._next_base, self._pending, self.last_step = None, None, None
+        self._next_base, self.last_step = None, None
         obs = self.core.reset(seed=base)
-        return obs, self.core.global_state
+        self._pending, self._current = torch.zeros_like(self._pending), (obs, self.core.global_state)
+        return self._current
 
     def _set_seed(self, seed: int | None) -> None:
         """The next full reset gives env i the episode seed ``seed + i`` (no seed: the episodes after the last)."""
