@@ -7,7 +7,8 @@ Per scenario and seed: training CPU and wall seconds, mean latency with its 95 %
 episodes from seed 0, the paired difference to ``gh``, separation violations and unfinished users; per
 scenario the mean over seeds with its 95 % t-interval.
 
-    python benchmarks/torchrl_mappo.py [--scenarios fleet-2 fleet-random] [--seeds 3] [--episodes 200]
+    python benchmarks/torchrl_mappo.py [--scenarios fleet-2 fleet-random] [--seeds 3] [--first-seed 0]
+        [--episodes 200]
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenarios", nargs="+", default=["fleet-2", "fleet-random"])
     parser.add_argument("--reward", default="bottleneck")
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=3, help="training seeds first-seed, first-seed + 1, ...")
+    parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--steps", type=int, default=PPOConfig.total_steps, help="training budget (default: laenet's)")
     parser.add_argument("--threads", type=int, default=1)
@@ -78,7 +80,7 @@ def main() -> None:
             scenario = load_scenario(name)
             gh = evaluate_policy(scenario, make_policy("gh", scenario), args.episodes, 0)
             rows = []
-            for seed in range(args.seeds):
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
                 fits = {"laenet MAPPO": partial(laenet_mappo, scenario, args.reward, args.steps, seed, Path(scratch)),
                         "TorchRL MAPPO": partial(torchrl_mappo, scenario, args.reward, args.steps, seed)}
                 for method, fit in fits.items():
