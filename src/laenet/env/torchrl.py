@@ -309,7 +309,9 @@ def train_ppo(scenario: str | Path | Scenario, config: TorchRLPPOConfig = TorchR
     """TorchRL's PPO on the adapter (MAPPO for a fleet): :func:`ppo_modules`, its :class:`Collector` of
     ``num_envs x num_steps`` slots per iteration, :class:`GAE`, and ``update_epochs`` epochs of
     :class:`ClipPPOLoss` (normalised advantages, clipped value loss) over shuffled minibatches with Adam.
-    Training plays laenet's training episodes of ``config.seed`` (docs/model.md#seeds), as ``laenet train``."""
+    Training plays laenet's training episodes of ``config.seed`` (docs/model.md#seeds), as ``laenet train``, and
+    seeds torch's global generator with it (initial weights, action noise, minibatch order), as TorchRL's
+    scripts do."""
     torch.manual_seed(config.seed)
     env = make_env(scenario, config.num_envs, seed=seeds.training_episode_seed(config.seed), device=device,
                    reward=reward)
