@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import platform
 
@@ -81,6 +82,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=9)
     args = parser.parse_args()
     torch.set_num_threads(1)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout, where the JSON goes
     rows: dict[str, dict[str, dict[str, float]]] = {}
     for e in SIZES:
         rows[str(e)] = {"core": bench_core(args.scenario, e, args.seconds, args.rounds),

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import tempfile
 import time
@@ -71,6 +72,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout, where the JSON goes
     report: dict[str, Any] = {"reward": args.reward, "episodes": args.episodes, "steps": args.steps,
                               "laenet_ppo": PPOConfig(total_steps=args.steps).to_dict(),
                               "torchrl_ppo": vars(TorchRLPPOConfig(total_steps=args.steps)),
