@@ -36,13 +36,14 @@ from torch import nn
 from torch.distributions import Normal
 
 from laenet import seeds
-from laenet.env.core import BatchedUAVEnv, ResourceMode
+from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.files import atomic_write_bytes
 from laenet.progress import ProgressLines, is_terminal
 from laenet.resources import training_allocator
 from laenet.rewards import BUILTIN_REWARDS, RewardContext, RewardFn, RewardOutput, split_reward
+from laenet.safety import separation_shield
 from laenet.scenario import Scenario
 
 POLICY_FILE = "policy.pt"
@@ -54,6 +55,7 @@ POLICY_FORMAT = "laenet-ppo-policy/1"
 CHECKPOINT_FORMAT = "laenet-ppo-checkpoint/3"  # /2: the environment's own state_dict; /3: Adam on one vector
 RUN_FILES = (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, POLICY_FILE, "tensorboard")
 POLICY_NAMES = {"bottleneck": "ppo", "risk_aware": "llara"}
+POLICY_NETS = ("mlp", "set")
 
 
 # ------------------------------------------------------------------------------------------------ config
@@ -89,6 +91,7 @@ class PPOConfig:
     eval_episodes: int = 32
     eval_seed: int = 10_000
     checkpoint_every: int = 10  # iterations between checkpoints written to the run directory
+    policy_net: str = "mlp"  # "mlp": flat 64-64 MLPs; "set": the permutation-invariant set network (SetAgent)
 
     def __post_init__(self) -> None:
         positive = ("total_steps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden",
@@ -101,6 +104,8 @@ class PPOConfig:
                               f"num_minibatches = {self.num_minibatches}")
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise LaenetError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
+        if self.policy_net not in POLICY_NETS:
+            raise LaenetError(f"policy_net must be one of {', '.join(POLICY_NETS)}, got '{self.policy_net}'")
         if self.learning_rate <= 0:
             raise LaenetError(f"learning_rate must be > 0, got {self.learning_rate}")
         if not seeds.TRAINING_SEED_MIN <= self.seed <= seeds.TRAINING_SEED_MAX:
@@ -254,8 +259,12 @@ class Agent(nn.Module):
         value = _mlp_forward(self.critic, state)[2]
         return value[:, 0] if value.shape[1] == 1 else value
 
+    def action_mean(self, obs: torch.Tensor) -> torch.Tensor:
+        """The Gaussian's mean ``(B, act_dim)`` for actor rows ``(B, obs_dim)``."""
+        return _mlp_forward(self.actor_mean, obs)[2]
+
     def distribution(self, obs: torch.Tensor) -> Normal:
-        mean = _mlp_forward(self.actor_mean, obs)[2]
+        mean = self.action_mean(obs)
         return Normal(mean, self.actor_logstd.expand_as(mean).exp())
 
     def get_action_and_value(self, obs: torch.Tensor, action: torch.Tensor | None = None,
@@ -268,7 +277,7 @@ class Agent(nn.Module):
         computes them (the same operations, so the same numbers) without building the distribution and
         checking its arguments on every minibatch.
         """
-        mean = _mlp_forward(self.actor_mean, obs)[2]
+        mean = self.action_mean(obs)
         log_std = self.actor_logstd.expand_as(mean)
         std = log_std.exp()
         if action is None:
@@ -277,6 +286,160 @@ class Agent(nn.Module):
         log_prob = -((action - mean) ** 2) / (2 * std**2) - std.log() - _LOG_SQRT_2PI
         entropy = _ENTROPY_CONSTANT + std.log()
         return action, log_prob.sum(dim=1), entropy.sum(dim=1), self.get_value(obs if state is None else state)
+
+
+USER_TOKEN = FEATURES_PER_USER + 2  # a user's features, the served-by-me flag and t / T
+REMAINING_POWER = 2.0  # initial exponent of the remaining data in the set actor's attention (docs/results.md)
+
+
+@dataclass(frozen=True)
+class SetLayout:
+    """What the set network reads off the environment besides the observation: the number of UAVs (to split the
+    rows) and, per UAV, the geometry that turns a target offset into an action: ``area.size / (slot_s v_xy)``,
+    ``altitude_max / (slot_s v_z)`` and ``altitude_min / altitude_max`` (``(K, 3)``)."""
+
+    num_uavs: int
+    geometry: torch.Tensor
+
+    @classmethod
+    def of(cls, env: BatchedUAVEnv) -> SetLayout:
+        scenario = env.scenario
+        rows = [[scenario.area.size / (scenario.slot_s * uav.max_speed_xy),
+                 uav.altitude[1] / (scenario.slot_s * uav.max_speed_z), uav.altitude[0] / uav.altitude[1]]
+                for uav in env.fleet]
+        return cls(env.num_uavs, torch.tensor(rows, dtype=torch.float32, device=env.device))
+
+    def split_obs(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Actor rows ``(B, obs_dim)`` as user tokens ``(B, N, 8)`` (with the served-by-me flag, 1 for one UAV),
+        the other UAVs' offsets ``(B, K - 1, 3)`` and ``t / T`` ``(B, 1)``."""
+        rows, k, width = obs.shape[0], self.num_uavs, obs.shape[1]
+        if k == 1:
+            n = (width - 1) // FEATURES_PER_USER
+            users = obs[:, :-1].reshape(rows, n, FEATURES_PER_USER)
+            return torch.cat([users, users.new_ones(rows, n, 1)], dim=2), obs.new_zeros(rows, 0, 3), obs[:, -1:]
+        f = FEATURES_PER_USER + 1
+        n = (width - 1 - 3 * (k - 1)) // f
+        return obs[:, :f * n].reshape(rows, n, f), obs[:, f * n:-1].reshape(rows, k - 1, 3), obs[:, -1:]
+
+    def split_state(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Critic rows ``(B, state_dim)`` as user features ``(B, N, 7)``, each user's serving UAV as a one-hot
+        ``(B, N, K)``, the UAV positions ``(B, K, 3)`` (zeros for one UAV, whose state has none) and ``t / T``."""
+        rows, k, width = state.shape[0], self.num_uavs, state.shape[1]
+        if k == 1:
+            n = (width - 1) // FEATURES_PER_USER
+            users = state[:, :-1].reshape(rows, n, FEATURES_PER_USER)
+            return users, users.new_ones(rows, n, 1), state.new_zeros(rows, 1, 3), state[:, -1:]
+        g = FEATURES_PER_USER + k
+        n = (width - 1 - 3 * k) // g
+        users = state[:, :g * n].reshape(rows, n, g)
+        return users[..., :FEATURES_PER_USER], users[..., FEATURES_PER_USER:], \
+            state[:, g * n:-1].reshape(rows, k, 3), state[:, -1:]
+
+
+def _mean_max(tokens: torch.Tensor) -> torch.Tensor:
+    """Mean and max pooling over the token axis: ``(B, M, H) -> (B, 2H)``, zeros for M = 0."""
+    if tokens.shape[1] == 0:
+        return tokens.new_zeros(tokens.shape[0], 2 * tokens.shape[2])
+    return torch.cat([tokens.mean(dim=1), tokens.amax(dim=1)], dim=1)
+
+
+class SetActor(nn.Module):
+    """The permutation-invariant actor (docs/model.md#set-network): the same weights for any N users and K UAVs.
+
+    A shared encoder maps each user token (its 7 features, the served-by-me flag, ``t / T``) to H features and
+    another each other UAV's offset; a context vector pools them (mean over the UAV's own users, mean and max
+    over all users, mean and max over the other UAVs, ``t / T``).  Attention over the UAV's own users with data
+    left (a UAV's latency depends on its own users only) gives a target point, the attention-weighted mean of
+    their offsets; the action is the move toward that point at full speed with the descent to ``altitude_min``
+    (with uniform weights, ARPO-GH's move to the centroid) plus a learned residual.  The attention logits are
+    a learned score plus ``remaining_power * log(remaining share of the user's data)`` (a learned exponent, 2
+    at the start); the scores and the residual start at zero, so the untrained actor flies toward the
+    centroid of its users weighted by the square of their remaining data (ARPO-GH's move at the first slot,
+    when every user has all of its data left).  A UAV whose users are all done has no target.
+    """
+
+    def __init__(self, hidden: int, act_dim: int, generator: torch.Generator) -> None:
+        super().__init__()
+        gain = math.sqrt(2.0)
+        self.user_in = layer_init(nn.Linear(USER_TOKEN, hidden), gain, generator)
+        self.user_hidden = layer_init(nn.Linear(hidden, hidden), gain, generator)
+        self.uav_in = layer_init(nn.Linear(3, hidden), gain, generator)
+        self.context = layer_init(nn.Linear(5 * hidden + 1, hidden), gain, generator)
+        self.attend = layer_init(nn.Linear(hidden, hidden), gain, generator)
+        self.score = layer_init(nn.Linear(hidden, 1), 0.0, generator)
+        self.remaining_power = nn.Parameter(torch.tensor(REMAINING_POWER))
+        self.head = layer_init(nn.Linear(2 * hidden, hidden), gain, generator)
+        self.out = layer_init(nn.Linear(hidden, act_dim), 0.01, generator)
+
+    def forward(self, obs: torch.Tensor, layout: SetLayout) -> torch.Tensor:
+        """Action means ``(B, act_dim)`` of actor rows ``(B, obs_dim)`` (env-major, UAV-minor for a fleet)."""
+        users, others, progress = layout.split_obs(obs)
+        rows, n = users.shape[:2]
+        phi = self.user_hidden(self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)
+                                            ).tanh()).tanh()
+        own = users[..., FEATURES_PER_USER] > 0.5
+        own_mean = (phi * own[..., None]).sum(dim=1) / own.sum(dim=1, keepdim=True).clamp_min(1)
+        context = self.context(torch.cat([own_mean, _mean_max(phi), _mean_max(self.uav_in(others).tanh()), progress],
+                                         dim=1)).tanh()
+        remaining = users[..., FEATURES_PER_USER - 1]  # the share of the user's data not yet uploaded
+        logits = self.score((self.attend(phi) + context[:, None]).tanh())[..., 0] + \
+            self.remaining_power * remaining.clamp_min(1e-30).log()
+        active = own & (remaining > 0)
+        has_own = active.any(dim=1, keepdim=True)
+        weight = torch.softmax(logits.masked_fill(~active & has_own, -math.inf), dim=1)
+        target = (weight[..., None] * users[..., :3]).sum(dim=1)  # UAV minus target point, normalised
+        residual = self.out(self.head(torch.cat([context, (weight[..., None] * phi).sum(dim=1)], dim=1)).tanh())
+        geometry = layout.geometry.repeat(rows // layout.num_uavs, 1)
+        toward = -target[:, :2] * geometry[:, :1]
+        toward = toward / toward.norm(dim=1, keepdim=True).clamp_min(1.0)
+        descend = ((geometry[:, 2:] - target[:, 2:]) * geometry[:, 1:2]).clamp(-1.0, 1.0)
+        return torch.cat([toward, descend], dim=1) * has_own + residual
+
+
+class SetCritic(nn.Module):
+    """The permutation-invariant critic: a shared encoder of each user (its 7 features relative to its serving
+    UAV, ``t / T``), its users pooled per UAV with the UAV's position into a UAV token, and the users and UAV
+    tokens pooled (mean and max) into one value."""
+
+    def __init__(self, hidden: int, generator: torch.Generator) -> None:
+        super().__init__()
+        gain = math.sqrt(2.0)
+        self.user_in = layer_init(nn.Linear(FEATURES_PER_USER + 1, hidden), gain, generator)
+        self.user_hidden = layer_init(nn.Linear(hidden, hidden), gain, generator)
+        self.uav_in = layer_init(nn.Linear(hidden + 3, hidden), gain, generator)
+        self.head = layer_init(nn.Linear(4 * hidden + 1, hidden), gain, generator)
+        self.out = layer_init(nn.Linear(hidden, 1), 1.0, generator)
+
+    def forward(self, state: torch.Tensor, layout: SetLayout) -> torch.Tensor:
+        """Values ``(B,)`` of critic rows ``(B, state_dim)``."""
+        users, member, uavs, progress = layout.split_state(state)
+        rows, n = users.shape[:2]
+        phi = self.user_hidden(self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)
+                                            ).tanh()).tanh()
+        groups = torch.einsum("bnk,bnh->bkh", member, phi) / member.sum(dim=1).clamp_min(1.0)[..., None]
+        tokens = self.uav_in(torch.cat([groups, uavs], dim=2)).tanh()
+        return self.out(self.head(torch.cat([_mean_max(phi), _mean_max(tokens), progress], dim=1)).tanh())[:, 0]
+
+
+class SetAgent(Agent):
+    """:class:`Agent` with the set network (:class:`SetActor`, :class:`SetCritic`) for ``policy_net: set``; its
+    PPO gradient comes from autograd.  It reads raw observations (their features are already on unit scales:
+    the running normalisation is per position and would tie the weights to one N)."""
+
+    def __init__(self, layout: SetLayout, act_dim: int, hidden: int = 64, init_log_std: float = 0.0,
+                 seed: int = 0) -> None:
+        nn.Module.__init__(self)
+        generator = torch.Generator().manual_seed(seed)
+        self.critic = SetCritic(hidden, generator)
+        self.actor_mean = SetActor(hidden, act_dim, generator)
+        self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
+        self.layout = layout
+
+    def action_mean(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor_mean(obs, self.layout)
+
+    def get_value(self, state: torch.Tensor) -> torch.Tensor:
+        return self.critic(state, self.layout)
 
 
 # ------------------------------------------------------------------------------------- GAE and the loss
@@ -408,6 +571,18 @@ def ppo_gradients(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_lo
     return grads, diagnostics
 
 
+def autograd_gradients(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprobs: torch.Tensor,
+                       advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
+                       config: PPOConfig, state: torch.Tensor | None = None
+                       ) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """:func:`ppo_gradients`' result by autograd on :func:`ppo_loss`, for any agent (the set network's)."""
+    terms = ppo_loss(agent, obs, actions, old_logprobs, advantages, returns, old_values, config, state=state)
+    grads = torch.autograd.grad(terms.loss, list(agent.parameters()))
+    diagnostics = torch.stack([terms.policy_loss, terms.value_loss, terms.entropy, terms.approx_kl,
+                               terms.clip_fraction]).detach()
+    return list(grads), diagnostics
+
+
 # ------------------------------------------------------------------------------------------ the policy
 class PPOPolicy:
     """A trained actor as a :class:`laenet.policies.Policy`: the mean action on normalised observations,
@@ -416,26 +591,37 @@ class PPOPolicy:
     resources: ResourceMode = "arpo"
 
     def __init__(self, name: str, actor_mean: nn.Module, obs_rms: RunningMeanStd | None, obs_clip: float,
-                 obs_dim: int) -> None:
+                 obs_dim: int, policy_net: str = "mlp") -> None:
         self.name = name
         self.actor_mean = actor_mean
         self.obs_rms = obs_rms
         self.obs_clip = obs_clip
-        self.obs_dim = obs_dim
+        self.obs_dim = obs_dim  # of the training scenario (the set network takes any)
+        self.policy_net = policy_net
         self.device = next(actor_mean.parameters()).device
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
-        if obs.shape[-1] != self.obs_dim:
+        """The mean action; a fleet's joint action goes through the separation shield
+        (:func:`laenet.safety.separation_shield`)."""
+        if self.policy_net == "mlp" and obs.shape[-1] != self.obs_dim:
             raise LaenetError(f"policy '{self.name}' was trained on observations of size {self.obs_dim} "
-                              f"but this scenario gives {obs.shape[-1]} ({env.num_users} users)")
+                              f"but this scenario gives {obs.shape[-1]} ({env.num_users} users, {env.num_uavs} "
+                              "UAV(s)); a policy trained with --policy-net set serves any number of users and UAVs")
         with torch.no_grad():
-            mean = self.actor_mean(normalize_obs(obs.to(self.device), self.obs_rms, self.obs_clip))
-        return mean.clamp(-1.0, 1.0).to(obs.device)
+            x = normalize_obs(obs.to(self.device), self.obs_rms, self.obs_clip)
+            if self.policy_net == "set":
+                mean = self.actor_mean(x.reshape(-1, x.shape[-1]), SetLayout.of(env)).view(*x.shape[:-1], -1)
+            else:
+                mean = self.actor_mean(x)
+        action = mean.clamp(-1.0, 1.0).to(obs.device)
+        return separation_shield(env, action) if env.num_uavs > 1 else action
 
     def state_dict(self) -> dict[str, Any]:
+        out, first = (self.actor_mean.out, self.actor_mean.user_in) if self.policy_net == "set" else \
+            (self.actor_mean[-1], self.actor_mean[0])
         return {
-            "format": POLICY_FORMAT, "name": self.name, "obs_dim": self.obs_dim,
-            "act_dim": int(self.actor_mean[-1].out_features), "hidden": int(self.actor_mean[0].out_features),
+            "format": POLICY_FORMAT, "name": self.name, "obs_dim": self.obs_dim, "policy_net": self.policy_net,
+            "act_dim": int(out.out_features), "hidden": int(first.out_features),
             "actor_mean": {k: v.detach().cpu().clone() for k, v in self.actor_mean.state_dict().items()},
             "obs_rms": None if self.obs_rms is None else {k: (v.cpu() if isinstance(v, torch.Tensor) else v)
                                                           for k, v in self.obs_rms.state_dict().items()},
@@ -445,14 +631,16 @@ class PPOPolicy:
     @classmethod
     def from_state_dict(cls, state: Mapping[str, Any], device: str | torch.device = "cpu") -> PPOPolicy:
         device = torch.device(device)
-        actor = mlp(state["obs_dim"], state["hidden"], state["act_dim"], 0.01, torch.Generator())
+        policy_net = state.get("policy_net", "mlp")  # files written before the set network hold an MLP
+        actor: nn.Module = SetActor(state["hidden"], state["act_dim"], torch.Generator()) if policy_net == "set" \
+            else mlp(state["obs_dim"], state["hidden"], state["act_dim"], 0.01, torch.Generator())
         actor.load_state_dict(state["actor_mean"])
         actor.to(device)
         rms = None
         if state["obs_rms"] is not None:
             rms = RunningMeanStd((state["obs_dim"],), device)
             rms.load_state_dict(state["obs_rms"])
-        return cls(state["name"], actor, rms, float(state["obs_clip"]), int(state["obs_dim"]))
+        return cls(state["name"], actor, rms, float(state["obs_clip"]), int(state["obs_dim"]), policy_net)
 
 
 def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> PPOPolicy:
@@ -543,15 +731,21 @@ class PPOTrainer:
         self.num_uavs = self.env.num_uavs
         fleet = self.num_uavs > 1
         self.reward_columns = validate_reward(scenario, reward_fn, self.name) if fleet else 1
-        self.agent = Agent(self.env.obs_dim, self.env.act_dim, config.hidden, config.init_log_std, config.seed,
-                           state_dim=self.env.state_dim if fleet else None,
-                           value_dim=self.reward_columns).to(self.device)
+        self.set_net = config.policy_net == "set"
+        if self.set_net and self.reward_columns != 1:
+            raise LaenetError(f"policy_net set takes a team reward; reward {self.name} gives one per UAV "
+                              "(use it with policy_net mlp)")
+        self.agent = SetAgent(SetLayout.of(self.env), self.env.act_dim, config.hidden, config.init_log_std,
+                              config.seed).to(self.device) if self.set_net else \
+            Agent(self.env.obs_dim, self.env.act_dim, config.hidden, config.init_log_std, config.seed,
+                  state_dim=self.env.state_dim if fleet else None, value_dim=self.reward_columns).to(self.device)
         self.flat_params = self.agent.flatten_parameters()
         self.optimizer = torch.optim.Adam([self.flat_params], lr=config.learning_rate, eps=1e-5,
                                           fused=self.device.type in ("cpu", "cuda"))
         self.generator = torch.Generator(device=self.device).manual_seed(config.seed)
-        self.obs_rms = RunningMeanStd((self.env.obs_dim,), self.device) if config.norm_obs else None
-        self.state_rms = RunningMeanStd((self.env.state_dim,), self.device) if config.norm_obs and fleet else None
+        norm_obs = config.norm_obs and not self.set_net  # the set network reads raw features (SetAgent)
+        self.obs_rms = RunningMeanStd((self.env.obs_dim,), self.device) if norm_obs else None
+        self.state_rms = RunningMeanStd((self.env.state_dim,), self.device) if norm_obs and fleet else None
         returns_shape = (config.num_envs,) if self.reward_columns == 1 else (config.num_envs, self.reward_columns)
         self.reward_scaler = RewardScaler(returns_shape, config.gamma, config.reward_clip, self.device) \
             if config.norm_reward else None
@@ -594,7 +788,7 @@ class PPOTrainer:
             rms = RunningMeanStd((self.env.obs_dim,), self.device)
             rms.load_state_dict(self.obs_rms.state_dict())
         return PPOPolicy(self.name, copy.deepcopy(self.agent.actor_mean), rms, self.config.obs_clip,
-                         self.env.obs_dim)
+                         self.env.obs_dim, self.config.policy_net)
 
     def collect_rollout(self) -> Rollout:
         """``num_steps`` slots of every env with the stochastic policy, then GAE."""
@@ -690,11 +884,15 @@ class PPOTrainer:
                 advantages = columns(mb, 4)
                 if w == 1:
                     advantages = advantages[:, 0] if k == 1 else advantages.repeat_interleave(k)
-                with torch.no_grad():
-                    grads, diagnostics = ppo_gradients(
-                        self.agent, columns(mb, 0).reshape(-1, obs_dim), columns(mb, 1).reshape(-1, act_dim),
-                        columns(mb, 2).reshape(-1), advantages.reshape(-1), per_env(columns(mb, 5)),
-                        per_env(columns(mb, 6)), cfg, state=None if rollout.states is None else columns(mb, 3))
+                arguments = (self.agent, columns(mb, 0).reshape(-1, obs_dim), columns(mb, 1).reshape(-1, act_dim),
+                             columns(mb, 2).reshape(-1), advantages.reshape(-1), per_env(columns(mb, 5)),
+                             per_env(columns(mb, 6)), cfg)
+                state = None if rollout.states is None else columns(mb, 3)
+                if self.set_net:
+                    grads, diagnostics = autograd_gradients(*arguments, state=state)
+                else:
+                    with torch.no_grad():
+                        grads, diagnostics = ppo_gradients(*arguments, state=state)
                 self.flat_params.grad = torch.cat([grad.reshape(-1) for grad in grads])
                 nn.utils.clip_grad_norm_(self.flat_params, cfg.max_grad_norm)
                 self.optimizer.step()
@@ -750,8 +948,9 @@ class PPOTrainer:
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        if state["config"] != self.config.to_dict():
-            changed = sorted(k for k, v in self.config.to_dict().items() if state["config"].get(k) != v)
+        saved = {"policy_net": "mlp", **state["config"]}  # checkpoints written before the set network
+        if saved != self.config.to_dict():
+            changed = sorted(k for k, v in self.config.to_dict().items() if saved.get(k) != v)
             raise LaenetError(f"checkpoint was written with other PPO settings ({', '.join(changed)})")
         self.iteration, self.global_step = int(state["iteration"]), int(state["global_step"])
         self.agent.load_state_dict(state["agent"])

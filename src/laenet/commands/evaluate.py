@@ -102,17 +102,27 @@ def details_json(result: Any) -> dict[str, Any]:
     }
 
 
+# What a set-network policy reads off the scenario it flies (users, UAVs, geometry, channel relative to its
+# reference gain, slots): differences in these need no warning (docs/model.md#set-network)
+SET_NET_HANDLES = frozenset({"name", "area", "uav", "uavs", "min_separation_m", "separation_penalty", "association",
+                             "slot_s", "horizon_slots", "channel", "users", "batches", "layout", "num_users",
+                             "high_demand_fraction", "user_defaults"})
+
+
 def warn_if_trained_elsewhere(run_dir: Path, scenario: Any) -> None:
-    """One warning line on stderr when a run directory's policy was trained on another scenario."""
+    """One warning line on stderr when a run directory's policy was trained on another scenario (for a
+    set-network policy: one that differs in what the policy does not adapt to, :data:`SET_NET_HANDLES`)."""
     config = run_dir / "config.json"
     if not run_dir.is_dir() or not config.is_file():
         return
     try:
-        trained = json.loads(config.read_text())["scenario"]
-    except (OSError, ValueError, KeyError, TypeError):
+        saved = json.loads(config.read_text())
+        trained = saved["scenario"]
+        handled = SET_NET_HANDLES if saved.get("ppo", {}).get("policy_net") == "set" else frozenset({"name"})
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return
     current = scenario.model_dump(mode="json")
-    differ = [key for key in current if key != "name" and trained.get(key) != current[key]]
+    differ = [key for key in current if key not in handled and trained.get(key) != current[key]]
     if differ:
         sys.stderr.write(f"laenet: warning: the policy in {run_dir} was trained on scenario "
                          f"'{trained.get('name')}', which differs from '{scenario.name}' in: {', '.join(differ)}\n")

@@ -24,7 +24,7 @@ from laenet.errors import LaenetError
 
 ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
 TRAINING_OPTIONS = {"steps": "total_steps", "envs": "num_envs", "seed": "seed", "device": "device",
-                    "eval_every": "eval_every"}
+                    "eval_every": "eval_every", "policy_net": "policy_net"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -49,6 +49,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
     p.add_argument("--eval-every", type=positive_int, default=None,
                    help=f"iterations between deterministic evaluations ({positive_int}, default 10)")
+    p.add_argument("--policy-net", choices=("mlp", "set"), default=None,
+                   help="mlp: flat MLPs over the observation (default); set: the permutation-invariant set network, "
+                        "whose one policy serves any number of users and UAVs (docs/model.md#set-network)")
     add_resources_argument(p)
     p.add_argument("--threads", type=threads_int, default=1, help=f"torch CPU threads ({threads_int}, default 1)")
     p.add_argument("--out", required=True, help="run directory (created; must be new or empty)")

@@ -429,7 +429,16 @@ class BatchedUAVEnv:
             raise ValueError(f"actions must have shape {accepted}, got {tuple(a.shape)}")
         return a
 
-    def _separation(self, fleet_pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def next_positions(self, action: torch.Tensor) -> torch.Tensor:
+        """Where the UAVs ``(E, K, 3)`` end this slot under ``action`` (as :meth:`step` takes it): each action
+        clipped to [-1, 1], ``a_xy`` onto the unit disc (C3, C4), scaled to the speed limits and the position
+        clipped to the area and altitude range.  :meth:`step` moves the UAVs exactly so."""
+        a = self._joint_action(action).clamp(-1.0, 1.0)
+        xy_norm = a[..., :2].norm(dim=-1, keepdim=True).clamp_min(1.0)
+        move = a / torch.where(self._xy_axes, xy_norm, 1.0) * self._step_max
+        return torch.clamp(self.fleet_pos + move, self._lo, self._hi)
+
+    def separation(self, fleet_pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Pairwise 3-D UAV distances ``(E, K, K)`` and the pairs closer than ``min_separation_m`` ``(E,)``."""
         if self.num_uavs == 1:
             return self._no_gap, self._no_violations
@@ -443,16 +452,12 @@ class BatchedUAVEnv:
         The channel and observation of slot t+1 and, for the episodes that end, the first slot of the next
         episode are computed together, on E + k rows.
         """
-        a = self._joint_action(action).clamp(-1.0, 1.0)
-        xy_norm = a[..., :2].norm(dim=-1, keepdim=True).clamp_min(1.0)
-        move = a / torch.where(self._xy_axes, xy_norm, 1.0) * self._step_max  # a_xy onto the disc (C3, C4)
-
         backlog_before, dist_before, fleet_before, slot = self.backlog, self.dist, self.fleet_pos, self.t
         slot_rate = rate(self.power, self.gain, self.bandwidth, self.channel.sigma2)
         bits_sent, backlog_after, used = slot_transmission(backlog_before, slot_rate, self.slot_s)
         self.backlog, self.elapsed = backlog_after, self.elapsed + used
-        self.fleet_pos, self.t = torch.clamp(fleet_before + move, self._lo, self._hi), slot + 1
-        gap, violations = self._separation(self.fleet_pos)
+        self.fleet_pos, self.t = self.next_positions(action), slot + 1
+        gap, violations = self.separation(self.fleet_pos)
         if self.num_uavs > 1:
             self.violations = self.violations + violations
         finished = backlog_after <= 0

@@ -4,9 +4,10 @@ Two sweeps on the evaluator's episodes (common random numbers: the same layouts 
 the latency against the number of UAVs K = 1 ... 4 at N = 16 users, and against N = 4 ... 64 at K = 4.  A
 fleet of K takes the first K UAVs of ``fleet-random`` (150 m above the corners of the area); every user is
 served by one UAV for the whole session (docs/model.md#fleet-k-uavs-beyond-the-paper).  Methods: RP, hover,
-ARPO-GH (each UAV to the centroid of its own users), the shared-actor MAPPO policy trained at every point, the
-per-episode latency lower bound, and the offline plan of the first few episodes (a plan is for one layout, so
-each episode is planned on its own).
+ARPO-GH (each UAV to the centroid of its own users), the shared-actor MAPPO policy (the set network,
+docs/model.md#set-network) trained at every point, the one policy trained at K = 4, N = 16 and flown at every
+point without retraining (the transfer row), the per-episode latency lower bound, and the offline plan of the
+first few episodes (a plan is for one layout, so each episode is planned on its own).
 """
 
 from __future__ import annotations
@@ -44,9 +45,12 @@ USER_COUNTS = (4, 8, 16, 32, 64)
 UAVS_AT_USER_SWEEP = 4
 BASELINES = ("rp", "hover", "gh")
 TRAIN_SEED = 0  # one MAPPO training per point, as the sweeps of the paper's figures train one policy per point
-LABELS = {"rp": "RP", "hover": "Hover", "gh": "ARPO-GH", "mappo": "ARPO-MAPPO", "offline": "Offline",
-          "bound": "lower bound"}
-COLORS = {**METHOD_COLORS, "hover": "#8c564b", "mappo": METHOD_COLORS["ppo"]}
+MAPPO_NET = {"policy_net": "set", "hidden": 32}  # the set network (docs/results.md, the fleet's ablation)
+TRANSFER_POINT = (UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)  # fleet-random itself: where the transfer policy trains
+LABELS = {"rp": "RP", "hover": "Hover", "gh": "ARPO-GH", "mappo": "ARPO-MAPPO", "transfer": "ARPO-MAPPO (one policy)",
+          "offline": "Offline", "bound": "lower bound"}
+COLORS = {**METHOD_COLORS, "hover": "#8c564b", "mappo": METHOD_COLORS["ppo"], "transfer": "#17becf"}
+COMPETITIVE = ("gh", "mappo", "transfer")  # drawn as their gap to the bound; RP and Hover in a panel of their own
 SWEEPS = {"uavs": "K (UAVs)", "users": "N (users)"}
 FINAL_EVALUATION_ONLY = 10**9  # PPO's eval_every: evaluate after the last iteration only
 
@@ -94,7 +98,7 @@ def mappo_run(ctx: Context, point: tuple[int, int]) -> Run:
     """MAPPO at ``point`` (the bottleneck reward: the fleet's team reward), evaluated once at the end of its
     training (no learning curve: this experiment compares final policies)."""
     run = ctx.train_run(fleet_scenario(*point), "ppo", TRAIN_SEED, label=f"train ARPO-MAPPO at {point_label(point)}")
-    params = {**run.params, "ppo": {**run.params["ppo"], "eval_every": FINAL_EVALUATION_ONLY}}
+    params = {**run.params, "ppo": {**run.params["ppo"], "eval_every": FINAL_EVALUATION_ONLY, **MAPPO_NET}}
     return Run(run.task, params, run.label, {k: v.replace(run.key, Run(run.task, params, "").key)
                                              for k, v in run.attachments.items()})
 
@@ -153,35 +157,51 @@ def evaluate_points(ctx: Context) -> tuple[dict[tuple[tuple[int, int], str], dic
     for (point, method), runs in groups.items():
         if method == "mappo":
             ctx.policy_dir(runs[0], results[(point, method)][0])
+    if (TRANSFER_POINT, "mappo") in groups:  # the policy of fleet-random itself, flown at every point
+        trained = (groups[(TRANSFER_POINT, "mappo")][0], results[(TRANSFER_POINT, "mappo")][0])
+        transfer = {(p, "transfer"): [ctx.eval_run(fleet_scenario(*p), "trained", f"evaluate {LABELS['transfer']} "
+                                                   f"at {point_label(p)}", trained=trained)] for p in all_points()}
+        results.update(ctx.map_groups(transfer))
     return {key: pooled(r) if key[1] == "offline" else r[0].get("evaluation", r[0]) for key, r in results.items()}, \
         notes
 
 
 def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
-    """(a) latency against K at N = 16, (b) against N at K = 4; mean and 95 % CI per method, the bound dotted."""
-    fig, axes = figure("double", 2.6, ncols=2)
-    for ax, (sweep, axis_name), panel in zip(axes, SWEEPS.items(), "ab"):
+    """Top: the competitive methods' gap to the bound (%, mean and 95 % CI) against K at N = 16 and against N at
+    K = 4; bottom: the latency of RP and Hover (log axis), an order of magnitude above the others."""
+    fig, axes = figure("double", 4.6, nrows=2, ncols=2)
+    for column, ((sweep, axis_name), panel) in enumerate(zip(SWEEPS.items(), "ab")):
         chosen = [r for r in rows if r["sweep"] == sweep]
-        for method in methods:
-            line = [r for r in chosen if r["method"] == method]
-            ax.errorbar([r[sweep] for r in line], [r["latency_mean_s"] for r in line],
-                        yerr=[r["latency_ci95_s"] for r in line], marker="o", ms=3, capsize=2, lw=1.0,
-                        color=COLORS[method], label=LABELS[method])
-        bound = [r for r in chosen if r["method"] == methods[0]]
-        ax.plot([r[sweep] for r in bound], [r["bound_s"] for r in bound], ls=":", marker="_", ms=8, lw=1.0,
-                color="k", label=LABELS["bound"])
-        if sweep == "users":
-            ax.set_xscale("log", base=2)
         xs = sorted({r[sweep] for r in chosen})
-        ax.set_xticks(xs, [str(x) for x in xs])
-        ax.set_yscale("log")  # RP lies an order of magnitude above the others
-        ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda value, _: f"{value:g}"))
-        ax.yaxis.set_minor_formatter(ticker.NullFormatter())
-        ax.set(xlabel=axis_name, ylabel="Latency (s)")
-        ax.set_title(f"({panel}) " + (f"N = {USERS_AT_UAV_SWEEP} users" if sweep == "uavs"
-                                      else f"K = {UAVS_AT_USER_SWEEP} UAVs"))
-        ax.grid(alpha=0.3, which="both")
-    axes[0].legend(fontsize=6)
+        for row, shown in enumerate(([m for m in methods if m in COMPETITIVE],
+                                     [m for m in methods if m not in COMPETITIVE])):
+            ax = axes[row][column]
+            for method in shown:
+                line = [r for r in chosen if r["method"] == method]
+                if row == 0:
+                    y = [100 * (r["latency_mean_s"] / r["bound_s"] - 1) for r in line]
+                    err = [100 * r["latency_ci95_s"] / r["bound_s"] for r in line]
+                else:
+                    y, err = [r["latency_mean_s"] for r in line], [r["latency_ci95_s"] for r in line]
+                ax.errorbar([r[sweep] for r in line], y, yerr=err, marker="o", ms=3, capsize=2, lw=1.0,
+                            color=COLORS[method], label=LABELS[method])
+            if row == 0:
+                ax.axhline(0.0, ls=":", lw=1.0, color="k", label=f"{LABELS['bound']} (0 %)")
+                ax.set_ylabel("Gap to the lower bound (%)")
+            else:
+                ax.set_yscale("log")
+                ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda value, _: f"{value:g}"))
+                ax.yaxis.set_minor_formatter(ticker.NullFormatter())
+                ax.set_ylabel("Latency (s)")
+            if sweep == "users":
+                ax.set_xscale("log", base=2)
+            ax.set_xticks(xs, [str(x) for x in xs])
+            ax.set_xlabel(axis_name)
+            ax.set_title(f"({panel}{row + 1}) " + (f"N = {USERS_AT_UAV_SWEEP} users" if sweep == "uavs"
+                                                  else f"K = {UAVS_AT_USER_SWEEP} UAVs"), fontsize=8)
+            ax.grid(alpha=0.3, which="both")
+            if column == 0:
+                ax.legend(fontsize=6)
     fig.tight_layout()
     return save_figure(fig, ctx.out, f"{NAME}/fleet_latency")
 
@@ -218,7 +238,7 @@ def tables(rows: list[dict[str, Any]], methods: list[str]) -> list[dict[str, Any
 
 def run(ctx: Context) -> ExperimentResult:
     evaluations, notes = evaluate_points(ctx)
-    methods = [m for m in (*BASELINES, "mappo") if any(key[1] == m for key in evaluations)]
+    methods = [m for m in (*BASELINES, "mappo", "transfer") if any(key[1] == m for key in evaluations)]
     if any(key[1] == "offline" for key in evaluations):  # ARPO-GH on the episodes planned, for the comparison
         planned = len(next(e for key, e in evaluations.items() if key[1] == "offline")["latency_s"])
         evaluations.update({(p, "offline-gh"): {k: evaluations[(p, "gh")][k][:planned] for k in POOLED}
@@ -246,5 +266,9 @@ def run(ctx: Context) -> ExperimentResult:
                                       f"episodes planned one by one, {ctx.budget.offline_iterations} Adam steps")
     if "mappo" in methods:
         result.settings["mappo_training"] = (f"one training per point (seed {TRAIN_SEED}), {ctx.train_steps:,} "
-                                             "steps, bottleneck reward")
+                                             f"steps, bottleneck reward, {MAPPO_NET}; the separation shield at "
+                                             "evaluation (docs/model.md#separation-shield)")
+    if "transfer" in methods:
+        result.settings["transfer"] = (f"the policy trained at {point_label(TRANSFER_POINT)} ({BASE}) flown at "
+                                       "every point without retraining")
     return result

@@ -1,0 +1,215 @@
+"""The permutation-invariant set network (docs/model.md#set-network) and the separation shield
+(docs/model.md#separation-shield): invariance under user order, one set of weights for any N and K, the
+untrained actor's mean against ARPO-GH, the autograd PPO gradient against the hand-written one, training,
+saving and transfer of a set policy, and a shield that leaves no pair of UAVs too close."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from cli_runner import run_cli
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv
+from laenet.evaluate import evaluate_policy
+from laenet.experiments.fleet import fleet_scenario
+from laenet.policies import GeometricHeuristicPolicy
+from laenet.ppo import (
+    Agent,
+    PPOConfig,
+    PPOPolicy,
+    PPOTrainer,
+    SetActor,
+    SetAgent,
+    SetLayout,
+    autograd_gradients,
+    load_policy,
+    ppo_gradients,
+    train,
+)
+from laenet.rewards import load_reward
+from laenet.safety import separation_shield
+
+SMALL = PPOConfig(total_steps=2 * 8 * 8, num_envs=8, num_steps=8, num_minibatches=2, update_epochs=1,
+                  eval_every=2, eval_episodes=4, checkpoint_every=1, policy_net="set", hidden=16)
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def permute_users(rows: torch.Tensor, n: int, width: int, order: torch.Tensor) -> torch.Tensor:
+    """``rows`` ``(B, n * width + rest)`` with their n user blocks reordered."""
+    users = rows[:, :n * width].reshape(rows.shape[0], n, width)[:, order]
+    return torch.cat([users.reshape(rows.shape[0], -1), rows[:, n * width:]], dim=1)
+
+
+@pytest.mark.parametrize("uavs", [1, 3])
+def test_actor_and_critic_ignore_the_order_of_the_users(uavs: int) -> None:
+    n = 7
+    env = BatchedUAVEnv(fleet_scenario(uavs, n), 5, seed=3)
+    obs = env.reset()
+    for _ in range(4):  # away from the start, with some data sent
+        obs = env.step(GeometricHeuristicPolicy(env.scenario).act(obs, env)).obs
+    agent = SetAgent(SetLayout.of(env), 3, hidden=8, seed=1)
+    with torch.no_grad():  # scores and residual away from their zero start, so that attention is not uniform
+        for p in agent.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+    rows = obs.reshape(-1, env.obs_dim)
+    width = FEATURES_PER_USER + (uavs > 1)
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(0))
+    mean = agent.action_mean(rows)
+    torch.testing.assert_close(agent.action_mean(permute_users(rows, n, width, order)), mean)
+    assert not torch.allclose(mean, agent.action_mean(rows.flip(0)))  # rows of other UAVs/envs do differ
+    state = env.global_state
+    value = agent.get_value(state)
+    torch.testing.assert_close(agent.get_value(permute_users(state, n, FEATURES_PER_USER + (uavs > 1) * uavs, order)),
+                               value)
+
+
+def remaining_weighted_action(env: BatchedUAVEnv) -> torch.Tensor:
+    """``(E, K, 3)`` from the env's state: each UAV at full speed toward its users with data left, weighted by
+    the square of their remaining share, descending to ``altitude_min``; 0 where none is left."""
+    remaining = env.backlog / env.payload.expand_as(env.backlog)
+    own = env.serving[:, None, :] == torch.arange(env.num_uavs)[None, :, None]  # (E, K, N)
+    weight = (own & (remaining[:, None] > 0)) * remaining[:, None] ** 2
+    total = weight.sum(dim=2, keepdim=True)
+    target = torch.einsum("ekn,end->ekd", weight / total.clamp_min(1e-300), env.users)
+    uav = env.fleet[0]
+    move = (target[..., :2] - env.fleet_pos[..., :2]) / (env.scenario.slot_s * uav.max_speed_xy)
+    move = move / move.norm(dim=2, keepdim=True).clamp_min(1.0)
+    descend = ((uav.altitude[0] - env.fleet_pos[..., 2:] + target[..., 2:]) / (env.scenario.slot_s * uav.max_speed_z))
+    return torch.cat([move, descend.clamp(-1.0, 1.0)], dim=2) * (total > 0)
+
+
+@pytest.mark.parametrize(("uavs", "users"), [(1, 4), (1, 16), (2, 8), (4, 16), (4, 64), (3, 5)])
+def test_one_set_of_weights_for_any_n_and_k_starts_at_the_remaining_weighted_centroid(uavs: int, users: int) -> None:
+    # the same actor for every (K, N); with its residual at zero its mean is remaining_weighted_action (float32),
+    # which at the first slot is ARPO-GH's action
+    actor = SetActor(16, 3, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        actor.out.weight.zero_()
+    env = BatchedUAVEnv(fleet_scenario(uavs, users), 6, seed=11)
+    obs = env.reset()
+    gh = GeometricHeuristicPolicy(env.scenario)
+    np.testing.assert_allclose(env.single_or_fleet(remaining_weighted_action(env)).numpy(), gh.act(obs, env).numpy(),
+                               atol=1e-12)
+    for _ in range(40):
+        with torch.no_grad():
+            mean = actor(obs.reshape(-1, env.obs_dim), SetLayout.of(env)).view(*obs.shape[:-1], 3)
+        expected = env.single_or_fleet(remaining_weighted_action(env))
+        np.testing.assert_allclose(mean.double().numpy(), expected.numpy(), atol=5e-5)
+        obs = env.step(expected).obs
+
+
+def test_set_agent_with_a_reward_per_uav_is_refused() -> None:
+    from laenet.errors import LaenetError
+
+    def per_uav(ctx):
+        return torch.zeros(ctx.slot.shape[0], ctx.num_uavs, dtype=torch.float64)
+
+    with pytest.raises(LaenetError, match="team reward"):
+        PPOTrainer(fleet_scenario(2, 4), per_uav, SMALL)
+
+
+def test_autograd_path_gives_the_hand_written_ppo_gradient() -> None:
+    # the set network trains through autograd_gradients; on the MLP agent it must match ppo_gradients
+    n, k, obs_dim, state_dim = 48, 2, 9, 6
+    gen = torch.Generator().manual_seed(4)
+    randn = lambda *shape: torch.randn(*shape, generator=gen, dtype=torch.float64)  # noqa: E731
+    agent = Agent(obs_dim, 3, seed=2, state_dim=state_dim).to(torch.float64)
+    obs, state, actions = randn(n * k, obs_dim), randn(n, state_dim), randn(n * k, 3)
+    with torch.no_grad():
+        old_logprobs = agent.get_action_and_value(obs, actions, state=state)[1] + 0.3 * randn(n * k)
+        old_values = agent.get_value(state) + 0.3 * randn(n)
+    batch = (obs, actions, old_logprobs, randn(n * k), old_values + randn(n), old_values, PPOConfig())
+    grads, diagnostics = autograd_gradients(agent, *batch, state=state)
+    with torch.no_grad():
+        expected, expected_diagnostics = ppo_gradients(agent, *batch, state=state)
+    for grad, ref in zip(grads, expected, strict=True):
+        torch.testing.assert_close(grad, ref.reshape(grad.shape), rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(diagnostics, expected_diagnostics, rtol=1e-12, atol=1e-14)
+
+
+def test_set_policy_trains_saves_and_flies_other_fleets(tmp_path: Path) -> None:
+    result = train(fleet_scenario(2, 6), load_reward("bottleneck"), SMALL, out_dir=tmp_path / "run", progress=False)
+    loaded = load_policy(tmp_path / "run")
+    assert loaded.policy_net == "set" and loaded.obs_rms is None
+    for uavs, users in ((1, 3), (2, 6), (4, 20)):
+        scenario = fleet_scenario(uavs, users)
+        a = evaluate_policy(scenario, result.policy, 3, 0)
+        b = evaluate_policy(scenario, loaded, 3, 0)
+        np.testing.assert_array_equal(a.latency_s, b.latency_s)
+        assert np.isfinite(a.latency_s).all() and int(a.separation_violations.sum()) == 0
+    mlp = train(fleet_scenario(2, 6), load_reward("bottleneck"), PPOConfig(**{**SMALL.to_dict(), "policy_net": "mlp"}),
+                progress=False).policy
+    from laenet.errors import LaenetError
+
+    with pytest.raises(LaenetError, match="policy-net set"):
+        evaluate_policy(fleet_scenario(2, 7), mlp, 2, 0)
+
+
+def test_policy_files_without_a_net_name_load_as_mlp(tmp_path: Path) -> None:
+    mlp = PPOConfig(**{**SMALL.to_dict(), "policy_net": "mlp"})
+    policy = train(fleet_scenario(1, 3), load_reward("bottleneck"), mlp, progress=False).policy
+    state = policy.state_dict()
+    del state["policy_net"]
+    assert PPOPolicy.from_state_dict(state).policy_net == "mlp"
+
+
+def test_cli_trains_a_set_policy_and_evaluates_it_on_other_users_and_uavs(tmp_path: Path, capsys) -> None:
+    run_dir = tmp_path / "run"
+    code, _, err = run_cli(capsys, "train", "fleet-2", "--reward", "bottleneck", "--policy-net", "set", "--steps",
+                           "512", "--envs", "16", "--out", str(run_dir), "--quiet")
+    assert code == 0, err
+    assert json.loads((run_dir / "config.json").read_text())["ppo"]["policy_net"] == "set"
+    code, out, err = run_cli(capsys, "evaluate", "fleet-random", "--policy", str(run_dir), "--episodes", "2",
+                             "--json")
+    assert code == 0, err
+    assert "warning" not in err  # other users, UAVs and area: all read off the scenario by the set network
+    assert json.loads(out)["latency_mean_s"] > 0
+    code, _, err = run_cli(capsys, "train", "fleet-2", "--reward", "bottleneck", "--policy-net", "cnn", "--out",
+                           str(tmp_path / "bad"))
+    assert code == 2 and "cnn" in err
+
+
+def close_fleet(seed: int, uavs: int) -> BatchedUAVEnv:
+    """A fleet whose UAVs start a few metres apart at random (at least the minimum separation)."""
+    scenario = fleet_scenario(uavs, 8)
+    env = BatchedUAVEnv(scenario, 64, seed=seed)
+    gen = torch.Generator().manual_seed(seed)
+    d = scenario.min_separation_m
+    pos = torch.tensor([0.0, 0.0, 150.0]) + torch.rand(64, uavs, 3, generator=gen, dtype=torch.float64) * \
+        torch.tensor([3 * d, 3 * d, 2 * d])
+    pos = torch.where((env.separation(pos)[1] == 0)[:, None, None], pos, env.fleet_pos)  # else the corners
+    env.fleet_pos = pos
+    return env
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), uavs=st.integers(2, 4))
+def test_shield_keeps_every_pair_apart_and_passes_safe_actions(seed: int, uavs: int) -> None:
+    env = close_fleet(seed, uavs)
+    gen = torch.Generator().manual_seed(seed + 1)
+    for _ in range(5):
+        action = 2 * torch.rand(64, uavs, 3, generator=gen, dtype=torch.float64) - 1
+        safe = separation_shield(env, action)
+        _, unshielded = env.separation(env.next_positions(action))
+        in_conflict = unshielded > 0
+        # envs without a conflict keep their actions exactly; the shield only ever shrinks an action
+        torch.testing.assert_close(safe[~in_conflict], action[~in_conflict], rtol=0, atol=0)
+        assert bool((safe.abs() <= action.abs()).all())
+        out = env.step(safe)
+        assert int(out.ctx.separation_violations.sum()) == 0
+
+
+def test_shield_leaves_a_single_uav_alone() -> None:
+    env = BatchedUAVEnv(fleet_scenario(1, 4), 3, seed=0)
+    action = torch.full((3, 3), 0.7)
+    assert separation_shield(env, action) is action
