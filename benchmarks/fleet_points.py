@@ -3,7 +3,7 @@
 Each ``--policy`` is a training run directory (a policy trained once, flown at every point: the transfer
 reading), ``prior:NET`` (the untrained actor of ``--policy-net NET``, seed 0, e.g. the set network's
 remaining-weighted target) or ``train:STEPS`` (a set-network training of STEPS slots at every point, seed 0,
-the per-point reading; ``--hidden`` sets its width).  Per point and policy: the mean latency with its 95 %
+the per-point reading; ``--ppo`` sets its PPO fields).  Per point and policy: the mean latency with its 95 %
 interval, the paired difference to ARPO-GH with its 95 % t-interval, separation violations and the training
 wall and CPU seconds; one JSON line per (point, policy), then nothing else.
 
@@ -33,14 +33,14 @@ from laenet.rewards import load_reward
 from laenet.scenario import Scenario
 
 
-def policy_for(spec: str, scenario: Scenario, hidden: int, scratch: Path) -> tuple[Policy, dict[str, Any]]:
-    """The policy named by ``spec`` at ``scenario`` and what its making cost."""
+def policy_for(spec: str, scenario: Scenario, ppo: dict[str, Any], scratch: Path) -> tuple[Policy, dict[str, Any]]:
+    """The policy named by ``spec`` at ``scenario`` and what its making cost (``ppo``: PPOConfig fields)."""
     if spec.startswith("prior:"):
-        config = PPOConfig(policy_net=spec.split(":", 1)[1], hidden=hidden, num_envs=8)
+        config = PPOConfig(**{**ppo, "policy_net": spec.split(":", 1)[1], "num_envs": 8})
         return PPOTrainer(scenario, load_reward("bottleneck"), config).policy(), {}
     if spec.startswith("train:"):
-        config = PPOConfig(total_steps=int(spec.split(":", 1)[1]), policy_net="set", hidden=hidden,
-                           eval_every=10**9)
+        config = PPOConfig(**{**ppo, "total_steps": int(spec.split(":", 1)[1]), "policy_net": "set",
+                              "eval_every": 10**9})
         c0, w0 = time.process_time(), time.perf_counter()
         run_dir = scratch / f"{scenario.name}-{spec.replace(':', '')}"
         result = train(scenario, load_reward("bottleneck"), config, out_dir=run_dir, progress=False, overwrite=True)
@@ -61,7 +61,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0, help="first evaluation episode (the experiment's: 0)")
     parser.add_argument("--points", default=",".join(f"{k}x{n}" for k, n in all_points()))
-    parser.add_argument("--hidden", type=int, default=32)
+    parser.add_argument("--ppo", type=json.loads, default={"hidden": 32},
+                        help='PPOConfig fields of prior: and train: as JSON (default {"hidden": 32})')
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -73,7 +74,7 @@ def main() -> None:
             row = {"uavs": k, "users": n, "episodes": args.episodes, "load": os.getloadavg()[0]}
             print(json.dumps({**row, "policy": "gh", **described(gh, gh)}), flush=True)
             for spec in args.policy:
-                policy, cost = policy_for(spec, scenario, args.hidden, Path(scratch))
+                policy, cost = policy_for(spec, scenario, args.ppo, Path(scratch))
                 result = evaluate_policy(scenario, policy, args.episodes, args.seed)
                 print(json.dumps({**row, "policy": spec, **described(result, gh), **cost}), flush=True)
 

@@ -128,7 +128,7 @@ def test_fleet_sweeps_uavs_and_users(reproduced: tuple[Path, dict[str, dict]]) -
     rows = read_csv(reproduced[0] / CSVS["fleet"])
     points = {(r["sweep"], int(r["uavs"]), int(r["users"])) for r in rows}
     assert points == {("uavs", k, 16) for k in (1, 2, 3, 4)} | {("users", 4, n) for n in (4, 8, 16, 32, 64)}
-    assert {r["method"] for r in rows} >= {"rp", "hover", "gh"}
+    assert {r["method"] for r in rows} >= {"rp", "hover", "gh", "mappo", "transfer"}  # transfer: one policy
     gh = {(r["sweep"], int(r["uavs"]), int(r["users"])): float(r["latency_mean_s"])
           for r in rows if r["method"] == "gh"}
     assert gh[("uavs", 4, 16)] < gh[("uavs", 1, 16)]  # four UAVs from the corners beat one on the same users

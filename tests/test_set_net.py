@@ -155,6 +155,15 @@ def test_set_policy_trains_saves_and_flies_other_fleets(tmp_path: Path) -> None:
         evaluate_policy(fleet_scenario(2, 7), mlp, 2, 0)
 
 
+def test_set_policy_trains_with_one_uav() -> None:
+    # no other UAVs: their encoder gets a zero gradient and stays as it was
+    trainer = PPOTrainer(fleet_scenario(1, 5), load_reward("bottleneck"), SMALL)
+    actor = trainer.agent.actor_mean
+    uav_before, user_before = actor.uav_in.weight.detach().clone(), actor.user_in.weight.detach().clone()
+    trainer.run_iteration()
+    assert torch.equal(actor.uav_in.weight, uav_before) and not torch.equal(actor.user_in.weight, user_before)
+
+
 def test_policy_files_without_a_net_name_load_as_mlp(tmp_path: Path) -> None:
     mlp = PPOConfig(**{**SMALL.to_dict(), "policy_net": "mlp"})
     policy = train(fleet_scenario(1, 3), load_reward("bottleneck"), mlp, progress=False).policy

@@ -577,7 +577,9 @@ def autograd_gradients(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, o
                        ) -> tuple[list[torch.Tensor], torch.Tensor]:
     """:func:`ppo_gradients`' result by autograd on :func:`ppo_loss`, for any agent (the set network's)."""
     terms = ppo_loss(agent, obs, actions, old_logprobs, advantages, returns, old_values, config, state=state)
-    grads = torch.autograd.grad(terms.loss, list(agent.parameters()))
+    parameters = list(agent.parameters())
+    grads = torch.autograd.grad(terms.loss, parameters, allow_unused=True)  # one UAV: no other-UAV tokens
+    grads = tuple(torch.zeros_like(p) if g is None else g for p, g in zip(parameters, grads, strict=True))
     diagnostics = torch.stack([terms.policy_loss, terms.value_loss, terms.entropy, terms.approx_kl,
                                terms.clip_fraction]).detach()
     return list(grads), diagnostics

@@ -45,7 +45,9 @@ USER_COUNTS = (4, 8, 16, 32, 64)
 UAVS_AT_USER_SWEEP = 4
 BASELINES = ("rp", "hover", "gh")
 TRAIN_SEED = 0  # one MAPPO training per point, as the sweeps of the paper's figures train one policy per point
-MAPPO_NET = {"policy_net": "set", "hidden": 32}  # the set network (docs/results.md, the fleet's ablation)
+# the set network with a smaller step and exploration noise, which keep its remaining-weighted start
+# (docs/results.md#a-learned-fleet-policy-ahead-of-arpo-gh)
+MAPPO_NET = {"policy_net": "set", "hidden": 32, "learning_rate": 5e-4, "init_log_std": -1.0}
 TRANSFER_POINT = (UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)  # fleet-random itself: where the transfer policy trains
 LABELS = {"rp": "RP", "hover": "Hover", "gh": "ARPO-GH", "mappo": "ARPO-MAPPO", "transfer": "ARPO-MAPPO (one policy)",
           "offline": "Offline", "bound": "lower bound"}

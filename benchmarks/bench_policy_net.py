@@ -1,0 +1,80 @@
+"""Cost of the set network against the flat MLP in laenet's PPO trainer, side by side; one JSON object.
+
+For each scenario point ``KxN`` (``fleet-random`` with its first K UAVs and N users; ``dist-i`` by name) and
+each ``--policy-net``, a trainer with the default batch layout (256 envs x 16 slots, 4 minibatches, 5 epochs)
+runs ``--iterations`` PPO iterations, the nets interleaved iteration by iteration so that load from other jobs
+hits both alike.  Reported per (point, net): the median over iterations of the rollout seconds (env steps plus
+the policy's forward passes) and of the update seconds, both in CPU seconds of this process and in wall
+seconds, the env slots per CPU second of a whole iteration, and the parameter count.
+
+    python benchmarks/bench_policy_net.py [--points dist-i,1x16,4x16,4x64] [--iterations 3] [--hidden 64 32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+from typing import Any
+
+import torch
+
+from laenet.experiments.fleet import fleet_scenario
+from laenet.ppo import PPOConfig, PPOTrainer
+from laenet.rewards import load_reward
+from laenet.scenario import Scenario, load_scenario
+
+
+def scenario_of(point: str) -> Scenario:
+    if "x" in point and point.replace("x", "").isdigit():
+        k, n = (int(v) for v in point.split("x"))
+        return fleet_scenario(k, n)
+    return load_scenario(point)
+
+
+def timed(call: Any) -> tuple[Any, float, float]:
+    c0, w0 = time.process_time(), time.perf_counter()
+    out = call()
+    return out, time.process_time() - c0, time.perf_counter() - w0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--points", default="dist-i,1x16,4x16,4x64")
+    parser.add_argument("--iterations", type=int, default=3)
+    parser.add_argument("--nets", default="mlp:64,set:64,set:32", help="NET:HIDDEN pairs")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    report: dict[str, Any] = {"load_at_start": os.getloadavg(), "threads": args.threads, "points": []}
+    for point in args.points.split(","):
+        scenario = scenario_of(point)
+        nets = [tuple(spec.split(":")) for spec in args.nets.split(",")]
+        trainers = {f"{net}:{hidden}": PPOTrainer(scenario, load_reward("bottleneck"),
+                                                  PPOConfig(policy_net=net, hidden=int(hidden), eval_every=10**9))
+                    for net, hidden in nets}
+        times: dict[str, dict[str, list[float]]] = {name: {"rollout_cpu_s": [], "rollout_wall_s": [],
+                                                          "update_cpu_s": [], "update_wall_s": []}
+                                                   for name in trainers}
+        for _ in range(args.iterations):
+            for name, trainer in trainers.items():
+                rollout, cpu, wall = timed(trainer.collect_rollout)
+                times[name]["rollout_cpu_s"].append(cpu)
+                times[name]["rollout_wall_s"].append(wall)
+                _, cpu, wall = timed(lambda: trainer.update(rollout))  # noqa: B023 (called at once)
+                times[name]["update_cpu_s"].append(cpu)
+                times[name]["update_wall_s"].append(wall)
+        for name, trainer in trainers.items():
+            median = {key: statistics.median(values) for key, values in times[name].items()}
+            batch = trainer.config.batch_size
+            report["points"].append({
+                "point": point, "net": name, "parameters": sum(p.numel() for p in trainer.agent.parameters()),
+                **median, "slots_per_cpu_s": batch / (median["rollout_cpu_s"] + median["update_cpu_s"])})
+    report["load_at_end"] = os.getloadavg()
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
