@@ -46,7 +46,7 @@ UAVS_AT_USER_SWEEP = 4
 BASELINES = ("rp", "hover", "gh")
 TRAIN_SEED = 0  # one MAPPO training per point, as the sweeps of the paper's figures train one policy per point
 # the set network with a smaller step and exploration noise, which keep its remaining-weighted start
-# (docs/results.md#a-learned-fleet-policy-ahead-of-arpo-gh)
+# (docs/results.md#a-learned-fleet-policy-ahead-of-arpo-gh-the-set-network)
 MAPPO_NET = {"policy_net": "set", "hidden": 32, "learning_rate": 5e-4, "init_log_std": -1.0}
 TRANSFER_POINT = (UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)  # fleet-random itself: where the transfer policy trains
 LABELS = {"rp": "RP", "hover": "Hover", "gh": "ARPO-GH", "mappo": "ARPO-MAPPO", "transfer": "ARPO-MAPPO (one policy)",
