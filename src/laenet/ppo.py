@@ -430,8 +430,8 @@ class SetAgent(Agent):
                  seed: int = 0) -> None:
         nn.Module.__init__(self)
         generator = torch.Generator().manual_seed(seed)
-        self.critic = SetCritic(hidden, generator)
-        self.actor_mean = SetActor(hidden, act_dim, generator)
+        self.critic = SetCritic(hidden, generator)  # type: ignore[assignment]  # Agent's are MLPs
+        self.actor_mean = SetActor(hidden, act_dim, generator)  # type: ignore[assignment]
         self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
         self.layout = layout
 
@@ -619,8 +619,8 @@ class PPOPolicy:
         return separation_shield(env, action) if env.num_uavs > 1 else action
 
     def state_dict(self) -> dict[str, Any]:
-        out, first = (self.actor_mean.out, self.actor_mean.user_in) if self.policy_net == "set" else \
-            (self.actor_mean[-1], self.actor_mean[0])
+        actor: Any = self.actor_mean
+        out, first = (actor.out, actor.user_in) if self.policy_net == "set" else (actor[-1], actor[0])
         return {
             "format": POLICY_FORMAT, "name": self.name, "obs_dim": self.obs_dim, "policy_net": self.policy_net,
             "act_dim": int(out.out_features), "hidden": int(first.out_features),
