@@ -5,6 +5,13 @@
 * ``check_s``: one full check of an honest candidate (static rules and runtime check) in a bwrap child.
 * ``score_s``: the fresh scoring process of one trained policy (``--eval-episodes`` held-out episodes),
   against evaluating the same policy in this process.
+* ``reward_split``: the cost of running the reward in a process of its own: PPO (``--split-steps`` steps of
+  16 envs, one thread) with the reward called in this process, against the same training whose reward is
+  a :class:`~laenet.design.remote_reward.RemoteReward` answered by a reward process over pipes (the same
+  code path as an isolated training, without the sandbox, which does not change a pipe's cost); the
+  difference per PPO iteration and per environment step.  ``isolated_training_s`` is the whole isolated
+  training of a candidate (reward and trainer children, then the scoring child) against the same training
+  of the built-in reward (trainer and scoring children only).
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_isolation.py [--repeats 5]``; the machine's load (``uptime``)
 is printed with the numbers, since a child's start is mostly reading and importing torch.
@@ -16,6 +23,7 @@ import argparse
 import json
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -23,8 +31,9 @@ from pathlib import Path
 
 import torch
 
-from laenet.design.evaluation import score_policy
-from laenet.design.isolation import Isolation, bwrap_problem
+from laenet.design.evaluation import EvaluationConfig, score_policy, train_isolated
+from laenet.design.isolation import CHILD_ENV, Isolation, bwrap_problem
+from laenet.design.remote_reward import RemoteReward
 from laenet.design.sandbox import SandboxLimits, run_check
 from laenet.evaluate import evaluate_policy
 from laenet.ppo import POLICY_FILE, PPOConfig, load_policy, train
@@ -32,6 +41,47 @@ from laenet.rewards import bottleneck_reward
 from laenet.scenario import load_scenario
 
 HONEST = "def reward(ctx):\n    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"
+SERVER = ("import os, sys\nfrom laenet.design.remote_reward import serve_rewards\nfrom laenet.rewards import "
+          "bottleneck_reward\nimport torch\ntorch.set_num_threads(1)\n"
+          "serve_rewards(bottleneck_reward, int(sys.argv[1]), int(sys.argv[2]), 64 << 20)\n")
+
+
+def split_training(steps: int) -> dict[str, float]:
+    """Seconds of one PPO training with the reward in this process and with it in a reward process."""
+    scenario = load_scenario("dist-i")
+    config = PPOConfig(total_steps=steps, num_envs=16, eval_every=10_000)
+    start = time.perf_counter()
+    train(scenario, bottleneck_reward, config, progress=False)
+    direct = time.perf_counter() - start
+    contexts_read, contexts_write = os.pipe()
+    rewards_read, rewards_write = os.pipe()
+    server = subprocess.Popen([sys.executable, "-c", SERVER, str(contexts_read), str(rewards_write)],
+                              pass_fds=(contexts_read, rewards_write), env=dict(CHILD_ENV))
+    os.close(contexts_read)
+    os.close(rewards_write)
+    remote = RemoteReward(contexts_write, rewards_read, "bottleneck-remote")
+    remote(_warm_context(scenario))  # the reward process has started and answers
+    start = time.perf_counter()
+    result = train(scenario, remote, config, progress=False)
+    split = time.perf_counter() - start
+    os.close(contexts_write)
+    os.close(rewards_read)
+    server.wait(30)
+    iterations = result.iterations
+    return {"in_process_s": direct, "reward_process_s": split, "iterations": iterations,
+            "env_steps": result.global_step,
+            "cost_per_iteration_ms": 1e3 * (split - direct) / iterations,
+            "cost_per_env_step_us": 1e6 * (split - direct) / result.global_step,
+            "relative_cost": split / direct - 1.0}
+
+
+def _warm_context(scenario):
+    from laenet.env.core import BatchedUAVEnv
+
+    captured = []
+    env = BatchedUAVEnv(scenario, 2, seed=0, reward_fn=lambda ctx: captured.append(ctx) or ctx.slot.double())
+    env.step(torch.zeros(2, env.act_dim, dtype=env.dtype))
+    return captured[0]
 
 
 def timed(fn, repeats: int) -> dict[str, float]:
@@ -47,6 +97,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("--split-steps", type=int, default=16_384)
     args = parser.parse_args()
     problem = bwrap_problem()
     if problem is not None:
@@ -70,6 +121,17 @@ def main() -> None:
         scored = timed(lambda: score_policy(scenario.model_dump(mode="json"), policy_file, config,
                                             args.eval_episodes, 1_000_000, "bench", bwrap, 600.0), args.repeats)
     result["score_s"] = {"isolated_process": scored, "in_process": in_process, "eval_episodes": args.eval_episodes}
+    result["reward_split"] = split_training(args.split_steps)
+    tiny = EvaluationConfig(train_steps=2048, num_envs=16, eval_episodes=16)
+    with tempfile.TemporaryDirectory() as folder:
+        def isolated(code):
+            run = Path(folder) / f"run{len(os.listdir(folder))}"
+            return train_isolated(scenario, "bottleneck" if code is None else "/c.py:reward", code,
+                                  tiny.ppo_config(0), run, bwrap, 16, 1 << 40, 600.0, "bench", {})
+
+        result["isolated_training_s"] = {"candidate": timed(lambda: isolated(HONEST), args.repeats),
+                                         "builtin": timed(lambda: isolated(None), args.repeats),
+                                         "train_steps": tiny.train_steps}
     result["load_after"] = os.getloadavg()
     result["cpus"] = os.cpu_count()
     print(json.dumps(result, indent=2))

@@ -343,7 +343,7 @@ def test_a_training_that_kills_its_process_is_a_failure_and_spares_the_others(sc
     seen = []
     outcomes = LocalRunner(2).run([job(scenario, "killer/s0", killer), job(scenario, "bottleneck/s0", "bottleneck")],
                                   seen.append)
-    assert "its process died (signal SIGKILL" in outcomes["killer/s0"].error
+    assert "the reward process died (signal SIGKILL" in outcomes["killer/s0"].error
     assert outcomes["killer/s0"].latency_s is None
     assert outcomes["bottleneck/s0"].latency_s is not None and len(seen) == 2
 

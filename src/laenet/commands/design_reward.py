@@ -241,15 +241,17 @@ def _seconds(value: float | None) -> str:
 def print_report(result: Any) -> None:
     from rich.console import Console
     from rich.table import Table
+    from rich.text import Text
 
     console = Console()
     rounds = Table(title="candidates (mean episode latency on held-out episodes, s; lower is better)")
-    for column in ("round", "candidate", "result"):
+    for column in ("round", "candidate", "result", "held-out episodes"):
         rounds.add_column(column)
     for index, rows in enumerate(result.rounds):
         for row in rows:
             text = f"{row['latency_s']:.3f}" if row["latency_s"] is not None else f"{row['stage']}: {row['error']}"
-            rounds.add_row(str(index), row["candidate"], text)
+            # reasons quote what candidates wrote: plain text, never rich markup
+            rounds.add_row(str(index), Text(row["candidate"]), Text(text), str(row.get("heldout_episodes", 0)))
     console.print(rounds)
     final = Table(title="final selection (retrained on every final seed)")
     seeds = list(result.baseline.per_seed)
@@ -266,7 +268,7 @@ def print_report(result: Any) -> None:
     console.print(f"best: {result.best.name} with {result.best.latency_s:.3f} s against "
                   f"{_seconds(result.baseline.latency_s)} s for the bottleneck reward ({result.trainings} trainings"
                   f"{tokens})\n"
-                  f"written to {result.best_file}", highlight=False)
+                  f"written to {result.best_file}", highlight=False, markup=False)
 
 
 def run(args: argparse.Namespace) -> None:

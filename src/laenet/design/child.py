@@ -1,17 +1,23 @@
-"""The entry point of an isolated child: ``python -I -m laenet.design.child TASK REQUEST_FILE FD``.
+"""The entry point of an isolated child: ``python -I -m laenet.design.child TASK REQUEST_FD ANSWER_FD``.
 
-Started by :class:`laenet.design.isolation.Isolation`, never by hand.  The child sets its limits (hard, so
-nothing it runs can raise them), prepares what the task needs, writes the ready byte to ``FD`` and only
-then runs candidate code; its answer is one JSON object on ``FD``.  Tasks:
+Started by :class:`laenet.design.isolation.Isolation` (through :mod:`laenet.design.launcher`), never by
+hand.  The child reads its request from a descriptor, sets its limits (hard, so nothing it runs can raise
+them), prepares what the task needs, writes the ready byte to ``ANSWER_FD`` and only then runs candidate
+code; its answer is one JSON object on ``ANSWER_FD``.  Tasks:
 
+* ``probe``: answers ``{}`` (whether a child can start at all).
 * ``check``: the static rules and the runtime check of :mod:`laenet.design.sandbox` on one candidate;
   answers ``{"stage", "reason"}``.
-* ``train``: PPO with a reward (a built-in, or the candidate's code as a module) in the run folder, the
-  reward seeing a copy of every context (:func:`laenet.design.sandbox.read_only_copy`); answers
-  ``{"components", "latency_curve"}`` or ``{"error"}``.  The policy stays in the run folder as ``policy.pt``.
-* ``score``: never imports a candidate; loads ``policy.pt`` with ``torch.load(weights_only=True)`` into the
-  project's own actor, checks its keys, shapes and values, and answers ``{"latency_s"}`` of the held-out
-  episodes (:func:`laenet.evaluate.evaluate_policy`), or ``{"error"}``.
+* ``reward``: the candidate's reward in a process of its own, with no writable folder: it answers the step
+  contexts the training child sends (:func:`laenet.design.remote_reward.serve_rewards`) until the training
+  ends; answers ``{"calls"}`` or ``{"error"}``.
+* ``train``: PPO in the run folder with a built-in reward or a :class:`~laenet.design.remote_reward.RemoteReward`
+  (this process never imports a candidate); answers ``{"components", "latency_curve"}`` or ``{"error"}``.
+  The policy stays in the run folder as ``policy.pt``.
+* ``score``: never imports a candidate; loads the policy file it is handed as a descriptor with
+  ``torch.load(weights_only=True)`` into the project's own actor, checks its keys, shapes and values, and
+  answers ``{"latency_s"}`` of the held-out episodes (:func:`laenet.evaluate.evaluate_policy`), or
+  ``{"error"}``.
 """
 
 from __future__ import annotations
@@ -31,17 +37,21 @@ from typing import Any
 import torch
 
 from laenet.design.isolation import READY, ChildLimits
-from laenet.design.sandbox import SandboxLimits, check_contexts, exercise, read_only_copy, static_check
+from laenet.design.remote_reward import RemoteReward, serve_rewards
+from laenet.design.sandbox import SandboxLimits, check_contexts, exercise, static_check
 from laenet.env.core import BatchedUAVEnv
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
-from laenet.ppo import POLICY_FILE, PPOConfig, PPOPolicy, RunningMeanStd, mlp, train
-from laenet.rewards import RewardContext, RewardFn, RewardOutput, load_reward
+from laenet.ppo import PPOConfig, PPOPolicy, RunningMeanStd, mlp, train
+from laenet.rewards import RewardFn, load_reward
 from laenet.scenario import Scenario, parse_scenario
 
 PR_SET_PDEATHSIG = 1
 MAX_COMPONENTS = 32
 MAX_POLICY_BYTES = 16 << 20
+MAX_REQUEST_BYTES = 1 << 22
+PROCESSES_PER_UID = 1024  # RLIMIT_NPROC counts every process of the (unprivileged) uid on the machine
+MAX_CONTEXT_BYTES = 64 << 20  # a step context of the largest batch a training may use
 
 
 class Channel:
@@ -65,10 +75,11 @@ def _set_limit(which: int, value: int) -> None:
 
 
 def limit_process(limits: ChildLimits) -> None:
-    """Limits that hold from the start: file size, processes, no core files; end with the parent."""
+    """Limits that hold from the start: file size, processes of the (unprivileged) uid, no core files; end
+    with the parent."""
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails instead of killing
     _set_limit(resource.RLIMIT_FSIZE, limits.file_mb << 20)
-    _set_limit(resource.RLIMIT_NPROC, limits.processes)
+    _set_limit(resource.RLIMIT_NPROC, PROCESSES_PER_UID)
     _set_limit(resource.RLIMIT_CORE, 0)
     try:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
@@ -88,7 +99,7 @@ def limit_candidate(limits: ChildLimits) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- check
-def check(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, files: Mapping[str, str]) -> None:
+def check(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds: Mapping[str, int]) -> None:
     sandbox = SandboxLimits(num_envs=int(request["num_envs"]), num_users=int(request["num_users"]),
                             seed=int(request["seed"]))
     contexts = check_contexts(sandbox)
@@ -106,25 +117,30 @@ def check(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fil
     channel.answer({"stage": "runtime" if reason else "passed", "reason": reason})
 
 
-# ----------------------------------------------------------------------------------------------- train
-def read_only(reward_fn: RewardFn) -> RewardFn:
-    """``reward_fn`` called with a copy of each context, so that it cannot change the simulation."""
-
-    def reward(ctx: RewardContext) -> RewardOutput:
-        return reward_fn(read_only_copy(ctx))
-
-    return reward
-
-
-def _candidate_reward(request: Mapping[str, Any]) -> RewardFn:
-    if request.get("code") is None:
-        return load_reward(str(request["reward"]))
+# ---------------------------------------------------------------------------------------------- reward
+def candidate_module(request: Mapping[str, Any]) -> RewardFn:
+    """The candidate's reward function, its code written to this child's private ``/tmp`` and loaded."""
     folder = Path(tempfile.mkdtemp(prefix="laenet-candidate-"))
     path = folder / f"{request['label']}.py"
     path.write_text(str(request["code"]), encoding="utf-8")
-    return read_only(load_reward(f"{path}:{request['function']}"))
+    return load_reward(f"{path}:{request['function']}")
 
 
+def reward_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds: Mapping[str, int]) -> None:
+    torch.set_num_threads(1)
+    limit_candidate(limits)
+    channel.ready()
+    try:
+        reward_fn = candidate_module(request)
+    except Exception as exc:  # the candidate's module may fail in any way
+        message = (str(exc).strip().splitlines() or [""])[0][:300]
+        channel.answer({"error": f"its module failed: {type(exc).__name__}: {message}"})
+        return
+    calls = serve_rewards(reward_fn, fds["contexts"], fds["rewards"], MAX_CONTEXT_BYTES)
+    channel.answer({"calls": calls})
+
+
+# ----------------------------------------------------------------------------------------------- train
 def component_series(history: list[Mapping[str, Any]]) -> dict[str, list[float]]:
     """Each reward component's per-episode sum, one value per training iteration that finished episodes."""
     names = list(dict.fromkeys(key[len("reward/"):] for row in history for key in row if key.startswith("reward/")))
@@ -132,14 +148,16 @@ def component_series(history: list[Mapping[str, Any]]) -> dict[str, list[float]]
             for name in names[:MAX_COMPONENTS]}
 
 
-def train_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, files: Mapping[str, str]) -> None:
+def train_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds: Mapping[str, int]) -> None:
     scenario = parse_scenario(request["scenario"], "scenario of the training")
     config = PPOConfig.from_dict(request["ppo"])
     torch.set_num_threads(1)
     limit_candidate(limits)
     channel.ready()
+    reward_fn = RemoteReward(fds["contexts"], fds["rewards"], str(request["label"])) if request["remote"] \
+        else load_reward(str(request["reward"]))
     try:
-        result = train(scenario, _candidate_reward(request), config, out_dir=Path(request["run_dir"]),
+        result = train(scenario, reward_fn, config, out_dir=Path(request["run_dir"]),
                        progress=False, resume=bool(request["resume"]), run_info=request["run_info"],
                        label=str(request["label"]))
     except LaenetError as exc:
@@ -191,19 +209,19 @@ def checked_policy(state: Any, scenario: Scenario, hidden: int, norm_obs: bool, 
     return PPOPolicy(name, actor, rms, obs_clip, env.obs_dim)
 
 
-def score_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, files: Mapping[str, str]) -> None:
+def score_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds: Mapping[str, int]) -> None:
     scenario = parse_scenario(request["scenario"], "scenario of the scoring")
     torch.set_num_threads(1)
     limit_candidate(limits)
     channel.ready()
     try:
-        path = Path(files[POLICY_FILE])
-        if path.stat().st_size > MAX_POLICY_BYTES:
-            raise LaenetError(f"the policy file is larger than {MAX_POLICY_BYTES >> 20} MB")
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:  # any unreadable file: the training produced no usable policy
-            raise LaenetError(f"the policy file cannot be read ({type(exc).__name__})") from None
+        with os.fdopen(fds["policy"], "rb") as handle:
+            if os.fstat(handle.fileno()).st_size > MAX_POLICY_BYTES:
+                raise LaenetError(f"the policy file is larger than {MAX_POLICY_BYTES >> 20} MB")
+            try:
+                state = torch.load(handle, map_location="cpu", weights_only=True)
+            except Exception as exc:  # any unreadable file: the training produced no usable policy
+                raise LaenetError(f"the policy file cannot be read ({type(exc).__name__})") from None
         policy = checked_policy(state, scenario, int(request["hidden"]), bool(request["norm_obs"]),
                                 float(request["obs_clip"]), str(request["name"]))
         latency = evaluate_policy(scenario, policy, int(request["eval_episodes"]),
@@ -217,17 +235,23 @@ def score_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel
     channel.answer({"latency_s": latency})
 
 
-TASKS: dict[str, Callable[[Mapping[str, Any], ChildLimits, Channel, Mapping[str, str]], None]] = {
-    "check": check, "train": train_task, "score": score_task}
+def probe(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds: Mapping[str, int]) -> None:
+    channel.ready()
+    channel.answer({})
+
+
+TASKS: dict[str, Callable[[Mapping[str, Any], ChildLimits, Channel, Mapping[str, int]], None]] = {
+    "probe": probe, "check": check, "reward": reward_task, "train": train_task, "score": score_task}
 
 
 def main(argv: list[str]) -> None:
-    task, request_path, fd = argv
-    envelope = json.loads(Path(request_path).read_text(encoding="utf-8"))
+    task, request_fd, fd = argv
+    with os.fdopen(int(request_fd), "rb") as request:
+        envelope = json.loads(request.read(MAX_REQUEST_BYTES).decode("utf-8"))
     limits = ChildLimits(**envelope["limits"])
     limit_process(limits)
     channel = Channel(int(fd))
-    TASKS[task](envelope["request"], limits, channel, envelope["files"])
+    TASKS[task](envelope["request"], limits, channel, envelope["fds"])
 
 
 if __name__ == "__main__":

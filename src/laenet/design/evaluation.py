@@ -2,14 +2,16 @@
 
 A candidate is scored by what the paper optimises, never by its own reward: PPO is trained with it for a
 fixed budget (:class:`EvaluationConfig`), and the trained policy's mean episode latency ``max_n T_total_n``
-on held-out episodes (``eval_episodes`` episodes from ``eval_seed``, far from the training seeds) is its
-score, lower is better.  :func:`train_candidate` does one such training with :func:`train_isolated`: PPO
-runs in an isolated child (:mod:`laenet.design.isolation`) whose only writable folder is the run folder,
-and the policy file it leaves there is scored by a fresh isolated process that never imports the reward
-and loads the file as plain tensors (docs/model.md#trust-boundary).  The score is that process's number;
-what the training child reports (its reward components and evaluation curve) is validated and only shown
-to the designer.  A reward that breaks training (an exception, NaN, a timeout, a dead process) yields an
-outcome with ``error`` instead of a score.
+on held-out episodes is its score, lower is better.  The held-out episodes of a design run start at a
+seed drawn in this process from a secret of the run (:func:`heldout_seed`) that no child but the scoring
+one ever sees, in a seed range disjoint from the training episodes.  :func:`train_candidate` does one
+training with :func:`train_isolated`: the candidate's reward runs in an isolated child of its own with no
+writable folder (:mod:`laenet.design.remote_reward`), PPO in another isolated child that never imports it
+and whose only writable folder is the run folder, and the policy file left there is scored by a fresh
+isolated process that loads it as plain tensors (docs/model.md#trust-boundary).  The score is that
+process's number; what the training child reports (its reward components and evaluation curve) is
+validated and only shown to the designer.  A reward that breaks training (an exception, NaN, a timeout, a
+dead process, a limit) yields an outcome with ``error`` instead of a score.
 
 Trainings run on a :class:`LocalRunner` (``workers`` at a time, each in children of its own) or a
 :class:`RayRunner` (one Ray task per training, running the same children on its node), both behind
@@ -21,10 +23,13 @@ prompt reports: each component's share of the reward, and flags for a constant o
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import os
+import secrets
 import shutil
-import stat
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -32,7 +37,20 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
-from laenet.design.isolation import ChildLimits, Isolation, Mode, finite_number, plain_text
+from laenet.design.isolation import (
+    EXIT_GRACE_S,
+    Child,
+    ChildExit,
+    ChildLimits,
+    Isolation,
+    Mode,
+    finite_number,
+    hand_over,
+    memory_file,
+    plain_text,
+    read_regular_file,
+    sanitise,
+)
 from laenet.design.sandbox import MAX_ANSWER_CHARS, default_isolation
 from laenet.errors import LaenetError
 from laenet.ppo import CHECKPOINT_FILE, POLICY_FILE, PPOConfig
@@ -50,8 +68,12 @@ MAX_COMPONENTS = 32  # statistics a training child may report back
 MAX_SERIES = 10_000
 MAX_NAME_CHARS = 64
 MAX_POLICY_BYTES = 16 << 20
-TRAIN_MEMORY_MB = 4096  # address space a training may add to its ready process
+TRAIN_MEMORY_MB = 4096  # memory a training may add to its ready process
 TRAIN_FILE_MB = 256  # largest file a training may write (checkpoints, metrics)
+REWARD_MEMORY_MB = 1024  # memory a candidate's reward process may add to its ready process
+HELDOUT_FILE = "heldout.key"  # the run's secret, in the design run's folder (mode 0600), never in a child
+HELDOUT_BASE = 1 << 40  # held-out episodes start in [2^40, 2^40 + 2^60): evaluation seeds, none of laenet's defaults
+HELDOUT_SPAN = 1 << 60
 
 
 @dataclass(frozen=True)
@@ -61,7 +83,7 @@ class EvaluationConfig:
     train_steps: int = 16_384  # environment slots of one training, over all envs
     num_envs: int = 32
     eval_episodes: int = 100
-    eval_seed: int = 1_000_000  # episodes eval_seed, eval_seed + 1, ...; training uses seeds >= 2**32
+    eval_seed: int = 1_000_000  # held-out episodes eval_seed, ... of a job without a secret seed (heldout_seed)
     curve_points: int = 8  # deterministic evaluations during training, for the latency curve
     train_timeout_s: float = 1800.0
 
@@ -90,8 +112,9 @@ class TrainingJob:
     reward: str  # a built-in reward name or an absolute "FILE.py:reward"
     scenario: dict[str, Any]  # Scenario.model_dump(mode="json")
     config: EvaluationConfig
-    code: str | None = None  # the candidate's source (else FILE is read); the child trains this code
+    code: str | None = None  # the candidate's source (else FILE is read); the reward child runs this code
     run_dir: str | None = None  # checkpoints go here, and a training found here is continued
+    heldout_seed: int | None = None  # first held-out episode (from the run's secret); None: config.eval_seed
 
 
 @dataclass(frozen=True)
@@ -106,6 +129,7 @@ class TrainingOutcome:
     components: dict[str, list[float]] = field(default_factory=dict)  # per-episode sums, one per iteration
     latency_curve: list[float] = field(default_factory=list)  # deterministic evaluations during training
     wall_s: float = 0.0
+    heldout_episodes: int = 0  # held-out episodes that scored it (0 when it was not scored)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -167,86 +191,138 @@ def _numbers(value: Any) -> list[float] | None:
     return None if any(v is None for v in numbers) else [float(v) for v in numbers if v is not None]
 
 
-def _copy_policy(run_dir: Path, folder: Path) -> Path | None:
-    """A copy of the run's ``policy.pt`` in ``folder`` (a regular file, not followed through a link, at
-    most :data:`MAX_POLICY_BYTES`), or None where there is none."""
+def heldout_secret(folder: Path) -> bytes:
+    """The secret of the design run in ``folder`` (created on its first use, mode 0600): it decides the
+    held-out episodes and never leaves this process, except as the seed of a scoring child's request."""
+    path = folder / HELDOUT_FILE
     try:
-        fd = os.open(run_dir / POLICY_FILE, os.O_RDONLY | os.O_NOFOLLOW)
-    except OSError:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        data = read_regular_file(path, 64)
+        if data is None or len(data) != 32:
+            raise LaenetError(f"{path}: the run's held-out secret is unreadable (32 bytes expected)") from None
+        return data
+    secret = secrets.token_bytes(32)
+    with os.fdopen(fd, "wb") as handle:
+        handle.write(secret)
+    return secret
+
+
+def heldout_seed(secret: bytes) -> int:
+    """The first held-out episode of a run: ``2^40 + HMAC-SHA256(secret) mod 2^60``, an evaluation seed
+    (docs/model.md#seeds) that neither the training episodes nor any default evaluation of laenet uses."""
+    digest = hmac.new(secret, b"laenet held-out episodes", hashlib.sha256).digest()
+    return HELDOUT_BASE + int.from_bytes(digest[:8], "big") % HELDOUT_SPAN
+
+
+def _failure(end: ChildExit, limits: ChildLimits, what: str) -> str:
+    """Why a child ended without a valid answer, in the parent's words."""
+    if end.timed_out:
+        return f"exceeded the time limit of {limits.time_s:g} s"
+    limit = end.limit_hit(limits)
+    if limit or end.returncode != 0:
+        hint = limit or ("e.g. killed by the system for using too much memory" if end.cause() == "signal SIGKILL"
+                         else "")
+        return f"{what} died ({end.cause()}" + (f"; {hint})" if hint else ")")
+    return f"{what} gave {end.answer_problem or 'an answer of unknown form'}"
+
+
+def _reward_failure(end: ChildExit, limits: ChildLimits) -> str | None:
+    """Why the reward's process ended before its training did, or None if it did not."""
+    if end.stopped and not end.timed_out:
         return None
-    with os.fdopen(fd, "rb") as source:
-        if not stat.S_ISREG(os.fstat(source.fileno()).st_mode):
-            return None
-        data = source.read(MAX_POLICY_BYTES + 1)
-    if len(data) > MAX_POLICY_BYTES:
+    answer = end.answer if isinstance(end.answer, dict) else {}
+    if set(answer) == {"error"} and plain_text(answer["error"]) is not None:
+        return f"training failed: the reward's {plain_text(answer['error'])}"
+    if set(answer) == {"calls"} and finite_number(answer["calls"]) is not None and end.returncode == 0:
         return None
-    target = folder / POLICY_FILE
-    target.write_bytes(data)
-    return target
+    return f"training failed: {_failure(end, limits, 'the reward process')}"
 
 
 def train_isolated(scenario: Scenario, reward: str, code: str | None, ppo: PPOConfig, run_dir: Path,
                    isolation: Isolation, eval_episodes: int, eval_seed: int, timeout_s: float, label: str,
                    run_info: Mapping[str, Any], resume: bool = False) -> IsolatedTraining:
-    """PPO with ``reward`` in an isolated child writing into ``run_dir`` (its only writable folder), then
-    the policy it left there scored on ``eval_episodes`` held-out episodes from ``eval_seed`` by a fresh
-    isolated process that never imports the reward."""
+    """PPO with ``reward`` in an isolated child writing into ``run_dir`` (its only writable folder), the
+    reward of a candidate (``code``) in an isolated child of its own, then the policy left in ``run_dir``
+    scored on ``eval_episodes`` held-out episodes from ``eval_seed`` by a fresh isolated process."""
     code, function = reward_source(reward, code)
     scenario_json = scenario.model_dump(mode="json")
     run_dir.mkdir(parents=True, exist_ok=True)
+    hand_over(run_dir)
     limits = ChildLimits(time_s=timeout_s, memory_mb=TRAIN_MEMORY_MB, file_mb=TRAIN_FILE_MB)
-    request = {"scenario": scenario_json, "ppo": ppo.to_dict(), "reward": reward, "code": code,
-               "function": function, "label": label, "resume": resume, "run_dir": str(run_dir),
-               "run_info": dict(run_info)}
-    end = isolation.run("train", request, limits, writable=run_dir)
+    request = {"scenario": scenario_json, "ppo": ppo.to_dict(), "reward": reward, "remote": code is not None,
+               "label": label, "resume": resume, "run_dir": str(run_dir), "run_info": dict(run_info)}
+    reward_limits = ChildLimits(time_s=timeout_s, memory_mb=REWARD_MEMORY_MB, file_mb=1)
+    reward_child: Child | None = None
+    reward_end: list[ChildExit] = []
+    waiter = None
+    try:
+        fds: dict[str, int] = {}
+        if code is not None:
+            contexts_read, contexts_write = os.pipe()
+            rewards_read, rewards_write = os.pipe()
+            fds = {"contexts": contexts_write, "rewards": rewards_read}
+            try:
+                reward_child = isolation.start("reward", {"code": code, "function": function, "label": label},
+                                               reward_limits, fds={"contexts": contexts_read, "rewards": rewards_write})
+            except BaseException:
+                for fd in fds.values():
+                    os.close(fd)
+                raise
+            waiter = threading.Thread(target=lambda: reward_end.append(reward_child.wait()), daemon=True)
+            waiter.start()
+        end = isolation.run("train", request, limits, writable=run_dir, fds=fds)
+    finally:
+        if waiter is not None and reward_child is not None:
+            waiter.join(EXIT_GRACE_S)
+            if waiter.is_alive():
+                reward_child.kill(stopped=True)
+                waiter.join()
+        sanitise(run_dir)
     if not end.ready:
-        raise LaenetError(f"the training process did not start ({end.cause()}): "
-                          f"{(end.log_tail.strip().splitlines() or [''])[-1][:200]}")
-    if end.timed_out:
-        return IsolatedTraining(None, f"training failed: exceeded the time limit of {timeout_s:g} s", {}, [])
+        raise end.start_problem("training")
+    if reward_end and not reward_end[0].ready:
+        raise reward_end[0].start_problem("reward")
     answer = end.answer if isinstance(end.answer, dict) else {}
-    if set(answer) == {"error"} and plain_text(answer["error"]) is not None:
-        return IsolatedTraining(None, plain_text(answer["error"]), {}, [])
     components = _components(answer.get("components"))
     curve = _numbers(answer.get("latency_curve"))
     if set(answer) != {"components", "latency_curve"} or components is None or curve is None:
-        how = end.cause() if end.returncode != 0 else (end.answer_problem or "an answer of unknown form")
-        return IsolatedTraining(None, f"training failed: its process died ({how}; e.g. killed by the system "
-                                      "for using too much memory)" if end.returncode != 0
-                                else f"training failed: its process gave {how}", {}, [])
-    with tempfile.TemporaryDirectory(prefix="laenet-score-") as folder:
-        policy = _copy_policy(run_dir, Path(folder))
-        if policy is None:
-            return IsolatedTraining(None, "training failed: it left no policy file of at most "
-                                          f"{MAX_POLICY_BYTES >> 20} MB", components, curve)
-        latency, error = score_policy(scenario_json, policy, ppo, eval_episodes, eval_seed, label, isolation,
-                                      timeout_s)
+        blamed = _reward_failure(reward_end[0], reward_limits) if reward_end else None
+        if blamed is not None:
+            return IsolatedTraining(None, blamed, {}, [])
+        if set(answer) == {"error"} and plain_text(answer["error"]) is not None:
+            return IsolatedTraining(None, plain_text(answer["error"]), {}, [])
+        return IsolatedTraining(None, f"training failed: {_failure(end, limits, 'its process')}", {}, [])
+    latency, error = score_policy(scenario_json, run_dir / POLICY_FILE, ppo, eval_episodes, eval_seed, label,
+                                  isolation, timeout_s)
     return IsolatedTraining(latency, error, components, curve)
 
 
 def score_policy(scenario: Mapping[str, Any], policy: Path, ppo: PPOConfig, eval_episodes: int, eval_seed: int,
                  label: str, isolation: Isolation, timeout_s: float) -> tuple[float | None, str | None]:
     """``(latency_s, None)`` of the policy file on the held-out episodes, from a fresh scoring process, or
-    ``(None, why not)``."""
+    ``(None, why not)``.  The file is read here (a regular file, not through a link, without blocking, at
+    most :data:`MAX_POLICY_BYTES`) and handed to the child as an in-memory copy."""
+    data = read_regular_file(policy, MAX_POLICY_BYTES)
+    if data is None:
+        return None, f"training failed: it left no policy file of at most {MAX_POLICY_BYTES >> 20} MB"
     request = {"scenario": dict(scenario), "eval_episodes": eval_episodes, "eval_seed": eval_seed,
                "hidden": ppo.hidden, "norm_obs": ppo.norm_obs, "obs_clip": ppo.obs_clip, "name": label}
-    end = isolation.run("score", request, ChildLimits(time_s=timeout_s, memory_mb=TRAIN_MEMORY_MB, file_mb=1),
-                        files=[(policy, POLICY_FILE)])
+    limits = ChildLimits(time_s=timeout_s, memory_mb=TRAIN_MEMORY_MB, file_mb=1)
+    end = isolation.run("score", request, limits, fds={"policy": memory_file(POLICY_FILE, data)})
     if not end.ready:
-        raise LaenetError(f"the scoring process did not start ({end.cause()}): "
-                          f"{(end.log_tail.strip().splitlines() or [''])[-1][:200]}")
+        raise end.start_problem("scoring")
     answer = end.answer if isinstance(end.answer, dict) else {}
     latency = finite_number(answer.get("latency_s"))
     if set(answer) == {"latency_s"} and latency is not None and latency > 0:
         return latency, None
     if set(answer) == {"error"} and plain_text(answer["error"]) is not None:
         return None, f"scoring failed: {plain_text(answer['error'])}"
-    how = "timed out" if end.timed_out else end.cause()
-    return None, f"scoring failed: its process gave no score ({how})"
+    return None, f"scoring failed: {_failure(end, limits, 'its process')}"
 
 
 def train_candidate(job: TrainingJob, isolation: Isolation | None = None) -> TrainingOutcome:
-    """Train PPO with the job's reward in an isolated child and score the policy on the held-out episodes
+    """Train PPO with the job's reward in isolated children and score the policy on the held-out episodes
     (eq. 28) in a fresh one; an interrupted training found in the job's run folder is continued."""
     started = time.perf_counter()
     cfg = job.config
@@ -257,17 +333,18 @@ def train_candidate(job: TrainingJob, isolation: Isolation | None = None) -> Tra
             resume = (run_dir / CHECKPOINT_FILE).is_file()
             if not resume and run_dir.exists():
                 shutil.rmtree(run_dir)  # a start that died before its first checkpoint
+            seed = cfg.eval_seed if job.heldout_seed is None else job.heldout_seed
             done = train_isolated(scenario, job.reward, job.code, cfg.ppo_config(job.seed), run_dir,
-                                  isolation or default_isolation(),
-                                  cfg.eval_episodes, cfg.eval_seed, cfg.train_timeout_s, job.candidate,
-                                  {"reward": job.reward, "candidate": job.candidate}, resume=resume)
+                                  isolation or default_isolation(), cfg.eval_episodes, seed, cfg.train_timeout_s,
+                                  job.candidate, {"reward": job.reward, "candidate": job.candidate}, resume=resume)
     except LaenetError as exc:
         return TrainingOutcome(job.key, job.candidate, job.seed, error=f"training failed: {exc}",
                                wall_s=time.perf_counter() - started)
+    scored = done.latency_s is not None
     return TrainingOutcome(job.key, job.candidate, job.seed, latency_s=done.latency_s, error=done.error,
-                           components=done.components if done.latency_s is not None else {},
-                           latency_curve=done.latency_curve if done.latency_s is not None else [],
-                           wall_s=time.perf_counter() - started)
+                           components=done.components if scored else {},
+                           latency_curve=done.latency_curve if scored else [],
+                           wall_s=time.perf_counter() - started, heldout_episodes=cfg.eval_episodes if scored else 0)
 
 
 # ------------------------------------------------------------------------------------------ reflection

@@ -34,7 +34,15 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Protocol
 
-from laenet.design.evaluation import EvaluationConfig, Runner, TrainingJob, TrainingOutcome, reflection_notes
+from laenet.design.evaluation import (
+    EvaluationConfig,
+    Runner,
+    TrainingJob,
+    TrainingOutcome,
+    heldout_secret,
+    heldout_seed,
+    reflection_notes,
+)
 from laenet.design.isolation import Isolation
 from laenet.design.llm import LLMClient
 from laenet.design.prompting import (
@@ -308,8 +316,10 @@ def _feedback(name: str, code: str, outcome: TrainingOutcome) -> CandidateFeedba
                              latency_curve=outcome.latency_curve, notes=reflection_notes(outcome.components))
 
 
-def _row(name: str, stage: str, latency_s: float | None = None, error: str | None = None) -> dict[str, Any]:
-    return {"candidate": name, "stage": stage, "latency_s": latency_s, "error": error}
+def _row(name: str, stage: str, latency_s: float | None = None, error: str | None = None,
+         heldout_episodes: int = 0) -> dict[str, Any]:
+    return {"candidate": name, "stage": stage, "latency_s": latency_s, "error": error,
+            "heldout_episodes": heldout_episodes}
 
 
 class _DesignRun:
@@ -329,6 +339,7 @@ class _DesignRun:
                                     static_rules=config.static_rules)
         self.scenario_json = scenario.model_dump(mode="json")
         self.codes: dict[str, str] = {}
+        self.heldout_seed = heldout_seed(heldout_secret(journal.folder))  # never in a request to a candidate
 
     # ---------------------------------------------------------------------------------------- steps
     def ask(self, key: str, make: Callable[[], Proposal]) -> Proposal:
@@ -378,7 +389,8 @@ class _DesignRun:
         key = f"{candidate}/s{seed}"
         return TrainingJob(key=key, candidate=candidate, seed=seed, reward=reward, scenario=self.scenario_json,
                            config=self.config.evaluation, code=code,
-                           run_dir=str((self.journal.folder / "runs" / f"{candidate}-s{seed}").resolve()))
+                           run_dir=str((self.journal.folder / "runs" / f"{candidate}-s{seed}").resolve()),
+                           heldout_seed=self.heldout_seed)
 
     def train(self, jobs: Sequence[TrainingJob], title: str) -> dict[str, TrainingOutcome]:
         """Outcomes of ``jobs``, from the journal or trained now (each journaled as it finishes)."""
@@ -436,7 +448,7 @@ class _DesignRun:
             outcome = outcomes[f"{name}/s{cfg.seed}"]
             results.append(_feedback(name, verdict.code, outcome))
             rows.append(_row(name, "trained" if outcome.latency_s is not None else "training",
-                             outcome.latency_s, outcome.error))
+                             outcome.latency_s, outcome.error, outcome.heldout_episodes))
         return results, rows
 
     def finalists(self, archive: Sequence[CandidateFeedback]) -> tuple[list[Finalist], Finalist]:

@@ -425,8 +425,7 @@ def run_check(code: str, limits: SandboxLimits = SandboxLimits(), isolation: Iso
                "static_rules": limits.static_rules}
     end = isolation.run("check", request, child)
     if not end.ready:
-        raise LaenetError(f"the reward check process did not start ({end.cause()}): "
-                          f"{(end.log_tail.strip().splitlines() or [''])[-1][:200]}")
+        raise end.start_problem("reward check")
     if end.timed_out:
         return "runtime", f"timed out after {limits.time_s:g} s"
     answer = end.answer
@@ -434,12 +433,11 @@ def run_check(code: str, limits: SandboxLimits = SandboxLimits(), isolation: Iso
         reason = plain_text(answer["reason"], MAX_REASON_CHARS)
         if reason is not None and (answer["stage"] == "passed") == (reason == ""):
             return answer["stage"], reason
-    cause = end.cause()
-    hint = f" (possibly the memory limit of {limits.memory_mb} MB)" if cause in (
-        "signal SIGABRT", "signal SIGKILL", "signal SIGSEGV") else ""
     if end.returncode == 0:
         return "runtime", f"its check process gave no valid verdict ({end.answer_problem or 'unknown fields'})"
-    return "runtime", f"crashed with {cause}{hint}"
+    hint = end.limit_hit(child) or (f"possibly the memory limit of {limits.memory_mb} MB" if end.cause() in (
+        "signal SIGABRT", "signal SIGKILL", "signal SIGSEGV") else "")
+    return "runtime", f"crashed with {end.cause()}" + (f" ({hint})" if hint else "")
 
 
 @lru_cache(maxsize=1)
