@@ -9,9 +9,10 @@
   16 envs, one thread) with the reward called in this process, against the same training whose reward is
   a :class:`~laenet.design.remote_reward.RemoteReward` answered by a reward process over pipes (the same
   code path as an isolated training, without the sandbox, which does not change a pipe's cost); the
-  difference per PPO iteration and per environment step.  ``isolated_training_s`` is the whole isolated
-  training of a candidate (reward and trainer children, then the scoring child) against the same training
-  of the built-in reward (trainer and scoring children only).
+  difference per PPO iteration and per environment step; ``call_us``: one reward call on a 16-env
+  context, in this process and through the reward process (median of 5 x 2000 calls).
+  ``isolated_training_s`` is the whole isolated training of a candidate (reward and trainer children,
+  then the scoring child) against the same training of the built-in reward (trainer and scoring children only).
 
 Run: ``OMP_NUM_THREADS=1 python benchmarks/bench_isolation.py [--repeats 5]``; the machine's load (``uptime``)
 is printed with the numbers, since a child's start is mostly reading and importing torch.
@@ -35,11 +36,13 @@ from laenet.design.evaluation import EvaluationConfig, score_policy, train_isola
 from laenet.design.isolation import CHILD_ENV, Isolation, bwrap_problem
 from laenet.design.remote_reward import RemoteReward
 from laenet.design.sandbox import SandboxLimits, run_check
+from laenet.env.core import BatchedUAVEnv
 from laenet.evaluate import evaluate_policy
 from laenet.ppo import POLICY_FILE, PPOConfig, load_policy, train
 from laenet.rewards import bottleneck_reward
 from laenet.scenario import load_scenario
 
+CALLS = 2000  # reward calls per timing of one call
 HONEST = "def reward(ctx):\n    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"
 SERVER = ("import os, sys\nfrom laenet.design.remote_reward import serve_rewards\nfrom laenet.rewards import "
           "bottleneck_reward\nimport torch\ntorch.set_num_threads(1)\n"
@@ -60,27 +63,31 @@ def split_training(steps: int) -> dict[str, float]:
     os.close(contexts_read)
     os.close(rewards_write)
     remote = RemoteReward(contexts_write, rewards_read, "bottleneck-remote")
-    remote(_warm_context(scenario))  # the reward process has started and answers
+    remote(_warm_context(scenario, 2))  # the reward process has started and answers
     start = time.perf_counter()
     result = train(scenario, remote, config, progress=False)
     split = time.perf_counter() - start
+    ctx = _warm_context(scenario, config.num_envs)
+    calls = {"in_process": lambda: bottleneck_reward(ctx), "reward_process": lambda: remote(ctx)}
+    per_call = {name: timed(lambda fn=fn: [fn() for _ in range(CALLS)], 5)["median_s"] / CALLS * 1e6
+                for name, fn in calls.items()}
     os.close(contexts_write)
     os.close(rewards_read)
     server.wait(30)
     iterations = result.iterations
     return {"in_process_s": direct, "reward_process_s": split, "iterations": iterations,
+            "call_us": per_call, "calls_per_iteration": result.global_step // config.num_envs // iterations,
             "env_steps": result.global_step,
             "cost_per_iteration_ms": 1e3 * (split - direct) / iterations,
             "cost_per_env_step_us": 1e6 * (split - direct) / result.global_step,
             "relative_cost": split / direct - 1.0}
 
 
-def _warm_context(scenario):
-    from laenet.env.core import BatchedUAVEnv
-
+def _warm_context(scenario, num_envs: int):
+    """A step context of ``num_envs`` envs, as a training's reward receives it."""
     captured = []
-    env = BatchedUAVEnv(scenario, 2, seed=0, reward_fn=lambda ctx: captured.append(ctx) or ctx.slot.double())
-    env.step(torch.zeros(2, env.act_dim, dtype=env.dtype))
+    env = BatchedUAVEnv(scenario, num_envs, seed=0, reward_fn=lambda ctx: captured.append(ctx) or ctx.slot.double())
+    env.step(torch.zeros(num_envs, env.act_dim, dtype=env.dtype))
     return captured[0]
 
 
@@ -98,11 +105,16 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument("--split-steps", type=int, default=16_384)
+    parser.add_argument("--only-split", action="store_true", help="only the reward_split measurement")
     args = parser.parse_args()
     problem = bwrap_problem()
     if problem is not None:
         sys.exit(f"bench_isolation: {problem}")
     torch.set_num_threads(1)
+    if args.only_split:
+        print(json.dumps({"load_before": os.getloadavg(), "reward_split": split_training(args.split_steps),
+                          "load_after": os.getloadavg(), "cpus": os.cpu_count()}, indent=2))
+        return
     bwrap, plain = Isolation("bwrap"), Isolation("none")
     limits = SandboxLimits(time_s=30.0)
     trivial = "def reward(ctx):\n    return ctx.rate.sum(dim=-1)\n"
