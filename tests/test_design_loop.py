@@ -18,6 +18,7 @@ from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
 
 from laenet.cli import main
 from laenet.design.evaluation import (
+    HELDOUT_SECRET_ENV,
     EvaluationConfig,
     LocalRunner,
     TrainingJob,
@@ -100,6 +101,14 @@ def decisions(summary: dict) -> dict:
 def journal_events(out_dir: Path, kind: str) -> dict[str, dict]:
     events = [json.loads(line) for line in (out_dir / JOURNAL_FILE).read_text().splitlines()]
     return {e["key"]: e for e in events if e["event"] == kind}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def repeatable_heldout_episodes():
+    """Every run of this module scores on the same held-out episodes, so that two runs can be compared."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv(HELDOUT_SECRET_ENV, "test_design_loop")
+        yield
 
 
 @pytest.fixture(scope="module")

@@ -72,6 +72,7 @@ TRAIN_MEMORY_MB = 4096  # memory a training may add to its ready process
 TRAIN_FILE_MB = 256  # largest file a training may write (checkpoints, metrics)
 REWARD_MEMORY_MB = 1024  # memory a candidate's reward process may add to its ready process
 HELDOUT_FILE = "heldout.key"  # the run's secret, in the design run's folder (mode 0600), never in a child
+HELDOUT_SECRET_ENV = "LAENET_HELDOUT_SECRET"  # a passphrase that fixes a new run's secret (to repeat a run)
 HELDOUT_BASE = 1 << 40  # held-out episodes start in [2^40, 2^40 + 2^60): evaluation seeds, none of laenet's defaults
 HELDOUT_SPAN = 1 << 60
 
@@ -192,8 +193,9 @@ def _numbers(value: Any) -> list[float] | None:
 
 
 def heldout_secret(folder: Path) -> bytes:
-    """The secret of the design run in ``folder`` (created on its first use, mode 0600): it decides the
-    held-out episodes and never leaves this process, except as the seed of a scoring child's request."""
+    """The secret of the design run in ``folder`` (created on its first use, mode 0600: random, or the
+    SHA-256 of ``$LAENET_HELDOUT_SECRET`` to repeat a run's episodes): it decides the held-out episodes and
+    never leaves this process, except as the seed in a scoring child's request (children get no environment)."""
     path = folder / HELDOUT_FILE
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
@@ -202,7 +204,8 @@ def heldout_secret(folder: Path) -> bytes:
         if data is None or len(data) != 32:
             raise LaenetError(f"{path}: the run's held-out secret is unreadable (32 bytes expected)") from None
         return data
-    secret = secrets.token_bytes(32)
+    passphrase = os.environ.get(HELDOUT_SECRET_ENV)
+    secret = hashlib.sha256(passphrase.encode("utf-8")).digest() if passphrase else secrets.token_bytes(32)
     with os.fdopen(fd, "wb") as handle:
         handle.write(secret)
     return secret
