@@ -40,6 +40,7 @@ from laenet.design.isolation import (
     finite_number,
     plain_text,
     read_regular_file,
+    remove_stale_cgroups,
     sanitise,
 )
 from laenet.design.llm import LLMClient, LLMConfig
@@ -480,6 +481,17 @@ def test_memory_and_processes_are_limited_for_the_whole_process_tree(sandboxed):
     assert "memory limit" in memory or ", 9" in memory or "[9" in memory, memory  # the OOM killer ended one
     forked = int(sandboxed["processes"].split("forked ")[1].split()[0])
     assert 0 < forked < 64
+
+
+def test_cgroups_of_a_killed_laenet_are_removed():
+    layout = cgroup_layout()[0]
+    if layout is None:
+        pytest.skip(f"no cgroup for laenet's children here: {cgroup_layout()[1]}")
+    stale = [parent / "laenet-999999999-1" for _, parent in layout.parents]  # no process has this pid
+    for folder in stale:
+        folder.mkdir()
+    remove_stale_cgroups(layout)
+    assert not any(folder.exists() for folder in stale)
 
 
 @pytest.mark.slow

@@ -220,7 +220,20 @@ def cgroup_layout() -> tuple[CgroupLayout | None, str]:
     if layout is None:
         return None, "no cgroup v1 memory and pids hierarchies and no cgroup v2 with both controllers delegated"
     problem = _probe(layout)
-    return (None, problem) if problem else (layout, "")
+    if problem:
+        return None, problem
+    remove_stale_cgroups(layout)
+    return layout, ""
+
+
+def remove_stale_cgroups(layout: CgroupLayout) -> None:
+    """Remove the cgroups of children whose laenet process died before it could (e.g. killed), killing
+    whatever still runs in them."""
+    for _, parent in layout.parents:
+        for folder in parent.glob(f"{CGROUP_PREFIX}*-*"):
+            owner = folder.name[len(CGROUP_PREFIX):].split("-")[0]
+            if owner.isdigit() and not Path(f"/proc/{owner}").exists():
+                _empty_and_remove(folder, time.monotonic() + 5.0)
 
 
 class ChildCgroup:
@@ -278,24 +291,28 @@ class ChildCgroup:
         """Kill whatever still runs in the cgroups (a process that left the child's session), then remove them."""
         deadline = time.monotonic() + 5.0
         for folder in self.folders:
-            while folder.exists():
-                try:
-                    pids = [int(p) for p in (folder / "cgroup.procs").read_text().split()]
-                except OSError:
-                    pids = []
-                for pid in pids:
-                    try:
-                        os.kill(pid, signal.SIGKILL)
-                    except OSError:
-                        pass
-                try:
-                    folder.rmdir()
-                except OSError as exc:
-                    if exc.errno == errno.ENOENT:
-                        break
-                    if exc.errno != errno.EBUSY or time.monotonic() > deadline:
-                        raise LaenetError(f"cannot remove the cgroup {folder} of a child ({exc.strerror})") from None
-                    time.sleep(0.01)
+            _empty_and_remove(folder, deadline)
+
+
+def _empty_and_remove(folder: Path, deadline: float) -> None:
+    while folder.exists():
+        try:
+            pids = [int(p) for p in (folder / "cgroup.procs").read_text().split()]
+        except OSError:
+            pids = []
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+        try:
+            folder.rmdir()
+        except OSError as exc:
+            if exc.errno == errno.ENOENT:
+                break
+            if exc.errno != errno.EBUSY or time.monotonic() > deadline:
+                raise LaenetError(f"cannot remove the cgroup {folder} of a child ({exc.strerror})") from None
+            time.sleep(0.01)
 
 
 def _write(path: Path, value: int) -> None:
