@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from dataclasses import fields
 from typing import Any
 
+import numpy as np
 import torch
 
 from laenet.design.isolation import plain_text
@@ -31,7 +32,8 @@ MAX_META_BYTES = 1 << 16
 MAX_COMPONENTS = 32
 MAX_NAME_CHARS = 64
 MAX_DIMS = 4
-DTYPES = {"float64": torch.float64, "float32": torch.float32, "int64": torch.int64, "bool": torch.bool}
+DTYPES = {"float64": np.dtype("float64"), "float32": np.dtype("float32"), "int64": np.dtype("int64"),
+          "bool": np.dtype("bool")}
 TENSOR_FIELDS = tuple(f.name for f in fields(RewardContext) if f.type in ("torch.Tensor", torch.Tensor))
 NUMBER_FIELDS = tuple(f.name for f in fields(RewardContext) if f.name not in TENSOR_FIELDS)
 REWARD_GONE = "the reward's process ended"
@@ -43,8 +45,9 @@ def max_answer_bytes(num_envs: int, num_uavs: int) -> int:
 
 
 def _pack(meta: dict[str, Any], tensors: Sequence[torch.Tensor]) -> bytes:
-    meta = {**meta, "tensors": [[str(t.dtype).removeprefix("torch."), list(t.shape)] for t in tensors]}
-    data = b"".join(t.detach().cpu().contiguous().numpy().tobytes() for t in tensors)
+    arrays = [t.detach().cpu().numpy() for t in tensors]
+    meta = {**meta, "tensors": [[str(a.dtype), list(a.shape)] for a in arrays]}
+    data = b"".join(a.tobytes() for a in arrays)
     encoded = json.dumps(meta).encode("utf-8")
     return HEADER.pack(len(encoded), len(data)) + encoded + data
 
@@ -75,7 +78,7 @@ def _unpack(fd: int, max_data: int) -> tuple[dict[str, Any], list[torch.Tensor]]
         meta = json.loads(_read_exactly(fd, meta_len).decode("utf-8"))
     except (UnicodeDecodeError, ValueError, RecursionError):
         raise LaenetError("sent a message whose header is not JSON") from None
-    data = bytearray(_read_exactly(fd, data_len))
+    data = bytearray(_read_exactly(fd, data_len))  # writable, so that the tensors can share it
     specs = meta.get("tensors") if isinstance(meta, dict) else None
     if not isinstance(specs, list):
         raise LaenetError("sent a message without tensors")
@@ -85,14 +88,12 @@ def _unpack(fd: int, max_data: int) -> tuple[dict[str, Any], list[torch.Tensor]]
                 and len(spec[1]) <= MAX_DIMS and all(isinstance(n, int) and not isinstance(n, bool)
                                                      and 0 <= n <= data_len for n in spec[1])):
             raise LaenetError("sent a tensor of unknown dtype or shape")
-        dtype = DTYPES[spec[0]]
-        size = math.prod(spec[1]) * torch.empty(0, dtype=dtype).element_size()
-        if offset + size > data_len:
+        dtype, count = DTYPES[spec[0]], math.prod(spec[1])
+        if offset + count * dtype.itemsize > data_len:
             raise LaenetError("sent tensors larger than its bytes")
-        chunk = data[offset:offset + size]
-        tensors.append(torch.frombuffer(chunk, dtype=dtype).reshape(spec[1]) if size else
-                       torch.empty(spec[1], dtype=dtype))
-        offset += size
+        array = np.frombuffer(data, dtype=dtype, count=count, offset=offset).reshape(spec[1])
+        tensors.append(torch.from_numpy(array))
+        offset += count * dtype.itemsize
     if offset != data_len:
         raise LaenetError("sent more bytes than its tensors hold")
     return meta, tensors
