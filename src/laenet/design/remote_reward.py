@@ -32,8 +32,7 @@ MAX_META_BYTES = 1 << 16
 MAX_COMPONENTS = 32
 MAX_NAME_CHARS = 64
 MAX_DIMS = 4
-DTYPES = {"float64": np.dtype("float64"), "float32": np.dtype("float32"), "int64": np.dtype("int64"),
-          "bool": np.dtype("bool")}
+DTYPES: dict[str, np.dtype[Any]] = {name: np.dtype(name) for name in ("float64", "float32", "int64", "bool")}
 TENSOR_FIELDS = tuple(f.name for f in fields(RewardContext) if f.type in ("torch.Tensor", torch.Tensor))
 NUMBER_FIELDS = tuple(f.name for f in fields(RewardContext) if f.name not in TENSOR_FIELDS)
 REWARD_GONE = "the reward's process ended"
