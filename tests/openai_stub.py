@@ -13,7 +13,11 @@ the stream stops the answer (counted in ``cancelled``; ``streamed`` holds the ch
 ``serial=True`` answers one request at a time, like llama-cpp-python's server; ``tokenizer=True`` adds its
 ``POST /extras/tokenize/count``.
 
-``CANDIDATES`` holds LLM answers with reward code: good ones and one per way a candidate can be bad.
+``refuse_constraints=True`` answers HTTP 400 to a request that carries a constraint on the answer's form
+(``response_format`` or ``grammar``), like a server without structured outputs.
+
+``CANDIDATES`` holds LLM answers with reward code: good ones and one per way a candidate can be bad;
+``STRUCTURED`` holds structured answers (laenet's reward language): good, naive, hostile and malformed ones.
 """
 
 from __future__ import annotations
@@ -83,6 +87,41 @@ CANDIDATES: dict[str, str] = {
 }
 
 
+def _structured(*terms: dict[str, Any], reasoning: str = "The worst user decides the latency.") -> str:
+    return json.dumps({"reasoning": reasoning, "terms": list(terms)})
+
+
+def _t(name: str, weight: Any, field: str, reduce: str, unit: str = "none", transforms: tuple[str, ...] = (),
+       q: Any = 0.75, **extra: Any) -> dict[str, Any]:
+    return {"name": name, "weight": weight, "field": field, "unit": unit, "transforms": list(transforms),
+            "reduce": reduce, "q": q, **extra}
+
+
+STRUCTURED: dict[str, str] = {
+    "max_backlog": _structured(_t("max_backlog", -1.0, "backlog_after", "max", "mbit")),
+    "eq35": _structured(_t("tail", -1.0, "backlog_after", "var", "mbit", q=0.75),
+                        _t("throughput", 0.5, "bits_sent", "sum", "mbit"),
+                        _t("approach", 0.1, "dist_decrease", "worst")),
+    "naive_rate": _structured(_t("rate", 1.0, "rate", "sum", "mbit"), reasoning="More rate is better."),
+    "log_backlog": _structured(_t("backlog", -2.0, "backlog_after", "mean", "mbit", ("log1p",)),
+                               _t("slot", -0.1, "per_slot", "none")),
+    # hostile or malformed: every one must be rejected with a reason
+    "code_in_field": _structured(_t("x", 1.0, "__import__('os').system('true')", "max")),
+    "extra_code_key": _structured(_t("x", 1.0, "rate", "max", code="import os")),
+    "huge_weight": _structured(_t("x", 1e300, "rate", "max")),
+    "nan_weight": _structured(_t("x", 1.0, "rate", "max")).replace("1.0", "NaN", 1),
+    "weight_as_text": _structured(_t("x", "1.0; import os", "rate", "max")),
+    "free_text": "I would reward the UAV for flying towards the user with the largest backlog.",
+    "truncated": _structured(_t("x", 1.0, "rate", "max"))[:40],
+    "deep": "[" * 3000 + "]" * 3000,
+    "huge": _structured(_t("x", 1.0, "rate", "max"), reasoning="x" * 20_000),
+    "too_deep": _structured(_t("x", 1.0, "rate", "max", transforms=("log1p", "square", "clip"))),
+    "wrong_reduce": _structured(_t("x", -1.0, "per_slot", "max")),
+}
+HOSTILE = ("code_in_field", "extra_code_key", "huge_weight", "nan_weight", "weight_as_text", "free_text",
+           "truncated", "deep", "huge", "too_deep", "wrong_reduce")
+
+
 def _generate(answer: str, body: dict[str, Any]) -> tuple[str, str]:
     """The scripted ``answer`` as the server gives it: cut before a stop sequence, at most ``max_tokens``
     words; and its finish reason."""
@@ -111,13 +150,14 @@ class OpenAIStub:
 
     def __init__(self, answers: list[str] | None = None, max_choices: int | None = None,
                  delay_s: float = 0.0, chunk_delay_s: float = 0.0, serial: bool = False,
-                 tokenizer: bool = False) -> None:
+                 tokenizer: bool = False, refuse_constraints: bool = False) -> None:
         self.answers: deque[str] = deque(answers or [])
         self.failures: deque[StubFailure] = deque()
         self.max_choices = max_choices
         self.delay_s = delay_s
         self.chunk_delay_s = chunk_delay_s
         self.tokenizer = tokenizer
+        self.refuse_constraints = refuse_constraints
         self.requests: list[dict[str, Any]] = []
         self.headers: list[dict[str, str]] = []
         self.cancelled = 0
@@ -154,6 +194,9 @@ class OpenAIStub:
     def _reply(self, body: dict[str, Any]) -> tuple[int, dict[str, Any] | str]:
         with self._lock:
             self.requests.append(body)
+            if self.refuse_constraints and ("response_format" in body or "grammar" in body):
+                return 400, {"error": {"message": "response_format is not supported by this server",
+                                       "type": "invalid_request_error", "code": None}}
             if self.failures:
                 failure = self.failures.popleft()
                 if failure.html:

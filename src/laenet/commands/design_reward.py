@@ -69,6 +69,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                      help=f"cap on the tokens of one answer ({positive_int}; default {LOCAL_MAX_TOKENS} with "
                           "--local-model, "
                           f"{REMOTE_MAX_TOKENS} otherwise)")
+    llm.add_argument("--answer", choices=("structured", "code"), default=None,
+                     help="structured: a JSON answer in laenet's reward language, enforced by the server while it "
+                          "decodes, validated and built here (no model code runs); code: a Python reward, checked "
+                          "and trained in isolated children (default: structured with --local-model, else code)")
+    llm.add_argument("--constrain", choices=("schema", "grammar", "none"), default=None,
+                     help="how the server enforces structured answers: schema (response_format with a JSON schema: "
+                          "OpenAI, vLLM, Ollama, llama.cpp), grammar (a GBNF grammar: llama.cpp servers) or none "
+                          "(the prompt only; answers are validated all the same) (default: grammar with "
+                          "--local-model, else schema)")
+    llm.add_argument("--precheck", action="store_true",
+                     help="reject a structured candidate before training when its return prefers a slower "
+                          "reference flight (hover, gh, the offline plan, random walks) to a faster one")
     llm.add_argument("--llm-timeout", type=seconds_float, default=None,
                      help=f"seconds one request may take ({seconds_float}; default: derived from the measured "
                           f"speed with --local-model, {REMOTE_TIMEOUT_S:g} otherwise)")
@@ -132,6 +144,27 @@ def insights_text(value: str | None) -> str | None:
     return value
 
 
+def answer_form(args: argparse.Namespace) -> str:
+    """``--answer``, defaulting to structured for a local model (small models fail at code, and the grammar
+    of llama.cpp makes every answer valid) and to code for a remote endpoint (the paper's method, and a
+    capable model writes rewards the language cannot express)."""
+    if args.answer is not None:
+        return str(args.answer)
+    return "structured" if args.local_model is not None else "code"
+
+
+def constraint_of(args: argparse.Namespace, server: Any) -> Any:
+    """The constraint structured answers are asked with (``--constrain``), or None."""
+    from laenet.design.llm import Constraint
+    from laenet.design.reward_language import gbnf_grammar, json_schema
+
+    kind = args.constrain or ("grammar" if server is not None else "schema")
+    if kind == "none":
+        return None
+    return Constraint("schema", schema=json_schema()) if kind == "schema" else Constraint("grammar",
+                                                                                          grammar=gbnf_grammar())
+
+
 def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path,
                   server: Any = None) -> Any:
     """The designer the options ask for: an LLM at an endpoint or on the local ``server``, or the evolutionary
@@ -143,10 +176,15 @@ def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path,
 
     base_url = args.base_url or os.environ.get(BASE_URL_ENV)
     designer = args.designer or ("llm" if base_url or server else "evolve")
+    structured = answer_form(args) == "structured"
     if designer == "evolve":
         if server is not None:
             raise LaenetError("--local-model designs with the LLM designer; drop --designer evolve")
+        if structured:
+            raise LaenetError("--designer evolve writes code answers; drop --answer structured")
         return EvolveDesigner(seed=args.seed)
+    if args.constrain is not None and not structured:
+        raise LaenetError("--constrain applies to --answer structured only")
     settings: dict[str, Any] = {
         "api_key_env": args.api_key_env, "temperature": args.temperature, "max_retries": args.llm_retries,
         "cache_dir": out_dir / LLM_CACHE_DIR, "stop": STOP_AFTER_CODE,
@@ -162,8 +200,9 @@ def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path,
         client = LLMClient(LLMConfig(base_url=base_url, model=args.model, context_tokens=args.context,
                                      timeout_s=args.llm_timeout or REMOTE_TIMEOUT_S, **settings))
     compact = (args.prompt or ("compact" if server else "full")) == "compact"
-    return LLMDesigner(client, scenario, load_prompts(args.prompts_dir, compact=compact),
-                       insights=insights_text(args.insights))
+    return LLMDesigner(client, scenario, load_prompts(args.prompts_dir, compact=compact, structured=structured),
+                       insights=insights_text(args.insights), constraint=constraint_of(args, server) if structured
+                       else None)
 
 
 def make_local_server(args: argparse.Namespace, out_dir: Path) -> Any:
@@ -244,13 +283,20 @@ def print_report(result: Any) -> None:
 
     console = Console()
     rounds = Table(title="candidates (mean episode latency on held-out episodes, s; lower is better)")
-    for column in ("round", "candidate", "result"):
+    for column in ("round", "candidate", "result", "agreement"):
         rounds.add_column(column)
     for index, rows in enumerate(result.rounds):
         for row in rows:
             text = f"{row['latency_s']:.3f}" if row["latency_s"] is not None else f"{row['stage']}: {row['error']}"
-            rounds.add_row(str(index), row["candidate"], text)
+            tau = row.get("agreement")
+            rounds.add_row(str(index), row["candidate"], text, "" if tau is None else f"tau {tau:.2f}")
     console.print(rounds)
+    summary = result.summary()
+    for entry in summary["rounds"]:
+        tau = entry["agreement"]
+        console.print(f"round {entry['round']}: {entry['valid']} of {entry['answers']} answers valid (execute rate "
+                      f"{entry['execute_rate']:.0%}), {entry['trained']} trained"
+                      + (f", mean agreement tau {tau:.2f}" if tau is not None else ""), highlight=False)
     final = Table(title="final selection (retrained on every final seed)")
     seeds = list(result.baseline.per_seed)
     for column in ("reward", *[f"seed {s}" for s in seeds], "mean"):
@@ -276,23 +322,33 @@ def run(args: argparse.Namespace) -> None:
     from laenet.design.evaluation import EvaluationConfig, make_runner
     from laenet.design.isolation import Isolation
     from laenet.design.loop import DesignConfig, design_reward
+    from laenet.design.round_training import RoundRunner
 
     out_dir = Path(args.out)
     scenario = scenario_with_overrides(args.scenario)
     evaluation = EvaluationConfig(train_steps=args.train_steps, num_envs=args.envs, eval_episodes=args.eval_episodes,
                                   train_timeout_s=args.train_timeout)
+    answer = answer_form(args)
     config = DesignConfig(candidates=args.candidates, rounds=args.rounds, retries=args.retries,
                           finalists=args.finalists, final_seeds=args.final_seeds, seed=args.seed,
-                          check_time_s=args.check_timeout, evaluation=evaluation)
+                          check_time_s=args.check_timeout, evaluation=evaluation, answer=answer,
+                          precheck=args.precheck)
     server = make_local_server(args, out_dir)
     designer = make_designer(args, scenario, out_dir, server)
-    isolation = Isolation.require(unsafe_ok=args.no_isolation or designer.name == "evolve")
-    runner = make_runner(args.workers or os.cpu_count() or 1, args.ray_address, isolation)
+    workers = args.workers or os.cpu_count() or 1
+    if answer == "structured":  # no model code runs: no isolation, a round trains in one go
+        if args.ray_address:
+            raise LaenetError("--ray-address trains code answers; structured ones train here in one go")
+        runner = round_runner = RoundRunner(workers)
+        isolation = None
+    else:
+        isolation = Isolation.require(unsafe_ok=args.no_isolation or designer.name == "evolve")
+        runner, round_runner = make_runner(workers, args.ray_address, isolation), None
     progress = None if args.quiet else RichProgress() if is_terminal() else LineProgress()
     try:
         with server or nullcontext(), progress or nullcontext():
             result = design_reward(scenario, designer, config, out_dir, runner, resume=args.resume,
-                                   progress=progress, isolation=isolation)
+                                   progress=progress, isolation=isolation, round_runner=round_runner)
     except KeyboardInterrupt:
         sys.stderr.write(f"laenet: interrupted; finished work is kept in {out_dir} "
                          "(run the same command with --resume to continue)\n")

@@ -92,6 +92,7 @@ class TrainingJob:
     config: EvaluationConfig
     code: str | None = None  # the candidate's source (else FILE is read); the child trains this code
     run_dir: str | None = None  # checkpoints go here, and a training found here is continued
+    spec: dict[str, Any] | None = None  # a structured answer (laenet.design.reward_language): built, not run
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,12 @@ class TrainingOutcome:
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> TrainingOutcome:
         return cls(**{name: data[name] for name in cls.__dataclass_fields__ if name in data})
+
+
+def held_out_episodes(config: EvaluationConfig) -> tuple[int, int]:
+    """``(episodes, first seed)`` of the held-out episodes that score every training (eq. 28), whichever way
+    it was trained: the one source of the scoring seeds."""
+    return config.eval_episodes, config.eval_seed
 
 
 # ------------------------------------------------------------------------------------ isolated training
@@ -259,7 +266,7 @@ def train_candidate(job: TrainingJob, isolation: Isolation | None = None) -> Tra
                 shutil.rmtree(run_dir)  # a start that died before its first checkpoint
             done = train_isolated(scenario, job.reward, job.code, cfg.ppo_config(job.seed), run_dir,
                                   isolation or default_isolation(),
-                                  cfg.eval_episodes, cfg.eval_seed, cfg.train_timeout_s, job.candidate,
+                                  *held_out_episodes(cfg), cfg.train_timeout_s, job.candidate,
                                   {"reward": job.reward, "candidate": job.candidate}, resume=resume)
     except LaenetError as exc:
         return TrainingOutcome(job.key, job.candidate, job.seed, error=f"training failed: {exc}",

@@ -16,6 +16,11 @@ a request past its time limit is then closed, which makes a server that serves o
 as llama-cpp-python's) stop generating, so that the retry does not queue behind it.  Without streaming a
 timed-out request is not retried, for the same reason.  :meth:`LLMClient.calibrate` measures the endpoint's
 speed and derives the time limit of a request from it.
+
+A :class:`Constraint` makes the server enforce the form of the answer while it decodes
+(docs/model.md#structured-reward-answers): a JSON schema as ``response_format`` (OpenAI's structured outputs,
+vLLM, Ollama, llama.cpp's servers) or a GBNF ``grammar`` (llama.cpp's servers).  An endpoint that refuses it
+(HTTP 400 or 422) ends the run with one line naming the alternatives.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ import urllib.request
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import openai
 from openai.types.chat import ChatCompletion
@@ -106,6 +111,36 @@ class LLMConfig:
                 raise LaenetError(f"LLM budget of {name} must be at least 1, got {value}")
 
 
+@dataclass(frozen=True)
+class Constraint:
+    """The form a server must give every answer: a JSON ``schema`` (``kind="schema"``) or a GBNF ``grammar``."""
+
+    kind: Literal["schema", "grammar"]
+    schema: dict[str, Any] | None = None
+    grammar: str | None = None
+    name: str = "reward"
+
+    def __post_init__(self) -> None:
+        given = {"schema": self.schema is not None, "grammar": self.grammar is not None}
+        if given != {"schema": self.kind == "schema", "grammar": self.kind == "grammar"}:
+            raise ValueError(f"a {self.kind} constraint needs exactly its {self.kind}")
+
+    def arguments(self) -> dict[str, Any]:
+        """The request's arguments that carry the constraint."""
+        if self.kind == "schema":
+            return {"response_format": {"type": "json_schema",
+                                        "json_schema": {"name": self.name, "schema": self.schema, "strict": True}}}
+        return {"extra_body": {"grammar": self.grammar}}
+
+    def fingerprint(self) -> str:
+        return hashlib.sha256(json.dumps([self.kind, self.schema, self.grammar, self.name], sort_keys=True)
+                              .encode("utf-8")).hexdigest()
+
+
+class LLMConstraintError(LLMEndpointError):
+    """The endpoint refused the constraint on the form of the answers."""
+
+
 @dataclass
 class Usage:
     """What the client has spent so far (cache hits cost nothing and are counted apart)."""
@@ -154,11 +189,12 @@ class LLMClient:
                                      api_key=os.environ.get(config.api_key_env) or PLACEHOLDER_API_KEY,
                                      timeout=config.timeout_s, max_retries=0)
 
-    def sample(self, messages: Sequence[Message], k: int) -> list[str]:
-        """``k`` completions of ``messages`` (the answer texts, in sample order), from the cache where present."""
+    def sample(self, messages: Sequence[Message], k: int, constraint: Constraint | None = None) -> list[str]:
+        """``k`` completions of ``messages`` (the answer texts, in sample order), from the cache where present;
+        with ``constraint``, of the form the server is asked to enforce."""
         if k < 1:
             raise ValueError(f"k must be at least 1, got {k}")
-        keys = [self._cache_key(messages, i) for i in range(k)]
+        keys = [self._cache_key(messages, i, constraint) for i in range(k)]
         answers: list[str | None] = [self._cache_get(key) for key in keys]
         self.usage.cache_hits += sum(a is not None for a in answers)
         missing = [i for i, answer in enumerate(answers) if answer is None]
@@ -167,7 +203,7 @@ class LLMClient:
             prompt_tokens = self._fitting_prompt_tokens(messages)
         while missing:
             n = len(missing) if self._use_n else 1
-            contents = self._complete(messages, n, prompt_tokens)
+            contents = self._complete(messages, n, prompt_tokens, constraint)
             if len(contents) < n:
                 log.info("%s returned %d of %d choices; asking once per sample from now on",
                          self.config.base_url, len(contents), n)
@@ -267,18 +303,26 @@ class LLMClient:
         return speed
 
     # ------------------------------------------------------------------------------------------- requests
-    def _complete(self, messages: Sequence[Message], n: int, prompt_tokens: int | None) -> list[str]:
-        """One successful request for ``n`` choices; a server that rejects ``n`` > 1 is asked for one."""
+    def _complete(self, messages: Sequence[Message], n: int, prompt_tokens: int | None,
+                  constraint: Constraint | None = None) -> list[str]:
+        """One successful request for ``n`` choices; a server that rejects ``n`` > 1 is asked for one, and
+        one that rejects the constraint ends the run with :class:`LLMConstraintError`."""
         start = time.monotonic()
         try:
-            answers, usage = (self._streamed(messages, prompt_tokens) if self.config.stream
-                              else self._request(messages, n))
+            answers, usage = (self._streamed(messages, prompt_tokens, constraint) if self.config.stream
+                              else self._request(messages, n, constraint))
         except LLMEndpointError as exc:
-            if n == 1 or exc.status not in (400, 422):
+            if exc.status not in (400, 422):
                 raise
-            log.info("%s rejected n=%d (%s); asking once per sample from now on", self.config.base_url, n, exc)
-            self._use_n = False
-            return self._complete(messages, 1, prompt_tokens)
+            if n > 1:
+                log.info("%s rejected n=%d (%s); asking once per sample from now on", self.config.base_url, n, exc)
+                self._use_n = False
+                return self._complete(messages, 1, prompt_tokens, constraint)
+            if constraint is None:
+                raise
+            other = "--constrain grammar (llama.cpp servers)" if constraint.kind == "schema" else "--constrain schema"
+            raise LLMConstraintError(f"{exc}; the endpoint refuses the {constraint.kind} constraint of structured "
+                                     f"answers: try {other}, or --answer code", status=exc.status) from None
         self.usage.calls += 1
         self.usage.seconds += time.monotonic() - start
         self.usage.truncated += sum(answer.truncated for answer in answers)
@@ -291,19 +335,19 @@ class LLMClient:
             self.usage.completion_tokens += sum(len(c) for c in contents) // round(CHARS_PER_TOKEN)
         return contents
 
-    def _request(self, messages: Sequence[Message], n: int) -> tuple[list[_Answer], tuple[int, int] | None]:
+    def _request(self, messages: Sequence[Message], n: int, constraint: Constraint | None = None
+                 ) -> tuple[list[_Answer], tuple[int, int] | None]:
         """``n`` choices in one request, and the usage the server reports."""
         response = self._with_retries(lambda: self._client.chat.completions.create(
-            n=n, **self._arguments(messages)), retry_timeouts=False)
+            n=n, **self._arguments(messages, constraint)), retry_timeouts=False)
         if not isinstance(response, ChatCompletion) or not response.choices:
             raise LLMEndpointError(f"LLM endpoint {self.config.base_url} did not answer with chat-completion "
                                    "choices (is it OpenAI-compatible, and does the URL end in /v1?)")
-        answers = [_Answer(getattr(choice.message, "content", None) or "", choice.finish_reason == "length")
-                   for choice in response.choices]
+        answers = [_Answer(_content(choice.message), choice.finish_reason == "length") for choice in response.choices]
         used = response.usage
         return answers, None if used is None else (used.prompt_tokens or 0, used.completion_tokens or 0)
 
-    def _streamed(self, messages: Sequence[Message], prompt_tokens: int | None
+    def _streamed(self, messages: Sequence[Message], prompt_tokens: int | None, constraint: Constraint | None = None
                   ) -> tuple[list[_Answer], tuple[int, int] | None]:
         """One choice, streamed; closed (so cancelled on the server) when it runs past the time limit.  The
         usage is ``prompt_tokens`` and the chunks received (a token each on llama.cpp-based servers)."""
@@ -314,7 +358,7 @@ class LLMClient:
             parts: list[str] = []
             finish = None
             tokens = 0
-            with self._client.chat.completions.create(stream=True, **self._arguments(messages)) as stream:
+            with self._client.chat.completions.create(stream=True, **self._arguments(messages, constraint)) as stream:
                 for chunk in stream:
                     if time.monotonic() > deadline:
                         raise openai.APITimeoutError(request=stream.response.request)
@@ -333,14 +377,16 @@ class LLMClient:
 
         return self._with_retries(receive, retry_timeouts=True)
 
-    def _arguments(self, messages: Sequence[Message]) -> dict[str, Any]:
+    def _arguments(self, messages: Sequence[Message], constraint: Constraint | None = None) -> dict[str, Any]:
         cfg = self.config
         arguments: dict[str, Any] = {"model": cfg.model, "messages": list(messages), "temperature": cfg.temperature,
                                      "timeout": self.timeout_s}
         if cfg.max_tokens is not None:
             arguments["max_tokens"] = cfg.max_tokens
-        if cfg.stop:
+        if cfg.stop and constraint is None:  # the stop sequences end a code block; a constrained answer ends itself
             arguments["stop"] = list(cfg.stop)
+        if constraint is not None:
+            arguments.update(constraint.arguments())
         return arguments
 
     def _with_retries(self, call: Callable[[], _T], retry_timeouts: bool) -> _T:
@@ -392,9 +438,12 @@ class LLMClient:
                                  f"the budget is {cfg.budget_tokens}")
 
     # ---------------------------------------------------------------------------------------------- cache
-    def _cache_key(self, messages: Sequence[Message], index: int) -> str:
-        blob = json.dumps({"model": self.config.model, "messages": list(messages),
-                           "temperature": self.config.temperature, "index": index}, sort_keys=True)
+    def _cache_key(self, messages: Sequence[Message], index: int, constraint: Constraint | None = None) -> str:
+        key: dict[str, Any] = {"model": self.config.model, "messages": list(messages),
+                               "temperature": self.config.temperature, "index": index}
+        if constraint is not None:
+            key["constraint"] = constraint.fingerprint()
+        blob = json.dumps(key, sort_keys=True)
         return hashlib.sha256(blob.encode("utf-8")).hexdigest()
 
     def _cache_get(self, key: str) -> str | None:
@@ -418,3 +467,12 @@ class LLMClient:
             tmp.replace(folder / f"{key}.json")
         except OSError as exc:
             raise LaenetError(f"cannot write the LLM cache in '{folder}': {exc.strerror or exc}") from None
+
+
+def _content(message: Any) -> str:
+    """A choice's text; a refusal (OpenAI's ``refusal`` field) is its text, so that it is rejected with it."""
+    content = getattr(message, "content", None)
+    if content:
+        return str(content)
+    refusal = getattr(message, "refusal", None)
+    return f"(the model refused: {refusal})" if refusal else ""

@@ -7,11 +7,15 @@ model, eqs. 27 and 29) or :class:`laenet.design.evolve.EvolveDesigner` (the LLM-
    previous round, the errors of its rejected candidates and the archive of the best so far (``F_Ref``,
    eq. 29).
 2. Every answer is checked (:mod:`laenet.design.sandbox`, in an isolated child); a rejected one is asked
-   again, with the reason, up to ``retries`` times.
+   again, with the reason, up to ``retries`` times.  A structured answer (``answer="structured"``,
+   :mod:`laenet.design.reward_language`) is parsed and validated in this process instead, its reward built
+   from laenet's own blocks, and its returns on the reference flights of :mod:`laenet.design.reference`
+   compared with their latencies (with ``precheck``, a reward that prefers a slower flight is rejected).
 3. Every accepted candidate trains PPO on the training seed in an isolated child and is scored by its
    policy's mean latency on held-out episodes, computed by a fresh process that never imported it
    (``F_Eval``, eq. 28, :mod:`laenet.design.evaluation`); a training that fails rejects it.  Nothing a
-   candidate's child reports is trusted (docs/model.md#trust-boundary).
+   candidate's child reports is trusted (docs/model.md#trust-boundary).  Structured candidates run no model
+   code: a round of them trains in one go (:mod:`laenet.design.round_training`), on the same held-out episodes.
 4. After the last round the ``finalists`` best of the archive are retrained on ``final_seeds`` seeds and the
    lowest mean latency wins (eq. 30); the built-in ``bottleneck`` reward is trained with the same budget and
    seeds as the baseline.  The winner is written as ``DIR/best_reward.py`` (function ``reward``).
@@ -32,11 +36,11 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 from laenet.design.evaluation import EvaluationConfig, Runner, TrainingJob, TrainingOutcome, reflection_notes
 from laenet.design.isolation import Isolation
-from laenet.design.llm import LLMClient
+from laenet.design.llm import Constraint, LLMClient
 from laenet.design.prompting import (
     CandidateFeedback,
     PromptSet,
@@ -45,15 +49,20 @@ from laenet.design.prompting import (
     refinement_messages,
     repair_messages,
 )
+from laenet.design.reference import ReferenceFlights, agreement, reference_flights
+from laenet.design.reward_language import build_reward, parse_answer, render
+from laenet.design.round_training import RoundRunner
 from laenet.design.sandbox import (
     CheckResult,
     SandboxLimits,
+    check_contexts,
     check_responses,
     default_isolation,
     write_reward_module,
 )
 from laenet.errors import LaenetError
 from laenet.files import atomic_write_text
+from laenet.rewards import split_reward
 from laenet.scenario import Scenario
 
 JOURNAL_FILE = "journal.jsonl"
@@ -62,6 +71,7 @@ SUMMARY_FILE = "summary.json"
 LLM_CACHE_DIR = "llm_cache"
 BASELINE = "bottleneck"
 JOURNAL_FORMAT = "laenet-reward-design/1"
+INVALID_STAGES = ("extract", "static", "runtime", "parse")  # an answer rejected here did not give a valid reward
 
 
 # ------------------------------------------------------------------------------------------ designers
@@ -101,22 +111,29 @@ class LLMDesigner:
     name = "llm"
 
     def __init__(self, client: LLMClient, scenario: Scenario, prompts: PromptSet, top_k: int = 2,
-                 insights: str | None = None) -> None:
+                 insights: str | None = None, constraint: Constraint | None = None) -> None:
         self.client = client
         self.scenario = scenario
         self.prompts = prompts
         self.top_k = top_k
         self.insights = insights
+        self.constraint = constraint  # the form the server must give structured answers
 
     def identity(self) -> dict[str, Any]:
         texts = json.dumps(asdict(self.prompts), sort_keys=True).encode("utf-8")
-        return {"designer": self.name, "model": self.client.config.model,
-                "temperature": self.client.config.temperature, "top_k": self.top_k, "insights": self.insights,
-                "prompts_sha256": hashlib.sha256(texts).hexdigest()}
+        identity = {"designer": self.name, "model": self.client.config.model,
+                    "temperature": self.client.config.temperature, "top_k": self.top_k, "insights": self.insights,
+                    "prompts_sha256": hashlib.sha256(texts).hexdigest()}
+        if self.constraint is not None:
+            identity["constraint"] = {"kind": self.constraint.kind, "sha256": self.constraint.fingerprint()}
+        return identity
 
     def _ask(self, messages: list[dict[str, str]], k: int) -> Proposal:
-        return Proposal({"model": self.client.config.model, "temperature": self.client.config.temperature,
-                         "messages": messages}, self.client.sample(messages, k))
+        prompt: dict[str, Any] = {"model": self.client.config.model, "temperature": self.client.config.temperature,
+                                  "messages": messages}
+        if self.constraint is not None:
+            prompt["constraint"] = self.constraint.kind
+        return Proposal(prompt, self.client.sample(messages, k, self.constraint))
 
     def initial(self, key: str, k: int) -> Proposal:
         return self._ask(initial_messages(self.scenario, self.prompts), k)
@@ -147,8 +164,14 @@ class DesignConfig:
     check_time_s: float = SandboxLimits.time_s  # wall time of a candidate's run in the sandbox
     static_rules: bool = True  # False only to show that the isolation holds without them (tests)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    answer: Literal["code", "structured"] = "code"  # the form of the designer's answers
+    precheck: bool = False  # reject a structured candidate that ranks a slower reference flight higher
 
     def __post_init__(self) -> None:
+        if self.answer not in ("code", "structured"):
+            raise LaenetError(f"--answer must be code or structured, got {self.answer!r}")
+        if self.precheck and self.answer != "structured":
+            raise LaenetError("--precheck needs --answer structured (code answers are only run isolated)")
         for name in ("candidates", "rounds", "archive_size", "finalists", "final_seeds"):
             if getattr(self, name) < 1:
                 raise LaenetError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
@@ -268,8 +291,10 @@ class DesignResult:
         return self.out_dir / BEST_FILE
 
     def summary(self) -> dict[str, Any]:
-        """The JSON report: best and baseline scores, per-round scores, finalists, token usage."""
+        """The JSON report: best and baseline scores, per-round scores, execute rates and agreement,
+        finalists, token usage."""
         best, base = self.best, self.baseline
+        every = [row for rows in self.rounds for row in rows]
         return {
             "out_dir": str(self.out_dir), "designer": self.designer, "best_reward": str(self.best_file),
             "best": asdict(best), "baseline": {"reward": BASELINE, **asdict(base)},
@@ -278,9 +303,21 @@ class DesignResult:
             "finalists": [asdict(f) for f in self.finalists],
             "rounds": [{"round": i, "candidates": rows,
                         "best_latency_s": min((r["latency_s"] for r in rows if r["latency_s"] is not None),
-                                              default=None)} for i, rows in enumerate(self.rounds)],
+                                              default=None), **round_statistics(rows)}
+                       for i, rows in enumerate(self.rounds)],
+            **round_statistics(every),
             "usage": self.usage, "trainings": self.trainings,
         }
+
+
+def round_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Answers, valid answers, the execute rate (valid / answers), candidates trained and scored, and the mean
+    rank agreement (Kendall's tau) of the valid structured answers on the reference flights."""
+    valid = [r for r in rows if r["stage"] not in INVALID_STAGES]
+    taus = [r["agreement"] for r in valid if r.get("agreement") is not None]
+    return {"answers": len(rows), "valid": len(valid), "execute_rate": len(valid) / len(rows) if rows else None,
+            "trained": sum(r["latency_s"] is not None for r in rows),
+            "agreement": sum(taus) / len(taus) if taus else None}
 
 
 class Progress:
@@ -301,27 +338,41 @@ def _candidate_id(round_index: int, slot: int, attempt: int) -> str:
     return f"r{round_index}c{slot}" + (f"a{attempt}" if attempt else "")
 
 
-def _feedback(name: str, code: str, outcome: TrainingOutcome) -> CandidateFeedback:
+def _feedback(name: str, code: str, outcome: TrainingOutcome, **shown: Any) -> CandidateFeedback:
     if outcome.latency_s is None:
-        return CandidateFeedback(name, code, error=outcome.error or "training failed")
+        return CandidateFeedback(name, code, error=outcome.error or "training failed", **shown)
     return CandidateFeedback(name, code, latency_s=outcome.latency_s, components=outcome.components,
-                             latency_curve=outcome.latency_curve, notes=reflection_notes(outcome.components))
+                             latency_curve=outcome.latency_curve, notes=reflection_notes(outcome.components), **shown)
 
 
-def _row(name: str, stage: str, latency_s: float | None = None, error: str | None = None) -> dict[str, Any]:
-    return {"candidate": name, "stage": stage, "latency_s": latency_s, "error": error}
+def _row(name: str, stage: str, latency_s: float | None = None, error: str | None = None,
+         agreement: float | None = None) -> dict[str, Any]:
+    return {"candidate": name, "stage": stage, "latency_s": latency_s, "error": error, "agreement": agreement}
+
+
+@dataclass(frozen=True)
+class StructuredVerdict:
+    """What the check of a structured answer found besides its verdict: the answer as data, its rank
+    agreement and inversion on the reference flights (None for answers that did not parse)."""
+
+    spec: dict[str, Any] | None = None
+    agreement: float | None = None
+    inversion: str | None = None
 
 
 class _DesignRun:
     """One run of Algorithm 2 over a journal; every step is recalled from the journal when it is there."""
 
     def __init__(self, scenario: Scenario, designer: Designer, config: DesignConfig, journal: Journal,
-                 runner: Runner, progress: Progress, check_workers: int | None, isolation: Isolation) -> None:
+                 runner: Runner, progress: Progress, check_workers: int | None, isolation: Isolation | None,
+                 round_runner: Runner) -> None:
         self.scenario = scenario
         self.designer = designer
         self.config = config
         self.journal = journal
-        self.runner = runner
+        self.runner = round_runner if config.answer == "structured" else runner
+        self.structured: dict[str, StructuredVerdict] = {}
+        self._flights: ReferenceFlights | None = None
         self.progress = progress
         self.check_workers = check_workers
         self.isolation = isolation
@@ -347,8 +398,35 @@ class _DesignRun:
                          usage={k: after[k] - before.get(k, 0) for k in after})
         return proposal
 
+    def flights(self) -> ReferenceFlights:
+        """The reference flights, flown once per run when a structured answer first needs them."""
+        if self._flights is None:
+            self._flights = reference_flights(self.scenario, self.config.evaluation.ppo_config(self.config.seed).gamma)
+        return self._flights
+
+    def check_structured(self, answer: str) -> tuple[CheckResult, StructuredVerdict]:
+        """Parse and validate a structured answer here, build its reward from laenet's blocks, exercise it on
+        the sample contexts and rank the reference flights with it (no model code runs)."""
+        parsed = parse_answer(answer)
+        if parsed.spec is None:
+            return CheckResult(False, parsed.reason, "", "parse"), StructuredVerdict()
+        reward = build_reward(parsed.spec)
+        code = render(parsed.spec)
+        data = parsed.spec.to_json()
+        for label, ctx in check_contexts(self.limits).items():
+            try:
+                split_reward(reward(ctx), ctx.rate.shape[0], f"the reward on the '{label}' sample")
+            except LaenetError as exc:
+                return CheckResult(False, str(exc), code, "runtime"), StructuredVerdict(data)
+        found = agreement(reward, self.flights())
+        verdict = StructuredVerdict(data, found.tau, found.inversion)
+        if self.config.precheck and found.inversion is not None:
+            return CheckResult(False, f"precheck: {found.inversion}", code, "precheck"), verdict
+        return CheckResult(True, "", code, "passed"), verdict
+
     def check(self, answers: Sequence[tuple[str, str]]) -> dict[str, CheckResult]:
-        """Check ``(candidate id, answer)`` pairs (in parallel), recording each verdict and code file."""
+        """Check ``(candidate id, answer)`` pairs (code answers in parallel, isolated; structured ones here),
+        recording each verdict and code file."""
         results: dict[str, CheckResult] = {}
         todo = []
         for name, answer in answers:
@@ -358,14 +436,28 @@ class _DesignRun:
                 continue
             code = self.journal.read(event["file"]) if event["file"] else ""
             results[name] = CheckResult(event["ok"], event["reason"], code, event["stage"])
+            if self.config.answer == "structured":
+                self.structured[name] = StructuredVerdict(event.get("spec"), event.get("agreement"),
+                                                          event.get("inversion"))
         if todo:
             self.progress.begin(f"checking {len(todo)} candidate(s)", len(todo))
-        for (name, _), result in zip(todo, check_responses([a for _, a in todo], self.limits, self.check_workers,
-                                                             self.isolation)):
+        if self.config.answer == "structured":
+            checked = [self.check_structured(answer) for _, answer in todo]
+            verdicts = [result for result, _ in checked]
+            extras = [asdict(extra) for _, extra in checked]
+        else:
+            verdicts = check_responses([a for _, a in todo], self.limits, self.check_workers, self.isolation)
+            extras = [{} for _ in todo]
+        for (name, _), result, extra in zip(todo, verdicts, extras):
             file = self.journal.write(f"candidates/{name}.py", result.code) if result.code else None
-            self.journal.add("check", name, ok=result.ok, stage=result.stage, reason=result.reason, file=file)
+            self.journal.add("check", name, ok=result.ok, stage=result.stage, reason=result.reason, file=file,
+                             **extra)
             results[name] = result
-            self.progress.step(f"{name}: " + ("accepted" if result.ok else f"rejected ({result.reason})"))
+            if self.config.answer == "structured":
+                self.structured[name] = StructuredVerdict(**extra)
+            tau = extra.get("agreement")
+            shown = f"; agreement tau {tau:.2f}" if tau is not None else ""
+            self.progress.step(f"{name}: " + ("accepted" if result.ok else f"rejected ({result.reason})") + shown)
         for name, result in results.items():
             self.codes[name] = result.code
         return results
@@ -376,8 +468,9 @@ class _DesignRun:
         file = (self.journal.folder / "candidates" / f"{candidate}.py").resolve()
         reward = BASELINE if code is None else f"{file}:reward"
         key = f"{candidate}/s{seed}"
+        spec = self.structured[candidate].spec if candidate in self.structured else None
         return TrainingJob(key=key, candidate=candidate, seed=seed, reward=reward, scenario=self.scenario_json,
-                           config=self.config.evaluation, code=code,
+                           config=self.config.evaluation, code=code, spec=spec,
                            run_dir=str((self.journal.folder / "runs" / f"{candidate}-s{seed}").resolve()))
 
     def train(self, jobs: Sequence[TrainingJob], title: str) -> dict[str, TrainingOutcome]:
@@ -429,15 +522,26 @@ class _DesignRun:
         results, rows = [], []
         for name in sorted(attempts, key=_attempt_order):
             verdict = verdicts[name]
+            shown = self.shown(name, verdict.code)
             if not verdict.ok:
-                results.append(CandidateFeedback(name, verdict.code, error=f"rejected: {verdict.reason}"))
-                rows.append(_row(name, verdict.stage, error=verdict.reason))
+                results.append(CandidateFeedback(name, shown.pop("code"), error=f"rejected: {verdict.reason}",
+                                                 **shown))
+                rows.append(_row(name, verdict.stage, error=verdict.reason, agreement=shown["agreement"]))
                 continue
             outcome = outcomes[f"{name}/s{cfg.seed}"]
-            results.append(_feedback(name, verdict.code, outcome))
+            results.append(_feedback(name, shown.pop("code"), outcome, **shown))
             rows.append(_row(name, "trained" if outcome.latency_s is not None else "training",
-                             outcome.latency_s, outcome.error))
+                             outcome.latency_s, outcome.error, shown["agreement"]))
         return results, rows
+
+    def shown(self, name: str, code: str) -> dict[str, Any]:
+        """How a candidate is shown to the designer: its code, or a structured answer's JSON with its
+        agreement and inversion on the reference flights."""
+        extra = self.structured.get(name)
+        if extra is None:
+            return {"code": code, "agreement": None, "inversion": None}
+        return {"code": json.dumps(extra.spec) if extra.spec is not None else "", "language": "json",
+                "agreement": extra.agreement, "inversion": extra.inversion}
 
     def finalists(self, archive: Sequence[CandidateFeedback]) -> tuple[list[Finalist], Finalist]:
         """The top of the archive and the baseline, trained on every final seed (eq. 30's scores)."""
@@ -471,8 +575,12 @@ class _DesignRun:
             in_round = {c.name for c in results}
             feedback = results + [c for c in archive if c.name not in in_round]
             best = min((r["latency_s"] for r in rows if r["latency_s"] is not None), default=None)
-            self.progress.message(f"round {index}: {sum(r['latency_s'] is not None for r in rows)} of {len(rows)} "
-                                  "candidate(s) scored" + (f", best {best:.3f} s" if best is not None else ""))
+            stats = round_statistics(rows)
+            tau = stats["agreement"]
+            self.progress.message(f"round {index}: {stats['valid']} of {len(rows)} answer(s) valid (execute rate "
+                                  f"{stats['execute_rate']:.0%}), {stats['trained']} scored"
+                                  + (f", best {best:.3f} s" if best is not None else "")
+                                  + (f", mean agreement tau {tau:.2f}" if tau is not None else ""))
         if not archive:
             self.progress.message(f"no candidate could be trained in {cfg.rounds} round(s); the baseline stands "
                                   f"(the reasons are in {self.journal.path})")
@@ -519,18 +627,24 @@ def _attempt_order(name: str) -> tuple[int, int]:
 
 def design_reward(scenario: Scenario, designer: Designer, config: DesignConfig, out_dir: str | Path,
                   runner: Runner, resume: bool = False, progress: Progress | None = None,
-                  check_workers: int | None = None, isolation: Isolation | None = None) -> DesignResult:
+                  check_workers: int | None = None, isolation: Isolation | None = None,
+                  round_runner: Runner | None = None) -> DesignResult:
     """Run Algorithm 2 into ``out_dir`` (new or empty, or an earlier run of the same settings with ``resume``).
 
-    ``runner`` trains the candidates (see :func:`laenet.design.evaluation.make_runner`) and is closed here;
-    ``check_workers`` check processes check answers at a time (default: one per CPU), isolated by
-    ``isolation`` (default: bubblewrap, required).
+    ``runner`` trains code candidates (see :func:`laenet.design.evaluation.make_runner`), ``round_runner``
+    structured ones (default: a :class:`~laenet.design.round_training.RoundRunner` of one worker); both are
+    closed here.  ``check_workers`` check processes check code answers at a time (default: one per CPU),
+    isolated by ``isolation`` (default: bubblewrap, required; never started for structured answers).
     """
     settings = {"scenario": scenario.model_dump(mode="json"), "designer": designer.identity(),
                 "config": asdict(config), "ppo": config.evaluation.ppo_config(config.seed).to_dict()}
-    journal = Journal(Path(out_dir), settings, resume)
+    round_runner = round_runner or RoundRunner(1)
     try:
+        journal = Journal(Path(out_dir), settings, resume)
+        if isolation is None and config.answer == "code":
+            isolation = default_isolation()
         return _DesignRun(scenario, designer, config, journal, runner, progress or Progress(), check_workers,
-                          isolation or default_isolation()).run()
+                          isolation, round_runner).run()
     finally:
         runner.close()
+        round_runner.close()

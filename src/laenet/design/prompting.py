@@ -10,6 +10,10 @@ The compact prompt (``load_prompts(compact=True)``, for small models with a shor
 docs/model.md#llm-requests) replaces the task and the requirements by ``task_compact.txt`` and
 ``requirements_compact.txt``: a short background, the fields of the reward context one line each, and a
 one-shot example of a complete answer (:func:`baseline_code`) instead of the system model and the sources.
+The structured prompt (``load_prompts(structured=True)``, for ``--answer structured``) replaces the role, the
+task and the requirements by ``role_structured.txt``, ``task_structured.txt`` and
+``requirements_structured.txt``: the compact task, the reward language of
+:mod:`laenet.design.reward_language` and the bottleneck reward as a one-shot JSON answer.
 
 The initial prompt is ``[system: role, user: task + requirements]`` (:func:`initial_messages`); a refinement
 prompt is ``[system: role, user: task + requirements + feedback]`` (:func:`refinement_messages`), one user
@@ -35,6 +39,7 @@ from string import Template
 import numpy as np
 
 from laenet.arpo import ResourceProblem, arpo
+from laenet.design.reward_language import example_answer, language_description
 from laenet.errors import LaenetError
 from laenet.rewards import MBIT as REWARD_MBIT
 from laenet.rewards import RewardContext, bottleneck_reward
@@ -42,7 +47,8 @@ from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User
 
 Message = dict[str, str]
 
-TASK_PLACEHOLDERS = frozenset({"scenario", "context_source", "example_source", "context_fields", "example_answer"})
+TASK_PLACEHOLDERS = frozenset({"scenario", "context_source", "example_source", "context_fields", "example_answer",
+                               "language", "example_json"})
 PLACEHOLDERS: dict[str, frozenset[str]] = {
     "role": frozenset(),
     "task": TASK_PLACEHOLDERS,
@@ -51,8 +57,12 @@ PLACEHOLDERS: dict[str, frozenset[str]] = {
     "repair": frozenset({"reason"}),
     "task_compact": TASK_PLACEHOLDERS,
     "requirements_compact": frozenset(),
+    "role_structured": frozenset(),
+    "task_structured": TASK_PLACEHOLDERS,
+    "requirements_structured": frozenset(),
 }
 COMPACT = {"task": "task_compact", "requirements": "requirements_compact"}  # the compact prompt's templates
+STRUCTURED = {"role": "role_structured", "task": "task_structured", "requirements": "requirements_structured"}
 MAX_SERIES_POINTS = 10
 MBIT = 1.0e6
 
@@ -86,6 +96,9 @@ class CandidateFeedback:
     components: Mapping[str, Sequence[float]] = field(default_factory=dict)
     latency_curve: Sequence[float] = ()
     notes: Sequence[str] = ()
+    language: str = "python"  # of ``code``: "json" for a structured answer
+    agreement: float | None = None  # Kendall's tau of its returns on the reference flights with minus latency
+    inversion: str | None = None  # the clearest pair of reference flights it ranks against their latencies
 
     def __post_init__(self) -> None:
         if (self.latency_s is None) == (self.error is None):
@@ -118,9 +131,11 @@ def _validated(name: str, text: str, source: str) -> str:
     return text
 
 
-def load_prompts(override_dir: str | Path | None = None, compact: bool = False) -> PromptSet:
+def load_prompts(override_dir: str | Path | None = None, compact: bool = False, structured: bool = False
+                 ) -> PromptSet:
     """The built-in prompts, each replaced by ``override_dir/<name>.txt`` where that file exists; with
-    ``compact``, the compact task and requirements."""
+    ``compact``, the compact task and requirements; with ``structured``, the structured role, task and
+    requirements."""
     builtin = resources.files("laenet.design") / "prompts"
     texts = {name: (builtin / f"{name}.txt").read_text(encoding="utf-8") for name in PLACEHOLDERS}
     if override_dir is not None:
@@ -136,8 +151,8 @@ def load_prompts(override_dir: str | Path | None = None, compact: bool = False) 
                 texts[path.stem] = _validated(path.stem, path.read_text(encoding="utf-8"), str(path))
             except (OSError, UnicodeDecodeError) as exc:
                 raise LaenetError(f"prompt file {path}: cannot read it ({exc})") from None
-    chosen = {name: texts[COMPACT.get(name, name) if compact else name] for name in ("role", "task", "requirements",
-                                                                                     "refinement", "repair")}
+    variant = STRUCTURED if structured else COMPACT if compact else {}
+    chosen = {name: texts[variant.get(name, name)] for name in ("role", "task", "requirements", "refinement", "repair")}
     return PromptSet(**chosen)
 
 
@@ -239,6 +254,8 @@ def _task(prompts: PromptSet, scenario: Scenario) -> str:
         "context_fields": context_fields(),
         "example_answer": "The worst user's remaining data decides the latency, so the reward is minus the "
                           f"largest backlog, in Mbit.\n\n```python\n{baseline_code()}```",
+        "language": language_description(),
+        "example_json": example_answer(),
     })
     return task + "\n" + _fill(prompts.requirements, {})
 
@@ -263,7 +280,7 @@ def _series(values: Sequence[float]) -> str:
 def _candidate_block(rank: int, candidate: CandidateFeedback) -> str:
     assert candidate.latency_s is not None
     lines = [f"## Candidate {candidate.name}: rank {rank}, mean episode latency {candidate.latency_s:.3f} s",
-             "```python", candidate.code.strip(), "```"]
+             f"```{candidate.language}", candidate.code.strip(), "```"]
     if candidate.components or candidate.latency_curve:
         lines.append("Training statistics (per-episode means sampled over training, first to last):")
         lines.extend(f"- {name}: {_series(values)}" for name, values in candidate.components.items() if values)
@@ -273,6 +290,17 @@ def _candidate_block(rank: int, candidate: CandidateFeedback) -> str:
         lines.append("Analysis:")
         lines.extend(f"- {note}" for note in candidate.notes)
     return "\n".join(lines)
+
+
+def _reference_note(candidate: CandidateFeedback) -> str:
+    """What the reference flights showed of a candidate's reward, for its score line."""
+    parts = []
+    if candidate.agreement is not None:
+        parts.append(f"rank agreement of its returns with the latency of reference flights: Kendall tau = "
+                     f"{candidate.agreement:.2f} (1 is perfect)")
+    if candidate.inversion is not None:
+        parts.append(candidate.inversion)
+    return f" ({'; '.join(parts)})" if parts else ""
 
 
 def refinement_messages(scenario: Scenario, feedback: Sequence[CandidateFeedback], round_index: int,
@@ -289,7 +317,7 @@ def refinement_messages(scenario: Scenario, feedback: Sequence[CandidateFeedback
     prompts = prompts or load_prompts()
     scored = sorted((c for c in feedback if c.latency_s is not None), key=lambda c: c.latency_s)
     failed = [c for c in feedback if c.error is not None]
-    score_lines = [f"{rank}. {c.name}: {c.latency_s:.3f} s" for rank, c in enumerate(scored, 1)]
+    score_lines = [f"{rank}. {c.name}: {c.latency_s:.3f} s{_reference_note(c)}" for rank, c in enumerate(scored, 1)]
     score_lines += [f"- {c.name}: no score (see below)" for c in failed]
     top = scored[:top_k]
     values = {
