@@ -352,12 +352,14 @@ def _row(name: str, stage: str, latency_s: float | None = None, error: str | Non
 
 @dataclass(frozen=True)
 class StructuredVerdict:
-    """What the check of a structured answer found besides its verdict: the answer as data, its rank
-    agreement and inversion on the reference flights (None for answers that did not parse)."""
+    """What the check of a structured answer found besides its verdict: the answer as data, its returns on
+    the reference flights, their rank agreement with latency and its clearest inversion (None for answers
+    that did not parse)."""
 
     spec: dict[str, Any] | None = None
     agreement: float | None = None
     inversion: str | None = None
+    returns: list[float] | None = None
 
 
 class _DesignRun:
@@ -419,7 +421,7 @@ class _DesignRun:
             except LaenetError as exc:
                 return CheckResult(False, str(exc), code, "runtime"), StructuredVerdict(data)
         found = agreement(reward, self.flights())
-        verdict = StructuredVerdict(data, found.tau, found.inversion)
+        verdict = StructuredVerdict(data, found.tau, found.inversion, found.returns)
         if self.config.precheck and found.inversion is not None:
             return CheckResult(False, f"precheck: {found.inversion}", code, "precheck"), verdict
         return CheckResult(True, "", code, "passed"), verdict
@@ -438,7 +440,7 @@ class _DesignRun:
             results[name] = CheckResult(event["ok"], event["reason"], code, event["stage"])
             if self.config.answer == "structured":
                 self.structured[name] = StructuredVerdict(event.get("spec"), event.get("agreement"),
-                                                          event.get("inversion"))
+                                                          event.get("inversion"), event.get("returns"))
         if todo:
             self.progress.begin(f"checking {len(todo)} candidate(s)", len(todo))
         if self.config.answer == "structured":

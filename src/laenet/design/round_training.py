@@ -106,9 +106,12 @@ class RoundRunner:
                 outcomes[outcome.key] = outcome
                 on_done(outcome)
             return outcomes
-        if self._pool is None:  # spawned: a fork of a process with threads (the LLM client's) is unsafe
-            self._pool = ProcessPoolExecutor(max_workers=self.workers,
-                                             mp_context=multiprocessing.get_context("spawn"))
+        if self._pool is None:
+            # forked from a fresh server that imported laenet and torch once (not from this process, whose threads
+            # make a fork unsafe), so that the workers start without importing torch again
+            context = multiprocessing.get_context("forkserver")
+            context.set_forkserver_preload([__name__])
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=context)
         futures: list[Future[TrainingOutcome]] = [self._pool.submit(train_structured, job) for job in jobs]
         try:
             for future in as_completed(futures):
