@@ -49,7 +49,7 @@ def design(model_file: Path, out: Path, *extra: str) -> subprocess.CompletedProc
     command = [sys.executable, "-m", "laenet.cli", "design-reward", "dist-i", "--local-model", str(model_file),
                "--out", str(out), "--candidates", "2", "--rounds", "2", "--retries", "1", "--finalists", "1",
                "--final-seeds", "1", "--train-steps", "1024", "--envs", "16", "--eval-episodes", "16",
-               "--workers", "2", "--threads", "1", "--quiet", "--json", *extra]
+               "--workers", "2", "--threads", "1", "--answer", "code", "--quiet", "--json", *extra]
     return subprocess.run(command, capture_output=True, text=True, timeout=3000,
                           env={**os.environ, "OMP_NUM_THREADS": "1"})
 

@@ -189,8 +189,8 @@ def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path,
         "api_key_env": args.api_key_env, "temperature": args.temperature, "max_retries": args.llm_retries,
         "cache_dir": out_dir / LLM_CACHE_DIR, "stop": STOP_AFTER_CODE,
         "max_tokens": args.max_tokens or (LOCAL_MAX_TOKENS if server else REMOTE_MAX_TOKENS)}
-    if server is not None:
-        client = LLMClient(server.config(**settings), before_first_request=server.before_first_request)
+    if server is not None:  # the run seed seeds the local model's sampling: a run is reproducible
+        client = LLMClient(server.config(seed=args.seed, **settings), before_first_request=server.before_first_request)
     else:
         if not base_url:
             raise LaenetError(f"--designer llm needs an endpoint: --base-url URL (or ${BASE_URL_ENV}), "

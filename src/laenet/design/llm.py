@@ -94,6 +94,8 @@ class LLMConfig:
     stream: bool = False  # stream answers, so that a request given up on is cancelled on the server
     ask_n: bool = True  # ask for several choices in one request (False for servers known to ignore n)
     context_tokens: int | None = None  # the model's context: prompt + max_tokens must fit in it
+    seed: int | None = None  # sampling seed: sample i of a prompt is asked with seed + i (a local server's answers
+    # are then reproducible); None leaves the server's own
 
     def __post_init__(self) -> None:
         if self.cache_dir is not None:
@@ -184,6 +186,7 @@ class LLMClient:
         self.timeout_s = config.timeout_s  # per request; :meth:`calibrate` may derive it from the speed
         self._use_n = config.ask_n and not config.stream  # cleared once the server shows that it ignores n
         self._tokenizer: bool | None = None  # whether the server counts tokens (None: not yet asked)
+        self._sample_index = 0  # of the next request's first answer, for the seed
         self._before_first_request = before_first_request
         self._client = openai.OpenAI(base_url=config.base_url,
                                      api_key=os.environ.get(config.api_key_env) or PLACEHOLDER_API_KEY,
@@ -203,6 +206,7 @@ class LLMClient:
             prompt_tokens = self._fitting_prompt_tokens(messages)
         while missing:
             n = len(missing) if self._use_n else 1
+            self._sample_index = missing[0]
             contents = self._complete(messages, n, prompt_tokens, constraint)
             if len(contents) < n:
                 log.info("%s returned %d of %d choices; asking once per sample from now on",
@@ -383,6 +387,8 @@ class LLMClient:
                                      "timeout": self.timeout_s}
         if cfg.max_tokens is not None:
             arguments["max_tokens"] = cfg.max_tokens
+        if cfg.seed is not None:
+            arguments["seed"] = cfg.seed + self._sample_index
         if cfg.stop and constraint is None:  # the stop sequences end a code block; a constrained answer ends itself
             arguments["stop"] = list(cfg.stop)
         if constraint is not None:
@@ -443,6 +449,8 @@ class LLMClient:
                                "temperature": self.config.temperature, "index": index}
         if constraint is not None:
             key["constraint"] = constraint.fingerprint()
+        if self.config.seed is not None:
+            key["seed"] = self.config.seed
         blob = json.dumps(key, sort_keys=True)
         return hashlib.sha256(blob.encode("utf-8")).hexdigest()
 
