@@ -6,8 +6,7 @@ checked in isolated children, each trained in an isolated child and scored by a 
 path of ``design-reward --answer code``) and as structured answers (parsed and built in this process, trained
 and scored by :class:`laenet.design.round_training.RoundRunner`, the path of ``--answer structured``), with
 the same number of workers.  It prints one JSON object: both wall times, their ratio, and each candidate's
-latency on both paths (the same held-out episodes).  With ``--workers 1`` it also gives the CPU time of
-each path (this process and its children), which a loaded machine inflates less than the wall time.
+latency on both paths (the same held-out episodes), and the load average at the end.
 
     python benchmarks/bench_design_round.py [--candidates 8] [--train-steps 20000] [--workers 2]
 """
@@ -18,7 +17,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import tempfile
 import time
 from pathlib import Path
@@ -47,13 +45,6 @@ def answers(k: int) -> list[dict]:
     return out
 
 
-def cpu_s() -> float:
-    """CPU seconds of this process and of its children that have ended (the isolated children of the code
-    path; with one worker the structured path runs here)."""
-    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="dist-i")
@@ -72,7 +63,7 @@ def main() -> None:
     limits = SandboxLimits(num_users=scenario.num_users_per_episode)
     with tempfile.TemporaryDirectory(prefix="laenet-bench-round-") as folder:
         base = Path(folder)
-        started, cpu = time.perf_counter(), cpu_s()
+        started = time.perf_counter()
         verdicts = check_responses(codes, limits, args.workers, isolation)
         assert all(v.ok for v in verdicts), [v.reason for v in verdicts if not v.ok]
         jobs = []
@@ -84,9 +75,9 @@ def main() -> None:
                                     scenario=scenario_json, config=config, code=verdict.code,
                                     run_dir=str(base / "code" / f"run{i}")))
         code_outcomes = LocalRunner(args.workers, isolation).run(jobs, lambda outcome: None)
-        code_s, code_cpu = time.perf_counter() - started, cpu_s() - cpu
+        code_s = time.perf_counter() - started
 
-        started, cpu = time.perf_counter(), cpu_s()
+        started = time.perf_counter()
         parsed = [parse_answer(text) for text in texts]
         assert all(p.spec is not None for p in parsed)
         jobs = [TrainingJob(key=f"c{i}/s0", candidate=f"c{i}", seed=0, reward=f"c{i}.py:reward", scenario=scenario_json,
@@ -97,7 +88,7 @@ def main() -> None:
             structured_outcomes = runner.run(jobs, lambda outcome: None)
         finally:
             runner.close()
-        structured_s, structured_cpu = time.perf_counter() - started, cpu_s() - cpu
+        structured_s = time.perf_counter() - started
     latencies = {key: {"code": code_outcomes[key].latency_s, "structured": structured_outcomes[key].latency_s}
                  for key in sorted(code_outcomes)}
     print(json.dumps({
@@ -105,9 +96,6 @@ def main() -> None:
         "train_steps": args.train_steps, "workers": args.workers, "machine": platform.machine(),
         "code_round_s": round(code_s, 2), "structured_round_s": round(structured_s, 2),
         "ratio": round(code_s / structured_s, 2),
-        # a pool's workers are not children of this process: their CPU time is counted with one worker only
-        "code_cpu_s": round(code_cpu, 2), "structured_cpu_s": round(structured_cpu, 2) if args.workers == 1 else None,
-        "cpu_ratio": round(code_cpu / structured_cpu, 2) if args.workers == 1 else None,
         "load_average": os.getloadavg(),
         "same_latency": all(v["code"] == v["structured"] for v in latencies.values()),
         "latency_s": latencies,
