@@ -116,6 +116,7 @@ class TrainingJob:
     code: str | None = None  # the candidate's source (else FILE is read); the reward child runs this code
     run_dir: str | None = None  # checkpoints go here, and a training found here is continued
     heldout_seed: int | None = None  # first held-out episode (from the run's secret); None: config.eval_seed
+    spec: dict[str, Any] | None = None  # a structured answer (laenet.design.reward_language): built, not run
 
 
 @dataclass(frozen=True)
@@ -138,6 +139,13 @@ class TrainingOutcome:
     @classmethod
     def from_json(cls, data: Mapping[str, Any]) -> TrainingOutcome:
         return cls(**{name: data[name] for name in cls.__dataclass_fields__ if name in data})
+
+
+def held_out_episodes(job: TrainingJob) -> tuple[int, int]:
+    """``(episodes, first seed)`` of the held-out episodes that score a training (eq. 28), whichever way it
+    was trained: the one source of the scoring seeds (the run's secret seed, else ``config.eval_seed``)."""
+    seed = job.config.eval_seed if job.heldout_seed is None else job.heldout_seed
+    return job.config.eval_episodes, seed
 
 
 # ------------------------------------------------------------------------------------ isolated training
@@ -336,10 +344,10 @@ def train_candidate(job: TrainingJob, isolation: Isolation | None = None) -> Tra
             resume = (run_dir / CHECKPOINT_FILE).is_file()
             if not resume and run_dir.exists():
                 shutil.rmtree(run_dir)  # a start that died before its first checkpoint
-            seed = cfg.eval_seed if job.heldout_seed is None else job.heldout_seed
             done = train_isolated(scenario, job.reward, job.code, cfg.ppo_config(job.seed), run_dir,
-                                  isolation or default_isolation(), cfg.eval_episodes, seed, cfg.train_timeout_s,
-                                  job.candidate, {"reward": job.reward, "candidate": job.candidate}, resume=resume)
+                                  isolation or default_isolation(),
+                                  *held_out_episodes(job), cfg.train_timeout_s, job.candidate,
+                                  {"reward": job.reward, "candidate": job.candidate}, resume=resume)
     except LaenetError as exc:
         return TrainingOutcome(job.key, job.candidate, job.seed, error=f"training failed: {exc}",
                                wall_s=time.perf_counter() - started)
