@@ -1,7 +1,7 @@
-"""The first step of an isolated child, run by path as ``python -I -S launcher.py SPEC COMMAND...``.
+"""The first step of an isolated child, run by path as ``python -I -S launcher.py SETTINGS COMMAND...``.
 
 It imports nothing of laenet (``-S``: not even the installed packages), so that it can run before the
-child's sandbox exists.  :class:`laenet.design.isolation.Isolation` writes ``SPEC`` (JSON):
+child's sandbox exists.  :class:`laenet.design.isolation.Isolation` writes ``SETTINGS`` (JSON):
 
 * ``cgroups``: the ``cgroup.procs`` files this process joins, so that the whole process tree of the child,
   bubblewrap included, counts against its memory and pids limits;
