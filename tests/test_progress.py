@@ -82,7 +82,8 @@ def test_design_reward_prints_a_line_per_training(tmp_path: Path) -> None:
     trainings = re.findall(stage + r": (\d+)/(\d+) \(\d+ %\)", text)
     assert trainings and all(int(done) <= int(total) for done, total in trainings)
     assert any(done == total for done, total in trainings)
-    assert re.search(r"^\[design-reward\] round 0: 2 of 2 candidate\(s\) scored", text, flags=re.M)
+    assert re.search(r"^\[design-reward\] round 0: 2 of 2 answer\(s\) valid \(execute rate 100%\), 2 scored", text,
+                     flags=re.M)
 
 
 def test_optimize_trajectory_prints_its_steps(tmp_path: Path) -> None:
