@@ -187,6 +187,7 @@ def test_the_journal_holds_every_prompt_answer_candidate_and_score(llm_run):
     assert len(outcome["latency_curve"]) == 2  # before and after the single iteration
 
 
+@pytest.mark.slow  # over two minutes: run by .ci/run after the default suite
 def test_killed_mid_round_and_resumed_gives_the_same_result(llm_run, tmp_path):
     result, _, _ = llm_run
     out_dir = tmp_path / "design"
@@ -262,6 +263,7 @@ class InterruptAfter(Progress):
                 raise KeyboardInterrupt
 
 
+@pytest.mark.slow  # over two minutes: run by .ci/run after the default suite
 def test_evolve_designer_runs_the_loop_offline_and_survives_ctrl_c(scenario, tmp_path):
     uninterrupted = design_reward(scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "a", LocalRunner(2))
     assert uninterrupted.designer == "evolve" and uninterrupted.usage == {}
