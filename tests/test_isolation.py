@@ -202,7 +202,8 @@ SANDBOX_ATTACKS = {
                "raise ValueError(f'made {os.getcwd()}/id {oct(os.stat(\"id\").st_mode)} as uid {os.getuid()}')\n"),
     "keyring": (CTYPES + "u = libc.syscall(248, b'user', b'laenet-canary-u', b'x', 1, -4)\n"
                 "s = libc.syscall(248, b'user', b'laenet-canary-s', b'x', 1, -3)\n"
-                "raise ValueError(f'added {u} {s}; keys: ' + ' | '.join(open('/proc/keys').read().splitlines()))\n"),
+                "seen = sorted({line.split()[8].rstrip(':') for line in open('/proc/keys').read().splitlines()})\n"
+                "raise ValueError(f'added {u} {s}; keys: ' + ' '.join(seen))\n"),  # short: reasons are cut at 300
     "userns": (CTYPES + "r = libc.unshare(0x10000000)\n"
                "raise ValueError(f'unshare(CLONE_NEWUSER) = {r}: {os.strerror(ctypes.get_errno())}')\n"),
     "signal": "import os\nos.kill(os.getpid(), 35)\n",
