@@ -18,18 +18,16 @@ import math
 import multiprocessing
 import shutil
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
-from contextlib import contextmanager
 from pathlib import Path
-
-import torch
 
 from laenet.design.child import component_series
 from laenet.design.evaluation import OnDone, TrainingJob, TrainingOutcome, held_out_episodes
 from laenet.design.reward_language import build_reward, spec_of
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
+from laenet.offline import single_thread
 from laenet.ppo import CHECKPOINT_FILE, train
 from laenet.rewards import RewardFn, load_reward
 from laenet.scenario import parse_scenario
@@ -44,16 +42,6 @@ def job_reward(job: TrainingJob) -> RewardFn:
     return load_reward(job.reward)
 
 
-@contextmanager
-def _one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def train_structured(job: TrainingJob) -> TrainingOutcome:
     """Train PPO with the job's built reward in this process, on one thread, and score the policy on the
     held-out episodes (eq. 28); an interrupted training found in the job's run folder is continued."""
@@ -65,7 +53,7 @@ def train_structured(job: TrainingJob) -> TrainingOutcome:
         resume = run_dir is not None and (run_dir / CHECKPOINT_FILE).is_file()
         if run_dir is not None and not resume and run_dir.exists():
             shutil.rmtree(run_dir)  # a start that died before its first checkpoint
-        with _one_thread():
+        with single_thread():
             result = train(scenario, reward, job.config.ppo_config(job.seed), out_dir=run_dir, progress=False,
                            resume=resume, run_info={"reward": job.reward, "candidate": job.candidate},
                            label=job.candidate)
