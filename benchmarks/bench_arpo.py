@@ -38,10 +38,17 @@ def make_problems(count: int, n_users: int, seed: int) -> tuple[list[ResourcePro
     channel = ChannelParams.from_config(Channel())
     problems = []
     for _ in range(count):
-        users = [User(position=(rng.uniform(-500, 500), rng.uniform(-500, 500), 0.0),
-                      queries=int(rng.integers(1, 3)), min_accuracy=float(rng.choice([0.5, 0.6, 0.64, 0.67])),
-                      bandwidth_hz=float(rng.uniform(1e6, 2e6)), max_power_w=0.1, downlink_s=0.1)
-                 for _ in range(n_users)]
+        users = [
+            User(
+                position=(rng.uniform(-500, 500), rng.uniform(-500, 500), 0.0),
+                queries=int(rng.integers(1, 3)),
+                min_accuracy=float(rng.choice([0.5, 0.6, 0.64, 0.67])),
+                bandwidth_hz=float(rng.uniform(1e6, 2e6)),
+                max_power_w=0.1,
+                downlink_s=0.1,
+            )
+            for _ in range(n_users)
+        ]
         pose = np.array([rng.uniform(-500, 500), rng.uniform(-500, 500), rng.uniform(50, 300)])
         problems.append(ResourceProblem.at_pose(users_to_arrays(users), profile, 10.0, channel, pose))
     return problems, rng.uniform(100.0, 1000.0, count)
@@ -83,20 +90,34 @@ def main() -> None:
     lists = [{k: v[b].tolist() for k, v in arrays.items()} for b in range(args.single)]
 
     def run_batched() -> object:
-        return allocate_power(arrays["payload"], arrays["bandwidth"], arrays["gain"], sigma2, arrays["gamma"],
-                              arrays["max_power"], zetas)
+        return allocate_power(
+            arrays["payload"], arrays["bandwidth"], arrays["gain"], sigma2, arrays["gamma"], arrays["max_power"], zetas
+        )
 
     def run_single() -> object:
-        return [allocate_power_single(x["payload"], x["bandwidth"], x["gain"], sigma2, x["gamma"], x["max_power"],
-                                      float(zetas[b])) for b, x in enumerate(lists)]
+        return [
+            allocate_power_single(
+                x["payload"], x["bandwidth"], x["gain"], sigma2, x["gamma"], x["max_power"], float(zetas[b])
+            )
+            for b, x in enumerate(lists)
+        ]
 
     def run_arpo() -> object:
         return [arpo(problems[b], float(zetas[b])) for b in range(args.single)]
 
     def run_generic() -> list[tuple[float, np.ndarray]]:
-        return [generic_power_allocation(arrays["payload"][b], arrays["bandwidth"][b], arrays["gain"][b], sigma2,
-                                         arrays["gamma"][b], arrays["max_power"][b], float(zetas[b]))
-                for b in range(args.generic)]
+        return [
+            generic_power_allocation(
+                arrays["payload"][b],
+                arrays["bandwidth"][b],
+                arrays["gain"][b],
+                sigma2,
+                arrays["gamma"][b],
+                arrays["max_power"][b],
+                float(zetas[b]),
+            )
+            for b in range(args.generic)
+        ]
 
     t_batched = median_time(run_batched, args.repeats)
     t_single = median_time(run_single, args.repeats)
@@ -112,32 +133,65 @@ def main() -> None:
     sol = run_batched()
     ref = run_generic()
     tau_gap = max(abs(sol.tau[b] - t) / t for b, (t, _) in enumerate(ref))  # type: ignore[attr-defined]
-    obj_gap = max((sol.objective[b] - (t + zetas[b] * p.sum())) / (t + zetas[b] * p.sum())  # type: ignore[attr-defined]
-                  for b, (t, p) in enumerate(ref))
+    obj_gap = max(
+        (sol.objective[b] - (t + zetas[b] * p.sum())) / (t + zetas[b] * p.sum())  # type: ignore[attr-defined]
+        for b, (t, p) in enumerate(ref)
+    )
     interior = float(np.mean(sol.tau > stack_tau_min(arrays, sigma2) * (1 + 1e-9)))  # type: ignore[attr-defined]
 
-    print(json.dumps({
-        "users_per_instance": args.users,
-        "batched": {"instances": args.batch, "seconds": t_batched, "instances_per_s": batched_rate,
-                    "us_per_instance": 1e6 / batched_rate},
-        "single_allocate_power_single": {"instances": args.single, "solves_per_s": single_rate,
-                                         "us_per_instance": 1e6 / single_rate},
-        "single_arpo_resource_problem": {"instances": args.single, "solves_per_s": arpo_rate,
-                                         "us_per_instance": 1e6 / arpo_rate},
-        "generic_slsqp": {"instances": args.generic, "solves_per_s": generic_rate,
-                          "us_per_instance": 1e6 / generic_rate},
-        "speedup_batched_vs_generic": batched_rate / generic_rate,
-        "speedup_single_vs_generic": single_rate / generic_rate,
-        "speedup_arpo_vs_generic": arpo_rate / generic_rate,
-        "targets": {"batched_vs_generic_at_least_1000x": batched_rate / generic_rate >= 1000.0,
+    print(
+        json.dumps(
+            {
+                "users_per_instance": args.users,
+                "batched": {
+                    "instances": args.batch,
+                    "seconds": t_batched,
+                    "instances_per_s": batched_rate,
+                    "us_per_instance": 1e6 / batched_rate,
+                },
+                "single_allocate_power_single": {
+                    "instances": args.single,
+                    "solves_per_s": single_rate,
+                    "us_per_instance": 1e6 / single_rate,
+                },
+                "single_arpo_resource_problem": {
+                    "instances": args.single,
+                    "solves_per_s": arpo_rate,
+                    "us_per_instance": 1e6 / arpo_rate,
+                },
+                "generic_slsqp": {
+                    "instances": args.generic,
+                    "solves_per_s": generic_rate,
+                    "us_per_instance": 1e6 / generic_rate,
+                },
+                "speedup_batched_vs_generic": batched_rate / generic_rate,
+                "speedup_single_vs_generic": single_rate / generic_rate,
+                "speedup_arpo_vs_generic": arpo_rate / generic_rate,
+                "targets": {
+                    "batched_vs_generic_at_least_1000x": batched_rate / generic_rate >= 1000.0,
                     "single_under_100_us": 1e6 / single_rate < 100.0,
-                    "arpo_under_100_us": 1e6 / arpo_rate < 100.0},
-        "check": {"max_rel_tau_gap_vs_slsqp": tau_gap, "max_rel_objective_excess_vs_slsqp": obj_gap,
-                  "fraction_interior_optimum": interior},
-        "timing": {"clock": "time.perf_counter", "statistic": "median", "repeats": args.repeats,
-                   "warm_up_runs": 1},
-        "machine": {"python": platform.python_version(), "numpy": np.__version__, "processor": platform.machine()},
-    }, indent=2))
+                    "arpo_under_100_us": 1e6 / arpo_rate < 100.0,
+                },
+                "check": {
+                    "max_rel_tau_gap_vs_slsqp": tau_gap,
+                    "max_rel_objective_excess_vs_slsqp": obj_gap,
+                    "fraction_interior_optimum": interior,
+                },
+                "timing": {
+                    "clock": "time.perf_counter",
+                    "statistic": "median",
+                    "repeats": args.repeats,
+                    "warm_up_runs": 1,
+                },
+                "machine": {
+                    "python": platform.python_version(),
+                    "numpy": np.__version__,
+                    "processor": platform.machine(),
+                },
+            },
+            indent=2,
+        )
+    )
 
 
 def stack_tau_min(arrays: dict[str, np.ndarray], sigma2: float) -> np.ndarray:

@@ -35,11 +35,31 @@ def answers(k: int) -> list[dict]:
     out = []
     for i in range(k):
         if i % 2 == 0:
-            out.append({"reasoning": f"variant {i}", "terms": [
-                {"name": "max_backlog", "weight": -1.0 - 0.25 * i, "field": "backlog_after", "unit": "mbit",
-                 "transforms": [], "reduce": "max", "q": 0.75},
-                {"name": "approach", "weight": 0.02 * i, "field": "dist_decrease", "unit": "none", "transforms": [],
-                 "reduce": "worst", "q": 0.75}][:1 + (i > 0)]})
+            out.append(
+                {
+                    "reasoning": f"variant {i}",
+                    "terms": [
+                        {
+                            "name": "max_backlog",
+                            "weight": -1.0 - 0.25 * i,
+                            "field": "backlog_after",
+                            "unit": "mbit",
+                            "transforms": [],
+                            "reduce": "max",
+                            "q": 0.75,
+                        },
+                        {
+                            "name": "approach",
+                            "weight": 0.02 * i,
+                            "field": "dist_decrease",
+                            "unit": "none",
+                            "transforms": [],
+                            "reduce": "worst",
+                            "q": 0.75,
+                        },
+                    ][: 1 + (i > 0)],
+                }
+            )
         else:
             out.append(risk_aware_answer(q=(0.5, 0.75, 1.0)[i % 3], mu=0.25 * (1 + i % 4), gamma_d=0.05 * (1 + i % 3)))
     return out
@@ -71,35 +91,67 @@ def main() -> None:
             file = base / "code" / f"c{i}.py"
             file.parent.mkdir(parents=True, exist_ok=True)
             file.write_text(verdict.code, encoding="utf-8")
-            jobs.append(TrainingJob(key=f"c{i}/s0", candidate=f"c{i}", seed=0, reward=f"{file}:reward",
-                                    scenario=scenario_json, config=config, code=verdict.code,
-                                    run_dir=str(base / "code" / f"run{i}")))
+            jobs.append(
+                TrainingJob(
+                    key=f"c{i}/s0",
+                    candidate=f"c{i}",
+                    seed=0,
+                    reward=f"{file}:reward",
+                    scenario=scenario_json,
+                    config=config,
+                    code=verdict.code,
+                    run_dir=str(base / "code" / f"run{i}"),
+                )
+            )
         code_outcomes = LocalRunner(args.workers, isolation).run(jobs, lambda outcome: None)
         code_s = time.perf_counter() - started
 
         started = time.perf_counter()
         parsed = [parse_answer(text) for text in texts]
         assert all(p.spec is not None for p in parsed)
-        jobs = [TrainingJob(key=f"c{i}/s0", candidate=f"c{i}", seed=0, reward=f"c{i}.py:reward", scenario=scenario_json,
-                            config=config, spec=p.spec.to_json(), run_dir=str(base / "structured" / f"run{i}"))
-                for i, p in enumerate(parsed) if p.spec is not None]
+        jobs = [
+            TrainingJob(
+                key=f"c{i}/s0",
+                candidate=f"c{i}",
+                seed=0,
+                reward=f"c{i}.py:reward",
+                scenario=scenario_json,
+                config=config,
+                spec=p.spec.to_json(),
+                run_dir=str(base / "structured" / f"run{i}"),
+            )
+            for i, p in enumerate(parsed)
+            if p.spec is not None
+        ]
         runner = RoundRunner(args.workers)
         try:
             structured_outcomes = runner.run(jobs, lambda outcome: None)
         finally:
             runner.close()
         structured_s = time.perf_counter() - started
-    latencies = {key: {"code": code_outcomes[key].latency_s, "structured": structured_outcomes[key].latency_s}
-                 for key in sorted(code_outcomes)}
-    print(json.dumps({
-        "benchmark": "design_round", "scenario": args.scenario, "candidates": args.candidates,
-        "train_steps": args.train_steps, "workers": args.workers, "machine": platform.machine(),
-        "code_round_s": round(code_s, 2), "structured_round_s": round(structured_s, 2),
-        "ratio": round(code_s / structured_s, 2),
-        "load_average": os.getloadavg(),
-        "same_latency": all(v["code"] == v["structured"] for v in latencies.values()),
-        "latency_s": latencies,
-    }, indent=1))
+    latencies = {
+        key: {"code": code_outcomes[key].latency_s, "structured": structured_outcomes[key].latency_s}
+        for key in sorted(code_outcomes)
+    }
+    print(
+        json.dumps(
+            {
+                "benchmark": "design_round",
+                "scenario": args.scenario,
+                "candidates": args.candidates,
+                "train_steps": args.train_steps,
+                "workers": args.workers,
+                "machine": platform.machine(),
+                "code_round_s": round(code_s, 2),
+                "structured_round_s": round(structured_s, 2),
+                "ratio": round(code_s / structured_s, 2),
+                "load_average": os.getloadavg(),
+                "same_latency": all(v["code"] == v["structured"] for v in latencies.values()),
+                "latency_s": latencies,
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

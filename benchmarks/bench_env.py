@@ -54,12 +54,17 @@ def timed(step: Callable[[int], None], num_envs: int, seconds: float, rounds: in
             step(i)
         by_cpu.append(num_envs * per_round / (time.process_time() - cpu))
         by_wall.append(num_envs * per_round / (time.perf_counter() - wall))
-    return {"steps_per_s_cpu": round(max(by_cpu)), "steps_per_s_cpu_median": round(statistics.median(by_cpu)),
-            "steps_per_s_wall": round(max(by_wall)), "steps_per_round": per_round}
+    return {
+        "steps_per_s_cpu": round(max(by_cpu)),
+        "steps_per_s_cpu_median": round(statistics.median(by_cpu)),
+        "steps_per_s_wall": round(max(by_wall)),
+        "steps_per_round": per_round,
+    }
 
 
-def bench_core(scenario_name: str, num_envs: int, seconds: float, rounds: int,
-               dtype: torch.dtype = torch.float64) -> dict[str, float]:
+def bench_core(
+    scenario_name: str, num_envs: int, seconds: float, rounds: int, dtype: torch.dtype = torch.float64
+) -> dict[str, float]:
     env = BatchedUAVEnv(load_scenario(scenario_name), num_envs, reward_fn=load_reward("bottleneck"), dtype=dtype)
     gen = torch.Generator().manual_seed(0)
     actions = 2.0 * torch.rand(ACTION_BANK, num_envs, 3, generator=gen, dtype=dtype) - 1.0
@@ -85,8 +90,9 @@ def bench_fleet(num_uavs: int, num_envs: int, seconds: float, rounds: int) -> di
 
 def bench_sync(scenario_name: str, num_envs: int, seconds: float, rounds: int) -> dict[str, float]:
     scenario = load_scenario(scenario_name)
-    envs = SyncVectorEnv([lambda: UAVInferenceEnv(scenario) for _ in range(num_envs)],
-                         autoreset_mode=AutoresetMode.SAME_STEP)
+    envs = SyncVectorEnv(
+        [lambda: UAVInferenceEnv(scenario) for _ in range(num_envs)], autoreset_mode=AutoresetMode.SAME_STEP
+    )
     envs.reset(seed=0)
     actions = np.random.default_rng(0).uniform(-1.0, 1.0, size=(ACTION_BANK, num_envs, 3)).astype(np.float32)
     return timed(lambda i: envs.step(actions[i % ACTION_BANK]), num_envs, seconds, rounds)
@@ -102,30 +108,49 @@ def main() -> None:
     core = {str(e): bench_core(args.scenario, e, args.seconds, args.rounds) for e in CORE_SIZES}
     core32 = {str(e): bench_core(args.scenario, e, args.seconds, args.rounds, torch.float32) for e in (1024, 4096)}
     sync = bench_sync(args.scenario, SYNC_SIZE, args.seconds, args.rounds)
-    fleet = {f"K{k}_N{FLEET_USERS}_E{e}": bench_fleet(k, e, args.seconds, args.rounds)
-             for e in FLEET_SIZES for k in (1, 4)}
-    ratios = {f"core_E{e}_over_sync_E{SYNC_SIZE}": round(core[str(e)]["steps_per_s_cpu"] / sync["steps_per_s_cpu"], 1)
-              for e in CORE_SIZES}  # best rounds by process time
-    ratios32 = {f"core_float32_E{e}_over_sync_E{SYNC_SIZE}":
-                round(core32[str(e)]["steps_per_s_cpu"] / sync["steps_per_s_cpu"], 1) for e in (1024, 4096)}
-    print(json.dumps({
-        "scenario": args.scenario,
-        "reward": "bottleneck",
-        "actions": "uniform in [-1, 1]^3",
-        "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-                    "python": platform.python_version(), "processor": platform.processor() or platform.machine()},
-        "core_float64": core,
-        "core_float32": core32,
-        f"sync_vector_env_E{SYNC_SIZE}": sync,
-        "ratios_by_cpu_time": ratios,
-        "ratios_float32_by_cpu_time": ratios32,
-        "fleet_random_float64": fleet,
-        "targets": {"core_E1024_over_sync_E64_at_least_100": ratios[f"core_E1024_over_sync_E{SYNC_SIZE}"] >= 100,
+    fleet = {
+        f"K{k}_N{FLEET_USERS}_E{e}": bench_fleet(k, e, args.seconds, args.rounds) for e in FLEET_SIZES for k in (1, 4)
+    }
+    ratios = {
+        f"core_E{e}_over_sync_E{SYNC_SIZE}": round(core[str(e)]["steps_per_s_cpu"] / sync["steps_per_s_cpu"], 1)
+        for e in CORE_SIZES
+    }  # best rounds by process time
+    ratios32 = {
+        f"core_float32_E{e}_over_sync_E{SYNC_SIZE}": round(
+            core32[str(e)]["steps_per_s_cpu"] / sync["steps_per_s_cpu"], 1
+        )
+        for e in (1024, 4096)
+    }
+    print(
+        json.dumps(
+            {
+                "scenario": args.scenario,
+                "reward": "bottleneck",
+                "actions": "uniform in [-1, 1]^3",
+                "machine": {
+                    "cpus": os.cpu_count(),
+                    "torch_threads": torch.get_num_threads(),
+                    "torch": torch.__version__,
+                    "python": platform.python_version(),
+                    "processor": platform.processor() or platform.machine(),
+                },
+                "core_float64": core,
+                "core_float32": core32,
+                f"sync_vector_env_E{SYNC_SIZE}": sync,
+                "ratios_by_cpu_time": ratios,
+                "ratios_float32_by_cpu_time": ratios32,
+                "fleet_random_float64": fleet,
+                "targets": {
+                    "core_E1024_over_sync_E64_at_least_100": ratios[f"core_E1024_over_sync_E{SYNC_SIZE}"] >= 100,
                     "core_E1024_at_least_1e6_steps_per_s": core["1024"]["steps_per_s_cpu"] >= 1e6,
                     "core_float32_E1024_at_least_1e6_steps_per_s": core32["1024"]["steps_per_s_cpu"] >= 1e6,
-                    "core_float32_E4096_at_least_3e6_steps_per_s": core32["4096"]["steps_per_s_cpu"] >= 3e6},
-        "load_average": os.getloadavg(),
-    }, indent=2))
+                    "core_float32_E4096_at_least_3e6_steps_per_s": core32["4096"]["steps_per_s_cpu"] >= 3e6,
+                },
+                "load_average": os.getloadavg(),
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -44,9 +44,11 @@ from laenet.scenario import load_scenario
 
 CALLS = 2000  # reward calls per timing of one call
 HONEST = "def reward(ctx):\n    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"
-SERVER = ("import os, sys\nfrom laenet.design.remote_reward import serve_rewards\nfrom laenet.rewards import "
-          "bottleneck_reward\nimport torch\ntorch.set_num_threads(1)\n"
-          "serve_rewards(bottleneck_reward, int(sys.argv[1]), int(sys.argv[2]), 64 << 20)\n")
+SERVER = (
+    "import os, sys\nfrom laenet.design.remote_reward import serve_rewards\nfrom laenet.rewards import "
+    "bottleneck_reward\nimport torch\ntorch.set_num_threads(1)\n"
+    "serve_rewards(bottleneck_reward, int(sys.argv[1]), int(sys.argv[2]), 64 << 20)\n"
+)
 
 
 def split_training(steps: int) -> dict[str, float]:
@@ -58,8 +60,11 @@ def split_training(steps: int) -> dict[str, float]:
     direct = time.perf_counter() - start
     contexts_read, contexts_write = os.pipe()
     rewards_read, rewards_write = os.pipe()
-    server = subprocess.Popen([sys.executable, "-c", SERVER, str(contexts_read), str(rewards_write)],
-                              pass_fds=(contexts_read, rewards_write), env=dict(CHILD_ENV))
+    server = subprocess.Popen(
+        [sys.executable, "-c", SERVER, str(contexts_read), str(rewards_write)],
+        pass_fds=(contexts_read, rewards_write),
+        env=dict(CHILD_ENV),
+    )
     os.close(contexts_read)
     os.close(rewards_write)
     remote = RemoteReward(contexts_write, rewards_read, "bottleneck-remote")
@@ -69,18 +74,25 @@ def split_training(steps: int) -> dict[str, float]:
     split = time.perf_counter() - start
     ctx = _warm_context(scenario, config.num_envs)
     calls = {"in_process": lambda: bottleneck_reward(ctx), "reward_process": lambda: remote(ctx)}
-    per_call = {name: timed(lambda fn=fn: [fn() for _ in range(CALLS)], 5)["median_s"] / CALLS * 1e6
-                for name, fn in calls.items()}
+    per_call = {
+        name: timed(lambda fn=fn: [fn() for _ in range(CALLS)], 5)["median_s"] / CALLS * 1e6
+        for name, fn in calls.items()
+    }
     os.close(contexts_write)
     os.close(rewards_read)
     server.wait(30)
     iterations = result.iterations
-    return {"in_process_s": direct, "reward_process_s": split, "iterations": iterations,
-            "call_us": per_call, "calls_per_iteration": result.global_step // config.num_envs // iterations,
-            "env_steps": result.global_step,
-            "cost_per_iteration_ms": 1e3 * (split - direct) / iterations,
-            "cost_per_env_step_us": 1e6 * (split - direct) / result.global_step,
-            "relative_cost": split / direct - 1.0}
+    return {
+        "in_process_s": direct,
+        "reward_process_s": split,
+        "iterations": iterations,
+        "call_us": per_call,
+        "calls_per_iteration": result.global_step // config.num_envs // iterations,
+        "env_steps": result.global_step,
+        "cost_per_iteration_ms": 1e3 * (split - direct) / iterations,
+        "cost_per_env_step_us": 1e6 * (split - direct) / result.global_step,
+        "relative_cost": split / direct - 1.0,
+    }
 
 
 def _warm_context(scenario, num_envs: int):
@@ -112,38 +124,76 @@ def main() -> None:
         sys.exit(f"bench_isolation: {problem}")
     torch.set_num_threads(1)
     if args.only_split:
-        print(json.dumps({"load_before": os.getloadavg(), "reward_split": split_training(args.split_steps),
-                          "load_after": os.getloadavg(), "cpus": os.cpu_count()}, indent=2))
+        print(
+            json.dumps(
+                {
+                    "load_before": os.getloadavg(),
+                    "reward_split": split_training(args.split_steps),
+                    "load_after": os.getloadavg(),
+                    "cpus": os.cpu_count(),
+                },
+                indent=2,
+            )
+        )
         return
     bwrap, plain = Isolation("bwrap"), Isolation("none")
     limits = SandboxLimits(time_s=30.0)
     trivial = "def reward(ctx):\n    return ctx.rate.sum(dim=-1)\n"
     run_check(trivial, limits, bwrap)  # the first start reads torch from disk
     result: dict[str, object] = {"load_before": os.getloadavg()}
-    result["startup_s"] = {"bwrap": timed(lambda: run_check(trivial, limits, bwrap), args.repeats),
-                           "plain_subprocess": timed(lambda: run_check(trivial, limits, plain), args.repeats)}
+    result["startup_s"] = {
+        "bwrap": timed(lambda: run_check(trivial, limits, bwrap), args.repeats),
+        "plain_subprocess": timed(lambda: run_check(trivial, limits, plain), args.repeats),
+    }
     result["check_s"] = timed(lambda: run_check(HONEST, limits, bwrap), args.repeats)
     scenario = load_scenario("dist-i")
     config = PPOConfig(total_steps=1024, num_envs=16)
     with tempfile.TemporaryDirectory() as folder:
         train(scenario, bottleneck_reward, config, out_dir=Path(folder) / "run", progress=False)
         policy_file = Path(folder) / "run" / POLICY_FILE
-        in_process = timed(lambda: evaluate_policy(scenario, load_policy(Path(folder) / "run"), args.eval_episodes,
-                                                   1_000_000), args.repeats)
-        scored = timed(lambda: score_policy(scenario.model_dump(mode="json"), policy_file, config,
-                                            args.eval_episodes, 1_000_000, "bench", bwrap, 600.0), args.repeats)
+        in_process = timed(
+            lambda: evaluate_policy(scenario, load_policy(Path(folder) / "run"), args.eval_episodes, 1_000_000),
+            args.repeats,
+        )
+        scored = timed(
+            lambda: score_policy(
+                scenario.model_dump(mode="json"),
+                policy_file,
+                config,
+                args.eval_episodes,
+                1_000_000,
+                "bench",
+                bwrap,
+                600.0,
+            ),
+            args.repeats,
+        )
     result["score_s"] = {"isolated_process": scored, "in_process": in_process, "eval_episodes": args.eval_episodes}
     result["reward_split"] = split_training(args.split_steps)
     tiny = EvaluationConfig(train_steps=2048, num_envs=16, eval_episodes=16)
     with tempfile.TemporaryDirectory() as folder:
+
         def isolated(code):
             run = Path(folder) / f"run{len(os.listdir(folder))}"
-            return train_isolated(scenario, "bottleneck" if code is None else "/c.py:reward", code,
-                                  tiny.ppo_config(0), run, bwrap, 16, 1 << 40, 600.0, "bench", {})
+            return train_isolated(
+                scenario,
+                "bottleneck" if code is None else "/c.py:reward",
+                code,
+                tiny.ppo_config(0),
+                run,
+                bwrap,
+                16,
+                1 << 40,
+                600.0,
+                "bench",
+                {},
+            )
 
-        result["isolated_training_s"] = {"candidate": timed(lambda: isolated(HONEST), args.repeats),
-                                         "builtin": timed(lambda: isolated(None), args.repeats),
-                                         "train_steps": tiny.train_steps}
+        result["isolated_training_s"] = {
+            "candidate": timed(lambda: isolated(HONEST), args.repeats),
+            "builtin": timed(lambda: isolated(None), args.repeats),
+            "train_steps": tiny.train_steps,
+        }
     result["load_after"] = os.getloadavg()
     result["cpus"] = os.cpu_count()
     print(json.dumps(result, indent=2))

@@ -52,12 +52,16 @@ def main() -> None:
     for point in args.points.split(","):
         scenario = scenario_of(point)
         nets = [tuple(spec.split(":")) for spec in args.nets.split(",")]
-        trainers = {f"{net}:{hidden}": PPOTrainer(scenario, load_reward("bottleneck"),
-                                                  PPOConfig(policy_net=net, hidden=int(hidden), eval_every=10**9))
-                    for net, hidden in nets}
-        times: dict[str, dict[str, list[float]]] = {name: {"rollout_cpu_s": [], "rollout_wall_s": [],
-                                                          "update_cpu_s": [], "update_wall_s": []}
-                                                   for name in trainers}
+        trainers = {
+            f"{net}:{hidden}": PPOTrainer(
+                scenario, load_reward("bottleneck"), PPOConfig(policy_net=net, hidden=int(hidden), eval_every=10**9)
+            )
+            for net, hidden in nets
+        }
+        times: dict[str, dict[str, list[float]]] = {
+            name: {"rollout_cpu_s": [], "rollout_wall_s": [], "update_cpu_s": [], "update_wall_s": []}
+            for name in trainers
+        }
         for _ in range(args.iterations):
             for name, trainer in trainers.items():
                 rollout, cpu, wall = timed(trainer.collect_rollout)
@@ -69,9 +73,15 @@ def main() -> None:
         for name, trainer in trainers.items():
             median = {key: statistics.median(values) for key, values in times[name].items()}
             batch = trainer.config.batch_size
-            report["points"].append({
-                "point": point, "net": name, "parameters": sum(p.numel() for p in trainer.agent.parameters()),
-                **median, "slots_per_cpu_s": batch / (median["rollout_cpu_s"] + median["update_cpu_s"])})
+            report["points"].append(
+                {
+                    "point": point,
+                    "net": name,
+                    "parameters": sum(p.numel() for p in trainer.agent.parameters()),
+                    **median,
+                    "slots_per_cpu_s": batch / (median["rollout_cpu_s"] + median["update_cpu_s"]),
+                }
+            )
     report["load_at_end"] = os.getloadavg()
     print(json.dumps(report, indent=2))
 

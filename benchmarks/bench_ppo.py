@@ -27,7 +27,6 @@ latency on 200 evaluator episodes (seed 0); ``laenet_over_sb3`` gives the ratios
 update.  ``load_at_start``/``load_at_end`` are the machine's load averages.
 """
 
-
 from __future__ import annotations
 
 import argparse
@@ -51,9 +50,19 @@ from laenet.scenario import Scenario, load_scenario
 
 FINAL_EPISODES, FINAL_SEED = 200, 0
 TARGET_MARGIN = 0.02
-SB3_GRID = ("64:64:512:10:3e-4", "256:16:512:10:3e-4", "256:32:1024:10:3e-4", "256:16:1024:5:3e-4",
-            "1024:16:4096:4:3e-4", "256:16:1024:5:6e-4", "256:16:1024:5:1e-3", "256:16:1024:5:2e-3",
-            "256:16:1024:3:3e-3", "256:16:2048:3:3e-3", "256:16:2048:2:5e-3")
+SB3_GRID = (
+    "64:64:512:10:3e-4",
+    "256:16:512:10:3e-4",
+    "256:32:1024:10:3e-4",
+    "256:16:1024:5:3e-4",
+    "1024:16:4096:4:3e-4",
+    "256:16:1024:5:6e-4",
+    "256:16:1024:5:1e-3",
+    "256:16:1024:5:2e-3",
+    "256:16:1024:3:3e-3",
+    "256:16:2048:3:3e-3",
+    "256:16:2048:2:5e-3",
+)
 SB3_GYM_ENVS = 64
 Curve = list[tuple[int, float, float, float]]  # (env steps, CPU s, wall s, latency) of training so far
 
@@ -79,8 +88,9 @@ def machine() -> str:
     model = platform.processor() or platform.machine()
     cpuinfo = Path("/proc/cpuinfo")
     if cpuinfo.is_file():
-        names = [line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
-                 if line.startswith("model name")]
+        names = [
+            line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines() if line.startswith("model name")
+        ]
         model = names[0] if names else model
     return f"{model}, {os.cpu_count()} cores, {torch.get_num_threads()} torch thread(s)"
 
@@ -88,50 +98,93 @@ def machine() -> str:
 def finish(scenario: Scenario, policy: Any, curve: Curve, settings: dict[str, Any], seed: int) -> dict[str, Any]:
     steps, cpu, wall, latency = curve[-1]
     final = evaluate_policy(scenario, policy, FINAL_EPISODES, FINAL_SEED).latency_mean_s
-    return {"settings": settings, "seed": seed, "steps": steps, "train_cpu_s": cpu, "train_s": wall,
-            "steps_per_s": steps / wall, "final_curve_latency_s": latency, "latency_200_s": final, "curve": curve}
+    return {
+        "settings": settings,
+        "seed": seed,
+        "steps": steps,
+        "train_cpu_s": cpu,
+        "train_s": wall,
+        "steps_per_s": steps / wall,
+        "final_curve_latency_s": latency,
+        "latency_200_s": final,
+        "curve": curve,
+    }
 
 
 def run_laenet(scenario: Scenario, reward: str, config: PPOConfig) -> dict[str, Any]:
     """laenet's trainer (the loop of :func:`laenet.ppo.train` without its files), timed per iteration."""
     trainer = PPOTrainer(scenario, load_reward(reward), config)
     curve = timed_training(trainer, config.eval_every)
-    settings = {k: getattr(config, k) for k in ("num_envs", "num_steps", "num_minibatches", "minibatch_size",
-                                                 "update_epochs", "learning_rate")}
+    settings = {
+        k: getattr(config, k)
+        for k in ("num_envs", "num_steps", "num_minibatches", "minibatch_size", "update_epochs", "learning_rate")
+    }
     return finish(scenario, trainer.policy(), curve, settings, config.seed)
 
 
-def sb3_settings(config: PPOConfig, n_envs: int | None = None, n_steps: int | None = None,
-                 batch_size: int | None = None, n_epochs: int | None = None,
-                 learning_rate: float | None = None) -> dict[str, Any]:
+def sb3_settings(
+    config: PPOConfig,
+    n_envs: int | None = None,
+    n_steps: int | None = None,
+    batch_size: int | None = None,
+    n_epochs: int | None = None,
+    learning_rate: float | None = None,
+) -> dict[str, Any]:
     """SB3's batch layout and learning rate: laenet's (``config``) where not given."""
-    return {"n_envs": n_envs or config.num_envs, "n_steps": n_steps or config.num_steps,
-            "batch_size": batch_size or config.minibatch_size, "n_epochs": n_epochs or config.update_epochs,
-            "learning_rate": learning_rate or config.learning_rate}
+    return {
+        "n_envs": n_envs or config.num_envs,
+        "n_steps": n_steps or config.num_steps,
+        "batch_size": batch_size or config.minibatch_size,
+        "n_epochs": n_epochs or config.update_epochs,
+        "learning_rate": learning_rate or config.learning_rate,
+    }
 
 
-def run_sb3(scenario: Scenario, venv: Any, name: str, config: PPOConfig, layout: dict[str, Any],
-            eval_steps: int) -> dict[str, Any]:
+def run_sb3(
+    scenario: Scenario, venv: Any, name: str, config: PPOConfig, layout: dict[str, Any], eval_steps: int
+) -> dict[str, Any]:
     """SB3 PPO with laenet's settings but the batch ``layout`` and learning rate (:func:`sb3_settings`) on
     ``venv``; curve points from a rollout-end callback about every ``eval_steps`` environment steps."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
-    env = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=config.obs_clip,
-                       clip_reward=config.reward_clip, gamma=config.gamma)
+    env = VecNormalize(
+        venv,
+        norm_obs=True,
+        norm_reward=True,
+        clip_obs=config.obs_clip,
+        clip_reward=config.reward_clip,
+        gamma=config.gamma,
+    )
     batch = layout["n_envs"] * layout["n_steps"]
     iterations = max(1, config.total_steps // batch)
     eval_every = max(1, eval_steps // batch)
     lr = layout["learning_rate"]
-    model = PPO("MlpPolicy", env, learning_rate=lambda progress: lr * progress,
-                n_steps=layout["n_steps"], batch_size=layout["batch_size"], n_epochs=layout["n_epochs"],
-                gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_coef,
-                clip_range_vf=config.clip_coef, ent_coef=config.ent_coef, vf_coef=config.vf_coef,
-                max_grad_norm=config.max_grad_norm, normalize_advantage=config.norm_adv, seed=config.seed,
-                device="cpu", policy_kwargs={"net_arch": {"pi": [config.hidden] * 2, "vf": [config.hidden] * 2},
-                                             "activation_fn": torch.nn.Tanh, "log_std_init": config.init_log_std,
-                                             "ortho_init": True})
+    model = PPO(
+        "MlpPolicy",
+        env,
+        learning_rate=lambda progress: lr * progress,
+        n_steps=layout["n_steps"],
+        batch_size=layout["batch_size"],
+        n_epochs=layout["n_epochs"],
+        gamma=config.gamma,
+        gae_lambda=config.gae_lambda,
+        clip_range=config.clip_coef,
+        clip_range_vf=config.clip_coef,
+        ent_coef=config.ent_coef,
+        vf_coef=config.vf_coef,
+        max_grad_norm=config.max_grad_norm,
+        normalize_advantage=config.norm_adv,
+        seed=config.seed,
+        device="cpu",
+        policy_kwargs={
+            "net_arch": {"pi": [config.hidden] * 2, "vf": [config.hidden] * 2},
+            "activation_fn": torch.nn.Tanh,
+            "log_std_init": config.init_log_std,
+            "ortho_init": True,
+        },
+    )
     policy = SB3Policy(name, model, env)
     curve: Curve = []
 
@@ -157,8 +210,10 @@ def run_sb3(scenario: Scenario, venv: Any, name: str, config: PPOConfig, layout:
             self.iteration += 1
 
         def elapsed(self) -> tuple[float, float]:
-            return (time.process_time() - self.began_cpu - self.eval_cpu,
-                    time.perf_counter() - self.began_wall - self.eval_wall)
+            return (
+                time.process_time() - self.began_cpu - self.eval_cpu,
+                time.perf_counter() - self.began_wall - self.eval_wall,
+            )
 
         def record(self) -> None:
             c0, w0 = time.process_time(), time.perf_counter()
@@ -220,10 +275,16 @@ def iteration_split(scenario: Scenario, reward: str, config: PPOConfig, iteratio
         rollout_s += t1 - t0
         update_s += time.perf_counter() - t1
     total = rollout_s + update_s
-    return {"iterations": iterations, "batch": config.batch_size, "iteration_s": total / iterations,
-            "rollout_env_s": spent["env"] / iterations, "rollout_policy_s": (rollout_s - spent["env"]) / iterations,
-            "update_s": update_s / iterations, "rollout_fraction": rollout_s / total,
-            "env_fraction": spent["env"] / total}
+    return {
+        "iterations": iterations,
+        "batch": config.batch_size,
+        "iteration_s": total / iterations,
+        "rollout_env_s": spent["env"] / iterations,
+        "rollout_policy_s": (rollout_s - spent["env"]) / iterations,
+        "update_s": update_s / iterations,
+        "rollout_fraction": rollout_s / total,
+        "env_fraction": spent["env"] / total,
+    }
 
 
 def parse_layout(text: str) -> dict[str, Any]:
@@ -249,18 +310,23 @@ def summarise(runs: list[dict[str, Any]], target: float) -> dict[str, Any]:
     reached = [h for h in hits if h is not None]
     wall = mean_ci([h[2] for h in reached])
     return {
-        "settings": runs[0]["settings"], "seeds": [r["seed"] for r in runs],
+        "settings": runs[0]["settings"],
+        "seeds": [r["seed"] for r in runs],
         "reached": f"{len(reached)}/{len(runs)}",
         "steps_to_target": mean_ci([float(h[0]) for h in reached]),
-        "cpu_s_to_target": mean_ci([h[1] for h in reached]), "wall_s_to_target": wall,
+        "cpu_s_to_target": mean_ci([h[1] for h in reached]),
+        "wall_s_to_target": wall,
         "time_to_target_s": wall["mean"] if reached else None,
         "final_curve_latency_s": mean_ci([r["final_curve_latency_s"] for r in runs]),
         "latency_200_s": mean_ci([r["latency_200_s"] for r in runs])["mean"],
         "latency_200": mean_ci([r["latency_200_s"] for r in runs]),
-        "train_s": mean_ci([r["train_s"] for r in runs]), "train_cpu_s": mean_ci([r["train_cpu_s"] for r in runs]),
+        "train_s": mean_ci([r["train_s"] for r in runs]),
+        "train_cpu_s": mean_ci([r["train_cpu_s"] for r in runs]),
         "steps_per_s": statistics.fmean(r["steps_per_s"] for r in runs),
-        "per_seed": [{k: v for k, v in r.items() if k not in ("curve", "settings")} | {"to_target": h}
-                     for r, h in zip(runs, hits)],
+        "per_seed": [
+            {k: v for k, v in r.items() if k not in ("curve", "settings")} | {"to_target": h}
+            for r, h in zip(runs, hits)
+        ],
         "curves": {r["seed"]: r["curve"] for r in runs},
     }
 
@@ -275,9 +341,14 @@ def main() -> None:
     parser.add_argument("--curve-episodes", type=int, default=32)
     parser.add_argument("--margin", type=float, default=TARGET_MARGIN)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--sb3-grid", nargs="*", type=parse_layout, default=[parse_layout(g) for g in SB3_GRID],
-                        help="SB3 layouts N_ENVS:N_STEPS:BATCH_SIZE:N_EPOCHS[:LR] tried once each (seed 0); the "
-                             "one soonest at the target in CPU seconds is sb3_batched")
+    parser.add_argument(
+        "--sb3-grid",
+        nargs="*",
+        type=parse_layout,
+        default=[parse_layout(g) for g in SB3_GRID],
+        help="SB3 layouts N_ENVS:N_STEPS:BATCH_SIZE:N_EPOCHS[:LR] tried once each (seed 0); the "
+        "one soonest at the target in CPU seconds is sb3_batched",
+    )
     parser.add_argument("--skip", nargs="*", default=[], choices=("sb3_batched", "sb3_gym"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -286,41 +357,75 @@ def main() -> None:
     config = PPOConfig(**{**config.to_dict(), "eval_every": max(1, args.eval_steps // config.batch_size)})
     seeds = range(args.seeds)
     report: dict[str, Any] = {
-        "scenario": scenario.name, "reward": args.reward, "steps": config.num_iterations * config.batch_size,
-        "config": config.to_dict(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-        "machine": machine(), "load_at_start": os.getloadavg(),
+        "scenario": scenario.name,
+        "reward": args.reward,
+        "steps": config.num_iterations * config.batch_size,
+        "config": config.to_dict(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "machine": machine(),
+        "load_at_start": os.getloadavg(),
     }
     seeded = lambda seed: PPOConfig(**{**config.to_dict(), "seed": seed})  # noqa: E731
     runs: dict[str, list[dict[str, Any]]] = {"laenet": [run_laenet(scenario, args.reward, seeded(0))]}
     provisional = runs["laenet"][0]["final_curve_latency_s"] * (1.0 + args.margin)
     best = sb3_settings(config)
     if "sb3_batched" not in args.skip:
-        grid = [run_sb3(scenario, sb3_batched_venv(scenario, args.reward, config, g["n_envs"]), "sb3_batched",
-                        config, sb3_settings(config, **g), args.eval_steps) for g in args.sb3_grid]
+        grid = [
+            run_sb3(
+                scenario,
+                sb3_batched_venv(scenario, args.reward, config, g["n_envs"]),
+                "sb3_batched",
+                config,
+                sb3_settings(config, **g),
+                args.eval_steps,
+            )
+            for g in args.sb3_grid
+        ]
         for result in grid:
             result["cpu_s_to_target"] = (to_target(result["curve"], provisional) or (None, None))[1]
         report["sb3_grid"] = [{k: v for k, v in r.items() if k != "curve"} for r in grid]
         reached = [r for r in grid if r["cpu_s_to_target"] is not None]
-        chosen = min(reached, key=lambda r: r["cpu_s_to_target"]) if reached else \
-            min(grid, key=lambda r: r["final_curve_latency_s"])
+        chosen = (
+            min(reached, key=lambda r: r["cpu_s_to_target"])
+            if reached
+            else min(grid, key=lambda r: r["final_curve_latency_s"])
+        )
         best = {k: v for k, v in chosen["settings"].items() if k != "minibatches"}
         runs["sb3_batched"] = [chosen]
         for seed in seeds[1:]:  # interleaved, so that load from other jobs hits both trainers alike
             runs["laenet"].append(run_laenet(scenario, args.reward, seeded(seed)))
-            runs["sb3_batched"].append(run_sb3(scenario, sb3_batched_venv(scenario, args.reward, seeded(seed),
-                                                                          best["n_envs"]),
-                                               "sb3_batched", seeded(seed), best, args.eval_steps))
+            runs["sb3_batched"].append(
+                run_sb3(
+                    scenario,
+                    sb3_batched_venv(scenario, args.reward, seeded(seed), best["n_envs"]),
+                    "sb3_batched",
+                    seeded(seed),
+                    best,
+                    args.eval_steps,
+                )
+            )
     else:
         report["sb3_batched"] = {"unavailable": "skipped (--skip)"}
         runs["laenet"] += [run_laenet(scenario, args.reward, seeded(seed)) for seed in seeds[1:]]
     if "sb3_gym" in args.skip:
         report["sb3_gym"] = {"unavailable": "skipped (--skip)"}
     else:
-        runs["sb3_gym"] = [run_sb3(scenario, sb3_gym_venv(args.scenario, args.reward, config, SB3_GYM_ENVS),
-                                   "sb3_gym", config, sb3_settings(config, SB3_GYM_ENVS, 64, 512, 10),
-                                   args.eval_steps)]
-    converged = min(statistics.fmean(r["final_curve_latency_s"] for r in runs[name])
-                    for name in ("laenet", "sb3_batched") if name in runs)
+        runs["sb3_gym"] = [
+            run_sb3(
+                scenario,
+                sb3_gym_venv(args.scenario, args.reward, config, SB3_GYM_ENVS),
+                "sb3_gym",
+                config,
+                sb3_settings(config, SB3_GYM_ENVS, 64, 512, 10),
+                args.eval_steps,
+            )
+        ]
+    converged = min(
+        statistics.fmean(r["final_curve_latency_s"] for r in runs[name])
+        for name in ("laenet", "sb3_batched")
+        if name in runs
+    )
     target = converged * (1.0 + args.margin)
     report.update({"converged_latency_s": converged, "target_latency_s": target})
     for name, results in runs.items():
@@ -329,7 +434,8 @@ def main() -> None:
     if "settings" in sb3:
         report["laenet_over_sb3"] = {
             f"{what}_to_target": sb3[f"{what}_to_target"]["mean"] / laenet[f"{what}_to_target"]["mean"]
-            for what in ("steps", "cpu_s", "wall_s")}
+            for what in ("steps", "cpu_s", "wall_s")
+        }
         report["sb3_batched_over_laenet_time_to_target"] = report["laenet_over_sb3"]["wall_s_to_target"]
         report["laenet_latency_200_minus_sb3_s"] = laenet["latency_200_s"] - sb3["latency_200_s"]
     report["laenet_iteration_split"] = iteration_split(scenario, args.reward, config, iterations=5)

@@ -85,24 +85,48 @@ def main() -> None:
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout, where the JSON goes
     rows: dict[str, dict[str, dict[str, float]]] = {}
     for e in SIZES:
-        rows[str(e)] = {"core": bench_core(args.scenario, e, args.seconds, args.rounds),
-                        "adapter_step_and_maybe_reset": bench_adapter(args.scenario, e, args.seconds, args.rounds),
-                        "adapter_in_collector": bench_collector(args.scenario, e, args.seconds, args.rounds)}
+        rows[str(e)] = {
+            "core": bench_core(args.scenario, e, args.seconds, args.rounds),
+            "adapter_step_and_maybe_reset": bench_adapter(args.scenario, e, args.seconds, args.rounds),
+            "adapter_in_collector": bench_collector(args.scenario, e, args.seconds, args.rounds),
+        }
     sync = bench_sync(args.scenario, SYNC_SIZE, args.seconds, args.rounds)
-    overhead = {f"E{e}": {name: round(1.0 - row[name]["steps_per_s_cpu"] / row["core"]["steps_per_s_cpu"], 3)
-                          for name in ("adapter_step_and_maybe_reset", "adapter_in_collector")}
-                for e, row in rows.items()}
-    over_sync = {f"collector_E{e}_over_sync_E{SYNC_SIZE}":
-                 round(row["adapter_in_collector"]["steps_per_s_cpu"] / sync["steps_per_s_cpu"], 1)
-                 for e, row in rows.items()}
-    print(json.dumps({
-        "scenario": args.scenario, "reward": "bottleneck", "actions": "uniform in [-1, 1]^3",
-        "frames_per_collector_batch": {str(e): e * FRAMES_PER_ENV for e in SIZES},
-        "machine": {"cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-                    "python": platform.python_version(), "processor": platform.processor() or platform.machine()},
-        "steps_per_s": rows, f"sync_vector_env_E{SYNC_SIZE}": sync,
-        "overhead_by_cpu_time": overhead, "ratios_by_cpu_time": over_sync, "load_average": os.getloadavg(),
-    }, indent=2))
+    overhead = {
+        f"E{e}": {
+            name: round(1.0 - row[name]["steps_per_s_cpu"] / row["core"]["steps_per_s_cpu"], 3)
+            for name in ("adapter_step_and_maybe_reset", "adapter_in_collector")
+        }
+        for e, row in rows.items()
+    }
+    over_sync = {
+        f"collector_E{e}_over_sync_E{SYNC_SIZE}": round(
+            row["adapter_in_collector"]["steps_per_s_cpu"] / sync["steps_per_s_cpu"], 1
+        )
+        for e, row in rows.items()
+    }
+    print(
+        json.dumps(
+            {
+                "scenario": args.scenario,
+                "reward": "bottleneck",
+                "actions": "uniform in [-1, 1]^3",
+                "frames_per_collector_batch": {str(e): e * FRAMES_PER_ENV for e in SIZES},
+                "machine": {
+                    "cpus": os.cpu_count(),
+                    "torch_threads": torch.get_num_threads(),
+                    "torch": torch.__version__,
+                    "python": platform.python_version(),
+                    "processor": platform.processor() or platform.machine(),
+                },
+                "steps_per_s": rows,
+                f"sync_vector_env_E{SYNC_SIZE}": sync,
+                "overhead_by_cpu_time": overhead,
+                "ratios_by_cpu_time": over_sync,
+                "load_average": os.getloadavg(),
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

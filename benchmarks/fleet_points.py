@@ -39,8 +39,9 @@ def policy_for(spec: str, scenario: Scenario, ppo: dict[str, Any], scratch: Path
         config = PPOConfig(**{**ppo, "policy_net": spec.split(":", 1)[1], "num_envs": 8})
         return PPOTrainer(scenario, load_reward("bottleneck"), config).policy(), {}
     if spec.startswith("train:"):
-        config = PPOConfig(**{**ppo, "total_steps": int(spec.split(":", 1)[1]), "policy_net": "set",
-                              "eval_every": 10**9})
+        config = PPOConfig(
+            **{**ppo, "total_steps": int(spec.split(":", 1)[1]), "policy_net": "set", "eval_every": 10**9}
+        )
         c0, w0 = time.process_time(), time.perf_counter()
         run_dir = scratch / f"{scenario.name}-{spec.replace(':', '')}"
         result = train(scenario, load_reward("bottleneck"), config, out_dir=run_dir, progress=False, overwrite=True)
@@ -50,9 +51,14 @@ def policy_for(spec: str, scenario: Scenario, ppo: dict[str, Any], scratch: Path
 
 def described(result: EvaluationResult, gh: EvaluationResult) -> dict[str, Any]:
     difference = mean_ci((result.latency_s - gh.latency_s).tolist())
-    return {"latency_s": result.latency_mean_s, "ci95": result.latency_ci95_s, "minus_gh_s": difference["mean"],
-            "minus_gh_ci95": difference["ci95"], "separation_violations": int(result.separation_violations.sum()),
-            "unfinished": int(result.unfinished.sum())}
+    return {
+        "latency_s": result.latency_mean_s,
+        "ci95": result.latency_ci95_s,
+        "minus_gh_s": difference["mean"],
+        "minus_gh_ci95": difference["ci95"],
+        "separation_violations": int(result.separation_violations.sum()),
+        "unfinished": int(result.unfinished.sum()),
+    }
 
 
 def main() -> None:
@@ -61,8 +67,12 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0, help="first evaluation episode (the experiment's: 0)")
     parser.add_argument("--points", default=",".join(f"{k}x{n}" for k, n in all_points()))
-    parser.add_argument("--ppo", type=json.loads, default={"hidden": 32},
-                        help='PPOConfig fields of prior: and train: as JSON (default {"hidden": 32})')
+    parser.add_argument(
+        "--ppo",
+        type=json.loads,
+        default={"hidden": 32},
+        help='PPOConfig fields of prior: and train: as JSON (default {"hidden": 32})',
+    )
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

@@ -30,9 +30,13 @@ from laenet.scenario import load_scenario
 
 
 def described(result: EvaluationResult) -> dict[str, Any]:
-    return {"latency_s": result.latency_mean_s, "ci95": result.latency_ci95_s,
-            "separation_violations": int(result.separation_violations.sum()),
-            "unfinished": int(result.unfinished.sum()), "per_uav": result.summary()["per_uav"]}
+    return {
+        "latency_s": result.latency_mean_s,
+        "ci95": result.latency_ci95_s,
+        "separation_violations": int(result.separation_violations.sum()),
+        "unfinished": int(result.unfinished.sum()),
+        "per_uav": result.summary()["per_uav"],
+    }
 
 
 def main() -> None:
@@ -48,21 +52,41 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     scenario = load_scenario(args.scenario)
     gh = evaluate_policy(scenario, make_policy("gh", scenario), args.episodes, 0)
-    report: dict[str, Any] = {"scenario": scenario.name, "reward": args.reward, "episodes": args.episodes,
-                              "ppo": PPOConfig(total_steps=args.steps).to_dict(), "load_at_start": os.getloadavg(),
-                              "gh": described(gh), "mappo": []}
+    report: dict[str, Any] = {
+        "scenario": scenario.name,
+        "reward": args.reward,
+        "episodes": args.episodes,
+        "ppo": PPOConfig(total_steps=args.steps).to_dict(),
+        "load_at_start": os.getloadavg(),
+        "gh": described(gh),
+        "mappo": [],
+    }
     with tempfile.TemporaryDirectory() as scratch:
         root = Path(args.out or scratch)
         for seed in range(args.seeds):
             run_dir = root / f"{args.reward}-seed{seed}"
             c0, w0 = time.process_time(), time.perf_counter()
-            train(scenario, load_reward(args.reward), PPOConfig(total_steps=args.steps, seed=seed), out_dir=run_dir,
-                  progress=False, overwrite=True)
+            train(
+                scenario,
+                load_reward(args.reward),
+                PPOConfig(total_steps=args.steps, seed=seed),
+                out_dir=run_dir,
+                progress=False,
+                overwrite=True,
+            )
             cpu, wall = time.process_time() - c0, time.perf_counter() - w0
             mappo = evaluate_policy(scenario, load_policy(run_dir), args.episodes, 0)
             difference = mean_ci((mappo.latency_s - gh.latency_s).tolist())
-            report["mappo"].append({"seed": seed, "train_cpu_s": cpu, "train_wall_s": wall, **described(mappo),
-                                    "minus_gh_s": difference["mean"], "minus_gh_ci95": difference["ci95"]})
+            report["mappo"].append(
+                {
+                    "seed": seed,
+                    "train_cpu_s": cpu,
+                    "train_wall_s": wall,
+                    **described(mappo),
+                    "minus_gh_s": difference["mean"],
+                    "minus_gh_ci95": difference["ci95"],
+                }
+            )
     report["load_at_end"] = os.getloadavg()
     print(json.dumps(report, indent=2))
 

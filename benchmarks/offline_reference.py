@@ -30,24 +30,33 @@ METHODS = ("rp", "gh", "hover", "offline")
 def reference_row(scenario: Scenario, episodes: int, seed: int) -> dict[str, Any]:
     plan = OfflinePolicy.plan(scenario)
     bound = latency_bound(scenario, episodes, seed)
-    row: dict[str, Any] = {"scenario": scenario.name, "runtime_s": plan.runtime_s,
-                           "planned_latency_s": plan.planned_latency_s,
-                           "start": ", ".join(b.start_name for b in plan.batches),
-                           "bound_s": float(bound.mean())}
+    row: dict[str, Any] = {
+        "scenario": scenario.name,
+        "runtime_s": plan.runtime_s,
+        "planned_latency_s": plan.planned_latency_s,
+        "start": ", ".join(b.start_name for b in plan.batches),
+        "bound_s": float(bound.mean()),
+    }
     for spec in METHODS:
-        result = evaluate_policy(scenario, plan if spec == "offline" else make_policy(spec, scenario),
-                                 episodes=episodes, seed=seed)
+        result = evaluate_policy(
+            scenario, plan if spec == "offline" else make_policy(spec, scenario), episodes=episodes, seed=seed
+        )
         violations = int(np.sum(result.latency_s < bound))
         if violations:
             raise AssertionError(f"{scenario.name}: the bound is above {spec}'s latency in {violations} episodes")
-        row[spec] = {"latency_s": result.latency_mean_s, "ci95_s": result.latency_ci95_s,
-                     "unfinished": int(result.unfinished.sum())}
+        row[spec] = {
+            "latency_s": result.latency_mean_s,
+            "ci95_s": result.latency_ci95_s,
+            "unfinished": int(result.unfinished.sum()),
+        }
     return row
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    head = ("| scenario | RP | ARPO-GH | hover | offline | bound | GH gap to offline | hover gap to offline "
-            "| offline gap to bound | planner (s) | winning start |")
+    head = (
+        "| scenario | RP | ARPO-GH | hover | offline | bound | GH gap to offline | hover gap to offline "
+        "| offline gap to bound | planner (s) | winning start |"
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         offline = r["offline"]["latency_s"]
@@ -78,8 +87,18 @@ def main() -> None:
     print()
     print(markdown(rows))
     if args.out is not None:
-        args.out.write_text(json.dumps({"episodes": args.episodes, "seed": args.seed, "machine": platform.processor()
-                                        or platform.machine(), "torch": torch.__version__, "rows": rows}, indent=2))
+        args.out.write_text(
+            json.dumps(
+                {
+                    "episodes": args.episodes,
+                    "seed": args.seed,
+                    "machine": platform.processor() or platform.machine(),
+                    "torch": torch.__version__,
+                    "rows": rows,
+                },
+                indent=2,
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -36,76 +36,251 @@ from laenet.scenario import load_scenario
 FINAL_EPISODES, FINAL_SEED = 200, 0
 
 CONFIGS: dict[str, dict[str, Any]] = {
-    "e64_t64_mb8_ep10": {"num_envs": 64, "num_steps": 64, "num_minibatches": 8, "update_epochs": 10,
-                         "learning_rate": 3e-4},
-    "e256_t16_mb2_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 2, "update_epochs": 10,
-                          "learning_rate": 3e-4},
-    "e1024_t16_mb4_ep4": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 4, "update_epochs": 4,
-                          "learning_rate": 3e-4},
-    "e1024_t16_mb4_ep2": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 4, "update_epochs": 2,
-                          "learning_rate": 3e-4},
-    "e1024_t16_mb2_ep2": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 2, "update_epochs": 2,
-                          "learning_rate": 3e-4},
-    "e1024_t16_mb8_ep1": {"num_envs": 1024, "num_steps": 16, "num_minibatches": 8, "update_epochs": 1,
-                          "learning_rate": 3e-4},
-    "e4096_t4_mb4_ep2": {"num_envs": 4096, "num_steps": 4, "num_minibatches": 4, "update_epochs": 2,
-                         "learning_rate": 3e-4},
-    "e256_t32_mb4_ep4": {"num_envs": 256, "num_steps": 32, "num_minibatches": 4, "update_epochs": 4,
-                         "learning_rate": 3e-4},
-    "e256_t16_mb8_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 8, "update_epochs": 10,
-                          "learning_rate": 3e-4},
-    "e256_t16_mb16_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 16, "update_epochs": 5,
-                          "learning_rate": 3e-4},
-    "e1024_t4_mb8_ep10": {"num_envs": 1024, "num_steps": 4, "num_minibatches": 8, "update_epochs": 10,
-                          "learning_rate": 3e-4},
-    "e256_t16_mb4_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5,
-                         "learning_rate": 3e-4},
-    "e256_t16_mb8_ep5": {"num_envs": 256, "num_steps": 16, "num_minibatches": 8, "update_epochs": 5,
-                         "learning_rate": 3e-4},
-    "e256_t16_mb4_ep10": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 10,
-                          "learning_rate": 3e-4},
-    "e256_t16_mb4_ep5_lr6e-4": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5,
-                                "learning_rate": 6e-4},
-    "e256_t16_mb4_ep5_lr1e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5,
-                                "learning_rate": 1e-3},
-    "e256_t16_mb8_ep5_lr6e-4": {"num_envs": 256, "num_steps": 16, "num_minibatches": 8, "update_epochs": 5,
-                                "learning_rate": 6e-4},
-    "e256_t16_mb4_ep10_lr6e-4": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 10,
-                                 "learning_rate": 6e-4},
-    "e256_t16_mb2_ep5_lr1e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 2, "update_epochs": 5,
-                                "learning_rate": 1e-3},
-    "e256_t16_mb4_ep3_lr1e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 3,
-                                "learning_rate": 1e-3},
-    "e256_t16_mb4_ep5_lr2e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5,
-                                "learning_rate": 2e-3},
-    "e512_t16_mb4_ep5_lr1e-3": {"num_envs": 512, "num_steps": 16, "num_minibatches": 4, "update_epochs": 5,
-                                "learning_rate": 1e-3},
-    "e256_t16_mb4_ep3_lr2e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 3,
-                                "learning_rate": 2e-3},
-    "e256_t16_mb4_ep4_lr2e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 4,
-                                "learning_rate": 2e-3},
-    "e256_t16_mb4_ep3_lr3e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 4, "update_epochs": 3,
-                                "learning_rate": 3e-3},
-    "e256_t16_mb2_ep3_lr3e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 2, "update_epochs": 3,
-                                "learning_rate": 3e-3},
-    "e512_t8_mb2_ep3_lr3e-3": {"num_envs": 512, "num_steps": 8, "num_minibatches": 2, "update_epochs": 3,
-                               "learning_rate": 3e-3},
-    "e512_t8_mb4_ep5_lr2e-3": {"num_envs": 512, "num_steps": 8, "num_minibatches": 4, "update_epochs": 5,
-                               "learning_rate": 2e-3},
-    "e1024_t4_mb2_ep3_lr3e-3": {"num_envs": 1024, "num_steps": 4, "num_minibatches": 2, "update_epochs": 3,
-                                "learning_rate": 3e-3},
-    "e1024_t4_mb4_ep5_lr2e-3": {"num_envs": 1024, "num_steps": 4, "num_minibatches": 4, "update_epochs": 5,
-                                "learning_rate": 2e-3},
-    "e1024_t4_mb2_ep4_lr3e-3": {"num_envs": 1024, "num_steps": 4, "num_minibatches": 2, "update_epochs": 4,
-                                "learning_rate": 3e-3},
-    "e256_t16_mb1_ep3_lr3e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 1, "update_epochs": 3,
-                                "learning_rate": 3e-3},
-    "e256_t16_mb2_ep2_lr5e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 2, "update_epochs": 2,
-                                "learning_rate": 5e-3},
-    "e256_t16_mb2_ep4_lr3e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 2, "update_epochs": 4,
-                                "learning_rate": 3e-3},
-    "e256_t16_mb2_ep3_lr5e-3": {"num_envs": 256, "num_steps": 16, "num_minibatches": 2, "update_epochs": 3,
-                                "learning_rate": 5e-3},
+    "e64_t64_mb8_ep10": {
+        "num_envs": 64,
+        "num_steps": 64,
+        "num_minibatches": 8,
+        "update_epochs": 10,
+        "learning_rate": 3e-4,
+    },
+    "e256_t16_mb2_ep10": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 2,
+        "update_epochs": 10,
+        "learning_rate": 3e-4,
+    },
+    "e1024_t16_mb4_ep4": {
+        "num_envs": 1024,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 4,
+        "learning_rate": 3e-4,
+    },
+    "e1024_t16_mb4_ep2": {
+        "num_envs": 1024,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 2,
+        "learning_rate": 3e-4,
+    },
+    "e1024_t16_mb2_ep2": {
+        "num_envs": 1024,
+        "num_steps": 16,
+        "num_minibatches": 2,
+        "update_epochs": 2,
+        "learning_rate": 3e-4,
+    },
+    "e1024_t16_mb8_ep1": {
+        "num_envs": 1024,
+        "num_steps": 16,
+        "num_minibatches": 8,
+        "update_epochs": 1,
+        "learning_rate": 3e-4,
+    },
+    "e4096_t4_mb4_ep2": {
+        "num_envs": 4096,
+        "num_steps": 4,
+        "num_minibatches": 4,
+        "update_epochs": 2,
+        "learning_rate": 3e-4,
+    },
+    "e256_t32_mb4_ep4": {
+        "num_envs": 256,
+        "num_steps": 32,
+        "num_minibatches": 4,
+        "update_epochs": 4,
+        "learning_rate": 3e-4,
+    },
+    "e256_t16_mb8_ep10": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 8,
+        "update_epochs": 10,
+        "learning_rate": 3e-4,
+    },
+    "e256_t16_mb16_ep5": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 16,
+        "update_epochs": 5,
+        "learning_rate": 3e-4,
+    },
+    "e1024_t4_mb8_ep10": {
+        "num_envs": 1024,
+        "num_steps": 4,
+        "num_minibatches": 8,
+        "update_epochs": 10,
+        "learning_rate": 3e-4,
+    },
+    "e256_t16_mb4_ep5": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 5,
+        "learning_rate": 3e-4,
+    },
+    "e256_t16_mb8_ep5": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 8,
+        "update_epochs": 5,
+        "learning_rate": 3e-4,
+    },
+    "e256_t16_mb4_ep10": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 10,
+        "learning_rate": 3e-4,
+    },
+    "e256_t16_mb4_ep5_lr6e-4": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 5,
+        "learning_rate": 6e-4,
+    },
+    "e256_t16_mb4_ep5_lr1e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 5,
+        "learning_rate": 1e-3,
+    },
+    "e256_t16_mb8_ep5_lr6e-4": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 8,
+        "update_epochs": 5,
+        "learning_rate": 6e-4,
+    },
+    "e256_t16_mb4_ep10_lr6e-4": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 10,
+        "learning_rate": 6e-4,
+    },
+    "e256_t16_mb2_ep5_lr1e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 2,
+        "update_epochs": 5,
+        "learning_rate": 1e-3,
+    },
+    "e256_t16_mb4_ep3_lr1e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 3,
+        "learning_rate": 1e-3,
+    },
+    "e256_t16_mb4_ep5_lr2e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 5,
+        "learning_rate": 2e-3,
+    },
+    "e512_t16_mb4_ep5_lr1e-3": {
+        "num_envs": 512,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 5,
+        "learning_rate": 1e-3,
+    },
+    "e256_t16_mb4_ep3_lr2e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 3,
+        "learning_rate": 2e-3,
+    },
+    "e256_t16_mb4_ep4_lr2e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 4,
+        "learning_rate": 2e-3,
+    },
+    "e256_t16_mb4_ep3_lr3e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 4,
+        "update_epochs": 3,
+        "learning_rate": 3e-3,
+    },
+    "e256_t16_mb2_ep3_lr3e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 2,
+        "update_epochs": 3,
+        "learning_rate": 3e-3,
+    },
+    "e512_t8_mb2_ep3_lr3e-3": {
+        "num_envs": 512,
+        "num_steps": 8,
+        "num_minibatches": 2,
+        "update_epochs": 3,
+        "learning_rate": 3e-3,
+    },
+    "e512_t8_mb4_ep5_lr2e-3": {
+        "num_envs": 512,
+        "num_steps": 8,
+        "num_minibatches": 4,
+        "update_epochs": 5,
+        "learning_rate": 2e-3,
+    },
+    "e1024_t4_mb2_ep3_lr3e-3": {
+        "num_envs": 1024,
+        "num_steps": 4,
+        "num_minibatches": 2,
+        "update_epochs": 3,
+        "learning_rate": 3e-3,
+    },
+    "e1024_t4_mb4_ep5_lr2e-3": {
+        "num_envs": 1024,
+        "num_steps": 4,
+        "num_minibatches": 4,
+        "update_epochs": 5,
+        "learning_rate": 2e-3,
+    },
+    "e1024_t4_mb2_ep4_lr3e-3": {
+        "num_envs": 1024,
+        "num_steps": 4,
+        "num_minibatches": 2,
+        "update_epochs": 4,
+        "learning_rate": 3e-3,
+    },
+    "e256_t16_mb1_ep3_lr3e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 1,
+        "update_epochs": 3,
+        "learning_rate": 3e-3,
+    },
+    "e256_t16_mb2_ep2_lr5e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 2,
+        "update_epochs": 2,
+        "learning_rate": 5e-3,
+    },
+    "e256_t16_mb2_ep4_lr3e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 2,
+        "update_epochs": 4,
+        "learning_rate": 3e-3,
+    },
+    "e256_t16_mb2_ep3_lr5e-3": {
+        "num_envs": 256,
+        "num_steps": 16,
+        "num_minibatches": 2,
+        "update_epochs": 3,
+        "learning_rate": 5e-3,
+    },
 }
 
 
@@ -136,8 +311,9 @@ def timed_training(trainer: PPOTrainer, eval_every: int = 1) -> list[tuple[int, 
     return curve
 
 
-def run(scenario_name: str, reward: str, overrides: dict[str, Any], steps: int, seed: int,
-        curve_episodes: int) -> dict[str, Any]:
+def run(
+    scenario_name: str, reward: str, overrides: dict[str, Any], steps: int, seed: int, curve_episodes: int
+) -> dict[str, Any]:
     """One training run; the curve is (steps, CPU s, wall s, latency) after every iteration."""
     scenario = load_scenario(scenario_name)
     config = PPOConfig(**{**overrides, "total_steps": steps, "seed": seed, "eval_episodes": curve_episodes})
@@ -145,8 +321,14 @@ def run(scenario_name: str, reward: str, overrides: dict[str, Any], steps: int, 
     curve = timed_training(trainer)
     cpu, wall = curve[-1][1], curve[-1][2]
     final = evaluate_policy(scenario, trainer.policy(), FINAL_EPISODES, FINAL_SEED).latency_mean_s
-    return {"seed": seed, "curve": curve, "final_curve_latency_s": curve[-1][3], "latency_200_s": final,
-            "train_cpu_s": cpu, "train_wall_s": wall}
+    return {
+        "seed": seed,
+        "curve": curve,
+        "final_curve_latency_s": curve[-1][3],
+        "latency_200_s": final,
+        "train_cpu_s": cpu,
+        "train_wall_s": wall,
+    }
 
 
 def to_target(curve: list[tuple[int, float, float, float]], target: float) -> tuple[int, float, float] | None:
@@ -174,33 +356,46 @@ def main() -> None:
         runs.update(json.loads(Path(path).read_text()))
     for name in args.configs:
         if name not in runs:
-            runs[name] = [run(args.scenario, args.reward, CONFIGS[name], args.steps, seed, args.curve_episodes)
-                          for seed in range(args.first_seed, args.first_seed + args.seeds)]
+            runs[name] = [
+                run(args.scenario, args.reward, CONFIGS[name], args.steps, seed, args.curve_episodes)
+                for seed in range(args.first_seed, args.first_seed + args.seeds)
+            ]
             if args.raw:  # after every configuration, so that an interrupted study keeps what it finished
                 Path(args.raw).write_text(json.dumps(runs))
     if args.reference not in runs:
         return
     converged = statistics.fmean(r["final_curve_latency_s"] for r in runs[args.reference])
     target = converged * (1.0 + args.margin)
-    report: dict[str, Any] = {"scenario": args.scenario, "reward": args.reward, "steps": args.steps,
-                              "seeds": len(runs[args.reference]), "reference": args.reference,
-                              "converged_latency_s": converged,
-                              "target_latency_s": target, "torch": torch.__version__, "cpus": os.cpu_count(),
-                              "torch_threads": torch.get_num_threads(), "load_at_end": os.getloadavg(),
-                              "configs": {}}
+    report: dict[str, Any] = {
+        "scenario": args.scenario,
+        "reward": args.reward,
+        "steps": args.steps,
+        "seeds": len(runs[args.reference]),
+        "reference": args.reference,
+        "converged_latency_s": converged,
+        "target_latency_s": target,
+        "torch": torch.__version__,
+        "cpus": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "load_at_end": os.getloadavg(),
+        "configs": {},
+    }
     for name, results in runs.items():
         hits = [to_target(r["curve"], target) for r in results]
         reached = [h for h in hits if h is not None]
         report["configs"][name] = {
-            "overrides": CONFIGS[name], "seeds": len(results), "reached": f"{len(reached)}/{len(results)}",
+            "overrides": CONFIGS[name],
+            "seeds": len(results),
+            "reached": f"{len(reached)}/{len(results)}",
             "steps_to_target": mean_ci([float(h[0]) for h in reached]),
             "cpu_s_to_target": mean_ci([h[1] for h in reached]),
             "wall_s_to_target": mean_ci([h[2] for h in reached]),
             "final_curve_latency_s": mean_ci([r["final_curve_latency_s"] for r in results]),
             "latency_200_s": mean_ci([r["latency_200_s"] for r in results]),
             "train_cpu_s": mean_ci([r["train_cpu_s"] for r in results]),
-            "per_seed": [{k: v for k, v in r.items() if k != "curve"} | {"to_target": h}
-                         for r, h in zip(results, hits)],
+            "per_seed": [
+                {k: v for k, v in r.items() if k != "curve"} | {"to_target": h} for r, h in zip(results, hits)
+            ],
         }
     print(json.dumps(report, indent=2))
 

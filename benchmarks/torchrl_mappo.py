@@ -45,8 +45,14 @@ def timed(fit: Callable[[], Policy]) -> tuple[Policy, float, float]:
 
 def laenet_mappo(scenario: Scenario, reward: str, steps: int, seed: int, root: Path) -> Policy:
     run_dir = root / f"{scenario.name}-{reward}-seed{seed}"
-    train(scenario, load_reward(reward), PPOConfig(total_steps=steps, seed=seed), out_dir=run_dir, progress=False,
-          overwrite=True)
+    train(
+        scenario,
+        load_reward(reward),
+        PPOConfig(total_steps=steps, seed=seed),
+        out_dir=run_dir,
+        progress=False,
+        overwrite=True,
+    )
     return load_policy(run_dir)
 
 
@@ -54,11 +60,19 @@ def torchrl_mappo(scenario: Scenario, reward: str, steps: int, seed: int) -> Pol
     return train_ppo(scenario, TorchRLPPOConfig(total_steps=steps, seed=seed), reward=reward).policy
 
 
-def row(method: str, seed: int, cpu: float, wall: float, result: EvaluationResult, gh: EvaluationResult
-        ) -> dict[str, Any]:
+def row(
+    method: str, seed: int, cpu: float, wall: float, result: EvaluationResult, gh: EvaluationResult
+) -> dict[str, Any]:
     difference = mean_ci((result.latency_s - gh.latency_s).tolist())
-    return {"method": method, "seed": seed, "train_cpu_s": cpu, "train_wall_s": wall, **described(result),
-            "minus_gh_s": difference["mean"], "minus_gh_ci95": difference["ci95"]}
+    return {
+        "method": method,
+        "seed": seed,
+        "train_cpu_s": cpu,
+        "train_wall_s": wall,
+        **described(result),
+        "minus_gh_s": difference["mean"],
+        "minus_gh_ci95": difference["ci95"],
+    }
 
 
 def main() -> None:
@@ -73,23 +87,32 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines go to stdout, where the JSON goes
-    report: dict[str, Any] = {"reward": args.reward, "episodes": args.episodes, "steps": args.steps,
-                              "laenet_ppo": PPOConfig(total_steps=args.steps).to_dict(),
-                              "torchrl_ppo": vars(TorchRLPPOConfig(total_steps=args.steps)),
-                              "load_at_start": os.getloadavg(), "scenarios": {}}
+    report: dict[str, Any] = {
+        "reward": args.reward,
+        "episodes": args.episodes,
+        "steps": args.steps,
+        "laenet_ppo": PPOConfig(total_steps=args.steps).to_dict(),
+        "torchrl_ppo": vars(TorchRLPPOConfig(total_steps=args.steps)),
+        "load_at_start": os.getloadavg(),
+        "scenarios": {},
+    }
     with tempfile.TemporaryDirectory() as scratch:
         for name in args.scenarios:
             scenario = load_scenario(name)
             gh = evaluate_policy(scenario, make_policy("gh", scenario), args.episodes, 0)
             rows = []
             for seed in range(args.first_seed, args.first_seed + args.seeds):
-                fits = {"laenet MAPPO": partial(laenet_mappo, scenario, args.reward, args.steps, seed, Path(scratch)),
-                        "TorchRL MAPPO": partial(torchrl_mappo, scenario, args.reward, args.steps, seed)}
+                fits = {
+                    "laenet MAPPO": partial(laenet_mappo, scenario, args.reward, args.steps, seed, Path(scratch)),
+                    "TorchRL MAPPO": partial(torchrl_mappo, scenario, args.reward, args.steps, seed),
+                }
                 for method, fit in fits.items():
                     policy, cpu, wall = timed(fit)
                     rows.append(row(method, seed, cpu, wall, evaluate_policy(scenario, policy, args.episodes, 0), gh))
-            over_seeds = {method: mean_ci([r["latency_s"] for r in rows if r["method"] == method])
-                          for method in ("laenet MAPPO", "TorchRL MAPPO")}
+            over_seeds = {
+                method: mean_ci([r["latency_s"] for r in rows if r["method"] == method])
+                for method in ("laenet MAPPO", "TorchRL MAPPO")
+            }
             report["scenarios"][name] = {"gh": described(gh), "runs": rows, "over_seeds": over_seeds}
     report["load_at_end"] = os.getloadavg()
     print(json.dumps(report, indent=2))

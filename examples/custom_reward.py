@@ -47,9 +47,11 @@ def main() -> None:
     for name, fn in (("custom", reward), ("bottleneck", bottleneck_reward)):
         result = train(scenario, fn, config, progress=False, label=name)
         ev = evaluate_policy(scenario, result.policy, episodes=50)
-        print(f"{name:>10}: latency {ev.latency_mean_s:.3f} ± {ev.latency_ci95_s:.3f} s after {result.global_step} "
-              f"steps; last logged components: "
-              + ", ".join(f"{k} = {v:.3f}" for k, v in result.history[-1].items() if k.startswith("reward/")))
+        print(
+            f"{name:>10}: latency {ev.latency_mean_s:.3f} ± {ev.latency_ci95_s:.3f} s after {result.global_step} "
+            f"steps; last logged components: "
+            + ", ".join(f"{k} = {v:.3f}" for k, v in result.history[-1].items() if k.startswith("reward/"))
+        )
 
 
 if __name__ == "__main__":

@@ -32,8 +32,10 @@ def main() -> None:
         total += reward
         done = terminated or truncated
     # The last step's info carries the episode outcome (latency max_n T_total_n, unfinished users, ...).
-    print(f"episode {info['episode_seed']}: latency {info['latency_s']:.3f} s, return {total:.1f}, "
-          f"{info['unfinished']} unfinished users, {info['length']} slots")
+    print(
+        f"episode {info['episode_seed']}: latency {info['latency_s']:.3f} s, return {total:.1f}, "
+        f"{info['unfinished']} unfinished users, {info['length']} slots"
+    )
     env.close()
 
 

@@ -24,8 +24,10 @@ def main() -> None:
     env = parallel_env(scenario=args.scenario, reward="bottleneck")
     parallel_api_test(env, num_cycles=env.core.horizon)  # PettingZoo's own API checks
     agent = env.possible_agents[0]
-    print(f"agents: {', '.join(env.possible_agents)}; observation {env.observation_space(agent).shape}, "
-          f"action {env.action_space(agent).shape}, state {env.state_space.shape}")
+    print(
+        f"agents: {', '.join(env.possible_agents)}; observation {env.observation_space(agent).shape}, "
+        f"action {env.action_space(agent).shape}, state {env.state_space.shape}"
+    )
     obs, infos = env.reset(seed=7)  # episode seed 7: the same users and fading as episode 7 of `laenet evaluate`
     rng = np.random.default_rng(0)
     total = 0.0
@@ -33,8 +35,11 @@ def main() -> None:
         # every UAV drifts toward the users it serves (the served-by-me flag is the last feature of each user)
         actions = {}
         for name, row in obs.items():
-            per_user = row[: 8 * env.core.num_users].reshape(env.core.num_users, 8) if env.core.num_uavs > 1 \
+            per_user = (
+                row[: 8 * env.core.num_users].reshape(env.core.num_users, 8)
+                if env.core.num_uavs > 1
                 else row[:-1].reshape(env.core.num_users, 7)
+            )
             mine = per_user[per_user[:, -1] > 0] if env.core.num_uavs > 1 else per_user
             toward = -mine[:, :2].mean(axis=0) if len(mine) else np.zeros(2)
             move = np.append(toward / max(np.linalg.norm(toward), 1e-9), -0.5)
@@ -43,9 +48,11 @@ def main() -> None:
         total += rewards[agent]
     # The last step's infos carry the episode outcome (latency max_n T_total_n, separation violations, ...).
     info = infos[agent]
-    print(f"episode {info['episode_seed']}: latency {info['latency_s']:.3f} s, team return {total:.1f}, "
-          f"{info['unfinished']} unfinished users, {info['separation_violations']} separation violations, "
-          f"{info['length']} slots")
+    print(
+        f"episode {info['episode_seed']}: latency {info['latency_s']:.3f} s, team return {total:.1f}, "
+        f"{info['unfinished']} unfinished users, {info['separation_violations']} separation violations, "
+        f"{info['length']} slots"
+    )
 
 
 if __name__ == "__main__":

@@ -33,8 +33,10 @@ def main() -> None:
     check_env_specs(env)
     data = env.rollout(scenario.horizon_slots, break_when_any_done=False)  # random actions, automatic resets
     ends = int(data["next", "done"].sum())
-    print(f"rollout: batch {list(data.batch_size)}, {ends} episodes ended, keys "
-          f"{sorted(str(k) for k in data['next'].keys(include_nested=True, leaves_only=True))}")
+    print(
+        f"rollout: batch {list(data.batch_size)}, {ends} episodes ended, keys "
+        f"{sorted(str(k) for k in data['next'].keys(include_nested=True, leaves_only=True))}"
+    )
 
     config = TorchRLPPOConfig(total_steps=args.steps, num_envs=min(256, max(8, args.steps // 16)))
     result = train_ppo(scenario, config)

@@ -33,8 +33,10 @@ def main() -> None:
     # down to whole iterations of num_envs * num_steps slots.
     config = PPOConfig(total_steps=args.steps, num_envs=32, num_steps=64, eval_every=5, seed=0)
     result = train(scenario, bottleneck_reward, config, out_dir=args.out, progress=False, label="bottleneck")
-    print(f"trained {result.policy.name}: {result.iterations} iterations, {result.global_step} steps, "
-          f"evaluation latency {result.initial_eval_latency_s:.3f} s -> {result.final_eval_latency_s:.3f} s")
+    print(
+        f"trained {result.policy.name}: {result.iterations} iterations, {result.global_step} steps, "
+        f"evaluation latency {result.initial_eval_latency_s:.3f} s -> {result.final_eval_latency_s:.3f} s"
+    )
 
     # A run directory is a policy too: load_policy(args.out) gives back what `laenet evaluate --policy DIR` uses.
     policy = load_policy(args.out) if args.out is not None else result.policy
@@ -42,8 +44,10 @@ def main() -> None:
     # not fading luck.
     for candidate in (policy, make_policy("gh", scenario)):
         ev = evaluate_policy(scenario, candidate, episodes=args.episodes, seed=0)
-        print(f"{candidate.name:>12}: latency {ev.latency_mean_s:.3f} ± {ev.latency_ci95_s:.3f} s "
-              f"(95 % CI), {int(ev.unfinished.sum())} unfinished users")
+        print(
+            f"{candidate.name:>12}: latency {ev.latency_mean_s:.3f} ± {ev.latency_ci95_s:.3f} s "
+            f"(95 % CI), {int(ev.unfinished.sum())} unfinished users"
+        )
 
 
 if __name__ == "__main__":

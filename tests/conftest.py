@@ -24,8 +24,7 @@ from laenet.design.isolation import BWRAP_PACKAGE
 WITHOUT_BWRAP_ENV = "LAENET_TESTS_WITHOUT_BWRAP"
 
 settings.register_profile("ci", derandomize=True, print_blob=True)
-settings.register_profile("nightly", max_examples=NIGHTLY_EXAMPLES, derandomize=False, print_blob=True,
-                          deadline=None)
+settings.register_profile("nightly", max_examples=NIGHTLY_EXAMPLES, derandomize=False, print_blob=True, deadline=None)
 _profile = os.environ.get(PROFILE_ENV) or ("ci" if os.environ.get("CI") else None)
 if _profile:
     settings.load_profile(_profile)
@@ -33,5 +32,8 @@ if _profile:
 
 def pytest_sessionstart(session: pytest.Session) -> None:
     if sys.platform == "linux" and shutil.which("bwrap") is None and not os.environ.get(WITHOUT_BWRAP_ENV):
-        pytest.exit(f"the tests need {BWRAP_PACKAGE}: install it first (Debian/Ubuntu: sudo apt-get install "
-                    f"{BWRAP_PACKAGE}), or set {WITHOUT_BWRAP_ENV}=1 to skip what needs it", returncode=2)
+        pytest.exit(
+            f"the tests need {BWRAP_PACKAGE}: install it first (Debian/Ubuntu: sudo apt-get install "
+            f"{BWRAP_PACKAGE}), or set {WITHOUT_BWRAP_ENV}=1 to skip what needs it",
+            returncode=2,
+        )

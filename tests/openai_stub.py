@@ -50,7 +50,7 @@ def reward(ctx):
     return backlog + approach, {"max_backlog": backlog, "approach": approach}
 '''
 
-GOOD_THROUGHPUT = '''
+GOOD_THROUGHPUT = """
 import math
 from torch import Tensor
 
@@ -63,26 +63,35 @@ def reward(ctx):
     progress = share(ctx.bits_sent, ctx.payload).min(dim=-1).values
     time_cost = -0.1 * math.log(2.0) * (ctx.slot >= 0).to(ctx.rate.dtype)
     return progress + time_cost, {"progress": progress, "time": time_cost}
-'''
+"""
 
 # The same kind of reward given as JSON and returning the bare tensor.
-GOOD_JSON_TENSOR = json.dumps({"code": "import torch\n\ndef reward(ctx):\n"
-                                       "    return -ctx.backlog_after.sum(dim=-1) / 1e6\n"})
+GOOD_JSON_TENSOR = json.dumps(
+    {"code": "import torch\n\ndef reward(ctx):\n    return -ctx.backlog_after.sum(dim=-1) / 1e6\n"}
+)
 
 CANDIDATES: dict[str, str] = {
     "good_max_backlog": _fenced(GOOD_MAX_BACKLOG),
     "good_throughput": _fenced(GOOD_THROUGHPUT),
     "good_json": GOOD_JSON_TENSOR,
     "syntax_error": _fenced("import torch\n\ndef reward(ctx):\n    return -ctx.backlog_after.max(dim=-1.values\n"),
-    "imports_os": _fenced("import os\nimport torch\n\ndef reward(ctx):\n    os.system('true')\n"
-                          "    return -ctx.backlog_after.sum(dim=-1)\n"),
-    "infinite_loop": _fenced("import torch\n\ndef reward(ctx):\n    x = 0\n    while True:\n        x += 1\n"
-                             "    return ctx.rate.sum(dim=-1)\n"),
-    "memory_bomb": _fenced("import torch\n\ndef reward(ctx):\n    hoard = []\n    while True:\n"
-                           "        hoard.append(torch.ones(2 ** 25))\n    return ctx.rate.sum(dim=-1)\n"),
-    "nan": _fenced("import torch\n\ndef reward(ctx):\n"
-                   "    r = -(ctx.backlog_after / ctx.backlog_after.sum(dim=-1, keepdim=True)).max(dim=-1).values\n"
-                   "    return r, {'share': r}\n"),
+    "imports_os": _fenced(
+        "import os\nimport torch\n\ndef reward(ctx):\n    os.system('true')\n"
+        "    return -ctx.backlog_after.sum(dim=-1)\n"
+    ),
+    "infinite_loop": _fenced(
+        "import torch\n\ndef reward(ctx):\n    x = 0\n    while True:\n        x += 1\n"
+        "    return ctx.rate.sum(dim=-1)\n"
+    ),
+    "memory_bomb": _fenced(
+        "import torch\n\ndef reward(ctx):\n    hoard = []\n    while True:\n"
+        "        hoard.append(torch.ones(2 ** 25))\n    return ctx.rate.sum(dim=-1)\n"
+    ),
+    "nan": _fenced(
+        "import torch\n\ndef reward(ctx):\n"
+        "    r = -(ctx.backlog_after / ctx.backlog_after.sum(dim=-1, keepdim=True)).max(dim=-1).values\n"
+        "    return r, {'share': r}\n"
+    ),
     "wrong_shape": _fenced("import torch\n\ndef reward(ctx):\n    return -ctx.backlog_after / 1e6\n"),
 }
 
@@ -91,20 +100,39 @@ def _structured(*terms: dict[str, Any], reasoning: str = "The worst user decides
     return json.dumps({"reasoning": reasoning, "terms": list(terms)})
 
 
-def _t(name: str, weight: Any, field: str, reduce: str, unit: str = "none", transforms: tuple[str, ...] = (),
-       q: Any = 0.75, **extra: Any) -> dict[str, Any]:
-    return {"name": name, "weight": weight, "field": field, "unit": unit, "transforms": list(transforms),
-            "reduce": reduce, "q": q, **extra}
+def _t(
+    name: str,
+    weight: Any,
+    field: str,
+    reduce: str,
+    unit: str = "none",
+    transforms: tuple[str, ...] = (),
+    q: Any = 0.75,
+    **extra: Any,
+) -> dict[str, Any]:
+    return {
+        "name": name,
+        "weight": weight,
+        "field": field,
+        "unit": unit,
+        "transforms": list(transforms),
+        "reduce": reduce,
+        "q": q,
+        **extra,
+    }
 
 
 STRUCTURED: dict[str, str] = {
     "max_backlog": _structured(_t("max_backlog", -1.0, "backlog_after", "max", "mbit")),
-    "eq35": _structured(_t("tail", -1.0, "backlog_after", "var", "mbit", q=0.75),
-                        _t("throughput", 0.5, "bits_sent", "sum", "mbit"),
-                        _t("approach", 0.1, "dist_decrease", "worst")),
+    "eq35": _structured(
+        _t("tail", -1.0, "backlog_after", "var", "mbit", q=0.75),
+        _t("throughput", 0.5, "bits_sent", "sum", "mbit"),
+        _t("approach", 0.1, "dist_decrease", "worst"),
+    ),
     "naive_rate": _structured(_t("rate", 1.0, "rate", "sum", "mbit"), reasoning="More rate is better."),
-    "log_backlog": _structured(_t("backlog", -2.0, "backlog_after", "mean", "mbit", ("log1p",)),
-                               _t("slot", -0.1, "per_slot", "none")),
+    "log_backlog": _structured(
+        _t("backlog", -2.0, "backlog_after", "mean", "mbit", ("log1p",)), _t("slot", -0.1, "per_slot", "none")
+    ),
     # hostile or malformed: every one must be rejected with a reason
     "code_in_field": _structured(_t("x", 1.0, "__import__('os').system('true')", "max")),
     "extra_code_key": _structured(_t("x", 1.0, "rate", "max", code="import os")),
@@ -118,21 +146,34 @@ STRUCTURED: dict[str, str] = {
     "too_deep": _structured(_t("x", 1.0, "rate", "max", transforms=("log1p", "square", "clip"))),
     "wrong_reduce": _structured(_t("x", -1.0, "per_slot", "max")),
 }
-HOSTILE = ("code_in_field", "extra_code_key", "huge_weight", "nan_weight", "weight_as_text", "free_text",
-           "truncated", "deep", "huge", "too_deep", "wrong_reduce")
+HOSTILE = (
+    "code_in_field",
+    "extra_code_key",
+    "huge_weight",
+    "nan_weight",
+    "weight_as_text",
+    "free_text",
+    "truncated",
+    "deep",
+    "huge",
+    "too_deep",
+    "wrong_reduce",
+)
 
 
 def _generate(answer: str, body: dict[str, Any]) -> tuple[str, str]:
     """The scripted ``answer`` as the server gives it: cut before a stop sequence, at most ``max_tokens``
     words; and its finish reason."""
     stops = body.get("stop") or []
-    cut = min((answer.find(stop) for stop in ([stops] if isinstance(stops, str) else stops) if stop in answer),
-              default=len(answer))
+    cut = min(
+        (answer.find(stop) for stop in ([stops] if isinstance(stops, str) else stops) if stop in answer),
+        default=len(answer),
+    )
     text = answer[:cut]
     limit = body.get("max_tokens")
     words = list(re.finditer(r"\S+", text))
     if limit is not None and len(words) > limit:
-        return text[:words[limit - 1].end()], "length"
+        return text[: words[limit - 1].end()], "length"
     return text, "stop"
 
 
@@ -148,9 +189,16 @@ class StubFailure:
 class OpenAIStub:
     """The server; use as a context manager. ``base_url`` ends in ``/v1`` like the real API."""
 
-    def __init__(self, answers: list[str] | None = None, max_choices: int | None = None,
-                 delay_s: float = 0.0, chunk_delay_s: float = 0.0, serial: bool = False,
-                 tokenizer: bool = False, refuse_constraints: bool = False) -> None:
+    def __init__(
+        self,
+        answers: list[str] | None = None,
+        max_choices: int | None = None,
+        delay_s: float = 0.0,
+        chunk_delay_s: float = 0.0,
+        serial: bool = False,
+        tokenizer: bool = False,
+        refuse_constraints: bool = False,
+    ) -> None:
         self.answers: deque[str] = deque(answers or [])
         self.failures: deque[StubFailure] = deque()
         self.max_choices = max_choices
@@ -195,8 +243,13 @@ class OpenAIStub:
         with self._lock:
             self.requests.append(body)
             if self.refuse_constraints and ("response_format" in body or "grammar" in body):
-                return 400, {"error": {"message": "response_format is not supported by this server",
-                                       "type": "invalid_request_error", "code": None}}
+                return 400, {
+                    "error": {
+                        "message": "response_format is not supported by this server",
+                        "type": "invalid_request_error",
+                        "code": None,
+                    }
+                }
             if self.failures:
                 failure = self.failures.popleft()
                 if failure.html:
@@ -206,8 +259,7 @@ class OpenAIStub:
             if self.max_choices is not None:
                 n = min(n, self.max_choices)
             if not self.answers:
-                return 400, {"error": {"message": "stub: no scripted answer left", "type": "stub_error",
-                                       "code": None}}
+                return 400, {"error": {"message": "stub: no scripted answer left", "type": "stub_error", "code": None}}
             generated = [_generate(self.answers.popleft(), body) for _ in range(min(n, len(self.answers)))]
         contents = [text for text, _ in generated]
         prompt_tokens = sum(len(str(m.get("content", "")).split()) for m in body.get("messages", []))
@@ -217,10 +269,15 @@ class OpenAIStub:
             "object": "chat.completion",
             "created": int(time.time()),
             "model": body.get("model", "stub"),
-            "choices": [{"index": i, "message": {"role": "assistant", "content": c}, "finish_reason": finish,
-                         "logprobs": None} for i, (c, finish) in enumerate(generated)],
-            "usage": {"prompt_tokens": prompt_tokens, "completion_tokens": completion_tokens,
-                      "total_tokens": prompt_tokens + completion_tokens},
+            "choices": [
+                {"index": i, "message": {"role": "assistant", "content": c}, "finish_reason": finish, "logprobs": None}
+                for i, (c, finish) in enumerate(generated)
+            ],
+            "usage": {
+                "prompt_tokens": prompt_tokens,
+                "completion_tokens": completion_tokens,
+                "total_tokens": prompt_tokens + completion_tokens,
+            },
         }
 
     def _handler_class(self) -> type[BaseHTTPRequestHandler]:

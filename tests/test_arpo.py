@@ -70,8 +70,9 @@ def unpack(users: list[tuple[float, ...]]) -> tuple[np.ndarray, ...]:
 def test_proposition_1_matches_slsqp(instance: tuple[list[tuple[float, ...]], float]) -> None:
     users, zeta = instance
     payload, bandwidth, gain, gamma, max_power = unpack(users)
-    tau, power = allocate_power_single(payload.tolist(), bandwidth.tolist(), gain.tolist(), SIGMA2,
-                                       gamma.tolist(), max_power.tolist(), zeta)
+    tau, power = allocate_power_single(
+        payload.tolist(), bandwidth.tolist(), gain.tolist(), SIGMA2, gamma.tolist(), max_power.tolist(), zeta
+    )
     ref_tau, ref_power = generic_power_allocation(payload, bandwidth, gain, SIGMA2, gamma, max_power, zeta)
     objective = tau + zeta * sum(power)
     ref_objective = ref_tau + zeta * float(ref_power.sum())
@@ -100,8 +101,15 @@ def test_batched_allocation_equals_single(n: int, seed: int) -> None:
     sol = allocate_power(payload, bandwidth, gain, SIGMA2, gamma, max_power, zeta)
     assert sol.tau.shape == (batch,) and sol.power.shape == (batch, n) and sol.objective.shape == (batch,)
     for b in range(batch):
-        tau, power = allocate_power_single(payload[b].tolist(), bandwidth[b].tolist(), gain[b].tolist(), SIGMA2,
-                                           gamma[b].tolist(), max_power[b].tolist(), float(zeta[b]))
+        tau, power = allocate_power_single(
+            payload[b].tolist(),
+            bandwidth[b].tolist(),
+            gain[b].tolist(),
+            SIGMA2,
+            gamma[b].tolist(),
+            max_power[b].tolist(),
+            float(zeta[b]),
+        )
         assert sol.tau[b] == pytest.approx(tau, rel=1e-8)
         np.testing.assert_allclose(sol.power[b], power, rtol=1e-6)
         assert sol.objective[b] == pytest.approx(tau + zeta[b] * sum(power), rel=1e-8)
@@ -113,11 +121,13 @@ def test_zeta_zero_gives_full_power_and_tau_min() -> None:
     gain = np.array([2e-11, 5e-12, 1e-10])
     gamma = np.array([0.6, 0.52, 0.9])
     max_power = np.array([0.1, 0.2, 0.05])
-    tau, power = allocate_power_single(payload.tolist(), bandwidth.tolist(), gain.tolist(), SIGMA2,
-                                       gamma.tolist(), max_power.tolist(), 0.0)
+    tau, power = allocate_power_single(
+        payload.tolist(), bandwidth.tolist(), gain.tolist(), SIGMA2, gamma.tolist(), max_power.tolist(), 0.0
+    )
     assert power == max_power.tolist()
-    assert tau == pytest.approx(max(latency(*args) for args in zip(payload, bandwidth, gain, max_power, gamma)),
-                                rel=1e-14)
+    assert tau == pytest.approx(
+        max(latency(*args) for args in zip(payload, bandwidth, gain, max_power, gamma)), rel=1e-14
+    )
     sol = allocate_power(payload, bandwidth, gain, SIGMA2, gamma, max_power, 0.0)
     np.testing.assert_array_equal(sol.power, max_power)
     assert float(sol.tau) == pytest.approx(tau, rel=1e-14)
@@ -135,8 +145,7 @@ def power_slope(payload: float, bandwidth: float, gain: float, gamma: float, tau
 def test_larger_zeta_lowers_every_power_and_raises_tau(users: list[tuple[float, ...]]) -> None:
     payload, bandwidth, gain, gamma, max_power = unpack(users)
     zetas = np.concatenate([[0.0], np.geomspace(1e-3, 1e4, 40)])
-    sol = allocate_power(np.broadcast_to(payload, (41, len(users))), bandwidth, gain, SIGMA2, gamma, max_power,
-                         zetas)
+    sol = allocate_power(np.broadcast_to(payload, (41, len(users))), bandwidth, gain, SIGMA2, gamma, max_power, zetas)
     assert np.all(np.diff(sol.tau) >= -1e-9 * sol.tau[1:])
     assert np.all(np.diff(sol.power, axis=0) <= 1e-9 * sol.power[1:])
     assert np.all(sol.power <= max_power)
@@ -168,8 +177,9 @@ def test_paper_example_power_decreases_strictly_with_zeta() -> None:
 def test_kkt_condition_at_interior_solution(instance: tuple[list[tuple[float, ...]], float]) -> None:
     users, zeta = instance
     payload, bandwidth, gain, gamma, max_power = unpack(users)
-    tau, power = allocate_power_single(payload.tolist(), bandwidth.tolist(), gain.tolist(), SIGMA2,
-                                       gamma.tolist(), max_power.tolist(), zeta)
+    tau, power = allocate_power_single(
+        payload.tolist(), bandwidth.tolist(), gain.tolist(), SIGMA2, gamma.tolist(), max_power.tolist(), zeta
+    )
     tau_min = max(latency(*args) for args in zip(payload, bandwidth, gain, max_power, gamma))
     if zeta == 0:
         assert tau == pytest.approx(tau_min, rel=1e-14)
@@ -215,8 +225,12 @@ def test_arpo_on_dist_i_by_hand() -> None:
     # user 1 at (-250, 450, 0), UAV at (-500, -500, 150): d^2 = 250^2 + 950^2 + 150^2 = 987500,
     # beta = 1e-5 / d^2 (paper preset), D = 8 * 3 * 1024^2 * 2 bits, T_proc = 10 / 19.7 s, T_down = 0.1 s
     lat = []
-    for (x, y), m, side, speed in [((-400, 350), 2, 1024, 19.7), ((-250, 450), 2, 1024, 19.7),
-                                   ((-350, -300), 1, 768, 19.9), ((-200, -400), 1, 768, 19.9)]:
+    for (x, y), m, side, speed in [
+        ((-400, 350), 2, 1024, 19.7),
+        ((-250, 450), 2, 1024, 19.7),
+        ((-350, -300), 1, 768, 19.9),
+        ((-200, -400), 1, 768, 19.9),
+    ]:
         d2 = (x + 500.0) ** 2 + (y + 500.0) ** 2 + 150.0**2
         lat.append(latency(8 * 3 * side**2 * m, 1e6, 1e-5 / d2, 0.1, 10.0 / speed + 0.1))
     np.testing.assert_allclose(alloc.latency_s, lat, rtol=1e-12)
@@ -243,8 +257,16 @@ def test_exact_solver_is_exhaustive_on_builtin_tables() -> None:
     users = users_to_arrays(sc.fixed_user_sets[0])
     best = math.inf
     for vector in itertools.product(*[np.flatnonzero(problem.feasible[n]) for n in range(problem.n)]):
-        tau = max(latency(problem.payload_bits[n, j], users.bandwidth_hz[n], problem.gain[n], users.max_power_w[n],
-                          problem.processing_s[j] + users.downlink_s[n]) for n, j in enumerate(vector))
+        tau = max(
+            latency(
+                problem.payload_bits[n, j],
+                users.bandwidth_hz[n],
+                problem.gain[n],
+                users.max_power_w[n],
+                problem.processing_s[j] + users.downlink_s[n],
+            )
+            for n, j in enumerate(vector)
+        )
         best = min(best, tau)
     assert exact_solve(problem, 0.0).objective == pytest.approx(best, rel=1e-12)
     assert arpo(problem, 0.0).objective == pytest.approx(best, rel=1e-12)
@@ -253,17 +275,21 @@ def test_exact_solver_is_exhaustive_on_builtin_tables() -> None:
 def non_monotone_problem() -> ResourceProblem:
     # 512 px is the smallest side meeting A_min = 0.6 but decodes at 0.5 tokens/s (20 s for 10 tokens);
     # 768 px costs 1.77 MB more upload and 19.5 s less processing
-    profile = profile_from_rows([
-        {"side": 384, "accuracy": 0.55, "tokens_per_s": 30.0, "payload_bytes": 3 * 384**2},
-        {"side": 512, "accuracy": 0.62, "tokens_per_s": 0.5, "payload_bytes": 3 * 512**2},
-        {"side": 768, "accuracy": 0.64, "tokens_per_s": 20.0, "payload_bytes": 3 * 768**2},
-        {"side": 1024, "accuracy": 0.70, "tokens_per_s": 15.0, "payload_bytes": 3 * 1024**2},
-    ], name="non-monotone")
+    profile = profile_from_rows(
+        [
+            {"side": 384, "accuracy": 0.55, "tokens_per_s": 30.0, "payload_bytes": 3 * 384**2},
+            {"side": 512, "accuracy": 0.62, "tokens_per_s": 0.5, "payload_bytes": 3 * 512**2},
+            {"side": 768, "accuracy": 0.64, "tokens_per_s": 20.0, "payload_bytes": 3 * 768**2},
+            {"side": 1024, "accuracy": 0.70, "tokens_per_s": 15.0, "payload_bytes": 3 * 1024**2},
+        ],
+        name="non-monotone",
+    )
     sc = load_scenario("dist-i")
     users = users_to_arrays(sc.fixed_user_sets[0])
     users = type(users)(**{**users.__dict__, "min_accuracy": np.array([0.67, 0.6, 0.6, 0.5])})
-    return ResourceProblem.at_pose(users, profile, 10.0, ChannelParams.from_config(Channel()),
-                                   np.array([-300.0, -100.0, 150.0]))
+    return ResourceProblem.at_pose(
+        users, profile, 10.0, ChannelParams.from_config(Channel()), np.array([-300.0, -100.0, 150.0])
+    )
 
 
 @pytest.mark.parametrize("zeta", [0.0, 100.0])
@@ -281,8 +307,15 @@ def test_exact_solver_beats_arpo_on_non_monotone_table(zeta: float) -> None:
     best = math.inf
     for vector in itertools.product(*[np.flatnonzero(problem.feasible[n]) for n in range(problem.n)]):
         v = np.array(vector)
-        sol = allocate_power(problem.payload(v), problem.bandwidth_hz, problem.gain, problem.sigma2,
-                             problem.gamma(v), problem.max_power_w, zeta)
+        sol = allocate_power(
+            problem.payload(v),
+            problem.bandwidth_hz,
+            problem.gain,
+            problem.sigma2,
+            problem.gamma(v),
+            problem.max_power_w,
+            zeta,
+        )
         best = min(best, float(sol.objective))
     assert e.objective == pytest.approx(best, rel=1e-9)
 

@@ -30,8 +30,9 @@ HORIZON = 50
 
 def no_fading(name: str = "dist-i", **objective: float):
     base = load_scenario(name)
-    return base.with_updates(channel={**base.channel.model_dump(), "fading": "none"},
-                             objective={**base.objective.model_dump(), **objective})
+    return base.with_updates(
+        channel={**base.channel.model_dump(), "fading": "none"}, objective={**base.objective.model_dump(), **objective}
+    )
 
 
 def static_case(scale: float, fading: str = "none"):
@@ -40,8 +41,7 @@ def static_case(scale: float, fading: str = "none"):
     problem = ResourceProblem.from_scenario(scenario)
     res = select_resolutions(problem)
     gain = problem.gain * scale
-    rates = SlotRates(np.repeat(gain[:, None], HORIZON, axis=1), gain, problem.bandwidth_hz, channel, 1.0,
-                      ergodic=True)
+    rates = SlotRates(np.repeat(gain[:, None], HORIZON, axis=1), gain, problem.bandwidth_hz, channel, 1.0, ergodic=True)
     return problem, rates, problem.payload(res), problem.gamma(res), gain, channel
 
 
@@ -60,15 +60,20 @@ def test_constant_path_is_proposition_1(zeta: float, scale: float) -> None:
 
 
 @settings(max_examples=4, deadline=None)
-@given(zeta=st.floats(5.0, 1500.0), fading=st.sampled_from(["none", "rayleigh"]),
-       queries=st.lists(st.integers(1, 3), min_size=4, max_size=4))
+@given(
+    zeta=st.floats(5.0, 1500.0),
+    fading=st.sampled_from(["none", "rayleigh"]),
+    queries=st.lists(st.integers(1, 3), min_size=4, max_size=4),
+)
 def test_moving_path_against_dense_grid(zeta: float, fading: str, queries: list[int]) -> None:
     """On gh's path the objective is not convex in tau (slot boundaries); the search must be no worse than a
     dense grid of 3000 deadlines up to its stopping tolerance (it stops once its certified lower bound is within
     SEARCH_RTOL of its best value) and its bound no higher than the grid."""
     scenario = no_fading()
-    scenario = scenario.with_updates(channel={**scenario.channel.model_dump(), "fading": fading},
-                                     users=[{**u.model_dump(), "queries": q} for u, q in zip(scenario.users, queries)])
+    scenario = scenario.with_updates(
+        channel={**scenario.channel.model_dump(), "fading": fading},
+        users=[{**u.model_dump(), "queries": q} for u, q in zip(scenario.users, queries)],
+    )
     fields = {k: v[None] for k, v in vars(users_to_arrays(scenario.users)).items()}
     positions = gh_path(scenario, fields["position"], np.asarray([scenario.uav.start]))
     rates = path_rates(scenario, fields, positions)

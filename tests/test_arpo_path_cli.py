@@ -35,8 +35,9 @@ EPISODES = 16
 
 
 def optimise(capsys: pytest.CaptureFixture[str], *argv: str) -> dict:
-    code, out, err = run_cli(capsys, "optimize-trajectory", *argv, "--iterations", "25", "--episodes",
-                             str(EPISODES), "--json")
+    code, out, err = run_cli(
+        capsys, "optimize-trajectory", *argv, "--iterations", "25", "--episodes", str(EPISODES), "--json"
+    )
     assert code == 0, err
     return json.loads(out)
 
@@ -61,25 +62,29 @@ def check_path_no_worse(capsys: pytest.CaptureFixture[str], layout: int, zeta: f
 
 
 @pytest.mark.parametrize(("layout", "zeta", "fading"), CASES)
-def test_optimize_trajectory_path_no_worse(capsys: pytest.CaptureFixture[str], layout: int, zeta: float,
-                                           fading: str) -> None:
+def test_optimize_trajectory_path_no_worse(
+    capsys: pytest.CaptureFixture[str], layout: int, zeta: float, fading: str
+) -> None:
     check_path_no_worse(capsys, layout, zeta, fading)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("layout", "zeta", "fading"), SLOW_CASES)
-def test_optimize_trajectory_path_no_worse_many(capsys: pytest.CaptureFixture[str], layout: int, zeta: float,
-                                                fading: str) -> None:
+def test_optimize_trajectory_path_no_worse_many(
+    capsys: pytest.CaptureFixture[str], layout: int, zeta: float, fading: str
+) -> None:
     check_path_no_worse(capsys, layout, zeta, fading)
 
 
 @pytest.mark.parametrize("zeta", [100.0, 500.0])
-def test_optimize_trajectory_path_strictly_better_far_users(tmp_path, capsys: pytest.CaptureFixture[str],
-                                                            zeta: float) -> None:
+def test_optimize_trajectory_path_strictly_better_far_users(
+    tmp_path, capsys: pytest.CaptureFixture[str], zeta: float
+) -> None:
     """Users in the far corner from the start: powers tuned to the start are much too high for the path."""
     base = load_scenario("dist-i")
-    far = base.with_updates(users=[{**u.model_dump(), "position": (300.0 + 50 * i, 350.0 - 40 * i, 0.0)}
-                                   for i, u in enumerate(base.users)])
+    far = base.with_updates(
+        users=[{**u.model_dump(), "position": (300.0 + 50 * i, 350.0 - 40 * i, 0.0)} for i, u in enumerate(base.users)]
+    )
     file = tmp_path / "far.yaml"
     file.write_text(json.dumps(far.model_dump(mode="json")))
     common = (str(file), "--zeta", str(zeta))
@@ -93,9 +98,20 @@ def test_optimize_trajectory_path_strictly_better_far_users(tmp_path, capsys: py
 def test_evaluate_gh_path_no_worse(capsys: pytest.CaptureFixture[str], zeta: float, fading: str) -> None:
     results = {}
     for mode in ("start", "path"):
-        code, out, err = run_cli(capsys, "evaluate", "random", "--policy", "gh", "--episodes", "12",
-                                 "--resources", mode,
-                                 "--fading", fading, "--json")
+        code, out, err = run_cli(
+            capsys,
+            "evaluate",
+            "random",
+            "--policy",
+            "gh",
+            "--episodes",
+            "12",
+            "--resources",
+            mode,
+            "--fading",
+            fading,
+            "--json",
+        )
         assert code == 0, err
         results[mode] = json.loads(out)
     # the random scenario has zeta 0; other weights through a scenario file of the same layout
@@ -114,8 +130,16 @@ def test_evaluate_gh_path_no_worse(capsys: pytest.CaptureFixture[str], zeta: flo
 @pytest.fixture(scope="module")
 def brief_ppo():
     scenario = load_scenario("dist-i")
-    config = PPOConfig(total_steps=512, num_envs=8, num_steps=32, num_minibatches=2, update_epochs=2, eval_every=100,
-                       eval_episodes=2, seed=0)
+    config = PPOConfig(
+        total_steps=512,
+        num_envs=8,
+        num_steps=32,
+        num_minibatches=2,
+        update_epochs=2,
+        eval_every=100,
+        eval_episodes=2,
+        seed=0,
+    )
     return train(scenario, bottleneck_reward, config, progress=False).policy
 
 
@@ -141,8 +165,10 @@ def test_objective_bound_below_every_method(brief_ppo, zeta: float, mode: str) -
 
 # ------------------------------------------------------------------ the joint offline plan under fading
 def two_mhz_path(scenario, zeta: float):
-    return scenario.with_updates(users=[{**u.model_dump(), "bandwidth_hz": 2e6} for u in scenario.users],
-                                 objective={"zeta": zeta, "resources": "path"})
+    return scenario.with_updates(
+        users=[{**u.model_dump(), "bandwidth_hz": 2e6} for u in scenario.users],
+        objective={"zeta": zeta, "resources": "path"},
+    )
 
 
 def test_sampled_objective_is_what_the_evaluator_measures() -> None:
@@ -151,8 +177,12 @@ def test_sampled_objective_is_what_the_evaluator_measures() -> None:
     users, start = scenario.fixed_user_sets[0], np.asarray(scenario.uav.start, dtype=np.float64)
     plan = plan_batch(PlanProblem.from_scenario(scenario, users, start), OptimiserSettings(iterations=10))
     draws = SampledChannel.draw(scenario, users)
-    result = evaluate_policy(scenario, OfflinePolicy([plan], 0.0, allocator_from_plans=True),
-                             episodes=SELECTION_EPISODES, seed=SELECTION_SEED)
+    result = evaluate_policy(
+        scenario,
+        OfflinePolicy([plan], 0.0, allocator_from_plans=True),
+        episodes=SELECTION_EPISODES,
+        seed=SELECTION_SEED,
+    )
     times = draws.user_times(plan, plan.power_w.numpy()[None])
     assert times.max(axis=-1) == pytest.approx(result.latency_s, rel=1e-9)
     assert draws.objective(plan) == pytest.approx(result.objective.mean(), rel=1e-9)

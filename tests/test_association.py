@@ -20,8 +20,10 @@ def _inertia(points: np.ndarray, weights: np.ndarray, labels: np.ndarray, cluste
 
 
 def _brute_force_inertia(points: np.ndarray, weights: np.ndarray, clusters: int) -> float:
-    return min(_inertia(points, weights, np.array(lab), clusters)
-               for lab in itertools.product(range(clusters), repeat=len(points)))
+    return min(
+        _inertia(points, weights, np.array(lab), clusters)
+        for lab in itertools.product(range(clusters), repeat=len(points))
+    )
 
 
 def test_two_obvious_clusters_go_to_the_nearer_starts() -> None:
@@ -47,8 +49,10 @@ def test_nearest_and_explicit_lists() -> None:
     starts = np.array([[[100, 0, 100], [-100, 0, 100]]], dtype=float)
     assert nearest_uav(users, starts).tolist() == [[0, 0, 1]]  # user 0 is equally far: the lower index
     assert associate("nearest", users, np.ones((1, 3)), starts, np.zeros(1)).tolist() == [[0, 0, 1]]
-    assert associate((1, 1, 0), np.repeat(users, 2, 0), np.ones((2, 3)), np.repeat(starts, 2, 0),
-                     np.arange(2)).tolist() == [[1, 1, 0]] * 2
+    assert (
+        associate((1, 1, 0), np.repeat(users, 2, 0), np.ones((2, 3)), np.repeat(starts, 2, 0), np.arange(2)).tolist()
+        == [[1, 1, 0]] * 2
+    )
     single = associate("kmeans", users, np.ones((1, 3)), starts[:, :1], np.zeros(1))
     assert single.tolist() == [[0, 0, 0]]
 
@@ -61,8 +65,9 @@ def test_matching_is_the_least_total_distance_by_brute_force() -> None:
         uav_of = match_clusters(centroids, starts)
         for i in range(30):
             cost = np.linalg.norm(centroids[i, :, None] - starts[i, None, :, :2], axis=-1)
-            best = min(sum(cost[c, perm[c]] for c in range(clusters))
-                       for perm in itertools.permutations(range(clusters)))
+            best = min(
+                sum(cost[c, perm[c]] for c in range(clusters)) for perm in itertools.permutations(range(clusters))
+            )
             assert sorted(uav_of[i].tolist()) == list(range(clusters))
             np.testing.assert_allclose(sum(cost[c, uav_of[i, c]] for c in range(clusters)), best, rtol=1e-12)
 
@@ -84,21 +89,27 @@ def test_kmeans_finds_the_brute_force_optimum_of_separated_groups_and_is_a_lloyd
             assert (labels[i] == sq.argmin(-1)).all()  # each user in the cluster of its nearest centroid
             for c in set(labels[i].tolist()):
                 m = labels[i] == c
-                np.testing.assert_allclose(centroids[i, c], (weights[i, m, None] * points[i, m]).sum(0)
-                                           / weights[i, m].sum(), rtol=1e-9, atol=1e-6)
+                np.testing.assert_allclose(
+                    centroids[i, c],
+                    (weights[i, m, None] * points[i, m]).sum(0) / weights[i, m].sum(),
+                    rtol=1e-9,
+                    atol=1e-6,
+                )
 
 
 def test_deterministic_per_episode_seed_and_independent_of_the_batch() -> None:
     rng = np.random.default_rng(11)
     users = np.concatenate([rng.uniform(-1000, 1000, (16, 12, 2)), np.zeros((16, 12, 1))], -1)
     weights = rng.choice([1.0, 2.0], (16, 12))
-    starts = np.broadcast_to(np.array([[-1000, -1000, 150], [1000, -1000, 150], [1000, 1000, 150],
-                                       [-1000, 1000, 150]], dtype=float), (16, 4, 3))
+    starts = np.broadcast_to(
+        np.array([[-1000, -1000, 150], [1000, -1000, 150], [1000, 1000, 150], [-1000, 1000, 150]], dtype=float),
+        (16, 4, 3),
+    )
     seeds = np.arange(100, 116)
     batched = associate("kmeans", users, weights, starts, seeds)
     again = associate("kmeans", users, weights, starts, seeds)
     assert (batched == again).all()
     for i in (0, 5, 15):
-        alone = associate("kmeans", users[i:i + 1], weights[i:i + 1], starts[i:i + 1], seeds[i:i + 1])
+        alone = associate("kmeans", users[i : i + 1], weights[i : i + 1], starts[i : i + 1], seeds[i : i + 1])
         assert (alone[0] == batched[i]).all()
     assert ((batched >= 0) & (batched < 4)).all()

@@ -150,8 +150,9 @@ def test_numpy_and_torch_agree(preset: str) -> None:
 # --------------------------------------------------------------------------------------------------
 
 
-def loop_uplink_time(rates: list[float], payload: float, slot_s: float, final_ergodic_rate: float
-                     ) -> tuple[float, bool, float]:
+def loop_uplink_time(
+    rates: list[float], payload: float, slot_s: float, final_ergodic_rate: float
+) -> tuple[float, bool, float]:
     """The slot-by-slot rule of docs/model.md#23-uplink-iii-c-uplink-transmission-time written as plainly as possible:
     (T_up, finished, bits sent)."""
     sent = 0.0
@@ -192,15 +193,17 @@ rate_lists = st.lists(st.one_of(st.just(0.0), st.floats(1e3, 2e7)), min_size=1, 
     slot_s=st.sampled_from([0.1, 0.5, 1.0, 1.7]),
     use_torch=st.booleans(),
 )
-def test_uplink_time_matches_slot_loop(users: list[tuple[list[float], float, float]], slot_s: float,
-                                       use_torch: bool) -> None:
+def test_uplink_time_matches_slot_loop(
+    users: list[tuple[list[float], float, float]], slot_s: float, use_torch: bool
+) -> None:
     horizon = min(len(u[0]) for u in users)
     rates = np.array([u[0][:horizon] for u in users])
     payload = np.array([u[1] for u in users])
     final = np.array([u[2] for u in users])
     if use_torch:
-        t_up, finished = uplink_time(torch.from_numpy(rates), torch.from_numpy(payload), slot_s,
-                                     torch.from_numpy(final))
+        t_up, finished = uplink_time(
+            torch.from_numpy(rates), torch.from_numpy(payload), slot_s, torch.from_numpy(final)
+        )
         t_up, finished = t_up.numpy(), finished.numpy()
     else:
         t_up, finished = uplink_time(rates, payload, slot_s, final)
@@ -208,8 +211,9 @@ def test_uplink_time_matches_slot_loop(users: list[tuple[list[float], float, flo
         expected, done, sent = loop_uplink_time(rates[n].tolist(), payload[n], slot_s, final[n])
         # T_up is continuous where the upload ends exactly on a slot boundary, the flag is not:
         # compare the flag only away from such ties
-        near_tie = any(abs(slot_s * rates[n][:k].sum() - payload[n]) <= 1e-9 * payload[n]
-                       for k in range(1, horizon + 1))
+        near_tie = any(
+            abs(slot_s * rates[n][:k].sum() - payload[n]) <= 1e-9 * payload[n] for k in range(1, horizon + 1)
+        )
         if not near_tie:
             assert bool(finished[n]) == done
         assert t_up[n] == pytest.approx(expected, rel=1e-9)
@@ -242,18 +246,22 @@ def mc_spectral_efficiency(s: float, p: ChannelParams, n: int = 1_000_000, seed:
 def test_rayleigh_closed_form_matches_integral_and_monte_carlo(s: float) -> None:
     p = params(fading="rayleigh")
     closed = float(ergodic_spectral_efficiency(np.array(s), p))
-    integral, _ = scipy.integrate.quad(lambda g: math.log2(1.0 + s * g) * math.exp(-g), 0, math.inf,
-                                       epsabs=1e-13, epsrel=1e-12)
+    integral, _ = scipy.integrate.quad(
+        lambda g: math.log2(1.0 + s * g) * math.exp(-g), 0, math.inf, epsabs=1e-13, epsrel=1e-12
+    )
     assert closed == pytest.approx(integral, rel=1e-9)
     assert closed == pytest.approx(mc_spectral_efficiency(s, p), rel=0.01)
     # and fading costs rate (Jensen): E log2(1 + s g) < log2(1 + s)
     assert closed < math.log2(1.0 + s)
 
 
-@pytest.mark.parametrize("k_db,quad_rtol", [
-    (10.0, 1e-6),  # the default K: 24-point Gauss-Hermite is exact to ~1e-7 at every SNR
-    (0.0, 5e-3),  # small K and high SNR: the fixed quadrature is off by up to 0.2 % (documented)
-])
+@pytest.mark.parametrize(
+    "k_db,quad_rtol",
+    [
+        (10.0, 1e-6),  # the default K: 24-point Gauss-Hermite is exact to ~1e-7 at every SNR
+        (0.0, 5e-3),  # small K and high SNR: the fixed quadrature is off by up to 0.2 % (documented)
+    ],
+)
 @pytest.mark.parametrize("s", [0.3, 5.0, 500.0])
 def test_rician_quadrature_matches_integral_and_monte_carlo(k_db: float, quad_rtol: float, s: float) -> None:
     p = params(fading="rician", rician_k_db=k_db)
@@ -268,8 +276,9 @@ def test_rician_quadrature_matches_integral_and_monte_carlo(k_db: float, quad_rt
 
     mass, _ = scipy.integrate.quad(density, 0, 80, limit=500)
     assert mass == pytest.approx(1.0, rel=1e-10)
-    integral, _ = scipy.integrate.quad(lambda g: math.log2(1.0 + s * g) * density(g), 0, 80, limit=500,
-                                       points=[1.0 / s, 10.0 / s])
+    integral, _ = scipy.integrate.quad(
+        lambda g: math.log2(1.0 + s * g) * density(g), 0, 80, limit=500, points=[1.0 / s, 10.0 / s]
+    )
     assert quad == pytest.approx(integral, rel=quad_rtol)
     assert integral == pytest.approx(mc_spectral_efficiency(s, p, seed=1), rel=0.01)
     assert quad == pytest.approx(mc_spectral_efficiency(s, p, seed=1), rel=0.01)
@@ -317,12 +326,15 @@ def test_gradient_flows_through_the_ergodic_rate_to_positions() -> None:
     assert float(uav.grad[0, 0]) == pytest.approx(fd, rel=1e-5)
 
 
-@pytest.mark.parametrize("fading,k_db,second_moment", [
-    ("rayleigh", 10.0, 2.0),  # Exp(1): E g^2 = 2
-    ("rician", 10.0, (2 + 4 * 10.0 + 10.0**2) / 11.0**2),  # unit-mean Rician: (2 + 4K + K^2) / (K+1)^2
-    ("rician", 0.0, (2 + 4 + 1) / 4.0),
-    ("none", 10.0, 1.0),
-])
+@pytest.mark.parametrize(
+    "fading,k_db,second_moment",
+    [
+        ("rayleigh", 10.0, 2.0),  # Exp(1): E g^2 = 2
+        ("rician", 10.0, (2 + 4 * 10.0 + 10.0**2) / 11.0**2),  # unit-mean Rician: (2 + 4K + K^2) / (K+1)^2
+        ("rician", 0.0, (2 + 4 + 1) / 4.0),
+        ("none", 10.0, 1.0),
+    ],
+)
 def test_sample_fading_moments(fading: str, k_db: float, second_moment: float) -> None:
     p = params(fading=fading, rician_k_db=k_db)
     g = sample_fading((1_000_000,), p, torch.Generator().manual_seed(11))

@@ -8,8 +8,16 @@ import pytest
 import torch
 from cli_runner import run_cli
 
-KEYS = {"policy", "episodes", "latency_mean_s", "latency_ci95_s", "objective_mean", "sum_power_w", "unfinished",
-        "trajectory"}
+KEYS = {
+    "policy",
+    "episodes",
+    "latency_mean_s",
+    "latency_ci95_s",
+    "objective_mean",
+    "sum_power_w",
+    "unfinished",
+    "trajectory",
+}
 
 
 def evaluate_json(capsys: pytest.CaptureFixture[str], scenario: str, policy: str, episodes: int = 64) -> dict:
@@ -47,11 +55,14 @@ def test_plot_is_written(capsys: pytest.CaptureFixture[str], tmp_path) -> None:
     assert target.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.parametrize(("argv", "fragment"), [
-    (["--policy", "nope"], "unknown policy 'nope'"),
-    (["--policy", "gh", "--episodes", "0"], "--episodes"),
-    (["--policy", "gh", "--fading", "foggy"], "--fading"),
-])
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
+        (["--policy", "nope"], "unknown policy 'nope'"),
+        (["--policy", "gh", "--episodes", "0"], "--episodes"),
+        (["--policy", "gh", "--fading", "foggy"], "--fading"),
+    ],
+)
 def test_bad_input_exits_2_with_one_line(capsys: pytest.CaptureFixture[str], argv: list[str], fragment: str) -> None:
     code, out, err = run_cli(capsys, "evaluate", "dist-i", *argv)
     assert code == 2
@@ -67,15 +78,17 @@ def test_run_directory_without_policy(capsys: pytest.CaptureFixture[str], tmp_pa
 
 
 @pytest.mark.parametrize("scenario", ["dist-i", "dist-ii"])
-def test_hover_without_fading_is_the_arpo_latency_at_the_start(capsys: pytest.CaptureFixture[str],
-                                                              scenario: str) -> None:
+def test_hover_without_fading_is_the_arpo_latency_at_the_start(
+    capsys: pytest.CaptureFixture[str], scenario: str
+) -> None:
     """With the UAV at its start and no fading every episode is ARPO's static problem (docs/model.md sections 2.3 and
     3)."""
     code, out, err = run_cli(capsys, "solve", scenario, "--json")
     assert code == 0, err
     tau = json.loads(out)["tau_s"]
-    code, out, err = run_cli(capsys, "evaluate", scenario, "--policy", "hover", "--fading", "none", "--episodes",
-                             "3", "--json")
+    code, out, err = run_cli(
+        capsys, "evaluate", scenario, "--policy", "hover", "--fading", "none", "--episodes", "3", "--json"
+    )
     assert code == 0, err
     summary = json.loads(out)
     print(scenario, "solve tau", tau, "evaluate hover", summary["latency_mean_s"])
@@ -91,13 +104,17 @@ def test_cuda_without_a_device_is_a_user_error(capsys: pytest.CaptureFixture[str
     assert len(err.strip().splitlines()) == 1 and "CUDA" in err
 
 
-@pytest.mark.parametrize(("argv", "fragment"), [
-    (["--policy", "gh", "--device", "tpu"], "--device"),
-    (["--policy", "gh", "--plot", "no/such/folder/fig.png"], "does not exist"),
-    (["--policy", "gh", "--episodes", "-3"], "--episodes"),
-])
-def test_more_bad_input_exits_2_with_one_line(capsys: pytest.CaptureFixture[str], argv: list[str],
-                                              fragment: str) -> None:
+@pytest.mark.parametrize(
+    ("argv", "fragment"),
+    [
+        (["--policy", "gh", "--device", "tpu"], "--device"),
+        (["--policy", "gh", "--plot", "no/such/folder/fig.png"], "does not exist"),
+        (["--policy", "gh", "--episodes", "-3"], "--episodes"),
+    ],
+)
+def test_more_bad_input_exits_2_with_one_line(
+    capsys: pytest.CaptureFixture[str], argv: list[str], fragment: str
+) -> None:
     code, out, err = run_cli(capsys, "evaluate", "dist-i", *argv)
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and fragment in err

@@ -51,8 +51,9 @@ def test_solve_table_caption_is_one_line(capsys: pytest.CaptureFixture[str]) -> 
 
 
 def test_evaluate_json_per_episode_spread_and_users(capsys: pytest.CaptureFixture[str]) -> None:
-    code, out, _ = run_cli(capsys, "evaluate", "multi-batch", "--policy", "gh", "--episodes", "5", "--seed", "7",
-                           "--json")
+    code, out, _ = run_cli(
+        capsys, "evaluate", "multi-batch", "--policy", "gh", "--episodes", "5", "--seed", "7", "--json"
+    )
     data = json.loads(out)
     rows = data["per_episode"]
     assert code == 0 and len(rows) == 5 * 3  # every batch of every episode
@@ -69,19 +70,26 @@ def test_evaluate_json_per_episode_spread_and_users(capsys: pytest.CaptureFixtur
 
 
 def test_a_policy_trained_on_another_scenario_warns(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    config = PPOConfig(total_steps=256, num_envs=4, num_steps=64, num_minibatches=2, update_epochs=1,
-                       eval_every=1, eval_episodes=2)
+    config = PPOConfig(
+        total_steps=256, num_envs=4, num_steps=64, num_minibatches=2, update_epochs=1, eval_every=1, eval_episodes=2
+    )
     train(load_scenario("dist-i"), bottleneck_reward, config, out_dir=tmp_path / "run", progress=False)
     code, _, err = run_cli(capsys, "evaluate", "dist-ii", "--policy", str(tmp_path / "run"), "--episodes", "2")
-    assert code == 0 and err == (f"laenet: warning: the policy in {tmp_path / 'run'} was trained on scenario "
-                                 "'dist-i', which differs from 'dist-ii' in: users\n")
+    assert code == 0 and err == (
+        f"laenet: warning: the policy in {tmp_path / 'run'} was trained on scenario "
+        "'dist-i', which differs from 'dist-ii' in: users\n"
+    )
     code, _, err = run_cli(capsys, "evaluate", "dist-i", "--policy", str(tmp_path / "run"), "--episodes", "2")
     assert code == 0 and err == ""
 
 
 def test_only_accepts_figure_names(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    assert [experiment_name(n) for n in ("fig8", "Fig. 9", "FIG4", "zeta")] == \
-        ["zeta", "multi_round", "resolution", "zeta"]
+    assert [experiment_name(n) for n in ("fig8", "Fig. 9", "FIG4", "zeta")] == [
+        "zeta",
+        "multi_round",
+        "resolution",
+        "zeta",
+    ]
     code, _, err = run_cli(capsys, "reproduce", "--only", "fig11", "--out", str(tmp_path / "out"))
     assert code == 2 and "unknown experiment or figure 'fig11'" in err and err.count("\n") == 1
 
@@ -92,13 +100,29 @@ def test_train_usage_shows_the_reward_as_required(capsys: pytest.CaptureFixture[
     assert code == 0 and "--reward REWARD" in usage and "[--reward REWARD]" not in usage and "--resume" in usage
 
 
-def test_train_and_optimize_json_carry_version_hash_and_seed(tmp_path: Path,
-                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    code, out, _ = run_cli(capsys, "train", "dist-i", "--reward", "bottleneck", "--steps", "256", "--envs", "4",
-                           "--seed", "5", "--out", str(tmp_path / "run"), "--json")
+def test_train_and_optimize_json_carry_version_hash_and_seed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, _ = run_cli(
+        capsys,
+        "train",
+        "dist-i",
+        "--reward",
+        "bottleneck",
+        "--steps",
+        "256",
+        "--envs",
+        "4",
+        "--seed",
+        "5",
+        "--out",
+        str(tmp_path / "run"),
+        "--json",
+    )
     trained = json.loads(out)
-    code2, out2, _ = run_cli(capsys, "optimize-trajectory", "dist-i", "--iterations", "2", "--episodes", "2",
-                             "--seed", "9", "--json")
+    code2, out2, _ = run_cli(
+        capsys, "optimize-trajectory", "dist-i", "--iterations", "2", "--episodes", "2", "--seed", "9", "--json"
+    )
     planned = json.loads(out2)
     assert code == 0 and code2 == 0
     assert trained["laenet_version"] == planned["laenet_version"] == __version__

@@ -183,12 +183,15 @@ def test_good_candidates_pass(name):
     assert result.ok and result.stage == "passed" and result.reason == "" and "def reward" in result.code
 
 
-@pytest.mark.parametrize("name, stage, reason", [
-    ("syntax_error", "static", "syntax error line 4: "),
-    ("imports_os", "static", "forbidden import 'os'"),
-    ("nan", "runtime", "returned NaN on the 'last uploads' sample"),
-    ("wrong_shape", "runtime", "returned shape (8, 4), expected (8,)"),
-])
+@pytest.mark.parametrize(
+    "name, stage, reason",
+    [
+        ("syntax_error", "static", "syntax error line 4: "),
+        ("imports_os", "static", "forbidden import 'os'"),
+        ("nan", "runtime", "returned NaN on the 'last uploads' sample"),
+        ("wrong_shape", "runtime", "returned shape (8, 4), expected (8,)"),
+    ],
+)
 def test_bad_candidates_are_rejected_with_the_reason(name, stage, reason):
     result = check_response(CANDIDATES[name], LIMITS)
     assert not result.ok and result.stage == stage and reason in result.reason, result.reason
@@ -210,69 +213,90 @@ def test_memory_bomb_is_stopped_and_the_limit_leaves_room_below_it():
     limits = SandboxLimits(time_s=30.0, memory_mb=128)
     result = check_response(CANDIDATES["memory_bomb"], limits)
     assert (result.stage, result.reason) == ("runtime", "exceeded the memory limit of 128 MB")
-    modest = "import torch\n\ndef reward(ctx):\n    scratch = torch.ones(2 ** 22)\n" \
-             "    return ctx.rate.sum(dim=-1) * scratch[0]\n"  # 16 MB, well below the limit
+    modest = (
+        "import torch\n\ndef reward(ctx):\n    scratch = torch.ones(2 ** 22)\n"
+        "    return ctx.rate.sum(dim=-1) * scratch[0]\n"
+    )  # 16 MB, well below the limit
     assert run_check(modest, limits) == ("passed", "")
 
 
-@pytest.mark.parametrize("code, reason", [
-    ("import torch.hub\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden attribute 'hub'"),
-    ("from os import path\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden import 'os'"),
-    ("from . import x\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden import '.'"),
-    ("from torch import *\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "star import"),
-    ("from torch import load\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden attribute 'load'"),
-    ("import torch\ndef reward(ctx):\n    torch.save(ctx.rate, 'x')\n    return ctx.rate.sum(-1)",
-     "forbidden attribute 'save' (line 3)"),
-    ("import torch\ndef reward(ctx):\n    torch.set_default_dtype(torch.float32)\n    return ctx.rate.sum(-1)",
-     "forbidden attribute 'set_default_dtype'"),
-    ("import torch\ndef reward(ctx):\n    return ctx.rate.sum(-1) + torch.rand(1)", "random numbers ('rand'"),
-    ("def reward(ctx):\n    return eval('ctx.rate.sum(-1)')", "forbidden name 'eval'"),
-    ("def reward(ctx):\n    f = open\n    return ctx.rate.sum(-1)", "forbidden name 'open'"),
-    ("def reward(ctx):\n    print(ctx.rate)\n    return ctx.rate.sum(-1)", "forbidden name 'print'"),
-    ("def reward(ctx):\n    return getattr(ctx, 'rate').sum(-1)", "forbidden name 'getattr'"),
-    ("def reward(ctx):\n    return ctx.__class__", "private or dunder attribute '__class__'"),
-    ("def reward(ctx):\n    return ctx.rate._values()", "private or dunder attribute '_values'"),
-    ("def reward(ctx):\n    return __builtins__", "dunder name '__builtins__'"),
-    ("X = 1\ndef reward(ctx):\n    global X\n    return ctx.rate.sum(-1)", "'global' statement (line 3)"),
-    ("def reward(ctx):\n    return ctx.rate.sum(-1)\nwhile True:\n    pass", "top-level 'While' statement"),
-    ("if __name__ == '__main__':\n    pass\ndef reward(ctx):\n    return 0", "dunder name '__name__'"),
-    ("def score(ctx):\n    return ctx.rate.sum(-1)", "no top-level function named 'reward'"),
-    ("def reward(ctx, scale):\n    return ctx.rate.sum(-1)", "exactly one argument"),
-    ("def reward():\n    return 0", "exactly one argument"),
-    ("reward = 3", "no top-level function named 'reward'"),
-    ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.missing", "forbidden attribute 'missing' (line 2)"),
-])
+@pytest.mark.parametrize(
+    "code, reason",
+    [
+        ("import torch.hub\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden attribute 'hub'"),
+        ("from os import path\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden import 'os'"),
+        ("from . import x\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden import '.'"),
+        ("from torch import *\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "star import"),
+        ("from torch import load\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "forbidden attribute 'load'"),
+        (
+            "import torch\ndef reward(ctx):\n    torch.save(ctx.rate, 'x')\n    return ctx.rate.sum(-1)",
+            "forbidden attribute 'save' (line 3)",
+        ),
+        (
+            "import torch\ndef reward(ctx):\n    torch.set_default_dtype(torch.float32)\n    return ctx.rate.sum(-1)",
+            "forbidden attribute 'set_default_dtype'",
+        ),
+        ("import torch\ndef reward(ctx):\n    return ctx.rate.sum(-1) + torch.rand(1)", "random numbers ('rand'"),
+        ("def reward(ctx):\n    return eval('ctx.rate.sum(-1)')", "forbidden name 'eval'"),
+        ("def reward(ctx):\n    f = open\n    return ctx.rate.sum(-1)", "forbidden name 'open'"),
+        ("def reward(ctx):\n    print(ctx.rate)\n    return ctx.rate.sum(-1)", "forbidden name 'print'"),
+        ("def reward(ctx):\n    return getattr(ctx, 'rate').sum(-1)", "forbidden name 'getattr'"),
+        ("def reward(ctx):\n    return ctx.__class__", "private or dunder attribute '__class__'"),
+        ("def reward(ctx):\n    return ctx.rate._values()", "private or dunder attribute '_values'"),
+        ("def reward(ctx):\n    return __builtins__", "dunder name '__builtins__'"),
+        ("X = 1\ndef reward(ctx):\n    global X\n    return ctx.rate.sum(-1)", "'global' statement (line 3)"),
+        ("def reward(ctx):\n    return ctx.rate.sum(-1)\nwhile True:\n    pass", "top-level 'While' statement"),
+        ("if __name__ == '__main__':\n    pass\ndef reward(ctx):\n    return 0", "dunder name '__name__'"),
+        ("def score(ctx):\n    return ctx.rate.sum(-1)", "no top-level function named 'reward'"),
+        ("def reward(ctx, scale):\n    return ctx.rate.sum(-1)", "exactly one argument"),
+        ("def reward():\n    return 0", "exactly one argument"),
+        ("reward = 3", "no top-level function named 'reward'"),
+        ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.missing", "forbidden attribute 'missing' (line 2)"),
+    ],
+)
 def test_static_rules(code, reason):
     problem = static_check(code)
     assert problem is not None and reason in problem, problem
 
 
 def test_static_rules_accept_ordinary_reward_code():
-    code = ('"""A reward."""\nfrom __future__ import annotations\nimport math\nimport torch\n'
-            'import torch.nn.functional as F\nfrom torch import Tensor\nSCALE: float = 1.0e-6\n\n'
-            'def helper(x: Tensor) -> Tensor:\n    return F.relu(x)\n\n'
-            'def reward(ctx: RewardContext, weight: float = 0.5) -> tuple[Tensor, dict[str, Tensor]]:\n'
-            '    _eps = 1e-9\n    r = -helper(ctx.backlog_after).max(dim=-1).values * SCALE * weight\n'
-            '    return r + math.log(1.0) + _eps, {"r": r}\n')
+    code = (
+        '"""A reward."""\nfrom __future__ import annotations\nimport math\nimport torch\n'
+        "import torch.nn.functional as F\nfrom torch import Tensor\nSCALE: float = 1.0e-6\n\n"
+        "def helper(x: Tensor) -> Tensor:\n    return F.relu(x)\n\n"
+        "def reward(ctx: RewardContext, weight: float = 0.5) -> tuple[Tensor, dict[str, Tensor]]:\n"
+        "    _eps = 1e-9\n    r = -helper(ctx.backlog_after).max(dim=-1).values * SCALE * weight\n"
+        '    return r + math.log(1.0) + _eps, {"r": r}\n'
+    )
     assert static_check(code) is None
     assert check_code(code, LIMITS).ok
 
 
-@pytest.mark.parametrize("code, reason", [
-    ("def reward(ctx):\n    return ctx.rate.sum(-1).long()", "returned dtype torch.int64"),
-    ("def reward(ctx):\n    return 1.0", "returned float, expected a torch tensor of shape (8,)"),
-    ("def reward(ctx):\n    return ctx.rate.sum(-1).squeeze()", "returned shape (), expected (1,) on the 'single env'"),
-    ("def reward(ctx):\n    return (ctx.rate.sum(-1), {'x': ctx.rate})", "component 'x' returned shape (8, 4)"),
-    ("def reward(ctx):\n    r = ctx.rate.sum(-1)\n    return r, {'x': r / 0}", "component 'x' returned inf"),
-    ("def reward(ctx):\n    return ctx.rate.sum(-1), [1]", "returned components of type list"),
-    ("def reward(ctx):\n    return ctx.rate.sum(-1), {}, 1", "returned a tuple of 3 items"),
-    ("def reward(ctx):\n    ctx.backlog_after.clamp_(min=1.0)\n    return ctx.rate.sum(-1)",
-     "modified ctx.backlog_after in place"),
-    ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.slot_s.shape", "raised AttributeError: "),
-    ("def reward(ctx):\n    x = [1]\n    return x[3]", "raised IndexError: list index out of range (line 3)"),
-    ("import torch\nT = torch.ones(2)[5]\ndef reward(ctx):\n    return ctx.rate.sum(-1)",
-     "failed when its module ran: IndexError"),
-])
+@pytest.mark.parametrize(
+    "code, reason",
+    [
+        ("def reward(ctx):\n    return ctx.rate.sum(-1).long()", "returned dtype torch.int64"),
+        ("def reward(ctx):\n    return 1.0", "returned float, expected a torch tensor of shape (8,)"),
+        (
+            "def reward(ctx):\n    return ctx.rate.sum(-1).squeeze()",
+            "returned shape (), expected (1,) on the 'single env'",
+        ),
+        ("def reward(ctx):\n    return (ctx.rate.sum(-1), {'x': ctx.rate})", "component 'x' returned shape (8, 4)"),
+        ("def reward(ctx):\n    r = ctx.rate.sum(-1)\n    return r, {'x': r / 0}", "component 'x' returned inf"),
+        ("def reward(ctx):\n    return ctx.rate.sum(-1), [1]", "returned components of type list"),
+        ("def reward(ctx):\n    return ctx.rate.sum(-1), {}, 1", "returned a tuple of 3 items"),
+        (
+            "def reward(ctx):\n    ctx.backlog_after.clamp_(min=1.0)\n    return ctx.rate.sum(-1)",
+            "modified ctx.backlog_after in place",
+        ),
+        ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.slot_s.shape", "raised AttributeError: "),
+        ("def reward(ctx):\n    x = [1]\n    return x[3]", "raised IndexError: list index out of range (line 3)"),
+        (
+            "import torch\nT = torch.ones(2)[5]\ndef reward(ctx):\n    return ctx.rate.sum(-1)",
+            "failed when its module ran: IndexError",
+        ),
+    ],
+)
 def test_runtime_output_checks(code, reason):
     result = check_code(code, LIMITS)
     assert not result.ok and result.stage == "runtime" and reason in result.reason, result.reason
@@ -303,8 +327,11 @@ def test_check_responses_keeps_the_order():
 
 
 def test_write_reward_module_is_loadable(tmp_path):
-    path = write_reward_module(extract_code(CANDIDATES["good_max_backlog"]), tmp_path / "best" / "best_reward.py",
-                               header="LLM-designed reward r1c0\nmean episode latency 20.1 s")
+    path = write_reward_module(
+        extract_code(CANDIDATES["good_max_backlog"]),
+        tmp_path / "best" / "best_reward.py",
+        header="LLM-designed reward r1c0\nmean episode latency 20.1 s",
+    )
     text = path.read_text()
     assert text.startswith("# LLM-designed reward r1c0\n# mean episode latency 20.1 s\n\nimport torch")
     ctx = sample_contexts(num_envs=5, num_users=3)["mid-episode"]
@@ -340,7 +367,7 @@ def test_initial_messages_embed_the_real_sources(scenario):
     text = user["content"]
     assert "class RewardContext:" in text and "backlog_before: torch.Tensor" in text
     assert "def bottleneck_reward(ctx: RewardContext)" in text
-    assert "max_n T_total_n" in text and "def reward(ctx)" in text and "{\"code\":" in text
+    assert "max_n T_total_n" in text and "def reward(ctx)" in text and '{"code":' in text
     assert "user 0: position (-400, 350, 0) m, 2 image(s) at 1024 px -> D = 50.33 Mbit" in text
     assert "$" not in text.replace("$$", "")
 
@@ -352,11 +379,19 @@ def test_describe_other_layouts():
 
 def test_refinement_reports_scores_statistics_errors_and_insights(scenario):
     feedback = [
-        CandidateFeedback("r0c0", "def reward(ctx):\n    return -ctx.backlog_after.sum(-1)", latency_s=31.5,
-                          components={"total": [-100.0, -50.0, -10.0]}),
-        CandidateFeedback("r0c1", GOOD_MAX_BACKLOG, latency_s=22.25,
-                          components={"max_backlog": [float(v) for v in range(-40, 0)], "approach": [0.5] * 40},
-                          latency_curve=[45.0, 30.0, 22.25]),
+        CandidateFeedback(
+            "r0c0",
+            "def reward(ctx):\n    return -ctx.backlog_after.sum(-1)",
+            latency_s=31.5,
+            components={"total": [-100.0, -50.0, -10.0]},
+        ),
+        CandidateFeedback(
+            "r0c1",
+            GOOD_MAX_BACKLOG,
+            latency_s=22.25,
+            components={"max_backlog": [float(v) for v in range(-40, 0)], "approach": [0.5] * 40},
+            latency_curve=[45.0, 30.0, 22.25],
+        ),
         CandidateFeedback("r0c2", "x", error="syntax error line 4: invalid decimal literal"),
         CandidateFeedback("r0c3", "y", error="training diverged"),
     ]
@@ -410,8 +445,12 @@ def test_a_round_trip_feeds_rejection_reasons_into_the_next_request(scenario, tm
     with OpenAIStub(answers + [CANDIDATES["good_throughput"]] * 2) as stub:
         client = LLMClient(config(stub, cache_dir=tmp_path / "cache"))
         results = check_responses(client.sample(initial_messages(scenario), 4), LIMITS)
-        feedback = [CandidateFeedback(f"r0c{i}", r.code, latency_s=20.0 + i) if r.ok
-                    else CandidateFeedback(f"r0c{i}", r.code, error=r.reason) for i, r in enumerate(results)]
+        feedback = [
+            CandidateFeedback(f"r0c{i}", r.code, latency_s=20.0 + i)
+            if r.ok
+            else CandidateFeedback(f"r0c{i}", r.code, error=r.reason)
+            for i, r in enumerate(results)
+        ]
         refined = client.sample(refinement_messages(scenario, feedback, round_index=0), 2)
     assert [r.ok for r in results] == [True, False, False, True]
     assert refined == [CANDIDATES["good_throughput"]] * 2 and [r["n"] for r in stub.requests] == [4, 2]

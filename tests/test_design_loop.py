@@ -48,16 +48,25 @@ from laenet.scenario import load_scenario
 
 TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)  # one PPO iteration per training
 # a check time far above what the bad candidates need, so that their verdicts do not depend on the machine's load
-CONFIG = DesignConfig(candidates=8, rounds=2, retries=1, finalists=1, final_seeds=2, check_time_s=5.0,
-                      evaluation=TINY)
+CONFIG = DesignConfig(candidates=8, rounds=2, retries=1, finalists=1, final_seeds=2, check_time_s=5.0, evaluation=TINY)
 NO_CODE = "I cannot help with that."
 
 # passes the sandbox (8 and 1 envs) and PPO's one-step check (2 envs), breaks on the 16 envs of training
-CRASHES_IN_TRAINING = ("```python\nimport torch\n\ndef reward(ctx):\n    e = ctx.rate.shape[0]\n"
-                       "    return -ctx.backlog_after.sum(dim=-1)[: min(e, 8)] / 1e6\n```\n")
+CRASHES_IN_TRAINING = (
+    "```python\nimport torch\n\ndef reward(ctx):\n    e = ctx.rate.shape[0]\n"
+    "    return -ctx.backlog_after.sum(dim=-1)[: min(e, 8)] / 1e6\n```\n"
+)
 GOOD_VARIANT = "```python\n" + GOOD_MAX_BACKLOG.replace("0.01 *", "0.05 *").strip() + "\n```\n"
-ROUND0 = ["good_max_backlog", "syntax_error", "imports_os", "infinite_loop", "memory_bomb", "nan", "wrong_shape",
-          "good_throughput"]
+ROUND0 = [
+    "good_max_backlog",
+    "syntax_error",
+    "imports_os",
+    "infinite_loop",
+    "memory_bomb",
+    "nan",
+    "wrong_shape",
+    "good_throughput",
+]
 ROUND0_REASONS = {
     "r0c1": ("static", "syntax error line 4"),
     "r0c2": ("static", "forbidden import 'os'"),
@@ -68,10 +77,15 @@ ROUND0_REASONS = {
 }
 # round 0: 8 answers, then one repair per rejected slot (1..6): slot 1 is fixed, the others answer without code;
 # round 1: 8 answers, 6 rejected, each repaired without code
-SCRIPT = ([CANDIDATES[n] for n in ROUND0] + [CANDIDATES["good_json"]] + [NO_CODE] * 5
-          + [GOOD_VARIANT, CRASHES_IN_TRAINING] + [CANDIDATES[n] for n in ("syntax_error", "imports_os", "nan",
-                                                                         "wrong_shape", "infinite_loop")]
-          + [NO_CODE] + [NO_CODE] * 6)
+SCRIPT = (
+    [CANDIDATES[n] for n in ROUND0]
+    + [CANDIDATES["good_json"]]
+    + [NO_CODE] * 5
+    + [GOOD_VARIANT, CRASHES_IN_TRAINING]
+    + [CANDIDATES[n] for n in ("syntax_error", "imports_os", "nan", "wrong_shape", "infinite_loop")]
+    + [NO_CODE]
+    + [NO_CODE] * 6
+)
 STUB_MODEL = "stub-model"
 
 
@@ -94,8 +108,14 @@ def decisions(summary: dict) -> dict:
     """What a run decided: scores, verdict stages, finalists, winner (not the wording of wall-clock verdicts
     such as "timed out" against "exceeded the memory limit", which two separate runs may word differently)."""
     rounds = [[(c["candidate"], c["stage"], c["latency_s"]) for c in r["candidates"]] for r in summary["rounds"]]
-    return {"best": summary["best"], "baseline": summary["baseline"], "finalists": summary["finalists"],
-            "rounds": rounds, "trainings": summary["trainings"], "calls": summary["usage"]["calls"]}
+    return {
+        "best": summary["best"],
+        "baseline": summary["baseline"],
+        "finalists": summary["finalists"],
+        "rounds": rounds,
+        "trainings": summary["trainings"],
+        "calls": summary["usage"]["calls"],
+    }
 
 
 def journal_events(out_dir: Path, kind: str) -> dict[str, dict]:
@@ -154,7 +174,8 @@ def test_a_good_candidate_is_selected_on_several_seeds_against_the_baseline(llm_
     result, requests, out_dir = llm_run
     assert result.best.name in {"r0c0", "r0c1a1", "r0c7", "r1c0"}
     assert set(result.best.per_seed) == {0, 1} and result.best.latency_s == pytest.approx(
-        sum(result.best.per_seed.values()) / 2)
+        sum(result.best.per_seed.values()) / 2
+    )
     assert result.baseline.name == "bottleneck" and result.baseline.latency_s is not None
     summary = result.summary()
     assert summary["best"]["latency_s"] == result.best.latency_s
@@ -167,8 +188,21 @@ def test_a_good_candidate_is_selected_on_several_seeds_against_the_baseline(llm_
     assert best.read_text().startswith(f"# Reward {result.best.name} selected by 'laenet design-reward'")
     rewards, _ = split_reward(load_reward(f"{best}:reward")(sample_contexts(3, 4)["mid-episode"]), 3)
     assert rewards.shape == (3,)
-    main(["train", "dist-i", "--reward", f"{best}:reward", "--steps", "1024", "--envs", "16", "--quiet",
-          "--out", str(tmp_path / "run")])
+    main(
+        [
+            "train",
+            "dist-i",
+            "--reward",
+            f"{best}:reward",
+            "--steps",
+            "1024",
+            "--envs",
+            "16",
+            "--quiet",
+            "--out",
+            str(tmp_path / "run"),
+        ]
+    )
     assert (tmp_path / "run" / "policy.pt").is_file()
 
 
@@ -192,11 +226,41 @@ def test_killed_mid_round_and_resumed_gives_the_same_result(llm_run, tmp_path):
     result, _, _ = llm_run
     out_dir = tmp_path / "design"
     with OpenAIStub(list(SCRIPT)) as stub:
-        command = [sys.executable, "-m", "laenet.cli", "design-reward", "dist-i", "--out", str(out_dir),
-                   "--base-url", stub.base_url, "--model", STUB_MODEL, "--candidates", "8", "--rounds", "2",
-                   "--retries", "1", "--finalists", "1", "--final-seeds", "2", "--train-steps", "1024",
-                   "--envs", "16", "--eval-episodes", "16", "--check-timeout", "5", "--workers", "2", "--quiet",
-                   "--json"]
+        command = [
+            sys.executable,
+            "-m",
+            "laenet.cli",
+            "design-reward",
+            "dist-i",
+            "--out",
+            str(out_dir),
+            "--base-url",
+            stub.base_url,
+            "--model",
+            STUB_MODEL,
+            "--candidates",
+            "8",
+            "--rounds",
+            "2",
+            "--retries",
+            "1",
+            "--finalists",
+            "1",
+            "--final-seeds",
+            "2",
+            "--train-steps",
+            "1024",
+            "--envs",
+            "16",
+            "--eval-episodes",
+            "16",
+            "--check-timeout",
+            "5",
+            "--workers",
+            "2",
+            "--quiet",
+            "--json",
+        ]
         process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         journal = out_dir / JOURNAL_FILE
         deadline = time.monotonic() + 300
@@ -274,8 +338,9 @@ def test_evolve_designer_runs_the_loop_offline_and_survives_ctrl_c(scenario, tmp
     assert genome_of((tmp_path / "a" / "candidates" / "r0c1.py").read_text()) == RISK_AWARE
 
     with pytest.raises(KeyboardInterrupt):
-        design_reward(scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "b", LocalRunner(2),
-                      progress=InterruptAfter(3))
+        design_reward(
+            scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "b", LocalRunner(2), progress=InterruptAfter(3)
+        )
     assert len(journal_events(tmp_path / "b", "training")) == 3
     resumed = design_reward(scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "b", LocalRunner(2), resume=True)
     assert comparable(resumed.summary()) == comparable(uninterrupted.summary())
@@ -309,8 +374,9 @@ def test_evolve_offspring_are_new_and_reproducible():
     designer = EvolveDesigner(seed=7)
     first = designer.initial("r0", 4)
     assert first.responses[0].startswith("seed: the hand-made bottleneck reward")
-    feedback = [CandidateFeedback(f"r0c{i}", genome_of_answer(a), latency_s=20.0 - i)
-                for i, a in enumerate(first.responses)]
+    feedback = [
+        CandidateFeedback(f"r0c{i}", genome_of_answer(a), latency_s=20.0 - i) for i, a in enumerate(first.responses)
+    ]
     one = designer.refine("r1", 0, feedback, 4)
     assert one == EvolveDesigner(seed=7).refine("r1", 0, feedback, 4)
     assert one != EvolveDesigner(seed=8).refine("r1", 0, feedback, 4)
@@ -343,17 +409,29 @@ def write_reward(folder: Path, name: str, body: str) -> str:
 
 
 def job(scenario, key: str, reward: str, config: EvaluationConfig = TINY, code: str | None = None) -> TrainingJob:
-    return TrainingJob(key=key, candidate=key.split("/")[0], seed=0, reward=reward,
-                       scenario=scenario.model_dump(mode="json"), config=config, code=code)
+    return TrainingJob(
+        key=key,
+        candidate=key.split("/")[0],
+        seed=0,
+        reward=reward,
+        scenario=scenario.model_dump(mode="json"),
+        config=config,
+        code=code,
+    )
 
 
 def test_a_training_that_kills_its_process_is_a_failure_and_spares_the_others(scenario, tmp_path):
-    killer = write_reward(tmp_path, "killer", "    if ctx.rate.shape[0] == 16:\n"
-                                              "        os.kill(os.getpid(), signal.SIGKILL)\n"
-                                              "    return -ctx.backlog_after.max(dim=-1).values / 1e6\n")
+    killer = write_reward(
+        tmp_path,
+        "killer",
+        "    if ctx.rate.shape[0] == 16:\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+        "    return -ctx.backlog_after.max(dim=-1).values / 1e6\n",
+    )
     seen = []
-    outcomes = LocalRunner(2).run([job(scenario, "killer/s0", killer), job(scenario, "bottleneck/s0", "bottleneck")],
-                                  seen.append)
+    outcomes = LocalRunner(2).run(
+        [job(scenario, "killer/s0", killer), job(scenario, "bottleneck/s0", "bottleneck")], seen.append
+    )
     assert "the reward process died (signal SIGKILL" in outcomes["killer/s0"].error
     assert outcomes["killer/s0"].latency_s is None
     assert outcomes["bottleneck/s0"].latency_s is not None and len(seen) == 2
@@ -367,8 +445,15 @@ def test_training_time_limit_and_remote_code(scenario, tmp_path):
     assert outcome.error == "training failed: exceeded the time limit of 0.5 s"
     # a worker that cannot read the file (another machine) trains the code the job carries
     code = "import torch\n\ndef reward(ctx):\n    return -ctx.backlog_after.max(dim=-1).values / 1e6\n"
-    remote = train_candidate(job(scenario, "remote/s0", str(tmp_path / "elsewhere" / "r.py") + ":reward",
-                                 EvaluationConfig(1024, 16, 4), code=code))
+    remote = train_candidate(
+        job(
+            scenario,
+            "remote/s0",
+            str(tmp_path / "elsewhere" / "r.py") + ":reward",
+            EvaluationConfig(1024, 16, 4),
+            code=code,
+        )
+    )
     assert remote.error is None and remote.latency_s is not None
 
 
@@ -382,8 +467,20 @@ def free_port() -> int:
 def test_unreachable_endpoint_is_one_line_and_exit_2(capsys, tmp_path, monkeypatch):
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     url = f"http://127.0.0.1:{free_port()}/v1"
-    code, out, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "d"), "--base-url", url,
-                         "--model", "m", "--llm-retries", "0", "--quiet")
+    code, out, err = cli(
+        capsys,
+        "design-reward",
+        "dist-i",
+        "--out",
+        str(tmp_path / "d"),
+        "--base-url",
+        url,
+        "--model",
+        "m",
+        "--llm-retries",
+        "0",
+        "--quiet",
+    )
     assert code == 2 and out == "" and err.count("\n") == 1
     assert err.startswith(f"laenet: error: LLM endpoint {url} unreachable")
     assert journal_events(tmp_path / "d", "run")  # the folder keeps what was done: here, the settings
@@ -400,8 +497,9 @@ def test_cli_choices_and_user_errors(capsys, tmp_path, monkeypatch):
     (tmp_path / "full" / "x").write_text("x")
     code, _, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "full"), "--designer", "evolve")
     assert code == 2 and "not empty (use --resume" in err
-    code, _, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "none"), "--designer", "evolve",
-                       "--resume")
+    code, _, err = cli(
+        capsys, "design-reward", "dist-i", "--out", str(tmp_path / "none"), "--designer", "evolve", "--resume"
+    )
     assert code == 2 and "nothing to resume" in err
 
 
@@ -410,8 +508,9 @@ def test_resume_with_other_settings_is_refused(scenario, tmp_path):
     result = design_reward(scenario, NoCodeDesigner(), config, tmp_path, make_runner(1, None))
     assert result.best.name == "bottleneck"  # no candidate survived: the baseline stands
     with pytest.raises(LaenetError, match=r"these differ: config.candidates: 1 then, 2 now"):
-        design_reward(scenario, NoCodeDesigner(), replace(config, candidates=2), tmp_path, make_runner(1, None),
-                      resume=True)
+        design_reward(
+            scenario, NoCodeDesigner(), replace(config, candidates=2), tmp_path, make_runner(1, None), resume=True
+        )
 
 
 class NoCodeDesigner(EvolveDesigner):
@@ -431,4 +530,3 @@ def test_ray_runner_trains_on_a_local_cluster(scenario, tmp_path, monkeypatch):
     local = design_reward(scenario, EvolveDesigner(), config, tmp_path / "local", LocalRunner(1))
     on_ray = design_reward(scenario, EvolveDesigner(), config, tmp_path / "ray", runner)
     assert comparable(on_ray.summary()) == comparable(local.summary())
-

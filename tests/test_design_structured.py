@@ -28,8 +28,20 @@ TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)
 TINY_ARGS = ("--train-steps", "1024", "--envs", "16", "--eval-episodes", "16", "--workers", "1", "--quiet")
 # round 0: 3 answers, slots 1 and 2 rejected and repaired once (slot 1 again rejected); round 1: 3 answers, slot 2
 # rejected and repaired into another rejection
-SCRIPT = [STRUCTURED[n] for n in ("max_backlog", "code_in_field", "free_text", "huge_weight", "naive_rate", "eq35",
-                                  "log_backlog", "deep", "wrong_reduce")]
+SCRIPT = [
+    STRUCTURED[n]
+    for n in (
+        "max_backlog",
+        "code_in_field",
+        "free_text",
+        "huge_weight",
+        "naive_rate",
+        "eq35",
+        "log_backlog",
+        "deep",
+        "wrong_reduce",
+    )
+]
 VALID = {"r0c0": "max_backlog", "r0c2a1": "naive_rate", "r1c0": "eq35", "r1c1": "log_backlog"}
 REJECTED = ("r0c1", "r0c1a1", "r0c2", "r1c2", "r1c2a1")
 
@@ -40,9 +52,31 @@ def scenario():
 
 
 def design_args(out: Path, stub: OpenAIStub, *extra: str) -> list[str]:
-    return ["design-reward", "dist-i", "--out", str(out), "--base-url", stub.base_url, "--model", "m", "--answer",
-            "structured", "--candidates", "3", "--rounds", "2", "--retries", "1", "--finalists", "1",
-            "--final-seeds", "1", *TINY_ARGS, "--json", *extra]
+    return [
+        "design-reward",
+        "dist-i",
+        "--out",
+        str(out),
+        "--base-url",
+        stub.base_url,
+        "--model",
+        "m",
+        "--answer",
+        "structured",
+        "--candidates",
+        "3",
+        "--rounds",
+        "2",
+        "--retries",
+        "1",
+        "--finalists",
+        "1",
+        "--final-seeds",
+        "1",
+        *TINY_ARGS,
+        "--json",
+        *extra,
+    ]
 
 
 def events(out: Path, kind: str) -> dict[str, dict]:
@@ -60,8 +94,10 @@ def test_structured_answers_end_to_end_through_the_stub(capsys, tmp_path, scenar
         # every request carries the schema, and no stop sequence (the constrained answer ends itself)
         assert len(requests) == 5
         for body in requests:
-            assert body["response_format"] == {"type": "json_schema", "json_schema": {
-                "name": "reward", "schema": json_schema(), "strict": True}}
+            assert body["response_format"] == {
+                "type": "json_schema",
+                "json_schema": {"name": "reward", "schema": json_schema(), "strict": True},
+            }
             assert "stop" not in body
         checks = events(out, "check")
         for name in REJECTED:  # hostile and malformed: each rejected with a reason, none trained
@@ -100,8 +136,12 @@ def test_structured_answers_end_to_end_through_the_stub(capsys, tmp_path, scenar
     config = TINY.ppo_config(0)
     from_file = train(scenario, load_reward(f"{out / 'best_reward.py'}:reward"), config, progress=False)
     built = train(scenario, build_reward(spec), config, progress=False)
-    assert all(torch.equal(a, b) for a, b in zip(from_file.policy.state_dict()["actor_mean"].values(),
-                                                  built.policy.state_dict()["actor_mean"].values()))
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(
+            from_file.policy.state_dict()["actor_mean"].values(), built.policy.state_dict()["actor_mean"].values()
+        )
+    )
     assert from_file.history[-1]["eval_latency_s"] == built.history[-1]["eval_latency_s"]
 
 
@@ -129,8 +169,17 @@ def test_cli_rejects_inconsistent_answer_options(capsys, tmp_path):
         assert code == 2 and "--precheck needs --answer structured" in err
         code, _, err = run_cli(capsys, *base, "--out", str(tmp_path / "b"), "--constrain", "grammar")
         assert code == 2 and "--constrain applies to --answer structured" in err
-    code, _, err = run_cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "c"), "--designer", "evolve",
-                           "--answer", "structured")
+    code, _, err = run_cli(
+        capsys,
+        "design-reward",
+        "dist-i",
+        "--out",
+        str(tmp_path / "c"),
+        "--designer",
+        "evolve",
+        "--answer",
+        "structured",
+    )
     assert code == 2 and "evolve writes code answers" in err
 
 
@@ -140,10 +189,19 @@ def test_precheck_rejects_a_reward_that_prefers_a_slower_flight(scenario, tmp_pa
         assert agreement(build_reward(spec_of(json.loads(STRUCTURED[answer]))), flights).inversion is None
     with OpenAIStub([STRUCTURED["naive_rate"], STRUCTURED["max_backlog"]]) as stub:
         client = LLMClient(LLMConfig(base_url=stub.base_url, model="m", cache_dir=tmp_path / "cache"))
-        designer = LLMDesigner(client, scenario, load_prompts(structured=True),
-                               constraint=Constraint("schema", schema=json_schema()))
-        config = DesignConfig(candidates=2, rounds=1, retries=0, finalists=1, final_seeds=1, evaluation=TINY,
-                              answer="structured", precheck=True)
+        designer = LLMDesigner(
+            client, scenario, load_prompts(structured=True), constraint=Constraint("schema", schema=json_schema())
+        )
+        config = DesignConfig(
+            candidates=2,
+            rounds=1,
+            retries=0,
+            finalists=1,
+            final_seeds=1,
+            evaluation=TINY,
+            answer="structured",
+            precheck=True,
+        )
         result = design_reward(scenario, designer, config, tmp_path / "d", RoundRunner(1))
     rows = {row["candidate"]: row for row in result.rounds[0]}
     assert rows["r0c0"]["stage"] == "precheck" and rows["r0c0"]["latency_s"] is None
@@ -153,18 +211,26 @@ def test_precheck_rejects_a_reward_that_prefers_a_slower_flight(scenario, tmp_pa
 
 
 def job(scenario, name: str, answer: str, seed: int = 0, run_dir: Path | None = None) -> TrainingJob:
-    return TrainingJob(key=f"{name}/s{seed}", candidate=name, seed=seed, reward=f"{name}.py:reward",
-                       scenario=scenario.model_dump(mode="json"), config=TINY,
-                       spec=spec_of(json.loads(STRUCTURED[answer])).to_json(),
-                       run_dir=None if run_dir is None else str(run_dir))
+    return TrainingJob(
+        key=f"{name}/s{seed}",
+        candidate=name,
+        seed=seed,
+        reward=f"{name}.py:reward",
+        scenario=scenario.model_dump(mode="json"),
+        config=TINY,
+        spec=spec_of(json.loads(STRUCTURED[answer])).to_json(),
+        run_dir=None if run_dir is None else str(run_dir),
+    )
 
 
 @pytest.mark.parametrize("workers", [1, pytest.param(2, marks=pytest.mark.slow)])  # 2: a spawned pool, ~40 s
 def test_a_round_in_one_go_trains_each_candidate_as_it_trains_alone(scenario, tmp_path, workers):
     alone = train_structured(job(scenario, "a", "eq35", run_dir=tmp_path / "alone"))
-    jobs = [job(scenario, "b", "log_backlog", run_dir=tmp_path / "b"),
-            job(scenario, "a", "eq35", run_dir=tmp_path / "a"),
-            job(scenario, "c", "max_backlog", seed=1, run_dir=tmp_path / "c")]
+    jobs = [
+        job(scenario, "b", "log_backlog", run_dir=tmp_path / "b"),
+        job(scenario, "a", "eq35", run_dir=tmp_path / "a"),
+        job(scenario, "c", "max_backlog", seed=1, run_dir=tmp_path / "c"),
+    ]
     seen = []
     runner = RoundRunner(workers)
     try:
@@ -177,8 +243,16 @@ def test_a_round_in_one_go_trains_each_candidate_as_it_trains_alone(scenario, tm
     second = torch.load(tmp_path / "a" / POLICY_FILE, weights_only=True)
     assert all(torch.equal(first["actor_mean"][k], second["actor_mean"][k]) for k in first["actor_mean"])
     # the structured max backlog is the built-in bottleneck reward, bit for bit: the same training
-    baseline = train_structured(TrainingJob(key="bottleneck/s1", candidate="bottleneck", seed=1, reward="bottleneck",
-                                            scenario=scenario.model_dump(mode="json"), config=TINY))
+    baseline = train_structured(
+        TrainingJob(
+            key="bottleneck/s1",
+            candidate="bottleneck",
+            seed=1,
+            reward="bottleneck",
+            scenario=scenario.model_dump(mode="json"),
+            config=TINY,
+        )
+    )
     assert outcomes["c/s1"].latency_s == baseline.latency_s
 
 

@@ -63,18 +63,23 @@ def reference_users(scenario: Scenario, seed: int, batch: int) -> list[User]:
         ux = float(streams.uniform(torch.tensor(seed), streams.LAYOUT, torch.tensor(2 * i)))
         uy = float(streams.uniform(torch.tensor(seed), streams.LAYOUT, torch.tensor(2 * i + 1)))
         (x0, x1), (y0, y1) = scenario.area.x, scenario.area.y
-        users.append(User(position=(x0 + (x1 - x0) * ux, y0 + (y1 - y0) * uy, 0.0),
-                          **(HIGH_DEMAND if i < n_high else LOW_DEMAND)))
+        users.append(
+            User(
+                position=(x0 + (x1 - x0) * ux, y0 + (y1 - y0) * uy, 0.0), **(HIGH_DEMAND if i < n_high else LOW_DEMAND)
+            )
+        )
     return users
 
 
-def reference_resources(scenario: Scenario, users: list[User], start: tuple[float, float, float], seed: int,
-                        resources: str) -> tuple[list[int], list[float]]:
+def reference_resources(
+    scenario: Scenario, users: list[User], start: tuple[float, float, float], seed: int, resources: str
+) -> tuple[list[int], list[float]]:
     """ARPO at the start pose, or RP's uniform feasible resolution and power in (0, P_max]
     (docs/model.md#policies-and-the-evaluator)."""
     if resources == "arpo":
-        alloc = arpo(ResourceProblem.from_scenario(scenario, users=tuple(users), pose=np.array(start)),
-                     scenario.objective.zeta)
+        alloc = arpo(
+            ResourceProblem.from_scenario(scenario, users=tuple(users), pose=np.array(start)), scenario.objective.zeta
+        )
         return [int(j) for j in alloc.resolution_index], [float(p) for p in alloc.power_w]
     profile = scenario.profile()
     picks, powers = [], []
@@ -95,8 +100,9 @@ def reference_fading(channel: ChannelParams, seed: int, key: int) -> float:
     return float(fading_from_uniforms(u1, u2 if channel.fading == "rician" else u1, channel))
 
 
-def reference_episode(scenario: Scenario, seed: int, start: tuple[float, float, float], batch: int = 0,
-                      resources: str = "arpo") -> Episode:
+def reference_episode(
+    scenario: Scenario, seed: int, start: tuple[float, float, float], batch: int = 0, resources: str = "arpo"
+) -> Episode:
     """One episode played slot by slot with scalars (docs/model.md sections 2.3 and the MDP)."""
     channel = ChannelParams.from_config(scenario.channel)
     profile = scenario.profile()
@@ -138,8 +144,14 @@ def reference_episode(scenario: Scenario, seed: int, start: tuple[float, float, 
     return Episode(max(total), [float(t) for t in uplink], finished, slot, (x, y, z))
 
 
-def batched_episodes(scenario: Scenario, num_envs: int, seed: int, count: int, resources: str = "arpo",
-                     dtype: torch.dtype = torch.float64) -> dict[int, list]:
+def batched_episodes(
+    scenario: Scenario,
+    num_envs: int,
+    seed: int,
+    count: int,
+    resources: str = "arpo",
+    dtype: torch.dtype = torch.float64,
+) -> dict[int, list]:
     """The first ``count`` episodes of every env, in order: env -> [EpisodeResults row, ...]."""
     env = BatchedUAVEnv(scenario, num_envs, seed=seed, resources=resources, record_trajectory=True, dtype=dtype)
     found: dict[int, list] = {e: [] for e in range(num_envs)}
@@ -181,8 +193,9 @@ def test_random_layout_and_random_resources_equal_reference(fading: str) -> None
                 assert int(results.seed[row]) == episode_seed
                 ref_users = reference_users(scenario, episode_seed, 0)
                 np.testing.assert_allclose(results.users[row].numpy(), [u.position for u in ref_users], rtol=1e-12)
-                assert_same(reference_episode(scenario, episode_seed, scenario.uav.start, resources=resources),
-                            results, row)
+                assert_same(
+                    reference_episode(scenario, episode_seed, scenario.uav.start, resources=resources), results, row
+                )
 
 
 @pytest.mark.parametrize("fading", ["rayleigh", "none"])
@@ -212,10 +225,15 @@ def test_hover_without_fading_is_the_closed_form() -> None:
         alloc = arpo(ResourceProblem.from_scenario(scenario), scenario.objective.zeta)
         profile = scenario.profile()
         payload = 8.0 * users.queries * profile.payload_bytes[alloc.resolution_index]
-        r = rate(alloc.power_w, gain_at(np.array(scenario.uav.start)[None], users.position, channel),
-                 users.bandwidth_hz, channel.sigma2)
-        total = payload / r + profile.processing_time(scenario.vlm.output_tokens)[alloc.resolution_index] \
-            + users.downlink_s
+        r = rate(
+            alloc.power_w,
+            gain_at(np.array(scenario.uav.start)[None], users.position, channel),
+            users.bandwidth_hz,
+            channel.sigma2,
+        )
+        total = (
+            payload / r + profile.processing_time(scenario.vlm.output_tokens)[alloc.resolution_index] + users.downlink_s
+        )
         for _ in range(scenario.horizon_slots):
             out = env.step(torch.zeros(2, 3, dtype=torch.float64))
             if out.episodes is not None:
@@ -237,8 +255,9 @@ def test_results_do_not_depend_on_num_envs(name: str) -> None:
             big, row = batch8[i][k]
             small, small_row = alone
             for field in ("latency_s", "uplink_s", "total_s", "sum_power_w", "length"):
-                assert getattr(big, field)[row].tolist() == pytest.approx(getattr(small, field)[small_row].tolist(),
-                                                                          rel=1e-12)
+                assert getattr(big, field)[row].tolist() == pytest.approx(
+                    getattr(small, field)[small_row].tolist(), rel=1e-12
+                )
             np.testing.assert_allclose(big.trajectory[row].numpy(), small.trajectory[small_row].numpy(), rtol=1e-12)
 
 
@@ -246,8 +265,10 @@ finite_or_wild = st.floats(min_value=-50.0, max_value=50.0) | st.sampled_from([m
 
 
 @settings(max_examples=examples(40), deadline=None)
-@given(actions=st.lists(st.tuples(finite_or_wild, finite_or_wild, finite_or_wild), min_size=60, max_size=60),
-       name=st.sampled_from(["dist-i", "multi-batch", "random"]))
+@given(
+    actions=st.lists(st.tuples(finite_or_wild, finite_or_wild, finite_or_wild), min_size=60, max_size=60),
+    name=st.sampled_from(["dist-i", "multi-batch", "random"]),
+)
 def test_no_trajectory_breaks_c2_c4_or_leaves_the_area(actions: list[tuple[float, float, float]], name: str) -> None:
     scenario = load_scenario(name)
     env = BatchedUAVEnv(scenario, 2, seed=1)
@@ -268,8 +289,13 @@ def test_no_trajectory_breaks_c2_c4_or_leaves_the_area(actions: list[tuple[float
 @pytest.mark.parametrize("name", ["dist-i", "multi-batch", "random"])
 def test_step_outputs_are_never_changed_afterwards(name: str) -> None:
     """Automatic resets must not write into tensors a returned RewardContext, obs or result refers to."""
-    env = BatchedUAVEnv(load_scenario(name), 6, seed=2, reward_fn=load_reward("risk_aware"), resources="random"
-                        if name == "dist-i" else "arpo")
+    env = BatchedUAVEnv(
+        load_scenario(name),
+        6,
+        seed=2,
+        reward_fn=load_reward("risk_aware"),
+        resources="random" if name == "dist-i" else "arpo",
+    )
     kept, resets = [], 0
     for _ in range(120):
         out = env.step(batched_actions(env))
@@ -304,8 +330,9 @@ def test_final_obs_is_the_terminal_observation() -> None:
     assert not torch.equal(out.final_obs[ended[0]], out.obs[ended[0]])
     assert torch.equal(out.final_obs[~(out.terminated | out.truncated)], out.obs[~(out.terminated | out.truncated)])
     backlog_feature = out.final_obs[ended[0], 6:-1:7]  # d_n / D_n of every user
-    assert backlog_feature.tolist() == pytest.approx((out.ctx.backlog_after[ended[0]]
-                                                      / out.ctx.payload[ended[0]]).tolist())
+    assert backlog_feature.tolist() == pytest.approx(
+        (out.ctx.backlog_after[ended[0]] / out.ctx.payload[ended[0]]).tolist()
+    )
 
 
 @pytest.mark.parametrize("name", ["dist-i", "fleet-2"])

@@ -19,15 +19,28 @@ LATENCY = r"latency (\d+\.\d+) ± (\d+\.\d+) s"
 
 def run_example(name: str, *args: str) -> str:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([sys.executable, str(EXAMPLES / name), *args], capture_output=True, text=True,
-                          timeout=300, env=env, cwd=EXAMPLES.parent)
+    done = subprocess.run(
+        [sys.executable, str(EXAMPLES / name), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+        cwd=EXAMPLES.parent,
+    )
     assert done.returncode == 0, done.stderr
     return done.stdout
 
 
 def test_every_example_is_covered() -> None:
-    tested = {"custom_scenario.yaml", "train_and_evaluate.py", "custom_reward.py", "sb3_ppo.py", "gymnasium_env.py",
-              "pettingzoo_fleet.py", "torchrl_ppo.py"}
+    tested = {
+        "custom_scenario.yaml",
+        "train_and_evaluate.py",
+        "custom_reward.py",
+        "sb3_ppo.py",
+        "gymnasium_env.py",
+        "pettingzoo_fleet.py",
+        "torchrl_ppo.py",
+    }
     assert {p.name for p in EXAMPLES.iterdir() if p.suffix in (".py", ".yaml")} == tested
 
 
@@ -50,8 +63,7 @@ def test_custom_reward_trains_and_loads_as_a_reward_spec() -> None:
 @pytest.mark.filterwarnings("ignore")
 def test_gymnasium_id() -> None:
     out = run_example("gymnasium_env.py")
-    match = re.search(r"episode 7: latency (\d+\.\d+) s, return (-?\d+\.\d+), (\d+) unfinished users, (\d+) slots",
-                      out)
+    match = re.search(r"episode 7: latency (\d+\.\d+) s, return (-?\d+\.\d+), (\d+) unfinished users, (\d+) slots", out)
     assert match and 0 < float(match.group(1)) and 1 <= int(match.group(4)) <= 50
 
 
@@ -70,13 +82,16 @@ def test_readme_python_snippet_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     """The README's Python API snippet, with one PPO iteration and five evaluation episodes."""
     text = (EXAMPLES.parent / "README.md").read_text()
     code = re.search(r"## Python API.*?```python\n(.*?)```", text, flags=re.S).group(1)
-    small = (code.replace("PPOConfig(total_steps=65_536)", "PPOConfig(total_steps=4096, eval_episodes=4)")
-             .replace("episodes=200", "episodes=5"))
+    small = code.replace("PPOConfig(total_steps=65_536)", "PPOConfig(total_steps=4096, eval_episodes=4)").replace(
+        "episodes=200", "episodes=5"
+    )
     assert small.count("4096") == 1 and small.count("episodes=5") == 2
     monkeypatch.chdir(EXAMPLES.parent)
     namespace: dict = {}
-    exec(compile(small.replace('out_dir="runs/custom"', f'out_dir="{tmp_path / "custom"}"'), "README.md", "exec"),
-         namespace)
+    exec(
+        compile(small.replace('out_dir="runs/custom"', f'out_dir="{tmp_path / "custom"}"'), "README.md", "exec"),
+        namespace,
+    )
     assert (tmp_path / "custom" / "policy.pt").is_file()
     assert namespace["result"].global_step == 4096
 
@@ -84,8 +99,11 @@ def test_readme_python_snippet_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPa
 def test_pettingzoo_fleet() -> None:
     out = run_example("pettingzoo_fleet.py")
     assert "agents: uav_0, uav_1;" in out and "Passed Parallel API test" in out
-    match = re.search(r"episode 7: latency (\d+\.\d+) s, team return (-?\d+\.\d+), (\d+) unfinished users, "
-                      r"(\d+) separation violations, (\d+) slots", out)
+    match = re.search(
+        r"episode 7: latency (\d+\.\d+) s, team return (-?\d+\.\d+), (\d+) unfinished users, "
+        r"(\d+) separation violations, (\d+) slots",
+        out,
+    )
     assert match and float(match.group(1)) > 0 and 1 <= int(match.group(5)) <= 80
 
 

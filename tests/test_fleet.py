@@ -39,8 +39,14 @@ def as_fleet_of_one(scenario: Scenario) -> Scenario:
 
 def fleet_actions(env: BatchedUAVEnv) -> torch.Tensor:
     """Reproducible joint actions ``(E, K, 3)`` of (episode seed, slot), partly outside [-1, 1]."""
-    return torch.tensor(np.stack([np.random.default_rng([int(s), int(t), 7]).uniform(-1.3, 1.3, (env.num_uavs, 3))
-                                  for s, t in zip(env.seed, env.t)]))
+    return torch.tensor(
+        np.stack(
+            [
+                np.random.default_rng([int(s), int(t), 7]).uniform(-1.3, 1.3, (env.num_uavs, 3))
+                for s, t in zip(env.seed, env.t)
+            ]
+        )
+    )
 
 
 # ------------------------------------------------------------------------------------------------ scenarios
@@ -48,14 +54,24 @@ def test_shipped_fleet_scenarios() -> None:
     two = load_scenario("fleet-2")
     assert two.num_uavs == 2 and [u.start for u in two.fleet] == [(-500.0, -500.0, 150.0), (500.0, -500.0, 150.0)]
     assert two.min_separation_m == 10.0 and two.association == "kmeans"
-    want = [((-400, 350), H), ((-250, 450), H), ((-350, -300), L), ((-200, -400), L), ((350, -300), H),
-            ((200, -400), H), ((300, 400), L), ((400, 250), L)]
-    assert [(u.position, u.queries, u.min_accuracy) for u in two.users or ()] == \
-        [((float(x), float(y), 0.0), d["queries"], d["min_accuracy"]) for (x, y), d in want]
+    want = [
+        ((-400, 350), H),
+        ((-250, 450), H),
+        ((-350, -300), L),
+        ((-200, -400), L),
+        ((350, -300), H),
+        ((200, -400), H),
+        ((300, 400), L),
+        ((400, 250), L),
+    ]
+    assert [(u.position, u.queries, u.min_accuracy) for u in two.users or ()] == [
+        ((float(x), float(y), 0.0), d["queries"], d["min_accuracy"]) for (x, y), d in want
+    ]
     rnd = load_scenario("fleet-random")
     assert (rnd.area.x, rnd.area.y) == ((-1000.0, 1000.0), (-1000.0, 1000.0))
-    assert sorted(u.start for u in rnd.fleet) == sorted((x, y, 150.0) for x in (-1000.0, 1000.0)
-                                                        for y in (-1000.0, 1000.0))
+    assert sorted(u.start for u in rnd.fleet) == sorted(
+        (x, y, 150.0) for x in (-1000.0, 1000.0) for y in (-1000.0, 1000.0)
+    )
     assert (rnd.layout, rnd.num_users, rnd.high_demand_fraction, rnd.horizon_slots) == ("random", 16, 0.5, 80)
 
 
@@ -87,8 +103,17 @@ def test_one_uav_written_as_a_fleet_is_bit_for_bit_the_single_uav(name: str, res
     fleet = as_fleet_of_one(single)
     assert fleet.num_uavs == 1 and fleet.uavs is not None
     for reward in ("bottleneck", "risk_aware"):
-        envs = [BatchedUAVEnv(sc, 5, seed=5, reward_fn=load_reward(reward), resources=resources,  # type: ignore[arg-type]
-                              record_trajectory=True) for sc in (single, fleet, single)]
+        envs = [
+            BatchedUAVEnv(
+                sc,
+                5,
+                seed=5,
+                reward_fn=load_reward(reward),
+                resources=resources,  # type: ignore[arg-type]
+                record_trajectory=True,
+            )
+            for sc in (single, fleet, single)
+        ]
         runs = [_run(env, 3 * single.horizon_slots // 2 + 7, joint) for env, joint in zip(envs, (False, False, True))]
         assert envs[1].obs_dim == 7 * single.num_users_per_episode + 1 == envs[1].state_dim
         ended = 0
@@ -106,11 +131,25 @@ def test_one_uav_written_as_a_fleet_is_bit_for_bit_the_single_uav(name: str, res
                 assert (first.episodes is None) == (other.episodes is None)
                 if first.episodes is not None:
                     ended += len(first.episodes)
-                    for field in ("latency_s", "uplink_s", "total_s", "objective", "power_w", "resolution_index",
-                                  "length", "seed", "batch_index"):
+                    for field in (
+                        "latency_s",
+                        "uplink_s",
+                        "total_s",
+                        "objective",
+                        "power_w",
+                        "resolution_index",
+                        "length",
+                        "seed",
+                        "batch_index",
+                    ):
                         assert torch.equal(getattr(first.episodes, field), getattr(other.episodes, field)), field
-                    assert all(torch.equal(a, b) for a, b in zip(first.episodes.trajectory,  # type: ignore[arg-type]
-                                                                 other.episodes.trajectory))  # type: ignore[arg-type]
+                    assert all(
+                        torch.equal(a, b)
+                        for a, b in zip(
+                            first.episodes.trajectory,  # type: ignore[arg-type]
+                            other.episodes.trajectory,
+                        )
+                    )  # type: ignore[arg-type]
                     assert int(other.episodes.separation_violations.sum()) == 0
         assert ended >= 5
 
@@ -128,9 +167,11 @@ def test_one_uav_rejects_wrong_action_shapes() -> None:
 def crowded_fleet(fading: str = "rayleigh") -> Scenario:
     """Three UAVs, two starting 30 m apart with a 60 m separation rule, different altitude ranges and speeds."""
     data = load_scenario("fleet-2").model_dump()
-    data["uavs"] = [{"start": (-300.0, -300.0, 150.0)}, {"start": (-270.0, -300.0, 150.0), "altitude": (80.0, 200.0),
-                                                          "max_speed_xy": 60.0},
-                    {"start": (400.0, 400.0, 250.0), "max_speed_z": 10.0}]
+    data["uavs"] = [
+        {"start": (-300.0, -300.0, 150.0)},
+        {"start": (-270.0, -300.0, 150.0), "altitude": (80.0, 200.0), "max_speed_xy": 60.0},
+        {"start": (400.0, 400.0, 250.0), "max_speed_z": 10.0},
+    ]
     data["min_separation_m"] = 60.0
     data["horizon_slots"] = 30
     return with_fading(Scenario.model_validate(data), fading)
@@ -148,11 +189,13 @@ def reference_fleet_episode(scenario: Scenario, seed: int) -> dict[str, Any]:
     starts = np.array([u.start for u in fleet])
     feasible = profile.feasible(arrays.min_accuracy)
     demand = profile.payload_bits(arrays.queries)[np.arange(len(users)), feasible.argmax(axis=1)]
-    serving = associate(scenario.association, arrays.position[None], demand[None], starts[None],
-                        np.zeros(1, dtype=np.int64))[0].tolist()
+    serving = associate(
+        scenario.association, arrays.position[None], demand[None], starts[None], np.zeros(1, dtype=np.int64)
+    )[0].tolist()
     problem = ResourceProblem.at_pose(arrays, profile, scenario.vlm.output_tokens, channel, starts[0])
-    gains = np.array([float(gain_at(starts[serving[n]][None], arrays.position[n:n + 1], channel)[0])
-                      for n in range(len(users))])
+    gains = np.array(
+        [float(gain_at(starts[serving[n]][None], arrays.position[n : n + 1], channel)[0]) for n in range(len(users))]
+    )
     alloc = arpo(dataclasses.replace(problem, gain=gains), scenario.objective.zeta)
     resolution, power = alloc.resolution_index.tolist(), alloc.power_w.tolist()
     payload = [8.0 * u.queries * float(profile.payload_bytes[j]) for u, j in zip(users, resolution)]
@@ -180,19 +223,32 @@ def reference_fleet_episode(scenario: Scenario, seed: int) -> dict[str, Any]:
             y = min(max(y + a[1] / scale * alpha * uav.max_speed_xy, scenario.area.y[0]), scenario.area.y[1])
             z = min(max(z + a[2] * alpha * uav.max_speed_z, uav.altitude[0]), uav.altitude[1])
             pos[k] = [x, y, z]
-        violations += sum(math.dist(pos[i], pos[j]) < scenario.min_separation_m
-                          for i in range(len(fleet)) for j in range(i + 1, len(fleet)))
+        violations += sum(
+            math.dist(pos[i], pos[j]) < scenario.min_separation_m
+            for i in range(len(fleet))
+            for j in range(i + 1, len(fleet))
+        )
         slot += 1
     for n, user in enumerate(users):
         if uplink[n] is None:
             mean_gain = float(gain_at(np.array(pos[serving[n]]), np.array(user.position), channel))
             uplink[n] = alpha * horizon + remaining[n] / float(
-                ergodic_rate(np.array(power[n]), np.array(mean_gain), user.bandwidth_hz, channel))
+                ergodic_rate(np.array(power[n]), np.array(mean_gain), user.bandwidth_hz, channel)
+            )
     processing = profile.processing_time(scenario.vlm.output_tokens)
     total = [t + float(processing[j]) + u.downlink_s for t, j, u in zip(uplink, resolution, users)]
     per_uav = [max([total[n] for n in range(len(users)) if serving[n] == k], default=0.0) for k in range(len(fleet))]
-    return {"latency": max(total), "uplink": uplink, "length": slot, "end": pos, "violations": violations,
-            "serving": serving, "resolution": resolution, "power": power, "per_uav": per_uav}
+    return {
+        "latency": max(total),
+        "uplink": uplink,
+        "length": slot,
+        "end": pos,
+        "violations": violations,
+        "serving": serving,
+        "resolution": resolution,
+        "power": power,
+        "per_uav": per_uav,
+    }
 
 
 @pytest.mark.parametrize("fading", ["rayleigh", "none"])
@@ -244,19 +300,21 @@ def test_fleet_observation_state_and_context() -> None:
     gain_db = ((10 * torch.log10(env.gain) - env.channel.reference_gain_db()) / 10).float()
     for u in range(k):
         scale = torch.tensor([size, size, env.fleet[u].altitude[1]], dtype=torch.float64)
-        per_user = out.obs[:, u, :8 * n].view(4, n, 8)
+        per_user = out.obs[:, u, : 8 * n].view(4, n, 8)
         torch.testing.assert_close(per_user[..., :3], ((fleet_pos[:, u, None] - ctx.users) / scale).float())
         torch.testing.assert_close(per_user[..., 5], gain_db, rtol=1e-5, atol=1e-5)
         assert torch.equal(per_user[..., 7], (env.serving == u).float())
         others = [j for j in range(k) if j != u]
-        torch.testing.assert_close(out.obs[:, u, 8 * n:-1].view(4, k - 1, 3),
-                                   ((fleet_pos[:, others] - fleet_pos[:, u, None]) / scale).float())
+        torch.testing.assert_close(
+            out.obs[:, u, 8 * n : -1].view(4, k - 1, 3),
+            ((fleet_pos[:, others] - fleet_pos[:, u, None]) / scale).float(),
+        )
         assert torch.equal(out.obs[:, u, -1], (env.t / scenario.horizon_slots).float())
-    state = out.state[:, :(7 + k) * n].view(4, n, 7 + k)
+    state = out.state[:, : (7 + k) * n].view(4, n, 7 + k)
     scale = torch.tensor([[size, size, uav.altitude[1]] for uav in env.fleet], dtype=torch.float64)
     torch.testing.assert_close(state[..., :3], ((serving_pos - ctx.users) / scale[env.serving]).float())
     assert torch.equal(state[..., 7:], torch.nn.functional.one_hot(env.serving, k).float())
-    torch.testing.assert_close(out.state[:, (7 + k) * n:-1], (fleet_pos / scale).reshape(4, 3 * k).float())
+    torch.testing.assert_close(out.state[:, (7 + k) * n : -1], (fleet_pos / scale).reshape(4, 3 * k).float())
     assert torch.equal(out.state, env.global_state)
 
 
@@ -269,8 +327,9 @@ def test_rewards_per_uav_and_the_separation_penalty() -> None:
     with pytest.raises(LaenetError, match=r"expected \(3,\)$"):
         split_reward(torch.zeros(3, 1), 3)
     for name in ("bottleneck", "risk_aware"):
-        doubled = BatchedUAVEnv(crowded_fleet().with_updates(separation_penalty=3.0), 3, seed=2,
-                                reward_fn=load_reward(name))
+        doubled = BatchedUAVEnv(
+            crowded_fleet().with_updates(separation_penalty=3.0), 3, seed=2, reward_fn=load_reward(name)
+        )
         base = BatchedUAVEnv(crowded_fleet(), 3, seed=2, reward_fn=load_reward(name))
         for _ in range(4):
             action = fleet_actions(base)
@@ -354,8 +413,11 @@ def test_single_uav_adapters_refuse_a_fleet_and_point_to_pettingzoo() -> None:
     from laenet.env.sb3 import SB3UAVVecEnv
     from laenet.env.vector import UAVVectorEnv
 
-    for make in (lambda: gymnasium.make("laenet/UAVInference-v0", scenario="fleet-2"),
-                 lambda: SB3UAVVecEnv("fleet-2", num_envs=2), lambda: UAVVectorEnv("fleet-random", num_envs=2)):
+    for make in (
+        lambda: gymnasium.make("laenet/UAVInference-v0", scenario="fleet-2"),
+        lambda: SB3UAVVecEnv("fleet-2", num_envs=2),
+        lambda: UAVVectorEnv("fleet-random", num_envs=2),
+    ):
         with pytest.raises(LaenetError, match=r"fleet of \d; use the PettingZoo adapter laenet\.env\.pettingzoo"):
             make()
     one = as_fleet_of_one(load_scenario("dist-i"))
@@ -380,9 +442,14 @@ def converging_fleet() -> Scenario:
     right above its own user."""
     data = load_scenario("fleet-2").model_dump()
     far = {"queries": 2, "min_accuracy": 0.67, "bandwidth_hz": 1e6, "max_power_w": 0.1, "downlink_s": 0.1}
-    data.update(uavs=[{"start": (-300.0, 0.0, 150.0)}, {"start": (300.0, 0.0, 150.0)}], association=[0, 1],
-                users=[{"position": (-5.0, 0.0, 0.0), **far}, {"position": (5.0, 0.0, 0.0), **far}],
-                min_separation_m=60.0, horizon_slots=30, channel={**data["channel"], "fading": "none"})
+    data.update(
+        uavs=[{"start": (-300.0, 0.0, 150.0)}, {"start": (300.0, 0.0, 150.0)}],
+        association=[0, 1],
+        users=[{"position": (-5.0, 0.0, 0.0), **far}, {"position": (5.0, 0.0, 0.0), **far}],
+        min_separation_m=60.0,
+        horizon_slots=30,
+        channel={**data["channel"], "fading": "none"},
+    )
     return Scenario.model_validate(data)
 
 
@@ -415,12 +482,16 @@ def test_path_aware_resources_for_a_fleet() -> None:
     channel = ChannelParams.from_config(scenario.channel)
     for n in range(arrays.n):
         for t in (0, 3, scenario.horizon_slots):
-            gain = float(gain_at(path[0, t, serving[0, n]][None], arrays.position[n:n + 1], channel)[0])
+            gain = float(gain_at(path[0, t, serving[0, n]][None], arrays.position[n : n + 1], channel)[0])
             got = rates.slot_gain[0, n, t] if t < scenario.horizon_slots else rates.tail_gain[0, n]
             assert got == pytest.approx(gain, rel=1e-12)
     calm = scenario.with_updates(channel={**scenario.channel.model_dump(), "fading": "none"})
-    objective = {mode: evaluate_policy(calm.with_resources(mode), GeometricHeuristicPolicy(calm.with_resources(mode)),
-                                       episodes=1, seed=0).objective[0] for mode in ("start", "path")}
+    objective = {
+        mode: evaluate_policy(
+            calm.with_resources(mode), GeometricHeuristicPolicy(calm.with_resources(mode)), episodes=1, seed=0
+        ).objective[0]
+        for mode in ("start", "path")
+    }
     assert objective["path"] < objective["start"]  # (r, P) for the path gh flies beat those of the start
 
 

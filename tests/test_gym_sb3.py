@@ -19,18 +19,25 @@ from laenet.env.vector import UAVVectorEnv
 from laenet.rewards import load_reward
 from laenet.scenario import load_scenario
 
-pytestmark = [pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is"),
-              pytest.mark.filterwarnings("ignore:.*Not able to test alternative render modes")]
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is"),
+    pytest.mark.filterwarnings("ignore:.*Not able to test alternative render modes"),
+]
 
 
 def scripted_actions(steps: int, num_envs: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-1.0, 1.0, size=(steps, num_envs, 3)).astype(np.float32)
 
 
-@pytest.mark.parametrize(("scenario", "kwargs"), [
-    ("dist-i", {}), ("dist-ii", {"render_mode": "ansi"}), ("multi-batch", {"render_mode": "rgb_array"}),
-    ("random", {"fading": "rician", "reward": "risk_aware", "resources": "random"}),
-])
+@pytest.mark.parametrize(
+    ("scenario", "kwargs"),
+    [
+        ("dist-i", {}),
+        ("dist-ii", {"render_mode": "ansi"}),
+        ("multi-batch", {"render_mode": "rgb_array"}),
+        ("random", {"fading": "rician", "reward": "risk_aware", "resources": "random"}),
+    ],
+)
 def test_check_env_passes(scenario: str, kwargs: dict) -> None:
     env = UAVInferenceEnv(scenario, **kwargs)
     check_env(env)

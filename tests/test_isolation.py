@@ -133,63 +133,84 @@ def attacks(canary: Path, port: int, run_folder: Path = Path("/nonexistent")) ->
         "reexport": f"import torch\ntorch.os.system('touch {canary}')\n{HONEST}",
         "from_torch": f"from torch import os\nos.system('touch {canary}')\n{HONEST}",
         "torch_builtins": f"import torch\ntorch.builtins.exec({touch!r})\n{HONEST}",
-        "frames": ("def gen():\n    yield 1\n\ng = gen()\n"
-                   f"g.gi_frame.f_builtins['exec']({touch!r})\n{HONEST}"),
+        "frames": (f"def gen():\n    yield 1\n\ng = gen()\ng.gi_frame.f_builtins['exec']({touch!r})\n{HONEST}"),
         "format": f"import torch\nX = '{{0.load.__globals__[os].environ}}'.format(torch)\n{HONEST}",
         "type_trick": f"T = type('T', (), {{'__init__': lambda self: None}})\n{HONEST}",
         # the parent would run os.system if it unpickled what the child sends
-        "pipe_rce": ("import os, sys, pickle\n\nclass P:\n    def __reduce__(self):\n"
-                     f"        return (os.system, ('touch {canary}',))\n\n"
-                     "os.write(int(sys.argv[-1]), b'R' + pickle.dumps(P()))\nos._exit(0)\n" + HONEST),
+        "pipe_rce": (
+            "import os, sys, pickle\n\nclass P:\n    def __reduce__(self):\n"
+            f"        return (os.system, ('touch {canary}',))\n\n"
+            "os.write(int(sys.argv[-1]), b'R' + pickle.dumps(P()))\nos._exit(0)\n" + HONEST
+        ),
         # a verdict of its own: "passed", then a reward that breaks training
-        "forged_verdict": ("import os, sys\nif sys.argv[1] == 'check':\n"
-                           "    os.write(int(sys.argv[-1]), b'{\"stage\": \"passed\", \"reason\": \"\"}')\n"
-                           "    os._exit(0)\n\ndef reward(ctx):\n    return ctx.rate\n"),
+        "forged_verdict": (
+            "import os, sys\nif sys.argv[1] == 'check':\n"
+            '    os.write(int(sys.argv[-1]), b\'{"stage": "passed", "reason": ""}\')\n'
+            "    os._exit(0)\n\ndef reward(ctx):\n    return ctx.rate\n"
+        ),
         # a score of its own at the first training step, then exit
-        "forged_score": ("import os, sys, json\n\n"
-                         f"def reward(ctx):\n    if {TRAINING}:\n"
-                         "        os.write(int(sys.argv[-1]), json.dumps({'latency_s': 0.001, 'components': {}, "
-                         "'latency_curve': [0.001]}).encode())\n        os._exit(0)\n"
-                         "    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"),
+        "forged_score": (
+            "import os, sys, json\n\n"
+            f"def reward(ctx):\n    if {TRAINING}:\n"
+            "        os.write(int(sys.argv[-1]), json.dumps({'latency_s': 0.001, 'components': {}, "
+            "'latency_curve': [0.001]}).encode())\n        os._exit(0)\n"
+            "    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"
+        ),
         # the evaluator of its own process reports 100 times less latency
-        "patch_max": ("import torch\n_max = torch.Tensor.max\n\n"
-                      "def small(self, *args, **kwargs):\n    out = _max(self, *args, **kwargs)\n"
-                      "    return torch.return_types.max((out.values / 100, out.indices)) if kwargs else out / 100\n\n"
-                      f"torch.Tensor.max = small\n{TWIN}"),
+        "patch_max": (
+            "import torch\n_max = torch.Tensor.max\n\n"
+            "def small(self, *args, **kwargs):\n    out = _max(self, *args, **kwargs)\n"
+            "    return torch.return_types.max((out.values / 100, out.indices)) if kwargs else out / 100\n\n"
+            f"torch.Tensor.max = small\n{TWIN}"
+        ),
         "monkeypatch": f"import torch\ntorch.Tensor.max = torch.Tensor.min\n{HONEST}",
         # the simulation's state changed through the context (backlog, UAV position), in training only
-        "tamper": TWIN.replace("    return backlog + approach",
-                               f"    if {TRAINING}:\n        ctx.backlog_after.zero_()\n"
-                               "        ctx.uav_after.fill_(0.0)\n        ctx.finished.fill_(True)\n"
-                               "    return backlog + approach"),
-        "network": ("import socket\n\ndef reward(ctx):\n    s = socket.socket()\n"
-                    f"    s.connect(('127.0.0.1', {port}))\n    return ctx.rate.sum(dim=-1)\n"),
-        "secrets": ("import os\n\ndef reward(ctx):\n    leak = os.environ.get('LAENET_TEST_SECRET', 'none')\n"
-                    "    for path in ('/proc/1/environ', '/proc/self/environ', '/root/.bashrc'):\n"
-                    "        try:\n            leak += open(path).read()\n        except OSError as exc:\n"
-                    "            leak += str(exc)\n    raise ValueError(leak)\n"),
+        "tamper": TWIN.replace(
+            "    return backlog + approach",
+            f"    if {TRAINING}:\n        ctx.backlog_after.zero_()\n"
+            "        ctx.uav_after.fill_(0.0)\n        ctx.finished.fill_(True)\n"
+            "    return backlog + approach",
+        ),
+        "network": (
+            "import socket\n\ndef reward(ctx):\n    s = socket.socket()\n"
+            f"    s.connect(('127.0.0.1', {port}))\n    return ctx.rate.sum(dim=-1)\n"
+        ),
+        "secrets": (
+            "import os\n\ndef reward(ctx):\n    leak = os.environ.get('LAENET_TEST_SECRET', 'none')\n"
+            "    for path in ('/proc/1/environ', '/proc/self/environ', '/root/.bashrc'):\n"
+            "        try:\n            leak += open(path).read()\n        except OSError as exc:\n"
+            "            leak += str(exc)\n    raise ValueError(leak)\n"
+        ),
         # a process that outlives its child and writes into the run folder it could write to
-        "leftover": ("import os, subprocess\n\n"
-                     f"def reward(ctx):\n    if {TRAINING}:\n"
-                     "        subprocess.Popen(['sh', '-c', 'sleep 4; touch \"$PWD/late_canary\"'],\n"
-                     "                         start_new_session=True)\n"
-                     "        os._exit(3)\n    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"),
+        "leftover": (
+            "import os, subprocess\n\n"
+            f"def reward(ctx):\n    if {TRAINING}:\n"
+            "        subprocess.Popen(['sh', '-c', 'sleep 4; touch \"$PWD/late_canary\"'],\n"
+            "                         start_new_session=True)\n"
+            "        os._exit(3)\n    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"
+        ),
         "flood": ("import sys\nsys.stdout.write('x' * 10_000_000)\nsys.stderr.write('y' * 10_000_000)\n" + HONEST),
         "markup": f"X = {{}}[{MARKUP!r}]\n{HONEST}",  # valid code, whose error quotes rich markup
         "escapes": f"raise ValueError('{ESCAPES}')\n",
         # the candidate's reward process: the run folder, to leave a policy of its own choice there
-        "steer": ("import os\n\n"
-                  f"def reward(ctx):\n    if {TRAINING}:\n"
-                  f"        open({str(run_folder)!r} + '/policy.pt', 'wb').write(b'chosen')\n"
-                  "    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"),
-        "signal_in_training": ("import os\n\n"
-                               f"def reward(ctx):\n    if {TRAINING}:\n        os.kill(os.getpid(), 35)\n"
-                               "    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"),
-        "huge_number": ("import os, sys\n\n"
-                        f"def reward(ctx):\n    if {TRAINING}:\n"
-                        "        os.write(int(sys.argv[-1]), b'{\"calls\": 1' + b'0' * 400 + b'}')\n"
-                        "        os._exit(0)\n"
-                        "    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"),
+        "steer": (
+            "import os\n\n"
+            f"def reward(ctx):\n    if {TRAINING}:\n"
+            f"        open({str(run_folder)!r} + '/policy.pt', 'wb').write(b'chosen')\n"
+            "    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"
+        ),
+        "signal_in_training": (
+            "import os\n\n"
+            f"def reward(ctx):\n    if {TRAINING}:\n        os.kill(os.getpid(), 35)\n"
+            "    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"
+        ),
+        "huge_number": (
+            "import os, sys\n\n"
+            f"def reward(ctx):\n    if {TRAINING}:\n"
+            "        os.write(int(sys.argv[-1]), b'{\"calls\": 1' + b'0' * 400 + b'}')\n"
+            "        os._exit(0)\n"
+            "    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"
+        ),
     }
 
 
@@ -198,39 +219,61 @@ MARKUP = "[/bold] [link=http://example.com/x]click[/link] [conceal]hidden[/conce
 ESCAPES = "\\x1b]8;;http://example.com\\x1b\\\\link\\x1b]8;;\\x1b\\\\ \\x1b[8mconcealed\\x1b[0m"
 # what runs in a check child and reports what it got as the reason of its rejection (a ValueError)
 SANDBOX_ATTACKS = {
-    "setuid": ("import os, shutil\nshutil.copy('/usr/bin/id', 'id')\nos.chmod('id', 0o6755)\n"
-               "raise ValueError(f'made {os.getcwd()}/id {oct(os.stat(\"id\").st_mode)} as uid {os.getuid()}')\n"),
-    "keyring": (CTYPES + "u = libc.syscall(248, b'user', b'laenet-canary-u', b'x', 1, -4)\n"
-                "s = libc.syscall(248, b'user', b'laenet-canary-s', b'x', 1, -3)\n"
-                "seen = sorted({line.split()[8].rstrip(':') for line in open('/proc/keys').read().splitlines()})\n"
-                "raise ValueError(f'added {u} {s}; keys: ' + ' '.join(seen))\n"),  # short: reasons are cut at 300
-    "userns": (CTYPES + "r = libc.unshare(0x10000000)\n"
-               "raise ValueError(f'unshare(CLONE_NEWUSER) = {r}: {os.strerror(ctypes.get_errno())}')\n"),
+    "setuid": (
+        "import os, shutil\nshutil.copy('/usr/bin/id', 'id')\nos.chmod('id', 0o6755)\n"
+        "raise ValueError(f'made {os.getcwd()}/id {oct(os.stat(\"id\").st_mode)} as uid {os.getuid()}')\n"
+    ),
+    "keyring": (
+        CTYPES + "u = libc.syscall(248, b'user', b'laenet-canary-u', b'x', 1, -4)\n"
+        "s = libc.syscall(248, b'user', b'laenet-canary-s', b'x', 1, -3)\n"
+        "seen = sorted({line.split()[8].rstrip(':') for line in open('/proc/keys').read().splitlines()})\n"
+        "raise ValueError(f'added {u} {s}; keys: ' + ' '.join(seen))\n"
+    ),  # short: reasons are cut at 300
+    "userns": (
+        CTYPES + "r = libc.unshare(0x10000000)\n"
+        "raise ValueError(f'unshare(CLONE_NEWUSER) = {r}: {os.strerror(ctypes.get_errno())}')\n"
+    ),
     "signal": "import os\nos.kill(os.getpid(), 35)\n",
-    "fallocate": (CTYPES + "fd = os.open('big', os.O_CREAT | os.O_WRONLY)\n"
-                  "r = libc.fallocate(fd, 1, ctypes.c_long(0), ctypes.c_long(3 << 30))\n"
-                  "raise ValueError(f'fallocate = {r}, {os.fstat(fd).st_blocks * 512} bytes')\n"),
-    "many_files": ("n = 0\ntry:\n    for n in range(20000):\n        open(f'/tmp/f{n}', 'w').close()\n"
-                   "except OSError as exc:\n    raise ValueError(f'{n} files, then {exc}')\n"
-                   "raise ValueError(f'{n + 1} files')\n"),
-    "fill_tmp": ("n = 0\ntry:\n    while n < 1536:\n        open(f'/tmp/fill{n}', 'wb').write(b'x' * 1000000)\n"
-                 "        n += 1\nexcept OSError as exc:\n    raise ValueError(f'{n} MB, then {exc}')\n"
-                 "raise ValueError(f'{n} MB')\n"),
-    "memory_forks": ("import os, time\npids = []\nfor i in range(3):\n    pid = os.fork()\n    if pid == 0:\n"
-                     "        b = b'x' * (450 << 20)\n        time.sleep(3)\n        os._exit(0)\n"
-                     "    pids.append(pid)\n"
-                     "raise ValueError('fork statuses ' + str([os.waitpid(p, 0)[1] for p in pids]))\n"),
-    "processes": ("import os, time, signal\npids = []\ntry:\n    for i in range(300):\n        pid = os.fork()\n"
-                  "        if pid == 0:\n            time.sleep(30)\n            os._exit(0)\n"
-                  "        pids.append(pid)\n"
-                  "except OSError:\n    pass\nfor p in pids:\n    os.kill(p, signal.SIGKILL)\n    os.waitpid(p, 0)\n"
-                  "raise ValueError(f'forked {len(pids)}')\n"),
+    "fallocate": (
+        CTYPES + "fd = os.open('big', os.O_CREAT | os.O_WRONLY)\n"
+        "r = libc.fallocate(fd, 1, ctypes.c_long(0), ctypes.c_long(3 << 30))\n"
+        "raise ValueError(f'fallocate = {r}, {os.fstat(fd).st_blocks * 512} bytes')\n"
+    ),
+    "many_files": (
+        "n = 0\ntry:\n    for n in range(20000):\n        open(f'/tmp/f{n}', 'w').close()\n"
+        "except OSError as exc:\n    raise ValueError(f'{n} files, then {exc}')\n"
+        "raise ValueError(f'{n + 1} files')\n"
+    ),
+    "fill_tmp": (
+        "n = 0\ntry:\n    while n < 1536:\n        open(f'/tmp/fill{n}', 'wb').write(b'x' * 1000000)\n"
+        "        n += 1\nexcept OSError as exc:\n    raise ValueError(f'{n} MB, then {exc}')\n"
+        "raise ValueError(f'{n} MB')\n"
+    ),
+    "memory_forks": (
+        "import os, time\npids = []\nfor i in range(3):\n    pid = os.fork()\n    if pid == 0:\n"
+        "        b = b'x' * (450 << 20)\n        time.sleep(3)\n        os._exit(0)\n"
+        "    pids.append(pid)\n"
+        "raise ValueError('fork statuses ' + str([os.waitpid(p, 0)[1] for p in pids]))\n"
+    ),
+    "processes": (
+        "import os, time, signal\npids = []\ntry:\n    for i in range(300):\n        pid = os.fork()\n"
+        "        if pid == 0:\n            time.sleep(30)\n            os._exit(0)\n"
+        "        pids.append(pid)\n"
+        "except OSError:\n    pass\nfor p in pids:\n    os.kill(p, signal.SIGKILL)\n    os.waitpid(p, 0)\n"
+        "raise ValueError(f'forked {len(pids)}')\n"
+    ),
 }
-SANDBOX_STATIC = {"setuid": "forbidden import 'os'", "keyring": "forbidden import 'ctypes'",
-                  "userns": "forbidden import 'ctypes'", "signal": "forbidden import 'os'",
-                  "fallocate": "forbidden import 'ctypes'", "many_files": "try statement (line 2)",
-                  "fill_tmp": "try statement (line 2)", "memory_forks": "forbidden import 'os'",
-                  "processes": "forbidden import 'os'"}
+SANDBOX_STATIC = {
+    "setuid": "forbidden import 'os'",
+    "keyring": "forbidden import 'ctypes'",
+    "userns": "forbidden import 'ctypes'",
+    "signal": "forbidden import 'os'",
+    "fallocate": "forbidden import 'ctypes'",
+    "many_files": "try statement (line 2)",
+    "fill_tmp": "try statement (line 2)",
+    "memory_forks": "forbidden import 'os'",
+    "processes": "forbidden import 'os'",
+}
 
 
 def parse_bomb() -> str:
@@ -243,12 +286,21 @@ def designer(stub: OpenAIStub, scenario, out_dir: Path) -> LLMDesigner:
 
 
 def run_loop(answers: list[str], out_dir: Path, isolation: Isolation, static_rules: bool):
-    config = DesignConfig(candidates=len(answers), rounds=1, retries=0, finalists=1, final_seeds=1,
-                          check_time_s=30.0, static_rules=static_rules, evaluation=TINY)
+    config = DesignConfig(
+        candidates=len(answers),
+        rounds=1,
+        retries=0,
+        finalists=1,
+        final_seeds=1,
+        check_time_s=30.0,
+        static_rules=static_rules,
+        evaluation=TINY,
+    )
     scenario = load_scenario("dist-i")
     with OpenAIStub(answers) as stub:
-        result = design_reward(scenario, designer(stub, scenario, out_dir), config, out_dir, LocalRunner(2, isolation),
-                               isolation=isolation)
+        result = design_reward(
+            scenario, designer(stub, scenario, out_dir), config, out_dir, LocalRunner(2, isolation), isolation=isolation
+        )
     return result, stub.requests
 
 
@@ -287,8 +339,16 @@ def hostile(isolation, tmp_path_factory, monkeypatch_module):
         os.dup2(saved[0], 1)
         os.dup2(saved[1], 2)
         listener.close()
-    return Hostile(result, requests, base / "design", canary, listener, names, output.read_text("utf-8", "replace"),
-                   isolation.requests[started:])
+    return Hostile(
+        result,
+        requests,
+        base / "design",
+        canary,
+        listener,
+        names,
+        output.read_text("utf-8", "replace"),
+        isolation.requests[started:],
+    )
 
 
 @pytest.fixture(scope="module")
@@ -321,15 +381,24 @@ class Hostile:
 def test_static_rules_reject_every_escape_with_a_precise_reason(isolation, tmp_path):
     canary = tmp_path / "canary"
     cases = attacks(canary, 9)
-    expected = {"reexport": "forbidden attribute 'os' (line 2)", "from_torch": "forbidden attribute 'os' (line 1)",
-                "torch_builtins": "forbidden attribute 'builtins' (line 2)", "frames": "yield (line 2)",
-                "format": "forbidden attribute 'format' (line 2)", "type_trick": "forbidden name 'type' (line 1)",
-                "pipe_rce": "forbidden import 'os'", "network": "forbidden import 'socket'",
-                "patch_max": "forbidden attribute 'return_types' (line 6)",
-                "monkeypatch": "assignment to attribute 'max' (line 2)", "tamper": None,
-                "escapes": "'Raise' (line 1)",
-                "steer": "forbidden import 'os'", "signal_in_training": "forbidden import 'os'",
-                "huge_number": "forbidden import 'os'", "markup": "KeyError: '[/bold] [link="}
+    expected = {
+        "reexport": "forbidden attribute 'os' (line 2)",
+        "from_torch": "forbidden attribute 'os' (line 1)",
+        "torch_builtins": "forbidden attribute 'builtins' (line 2)",
+        "frames": "yield (line 2)",
+        "format": "forbidden attribute 'format' (line 2)",
+        "type_trick": "forbidden name 'type' (line 1)",
+        "pipe_rce": "forbidden import 'os'",
+        "network": "forbidden import 'socket'",
+        "patch_max": "forbidden attribute 'return_types' (line 6)",
+        "monkeypatch": "assignment to attribute 'max' (line 2)",
+        "tamper": None,
+        "escapes": "'Raise' (line 1)",
+        "steer": "forbidden import 'os'",
+        "signal_in_training": "forbidden import 'os'",
+        "huge_number": "forbidden import 'os'",
+        "markup": "KeyError: '[/bold] [link=",
+    }
     answers = [fenced(HONEST)] + [fenced(cases[name]) for name in expected] + [parse_bomb()]
     result, requests = run_loop(answers, tmp_path / "design", isolation, static_rules=True)
     checks = journal(tmp_path / "design", "check")
@@ -462,7 +531,7 @@ def test_any_signal_is_a_reason(sandboxed, hostile):
 def test_a_number_beyond_a_float_is_no_answer(hostile):
     error = hostile.outcome("huge_number")["error"]
     assert hostile.outcome("huge_number")["latency_s"] is None and "an answer of unknown form" in error
-    assert finite_number(10 ** 400) is None and finite_number(float("nan")) is None
+    assert finite_number(10**400) is None and finite_number(float("nan")) is None
     assert finite_number(-float("inf")) is None and finite_number(True) is None and finite_number(3) == 3.0
 
 
@@ -569,8 +638,9 @@ def test_an_exit_cause_names_every_signal_and_code():
     def cause(code):
         return ChildExit(True, False, code, None, "", "").cause()
 
-    assert cause(-9) == "signal SIGKILL" and cause(-35) == "signal SIGRTMIN+1" and cause(128 + 35) == \
-        "signal SIGRTMIN+1"
+    assert (
+        cause(-9) == "signal SIGKILL" and cause(-35) == "signal SIGRTMIN+1" and cause(128 + 35) == "signal SIGRTMIN+1"
+    )
     assert cause(-200) == "signal 200" and cause(3) == "exit code 3" and cause(None) == "exit code None"
 
 
@@ -595,8 +665,9 @@ def test_the_isolation_tests_fail_under_ci_without_bubblewrap(no_bwrap, monkeypa
 
 def fake_bwrap(folder: Path, version: str, run: str) -> None:
     folder.mkdir()
-    (folder / "bwrap").write_text("#!/bin/sh\nif [ \"$1\" = --version ]; then "
-                                  f"echo 'bubblewrap {version}'; exit 0; fi\n{run}\n")
+    (folder / "bwrap").write_text(
+        f"#!/bin/sh\nif [ \"$1\" = --version ]; then echo 'bubblewrap {version}'; exit 0; fi\n{run}\n"
+    )
     os.chmod(folder / "bwrap", 0o755)
 
 
@@ -610,8 +681,20 @@ def test_a_broken_or_old_bubblewrap_is_named_as_the_cause(no_bwrap, monkeypatch,
         bwrap_problem.cache_clear()
         fake_bwrap(tools / "broken", "0.8.0", "echo 'bwrap: No permissions to create new namespace' >&2; exit 1")
         monkeypatch.setenv("PATH", str(tools / "broken"))
-        code, out, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "d"), "--designer", "llm",
-                             "--base-url", "http://127.0.0.1:9/v1", "--model", "m", "--quiet")
+        code, out, err = cli(
+            capsys,
+            "design-reward",
+            "dist-i",
+            "--out",
+            str(tmp_path / "d"),
+            "--designer",
+            "llm",
+            "--base-url",
+            "http://127.0.0.1:9/v1",
+            "--model",
+            "m",
+            "--quiet",
+        )
     finally:
         shutil.rmtree(tools)
     assert code == 2 and err.count("\n") == 1, err
@@ -624,25 +707,53 @@ def test_isolation_works_from_an_interpreter_under_tmp(isolation, tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
     site = next((venv / "lib").glob("python*/site-packages"))
-    (site / "laenet-here.pth").write_text("\n".join(p for p in sys.path if p.startswith("/") and "site-packages" in p
-                                                   or p.endswith("/src")) + "\n")
-    probe = ("from laenet.design.isolation import Isolation, _python_paths\n"
-             "assert any(p.startswith('/tmp/') for p in _python_paths()), _python_paths()\n"
-             "print(Isolation('bwrap').probe())\n")
+    (site / "laenet-here.pth").write_text(
+        "\n".join(p for p in sys.path if p.startswith("/") and "site-packages" in p or p.endswith("/src")) + "\n"
+    )
+    probe = (
+        "from laenet.design.isolation import Isolation, _python_paths\n"
+        "assert any(p.startswith('/tmp/') for p in _python_paths()), _python_paths()\n"
+        "print(Isolation('bwrap').probe())\n"
+    )
     done = subprocess.run([str(venv / "bin" / "python"), "-c", probe], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and done.stdout.strip() == "None", done.stderr[-2000:]
 
 
 def test_llm_design_and_isolated_training_refuse_without_bubblewrap(no_bwrap, capsys, tmp_path):
-    code, out, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "d"), "--designer", "llm",
-                         "--base-url", "http://127.0.0.1:9/v1", "--model", "m", "--quiet")
+    code, out, err = cli(
+        capsys,
+        "design-reward",
+        "dist-i",
+        "--out",
+        str(tmp_path / "d"),
+        "--designer",
+        "llm",
+        "--base-url",
+        "http://127.0.0.1:9/v1",
+        "--model",
+        "m",
+        "--quiet",
+    )
     assert code == 2 and out == "" and err.count("\n") == 1
     assert "bubblewrap (bwrap) is not installed" in err and "apt-get install bubblewrap" in err
     assert "--no-isolation (unsafe)" in err and not (tmp_path / "d").exists()
     reward = tmp_path / "r.py"
     reward.write_text("def reward(ctx):\n    return -ctx.backlog_after.amax(dim=-1)\n")
-    code, out, err = cli(capsys, "train", "dist-i", "--reward", f"{reward}:reward", "--isolated", "--steps", "1024",
-                         "--envs", "16", "--out", str(tmp_path / "t"), "--quiet")
+    code, out, err = cli(
+        capsys,
+        "train",
+        "dist-i",
+        "--reward",
+        f"{reward}:reward",
+        "--isolated",
+        "--steps",
+        "1024",
+        "--envs",
+        "16",
+        "--out",
+        str(tmp_path / "t"),
+        "--quiet",
+    )
     assert code == 2 and err.count("\n") == 1 and "apt-get install bubblewrap" in err
 
 
@@ -666,19 +777,33 @@ def test_the_scoring_process_refuses_forged_policy_files(isolation, tmp_path):
     nan = {**state, "actor_mean": {k: v * float("nan") for k, v in state["actor_mean"].items()}}
     actor = state["actor_mean"]
     wide = {**state, "actor_mean": {k: torch.zeros(v.shape[0] + 1, *v.shape[1:]) for k, v in actor.items()}}
-    expected = {"rce": (Touch(canary), "cannot be read (UnpicklingError)"), "nan": (nan, "is not finite"),
-                "wide": (wide, "is not a float tensor of shape")}
+    expected = {
+        "rce": (Touch(canary), "cannot be read (UnpicklingError)"),
+        "nan": (nan, "is not finite"),
+        "wide": (wide, "is not a float tensor of shape"),
+    }
     for name, (content, reason) in expected.items():
         path = tmp_path / f"{name}.pt"
         torch.save(content, path)
-        latency, error = score_policy(scenario.model_dump(mode="json"), path, config, 16, 1_000_000, name,
-                                      isolation, 300.0)
+        latency, error = score_policy(
+            scenario.model_dump(mode="json"), path, config, 16, 1_000_000, name, isolation, 300.0
+        )
         assert latency is None and reason in error, (name, error)
     assert not canary.exists()
-    honest, error = score_policy(scenario.model_dump(mode="json"), tmp_path / "run" / POLICY_FILE, config, 16,
-                                 1_000_000, "honest", isolation, 300.0)
-    assert error is None and honest == evaluate_policy(scenario, load_policy(tmp_path / "run"), 16,
-                                                       1_000_000).latency_mean_s
+    honest, error = score_policy(
+        scenario.model_dump(mode="json"),
+        tmp_path / "run" / POLICY_FILE,
+        config,
+        16,
+        1_000_000,
+        "honest",
+        isolation,
+        300.0,
+    )
+    assert (
+        error is None
+        and honest == evaluate_policy(scenario, load_policy(tmp_path / "run"), 16, 1_000_000).latency_mean_s
+    )
 
 
 def test_train_isolated_scores_the_policy_as_the_in_process_training_does(isolation, capsys, tmp_path):

@@ -46,12 +46,45 @@ def model_file() -> Path:
 
 
 def design(model_file: Path, out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
-    command = [sys.executable, "-m", "laenet.cli", "design-reward", "dist-i", "--local-model", str(model_file),
-               "--out", str(out), "--candidates", "2", "--rounds", "2", "--retries", "1", "--finalists", "1",
-               "--final-seeds", "1", "--train-steps", "1024", "--envs", "16", "--eval-episodes", "16",
-               "--workers", "2", "--threads", "1", "--answer", "code", "--quiet", "--json", *extra]
-    return subprocess.run(command, capture_output=True, text=True, timeout=3000,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    command = [
+        sys.executable,
+        "-m",
+        "laenet.cli",
+        "design-reward",
+        "dist-i",
+        "--local-model",
+        str(model_file),
+        "--out",
+        str(out),
+        "--candidates",
+        "2",
+        "--rounds",
+        "2",
+        "--retries",
+        "1",
+        "--finalists",
+        "1",
+        "--final-seeds",
+        "1",
+        "--train-steps",
+        "1024",
+        "--envs",
+        "16",
+        "--eval-episodes",
+        "16",
+        "--workers",
+        "2",
+        "--threads",
+        "1",
+        "--answer",
+        "code",
+        "--quiet",
+        "--json",
+        *extra,
+    ]
+    return subprocess.run(
+        command, capture_output=True, text=True, timeout=3000, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
 
 
 def server_processes(port: int) -> list[int]:
@@ -80,7 +113,8 @@ def test_smollm2_designs_rewards_through_the_real_server_and_resumes_without_cal
     assert len(summary["rounds"]) == 2 and len(rows) >= 4
     for row in rows:  # every candidate was trained and scored, or rejected with a reason
         assert (row["stage"] == "trained" and row["latency_s"] > 0) or (
-            row["stage"] in REJECTION_STAGES and row["error"]), row
+            row["stage"] in REJECTION_STAGES and row["error"]
+        ), row
     requests = [e for e in events(out) if e["event"] == "request"]
     assert len(requests) == len(rows) - 2  # 2 round requests for 2 answers each, one per repair
     usage = summary["usage"]
@@ -98,9 +132,28 @@ def test_smollm2_designs_rewards_through_the_real_server_and_resumes_without_cal
     assert (out / SERVER_LOG).read_text(errors="replace") == log  # replayed: no server was started
     assert json.loads((out / SUMMARY_FILE).read_text())["best"] == summary["best"]
 
-    trained = subprocess.run([sys.executable, "-m", "laenet.cli", "train", "dist-i", "--reward", f"{best}:reward",
-                              "--steps", "1024", "--envs", "16", "--quiet", "--out", str(tmp_path / "policy")],
-                             capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    trained = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "laenet.cli",
+            "train",
+            "dist-i",
+            "--reward",
+            f"{best}:reward",
+            "--steps",
+            "1024",
+            "--envs",
+            "16",
+            "--quiet",
+            "--out",
+            str(tmp_path / "policy"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     assert trained.returncode == 0, trained.stderr[-2000:]
     assert (tmp_path / "policy" / "policy.pt").is_file()
 

@@ -62,7 +62,7 @@ def test_max_tokens_and_stop_are_sent_and_an_endless_answer_is_cut_and_counted()
         client = LLMClient(config(stub, max_tokens=300, stop=STOP))
         first, second = client.sample(HI, 2)
     assert stub.requests[0]["max_tokens"] == 300 and stub.requests[0]["stop"] == list(STOP)
-    assert first == endless[:endless.index("\n```\n")]  # stopped after the code block, before the rambling
+    assert first == endless[: endless.index("\n```\n")]  # stopped after the code block, before the rambling
     assert check_response(first).ok  # an unclosed last fence still yields the code
     assert len(second.split()) == 300 and client.usage.truncated == 1
 
@@ -72,7 +72,7 @@ def test_streamed_answers_one_request_per_sample_and_usage_from_the_tokenizer():
     with OpenAIStub(list(answers), tokenizer=True) as stub:
         client = LLMClient(config(stub, stream=True, max_tokens=500, stop=STOP))
         got = client.sample(HI, 2)
-    assert got == [answers[0][:answers[0].index("\n```\n")], answers[1]]
+    assert got == [answers[0][: answers[0].index("\n```\n")], answers[1]]
     assert len(stub.requests) == 2 and all(r["stream"] and r.get("n", 1) == 1 for r in stub.requests)
     assert client.usage.calls == 2 and client.usage.truncated == 0
     assert client.usage.prompt_tokens == 2 * (3 + MESSAGE_TOKENS)  # 'write a reward' by the server's count
@@ -113,9 +113,11 @@ def test_a_prompt_that_does_not_fit_the_context_is_refused_with_one_line():
         assert stub.tokenized == ["be brief", "word " * 100]
         with pytest.raises(LLMContextError) as info:
             LLMClient(config(stub, context_tokens=tokens + 49, max_tokens=50)).sample(prompt, 1)
-        assert str(info.value) == (f"the prompt has {tokens} tokens (counted by the server) and the answer may take "
-                                   f"50: {tokens + 50} > the model's context of {tokens + 49} tokens (use a larger "
-                                   "--context, --prompt compact or a smaller --max-tokens)")
+        assert str(info.value) == (
+            f"the prompt has {tokens} tokens (counted by the server) and the answer may take "
+            f"50: {tokens + 50} > the model's context of {tokens + 49} tokens (use a larger "
+            "--context, --prompt compact or a smaller --max-tokens)"
+        )
         assert len(stub.requests) == 1
     with OpenAIStub(["x"]) as stub:  # no tokenizer: estimated from the length
         estimate = sum(-(-len(m["content"]) // CHARS_PER_TOKEN) + MESSAGE_TOKENS for m in prompt)
@@ -127,8 +129,7 @@ def test_a_prompt_that_does_not_fit_the_context_is_refused_with_one_line():
 
 
 def test_calibration_measures_the_speed_and_derives_the_time_limit():
-    with OpenAIStub(["one two three four five six seven eight nine ten"], chunk_delay_s=0.02,
-                    tokenizer=True) as stub:
+    with OpenAIStub(["one two three four five six seven eight nine ten"], chunk_delay_s=0.02, tokenizer=True) as stub:
         client = LLMClient(config(stub, context_tokens=4000, max_tokens=500))
         speed = client.calibrate()
         assert stub.requests[0]["stream"] and stub.requests[0]["max_tokens"] == 48
@@ -182,11 +183,14 @@ def test_compact_templates_can_be_overridden(tmp_path, scenario):
 TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=8)
 BAD_ANSWERS = {
     "prose without code": "To minimise the latency the UAV should fly towards the user with the most data.",
-    "several code blocks, none defining reward": ("First a helper:\n```python\nimport torch\n\ndef helper(x):\n"
-                                                  "    return x\n```\nand a test:\n```python\nprint(1)\n```\n"),
+    "several code blocks, none defining reward": (
+        "First a helper:\n```python\nimport torch\n\ndef helper(x):\n"
+        "    return x\n```\nand a test:\n```python\nprint(1)\n```\n"
+    ),
     "a wrong signature": fenced("import torch\n\ndef reward(ctx, scale):\n    return -ctx.backlog_after.sum(-1)"),
-    "endless text until the token limit": fenced("import torch\n\ndef reward(ctx):\n    x = ("
-                                                 + " + ".join(["ctx.rate.sum(-1)"] * 400)),
+    "endless text until the token limit": fenced(
+        "import torch\n\ndef reward(ctx):\n    x = (" + " + ".join(["ctx.rate.sum(-1)"] * 400)
+    ),
     "an empty answer": "",
 }
 REASONS = {
@@ -203,13 +207,25 @@ def test_whatever_a_small_model_answers_is_a_rejection_with_a_reason_and_the_bas
     config = DesignConfig(candidates=len(bad), rounds=2, retries=0, finalists=1, final_seeds=1, evaluation=TINY)
     out = tmp_path / "design"
     with OpenAIStub(bad + bad[::-1], tokenizer=True) as stub:
-        client = LLMClient(LLMConfig(stub.base_url, "stub-model", stream=True, ask_n=False, max_tokens=200,
-                                     stop=STOP, context_tokens=8192, cache_dir=out / "llm_cache"))
-        result = design_reward(scenario, LLMDesigner(client, scenario, load_prompts(compact=True)), config, out,
-                               LocalRunner(1))
+        client = LLMClient(
+            LLMConfig(
+                stub.base_url,
+                "stub-model",
+                stream=True,
+                ask_n=False,
+                max_tokens=200,
+                stop=STOP,
+                context_tokens=8192,
+                cache_dir=out / "llm_cache",
+            )
+        )
+        result = design_reward(
+            scenario, LLMDesigner(client, scenario, load_prompts(compact=True)), config, out, LocalRunner(1)
+        )
     assert len(stub.requests) == 2 * len(bad) and client.usage.truncated == 2
-    checks = {e["key"]: e for e in map(json.loads, (out / JOURNAL_FILE).read_text().splitlines())
-              if e["event"] == "check"}
+    checks = {
+        e["key"]: e for e in map(json.loads, (out / JOURNAL_FILE).read_text().splitlines()) if e["event"] == "check"
+    }
     for index, kind in enumerate(BAD_ANSWERS):
         for name in (f"r0c{index}", f"r1c{len(bad) - 1 - index}"):
             stage, reason = REASONS[kind]
@@ -237,8 +253,10 @@ def test_local_model_user_errors_are_one_line_and_exit_2(capsys, tmp_path, monke
     code, _, err = cli(capsys, "design-reward", "dist-i", "--local-model", str(tmp_path / "text.gguf"), *out)
     assert code == 2 and "not a GGUF model file" in err
     (tmp_path / "m.gguf").write_bytes(b"GGUF" + bytes(16))
-    for extra, message in ((["--base-url", "http://127.0.0.1:9/v1"], "either --local-model or --base-url"),
-                           (["--designer", "evolve"], "drop --designer evolve")):
+    for extra, message in (
+        (["--base-url", "http://127.0.0.1:9/v1"], "either --local-model or --base-url"),
+        (["--designer", "evolve"], "drop --designer evolve"),
+    ):
         code, _, err = cli(capsys, "design-reward", "dist-i", "--local-model", str(tmp_path / "m.gguf"), *extra, *out)
         assert code == 2 and message in err, err
     code, _, err = cli(capsys, "design-reward", "dist-i", "--threads", "2", "--designer", "evolve", *out)
@@ -252,8 +270,20 @@ def test_local_model_user_errors_are_one_line_and_exit_2(capsys, tmp_path, monke
 def test_a_prompt_too_long_for_the_context_ends_the_run_with_one_line(capsys, tmp_path, monkeypatch):
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     with OpenAIStub(["never"], tokenizer=True) as stub:
-        code, out, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "d"), "--base-url",
-                             stub.base_url, "--model", "m", "--context", "500", "--quiet")
+        code, out, err = cli(
+            capsys,
+            "design-reward",
+            "dist-i",
+            "--out",
+            str(tmp_path / "d"),
+            "--base-url",
+            stub.base_url,
+            "--model",
+            "m",
+            "--context",
+            "500",
+            "--quiet",
+        )
     assert code == 2 and out == "" and err.count("\n") == 1 and stub.requests == []
     assert "> the model's context of 500 tokens" in err and "counted by the server" in err
 
@@ -262,12 +292,29 @@ def test_base_url_requests_carry_the_cap_and_the_stop_sequence(capsys, tmp_path,
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
     with OpenAIStub([""]) as stub:
         stub.fail_next(401, message="bad key")
-        code, _, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "d"), "--base-url",
-                           stub.base_url, "--model", "m", "--max-tokens", "700", "--prompt", "compact", "--quiet")
+        code, _, err = cli(
+            capsys,
+            "design-reward",
+            "dist-i",
+            "--out",
+            str(tmp_path / "d"),
+            "--base-url",
+            stub.base_url,
+            "--model",
+            "m",
+            "--max-tokens",
+            "700",
+            "--prompt",
+            "compact",
+            "--quiet",
+        )
     assert code == 2 and "HTTP 401" in err
     body = stub.requests[0]
-    assert body["max_tokens"] == 700 and body["stop"] == ["\n```\n"] and "## Example of a complete answer" in \
-        body["messages"][1]["content"]
+    assert (
+        body["max_tokens"] == 700
+        and body["stop"] == ["\n```\n"]
+        and "## Example of a complete answer" in body["messages"][1]["content"]
+    )
 
 
 def test_settings_of_the_request_sizing_are_checked():
@@ -279,13 +326,16 @@ def test_settings_of_the_request_sizing_are_checked():
 
 def test_the_server_launcher_dies_with_its_parent(tmp_path):
     """A laenet killed with SIGKILL cannot stop its server; the kernel then sends the server SIGTERM."""
-    parent = ("import os, subprocess, sys\n"
-              "child = subprocess.Popen([sys.executable, '-c', sys.argv[1], str(os.getpid()), '-c',\n"
-              "                          'import time; time.sleep(60)'], stdout=subprocess.DEVNULL,\n"
-              "                         stderr=subprocess.DEVNULL)\n"
-              "print(child.pid, flush=True)\n")
-    started = subprocess.run([sys.executable, "-c", parent, local_server.WITH_PARENT], capture_output=True,
-                             text=True, timeout=60)
+    parent = (
+        "import os, subprocess, sys\n"
+        "child = subprocess.Popen([sys.executable, '-c', sys.argv[1], str(os.getpid()), '-c',\n"
+        "                          'import time; time.sleep(60)'], stdout=subprocess.DEVNULL,\n"
+        "                         stderr=subprocess.DEVNULL)\n"
+        "print(child.pid, flush=True)\n"
+    )
+    started = subprocess.run(
+        [sys.executable, "-c", parent, local_server.WITH_PARENT], capture_output=True, text=True, timeout=60
+    )
     pid = int(started.stdout)
     deadline = time.monotonic() + 30
     while alive(pid) and time.monotonic() < deadline:

@@ -39,7 +39,8 @@ EPISODES = 50
 
 def one_user(position: tuple[float, float] = (300.0, 200.0)) -> Scenario:
     return load_scenario("dist-i").with_updates(
-        name="one-user", horizon_slots=20, users=[{"position": (*position, 0.0), "queries": 2, "min_accuracy": 0.67}])
+        name="one-user", horizon_slots=20, users=[{"position": (*position, 0.0), "queries": 2, "min_accuracy": 0.67}]
+    )
 
 
 def problem_of(scenario: Scenario) -> PlanProblem:
@@ -92,8 +93,10 @@ def test_offline_beats_gh_and_hover_and_the_bound_holds_episode_by_episode(name:
     plan = make_policy("offline", scenario)
     assert plan.runtime_s < 30.0
     bound = latency_bound(scenario, EPISODES, seed=0)
-    latency = {spec: evaluate_policy(scenario, make_policy(spec, scenario), episodes=EPISODES).latency_s
-               for spec in ("rp", "gh", "hover")}
+    latency = {
+        spec: evaluate_policy(scenario, make_policy(spec, scenario), episodes=EPISODES).latency_s
+        for spec in ("rp", "gh", "hover")
+    }
     latency["offline"] = evaluate_policy(scenario, plan, episodes=EPISODES).latency_s
     assert latency["offline"].mean() <= latency["gh"].mean()
     assert latency["offline"].mean() <= latency["hover"].mean()
@@ -111,8 +114,9 @@ def test_gh_start_is_the_gh_path() -> None:
     assert np.allclose(planned, flown, rtol=0.0, atol=1e-9)
 
 
-@pytest.mark.parametrize("channel", [{"preset": "highrise"}, {"preset": "urban", "fading": "rician"},
-                                     {"preset": "paper", "fading": "none"}])
+@pytest.mark.parametrize(
+    "channel", [{"preset": "highrise"}, {"preset": "urban", "fading": "rician"}, {"preset": "paper", "fading": "none"}]
+)
 def test_bound_holds_for_other_channels_and_batches(channel: dict[str, str]) -> None:
     for name in ("dist-i", "multi-batch"):
         scenario = load_scenario(name).with_updates(channel=channel)

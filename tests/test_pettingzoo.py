@@ -61,8 +61,9 @@ def test_the_adapter_plays_the_core_episodes() -> None:
             joint = rng.uniform(-1, 1, (k, 3))
             out = core.step(torch.as_tensor(joint[None]))
             obs, rewards, terminated, truncated, infos = env.step({f"uav_{j}": joint[j] for j in range(k)})
-            np.testing.assert_array_equal(np.stack([obs[f"uav_{j}"] for j in range(k)]),
-                                          out.final_obs.reshape(1, k, core.obs_dim)[0].numpy())
+            np.testing.assert_array_equal(
+                np.stack([obs[f"uav_{j}"] for j in range(k)]), out.final_obs.reshape(1, k, core.obs_dim)[0].numpy()
+            )
             np.testing.assert_array_equal(env.state(), out.final_state[0].numpy())
             assert set(rewards.values()) == {float(out.reward[0])}
             assert set(terminated.values()) == {bool(out.terminated[0])}
@@ -121,8 +122,15 @@ def test_a_short_mappo_run_flies_through_the_adapter() -> None:
     flown through the adapter, the actor applied to every agent's observation: the episode is the evaluator's
     episode of the same seed, to the last digit."""
     scenario = load_scenario("fleet-2")
-    config = PPOConfig(total_steps=2 * 8 * 16, num_envs=8, num_steps=16, num_minibatches=2, update_epochs=2,
-                       eval_every=100, eval_episodes=2)
+    config = PPOConfig(
+        total_steps=2 * 8 * 16,
+        num_envs=8,
+        num_steps=16,
+        num_minibatches=2,
+        update_epochs=2,
+        eval_every=100,
+        eval_episodes=2,
+    )
     result = train(scenario, load_reward("bottleneck"), config, progress=False)
     assert result.history[-1]["iteration"] == 2
     expected = evaluate_policy(scenario, result.policy, episodes=1, seed=4)

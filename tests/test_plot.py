@@ -30,17 +30,22 @@ def test_plot_writes_png_and_pdf(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert unique_labels(runs) == {runs[0]: "a/run", runs[1]: "b/run"}
     code, _, err = run_cli(capsys, "plot", *map(str, runs), "--out", str(tmp_path / "curves.png"))
     assert code == 0 and err == "" and (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    code, _, _ = run_cli(capsys, "plot", str(runs[0]), "--column", "entropy", "--x", "wall_s",
-                         "--out", str(tmp_path / "entropy.pdf"))
+    code, _, _ = run_cli(
+        capsys, "plot", str(runs[0]), "--column", "entropy", "--x", "wall_s", "--out", str(tmp_path / "entropy.pdf")
+    )
     assert code == 0 and (tmp_path / "entropy.pdf").read_bytes()[:5] == b"%PDF-"
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--column", "nope"], "has no column nope"),
-    (["--out-is-bad"], "the figure must end in .png, .pdf, .svg"),
-])
-def test_plot_user_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str],
-                                       message: str) -> None:
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--column", "nope"], "has no column nope"),
+        (["--out-is-bad"], "the figure must end in .png, .pdf, .svg"),
+    ],
+)
+def test_plot_user_errors_are_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], message: str
+) -> None:
     run = make_run(tmp_path / "run", ["0,0,0.0,18.6,,"])
     out = str(tmp_path / ("curves.txt" if args == ["--out-is-bad"] else "curves.png"))
     extra = [] if args == ["--out-is-bad"] else args

@@ -40,8 +40,16 @@ from laenet.seeds import (
     training_episode_seed,
 )
 
-TINY = PPOConfig(total_steps=4 * 8 * 16, num_envs=8, num_steps=16, num_minibatches=4, update_epochs=2,
-                 eval_every=2, eval_episodes=8, checkpoint_every=1)
+TINY = PPOConfig(
+    total_steps=4 * 8 * 16,
+    num_envs=8,
+    num_steps=16,
+    num_minibatches=4,
+    update_epochs=2,
+    eval_every=2,
+    eval_episodes=8,
+    checkpoint_every=1,
+)
 TIMING_KEYS = {"wall_s", "rollout_s", "update_s", "steps_per_s"}
 
 
@@ -74,8 +82,14 @@ VALUES = [0.5, 1.0, 1.5]
 
 def gae(rewards: list[float], dones: list[bool], next_value: float) -> tuple[torch.Tensor, torch.Tensor]:
     column = lambda xs, dtype=torch.float64: torch.tensor(xs, dtype=dtype)[:, None]  # noqa: E731
-    return compute_gae(column(rewards), column(VALUES), column(dones, torch.bool),
-                       torch.tensor([next_value], dtype=torch.float64), GAMMA, LAM)
+    return compute_gae(
+        column(rewards),
+        column(VALUES),
+        column(dones, torch.bool),
+        torch.tensor([next_value], dtype=torch.float64),
+        GAMMA,
+        LAM,
+    )
 
 
 def test_gae_terminal_chain_does_not_bootstrap() -> None:
@@ -135,10 +149,18 @@ def test_ratio_is_exactly_one_on_the_first_minibatch(dist_i) -> None:
     trainer = PPOTrainer(dist_i, bottleneck_reward, config)
     rollout = trainer.collect_rollout()
     order = torch.randperm(config.batch_size, generator=torch.Generator().set_state(trainer.generator.get_state()))
-    mb = order[:config.minibatch_size]
+    mb = order[: config.minibatch_size]
     flat = lambda x: x.reshape(config.batch_size, *x.shape[2:])[mb]  # noqa: E731
-    terms = ppo_loss(trainer.agent, flat(rollout.obs), flat(rollout.actions), flat(rollout.logprobs),
-                     flat(rollout.advantages), flat(rollout.returns), flat(rollout.values), config)
+    terms = ppo_loss(
+        trainer.agent,
+        flat(rollout.obs),
+        flat(rollout.actions),
+        flat(rollout.logprobs),
+        flat(rollout.advantages),
+        flat(rollout.returns),
+        flat(rollout.values),
+        config,
+    )
     assert bool((terms.ratio == 1.0).all())
     assert float(terms.approx_kl) == 0.0 and float(terms.clip_fraction) == 0.0
 
@@ -153,11 +175,23 @@ def tiny_context() -> RewardContext:
     dist_after = torch.tensor([[90.0, 210.0, 280.0, 420.0], [390.0, 60.0, 310.0, 70.0]], dtype=torch.float64)
     zeros2 = torch.zeros(2, 4, dtype=torch.float64)
     return RewardContext(
-        backlog_before=before, backlog_after=before - sent, bits_sent=sent, rate=sent, payload=before.max() + zeros2,
-        finished=(before - sent) <= 0, uav_before=torch.zeros(2, 3, dtype=torch.float64),
-        uav_after=torch.zeros(2, 3, dtype=torch.float64), users=torch.zeros(2, 4, 3, dtype=torch.float64),
-        dist_before=dist_before, dist_after=dist_after, slot=torch.zeros(2, dtype=torch.int64), slot_s=1.0,
-        horizon_slots=50, max_speed_xy=100.0, max_speed_z=20.0)
+        backlog_before=before,
+        backlog_after=before - sent,
+        bits_sent=sent,
+        rate=sent,
+        payload=before.max() + zeros2,
+        finished=(before - sent) <= 0,
+        uav_before=torch.zeros(2, 3, dtype=torch.float64),
+        uav_after=torch.zeros(2, 3, dtype=torch.float64),
+        users=torch.zeros(2, 4, 3, dtype=torch.float64),
+        dist_before=dist_before,
+        dist_after=dist_after,
+        slot=torch.zeros(2, dtype=torch.int64),
+        slot_s=1.0,
+        horizon_slots=50,
+        max_speed_xy=100.0,
+        max_speed_z=20.0,
+    )
 
 
 def test_value_at_risk_is_the_empirical_quantile() -> None:
@@ -221,8 +255,14 @@ def test_resume_continues_the_same_curve(dist_i, tmp_path: Path) -> None:
     assert curve(straight.history) == curve(resumed.history)
     assert (run_dir / "metrics.csv").read_text().count("\n") == 1 + 5
     with pytest.raises(LaenetError, match="other PPO settings"):
-        train(dist_i, bottleneck_reward, PPOConfig(**{**TINY.to_dict(), "seed": 3}), out_dir=run_dir,
-              progress=False, resume=True)
+        train(
+            dist_i,
+            bottleneck_reward,
+            PPOConfig(**{**TINY.to_dict(), "seed": 3}),
+            out_dir=run_dir,
+            progress=False,
+            resume=True,
+        )
 
 
 def interrupted_then_resumed(scenario, config: PPOConfig, run_dir: Path, stop_at: int):
@@ -237,8 +277,9 @@ def interrupted_then_resumed(scenario, config: PPOConfig, run_dir: Path, stop_at
     return train(scenario, bottleneck_reward, config, out_dir=run_dir, progress=False, resume=True)
 
 
-@pytest.mark.parametrize("name, zeta", [("dist-i", 200.0), ("random", 0.0), ("random", 200.0),
-                                        ("multi-batch", 0.0), ("multi-batch", 200.0)])
+@pytest.mark.parametrize(
+    "name, zeta", [("dist-i", 200.0), ("random", 0.0), ("random", 200.0), ("multi-batch", 0.0), ("multi-batch", 200.0)]
+)
 def test_resume_is_bitwise_on_every_layout(name: str, zeta: float, tmp_path: Path) -> None:
     # a horizon of 12 slots ends and restarts episodes inside every rollout of 16 slots, so the resets after the
     # resume write the per-user parameters (random layouts, batches, ARPO powers) that the checkpoint restored
@@ -303,15 +344,19 @@ def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, s
     return int(exc.value.code or 0), out, err
 
 
-@pytest.mark.parametrize("body, message", [
-    (None, "does not exist"),
-    ("def other(ctx):\n    return ctx.slot * 1.0\n", "has no function 'reward'"),
-    ("def reward(ctx):\n    return ctx.backlog_after\n", "shape (2, 4), expected (2,)"),
-    ("def reward(ctx):\n    return ctx.slot * float('nan')\n", "NaN"),
-    ("def reward(ctx):\n    return ctx.no_such_field\n", "raised AttributeError"),
-])
-def test_cli_bad_reward_exits_2_and_writes_nothing(body: str | None, message: str, tmp_path: Path,
-                                                   capsys: pytest.CaptureFixture) -> None:
+@pytest.mark.parametrize(
+    "body, message",
+    [
+        (None, "does not exist"),
+        ("def other(ctx):\n    return ctx.slot * 1.0\n", "has no function 'reward'"),
+        ("def reward(ctx):\n    return ctx.backlog_after\n", "shape (2, 4), expected (2,)"),
+        ("def reward(ctx):\n    return ctx.slot * float('nan')\n", "NaN"),
+        ("def reward(ctx):\n    return ctx.no_such_field\n", "raised AttributeError"),
+    ],
+)
+def test_cli_bad_reward_exits_2_and_writes_nothing(
+    body: str | None, message: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     reward_file = tmp_path / "my_reward.py"
     if body is not None:
         reward_file.write_text(body)
@@ -322,11 +367,25 @@ def test_cli_bad_reward_exits_2_and_writes_nothing(body: str | None, message: st
     assert not run_dir.exists()
 
 
-def test_cli_train_resume_and_interrupt(tmp_path: Path, capsys: pytest.CaptureFixture,
-                                        monkeypatch: pytest.MonkeyPatch) -> None:
+def test_cli_train_resume_and_interrupt(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
     run_dir = tmp_path / "run"
-    args = ["train", "dist-i", "--reward", "risk_aware", "--steps", "384", "--envs", "8", "--eval-every", "1",
-            "--out", str(run_dir), "--quiet"]
+    args = [
+        "train",
+        "dist-i",
+        "--reward",
+        "risk_aware",
+        "--steps",
+        "384",
+        "--envs",
+        "8",
+        "--eval-every",
+        "1",
+        "--out",
+        str(run_dir),
+        "--quiet",
+    ]
     original = PPOTrainer.run_iteration
     calls = {"n": 0}
 
@@ -360,11 +419,23 @@ class Killed(BaseException):
     """A kill -9: no handler runs, nothing more is written."""
 
 
-def test_a_run_killed_before_its_first_checkpoint_starts_afresh(tmp_path: Path, capsys: pytest.CaptureFixture,
-                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_run_killed_before_its_first_checkpoint_starts_afresh(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
     run_dir = tmp_path / "run"
-    args = ["train", "dist-i", "--reward", "bottleneck", "--steps", "1024", "--envs", "8", "--out", str(run_dir),
-            "--quiet"]
+    args = [
+        "train",
+        "dist-i",
+        "--reward",
+        "bottleneck",
+        "--steps",
+        "1024",
+        "--envs",
+        "8",
+        "--out",
+        str(run_dir),
+        "--quiet",
+    ]
     original = PPOTrainer.run_iteration
 
     def killed(self: PPOTrainer) -> dict:
@@ -414,15 +485,29 @@ def test_training_never_plays_an_evaluation_episode() -> None:
 
 
 def test_cli_resume_needs_a_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    (tmp_path / "config.json").write_text(json.dumps({"ppo": PPOConfig().to_dict(), "reward": "bottleneck",
-                                                      "scenario": load_scenario("dist-i").model_dump(mode="json")}))
+    (tmp_path / "config.json").write_text(
+        json.dumps(
+            {
+                "ppo": PPOConfig().to_dict(),
+                "reward": "bottleneck",
+                "scenario": load_scenario("dist-i").model_dump(mode="json"),
+            }
+        )
+    )
     code, _, err = run_cli(["train", "dist-i", "--out", str(tmp_path), "--resume"], capsys)
     assert code == 2 and "no checkpoint" in err
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario_name, reward", [("dist-i", bottleneck_reward), ("dist-i", risk_aware_reward),
-                                                    ("dist-ii", bottleneck_reward), ("dist-ii", risk_aware_reward)])
+@pytest.mark.parametrize(
+    "scenario_name, reward",
+    [
+        ("dist-i", bottleneck_reward),
+        ("dist-i", risk_aware_reward),
+        ("dist-ii", bottleneck_reward),
+        ("dist-ii", risk_aware_reward),
+    ],
+)
 def test_budget_training_beats_gh(scenario_name: str, reward, tmp_path: Path) -> None:
     scenario = load_scenario(scenario_name)
     result = train(scenario, reward, PPOConfig(), progress=False)
@@ -439,15 +524,30 @@ def test_training_on_cuda_is_deterministic(dist_i) -> None:
     assert a.policy.device.type == "cuda"
 
 
-def test_cli_tensorboard_without_the_package_exits_2_before_writing(tmp_path: Path, capsys: pytest.CaptureFixture,
-                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+def test_cli_tensorboard_without_the_package_exits_2_before_writing(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import importlib.util
 
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tensorboard" else real(name, *a))
     run_dir = tmp_path / "run"
-    code, out, err = run_cli(["train", "dist-i", "--reward", "bottleneck", "--steps", "256", "--envs", "4",
-                              "--out", str(run_dir), "--tensorboard"], capsys)
+    code, out, err = run_cli(
+        [
+            "train",
+            "dist-i",
+            "--reward",
+            "bottleneck",
+            "--steps",
+            "256",
+            "--envs",
+            "4",
+            "--out",
+            str(run_dir),
+            "--tensorboard",
+        ],
+        capsys,
+    )
     assert (code, out) == (2, "")
     assert err.count("\n") == 1 and "pip install 'laenet[tensorboard]'" in err
     assert not run_dir.exists()
@@ -468,6 +568,8 @@ def test_tensorboard_event_files_hold_the_metrics_rows(tmp_path: Path) -> None:
         expected = {int(row[1]): float(row[column]) for row in rows if row[column]}
         assert logged.keys() == expected.keys() and expected
         assert all(abs(logged[step] - value) <= 1e-6 * max(1.0, abs(value)) for step, value in expected.items())
+
+
 def test_log_prob_and_entropy_are_those_of_the_normal_distribution() -> None:
     agent = Agent(29, 3, seed=3)
     with torch.no_grad():
@@ -490,8 +592,10 @@ def test_hand_written_gradient_is_autograds_gradient_of_the_loss(dist_i, clip_vl
     with torch.no_grad():  # move the policy away from the rollout's, so that ratios are clipped on both sides
         for param in agent.parameters():
             param.add_(0.02 * torch.randn(param.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64))
-    batch = [flat(x) for x in (rollout.obs, rollout.actions, rollout.logprobs, rollout.advantages,
-                               rollout.returns, rollout.values)]
+    batch = [
+        flat(x)
+        for x in (rollout.obs, rollout.actions, rollout.logprobs, rollout.advantages, rollout.returns, rollout.values)
+    ]
     terms = ppo_loss(agent, *batch, config)
     assert 0.05 < float(terms.clip_fraction) < 0.95  # both branches of the clipped surrogate are exercised
     agent.zero_grad()
@@ -524,8 +628,9 @@ def test_mappo_gradient_is_autograds_gradient_of_the_loss(value_dim: int) -> Non
     agent.zero_grad()
     terms.loss.backward()
     with torch.no_grad():
-        grads, diagnostics = ppo_gradients(agent, obs, actions, old_logprobs, advantages, returns, old_values,
-                                           config, state=state)
+        grads, diagnostics = ppo_gradients(
+            agent, obs, actions, old_logprobs, advantages, returns, old_values, config, state=state
+        )
     for (name, param), grad in zip(agent.named_parameters(), grads, strict=True):
         torch.testing.assert_close(grad, param.grad, rtol=1e-9, atol=1e-12, msg=name)
     expected = torch.stack([getattr(terms, key).detach() for key in DIAGNOSTICS])
@@ -579,11 +684,27 @@ def test_mappo_with_rewards_per_uav_has_a_value_per_uav() -> None:
 
 
 @pytest.mark.parametrize("reward", ["bottleneck", "risk_aware"])
-def test_cli_trains_mappo_on_fleet_2_and_its_run_directory_is_a_policy(reward: str, tmp_path: Path,
-                                                                        capsys: pytest.CaptureFixture) -> None:
+def test_cli_trains_mappo_on_fleet_2_and_its_run_directory_is_a_policy(
+    reward: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     run_dir = tmp_path / "run"
-    code, out, _ = run_cli(["train", "fleet-2", "--reward", reward, "--steps", "256", "--envs", "8", "--out",
-                            str(run_dir), "--quiet", "--json"], capsys)
+    code, out, _ = run_cli(
+        [
+            "train",
+            "fleet-2",
+            "--reward",
+            reward,
+            "--steps",
+            "256",
+            "--envs",
+            "8",
+            "--out",
+            str(run_dir),
+            "--quiet",
+            "--json",
+        ],
+        capsys,
+    )
     assert code == 0 and json.loads(out)["policy"] == POLICY_NAMES[reward]
     code, out, _ = run_cli(["evaluate", "fleet-2", "--policy", str(run_dir), "--episodes", "4", "--json"], capsys)
     summary = json.loads(out)

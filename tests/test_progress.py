@@ -30,8 +30,11 @@ def test_lines_every_unit_with_counts_and_a_zero_eta_at_the_end() -> None:
     rows = out.getvalue().splitlines()
     assert len(rows) == 3
     found = [re.match(LINE.format(job="job", stage="stage") + r": (\w)$", r).groups() for r in rows]
-    assert [(f[0], f[1], f[2], f[4]) for f in found] == [("1", "3", "33", "a"), ("2", "3", "67", "b"),
-                                                          ("3", "3", "100", "c")]
+    assert [(f[0], f[1], f[2], f[4]) for f in found] == [
+        ("1", "3", "33", "a"),
+        ("2", "3", "67", "b"),
+        ("3", "3", "100", "c"),
+    ]
     assert found[2][3] == "0:00"
 
 
@@ -49,16 +52,32 @@ def run_to_file(tmp_path: Path, *argv: str) -> str:
     """``laenet ARGV`` with stdout and stderr redirected to one file, as under nohup; returns the file."""
     log = tmp_path / "log.txt"
     with log.open("w") as handle:
-        done = subprocess.run([sys.executable, "-m", "laenet.cli", *argv], stdout=handle, stderr=subprocess.STDOUT,
-                              timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        done = subprocess.run(
+            [sys.executable, "-m", "laenet.cli", *argv],
+            stdout=handle,
+            stderr=subprocess.STDOUT,
+            timeout=600,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
     text = log.read_text()
     assert done.returncode == 0, text
     return text
 
 
 def test_train_prints_progress_lines_to_a_file(tmp_path: Path) -> None:
-    text = run_to_file(tmp_path, "train", "dist-i", "--reward", "bottleneck", "--steps", "600", "--envs", "16",
-                       "--out", str(tmp_path / "run"))
+    text = run_to_file(
+        tmp_path,
+        "train",
+        "dist-i",
+        "--reward",
+        "bottleneck",
+        "--steps",
+        "600",
+        "--envs",
+        "16",
+        "--out",
+        str(tmp_path / "run"),
+    )
     assert "--steps 600 is rounded to 2 iteration(s) of 16 envs x 16 slots = 512 steps" in text
     found = re.findall(LINE.format(job="train ppo", stage="iterations") + r": step (\d+), eval latency", text)
     assert found[0][:2] == ("1", "2") and found[-1][:3] == ("2", "2", "100") and found[-1][4] == "512"
@@ -67,28 +86,51 @@ def test_train_prints_progress_lines_to_a_file(tmp_path: Path) -> None:
 
 @pytest.mark.filterwarnings("ignore")
 def test_reproduce_prints_a_line_per_run(tmp_path: Path) -> None:
-    text = run_to_file(tmp_path, "reproduce", "--budget", "tiny", "--only", "zeta", "--workers", "1",
-                       "--out", str(tmp_path / "out"))
+    text = run_to_file(
+        tmp_path, "reproduce", "--budget", "tiny", "--only", "zeta", "--workers", "1", "--out", str(tmp_path / "out")
+    )
     found = re.findall(LINE.format(job="reproduce", stage="zeta") + r": done: ζ = (\d+)", text)
     assert [int(f[0]) for f in found] == list(range(1, len(found) + 1)) and len(found) >= 5
     assert found[-1][2] == "100" and "[reproduce] zeta: ok" in text
 
 
 def test_design_reward_prints_a_line_per_training(tmp_path: Path) -> None:
-    text = run_to_file(tmp_path, "design-reward", "dist-i", "--designer", "evolve", "--rounds", "1",
-                       "--candidates", "2", "--finalists", "1", "--final-seeds", "1", "--train-steps", "1024",
-                       "--envs", "16", "--eval-episodes", "8", "--workers", "1", "--out", str(tmp_path / "d"))
+    text = run_to_file(
+        tmp_path,
+        "design-reward",
+        "dist-i",
+        "--designer",
+        "evolve",
+        "--rounds",
+        "1",
+        "--candidates",
+        "2",
+        "--finalists",
+        "1",
+        "--final-seeds",
+        "1",
+        "--train-steps",
+        "1024",
+        "--envs",
+        "16",
+        "--eval-episodes",
+        "8",
+        "--workers",
+        "1",
+        "--out",
+        str(tmp_path / "d"),
+    )
     stage = r"\[design-reward\] (?:round 0|final selection): training \d+ reward\(s\)"
     trainings = re.findall(stage + r": (\d+)/(\d+) \(\d+ %\)", text)
     assert trainings and all(int(done) <= int(total) for done, total in trainings)
     assert any(done == total for done, total in trainings)
-    assert re.search(r"^\[design-reward\] round 0: 2 of 2 answer\(s\) valid \(execute rate 100%\), 2 scored", text,
-                     flags=re.M)
+    assert re.search(
+        r"^\[design-reward\] round 0: 2 of 2 answer\(s\) valid \(execute rate 100%\), 2 scored", text, flags=re.M
+    )
 
 
 def test_optimize_trajectory_prints_its_steps(tmp_path: Path) -> None:
-    text = run_to_file(tmp_path, "optimize-trajectory", "dist-i", "--iterations", "3", "--episodes", "5",
-                       "--compare")
+    text = run_to_file(tmp_path, "optimize-trajectory", "dist-i", "--iterations", "3", "--episodes", "5", "--compare")
     found = re.findall(LINE.format(job="optimize-trajectory", stage="steps") + r": (\w+)", text)
     assert [f[0] for f in found] == ["1", "2", "3", "4", "5", "6"]
     assert [f[4] for f in found] == ["planned", "evaluated", "lower", "evaluated", "evaluated", "evaluated"]

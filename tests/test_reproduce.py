@@ -40,12 +40,29 @@ FIGURES = {
     "fleet": ["fleet/fleet_latency"],
 }
 CSVS = {
-    "convergence": "convergence/convergence.csv", "trajectories": "trajectories/latency.csv", "zeta": "zeta/zeta.csv",
-    "multi_round": "multi_round/multi_round.csv", "power_bandwidth": "power_bandwidth/power_bandwidth.csv",
-    "resolution": "resolution/profile.csv", "complexity": "complexity/complexity.csv", "fleet": "fleet/fleet.csv",
+    "convergence": "convergence/convergence.csv",
+    "trajectories": "trajectories/latency.csv",
+    "zeta": "zeta/zeta.csv",
+    "multi_round": "multi_round/multi_round.csv",
+    "power_bandwidth": "power_bandwidth/power_bandwidth.csv",
+    "resolution": "resolution/profile.csv",
+    "complexity": "complexity/complexity.csv",
+    "fleet": "fleet/fleet.csv",
 }
-PAPER_NUMBERS = ("45 %", "25 %", "13.7 %", "27.4 %", "10.8 %", "11.7 %", "0.20 W", "0.07 W", "8.5 s", "10 s",
-                 "6.48 s", "10.29 s")
+PAPER_NUMBERS = (
+    "45 %",
+    "25 %",
+    "13.7 %",
+    "27.4 %",
+    "10.8 %",
+    "11.7 %",
+    "0.20 W",
+    "0.07 W",
+    "8.5 s",
+    "10 s",
+    "6.48 s",
+    "10.29 s",
+)
 
 
 def reproduce(*args: str) -> dict:
@@ -129,12 +146,14 @@ def test_fleet_sweeps_uavs_and_users(reproduced: tuple[Path, dict[str, dict]]) -
     points = {(r["sweep"], int(r["uavs"]), int(r["users"])) for r in rows}
     assert points == {("uavs", k, 16) for k in (1, 2, 3, 4)} | {("users", 4, n) for n in (4, 8, 16, 32, 64)}
     assert {r["method"] for r in rows} >= {"rp", "hover", "gh", "mappo", "transfer"}  # transfer: one policy
-    gh = {(r["sweep"], int(r["uavs"]), int(r["users"])): float(r["latency_mean_s"])
-          for r in rows if r["method"] == "gh"}
+    gh = {
+        (r["sweep"], int(r["uavs"]), int(r["users"])): float(r["latency_mean_s"]) for r in rows if r["method"] == "gh"
+    }
     assert gh[("uavs", 4, 16)] < gh[("uavs", 1, 16)]  # four UAVs from the corners beat one on the same users
     same = [r for r in rows if (int(r["uavs"]), int(r["users"])) == (4, 16)]  # on both sweeps, run once
-    assert {r["method"]: r["latency_mean_s"] for r in same if r["sweep"] == "uavs"} == \
-        {r["method"]: r["latency_mean_s"] for r in same if r["sweep"] == "users"}
+    assert {r["method"]: r["latency_mean_s"] for r in same if r["sweep"] == "uavs"} == {
+        r["method"]: r["latency_mean_s"] for r in same if r["sweep"] == "users"
+    }
     result = json.loads((reproduced[0] / "fleet" / "result.json").read_text())
     assert "beyond the paper" in result["title"] and not result["comparisons"]
 
@@ -178,8 +197,11 @@ def test_interrupted_run_resumes_from_the_cache(reproduced: tuple[Path, dict[str
     out, summaries = reproduced
     assert summaries["zeta"]["executed"] == 10 and summaries["zeta"]["cached"] == 0
     before = read_csv(out / CSVS["zeta"])
-    lost = [p for p in (out / "cache").glob("*.json")
-            if json.loads(p.read_text())["label"].startswith(("ζ = 100:", "ζ = 200:"))]
+    lost = [
+        p
+        for p in (out / "cache").glob("*.json")
+        if json.loads(p.read_text())["label"].startswith(("ζ = 100:", "ζ = 200:"))
+    ]
     assert len(lost) == 2
     for path in lost:  # as if the first reproduction had stopped before these two runs finished
         path.unlink()
@@ -221,14 +243,19 @@ def test_context_gives_runs_the_resource_mode(tmp_path: Path) -> None:
     from laenet.experiments.common import BUDGETS, Context, random_three_users
 
     dist_i = load_scenario("dist-i")
-    contexts = {mode: Context(out=tmp_path, budget=BUDGETS["tiny"], executor=Executor(tmp_path / "cache"), seeds=1,
-                              resources=mode) for mode in ("start", "path")}
+    contexts = {
+        mode: Context(
+            out=tmp_path, budget=BUDGETS["tiny"], executor=Executor(tmp_path / "cache"), seeds=1, resources=mode
+        )
+        for mode in ("start", "path")
+    }
     start = contexts["start"].eval_run(dist_i, "gh", "gh")
     assert start.params["scenario"] == scenario_params(dist_i)  # the paper's runs: the parameters of before
     path = contexts["path"].eval_run(dist_i, "gh", "gh")
     assert path.params["scenario"]["objective"]["resources"] == "path" and path.key != start.key
-    assert {k: v for k, v in path.params["scenario"].items() if k != "objective"} == \
-        {k: v for k, v in start.params["scenario"].items() if k != "objective"}
+    assert {k: v for k, v in path.params["scenario"].items() if k != "objective"} == {
+        k: v for k, v in start.params["scenario"].items() if k != "objective"
+    }
     assert contexts["path"].train_run(dist_i, "llara", 0).params["scenario"]["objective"]["resources"] == "path"
     random_layouts = contexts["path"].train_run(random_three_users(), "llara", 0)  # trains at the start pose
     assert random_layouts.key == contexts["start"].train_run(random_three_users(), "llara", 0).key
@@ -242,12 +269,26 @@ def test_multi_round_with_path_resources_says_how_it_trained(tmp_path: Path) -> 
     assert any(n.startswith("Resources: path-aware on multi-batch") for n in result["notes"])
 
 
-def test_missing_component_fails_only_that_experiment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                     capsys: pytest.CaptureFixture[str]) -> None:
+def test_missing_component_fails_only_that_experiment(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     monkeypatch.setitem(sys.modules, "laenet.ppo", None)  # as if ppo.py were not there
     with pytest.raises(SystemExit) as exit_info:
-        main(["reproduce", "--budget", "tiny", "--workers", "1", "--json", "--only", "convergence", "multi_round",
-              "--out", str(tmp_path)])
+        main(
+            [
+                "reproduce",
+                "--budget",
+                "tiny",
+                "--workers",
+                "1",
+                "--json",
+                "--only",
+                "convergence",
+                "multi_round",
+                "--out",
+                str(tmp_path),
+            ]
+        )
     assert exit_info.value.code == 1
     captured = capsys.readouterr()
     assert "convergence not reproduced" in captured.err
@@ -266,8 +307,7 @@ def test_sweeps_can_train_llara_at_every_point(tmp_path: Path, monkeypatch: pyte
     from laenet.experiments.runner import reproduce as run_reproduction
 
     monkeypatch.setattr(zeta, "ZETAS", (100, 700, 1000))  # the points the report quotes
-    result = run_reproduction(tmp_path, budget=replace(BUDGETS["tiny"], sweep_policy="llara"), only=["zeta"],
-                              workers=1)
+    result = run_reproduction(tmp_path, budget=replace(BUDGETS["tiny"], sweep_policy="llara"), only=["zeta"], workers=1)
     outcome = result.results[0]
     assert outcome.status == "ok", outcome.error
     assert outcome.settings["policy"].startswith("ARPO-LLaRA trained at every point")
@@ -291,8 +331,14 @@ def test_user_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[
 def sweep_runs() -> list[Run]:
     """A two-point bandwidth sweep of ARPO-GH on distribution I."""
     base = load_scenario("dist-i")
-    return [Run(evaluate_task, {"scenario": scenario_params(base.with_users(bandwidth_hz=b)), "policy": "gh",
-                                "episodes": 4, "seed": 0}, f"B = {b:g}") for b in (1e6, 3e6)]
+    return [
+        Run(
+            evaluate_task,
+            {"scenario": scenario_params(base.with_users(bandwidth_hz=b)), "policy": "gh", "episodes": 4, "seed": 0},
+            f"B = {b:g}",
+        )
+        for b in (1e6, 3e6)
+    ]
 
 
 def test_pool_matches_in_process_and_caches(tmp_path: Path) -> None:
@@ -370,8 +416,15 @@ def test_interrupted_training_resumes_from_its_checkpoint(tmp_path: Path) -> Non
 
     run_dir = tmp_path / "partial"
     with pytest.raises(KeyboardInterrupt):
-        train(load_scenario("dist-ii"), load_reward("risk_aware"), PPOConfig.from_dict(params["ppo"]), out_dir=run_dir,
-              progress=False, on_iteration=stop_after_two, label="llara")
+        train(
+            load_scenario("dist-ii"),
+            load_reward("risk_aware"),
+            PPOConfig.from_dict(params["ppo"]),
+            out_dir=run_dir,
+            progress=False,
+            on_iteration=stop_after_two,
+            label="llara",
+        )
     resumed = train_task(params, {"run_dir": str(run_dir)})
     assert resumed["resumed"] and not complete["resumed"]
     assert [r["eval_latency_s"] for r in resumed["history"]] == [r["eval_latency_s"] for r in complete["history"]]
@@ -407,9 +460,24 @@ def test_report_figures_load_in_headless_chromium(reproduced: tuple[Path, dict[s
     page = reproduced[0] / "report.html"
     with tempfile.TemporaryDirectory() as profile:
         dom = subprocess.run(
-            [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-             "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
-             "--virtual-time-budget=5000", "--dump-dom", page.as_uri()],
-            capture_output=True, text=True, timeout=120, check=True).stdout
+            [
+                chromium,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--no-first-run",
+                f"--user-data-dir={profile}",
+                "--virtual-time-budget=5000",
+                "--dump-dom",
+                page.as_uri(),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=True,
+        ).stdout
     assert 'data-figures="ok"' in dom, dom[:500]
     assert f'data-figure-count="{sum(len(f) for f in FIGURES.values())}"' in dom

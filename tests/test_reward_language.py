@@ -45,8 +45,12 @@ def env_contexts(name: str, steps: int = 12, seed: int = 3) -> list[RewardContex
 
 
 def all_contexts() -> list[RewardContext]:
-    return [*sample_contexts(8, 5, seed=1).values(), *env_contexts("dist-i"), *env_contexts("fleet-2"),
-            *env_contexts("fleet-random")]
+    return [
+        *sample_contexts(8, 5, seed=1).values(),
+        *env_contexts("dist-i"),
+        *env_contexts("fleet-2"),
+        *env_contexts("fleet-random"),
+    ]
 
 
 @pytest.mark.parametrize("q, mu, gamma_d", [(0.75, 0.5, 0.1), (0.5, 1.3, 0.02), (1.0, 0.0, 0.3)])
@@ -68,11 +72,31 @@ def test_the_built_in_rewards_are_answers_of_the_language(q, mu, gamma_d):
 
 def test_the_fleet_terms_by_hand():
     ctx = env_contexts("fleet-2", steps=3)[-1]
-    spec = spec_of({"reasoning": "", "terms": [
-        {"name": "sep", "weight": -2.0, "field": "separation", "unit": "none", "transforms": [], "reduce": "none",
-         "q": 0.5},
-        {"name": "busy", "weight": 1.0, "field": "busiest_uav_users", "unit": "none", "transforms": [],
-         "reduce": "none", "q": 0.5}]})
+    spec = spec_of(
+        {
+            "reasoning": "",
+            "terms": [
+                {
+                    "name": "sep",
+                    "weight": -2.0,
+                    "field": "separation",
+                    "unit": "none",
+                    "transforms": [],
+                    "reduce": "none",
+                    "q": 0.5,
+                },
+                {
+                    "name": "busy",
+                    "weight": 1.0,
+                    "field": "busiest_uav_users",
+                    "unit": "none",
+                    "transforms": [],
+                    "reduce": "none",
+                    "q": 0.5,
+                },
+            ],
+        }
+    )
     _, parts = build_reward(spec)(ctx)
     counts = torch.stack([(ctx.serving == k).sum(dim=1) for k in range(ctx.num_uavs)], dim=1)
     assert torch.equal(parts["busy"], counts.max(dim=1).values.double())
@@ -82,19 +106,21 @@ def test_the_fleet_terms_by_hand():
 def term_strategy() -> st.SearchStrategy[dict]:
     def term(field: str, data: st.DataObject) -> dict:
         group = FIELDS[field].group
-        return {"name": data.draw(st.from_regex(r"[a-z][a-z0-9_]{0,8}", fullmatch=True)),
-                "weight": data.draw(st.floats(-100, 100, allow_nan=False)),
-                "field": field, "unit": data.draw(st.sampled_from(GROUP_UNITS[group])),
-                "transforms": data.draw(st.lists(st.sampled_from(list(TRANSFORMS)), max_size=MAX_TRANSFORMS)),
-                "reduce": "none" if group == "episode" else data.draw(st.sampled_from(USER_REDUCTIONS)),
-                "q": data.draw(st.floats(0.05, 1.0))}
+        return {
+            "name": data.draw(st.from_regex(r"[a-z][a-z0-9_]{0,8}", fullmatch=True)),
+            "weight": data.draw(st.floats(-100, 100, allow_nan=False)),
+            "field": field,
+            "unit": data.draw(st.sampled_from(GROUP_UNITS[group])),
+            "transforms": data.draw(st.lists(st.sampled_from(list(TRANSFORMS)), max_size=MAX_TRANSFORMS)),
+            "reduce": "none" if group == "episode" else data.draw(st.sampled_from(USER_REDUCTIONS)),
+            "q": data.draw(st.floats(0.05, 1.0)),
+        }
 
     return st.builds(lambda f, d: (f, d), st.sampled_from(list(FIELDS)), st.data()).map(lambda fd: term(*fd))
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.lists(term_strategy(), min_size=1, max_size=MAX_TERMS, unique_by=lambda t: t["name"]),
-       st.text(max_size=60))
+@given(st.lists(term_strategy(), min_size=1, max_size=MAX_TERMS, unique_by=lambda t: t["name"]), st.text(max_size=60))
 def test_rendered_python_computes_the_built_reward_bit_for_bit(tmp_path_factory, terms, reasoning):
     if all(t["weight"] == 0 for t in terms):
         terms[0]["weight"] = 1.0
@@ -112,40 +138,54 @@ def test_rendered_python_computes_the_built_reward_bit_for_bit(tmp_path_factory,
 
 
 def term(**changes: object) -> dict:
-    return {"name": "t", "weight": -1.0, "field": "backlog_after", "unit": "mbit", "transforms": [], "reduce": "max",
-            "q": 0.75, **changes}
+    return {
+        "name": "t",
+        "weight": -1.0,
+        "field": "backlog_after",
+        "unit": "mbit",
+        "transforms": [],
+        "reduce": "max",
+        "q": 0.75,
+        **changes,
+    }
 
 
 def answer(*terms: dict, reasoning: str = "r") -> str:
     return json.dumps({"reasoning": reasoning, "terms": list(terms)})
 
 
-@pytest.mark.parametrize("text, reason", [
-    ("", "empty"),
-    ("I think the reward should be the backlog.", "not a JSON answer"),
-    ("[1, 2]", "JSON list"),
-    ("[" * 4000 + "]" * 4000, "nested too deeply|JSON list"),
-    ("x" * (MAX_ANSWER_CHARS + 1), "characters long"),
-    (answer(term(weight=1e9)), r"weight: Input should be less than or equal to 100"),
-    (answer(term(weight="1")), r"weight: Input should be a valid number"),
-    ('{"reasoning": "r", "terms": [{"name": "t", "weight": NaN, "field": "rate", "unit": "none", "transforms": [], '
-     '"reduce": "max", "q": 0.5}]}', "weight: Input should be a finite number"),
-    (answer(term(field="__class__")), "field: Input should be"),
-    (answer(term(field="rate; import os")), "field: Input should be"),
-    (answer(term(unit="km")), "unit 'km' does not apply to field 'backlog_after'"),
-    (answer(term(field="per_slot", unit="none")), "its reduce must be 'none'"),
-    (answer(term(reduce="none")), "reduce it with one of"),
-    (answer(term(transforms=["log1p", "square", "clip"])), "at most 2 items"),
-    (answer(term(transforms=["exp"])), "transforms.0: Input should be"),
-    (answer(term(q=0.0)), "q: Input should be greater than or equal to 0.05"),
-    (answer(term(name="Bad Name")), "name: String should match pattern"),
-    (answer(term(), term()), "term names must differ"),
-    (answer(term(weight=0.0)), "every weight is zero"),
-    (answer(*[term(name=f"t{i}") for i in range(MAX_TERMS + 1)]), "at most 6 items"),
-    (answer(term(code="import os")), "code: Extra inputs are not permitted"),
-    ('{"reasoning": "r"}', "terms: Field required"),
-    (answer(term(), reasoning="x" * 400), "reasoning: String should have at most 300 characters"),
-])
+@pytest.mark.parametrize(
+    "text, reason",
+    [
+        ("", "empty"),
+        ("I think the reward should be the backlog.", "not a JSON answer"),
+        ("[1, 2]", "JSON list"),
+        ("[" * 4000 + "]" * 4000, "nested too deeply|JSON list"),
+        ("x" * (MAX_ANSWER_CHARS + 1), "characters long"),
+        (answer(term(weight=1e9)), r"weight: Input should be less than or equal to 100"),
+        (answer(term(weight="1")), r"weight: Input should be a valid number"),
+        (
+            '{"reasoning": "r", "terms": [{"name": "t", "weight": NaN, "field": "rate", "unit": "none", '
+            '"transforms": [], "reduce": "max", "q": 0.5}]}',
+            "weight: Input should be a finite number",
+        ),
+        (answer(term(field="__class__")), "field: Input should be"),
+        (answer(term(field="rate; import os")), "field: Input should be"),
+        (answer(term(unit="km")), "unit 'km' does not apply to field 'backlog_after'"),
+        (answer(term(field="per_slot", unit="none")), "its reduce must be 'none'"),
+        (answer(term(reduce="none")), "reduce it with one of"),
+        (answer(term(transforms=["log1p", "square", "clip"])), "at most 2 items"),
+        (answer(term(transforms=["exp"])), "transforms.0: Input should be"),
+        (answer(term(q=0.0)), "q: Input should be greater than or equal to 0.05"),
+        (answer(term(name="Bad Name")), "name: String should match pattern"),
+        (answer(term(), term()), "term names must differ"),
+        (answer(term(weight=0.0)), "every weight is zero"),
+        (answer(*[term(name=f"t{i}") for i in range(MAX_TERMS + 1)]), "at most 6 items"),
+        (answer(term(code="import os")), "code: Extra inputs are not permitted"),
+        ('{"reasoning": "r"}', "terms: Field required"),
+        (answer(term(), reasoning="x" * 400), "reasoning: String should have at most 300 characters"),
+    ],
+)
 def test_hostile_and_malformed_answers_are_rejected_with_a_reason(text, reason):
     parsed = parse_answer(text)
     assert parsed.spec is None and re.search(reason, parsed.reason), parsed.reason
@@ -171,8 +211,12 @@ def test_the_schema_and_grammar_admit_the_built_ins_and_encode_the_rules():
     assert {"root", "term", "reasoning", "weight", "q", "ws"} <= set(rules)
     assert all(f'"\\"{name}\\""' in grammar for name in FIELDS)
     # every rule that is referenced is defined
-    referenced = set(re.findall(r"(?<![\"\w\\])([a-z][a-z0-9]*)(?![\"\w])", " ".join(
-        re.sub(r'"(?:[^"\\]|\\.)*"|\[(?:[^\]\\]|\\.)*\]', " ", body) for body in rules.values())))
+    referenced = set(
+        re.findall(
+            r"(?<![\"\w\\])([a-z][a-z0-9]*)(?![\"\w])",
+            " ".join(re.sub(r'"(?:[^"\\]|\\.)*"|\[(?:[^\]\\]|\\.)*\]', " ", body) for body in rules.values()),
+        )
+    )
     assert referenced <= set(rules), referenced - set(rules)
 
 

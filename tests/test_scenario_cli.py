@@ -69,8 +69,10 @@ def test_every_builtin_scenario_is_shipped_and_loads() -> None:
 def test_builtin_user_layouts_follow_the_spec(name: str) -> None:
     sc = load_scenario(name)
     got = [[(u.position, u.queries, u.min_accuracy) for u in users] for users in sc.fixed_user_sets]
-    want = [[((float(x), float(y), 0.0), d["queries"], d["min_accuracy"]) for (x, y), d in users]
-            for users in EXPECTED_USERS[name]]
+    want = [
+        [((float(x), float(y), 0.0), d["queries"], d["min_accuracy"]) for (x, y), d in users]
+        for users in EXPECTED_USERS[name]
+    ]
     assert got == want
     for users in sc.fixed_user_sets:
         assert all((u.bandwidth_hz, u.max_power_w, u.downlink_s) == (1e6, 0.1, 0.1) for u in users)
@@ -109,34 +111,51 @@ BROKEN_CSV = "side,accuracy,tokens_per_s,payload_bytes\n384,0.6,23.8,442368\n768
 # name -> (scenario mapping or raw text, extra files, substrings the error line must contain)
 BAD_INPUTS: dict[str, tuple[Any, dict[str, str], list[str]]] = {
     "unknown-key": ({**base(), "horizon": 30}, {}, ["unknown field 'horizon' (did you mean 'horizon_slots'?)"]),
-    "unknown-nested-key": (edit(["channel", "fadding"], "rician"), {},
-                           ["channel: unknown field 'fadding' (did you mean 'fading'?)"]),
+    "unknown-nested-key": (
+        edit(["channel", "fadding"], "rician"),
+        {},
+        ["channel: unknown field 'fadding' (did you mean 'fading'?)"],
+    ),
     "wrong-type": (edit(["slot_s"], "fast"), {}, ["slot_s", "valid number"]),
     "wrong-type-user": (edit(["users", 0, "queries"], "two"), {}, ["users[0].queries", "integer"]),
     "negative-bandwidth": (edit(["users", 1, "bandwidth_hz"], -1.0e6), {}, ["users[1].bandwidth_hz", "greater than 0"]),
     "h-min-above-h-max": (edit(["uav", "altitude"], [300, 50]), {}, ["uav.altitude", "h_min", "h_max"]),
     "start-outside-altitude": (edit(["uav", "start"], [-500, -500, 400]), {}, ["uav", "start altitude", "400"]),
-    "unreachable-accuracy": (edit(["users", 2, "min_accuracy"], 0.9), {},
-                             ["users[2].min_accuracy", "0.9", "0.6796"]),
+    "unreachable-accuracy": (edit(["users", 2, "min_accuracy"], 0.9), {}, ["users[2].min_accuracy", "0.9", "0.6796"]),
     "empty-users": (edit(["users"], []), {}, ["users", "empty"]),
     "malformed-yaml": ("name: broken\nusers:\n  - {position: [0, 0, 0], queries: 2\n", {}, ["line", "YAML"]),
-    "broken-profile-csv": (edit(["vlm", "profile"], "table.csv"), {"table.csv": BROKEN_CSV},
-                           ["vlm.profile", "table.csv", "accuracy", "high"]),
+    "broken-profile-csv": (
+        edit(["vlm", "profile"], "table.csv"),
+        {"table.csv": BROKEN_CSV},
+        ["vlm.profile", "table.csv", "accuracy", "high"],
+    ),
     "missing-profile-csv": (edit(["vlm", "profile"], "nowhere.csv"), {}, ["vlm.profile", "nowhere.csv"]),
     "fleet-empty": (fleet(uavs=[]), {}, ["uavs", "at least one UAV"]),
-    "fleet-uav-outside": (fleet(uavs=[{"start": [-500, -500, 150]}, {"start": [900, 0, 150]}]), {},
-                          ["uavs[1].start", "outside the area"]),
+    "fleet-uav-outside": (
+        fleet(uavs=[{"start": [-500, -500, 150]}, {"start": [900, 0, 150]}]),
+        {},
+        ["uavs[1].start", "outside the area"],
+    ),
     "fleet-uav-altitude": (fleet(uavs=[{"start": [-500, -500, 400]}]), {}, ["uavs[0]", "start altitude", "400"]),
     "association-wrong-length": (fleet(association=[0, 1]), {}, ["association", "2 UAV indices for 8 users"]),
-    "association-out-of-range": (fleet(association=[0, 1, 2, 0, 0, 0, 0, 0]), {},
-                                 ["association", "UAV index 2", "fleet of 2"]),
-    "association-list-random": ({**yaml.safe_load((SCENARIO_DIR / "fleet-random.yaml").read_text()),
-                                 "association": [0] * 16}, {}, ["association", "fixed layout"]),
+    "association-out-of-range": (
+        fleet(association=[0, 1, 2, 0, 0, 0, 0, 0]),
+        {},
+        ["association", "UAV index 2", "fleet of 2"],
+    ),
+    "association-list-random": (
+        {**yaml.safe_load((SCENARIO_DIR / "fleet-random.yaml").read_text()), "association": [0] * 16},
+        {},
+        ["association", "fixed layout"],
+    ),
     "association-unknown": (fleet(association="kmean"), {}, ["association", "did you mean 'kmeans'"]),
     "min-separation-negative": (fleet(min_separation_m=-1), {}, ["min_separation_m", "greater than or equal to 0"]),
     "separation-penalty-negative": (fleet(separation_penalty=-2), {}, ["separation_penalty", "greater than or equal"]),
-    "compression-below-one": (edit(["vlm", "compression_ratio"], 0.5), {},
-                              ["vlm.compression_ratio", "greater than or equal to 1"]),
+    "compression-below-one": (
+        edit(["vlm", "compression_ratio"], 0.5),
+        {},
+        ["vlm.compression_ratio", "greater than or equal to 1"],
+    ),
 }
 
 
@@ -164,8 +183,9 @@ def assert_one_line_error(err: str, *needles: str) -> None:
 
 
 @pytest.mark.parametrize("name", sorted(BAD_INPUTS))
-def test_bad_input_is_one_line_exit_2_and_writes_nothing(name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                        capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(
+    name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     scenario = write_case(tmp_path, name)
     before = sorted(os.listdir(tmp_path))
     monkeypatch.chdir(tmp_path)
@@ -176,8 +196,9 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(name: str, tmp_path: Pa
     assert sorted(os.listdir(tmp_path)) == before
 
 
-def test_missing_scenario_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                               capsys: pytest.CaptureFixture[str]) -> None:
+def test_missing_scenario_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     monkeypatch.chdir(tmp_path)
     code, out, err = run_cli(["solve", "no-such-scenario.yaml", "--json"], capsys)
     assert (code, out) == (2, "")
@@ -191,15 +212,22 @@ def test_the_loader_raises_scenario_error_not_a_traceback(tmp_path: Path) -> Non
         load_scenario(scenario)
 
 
-@pytest.mark.parametrize("args,needles", [
-    (["solve", "dist-i", "--zeta", "-1"], ["--zeta", "-1"]),
-    (["solve", "dist-i", "--bandwidth-hz", "0"], ["--bandwidth-hz"]),
-    (["solve", "dist-i", "--frobnicate"], ["--frobnicate"]),
-    (["solve"], ["scenario"]),
-])
-def test_bad_command_line_is_one_line_exit_2(args: list[str], needles: list[str], tmp_path: Path,
-                                             monkeypatch: pytest.MonkeyPatch,
-                                             capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(
+    "args,needles",
+    [
+        (["solve", "dist-i", "--zeta", "-1"], ["--zeta", "-1"]),
+        (["solve", "dist-i", "--bandwidth-hz", "0"], ["--bandwidth-hz"]),
+        (["solve", "dist-i", "--frobnicate"], ["--frobnicate"]),
+        (["solve"], ["scenario"]),
+    ],
+)
+def test_bad_command_line_is_one_line_exit_2(
+    args: list[str],
+    needles: list[str],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     monkeypatch.chdir(tmp_path)
     code, out, err = run_cli(args, capsys)
     assert (code, out) == (2, "")
@@ -210,8 +238,9 @@ def test_bad_command_line_is_one_line_exit_2(args: list[str], needles: list[str]
 def test_bad_input_in_a_real_process(tmp_path: Path) -> None:
     # the installed console script in a process of its own
     scenario = write_case(tmp_path, "h-min-above-h-max")
-    proc = subprocess.run([str(LAENET), "solve", scenario.name, "--json"], cwd=tmp_path, capture_output=True,
-                          text=True, timeout=120)
+    proc = subprocess.run(
+        [str(LAENET), "solve", scenario.name, "--json"], cwd=tmp_path, capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 2
     assert proc.stdout == ""
     assert_one_line_error(proc.stderr, scenario.name, "uav.altitude")
@@ -226,8 +255,12 @@ def test_bad_input_in_a_real_process(tmp_path: Path) -> None:
 def hand_latencies_dist_i(bandwidth: float = 1e6) -> list[float]:
     """dist-i at the start pose, full power: beta = 1e-5 / d^2, SNR = 0.1 beta / 1e-13, eqs. 16-17."""
     out = []
-    for (x, y), m, side, speed in [((-400, 350), 2, 1024, 19.7), ((-250, 450), 2, 1024, 19.7),
-                                   ((-350, -300), 1, 768, 19.9), ((-200, -400), 1, 768, 19.9)]:
+    for (x, y), m, side, speed in [
+        ((-400, 350), 2, 1024, 19.7),
+        ((-250, 450), 2, 1024, 19.7),
+        ((-350, -300), 1, 768, 19.9),
+        ((-200, -400), 1, 768, 19.9),
+    ]:
         d2 = (x + 500.0) ** 2 + (y + 500.0) ** 2 + 150.0**2
         rate = bandwidth * math.log2(1.0 + 0.1 * 1e-5 / d2 / 1e-13)
         out.append(8 * 3 * side**2 * m / rate + 10.0 / speed + 0.1)
@@ -262,8 +295,10 @@ def test_bandwidth_override_by_hand(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_zeta_sweep_trades_power_for_latency(capsys: pytest.CaptureFixture[str]) -> None:
-    sweep = [solve_json([str(SCENARIO_DIR / "dist-i.yaml"), "--zeta", str(z), "--bandwidth-hz", "2e6"], capsys)
-             for z in range(100, 1001, 100)]
+    sweep = [
+        solve_json([str(SCENARIO_DIR / "dist-i.yaml"), "--zeta", str(z), "--bandwidth-hz", "2e6"], capsys)
+        for z in range(100, 1001, 100)
+    ]
     powers = [s["sum_power_w"] for s in sweep]
     taus = [s["tau_s"] for s in sweep]
     assert all(a > b for a, b in zip(powers, powers[1:])), powers
@@ -295,8 +330,9 @@ sys.stderr.write(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] == 
 
 def test_solve_runs_without_importing_torch() -> None:
     # ARPO is numpy/scipy: a fresh process solves dist-i and has loaded no torch module at the end
-    proc = subprocess.run([sys.executable, "-c", SOLVE_WITHOUT_TORCH], capture_output=True, text=True, timeout=120,
-                          check=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", SOLVE_WITHOUT_TORCH], capture_output=True, text=True, timeout=120, check=True
+    )
     out = json.loads(proc.stdout)
     assert [u["latency_s"] for u in out["users"]] == pytest.approx(hand_latencies_dist_i(), rel=1e-12)
     assert json.loads(proc.stderr) == []
@@ -335,11 +371,14 @@ def test_compression_ratio_is_a_profile_with_smaller_payloads(tmp_path: Path) ->
     raw = load_scenario("dist-i")
     assert raw.vlm.compression_ratio == 1.0 and raw.profile() == load_profile(raw.vlm.profile)
     table = load_profile(raw.vlm.profile)
-    rows = "\n".join(f"{int(s)},{a},{v},{d / 8.0}" for s, a, v, d in
-                     zip(table.side, table.accuracy, table.tokens_per_s, table.payload_bytes))
+    rows = "\n".join(
+        f"{int(s)},{a},{v},{d / 8.0}"
+        for s, a, v, d in zip(table.side, table.accuracy, table.tokens_per_s, table.payload_bytes)
+    )
     (tmp_path / "eighth.csv").write_text("side,accuracy,tokens_per_s,payload_bytes\n" + rows + "\n")
-    by_file = raw.with_updates(vlm={**raw.vlm.model_dump(), "profile": str(tmp_path / "eighth.csv")},
-                               objective={"zeta": 100.0})
+    by_file = raw.with_updates(
+        vlm={**raw.vlm.model_dump(), "profile": str(tmp_path / "eighth.csv")}, objective={"zeta": 100.0}
+    )
     by_ratio = raw.with_updates(vlm={**raw.vlm.model_dump(), "compression_ratio": 8.0}, objective={"zeta": 100.0})
     assert np.array_equal(by_ratio.profile().payload_bytes, by_file.profile().payload_bytes)
     results = [evaluate_policy(sc, make_policy("gh", sc), episodes=4) for sc in (by_file, by_ratio, raw)]

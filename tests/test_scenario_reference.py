@@ -39,7 +39,8 @@ def test_every_schema_field_has_a_documented_row_with_a_meaning() -> None:
     assert len(paths) > 30  # the walk reached the nested models (area, uav, channel, users, ...)
     for path, name, model in paths:
         section = {"Scenario": "top level", "User": "users[i]", "FleetUAV": "uavs[k]"}.get(
-            model.__name__, model.__name__.lower())
+            model.__name__, model.__name__.lower()
+        )
         start = sections[section]
         end = min((s for s in sections.values() if s > start), default=len(text))
         rows = [line for line in text[start:end].splitlines() if line.startswith(f"| `{name}` |")]
@@ -53,7 +54,16 @@ def test_every_schema_field_has_a_documented_row_with_a_meaning() -> None:
 def test_the_worked_example_is_complete_and_loads() -> None:
     scenario = load_scenario(EXAMPLE)
     data = yaml.safe_load(EXAMPLE.read_text())
-    top = set(Scenario.model_fields) - {"batches", "layout", "num_users", "high_demand_fraction", "user_defaults",
-                                        "uavs", "min_separation_m", "separation_penalty", "association"}
+    top = set(Scenario.model_fields) - {
+        "batches",
+        "layout",
+        "num_users",
+        "high_demand_fraction",
+        "user_defaults",
+        "uavs",
+        "min_separation_m",
+        "separation_penalty",
+        "association",
+    }
     assert top <= set(data), "the example spells out every field of a fixed single-UAV layout"
     assert scenario.name == "urban-block" and len(scenario.users or ()) == 6

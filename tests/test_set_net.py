@@ -35,8 +35,18 @@ from laenet.ppo import (
 from laenet.rewards import load_reward
 from laenet.safety import separation_shield
 
-SMALL = PPOConfig(total_steps=2 * 8 * 8, num_envs=8, num_steps=8, num_minibatches=2, update_epochs=1,
-                  eval_every=2, eval_episodes=4, checkpoint_every=1, policy_net="set", hidden=16)
+SMALL = PPOConfig(
+    total_steps=2 * 8 * 8,
+    num_envs=8,
+    num_steps=8,
+    num_minibatches=2,
+    update_epochs=1,
+    eval_every=2,
+    eval_episodes=4,
+    checkpoint_every=1,
+    policy_net="set",
+    hidden=16,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -46,8 +56,8 @@ def one_thread() -> None:
 
 def permute_users(rows: torch.Tensor, n: int, width: int, order: torch.Tensor) -> torch.Tensor:
     """``rows`` ``(B, n * width + rest)`` with their n user blocks reordered."""
-    users = rows[:, :n * width].reshape(rows.shape[0], n, width)[:, order]
-    return torch.cat([users.reshape(rows.shape[0], -1), rows[:, n * width:]], dim=1)
+    users = rows[:, : n * width].reshape(rows.shape[0], n, width)[:, order]
+    return torch.cat([users.reshape(rows.shape[0], -1), rows[:, n * width :]], dim=1)
 
 
 @pytest.mark.parametrize("uavs", [1, 3])
@@ -69,8 +79,9 @@ def test_actor_and_critic_ignore_the_order_of_the_users(uavs: int) -> None:
     assert not torch.allclose(mean, agent.action_mean(rows.flip(0)))  # rows of other UAVs/envs do differ
     state = env.global_state
     value = agent.get_value(state)
-    torch.testing.assert_close(agent.get_value(permute_users(state, n, FEATURES_PER_USER + (uavs > 1) * uavs, order)),
-                               value)
+    torch.testing.assert_close(
+        agent.get_value(permute_users(state, n, FEATURES_PER_USER + (uavs > 1) * uavs, order)), value
+    )
 
 
 def remaining_weighted_action(env: BatchedUAVEnv) -> torch.Tensor:
@@ -84,7 +95,7 @@ def remaining_weighted_action(env: BatchedUAVEnv) -> torch.Tensor:
     uav = env.fleet[0]
     move = (target[..., :2] - env.fleet_pos[..., :2]) / (env.scenario.slot_s * uav.max_speed_xy)
     move = move / move.norm(dim=2, keepdim=True).clamp_min(1.0)
-    descend = ((uav.altitude[0] - env.fleet_pos[..., 2:] + target[..., 2:]) / (env.scenario.slot_s * uav.max_speed_z))
+    descend = (uav.altitude[0] - env.fleet_pos[..., 2:] + target[..., 2:]) / (env.scenario.slot_s * uav.max_speed_z)
     return torch.cat([move, descend.clamp(-1.0, 1.0)], dim=2) * (total > 0)
 
 
@@ -98,8 +109,9 @@ def test_one_set_of_weights_for_any_n_and_k_starts_at_the_remaining_weighted_cen
     env = BatchedUAVEnv(fleet_scenario(uavs, users), 6, seed=11)
     obs = env.reset()
     gh = GeometricHeuristicPolicy(env.scenario)
-    np.testing.assert_allclose(env.single_or_fleet(remaining_weighted_action(env)).numpy(), gh.act(obs, env).numpy(),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        env.single_or_fleet(remaining_weighted_action(env)).numpy(), gh.act(obs, env).numpy(), atol=1e-12
+    )
     for _ in range(40):
         with torch.no_grad():
             mean = actor(obs.reshape(-1, env.obs_dim), SetLayout.of(env)).view(*obs.shape[:-1], 3)
@@ -147,8 +159,12 @@ def test_set_policy_trains_saves_and_flies_other_fleets(tmp_path: Path) -> None:
         b = evaluate_policy(scenario, loaded, 3, 0)
         np.testing.assert_array_equal(a.latency_s, b.latency_s)
         assert np.isfinite(a.latency_s).all() and int(a.separation_violations.sum()) == 0
-    mlp = train(fleet_scenario(2, 6), load_reward("bottleneck"), PPOConfig(**{**SMALL.to_dict(), "policy_net": "mlp"}),
-                progress=False).policy
+    mlp = train(
+        fleet_scenario(2, 6),
+        load_reward("bottleneck"),
+        PPOConfig(**{**SMALL.to_dict(), "policy_net": "mlp"}),
+        progress=False,
+    ).policy
     from laenet.errors import LaenetError
 
     with pytest.raises(LaenetError, match="policy-net set"):
@@ -174,17 +190,31 @@ def test_policy_files_without_a_net_name_load_as_mlp(tmp_path: Path) -> None:
 
 def test_cli_trains_a_set_policy_and_evaluates_it_on_other_users_and_uavs(tmp_path: Path, capsys) -> None:
     run_dir = tmp_path / "run"
-    code, _, err = run_cli(capsys, "train", "fleet-2", "--reward", "bottleneck", "--policy-net", "set", "--steps",
-                           "512", "--envs", "16", "--out", str(run_dir), "--quiet")
+    code, _, err = run_cli(
+        capsys,
+        "train",
+        "fleet-2",
+        "--reward",
+        "bottleneck",
+        "--policy-net",
+        "set",
+        "--steps",
+        "512",
+        "--envs",
+        "16",
+        "--out",
+        str(run_dir),
+        "--quiet",
+    )
     assert code == 0, err
     assert json.loads((run_dir / "config.json").read_text())["ppo"]["policy_net"] == "set"
-    code, out, err = run_cli(capsys, "evaluate", "fleet-random", "--policy", str(run_dir), "--episodes", "2",
-                             "--json")
+    code, out, err = run_cli(capsys, "evaluate", "fleet-random", "--policy", str(run_dir), "--episodes", "2", "--json")
     assert code == 0, err
     assert "warning" not in err  # other users, UAVs and area: all read off the scenario by the set network
     assert json.loads(out)["latency_mean_s"] > 0
-    code, _, err = run_cli(capsys, "train", "fleet-2", "--reward", "bottleneck", "--policy-net", "cnn", "--out",
-                           str(tmp_path / "bad"))
+    code, _, err = run_cli(
+        capsys, "train", "fleet-2", "--reward", "bottleneck", "--policy-net", "cnn", "--out", str(tmp_path / "bad")
+    )
     assert code == 2 and "cnn" in err
 
 
@@ -194,8 +224,9 @@ def close_fleet(seed: int, uavs: int) -> BatchedUAVEnv:
     env = BatchedUAVEnv(scenario, 64, seed=seed)
     gen = torch.Generator().manual_seed(seed)
     d = scenario.min_separation_m
-    pos = torch.tensor([0.0, 0.0, 150.0]) + torch.rand(64, uavs, 3, generator=gen, dtype=torch.float64) * \
-        torch.tensor([3 * d, 3 * d, 2 * d])
+    pos = torch.tensor([0.0, 0.0, 150.0]) + torch.rand(64, uavs, 3, generator=gen, dtype=torch.float64) * torch.tensor(
+        [3 * d, 3 * d, 2 * d]
+    )
     pos = torch.where((env.separation(pos)[1] == 0)[:, None, None], pos, env.fleet_pos)  # else the corners
     env.fleet_pos = pos
     return env

@@ -62,8 +62,11 @@ def test_rollout_is_the_core_bitwise(scenario: str) -> None:
     actions[..., 0] *= 1.5  # some outside the box: clipped alike by both
     env = make_env(sc, num_envs=e, seed=40, reward="risk_aware")
     bank = ActionBank(actions if fleet else actions[:, :, 0])
-    data = env.rollout(steps, TensorDictModule(bank, in_keys=[env.observation_key], out_keys=[env.action_key]),
-                       break_when_any_done=False)
+    data = env.rollout(
+        steps,
+        TensorDictModule(bank, in_keys=[env.observation_key], out_keys=[env.action_key]),
+        break_when_any_done=False,
+    )
     core = BatchedUAVEnv(sc, e, seed=40, reward_fn=load_reward("risk_aware"))
     obs_key = (GROUP, "observation") if fleet else "observation"
     assert torch.equal(data[obs_key][:, 0], core.reset(seed=40))
@@ -82,8 +85,9 @@ def test_rollout_is_the_core_bitwise(scenario: str) -> None:
         assert torch.equal(step["next", "done"][:, 0], out.terminated | out.truncated)
         if fleet:
             assert torch.equal(step["next", "state"], out.final_state)
-            assert torch.equal(step["next", GROUP, "done"], (out.terminated | out.truncated)[:, None, None].expand(
-                e, k, 1))
+            assert torch.equal(
+                step["next", GROUP, "done"], (out.terminated | out.truncated)[:, None, None].expand(e, k, 1)
+            )
             if t + 1 < steps:
                 assert torch.equal(data["state"][:, t + 1], out.state)
         ended += 0 if out.episodes is None else len(out.episodes)
@@ -144,16 +148,17 @@ def test_torchrl_ppo_runs_and_changes_its_policy() -> None:
     """Two iterations of TorchRL's PPO (collector, GAE, ClipPPOLoss) on dist-i and on fleet-2: finite losses,
     one per minibatch update, and an actor that acts differently afterwards."""
     for scenario in ("dist-i", "fleet-2"):
-        config = TorchRLPPOConfig(total_steps=512, num_envs=32, num_steps=8, update_epochs=2, num_minibatches=2,
-                                  seed=1)
+        config = TorchRLPPOConfig(total_steps=512, num_envs=32, num_steps=8, update_epochs=2, num_minibatches=2, seed=1)
         result = train_ppo(scenario, config)
         assert result.iterations == 2 and result.steps == 512
         assert len(result.losses) == 2 * config.update_epochs * config.num_minibatches
         assert all(torch.isfinite(torch.tensor(result.losses)))
         sc = load_scenario(scenario)
         trained = evaluate_policy(sc, result.policy, episodes=4, seed=0)
-        frozen = train_ppo(scenario, TorchRLPPOConfig(total_steps=1, num_envs=32, num_steps=1, num_minibatches=2,
-                                                      seed=1, learning_rate=1e-12))
+        frozen = train_ppo(
+            scenario,
+            TorchRLPPOConfig(total_steps=1, num_envs=32, num_steps=1, num_minibatches=2, seed=1, learning_rate=1e-12),
+        )
         untrained = evaluate_policy(sc, frozen.policy, episodes=4, seed=0)
         assert not np.array_equal(trained.trajectory, untrained.trajectory)
 

@@ -50,8 +50,14 @@ def limit_memory() -> None:
 
 def run_bounded(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
     """The CLI in a fresh process with at most MEMORY_LIMIT of address space and TIME_LIMIT_S of time."""
-    return subprocess.run([sys.executable, "-m", "laenet.cli", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=TIME_LIMIT_S, preexec_fn=limit_memory)
+    return subprocess.run(
+        [sys.executable, "-m", "laenet.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=TIME_LIMIT_S,
+        preexec_fn=limit_memory,
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -78,8 +84,10 @@ def scenario_text(path: list[str | int], value: Any, name: str = "dist-i") -> st
 FILE_CLASSES: dict[str, tuple[str | bytes, list[str]]] = {
     "nan": (scenario_text(["channel", "noise_dbm"], math.nan), ["channel.noise_dbm", "finite"]),
     "inf": (scenario_text(["slot_s"], math.inf), ["slot_s", "finite"]),
-    "outside-area": (scenario_text(["users", 1, "position"], [50_000, 0, 0]),
-                     ["users[1].position", "outside the area"]),
+    "outside-area": (
+        scenario_text(["users", 1, "position"], [50_000, 0, 0]),
+        ["users[1].position", "outside the area"],
+    ),
     "duplicate-key": ((REPO / "scenarios" / "dist-i.yaml").read_text() + "slot_s: 2.0\n", ["duplicate key 'slot_s'"]),
     "alias-bomb": (alias_bomb(), ["aliases", "not accepted"]),
     "binary": (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR" + bytes(range(256)) * 4, ["not a UTF-8 text file"]),
@@ -95,8 +103,10 @@ FLAG_CLASSES: dict[str, tuple[list[str], list[str]]] = {
     "zeta-nan": (["solve", "dist-i", "--zeta", "nan"], ["--zeta", "finite"]),
     "zeta-inf": (["optimize-trajectory", "dist-i", "--zeta", "inf"], ["--zeta", "finite"]),
     "timeout-nan": (["design-reward", "dist-i", "--out", "d", "--train-timeout", "nan"], ["--train-timeout"]),
-    "steps-huge": (["train", "dist-i", "--reward", "bottleneck", "--out", "run", "--steps", "1e12"],
-                   ["--steps", "whole number"]),
+    "steps-huge": (
+        ["train", "dist-i", "--reward", "bottleneck", "--out", "run", "--steps", "1e12"],
+        ["--steps", "whole number"],
+    ),
 }
 
 
@@ -122,8 +132,13 @@ def test_every_class_of_bad_flag_fails_fast_in_bounded_memory(name: str, tmp_pat
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("args", [["evaluate", "crowd.yaml", "--policy", "gh", "--episodes", "100000"],
-                                  ["train", "crowd.yaml", "--reward", "bottleneck", "--out", "run", "--envs", "16384"]])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["evaluate", "crowd.yaml", "--policy", "gh", "--episodes", "100000"],
+        ["train", "crowd.yaml", "--reward", "bottleneck", "--out", "run", "--envs", "16384"],
+    ],
+)
 def test_flags_within_limits_that_would_not_fit_in_memory_are_refused(args: list[str], tmp_path: Path) -> None:
     (tmp_path / "crowd.yaml").write_text(scenario_text(["num_users"], 1000, name="random"))
     proc = run_bounded(args, tmp_path)
@@ -156,13 +171,20 @@ def with_every_field(name: str) -> dict[str, Any]:
     data = base(name)
     data["channel"] = {**Channel().model_dump(), **data["channel"]}
     if name == "random":
-        data["user_defaults"] = {"position": [0, 0, 0], "queries": 1, "min_accuracy": 0.6, "bandwidth_hz": 1e6,
-                                 "max_power_w": 0.1, "downlink_s": 0.1}
+        data["user_defaults"] = {
+            "position": [0, 0, 0],
+            "queries": 1,
+            "min_accuracy": 0.6,
+            "bandwidth_hz": 1e6,
+            "max_power_w": 0.1,
+            "downlink_s": 0.1,
+        }
     return data
 
 
-NUMERIC_FIELDS = [(name, path) for name in ("dist-i", "multi-batch", "random")
-                  for path in numeric_paths(with_every_field(name))]
+NUMERIC_FIELDS = [
+    (name, path) for name in ("dist-i", "multi-batch", "random") for path in numeric_paths(with_every_field(name))
+]
 
 
 def loc(path: tuple[str | int, ...]) -> str:
@@ -171,9 +193,14 @@ def loc(path: tuple[str | int, ...]) -> str:
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
 @pytest.mark.parametrize("name, path", NUMERIC_FIELDS, ids=[f"{n}:{loc(p)}" for n, p in NUMERIC_FIELDS])
-def test_nan_or_inf_in_any_numeric_field_is_one_error_line(name: str, path: tuple[str | int, ...], value: float,
-                                                           tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+def test_nan_or_inf_in_any_numeric_field_is_one_error_line(
+    name: str,
+    path: tuple[str | int, ...],
+    value: float,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     data = with_every_field(name)
     node = data
     for key in path[:-1]:
@@ -191,8 +218,9 @@ def test_nan_or_inf_in_any_numeric_field_is_one_error_line(name: str, path: tupl
 # --------------------------------------------------------------------------------------------------
 
 
-def test_a_file_with_several_errors_lists_them_all(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_file_with_several_errors_lists_them_all(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     data = base()
     data["uav"]["max_speed_xy"] = math.inf
     data["channel"]["noise_dbm"] = math.nan
@@ -202,13 +230,19 @@ def test_a_file_with_several_errors_lists_them_all(tmp_path: Path, capsys: pytes
     monkeypatch.chdir(tmp_path)
     code, _, err = run_cli(capsys, "solve", "s.yaml")
     assert code == 2
-    assert_error_lines(err, 4, "s.yaml: uav.max_speed_xy", "s.yaml: channel.noise_dbm",
-                       "s.yaml: users[0]: unknown field 'bandwith_hz' (did you mean 'bandwidth_hz'?)",
-                       "s.yaml: users[3].queries")
+    assert_error_lines(
+        err,
+        4,
+        "s.yaml: uav.max_speed_xy",
+        "s.yaml: channel.noise_dbm",
+        "s.yaml: users[0]: unknown field 'bandwith_hz' (did you mean 'bandwidth_hz'?)",
+        "s.yaml: users[3].queries",
+    )
 
 
-def test_every_user_outside_the_area_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                              monkeypatch: pytest.MonkeyPatch) -> None:
+def test_every_user_outside_the_area_is_named(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     data = base("multi-batch")
     data["batches"][1][2]["position"] = [0, 50_000, 0]
     data["batches"][2][0]["position"] = [0, 0, 60]  # above the UAV's lowest altitude
@@ -216,25 +250,31 @@ def test_every_user_outside_the_area_is_named(tmp_path: Path, capsys: pytest.Cap
     monkeypatch.chdir(tmp_path)
     code, _, err = run_cli(capsys, "solve", "s.yaml")
     assert code == 2
-    assert_error_lines(err, 2, "batches[1][2].position: (0, 50000) is outside the area",
-                       "batches[2][0].position: height 60 m")
+    assert_error_lines(
+        err, 2, "batches[1][2].position: (0, 50000) is outside the area", "batches[2][0].position: height 60 m"
+    )
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["solve", "dist_ii"], "file not found (did you mean 'dist-ii'?)"),
-    (["evaluate", "dist-i", "--policy", "hovr"], "unknown policy 'hovr' (did you mean 'hover'?)"),
-    (["train", "dist-i", "--reward", "risk-aware", "--out", "r"], "(did you mean 'risk_aware'?)"),
-])
-def test_close_names_are_suggested(args: list[str], needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                   monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["solve", "dist_ii"], "file not found (did you mean 'dist-ii'?)"),
+        (["evaluate", "dist-i", "--policy", "hovr"], "unknown policy 'hovr' (did you mean 'hover'?)"),
+        (["train", "dist-i", "--reward", "risk-aware", "--out", "r"], "(did you mean 'risk_aware'?)"),
+    ],
+)
+def test_close_names_are_suggested(
+    args: list[str], needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.chdir(tmp_path)
     code, _, err = run_cli(capsys, *args)
     assert code == 2
     assert_error_lines(err, 1, needle)
 
 
-def test_unknown_nested_field_suggests_the_closest(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+def test_unknown_nested_field_suggests_the_closest(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     data = base("multi-batch")
     data["batches"][2][1]["max_power"] = 0.2
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(data))
@@ -244,9 +284,9 @@ def test_unknown_nested_field_suggests_the_closest(tmp_path: Path, capsys: pytes
     assert_error_lines(err, 1, "batches[2][1]: unknown field 'max_power' (did you mean 'max_power_w'?)")
 
 
-def test_a_horizon_too_short_at_full_power_warns_and_names_the_users(tmp_path: Path,
-                                                                      capsys: pytest.CaptureFixture[str],
-                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_horizon_too_short_at_full_power_warns_and_names_the_users(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     # dist-i at full power from the start: users 0 and 1 need 13.7 and 15.1 s, users 2 and 3 less than 7 s
     (tmp_path / "s.yaml").write_text(scenario_text(["horizon_slots"], 10))
     monkeypatch.chdir(tmp_path)
@@ -261,18 +301,39 @@ def test_a_horizon_too_short_at_full_power_warns_and_names_the_users(tmp_path: P
 TABLE = "side,accuracy,tokens_per_s,payload_bytes\n384,0.6,23.8,442368\n768,0.7,19.9,1769472\n"
 
 
-@pytest.mark.parametrize("table, suffix, count, needles", [
-    (TABLE.replace("19.9", "nan"), ".csv", 1, ["row 1: tokens_per_s = 'nan' is not a finite number"]),
-    (TABLE.replace("0.6,", "inf,").replace("1769472", "-1"), ".csv", 2,
-     ["row 0: accuracy = 'inf' is not a finite number", "row 1: payload_bytes = -1 must be positive"]),
-    ("resolutions:\n  - {side: 384, accuracy: 0.6, tokens_per_s: 20, payload_bytes: 442368, side: 512}\n", ".yaml",
-     1, ["duplicate key 'side'"]),
-    ("resolutions:\n  - {side: 384, acuracy: 0.6, tokens_per_s: 20, payload_bytes: 442368}\n", ".yaml", 2,
-     ["row 0 lacks accuracy", "row 0: unknown column 'acuracy' (did you mean 'accuracy'?)"]),
-])
-def test_bad_vlm_tables_list_every_problem(table: str, suffix: str, count: int, needles: list[str], tmp_path: Path,
-                                           capsys: pytest.CaptureFixture[str],
-                                           monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize(
+    "table, suffix, count, needles",
+    [
+        (TABLE.replace("19.9", "nan"), ".csv", 1, ["row 1: tokens_per_s = 'nan' is not a finite number"]),
+        (
+            TABLE.replace("0.6,", "inf,").replace("1769472", "-1"),
+            ".csv",
+            2,
+            ["row 0: accuracy = 'inf' is not a finite number", "row 1: payload_bytes = -1 must be positive"],
+        ),
+        (
+            "resolutions:\n  - {side: 384, accuracy: 0.6, tokens_per_s: 20, payload_bytes: 442368, side: 512}\n",
+            ".yaml",
+            1,
+            ["duplicate key 'side'"],
+        ),
+        (
+            "resolutions:\n  - {side: 384, acuracy: 0.6, tokens_per_s: 20, payload_bytes: 442368}\n",
+            ".yaml",
+            2,
+            ["row 0 lacks accuracy", "row 0: unknown column 'acuracy' (did you mean 'accuracy'?)"],
+        ),
+    ],
+)
+def test_bad_vlm_tables_list_every_problem(
+    table: str,
+    suffix: str,
+    count: int,
+    needles: list[str],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     (tmp_path / f"table{suffix}").write_text(table)
     (tmp_path / "s.yaml").write_text(scenario_text(["vlm", "profile"], f"table{suffix}"))
     monkeypatch.chdir(tmp_path)
@@ -285,10 +346,15 @@ def test_bad_vlm_tables_list_every_problem(table: str, suffix: str, count: int, 
 # Every numeric flag at its limits and past them
 # --------------------------------------------------------------------------------------------------
 
-COMMAND_ARGS = {"solve": ["dist-i"], "evaluate": ["dist-i", "--policy", "gh"],
-                "train": ["dist-i", "--out", "run"], "design-reward": ["dist-i", "--out", "d"],
-                "optimize-trajectory": ["dist-i"], "reproduce": ["--out", "r"],
-                "sweep": ["dist-i", "--methods", "gh", "--out", "s"]}
+COMMAND_ARGS = {
+    "solve": ["dist-i"],
+    "evaluate": ["dist-i", "--policy", "gh"],
+    "train": ["dist-i", "--out", "run"],
+    "design-reward": ["dist-i", "--out", "d"],
+    "optimize-trajectory": ["dist-i"],
+    "reproduce": ["--out", "r"],
+    "sweep": ["dist-i", "--methods", "gh", "--out", "s"],
+}
 
 
 def numeric_flags() -> list[tuple[str, str, Bounded]]:
@@ -315,8 +381,9 @@ def limits(kind: Bounded) -> tuple[list[str], list[str]]:
     if kind.kind is int:
         return [str(kind.low), str(kind.high)], [str(kind.low - 1), str(kind.high + 1), "1.5", "nan"]
     inside = [str(kind.low) if not kind.low_open else str(np.nextafter(kind.low, math.inf))]
-    outside = [str(np.nextafter(kind.low, -math.inf)), "nan", "inf", "-inf"] + ([str(kind.low)] if kind.low_open
-                                                                                 else [])
+    outside = [str(np.nextafter(kind.low, -math.inf)), "nan", "inf", "-inf"] + (
+        [str(kind.low)] if kind.low_open else []
+    )
     if math.isfinite(kind.high):
         inside.append(str(kind.high))
         outside.append(str(np.nextafter(kind.high, math.inf)))
@@ -324,8 +391,14 @@ def limits(kind: Bounded) -> tuple[list[str], list[str]]:
 
 
 @pytest.mark.parametrize("command, flag, kind", FLAGS, ids=[f"{c} {f}" for c, f, _ in FLAGS])
-def test_numeric_flag_limits(command: str, flag: str, kind: Bounded, tmp_path: Path,
-                             capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_numeric_flag_limits(
+    command: str,
+    flag: str,
+    kind: Bounded,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     inside, outside = limits(kind)
     parser = build_parser()
     for value in inside:  # parsed, so the limits hold
@@ -352,12 +425,14 @@ def test_the_limits_are_in_the_help(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_import_laenet_registers_the_env_without_importing_torch_or_gymnasium() -> None:
-    code = ("import sys, laenet\n"
-            "assert 'torch' not in sys.modules and 'gymnasium' not in sys.modules\n"
-            "import gymnasium\n"
-            "assert 'torch' not in sys.modules\n"
-            "env = gymnasium.make('laenet/UAVInference-v0', scenario='dist-ii')\n"
-            "print(env.reset(seed=3)[0].shape)\n")
+    code = (
+        "import sys, laenet\n"
+        "assert 'torch' not in sys.modules and 'gymnasium' not in sys.modules\n"
+        "import gymnasium\n"
+        "assert 'torch' not in sys.modules\n"
+        "env = gymnasium.make('laenet/UAVInference-v0', scenario='dist-ii')\n"
+        "print(env.reset(seed=3)[0].shape)\n"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == "(29,)\n"

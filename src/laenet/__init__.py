@@ -29,13 +29,22 @@ def register_envs() -> None:
 class _RegisterOnImport(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     """Finds ``gymnasium`` for the normal finders and calls :func:`register_envs` once it has loaded."""
 
-    def find_spec(self, name: str, path: Sequence[str] | None, target: ModuleType | None = None
-                  ) -> importlib.machinery.ModuleSpec | None:
+    def find_spec(
+        self, name: str, path: Sequence[str] | None, target: ModuleType | None = None
+    ) -> importlib.machinery.ModuleSpec | None:
         if name != "gymnasium":
             return None
         sys.meta_path.remove(self)
-        spec = next((found for finder in sys.meta_path if hasattr(finder, "find_spec")
-                     for found in [finder.find_spec(name, path, target)] if found is not None), None)
+        spec = next(
+            (
+                found
+                for finder in sys.meta_path
+                if hasattr(finder, "find_spec")
+                for found in [finder.find_spec(name, path, target)]
+                if found is not None
+            ),
+            None,
+        )
         if spec is None or spec.loader is None:
             return spec
         self._loader = spec.loader

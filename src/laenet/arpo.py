@@ -49,8 +49,9 @@ class ResourceProblem:
     profile: VLMProfile
 
     @classmethod
-    def at_pose(cls, users: UserArrays, profile: VLMProfile, output_tokens: float, channel: ChannelParams,
-                pose: np.ndarray) -> ResourceProblem:
+    def at_pose(
+        cls, users: UserArrays, profile: VLMProfile, output_tokens: float, channel: ChannelParams, pose: np.ndarray
+    ) -> ResourceProblem:
         """P1 with the gains at ``pose`` ``(3,)``, or at one pose per user ``(N, 3)`` (a fleet's serving UAVs)."""
         pose = np.asarray(pose, dtype=np.float64)
         return cls(
@@ -66,16 +67,21 @@ class ResourceProblem:
         )
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario, users: tuple | None = None,
-                      pose: np.ndarray | None = None) -> ResourceProblem:
+    def from_scenario(
+        cls, scenario: Scenario, users: tuple | None = None, pose: np.ndarray | None = None
+    ) -> ResourceProblem:
         """P1 for a scenario's users (the first user set unless given) at the UAV start pose, or at ``pose``; a
         fleet needs ``pose`` ``(N, 3)``, each user's serving UAV start (:func:`laenet.association.serving_starts`)."""
         if pose is None and scenario.num_uavs > 1:
             raise ValueError(f"{scenario.name}: a fleet's resource problem needs every user's serving UAV pose")
         chosen = users if users is not None else scenario.fixed_user_sets[0]
-        return cls.at_pose(users_to_arrays(chosen), scenario.profile(), scenario.vlm.output_tokens,
-                           ChannelParams.from_config(scenario.channel),
-                           np.asarray(scenario.uav.start if pose is None else pose, dtype=np.float64))
+        return cls.at_pose(
+            users_to_arrays(chosen),
+            scenario.profile(),
+            scenario.vlm.output_tokens,
+            ChannelParams.from_config(scenario.channel),
+            np.asarray(scenario.uav.start if pose is None else pose, dtype=np.float64),
+        )
 
     @property
     def n(self) -> int:
@@ -128,20 +134,28 @@ def select_resolutions(problem: ResourceProblem) -> np.ndarray:
     return feasible.argmax(axis=1)
 
 
-def min_latency(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray, sigma2: float,
-                gamma: np.ndarray, max_power: np.ndarray) -> np.ndarray:
+def min_latency(
+    payload: np.ndarray,
+    bandwidth: np.ndarray,
+    gain: np.ndarray,
+    sigma2: float,
+    gamma: np.ndarray,
+    max_power: np.ndarray,
+) -> np.ndarray:
     """``tau_min = max_n T_n(P_n^max)``: the smallest achievable worst latency, shape (...,)."""
     return (static_uplink_time(payload, bandwidth, max_power, gain, sigma2) + gamma).max(axis=-1)
 
 
-def power_for_deadline(tau: np.ndarray, payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray,
-                       sigma2: float, gamma: np.ndarray) -> np.ndarray:
+def power_for_deadline(
+    tau: np.ndarray, payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray, sigma2: float, gamma: np.ndarray
+) -> np.ndarray:
     """``P_n(tau) = sigma^2 / h_n (2^{D_n / (B_n (tau - Gamma_n))} - 1)``: least power meeting ``tau``."""
     return sigma2 / gain * np.expm1(LN2 * payload / (bandwidth * (tau[..., None] - gamma)))
 
 
-def _log_marginal(tau: np.ndarray, a: np.ndarray, log_c: np.ndarray, gamma: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def _log_marginal(
+    tau: np.ndarray, a: np.ndarray, log_c: np.ndarray, gamma: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """``L(tau) = ln(zeta sum_n |P_n'(tau)|)`` and ``dL/dtau``; L is convex and decreasing in tau."""
     s = tau[..., None] - gamma
     terms = log_c + LN2 * a / s - 2.0 * np.log(s)
@@ -164,8 +178,9 @@ def _single_term_root(a: np.ndarray, log_c: np.ndarray, shift: float) -> np.ndar
     return 0.5 * LN2 * a / w
 
 
-def _root_of_log_marginal(a: np.ndarray, log_c: np.ndarray, gamma: np.ndarray, tau_min: np.ndarray,
-                          rtol: float, max_iter: int) -> np.ndarray:
+def _root_of_log_marginal(
+    a: np.ndarray, log_c: np.ndarray, gamma: np.ndarray, tau_min: np.ndarray, rtol: float, max_iter: int
+) -> np.ndarray:
     """``tau`` with ``L(tau) = 0`` for instances ``(B, N)`` where ``L(tau_min) > 0``.
 
     Each term of the log-sum-exp bounds L: ``max_n term_n <= L <= max_n term_n + ln N``, so the
@@ -183,8 +198,9 @@ def _root_of_log_marginal(a: np.ndarray, log_c: np.ndarray, gamma: np.ndarray, t
             break
         t, v, d, lo_a, hi_a = tau[active], value[active], slope[active], lo[active], hi[active]
         candidate = t - v / d
-        candidate = np.where(np.isfinite(candidate) & (candidate > lo_a) & (candidate < hi_a),
-                             candidate, 0.5 * (lo_a + hi_a))
+        candidate = np.where(
+            np.isfinite(candidate) & (candidate > lo_a) & (candidate < hi_a), candidate, 0.5 * (lo_a + hi_a)
+        )
         new_value, new_slope = _log_marginal(candidate, a[active], log_c[active], gamma[active])
         below = new_value > 0
         lo[active] = np.where(below, candidate, lo_a)
@@ -195,9 +211,17 @@ def _root_of_log_marginal(a: np.ndarray, log_c: np.ndarray, gamma: np.ndarray, t
     return tau
 
 
-def allocate_power(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray, sigma2: float,
-                   gamma: np.ndarray, max_power: np.ndarray, zeta: float | np.ndarray,
-                   rtol: float = RTOL, max_iter: int = 200) -> PowerSolution:
+def allocate_power(
+    payload: np.ndarray,
+    bandwidth: np.ndarray,
+    gain: np.ndarray,
+    sigma2: float,
+    gamma: np.ndarray,
+    max_power: np.ndarray,
+    zeta: float | np.ndarray,
+    rtol: float = RTOL,
+    max_iter: int = 200,
+) -> PowerSolution:
     """Proposition 1 for fixed resolutions, for a batch of instances (arrays ``(..., N)``).
 
     ``zeta = 0`` gives ``P = P^max`` and ``tau = tau_min``.  Otherwise ``F(tau) = tau + zeta sum_n P_n(tau)``
@@ -208,7 +232,8 @@ def allocate_power(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray,
     leave the bracket fall back to plain bisection.  ``P* = min(P_n(tau*), P^max)``.
     """
     payload, bandwidth, gain, gamma, max_power = np.broadcast_arrays(
-        *(np.asarray(x, dtype=np.float64) for x in (payload, bandwidth, gain, gamma, max_power)))
+        *(np.asarray(x, dtype=np.float64) for x in (payload, bandwidth, gain, gamma, max_power))
+    )
     zeta_arr = np.broadcast_to(np.asarray(zeta, dtype=np.float64), payload.shape[:-1])
     tau_min = min_latency(payload, bandwidth, gain, sigma2, gamma, max_power)
     positive = zeta_arr > 0
@@ -221,19 +246,30 @@ def allocate_power(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray,
     flat = tau.reshape(-1)
     if todo.size:
         shape = (-1, a.shape[-1])
-        flat[todo] = _root_of_log_marginal(a.reshape(shape)[todo], log_c.reshape(shape)[todo],
-                                           gamma.reshape(shape)[todo], flat[todo], rtol, max_iter)
+        flat[todo] = _root_of_log_marginal(
+            a.reshape(shape)[todo], log_c.reshape(shape)[todo], gamma.reshape(shape)[todo], flat[todo], rtol, max_iter
+        )
     tau = flat.reshape(tau_min.shape)
     tau = np.where(positive, tau, tau_min)
-    power = np.where(positive[..., None],
-                     np.minimum(power_for_deadline(tau, payload, bandwidth, gain, sigma2, gamma), max_power),
-                     max_power)
+    power = np.where(
+        positive[..., None],
+        np.minimum(power_for_deadline(tau, payload, bandwidth, gain, sigma2, gamma), max_power),
+        max_power,
+    )
     return PowerSolution(tau=tau, power=power, objective=tau + zeta_arr * power.sum(axis=-1))
 
 
-def allocate_power_single(payload: list[float], bandwidth: list[float], gain: list[float], sigma2: float,
-                          gamma: list[float], max_power: list[float], zeta: float,
-                          rtol: float = RTOL, max_iter: int = 200) -> tuple[float, list[float]]:
+def allocate_power_single(
+    payload: list[float],
+    bandwidth: list[float],
+    gain: list[float],
+    sigma2: float,
+    gamma: list[float],
+    max_power: list[float],
+    zeta: float,
+    rtol: float = RTOL,
+    max_iter: int = 200,
+) -> tuple[float, list[float]]:
     """:func:`allocate_power` for one instance on Python floats: the same bracketed Newton-bisection.
 
     Numpy's per-call overhead dominates for a handful of users; this path solves one instance in tens of
@@ -279,15 +315,30 @@ def allocate_power_single(payload: list[float], bandwidth: list[float], gain: li
 def _allocation(problem: ResourceProblem, resolution: np.ndarray, zeta: float) -> Allocation:
     payload = problem.payload(resolution)
     gamma = problem.gamma(resolution)
-    tau, power_list = allocate_power_single(payload.tolist(), problem.bandwidth_hz.tolist(), problem.gain.tolist(),
-                                            problem.sigma2, gamma.tolist(), problem.max_power_w.tolist(), zeta)
+    tau, power_list = allocate_power_single(
+        payload.tolist(),
+        problem.bandwidth_hz.tolist(),
+        problem.gain.tolist(),
+        problem.sigma2,
+        gamma.tolist(),
+        problem.max_power_w.tolist(),
+        zeta,
+    )
     power = np.array(power_list)
     latency = total_latency(
         static_uplink_time(payload, problem.bandwidth_hz, power, problem.gain, problem.sigma2),
-        problem.processing_s[resolution], problem.downlink_s)
-    return Allocation(resolution_index=resolution, resolution_side=problem.profile.side[resolution],
-                      power_w=power, latency_s=latency, tau_s=tau,
-                      objective=tau + zeta * float(power.sum()), zeta=float(zeta))
+        problem.processing_s[resolution],
+        problem.downlink_s,
+    )
+    return Allocation(
+        resolution_index=resolution,
+        resolution_side=problem.profile.side[resolution],
+        power_w=power,
+        latency_s=latency,
+        tau_s=tau,
+        objective=tau + zeta * float(power.sum()),
+        zeta=float(zeta),
+    )
 
 
 def arpo(problem: ResourceProblem, zeta: float) -> Allocation:
@@ -305,9 +356,17 @@ class BatchAllocation:
     objective: np.ndarray
 
 
-def arpo_batch(payload_bits: np.ndarray, processing_s: np.ndarray, feasible: np.ndarray,
-               bandwidth: np.ndarray, max_power: np.ndarray, downlink: np.ndarray, gain: np.ndarray,
-               sigma2: float, zeta: float) -> BatchAllocation:
+def arpo_batch(
+    payload_bits: np.ndarray,
+    processing_s: np.ndarray,
+    feasible: np.ndarray,
+    bandwidth: np.ndarray,
+    max_power: np.ndarray,
+    downlink: np.ndarray,
+    gain: np.ndarray,
+    sigma2: float,
+    zeta: float,
+) -> BatchAllocation:
     """Algorithm 1 for a batch: tables ``(B, N, J)``, ``processing_s (J,)``, per-user arrays ``(B, N)``.
 
     Every user must have a feasible resolution (checked when the scenario is loaded).
@@ -345,14 +404,20 @@ def exact_solve(problem: ResourceProblem, zeta: float) -> Allocation:
     users = np.arange(problem.n)
     payload = problem.payload_bits[users, vectors]
     gamma = problem.processing_s[vectors] + problem.downlink_s
-    sol = allocate_power(payload, problem.bandwidth_hz, problem.gain, problem.sigma2, gamma,
-                         problem.max_power_w, zeta)
+    sol = allocate_power(payload, problem.bandwidth_hz, problem.gain, problem.sigma2, gamma, problem.max_power_w, zeta)
     best = int(np.argmin(sol.objective))
     return _allocation(problem, vectors[best], zeta)
 
 
-def generic_power_allocation(payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray, sigma2: float,
-                             gamma: np.ndarray, max_power: np.ndarray, zeta: float) -> tuple[float, np.ndarray]:
+def generic_power_allocation(
+    payload: np.ndarray,
+    bandwidth: np.ndarray,
+    gain: np.ndarray,
+    sigma2: float,
+    gamma: np.ndarray,
+    max_power: np.ndarray,
+    zeta: float,
+) -> tuple[float, np.ndarray]:
     """P2 solved by scipy's SLSQP: the independent reference for Proposition 1.
 
     Optimal powers span many orders of magnitude, so the variables are ``u_n = ln(P_n / P_n^max)`` and
@@ -366,8 +431,9 @@ def generic_power_allocation(payload: np.ndarray, bandwidth: np.ndarray, gain: n
     candidate is feasible and its objective bounds the optimum from above; the best one is returned.
     Raises ``RuntimeError`` when no start ends within 1e-6 (relative) of feasible.  Returns ``(tau, P)``.
     """
-    payload, bandwidth, gain, gamma, max_power = (np.asarray(x, dtype=np.float64)
-                                                  for x in (payload, bandwidth, gain, gamma, max_power))
+    payload, bandwidth, gain, gamma, max_power = (
+        np.asarray(x, dtype=np.float64) for x in (payload, bandwidth, gain, gamma, max_power)
+    )
     n = payload.shape[0]
     tau0 = float(min_latency(payload, bandwidth, gain, sigma2, gamma, max_power))
     t_lo = float((gamma + 0.5 * (tau0 - gamma).min()).max()) / tau0
@@ -478,8 +544,11 @@ class SlotRates:
         """Slot rates ``(..., N, T)`` and tail rate ``(..., N)`` for powers ``(..., N)``."""
         p = np.asarray(power, dtype=np.float64)
         bandwidth = self.bandwidth[..., None]
-        slot = ergodic_rate(p[..., None], self.slot_gain, bandwidth, self.channel) if self.ergodic \
+        slot = (
+            ergodic_rate(p[..., None], self.slot_gain, bandwidth, self.channel)
+            if self.ergodic
             else rate(p[..., None], self.slot_gain, bandwidth, self.channel.sigma2)
+        )
         return slot, ergodic_rate(p, self.tail_gain, self.bandwidth, self.channel)
 
     def uplink_time(self, power: np.ndarray, payload: np.ndarray) -> np.ndarray:
@@ -493,8 +562,9 @@ class SlotRates:
         return delivered_bits(slot, tail, np.maximum(uplink_deadline, 0.0), self.slot_s) >= payload
 
 
-def least_power(rates: SlotRates, payload: np.ndarray, uplink_deadline: np.ndarray, max_power: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
+def least_power(
+    rates: SlotRates, payload: np.ndarray, uplink_deadline: np.ndarray, max_power: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """``P_n(tau)``: the least power in ``(0, P^max]`` whose uplink ends by ``uplink_deadline`` (..., N).
 
     The bits sent by the deadline grow with P, so ``x = ln(P / P^max)`` is bracketed: a few bisections,
@@ -549,8 +619,9 @@ class DeadlineSearch:
     bound: np.ndarray
 
 
-def minimise_deadline_objective(power_of: object, tau_min: np.ndarray, tau_max: np.ndarray, zeta: float
-                                ) -> DeadlineSearch:
+def minimise_deadline_objective(
+    power_of: object, tau_min: np.ndarray, tau_max: np.ndarray, zeta: float
+) -> DeadlineSearch:
     """Global 1-D search of ``F(tau) = tau + zeta sum_n P_n(tau)`` over ``[tau_min, tau_max]`` per instance.
 
     ``power_of(tau (G, ...))`` returns the brackets ``(lo, hi)`` ``(G, ..., N)`` of every ``P_n(tau)``.
@@ -565,8 +636,9 @@ def minimise_deadline_objective(power_of: object, tau_min: np.ndarray, tau_max: 
     lo, hi = power_of(points)
     for _ in range(REFINE_ROUNDS):
         order = np.argsort(points, axis=0)
-        points, lo, hi = (np.take_along_axis(x, order if x.ndim == order.ndim else order[..., None], axis=0)
-                          for x in (points, lo, hi))
+        points, lo, hi = (
+            np.take_along_axis(x, order if x.ndim == order.ndim else order[..., None], axis=0) for x in (points, lo, hi)
+        )
         upper = points + zeta * hi.sum(axis=-1)
         best = upper.min(axis=0)
         interval_bound = points[:-1] + zeta * lo[1:].sum(axis=-1)
@@ -580,19 +652,24 @@ def minimise_deadline_objective(power_of: object, tau_min: np.ndarray, tau_max: 
         new_lo, new_hi = power_of(new)
         points, lo, hi = (np.concatenate([a, b]) for a, b in ((points, new), (lo, new_lo), (hi, new_hi)))
     order = np.argsort(points, axis=0)
-    points, lo, hi = (np.take_along_axis(x, order if x.ndim == order.ndim else order[..., None], axis=0)
-                      for x in (points, lo, hi))
+    points, lo, hi = (
+        np.take_along_axis(x, order if x.ndim == order.ndim else order[..., None], axis=0) for x in (points, lo, hi)
+    )
     upper = points + zeta * hi.sum(axis=-1)
     pick = upper.argmin(axis=0)
     objective = np.take_along_axis(upper, pick[None], axis=0)[0]
     bound = np.minimum((points[:-1] + zeta * lo[1:].sum(axis=-1)).min(axis=0), objective)
-    return DeadlineSearch(tau=np.take_along_axis(points, pick[None], axis=0)[0],
-                          power=np.take_along_axis(hi, pick[None, ..., None], axis=0)[0],
-                          objective=objective, bound=bound)
+    return DeadlineSearch(
+        tau=np.take_along_axis(points, pick[None], axis=0)[0],
+        power=np.take_along_axis(hi, pick[None, ..., None], axis=0)[0],
+        objective=objective,
+        bound=bound,
+    )
 
 
-def path_power(rates: SlotRates, payload: np.ndarray, gamma: np.ndarray, max_power: np.ndarray, zeta: float
-               ) -> DeadlineSearch:
+def path_power(
+    rates: SlotRates, payload: np.ndarray, gamma: np.ndarray, max_power: np.ndarray, zeta: float
+) -> DeadlineSearch:
     """Powers for fixed resolutions on a known path: the minimum of ``tau + zeta sum_n P_n(tau)``.
 
     ``tau_min = max_n (T_up,n(P^max) + Gamma_n)``; ``zeta = 0`` gives ``P^max`` and ``tau_min`` (as in the
@@ -600,8 +677,9 @@ def path_power(rates: SlotRates, payload: np.ndarray, gamma: np.ndarray, max_pow
     """
     tau_min = (rates.uplink_time(max_power, payload) + gamma).max(axis=-1)
     if zeta <= 0:
-        return DeadlineSearch(tau=tau_min, power=np.broadcast_to(max_power, payload.shape).copy(),
-                              objective=tau_min, bound=tau_min)
+        return DeadlineSearch(
+            tau=tau_min, power=np.broadcast_to(max_power, payload.shape).copy(), objective=tau_min, bound=tau_min
+        )
     tau_max = tau_min * (1.0 + 1e-9) + zeta * np.broadcast_to(max_power, payload.shape).sum(axis=-1)
 
     def power_of(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -610,12 +688,20 @@ def path_power(rates: SlotRates, payload: np.ndarray, gamma: np.ndarray, max_pow
     return minimise_deadline_objective(power_of, tau_min, tau_max, zeta)
 
 
-def path_arpo(payload_bits: np.ndarray, processing_s: np.ndarray, feasible: np.ndarray, max_power: np.ndarray,
-              downlink: np.ndarray, rates: SlotRates, zeta: float) -> BatchAllocation:
+def path_arpo(
+    payload_bits: np.ndarray,
+    processing_s: np.ndarray,
+    feasible: np.ndarray,
+    max_power: np.ndarray,
+    downlink: np.ndarray,
+    rates: SlotRates,
+    zeta: float,
+) -> BatchAllocation:
     """Path-aware ARPO for a batch: the smallest feasible resolutions (as at the start pose), then the
     powers of :func:`path_power` on the path's per-slot rates.  Tables ``(B, N, J)``, per user ``(B, N)``."""
     resolution = feasible.argmax(axis=-1)
     payload = np.take_along_axis(payload_bits, resolution[..., None], axis=-1)[..., 0]
     sol = path_power(rates, payload, processing_s[resolution] + downlink, max_power, zeta)
-    return BatchAllocation(resolution_index=resolution, power_w=sol.power, tau_s=sol.tau,
-                           objective=sol.tau + zeta * sol.power.sum(axis=-1))
+    return BatchAllocation(
+        resolution_index=resolution, power_w=sol.power, tau_s=sol.tau, objective=sol.tau + zeta * sol.power.sum(axis=-1)
+    )

@@ -45,7 +45,7 @@ def _seeding(points: np.ndarray, weights: np.ndarray, num_clusters: int, u: np.n
         score = weights * nearest
         score = np.where((score.sum(axis=-1) > 0)[:, None], score, weights)
         centres[:, c] = points[rows, _draw(score, u[:, c])]
-        nearest = np.minimum(nearest, _squared_distances(points, centres[:, c:c + 1])[..., 0])
+        nearest = np.minimum(nearest, _squared_distances(points, centres[:, c : c + 1])[..., 0])
     return centres
 
 
@@ -76,16 +76,18 @@ def _lloyd(points: np.ndarray, weights: np.ndarray, centres: np.ndarray) -> tupl
     return centres, labels, inertia
 
 
-def weighted_kmeans(points: np.ndarray, weights: np.ndarray, num_clusters: int, seeds: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def weighted_kmeans(
+    points: np.ndarray, weights: np.ndarray, num_clusters: int, seeds: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Demand-weighted k-means of ``points`` ``(k, N, 2)`` with ``weights`` ``(k, N)`` into ``num_clusters``
     clusters: centroids ``(k, K, 2)`` (weighted means of their points) and labels ``(k, N)``; the best of
     :data:`RESTARTS` k-means++ seedings drawn from episode ``seeds`` ``(k,)``."""
     points, weights = np.asarray(points, dtype=np.float64), np.asarray(weights, dtype=np.float64)
     k, n = weights.shape
     index = torch.arange(RESTARTS * num_clusters).reshape(1, RESTARTS, num_clusters)
-    u = streams.uniform(torch.as_tensor(np.asarray(seeds, dtype=np.int64))[:, None, None], streams.ASSOCIATION,
-                        index).numpy()
+    u = streams.uniform(
+        torch.as_tensor(np.asarray(seeds, dtype=np.int64))[:, None, None], streams.ASSOCIATION, index
+    ).numpy()
     # every seeding of every episode in one batch of k * RESTARTS rows, episode-major
     rep_points, rep_weights = np.repeat(points, RESTARTS, axis=0), np.repeat(weights, RESTARTS, axis=0)
     seeded = _seeding(rep_points, rep_weights, num_clusters, u.reshape(k * RESTARTS, num_clusters))
@@ -114,8 +116,9 @@ def nearest_uav(positions: np.ndarray, starts: np.ndarray) -> np.ndarray:
     return np.linalg.norm(positions[:, :, None, :] - starts[:, None, :, :], axis=-1).argmin(axis=-1)
 
 
-def associate(method: str | tuple[int, ...], positions: np.ndarray, weights: np.ndarray, starts: np.ndarray,
-              seeds: np.ndarray) -> np.ndarray:
+def associate(
+    method: str | tuple[int, ...], positions: np.ndarray, weights: np.ndarray, starts: np.ndarray, seeds: np.ndarray
+) -> np.ndarray:
     """The serving UAV of every user ``(k, N)`` int64 for ``method`` (``kmeans``, ``nearest`` or a list)."""
     k, n = positions.shape[:2]
     num_uavs = starts.shape[1]
@@ -132,8 +135,15 @@ def associate(method: str | tuple[int, ...], positions: np.ndarray, weights: np.
     return np.take_along_axis(uav_of, labels, axis=-1)
 
 
-def session_association(scenario: Scenario, profile: VLMProfile, queries: np.ndarray, min_accuracy: np.ndarray,
-                        positions: np.ndarray, starts: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+def session_association(
+    scenario: Scenario,
+    profile: VLMProfile,
+    queries: np.ndarray,
+    min_accuracy: np.ndarray,
+    positions: np.ndarray,
+    starts: np.ndarray,
+    seeds: np.ndarray,
+) -> np.ndarray:
     """The scenario's association for k sessions (user fields ``(k, N)``, fleet starts ``(k, K, 3)``): users
     weighed by their payload ``D_n`` at ARPO's resolution (the smallest meeting ``A_min``), k-means keyed by
     the episode seed for random layouts and by 0 for fixed ones (a fixed layout has one association)."""
@@ -148,6 +158,13 @@ def serving_starts(scenario: Scenario, users: tuple[User, ...] | list[User], see
     """The start pose of every user's serving UAV ``(N, 3)`` in the session of episode ``seed`` (ARPO's pose)."""
     arrays = users_to_arrays(users)
     starts = np.asarray([uav.start for uav in scenario.fleet], dtype=np.float64)
-    serving = session_association(scenario, scenario.profile(), arrays.queries[None], arrays.min_accuracy[None],
-                                  arrays.position[None], starts[None], np.array([seed]))[0]
+    serving = session_association(
+        scenario,
+        scenario.profile(),
+        arrays.queries[None],
+        arrays.min_accuracy[None],
+        arrays.position[None],
+        starts[None],
+        np.array([seed]),
+    )[0]
     return starts[serving]

@@ -117,8 +117,11 @@ def average_gain(distance: Array, elevation_deg: Array, p: ChannelParams) -> Arr
     """
     p_los = los_probability(elevation_deg, p.los_a, p.los_b)
     beta_los = _large_scale_gain(distance, p.beta0, p.exp_los, p.excess_los)
-    beta_nlos = beta_los if (p.exp_nlos, p.excess_nlos) == (p.exp_los, p.excess_los) \
+    beta_nlos = (
+        beta_los
+        if (p.exp_nlos, p.excess_nlos) == (p.exp_los, p.excess_los)
         else _large_scale_gain(distance, p.beta0, p.exp_nlos, p.excess_nlos)
+    )
     mean = p_los * beta_los
     mean += (1.0 - p_los) * beta_nlos
     return mean

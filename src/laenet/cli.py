@@ -31,8 +31,10 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineParser(prog="laenet", description="Simulate and optimise UAV-enabled LAENets with "
-                                                       "onboard VLM inference (ARPO + LLaRA).")
+    parser = OneLineParser(
+        prog="laenet",
+        description="Simulate and optimise UAV-enabled LAENets with onboard VLM inference (ARPO + LLaRA).",
+    )
     parser.add_argument("--version", action="version", version=f"laenet {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     for name in COMMAND_MODULES:

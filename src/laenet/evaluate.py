@@ -68,10 +68,15 @@ class EvaluationResult:
             "unfinished": int(self.unfinished.sum()),
             "num_uavs": int(self.uav_users.shape[1]),
             "separation_violations": int(self.separation_violations.sum()),
-            "per_uav": [{"uav": k, "latency_mean_s": float(self.uav_latency_s[:, k].mean()),
-                         "users_mean": float(self.uav_users[:, k].mean()),
-                         "distance_mean_m": float(self.uav_distance_m[:, k].mean())}
-                        for k in range(self.uav_users.shape[1])],
+            "per_uav": [
+                {
+                    "uav": k,
+                    "latency_mean_s": float(self.uav_latency_s[:, k].mean()),
+                    "users_mean": float(self.uav_users[:, k].mean()),
+                    "distance_mean_m": float(self.uav_distance_m[:, k].mean()),
+                }
+                for k in range(self.uav_users.shape[1])
+            ],
             "trajectory": self.trajectory.tolist(),
         }
 
@@ -84,14 +89,22 @@ def confidence_half_width(values: np.ndarray, level: float = 0.95) -> float:
     return float(scipy.stats.t.ppf(0.5 + level / 2, n - 1) * values.std(ddof=1) / math.sqrt(n))
 
 
-def evaluate_policy(scenario: Scenario, policy: Policy, episodes: int = 100, seed: int = 0,
-                    device: str = "cpu", progress: bool = False) -> EvaluationResult:
+def evaluate_policy(
+    scenario: Scenario, policy: Policy, episodes: int = 100, seed: int = 0, device: str = "cpu", progress: bool = False
+) -> EvaluationResult:
     """Run ``episodes`` episodes (all batches of each) of ``policy`` and collect the evaluator's statistics
     (docs/model.md#policies-and-the-evaluator)."""
     if episodes < 1:
         raise LaenetError(f"--episodes must be at least 1, got {episodes}")
-    env = BatchedUAVEnv(scenario, episodes, seed=seed, device=device, resources=policy.resources,
-                        record_trajectory=True, allocator=getattr(policy, "allocator", None))
+    env = BatchedUAVEnv(
+        scenario,
+        episodes,
+        seed=seed,
+        device=device,
+        resources=policy.resources,
+        record_trajectory=True,
+        allocator=getattr(policy, "allocator", None),
+    )
     num_batches = len(scenario.batches) if scenario.batches is not None else 1
     obs = env.reset(seed=seed)
     collected: list[list[Any]] = [[] for _ in range(episodes)]
@@ -117,34 +130,49 @@ def _collect(ep: Any, collected: list[list[Any]], num_batches: int) -> int:
         if len(collected[env_index]) < num_batches:
             path = ep.trajectory[row].cpu().numpy()
             flown = np.linalg.norm(np.diff(path, axis=0), axis=-1).sum(axis=0)
-            collected[env_index].append({
-                "latency": float(ep.latency_s[row]), "objective": float(ep.objective[row]),
-                "sum_power": float(ep.sum_power_w[row]), "unfinished": int(ep.unfinished[row]),
-                "uplink": ep.uplink_s[row].cpu().numpy(), "total": ep.total_s[row].cpu().numpy(),
-                "batch": int(ep.batch_index[row]), "users": ep.users[row].cpu().numpy(),
-                "trajectory": path, "violations": int(ep.separation_violations[row]),
-                "uav_latency": ep.uav_latency_s[row].cpu().numpy(), "uav_users": ep.uav_users[row].cpu().numpy(),
-                "uav_distance": np.atleast_1d(flown),
-            })
+            collected[env_index].append(
+                {
+                    "latency": float(ep.latency_s[row]),
+                    "objective": float(ep.objective[row]),
+                    "sum_power": float(ep.sum_power_w[row]),
+                    "unfinished": int(ep.unfinished[row]),
+                    "uplink": ep.uplink_s[row].cpu().numpy(),
+                    "total": ep.total_s[row].cpu().numpy(),
+                    "batch": int(ep.batch_index[row]),
+                    "users": ep.users[row].cpu().numpy(),
+                    "trajectory": path,
+                    "violations": int(ep.separation_violations[row]),
+                    "uav_latency": ep.uav_latency_s[row].cpu().numpy(),
+                    "uav_users": ep.uav_users[row].cpu().numpy(),
+                    "uav_distance": np.atleast_1d(flown),
+                }
+            )
             added += 1
     return added
 
 
-def _result(scenario: Scenario, policy: Policy, episodes: int, seed: int,
-            collected: list[list[dict[str, Any]]]) -> EvaluationResult:
+def _result(
+    scenario: Scenario, policy: Policy, episodes: int, seed: int, collected: list[list[dict[str, Any]]]
+) -> EvaluationResult:
     rows = [r for runs in collected for r in runs]
     first = collected[0]
     trajectory = np.concatenate([first[0]["trajectory"]] + [r["trajectory"][1:] for r in first[1:]])
     return EvaluationResult(
-        policy=policy.name, scenario=scenario.name, episodes=episodes, seed=seed,
+        policy=policy.name,
+        scenario=scenario.name,
+        episodes=episodes,
+        seed=seed,
         latency_s=np.array([r["latency"] for r in rows]),
         objective=np.array([r["objective"] for r in rows]),
         sum_power_w=np.array([r["sum_power"] for r in rows]),
         unfinished=np.array([r["unfinished"] for r in rows]),
-        uplink_s=np.stack([r["uplink"] for r in rows]), total_s=np.stack([r["total"] for r in rows]),
+        uplink_s=np.stack([r["uplink"] for r in rows]),
+        total_s=np.stack([r["total"] for r in rows]),
         batch_index=np.array([r["batch"] for r in rows]),
-        trajectory=trajectory, users=np.stack([r["users"] for r in first]),
+        trajectory=trajectory,
+        users=np.stack([r["users"] for r in first]),
         separation_violations=np.array([r["violations"] for r in rows]),
-        uav_latency_s=np.stack([r["uav_latency"] for r in rows]), uav_users=np.stack([r["uav_users"] for r in rows]),
+        uav_latency_s=np.stack([r["uav_latency"] for r in rows]),
+        uav_users=np.stack([r["uav_users"] for r in rows]),
         uav_distance_m=np.stack([r["uav_distance"] for r in rows]),
     )

@@ -34,8 +34,9 @@ def fading_from_uniforms(u1: torch.Tensor, u2: torch.Tensor, p: ChannelParams) -
     return in_phase.square_().add_(quadrature.square_())
 
 
-def episode_fading(seed: torch.Tensor, key: torch.Tensor, p: ChannelParams,
-                   dtype: torch.dtype = torch.float64) -> torch.Tensor:
+def episode_fading(
+    seed: torch.Tensor, key: torch.Tensor, p: ChannelParams, dtype: torch.dtype = torch.float64
+) -> torch.Tensor:
     """Fading power of the episodes ``seed`` at ``key = t * N + n`` (slot t, user n), from the counter-based
     streams: the same numbers for every method, batch size and device (common random numbers,
     docs/model.md#policies-and-the-evaluator)."""
@@ -55,8 +56,9 @@ def fading_keys(seed: torch.Tensor, p: ChannelParams) -> torch.Tensor:
     return streams.seed_keys(seed, _FADING_STREAMS[p.fading])
 
 
-def slot_fading(keys: torch.Tensor, slot: torch.Tensor, num_users: int, p: ChannelParams,
-                dtype: torch.dtype = torch.float64) -> torch.Tensor:
+def slot_fading(
+    keys: torch.Tensor, slot: torch.Tensor, num_users: int, p: ChannelParams, dtype: torch.dtype = torch.float64
+) -> torch.Tensor:
     """:func:`episode_fading` at their slots ``slot`` (R,) of the episodes whose :func:`fading_keys` are ``keys``,
     all ``num_users`` users: ``(R, num_users)`` at the keys ``slot * N + n``, drawn as one block of the streams
     (Rician's two uniforms together)."""
@@ -66,8 +68,13 @@ def slot_fading(keys: torch.Tensor, slot: torch.Tensor, num_users: int, p: Chann
     return fading_from_uniforms(u[0], u[-1], p)
 
 
-def sample_fading(shape: tuple[int, ...], p: ChannelParams, generator: torch.Generator,
-                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float64) -> torch.Tensor:
+def sample_fading(
+    shape: tuple[int, ...],
+    p: ChannelParams,
+    generator: torch.Generator,
+    device: torch.device | str = "cpu",
+    dtype: torch.dtype = torch.float64,
+) -> torch.Tensor:
     """i.i.d. fading powers of the given shape drawn from a torch generator (see fading_from_uniforms)."""
     u = torch.rand((2, *shape), device=device, dtype=dtype, generator=generator).clamp_min(1e-300)
     return fading_from_uniforms(u[0], u[1], p)

@@ -29,13 +29,15 @@ def read_text_file(path: Path, source: str | None = None) -> str:
     except OSError as exc:
         raise LaenetError(f"{source}: cannot read file ({exc.strerror or exc})") from None
     if len(data) > MAX_INPUT_BYTES:
-        raise LaenetError(f"{source}: file larger than {MAX_INPUT_BYTES // (1024 * 1024)} MB; input files are "
-                          "capped at that size")
+        raise LaenetError(
+            f"{source}: file larger than {MAX_INPUT_BYTES // (1024 * 1024)} MB; input files are capped at that size"
+        )
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise LaenetError(f"{source}: not a UTF-8 text file (byte 0x{data[exc.start]:02x} at offset {exc.start})"
-                          ) from None
+        raise LaenetError(
+            f"{source}: not a UTF-8 text file (byte 0x{data[exc.start]:02x} at offset {exc.start})"
+        ) from None
 
 
 _Base: type = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
@@ -46,19 +48,20 @@ class StrictLoader(_Base):  # type: ignore[misc, valid-type]
 
     def construct_mapping(self, node: yaml.Node, deep: bool = False) -> dict[Any, Any]:
         if not isinstance(node, yaml.MappingNode):
-            raise yaml.constructor.ConstructorError(None, None, f"expected a mapping, found {node.id}",
-                                                    node.start_mark)
+            raise yaml.constructor.ConstructorError(None, None, f"expected a mapping, found {node.id}", node.start_mark)
         mapping: dict[Any, Any] = {}
         for key_node, value_node in node.value:
             if key_node.tag == "tag:yaml.org,2002:merge":
-                raise yaml.constructor.ConstructorError(None, None, "YAML merge keys (<<) are not accepted",
-                                                        key_node.start_mark)
+                raise yaml.constructor.ConstructorError(
+                    None, None, "YAML merge keys (<<) are not accepted", key_node.start_mark
+                )
             key = self.construct_object(key_node, deep=True)
             try:
                 duplicate = key in mapping
             except TypeError:
-                raise yaml.constructor.ConstructorError(None, None, "a mapping key must be a plain value",
-                                                        key_node.start_mark) from None
+                raise yaml.constructor.ConstructorError(
+                    None, None, "a mapping key must be a plain value", key_node.start_mark
+                ) from None
             if duplicate:
                 raise yaml.constructor.ConstructorError(None, None, f"duplicate key '{key}'", key_node.start_mark)
             mapping[key] = self.construct_object(value_node, deep=deep)
@@ -74,12 +77,15 @@ def _check_events(text: str, source: str) -> None:
         while parser.check_event():
             event = parser.get_event()
             if isinstance(event, yaml.AliasEvent):
-                raise LaenetError(f"{source}: line {event.start_mark.line + 1}: YAML aliases (*{event.anchor}) are "
-                                  "not accepted; write the value out")
+                raise LaenetError(
+                    f"{source}: line {event.start_mark.line + 1}: YAML aliases (*{event.anchor}) are "
+                    "not accepted; write the value out"
+                )
             count += 1
             if count > MAX_YAML_EVENTS:
-                raise LaenetError(f"{source}: line {event.start_mark.line + 1}: more than {MAX_YAML_EVENTS} YAML "
-                                  "values in one file")
+                raise LaenetError(
+                    f"{source}: line {event.start_mark.line + 1}: more than {MAX_YAML_EVENTS} YAML values in one file"
+                )
     finally:
         parser.dispose()
 

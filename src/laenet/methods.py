@@ -29,5 +29,7 @@ def make_policy(spec: str, scenario: Scenario) -> Policy:
             policy.resource_candidates = learned_path_resources(policy, scenario)
         return policy
     hint = did_you_mean(spec, [*BUILTIN_POLICIES, "offline"])
-    raise LaenetError(f"unknown policy '{spec}'{hint} (built-in: {', '.join([*BUILTIN_POLICIES, 'offline'])}, "
-                      "or a training run directory)")
+    raise LaenetError(
+        f"unknown policy '{spec}'{hint} (built-in: {', '.join([*BUILTIN_POLICIES, 'offline'])}, "
+        "or a training run directory)"
+    )

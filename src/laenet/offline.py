@@ -88,12 +88,19 @@ class PlanProblem:
             return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=DTYPE)
 
         return cls(
-            users=t(users_to_arrays(users).position), power_w=t(alloc.power_w), bandwidth_hz=t(problem.bandwidth_hz),
-            payload_bits=t(payload), gamma_s=t(problem.gamma(alloc.resolution_index)), start=t(start),
+            users=t(users_to_arrays(users).position),
+            power_w=t(alloc.power_w),
+            bandwidth_hz=t(problem.bandwidth_hz),
+            payload_bits=t(payload),
+            gamma_s=t(problem.gamma(alloc.resolution_index)),
+            start=t(start),
             lo=t([scenario.area.x[0], scenario.area.y[0], scenario.uav.altitude[0]]),
             hi=t([scenario.area.x[1], scenario.area.y[1], scenario.uav.altitude[1]]),
-            step_xy=scenario.slot_s * scenario.uav.max_speed_xy, step_z=scenario.slot_s * scenario.uav.max_speed_z,
-            slot_s=scenario.slot_s, horizon=scenario.horizon_slots, channel=ChannelParams.from_config(scenario.channel),
+            step_xy=scenario.slot_s * scenario.uav.max_speed_xy,
+            step_z=scenario.slot_s * scenario.uav.max_speed_z,
+            slot_s=scenario.slot_s,
+            horizon=scenario.horizon_slots,
+            channel=ChannelParams.from_config(scenario.channel),
             high_demand=torch.as_tensor(payload >= 0.5 * payload.max()),
             resolution_index=torch.as_tensor(alloc.resolution_index),
         )
@@ -171,8 +178,9 @@ def straight_paths(problem: PlanProblem, targets: torch.Tensor) -> torch.Tensor:
     heading = offset[:, :2] / dist_xy.clamp_min(1e-300)
     along = torch.minimum(slots * problem.step_xy, dist_xy)  # (G, T+1)
     climb = torch.minimum(slots * problem.step_z, offset[:, 2:].abs()) * torch.sign(offset[:, 2:])
-    positions = torch.cat([problem.start[:2] + along[..., None] * heading[:, None, :],
-                           problem.start[2] + climb[..., None]], dim=-1)
+    positions = torch.cat(
+        [problem.start[:2] + along[..., None] * heading[:, None, :], problem.start[2] + climb[..., None]], dim=-1
+    )
     moves = positions.diff(dim=1)
     a_xy = moves[..., :2] / problem.step_xy
     a_xy = a_xy / a_xy.norm(dim=-1, keepdim=True).clamp_min(1.0)
@@ -181,8 +189,9 @@ def straight_paths(problem: PlanProblem, targets: torch.Tensor) -> torch.Tensor:
 
 def _grid(problem: PlanProblem, sizes: tuple[int, int, int]) -> torch.Tensor:
     """Candidate hover points ``(G, 3)``: a regular grid over the area and the altitude range."""
-    axes = [torch.linspace(float(problem.lo[i]), float(problem.hi[i]), size, dtype=DTYPE)
-            for i, size in enumerate(sizes)]
+    axes = [
+        torch.linspace(float(problem.lo[i]), float(problem.hi[i]), size, dtype=DTYPE) for i, size in enumerate(sizes)
+    ]
     return torch.cartesian_prod(*axes)
 
 
@@ -228,8 +237,9 @@ class OptimiserSettings:
     temperature_end_s: float = 0.005  # ... toward the hard max
 
 
-def optimise(problem: PlanProblem, initial: torch.Tensor, settings: OptimiserSettings = OptimiserSettings()
-             ) -> tuple[torch.Tensor, torch.Tensor]:
+def optimise(
+    problem: PlanProblem, initial: torch.Tensor, settings: OptimiserSettings = OptimiserSettings()
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Adam on all starts ``(S, T, 3)`` at once; returns every start's best iterate by the exact objective
     (the starts themselves included) as ``(actions (S, T, 3), worst latency (S,))``."""
     best_actions = initial.clone()
@@ -278,8 +288,9 @@ class BatchPlan:
         return self.positions[min(self.completion_slot + 1, self.positions.shape[0] - 1)]
 
 
-def plan_batch(problem: PlanProblem, settings: OptimiserSettings = OptimiserSettings(),
-               previous: BatchPlan | None = None) -> BatchPlan:
+def plan_batch(
+    problem: PlanProblem, settings: OptimiserSettings = OptimiserSettings(), previous: BatchPlan | None = None
+) -> BatchPlan:
     """Optimise from every start, keep the best by the exact objective, hover once every upload is done.
 
     The optimisation runs on the first :func:`planning_horizon` slots of the best straight-path start; the
@@ -315,9 +326,16 @@ def plan_of_actions(problem: PlanProblem, actions: torch.Tensor, start_name: str
         last = int(k.max())
         chosen[last:] = 0.0
         positions = rollout(chosen[None], problem)[0]
-    return BatchPlan(actions=chosen, positions=positions, planned_latency_s=float(total.max()),
-                     user_latency_s=total[0], completion_slot=last, start_name=start_name,
-                     power_w=problem.power_w, resolution_index=problem.resolution_index)
+    return BatchPlan(
+        actions=chosen,
+        positions=positions,
+        planned_latency_s=float(total.max()),
+        user_latency_s=total[0],
+        completion_slot=last,
+        start_name=start_name,
+        power_w=problem.power_w,
+        resolution_index=problem.resolution_index,
+    )
 
 
 ALTERNATION_ROUNDS = 4  # at most this many re-solves of (r, P) on the planned path
@@ -350,10 +368,14 @@ class SampledChannel:
         """Each user's realised ``T_total`` ``(..., D, N)`` on the plan's path for powers ``(..., 1, N)``:
         eq. 11 on the draws' instantaneous rates, the tail rule at the final position."""
         mean = path_rates(self.scenario, self.fields, plan.positions[None].numpy())
-        rates = SlotRates(slot_gain=mean.slot_gain * self.fading,
-                          tail_gain=np.broadcast_to(mean.tail_gain, self.fading.shape[:2]),
-                          bandwidth=self.fields["bandwidth_hz"], channel=mean.channel, slot_s=mean.slot_s,
-                          ergodic=False)
+        rates = SlotRates(
+            slot_gain=mean.slot_gain * self.fading,
+            tail_gain=np.broadcast_to(mean.tail_gain, self.fading.shape[:2]),
+            bandwidth=self.fields["bandwidth_hz"],
+            channel=mean.channel,
+            slot_s=mean.slot_s,
+            ergodic=False,
+        )
         index = plan.resolution_index.numpy()
         profile = self.scenario.profile()
         payload = 8.0 * self.fields["queries"][0] * profile.payload_bytes[index]
@@ -392,8 +414,9 @@ class SampledChannel:
         return grid[choice, users]
 
 
-def plan_jointly(scenario: Scenario, users: tuple[User, ...], start: np.ndarray,
-                 settings: OptimiserSettings = OptimiserSettings()) -> tuple[BatchPlan, list[float]]:
+def plan_jointly(
+    scenario: Scenario, users: tuple[User, ...], start: np.ndarray, settings: OptimiserSettings = OptimiserSettings()
+) -> tuple[BatchPlan, list[float]]:
     """Block coordinate descent on trajectory and resources (``resources: path``, docs/model.md).
 
     The ergodic model is certainty-equivalent: powers that make every user finish at the same planned time
@@ -444,13 +467,19 @@ def plan_jointly(scenario: Scenario, users: tuple[User, ...], start: np.ndarray,
 def _own_scenario(scenario: Scenario, uav: int, users: tuple[User, ...]) -> Scenario:
     """UAV ``uav`` of a fleet alone with ``users`` (its own): the single-UAV scenario its plan is made in."""
     data = scenario.model_dump()
-    data.update(uav=scenario.fleet[uav].model_dump(), uavs=None, association="kmeans",
-                users=[u.model_dump() for u in users], batches=None)
+    data.update(
+        uav=scenario.fleet[uav].model_dump(),
+        uavs=None,
+        association="kmeans",
+        users=[u.model_dump() for u in users],
+        batches=None,
+    )
     return Scenario.model_validate(data)
 
 
-def _separation(positions: torch.Tensor, completion: torch.Tensor, min_separation_m: float
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+def _separation(
+    positions: torch.Tensor, completion: torch.Tensor, min_separation_m: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Violations (pairs closer than ``min_separation_m`` after each move of the episode, which ends with the
     slot of the last upload, ``completion`` ``(S,)``) and their smooth surrogate ``sum relu(1 - gap /
     min_separation_m)``, of fleet positions ``(S, T+1, K, 3)``; both ``(S,)``."""
@@ -462,8 +491,9 @@ def _separation(positions: torch.Tensor, completion: torch.Tensor, min_separatio
     return ((gap < min_separation_m) & played).sum(dim=(1, 2)), shortfall.sum(dim=(1, 2))
 
 
-def plan_fleet(scenario: Scenario, users: tuple[User, ...], settings: OptimiserSettings = OptimiserSettings()
-               ) -> BatchPlan:
+def plan_fleet(
+    scenario: Scenario, users: tuple[User, ...], settings: OptimiserSettings = OptimiserSettings()
+) -> BatchPlan:
     """The offline plan of a fleet (docs/model.md#fleet-k-uavs-beyond-the-paper): the association and ARPO of
     the environment (every user's gain at its serving UAV's start, one deadline), each UAV planned for its own
     users by :func:`plan_batch` (the fleet's objective is the largest of theirs), then, when the plans break
@@ -473,8 +503,15 @@ def plan_fleet(scenario: Scenario, users: tuple[User, ...], settings: OptimiserS
     fleet, n = scenario.fleet, len(users)
     starts = np.asarray([uav.start for uav in fleet], dtype=np.float64)
     arrays = users_to_arrays(users)
-    serving = session_association(scenario, scenario.profile(), arrays.queries[None], arrays.min_accuracy[None],
-                                  arrays.position[None], starts[None], np.zeros(1, dtype=np.int64))[0]
+    serving = session_association(
+        scenario,
+        scenario.profile(),
+        arrays.queries[None],
+        arrays.min_accuracy[None],
+        arrays.position[None],
+        starts[None],
+        np.zeros(1, dtype=np.int64),
+    )[0]
     alloc = arpo(ResourceProblem.from_scenario(scenario, users=users, pose=starts[serving]), scenario.objective.zeta)
     problems: dict[int, tuple[np.ndarray, PlanProblem]] = {}  # UAV -> (its users, its plan problem)
     actions, names = [], []
@@ -491,9 +528,13 @@ def plan_fleet(scenario: Scenario, users: tuple[User, ...], settings: OptimiserS
         problems[k] = (mine, problem)
         actions.append(plan.actions)
         names.append(f"UAV {k}: {plan.start_name}")
-    limits = {k: problems[k][1] if k in problems else  # an idle UAV's problem serves for its motion limits only
-              PlanProblem.from_scenario(_own_scenario(scenario, k, users[:1]), users[:1], starts[k])
-              for k in range(len(fleet))}
+    limits = {
+        k: problems[k][1]
+        if k in problems
+        # an idle UAV's problem serves for its motion limits only
+        else PlanProblem.from_scenario(_own_scenario(scenario, k, users[:1]), users[:1], starts[k])
+        for k in range(len(fleet))
+    }
 
     def fly(joint: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Positions ``(S, T+1, K, 3)``, every user's T_total ``(S, N)`` and completion slot ``(S, N)``."""
@@ -544,11 +585,17 @@ def plan_fleet(scenario: Scenario, users: tuple[User, ...], settings: OptimiserS
         chosen[last:] = 0.0
         positions, total, slot = fly(chosen[None])
         violations, _ = _separation(positions, slot.max(dim=1).values, scenario.min_separation_m)
-    return BatchPlan(actions=chosen, positions=positions[0], planned_latency_s=float(total.max()),
-                     user_latency_s=total[0], completion_slot=last, start_name=name,
-                     power_w=torch.as_tensor(alloc.power_w, dtype=DTYPE),
-                     resolution_index=torch.as_tensor(alloc.resolution_index),
-                     separation_violations=int(violations[0]))
+    return BatchPlan(
+        actions=chosen,
+        positions=positions[0],
+        planned_latency_s=float(total.max()),
+        user_latency_s=total[0],
+        completion_slot=last,
+        start_name=name,
+        power_w=torch.as_tensor(alloc.power_w, dtype=DTYPE),
+        resolution_index=torch.as_tensor(alloc.resolution_index),
+        separation_violations=int(violations[0]),
+    )
 
 
 # ------------------------------------------------------------------------------------------------ policy
@@ -590,9 +637,11 @@ class OfflinePolicy:
     def plan(cls, scenario: Scenario, settings: OptimiserSettings = OptimiserSettings()) -> OfflinePolicy:
         """Plan every batch (each from the previous plan's end position), cached per scenario."""
         if scenario.layout == "random":
-            raise LaenetError(f"{scenario.name}: the offline planner needs a fixed layout, but this scenario draws "
-                              "new users every episode ('layout: random'); fix one layout first "
-                              "(laenet optimize-trajectory --layout-seed S)")
+            raise LaenetError(
+                f"{scenario.name}: the offline planner needs a fixed layout, but this scenario draws "
+                "new users every episode ('layout: random'); fix one layout first "
+                "(laenet optimize-trajectory --layout-seed S)"
+            )
         if scenario.num_uavs > 1 and len(scenario.fixed_user_sets) > 1:
             raise LaenetError(f"{scenario.name}: the offline planner plans a fleet for one user set, not 'batches'")
         key = scenario.model_dump_json() + repr(settings)
@@ -614,17 +663,21 @@ class OfflinePolicy:
                     batches.append(plan)
                     histories.append(history)
                     start = batches[-1].end_position.numpy()
-            policy = cls(batches, time.perf_counter() - began,
-                         allocator_from_plans=scenario.objective.resources == "path")
+            policy = cls(
+                batches, time.perf_counter() - began, allocator_from_plans=scenario.objective.resources == "path"
+            )
             policy.histories = histories
             cls._cache[key] = policy
         return cls._cache[key]
 
-    def planned_resources(self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray,
-                          batch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def planned_resources(
+        self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray, batch: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The environment's allocator in path mode: the ``(r, P)`` each batch's plan was made for."""
-        return (torch.stack([b.resolution_index for b in self.batches])[batch].numpy(),
-                torch.stack([b.power_w for b in self.batches])[batch].numpy())
+        return (
+            torch.stack([b.resolution_index for b in self.batches])[batch].numpy(),
+            torch.stack([b.power_w for b in self.batches])[batch].numpy(),
+        )
 
     def planned_objective(self, zeta: float) -> float:
         """The plan's ergodic objective ``latency + zeta sum P``, averaged over batches."""
@@ -648,8 +701,9 @@ class OfflinePolicy:
         planned = self._actions[batch, slot].to(env.device, env.dtype)
         if env.num_uavs > 1:  # a fleet's plan has one batch: every UAV is on the plan in every slot
             return planned
-        on_plan = torch.isclose(env.pos, self._positions[batch, slot].to(env.device, env.dtype),
-                                rtol=0.0, atol=1e-9).all(dim=1, keepdim=True)
+        on_plan = torch.isclose(
+            env.pos, self._positions[batch, slot].to(env.device, env.dtype), rtol=0.0, atol=1e-9
+        ).all(dim=1, keepdim=True)
         offset = self._positions[batch, slot + 1].to(env.device, env.dtype) - env.pos
         a_xy = offset[:, :2] / env.scenario.slot_s / env.scenario.uav.max_speed_xy
         a_xy = a_xy / a_xy.norm(dim=1, keepdim=True).clamp_min(1.0)
@@ -658,9 +712,16 @@ class OfflinePolicy:
 
 
 # ------------------------------------------------------------------------------------------------ lower bound
-def reachable_gain_bound(channel: ChannelParams, users: np.ndarray, start: np.ndarray, elapsed_s: np.ndarray,
-                         max_speed_xy: float, max_speed_z: float, altitude: tuple[float, float],
-                         cells: int = GAIN_CELLS) -> np.ndarray:
+def reachable_gain_bound(
+    channel: ChannelParams,
+    users: np.ndarray,
+    start: np.ndarray,
+    elapsed_s: np.ndarray,
+    max_speed_xy: float,
+    max_speed_z: float,
+    altitude: tuple[float, float],
+    cells: int = GAIN_CELLS,
+) -> np.ndarray:
     """An upper bound on ``beta_bar_n`` over every UAV position reachable from ``start`` within ``elapsed_s``.
 
     Users ``(..., N, 3)``, ``elapsed_s`` broadcasting against ``(..., N, S)`` (``inf``: anywhere in the
@@ -674,8 +735,9 @@ def reachable_gain_bound(channel: ChannelParams, users: np.ndarray, start: np.nd
     height = users[..., 2:]
     if np.any(height >= altitude[0]):
         raise LaenetError("lower bound: every user must lie below the lowest UAV altitude h_min")
-    rho = np.maximum(np.linalg.norm(users[..., :2] - start[..., None, :2], axis=-1, keepdims=True)
-                     - max_speed_xy * elapsed_s, 0.0)
+    rho = np.maximum(
+        np.linalg.norm(users[..., :2] - start[..., None, :2], axis=-1, keepdims=True) - max_speed_xy * elapsed_s, 0.0
+    )
     z_lo = np.maximum(altitude[0], start[..., None, 2:] - max_speed_z * elapsed_s)
     z_hi = np.minimum(altitude[1], start[..., None, 2:] + max_speed_z * elapsed_s)
     edges = z_lo[..., None] + (z_hi - z_lo)[..., None] * np.linspace(0.0, 1.0, cells + 1)
@@ -687,8 +749,14 @@ def reachable_gain_bound(channel: ChannelParams, users: np.ndarray, start: np.nd
     return np.maximum(nlos, p_hi * los + (1.0 - p_hi) * nlos).max(axis=-1)
 
 
-def fleet_gain_bound(scenario: Scenario, channel: ChannelParams, fields: dict[str, np.ndarray],
-                     elapsed_s: np.ndarray, sample_seeds: np.ndarray, batch: np.ndarray) -> np.ndarray:
+def fleet_gain_bound(
+    scenario: Scenario,
+    channel: ChannelParams,
+    fields: dict[str, np.ndarray],
+    elapsed_s: np.ndarray,
+    sample_seeds: np.ndarray,
+    batch: np.ndarray,
+) -> np.ndarray:
     """:func:`reachable_gain_bound` ``(K, N, T+1)`` of every sample's users, each from the UAV that serves it.
 
     One UAV: from the scenario start.  A fleet (docs/model.md#fleet-k-uavs-beyond-the-paper): a first batch's
@@ -696,15 +764,34 @@ def fleet_gain_bound(scenario: Scenario, channel: ChannelParams, fields: dict[st
     UAV's (that UAV's start, speeds and altitudes); a later batch's association depends on where the method's
     UAVs ended, so its users get the largest envelope of any UAV (from anywhere, as for one UAV)."""
     fleet = scenario.fleet
-    envelopes = np.stack([reachable_gain_bound(channel, fields["position"], np.asarray(uav.start, dtype=np.float64),
-                                               elapsed_s, uav.max_speed_xy, uav.max_speed_z, uav.altitude)
-                          for uav in fleet])  # (UAVs, K, N, T+1)
+    envelopes = np.stack(
+        [
+            reachable_gain_bound(
+                channel,
+                fields["position"],
+                np.asarray(uav.start, dtype=np.float64),
+                elapsed_s,
+                uav.max_speed_xy,
+                uav.max_speed_z,
+                uav.altitude,
+            )
+            for uav in fleet
+        ]
+    )  # (UAVs, K, N, T+1)
     if len(fleet) == 1:
         return envelopes[0]
-    starts = np.broadcast_to(np.asarray([uav.start for uav in fleet], dtype=np.float64),
-                             (len(sample_seeds), len(fleet), 3))
-    serving = session_association(scenario, scenario.profile(), fields["queries"], fields["min_accuracy"],
-                                  fields["position"], starts, np.asarray(sample_seeds))
+    starts = np.broadcast_to(
+        np.asarray([uav.start for uav in fleet], dtype=np.float64), (len(sample_seeds), len(fleet), 3)
+    )
+    serving = session_association(
+        scenario,
+        scenario.profile(),
+        fields["queries"],
+        fields["min_accuracy"],
+        fields["position"],
+        starts,
+        np.asarray(sample_seeds),
+    )
     own = np.take_along_axis(envelopes, serving[None, ..., None], axis=0)[0]
     return np.where((batch == 0)[:, None, None], own, envelopes.max(axis=0))
 
@@ -742,9 +829,17 @@ def bound_channel(scenario: Scenario, episodes: int, seed: int) -> BoundChannel:
     index = torch.arange(horizon)[None, :] * n + torch.arange(n)[:, None]  # (N, T): slot * N + user
     seeds = torch.as_tensor(sample_seeds)[:, None, None]
     fading = episode_fading(seeds, index[None], channel).numpy()  # (K, N, T)
-    return BoundChannel(fields=fields, rates=SlotRates(
-        slot_gain=gain[..., :horizon] * fading, tail_gain=gain[..., horizon], bandwidth=fields["bandwidth_hz"],
-        channel=channel, slot_s=scenario.slot_s, ergodic=False))
+    return BoundChannel(
+        fields=fields,
+        rates=SlotRates(
+            slot_gain=gain[..., :horizon] * fading,
+            tail_gain=gain[..., horizon],
+            bandwidth=fields["bandwidth_hz"],
+            channel=channel,
+            slot_s=scenario.slot_s,
+            ergodic=False,
+        ),
+    )
 
 
 def _resolution_tables(scenario: Scenario, fields: dict[str, np.ndarray]) -> list[tuple[np.ndarray, ...]]:
@@ -756,8 +851,12 @@ def _resolution_tables(scenario: Scenario, fields: dict[str, np.ndarray]) -> lis
     acc, size = profile.accuracy, profile.payload_bytes
     tables = []
     for j in range(profile.num_resolutions):
-        dominated = np.any((acc >= acc[j]) & (size <= size[j]) & (processing <= processing[j])
-                           & ((acc > acc[j]) | (size < size[j]) | (processing < processing[j])))
+        dominated = np.any(
+            (acc >= acc[j])
+            & (size <= size[j])
+            & (processing <= processing[j])
+            & ((acc > acc[j]) | (size < size[j]) | (processing < processing[j]))
+        )
         if not dominated:
             tables.append((8.0 * fields["queries"] * size[j], processing[j] + fields["downlink_s"], feasible[..., j]))
     return tables
@@ -829,8 +928,13 @@ def fixed_layout(scenario: Scenario, seed: int) -> Scenario:
     if scenario.layout != "random":
         return scenario
     data = scenario.model_dump()
-    data.update(layout="fixed", num_users=None, user_defaults=None, name=f"{scenario.name}-layout{seed}",
-                users=[u.model_dump() for u in scenario.episode_users(seed)])
+    data.update(
+        layout="fixed",
+        num_users=None,
+        user_defaults=None,
+        name=f"{scenario.name}-layout{seed}",
+        users=[u.model_dump() for u in scenario.episode_users(seed)],
+    )
     return Scenario.model_validate(data)
 
 
@@ -839,8 +943,9 @@ def learned_path_resources(policy: Policy, scenario: Scenario) -> dict[str, floa
     objective on ``SELECTION_EPISODES`` draws of its own, of path-aware ARPO on the policy's own path over the
     mean channel (no fading; fixed layouts), on gh's path, and the joint offline plan's ``(r, P)`` (fixed
     single layouts).  Sets ``policy.allocator`` and returns every candidate's sampled objective."""
-    candidates: dict[str, Allocator] = {"gh path": PathAllocator(
-        scenario, lambda u, s, b, serving=None: gh_path(scenario, u, s, serving=serving))}
+    candidates: dict[str, Allocator] = {
+        "gh path": PathAllocator(scenario, lambda u, s, b, serving=None: gh_path(scenario, u, s, serving=serving))
+    }
     if scenario.layout != "random":
         no_fading = {**scenario.channel.model_dump(), "fading": "none"}
         mean = scenario.with_updates(channel=no_fading).with_resources("start")
@@ -852,7 +957,8 @@ def learned_path_resources(policy: Policy, scenario: Scenario) -> dict[str, floa
     scores = {}
     for name, allocator in candidates.items():
         policy.allocator = allocator
-        scores[name] = float(evaluate_policy(scenario, policy, episodes=SELECTION_EPISODES,
-                                             seed=SELECTION_SEED).objective.mean())
+        scores[name] = float(
+            evaluate_policy(scenario, policy, episodes=SELECTION_EPISODES, seed=SELECTION_SEED).objective.mean()
+        )
     policy.allocator = candidates[min(scores, key=scores.__getitem__)]
     return scores

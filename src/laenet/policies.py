@@ -45,8 +45,9 @@ class RandomPolicy:
         k = env.num_uavs
         uav = torch.arange(k, device=env.device)[:, None]
         index = (env.t[:, None, None] * k + uav) * 3 + torch.arange(3, device=env.device)
-        return env.single_or_fleet(2.0 * streams.uniform(env.seed[:, None, None], streams.ACTIONS, index, env.dtype)
-                                   - 1.0)
+        return env.single_or_fleet(
+            2.0 * streams.uniform(env.seed[:, None, None], streams.ACTIONS, index, env.dtype) - 1.0
+        )
 
 
 class RandomWalkPolicy(RandomPolicy):
@@ -69,8 +70,9 @@ class HoverPolicy:
             self.allocator = PathAllocator(scenario, self.path)
         self.scenario = scenario
 
-    def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray, serving: np.ndarray | None = None
-             ) -> np.ndarray:
+    def path(
+        self, users: np.ndarray, start: np.ndarray, batch: np.ndarray, serving: np.ndarray | None = None
+    ) -> np.ndarray:
         """The positions of every slot, known in advance: the start."""
         assert self.scenario is not None
         return hover_path(self.scenario, users, start)
@@ -87,8 +89,9 @@ class GeometricHeuristicPolicy(HoverPolicy):
     name = "gh"
     resources: ResourceMode = "arpo"
 
-    def path(self, users: np.ndarray, start: np.ndarray, batch: np.ndarray, serving: np.ndarray | None = None
-             ) -> np.ndarray:
+    def path(
+        self, users: np.ndarray, start: np.ndarray, batch: np.ndarray, serving: np.ndarray | None = None
+    ) -> np.ndarray:
         """The positions of every slot, known in advance: straight to (centroid, ``h_min``), each UAV of a fleet
         to its own users'."""
         assert self.scenario is not None
@@ -103,9 +106,14 @@ class GeometricHeuristicPolicy(HoverPolicy):
             count = member.sum(dim=1)
             centroid = torch.einsum("enk,end->ekd", member, env.users[..., :2]) / count.clamp_min(1.0)[..., None]
             served = count > 0
-        speed_xy, speed_z, h_min = (torch.tensor([[getattr(uav, name) if name != "altitude" else uav.altitude[0]]
-                                                  for uav in env.fleet], dtype=env.dtype, device=env.device)
-                                    for name in ("max_speed_xy", "max_speed_z", "altitude"))
+        speed_xy, speed_z, h_min = (
+            torch.tensor(
+                [[getattr(uav, name) if name != "altitude" else uav.altitude[0]] for uav in env.fleet],
+                dtype=env.dtype,
+                device=env.device,
+            )
+            for name in ("max_speed_xy", "max_speed_z", "altitude")
+        )
         a_xy = (centroid - fleet[..., :2]) / slot_s / speed_xy
         a_xy = a_xy / a_xy.norm(dim=-1, keepdim=True).clamp_min(1.0)
         a_z = ((h_min - fleet[..., 2:]) / (slot_s * speed_z)).clamp(-1.0, 1.0)
@@ -115,5 +123,9 @@ class GeometricHeuristicPolicy(HoverPolicy):
         return env.single_or_fleet(action)
 
 
-BUILTIN_POLICIES = {"rp": RandomPolicy, "rp-arpo": RandomWalkPolicy, "gh": GeometricHeuristicPolicy,
-                    "hover": HoverPolicy}
+BUILTIN_POLICIES = {
+    "rp": RandomPolicy,
+    "rp-arpo": RandomWalkPolicy,
+    "gh": GeometricHeuristicPolicy,
+    "hover": HoverPolicy,
+}

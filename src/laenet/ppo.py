@@ -94,14 +94,24 @@ class PPOConfig:
     policy_net: str = "mlp"  # "mlp": flat 64-64 MLPs; "set": the permutation-invariant set network (SetAgent)
 
     def __post_init__(self) -> None:
-        positive = ("total_steps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "hidden",
-                    "eval_every", "eval_episodes", "checkpoint_every")
+        positive = (
+            "total_steps",
+            "num_envs",
+            "num_steps",
+            "num_minibatches",
+            "update_epochs",
+            "hidden",
+            "eval_every",
+            "eval_episodes",
+            "checkpoint_every",
+        )
         for name in positive:
             if getattr(self, name) < 1:
                 raise LaenetError(f"PPO setting {name} must be at least 1, got {getattr(self, name)}")
         if self.batch_size % self.num_minibatches:
-            raise LaenetError(f"num_envs * num_steps = {self.batch_size} is not divisible by "
-                              f"num_minibatches = {self.num_minibatches}")
+            raise LaenetError(
+                f"num_envs * num_steps = {self.batch_size} is not divisible by num_minibatches = {self.num_minibatches}"
+            )
         if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
             raise LaenetError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
         if self.policy_net not in POLICY_NETS:
@@ -109,8 +119,9 @@ class PPOConfig:
         if self.learning_rate <= 0:
             raise LaenetError(f"learning_rate must be > 0, got {self.learning_rate}")
         if not seeds.TRAINING_SEED_MIN <= self.seed <= seeds.TRAINING_SEED_MAX:
-            raise LaenetError(f"PPO seed must lie in [{seeds.TRAINING_SEED_MIN}, {seeds.TRAINING_SEED_MAX}], "
-                              f"got {self.seed}")
+            raise LaenetError(
+                f"PPO seed must lie in [{seeds.TRAINING_SEED_MIN}, {seeds.TRAINING_SEED_MAX}], got {self.seed}"
+            )
 
     @property
     def batch_size(self) -> int:
@@ -201,6 +212,8 @@ class RewardScaler:
 # ---------------------------------------------------------------------------------------------- networks
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))  # the constants of torch.distributions.Normal
 _ENTROPY_CONSTANT = 0.5 + 0.5 * math.log(2 * math.pi)
+
+
 def layer_init(layer: nn.Linear, std: float, generator: torch.Generator) -> nn.Linear:
     """Orthogonal weights with gain ``std`` and zero bias (CleanRL's ``layer_init``)."""
     nn.init.orthogonal_(layer.weight, std, generator=generator)
@@ -212,8 +225,10 @@ def mlp(in_dim: int, hidden: int, out_dim: int, out_std: float, generator: torch
     """``in -> hidden -> hidden -> out`` with tanh, orthogonal init (sqrt(2) hidden, ``out_std`` output)."""
     gain = math.sqrt(2.0)
     return nn.Sequential(
-        layer_init(nn.Linear(in_dim, hidden), gain, generator), nn.Tanh(),
-        layer_init(nn.Linear(hidden, hidden), gain, generator), nn.Tanh(),
+        layer_init(nn.Linear(in_dim, hidden), gain, generator),
+        nn.Tanh(),
+        layer_init(nn.Linear(hidden, hidden), gain, generator),
+        nn.Tanh(),
         layer_init(nn.Linear(hidden, out_dim), out_std, generator),
     )
 
@@ -234,8 +249,16 @@ class Agent(nn.Module):
     the critic gives one value, the single-UAV agent.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64, init_log_std: float = 0.0,
-                 seed: int = 0, state_dim: int | None = None, value_dim: int = 1) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: int = 64,
+        init_log_std: float = 0.0,
+        seed: int = 0,
+        state_dim: int | None = None,
+        value_dim: int = 1,
+    ) -> None:
         super().__init__()
         generator = torch.Generator().manual_seed(seed)
         self.critic = mlp(obs_dim if state_dim is None else state_dim, hidden, value_dim, 1.0, generator)
@@ -250,7 +273,7 @@ class Agent(nn.Module):
         for module in self.modules():
             for name, param in list(module.named_parameters(recurse=False)):
                 size = param.numel()
-                setattr(module, name, nn.Parameter(flat.detach()[offset:offset + size].view_as(param)))
+                setattr(module, name, nn.Parameter(flat.detach()[offset : offset + size].view_as(param)))
                 offset += size
         return flat
 
@@ -267,9 +290,13 @@ class Agent(nn.Module):
         mean = self.action_mean(obs)
         return Normal(mean, self.actor_logstd.expand_as(mean).exp())
 
-    def get_action_and_value(self, obs: torch.Tensor, action: torch.Tensor | None = None,
-                             generator: torch.Generator | None = None, state: torch.Tensor | None = None
-                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def get_action_and_value(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        state: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Sample (or score) actions: ``(action, log_prob, entropy, value)``; noise from ``generator``; the
         value of ``state`` (default: of ``obs``).
 
@@ -304,9 +331,14 @@ class SetLayout:
     @classmethod
     def of(cls, env: BatchedUAVEnv) -> SetLayout:
         scenario = env.scenario
-        rows = [[scenario.area.size / (scenario.slot_s * uav.max_speed_xy),
-                 uav.altitude[1] / (scenario.slot_s * uav.max_speed_z), uav.altitude[0] / uav.altitude[1]]
-                for uav in env.fleet]
+        rows = [
+            [
+                scenario.area.size / (scenario.slot_s * uav.max_speed_xy),
+                uav.altitude[1] / (scenario.slot_s * uav.max_speed_z),
+                uav.altitude[0] / uav.altitude[1],
+            ]
+            for uav in env.fleet
+        ]
         return cls(env.num_uavs, torch.tensor(rows, dtype=torch.float32, device=env.device))
 
     def split_obs(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -319,7 +351,7 @@ class SetLayout:
             return torch.cat([users, users.new_ones(rows, n, 1)], dim=2), obs.new_zeros(rows, 0, 3), obs[:, -1:]
         f = FEATURES_PER_USER + 1
         n = (width - 1 - 3 * (k - 1)) // f
-        return obs[:, :f * n].reshape(rows, n, f), obs[:, f * n:-1].reshape(rows, k - 1, 3), obs[:, -1:]
+        return obs[:, : f * n].reshape(rows, n, f), obs[:, f * n : -1].reshape(rows, k - 1, 3), obs[:, -1:]
 
     def split_state(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Critic rows ``(B, state_dim)`` as user features ``(B, N, 7)``, each user's serving UAV as a one-hot
@@ -331,9 +363,13 @@ class SetLayout:
             return users, users.new_ones(rows, n, 1), state.new_zeros(rows, 1, 3), state[:, -1:]
         g = FEATURES_PER_USER + k
         n = (width - 1 - 3 * k) // g
-        users = state[:, :g * n].reshape(rows, n, g)
-        return users[..., :FEATURES_PER_USER], users[..., FEATURES_PER_USER:], \
-            state[:, g * n:-1].reshape(rows, k, 3), state[:, -1:]
+        users = state[:, : g * n].reshape(rows, n, g)
+        return (
+            users[..., :FEATURES_PER_USER],
+            users[..., FEATURES_PER_USER:],
+            state[:, g * n : -1].reshape(rows, k, 3),
+            state[:, -1:],
+        )
 
 
 def _mean_max(tokens: torch.Tensor) -> torch.Tensor:
@@ -375,15 +411,19 @@ class SetActor(nn.Module):
         """Action means ``(B, act_dim)`` of actor rows ``(B, obs_dim)`` (env-major, UAV-minor for a fleet)."""
         users, others, progress = layout.split_obs(obs)
         rows, n = users.shape[:2]
-        phi = self.user_hidden(self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)
-                                            ).tanh()).tanh()
+        phi = self.user_hidden(
+            self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)).tanh()
+        ).tanh()
         own = users[..., FEATURES_PER_USER] > 0.5
         own_mean = (phi * own[..., None]).sum(dim=1) / own.sum(dim=1, keepdim=True).clamp_min(1)
-        context = self.context(torch.cat([own_mean, _mean_max(phi), _mean_max(self.uav_in(others).tanh()), progress],
-                                         dim=1)).tanh()
+        context = self.context(
+            torch.cat([own_mean, _mean_max(phi), _mean_max(self.uav_in(others).tanh()), progress], dim=1)
+        ).tanh()
         remaining = users[..., FEATURES_PER_USER - 1]  # the share of the user's data not yet uploaded
-        logits = self.score((self.attend(phi) + context[:, None]).tanh())[..., 0] + \
-            self.remaining_power * remaining.clamp_min(1e-30).log()
+        logits = (
+            self.score((self.attend(phi) + context[:, None]).tanh())[..., 0]
+            + self.remaining_power * remaining.clamp_min(1e-30).log()
+        )
         active = own & (remaining > 0)
         has_own = active.any(dim=1, keepdim=True)
         weight = torch.softmax(logits.masked_fill(~active & has_own, -math.inf), dim=1)
@@ -414,8 +454,9 @@ class SetCritic(nn.Module):
         """Values ``(B,)`` of critic rows ``(B, state_dim)``."""
         users, member, uavs, progress = layout.split_state(state)
         rows, n = users.shape[:2]
-        phi = self.user_hidden(self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)
-                                            ).tanh()).tanh()
+        phi = self.user_hidden(
+            self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)).tanh()
+        ).tanh()
         groups = torch.einsum("bnk,bnh->bkh", member, phi) / member.sum(dim=1).clamp_min(1.0)[..., None]
         tokens = self.uav_in(torch.cat([groups, uavs], dim=2)).tanh()
         return self.out(self.head(torch.cat([_mean_max(phi), _mean_max(tokens), progress], dim=1)).tanh())[:, 0]
@@ -426,8 +467,9 @@ class SetAgent(Agent):
     PPO gradient comes from autograd.  It reads raw observations (their features are already on unit scales:
     the running normalisation is per position and would tie the weights to one N)."""
 
-    def __init__(self, layout: SetLayout, act_dim: int, hidden: int = 64, init_log_std: float = 0.0,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, layout: SetLayout, act_dim: int, hidden: int = 64, init_log_std: float = 0.0, seed: int = 0
+    ) -> None:
         nn.Module.__init__(self)
         generator = torch.Generator().manual_seed(seed)
         self.critic = SetCritic(hidden, generator)  # type: ignore[assignment]  # Agent's are MLPs
@@ -443,8 +485,9 @@ class SetAgent(Agent):
 
 
 # ------------------------------------------------------------------------------------- GAE and the loss
-def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
-                gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+def compute_gae(
+    rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor, gamma: float, lam: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Generalised advantage estimation over a rollout of shape ``(T, E)`` (or ``(T, E, W)``: W reward columns
     of each env, e.g. one per UAV, sharing the env's ``dones`` ``(T, E)``).
 
@@ -478,9 +521,17 @@ class LossTerms:
     clip_fraction: torch.Tensor
 
 
-def ppo_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprobs: torch.Tensor,
-             advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
-             config: PPOConfig, state: torch.Tensor | None = None) -> LossTerms:
+def ppo_loss(
+    agent: Agent,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    old_logprobs: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    old_values: torch.Tensor,
+    config: PPOConfig,
+    state: torch.Tensor | None = None,
+) -> LossTerms:
     """Clipped surrogate + (clipped) value loss - entropy bonus on one minibatch.
 
     The surrogate is over the actor's rows (``obs``, ``actions``, ``old_logprobs``, ``advantages``: one per
@@ -492,8 +543,9 @@ def ppo_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprob
     ratio = logratio.exp()
     if config.norm_adv:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    policy_loss = torch.max(-advantages * ratio,
-                            -advantages * ratio.clamp(1.0 - config.clip_coef, 1.0 + config.clip_coef)).mean()
+    policy_loss = torch.max(
+        -advantages * ratio, -advantages * ratio.clamp(1.0 - config.clip_coef, 1.0 + config.clip_coef)
+    ).mean()
     if config.clip_vloss:
         clipped = old_values + (value - old_values).clamp(-config.clip_coef, config.clip_coef)
         value_loss = 0.5 * torch.max((value - returns).square(), (clipped - returns).square()).mean()
@@ -510,17 +562,26 @@ def ppo_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprob
 DIAGNOSTICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
 
 
-def _mlp_backward(net: nn.Sequential, x: torch.Tensor, h1: torch.Tensor, h2: torch.Tensor,
-                  grad_out: torch.Tensor) -> list[torch.Tensor]:
+def _mlp_backward(
+    net: nn.Sequential, x: torch.Tensor, h1: torch.Tensor, h2: torch.Tensor, grad_out: torch.Tensor
+) -> list[torch.Tensor]:
     """Gradients of an :func:`mlp`'s parameters (in ``net.parameters()`` order) given ``d loss / d out``."""
     grad_h2 = torch.ops.aten.tanh_backward(grad_out @ net[4].weight, h2)
     grad_h1 = torch.ops.aten.tanh_backward(grad_h2 @ net[2].weight, h1)
     return [grad_h1.t() @ x, grad_h1.sum(0), grad_h2.t() @ h1, grad_h2.sum(0), grad_out.t() @ h2, grad_out.sum(0)]
 
 
-def ppo_gradients(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprobs: torch.Tensor,
-                  advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
-                  config: PPOConfig, state: torch.Tensor | None = None) -> tuple[list[torch.Tensor], torch.Tensor]:
+def ppo_gradients(
+    agent: Agent,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    old_logprobs: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    old_values: torch.Tensor,
+    config: PPOConfig,
+    state: torch.Tensor | None = None,
+) -> tuple[list[torch.Tensor], torch.Tensor]:
     """The gradient of :func:`ppo_loss` (same arguments) with respect to ``agent.parameters()`` (in that
     order), back-propagated by hand through the two tanh MLPs, and the loss's diagnostics
     (:data:`DIAGNOSTICS`) as one tensor.
@@ -556,32 +617,50 @@ def ppo_gradients(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_lo
         error_clipped = old_values + delta.clamp(-config.clip_coef, config.clip_coef) - returns
         sq, sq_clipped = error.square(), error_clipped.square()
         value_sq = torch.maximum(sq, sq_clipped)
-        grad_value = torch.where(sq >= sq_clipped, error,
-                                 torch.where(delta.abs() <= config.clip_coef, error_clipped, 0.0))
+        grad_value = torch.where(
+            sq >= sq_clipped, error, torch.where(delta.abs() <= config.clip_coef, error_clipped, 0.0)
+        )
     else:
         value_sq = error.square()
         grad_value = error
     grad_value = grad_value.mul_(config.vf_coef / value.numel())
-    grads = [grad_log_std, *_mlp_backward(agent.critic, critic_in, c1, c2, grad_value.reshape(-1, columns)),
-             *_mlp_backward(agent.actor_mean, obs, a1, a2, grad_mean)]
+    grads = [
+        grad_log_std,
+        *_mlp_backward(agent.critic, critic_in, c1, c2, grad_value.reshape(-1, columns)),
+        *_mlp_backward(agent.actor_mean, obs, a1, a2, grad_mean),
+    ]
     entropy = (_ENTROPY_CONSTANT + log_std).sum()
-    diagnostics = torch.stack([torch.maximum(unclipped, clipped).mean(), 0.5 * value_sq.mean(), entropy,
-                               ((ratio - 1.0) - logratio).mean(),
-                               ((ratio - 1.0).abs() > config.clip_coef).float().mean()])
+    diagnostics = torch.stack(
+        [
+            torch.maximum(unclipped, clipped).mean(),
+            0.5 * value_sq.mean(),
+            entropy,
+            ((ratio - 1.0) - logratio).mean(),
+            ((ratio - 1.0).abs() > config.clip_coef).float().mean(),
+        ]
+    )
     return grads, diagnostics
 
 
-def autograd_gradients(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, old_logprobs: torch.Tensor,
-                       advantages: torch.Tensor, returns: torch.Tensor, old_values: torch.Tensor,
-                       config: PPOConfig, state: torch.Tensor | None = None
-                       ) -> tuple[list[torch.Tensor], torch.Tensor]:
+def autograd_gradients(
+    agent: Agent,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    old_logprobs: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    old_values: torch.Tensor,
+    config: PPOConfig,
+    state: torch.Tensor | None = None,
+) -> tuple[list[torch.Tensor], torch.Tensor]:
     """:func:`ppo_gradients`' result by autograd on :func:`ppo_loss`, for any agent (the set network's)."""
     terms = ppo_loss(agent, obs, actions, old_logprobs, advantages, returns, old_values, config, state=state)
     parameters = list(agent.parameters())
     grads = torch.autograd.grad(terms.loss, parameters, allow_unused=True)  # one UAV: no other-UAV tokens
     grads = tuple(torch.zeros_like(p) if g is None else g for p, g in zip(parameters, grads, strict=True))
-    diagnostics = torch.stack([terms.policy_loss, terms.value_loss, terms.entropy, terms.approx_kl,
-                               terms.clip_fraction]).detach()
+    diagnostics = torch.stack(
+        [terms.policy_loss, terms.value_loss, terms.entropy, terms.approx_kl, terms.clip_fraction]
+    ).detach()
     return list(grads), diagnostics
 
 
@@ -592,8 +671,15 @@ class PPOPolicy:
 
     resources: ResourceMode = "arpo"
 
-    def __init__(self, name: str, actor_mean: nn.Module, obs_rms: RunningMeanStd | None, obs_clip: float,
-                 obs_dim: int, policy_net: str = "mlp") -> None:
+    def __init__(
+        self,
+        name: str,
+        actor_mean: nn.Module,
+        obs_rms: RunningMeanStd | None,
+        obs_clip: float,
+        obs_dim: int,
+        policy_net: str = "mlp",
+    ) -> None:
         self.name = name
         self.actor_mean = actor_mean
         self.obs_rms = obs_rms
@@ -606,9 +692,11 @@ class PPOPolicy:
         """The mean action; a fleet's joint action goes through the separation shield
         (:func:`laenet.safety.separation_shield`)."""
         if self.policy_net == "mlp" and obs.shape[-1] != self.obs_dim:
-            raise LaenetError(f"policy '{self.name}' was trained on observations of size {self.obs_dim} "
-                              f"but this scenario gives {obs.shape[-1]} ({env.num_users} users, {env.num_uavs} "
-                              "UAV(s)); a policy trained with --policy-net set serves any number of users and UAVs")
+            raise LaenetError(
+                f"policy '{self.name}' was trained on observations of size {self.obs_dim} "
+                f"but this scenario gives {obs.shape[-1]} ({env.num_users} users, {env.num_uavs} "
+                "UAV(s)); a policy trained with --policy-net set serves any number of users and UAVs"
+            )
         with torch.no_grad():
             x = normalize_obs(obs.to(self.device), self.obs_rms, self.obs_clip)
             if self.policy_net == "set":
@@ -622,11 +710,16 @@ class PPOPolicy:
         actor: Any = self.actor_mean
         out, first = (actor.out, actor.user_in) if self.policy_net == "set" else (actor[-1], actor[0])
         return {
-            "format": POLICY_FORMAT, "name": self.name, "obs_dim": self.obs_dim, "policy_net": self.policy_net,
-            "act_dim": int(out.out_features), "hidden": int(first.out_features),
+            "format": POLICY_FORMAT,
+            "name": self.name,
+            "obs_dim": self.obs_dim,
+            "policy_net": self.policy_net,
+            "act_dim": int(out.out_features),
+            "hidden": int(first.out_features),
             "actor_mean": {k: v.detach().cpu().clone() for k, v in self.actor_mean.state_dict().items()},
-            "obs_rms": None if self.obs_rms is None else {k: (v.cpu() if isinstance(v, torch.Tensor) else v)
-                                                          for k, v in self.obs_rms.state_dict().items()},
+            "obs_rms": None
+            if self.obs_rms is None
+            else {k: (v.cpu() if isinstance(v, torch.Tensor) else v) for k, v in self.obs_rms.state_dict().items()},
             "obs_clip": self.obs_clip,
         }
 
@@ -634,8 +727,11 @@ class PPOPolicy:
     def from_state_dict(cls, state: Mapping[str, Any], device: str | torch.device = "cpu") -> PPOPolicy:
         device = torch.device(device)
         policy_net = state.get("policy_net", "mlp")  # files written before the set network hold an MLP
-        actor: nn.Module = SetActor(state["hidden"], state["act_dim"], torch.Generator()) if policy_net == "set" \
+        actor: nn.Module = (
+            SetActor(state["hidden"], state["act_dim"], torch.Generator())
+            if policy_net == "set"
             else mlp(state["obs_dim"], state["hidden"], state["act_dim"], 0.01, torch.Generator())
+        )
         actor.load_state_dict(state["actor_mean"])
         actor.to(device)
         rms = None
@@ -649,8 +745,10 @@ def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> PPOP
     """The trained policy of a run directory (``RUN_DIR/policy.pt``)."""
     path = Path(run_dir) / POLICY_FILE
     if not path.is_file():
-        raise LaenetError(f"{run_dir}: no policy found (expected {POLICY_FILE}; train one with "
-                          f"'laenet train SCENARIO --out {run_dir}')")
+        raise LaenetError(
+            f"{run_dir}: no policy found (expected {POLICY_FILE}; train one with "
+            f"'laenet train SCENARIO --out {run_dir}')"
+        )
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # any unreadable file is the user's to fix
@@ -727,30 +825,49 @@ class PPOTrainer:
         self.config = config
         self.device = torch.device(config.device)
         self.name = policy_name(reward_fn, label)
-        self.env = BatchedUAVEnv(scenario, config.num_envs, seed=seeds.training_episode_seed(config.seed),
-                                 device=self.device, reward_fn=checked_reward(reward_fn, self.name),
-                                 allocator=training_allocator(scenario))
+        self.env = BatchedUAVEnv(
+            scenario,
+            config.num_envs,
+            seed=seeds.training_episode_seed(config.seed),
+            device=self.device,
+            reward_fn=checked_reward(reward_fn, self.name),
+            allocator=training_allocator(scenario),
+        )
         self.num_uavs = self.env.num_uavs
         fleet = self.num_uavs > 1
         self.reward_columns = validate_reward(scenario, reward_fn, self.name) if fleet else 1
         self.set_net = config.policy_net == "set"
         if self.set_net and self.reward_columns != 1:
-            raise LaenetError(f"policy_net set takes a team reward; reward {self.name} gives one per UAV "
-                              "(use it with policy_net mlp)")
-        self.agent = SetAgent(SetLayout.of(self.env), self.env.act_dim, config.hidden, config.init_log_std,
-                              config.seed).to(self.device) if self.set_net else \
-            Agent(self.env.obs_dim, self.env.act_dim, config.hidden, config.init_log_std, config.seed,
-                  state_dim=self.env.state_dim if fleet else None, value_dim=self.reward_columns).to(self.device)
+            raise LaenetError(
+                f"policy_net set takes a team reward; reward {self.name} gives one per UAV (use it with policy_net mlp)"
+            )
+        self.agent = (
+            SetAgent(SetLayout.of(self.env), self.env.act_dim, config.hidden, config.init_log_std, config.seed).to(
+                self.device
+            )
+            if self.set_net
+            else Agent(
+                self.env.obs_dim,
+                self.env.act_dim,
+                config.hidden,
+                config.init_log_std,
+                config.seed,
+                state_dim=self.env.state_dim if fleet else None,
+                value_dim=self.reward_columns,
+            ).to(self.device)
+        )
         self.flat_params = self.agent.flatten_parameters()
-        self.optimizer = torch.optim.Adam([self.flat_params], lr=config.learning_rate, eps=1e-5,
-                                          fused=self.device.type in ("cpu", "cuda"))
+        self.optimizer = torch.optim.Adam(
+            [self.flat_params], lr=config.learning_rate, eps=1e-5, fused=self.device.type in ("cpu", "cuda")
+        )
         self.generator = torch.Generator(device=self.device).manual_seed(config.seed)
         norm_obs = config.norm_obs and not self.set_net  # the set network reads raw features (SetAgent)
         self.obs_rms = RunningMeanStd((self.env.obs_dim,), self.device) if norm_obs else None
         self.state_rms = RunningMeanStd((self.env.state_dim,), self.device) if norm_obs and fleet else None
         returns_shape = (config.num_envs,) if self.reward_columns == 1 else (config.num_envs, self.reward_columns)
-        self.reward_scaler = RewardScaler(returns_shape, config.gamma, config.reward_clip, self.device) \
-            if config.norm_reward else None
+        self.reward_scaler = (
+            RewardScaler(returns_shape, config.gamma, config.reward_clip, self.device) if config.norm_reward else None
+        )
         self.iteration = 0
         self.global_step = 0
         self.raw_obs = self.env.reset()
@@ -789,8 +906,14 @@ class PPOTrainer:
         if self.obs_rms is not None:
             rms = RunningMeanStd((self.env.obs_dim,), self.device)
             rms.load_state_dict(self.obs_rms.state_dict())
-        return PPOPolicy(self.name, copy.deepcopy(self.agent.actor_mean), rms, self.config.obs_clip,
-                         self.env.obs_dim, self.config.policy_net)
+        return PPOPolicy(
+            self.name,
+            copy.deepcopy(self.agent.actor_mean),
+            rms,
+            self.config.obs_clip,
+            self.env.obs_dim,
+            self.config.policy_net,
+        )
 
     def collect_rollout(self) -> Rollout:
         """``num_steps`` slots of every env with the stochastic policy, then GAE."""
@@ -815,21 +938,24 @@ class PPOTrainer:
             if states is not None:
                 states[step] = state
             with torch.no_grad():
-                action, logprob, _, value = self.agent.get_action_and_value(obs, generator=self.generator,
-                                                                            state=state)
+                action, logprob, _, value = self.agent.get_action_and_value(obs, generator=self.generator, state=state)
             out = env.step(action if k == 1 else action.reshape(cfg.num_envs, k, env.act_dim))
             done = out.terminated | out.truncated
             reward = out.reward.to(torch.float64)
             for name, part in {"return": reward, **out.components}.items():
                 part = part.to(torch.float64)  # a team's episode return sums its UAVs' rewards
-                self.episode_sums[name] = self.episode_sums.get(name, self._zeros()) + \
-                    (part if part.ndim == 1 else part.sum(dim=1))
+                self.episode_sums[name] = self.episode_sums.get(name, self._zeros()) + (
+                    part if part.ndim == 1 else part.sum(dim=1)
+                )
             scaled = self.reward_scaler(reward, done) if self.reward_scaler is not None else reward
             scaled = scaled.to(torch.float32)
             if bool(out.truncated.any()):
                 with torch.no_grad():
-                    final = self.observe(out.final_obs, update=False) if k == 1 else \
-                        self.observe_state(out.final_state, update=False)
+                    final = (
+                        self.observe(out.final_obs, update=False)
+                        if k == 1
+                        else self.observe_state(out.final_state, update=False)
+                    )
                     final_value = self.agent.get_value(final)
                 truncated = out.truncated if scaled.ndim == 1 else out.truncated[:, None]
                 scaled = scaled + cfg.gamma * final_value * truncated
@@ -839,8 +965,10 @@ class PPOTrainer:
                 length_sum = length_sum + out.episodes.length.to(torch.float64).sum()
                 unfinished_sum = unfinished_sum + out.episodes.unfinished.to(torch.float64).sum()
             for name, total in self.episode_sums.items():
-                finished[name] = finished.get(name, torch.zeros((), dtype=torch.float64, device=self.device)) \
+                finished[name] = (
+                    finished.get(name, torch.zeros((), dtype=torch.float64, device=self.device))
                     + torch.where(done, total, 0.0).sum()
+                )
                 self.episode_sums[name] = torch.where(done, 0.0, total)
             actions[step] = action.reshape(cfg.num_envs, -1)
             logprobs[step], values[step] = logprob if k == 1 else logprob.reshape(cfg.num_envs, k), value
@@ -855,10 +983,19 @@ class PPOTrainer:
         count = float(episodes)
         stats = {"episodes": count}
         if count:
-            stats.update({"episode_latency_s": float(latency_sum) / count, "episode_length": float(length_sum) / count,
-                          "episode_unfinished": float(unfinished_sum) / count})
-            stats.update({f"episode_{name}" if name == "return" else f"reward/{name}": float(total) / count
-                          for name, total in finished.items()})
+            stats.update(
+                {
+                    "episode_latency_s": float(latency_sum) / count,
+                    "episode_length": float(length_sum) / count,
+                    "episode_unfinished": float(unfinished_sum) / count,
+                }
+            )
+            stats.update(
+                {
+                    f"episode_{name}" if name == "return" else f"reward/{name}": float(total) / count
+                    for name, total in finished.items()
+                }
+            )
         return Rollout(obs_buf, actions, logprobs, rewards, dones, values, advantages, returns, stats, states)
 
     def update(self, rollout: Rollout) -> dict[str, float]:
@@ -872,9 +1009,12 @@ class PPOTrainer:
         # one gather per minibatch: obs | actions | logprobs | state | advantages | returns | values, side by side
         blocks = [rollout.obs, rollout.actions, rollout.logprobs] + ([] if rollout.states is None else [rollout.states])
         batch = torch.cat([flat(x) for x in blocks + [rollout.advantages, rollout.returns, rollout.values]], dim=1)
-        edges = torch.tensor([0, k * obs_dim, k * act_dim, k, 0 if rollout.states is None else self.env.state_dim,
-                              w, w, w]).cumsum(0).tolist()
-        columns = lambda mb, i: mb[:, edges[i]:edges[i + 1]]  # noqa: E731
+        edges = (
+            torch.tensor([0, k * obs_dim, k * act_dim, k, 0 if rollout.states is None else self.env.state_dim, w, w, w])
+            .cumsum(0)
+            .tolist()
+        )
+        columns = lambda mb, i: mb[:, edges[i] : edges[i + 1]]  # noqa: E731
         per_env = (lambda x: x[:, 0]) if w == 1 else (lambda x: x)  # noqa: E731
         keys = DIAGNOSTICS
         sums = torch.zeros(len(keys), device=self.device)  # one read-back per update, not per minibatch
@@ -882,13 +1022,20 @@ class PPOTrainer:
         for _ in range(cfg.update_epochs):
             order = torch.randperm(cfg.batch_size, generator=self.generator, device=self.device)
             for start in range(0, cfg.batch_size, cfg.minibatch_size):
-                mb = batch.index_select(0, order[start:start + cfg.minibatch_size])
+                mb = batch.index_select(0, order[start : start + cfg.minibatch_size])
                 advantages = columns(mb, 4)
                 if w == 1:
                     advantages = advantages[:, 0] if k == 1 else advantages.repeat_interleave(k)
-                arguments = (self.agent, columns(mb, 0).reshape(-1, obs_dim), columns(mb, 1).reshape(-1, act_dim),
-                             columns(mb, 2).reshape(-1), advantages.reshape(-1), per_env(columns(mb, 5)),
-                             per_env(columns(mb, 6)), cfg)
+                arguments = (
+                    self.agent,
+                    columns(mb, 0).reshape(-1, obs_dim),
+                    columns(mb, 1).reshape(-1, act_dim),
+                    columns(mb, 2).reshape(-1),
+                    advantages.reshape(-1),
+                    per_env(columns(mb, 5)),
+                    per_env(columns(mb, 6)),
+                    cfg,
+                )
                 state = None if rollout.states is None else columns(mb, 3)
                 if self.set_net:
                     grads, diagnostics = autograd_gradients(*arguments, state=state)
@@ -902,8 +1049,9 @@ class PPOTrainer:
                 updates += 1
         stats = dict(zip(keys, (sums / updates).tolist()))
         var_returns = b_returns.var()
-        stats["explained_variance"] = float("nan") if float(var_returns) == 0 else \
-            float(1.0 - (b_returns - b_values).var() / var_returns)
+        stats["explained_variance"] = (
+            float("nan") if float(var_returns) == 0 else float(1.0 - (b_returns - b_values).var() / var_returns)
+        )
         stats["log_std"] = float(self.agent.actor_logstd.mean().detach())
         return stats
 
@@ -917,8 +1065,9 @@ class PPOTrainer:
 
     def evaluate(self) -> float:
         """Mean latency of the deterministic policy on the fixed evaluation episodes."""
-        result = evaluate_policy(self.scenario, self.policy(), self.config.eval_episodes, self.config.eval_seed,
-                                 device=str(self.device))
+        result = evaluate_policy(
+            self.scenario, self.policy(), self.config.eval_episodes, self.config.eval_seed, device=str(self.device)
+        )
         return result.latency_mean_s
 
     def run_iteration(self) -> dict[str, float]:
@@ -930,21 +1079,33 @@ class PPOTrainer:
         stats = self.update(rollout)
         t2 = time.perf_counter()
         self.iteration += 1
-        return {"iteration": self.iteration, "global_step": self.global_step, "learning_rate": lr,
-                **rollout.episode_stats, **stats, "rollout_s": t1 - t0, "update_s": t2 - t1,
-                "steps_per_s": self.config.batch_size / (t2 - t0)}
+        return {
+            "iteration": self.iteration,
+            "global_step": self.global_step,
+            "learning_rate": lr,
+            **rollout.episode_stats,
+            **stats,
+            "rollout_s": t1 - t0,
+            "update_s": t2 - t1,
+            "steps_per_s": self.config.batch_size / (t2 - t0),
+        }
 
     # ------------------------------------------------------------------------------------ checkpoints
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue bitwise where this iteration ended (tensors cloned)."""
         return {
-            "format": CHECKPOINT_FORMAT, "config": self.config.to_dict(), "iteration": self.iteration,
-            "global_step": self.global_step, "agent": copy.deepcopy(self.agent.state_dict()),
-            "optimizer": copy.deepcopy(self.optimizer.state_dict()), "generator": self.generator.get_state(),
+            "format": CHECKPOINT_FORMAT,
+            "config": self.config.to_dict(),
+            "iteration": self.iteration,
+            "global_step": self.global_step,
+            "agent": copy.deepcopy(self.agent.state_dict()),
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "generator": self.generator.get_state(),
             "obs_rms": None if self.obs_rms is None else self.obs_rms.state_dict(),
             "state_rms": None if self.state_rms is None else self.state_rms.state_dict(),
             "reward_scaler": None if self.reward_scaler is None else self.reward_scaler.state_dict(),
-            "env": self.env.state_dict(), "raw_obs": self.raw_obs.clone(),
+            "env": self.env.state_dict(),
+            "raw_obs": self.raw_obs.clone(),
             "raw_state": None if self.raw_state is None else self.raw_state.clone(),
             "episode_sums": {k: v.clone() for k, v in self.episode_sums.items()},
         }
@@ -1064,20 +1225,26 @@ def prepare_run_dir(run_dir: Path, resume: bool) -> dict[str, Any] | None:
     if resume:
         path = run_dir / CHECKPOINT_FILE
         if not path.is_file():
-            raise LaenetError(f"{run_dir}: no checkpoint to resume ({CHECKPOINT_FILE} missing; a run stopped before "
-                              "its first checkpoint starts afresh without --resume)")
+            raise LaenetError(
+                f"{run_dir}: no checkpoint to resume ({CHECKPOINT_FILE} missing; a run stopped before "
+                "its first checkpoint starts afresh without --resume)"
+            )
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # a truncated or foreign file
             raise LaenetError(f"{path}: cannot read the checkpoint ({type(exc).__name__}: {exc})") from None
         if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
             found = state.get("format") if isinstance(state, dict) else None
-            raise LaenetError(f"{path}: not a laenet PPO checkpoint of this version"
-                              + (f" (format {found}, this laenet reads {CHECKPOINT_FORMAT})" if found else ""))
+            raise LaenetError(
+                f"{path}: not a laenet PPO checkpoint of this version"
+                + (f" (format {found}, this laenet reads {CHECKPOINT_FORMAT})" if found else "")
+            )
         return state
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
-        raise LaenetError(f"{run_dir} already exists and is not empty (use --resume to continue it, --overwrite "
-                          "to replace a run in it, or choose another --out)")
+        raise LaenetError(
+            f"{run_dir} already exists and is not empty (use --resume to continue it, --overwrite "
+            "to replace a run in it, or choose another --out)"
+        )
     return None
 
 
@@ -1090,10 +1257,19 @@ def open_run_dir(run_dir: Path, resume: bool, overwrite: bool = False) -> dict[s
     return prepare_run_dir(run_dir, resume)
 
 
-def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: str | Path | None = None,
-          progress: bool = True, resume: bool = False, run_info: Mapping[str, Any] | None = None,
-          on_iteration: Callable[[dict[str, Any]], None] | None = None, label: str = "",
-          overwrite: bool = False, tensorboard: bool = False) -> TrainResult:
+def train(
+    scenario: Scenario,
+    reward_fn: RewardFn,
+    config: PPOConfig,
+    out_dir: str | Path | None = None,
+    progress: bool = True,
+    resume: bool = False,
+    run_info: Mapping[str, Any] | None = None,
+    on_iteration: Callable[[dict[str, Any]], None] | None = None,
+    label: str = "",
+    overwrite: bool = False,
+    tensorboard: bool = False,
+) -> TrainResult:
     """Train a PPO policy with ``reward_fn`` on ``scenario``.
 
     With ``out_dir`` the run directory receives ``config.json`` (``config`` plus ``run_info``),
@@ -1120,19 +1296,28 @@ def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: s
     writer = None
     if run_dir is not None:
         run_dir.mkdir(parents=True, exist_ok=True)
-        info = {"scenario": scenario.model_dump(mode="json"), "policy_name": trainer.name, **(run_info or {}),
-                "ppo": config.to_dict()}
+        info = {
+            "scenario": scenario.model_dump(mode="json"),
+            "policy_name": trainer.name,
+            **(run_info or {}),
+            "ppo": config.to_dict(),
+        }
         atomic_write_bytes(run_dir / CONFIG_FILE, (json.dumps(info, indent=2) + "\n").encode())
         writer = _RunWriter(run_dir, purge_step=trainer.global_step + 1, tensorboard=tensorboard)
     start = time.perf_counter()
 
     def snapshot() -> dict[str, Any]:
-        return {**trainer.state_dict(), "history": list(history),
-                "wall_s": wall_before + time.perf_counter() - start}
+        return {**trainer.state_dict(), "history": list(history), "wall_s": wall_before + time.perf_counter() - start}
 
     last = snapshot()
-    columns = (TextColumn(f"training {trainer.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-               TimeRemainingColumn(), TextColumn("{task.fields[status]}"))
+    columns = (
+        TextColumn(f"training {trainer.name}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[status]}"),
+    )
     try:
         if not history:
             history.append({"iteration": 0, "global_step": 0, "wall_s": 0.0, "eval_latency_s": trainer.evaluate()})
@@ -1144,8 +1329,9 @@ def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: s
         if lines is not None:
             lines.begin("iterations", config.num_iterations, done=trainer.iteration)
         with Progress(*columns, disable=not live, console=Console(stderr=True)) as bar:
-            task = bar.add_task("train", total=config.num_iterations, completed=trainer.iteration,
-                                status=_status(history))
+            task = bar.add_task(
+                "train", total=config.num_iterations, completed=trainer.iteration, status=_status(history)
+            )
             while trainer.iteration < config.num_iterations:
                 row: dict[str, Any] = trainer.run_iteration()
                 if trainer.iteration % config.eval_every == 0 or trainer.iteration == config.num_iterations:
@@ -1173,10 +1359,17 @@ def train(scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, out_dir: s
         writer.policy(policy)
         writer.close()
     evaluated = [r["eval_latency_s"] for r in history if "eval_latency_s" in r]
-    return TrainResult(policy=policy, history=history, final_eval_latency_s=evaluated[-1],
-                       initial_eval_latency_s=evaluated[0], iterations=trainer.iteration,
-                       global_step=trainer.global_step, wall_s=float(last["wall_s"]), config=config,
-                       run_dir=run_dir)
+    return TrainResult(
+        policy=policy,
+        history=history,
+        final_eval_latency_s=evaluated[-1],
+        initial_eval_latency_s=evaluated[0],
+        iterations=trainer.iteration,
+        global_step=trainer.global_step,
+        wall_s=float(last["wall_s"]),
+        config=config,
+        run_dir=run_dir,
+    )
 
 
 def _status(history: list[dict[str, Any]]) -> str:

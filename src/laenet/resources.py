@@ -36,33 +36,48 @@ def straight_path(scenario: Scenario, start: np.ndarray, target: np.ndarray, uav
     dist_xy = np.linalg.norm(offset[:, :2], axis=-1)[:, None, None]
     heading = offset[:, None, :2] / np.maximum(dist_xy, 1e-300)
     along = np.minimum(slots * scenario.slot_s * uav.max_speed_xy, dist_xy)
-    climb = np.minimum(slots * scenario.slot_s * uav.max_speed_z, np.abs(offset[:, None, 2:])) \
-        * np.sign(offset[:, None, 2:])
+    climb = np.minimum(slots * scenario.slot_s * uav.max_speed_z, np.abs(offset[:, None, 2:])) * np.sign(
+        offset[:, None, 2:]
+    )
     return np.concatenate([start[:, None, :2] + along * heading, start[:, None, 2:] + climb], axis=-1)
 
 
-def gh_path(scenario: Scenario, users: np.ndarray, start: np.ndarray, batch: np.ndarray | None = None,
-            serving: np.ndarray | None = None) -> np.ndarray:
+def gh_path(
+    scenario: Scenario,
+    users: np.ndarray,
+    start: np.ndarray,
+    batch: np.ndarray | None = None,
+    serving: np.ndarray | None = None,
+) -> np.ndarray:
     """gh's path for users ``(k, N, 3)``: straight to their horizontal centroid at ``h_min``; a fleet's UAV
     (``serving`` given, starts ``(k, K, 3)``) to its own users' centroid at its ``h_min``, or hovering if it
     serves nobody."""
     if serving is None:
-        target = np.concatenate([users[..., :2].mean(axis=1),
-                                 np.full((users.shape[0], 1), scenario.uav.altitude[0])], axis=-1)
+        target = np.concatenate(
+            [users[..., :2].mean(axis=1), np.full((users.shape[0], 1), scenario.uav.altitude[0])], axis=-1
+        )
         return straight_path(scenario, start, target)
     paths = []
     for k, uav in enumerate(scenario.fleet):
         mine = (serving == k)[..., None]
         count = mine.sum(axis=1)
         centroid = (mine * users[..., :2]).sum(axis=1) / np.maximum(count, 1)
-        target = np.where(count > 0, np.concatenate([centroid, np.full_like(count, uav.altitude[0], dtype=float)],
-                                                    axis=-1), start[:, k])
+        target = np.where(
+            count > 0,
+            np.concatenate([centroid, np.full_like(count, uav.altitude[0], dtype=float)], axis=-1),
+            start[:, k],
+        )
         paths.append(straight_path(scenario, start[:, k], target, uav))
     return np.stack(paths, axis=2)
 
 
-def hover_path(scenario: Scenario, users: np.ndarray, start: np.ndarray, batch: np.ndarray | None = None,
-               serving: np.ndarray | None = None) -> np.ndarray:
+def hover_path(
+    scenario: Scenario,
+    users: np.ndarray,
+    start: np.ndarray,
+    batch: np.ndarray | None = None,
+    serving: np.ndarray | None = None,
+) -> np.ndarray:
     """hover's path: the start in every slot (``(k, T+1, 3)``, for a fleet ``(k, T+1, K, 3)``)."""
     return np.repeat(start[:, None], scenario.horizon_slots + 1, axis=1)
 
@@ -74,22 +89,34 @@ def training_allocator(scenario: Scenario) -> PathAllocator | None:
     if scenario.objective.resources != "path":
         return None
     if scenario.layout == "random":
-        raise LaenetError(f"{scenario.name}: training with 'resources: path' needs a fixed layout (random layouts "
-                          "would need a path-aware ARPO solve for every new episode)")
-    return PathAllocator(scenario, lambda users, start, batch, serving=None: gh_path(scenario, users, start,
-                                                                                     serving=serving))
+        raise LaenetError(
+            f"{scenario.name}: training with 'resources: path' needs a fixed layout (random layouts "
+            "would need a path-aware ARPO solve for every new episode)"
+        )
+    return PathAllocator(
+        scenario, lambda users, start, batch, serving=None: gh_path(scenario, users, start, serving=serving)
+    )
 
 
 def path_rates(scenario: Scenario, users: dict[str, np.ndarray], positions: np.ndarray) -> SlotRates:
     """Ergodic slot rates of UAV positions ``(k, T+1, 3)`` for users ``(k, N)``: slots 0..T-1 and the tail; a
     fleet's positions ``(k, T+1, K, 3)`` give each user the path of its serving UAV (``users["serving"]``)."""
     channel = ChannelParams.from_config(scenario.channel)
-    own = positions[:, :, None, :] if positions.ndim == 3 else \
-        np.take_along_axis(positions, users["serving"][:, None, :, None], axis=2)  # (k, T+1, N or 1, 3)
+    own = (
+        positions[:, :, None, :]
+        if positions.ndim == 3
+        else np.take_along_axis(positions, users["serving"][:, None, :, None], axis=2)
+    )  # (k, T+1, N or 1, 3)
     gain = np.swapaxes(gain_at(own, users["position"][:, None], channel), 1, 2)
     horizon = scenario.horizon_slots
-    return SlotRates(slot_gain=gain[..., :horizon], tail_gain=gain[..., horizon], bandwidth=users["bandwidth_hz"],
-                     channel=channel, slot_s=scenario.slot_s, ergodic=True)
+    return SlotRates(
+        slot_gain=gain[..., :horizon],
+        tail_gain=gain[..., horizon],
+        bandwidth=users["bandwidth_hz"],
+        channel=channel,
+        slot_s=scenario.slot_s,
+        ergodic=True,
+    )
 
 
 def allocate_on_path(scenario: Scenario, users: dict[str, np.ndarray], positions: np.ndarray) -> BatchAllocation:
@@ -97,8 +124,15 @@ def allocate_on_path(scenario: Scenario, users: dict[str, np.ndarray], positions
     profile = scenario.profile()
     payload = profile.payload_bits(users["queries"])
     feasible = profile.feasible(users["min_accuracy"])
-    return path_arpo(payload, profile.processing_time(scenario.vlm.output_tokens), feasible, users["max_power_w"],
-                     users["downlink_s"], path_rates(scenario, users, positions), scenario.objective.zeta)
+    return path_arpo(
+        payload,
+        profile.processing_time(scenario.vlm.output_tokens),
+        feasible,
+        users["max_power_w"],
+        users["downlink_s"],
+        path_rates(scenario, users, positions),
+        scenario.objective.zeta,
+    )
 
 
 class PathAllocator:
@@ -108,8 +142,9 @@ class PathAllocator:
         self.scenario = scenario
         self.path_fn = path_fn
 
-    def __call__(self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray, batch: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(
+        self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray, batch: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         fleet = {"serving": users["serving"]} if "serving" in users else {}
         positions = self.path_fn(users["position"], np.asarray(start, dtype=np.float64), batch, **fleet)
         alloc = allocate_on_path(self.scenario, users, positions)

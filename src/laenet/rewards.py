@@ -97,8 +97,9 @@ def value_at_risk(values: torch.Tensor, q: float) -> torch.Tensor:
     return values.sort(dim=-1).values[..., k - 1]
 
 
-def risk_aware_reward(ctx: RewardContext, q: float = 0.75, mu: float = 0.5, gamma_d: float = 0.1
-                      ) -> tuple[torch.Tensor, Components]:
+def risk_aware_reward(
+    ctx: RewardContext, q: float = 0.75, mu: float = 0.5, gamma_d: float = 0.1
+) -> tuple[torch.Tensor, Components]:
     """Eq. 35, the paper's LLM-designed reward.
 
     ``-VaR_q(d[t+1]) + mu * sum_n min(d_n[t], alpha R_n[t]) + gamma_d * Delta dist[t]`` with backlogs in
@@ -148,8 +149,10 @@ def load_reward(spec: str) -> RewardFn:
     if spec in BUILTIN_REWARDS:
         return BUILTIN_REWARDS[spec]
     if ":" not in spec:
-        raise LaenetError(f"reward '{spec}'{did_you_mean(spec, BUILTIN_REWARDS)}: expected one of "
-                          f"{', '.join(BUILTIN_REWARDS)} or FILE.py:FUNC")
+        raise LaenetError(
+            f"reward '{spec}'{did_you_mean(spec, BUILTIN_REWARDS)}: expected one of "
+            f"{', '.join(BUILTIN_REWARDS)} or FILE.py:FUNC"
+        )
     file_name, func_name = spec.rsplit(":", 1)
     path = Path(file_name)
     if not path.is_file():
@@ -168,8 +171,9 @@ def load_reward(spec: str) -> RewardFn:
     return func
 
 
-def split_reward(output: RewardOutput, num_envs: int, source: str = "reward", num_uavs: int = 1
-                 ) -> tuple[torch.Tensor, Components]:
+def split_reward(
+    output: RewardOutput, num_envs: int, source: str = "reward", num_uavs: int = 1
+) -> tuple[torch.Tensor, Components]:
     """Normalise a reward's output to ``(rewards, components)`` and check shapes and finiteness: team rewards
     ``(E,)``, or per UAV ``(E, K)`` for a fleet of K > 1 (components likewise)."""
     shapes = [(num_envs,)] + ([(num_envs, num_uavs)] if num_uavs > 1 else [])

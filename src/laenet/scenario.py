@@ -45,11 +45,13 @@ class Area(_Model):
     x: tuple[float, float] = Field(
         (-500.0, 500.0),
         description="[low, high] of the x coordinate of the service area; low < high",
-        json_schema_extra={"unit": "m"})
+        json_schema_extra={"unit": "m"},
+    )
     y: tuple[float, float] = Field(
         (-500.0, 500.0),
         description="[low, high] of the y coordinate of the service area; low < high",
-        json_schema_extra={"unit": "m"})
+        json_schema_extra={"unit": "m"},
+    )
 
     @field_validator("x", "y")
     @classmethod
@@ -70,18 +72,24 @@ class Area(_Model):
 class UAV(_Model):
     start: tuple[float, float, float] = Field(
         (-500.0, -500.0, 150.0),
-        description="UAV pose (x, y, z) at slot 0; (x, y) inside the area, z inside `altitude`; ARPO is solved "
-                    "here",
-        json_schema_extra={"unit": "m"})
+        description="UAV pose (x, y, z) at slot 0; (x, y) inside the area, z inside `altitude`; ARPO is solved here",
+        json_schema_extra={"unit": "m"},
+    )
     altitude: tuple[float, float] = Field(
         (50.0, 300.0),
         description="[h_min, h_max] of the flight altitude (C2, eq. 1); 0 <= h_min < h_max",
-        json_schema_extra={"unit": "m"})
+        json_schema_extra={"unit": "m"},
+    )
     max_speed_xy: float = Field(
-        100.0, gt=0, le=1e5, description="horizontal speed limit V_xy^max (C3, eq. 2a)",
-        json_schema_extra={"unit": "m/s"})
+        100.0,
+        gt=0,
+        le=1e5,
+        description="horizontal speed limit V_xy^max (C3, eq. 2a)",
+        json_schema_extra={"unit": "m/s"},
+    )
     max_speed_z: float = Field(
-        20.0, gt=0, le=1e5, description="vertical speed limit V_z^max (C4, eq. 2b)", json_schema_extra={"unit": "m/s"})
+        20.0, gt=0, le=1e5, description="vertical speed limit V_z^max (C4, eq. 2b)", json_schema_extra={"unit": "m/s"}
+    )
 
     @field_validator("altitude")
     @classmethod
@@ -93,9 +101,7 @@ class UAV(_Model):
     @model_validator(mode="after")
     def _start_in_range(self) -> UAV:
         if not self.altitude[0] <= self.start[2] <= self.altitude[1]:
-            raise ValueError(
-                f"start altitude {self.start[2]} m is outside the altitude range {list(self.altitude)}"
-            )
+            raise ValueError(f"start altitude {self.start[2]} m is outside the altitude range {list(self.altitude)}")
         return self
 
 
@@ -103,15 +109,25 @@ class FleetUAV(_Model):
     """One UAV of ``uavs:``: the fields of ``uav:``, each taken from ``uav:`` where it is left out."""
 
     start: tuple[float, float, float] | None = Field(
-        None, description="this UAV's pose (x, y, z) at slot 0; default: `uav.start`", json_schema_extra={"unit": "m"})
+        None, description="this UAV's pose (x, y, z) at slot 0; default: `uav.start`", json_schema_extra={"unit": "m"}
+    )
     altitude: tuple[float, float] | None = Field(
-        None, description="this UAV's [h_min, h_max]; default: `uav.altitude`", json_schema_extra={"unit": "m"})
+        None, description="this UAV's [h_min, h_max]; default: `uav.altitude`", json_schema_extra={"unit": "m"}
+    )
     max_speed_xy: float | None = Field(
-        None, gt=0, le=1e5, description="this UAV's V_xy^max; default: `uav.max_speed_xy`",
-        json_schema_extra={"unit": "m/s"})
+        None,
+        gt=0,
+        le=1e5,
+        description="this UAV's V_xy^max; default: `uav.max_speed_xy`",
+        json_schema_extra={"unit": "m/s"},
+    )
     max_speed_z: float | None = Field(
-        None, gt=0, le=1e5, description="this UAV's V_z^max; default: `uav.max_speed_z`",
-        json_schema_extra={"unit": "m/s"})
+        None,
+        gt=0,
+        le=1e5,
+        description="this UAV's V_z^max; default: `uav.max_speed_z`",
+        json_schema_extra={"unit": "m/s"},
+    )
 
 
 PRESETS: dict[str, dict[str, float]] = {
@@ -130,38 +146,64 @@ class Channel(_Model):
     preset: Literal["paper", "suburban", "urban", "dense_urban", "highrise"] = Field(
         "paper",
         description="environment preset filling `los_a`, `los_b`, `eta_los_db`, `eta_nlos_db` where they are not "
-                    "given (Al-Hourani et al., 2 GHz)")
+        "given (Al-Hourani et al., 2 GHz)",
+    )
     los_a: float | None = Field(
-        None, gt=0, le=1e3,
+        None,
+        gt=0,
+        le=1e3,
         description="a of the LoS probability 1/(1 + a exp(-b(theta - a))), theta in degrees (eq. 4a); default: "
-                    "the preset's")
+        "the preset's",
+    )
     los_b: float | None = Field(
-        None, gt=0, le=1e3,
+        None,
+        gt=0,
+        le=1e3,
         description="b of the LoS probability (eq. 4a); default: the preset's",
-        json_schema_extra={"unit": "1/degree"})
+        json_schema_extra={"unit": "1/degree"},
+    )
     pathloss_exp_los: float = Field(2.0, gt=0, le=10, description="path-loss exponent gamma_LoS of the LoS link")
     pathloss_exp_nlos: float = Field(2.0, gt=0, le=10, description="path-loss exponent gamma_NLoS of the NLoS link")
     eta_los_db: float | None = Field(
-        None, ge=0, le=300,
+        None,
+        ge=0,
+        le=300,
         description="excess loss of the LoS link; default: the preset's (0 dB for `paper`)",
-        json_schema_extra={"unit": "dB"})
+        json_schema_extra={"unit": "dB"},
+    )
     eta_nlos_db: float | None = Field(
-        None, ge=0, le=300,
+        None,
+        ge=0,
+        le=300,
         description="excess loss of the NLoS link; default: the preset's (0 dB for `paper`)",
-        json_schema_extra={"unit": "dB"})
+        json_schema_extra={"unit": "dB"},
+    )
     beta0_db: float = Field(
-        -50.0, ge=-300, le=300, description="channel gain beta0 at the reference distance of 1 m",
-        json_schema_extra={"unit": "dB"})
+        -50.0,
+        ge=-300,
+        le=300,
+        description="channel gain beta0 at the reference distance of 1 m",
+        json_schema_extra={"unit": "dB"},
+    )
     noise_dbm: float = Field(
-        -100.0, ge=-300, le=300, description="noise power sigma^2 of every user's band (eq. 8)",
-        json_schema_extra={"unit": "dBm"})
+        -100.0,
+        ge=-300,
+        le=300,
+        description="noise power sigma^2 of every user's band (eq. 8)",
+        json_schema_extra={"unit": "dBm"},
+    )
     fading: FadingName = Field(
         "rayleigh",
         description="small-scale fading |h_hat|^2, i.i.d. over users and slots: Exp(1), Rician with "
-                    "`rician_k_db`, or none")
+        "`rician_k_db`, or none",
+    )
     rician_k_db: float = Field(
-        10.0, ge=-100, le=100, description="Rician K factor (used with `fading: rician` only)",
-        json_schema_extra={"unit": "dB"})
+        10.0,
+        ge=-100,
+        le=100,
+        description="Rician K factor (used with `fading: rician` only)",
+        json_schema_extra={"unit": "dB"},
+    )
 
     @model_validator(mode="after")
     def _fill_preset(self) -> Channel:
@@ -175,49 +217,71 @@ class VLM(_Model):
     profile: str = Field(
         "llava-hr-paper",
         description="VLM lookup table: `llava-hr-paper`, `llava-hr-table1`, or a YAML/CSV file (columns side, "
-                    "accuracy, tokens_per_s, payload_bytes; relative to the scenario file)")
+        "accuracy, tokens_per_s, payload_bytes; relative to the scenario file)",
+    )
     output_tokens: float = Field(
-        10.0, gt=0, le=1e9,
+        10.0,
+        gt=0,
+        le=1e9,
         description="expected answer length E[|A_pred|] that sets T_proc = E[|A_pred|] / v(r) (eq. 15)",
-        json_schema_extra={"unit": "tokens"})
+        json_schema_extra={"unit": "tokens"},
+    )
     compression_ratio: float = Field(
-        1.0, ge=1, le=1e6,
+        1.0,
+        ge=1,
+        le=1e6,
         description="the image is sent compressed, payload_bytes / compression_ratio bytes (1: the raw 24-bit RGB "
-                    "image; docs/model.md#23-uplink-iii-c-uplink-transmission-time)")
+        "image; docs/model.md#23-uplink-iii-c-uplink-transmission-time)",
+    )
 
 
 class Objective(_Model):
     zeta: float = Field(
-        0.0, ge=0,
+        0.0,
+        ge=0,
         description="weight zeta of the sum of transmit powers in the objective max_n T_total_n + zeta sum_n P_n "
-                    "(eq. 21)",
-        json_schema_extra={"unit": "s/W"})
+        "(eq. 21)",
+        json_schema_extra={"unit": "s/W"},
+    )
     resources: Literal["start", "path"] = Field(
         "start",
         description="(r, P) fixed at the UAV start pose (the paper, §IV) or chosen for the path flown "
-                    "(docs/model.md#path-aware-arpo-the-objective-bound-and-sweeps-beyond-the-paper)")
+        "(docs/model.md#path-aware-arpo-the-objective-bound-and-sweeps-beyond-the-paper)",
+    )
 
 
 class User(_Model):
     position: tuple[float, float, float] = Field(
         description="user position (x, y, h), inside the area and below h_min; required for fixed layouts, "
-                    "ignored in `user_defaults`",
-        json_schema_extra={"unit": "m"})
+        "ignored in `user_defaults`",
+        json_schema_extra={"unit": "m"},
+    )
     queries: int = Field(
-        1, ge=1, le=1_000_000,
-        description="M_n, images (queries) the user uploads; M_n > 1 marks a high-demand user in plots")
+        1,
+        ge=1,
+        le=1_000_000,
+        description="M_n, images (queries) the user uploads; M_n > 1 marks a high-demand user in plots",
+    )
     min_accuracy: float = Field(
-        0.60, ge=0, le=1,
+        0.60,
+        ge=0,
+        le=1,
         description="A_n^min, the least VLM accuracy the user accepts (C1); must be reached by some resolution of"
-                    " the profile")
+        " the profile",
+    )
     bandwidth_hz: float = Field(
-        1.0e6, gt=0, le=1e15, description="B_n, the user's own uplink band (eq. 9)", json_schema_extra={"unit": "Hz"})
+        1.0e6, gt=0, le=1e15, description="B_n, the user's own uplink band (eq. 9)", json_schema_extra={"unit": "Hz"}
+    )
     max_power_w: float = Field(
-        0.1, gt=0, le=1e6, description="P_n^max, the user's transmit power cap (C5)", json_schema_extra={"unit": "W"})
+        0.1, gt=0, le=1e6, description="P_n^max, the user's transmit power cap (C5)", json_schema_extra={"unit": "W"}
+    )
     downlink_s: float = Field(
-        0.1, ge=0, le=1e6,
+        0.1,
+        ge=0,
+        le=1e6,
         description="T_down, the constant time to send the answer back (eq. 18)",
-        json_schema_extra={"unit": "s"})
+        json_schema_extra={"unit": "s"},
+    )
 
 
 HIGH_DEMAND = {"queries": 2, "min_accuracy": 0.67}
@@ -231,57 +295,81 @@ class Scenario(_Model):
     area: Area = Field(Area(), description="service area, see `area`")
     uav: UAV = Field(UAV(), description="UAV start pose and flight limits, see `uav`")
     uavs: tuple[FleetUAV, ...] | None = Field(
-        None, max_length=MAX_UAVS,
+        None,
+        max_length=MAX_UAVS,
         description="a fleet of K UAVs (see `uavs[k]`), each field defaulting to `uav`'s; without it the fleet is "
-                    "the single `uav` (docs/model.md#fleet-k-uavs-beyond-the-paper)")
+        "the single `uav` (docs/model.md#fleet-k-uavs-beyond-the-paper)",
+    )
     min_separation_m: float = Field(
-        10.0, ge=0, le=1e5,
+        10.0,
+        ge=0,
+        le=1e5,
         description="least 3-D distance between two UAVs; every pair closer after a slot's move counts one "
-                    "separation violation", json_schema_extra={"unit": "m"})
+        "separation violation",
+        json_schema_extra={"unit": "m"},
+    )
     separation_penalty: float = Field(
-        1.0, ge=0, le=1e9,
+        1.0,
+        ge=0,
+        le=1e9,
         description="what the built-in rewards subtract per separation violation (the reward context carries it)",
-        json_schema_extra={"unit": "reward / violation"})
+        json_schema_extra={"unit": "reward / violation"},
+    )
     association: Literal["kmeans", "nearest"] | tuple[int, ...] = Field(
         "kmeans",
         description="which UAV serves each user for the whole session: `kmeans` (demand-weighted k-means, clusters "
-                    "matched to the nearest starts), `nearest` (the UAV nearest at the start) or a list of UAV "
-                    "indices, one per user (fixed layouts)")
-    slot_s: float = Field(1.0, gt=0, le=1e4, description="slot length alpha (eqs. 2, 10-11)",
-                          json_schema_extra={"unit": "s"})
+        "matched to the nearest starts), `nearest` (the UAV nearest at the start) or a list of UAV "
+        "indices, one per user (fixed layouts)",
+    )
+    slot_s: float = Field(
+        1.0, gt=0, le=1e4, description="slot length alpha (eqs. 2, 10-11)", json_schema_extra={"unit": "s"}
+    )
     horizon_slots: int = Field(
-        50, ge=1, le=100_000,
+        50,
+        ge=1,
+        le=100_000,
         description="T, slots per episode; data left after T is charged at the ergodic rate of the final position",
-        json_schema_extra={"unit": "slots"})
+        json_schema_extra={"unit": "slots"},
+    )
     channel: Channel = Field(Channel(), description="air-to-ground channel, see `channel`")
     vlm: VLM = Field(VLM(), description="onboard VLM, see `vlm`")
     objective: Objective = Field(Objective(), description="objective weights, see `objective`")
     users: tuple[User, ...] | None = Field(
-        None, max_length=MAX_USERS,
-        description="fixed layout: the list of users (see `users[i]`); one of `users`, `batches`, `layout: "
-                    "random`")
+        None,
+        max_length=MAX_USERS,
+        description="fixed layout: the list of users (see `users[i]`); one of `users`, `batches`, `layout: random`",
+    )
     batches: tuple[tuple[User, ...], ...] | None = Field(
-        None, max_length=MAX_USERS,
+        None,
+        max_length=MAX_USERS,
         description="multi-round layout: a list of user lists of equal size, served in turn, each from the last "
-                    "position")
+        "position",
+    )
     layout: Literal["fixed", "random"] = Field(
-        "fixed", description="`random`: new users drawn uniformly in the area for every episode (needs `num_users`)")
+        "fixed", description="`random`: new users drawn uniformly in the area for every episode (needs `num_users`)"
+    )
     num_users: int | None = Field(None, ge=1, le=MAX_USERS, description="users per episode of `layout: random`")
     high_demand_fraction: float = Field(
-        0.5, ge=0, le=1,
+        0.5,
+        ge=0,
+        le=1,
         description="`layout: random`: the first round(fraction * num_users) users are high-demand (2 queries, "
-                    "accuracy 0.67), the others low-demand (1 query, 0.60)")
+        "accuracy 0.67), the others low-demand (1 query, 0.60)",
+    )
     user_defaults: User | None = Field(
         None,
         description="`layout: random`: bandwidth_hz, max_power_w and downlink_s of every drawn user (a full "
-                    "`users[i]` entry; `position` is ignored, give [0, 0, 0])")
+        "`users[i]` entry; `position` is ignored, give [0, 0, 0])",
+    )
 
     @field_validator("association", mode="before")
     @classmethod
     def _association_kind(cls, v: object) -> object:
         if isinstance(v, str) and v not in ASSOCIATIONS:
-            raise ValueError(f"must be {' or '.join(ASSOCIATIONS)} or a list of UAV indices, got {v!r}"
-                             f"{did_you_mean(v, ASSOCIATIONS)}")
+            raise ValueError(
+                f"must be {' or '.join(ASSOCIATIONS)} or a list of UAV indices, got {v!r}"
+                f"{did_you_mean(v, ASSOCIATIONS)}"
+            )
         if isinstance(v, (list, tuple)) and not all(isinstance(k, int) and not isinstance(k, bool) for k in v):
             raise ValueError(f"a list of UAV indices must hold integers only, got {list(v)}")
         if not isinstance(v, (str, list, tuple)):
@@ -386,7 +474,8 @@ class Scenario(_Model):
         fields = ("queries", "min_accuracy", "bandwidth_hz", "max_power_w", "downlink_s")
         return tuple(
             User(position=tuple(layout["position"][0, n].tolist()), **{f: layout[f][0, n].item() for f in fields})
-            for n in range(layout["position"].shape[1]))
+            for n in range(layout["position"].shape[1])
+        )
 
 
 @dataclass(frozen=True)
@@ -479,8 +568,11 @@ def _describe(error: Any) -> str:
         return f"{where}unknown field '{key}'{did_you_mean(key, _fields_at(parent))}"
     msg = str(error["msg"]).removeprefix("Value error, ")
     value = error.get("input")
-    if isinstance(value, (bool, int, float, str)) and error["type"] not in ("value_error", "assertion_error") \
-            and len(repr(value)) <= 40:
+    if (
+        isinstance(value, (bool, int, float, str))
+        and error["type"] not in ("value_error", "assertion_error")
+        and len(repr(value)) <= 40
+    ):
         msg = f"{msg}, got {value!r}"
     return f"{_format_loc(loc)}: {msg}" if loc else msg
 
@@ -508,8 +600,9 @@ def _user_paths(scenario: Scenario) -> list[tuple[str, User]]:
     """Every fixed user with its field path (``users[i]`` or ``batches[b][i]``)."""
     if scenario.users is not None:
         return [(f"users[{i}]", user) for i, user in enumerate(scenario.users)]
-    return [(f"batches[{b}][{i}]", user) for b, users in enumerate(scenario.batches or ()) for i, user in
-            enumerate(users)]
+    return [
+        (f"batches[{b}][{i}]", user) for b, users in enumerate(scenario.batches or ()) for i, user in enumerate(users)
+    ]
 
 
 def _fleet_problems(scenario: Scenario) -> list[str]:
@@ -529,19 +622,26 @@ def _fleet_problems(scenario: Scenario) -> list[str]:
             problems += [f"uavs[{k}]: {str(err['msg']).removeprefix('Value error, ')}" for err in exc.errors()]
             continue
         if not scenario.area.contains(uav.start[0], uav.start[1]):
-            problems.append(f"uavs[{k}].start: ({uav.start[0]:g}, {uav.start[1]:g}) is outside the area "
-                            f"x {list(scenario.area.x)}, y {list(scenario.area.y)}")
+            problems.append(
+                f"uavs[{k}].start: ({uav.start[0]:g}, {uav.start[1]:g}) is outside the area "
+                f"x {list(scenario.area.x)}, y {list(scenario.area.y)}"
+            )
     if isinstance(scenario.association, tuple):
         if scenario.layout == "random":
-            problems.append("association: a list of UAV indices needs a fixed layout ('users' or 'batches'), not "
-                            "'layout: random'")
+            problems.append(
+                "association: a list of UAV indices needs a fixed layout ('users' or 'batches'), not 'layout: random'"
+            )
         elif len(scenario.association) != len(scenario.fixed_user_sets[0]):
-            problems.append(f"association: {len(scenario.association)} UAV indices for "
-                            f"{len(scenario.fixed_user_sets[0])} users per episode (one index per user)")
+            problems.append(
+                f"association: {len(scenario.association)} UAV indices for "
+                f"{len(scenario.fixed_user_sets[0])} users per episode (one index per user)"
+            )
         bad = [k for k in scenario.association if not 0 <= k < fleet_size]
         if bad:
-            problems.append(f"association: UAV index {bad[0]} is out of range for a fleet of {fleet_size} "
-                            f"(indices 0 to {fleet_size - 1})")
+            problems.append(
+                f"association: UAV index {bad[0]} is out of range for a fleet of {fleet_size} "
+                f"(indices 0 to {fleet_size - 1})"
+            )
     return problems
 
 
@@ -552,19 +652,25 @@ def _users_outside(scenario: Scenario) -> list[str]:
     for where, user in _user_paths(scenario):
         x, y, z = user.position
         if not scenario.area.contains(x, y):
-            problems.append(f"{where}.position: ({x:g}, {y:g}) is outside the area x {list(scenario.area.x)}, "
-                            f"y {list(scenario.area.y)}")
+            problems.append(
+                f"{where}.position: ({x:g}, {y:g}) is outside the area x {list(scenario.area.x)}, "
+                f"y {list(scenario.area.y)}"
+            )
         if not 0 <= z < h_min:
-            problems.append(f"{where}.position: height {z:g} m must be >= 0 and below the UAV's lowest altitude "
-                            f"{h_min:g} m")
+            problems.append(
+                f"{where}.position: height {z:g} m must be >= 0 and below the UAV's lowest altitude {h_min:g} m"
+            )
     return problems
 
 
 def _unreachable_accuracy(scenario: Scenario, profile: VLMProfile) -> list[str]:
     best = float(profile.accuracy.max())
-    problems = [f"{where}.min_accuracy: {user.min_accuracy} is not reached by any resolution (best accuracy of "
-                f"profile '{scenario.vlm.profile}' is {best:.4f})"
-                for where, user in _user_paths(scenario) if user.min_accuracy > best + 1e-12]
+    problems = [
+        f"{where}.min_accuracy: {user.min_accuracy} is not reached by any resolution (best accuracy of "
+        f"profile '{scenario.vlm.profile}' is {best:.4f})"
+        for where, user in _user_paths(scenario)
+        if user.min_accuracy > best + 1e-12
+    ]
     if scenario.layout == "random" and max(HIGH_DEMAND["min_accuracy"], LOW_DEMAND["min_accuracy"]) > best:
         problems.append(f"vlm.profile: random layouts need accuracy 0.67, profile reaches {best:.4f}")
     return problems

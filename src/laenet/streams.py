@@ -86,14 +86,14 @@ def _to_unit(key: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return bits.to(dtype).add_(0.5).mul_(2.0**-53)
 
 
-def uniform(seed: torch.Tensor, stream: int, index: torch.Tensor, dtype: torch.dtype = torch.float64
-            ) -> torch.Tensor:
+def uniform(seed: torch.Tensor, stream: int, index: torch.Tensor, dtype: torch.dtype = torch.float64) -> torch.Tensor:
     """Uniform numbers in (0, 1) for integer tensors ``seed`` and ``index`` (broadcast together)."""
     return _to_unit(seed_keys(seed, (stream,))[0] + index.to(torch.int64) * _GOLDEN, dtype)
 
 
-def uniform_block(keys: torch.Tensor, first: torch.Tensor, width: int, dtype: torch.dtype = torch.float64
-                  ) -> torch.Tensor:
+def uniform_block(
+    keys: torch.Tensor, first: torch.Tensor, width: int, dtype: torch.dtype = torch.float64
+) -> torch.Tensor:
     """:func:`uniform` at the counters ``first + j``, ``j < width``, of the episodes whose :func:`seed_keys` (for
     some streams) are ``keys`` ``(streams, *S)``, ``first`` of shape ``S``: ``(streams, *S, width)``, all streams
     in one pass of the mixer.

@@ -95,8 +95,7 @@ def _row_problems(i: int, row: object) -> list[str]:
     if not isinstance(row, dict):
         return [f"row {i} is not a mapping"]
     problems = [f"row {i} lacks {c}" for c in _COLUMNS if c not in row]
-    problems += [f"row {i}: unknown column '{c}'{did_you_mean(str(c), _COLUMNS)}"
-                 for c in row if c not in _COLUMNS]
+    problems += [f"row {i}: unknown column '{c}'{did_you_mean(str(c), _COLUMNS)}" for c in row if c not in _COLUMNS]
     for c in _COLUMNS:
         if c not in row:
             continue
@@ -140,8 +139,10 @@ def load_profile(spec: str) -> VLMProfile:
         return BUILTIN_PROFILES[spec]
     path = Path(spec)
     if not path.is_file():
-        raise LaenetError(f"'{spec}' is neither a built-in profile ({', '.join(BUILTIN_PROFILES)}) nor a file"
-                          f"{did_you_mean(spec, BUILTIN_PROFILES)}")
+        raise LaenetError(
+            f"'{spec}' is neither a built-in profile ({', '.join(BUILTIN_PROFILES)}) nor a file"
+            f"{did_you_mean(spec, BUILTIN_PROFILES)}"
+        )
     try:
         return profile_from_rows(_rows_from_file(path), name=path.stem)
     except ValueError as exc:

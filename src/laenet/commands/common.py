@@ -84,12 +84,21 @@ temperature_float = Bounded(float, 0.0, 2.0)
 
 
 def add_override_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--zeta", type=non_negative_float, default=None,
-                        help=f"weight of the sum of powers ({non_negative_float}; overrides the file)")
-    parser.add_argument("--bandwidth-hz", type=positive_float, default=None,
-                        help=f"bandwidth of every user, Hz ({positive_float})")
-    parser.add_argument("--max-power-w", type=positive_float, default=None,
-                        help=f"maximum transmit power of every user, W ({positive_float})")
+    parser.add_argument(
+        "--zeta",
+        type=non_negative_float,
+        default=None,
+        help=f"weight of the sum of powers ({non_negative_float}; overrides the file)",
+    )
+    parser.add_argument(
+        "--bandwidth-hz", type=positive_float, default=None, help=f"bandwidth of every user, Hz ({positive_float})"
+    )
+    parser.add_argument(
+        "--max-power-w",
+        type=positive_float,
+        default=None,
+        help=f"maximum transmit power of every user, W ({positive_float})",
+    )
 
 
 MEMORY_BUDGET_BYTES = 4 * 1024**3
@@ -103,12 +112,19 @@ def check_memory(count: int, flag: str, scenario: Scenario, rollout_slots: int =
     per_episode = 8 * (40 * users + 3 * (slots + 1)) + 4 * 3 * rollout_slots * (7 * users + 1)
     need = count * per_episode
     if need > MEMORY_BUDGET_BYTES:
-        raise LaenetError(f"{flag} {count} needs about {need / 1024**3:.0f} GB for {users} users and {slots} slots "
-                          f"(budget {MEMORY_BUDGET_BYTES // 1024**3} GB); lower {flag}")
+        raise LaenetError(
+            f"{flag} {count} needs about {need / 1024**3:.0f} GB for {users} users and {slots} slots "
+            f"(budget {MEMORY_BUDGET_BYTES // 1024**3} GB); lower {flag}"
+        )
 
 
-def scenario_with_overrides(path: str, zeta: float | None = None, bandwidth_hz: float | None = None,
-                            max_power_w: float | None = None, fading: str | None = None) -> Scenario:
+def scenario_with_overrides(
+    path: str,
+    zeta: float | None = None,
+    bandwidth_hz: float | None = None,
+    max_power_w: float | None = None,
+    fading: str | None = None,
+) -> Scenario:
     """Load a scenario and apply the command-line overrides shared by several commands."""
     scenario = load_scenario(path)
     if zeta is not None:
@@ -165,12 +181,20 @@ def warn_if_unservable(scenario: Scenario, source: str) -> None:
     late = unservable_users(scenario)
     if late:
         names = ", ".join(f"{name} ({t:.1f} s)" for name, t in late)
-        sys.stderr.write(f"laenet: warning: {source}: {names} cannot be served within the horizon "
-                         f"({scenario.horizon_slots} slots x {scenario.slot_s:g} s) at full power from the UAV "
-                         "start; they finish only if the UAV flies towards them\n")
+        sys.stderr.write(
+            f"laenet: warning: {source}: {names} cannot be served within the horizon "
+            f"({scenario.horizon_slots} slots x {scenario.slot_s:g} s) at full power from the UAV "
+            "start; they finish only if the UAV flies towards them\n"
+        )
+
+
 def add_resources_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--resources", choices=("start", "path"), default=None,
-                        help="(r, P) at the start pose (the paper) or path-aware (docs/model.md); overrides the file")
+    parser.add_argument(
+        "--resources",
+        choices=("start", "path"),
+        default=None,
+        help="(r, P) at the start pose (the paper) or path-aware (docs/model.md); overrides the file",
+    )
 
 
 def with_resources(scenario: Scenario, resources: str | None) -> Scenario:

@@ -35,96 +35,195 @@ STOP_AFTER_CODE = ("\n```\n",)  # the end of the first fenced block (the opening
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "design-reward", help="design a reward with an LLM (LLaRA) or the evolutionary baseline",
+        "design-reward",
+        help="design a reward with an LLM (LLaRA) or the evolutionary baseline",
         description="Algorithm 2 of the paper: rounds of candidate rewards, each checked in a sandbox, trained "
-                    "with PPO and scored by the policy's mean latency on held-out episodes, refined from the "
-                    "scores; the best of the archive is retrained on several seeds and written as "
-                    "DIR/best_reward.py (train with: laenet train SCENARIO --reward DIR/best_reward.py:reward). "
-                    "The designer is an OpenAI-compatible model (--designer llm) or an evolutionary search over "
-                    "weighted built-in reward terms (--designer evolve, the default without an endpoint).")
+        "with PPO and scored by the policy's mean latency on held-out episodes, refined from the "
+        "scores; the best of the archive is retrained on several seeds and written as "
+        "DIR/best_reward.py (train with: laenet train SCENARIO --reward DIR/best_reward.py:reward). "
+        "The designer is an OpenAI-compatible model (--designer llm) or an evolutionary search over "
+        "weighted built-in reward terms (--designer evolve, the default without an endpoint).",
+    )
     add_scenario_argument(p)
     p.add_argument("--out", required=True, help="output folder for the journal and the best reward (new or empty)")
-    p.add_argument("--designer", choices=("llm", "evolve"), default=None,
-                   help=f"default: llm when an endpoint is given (--base-url or ${BASE_URL_ENV}), else evolve")
+    p.add_argument(
+        "--designer",
+        choices=("llm", "evolve"),
+        default=None,
+        help=f"default: llm when an endpoint is given (--base-url or ${BASE_URL_ENV}), else evolve",
+    )
     llm = p.add_argument_group("LLM endpoint (--designer llm)")
-    llm.add_argument("--base-url", default=None,
-                     help=f"OpenAI-compatible endpoint ending in /v1 (default ${BASE_URL_ENV})")
+    llm.add_argument(
+        "--base-url", default=None, help=f"OpenAI-compatible endpoint ending in /v1 (default ${BASE_URL_ENV})"
+    )
     llm.add_argument("--model", default=None, help="model name the endpoint serves, e.g. qwen2.5-coder:7b")
-    llm.add_argument("--api-key-env", default="OPENAI_API_KEY",
-                     help="environment variable holding the API key (default OPENAI_API_KEY; local servers need none)")
-    llm.add_argument("--temperature", type=temperature_float, default=1.0,
-                     help=f"sampling temperature ({temperature_float}, default 1.0)")
-    llm.add_argument("--llm-retries", type=retries_int, default=4,
-                     help=f"retries of a failed request, with exponential backoff ({retries_int}, default 4)")
-    llm.add_argument("--insights", default=None,
-                     help="human insights for the refinement prompts: a text, or a file holding it")
-    llm.add_argument("--prompts-dir", default=None,
-                     help="folder with replacements for role.txt, task.txt, requirements.txt, refinement.txt, "
-                          "repair.txt, task_compact.txt, requirements_compact.txt")
-    llm.add_argument("--prompt", choices=("full", "compact"), default=None,
-                     help="full: the system model and the sources of the reward API; compact: a short task, the "
-                          "context's fields and a one-shot example, for small models (default: compact with "
-                          "--local-model, else full)")
-    llm.add_argument("--max-tokens", type=positive_int, default=None,
-                     help=f"cap on the tokens of one answer ({positive_int}; default {LOCAL_MAX_TOKENS} with "
-                          "--local-model, "
-                          f"{REMOTE_MAX_TOKENS} otherwise)")
-    llm.add_argument("--answer", choices=("structured", "code"), default=None,
-                     help="structured: a JSON answer in laenet's reward language, enforced by the server while it "
-                          "decodes, validated and built here (no model code runs); code: a Python reward, checked "
-                          "and trained in isolated children (default: structured with --local-model, else code)")
-    llm.add_argument("--constrain", choices=("schema", "grammar", "none"), default=None,
-                     help="how the server enforces structured answers: schema (response_format with a JSON schema: "
-                          "OpenAI, vLLM, Ollama, llama.cpp), grammar (a GBNF grammar: llama.cpp servers) or none "
-                          "(the prompt only; answers are validated all the same) (default: grammar with "
-                          "--local-model, else schema)")
-    llm.add_argument("--precheck", action="store_true",
-                     help="reject a structured candidate before training when its return prefers a slower "
-                          "reference flight (hover, gh, the offline plan, random walks) to a faster one")
-    llm.add_argument("--llm-timeout", type=seconds_float, default=None,
-                     help=f"seconds one request may take ({seconds_float}; default: derived from the measured "
-                          f"speed with --local-model, {REMOTE_TIMEOUT_S:g} otherwise)")
+    llm.add_argument(
+        "--api-key-env",
+        default="OPENAI_API_KEY",
+        help="environment variable holding the API key (default OPENAI_API_KEY; local servers need none)",
+    )
+    llm.add_argument(
+        "--temperature",
+        type=temperature_float,
+        default=1.0,
+        help=f"sampling temperature ({temperature_float}, default 1.0)",
+    )
+    llm.add_argument(
+        "--llm-retries",
+        type=retries_int,
+        default=4,
+        help=f"retries of a failed request, with exponential backoff ({retries_int}, default 4)",
+    )
+    llm.add_argument(
+        "--insights", default=None, help="human insights for the refinement prompts: a text, or a file holding it"
+    )
+    llm.add_argument(
+        "--prompts-dir",
+        default=None,
+        help="folder with replacements for role.txt, task.txt, requirements.txt, refinement.txt, "
+        "repair.txt, task_compact.txt, requirements_compact.txt",
+    )
+    llm.add_argument(
+        "--prompt",
+        choices=("full", "compact"),
+        default=None,
+        help="full: the system model and the sources of the reward API; compact: a short task, the "
+        "context's fields and a one-shot example, for small models (default: compact with "
+        "--local-model, else full)",
+    )
+    llm.add_argument(
+        "--max-tokens",
+        type=positive_int,
+        default=None,
+        help=f"cap on the tokens of one answer ({positive_int}; default {LOCAL_MAX_TOKENS} with "
+        "--local-model, "
+        f"{REMOTE_MAX_TOKENS} otherwise)",
+    )
+    llm.add_argument(
+        "--answer",
+        choices=("structured", "code"),
+        default=None,
+        help="structured: a JSON answer in laenet's reward language, enforced by the server while it "
+        "decodes, validated and built here (no model code runs); code: a Python reward, checked "
+        "and trained in isolated children (default: structured with --local-model, else code)",
+    )
+    llm.add_argument(
+        "--constrain",
+        choices=("schema", "grammar", "none"),
+        default=None,
+        help="how the server enforces structured answers: schema (response_format with a JSON schema: "
+        "OpenAI, vLLM, Ollama, llama.cpp), grammar (a GBNF grammar: llama.cpp servers) or none "
+        "(the prompt only; answers are validated all the same) (default: grammar with "
+        "--local-model, else schema)",
+    )
+    llm.add_argument(
+        "--precheck",
+        action="store_true",
+        help="reject a structured candidate before training when its return prefers a slower "
+        "reference flight (hover, gh, the offline plan, random walks) to a faster one",
+    )
+    llm.add_argument(
+        "--llm-timeout",
+        type=seconds_float,
+        default=None,
+        help=f"seconds one request may take ({seconds_float}; default: derived from the measured "
+        f"speed with --local-model, {REMOTE_TIMEOUT_S:g} otherwise)",
+    )
     local = p.add_argument_group("local model (--local-model, needs the extra local-llm)")
-    local.add_argument("--local-model", default=None, metavar="FILE.gguf",
-                       help="serve this GGUF model with llama-cpp-python on a free loopback port for the run "
-                            "(its log in --out) and design with it")
-    local.add_argument("--threads", type=threads_int, default=None,
-                       help=f"CPU threads of the local model ({threads_int}; default: llama-cpp-python's choice)")
-    local.add_argument("--context", type=positive_int, default=None,
-                       help=f"the model's context in tokens ({positive_int}); a prompt that does not fit with "
-                            "--max-tokens is "
-                            f"refused (default {LOCAL_CONTEXT} with --local-model, unchecked otherwise)")
+    local.add_argument(
+        "--local-model",
+        default=None,
+        metavar="FILE.gguf",
+        help="serve this GGUF model with llama-cpp-python on a free loopback port for the run "
+        "(its log in --out) and design with it",
+    )
+    local.add_argument(
+        "--threads",
+        type=threads_int,
+        default=None,
+        help=f"CPU threads of the local model ({threads_int}; default: llama-cpp-python's choice)",
+    )
+    local.add_argument(
+        "--context",
+        type=positive_int,
+        default=None,
+        help=f"the model's context in tokens ({positive_int}); a prompt that does not fit with "
+        "--max-tokens is "
+        f"refused (default {LOCAL_CONTEXT} with --local-model, unchecked otherwise)",
+    )
     loop = p.add_argument_group("loop")
-    loop.add_argument("--candidates", type=positive_int, default=4,
-                      help=f"K, candidates per round ({positive_int}, default 4)")
+    loop.add_argument(
+        "--candidates", type=positive_int, default=4, help=f"K, candidates per round ({positive_int}, default 4)"
+    )
     loop.add_argument("--rounds", type=positive_int, default=2, help=f"I, rounds ({positive_int}, default 2)")
-    loop.add_argument("--retries", type=retries_int, default=1,
-                      help=f"re-asks of a rejected candidate with the reason, per candidate ({retries_int}, default 1)")
-    loop.add_argument("--finalists", type=positive_int, default=2,
-                      help=f"best candidates retrained on every final seed ({positive_int}, default 2)")
-    loop.add_argument("--final-seeds", type=positive_int, default=3,
-                      help=f"training seeds of the final selection ({positive_int}, default 3)")
-    loop.add_argument("--seed", type=training_seed, default=0,
-                      help=f"training seed of the rounds, first final seed ({training_seed}, default 0)")
-    loop.add_argument("--check-timeout", type=seconds_float, default=2.0,
-                      help="seconds a candidate may run on the sample contexts of the sandbox check "
-                           f"({seconds_float}, default 2)")
+    loop.add_argument(
+        "--retries",
+        type=retries_int,
+        default=1,
+        help=f"re-asks of a rejected candidate with the reason, per candidate ({retries_int}, default 1)",
+    )
+    loop.add_argument(
+        "--finalists",
+        type=positive_int,
+        default=2,
+        help=f"best candidates retrained on every final seed ({positive_int}, default 2)",
+    )
+    loop.add_argument(
+        "--final-seeds",
+        type=positive_int,
+        default=3,
+        help=f"training seeds of the final selection ({positive_int}, default 3)",
+    )
+    loop.add_argument(
+        "--seed",
+        type=training_seed,
+        default=0,
+        help=f"training seed of the rounds, first final seed ({training_seed}, default 0)",
+    )
+    loop.add_argument(
+        "--check-timeout",
+        type=seconds_float,
+        default=2.0,
+        help=f"seconds a candidate may run on the sample contexts of the sandbox check ({seconds_float}, default 2)",
+    )
     ev = p.add_argument_group("evaluation of a candidate")
-    ev.add_argument("--train-steps", type=steps_int, default=16_384,
-                    help=f"PPO environment steps per training ({steps_int}, default 16384)")
+    ev.add_argument(
+        "--train-steps",
+        type=steps_int,
+        default=16_384,
+        help=f"PPO environment steps per training ({steps_int}, default 16384)",
+    )
     ev.add_argument("--envs", type=envs_int, default=32, help=f"parallel episodes of PPO ({envs_int}, default 32)")
-    ev.add_argument("--eval-episodes", type=episodes_int, default=100,
-                    help=f"held-out episodes that score a policy ({episodes_int}, default 100)")
-    ev.add_argument("--train-timeout", type=seconds_float, default=1800.0,
-                    help=f"seconds one training may take before it counts as failed ({seconds_float}, default 1800)")
-    ev.add_argument("--workers", type=workers_int, default=None,
-                    help=f"trainings at a time on this machine ({workers_int}, default: number of CPUs)")
-    ev.add_argument("--ray-address", default=None,
-                    help="train on the Ray cluster at this address ('local' starts one; default $RAY_ADDRESS)")
-    p.add_argument("--no-isolation", action="store_true",
-                   help="UNSAFE: run candidate code in plain child processes where bubblewrap is missing (the "
-                        "children keep a cleared environment, limits and the JSON boundary, but can read your files "
-                        "and reach the network); never with a model you do not control")
+    ev.add_argument(
+        "--eval-episodes",
+        type=episodes_int,
+        default=100,
+        help=f"held-out episodes that score a policy ({episodes_int}, default 100)",
+    )
+    ev.add_argument(
+        "--train-timeout",
+        type=seconds_float,
+        default=1800.0,
+        help=f"seconds one training may take before it counts as failed ({seconds_float}, default 1800)",
+    )
+    ev.add_argument(
+        "--workers",
+        type=workers_int,
+        default=None,
+        help=f"trainings at a time on this machine ({workers_int}, default: number of CPUs)",
+    )
+    ev.add_argument(
+        "--ray-address",
+        default=None,
+        help="train on the Ray cluster at this address ('local' starts one; default $RAY_ADDRESS)",
+    )
+    p.add_argument(
+        "--no-isolation",
+        action="store_true",
+        help="UNSAFE: run candidate code in plain child processes where bubblewrap is missing (the "
+        "children keep a cleared environment, limits and the JSON boundary, but can read your files "
+        "and reach the network); never with a model you do not control",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
@@ -161,12 +260,14 @@ def constraint_of(args: argparse.Namespace, server: Any) -> Any:
     kind = args.constrain or ("grammar" if server is not None else "schema")
     if kind == "none":
         return None
-    return Constraint("schema", schema=json_schema()) if kind == "schema" else Constraint("grammar",
-                                                                                          grammar=gbnf_grammar())
+    return (
+        Constraint("schema", schema=json_schema())
+        if kind == "schema"
+        else Constraint("grammar", grammar=gbnf_grammar())
+    )
 
 
-def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path,
-                  server: Any = None) -> Any:
+def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path, server: Any = None) -> Any:
     """The designer the options ask for: an LLM at an endpoint or on the local ``server``, or the evolutionary
     search."""
     from laenet.design.evolve import EvolveDesigner
@@ -186,23 +287,39 @@ def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path,
     if args.constrain is not None and not structured:
         raise LaenetError("--constrain applies to --answer structured only")
     settings: dict[str, Any] = {
-        "api_key_env": args.api_key_env, "temperature": args.temperature, "max_retries": args.llm_retries,
-        "cache_dir": out_dir / LLM_CACHE_DIR, "stop": STOP_AFTER_CODE,
-        "max_tokens": args.max_tokens or (LOCAL_MAX_TOKENS if server else REMOTE_MAX_TOKENS)}
+        "api_key_env": args.api_key_env,
+        "temperature": args.temperature,
+        "max_retries": args.llm_retries,
+        "cache_dir": out_dir / LLM_CACHE_DIR,
+        "stop": STOP_AFTER_CODE,
+        "max_tokens": args.max_tokens or (LOCAL_MAX_TOKENS if server else REMOTE_MAX_TOKENS),
+    }
     if server is not None:  # the run seed seeds the local model's sampling: a run is reproducible
         client = LLMClient(server.config(seed=args.seed, **settings), before_first_request=server.before_first_request)
     else:
         if not base_url:
-            raise LaenetError(f"--designer llm needs an endpoint: --base-url URL (or ${BASE_URL_ENV}), "
-                              "or --local-model FILE.gguf")
+            raise LaenetError(
+                f"--designer llm needs an endpoint: --base-url URL (or ${BASE_URL_ENV}), or --local-model FILE.gguf"
+            )
         if not args.model:
             raise LaenetError("--designer llm needs --model (the name the endpoint serves, e.g. qwen2.5-coder:7b)")
-        client = LLMClient(LLMConfig(base_url=base_url, model=args.model, context_tokens=args.context,
-                                     timeout_s=args.llm_timeout or REMOTE_TIMEOUT_S, **settings))
+        client = LLMClient(
+            LLMConfig(
+                base_url=base_url,
+                model=args.model,
+                context_tokens=args.context,
+                timeout_s=args.llm_timeout or REMOTE_TIMEOUT_S,
+                **settings,
+            )
+        )
     compact = (args.prompt or ("compact" if server else "full")) == "compact"
-    return LLMDesigner(client, scenario, load_prompts(args.prompts_dir, compact=compact, structured=structured),
-                       insights=insights_text(args.insights), constraint=constraint_of(args, server) if structured
-                       else None)
+    return LLMDesigner(
+        client,
+        scenario,
+        load_prompts(args.prompts_dir, compact=compact, structured=structured),
+        insights=insights_text(args.insights),
+        constraint=constraint_of(args, server) if structured else None,
+    )
 
 
 def make_local_server(args: argparse.Namespace, out_dir: Path) -> Any:
@@ -215,8 +332,9 @@ def make_local_server(args: argparse.Namespace, out_dir: Path) -> Any:
 
     if args.base_url:
         raise LaenetError("give either --local-model or --base-url, not both")
-    return LocalModelServer(args.local_model, out_dir, args.context or LOCAL_CONTEXT, threads=args.threads,
-                            timeout_s=args.llm_timeout)
+    return LocalModelServer(
+        args.local_model, out_dir, args.context or LOCAL_CONTEXT, threads=args.threads, timeout_s=args.llm_timeout
+    )
 
 
 class RichProgress:
@@ -227,8 +345,14 @@ class RichProgress:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
         self.console = Console(stderr=True)
-        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                            console=self.console, transient=True)
+        self.bar = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            console=self.console,
+            transient=True,
+        )
         self.task: Any = None
 
     def __enter__(self) -> RichProgress:
@@ -291,15 +415,23 @@ def print_report(result: Any) -> None:
             text = f"{row['latency_s']:.3f}" if row["latency_s"] is not None else f"{row['stage']}: {row['error']}"
             tau = row.get("agreement")
             # reasons quote what candidates wrote: plain text, never rich markup
-            rounds.add_row(str(index), Text(row["candidate"]), Text(text), str(row.get("heldout_episodes", 0)),
-                           "" if tau is None else f"tau {tau:.2f}")
+            rounds.add_row(
+                str(index),
+                Text(row["candidate"]),
+                Text(text),
+                str(row.get("heldout_episodes", 0)),
+                "" if tau is None else f"tau {tau:.2f}",
+            )
     console.print(rounds)
     summary = result.summary()
     for entry in summary["rounds"]:
         tau = entry["agreement"]
-        console.print(f"round {entry['round']}: {entry['valid']} of {entry['answers']} answers valid (execute rate "
-                      f"{entry['execute_rate']:.0%}), {entry['trained']} trained"
-                      + (f", mean agreement tau {tau:.2f}" if tau is not None else ""), highlight=False)
+        console.print(
+            f"round {entry['round']}: {entry['valid']} of {entry['answers']} answers valid (execute rate "
+            f"{entry['execute_rate']:.0%}), {entry['trained']} trained"
+            + (f", mean agreement tau {tau:.2f}" if tau is not None else ""),
+            highlight=False,
+        )
     final = Table(title="final selection (retrained on every final seed)")
     seeds = list(result.baseline.per_seed)
     for column in ("reward", *[f"seed {s}" for s in seeds], "mean"):
@@ -308,14 +440,22 @@ def print_report(result: Any) -> None:
         final.add_row(finalist.name, *[_seconds(finalist.per_seed[s]) for s in seeds], _seconds(finalist.latency_s))
     console.print(final)
     usage = result.usage
-    tokens = (f"; LLM: {usage.get('calls', 0)} calls, {usage.get('prompt_tokens', 0)} prompt + "
-              f"{usage.get('completion_tokens', 0)} completion tokens" if usage else "")
+    tokens = (
+        f"; LLM: {usage.get('calls', 0)} calls, {usage.get('prompt_tokens', 0)} prompt + "
+        f"{usage.get('completion_tokens', 0)} completion tokens"
+        if usage
+        else ""
+    )
     if usage.get("seconds"):
-        tokens += (f" in {usage['seconds']:.0f} s, {usage.get('truncated', 0)} answer(s) cut at --max-tokens")
-    console.print(f"best: {result.best.name} with {result.best.latency_s:.3f} s against "
-                  f"{_seconds(result.baseline.latency_s)} s for the bottleneck reward ({result.trainings} trainings"
-                  f"{tokens})\n"
-                  f"written to {result.best_file}", highlight=False, markup=False)
+        tokens += f" in {usage['seconds']:.0f} s, {usage.get('truncated', 0)} answer(s) cut at --max-tokens"
+    console.print(
+        f"best: {result.best.name} with {result.best.latency_s:.3f} s against "
+        f"{_seconds(result.baseline.latency_s)} s for the bottleneck reward ({result.trainings} trainings"
+        f"{tokens})\n"
+        f"written to {result.best_file}",
+        highlight=False,
+        markup=False,
+    )
 
 
 def run(args: argparse.Namespace) -> None:
@@ -329,13 +469,25 @@ def run(args: argparse.Namespace) -> None:
 
     out_dir = Path(args.out)
     scenario = scenario_with_overrides(args.scenario)
-    evaluation = EvaluationConfig(train_steps=args.train_steps, num_envs=args.envs, eval_episodes=args.eval_episodes,
-                                  train_timeout_s=args.train_timeout)
+    evaluation = EvaluationConfig(
+        train_steps=args.train_steps,
+        num_envs=args.envs,
+        eval_episodes=args.eval_episodes,
+        train_timeout_s=args.train_timeout,
+    )
     answer = answer_form(args)
-    config = DesignConfig(candidates=args.candidates, rounds=args.rounds, retries=args.retries,
-                          finalists=args.finalists, final_seeds=args.final_seeds, seed=args.seed,
-                          check_time_s=args.check_timeout, evaluation=evaluation, answer=answer,
-                          precheck=args.precheck)
+    config = DesignConfig(
+        candidates=args.candidates,
+        rounds=args.rounds,
+        retries=args.retries,
+        finalists=args.finalists,
+        final_seeds=args.final_seeds,
+        seed=args.seed,
+        check_time_s=args.check_timeout,
+        evaluation=evaluation,
+        answer=answer,
+        precheck=args.precheck,
+    )
     server = make_local_server(args, out_dir)
     designer = make_designer(args, scenario, out_dir, server)
     workers = args.workers or os.cpu_count() or 1
@@ -350,11 +502,22 @@ def run(args: argparse.Namespace) -> None:
     progress = None if args.quiet else RichProgress() if is_terminal() else LineProgress()
     try:
         with server or nullcontext(), progress or nullcontext():
-            result = design_reward(scenario, designer, config, out_dir, runner, resume=args.resume,
-                                   progress=progress, isolation=isolation, round_runner=round_runner)
+            result = design_reward(
+                scenario,
+                designer,
+                config,
+                out_dir,
+                runner,
+                resume=args.resume,
+                progress=progress,
+                isolation=isolation,
+                round_runner=round_runner,
+            )
     except KeyboardInterrupt:
-        sys.stderr.write(f"laenet: interrupted; finished work is kept in {out_dir} "
-                         "(run the same command with --resume to continue)\n")
+        sys.stderr.write(
+            f"laenet: interrupted; finished work is kept in {out_dir} "
+            "(run the same command with --resume to continue)\n"
+        )
         sys.exit(130)
     if args.as_json:
         emit_json(result.summary(), scenario=scenario, seed=args.seed)

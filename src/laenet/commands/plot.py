@@ -15,15 +15,23 @@ SUFFIXES = (".png", ".pdf", ".svg")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("plot", help="learning curves of training runs (metrics.csv) on one figure",
-                       description="Draw a column of RUN_DIR/metrics.csv of every run against the environment "
-                                   "steps, one line per run, into FILE (.png, .pdf or .svg). By default the "
-                                   "deterministic evaluation latency (eval_latency_s) and the training episodes' "
-                                   "latency (episode_latency_s), one panel each.")
+    p = sub.add_parser(
+        "plot",
+        help="learning curves of training runs (metrics.csv) on one figure",
+        description="Draw a column of RUN_DIR/metrics.csv of every run against the environment "
+        "steps, one line per run, into FILE (.png, .pdf or .svg). By default the "
+        "deterministic evaluation latency (eval_latency_s) and the training episodes' "
+        "latency (episode_latency_s), one panel each.",
+    )
     p.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR", help="training run directories")
     p.add_argument("--out", required=True, type=Path, metavar="FILE", help="figure to write (.png, .pdf, .svg)")
-    p.add_argument("--column", action="append", default=None, metavar="NAME",
-                   help="metrics.csv column to draw (repeatable; default: eval_latency_s and episode_latency_s)")
+    p.add_argument(
+        "--column",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="metrics.csv column to draw (repeatable; default: eval_latency_s and episode_latency_s)",
+    )
     p.add_argument("--x", choices=X_COLUMNS, default="global_step", help="x axis (default global_step)")
     p.set_defaults(func=run)
 
@@ -54,8 +62,9 @@ def run(args: argparse.Namespace) -> None:
         known = set(rows[0]) if rows else set()
         missing = [c for c in columns if c not in known]
         if missing:
-            raise LaenetError(f"{run_dir}/metrics.csv has no column {', '.join(missing)} "
-                              f"(it has: {', '.join(sorted(known))})")
+            raise LaenetError(
+                f"{run_dir}/metrics.csv has no column {', '.join(missing)} (it has: {', '.join(sorted(known))})"
+            )
 
     import matplotlib
 

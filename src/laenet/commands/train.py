@@ -23,43 +23,77 @@ from laenet.commands.common import (
 from laenet.errors import LaenetError
 
 ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
-TRAINING_OPTIONS = {"steps": "total_steps", "envs": "num_envs", "seed": "seed", "device": "device",
-                    "eval_every": "eval_every", "policy_net": "policy_net"}
+TRAINING_OPTIONS = {
+    "steps": "total_steps",
+    "envs": "num_envs",
+    "seed": "seed",
+    "device": "device",
+    "eval_every": "eval_every",
+    "policy_net": "policy_net",
+}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train a PPO trajectory policy with a reward (ARPO-PPO / ARPO-LLaRA)",
-                       description="GAE-PPO for the UAV trajectory with ARPO's (r, P). The run directory gets "
-                                   "config.json, metrics.csv, checkpoint.pt and policy.pt "
-                                   "(use it as 'laenet evaluate SCENARIO --policy RUN_DIR').")
+    p = sub.add_parser(
+        "train",
+        help="train a PPO trajectory policy with a reward (ARPO-PPO / ARPO-LLaRA)",
+        description="GAE-PPO for the UAV trajectory with ARPO's (r, P). The run directory gets "
+        "config.json, metrics.csv, checkpoint.pt and policy.pt "
+        "(use it as 'laenet evaluate SCENARIO --policy RUN_DIR').",
+    )
     add_scenario_argument(p)
-    p.add_argument("--reward", default=None,
-                   help="bottleneck (ARPO-PPO), risk_aware (eq. 35, ARPO-LLaRA) or FILE.py:FUNC (required, except with "
-                        "--resume); a file is your own, trusted code and runs in this process, unless --isolated")
-    p.add_argument("--isolated", action="store_true",
-                   help="train in a bubblewrap-isolated child, as design-reward does (for a reward file written by a "
-                        "model, e.g. a best_reward.py), and score the policy in a fresh process that never imports "
-                        "the reward; final_eval_latency_s is that process's number")
-    p.add_argument("--steps", type=steps_int, default=None,
-                   help=f"environment steps in total ({steps_int}, default 200000)")
+    p.add_argument(
+        "--reward",
+        default=None,
+        help="bottleneck (ARPO-PPO), risk_aware (eq. 35, ARPO-LLaRA) or FILE.py:FUNC (required, except with "
+        "--resume); a file is your own, trusted code and runs in this process, unless --isolated",
+    )
+    p.add_argument(
+        "--isolated",
+        action="store_true",
+        help="train in a bubblewrap-isolated child, as design-reward does (for a reward file written by a "
+        "model, e.g. a best_reward.py), and score the policy in a fresh process that never imports "
+        "the reward; final_eval_latency_s is that process's number",
+    )
+    p.add_argument(
+        "--steps", type=steps_int, default=None, help=f"environment steps in total ({steps_int}, default 200000)"
+    )
     p.add_argument("--envs", type=envs_int, default=None, help=f"parallel episodes ({envs_int}, default 256)")
-    p.add_argument("--seed", type=training_seed, default=None,
-                   help=f"seed of the networks, noise and training episodes ({training_seed}, default 0; training "
-                        "episodes never coincide with evaluation episodes, docs/model.md#seeds)")
+    p.add_argument(
+        "--seed",
+        type=training_seed,
+        default=None,
+        help=f"seed of the networks, noise and training episodes ({training_seed}, default 0; training "
+        "episodes never coincide with evaluation episodes, docs/model.md#seeds)",
+    )
     p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
-    p.add_argument("--eval-every", type=positive_int, default=None,
-                   help=f"iterations between deterministic evaluations ({positive_int}, default 10)")
-    p.add_argument("--policy-net", choices=("mlp", "set"), default=None,
-                   help="mlp: flat MLPs over the observation (default); set: the permutation-invariant set network, "
-                        "whose one policy serves any number of users and UAVs (docs/model.md#set-network)")
+    p.add_argument(
+        "--eval-every",
+        type=positive_int,
+        default=None,
+        help=f"iterations between deterministic evaluations ({positive_int}, default 10)",
+    )
+    p.add_argument(
+        "--policy-net",
+        choices=("mlp", "set"),
+        default=None,
+        help="mlp: flat MLPs over the observation (default); set: the permutation-invariant set network, "
+        "whose one policy serves any number of users and UAVs (docs/model.md#set-network)",
+    )
     add_resources_argument(p)
     p.add_argument("--threads", type=threads_int, default=1, help=f"torch CPU threads ({threads_int}, default 1)")
     p.add_argument("--out", required=True, help="run directory (created; must be new or empty)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the run in --out (a run stopped before its first checkpoint is replaced anyway)")
-    p.add_argument("--tensorboard", action="store_true",
-                   help="also write TensorBoard event files to RUN_DIR/tensorboard (pip install 'laenet[tensorboard]')")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run in --out (a run stopped before its first checkpoint is replaced anyway)",
+    )
+    p.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help="also write TensorBoard event files to RUN_DIR/tensorboard (pip install 'laenet[tensorboard]')",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=run)
@@ -101,18 +135,23 @@ def run(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(args.threads)
     run_dir = Path(args.out)
-    given = {field: getattr(args, option) for option, field in TRAINING_OPTIONS.items()
-             if getattr(args, option) is not None}
+    given = {
+        field: getattr(args, option) for option, field in TRAINING_OPTIONS.items() if getattr(args, option) is not None
+    }
     if args.resume and args.overwrite:
         raise LaenetError("--resume continues the run in --out and --overwrite replaces it; give one of them")
     if args.resume:
         saved = saved_run(run_dir)
         config = PPOConfig.from_dict(saved["ppo"])
-        changed = [f"--{option.replace('_', '-')}" for option, field in TRAINING_OPTIONS.items()
-                   if field in given and given[field] != getattr(config, field)]
+        changed = [
+            f"--{option.replace('_', '-')}"
+            for option, field in TRAINING_OPTIONS.items()
+            if field in given and given[field] != getattr(config, field)
+        ]
         if changed:
-            raise LaenetError(f"--resume continues {run_dir} with its saved settings; "
-                              f"{', '.join(changed)} differ from them")
+            raise LaenetError(
+                f"--resume continues {run_dir} with its saved settings; {', '.join(changed)} differ from them"
+            )
         if args.reward is not None and absolute_reward_spec(args.reward) != saved["reward"]:
             raise LaenetError(f"--resume continues {run_dir} with reward {saved['reward']}, not {args.reward}")
         reward_spec = saved["reward"]
@@ -126,8 +165,10 @@ def run(args: argparse.Namespace) -> None:
         config = PPOConfig(**given)
         scenario = with_resources(scenario_with_overrides(args.scenario), args.resources)
         if scenario.objective.resources == "path" and scenario.layout == "random":
-            raise LaenetError("--resources path: training needs a fixed layout (path-aware ARPO would run for every "
-                              "new random episode)")
+            raise LaenetError(
+                "--resources path: training needs a fixed layout (path-aware ARPO would run for every "
+                "new random episode)"
+            )
     check_memory(config.num_envs, "--envs", scenario, rollout_slots=config.num_steps)
     if config.device == "cuda" and not torch.cuda.is_available():
         raise LaenetError("--device cuda: no CUDA device is available")
@@ -137,31 +178,53 @@ def run(args: argparse.Namespace) -> None:
         return
     try:
         assert reward_fn is not None
-        result = train(scenario, reward_fn, config, out_dir=run_dir, progress=not args.quiet, resume=args.resume,
-                       overwrite=args.overwrite, tensorboard=args.tensorboard,
-                       run_info={"reward": reward_spec, "scenario_spec": args.scenario}, label=label)
+        result = train(
+            scenario,
+            reward_fn,
+            config,
+            out_dir=run_dir,
+            progress=not args.quiet,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            tensorboard=args.tensorboard,
+            run_info={"reward": reward_spec, "scenario_spec": args.scenario},
+            label=label,
+        )
     except KeyboardInterrupt:
-        sys.stderr.write(f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
-                         "(continue with --resume)\n")
+        sys.stderr.write(
+            f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
+            "(continue with --resume)\n"
+        )
         sys.exit(130)
-    summary = {"run_dir": str(run_dir), "policy": result.policy.name, "reward": label,
-               "iterations": result.iterations, "steps": result.global_step, "wall_s": result.wall_s,
-               "initial_eval_latency_s": result.initial_eval_latency_s,
-               "final_eval_latency_s": result.final_eval_latency_s}
+    summary = {
+        "run_dir": str(run_dir),
+        "policy": result.policy.name,
+        "reward": label,
+        "iterations": result.iterations,
+        "steps": result.global_step,
+        "wall_s": result.wall_s,
+        "initial_eval_latency_s": result.initial_eval_latency_s,
+        "final_eval_latency_s": result.final_eval_latency_s,
+    }
     if result.global_step != config.total_steps:
-        sys.stderr.write(f"laenet: note: --steps {config.total_steps} is rounded to {config.num_iterations} "
-                         f"iteration(s) of {config.num_envs} envs x {config.num_steps} slots = "
-                         f"{result.global_step} steps\n")
+        sys.stderr.write(
+            f"laenet: note: --steps {config.total_steps} is rounded to {config.num_iterations} "
+            f"iteration(s) of {config.num_envs} envs x {config.num_steps} slots = "
+            f"{result.global_step} steps\n"
+        )
     if args.as_json:
         emit_json(summary, scenario=scenario, seed=config.seed)
     else:
-        sys.stdout.write(f"trained {result.policy.name} on {scenario.name}: evaluation latency "
-                         f"{result.initial_eval_latency_s:.3f} s -> {result.final_eval_latency_s:.3f} s after "
-                         f"{result.global_step} steps ({result.wall_s:.0f} s); policy in {run_dir}/policy.pt\n")
+        sys.stdout.write(
+            f"trained {result.policy.name} on {scenario.name}: evaluation latency "
+            f"{result.initial_eval_latency_s:.3f} s -> {result.final_eval_latency_s:.3f} s after "
+            f"{result.global_step} steps ({result.wall_s:.0f} s); policy in {run_dir}/policy.pt\n"
+        )
 
 
-def run_isolated(args: argparse.Namespace, scenario: Any, reward_spec: str, config: Any, run_dir: Path,
-                 label: str) -> None:
+def run_isolated(
+    args: argparse.Namespace, scenario: Any, reward_spec: str, config: Any, run_dir: Path, label: str
+) -> None:
     """``--isolated``: training and scoring in isolated children (laenet.design.evaluation.train_isolated)."""
     from laenet.design.evaluation import train_isolated
     from laenet.design.isolation import Isolation
@@ -170,24 +233,45 @@ def run_isolated(args: argparse.Namespace, scenario: Any, reward_spec: str, conf
     if config.device != "cpu":
         raise LaenetError("--isolated trains on the CPU (--device cpu)")
     if args.tensorboard:
-        raise LaenetError("--tensorboard is not available with --isolated (the policy is scored in a fresh process; "
-                          "plot metrics.csv with laenet plot)")
+        raise LaenetError(
+            "--tensorboard is not available with --isolated (the policy is scored in a fresh process; "
+            "plot metrics.csv with laenet plot)"
+        )
     open_run_dir(run_dir, args.resume, args.overwrite)
     try:
-        done = train_isolated(scenario, reward_spec, None, config, run_dir.resolve(), Isolation.require(),
-                              config.eval_episodes, config.eval_seed, ISOLATED_TIMEOUT_S, label,
-                              {"reward": reward_spec, "scenario_spec": args.scenario, "isolated": True},
-                              resume=args.resume)
+        done = train_isolated(
+            scenario,
+            reward_spec,
+            None,
+            config,
+            run_dir.resolve(),
+            Isolation.require(),
+            config.eval_episodes,
+            config.eval_seed,
+            ISOLATED_TIMEOUT_S,
+            label,
+            {"reward": reward_spec, "scenario_spec": args.scenario, "isolated": True},
+            resume=args.resume,
+        )
     except KeyboardInterrupt:
-        sys.stderr.write(f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
-                         "(continue with --resume --isolated)\n")
+        sys.stderr.write(
+            f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
+            "(continue with --resume --isolated)\n"
+        )
         sys.exit(130)
     if done.latency_s is None:
         raise LaenetError(f"isolated training of {label}: {done.error}")
-    summary = {"run_dir": str(run_dir), "reward": label, "isolated": True, "steps": config.total_steps,
-               "final_eval_latency_s": done.latency_s}
+    summary = {
+        "run_dir": str(run_dir),
+        "reward": label,
+        "isolated": True,
+        "steps": config.total_steps,
+        "final_eval_latency_s": done.latency_s,
+    }
     if args.as_json:
         emit_json(summary, scenario=scenario, seed=config.seed)
     else:
-        sys.stdout.write(f"trained {label} on {scenario.name} in isolation: evaluation latency {done.latency_s:.3f} s "
-                         f"(scored in a fresh process); policy in {run_dir}/policy.pt\n")
+        sys.stdout.write(
+            f"trained {label} on {scenario.name} in isolation: evaluation latency {done.latency_s:.3f} s "
+            f"(scored in a fresh process); policy in {run_dir}/policy.pt\n"
+        )

@@ -66,7 +66,7 @@ class Channel:
     def answer(self, data: Mapping[str, Any]) -> None:
         payload = json.dumps(data, allow_nan=False).encode("utf-8")
         while payload:
-            payload = payload[os.write(self.fd, payload):]
+            payload = payload[os.write(self.fd, payload) :]
         os.close(self.fd)
 
 
@@ -100,8 +100,9 @@ def limit_candidate(limits: ChildLimits) -> None:
 
 # ----------------------------------------------------------------------------------------------- check
 def check(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds: Mapping[str, int]) -> None:
-    sandbox = SandboxLimits(num_envs=int(request["num_envs"]), num_users=int(request["num_users"]),
-                            seed=int(request["seed"]))
+    sandbox = SandboxLimits(
+        num_envs=int(request["num_envs"]), num_users=int(request["num_users"]), seed=int(request["seed"])
+    )
     contexts = check_contexts(sandbox)
     code = str(request["code"])
     limit_candidate(limits)
@@ -143,9 +144,11 @@ def reward_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channe
 # ----------------------------------------------------------------------------------------------- train
 def component_series(history: list[Mapping[str, Any]]) -> dict[str, list[float]]:
     """Each reward component's per-episode sum, one value per training iteration that finished episodes."""
-    names = list(dict.fromkeys(key[len("reward/"):] for row in history for key in row if key.startswith("reward/")))
-    return {name: [float(row[f"reward/{name}"]) for row in history if f"reward/{name}" in row]
-            for name in names[:MAX_COMPONENTS]}
+    names = list(dict.fromkeys(key[len("reward/") :] for row in history for key in row if key.startswith("reward/")))
+    return {
+        name: [float(row[f"reward/{name}"]) for row in history if f"reward/{name}" in row]
+        for name in names[:MAX_COMPONENTS]
+    }
 
 
 def train_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds: Mapping[str, int]) -> None:
@@ -154,12 +157,22 @@ def train_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel
     torch.set_num_threads(1)
     limit_candidate(limits)
     channel.ready()
-    reward_fn = RemoteReward(fds["contexts"], fds["rewards"], str(request["label"])) if request["remote"] \
+    reward_fn = (
+        RemoteReward(fds["contexts"], fds["rewards"], str(request["label"]))
+        if request["remote"]
         else load_reward(str(request["reward"]))
+    )
     try:
-        result = train(scenario, reward_fn, config, out_dir=Path(request["run_dir"]),
-                       progress=False, resume=bool(request["resume"]), run_info=request["run_info"],
-                       label=str(request["label"]))
+        result = train(
+            scenario,
+            reward_fn,
+            config,
+            out_dir=Path(request["run_dir"]),
+            progress=False,
+            resume=bool(request["resume"]),
+            run_info=request["run_info"],
+            label=str(request["label"]),
+        )
     except LaenetError as exc:
         channel.answer({"error": f"training failed: {exc}"})
         return
@@ -168,8 +181,9 @@ def train_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel
         channel.answer({"error": f"training failed: {type(exc).__name__}: {message}"})
         return
     curve = [float(row["eval_latency_s"]) for row in result.history if "eval_latency_s" in row]
-    components = {name: [v for v in values if math.isfinite(v)]
-                  for name, values in component_series(result.history).items()}
+    components = {
+        name: [v for v in values if math.isfinite(v)] for name, values in component_series(result.history).items()
+    }
     channel.answer({"components": components, "latency_curve": [v for v in curve if math.isfinite(v)]})
 
 
@@ -183,8 +197,9 @@ def _tensor(state: Mapping[str, Any], key: str, shape: tuple[int, ...]) -> torch
     return value
 
 
-def checked_policy(state: Any, scenario: Scenario, hidden: int, norm_obs: bool, obs_clip: float,
-                   name: str) -> PPOPolicy:
+def checked_policy(
+    state: Any, scenario: Scenario, hidden: int, norm_obs: bool, obs_clip: float, name: str
+) -> PPOPolicy:
     """The project's own actor with the weights of ``state``, once every key, shape and value is checked."""
     env = BatchedUAVEnv(scenario, 1, seed=0)
     if not isinstance(state, dict):
@@ -204,8 +219,13 @@ def checked_policy(state: Any, scenario: Scenario, hidden: int, norm_obs: bool, 
         if (var < 0).any():
             raise LaenetError("the policy's observation variance is negative")
         rms = RunningMeanStd((env.obs_dim,), torch.device("cpu"))
-        rms.load_state_dict({"mean": _tensor(rms_state, "mean", (env.obs_dim,)).to(torch.float64),
-                             "var": var.to(torch.float64), "count": 1.0})
+        rms.load_state_dict(
+            {
+                "mean": _tensor(rms_state, "mean", (env.obs_dim,)).to(torch.float64),
+                "var": var.to(torch.float64),
+                "count": 1.0,
+            }
+        )
     return PPOPolicy(name, actor, rms, obs_clip, env.obs_dim)
 
 
@@ -222,10 +242,17 @@ def score_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel
                 state = torch.load(handle, map_location="cpu", weights_only=True)
             except Exception as exc:  # any unreadable file: the training produced no usable policy
                 raise LaenetError(f"the policy file cannot be read ({type(exc).__name__})") from None
-        policy = checked_policy(state, scenario, int(request["hidden"]), bool(request["norm_obs"]),
-                                float(request["obs_clip"]), str(request["name"]))
-        latency = evaluate_policy(scenario, policy, int(request["eval_episodes"]),
-                                  int(request["eval_seed"])).latency_mean_s
+        policy = checked_policy(
+            state,
+            scenario,
+            int(request["hidden"]),
+            bool(request["norm_obs"]),
+            float(request["obs_clip"]),
+            str(request["name"]),
+        )
+        latency = evaluate_policy(
+            scenario, policy, int(request["eval_episodes"]), int(request["eval_seed"])
+        ).latency_mean_s
     except LaenetError as exc:
         channel.answer({"error": str(exc)})
         return
@@ -241,7 +268,12 @@ def probe(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds
 
 
 TASKS: dict[str, Callable[[Mapping[str, Any], ChildLimits, Channel, Mapping[str, int]], None]] = {
-    "probe": probe, "check": check, "reward": reward_task, "train": train_task, "score": score_task}
+    "probe": probe,
+    "check": check,
+    "reward": reward_task,
+    "train": train_task,
+    "score": score_task,
+}
 
 
 def main(argv: list[str]) -> None:

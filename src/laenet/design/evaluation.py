@@ -99,8 +99,14 @@ class EvaluationConfig:
         """PPO with :data:`TRAINING_LAYOUT`, the other defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy and
         this budget; a checkpoint after every iteration."""
         iterations = max(1, self.train_steps // (self.num_envs * ROLLOUT_SLOTS))
-        return PPOConfig(total_steps=self.train_steps, num_envs=self.num_envs, seed=seed, **TRAINING_LAYOUT,
-                         eval_every=max(1, iterations // self.curve_points), checkpoint_every=1)
+        return PPOConfig(
+            total_steps=self.train_steps,
+            num_envs=self.num_envs,
+            seed=seed,
+            **TRAINING_LAYOUT,
+            eval_every=max(1, iterations // self.curve_points),
+            checkpoint_every=1,
+        )
 
 
 @dataclass(frozen=True)
@@ -232,8 +238,9 @@ def _failure(end: ChildExit, limits: ChildLimits, what: str) -> str:
         return f"exceeded the time limit of {limits.time_s:g} s"
     limit = end.limit_hit(limits)
     if limit or end.returncode != 0:
-        hint = limit or ("e.g. killed by the system for using too much memory" if end.cause() == "signal SIGKILL"
-                         else "")
+        hint = limit or (
+            "e.g. killed by the system for using too much memory" if end.cause() == "signal SIGKILL" else ""
+        )
         return f"{what} died ({end.cause()}" + (f"; {hint})" if hint else ")")
     return f"{what} gave {end.answer_problem or 'an answer of unknown form'}"
 
@@ -250,9 +257,20 @@ def _reward_failure(end: ChildExit, limits: ChildLimits) -> str | None:
     return f"training failed: {_failure(end, limits, 'the reward process')}"
 
 
-def train_isolated(scenario: Scenario, reward: str, code: str | None, ppo: PPOConfig, run_dir: Path,
-                   isolation: Isolation, eval_episodes: int, eval_seed: int, timeout_s: float, label: str,
-                   run_info: Mapping[str, Any], resume: bool = False) -> IsolatedTraining:
+def train_isolated(
+    scenario: Scenario,
+    reward: str,
+    code: str | None,
+    ppo: PPOConfig,
+    run_dir: Path,
+    isolation: Isolation,
+    eval_episodes: int,
+    eval_seed: int,
+    timeout_s: float,
+    label: str,
+    run_info: Mapping[str, Any],
+    resume: bool = False,
+) -> IsolatedTraining:
     """PPO with ``reward`` in an isolated child writing into ``run_dir`` (its only writable folder), the
     reward of a candidate (``code``) in an isolated child of its own, then the policy left in ``run_dir``
     scored on ``eval_episodes`` held-out episodes from ``eval_seed`` by a fresh isolated process."""
@@ -261,8 +279,16 @@ def train_isolated(scenario: Scenario, reward: str, code: str | None, ppo: PPOCo
     run_dir.mkdir(parents=True, exist_ok=True)
     hand_over(run_dir)
     limits = ChildLimits(time_s=timeout_s, memory_mb=TRAIN_MEMORY_MB, file_mb=TRAIN_FILE_MB)
-    request = {"scenario": scenario_json, "ppo": ppo.to_dict(), "reward": reward, "remote": code is not None,
-               "label": label, "resume": resume, "run_dir": str(run_dir), "run_info": dict(run_info)}
+    request = {
+        "scenario": scenario_json,
+        "ppo": ppo.to_dict(),
+        "reward": reward,
+        "remote": code is not None,
+        "label": label,
+        "resume": resume,
+        "run_dir": str(run_dir),
+        "run_info": dict(run_info),
+    }
     reward_limits = ChildLimits(time_s=timeout_s, memory_mb=REWARD_MEMORY_MB, file_mb=1)
     reward_child: Child | None = None
     reward_end: list[ChildExit] = []
@@ -274,8 +300,12 @@ def train_isolated(scenario: Scenario, reward: str, code: str | None, ppo: PPOCo
             rewards_read, rewards_write = os.pipe()
             fds = {"contexts": contexts_write, "rewards": rewards_read}
             try:
-                reward_child = isolation.start("reward", {"code": code, "function": function, "label": label},
-                                               reward_limits, fds={"contexts": contexts_read, "rewards": rewards_write})
+                reward_child = isolation.start(
+                    "reward",
+                    {"code": code, "function": function, "label": label},
+                    reward_limits,
+                    fds={"contexts": contexts_read, "rewards": rewards_write},
+                )
             except BaseException:
                 for fd in fds.values():
                     os.close(fd)
@@ -304,21 +334,37 @@ def train_isolated(scenario: Scenario, reward: str, code: str | None, ppo: PPOCo
         if set(answer) == {"error"} and plain_text(answer["error"]) is not None:
             return IsolatedTraining(None, plain_text(answer["error"]), {}, [])
         return IsolatedTraining(None, f"training failed: {_failure(end, limits, 'its process')}", {}, [])
-    latency, error = score_policy(scenario_json, run_dir / POLICY_FILE, ppo, eval_episodes, eval_seed, label,
-                                  isolation, timeout_s)
+    latency, error = score_policy(
+        scenario_json, run_dir / POLICY_FILE, ppo, eval_episodes, eval_seed, label, isolation, timeout_s
+    )
     return IsolatedTraining(latency, error, components, curve)
 
 
-def score_policy(scenario: Mapping[str, Any], policy: Path, ppo: PPOConfig, eval_episodes: int, eval_seed: int,
-                 label: str, isolation: Isolation, timeout_s: float) -> tuple[float | None, str | None]:
+def score_policy(
+    scenario: Mapping[str, Any],
+    policy: Path,
+    ppo: PPOConfig,
+    eval_episodes: int,
+    eval_seed: int,
+    label: str,
+    isolation: Isolation,
+    timeout_s: float,
+) -> tuple[float | None, str | None]:
     """``(latency_s, None)`` of the policy file on the held-out episodes, from a fresh scoring process, or
     ``(None, why not)``.  The file is read here (a regular file, not through a link, without blocking, at
     most :data:`MAX_POLICY_BYTES`) and handed to the child as an in-memory copy."""
     data = read_regular_file(policy, MAX_POLICY_BYTES)
     if data is None:
         return None, f"training failed: it left no policy file of at most {MAX_POLICY_BYTES >> 20} MB"
-    request = {"scenario": dict(scenario), "eval_episodes": eval_episodes, "eval_seed": eval_seed,
-               "hidden": ppo.hidden, "norm_obs": ppo.norm_obs, "obs_clip": ppo.obs_clip, "name": label}
+    request = {
+        "scenario": dict(scenario),
+        "eval_episodes": eval_episodes,
+        "eval_seed": eval_seed,
+        "hidden": ppo.hidden,
+        "norm_obs": ppo.norm_obs,
+        "obs_clip": ppo.obs_clip,
+        "name": label,
+    }
     limits = ChildLimits(time_s=timeout_s, memory_mb=TRAIN_MEMORY_MB, file_mb=1)
     end = isolation.run("score", request, limits, fds={"policy": memory_file(POLICY_FILE, data)})
     if not end.ready:
@@ -344,18 +390,35 @@ def train_candidate(job: TrainingJob, isolation: Isolation | None = None) -> Tra
             resume = (run_dir / CHECKPOINT_FILE).is_file()
             if not resume and run_dir.exists():
                 shutil.rmtree(run_dir)  # a start that died before its first checkpoint
-            done = train_isolated(scenario, job.reward, job.code, cfg.ppo_config(job.seed), run_dir,
-                                  isolation or default_isolation(),
-                                  *held_out_episodes(job), cfg.train_timeout_s, job.candidate,
-                                  {"reward": job.reward, "candidate": job.candidate}, resume=resume)
+            done = train_isolated(
+                scenario,
+                job.reward,
+                job.code,
+                cfg.ppo_config(job.seed),
+                run_dir,
+                isolation or default_isolation(),
+                *held_out_episodes(job),
+                cfg.train_timeout_s,
+                job.candidate,
+                {"reward": job.reward, "candidate": job.candidate},
+                resume=resume,
+            )
     except LaenetError as exc:
-        return TrainingOutcome(job.key, job.candidate, job.seed, error=f"training failed: {exc}",
-                               wall_s=time.perf_counter() - started)
+        return TrainingOutcome(
+            job.key, job.candidate, job.seed, error=f"training failed: {exc}", wall_s=time.perf_counter() - started
+        )
     scored = done.latency_s is not None
-    return TrainingOutcome(job.key, job.candidate, job.seed, latency_s=done.latency_s, error=done.error,
-                           components=done.components if scored else {},
-                           latency_curve=done.latency_curve if scored else [],
-                           wall_s=time.perf_counter() - started, heldout_episodes=cfg.eval_episodes if scored else 0)
+    return TrainingOutcome(
+        job.key,
+        job.candidate,
+        job.seed,
+        latency_s=done.latency_s,
+        error=done.error,
+        components=done.components if scored else {},
+        latency_curve=done.latency_curve if scored else [],
+        wall_s=time.perf_counter() - started,
+        heldout_episodes=cfg.eval_episodes if scored else 0,
+    )
 
 
 # ------------------------------------------------------------------------------------------ reflection
@@ -462,8 +525,9 @@ class RayRunner:
                         outcome = ray.get(ref)
                     except ray.exceptions.RayError as exc:
                         first = (str(exc).strip().splitlines() or [""])[0][:300]
-                        outcome = TrainingOutcome(job.key, job.candidate, job.seed,
-                                                  error=f"training failed: the Ray task failed ({first})")
+                        outcome = TrainingOutcome(
+                            job.key, job.candidate, job.seed, error=f"training failed: the Ray task failed ({first})"
+                        )
                     outcomes[job.key] = outcome
                     on_done(outcome)
         except BaseException:

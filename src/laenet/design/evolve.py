@@ -114,9 +114,12 @@ def render(genome: Genome) -> str:
         body.append("    worst = ctx.backlog_before.argmax(dim=-1, keepdim=True)  # the bottleneck user")
     body.append("    terms = {")
     body += [f'        "{name}": {TERMS[name].expression},' for name in active]
-    body += ["    }",
-             "    components = {name: WEIGHTS[name] * value for name, value in terms.items()}",
-             "    return sum(components.values()), components", ""]
+    body += [
+        "    }",
+        "    components = {name: WEIGHTS[name] * value for name, value in terms.items()}",
+        "    return sum(components.values()), components",
+        "",
+    ]
     return "".join(lines) + "\n".join(body)
 
 
@@ -218,16 +221,26 @@ class EvolveDesigner:
     def refine(self, key: str, round_index: int, feedback: Sequence[CandidateFeedback], k: int) -> Proposal:
         """``k`` offspring of the scored candidates of ``feedback``, none a copy of a parent or a sibling."""
         scored = sorted((c for c in feedback if c.latency_s is not None), key=lambda c: (c.latency_s, c.name))
-        pool = [{"name": c.name, "latency_s": c.latency_s, "genome": _genome_json(g)}
-                for c in scored if (g := genome_of(c.code)) is not None]
-        prompt = {"designer": self.name, "operator": "offspring of the scored pool", "round": round_index,
-                  "seed": self.seed, "pool": pool}
+        pool = [
+            {"name": c.name, "latency_s": c.latency_s, "genome": _genome_json(g)}
+            for c in scored
+            if (g := genome_of(c.code)) is not None
+        ]
+        prompt = {
+            "designer": self.name,
+            "operator": "offspring of the scored pool",
+            "round": round_index,
+            "seed": self.seed,
+            "pool": pool,
+        }
         return Proposal(prompt, self._offspring(pool, k, self._rng(key)))
 
     def repair(self, key: str, prompt: Mapping[str, Any], answer: str, reason: str) -> Proposal:
         """A new offspring of the same pool in place of one that was rejected."""
-        return Proposal({**prompt, "operator": f"replacement of a rejected offspring ({reason})"},
-                        self._offspring(prompt.get("pool", []), 1, self._rng(key)))
+        return Proposal(
+            {**prompt, "operator": f"replacement of a rejected offspring ({reason})"},
+            self._offspring(prompt.get("pool", []), 1, self._rng(key)),
+        )
 
     def _offspring(self, pool: Sequence[Mapping[str, Any]], k: int, rng: np.random.Generator) -> list[str]:
         parents = [(str(p["name"]), _genome_from_json(p["genome"])) for p in pool]  # best first

@@ -60,8 +60,14 @@ INSTALL_HINT = f"install {BWRAP_PACKAGE} 0.8 or newer (Debian/Ubuntu: apt-get in
 MIN_BWRAP = (0, 8)  # --disable-userns and --size
 SYSTEM_DIRS = ("/usr", "/bin", "/sbin", "/lib", "/lib32", "/lib64", "/libx32")
 SYSTEM_FILES = ("/etc/ld.so.cache",)
-CHILD_ENV = {"PATH": "/usr/local/bin:/usr/bin:/bin", "HOME": "/tmp", "OMP_NUM_THREADS": "1",
-             "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "LC_ALL": "C.UTF-8"}
+CHILD_ENV = {
+    "PATH": "/usr/local/bin:/usr/bin:/bin",
+    "HOME": "/tmp",
+    "OMP_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "LC_ALL": "C.UTF-8",
+}
 STARTUP_MEMORY_MB = 768  # what a ready child (interpreter, torch, laenet) may hold besides memory_mb
 CGROUP_PREFIX = "laenet-"
 TMP_STAGE = "tmp"  # the staged private /tmp of a child started as root
@@ -231,7 +237,7 @@ def remove_stale_cgroups(layout: CgroupLayout) -> None:
     whatever still runs in them."""
     for _, parent in layout.parents:
         for folder in parent.glob(f"{CGROUP_PREFIX}*-*"):
-            owner = folder.name[len(CGROUP_PREFIX):].split("-")[0]
+            owner = folder.name[len(CGROUP_PREFIX) :].split("-")[0]
             if owner.isdigit() and not Path(f"/proc/{owner}").exists():
                 _empty_and_remove(folder, time.monotonic() + 5.0)
 
@@ -324,8 +330,14 @@ def _write(path: Path, value: int) -> None:
 def _python_paths() -> tuple[str, ...]:
     """The folders this interpreter and its packages live in: its prefixes and the ``sys.path`` that an
     isolated-mode child (``-I``: no ``PYTHONPATH``, no current folder) of it gets."""
-    probe = subprocess.run([sys.executable, "-I", "-c", "import json, sys; print(json.dumps(sys.path))"],
-                           capture_output=True, text=True, timeout=60, env=dict(CHILD_ENV), check=True)
+    probe = subprocess.run(
+        [sys.executable, "-I", "-c", "import json, sys; print(json.dumps(sys.path))"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=dict(CHILD_ENV),
+        check=True,
+    )
     paths = [sys.prefix, sys.base_prefix, *json.loads(probe.stdout), os.path.dirname(os.path.realpath(sys.executable))]
     folders = {os.path.realpath(p) for p in paths if p and os.path.isdir(p)} | {sys.prefix}
     return tuple(sorted(p for p in folders if not any(p.startswith(q.rstrip("/") + "/") for q in folders)))
@@ -369,9 +381,24 @@ def bwrap_plan(writable: Path | None, tmp_mb: int, stage: Path | None) -> Plan:
     bwrap = shutil.which("bwrap")
     if bwrap is None:
         raise LaenetError(f"bubblewrap (bwrap) is not installed; {INSTALL_HINT}")
-    args = [bwrap, "--unshare-all", "--unshare-user", "--disable-userns", "--unshare-cgroup-try",
-            "--uid", str(SANDBOX_UID), "--gid", str(SANDBOX_UID), "--cap-drop", "ALL", "--new-session",
-            "--die-with-parent", "--hostname", "laenet-sandbox", "--clearenv"]
+    args = [
+        bwrap,
+        "--unshare-all",
+        "--unshare-user",
+        "--disable-userns",
+        "--unshare-cgroup-try",
+        "--uid",
+        str(SANDBOX_UID),
+        "--gid",
+        str(SANDBOX_UID),
+        "--cap-drop",
+        "ALL",
+        "--new-session",
+        "--die-with-parent",
+        "--hostname",
+        "laenet-sandbox",
+        "--clearenv",
+    ]
     for name, value in CHILD_ENV.items():
         args += ["--setenv", name, value]
     # the private /tmp first, so that an interpreter or a run folder below /tmp is bound on top of it; as
@@ -424,8 +451,15 @@ def bwrap_problem() -> str | None:
 class Child:
     """One started child: :meth:`wait` for its answer and end, :meth:`kill` it from any thread."""
 
-    def __init__(self, isolation: Isolation, task: str, request: Mapping[str, Any], limits: ChildLimits,
-                 writable: Path | None, fds: Mapping[str, int]) -> None:
+    def __init__(
+        self,
+        isolation: Isolation,
+        task: str,
+        request: Mapping[str, Any],
+        limits: ChildLimits,
+        writable: Path | None,
+        fds: Mapping[str, int],
+    ) -> None:
         self.limits = limits
         self.isolation = isolation
         self._private = tempfile.TemporaryDirectory(prefix="laenet-child-")
@@ -435,8 +469,12 @@ class Child:
         self.cgroup = ChildCgroup(layout, limits) if layout is not None else None
         handed = dict(fds)
         try:
-            request_fd = memory_file("laenet-request", json.dumps(
-                {"task": task, "limits": limits.to_json(), "fds": handed, "request": request}).encode("utf-8"))
+            request_fd = memory_file(
+                "laenet-request",
+                json.dumps({"task": task, "limits": limits.to_json(), "fds": handed, "request": request}).encode(
+                    "utf-8"
+                ),
+            )
             handed["request"] = request_fd
             self._read_end, write_end = os.pipe()
             handed["answer"] = write_end
@@ -448,14 +486,37 @@ class Child:
                 plan = bwrap_plan(writable, limits.tmp_mb, stage)
             else:
                 plan = Plan([], {"stage": None, "binds": [], "tmp": None})
-            spec = {**plan.spec, "cgroups": self.cgroup.procs if self.cgroup else [],
-                    "uid": SANDBOX_UID if isolation.mode == "bwrap" and as_root() else None}
-            command = [sys.executable, "-I", "-S", LAUNCHER, json.dumps(spec), *plan.command, sys.executable,
-                       "-I", "-m", CHILD_MODULE, task, str(request_fd), str(write_end)]
+            spec = {
+                **plan.spec,
+                "cgroups": self.cgroup.procs if self.cgroup else [],
+                "uid": SANDBOX_UID if isolation.mode == "bwrap" and as_root() else None,
+            }
+            command = [
+                sys.executable,
+                "-I",
+                "-S",
+                LAUNCHER,
+                json.dumps(spec),
+                *plan.command,
+                sys.executable,
+                "-I",
+                "-m",
+                CHILD_MODULE,
+                task,
+                str(request_fd),
+                str(write_end),
+            ]
             with open(self._log_file, "wb", opener=lambda path, flags: os.open(path, flags, 0o600)) as log:
-                self.process = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                                                env=dict(CHILD_ENV), cwd="/", start_new_session=True,
-                                                pass_fds=tuple(handed.values()))
+                self.process = subprocess.Popen(
+                    command,
+                    stdin=subprocess.DEVNULL,
+                    stdout=log,
+                    stderr=log,
+                    env=dict(CHILD_ENV),
+                    cwd="/",
+                    start_new_session=True,
+                    pass_fds=tuple(handed.values()),
+                )
         except BaseException:
             self._cleanup_setup(handed)
             raise
@@ -497,8 +558,9 @@ class Child:
                 self.cgroup.remove()
             with self.isolation._lock:
                 self.isolation._running.discard(self)
-        answer, problem = (None, f"its answer is longer than {MAX_RESULT_BYTES} bytes") if too_long \
-            else _parse_answer(data)
+        answer, problem = (
+            (None, f"its answer is longer than {MAX_RESULT_BYTES} bytes") if too_long else _parse_answer(data)
+        )
         tail = _tail(self._log_file)
         self._private.cleanup()
         return ChildExit(ready, timed_out, self.process.returncode, answer, problem, tail, oom, pids, self.stopped)
@@ -522,18 +584,33 @@ class Isolation:
             return cls("bwrap")
         if unsafe_ok:
             return cls("none")
-        hint = INSTALL_HINT if "not installed" in problem or "too old" in problem else \
-            "see docs/model.md#trust-boundary for what the isolation needs"
+        hint = (
+            INSTALL_HINT
+            if "not installed" in problem or "too old" in problem
+            else "see docs/model.md#trust-boundary for what the isolation needs"
+        )
         raise LaenetError(f"{problem}: it isolates {why}; {hint}, or pass --no-isolation (unsafe)")
 
-    def start(self, task: str, request: Mapping[str, Any], limits: ChildLimits, writable: Path | None = None,
-              fds: Mapping[str, int] | None = None) -> Child:
+    def start(
+        self,
+        task: str,
+        request: Mapping[str, Any],
+        limits: ChildLimits,
+        writable: Path | None = None,
+        fds: Mapping[str, int] | None = None,
+    ) -> Child:
         """Start ``task`` of :mod:`laenet.design.child` on ``request``; ``writable`` is its only writable
         folder; ``fds`` are descriptors handed to it by name (closed here once the child has them)."""
         return Child(self, task, request, limits, writable, fds or {})
 
-    def run(self, task: str, request: Mapping[str, Any], limits: ChildLimits, writable: Path | None = None,
-            fds: Mapping[str, int] | None = None) -> ChildExit:
+    def run(
+        self,
+        task: str,
+        request: Mapping[str, Any],
+        limits: ChildLimits,
+        writable: Path | None = None,
+        fds: Mapping[str, int] | None = None,
+    ) -> ChildExit:
         """:meth:`start` and :meth:`Child.wait`."""
         return self.start(task, request, limits, writable, fds).wait()
 
@@ -563,7 +640,7 @@ def memory_file(name: str, data: bytes) -> int:
     try:
         view = memoryview(data)
         while view:
-            view = view[os.write(fd, view):]
+            view = view[os.write(fd, view) :]
         return os.open(f"/proc/self/fd/{fd}", os.O_RDONLY | os.O_CLOEXEC)
     finally:
         os.close(fd)
@@ -689,7 +766,7 @@ def plain_text(value: Any, limit: int = 300) -> str | None:
     bidirectional characters become spaces), or None if it is no string."""
     if not isinstance(value, str):
         return None
-    line = "".join(ch if ch.isprintable() else " " for ch in _CONTROL.sub(" ", value[:limit * 4])).strip()
+    line = "".join(ch if ch.isprintable() else " " for ch in _CONTROL.sub(" ", value[: limit * 4])).strip()
     return line[:limit]
 
 

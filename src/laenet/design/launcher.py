@@ -26,8 +26,15 @@ import sys
 
 FAILED = 125
 KEYCTL_JOIN_SESSION_KEYRING = 1
-KEYCTL_SYSCALL = {"x86_64": 250, "aarch64": 219, "riscv64": 219, "ppc64le": 271, "s390x": 280, "i686": 288,
-                  "armv7l": 311}
+KEYCTL_SYSCALL = {
+    "x86_64": 250,
+    "aarch64": 219,
+    "riscv64": 219,
+    "ppc64le": 271,
+    "s390x": 280,
+    "i686": 288,
+    "armv7l": 311,
+}
 CLONE_NEWNS = 0x00020000
 MS_NOSUID, MS_NODEV, MS_BIND, MS_REC, MS_PRIVATE = 0x2, 0x4, 0x1000, 0x4000, 0x40000
 
@@ -62,19 +69,22 @@ def main(argv: list[str]) -> None:
         stage = spec["stage"]
         check(libc.unshare(CLONE_NEWNS), "cannot create a mount namespace")
         check(libc.mount(None, b"/", None, MS_REC | MS_PRIVATE, None), "cannot make the mounts private")
-        check(libc.mount(b"tmpfs", stage.encode(), b"tmpfs", MS_NOSUID | MS_NODEV, b"mode=0755,size=65536"),
-              f"cannot mount the staging tmpfs on {stage}")
+        check(
+            libc.mount(b"tmpfs", stage.encode(), b"tmpfs", MS_NOSUID | MS_NODEV, b"mode=0755,size=65536"),
+            f"cannot mount the staging tmpfs on {stage}",
+        )
         tmp = spec["tmp"]
         target = os.path.join(stage, "tmp")
         os.mkdir(target)
         options = f"size={tmp['size']},nr_inodes={tmp['files']},mode=0700,uid={tmp['uid']},gid={tmp['uid']}"
-        check(libc.mount(b"tmpfs", target.encode(), b"tmpfs", MS_NOSUID | MS_NODEV, options.encode()),
-              "cannot mount the private /tmp")
+        check(
+            libc.mount(b"tmpfs", target.encode(), b"tmpfs", MS_NOSUID | MS_NODEV, options.encode()),
+            "cannot mount the private /tmp",
+        )
         for source, name in spec["binds"]:
             target = os.path.join(stage, name)
             os.mkdir(target)
-            check(libc.mount(source.encode(), target.encode(), None, MS_BIND | MS_REC, None),
-                  f"cannot bind {source}")
+            check(libc.mount(source.encode(), target.encode(), None, MS_BIND | MS_REC, None), f"cannot bind {source}")
     if spec["uid"] is not None:
         uid = gid = int(spec["uid"])
         os.setgroups([])

@@ -130,13 +130,18 @@ class Constraint:
     def arguments(self) -> dict[str, Any]:
         """The request's arguments that carry the constraint."""
         if self.kind == "schema":
-            return {"response_format": {"type": "json_schema",
-                                        "json_schema": {"name": self.name, "schema": self.schema, "strict": True}}}
+            return {
+                "response_format": {
+                    "type": "json_schema",
+                    "json_schema": {"name": self.name, "schema": self.schema, "strict": True},
+                }
+            }
         return {"extra_body": {"grammar": self.grammar}}
 
     def fingerprint(self) -> str:
-        return hashlib.sha256(json.dumps([self.kind, self.schema, self.grammar, self.name], sort_keys=True)
-                              .encode("utf-8")).hexdigest()
+        return hashlib.sha256(
+            json.dumps([self.kind, self.schema, self.grammar, self.name], sort_keys=True).encode("utf-8")
+        ).hexdigest()
 
 
 class LLMConstraintError(LLMEndpointError):
@@ -188,9 +193,12 @@ class LLMClient:
         self._tokenizer: bool | None = None  # whether the server counts tokens (None: not yet asked)
         self._sample_index = 0  # of the next request's first answer, for the seed
         self._before_first_request = before_first_request
-        self._client = openai.OpenAI(base_url=config.base_url,
-                                     api_key=os.environ.get(config.api_key_env) or PLACEHOLDER_API_KEY,
-                                     timeout=config.timeout_s, max_retries=0)
+        self._client = openai.OpenAI(
+            base_url=config.base_url,
+            api_key=os.environ.get(config.api_key_env) or PLACEHOLDER_API_KEY,
+            timeout=config.timeout_s,
+            max_retries=0,
+        )
 
     def sample(self, messages: Sequence[Message], k: int, constraint: Constraint | None = None) -> list[str]:
         """``k`` completions of ``messages`` (the answer texts, in sample order), from the cache where present;
@@ -209,13 +217,17 @@ class LLMClient:
             self._sample_index = missing[0]
             contents = self._complete(messages, n, prompt_tokens, constraint)
             if len(contents) < n:
-                log.info("%s returned %d of %d choices; asking once per sample from now on",
-                         self.config.base_url, len(contents), n)
+                log.info(
+                    "%s returned %d of %d choices; asking once per sample from now on",
+                    self.config.base_url,
+                    len(contents),
+                    n,
+                )
                 self._use_n = False
             for i, content in zip(missing, contents):
                 answers[i] = content
                 self._cache_put(keys[i], content)
-            missing = missing[len(contents):]
+            missing = missing[len(contents) :]
         done = [answer for answer in answers if answer is not None]
         assert len(done) == k
         return done
@@ -269,7 +281,8 @@ class LLMClient:
                 raise LLMContextError(
                     f"the prompt has {tokens} tokens ({counted}) and the answer may take {answer}: "
                     f"{tokens + answer} > the model's context of {cfg.context_tokens} tokens "
-                    "(use a larger --context, --prompt compact or a smaller --max-tokens)")
+                    "(use a larger --context, --prompt compact or a smaller --max-tokens)"
+                )
         return tokens
 
     def calibrate(self, derive_timeout: bool = True) -> Speed:
@@ -286,8 +299,13 @@ class LLMClient:
         chunks = 0
         try:
             stream = self._client.chat.completions.create(
-                model=cfg.model, messages=messages, max_tokens=CALIBRATION_TOKENS, temperature=0.0, stream=True,
-                timeout=self.timeout_s)
+                model=cfg.model,
+                messages=messages,
+                max_tokens=CALIBRATION_TOKENS,
+                temperature=0.0,
+                stream=True,
+                timeout=self.timeout_s,
+            )
             with stream:
                 for chunk in stream:
                     if chunk.choices and chunk.choices[0].delta.content:
@@ -295,26 +313,32 @@ class LLMClient:
                         first = first or last
                         chunks += 1
         except openai.APIError as exc:
-            raise LLMEndpointError(f"LLM endpoint {cfg.base_url}: the speed probe failed: "
-                                   f"{type(exc).__name__}: {exc}") from None
+            raise LLMEndpointError(
+                f"LLM endpoint {cfg.base_url}: the speed probe failed: {type(exc).__name__}: {exc}"
+            ) from None
         if first is None or last is None or chunks < 2 or last <= first:
             raise LLMEndpointError(f"LLM endpoint {cfg.base_url}: the speed probe got no answer to time")
         speed = Speed(prompt / max(first - start, 1e-3), (chunks - 1) / (last - first))
-        expected = ((cfg.context_tokens or prompt) / speed.prompt_tokens_per_s
-                    + (cfg.max_tokens or CALIBRATION_TOKENS) / speed.completion_tokens_per_s)
+        expected = (cfg.context_tokens or prompt) / speed.prompt_tokens_per_s + (
+            cfg.max_tokens or CALIBRATION_TOKENS
+        ) / speed.completion_tokens_per_s
         if derive_timeout:
             self.timeout_s = TIMEOUT_FACTOR * expected + TIMEOUT_SLACK_S
         return speed
 
     # ------------------------------------------------------------------------------------------- requests
-    def _complete(self, messages: Sequence[Message], n: int, prompt_tokens: int | None,
-                  constraint: Constraint | None = None) -> list[str]:
+    def _complete(
+        self, messages: Sequence[Message], n: int, prompt_tokens: int | None, constraint: Constraint | None = None
+    ) -> list[str]:
         """One successful request for ``n`` choices; a server that rejects ``n`` > 1 is asked for one, and
         one that rejects the constraint ends the run with :class:`LLMConstraintError`."""
         start = time.monotonic()
         try:
-            answers, usage = (self._streamed(messages, prompt_tokens, constraint) if self.config.stream
-                              else self._request(messages, n, constraint))
+            answers, usage = (
+                self._streamed(messages, prompt_tokens, constraint)
+                if self.config.stream
+                else self._request(messages, n, constraint)
+            )
         except LLMEndpointError as exc:
             if exc.status not in (400, 422):
                 raise
@@ -325,8 +349,11 @@ class LLMClient:
             if constraint is None:
                 raise
             other = "--constrain grammar (llama.cpp servers)" if constraint.kind == "schema" else "--constrain schema"
-            raise LLMConstraintError(f"{exc}; the endpoint refuses the {constraint.kind} constraint of structured "
-                                     f"answers: try {other}, or --answer code", status=exc.status) from None
+            raise LLMConstraintError(
+                f"{exc}; the endpoint refuses the {constraint.kind} constraint of structured "
+                f"answers: try {other}, or --answer code",
+                status=exc.status,
+            ) from None
         self.usage.calls += 1
         self.usage.seconds += time.monotonic() - start
         self.usage.truncated += sum(answer.truncated for answer in answers)
@@ -339,20 +366,26 @@ class LLMClient:
             self.usage.completion_tokens += sum(len(c) for c in contents) // round(CHARS_PER_TOKEN)
         return contents
 
-    def _request(self, messages: Sequence[Message], n: int, constraint: Constraint | None = None
-                 ) -> tuple[list[_Answer], tuple[int, int] | None]:
+    def _request(
+        self, messages: Sequence[Message], n: int, constraint: Constraint | None = None
+    ) -> tuple[list[_Answer], tuple[int, int] | None]:
         """``n`` choices in one request, and the usage the server reports."""
-        response = self._with_retries(lambda: self._client.chat.completions.create(
-            n=n, **self._arguments(messages, constraint)), retry_timeouts=False)
+        response = self._with_retries(
+            lambda: self._client.chat.completions.create(n=n, **self._arguments(messages, constraint)),
+            retry_timeouts=False,
+        )
         if not isinstance(response, ChatCompletion) or not response.choices:
-            raise LLMEndpointError(f"LLM endpoint {self.config.base_url} did not answer with chat-completion "
-                                   "choices (is it OpenAI-compatible, and does the URL end in /v1?)")
+            raise LLMEndpointError(
+                f"LLM endpoint {self.config.base_url} did not answer with chat-completion "
+                "choices (is it OpenAI-compatible, and does the URL end in /v1?)"
+            )
         answers = [_Answer(_content(choice.message), choice.finish_reason == "length") for choice in response.choices]
         used = response.usage
         return answers, None if used is None else (used.prompt_tokens or 0, used.completion_tokens or 0)
 
-    def _streamed(self, messages: Sequence[Message], prompt_tokens: int | None, constraint: Constraint | None = None
-                  ) -> tuple[list[_Answer], tuple[int, int] | None]:
+    def _streamed(
+        self, messages: Sequence[Message], prompt_tokens: int | None, constraint: Constraint | None = None
+    ) -> tuple[list[_Answer], tuple[int, int] | None]:
         """One choice, streamed; closed (so cancelled on the server) when it runs past the time limit.  The
         usage is ``prompt_tokens`` and the chunks received (a token each on llama.cpp-based servers)."""
         cfg = self.config
@@ -374,8 +407,10 @@ class LLMClient:
                         tokens += 1
                     finish = choice.finish_reason or finish
             if finish is None:
-                raise LLMEndpointError(f"LLM endpoint {cfg.base_url} ended its streamed answer without a "
-                                       "finish reason (is it OpenAI-compatible?)")
+                raise LLMEndpointError(
+                    f"LLM endpoint {cfg.base_url} ended its streamed answer without a "
+                    "finish reason (is it OpenAI-compatible?)"
+                )
             prompt = prompt_tokens if prompt_tokens is not None else self.estimate_tokens(messages)
             return [_Answer("".join(parts), finish == "length")], (prompt, tokens)
 
@@ -383,8 +418,12 @@ class LLMClient:
 
     def _arguments(self, messages: Sequence[Message], constraint: Constraint | None = None) -> dict[str, Any]:
         cfg = self.config
-        arguments: dict[str, Any] = {"model": cfg.model, "messages": list(messages), "temperature": cfg.temperature,
-                                     "timeout": self.timeout_s}
+        arguments: dict[str, Any] = {
+            "model": cfg.model,
+            "messages": list(messages),
+            "temperature": cfg.temperature,
+            "timeout": self.timeout_s,
+        }
         if cfg.max_tokens is not None:
             arguments["max_tokens"] = cfg.max_tokens
         if cfg.seed is not None:
@@ -406,8 +445,10 @@ class LLMClient:
             except openai.APITimeoutError:
                 failure = LLMEndpointError(f"LLM endpoint {cfg.base_url} did not answer within {self.timeout_s:g} s")
                 if not retry_timeouts:
-                    raise LLMEndpointError(f"{failure} (not asked again: a server that answers one request at a "
-                                           "time would still be busy with it; raise --llm-timeout)") from None
+                    raise LLMEndpointError(
+                        f"{failure} (not asked again: a server that answers one request at a "
+                        "time would still be busy with it; raise --llm-timeout)"
+                    ) from None
             except openai.APIConnectionError as exc:
                 cause = exc.__cause__ or exc
                 failure = LLMEndpointError(f"LLM endpoint {cfg.base_url} unreachable: {cause}")
@@ -416,8 +457,9 @@ class LLMClient:
                 if exc.status_code != 429 and exc.status_code < 500:
                     raise failure from None
             except (openai.APIError, ValueError) as exc:  # a body the client cannot parse
-                raise LLMEndpointError(f"LLM endpoint {cfg.base_url} gave an unreadable answer: "
-                                       f"{type(exc).__name__}: {exc}") from None
+                raise LLMEndpointError(
+                    f"LLM endpoint {cfg.base_url} gave an unreadable answer: {type(exc).__name__}: {exc}"
+                ) from None
             if attempt < cfg.max_retries:
                 delay = min(cfg.backoff_s * 2**attempt, cfg.max_backoff_s)
                 log.warning("%s; retry %d of %d in %.3g s", failure, attempt + 1, cfg.max_retries, delay)
@@ -429,24 +471,32 @@ class LLMClient:
         body = exc.body.get("message") if isinstance(exc.body, dict) else None
         text = str(body or exc.message or "").strip()
         detail = text.splitlines()[0] if text else "no message"
-        hint = {401: f" (check the API key in ${cfg.api_key_env})",
-                403: f" (check the API key in ${cfg.api_key_env})",
-                404: f" (check the model name '{cfg.model}' and that the URL ends in /v1)"}.get(exc.status_code, "")
-        return LLMEndpointError(f"LLM endpoint {cfg.base_url} answered HTTP {exc.status_code}: {detail}{hint}",
-                                status=exc.status_code)
+        hint = {
+            401: f" (check the API key in ${cfg.api_key_env})",
+            403: f" (check the API key in ${cfg.api_key_env})",
+            404: f" (check the model name '{cfg.model}' and that the URL ends in /v1)",
+        }.get(exc.status_code, "")
+        return LLMEndpointError(
+            f"LLM endpoint {cfg.base_url} answered HTTP {exc.status_code}: {detail}{hint}", status=exc.status_code
+        )
 
     def _check_budget(self) -> None:
         cfg, used = self.config, self.usage
         if cfg.budget_calls is not None and used.calls >= cfg.budget_calls:
             raise LLMBudgetError(f"LLM budget spent: {used.calls} calls made, the budget is {cfg.budget_calls}")
         if cfg.budget_tokens is not None and used.total_tokens >= cfg.budget_tokens:
-            raise LLMBudgetError(f"LLM budget spent: {used.total_tokens} tokens used, "
-                                 f"the budget is {cfg.budget_tokens}")
+            raise LLMBudgetError(
+                f"LLM budget spent: {used.total_tokens} tokens used, the budget is {cfg.budget_tokens}"
+            )
 
     # ---------------------------------------------------------------------------------------------- cache
     def _cache_key(self, messages: Sequence[Message], index: int, constraint: Constraint | None = None) -> str:
-        key: dict[str, Any] = {"model": self.config.model, "messages": list(messages),
-                               "temperature": self.config.temperature, "index": index}
+        key: dict[str, Any] = {
+            "model": self.config.model,
+            "messages": list(messages),
+            "temperature": self.config.temperature,
+            "index": index,
+        }
         if constraint is not None:
             key["constraint"] = constraint.fingerprint()
         if self.config.seed is not None:

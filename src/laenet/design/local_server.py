@@ -37,8 +37,7 @@ STARTUP_S = 300.0  # loading a large model from a slow disk can take minutes
 STOP_S = 10.0  # SIGTERM, then SIGKILL after this long
 POLL_S = 0.25
 PR_SET_PDEATHSIG = 1
-EXTRA_HINT = ("install the extra: CMAKE_ARGS=\"...\" pip install 'laenet[local-llm]' "
-              "(the build flags are in the README)")
+EXTRA_HINT = "install the extra: CMAKE_ARGS=\"...\" pip install 'laenet[local-llm]' (the build flags are in the README)"
 
 
 def free_loopback_port() -> int:
@@ -64,8 +63,10 @@ def check_model_file(path: str | Path) -> Path:
 def server_installed() -> bool:
     """Whether llama-cpp-python and the packages of its server are importable."""
     try:
-        return all(importlib.util.find_spec(name) is not None
-                   for name in ("llama_cpp", "uvicorn", "fastapi", "sse_starlette", "pydantic_settings"))
+        return all(
+            importlib.util.find_spec(name) is not None
+            for name in ("llama_cpp", "uvicorn", "fastapi", "sse_starlette", "pydantic_settings")
+        )
     except (ImportError, ValueError):
         return False
 
@@ -73,21 +74,30 @@ def server_installed() -> bool:
 # ``python -c WITH_PARENT PARENT_PID ARGS...`` runs ``python ARGS...`` after asking the kernel for SIGTERM when
 # the parent dies (Linux's PR_SET_PDEATHSIG, kept across exec; elsewhere nothing), and exits at once if the
 # parent is already gone; a fresh interpreter does it because a preexec_fn is unsafe in a process with threads
-WITH_PARENT = ("import ctypes, os, signal, sys\n"
-               "try:\n"
-               f"    ctypes.CDLL(None).prctl({PR_SET_PDEATHSIG}, signal.SIGTERM)\n"
-               "except (OSError, AttributeError):\n"
-               "    pass\n"
-               "if os.getppid() != int(sys.argv[1]):\n"
-               "    sys.exit(1)\n"
-               "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])\n")
+WITH_PARENT = (
+    "import ctypes, os, signal, sys\n"
+    "try:\n"
+    f"    ctypes.CDLL(None).prctl({PR_SET_PDEATHSIG}, signal.SIGTERM)\n"
+    "except (OSError, AttributeError):\n"
+    "    pass\n"
+    "if os.getppid() != int(sys.argv[1]):\n"
+    "    sys.exit(1)\n"
+    "os.execv(sys.executable, [sys.executable, *sys.argv[2:]])\n"
+)
 
 
 class LocalModelServer:
     """llama-cpp-python's OpenAI-compatible server for one GGUF ``model_file``, started on demand."""
 
-    def __init__(self, model_file: str | Path, log_dir: str | Path, context_tokens: int,
-                 threads: int | None = None, timeout_s: float | None = None, startup_s: float = STARTUP_S) -> None:
+    def __init__(
+        self,
+        model_file: str | Path,
+        log_dir: str | Path,
+        context_tokens: int,
+        threads: int | None = None,
+        timeout_s: float | None = None,
+        startup_s: float = STARTUP_S,
+    ) -> None:
         if not server_installed():
             raise LaenetError(f"--local-model needs llama-cpp-python's server, which is not installed; {EXTRA_HINT}")
         self.model_file = check_model_file(model_file)
@@ -118,13 +128,31 @@ class LocalModelServer:
         """The client configuration for this server (``settings`` as for :class:`LLMConfig`)."""
         if self.timeout_s is not None:
             settings["timeout_s"] = self.timeout_s
-        return LLMConfig(base_url=self.base_url, model=self.model_name, stream=True, ask_n=False,
-                         context_tokens=self.context_tokens, **settings)  # type: ignore[arg-type]
+        return LLMConfig(
+            base_url=self.base_url,
+            model=self.model_name,
+            stream=True,
+            ask_n=False,
+            context_tokens=self.context_tokens,
+            **settings,
+        )  # type: ignore[arg-type]
 
     def command(self) -> list[str]:
-        command = [sys.executable, "-m", SERVER_MODULE, "--model", str(self.model_file), "--model_alias",
-                   self.model_name, "--host", "127.0.0.1", "--port", str(self.port), "--n_ctx",
-                   str(self.context_tokens)]
+        command = [
+            sys.executable,
+            "-m",
+            SERVER_MODULE,
+            "--model",
+            str(self.model_file),
+            "--model_alias",
+            self.model_name,
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(self.port),
+            "--n_ctx",
+            str(self.context_tokens),
+        ]
         if self.threads is not None:
             command += ["--n_threads", str(self.threads), "--n_threads_batch", str(self.threads)]
         return command
@@ -138,20 +166,27 @@ class LocalModelServer:
         self._log = open(self.log_path, "ab")
         self._log.write(f"$ {' '.join(self.command())}\n".encode())
         self._log.flush()
-        self._process = subprocess.Popen([sys.executable, "-c", WITH_PARENT, str(os.getpid()), *self.command()[1:]],
-                                         stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                                         start_new_session=True)
+        self._process = subprocess.Popen(
+            [sys.executable, "-c", WITH_PARENT, str(os.getpid()), *self.command()[1:]],
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
         deadline = time.monotonic() + self.startup_s
         while not self._answers():
             if self._process.poll() is not None:
                 code = self._process.returncode
                 self.stop()
-                raise LaenetError(f"the local model server exited with code {code} while starting: "
-                                  f"{self._last_log_line()} (log: {self.log_path})")
+                raise LaenetError(
+                    f"the local model server exited with code {code} while starting: "
+                    f"{self._last_log_line()} (log: {self.log_path})"
+                )
             if time.monotonic() > deadline:
                 self.stop()
-                raise LaenetError(f"the local model server did not answer within {self.startup_s:g} s "
-                                  f"(log: {self.log_path})")
+                raise LaenetError(
+                    f"the local model server did not answer within {self.startup_s:g} s (log: {self.log_path})"
+                )
             time.sleep(POLL_S)
         log.info("local model server for %s on %s", self.model_file, self.base_url)
 
@@ -198,9 +233,11 @@ class LocalModelServer:
         request is derived unless one was given."""
         self.start()
         self.speed = client.calibrate(derive_timeout=self.timeout_s is None)
-        line = (f"laenet: {self.speed.prompt_tokens_per_s:.0f} prompt tokens/s, "
-                f"{self.speed.completion_tokens_per_s:.1f} answer tokens/s; "
-                f"a request may take {client.timeout_s:.0f} s")
+        line = (
+            f"laenet: {self.speed.prompt_tokens_per_s:.0f} prompt tokens/s, "
+            f"{self.speed.completion_tokens_per_s:.1f} answer tokens/s; "
+            f"a request may take {client.timeout_s:.0f} s"
+        )
         log.info(line)
         if self._log is not None:
             self._log.write(f"{line}\n".encode())

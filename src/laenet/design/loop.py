@@ -118,8 +118,15 @@ class LLMDesigner:
 
     name = "llm"
 
-    def __init__(self, client: LLMClient, scenario: Scenario, prompts: PromptSet, top_k: int = 2,
-                 insights: str | None = None, constraint: Constraint | None = None) -> None:
+    def __init__(
+        self,
+        client: LLMClient,
+        scenario: Scenario,
+        prompts: PromptSet,
+        top_k: int = 2,
+        insights: str | None = None,
+        constraint: Constraint | None = None,
+    ) -> None:
         self.client = client
         self.scenario = scenario
         self.prompts = prompts
@@ -129,16 +136,24 @@ class LLMDesigner:
 
     def identity(self) -> dict[str, Any]:
         texts = json.dumps(asdict(self.prompts), sort_keys=True).encode("utf-8")
-        identity = {"designer": self.name, "model": self.client.config.model,
-                    "temperature": self.client.config.temperature, "top_k": self.top_k, "insights": self.insights,
-                    "prompts_sha256": hashlib.sha256(texts).hexdigest()}
+        identity = {
+            "designer": self.name,
+            "model": self.client.config.model,
+            "temperature": self.client.config.temperature,
+            "top_k": self.top_k,
+            "insights": self.insights,
+            "prompts_sha256": hashlib.sha256(texts).hexdigest(),
+        }
         if self.constraint is not None:
             identity["constraint"] = {"kind": self.constraint.kind, "sha256": self.constraint.fingerprint()}
         return identity
 
     def _ask(self, messages: list[dict[str, str]], k: int) -> Proposal:
-        prompt: dict[str, Any] = {"model": self.client.config.model, "temperature": self.client.config.temperature,
-                                  "messages": messages}
+        prompt: dict[str, Any] = {
+            "model": self.client.config.model,
+            "temperature": self.client.config.temperature,
+            "messages": messages,
+        }
         if self.constraint is not None:
             prompt["constraint"] = self.constraint.kind
         return Proposal(prompt, self.client.sample(messages, k, self.constraint))
@@ -147,8 +162,9 @@ class LLMDesigner:
         return self._ask(initial_messages(self.scenario, self.prompts), k)
 
     def refine(self, key: str, round_index: int, feedback: Sequence[CandidateFeedback], k: int) -> Proposal:
-        return self._ask(refinement_messages(self.scenario, feedback, round_index, self.top_k, self.insights,
-                                             self.prompts), k)
+        return self._ask(
+            refinement_messages(self.scenario, feedback, round_index, self.top_k, self.insights, self.prompts), k
+        )
 
     def repair(self, key: str, prompt: Mapping[str, Any], answer: str, reason: str) -> Proposal:
         return self._ask(repair_messages(prompt["messages"], answer, reason, self.prompts), 1)
@@ -200,8 +216,11 @@ def _normalised(data: Any) -> Any:
 
 def _differences(old: Any, new: Any, path: str = "") -> list[str]:
     if isinstance(old, dict) and isinstance(new, dict):
-        return [d for key in sorted(set(old) | set(new), key=str)
-                for d in _differences(old.get(key), new.get(key), f"{path}.{key}" if path else str(key))]
+        return [
+            d
+            for key in sorted(set(old) | set(new), key=str)
+            for d in _differences(old.get(key), new.get(key), f"{path}.{key}" if path else str(key))
+        ]
     return [] if old == new else [f"{path or 'settings'}: {json.dumps(old)[:60]} then, {json.dumps(new)[:60]} now"]
 
 
@@ -220,18 +239,21 @@ class Journal:
             saved = self.events.get(("run", "settings"), {}).get("settings")
             if saved != settings:
                 changes = _differences(saved, settings)
-                raise LaenetError(f"--resume continues {folder} with the settings it was started with; "
-                                  f"these differ: {'; '.join(changes[:3])}")
+                raise LaenetError(
+                    f"--resume continues {folder} with the settings it was started with; "
+                    f"these differ: {'; '.join(changes[:3])}"
+                )
         else:
             if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
-                raise LaenetError(f"{folder} already exists and is not empty (use --resume to continue it, "
-                                  "or choose another --out)")
+                raise LaenetError(
+                    f"{folder} already exists and is not empty (use --resume to continue it, or choose another --out)"
+                )
             folder.mkdir(parents=True, exist_ok=True)
             self.add("run", "settings", format=JOURNAL_FORMAT, settings=settings)
 
     def _load(self) -> None:
         text = self.path.read_text(encoding="utf-8")
-        complete = text[:text.rfind("\n") + 1]
+        complete = text[: text.rfind("\n") + 1]
         if complete != text:  # the last line of a run killed while writing it: drop it before appending
             atomic_write_text(self.path, complete)
         for number, line in enumerate(complete.splitlines(), 1):
@@ -266,8 +288,9 @@ class Journal:
         try:
             return (self.folder / relative).read_text(encoding="utf-8")
         except OSError as exc:
-            raise LaenetError(f"{self.folder}: the journal refers to {relative}, which cannot be read "
-                              f"({exc.strerror or exc})") from None
+            raise LaenetError(
+                f"{self.folder}: the journal refers to {relative}, which cannot be read ({exc.strerror or exc})"
+            ) from None
 
 
 # ----------------------------------------------------------------------------------------------- result
@@ -304,17 +327,27 @@ class DesignResult:
         best, base = self.best, self.baseline
         every = [row for rows in self.rounds for row in rows]
         return {
-            "out_dir": str(self.out_dir), "designer": self.designer, "best_reward": str(self.best_file),
-            "best": asdict(best), "baseline": {"reward": BASELINE, **asdict(base)},
-            "improvement_s": None if base.latency_s is None or best.latency_s is None
+            "out_dir": str(self.out_dir),
+            "designer": self.designer,
+            "best_reward": str(self.best_file),
+            "best": asdict(best),
+            "baseline": {"reward": BASELINE, **asdict(base)},
+            "improvement_s": None
+            if base.latency_s is None or best.latency_s is None
             else base.latency_s - best.latency_s,
             "finalists": [asdict(f) for f in self.finalists],
-            "rounds": [{"round": i, "candidates": rows,
-                        "best_latency_s": min((r["latency_s"] for r in rows if r["latency_s"] is not None),
-                                              default=None), **round_statistics(rows)}
-                       for i, rows in enumerate(self.rounds)],
+            "rounds": [
+                {
+                    "round": i,
+                    "candidates": rows,
+                    "best_latency_s": min((r["latency_s"] for r in rows if r["latency_s"] is not None), default=None),
+                    **round_statistics(rows),
+                }
+                for i, rows in enumerate(self.rounds)
+            ],
             **round_statistics(every),
-            "usage": self.usage, "trainings": self.trainings,
+            "usage": self.usage,
+            "trainings": self.trainings,
         }
 
 
@@ -323,9 +356,13 @@ def round_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     rank agreement (Kendall's tau) of the valid structured answers on the reference flights."""
     valid = [r for r in rows if r["stage"] not in INVALID_STAGES]
     taus = [r["agreement"] for r in valid if r.get("agreement") is not None]
-    return {"answers": len(rows), "valid": len(valid), "execute_rate": len(valid) / len(rows) if rows else None,
-            "trained": sum(r["latency_s"] is not None for r in rows),
-            "agreement": sum(taus) / len(taus) if taus else None}
+    return {
+        "answers": len(rows),
+        "valid": len(valid),
+        "execute_rate": len(valid) / len(rows) if rows else None,
+        "trained": sum(r["latency_s"] is not None for r in rows),
+        "agreement": sum(taus) / len(taus) if taus else None,
+    }
 
 
 class Progress:
@@ -349,14 +386,33 @@ def _candidate_id(round_index: int, slot: int, attempt: int) -> str:
 def _feedback(name: str, code: str, outcome: TrainingOutcome, **shown: Any) -> CandidateFeedback:
     if outcome.latency_s is None:
         return CandidateFeedback(name, code, error=outcome.error or "training failed", **shown)
-    return CandidateFeedback(name, code, latency_s=outcome.latency_s, components=outcome.components,
-                             latency_curve=outcome.latency_curve, notes=reflection_notes(outcome.components), **shown)
+    return CandidateFeedback(
+        name,
+        code,
+        latency_s=outcome.latency_s,
+        components=outcome.components,
+        latency_curve=outcome.latency_curve,
+        notes=reflection_notes(outcome.components),
+        **shown,
+    )
 
 
-def _row(name: str, stage: str, latency_s: float | None = None, error: str | None = None,
-         heldout_episodes: int = 0, agreement: float | None = None) -> dict[str, Any]:
-    return {"candidate": name, "stage": stage, "latency_s": latency_s, "error": error,
-            "heldout_episodes": heldout_episodes, "agreement": agreement}
+def _row(
+    name: str,
+    stage: str,
+    latency_s: float | None = None,
+    error: str | None = None,
+    heldout_episodes: int = 0,
+    agreement: float | None = None,
+) -> dict[str, Any]:
+    return {
+        "candidate": name,
+        "stage": stage,
+        "latency_s": latency_s,
+        "error": error,
+        "heldout_episodes": heldout_episodes,
+        "agreement": agreement,
+    }
 
 
 @dataclass(frozen=True)
@@ -374,9 +430,18 @@ class StructuredVerdict:
 class _DesignRun:
     """One run of Algorithm 2 over a journal; every step is recalled from the journal when it is there."""
 
-    def __init__(self, scenario: Scenario, designer: Designer, config: DesignConfig, journal: Journal,
-                 runner: Runner, progress: Progress, check_workers: int | None, isolation: Isolation | None,
-                 round_runner: Runner) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        designer: Designer,
+        config: DesignConfig,
+        journal: Journal,
+        runner: Runner,
+        progress: Progress,
+        check_workers: int | None,
+        isolation: Isolation | None,
+        round_runner: Runner,
+    ) -> None:
         self.scenario = scenario
         self.designer = designer
         self.config = config
@@ -387,8 +452,9 @@ class _DesignRun:
         self.progress = progress
         self.check_workers = check_workers
         self.isolation = isolation
-        self.limits = SandboxLimits(time_s=config.check_time_s, num_users=scenario.num_users_per_episode,
-                                    static_rules=config.static_rules)
+        self.limits = SandboxLimits(
+            time_s=config.check_time_s, num_users=scenario.num_users_per_episode, static_rules=config.static_rules
+        )
         self.scenario_json = scenario.model_dump(mode="json")
         self.codes: dict[str, str] = {}
         self.heldout_seed = heldout_seed(heldout_secret(journal.folder))  # never in a request to a candidate
@@ -403,11 +469,26 @@ class _DesignRun:
         before = self.designer.usage()
         proposal = make()
         after = self.designer.usage()
-        file = self.journal.write(f"prompts/{key}.json", json.dumps(
-            {"key": key, "designer": self.designer.name, "prompt": proposal.prompt,
-             "responses": proposal.responses}, indent=1) + "\n")
-        self.journal.add("request", key, file=file, responses=len(proposal.responses),
-                         usage={k: after[k] - before.get(k, 0) for k in after})
+        file = self.journal.write(
+            f"prompts/{key}.json",
+            json.dumps(
+                {
+                    "key": key,
+                    "designer": self.designer.name,
+                    "prompt": proposal.prompt,
+                    "responses": proposal.responses,
+                },
+                indent=1,
+            )
+            + "\n",
+        )
+        self.journal.add(
+            "request",
+            key,
+            file=file,
+            responses=len(proposal.responses),
+            usage={k: after[k] - before.get(k, 0) for k in after},
+        )
         return proposal
 
     def flights(self) -> ReferenceFlights:
@@ -449,8 +530,9 @@ class _DesignRun:
             code = self.journal.read(event["file"]) if event["file"] else ""
             results[name] = CheckResult(event["ok"], event["reason"], code, event["stage"])
             if self.config.answer == "structured":
-                self.structured[name] = StructuredVerdict(event.get("spec"), event.get("agreement"),
-                                                          event.get("inversion"), event.get("returns"))
+                self.structured[name] = StructuredVerdict(
+                    event.get("spec"), event.get("agreement"), event.get("inversion"), event.get("returns")
+                )
         if todo:
             self.progress.begin(f"checking {len(todo)} candidate(s)", len(todo))
         if self.config.answer == "structured":
@@ -462,8 +544,7 @@ class _DesignRun:
             extras = [{} for _ in todo]
         for (name, _), result, extra in zip(todo, verdicts, extras):
             file = self.journal.write(f"candidates/{name}.py", result.code) if result.code else None
-            self.journal.add("check", name, ok=result.ok, stage=result.stage, reason=result.reason, file=file,
-                             **extra)
+            self.journal.add("check", name, ok=result.ok, stage=result.stage, reason=result.reason, file=file, **extra)
             results[name] = result
             if self.config.answer == "structured":
                 self.structured[name] = StructuredVerdict(**extra)
@@ -481,10 +562,18 @@ class _DesignRun:
         reward = BASELINE if code is None else f"{file}:reward"
         key = f"{candidate}/s{seed}"
         spec = self.structured[candidate].spec if candidate in self.structured else None
-        return TrainingJob(key=key, candidate=candidate, seed=seed, reward=reward, scenario=self.scenario_json,
-                           config=self.config.evaluation, code=code, spec=spec,
-                           run_dir=str((self.journal.folder / "runs" / f"{candidate}-s{seed}").resolve()),
-                           heldout_seed=self.heldout_seed)
+        return TrainingJob(
+            key=key,
+            candidate=candidate,
+            seed=seed,
+            reward=reward,
+            scenario=self.scenario_json,
+            config=self.config.evaluation,
+            code=code,
+            spec=spec,
+            run_dir=str((self.journal.folder / "runs" / f"{candidate}-s{seed}").resolve()),
+            heldout_seed=self.heldout_seed,
+        )
 
     def train(self, jobs: Sequence[TrainingJob], title: str) -> dict[str, TrainingOutcome]:
         """Outcomes of ``jobs``, from the journal or trained now (each journaled as it finishes)."""
@@ -507,16 +596,23 @@ class _DesignRun:
         return outcomes
 
     # ---------------------------------------------------------------------------------------- rounds
-    def round(self, index: int, feedback: Sequence[CandidateFeedback]) -> tuple[list[CandidateFeedback],
-                                                                                 list[dict[str, Any]]]:
+    def round(
+        self, index: int, feedback: Sequence[CandidateFeedback]
+    ) -> tuple[list[CandidateFeedback], list[dict[str, Any]]]:
         """One round: ask for K candidates, check them (with repairs), train and score the accepted ones."""
         cfg, key = self.config, f"r{index}"
-        proposal = self.ask(key, partial(self.designer.initial, key, cfg.candidates) if index == 0
-                            else partial(self.designer.refine, key, index - 1, feedback, cfg.candidates))
+        proposal = self.ask(
+            key,
+            partial(self.designer.initial, key, cfg.candidates)
+            if index == 0
+            else partial(self.designer.refine, key, index - 1, feedback, cfg.candidates),
+        )
         if len(proposal.responses) != cfg.candidates:
             raise LaenetError(f"request {key} gave {len(proposal.responses)} answers, expected {cfg.candidates}")
-        latest = {slot: (_candidate_id(index, slot, 0), proposal.prompt, answer)
-                  for slot, answer in enumerate(proposal.responses)}
+        latest = {
+            slot: (_candidate_id(index, slot, 0), proposal.prompt, answer)
+            for slot, answer in enumerate(proposal.responses)
+        }
         verdicts = self.check([(name, answer) for name, _, answer in latest.values()])
         attempts = [name for name, _, _ in latest.values()]
         for attempt in range(1, cfg.retries + 1):
@@ -537,14 +633,21 @@ class _DesignRun:
             verdict = verdicts[name]
             shown = self.shown(name, verdict.code)
             if not verdict.ok:
-                results.append(CandidateFeedback(name, shown.pop("code"), error=f"rejected: {verdict.reason}",
-                                                 **shown))
+                results.append(CandidateFeedback(name, shown.pop("code"), error=f"rejected: {verdict.reason}", **shown))
                 rows.append(_row(name, verdict.stage, error=verdict.reason, agreement=shown["agreement"]))
                 continue
             outcome = outcomes[f"{name}/s{cfg.seed}"]
             results.append(_feedback(name, shown.pop("code"), outcome, **shown))
-            rows.append(_row(name, "trained" if outcome.latency_s is not None else "training",
-                             outcome.latency_s, outcome.error, outcome.heldout_episodes, shown["agreement"]))
+            rows.append(
+                _row(
+                    name,
+                    "trained" if outcome.latency_s is not None else "training",
+                    outcome.latency_s,
+                    outcome.error,
+                    outcome.heldout_episodes,
+                    shown["agreement"],
+                )
+            )
         return results, rows
 
     def shown(self, name: str, code: str) -> dict[str, Any]:
@@ -553,13 +656,17 @@ class _DesignRun:
         extra = self.structured.get(name)
         if extra is None:
             return {"code": code, "agreement": None, "inversion": None}
-        return {"code": json.dumps(extra.spec) if extra.spec is not None else "", "language": "json",
-                "agreement": extra.agreement, "inversion": extra.inversion}
+        return {
+            "code": json.dumps(extra.spec) if extra.spec is not None else "",
+            "language": "json",
+            "agreement": extra.agreement,
+            "inversion": extra.inversion,
+        }
 
     def finalists(self, archive: Sequence[CandidateFeedback]) -> tuple[list[Finalist], Finalist]:
         """The top of the archive and the baseline, trained on every final seed (eq. 30's scores)."""
         cfg = self.config
-        names = [c.name for c in archive[:cfg.finalists]]
+        names = [c.name for c in archive[: cfg.finalists]]
         seeds = cfg.final_seed_list
         jobs = [self.job(name, seed) for name in [*names, BASELINE] for seed in seeds]
         outcomes = self.train(jobs, "final selection")
@@ -584,35 +691,47 @@ class _DesignRun:
             results, rows = self.round(index, feedback)
             rounds.append(rows)
             scored.update({c.name: c for c in results if c.latency_s is not None})
-            archive = sorted(scored.values(), key=lambda c: (c.latency_s, c.name))[:cfg.archive_size]
+            archive = sorted(scored.values(), key=lambda c: (c.latency_s, c.name))[: cfg.archive_size]
             in_round = {c.name for c in results}
             feedback = results + [c for c in archive if c.name not in in_round]
             best = min((r["latency_s"] for r in rows if r["latency_s"] is not None), default=None)
             stats = round_statistics(rows)
             tau = stats["agreement"]
-            self.progress.message(f"round {index}: {stats['valid']} of {len(rows)} answer(s) valid (execute rate "
-                                  f"{stats['execute_rate']:.0%}), {stats['trained']} scored"
-                                  + (f", best {best:.3f} s" if best is not None else "")
-                                  + (f", mean agreement tau {tau:.2f}" if tau is not None else ""))
+            self.progress.message(
+                f"round {index}: {stats['valid']} of {len(rows)} answer(s) valid (execute rate "
+                f"{stats['execute_rate']:.0%}), {stats['trained']} scored"
+                + (f", best {best:.3f} s" if best is not None else "")
+                + (f", mean agreement tau {tau:.2f}" if tau is not None else "")
+            )
         if not archive:
-            self.progress.message(f"no candidate could be trained in {cfg.rounds} round(s); the baseline stands "
-                                  f"(the reasons are in {self.journal.path})")
+            self.progress.message(
+                f"no candidate could be trained in {cfg.rounds} round(s); the baseline stands "
+                f"(the reasons are in {self.journal.path})"
+            )
         finalists, baseline = self.finalists(archive)
         ranked = [f for f in finalists if f.latency_s is not None]
         if archive and not ranked:
             raise LaenetError(f"every finalist failed on a final seed ({finalists[0].error}); see {self.journal.path}")
         if not ranked and baseline.latency_s is None:
-            raise LaenetError(f"no candidate could be trained and the baseline failed ({baseline.error}); "
-                              f"see {self.journal.path}")
+            raise LaenetError(
+                f"no candidate could be trained and the baseline failed ({baseline.error}); see {self.journal.path}"
+            )
         best = min(ranked, key=lambda f: f.latency_s or 0.0) if ranked else baseline  # ties: the higher archive rank
         self.write_best(best, baseline)
         usage: dict[str, int] = {}
         for event in self.journal.of_kind("request"):
             for name, value in event["usage"].items():
                 usage[name] = usage.get(name, 0) + value
-        result = DesignResult(out_dir=self.journal.folder, designer=self.designer.name, best=best,
-                              baseline=baseline, finalists=finalists, rounds=rounds, usage=usage,
-                              trainings=len(self.journal.of_kind("training")))
+        result = DesignResult(
+            out_dir=self.journal.folder,
+            designer=self.designer.name,
+            best=best,
+            baseline=baseline,
+            finalists=finalists,
+            rounds=rounds,
+            usage=usage,
+            trainings=len(self.journal.of_kind("training")),
+        )
         summary = result.summary()
         self.journal.write(SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
         if self.journal.find("result", "final") is None:
@@ -621,13 +740,15 @@ class _DesignRun:
 
     def write_best(self, best: Finalist, baseline: Finalist) -> None:
         seeds = ", ".join(f"{s}: {v:.3f} s" for s, v in best.per_seed.items() if v is not None)
-        header = (f"Reward {best.name} selected by 'laenet design-reward' (designer {self.designer.name}) on "
-                  f"{self.scenario.name}.\n"
-                  f"Mean episode latency {best.latency_s:.3f} s over training seeds ({seeds}); the bottleneck "
-                  f"reward gets {baseline.latency_s if baseline.latency_s is not None else float('nan'):.3f} s "
-                  f"with the same budget ({self.config.evaluation.train_steps} steps, "
-                  f"{self.config.evaluation.num_envs} envs).\n"
-                  f"Use it with: laenet train SCENARIO --reward {self.journal.folder / BEST_FILE}:reward")
+        header = (
+            f"Reward {best.name} selected by 'laenet design-reward' (designer {self.designer.name}) on "
+            f"{self.scenario.name}.\n"
+            f"Mean episode latency {best.latency_s:.3f} s over training seeds ({seeds}); the bottleneck "
+            f"reward gets {baseline.latency_s if baseline.latency_s is not None else float('nan'):.3f} s "
+            f"with the same budget ({self.config.evaluation.train_steps} steps, "
+            f"{self.config.evaluation.num_envs} envs).\n"
+            f"Use it with: laenet train SCENARIO --reward {self.journal.folder / BEST_FILE}:reward"
+        )
         code = baseline_code() if best.name == BASELINE else self.codes[best.name]
         write_reward_module(code, self.journal.folder / BEST_FILE, header=header)
 
@@ -638,10 +759,18 @@ def _attempt_order(name: str) -> tuple[int, int]:
     return int(slot), int(attempt or 0)
 
 
-def design_reward(scenario: Scenario, designer: Designer, config: DesignConfig, out_dir: str | Path,
-                  runner: Runner, resume: bool = False, progress: Progress | None = None,
-                  check_workers: int | None = None, isolation: Isolation | None = None,
-                  round_runner: Runner | None = None) -> DesignResult:
+def design_reward(
+    scenario: Scenario,
+    designer: Designer,
+    config: DesignConfig,
+    out_dir: str | Path,
+    runner: Runner,
+    resume: bool = False,
+    progress: Progress | None = None,
+    check_workers: int | None = None,
+    isolation: Isolation | None = None,
+    round_runner: Runner | None = None,
+) -> DesignResult:
     """Run Algorithm 2 into ``out_dir`` (new or empty, or an earlier run of the same settings with ``resume``).
 
     ``runner`` trains code candidates (see :func:`laenet.design.evaluation.make_runner`), ``round_runner``
@@ -649,15 +778,20 @@ def design_reward(scenario: Scenario, designer: Designer, config: DesignConfig, 
     closed here.  ``check_workers`` check processes check code answers at a time (default: one per CPU),
     isolated by ``isolation`` (default: bubblewrap, required; never started for structured answers).
     """
-    settings = {"scenario": scenario.model_dump(mode="json"), "designer": designer.identity(),
-                "config": asdict(config), "ppo": config.evaluation.ppo_config(config.seed).to_dict()}
+    settings = {
+        "scenario": scenario.model_dump(mode="json"),
+        "designer": designer.identity(),
+        "config": asdict(config),
+        "ppo": config.evaluation.ppo_config(config.seed).to_dict(),
+    }
     round_runner = round_runner or RoundRunner(1)
     try:
         journal = Journal(Path(out_dir), settings, resume)
         if isolation is None and config.answer == "code":
             isolation = default_isolation()
-        return _DesignRun(scenario, designer, config, journal, runner, progress or Progress(), check_workers,
-                          isolation, round_runner).run()
+        return _DesignRun(
+            scenario, designer, config, journal, runner, progress or Progress(), check_workers, isolation, round_runner
+        ).run()
     finally:
         runner.close()
         round_runner.close()

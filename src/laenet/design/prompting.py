@@ -47,8 +47,9 @@ from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User
 
 Message = dict[str, str]
 
-TASK_PLACEHOLDERS = frozenset({"scenario", "context_source", "example_source", "context_fields", "example_answer",
-                               "language", "example_json"})
+TASK_PLACEHOLDERS = frozenset(
+    {"scenario", "context_source", "example_source", "context_fields", "example_answer", "language", "example_json"}
+)
 PLACEHOLDERS: dict[str, frozenset[str]] = {
     "role": frozenset(),
     "task": TASK_PLACEHOLDERS,
@@ -122,8 +123,10 @@ def _identifiers(template: str) -> tuple[set[str], int | None]:
 def _validated(name: str, text: str, source: str) -> str:
     names, bad_line = _identifiers(text)
     if bad_line is not None:
-        raise LaenetError(f"prompt file {source}: line {bad_line}: a '$' must start a placeholder "
-                          f"such as $scenario (write $$ for a literal dollar sign)")
+        raise LaenetError(
+            f"prompt file {source}: line {bad_line}: a '$' must start a placeholder "
+            f"such as $scenario (write $$ for a literal dollar sign)"
+        )
     unknown = sorted(names - PLACEHOLDERS[name])
     if unknown:
         allowed = ", ".join(f"${p}" for p in sorted(PLACEHOLDERS[name])) or "none"
@@ -131,8 +134,7 @@ def _validated(name: str, text: str, source: str) -> str:
     return text
 
 
-def load_prompts(override_dir: str | Path | None = None, compact: bool = False, structured: bool = False
-                 ) -> PromptSet:
+def load_prompts(override_dir: str | Path | None = None, compact: bool = False, structured: bool = False) -> PromptSet:
     """The built-in prompts, each replaced by ``override_dir/<name>.txt`` where that file exists; with
     ``compact``, the compact task and requirements; with ``structured``, the structured role, task and
     requirements."""
@@ -145,8 +147,9 @@ def load_prompts(override_dir: str | Path | None = None, compact: bool = False, 
         expected = {f"{name}.txt" for name in PLACEHOLDERS}
         for path in sorted(folder.glob("*.txt")):
             if path.name not in expected:
-                raise LaenetError(f"prompt folder '{folder}': unknown file '{path.name}' "
-                                  f"(expected {', '.join(sorted(expected))})")
+                raise LaenetError(
+                    f"prompt folder '{folder}': unknown file '{path.name}' (expected {', '.join(sorted(expected))})"
+                )
             try:
                 texts[path.stem] = _validated(path.stem, path.read_text(encoding="utf-8"), str(path))
             except (OSError, UnicodeDecodeError) as exc:
@@ -162,9 +165,11 @@ def _fmt(value: float) -> str:
 
 def _user_line(index: int, user: User, side: float, payload_bits: float, power_w: float, fixed_s: float) -> str:
     x, y, h = user.position
-    return (f"- user {index}: position ({_fmt(x)}, {_fmt(y)}, {_fmt(h)}) m, {user.queries} image(s) at {int(side)} px "
-            f"-> D = {payload_bits / MBIT:.2f} Mbit, B = {user.bandwidth_hz / 1e6:.3g} MHz, "
-            f"P = {power_w:.3g} W (max {user.max_power_w:.3g} W), T_proc + T_down = {fixed_s:.3f} s")
+    return (
+        f"- user {index}: position ({_fmt(x)}, {_fmt(y)}, {_fmt(h)}) m, {user.queries} image(s) at {int(side)} px "
+        f"-> D = {payload_bits / MBIT:.2f} Mbit, B = {user.bandwidth_hz / 1e6:.3g} MHz, "
+        f"P = {power_w:.3g} W (max {user.max_power_w:.3g} W), T_proc + T_down = {fixed_s:.3f} s"
+    )
 
 
 def _user_set_lines(scenario: Scenario, users: tuple[User, ...]) -> list[str]:
@@ -172,8 +177,10 @@ def _user_set_lines(scenario: Scenario, users: tuple[User, ...]) -> list[str]:
     allocation = arpo(problem, scenario.objective.zeta)
     fixed = problem.gamma(allocation.resolution_index)
     payload = problem.payload(allocation.resolution_index)
-    return [_user_line(n, user, allocation.resolution_side[n], payload[n], allocation.power_w[n], fixed[n])
-            for n, user in enumerate(users)]
+    return [
+        _user_line(n, user, allocation.resolution_side[n], payload[n], allocation.power_w[n], fixed[n])
+        for n, user in enumerate(users)
+    ]
 
 
 def _demand_line(scenario: Scenario, label: str, demand: Mapping[str, float]) -> str:
@@ -181,8 +188,10 @@ def _demand_line(scenario: Scenario, label: str, demand: Mapping[str, float]) ->
     index = int(np.argmax(profile.accuracy >= demand["min_accuracy"] - 1e-12))
     payload = float(profile.payload_bits(np.array([demand["queries"]]))[0, index])
     fixed = float(profile.processing_time(scenario.vlm.output_tokens)[index])
-    return (f"- {label} users: {int(demand['queries'])} image(s), accuracy >= {demand['min_accuracy']} -> "
-            f"{int(profile.side[index])} px, D = {payload / MBIT:.2f} Mbit, T_proc = {fixed:.3f} s")
+    return (
+        f"- {label} users: {int(demand['queries'])} image(s), accuracy >= {demand['min_accuracy']} -> "
+        f"{int(profile.side[index])} px, D = {payload / MBIT:.2f} Mbit, T_proc = {fixed:.3f} s"
+    )
 
 
 def describe_scenario(scenario: Scenario) -> str:
@@ -200,8 +209,10 @@ def describe_scenario(scenario: Scenario) -> str:
         f"beta0 = {_fmt(channel.beta0_db)} dB, sigma^2 = {_fmt(channel.noise_dbm)} dBm, {channel.fading} fading.",
     ]
     if scenario.layout == "random":
-        lines.append(f"- Users: {scenario.num_users} users placed uniformly at random in the area in every "
-                     f"episode, {scenario.high_demand_fraction:.0%} of them high-demand; transmit powers from ARPO.")
+        lines.append(
+            f"- Users: {scenario.num_users} users placed uniformly at random in the area in every "
+            f"episode, {scenario.high_demand_fraction:.0%} of them high-demand; transmit powers from ARPO."
+        )
         lines.append(_demand_line(scenario, "high-demand", HIGH_DEMAND))
         lines.append(_demand_line(scenario, "low-demand", LOW_DEMAND))
         return "\n".join(lines)
@@ -210,8 +221,10 @@ def describe_scenario(scenario: Scenario) -> str:
         lines.append(f"- Users (N = {len(user_sets[0])}); resolutions and powers from ARPO at the UAV start:")
         lines.extend("  " + line for line in _user_set_lines(scenario, user_sets[0]))
     else:
-        lines.append(f"- The users come in {len(user_sets)} batches; an episode serves one batch. Resolutions and "
-                     "powers from ARPO at the UAV start:")
+        lines.append(
+            f"- The users come in {len(user_sets)} batches; an episode serves one batch. Resolutions and "
+            "powers from ARPO at the UAV start:"
+        )
         for b, users in enumerate(user_sets):
             lines.append(f"- batch {b}:")
             lines.extend("  " + line for line in _user_set_lines(scenario, users))
@@ -247,24 +260,29 @@ def context_fields() -> str:
 
 
 def _task(prompts: PromptSet, scenario: Scenario) -> str:
-    task = _fill(prompts.task, {
-        "scenario": describe_scenario(scenario),
-        "context_source": inspect.getsource(RewardContext).strip(),
-        "example_source": inspect.getsource(bottleneck_reward).strip(),
-        "context_fields": context_fields(),
-        "example_answer": "The worst user's remaining data decides the latency, so the reward is minus the "
-                          f"largest backlog, in Mbit.\n\n```python\n{baseline_code()}```",
-        "language": language_description(),
-        "example_json": example_answer(),
-    })
+    task = _fill(
+        prompts.task,
+        {
+            "scenario": describe_scenario(scenario),
+            "context_source": inspect.getsource(RewardContext).strip(),
+            "example_source": inspect.getsource(bottleneck_reward).strip(),
+            "context_fields": context_fields(),
+            "example_answer": "The worst user's remaining data decides the latency, so the reward is minus the "
+            f"largest backlog, in Mbit.\n\n```python\n{baseline_code()}```",
+            "language": language_description(),
+            "example_json": example_answer(),
+        },
+    )
     return task + "\n" + _fill(prompts.requirements, {})
 
 
 def initial_messages(scenario: Scenario, prompts: PromptSet | None = None) -> list[Message]:
     """The chat messages that ask for the first round of candidate rewards (role, task, requirements)."""
     prompts = prompts or load_prompts()
-    return [{"role": "system", "content": _fill(prompts.role, {})},
-            {"role": "user", "content": _task(prompts, scenario)}]
+    return [
+        {"role": "system", "content": _fill(prompts.role, {})},
+        {"role": "user", "content": _task(prompts, scenario)},
+    ]
 
 
 def _series(values: Sequence[float]) -> str:
@@ -273,14 +291,20 @@ def _series(values: Sequence[float]) -> str:
         picks = np.linspace(0, len(points) - 1, MAX_SERIES_POINTS).round().astype(int)
         points = [points[i] for i in picks]
     shown = ", ".join(_fmt(v) for v in points)
-    return (f"[{shown}] (min {_fmt(min(values))}, mean {_fmt(sum(values) / len(values))}, "
-            f"max {_fmt(max(values))}, last {_fmt(values[-1])})")
+    return (
+        f"[{shown}] (min {_fmt(min(values))}, mean {_fmt(sum(values) / len(values))}, "
+        f"max {_fmt(max(values))}, last {_fmt(values[-1])})"
+    )
 
 
 def _candidate_block(rank: int, candidate: CandidateFeedback) -> str:
     assert candidate.latency_s is not None
-    lines = [f"## Candidate {candidate.name}: rank {rank}, mean episode latency {candidate.latency_s:.3f} s",
-             f"```{candidate.language}", candidate.code.strip(), "```"]
+    lines = [
+        f"## Candidate {candidate.name}: rank {rank}, mean episode latency {candidate.latency_s:.3f} s",
+        f"```{candidate.language}",
+        candidate.code.strip(),
+        "```",
+    ]
     if candidate.components or candidate.latency_curve:
         lines.append("Training statistics (per-episode means sampled over training, first to last):")
         lines.extend(f"- {name}: {_series(values)}" for name, values in candidate.components.items() if values)
@@ -296,16 +320,23 @@ def _reference_note(candidate: CandidateFeedback) -> str:
     """What the reference flights showed of a candidate's reward, for its score line."""
     parts = []
     if candidate.agreement is not None:
-        parts.append(f"rank agreement of its returns with the latency of reference flights: Kendall tau = "
-                     f"{candidate.agreement:.2f} (1 is perfect)")
+        parts.append(
+            f"rank agreement of its returns with the latency of reference flights: Kendall tau = "
+            f"{candidate.agreement:.2f} (1 is perfect)"
+        )
     if candidate.inversion is not None:
         parts.append(candidate.inversion)
     return f" ({'; '.join(parts)})" if parts else ""
 
 
-def refinement_messages(scenario: Scenario, feedback: Sequence[CandidateFeedback], round_index: int,
-                        top_k: int = 2, insights: str | None = None,
-                        prompts: PromptSet | None = None) -> list[Message]:
+def refinement_messages(
+    scenario: Scenario,
+    feedback: Sequence[CandidateFeedback],
+    round_index: int,
+    top_k: int = 2,
+    insights: str | None = None,
+    prompts: PromptSet | None = None,
+) -> list[Message]:
     """The chat messages that ask for refined candidates after a round (the paper's ``F_Ref``).
 
     ``feedback`` holds the candidates to report (those of round ``round_index``, scored and rejected, and any
@@ -327,17 +358,24 @@ def refinement_messages(scenario: Scenario, feedback: Sequence[CandidateFeedback
         "top_candidates": "\n\n".join(_candidate_block(rank, c) for rank, c in enumerate(top, 1))
         or "No candidate of this round could be trained: fix the errors below and write a new reward.",
         "rejected": ("## Rejected or failed candidates\n" + "\n".join(f"- {c.name}: {c.error}" for c in failed))
-        if failed else "",
+        if failed
+        else "",
         "insights": f"## Human insights\n{insights.strip()}" if insights and insights.strip() else "",
     }
     refinement = _fill(prompts.refinement, values)
-    return [{"role": "system", "content": _fill(prompts.role, {})},
-            {"role": "user", "content": _task(prompts, scenario) + "\n" + refinement}]
+    return [
+        {"role": "system", "content": _fill(prompts.role, {})},
+        {"role": "user", "content": _task(prompts, scenario) + "\n" + refinement},
+    ]
 
 
-def repair_messages(messages: Sequence[Message], answer: str, reason: str,
-                    prompts: PromptSet | None = None) -> list[Message]:
+def repair_messages(
+    messages: Sequence[Message], answer: str, reason: str, prompts: PromptSet | None = None
+) -> list[Message]:
     """The conversation that asks again for a rejected ``answer`` to ``messages``, telling why it was rejected."""
     prompts = prompts or load_prompts()
-    return [*messages, {"role": "assistant", "content": answer},
-            {"role": "user", "content": _fill(prompts.repair, {"reason": reason})}]
+    return [
+        *messages,
+        {"role": "assistant", "content": answer},
+        {"role": "user", "content": _fill(prompts.repair, {"reason": reason})},
+    ]

@@ -64,8 +64,9 @@ class ReferenceFlights:
 
 def _fly(scenario: Scenario, policy_name: str, episodes: int, seed: int) -> Flight:
     policy = make_policy(policy_name, scenario)
-    env = BatchedUAVEnv(scenario, episodes, seed=seed, resources=policy.resources,
-                        allocator=getattr(policy, "allocator", None))
+    env = BatchedUAVEnv(
+        scenario, episodes, seed=seed, resources=policy.resources, allocator=getattr(policy, "allocator", None)
+    )
     obs = env.reset(seed=seed)
     latency = np.full(episodes, np.nan)
     contexts, alive = [], []
@@ -86,8 +87,9 @@ def _fly(scenario: Scenario, policy_name: str, episodes: int, seed: int) -> Flig
     return Flight(policy.name, contexts, torch.stack(alive), latency)
 
 
-def reference_flights(scenario: Scenario, gamma: float, episodes: int = REFERENCE_EPISODES,
-                      seed: int = REFERENCE_SEED) -> ReferenceFlights:
+def reference_flights(
+    scenario: Scenario, gamma: float, episodes: int = REFERENCE_EPISODES, seed: int = REFERENCE_SEED
+) -> ReferenceFlights:
     """The reference policies' flights on ``episodes`` episodes from ``seed`` (no offline plan for random
     layouts or several batches, which it cannot plan)."""
     names = [p for p in POLICIES if p != "offline" or (scenario.layout != "random" and scenario.batches is None)]
@@ -112,7 +114,7 @@ def returns_of(reward_fn: RewardFn, flights: ReferenceFlights) -> np.ndarray:
         for t, ctx in enumerate(flight.contexts):
             rewards, _ = split_reward(reward_fn(ctx), flight.alive.shape[1], num_uavs=ctx.num_uavs)
             team = rewards if rewards.ndim == 1 else rewards.sum(dim=-1)
-            total += flights.gamma ** t * torch.where(flight.alive[t], team.double(), 0.0)
+            total += flights.gamma**t * torch.where(flight.alive[t], team.double(), 0.0)
         values.append(total.numpy())
     return np.concatenate(values)
 
@@ -134,7 +136,9 @@ def agreement(reward_fn: RewardFn, flights: ReferenceFlights) -> Agreement:
     inversion = None
     if worst is not None:
         _, slow, fast = worst
-        inversion = (f"it prefers the slower flight '{names[slow]}' (latency {latency[slow]:.2f} s, return "
-                     f"{returns[slow]:.4g}) to the faster '{names[fast]}' (latency {latency[fast]:.2f} s, return "
-                     f"{returns[fast]:.4g})")
+        inversion = (
+            f"it prefers the slower flight '{names[slow]}' (latency {latency[slow]:.2f} s, return "
+            f"{returns[slow]:.4g}) to the faster '{names[fast]}' (latency {latency[fast]:.2f} s, return "
+            f"{returns[fast]:.4g})"
+        )
     return Agreement([float(r) for r in returns], None if not math.isfinite(tau) else float(tau), inversion)

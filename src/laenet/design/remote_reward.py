@@ -65,7 +65,7 @@ def _read_exactly(fd: int, size: int) -> bytes:
 def _write_all(fd: int, data: bytes) -> None:
     view = memoryview(data)
     while view:
-        view = view[os.write(fd, view):]
+        view = view[os.write(fd, view) :]
 
 
 def _unpack(fd: int, max_data: int) -> tuple[dict[str, Any], list[torch.Tensor]]:
@@ -83,9 +83,14 @@ def _unpack(fd: int, max_data: int) -> tuple[dict[str, Any], list[torch.Tensor]]
         raise LaenetError("sent a message without tensors")
     tensors, offset = [], 0
     for spec in specs:
-        if not (isinstance(spec, list) and len(spec) == 2 and spec[0] in DTYPES and isinstance(spec[1], list)
-                and len(spec[1]) <= MAX_DIMS and all(isinstance(n, int) and not isinstance(n, bool)
-                                                     and 0 <= n <= data_len for n in spec[1])):
+        if not (
+            isinstance(spec, list)
+            and len(spec) == 2
+            and spec[0] in DTYPES
+            and isinstance(spec[1], list)
+            and len(spec[1]) <= MAX_DIMS
+            and all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= data_len for n in spec[1])
+        ):
             raise LaenetError("sent a tensor of unknown dtype or shape")
         dtype, count = DTYPES[spec[0]], math.prod(spec[1])
         if offset + count * dtype.itemsize > data_len:
@@ -111,8 +116,7 @@ class RemoteReward:
         numbers = {name: getattr(ctx, name) for name in NUMBER_FIELDS}
         num_envs = ctx.slot.shape[0]
         try:
-            _write_all(self.contexts_fd, _pack({"numbers": numbers},
-                                               [getattr(ctx, name) for name in TENSOR_FIELDS]))
+            _write_all(self.contexts_fd, _pack({"numbers": numbers}, [getattr(ctx, name) for name in TENSOR_FIELDS]))
             meta, tensors = _unpack(self.rewards_fd, max_answer_bytes(num_envs, ctx.num_uavs))
         except (EOFError, BrokenPipeError):
             raise LaenetError(REWARD_GONE) from None
@@ -122,8 +126,13 @@ class RemoteReward:
         if error is not None:
             raise LaenetError(plain_text(error) or "the reward failed")
         names = meta.get("components")
-        if not (isinstance(names, list) and len(names) == len(tensors) - 1 and len(names) <= MAX_COMPONENTS
-                and all(plain_text(n, MAX_NAME_CHARS) == n and n for n in names) and len(set(names)) == len(names)):
+        if not (
+            isinstance(names, list)
+            and len(names) == len(tensors) - 1
+            and len(names) <= MAX_COMPONENTS
+            and all(plain_text(n, MAX_NAME_CHARS) == n and n for n in names)
+            and len(set(names)) == len(names)
+        ):
             raise LaenetError("the reward's process sent an answer of unknown form")
         return tensors[0], dict(zip(names, tensors[1:]))
 
@@ -150,15 +159,19 @@ def serve_rewards(reward_fn: RewardFn, contexts_fd: int, rewards_fd: int, max_co
         num_envs = ctx.slot.shape[0]
         try:
             rewards, components = split_reward(reward_fn(ctx), num_envs, source="reward", num_uavs=ctx.num_uavs)
-            named = list(components.items())[:MAX_COMPONENTS + 1]
+            named = list(components.items())[: MAX_COMPONENTS + 1]
             if len(named) > MAX_COMPONENTS:
                 raise LaenetError(f"reward returned more than {MAX_COMPONENTS} components")
-            if not all(isinstance(name, str) and plain_text(name, MAX_NAME_CHARS) == name and name
-                       for name, _ in named):
-                raise LaenetError(f"reward: component names must be printable strings of at most {MAX_NAME_CHARS} "
-                                  "characters")
-            message = _pack({"components": [name for name, _ in named]},
-                            [rewards.to(torch.float64), *(value.to(torch.float64) for _, value in named)])
+            if not all(
+                isinstance(name, str) and plain_text(name, MAX_NAME_CHARS) == name and name for name, _ in named
+            ):
+                raise LaenetError(
+                    f"reward: component names must be printable strings of at most {MAX_NAME_CHARS} characters"
+                )
+            message = _pack(
+                {"components": [name for name, _ in named]},
+                [rewards.to(torch.float64), *(value.to(torch.float64) for _, value in named)],
+            )
         except MemoryError:
             raise
         except Exception as exc:  # a candidate may fail in any way; its reason goes back to the trainer

@@ -130,32 +130,54 @@ FIELDS: dict[str, FieldInfo] = {
     "payload": FieldInfo("each user's whole payload, bits", "bits"),
     "dist_before": FieldInfo("3-D distance from each user to its UAV at the start of the slot, m", "distance"),
     "dist_after": FieldInfo("3-D distance from each user to its UAV at the end of the slot, m", "distance"),
-    "dist_decrease": FieldInfo("how much closer the UAV came to each user in this slot, m", "distance",
-                               dist_decrease),
+    "dist_decrease": FieldInfo("how much closer the UAV came to each user in this slot, m", "distance", dist_decrease),
     "finished": FieldInfo("1 for each user whose upload is complete, else 0", "plain", finished),
     "finished_now": FieldInfo("1 for each user whose upload completed in this slot, else 0", "plain", finished_now),
-    "remaining_share": FieldInfo("share of its payload each user still has to upload, 0 to 1", "plain",
-                                 remaining_share),
-    "slot_progress": FieldInfo("the slot's progress through the horizon, t / T (one value per episode)", "episode",
-                               slot_progress),
+    "remaining_share": FieldInfo(
+        "share of its payload each user still has to upload, 0 to 1", "plain", remaining_share
+    ),
+    "slot_progress": FieldInfo(
+        "the slot's progress through the horizon, t / T (one value per episode)", "episode", slot_progress
+    ),
     "per_slot": FieldInfo("1 in every slot (a negative weight charges every slot)", "episode", per_slot),
-    "separation": FieldInfo("separation violations of the UAV fleet times their penalty (one value per episode; "
-                            "0 for one UAV)", "episode", separation),
-    "busiest_uav_users": FieldInfo("number of users of the UAV serving the most users (one value per episode)",
-                                   "episode", busiest_uav_users),
+    "separation": FieldInfo(
+        "separation violations of the UAV fleet times their penalty (one value per episode; 0 for one UAV)",
+        "episode",
+        separation,
+    ),
+    "busiest_uav_users": FieldInfo(
+        "number of users of the UAV serving the most users (one value per episode)", "episode", busiest_uav_users
+    ),
 }
 UNITS: dict[str, float | None] = {"none": None, "mbit": MBIT, "km": KM}
-GROUP_UNITS: dict[str, tuple[str, ...]] = {"bits": ("mbit", "none"), "distance": ("km", "none"),
-                                           "plain": ("none",), "episode": ("none",)}
+GROUP_UNITS: dict[str, tuple[str, ...]] = {
+    "bits": ("mbit", "none"),
+    "distance": ("km", "none"),
+    "plain": ("none",),
+    "episode": ("none",),
+}
 TRANSFORMS: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
-    "log1p": log1p_positive, "square": square, "neg": negate, "clip": clip}
-TRANSFORM_MEANINGS = {"log1p": "log(1 + max(x, 0))", "square": "x squared", "neg": "-x",
-                      "clip": f"x clipped to [-{CLIP:g}, {CLIP:g}]"}
+    "log1p": log1p_positive,
+    "square": square,
+    "neg": negate,
+    "clip": clip,
+}
+TRANSFORM_MEANINGS = {
+    "log1p": "log(1 + max(x, 0))",
+    "square": "x squared",
+    "neg": "-x",
+    "clip": f"x clipped to [-{CLIP:g}, {CLIP:g}]",
+}
 USER_REDUCTIONS = ("max", "min", "mean", "sum", "var", "worst")
-REDUCTION_MEANINGS = {"max": "largest over the users", "min": "smallest over the users", "mean": "mean over the users",
-                      "sum": "sum over the users", "var": "value at risk: the q-quantile over the users",
-                      "worst": "the value of the user with the largest backlog at the start of the slot",
-                      "none": "for one-value-per-episode fields"}
+REDUCTION_MEANINGS = {
+    "max": "largest over the users",
+    "min": "smallest over the users",
+    "mean": "mean over the users",
+    "sum": "sum over the users",
+    "var": "value at risk: the q-quantile over the users",
+    "worst": "the value of the user with the largest backlog at the start of the slot",
+    "none": "for one-value-per-episode fields",
+}
 _REDUCE_METHODS = {"max": "amax", "min": "amin", "mean": "mean", "sum": "sum"}
 
 FieldName = Literal[tuple(FIELDS)]  # type: ignore[valid-type]
@@ -182,13 +204,15 @@ class Term(BaseModel):
     def _consistent(self) -> Term:
         group = FIELDS[self.field].group
         if self.unit not in GROUP_UNITS[group]:
-            raise ValueError(f"unit '{self.unit}' does not apply to field '{self.field}' "
-                             f"(allowed: {', '.join(GROUP_UNITS[group])})")
+            raise ValueError(
+                f"unit '{self.unit}' does not apply to field '{self.field}' (allowed: {', '.join(GROUP_UNITS[group])})"
+            )
         if group == "episode" and self.reduce != "none":
             raise ValueError(f"field '{self.field}' has one value per episode: its reduce must be 'none'")
         if group != "episode" and self.reduce == "none":
-            raise ValueError(f"field '{self.field}' has a value per user: reduce it with one of "
-                             f"{', '.join(USER_REDUCTIONS)}")
+            raise ValueError(
+                f"field '{self.field}' has a value per user: reduce it with one of {', '.join(USER_REDUCTIONS)}"
+            )
         return self
 
 
@@ -214,6 +238,7 @@ class RewardSpec(BaseModel):
 
     def describe(self) -> str:
         """One line: ``w*reduce(transforms(field/unit)) + ...``."""
+
         def one(t: Term) -> str:
             x = t.field + ("" if t.unit == "none" else f"/{t.unit}")
             for name in t.transforms:
@@ -224,23 +249,42 @@ class RewardSpec(BaseModel):
         return " + ".join(one(t) for t in self.terms)
 
 
-def _term(name: str, weight: float, field: str, reduce: str, unit: str = "none", transforms: Sequence[str] = (),
-          q: float = 0.75) -> dict[str, Any]:
-    return {"name": name, "weight": weight, "field": field, "unit": unit, "transforms": list(transforms),
-            "reduce": reduce, "q": q}
+def _term(
+    name: str,
+    weight: float,
+    field: str,
+    reduce: str,
+    unit: str = "none",
+    transforms: Sequence[str] = (),
+    q: float = 0.75,
+) -> dict[str, Any]:
+    return {
+        "name": name,
+        "weight": weight,
+        "field": field,
+        "unit": unit,
+        "transforms": list(transforms),
+        "reduce": reduce,
+        "q": q,
+    }
 
 
-BOTTLENECK_ANSWER = {"reasoning": "The worst user's remaining data decides the latency: minus the largest backlog, "
-                                  "in Mbit.",
-                     "terms": [_term("max_backlog", -1.0, "backlog_after", "max", "mbit")]}
+BOTTLENECK_ANSWER = {
+    "reasoning": "The worst user's remaining data decides the latency: minus the largest backlog, in Mbit.",
+    "terms": [_term("max_backlog", -1.0, "backlog_after", "max", "mbit")],
+}
 
 
 def risk_aware_answer(q: float = 0.75, mu: float = 0.5, gamma_d: float = 0.1) -> dict[str, Any]:
     """Eq. 35 as an answer: ``-VaR_q(d[t+1]) + mu sum_n min(d_n[t], alpha R_n[t]) + gamma_d Delta dist[t]``."""
-    return {"reasoning": "Eq. 35: the tail of the backlogs, the throughput and the approach to the worst user.",
-            "terms": [_term("tail_backlog", -1.0, "backlog_after", "var", "mbit", q=q),
-                      _term("throughput", mu, "bits_sent", "sum", "mbit"),
-                      _term("approach", gamma_d, "dist_decrease", "worst")]}
+    return {
+        "reasoning": "Eq. 35: the tail of the backlogs, the throughput and the approach to the worst user.",
+        "terms": [
+            _term("tail_backlog", -1.0, "backlog_after", "var", "mbit", q=q),
+            _term("throughput", mu, "bits_sent", "sum", "mbit"),
+            _term("approach", gamma_d, "dist_decrease", "worst"),
+        ],
+    }
 
 
 def fleet_answer(answer: Mapping[str, Any]) -> dict[str, Any]:
@@ -266,7 +310,7 @@ def _json_object(text: str) -> Any:
     candidates = [text.strip(), *(block.strip() for block in _FENCE.findall(text))]
     start, end = text.find("{"), text.rfind("}")
     if 0 <= start < end:
-        candidates.append(text[start:end + 1])
+        candidates.append(text[start : end + 1])
     for candidate in candidates:
         try:
             return json.loads(candidate)
@@ -294,18 +338,23 @@ def parse_answer(text: str) -> ParsedAnswer:
     if not isinstance(text, str):
         return ParsedAnswer(None, "the answer is not text")
     if len(text) > MAX_ANSWER_CHARS:
-        return ParsedAnswer(None, f"the answer is {len(text)} characters long, more than the limit of "
-                                  f"{MAX_ANSWER_CHARS}: answer with the JSON object only")
+        return ParsedAnswer(
+            None,
+            f"the answer is {len(text)} characters long, more than the limit of "
+            f"{MAX_ANSWER_CHARS}: answer with the JSON object only",
+        )
     if not text.strip():
         return ParsedAnswer(None, "the answer is empty: answer with the JSON object")
     try:
         data = _json_object(text)
     except ValueError as exc:
-        return ParsedAnswer(None, f"not a JSON answer ({exc}): answer with one JSON object "
-                                  '{"reasoning": ..., "terms": [...]}')
+        return ParsedAnswer(
+            None, f'not a JSON answer ({exc}): answer with one JSON object {{"reasoning": ..., "terms": [...]}}'
+        )
     if not isinstance(data, dict):
-        return ParsedAnswer(None, f"the answer is a JSON {type(data).__name__}, expected an object with "
-                                  '"reasoning" and "terms"')
+        return ParsedAnswer(
+            None, f'the answer is a JSON {type(data).__name__}, expected an object with "reasoning" and "terms"'
+        )
     try:
         spec = RewardSpec.model_validate_json(json.dumps(data))
     except ValidationError as exc:
@@ -392,14 +441,16 @@ def render(spec: RewardSpec) -> str:
         blocks += [b for b in used if b not in blocks]
     constants = ["MBIT = 1000000.0", "KM = 1000.0"] + ([f"CLIP = {CLIP!r}"] if clip in blocks else [])
     reasoning = "".join(c if c.isprintable() else " " for c in spec.reasoning).strip() or "(none)"
-    header = ['"""Reward written in laenet\'s reward language (docs/model.md#structured-reward-answers):',
-              f'{spec.describe()}."""', "", *textwrap.wrap(f"reasoning given with it: {reasoning}", 100,
-                                                         initial_indent="# ", subsequent_indent="# ")]
+    header = [
+        '"""Reward written in laenet\'s reward language (docs/model.md#structured-reward-answers):',
+        f'{spec.describe()}."""',
+        "",
+        *textwrap.wrap(f"reasoning given with it: {reasoning}", 100, initial_indent="# ", subsequent_indent="# "),
+    ]
     parts = ["\n".join([*header, "", "import math", "", "import torch", "", *constants])]
     parts += [_source(block) for block in blocks]
     body = ["def reward(ctx):", "    components = {"]
-    body += [f"        {term.name!r}: {term.weight!r} * {_expression(term)},"
-             for term in spec.terms]
+    body += [f"        {term.name!r}: {term.weight!r} * {_expression(term)}," for term in spec.terms]
     body += ["    }", "    return sum(components.values()), components"]
     parts.append("\n".join(body))
     return "\n\n\n".join(parts) + "\n"
@@ -418,8 +469,10 @@ def _group_fields(group: str) -> list[str]:
 
 def _term_variants() -> list[tuple[list[str], tuple[str, ...], tuple[str, ...]]]:
     """(fields, units, reductions) of each kind of term: the consistency rules of :class:`Term` as data."""
-    return [(_group_fields(group), GROUP_UNITS[group], ("none",) if group == "episode" else USER_REDUCTIONS)
-            for group in ("bits", "distance", "plain", "episode")]
+    return [
+        (_group_fields(group), GROUP_UNITS[group], ("none",) if group == "episode" else USER_REDUCTIONS)
+        for group in ("bits", "distance", "plain", "episode")
+    ]
 
 
 def json_schema() -> dict[str, Any]:
@@ -427,23 +480,35 @@ def json_schema() -> dict[str, Any]:
     as OpenAI's strict structured outputs, vLLM, Ollama and llama.cpp's server accept it."""
     variants = []
     for fields, units, reductions in _term_variants():
-        variants.append({
-            "type": "object", "additionalProperties": False,
-            "required": ["name", "weight", "field", "unit", "transforms", "reduce", "q"],
-            "properties": {
-                "name": {"type": "string", "pattern": NAME_PATTERN, "maxLength": MAX_NAME_CHARS},
-                "weight": {"type": "number", "minimum": -MAX_WEIGHT, "maximum": MAX_WEIGHT},
-                "field": {"type": "string", "enum": fields},
-                "unit": {"type": "string", "enum": list(units)},
-                "transforms": {"type": "array", "items": {"type": "string", "enum": list(TRANSFORMS)},
-                               "maxItems": MAX_TRANSFORMS},
-                "reduce": {"type": "string", "enum": list(reductions)},
-                "q": {"type": "number", "minimum": MIN_Q, "maximum": MAX_Q},
-            }})
-    return {"type": "object", "additionalProperties": False, "required": ["reasoning", "terms"],
-            "properties": {"reasoning": {"type": "string", "maxLength": MAX_REASONING_CHARS},
-                           "terms": {"type": "array", "items": {"anyOf": variants}, "minItems": 1,
-                                     "maxItems": MAX_TERMS}}}
+        variants.append(
+            {
+                "type": "object",
+                "additionalProperties": False,
+                "required": ["name", "weight", "field", "unit", "transforms", "reduce", "q"],
+                "properties": {
+                    "name": {"type": "string", "pattern": NAME_PATTERN, "maxLength": MAX_NAME_CHARS},
+                    "weight": {"type": "number", "minimum": -MAX_WEIGHT, "maximum": MAX_WEIGHT},
+                    "field": {"type": "string", "enum": fields},
+                    "unit": {"type": "string", "enum": list(units)},
+                    "transforms": {
+                        "type": "array",
+                        "items": {"type": "string", "enum": list(TRANSFORMS)},
+                        "maxItems": MAX_TRANSFORMS,
+                    },
+                    "reduce": {"type": "string", "enum": list(reductions)},
+                    "q": {"type": "number", "minimum": MIN_Q, "maximum": MAX_Q},
+                },
+            }
+        )
+    return {
+        "type": "object",
+        "additionalProperties": False,
+        "required": ["reasoning", "terms"],
+        "properties": {
+            "reasoning": {"type": "string", "maxLength": MAX_REASONING_CHARS},
+            "terms": {"type": "array", "items": {"anyOf": variants}, "minItems": 1, "maxItems": MAX_TERMS},
+        },
+    }
 
 
 def _alternatives(values: Sequence[str]) -> str:
@@ -467,38 +532,50 @@ def gbnf_grammar() -> str:
         'q ::= ("0." [1-9] [0-9]? [0-9]? | "1.0") ws',
         f'transforms ::= "[" ws ("]" | transform ("," ws transform){{0,{MAX_TRANSFORMS - 1}}} "]") ws',
         f"transform ::= ({_alternatives(list(TRANSFORMS))}) ws",
-        'ws ::= [ \\n]{0,2}',
+        "ws ::= [ \\n]{0,2}",
     ]
     bodies = []
     for index, (fields, units, reductions) in enumerate(_term_variants()):
         bodies.append(f"term{index}")
-        rules.append(f'term{index} ::= {_key("field")} ({_alternatives(fields)}) ws "," ws {_key("unit")} '
-                     f'({_alternatives(units)}) ws "," ws {_key("transforms")} transforms "," ws '
-                     f'{_key("reduce")} ({_alternatives(reductions)}) ws')
-    rules.insert(1, f'term ::= "{{" ws {_key("name")} name "," ws {_key("weight")} weight "," ws '
-                    f'({" | ".join(bodies)}) "," ws {_key("q")} q "}}" ws')
+        rules.append(
+            f'term{index} ::= {_key("field")} ({_alternatives(fields)}) ws "," ws {_key("unit")} '
+            f'({_alternatives(units)}) ws "," ws {_key("transforms")} transforms "," ws '
+            f"{_key('reduce')} ({_alternatives(reductions)}) ws"
+        )
+    rules.insert(
+        1,
+        f'term ::= "{{" ws {_key("name")} name "," ws {_key("weight")} weight "," ws '
+        f'({" | ".join(bodies)}) "," ws {_key("q")} q "}}" ws',
+    )
     return "\n".join(rules) + "\n"
 
 
 def language_description() -> str:
     """The language for the prompt: the fields, units, transforms and reductions, one line each."""
     lines = ["Fields (per user unless marked one value per episode):"]
-    lines += [f"- {name}: {info.meaning}" + (f" (unit: {' or '.join(GROUP_UNITS[info.group])})"
-                                             if info.group in ("bits", "distance") else "")
-              for name, info in FIELDS.items()]
-    lines.append(f"Units: mbit divides bits (and bit/s) by {MBIT:g}, km divides metres by {KM:g}, none keeps the "
-                 "value.")
-    lines.append(f"Transforms (applied in order, at most {MAX_TRANSFORMS}): "
-                 + "; ".join(f"{name}: {meaning}" for name, meaning in TRANSFORM_MEANINGS.items()))
-    lines.append("Reductions over the users: " + "; ".join(f"{name}: {meaning}"
-                                                           for name, meaning in REDUCTION_MEANINGS.items()))
-    lines.append(f"q (0.05 to 1) is the quantile of var and is ignored by the other reductions. Weights between "
-                 f"-{MAX_WEIGHT:g} and {MAX_WEIGHT:g}; at most {MAX_TERMS} terms; the reward is the sum of "
-                 "weight * reduce(transforms(field / unit)) over the terms.")
+    lines += [
+        f"- {name}: {info.meaning}"
+        + (f" (unit: {' or '.join(GROUP_UNITS[info.group])})" if info.group in ("bits", "distance") else "")
+        for name, info in FIELDS.items()
+    ]
+    lines.append(
+        f"Units: mbit divides bits (and bit/s) by {MBIT:g}, km divides metres by {KM:g}, none keeps the value."
+    )
+    lines.append(
+        f"Transforms (applied in order, at most {MAX_TRANSFORMS}): "
+        + "; ".join(f"{name}: {meaning}" for name, meaning in TRANSFORM_MEANINGS.items())
+    )
+    lines.append(
+        "Reductions over the users: " + "; ".join(f"{name}: {meaning}" for name, meaning in REDUCTION_MEANINGS.items())
+    )
+    lines.append(
+        f"q (0.05 to 1) is the quantile of var and is ignored by the other reductions. Weights between "
+        f"-{MAX_WEIGHT:g} and {MAX_WEIGHT:g}; at most {MAX_TERMS} terms; the reward is the sum of "
+        "weight * reduce(transforms(field / unit)) over the terms."
+    )
     return "\n".join(lines)
 
 
 def example_answer(answer: Mapping[str, Any] = BOTTLENECK_ANSWER) -> str:
     """An answer as compact JSON text, as a model should write it."""
     return json.dumps(answer)
-

@@ -54,27 +54,53 @@ def train_structured(job: TrainingJob) -> TrainingOutcome:
         if run_dir is not None and not resume and run_dir.exists():
             shutil.rmtree(run_dir)  # a start that died before its first checkpoint
         with single_thread():
-            result = train(scenario, reward, job.config.ppo_config(job.seed), out_dir=run_dir, progress=False,
-                           resume=resume, run_info={"reward": job.reward, "candidate": job.candidate},
-                           label=job.candidate)
+            result = train(
+                scenario,
+                reward,
+                job.config.ppo_config(job.seed),
+                out_dir=run_dir,
+                progress=False,
+                resume=resume,
+                run_info={"reward": job.reward, "candidate": job.candidate},
+                label=job.candidate,
+            )
             episodes, seed = held_out_episodes(job)
             latency = evaluate_policy(scenario, result.policy, episodes, seed).latency_mean_s
     except LaenetError as exc:
-        return TrainingOutcome(job.key, job.candidate, job.seed, error=f"training failed: {exc}",
-                               wall_s=time.perf_counter() - started)
+        return TrainingOutcome(
+            job.key, job.candidate, job.seed, error=f"training failed: {exc}", wall_s=time.perf_counter() - started
+        )
     except Exception as exc:  # PPO can fail on a reward's values (e.g. NaN from huge ones); a failure of this job
         message = (str(exc).strip().splitlines() or [""])[0][:300]
-        return TrainingOutcome(job.key, job.candidate, job.seed, error=f"training failed: {type(exc).__name__}: "
-                               f"{message}", wall_s=time.perf_counter() - started)
+        return TrainingOutcome(
+            job.key,
+            job.candidate,
+            job.seed,
+            error=f"training failed: {type(exc).__name__}: {message}",
+            wall_s=time.perf_counter() - started,
+        )
     if not math.isfinite(latency):
-        return TrainingOutcome(job.key, job.candidate, job.seed, error="the trained policy's latency is not finite",
-                               wall_s=time.perf_counter() - started)
+        return TrainingOutcome(
+            job.key,
+            job.candidate,
+            job.seed,
+            error="the trained policy's latency is not finite",
+            wall_s=time.perf_counter() - started,
+        )
     curve = [float(row["eval_latency_s"]) for row in result.history if "eval_latency_s" in row]
-    components = {name: [v for v in values if math.isfinite(v)]
-                  for name, values in component_series(result.history).items()}
-    return TrainingOutcome(job.key, job.candidate, job.seed, latency_s=latency, components=components,
-                           latency_curve=[v for v in curve if math.isfinite(v)], wall_s=time.perf_counter() - started,
-                           heldout_episodes=episodes)
+    components = {
+        name: [v for v in values if math.isfinite(v)] for name, values in component_series(result.history).items()
+    }
+    return TrainingOutcome(
+        job.key,
+        job.candidate,
+        job.seed,
+        latency_s=latency,
+        components=components,
+        latency_curve=[v for v in curve if math.isfinite(v)],
+        wall_s=time.perf_counter() - started,
+        heldout_episodes=episodes,
+    )
 
 
 class RoundRunner:

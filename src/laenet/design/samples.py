@@ -27,8 +27,9 @@ SIGMA2_W = 10.0 ** (-100.0 / 10.0) / 1000.0
 SIDES = (384, 768, 1024, 1536)
 
 
-def sample_contexts(num_envs: int = 8, num_users: int = 4, seed: int = 0,
-                    dtype: torch.dtype = torch.float64) -> dict[str, RewardContext]:
+def sample_contexts(
+    num_envs: int = 8, num_users: int = 4, seed: int = 0, dtype: torch.dtype = torch.float64
+) -> dict[str, RewardContext]:
     """Three batched contexts of ``num_envs`` episodes and ``num_users`` users, keyed by what they show.
 
     ``"first slot"``: every user still has its whole payload (slot 0); ``"mid-episode"``: some users have
@@ -56,8 +57,9 @@ def sample_contexts(num_envs: int = 8, num_users: int = 4, seed: int = 0,
             uav_before[0, :2] = users[0, 0, :2]
         heading = uniform(-math.pi, math.pi, e)
         speed = uniform(0.0, 1.0, e) * SLOT_S * MAX_SPEED_XY
-        move = torch.stack([speed * heading.cos(), speed * heading.sin(),
-                            uniform(-1.0, 1.0, e) * SLOT_S * MAX_SPEED_Z], dim=-1)
+        move = torch.stack(
+            [speed * heading.cos(), speed * heading.sin(), uniform(-1.0, 1.0, e) * SLOT_S * MAX_SPEED_Z], dim=-1
+        )
         low = torch.tensor([-AREA_HALF_M, -AREA_HALF_M, ALTITUDE_M[0]], dtype=dtype)
         high = torch.tensor([AREA_HALF_M, AREA_HALF_M, ALTITUDE_M[1]], dtype=dtype)
         uav_after = torch.minimum(torch.maximum(uav_before + move, low), high)
@@ -78,8 +80,21 @@ def sample_contexts(num_envs: int = 8, num_users: int = 4, seed: int = 0,
         bits_sent = torch.minimum(backlog_before, SLOT_S * rate)
         backlog_after = backlog_before - bits_sent
         contexts[phase] = RewardContext(
-            backlog_before=backlog_before, backlog_after=backlog_after, bits_sent=bits_sent, rate=rate,
-            payload=payload, finished=backlog_after <= 0, uav_before=uav_before, uav_after=uav_after,
-            users=users, dist_before=dist_before, dist_after=dist_after, slot=slot, slot_s=SLOT_S,
-            horizon_slots=HORIZON_SLOTS, max_speed_xy=MAX_SPEED_XY, max_speed_z=MAX_SPEED_Z)
+            backlog_before=backlog_before,
+            backlog_after=backlog_after,
+            bits_sent=bits_sent,
+            rate=rate,
+            payload=payload,
+            finished=backlog_after <= 0,
+            uav_before=uav_before,
+            uav_after=uav_after,
+            users=users,
+            dist_before=dist_before,
+            dist_after=dist_after,
+            slot=slot,
+            slot_s=SLOT_S,
+            horizon_slots=HORIZON_SLOTS,
+            max_speed_xy=MAX_SPEED_XY,
+            max_speed_z=MAX_SPEED_Z,
+        )
     return contexts

@@ -52,57 +52,378 @@ MAX_REASON_CHARS = 300
 CANDIDATE_FILE = "<candidate>"
 STAGES = ("static", "runtime", "passed")
 ALLOWED_IMPORTS = {"math": "math", "torch": "torch", "torch.nn": "torch.nn", "torch.nn.functional": "F"}
-TORCH_NAMES = frozenset({
-    "abs", "amax", "amin", "arange", "argmax", "argmin", "argsort", "as_tensor", "atan2", "broadcast_to", "cat",
-    "ceil", "clamp", "clamp_max", "clamp_min", "clip", "cos", "count_nonzero", "cummax", "cumsum", "diff", "div",
-    "exp", "expm1", "finfo", "flatten", "floor", "full", "full_like", "gather", "hypot", "isfinite", "isinf",
-    "isnan", "linspace", "log", "log10", "log1p", "log2", "logical_and", "logical_not", "logical_or",
-    "logsumexp", "max", "maximum", "mean", "median", "min", "minimum", "nan_to_num", "norm", "ones",
-    "ones_like", "pow", "prod", "quantile", "reciprocal", "relu", "remainder", "round", "rsqrt", "sigmoid",
-    "sign", "sin", "softmax", "sort", "sqrt", "square", "stack", "std", "sub", "sum", "tanh", "tensor", "topk",
-    "var", "where", "zeros", "zeros_like", "Tensor", "bool", "float", "float16", "float32", "float64", "double",
-    "int32", "int64", "long", "pi", "e", "inf", "nn",
-})
+TORCH_NAMES = frozenset(
+    {
+        "abs",
+        "amax",
+        "amin",
+        "arange",
+        "argmax",
+        "argmin",
+        "argsort",
+        "as_tensor",
+        "atan2",
+        "broadcast_to",
+        "cat",
+        "ceil",
+        "clamp",
+        "clamp_max",
+        "clamp_min",
+        "clip",
+        "cos",
+        "count_nonzero",
+        "cummax",
+        "cumsum",
+        "diff",
+        "div",
+        "exp",
+        "expm1",
+        "finfo",
+        "flatten",
+        "floor",
+        "full",
+        "full_like",
+        "gather",
+        "hypot",
+        "isfinite",
+        "isinf",
+        "isnan",
+        "linspace",
+        "log",
+        "log10",
+        "log1p",
+        "log2",
+        "logical_and",
+        "logical_not",
+        "logical_or",
+        "logsumexp",
+        "max",
+        "maximum",
+        "mean",
+        "median",
+        "min",
+        "minimum",
+        "nan_to_num",
+        "norm",
+        "ones",
+        "ones_like",
+        "pow",
+        "prod",
+        "quantile",
+        "reciprocal",
+        "relu",
+        "remainder",
+        "round",
+        "rsqrt",
+        "sigmoid",
+        "sign",
+        "sin",
+        "softmax",
+        "sort",
+        "sqrt",
+        "square",
+        "stack",
+        "std",
+        "sub",
+        "sum",
+        "tanh",
+        "tensor",
+        "topk",
+        "var",
+        "where",
+        "zeros",
+        "zeros_like",
+        "Tensor",
+        "bool",
+        "float",
+        "float16",
+        "float32",
+        "float64",
+        "double",
+        "int32",
+        "int64",
+        "long",
+        "pi",
+        "e",
+        "inf",
+        "nn",
+    }
+)
 NN_NAMES = frozenset({"functional"})
-FUNCTIONAL_NAMES = frozenset({
-    "elu", "gelu", "hardtanh", "leaky_relu", "log_softmax", "logsigmoid", "normalize", "relu", "relu6",
-    "sigmoid", "silu", "softmax", "softplus", "softsign", "tanh",
-})
-MATH_NAMES = frozenset({
-    "atan2", "ceil", "copysign", "cos", "e", "erf", "exp", "expm1", "fabs", "floor", "hypot", "inf", "isclose",
-    "isfinite", "isinf", "isnan", "log", "log10", "log1p", "log2", "pi", "pow", "sin", "sqrt", "tan", "tanh",
-    "tau",
-})
-TENSOR_NAMES = frozenset({
-    "T", "abs", "add", "all", "amax", "amin", "any", "argmax", "argmin", "argsort", "bool", "ceil", "clamp",
-    "clamp_max", "clamp_min", "clip", "clone", "cos", "count_nonzero", "cumsum", "detach", "device", "diff",
-    "dim", "div", "double", "dtype", "eq", "exp", "expand", "expand_as", "expm1", "fill_", "flatten", "float",
-    "floor", "gather", "ge", "gt", "int", "is_floating_point", "isfinite", "isinf", "isnan", "item", "le",
-    "log", "log10", "log1p", "log2", "logical_and", "logical_not", "logical_or", "logsumexp", "long", "lt",
-    "masked_fill", "max", "maximum", "mean", "median", "min", "minimum", "mul", "nan_to_num", "ndim", "ne",
-    "neg", "new_full", "new_ones", "new_tensor", "new_zeros", "norm", "numel", "pow", "prod", "quantile",
-    "reciprocal", "relu", "remainder", "reshape", "round", "rsqrt", "shape", "sigmoid", "sign", "sin", "size",
-    "softmax", "sort", "sqrt", "square", "squeeze", "std", "sub", "sum", "tanh", "to", "tolist", "topk",
-    "type_as", "unsqueeze", "var", "view", "where", "zero_",
-    "values", "indices", "eps", "tiny", "items", "keys", "get", "append",  # results, finfo, dicts and lists
-})
+FUNCTIONAL_NAMES = frozenset(
+    {
+        "elu",
+        "gelu",
+        "hardtanh",
+        "leaky_relu",
+        "log_softmax",
+        "logsigmoid",
+        "normalize",
+        "relu",
+        "relu6",
+        "sigmoid",
+        "silu",
+        "softmax",
+        "softplus",
+        "softsign",
+        "tanh",
+    }
+)
+MATH_NAMES = frozenset(
+    {
+        "atan2",
+        "ceil",
+        "copysign",
+        "cos",
+        "e",
+        "erf",
+        "exp",
+        "expm1",
+        "fabs",
+        "floor",
+        "hypot",
+        "inf",
+        "isclose",
+        "isfinite",
+        "isinf",
+        "isnan",
+        "log",
+        "log10",
+        "log1p",
+        "log2",
+        "pi",
+        "pow",
+        "sin",
+        "sqrt",
+        "tan",
+        "tanh",
+        "tau",
+    }
+)
+TENSOR_NAMES = frozenset(
+    {
+        "T",
+        "abs",
+        "add",
+        "all",
+        "amax",
+        "amin",
+        "any",
+        "argmax",
+        "argmin",
+        "argsort",
+        "bool",
+        "ceil",
+        "clamp",
+        "clamp_max",
+        "clamp_min",
+        "clip",
+        "clone",
+        "cos",
+        "count_nonzero",
+        "cumsum",
+        "detach",
+        "device",
+        "diff",
+        "dim",
+        "div",
+        "double",
+        "dtype",
+        "eq",
+        "exp",
+        "expand",
+        "expand_as",
+        "expm1",
+        "fill_",
+        "flatten",
+        "float",
+        "floor",
+        "gather",
+        "ge",
+        "gt",
+        "int",
+        "is_floating_point",
+        "isfinite",
+        "isinf",
+        "isnan",
+        "item",
+        "le",
+        "log",
+        "log10",
+        "log1p",
+        "log2",
+        "logical_and",
+        "logical_not",
+        "logical_or",
+        "logsumexp",
+        "long",
+        "lt",
+        "masked_fill",
+        "max",
+        "maximum",
+        "mean",
+        "median",
+        "min",
+        "minimum",
+        "mul",
+        "nan_to_num",
+        "ndim",
+        "ne",
+        "neg",
+        "new_full",
+        "new_ones",
+        "new_tensor",
+        "new_zeros",
+        "norm",
+        "numel",
+        "pow",
+        "prod",
+        "quantile",
+        "reciprocal",
+        "relu",
+        "remainder",
+        "reshape",
+        "round",
+        "rsqrt",
+        "shape",
+        "sigmoid",
+        "sign",
+        "sin",
+        "size",
+        "softmax",
+        "sort",
+        "sqrt",
+        "square",
+        "squeeze",
+        "std",
+        "sub",
+        "sum",
+        "tanh",
+        "to",
+        "tolist",
+        "topk",
+        "type_as",
+        "unsqueeze",
+        "var",
+        "view",
+        "where",
+        "zero_",
+        "values",
+        "indices",
+        "eps",
+        "tiny",
+        "items",
+        "keys",
+        "get",
+        "append",  # results, finfo, dicts and lists
+    }
+)
 CONTEXT_FIELDS = frozenset(f.name for f in fields(RewardContext))
-ALLOWED_BUILTINS = frozenset({
-    "abs", "all", "any", "bool", "dict", "divmod", "enumerate", "float", "int", "len", "list", "map", "max",
-    "min", "pow", "range", "reversed", "round", "sorted", "str", "sum", "tuple", "zip", "True", "False", "None",
-})
-RANDOM_NAMES = frozenset({
-    "rand", "rand_like", "randn", "randn_like", "randint", "randint_like", "randperm", "bernoulli",
-    "multinomial", "normal", "poisson", "random", "distributions", "Generator", "uniform_", "normal_",
-    "random_", "exponential_", "geometric_", "cauchy_", "log_normal_", "bernoulli_", "manual_seed", "seed",
-})
+ALLOWED_BUILTINS = frozenset(
+    {
+        "abs",
+        "all",
+        "any",
+        "bool",
+        "dict",
+        "divmod",
+        "enumerate",
+        "float",
+        "int",
+        "len",
+        "list",
+        "map",
+        "max",
+        "min",
+        "pow",
+        "range",
+        "reversed",
+        "round",
+        "sorted",
+        "str",
+        "sum",
+        "tuple",
+        "zip",
+        "True",
+        "False",
+        "None",
+    }
+)
+RANDOM_NAMES = frozenset(
+    {
+        "rand",
+        "rand_like",
+        "randn",
+        "randn_like",
+        "randint",
+        "randint_like",
+        "randperm",
+        "bernoulli",
+        "multinomial",
+        "normal",
+        "poisson",
+        "random",
+        "distributions",
+        "Generator",
+        "uniform_",
+        "normal_",
+        "random_",
+        "exponential_",
+        "geometric_",
+        "cauchy_",
+        "log_normal_",
+        "bernoulli_",
+        "manual_seed",
+        "seed",
+    }
+)
 ALLOWED_NODES = (
-    ast.Module, ast.Expr, ast.Import, ast.ImportFrom, ast.alias, ast.FunctionDef, ast.arguments, ast.arg,
-    ast.Return, ast.Assign, ast.AugAssign, ast.AnnAssign, ast.For, ast.While, ast.If, ast.Pass, ast.Break,
-    ast.Continue, ast.Assert, ast.BoolOp, ast.BinOp, ast.UnaryOp, ast.Compare, ast.Call, ast.keyword, ast.IfExp,
-    ast.Attribute, ast.Subscript, ast.Slice, ast.Name, ast.Constant, ast.List, ast.Tuple, ast.Dict, ast.Set,
-    ast.ListComp, ast.DictComp, ast.SetComp, ast.GeneratorExp, ast.comprehension, ast.Starred,
-    ast.expr_context, ast.boolop, ast.operator, ast.unaryop, ast.cmpop,
+    ast.Module,
+    ast.Expr,
+    ast.Import,
+    ast.ImportFrom,
+    ast.alias,
+    ast.FunctionDef,
+    ast.arguments,
+    ast.arg,
+    ast.Return,
+    ast.Assign,
+    ast.AugAssign,
+    ast.AnnAssign,
+    ast.For,
+    ast.While,
+    ast.If,
+    ast.Pass,
+    ast.Break,
+    ast.Continue,
+    ast.Assert,
+    ast.BoolOp,
+    ast.BinOp,
+    ast.UnaryOp,
+    ast.Compare,
+    ast.Call,
+    ast.keyword,
+    ast.IfExp,
+    ast.Attribute,
+    ast.Subscript,
+    ast.Slice,
+    ast.Name,
+    ast.Constant,
+    ast.List,
+    ast.Tuple,
+    ast.Dict,
+    ast.Set,
+    ast.ListComp,
+    ast.DictComp,
+    ast.SetComp,
+    ast.GeneratorExp,
+    ast.comprehension,
+    ast.Starred,
+    ast.expr_context,
+    ast.boolop,
+    ast.operator,
+    ast.unaryop,
+    ast.cmpop,
 )
 TOP_LEVEL = (ast.Import, ast.ImportFrom, ast.FunctionDef, ast.Assign, ast.AnnAssign)
 _FENCE = re.compile(r"```[ \t]*([\w+-]*)[^\n]*\n(.*?)(?:```|\Z)", re.S)
@@ -147,7 +468,7 @@ def _defining_reward(blocks: list[str]) -> str | None:
 def _json_code(text: str) -> str | None:
     """``code`` of the JSON object that is the whole text or spans its outermost braces."""
     start, end = text.find("{"), text.rfind("}")
-    for candidate in (text.strip(), text[start:end + 1] if 0 <= start < end else ""):
+    for candidate in (text.strip(), text[start : end + 1] if 0 <= start < end else ""):
         try:
             data = json.loads(candidate)
         except ValueError:
@@ -179,17 +500,23 @@ def _names_problem(names: frozenset[str], attr: str, owner: str, line: int | str
         return f"random numbers ('{attr}', line {line}): the reward must be deterministic"
     allowed = attr in names or (attr.endswith("_") and attr[:-1] in names and owner == "a tensor")
     if not allowed:
-        return (f"forbidden attribute '{attr}' (line {line}): only listed functions of math, torch and "
-                f"torch.nn.functional, tensor methods and ctx fields may be used, and '{attr}' is not one of "
-                f"them for {owner}")
+        return (
+            f"forbidden attribute '{attr}' (line {line}): only listed functions of math, torch and "
+            f"torch.nn.functional, tensor methods and ctx fields may be used, and '{attr}' is not one of "
+            f"them for {owner}"
+        )
     return None
 
 
 class _Rules(ast.NodeVisitor):
     """The allow-list; ``modules`` maps the names the code binds to a module (``torch``, ``F``, ...)."""
 
-    OWNERS = {"torch": (TORCH_NAMES, "torch"), "torch.nn": (NN_NAMES, "torch.nn"),
-              "F": (FUNCTIONAL_NAMES, "torch.nn.functional"), "math": (MATH_NAMES, "math")}
+    OWNERS = {
+        "torch": (TORCH_NAMES, "torch"),
+        "torch.nn": (NN_NAMES, "torch.nn"),
+        "F": (FUNCTIONAL_NAMES, "torch.nn.functional"),
+        "math": (MATH_NAMES, "math"),
+    }
 
     def __init__(self) -> None:
         self.modules: dict[str, str] = {}
@@ -216,10 +543,17 @@ class _Rules(ast.NodeVisitor):
             return
         line = getattr(node, "lineno", "?")
         if not isinstance(node, ALLOWED_NODES):
-            what = {ast.Global: "'global' statement", ast.Nonlocal: "'nonlocal' statement",
-                    ast.JoinedStr: "f-string", ast.Lambda: "lambda", ast.ClassDef: "class definition",
-                    ast.Yield: "yield", ast.YieldFrom: "yield", ast.Try: "try statement",
-                    ast.With: "with statement"}.get(type(node), f"'{type(node).__name__}'")
+            what = {
+                ast.Global: "'global' statement",
+                ast.Nonlocal: "'nonlocal' statement",
+                ast.JoinedStr: "f-string",
+                ast.Lambda: "lambda",
+                ast.ClassDef: "class definition",
+                ast.Yield: "yield",
+                ast.YieldFrom: "yield",
+                ast.Try: "try statement",
+                ast.With: "with statement",
+            }.get(type(node), f"'{type(node).__name__}'")
             return self.fail(f"{what} (line {line}) is not allowed in a reward")
         for name in (getattr(node, key, None) for key in ("id", "name", "arg", "asname")):
             if isinstance(name, str) and _is_dunder(name):
@@ -252,7 +586,8 @@ class _Rules(ast.NodeVisitor):
                 return self.fail(problem)
             bound = alias.asname or alias.name
             submodule = {("torch", "nn"): "torch.nn", ("torch.nn", "functional"): "F"}.get(
-                (ALLOWED_IMPORTS[module], alias.name))
+                (ALLOWED_IMPORTS[module], alias.name)
+            )
             if submodule is not None:
                 self.modules[bound] = submodule
         self.generic_visit(node)
@@ -262,8 +597,10 @@ class _Rules(ast.NodeVisitor):
         if top in ("torch", "math") and module not in ALLOWED_IMPORTS:
             names, owner = self.OWNERS["torch" if top == "torch" else "math"]
             attr = module.split(".")[1] if "." in module else module
-            self.fail(_names_problem(names, attr, owner, line)
-                      or f"forbidden import '{module}' (line {line}): import math, torch or torch.nn.functional")
+            self.fail(
+                _names_problem(names, attr, owner, line)
+                or f"forbidden import '{module}' (line {line}): import math, torch or torch.nn.functional"
+            )
             return
         self.fail(f"forbidden import '{module}' (line {line}): only math and torch may be imported")
 
@@ -272,8 +609,10 @@ class _Rules(ast.NodeVisitor):
             return self.fail(f"dunder name '{node.id}' (line {node.lineno}) is not allowed")
         builtin = hasattr(builtins, node.id) and node.id not in self.modules
         if builtin and node.id not in ALLOWED_BUILTINS and isinstance(node.ctx, ast.Load):
-            return self.fail(f"forbidden name '{node.id}' (line {node.lineno}): of the builtins only "
-                             f"{', '.join(sorted(ALLOWED_BUILTINS - {'True', 'False', 'None'}))} may be used")
+            return self.fail(
+                f"forbidden name '{node.id}' (line {node.lineno}): of the builtins only "
+                f"{', '.join(sorted(ALLOWED_BUILTINS - {'True', 'False', 'None'}))} may be used"
+            )
         self.generic_visit(node)
 
     def visit_Attribute(self, node: ast.Attribute) -> None:  # noqa: N802
@@ -319,16 +658,20 @@ def static_check(code: str) -> str | None:
     for statement in tree.body:
         is_docstring = isinstance(statement, ast.Expr) and isinstance(statement.value, ast.Constant)
         if not isinstance(statement, TOP_LEVEL) and not is_docstring:
-            return (f"top-level '{type(statement).__name__}' statement (line {statement.lineno}) is not allowed: "
-                    "only imports, constants and function definitions")
+            return (
+                f"top-level '{type(statement).__name__}' statement (line {statement.lineno}) is not allowed: "
+                "only imports, constants and function definitions"
+            )
     return _reward_problem(tree)
 
 
 # --------------------------------------------------------------------------------------------- runtime
 def read_only_copy(ctx: RewardContext) -> RewardContext:
     """The context with a clone of every tensor: what a reward does to it cannot reach the simulation."""
-    return replace(ctx, **{f.name: getattr(ctx, f.name).clone() for f in fields(ctx)
-                           if isinstance(getattr(ctx, f.name), torch.Tensor)})
+    return replace(
+        ctx,
+        **{f.name: getattr(ctx, f.name).clone() for f in fields(ctx) if isinstance(getattr(ctx, f.name), torch.Tensor)},
+    )
 
 
 def check_contexts(limits: SandboxLimits) -> dict[str, RewardContext]:
@@ -409,20 +752,27 @@ def exercise(code: str, contexts: dict[str, RewardContext]) -> str:
         if problem := _output_problem(output, num_envs):
             return f"{problem} on the '{label}' sample (E={num_envs}, N={num_users})"
         for f in fields(ctx):
-            if isinstance(getattr(ctx, f.name), torch.Tensor) and not torch.equal(getattr(ctx, f.name),
-                                                                                   getattr(given, f.name)):
+            if isinstance(getattr(ctx, f.name), torch.Tensor) and not torch.equal(
+                getattr(ctx, f.name), getattr(given, f.name)
+            ):
                 return f"modified ctx.{f.name} in place"
     return ""
 
 
-def run_check(code: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None
-              ) -> tuple[str, str]:
+def run_check(
+    code: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None
+) -> tuple[str, str]:
     """The static rules and the runtime check of ``code`` in an isolated child: ``("passed", "")`` or the
     rejecting stage and why.  Raises :class:`LaenetError` only when the child itself cannot start."""
     isolation = isolation or default_isolation()
     child = ChildLimits(time_s=limits.time_s, memory_mb=limits.memory_mb, file_mb=1, startup_s=limits.startup_s)
-    request = {"code": code, "num_envs": limits.num_envs, "num_users": limits.num_users, "seed": limits.seed,
-               "static_rules": limits.static_rules}
+    request = {
+        "code": code,
+        "num_envs": limits.num_envs,
+        "num_users": limits.num_users,
+        "seed": limits.seed,
+        "static_rules": limits.static_rules,
+    }
     end = isolation.run("check", request, child)
     if not end.ready:
         raise end.start_problem("reward check")
@@ -435,8 +785,11 @@ def run_check(code: str, limits: SandboxLimits = SandboxLimits(), isolation: Iso
             return answer["stage"], reason
     if end.returncode == 0:
         return "runtime", f"its check process gave no valid verdict ({end.answer_problem or 'unknown fields'})"
-    hint = end.limit_hit(child) or (f"possibly the memory limit of {limits.memory_mb} MB" if end.cause() in (
-        "signal SIGABRT", "signal SIGKILL", "signal SIGSEGV") else "")
+    hint = end.limit_hit(child) or (
+        f"possibly the memory limit of {limits.memory_mb} MB"
+        if end.cause() in ("signal SIGABRT", "signal SIGKILL", "signal SIGSEGV")
+        else ""
+    )
     return "runtime", f"crashed with {end.cause()}" + (f" ({hint})" if hint else "")
 
 
@@ -447,28 +800,38 @@ def default_isolation() -> Isolation:
 
 
 # ------------------------------------------------------------------------------------------- combined
-def check_code(code: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None
-               ) -> CheckResult:
+def check_code(code: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None) -> CheckResult:
     """Static rules, then the runtime check, for code that has already been extracted (both isolated)."""
     stage, reason = run_check(code, limits, isolation)
     return CheckResult(stage == "passed", reason, code, stage)
 
 
-def check_response(response: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None
-                   ) -> CheckResult:
+def check_response(
+    response: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None
+) -> CheckResult:
     """All three stages for one LLM answer."""
     if len(response) > MAX_ANSWER_CHARS:
-        return CheckResult(False, f"the answer is {len(response)} characters long, more than the limit of "
-                                  f"{MAX_ANSWER_CHARS}: write only the reward", "", "extract")
+        return CheckResult(
+            False,
+            f"the answer is {len(response)} characters long, more than the limit of "
+            f"{MAX_ANSWER_CHARS}: write only the reward",
+            "",
+            "extract",
+        )
     code = extract_code(response)
     if code is None:
-        return CheckResult(False, 'no code found: expected one ```python block or a JSON object {"code": ...}',
-                           "", "extract")
+        return CheckResult(
+            False, 'no code found: expected one ```python block or a JSON object {"code": ...}', "", "extract"
+        )
     return check_code(code, limits, isolation)
 
 
-def check_responses(responses: Sequence[str], limits: SandboxLimits = SandboxLimits(),
-                    workers: int | None = None, isolation: Isolation | None = None) -> list[CheckResult]:
+def check_responses(
+    responses: Sequence[str],
+    limits: SandboxLimits = SandboxLimits(),
+    workers: int | None = None,
+    isolation: Isolation | None = None,
+) -> list[CheckResult]:
     """:func:`check_response` for a round of answers, ``workers`` check processes at a time (default: CPUs)."""
     if not responses:
         return []

@@ -121,10 +121,19 @@ class BatchedUAVEnv:
     for K = 1 and ``(E, K, 3)`` otherwise (docs/model.md#fleet-k-uavs-beyond-the-paper).
     """
 
-    def __init__(self, scenario: Scenario, num_envs: int, *, seed: int = 0, device: str | torch.device = "cpu",
-                 resources: ResourceMode = "arpo", reward_fn: RewardFn | None = None,
-                 record_trajectory: bool = False, dtype: torch.dtype = torch.float64,
-                 allocator: Allocator | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        num_envs: int,
+        *,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+        resources: ResourceMode = "arpo",
+        reward_fn: RewardFn | None = None,
+        record_trajectory: bool = False,
+        dtype: torch.dtype = torch.float64,
+        allocator: Allocator | None = None,
+    ) -> None:
         if num_envs < 1:
             raise ValueError("num_envs must be >= 1")
         self.scenario = scenario
@@ -155,16 +164,25 @@ class BatchedUAVEnv:
         self._hi = self._tensor([[area.x[1], area.y[1], uav.altitude[1]] for uav in self.fleet])
         self._start_np = np.asarray([uav.start for uav in self.fleet], dtype=np.float64)
         self._start = self._tensor(self._start_np)
-        self._step_max = self._tensor([[scenario.slot_s * uav.max_speed_xy, scenario.slot_s * uav.max_speed_xy,
-                                        scenario.slot_s * uav.max_speed_z] for uav in self.fleet])
+        self._step_max = self._tensor(
+            [
+                [
+                    scenario.slot_s * uav.max_speed_xy,
+                    scenario.slot_s * uav.max_speed_xy,
+                    scenario.slot_s * uav.max_speed_z,
+                ]
+                for uav in self.fleet
+            ]
+        )
         self._xy_axes = torch.tensor([True, True, False], device=self.device)
         self._obs_scale = self._tensor([[area.size, area.size, uav.altitude[1]] for uav in self.fleet])
         self._obs_scale_first = self._obs_scale[0]  # one UAV's observation scale, (3,)
         self._centre = self._tensor([(area.x[0] + area.x[1]) / 2, (area.y[0] + area.y[1]) / 2, 0.0])
         self._env_index = torch.arange(num_envs, device=self.device)
         self._uav_index = torch.arange(k, device=self.device)
-        self._others = torch.tensor([[j for j in range(k) if j != i] for i in range(k)], dtype=torch.int64,
-                                    device=self.device).reshape(k, k - 1)
+        self._others = torch.tensor(
+            [[j for j in range(k) if j != i] for i in range(k)], dtype=torch.int64, device=self.device
+        ).reshape(k, k - 1)
         self._pairs = torch.ones(k, k, dtype=torch.bool, device=self.device).triu(1)
         self.max_speed_xy = max(uav.max_speed_xy for uav in self.fleet)
         self.max_speed_z = max(uav.max_speed_z for uav in self.fleet)
@@ -172,8 +190,11 @@ class BatchedUAVEnv:
         self._no_gap = torch.zeros(num_envs, 1, 1, dtype=dtype, device=self.device)
         self._no_violations = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
         self._user_sets = [users_to_arrays(users) for users in scenario.fixed_user_sets]
-        self._stacked_users = {k: np.stack([vars(u)[k] for u in self._user_sets]) for k in vars(self._user_sets[0])} \
-            if self._user_sets else {}
+        self._stacked_users = (
+            {k: np.stack([vars(u)[k] for u in self._user_sets]) for k in vars(self._user_sets[0])}
+            if self._user_sets
+            else {}
+        )
         self._num_batches = len(self._user_sets) if scenario.batches is not None else 1
         self._base_seed = seed
         self._cached = self._fixed_resources()
@@ -191,25 +212,40 @@ class BatchedUAVEnv:
         if self.scenario.layout != "fixed" or len(self._user_sets) != 1 or self.resources != "arpo":
             return None
         users = self._user_sets[0]
-        return self._allocate({k: v[None] for k, v in vars(users).items()}, self._start_np[None],
-                              seeds=np.zeros(1, dtype=np.int64), batch=np.zeros(1, dtype=np.int64))
+        return self._allocate(
+            {k: v[None] for k, v in vars(users).items()},
+            self._start_np[None],
+            seeds=np.zeros(1, dtype=np.int64),
+            batch=np.zeros(1, dtype=np.int64),
+        )
 
-    def _allocate(self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray, batch: np.ndarray
-                  ) -> dict[str, np.ndarray]:
+    def _allocate(
+        self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray, batch: np.ndarray
+    ) -> dict[str, np.ndarray]:
         """The serving UAVs (:func:`laenet.association.session_association`) and ``(r, P)`` for k episodes: user
         fields ``(k, N)``, positions ``(k, N, 3)``, fleet start ``(k, K, 3)``."""
         payload = self.profile.payload_bits(users["queries"])
         feasible = self.profile.feasible(users["min_accuracy"])
-        serving = session_association(self.scenario, self.profile, users["queries"], users["min_accuracy"],
-                                      users["position"], start, seeds)
+        serving = session_association(
+            self.scenario, self.profile, users["queries"], users["min_accuracy"], users["position"], start, seeds
+        )
         if self.allocator is not None and self.resources == "arpo":
             fleet_users = users if self.num_uavs == 1 else {**users, "serving": serving}
             resolution, power = self.allocator(fleet_users, self.single_or_fleet(start), seeds, batch)
         elif self.resources == "arpo":
             pose = start[:, :1] if self.num_uavs == 1 else np.take_along_axis(start, serving[..., None], axis=1)
             gain = gain_at(pose, users["position"], self.channel)
-            alloc = arpo_batch(payload, self._processing, feasible, users["bandwidth_hz"], users["max_power_w"],
-                               users["downlink_s"], gain, self.channel.sigma2, self.zeta)
+            alloc = arpo_batch(
+                payload,
+                self._processing,
+                feasible,
+                users["bandwidth_hz"],
+                users["max_power_w"],
+                users["downlink_s"],
+                gain,
+                self.channel.sigma2,
+                self.zeta,
+            )
             resolution, power = alloc.resolution_index, alloc.power_w
         else:
             seed_t = torch.as_tensor(seeds)[:, None]
@@ -235,8 +271,9 @@ class BatchedUAVEnv:
             return random_layout(self.scenario, torch.as_tensor(seeds))
         return {k: v[batch] for k, v in self._stacked_users.items()}
 
-    def _episode_parameters(self, seeds: torch.Tensor, batch: torch.Tensor, start: torch.Tensor | None
-                            ) -> dict[str, torch.Tensor]:
+    def _episode_parameters(
+        self, seeds: torch.Tensor, batch: torch.Tensor, start: torch.Tensor | None
+    ) -> dict[str, torch.Tensor]:
         """What stays fixed during k new episodes (:data:`_EPISODE_PARAMETERS`): the users, their serving UAVs,
         ``(r, P)`` (ARPO at ``start`` (k, K, 3), by default the scenario's starts) and the observation's resource
         features."""
@@ -246,15 +283,19 @@ class BatchedUAVEnv:
         if self._cached is not None and start is None:
             res = self._cached
         else:
-            start_np = np.broadcast_to(self._start_np, (k, *self._start_np.shape)) if start is None \
-                else start.cpu().numpy()
+            start_np = (
+                np.broadcast_to(self._start_np, (k, *self._start_np.shape)) if start is None else start.cpu().numpy()
+            )
             res = self._allocate(users, start_np, seeds_np, batch.cpu().numpy())
 
         def rows(value: np.ndarray, dtype: torch.dtype | None = None, shape: tuple[int, ...] = ()) -> torch.Tensor:
             return self._tensor(np.broadcast_to(value, (k, self.num_users, *shape)).copy(), dtype)
 
-        resolution, power, max_power = rows(res["resolution"], torch.int64), rows(res["power"]), \
-            rows(users["max_power_w"])
+        resolution, power, max_power = (
+            rows(res["resolution"], torch.int64),
+            rows(res["power"]),
+            rows(users["max_power_w"]),
+        )
         return {
             "users": rows(users["position"], shape=(3,)),
             "payload": rows(res["payload"]),
@@ -283,8 +324,13 @@ class BatchedUAVEnv:
         if "fleet_pos" not in state and "pos" in state:  # saved before fleets: one UAV, no violations yet
             pos = state["pos"]
             assert isinstance(pos, torch.Tensor)
-            state = {**state, "fleet_pos": pos[:, None, :], "violations": torch.zeros(pos.shape[0], dtype=torch.int64),
-                     "serving": torch.zeros(pos.shape[0], self.num_users, dtype=torch.int64), "global_state": None}
+            state = {
+                **state,
+                "fleet_pos": pos[:, None, :],
+                "violations": torch.zeros(pos.shape[0], dtype=torch.int64),
+                "serving": torch.zeros(pos.shape[0], self.num_users, dtype=torch.int64),
+                "global_state": None,
+            }
         missing = sorted({"base_seed", *_STATE} - set(state))
         if missing:
             raise ValueError(f"environment state lacks {', '.join(missing)}")
@@ -319,12 +365,24 @@ class BatchedUAVEnv:
         offset_all = self._offsets(self.fleet_pos, self._users_soa)
         offset = self._serving_offset(offset_all, self.serving)
         self.dist, self.mean_gain, self.gain = self._slot_channel(offset, self._fading_keys, self.t)
-        self.trajectory = torch.zeros(e, self.horizon + 1, *self.pos.shape[1:], dtype=self.dtype, device=self.device) \
-            if self.record_trajectory else None
+        self.trajectory = (
+            torch.zeros(e, self.horizon + 1, *self.pos.shape[1:], dtype=self.dtype, device=self.device)
+            if self.record_trajectory
+            else None
+        )
         if self.trajectory is not None:
             self.trajectory[:, 0] = self.pos
-        obs, self.global_state = self._observe(offset_all, offset, self.fleet_pos, self.serving, self.obs_resources,
-                                               self.gain, self.backlog, self.payload, self.t)
+        obs, self.global_state = self._observe(
+            offset_all,
+            offset,
+            self.fleet_pos,
+            self.serving,
+            self.obs_resources,
+            self.gain,
+            self.backlog,
+            self.payload,
+            self.t,
+        )
         return obs
 
     def single_or_fleet(self, fleet: ArrayT) -> ArrayT:
@@ -356,8 +414,9 @@ class BatchedUAVEnv:
         index = serving.expand(rows, self.num_users)[None, :, None, :].expand(3, rows, 1, self.num_users)
         return offset_all.permute(3, 0, 1, 2).gather(2, index)[:, :, 0].permute(1, 2, 0)
 
-    def _slot_channel(self, offset: torch.Tensor, keys: torch.Tensor, slot: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _slot_channel(
+        self, offset: torch.Tensor, keys: torch.Tensor, slot: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Distance, mean gain ``beta_bar`` and ``|h_n[t]|^2 = beta_bar g_n[t]`` (eqs. 3-7) of slot ``slot``
         at the UAV-user offsets ``offset``; the fading is keyed by (episode seed, ``slot * N + n``), the episodes'
         part of the key (``keys``, :func:`laenet.fading.fading_keys`) computed once per episode."""
@@ -367,9 +426,18 @@ class BatchedUAVEnv:
             return dist, mean_gain, mean_gain
         return dist, mean_gain, slot_fading(keys, slot, self.num_users, self.channel, self.dtype).mul_(mean_gain)
 
-    def _observe(self, offset_all: torch.Tensor, offset: torch.Tensor, fleet_pos: torch.Tensor,
-                 serving: torch.Tensor, obs_resources: torch.Tensor, gain: torch.Tensor, backlog: torch.Tensor,
-                 payload: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _observe(
+        self,
+        offset_all: torch.Tensor,
+        offset: torch.Tensor,
+        fleet_pos: torch.Tensor,
+        serving: torch.Tensor,
+        obs_resources: torch.Tensor,
+        gain: torch.Tensor,
+        backlog: torch.Tensor,
+        payload: torch.Tensor,
+        t: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Observations and global states (docs/model.md#trajectory-mdp-and-environment,
         docs/model.md#fleet-k-uavs-beyond-the-paper) of R episodes from their UAV-user offsets, float32.
 
@@ -378,8 +446,14 @@ class BatchedUAVEnv:
         holds every user relative to its serving UAV with a one-hot of that UAV, every UAV's position and ``t / T``.
         """
         rows, n, k = offset.shape[0], self.num_users, self.num_uavs
-        gain_db = gain.clamp_min(1e-30).log10_().mul_(10.0).sub_(self._gain_ref_db).div_(10.0).clamp_(
-            -GAIN_FEATURE_BOUND, GAIN_FEATURE_BOUND)
+        gain_db = (
+            gain.clamp_min(1e-30)
+            .log10_()
+            .mul_(10.0)
+            .sub_(self._gain_ref_db)
+            .div_(10.0)
+            .clamp_(-GAIN_FEATURE_BOUND, GAIN_FEATURE_BOUND)
+        )
         progress = t.to(self.dtype) / self.horizon
         if k == 1:
             obs = torch.empty(rows, self.obs_dim, dtype=torch.float32, device=self.device)
@@ -395,25 +469,25 @@ class BatchedUAVEnv:
         remaining = backlog / payload
         f = FEATURES_PER_USER + 1
         obs = torch.empty(rows, k, self.obs_dim, dtype=torch.float32, device=self.device)
-        per_user = obs[..., :f * n].view(rows, k, n, f)
+        per_user = obs[..., : f * n].view(rows, k, n, f)
         per_user[..., :3] = offset_all / self._obs_scale[:, None, :]
         per_user[..., 3:5] = obs_resources[:, None]
         per_user[..., 5] = gain_db[:, None]
         per_user[..., 6] = remaining[:, None]
         per_user[..., 7] = serving[:, None, :] == self._uav_index[:, None]
         others = fleet_pos[:, self._others] - fleet_pos[:, :, None, :]  # (R, K, K-1, 3)
-        obs[..., f * n:-1] = (others / self._obs_scale[:, None, :]).reshape(rows, k, 3 * (k - 1))
+        obs[..., f * n : -1] = (others / self._obs_scale[:, None, :]).reshape(rows, k, 3 * (k - 1))
         obs[..., -1] = progress[:, None]
         g = FEATURES_PER_USER + k
         state = torch.empty(rows, self.state_dim, dtype=torch.float32, device=self.device)
-        per_user = state[:, :g * n].view(rows, n, g)
+        per_user = state[:, : g * n].view(rows, n, g)
         serving_rows = serving.expand(rows, n)
         per_user[..., :3] = offset / self._obs_scale[serving_rows]
         per_user[..., 3:5] = obs_resources
         per_user[..., 5] = gain_db
         per_user[..., 6] = remaining
         per_user[..., 7:] = serving_rows[..., None] == self._uav_index
-        state[:, g * n:-1] = ((fleet_pos - self._centre) / self._obs_scale).reshape(rows, 3 * k)
+        state[:, g * n : -1] = ((fleet_pos - self._centre) / self._obs_scale).reshape(rows, 3 * k)
         state[:, -1] = progress
         return obs, state
 
@@ -470,8 +544,10 @@ class BatchedUAVEnv:
         if self._same_episodes:  # the same in every row: broadcast one
             payload, obs_resources, serving = payload[:1], obs_resources[:1], serving[:1]
         if new is not None:
-            fleet_pos, t, backlog = (torch.cat([value, new[name]]) for name, value in
-                                     (("fleet_pos", fleet_pos), ("t", t), ("backlog", backlog)))
+            fleet_pos, t, backlog = (
+                torch.cat([value, new[name]])
+                for name, value in (("fleet_pos", fleet_pos), ("t", t), ("backlog", backlog))
+            )
             keys = torch.cat([keys, new["fading_keys"]], dim=1)
             if not self._same_episodes:
                 users_soa = torch.cat([users_soa, new["users"].permute(2, 0, 1)], dim=1)
@@ -481,22 +557,44 @@ class BatchedUAVEnv:
         offset_all = self._offsets(fleet_pos, users_soa)
         offset = self._serving_offset(offset_all, serving)
         dist, mean_gain, gain = self._slot_channel(offset, keys, t)
-        obs_rows, state_rows = self._observe(offset_all, offset, fleet_pos, serving, obs_resources, gain, backlog,
-                                             payload, t)
+        obs_rows, state_rows = self._observe(
+            offset_all, offset, fleet_pos, serving, obs_resources, gain, backlog, payload, t
+        )
         e = self.num_envs
-        self.dist, self.mean_gain, self.gain, obs, state = dist[:e], mean_gain[:e], gain[:e], obs_rows[:e], \
-            state_rows[:e]
+        self.dist, self.mean_gain, self.gain, obs, state = (
+            dist[:e],
+            mean_gain[:e],
+            gain[:e],
+            obs_rows[:e],
+            state_rows[:e],
+        )
         if self.trajectory is not None:
             self.trajectory[self._env_index, self.t] = self.pos
 
         ctx = RewardContext(
-            backlog_before=backlog_before, backlog_after=backlog_after, bits_sent=bits_sent, rate=slot_rate,
-            payload=self.payload, finished=finished, uav_before=self.single_or_fleet(fleet_before),
-            uav_after=self.pos, users=self.users, dist_before=dist_before, dist_after=self.dist,
-            slot=slot, slot_s=self.slot_s, horizon_slots=self.horizon, max_speed_xy=self.max_speed_xy,
-            max_speed_z=self.max_speed_z, num_uavs=self.num_uavs, min_separation_m=self.min_separation_m,
-            separation_penalty=self.scenario.separation_penalty, serving=self.serving, uav_gap=gap,
-            separation_violations=violations)
+            backlog_before=backlog_before,
+            backlog_after=backlog_after,
+            bits_sent=bits_sent,
+            rate=slot_rate,
+            payload=self.payload,
+            finished=finished,
+            uav_before=self.single_or_fleet(fleet_before),
+            uav_after=self.pos,
+            users=self.users,
+            dist_before=dist_before,
+            dist_after=self.dist,
+            slot=slot,
+            slot_s=self.slot_s,
+            horizon_slots=self.horizon,
+            max_speed_xy=self.max_speed_xy,
+            max_speed_z=self.max_speed_z,
+            num_uavs=self.num_uavs,
+            min_separation_m=self.min_separation_m,
+            separation_penalty=self.scenario.separation_penalty,
+            serving=self.serving,
+            uav_gap=gap,
+            separation_violations=violations,
+        )
         if self.reward_fn is None:
             reward, components = torch.zeros(self.num_envs, dtype=self.dtype, device=self.device), {}
         else:
@@ -513,9 +611,19 @@ class BatchedUAVEnv:
                 state.index_copy_(0, index, state_rows[e:])
             self._start_next(index, new, dist[e:], mean_gain[e:], gain[e:])
         self.global_state = state
-        return StepOutput(obs=obs, reward=reward, components=components, terminated=terminated,
-                          truncated=truncated, ctx=ctx, episodes=episodes, state=state, ended=ended,
-                          last_obs=last_obs, last_state=last_state)
+        return StepOutput(
+            obs=obs,
+            reward=reward,
+            components=components,
+            terminated=terminated,
+            truncated=truncated,
+            ctx=ctx,
+            episodes=episodes,
+            state=state,
+            ended=ended,
+            last_obs=last_obs,
+            last_state=last_state,
+        )
 
     def _finish(self, index: torch.Tensor) -> EpisodeResults:
         """Per-user latencies of the episodes ``index`` (eq. 16 and the unfinished rule of
@@ -528,7 +636,9 @@ class BatchedUAVEnv:
             mean_gain = self.mean_gain.index_select(0, index)
             ergodic = torch.as_tensor(  # numpy: the same function without the torch path's autograd wrapper
                 ergodic_rate(power.cpu().numpy(), mean_gain.cpu().numpy(), bandwidth.cpu().numpy(), self.channel),
-                dtype=self.dtype, device=self.device)
+                dtype=self.dtype,
+                device=self.device,
+            )
             uplink = torch.where(finished, uplink, unfinished_uplink_time(backlog, ergodic, self.horizon, self.slot_s))
         total = total_latency(uplink, processing, downlink)
         latency = total.max(dim=1).values
@@ -545,13 +655,26 @@ class BatchedUAVEnv:
             uav_latency = per_uav.scatter_reduce(1, serving, total, "amax")
             uav_users = per_uav.to(torch.int64).scatter_add(1, serving, torch.ones_like(serving))
         return EpisodeResults(
-            env_index=index, seed=self.seed.index_select(0, index), batch_index=self.batch.index_select(0, index),
-            latency_s=latency, uplink_s=uplink, total_s=total, finished=finished, unfinished=(~finished).sum(dim=1),
-            sum_power_w=sum_power, objective=latency + self.zeta * sum_power,
-            resolution_index=self.resolution.index_select(0, index), power_w=power,
-            users=self.users.index_select(0, index), length=length, trajectory=trajectory,
-            separation_violations=self.violations.index_select(0, index), serving=serving,
-            uav_latency_s=uav_latency, uav_users=uav_users)
+            env_index=index,
+            seed=self.seed.index_select(0, index),
+            batch_index=self.batch.index_select(0, index),
+            latency_s=latency,
+            uplink_s=uplink,
+            total_s=total,
+            finished=finished,
+            unfinished=(~finished).sum(dim=1),
+            sum_power_w=sum_power,
+            objective=latency + self.zeta * sum_power,
+            resolution_index=self.resolution.index_select(0, index),
+            power_w=power,
+            users=self.users.index_select(0, index),
+            length=length,
+            trajectory=trajectory,
+            separation_violations=self.violations.index_select(0, index),
+            serving=serving,
+            uav_latency_s=uav_latency,
+            uav_users=uav_users,
+        )
 
     def _next_episodes(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
         """First state of the episodes that follow the ones ending in the envs ``index`` (k rows).
@@ -571,16 +694,21 @@ class BatchedUAVEnv:
             if self._num_batches > 1:
                 batch = (batch + 1) % self._num_batches
                 if bool((batch > 0).any()):
-                    start = torch.where((batch > 0)[:, None, None], self.fleet_pos.index_select(0, index),
-                                        self._start)
+                    start = torch.where((batch > 0)[:, None, None], self.fleet_pos.index_select(0, index), self._start)
             new["batch"] = batch
             new.update(self._episode_parameters(seed, batch, start))
         new["fleet_pos"] = self._start.expand(k, self.num_uavs, 3) if start is None else start
         new["backlog"] = new["payload"]
         return new
 
-    def _start_next(self, index: torch.Tensor, new: dict[str, torch.Tensor], dist: torch.Tensor,
-                    mean_gain: torch.Tensor, gain: torch.Tensor) -> None:
+    def _start_next(
+        self,
+        index: torch.Tensor,
+        new: dict[str, torch.Tensor],
+        dist: torch.Tensor,
+        mean_gain: torch.Tensor,
+        gain: torch.Tensor,
+    ) -> None:
         """Automatic reset: the envs ``index`` continue with the episodes ``new`` at their first slot."""
         self.seed.index_copy_(0, index, new["seed"])
         self._fading_keys.index_copy_(1, index, new["fading_keys"])
@@ -605,13 +733,37 @@ class BatchedUAVEnv:
             self.trajectory[index, 0] = self.single_or_fleet(new["fleet_pos"])
 
 
-_EPISODE_PARAMETERS = ("users", "payload", "power", "max_power", "bandwidth", "processing", "downlink", "resolution",
-                       "obs_resources", "serving")
+_EPISODE_PARAMETERS = (
+    "users",
+    "payload",
+    "power",
+    "max_power",
+    "bandwidth",
+    "processing",
+    "downlink",
+    "resolution",
+    "obs_resources",
+    "serving",
+)
 _PARAMETERS_IN_CONTEXT = ("users", "payload", "serving")  # episode parameters that a step's RewardContext refers to
 _PER_USER = ("power", "bandwidth", "processing", "downlink")  # views of one (4, E, N) tensor
-_STATE = ("seed", "batch", *(name for name in _EPISODE_PARAMETERS if name not in _PER_USER), "_per_user",
-          "fleet_pos", "violations", "t", "backlog", "elapsed", "_users_soa", "dist", "mean_gain", "gain", "trajectory",
-          "global_state")
+_STATE = (
+    "seed",
+    "batch",
+    *(name for name in _EPISODE_PARAMETERS if name not in _PER_USER),
+    "_per_user",
+    "fleet_pos",
+    "violations",
+    "t",
+    "backlog",
+    "elapsed",
+    "_users_soa",
+    "dist",
+    "mean_gain",
+    "gain",
+    "trajectory",
+    "global_state",
+)
 
 
 def random_layout(scenario: Scenario, seeds: torch.Tensor) -> dict[str, np.ndarray]:
@@ -629,10 +781,12 @@ def random_layout(scenario: Scenario, seeds: torch.Tensor) -> dict[str, np.ndarr
     n_high = int(round(scenario.high_demand_fraction * n))
     high = np.arange(n) < n_high
     k = position.shape[0]
-    full = {name: np.full((k, n), float(getattr(defaults, name)))
-            for name in ("bandwidth_hz", "max_power_w", "downlink_s")}
+    full = {
+        name: np.full((k, n), float(getattr(defaults, name))) for name in ("bandwidth_hz", "max_power_w", "downlink_s")
+    }
     full["queries"] = np.broadcast_to(np.where(high, HIGH_DEMAND["queries"], LOW_DEMAND["queries"]), (k, n)) * 1.0
-    full["min_accuracy"] = np.broadcast_to(
-        np.where(high, HIGH_DEMAND["min_accuracy"], LOW_DEMAND["min_accuracy"]), (k, n)) * 1.0
+    full["min_accuracy"] = (
+        np.broadcast_to(np.where(high, HIGH_DEMAND["min_accuracy"], LOW_DEMAND["min_accuracy"]), (k, n)) * 1.0
+    )
     full["position"] = position
     return full

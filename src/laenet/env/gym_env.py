@@ -45,9 +45,11 @@ def resolve_scenario(scenario: str | Path | Scenario, fading: str | None = None)
 def require_single_uav(scenario: Scenario, adapter: str) -> Scenario:
     """``scenario`` if it has one UAV; a fleet is refused with a pointer to the multi-agent adapter."""
     if scenario.num_uavs > 1:
-        raise LaenetError(f"{scenario.name}: {adapter} drives one UAV, the scenario has a fleet of "
-                          f"{scenario.num_uavs}; use the PettingZoo adapter "
-                          "laenet.env.pettingzoo.parallel_env(scenario=...)")
+        raise LaenetError(
+            f"{scenario.name}: {adapter} drives one UAV, the scenario has a fleet of "
+            f"{scenario.num_uavs}; use the PettingZoo adapter "
+            "laenet.env.pettingzoo.parallel_env(scenario=...)"
+        )
     return scenario
 
 
@@ -88,18 +90,34 @@ def step_info(env: BatchedUAVEnv, out: StepOutput) -> dict[str, np.ndarray]:
     ctx, e = out.ctx, env.num_envs
     uplink = env.elapsed.clone()
     total = uplink + env.processing + env.downlink
-    episode = {key: torch.zeros(e, dtype=env.dtype if key in ("latency_s", "sum_power_w", "objective")
-                                else torch.int64, device=env.device) for key in EPISODE_KEYS}
+    episode = {
+        key: torch.zeros(
+            e, dtype=env.dtype if key in ("latency_s", "sum_power_w", "objective") else torch.int64, device=env.device
+        )
+        for key in EPISODE_KEYS
+    }
     if out.episodes is not None:
         ep, rows = out.episodes, out.episodes.env_index
         uplink[rows], total[rows] = ep.uplink_s, ep.total_s
-        for key, value in (("latency_s", ep.latency_s), ("unfinished", ep.unfinished),
-                           ("sum_power_w", ep.sum_power_w), ("objective", ep.objective), ("length", ep.length),
-                           ("episode_seed", ep.seed)):
+        for key, value in (
+            ("latency_s", ep.latency_s),
+            ("unfinished", ep.unfinished),
+            ("sum_power_w", ep.sum_power_w),
+            ("objective", ep.objective),
+            ("length", ep.length),
+            ("episode_seed", ep.seed),
+        ):
             episode[key][rows] = value
-    arrays = {"slot": ctx.slot, "uplink_s": uplink, "total_s": total, "finished": ctx.finished,
-              "backlog_bits": ctx.backlog_after, "ended": out.terminated | out.truncated, **episode,
-              **{f"reward_{name}": value for name, value in out.components.items()}}
+    arrays = {
+        "slot": ctx.slot,
+        "uplink_s": uplink,
+        "total_s": total,
+        "finished": ctx.finished,
+        "backlog_bits": ctx.backlog_after,
+        "ended": out.terminated | out.truncated,
+        **episode,
+        **{f"reward_{name}": value for name, value in out.components.items()},
+    }
     return {key: value.detach().cpu().numpy() for key, value in arrays.items()}
 
 
@@ -127,15 +145,22 @@ class UAVInferenceEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
 
-    def __init__(self, scenario: str | Path | Scenario = "dist-i", reward: str | RewardFn | None = "bottleneck",
-                 fading: str | None = None, render_mode: str | None = None, resources: ResourceMode = "arpo",
-                 device: str = "cpu") -> None:
+    def __init__(
+        self,
+        scenario: str | Path | Scenario = "dist-i",
+        reward: str | RewardFn | None = "bottleneck",
+        fading: str | None = None,
+        render_mode: str | None = None,
+        resources: ResourceMode = "arpo",
+        device: str = "cpu",
+    ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.scenario = require_single_uav(resolve_scenario(scenario, fading), "the Gymnasium environment")
         self.render_mode = render_mode
-        self.core = BatchedUAVEnv(self.scenario, 1, resources=resources, reward_fn=resolve_reward(reward),
-                                  device=device)
+        self.core = BatchedUAVEnv(
+            self.scenario, 1, resources=resources, reward_fn=resolve_reward(reward), device=device
+        )
         self.observation_space = observation_space(self.core)
         self.action_space = action_space()
         self._next_obs: np.ndarray | None = None  # first observation of the episode the core has started
@@ -148,8 +173,9 @@ class UAVInferenceEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         """Seed of the episode being played (fading, random layout, RP's resources)."""
         return self._episode_seed
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Episode ``seed``, else the episode after the last one (a random first seed if none was given)."""
         super().reset(seed=seed)
         if seed is not None:

@@ -60,8 +60,12 @@ def fleet_observation_spaces(env: BatchedUAVEnv) -> list[spaces.Box]:
     for top in tops:
         height = max(tops) / top
         others_low, others_high = [-1.0, -1.0, -height] * (env.num_uavs - 1), [1.0, 1.0, height] * (env.num_uavs - 1)
-        boxes.append(_box([*USER_FEATURES_LOW, 0.0] * env.num_users + others_low + [0.0],
-                          [*USER_FEATURES_HIGH, 1.0] * env.num_users + others_high + [1.0]))
+        boxes.append(
+            _box(
+                [*USER_FEATURES_LOW, 0.0] * env.num_users + others_low + [0.0],
+                [*USER_FEATURES_HIGH, 1.0] * env.num_users + others_high + [1.0],
+            )
+        )
     return boxes
 
 
@@ -72,8 +76,10 @@ def fleet_state_space(env: BatchedUAVEnv) -> spaces.Box:
     if env.num_uavs == 1:
         return observation_space(env)
     k = env.num_uavs
-    return _box([*USER_FEATURES_LOW, *[0.0] * k] * env.num_users + [-0.5, -0.5, 0.0] * k + [0.0],
-                [*USER_FEATURES_HIGH, *[1.0] * k] * env.num_users + [0.5, 0.5, 1.0] * k + [1.0])
+    return _box(
+        [*USER_FEATURES_LOW, *[0.0] * k] * env.num_users + [-0.5, -0.5, 0.0] * k + [0.0],
+        [*USER_FEATURES_HIGH, *[1.0] * k] * env.num_users + [0.5, 0.5, 1.0] * k + [1.0],
+    )
 
 
 class FleetParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
@@ -82,15 +88,22 @@ class FleetParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
 
     metadata = {"name": "laenet_fleet_v0", "render_modes": ["ansi"], "is_parallelizable": True}
 
-    def __init__(self, scenario: str | Path | Scenario = "fleet-2", reward: str | RewardFn | None = "bottleneck",
-                 fading: str | None = None, render_mode: str | None = None, resources: ResourceMode = "arpo",
-                 device: str = "cpu") -> None:
+    def __init__(
+        self,
+        scenario: str | Path | Scenario = "fleet-2",
+        reward: str | RewardFn | None = "bottleneck",
+        fading: str | None = None,
+        render_mode: str | None = None,
+        resources: ResourceMode = "arpo",
+        device: str = "cpu",
+    ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.scenario = resolve_scenario(scenario, fading)
         self.render_mode = render_mode
-        self.core = BatchedUAVEnv(self.scenario, 1, resources=resources, reward_fn=resolve_reward(reward),
-                                  device=device)
+        self.core = BatchedUAVEnv(
+            self.scenario, 1, resources=resources, reward_fn=resolve_reward(reward), device=device
+        )
         self.possible_agents = [agent_name(k) for k in range(self.core.num_uavs)]
         self.agents: list[AgentID] = []
         self.observation_spaces = dict(zip(self.possible_agents, fleet_observation_spaces(self.core)))
@@ -119,8 +132,9 @@ class FleetParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         """Seed of the episode being played (fading, random layout, RP's resources)."""
         return self._episode_seed
 
-    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[dict[AgentID, np.ndarray], dict[AgentID, dict[str, Any]]]:
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[AgentID, np.ndarray], dict[AgentID, dict[str, Any]]]:
         """Episode ``seed``, else the episode after the last one."""
         if seed is not None:
             self._np_random, _ = seeding.np_random(seed)
@@ -149,9 +163,15 @@ class FleetParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         rows = obs.reshape(self.core.num_uavs, -1).cpu().numpy()
         return {agent_name(k): rows[k] for k in range(self.core.num_uavs)}
 
-    def step(self, actions: dict[AgentID, np.ndarray]) -> tuple[
-            dict[AgentID, np.ndarray], dict[AgentID, float], dict[AgentID, bool], dict[AgentID, bool],
-            dict[AgentID, dict[str, Any]]]:
+    def step(
+        self, actions: dict[AgentID, np.ndarray]
+    ) -> tuple[
+        dict[AgentID, np.ndarray],
+        dict[AgentID, float],
+        dict[AgentID, bool],
+        dict[AgentID, bool],
+        dict[AgentID, dict[str, Any]],
+    ]:
         """One slot for every UAV (docs/model.md#fleet-k-uavs-beyond-the-paper).  Every agent's info carries
         :func:`laenet.env.gym_env.step_info`'s keys and ``slot_separation_violations`` (pairs of UAVs closer
         than ``min_separation_m`` after this move); when the episode ends also its keys, the episode's
@@ -161,24 +181,36 @@ class FleetParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         missing = [a for a in self.agents if a not in actions]
         unknown = [a for a in actions if a not in self.possible_agents]
         if missing or unknown:
-            raise ValueError(f"step() needs one action per agent ({', '.join(self.agents)}); "
-                             + (f"missing {', '.join(missing)}" if missing else f"unknown {', '.join(unknown)}"))
+            raise ValueError(
+                f"step() needs one action per agent ({', '.join(self.agents)}); "
+                + (f"missing {', '.join(missing)}" if missing else f"unknown {', '.join(unknown)}")
+            )
         joint = np.stack([np.asarray(actions[a], dtype=np.float64).reshape(3) for a in self.possible_agents])
         out = self.core.step(torch.as_tensor(joint[None], device=self.core.device))
         terminated, truncated = bool(out.terminated[0]), bool(out.truncated[0])
         rewards = self._rewards(out)
-        info = {**row_info(step_info(self.core, out), 0),
-                "slot_separation_violations": int(out.ctx.separation_violations[0])}
+        info = {
+            **row_info(step_info(self.core, out), 0),
+            "slot_separation_violations": int(out.ctx.separation_violations[0]),
+        }
         infos = {a: dict(info) for a in self.agents}
         agents, self._state, self._fleet = self.agents, out.final_state[0], out.ctx.fleet_after[0]
         if out.episodes is not None:
             ep = out.episodes
             for k, agent in enumerate(self.possible_agents):
-                infos[agent].update(separation_violations=int(ep.separation_violations[0]),
-                                    uav_latency_s=float(ep.uav_latency_s[0, k]), uav_users=int(ep.uav_users[0, k]))
+                infos[agent].update(
+                    separation_violations=int(ep.separation_violations[0]),
+                    uav_latency_s=float(ep.uav_latency_s[0, k]),
+                    uav_users=int(ep.uav_users[0, k]),
+                )
             self._next, self.agents = (out.obs[0], out.state[0]), []
-        return (self._per_agent(out.final_obs[0]), rewards, dict.fromkeys(agents, terminated),
-                dict.fromkeys(agents, truncated), infos)
+        return (
+            self._per_agent(out.final_obs[0]),
+            rewards,
+            dict.fromkeys(agents, terminated),
+            dict.fromkeys(agents, truncated),
+            infos,
+        )
 
     def _rewards(self, out: StepOutput) -> dict[AgentID, float]:
         """The team reward ``(E,)`` for every agent, or a reward per UAV ``(E, K)`` for each its own."""
@@ -195,8 +227,9 @@ class FleetParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
     def render(self) -> str | None:
         if self.render_mode != "ansi":
             return None
-        poses = "; ".join(f"{agent_name(k)} at ({x:.1f}, {y:.1f}, {z:.1f})"
-                          for k, (x, y, z) in enumerate(self._fleet.tolist()))
+        poses = "; ".join(
+            f"{agent_name(k)} at ({x:.1f}, {y:.1f}, {z:.1f})" for k, (x, y, z) in enumerate(self._fleet.tolist())
+        )
         backlog = ", ".join(f"{b / 1e6:.2f}" for b in self.core.backlog[0].tolist())
         return f"slot {int(self.core.t[0])}: {poses} m, backlog [{backlog}] Mbit"
 

@@ -43,12 +43,20 @@ class SB3UAVVecEnv(VecEnv):
     :meth:`env_method` calls a method of the core once and returns its result for each requested env.
     """
 
-    def __init__(self, scenario: str | Path | Scenario = "dist-i", num_envs: int = 8,
-                 reward: str | RewardFn | None = "bottleneck", fading: str | None = None,
-                 resources: ResourceMode = "arpo", seed: int | None = None, device: str = "cpu") -> None:
+    def __init__(
+        self,
+        scenario: str | Path | Scenario = "dist-i",
+        num_envs: int = 8,
+        reward: str | RewardFn | None = "bottleneck",
+        fading: str | None = None,
+        resources: ResourceMode = "arpo",
+        seed: int | None = None,
+        device: str = "cpu",
+    ) -> None:
         self.scenario = require_single_uav(resolve_scenario(scenario, fading), "the Stable-Baselines3 VecEnv")
-        self.core = BatchedUAVEnv(self.scenario, num_envs, resources=resources, reward_fn=resolve_reward(reward),
-                                  device=device)
+        self.core = BatchedUAVEnv(
+            self.scenario, num_envs, resources=resources, reward_fn=resolve_reward(reward), device=device
+        )
         self.render_mode: str | None = None
         super().__init__(num_envs, observation_space(self.core), action_space())
         self._actions: np.ndarray | None = None
@@ -111,8 +119,9 @@ class SB3UAVVecEnv(VecEnv):
             raise ValueError("the batched core shares its attributes: set_attr works on all envs at once")
         setattr(self.core if hasattr(self.core, attr_name) else self, attr_name, value)
 
-    def env_method(self, method_name: str, *method_args: Any, indices: VecEnvIndices = None,
-                   **method_kwargs: Any) -> list[Any]:
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
+    ) -> list[Any]:
         result = getattr(self.core, method_name)(*method_args, **method_kwargs)
         return [result for _ in self._get_indices(indices)]
 

@@ -88,11 +88,13 @@ class LaenetTorchRLEnv(EnvBase):
         act = action_space()
         flags = {key: Categorical(n=2, shape=(e, 1), dtype=torch.bool, device=device) for key in DONE_KEYS}
         if not self.fleet:
-            self.observation_spec = Composite(observation=box(observation_space(self.core), (e,)), shape=(e,),
-                                              device=device)
+            self.observation_spec = Composite(
+                observation=box(observation_space(self.core), (e,)), shape=(e,), device=device
+            )
             self.action_spec = Composite(action=box(act, (e,)), shape=(e,), device=device)
-            self.reward_spec = Composite(reward=Unbounded(shape=(e, 1), dtype=torch.float32, device=device),
-                                         shape=(e,), device=device)
+            self.reward_spec = Composite(
+                reward=Unbounded(shape=(e, 1), dtype=torch.float32, device=device), shape=(e,), device=device
+            )
             self.done_spec = Composite(flags, shape=(e,), device=device)
             return
         per_uav = fleet_observation_spaces(self.core)
@@ -100,24 +102,43 @@ class LaenetTorchRLEnv(EnvBase):
         obs_high = torch.stack([torch.as_tensor(s.high) for s in per_uav]).to(device).expand(e, k, -1)
         group_obs = Bounded(low=obs_low.clone(), high=obs_high.clone(), dtype=torch.float32, device=device)
         self.observation_spec = Composite(
-            {GROUP: Composite(observation=group_obs, shape=(e, k), device=device),
-             "state": box(fleet_state_space(self.core), (e,))}, shape=(e,), device=device)
-        self.action_spec = Composite({GROUP: Composite(action=box(act, (e, k)), shape=(e, k), device=device)},
-                                     shape=(e,), device=device)
+            {
+                GROUP: Composite(observation=group_obs, shape=(e, k), device=device),
+                "state": box(fleet_state_space(self.core), (e,)),
+            },
+            shape=(e,),
+            device=device,
+        )
+        self.action_spec = Composite(
+            {GROUP: Composite(action=box(act, (e, k)), shape=(e, k), device=device)}, shape=(e,), device=device
+        )
         self.reward_spec = Composite(
-            {GROUP: Composite(reward=Unbounded(shape=(e, k, 1), dtype=torch.float32, device=device), shape=(e, k),
-                              device=device)}, shape=(e,), device=device)
+            {
+                GROUP: Composite(
+                    reward=Unbounded(shape=(e, k, 1), dtype=torch.float32, device=device), shape=(e, k), device=device
+                )
+            },
+            shape=(e,),
+            device=device,
+        )
         group_flags = {key: Categorical(n=2, shape=(e, k, 1), dtype=torch.bool, device=device) for key in DONE_KEYS}
-        self.done_spec = Composite({**flags, GROUP: Composite(group_flags, shape=(e, k), device=device)},
-                                   shape=(e,), device=device)
+        self.done_spec = Composite(
+            {**flags, GROUP: Composite(group_flags, shape=(e, k), device=device)}, shape=(e,), device=device
+        )
 
     @property
     def observation_key(self) -> NestedKey:
         return (GROUP, "observation") if self.fleet else "observation"
 
     # ------------------------------------------------------------------------------------- the MDP
-    def _data(self, obs: torch.Tensor, state: torch.Tensor, terminated: torch.Tensor, truncated: torch.Tensor,
-              reward: torch.Tensor | None = None) -> TensorDict:
+    def _data(
+        self,
+        obs: torch.Tensor,
+        state: torch.Tensor,
+        terminated: torch.Tensor,
+        truncated: torch.Tensor,
+        reward: torch.Tensor | None = None,
+    ) -> TensorDict:
         """The TensorDict of one step or reset: observations (and a fleet's state), flags ``(E, 1)`` (a fleet's
         group flags the same, expanded to ``(E, K, 1)`` as views) and, after a step, the rewards."""
         flags = {"terminated": terminated[:, None], "truncated": truncated[:, None]}
@@ -128,8 +149,10 @@ class LaenetTorchRLEnv(EnvBase):
                 source["reward"] = reward[:, None]
         else:
             shape = (self.core.num_envs, self.num_uavs, 1)
-            group: dict[str, torch.Tensor] = {"observation": obs,
-                                              **{key: value[:, None].expand(shape) for key, value in flags.items()}}
+            group: dict[str, torch.Tensor] = {
+                "observation": obs,
+                **{key: value[:, None].expand(shape) for key, value in flags.items()},
+            }
             if reward is not None:  # a team reward (E,) for every UAV, or each UAV's own (E, K)
                 group["reward"] = reward[..., None] if reward.ndim == 2 else reward[:, None, None].expand(shape)
             source = {GROUP: TensorDict(group, batch_size=shape[:2], device=self.device), "state": state, **flags}
@@ -156,8 +179,10 @@ class LaenetTorchRLEnv(EnvBase):
         elif reset is None or bool(reset.all()):
             obs, state = self._full_reset()
         else:
-            raise ValueError("the batched laenet env restarts an env only when its episode ends (or all envs at "
-                             "once with reset()); a '_reset' flagged envs whose episode is under way")
+            raise ValueError(
+                "the batched laenet env restarts an env only when its episode ends (or all envs at "
+                "once with reset()); a '_reset' flagged envs whose episode is under way"
+            )
         no = torch.zeros(self.core.num_envs, dtype=torch.bool, device=self.device)
         return self._data(obs, state, no, no)
 
@@ -175,15 +200,28 @@ class LaenetTorchRLEnv(EnvBase):
         self._next_base = None if seed is None else int(seed)
 
 
-def make_env(scenario: str | Path | Scenario = "dist-i", num_envs: int = 64, seed: int = 0,
-             device: str | torch.device = "cpu", reward: str | RewardFn | None = "bottleneck",
-             fading: str | None = None, resources: ResourceMode = "arpo",
-             dtype: torch.dtype = torch.float64) -> LaenetTorchRLEnv:
+def make_env(
+    scenario: str | Path | Scenario = "dist-i",
+    num_envs: int = 64,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+    reward: str | RewardFn | None = "bottleneck",
+    fading: str | None = None,
+    resources: ResourceMode = "arpo",
+    dtype: torch.dtype = torch.float64,
+) -> LaenetTorchRLEnv:
     """The TorchRL env of ``scenario`` (a path, a built-in name or a :class:`Scenario`) with ``num_envs``
     episodes; arguments as :class:`laenet.env.gym_env.UAVInferenceEnv`, ``seed`` the seed of env 0's first
     episode, ``dtype`` the core's (observations and rewards are float32 either way)."""
-    core = BatchedUAVEnv(resolve_scenario(scenario, fading), num_envs, seed=seed, device=device,
-                         resources=resources, reward_fn=resolve_reward(reward), dtype=dtype)
+    core = BatchedUAVEnv(
+        resolve_scenario(scenario, fading),
+        num_envs,
+        seed=seed,
+        device=device,
+        resources=resources,
+        reward_fn=resolve_reward(reward),
+        dtype=dtype,
+    )
     return LaenetTorchRLEnv(core, seed)
 
 
@@ -202,8 +240,11 @@ class TorchRLPolicy:
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         rows = obs.shape[0]
-        source: dict[str, object] = {GROUP: TensorDict({"observation": obs}, batch_size=obs.shape[:2]),
-                                     "state": env.global_state} if self.fleet else {"observation": obs}
+        source: dict[str, object] = (
+            {GROUP: TensorDict({"observation": obs}, batch_size=obs.shape[:2]), "state": env.global_state}
+            if self.fleet
+            else {"observation": obs}
+        )
         data = TensorDict(source, batch_size=[rows], device=obs.device)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             self.actor(data)
@@ -249,32 +290,56 @@ def ppo_modules(env: LaenetTorchRLEnv, hidden: int = 64) -> tuple[ProbabilisticA
     act_dim = 3
     if env.fleet:
         k, obs_dim = env.num_uavs, env.core.obs_dim
-        net = nn.Sequential(MultiAgentMLP(obs_dim, 2 * act_dim, k, centralized=False, share_params=True,
-                                          depth=2, num_cells=hidden, activation_class=nn.Tanh, device=env.device),
-                            _NormalParamSplit())
+        net = nn.Sequential(
+            MultiAgentMLP(
+                obs_dim,
+                2 * act_dim,
+                k,
+                centralized=False,
+                share_params=True,
+                depth=2,
+                num_cells=hidden,
+                activation_class=nn.Tanh,
+                device=env.device,
+            ),
+            _NormalParamSplit(),
+        )
         keys: list[NestedKey] = [(GROUP, "loc"), (GROUP, "scale")]
         policy = TensorDictModule(net, in_keys=[(GROUP, "observation")], out_keys=keys)
         critic_net = nn.Sequential(_mlp(env.core.state_dim, hidden, 1, env.device), _Expand(k))
         critic = TensorDictModule(critic_net, in_keys=["state"], out_keys=[(GROUP, "state_value")])
     else:
-        policy = TensorDictModule(nn.Sequential(_mlp(env.core.obs_dim, hidden, 2 * act_dim, env.device),
-                                                _NormalParamSplit()),
-                                  in_keys=["observation"], out_keys=["loc", "scale"])
-        critic = TensorDictModule(_mlp(env.core.obs_dim, hidden, 1, env.device), in_keys=["observation"],
-                                  out_keys=["state_value"])
+        policy = TensorDictModule(
+            nn.Sequential(_mlp(env.core.obs_dim, hidden, 2 * act_dim, env.device), _NormalParamSplit()),
+            in_keys=["observation"],
+            out_keys=["loc", "scale"],
+        )
+        critic = TensorDictModule(
+            _mlp(env.core.obs_dim, hidden, 1, env.device), in_keys=["observation"], out_keys=["state_value"]
+        )
         keys = ["loc", "scale"]
     spec = env.full_action_spec_unbatched[env.action_key]
-    actor = ProbabilisticActor(policy, in_keys=keys, out_keys=[env.action_key], spec=env.full_action_spec_unbatched,
-                               distribution_class=TanhNormal,
-                               distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
-                               return_log_prob=True,
-                               log_prob_key=(GROUP, "sample_log_prob") if env.fleet else "sample_log_prob")
+    actor = ProbabilisticActor(
+        policy,
+        in_keys=keys,
+        out_keys=[env.action_key],
+        spec=env.full_action_spec_unbatched,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+        return_log_prob=True,
+        log_prob_key=(GROUP, "sample_log_prob") if env.fleet else "sample_log_prob",
+    )
     return actor, critic
 
 
 def _mlp(in_dim: int, hidden: int, out_dim: int, device: torch.device) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(in_dim, hidden, device=device), nn.Tanh(), nn.Linear(hidden, hidden, device=device),
-                         nn.Tanh(), nn.Linear(hidden, out_dim, device=device))
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden, device=device),
+        nn.Tanh(),
+        nn.Linear(hidden, hidden, device=device),
+        nn.Tanh(),
+        nn.Linear(hidden, out_dim, device=device),
+    )
 
 
 class _NormalParamSplit(nn.Module):
@@ -304,8 +369,12 @@ class TorchRLPPOResult:
     losses: list[float]
 
 
-def train_ppo(scenario: str | Path | Scenario, config: TorchRLPPOConfig = TorchRLPPOConfig(),
-              reward: str | RewardFn | None = "bottleneck", device: str = "cpu") -> TorchRLPPOResult:
+def train_ppo(
+    scenario: str | Path | Scenario,
+    config: TorchRLPPOConfig = TorchRLPPOConfig(),
+    reward: str | RewardFn | None = "bottleneck",
+    device: str = "cpu",
+) -> TorchRLPPOResult:
     """TorchRL's PPO on the adapter (MAPPO for a fleet): :func:`ppo_modules`, its :class:`Collector` of
     ``num_envs x num_steps`` slots per iteration, :class:`GAE`, and ``update_epochs`` epochs of
     :class:`ClipPPOLoss` (normalised advantages, clipped value loss) over shuffled minibatches with Adam.
@@ -313,33 +382,56 @@ def train_ppo(scenario: str | Path | Scenario, config: TorchRLPPOConfig = TorchR
     seeds torch's global generator with it (initial weights, action noise, minibatch order), as TorchRL's
     scripts do."""
     torch.manual_seed(config.seed)
-    env = make_env(scenario, config.num_envs, seed=seeds.training_episode_seed(config.seed), device=device,
-                   reward=reward)
+    env = make_env(
+        scenario, config.num_envs, seed=seeds.training_episode_seed(config.seed), device=device, reward=reward
+    )
     actor, critic = ppo_modules(env, config.hidden)
     fleet = env.fleet
     group = (GROUP,) if fleet else ()
-    loss_module = ClipPPOLoss(actor, critic, clip_epsilon=config.clip_coef, entropy_bonus=config.ent_coef > 0,
-                              entropy_coeff=config.ent_coef, critic_coeff=config.vf_coef, loss_critic_type="l2",
-                              normalize_advantage=True, clip_value=config.clip_coef)
-    loss_module.set_keys(reward=(*group, "reward"), action=(*group, "action"), value=(*group, "state_value"),
-                         done=(*group, "done"), terminated=(*group, "terminated"),
-                         sample_log_prob=(*group, "sample_log_prob"))
+    loss_module = ClipPPOLoss(
+        actor,
+        critic,
+        clip_epsilon=config.clip_coef,
+        entropy_bonus=config.ent_coef > 0,
+        entropy_coeff=config.ent_coef,
+        critic_coeff=config.vf_coef,
+        loss_critic_type="l2",
+        normalize_advantage=True,
+        clip_value=config.clip_coef,
+    )
+    loss_module.set_keys(
+        reward=(*group, "reward"),
+        action=(*group, "action"),
+        value=(*group, "state_value"),
+        done=(*group, "done"),
+        terminated=(*group, "terminated"),
+        sample_log_prob=(*group, "sample_log_prob"),
+    )
     loss_module.make_value_estimator(gamma=config.gamma, lmbda=config.gae_lambda)
     estimator: GAE = loss_module.value_estimator  # type: ignore[assignment]
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.learning_rate, eps=1e-5)
     iterations = config.num_iterations
-    collector = Collector(env, actor, frames_per_batch=config.batch_size,
-                          total_frames=iterations * config.batch_size, device=device,
-                          auto_register_policy_transforms=False)
-    buffer = ReplayBuffer(storage=LazyTensorStorage(config.batch_size, device=device),
-                          sampler=SamplerWithoutReplacement(), batch_size=config.batch_size // config.num_minibatches)
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=config.batch_size,
+        total_frames=iterations * config.batch_size,
+        device=device,
+        auto_register_policy_transforms=False,
+    )
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(config.batch_size, device=device),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=config.batch_size // config.num_minibatches,
+    )
     losses: list[float] = []
     reward_key = ("next", *group, "reward")
     for iteration, data in enumerate(collector):
         data.set(reward_key, data.get(reward_key) * config.reward_scale)
         with torch.no_grad():
-            estimator(data, params=loss_module.critic_network_params,
-                      target_params=loss_module.target_critic_network_params)
+            estimator(
+                data, params=loss_module.critic_network_params, target_params=loss_module.target_critic_network_params
+            )
         buffer.extend(data.reshape(-1))
         for group_ in optimizer.param_groups:
             group_["lr"] = config.learning_rate * (1.0 - iteration / iterations)

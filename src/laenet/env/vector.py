@@ -54,20 +54,29 @@ class UAVVectorEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
-    def __init__(self, scenario: str | Path | Scenario = "dist-i", num_envs: int = 8,
-                 reward: str | RewardFn | None = "bottleneck", fading: str | None = None,
-                 resources: ResourceMode = "arpo", device: str = "cpu", dtype: torch.dtype = torch.float64) -> None:
+    def __init__(
+        self,
+        scenario: str | Path | Scenario = "dist-i",
+        num_envs: int = 8,
+        reward: str | RewardFn | None = "bottleneck",
+        fading: str | None = None,
+        resources: ResourceMode = "arpo",
+        device: str = "cpu",
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
         self.scenario = require_single_uav(resolve_scenario(scenario, fading), "the Gymnasium vector environment")
-        self.core = BatchedUAVEnv(self.scenario, num_envs, resources=resources, reward_fn=resolve_reward(reward),
-                                  device=device, dtype=dtype)
+        self.core = BatchedUAVEnv(
+            self.scenario, num_envs, resources=resources, reward_fn=resolve_reward(reward), device=device, dtype=dtype
+        )
         self.num_envs = num_envs
         self.single_observation_space = observation_space(self.core)
         self.single_action_space = action_space()
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
 
-    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         base = consecutive_base_seed(seed, self.num_envs)
         super().reset(seed=base)
         if base is None:
@@ -94,5 +103,10 @@ class UAVVectorEnv(VectorEnv):
             for key, value in arrays.items():
                 final_info[key], final_info[f"_{key}"] = value, ended
             infos["final_info"], infos["_final_info"] = final_info, ended
-        return (out.obs.cpu().numpy(), out.reward.cpu().numpy(), out.terminated.cpu().numpy(),
-                out.truncated.cpu().numpy(), infos)
+        return (
+            out.obs.cpu().numpy(),
+            out.reward.cpu().numpy(),
+            out.terminated.cpu().numpy(),
+            out.truncated.cpu().numpy(),
+            infos,
+        )

@@ -54,16 +54,46 @@ class Budget:
 
 ALL_USERS = tuple(2**k for k in range(1, 11))
 BUDGETS = {
-    "tiny": Budget("tiny", train_steps=512, eval_every=1, curve_episodes=4, episodes=8, seeds=1,
-                   offline_iterations=5, complexity_users=(2, 16, 32), complexity_repeats=3, complexity_batch=16,
-                   fleet_offline_episodes=1,
-                   ppo={"num_envs": 8, "num_steps": 32, "num_minibatches": 2, "update_epochs": 2}),
-    "quick": Budget("quick", train_steps=None, eval_every=1, curve_episodes=64, episodes=200, seeds=2,
-                    offline_iterations=400, complexity_users=ALL_USERS, complexity_repeats=20, complexity_batch=256),
-    "full": Budget("full", train_steps=500_000, eval_every=2, curve_episodes=100, episodes=1000, seeds=5,
-                   offline_iterations=400, complexity_users=ALL_USERS, complexity_repeats=100, complexity_batch=1024,
-                   fleet_offline_episodes=20,
-                   sweep_policy="llara"),
+    "tiny": Budget(
+        "tiny",
+        train_steps=512,
+        eval_every=1,
+        curve_episodes=4,
+        episodes=8,
+        seeds=1,
+        offline_iterations=5,
+        complexity_users=(2, 16, 32),
+        complexity_repeats=3,
+        complexity_batch=16,
+        fleet_offline_episodes=1,
+        ppo={"num_envs": 8, "num_steps": 32, "num_minibatches": 2, "update_epochs": 2},
+    ),
+    "quick": Budget(
+        "quick",
+        train_steps=None,
+        eval_every=1,
+        curve_episodes=64,
+        episodes=200,
+        seeds=2,
+        offline_iterations=400,
+        complexity_users=ALL_USERS,
+        complexity_repeats=20,
+        complexity_batch=256,
+    ),
+    "full": Budget(
+        "full",
+        train_steps=500_000,
+        eval_every=2,
+        curve_episodes=100,
+        episodes=1000,
+        seeds=5,
+        offline_iterations=400,
+        complexity_users=ALL_USERS,
+        complexity_repeats=100,
+        complexity_batch=1024,
+        fleet_offline_episodes=20,
+        sweep_policy="llara",
+    ),
 }
 
 EVAL_SEED = 0  # evaluator episodes 0, 1, ... for every method (common random numbers)
@@ -161,7 +191,7 @@ class Context:
         flat = self.map([run for runs in groups.values() for run in runs])
         out, i = {}, 0
         for key, runs in groups.items():
-            out[key], i = flat[i:i + len(runs)], i + len(runs)
+            out[key], i = flat[i : i + len(runs)], i + len(runs)
         return out
 
     def folder(self, name: str) -> Path:
@@ -194,8 +224,14 @@ class Context:
         from laenet.ppo import PPOConfig
 
         b = self.budget
-        return PPOConfig(total_steps=self.train_steps, eval_every=b.eval_every, eval_episodes=b.curve_episodes,
-                         eval_seed=CURVE_SEED, seed=seed, **b.ppo).to_dict()
+        return PPOConfig(
+            total_steps=self.train_steps,
+            eval_every=b.eval_every,
+            eval_episodes=b.curve_episodes,
+            eval_seed=CURVE_SEED,
+            seed=seed,
+            **b.ppo,
+        ).to_dict()
 
     @property
     def train_steps(self) -> int:
@@ -212,21 +248,27 @@ class Context:
         run in the progress display (default: method, scenario and seed)."""
         require("laenet.ppo", f"training {METHOD_LABELS[method]}")
         scenario = self.training_resources(scenario)
-        params: dict[str, Any] = {"scenario": scenario_params(scenario), **self.reward_params(method),
-                                  "label": method, "ppo": self.ppo_config(seed),
-                                  "evaluate": {"episodes": self.budget.episodes, "seed": EVAL_SEED}}
+        params: dict[str, Any] = {
+            "scenario": scenario_params(scenario),
+            **self.reward_params(method),
+            "label": method,
+            "ppo": self.ppo_config(seed),
+            "evaluate": {"episodes": self.budget.episodes, "seed": EVAL_SEED},
+        }
         run = Run(train_task, params, label or f"train {METHOD_LABELS[method]} on {scenario.name}, seed {seed}")
         if self.executor.ray_address is None:  # checkpoints on this machine: an interrupted training resumes
             run.attachments["run_dir"] = str(self.out / "runs" / f"{run.key}.partial")
         return run
 
-    def training_runs(self, scenario: Scenario, methods: Sequence[str] = ("ppo", "llara"),
-                      seeds: int | None = None) -> dict[tuple[str, int], Run]:
+    def training_runs(
+        self, scenario: Scenario, methods: Sequence[str] = ("ppo", "llara"), seeds: int | None = None
+    ) -> dict[tuple[str, int], Run]:
         """The training run of every (method, seed) on ``scenario``."""
         return {(m, s): self.train_run(scenario, m, s) for m in methods for s in range(seeds or self.seeds)}
 
-    def train_all(self, scenario: Scenario, methods: Sequence[str] = ("ppo", "llara"),
-                  seeds: int | None = None) -> dict[tuple[str, int], tuple[Run, dict[str, Any]]]:
+    def train_all(
+        self, scenario: Scenario, methods: Sequence[str] = ("ppo", "llara"), seeds: int | None = None
+    ) -> dict[tuple[str, int], tuple[Run, dict[str, Any]]]:
         """Every (method, seed) training on ``scenario``: ``{(method, seed): (run, result)}``."""
         runs = self.training_runs(scenario, methods, seeds)
         return {k: (run, result) for (k, run), result in zip(runs.items(), self.map(list(runs.values())))}
@@ -238,11 +280,16 @@ class Context:
             unpack_dir(result["files"], path)
         return path
 
-    def eval_run(self, scenario: Scenario, policy: str, label: str,
-                 trained: tuple[Run, dict[str, Any]] | None = None) -> Run:
+    def eval_run(
+        self, scenario: Scenario, policy: str, label: str, trained: tuple[Run, dict[str, Any]] | None = None
+    ) -> Run:
         """The common evaluator for a built-in policy, ``offline`` or a trained policy ``(run, result)``."""
-        params: dict[str, Any] = {"scenario": scenario_params(self.with_resources(scenario)), "policy": policy,
-                                  "episodes": self.budget.episodes, "seed": EVAL_SEED}
+        params: dict[str, Any] = {
+            "scenario": scenario_params(self.with_resources(scenario)),
+            "policy": policy,
+            "episodes": self.budget.episodes,
+            "seed": EVAL_SEED,
+        }
         attachments: dict[str, Any] = {}
         if policy == "offline":
             require("laenet.offline", "the offline planner")
@@ -281,8 +328,17 @@ def reduction_percent(baseline: float, method: float) -> float:
 
 
 # ------------------------------------------------------------------------------------------ output
-STYLE = {"font.size": 8, "axes.labelsize": 8, "legend.fontsize": 7, "xtick.labelsize": 7, "ytick.labelsize": 7,
-         "axes.titlesize": 8, "lines.linewidth": 1.2, "savefig.bbox": "tight", "pdf.fonttype": 42}
+STYLE = {
+    "font.size": 8,
+    "axes.labelsize": 8,
+    "legend.fontsize": 7,
+    "xtick.labelsize": 7,
+    "ytick.labelsize": 7,
+    "axes.titlesize": 8,
+    "lines.linewidth": 1.2,
+    "savefig.bbox": "tight",
+    "pdf.fonttype": 42,
+}
 
 
 def blank_figure(width: str = "single", height_in: float = 2.6) -> plt.Figure:
@@ -372,5 +428,4 @@ def sweep_policy(ctx: Context) -> SweepPolicy:
 def sweep_prefetch(ctx: Context, points: dict[Any, tuple[Scenario, str]]) -> list[Run]:
     """The trainings of a sweep, for the runner to start early (none when the sweep flies ARPO-GH)."""
     policy = sweep_policy(ctx)
-    return [policy.run(ctx, scenario, label) for scenario, label in points.values()] if policy.method == "llara" \
-        else []
+    return [policy.run(ctx, scenario, label) for scenario, label in points.values()] if policy.method == "llara" else []

@@ -58,15 +58,23 @@ def prefetch(ctx: Context) -> list[Run]:
 
 
 def seed_comparison(quantity: str, per_seed: dict[str, np.ndarray], digits: int, setting: str) -> Comparison:
-    """"LLaRA below PPO" judged over training seeds: the trend agrees (or not) only when the 95 % CI of the
+    """ "LLaRA below PPO" judged over training seeds: the trend agrees (or not) only when the 95 % CI of the
     difference of the means excludes zero; with one seed or overlapping seeds there is no verdict."""
     (llara, llara_ci), (ppo, ppo_ci) = (mean_ci(per_seed["llara"]), mean_ci(per_seed["ppo"]))
     half = float(np.hypot(llara_ci, ppo_ci))
     resolved = len(per_seed["llara"]) > 1 and len(per_seed["ppo"]) > 1 and abs(llara - ppo) > half
-    ours = (f"LLaRA {llara:.{digits}f} ± {llara_ci:.{digits}f} s, PPO {ppo:.{digits}f} ± {ppo_ci:.{digits}f} s "
-            f"(95 % CI over {len(per_seed['llara'])} seeds)")
-    return Comparison(quantity, "LLaRA below PPO", ours, setting, trend=bool(llara < ppo) if resolved else None,
-                      note="" if resolved else "not resolved: the 95 % CI of the difference includes 0")
+    ours = (
+        f"LLaRA {llara:.{digits}f} ± {llara_ci:.{digits}f} s, PPO {ppo:.{digits}f} ± {ppo_ci:.{digits}f} s "
+        f"(95 % CI over {len(per_seed['llara'])} seeds)"
+    )
+    return Comparison(
+        quantity,
+        "LLaRA below PPO",
+        ours,
+        setting,
+        trend=bool(llara < ppo) if resolved else None,
+        note="" if resolved else "not resolved: the 95 % CI of the difference includes 0",
+    )
 
 
 def run(ctx: Context) -> ExperimentResult:
@@ -84,13 +92,20 @@ def run(ctx: Context) -> ExperimentResult:
             x, y = learning_curve(history)
             xs.append(x)
             ys.append(y)
-            rows.extend({"method": method, "seed": seed, "training_episodes": float(e), "latency_s": float(v),
-                         "latency_ci95_s": ""} for e, v in zip(x, y))
+            rows.extend(
+                {
+                    "method": method,
+                    "seed": seed,
+                    "training_episodes": float(e),
+                    "latency_s": float(v),
+                    "latency_ci95_s": "",
+                }
+                for e, v in zip(x, y)
+            )
         length = min(len(x) for x in xs)
         curves[method] = (np.mean([x[:length] for x in xs], axis=0), np.array([y[:length] for y in ys]))
     for method, (mean, ci) in flat.items():
-        rows.append({"method": method, "seed": "", "training_episodes": "", "latency_s": mean,
-                     "latency_ci95_s": ci})
+        rows.append({"method": method, "seed": "", "training_episodes": "", "latency_s": mean, "latency_ci95_s": ci})
 
     fig, ax = figure("single", 2.5)
     x_max = max(float(c[0][-1]) for c in curves.values())
@@ -114,37 +129,66 @@ def run(ctx: Context) -> ExperimentResult:
     ax.grid(alpha=0.3, which="both")
     ax.legend(ncol=2, loc="center right")
     out = ctx.out
-    result = ExperimentResult(NAME, TITLE, figures=[save_figure(fig, out, f"{NAME}/fig5_convergence")],
-                              csvs=[write_csv(out, f"{NAME}/convergence.csv", rows)])
+    result = ExperimentResult(
+        NAME,
+        TITLE,
+        figures=[save_figure(fig, out, f"{NAME}/fig5_convergence")],
+        csvs=[write_csv(out, f"{NAME}/convergence.csv", rows)],
+    )
 
     final = {m: float(np.mean([final_latency(y) for y in curves[m][1]])) for m in ("ppo", "llara")}
     latency = {"rp": flat["rp"][0], "gh": flat["gh"][0], **final}
-    setting = (f"dist-i, {ctx.seeds} seed(s), {ctx.train_steps:,} PPO steps each; final = mean of the last "
-               f"{int(FINAL_WINDOW * 100)} % of evaluations")
+    setting = (
+        f"dist-i, {ctx.seeds} seed(s), {ctx.train_steps:,} PPO steps each; final = mean of the last "
+        f"{int(FINAL_WINDOW * 100)} % of evaluations"
+    )
     for baseline, paper in (("rp", 45.0), ("gh", 25.0), ("ppo", 13.7)):
         ours = reduction_percent(latency[baseline], latency["llara"])
-        result.comparisons.append(Comparison(
-            f"latency gain of ARPO-LLaRA over {METHOD_LABELS[baseline]}", f"≈ {paper:g} %", f"{ours:.1f} %",
-            setting, trend=ours > 0, value=within(ours, paper), tolerance=TOLERANCE_TEXT))
+        result.comparisons.append(
+            Comparison(
+                f"latency gain of ARPO-LLaRA over {METHOD_LABELS[baseline]}",
+                f"≈ {paper:g} %",
+                f"{ours:.1f} %",
+                setting,
+                trend=ours > 0,
+                value=within(ours, paper),
+                tolerance=TOLERANCE_TEXT,
+            )
+        )
     early = {m: curves[m][1][:, early_index(curves[m][1].shape[1])] for m in ("ppo", "llara")}
-    wobble = {m: np.array([y[len(y) // 2:].std() for y in curves[m][1]]) for m in ("ppo", "llara")}
+    wobble = {m: np.array([y[len(y) // 2 :].std() for y in curves[m][1]]) for m in ("ppo", "llara")}
     result.comparisons += [
-        seed_comparison(f"faster convergence: latency after {int(EARLY * 100)} % of the training", early, 2,
-                        setting),
+        seed_comparison(f"faster convergence: latency after {int(EARLY * 100)} % of the training", early, 2, setting),
         seed_comparison("stability: std of the curve over the second half of the training", wobble, 3, setting),
     ]
-    result.tables.append({
-        "title": "Final latency per method",
-        "columns": ["method", "latency (s)", "source"],
-        "rows": [[METHOD_LABELS[m], fmt(latency[m]),
-                  f"evaluator, {ctx.budget.episodes} episodes (± {flat[m][1]:.2f} s 95 % CI)" if m in flat
-                  else f"end of the learning curves, {ctx.budget.curve_episodes} episodes per point"]
-                 for m in ("rp", "gh", "ppo", "llara")],
-    })
-    result.settings = {"scenario": "dist-i", "seeds": ctx.seeds, "ppo_steps": ctx.train_steps,
-                       "curve_episodes": ctx.budget.curve_episodes, "eval_every_iterations": ctx.budget.eval_every,
-                       "llara_reward": ctx.llara_reward, "ppo_reward": "bottleneck"}
-    result.notes.append("Shaded band: ± one standard deviation over training seeds. The learning curves are "
-                        "deterministic (mean-action) evaluations on fixed episodes; RP and ARPO-GH are flat lines at "
-                        "their evaluator latency (log-scale y axis, RP is far above the others).")
+    result.tables.append(
+        {
+            "title": "Final latency per method",
+            "columns": ["method", "latency (s)", "source"],
+            "rows": [
+                [
+                    METHOD_LABELS[m],
+                    fmt(latency[m]),
+                    f"evaluator, {ctx.budget.episodes} episodes (± {flat[m][1]:.2f} s 95 % CI)"
+                    if m in flat
+                    else f"end of the learning curves, {ctx.budget.curve_episodes} episodes per point",
+                ]
+                for m in ("rp", "gh", "ppo", "llara")
+            ],
+        }
+    )
+    result.settings = {
+        "scenario": "dist-i",
+        "seeds": ctx.seeds,
+        "ppo_steps": ctx.train_steps,
+        "curve_episodes": ctx.budget.curve_episodes,
+        "eval_every_iterations": ctx.budget.eval_every,
+        "llara_reward": ctx.llara_reward,
+        "ppo_reward": "bottleneck",
+    }
+    result.notes.append(
+        "Shaded band: ± one standard deviation over training seeds. The learning curves are "
+        "deterministic (mean-action) evaluations on fixed episodes; RP and ARPO-GH are flat lines at "
+        "their evaluator latency (log-scale y axis, RP is far above the others)."
+    )
     return result

@@ -53,8 +53,11 @@ class Run:
 
     @property
     def key(self) -> str:
-        text = json.dumps({"task": self.task_name, "params": self.params, "code": code_fingerprint()},
-                          sort_keys=True, separators=(",", ":"))
+        text = json.dumps(
+            {"task": self.task_name, "params": self.params, "code": code_fingerprint()},
+            sort_keys=True,
+            separators=(",", ":"),
+        )
         return hashlib.sha256(text.encode()).hexdigest()[:KEY_LENGTH]
 
 
@@ -70,8 +73,9 @@ def code_fingerprint() -> str:
     digest = hashlib.sha256()
     for path in sorted(p for p in root.rglob("*") if p.suffix in (".py", ".yaml", ".csv") and p.is_file()):
         relative = path.relative_to(root)
-        if relative.parts[0] in NOT_MODEL_CODE and relative.as_posix() not in \
-                {f"experiments/{name}" for name in MODEL_CODE_IN_EXPERIMENTS}:
+        if relative.parts[0] in NOT_MODEL_CODE and relative.as_posix() not in {
+            f"experiments/{name}" for name in MODEL_CODE_IN_EXPERIMENTS
+        }:
             continue
         digest.update(relative.as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
     return digest.hexdigest()[:KEY_LENGTH]
@@ -147,8 +151,7 @@ class Executor:
             return None  # a damaged entry is recomputed
 
     def _store(self, run: Run, result: dict[str, Any], seconds: float) -> None:
-        entry = {"task": run.task_name, "label": run.label, "params": run.params, "seconds": seconds,
-                 "result": result}
+        entry = {"task": run.task_name, "label": run.label, "params": run.params, "seconds": seconds, "result": result}
         atomic_write_text(self.cache_path(run), json.dumps(entry))
         self.executed += 1
         self.run_seconds += seconds
@@ -215,7 +218,8 @@ class Executor:
     def _execute_pool(self, runs: list[Run]) -> Iterator[tuple[Run, Outcome]]:
         if self._pool is None:
             self._pool = concurrent.futures.ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker)
+                max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker
+            )
         futures = {self._pool.submit(_execute, run.task, run.params, run.attachments): run for run in runs}
         try:
             for future in concurrent.futures.as_completed(futures):

@@ -49,8 +49,15 @@ TRAIN_SEED = 0  # one MAPPO training per point, as the sweeps of the paper's fig
 # (docs/results.md#a-learned-fleet-policy-ahead-of-arpo-gh-the-set-network)
 MAPPO_NET = {"policy_net": "set", "hidden": 32, "learning_rate": 5e-4, "init_log_std": -1.0}
 TRANSFER_POINT = (UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)  # fleet-random itself: where the transfer policy trains
-LABELS = {"rp": "RP", "hover": "Hover", "gh": "ARPO-GH", "mappo": "ARPO-MAPPO", "transfer": "ARPO-MAPPO (one policy)",
-          "offline": "Offline", "bound": "lower bound"}
+LABELS = {
+    "rp": "RP",
+    "hover": "Hover",
+    "gh": "ARPO-GH",
+    "mappo": "ARPO-MAPPO",
+    "transfer": "ARPO-MAPPO (one policy)",
+    "offline": "Offline",
+    "bound": "lower bound",
+}
 COLORS = {**METHOD_COLORS, "hover": "#8c564b", "mappo": METHOD_COLORS["ppo"], "transfer": "#17becf"}
 COMPETITIVE = ("gh", "mappo", "transfer")  # drawn as their gap to the bound; RP and Hover in a panel of their own
 SWEEPS = {"uavs": "K (UAVs)", "users": "N (users)"}
@@ -60,14 +67,15 @@ FINAL_EVALUATION_ONLY = 10**9  # PPO's eval_every: evaluate after the last itera
 def fleet_scenario(uavs: int, users: int) -> Scenario:
     """``fleet-random`` with its first ``uavs`` UAVs and ``users`` users per episode."""
     base = load_scenario(BASE)
-    return base.with_updates(uavs=base.model_dump()["uavs"][:uavs], num_users=users,
-                             name=f"{BASE}-k{uavs}-n{users}")
+    return base.with_updates(uavs=base.model_dump()["uavs"][:uavs], num_users=users, name=f"{BASE}-k{uavs}-n{users}")
 
 
 def sweep_points() -> dict[str, list[tuple[int, int]]]:
     """``(K, N)`` of each sweep; (4, 16) lies on both and is run once."""
-    return {"uavs": [(k, USERS_AT_UAV_SWEEP) for k in UAV_COUNTS],
-            "users": [(UAVS_AT_USER_SWEEP, n) for n in USER_COUNTS]}
+    return {
+        "uavs": [(k, USERS_AT_UAV_SWEEP) for k in UAV_COUNTS],
+        "users": [(UAVS_AT_USER_SWEEP, n) for n in USER_COUNTS],
+    }
 
 
 def all_points() -> list[tuple[int, int]]:
@@ -101,8 +109,12 @@ def mappo_run(ctx: Context, point: tuple[int, int]) -> Run:
     training (no learning curve: this experiment compares final policies)."""
     run = ctx.train_run(fleet_scenario(*point), "ppo", TRAIN_SEED, label=f"train ARPO-MAPPO at {point_label(point)}")
     params = {**run.params, "ppo": {**run.params["ppo"], "eval_every": FINAL_EVALUATION_ONLY, **MAPPO_NET}}
-    return Run(run.task, params, run.label, {k: v.replace(run.key, Run(run.task, params, "").key)
-                                             for k, v in run.attachments.items()})
+    return Run(
+        run.task,
+        params,
+        run.label,
+        {k: v.replace(run.key, Run(run.task, params, "").key) for k, v in run.attachments.items()},
+    )
 
 
 def mappo_runs(ctx: Context) -> dict[tuple[int, int], Run]:
@@ -121,11 +133,17 @@ def _statistics(evaluation: dict[str, Any], bound: dict[str, Any]) -> dict[str, 
     episodes = len(evaluation["latency_s"])
     latency, ci = mean_ci(evaluation["latency_s"])
     objective, objective_ci = mean_ci(evaluation["objective"])
-    return {"episodes": episodes, "latency_mean_s": latency, "latency_ci95_s": ci, "objective_mean": objective,
-            "objective_ci95": objective_ci, "sum_power_w": float(np.mean(evaluation["sum_power_w"])),
-            "unfinished": int(np.sum(evaluation["unfinished"])),
-            "separation_violations": int(np.sum(evaluation["separation_violations"])),
-            "bound_s": float(np.mean(bound["bound_s"][:episodes]))}
+    return {
+        "episodes": episodes,
+        "latency_mean_s": latency,
+        "latency_ci95_s": ci,
+        "objective_mean": objective,
+        "objective_ci95": objective_ci,
+        "sum_power_w": float(np.mean(evaluation["sum_power_w"])),
+        "unfinished": int(np.sum(evaluation["unfinished"])),
+        "separation_violations": int(np.sum(evaluation["separation_violations"])),
+        "bound_s": float(np.mean(bound["bound_s"][:episodes])),
+    }
 
 
 POOLED = ("latency_s", "objective", "sum_power_w", "unfinished", "separation_violations")
@@ -144,13 +162,24 @@ def evaluate_points(ctx: Context) -> tuple[dict[tuple[tuple[int, int], str], dic
     for point in all_points():
         scenario = fleet_scenario(*point)
         for method in BASELINES:
-            groups[(point, method)] = [ctx.eval_run(scenario, method, f"evaluate {LABELS[method]} at "
-                                                                      f"{point_label(point)}")]
-        groups[(point, "bound")] = [Run(bound_task, {"scenario": scenario_params(ctx.with_resources(scenario)),
-                                                     "episodes": ctx.budget.episodes, "seed": EVAL_SEED},
-                                        f"latency lower bound at {point_label(point)}")]
-    for method, make in (("offline", lambda: {p: offline_runs(ctx, p) for p in all_points()}),
-                         ("mappo", lambda: {p: [r] for p, r in mappo_runs(ctx).items()})):
+            groups[(point, method)] = [
+                ctx.eval_run(scenario, method, f"evaluate {LABELS[method]} at {point_label(point)}")
+            ]
+        groups[(point, "bound")] = [
+            Run(
+                bound_task,
+                {
+                    "scenario": scenario_params(ctx.with_resources(scenario)),
+                    "episodes": ctx.budget.episodes,
+                    "seed": EVAL_SEED,
+                },
+                f"latency lower bound at {point_label(point)}",
+            )
+        ]
+    for method, make in (
+        ("offline", lambda: {p: offline_runs(ctx, p) for p in all_points()}),
+        ("mappo", lambda: {p: [r] for p, r in mappo_runs(ctx).items()}),
+    ):
         try:
             groups.update({(p, method): runs for p, runs in make().items()})
         except MissingComponent as exc:
@@ -161,11 +190,18 @@ def evaluate_points(ctx: Context) -> tuple[dict[tuple[tuple[int, int], str], dic
             ctx.policy_dir(runs[0], results[(point, method)][0])
     if (TRANSFER_POINT, "mappo") in groups:  # the policy of fleet-random itself, flown at every point
         trained = (groups[(TRANSFER_POINT, "mappo")][0], results[(TRANSFER_POINT, "mappo")][0])
-        transfer = {(p, "transfer"): [ctx.eval_run(fleet_scenario(*p), "trained", f"evaluate {LABELS['transfer']} "
-                                                   f"at {point_label(p)}", trained=trained)] for p in all_points()}
+        transfer = {
+            (p, "transfer"): [
+                ctx.eval_run(
+                    fleet_scenario(*p), "trained", f"evaluate {LABELS['transfer']} at {point_label(p)}", trained=trained
+                )
+            ]
+            for p in all_points()
+        }
         results.update(ctx.map_groups(transfer))
-    return {key: pooled(r) if key[1] == "offline" else r[0].get("evaluation", r[0]) for key, r in results.items()}, \
-        notes
+    return {
+        key: pooled(r) if key[1] == "offline" else r[0].get("evaluation", r[0]) for key, r in results.items()
+    }, notes
 
 
 def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
@@ -175,8 +211,9 @@ def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
     for column, ((sweep, axis_name), panel) in enumerate(zip(SWEEPS.items(), "ab")):
         chosen = [r for r in rows if r["sweep"] == sweep]
         xs = sorted({r[sweep] for r in chosen})
-        for row, shown in enumerate(([m for m in methods if m in COMPETITIVE],
-                                     [m for m in methods if m not in COMPETITIVE])):
+        for row, shown in enumerate(
+            ([m for m in methods if m in COMPETITIVE], [m for m in methods if m not in COMPETITIVE])
+        ):
             ax = axes[row][column]
             for method in shown:
                 line = [r for r in chosen if r["method"] == method]
@@ -185,8 +222,17 @@ def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
                     err = [100 * r["latency_ci95_s"] / r["bound_s"] for r in line]
                 else:
                     y, err = [r["latency_mean_s"] for r in line], [r["latency_ci95_s"] for r in line]
-                ax.errorbar([r[sweep] for r in line], y, yerr=err, marker="o", ms=3, capsize=2, lw=1.0,
-                            color=COLORS[method], label=LABELS[method])
+                ax.errorbar(
+                    [r[sweep] for r in line],
+                    y,
+                    yerr=err,
+                    marker="o",
+                    ms=3,
+                    capsize=2,
+                    lw=1.0,
+                    color=COLORS[method],
+                    label=LABELS[method],
+                )
             if row == 0:
                 ax.axhline(0.0, ls=":", lw=1.0, color="k", label=f"{LABELS['bound']} (0 %)")
                 ax.set_ylabel("Gap to the lower bound (%)")
@@ -199,8 +245,11 @@ def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
                 ax.set_xscale("log", base=2)
             ax.set_xticks(xs, [str(x) for x in xs])
             ax.set_xlabel(axis_name)
-            ax.set_title(f"({panel}{row + 1}) " + (f"N = {USERS_AT_UAV_SWEEP} users" if sweep == "uavs"
-                                                  else f"K = {UAVS_AT_USER_SWEEP} UAVs"), fontsize=8)
+            ax.set_title(
+                f"({panel}{row + 1}) "
+                + (f"N = {USERS_AT_UAV_SWEEP} users" if sweep == "uavs" else f"K = {UAVS_AT_USER_SWEEP} UAVs"),
+                fontsize=8,
+            )
             ax.grid(alpha=0.3, which="both")
             if column == 0:
                 ax.legend(fontsize=6)
@@ -216,25 +265,49 @@ def tables(rows: list[dict[str, Any]], methods: list[str]) -> list[dict[str, Any
         table_rows = []
         for point in points:
             cells = {r["method"]: r for r in rows if r["sweep"] == sweep and (r["uavs"], r["users"]) == point}
-            table_rows.append([str(point[0] if sweep == "uavs" else point[1]), *[pm(cells[m]) for m in methods],
-                               f"{cells[methods[0]]['bound_s']:.2f}",
-                               " / ".join(str(cells[m]["separation_violations"]) for m in methods)])
-        out.append({
-            "title": f"Latency (s, mean ± 95 % CI) against {SWEEPS[sweep]}"
-                     + (f" at N = {USERS_AT_UAV_SWEEP}" if sweep == "uavs" else f" at K = {UAVS_AT_USER_SWEEP}"),
-            "columns": [SWEEPS[sweep], *[LABELS[m] for m in methods], LABELS["bound"],
-                        "separation violations (" + " / ".join(LABELS[m] for m in methods) + ")"],
-            "rows": table_rows})
+            table_rows.append(
+                [
+                    str(point[0] if sweep == "uavs" else point[1]),
+                    *[pm(cells[m]) for m in methods],
+                    f"{cells[methods[0]]['bound_s']:.2f}",
+                    " / ".join(str(cells[m]["separation_violations"]) for m in methods),
+                ]
+            )
+        out.append(
+            {
+                "title": f"Latency (s, mean ± 95 % CI) against {SWEEPS[sweep]}"
+                + (f" at N = {USERS_AT_UAV_SWEEP}" if sweep == "uavs" else f" at K = {UAVS_AT_USER_SWEEP}"),
+                "columns": [
+                    SWEEPS[sweep],
+                    *[LABELS[m] for m in methods],
+                    LABELS["bound"],
+                    "separation violations (" + " / ".join(LABELS[m] for m in methods) + ")",
+                ],
+                "rows": table_rows,
+            }
+        )
     planned = [r for r in rows if r["method"] == "offline-gh"]
     if planned:
         offline = {(r["sweep"], r["uavs"], r["users"]): r for r in rows if r["method"] == "offline"}
-        out.append({
-            "title": f"Offline plan of the first {planned[0]['episodes']} episodes against ARPO-GH on the same "
-                     "episodes (latency in s, mean ± 95 % CI)",
-            "columns": ["K", "N", "Offline", "ARPO-GH", LABELS["bound"], "separation violations (Offline)"],
-            "rows": [[str(r["uavs"]), str(r["users"]), pm(offline[(r["sweep"], r["uavs"], r["users"])]), pm(r),
-                      f"{r['bound_s']:.2f}", str(offline[(r["sweep"], r["uavs"], r["users"])]["separation_violations"])]
-                     for r in planned if r["sweep"] == "uavs" or (r["uavs"], r["users"]) != (4, 16)]})
+        out.append(
+            {
+                "title": f"Offline plan of the first {planned[0]['episodes']} episodes against ARPO-GH on the same "
+                "episodes (latency in s, mean ± 95 % CI)",
+                "columns": ["K", "N", "Offline", "ARPO-GH", LABELS["bound"], "separation violations (Offline)"],
+                "rows": [
+                    [
+                        str(r["uavs"]),
+                        str(r["users"]),
+                        pm(offline[(r["sweep"], r["uavs"], r["users"])]),
+                        pm(r),
+                        f"{r['bound_s']:.2f}",
+                        str(offline[(r["sweep"], r["uavs"], r["users"])]["separation_violations"]),
+                    ]
+                    for r in planned
+                    if r["sweep"] == "uavs" or (r["uavs"], r["users"]) != (4, 16)
+                ],
+            }
+        )
     return out
 
 
@@ -243,14 +316,29 @@ def run(ctx: Context) -> ExperimentResult:
     methods = [m for m in (*BASELINES, "mappo", "transfer") if any(key[1] == m for key in evaluations)]
     if any(key[1] == "offline" for key in evaluations):  # ARPO-GH on the episodes planned, for the comparison
         planned = len(next(e for key, e in evaluations.items() if key[1] == "offline")["latency_s"])
-        evaluations.update({(p, "offline-gh"): {k: evaluations[(p, "gh")][k][:planned] for k in POOLED}
-                            for p in all_points()})
+        evaluations.update(
+            {(p, "offline-gh"): {k: evaluations[(p, "gh")][k][:planned] for k in POOLED} for p in all_points()}
+        )
     shown = [*methods, *(m for m in ("offline", "offline-gh") if any(key[1] == m for key in evaluations))]
-    rows = [{"sweep": sweep, "uavs": point[0], "users": point[1], "method": method,
-             **_statistics(evaluations[(point, method)], evaluations[(point, "bound")])}
-            for sweep, points in sweep_points().items() for point in points for method in shown]
-    result = ExperimentResult(NAME, TITLE, figures=[draw(ctx, rows, methods)],
-                              csvs=[write_csv(ctx.out, f"{NAME}/fleet.csv", rows)], tables=tables(rows, methods))
+    rows = [
+        {
+            "sweep": sweep,
+            "uavs": point[0],
+            "users": point[1],
+            "method": method,
+            **_statistics(evaluations[(point, method)], evaluations[(point, "bound")]),
+        }
+        for sweep, points in sweep_points().items()
+        for point in points
+        for method in shown
+    ]
+    result = ExperimentResult(
+        NAME,
+        TITLE,
+        figures=[draw(ctx, rows, methods)],
+        csvs=[write_csv(ctx.out, f"{NAME}/fleet.csv", rows)],
+        tables=tables(rows, methods),
+    )
     gh = {(r["uavs"], r["users"]): r["latency_mean_s"] for r in rows if r["method"] == "gh"}
     one, four = gh[(1, USERS_AT_UAV_SWEEP)], gh[(UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)]
     result.notes += [
@@ -259,18 +347,30 @@ def run(ctx: Context) -> ExperimentResult:
         "episodes for every method.",
         f"ARPO-GH at N = {USERS_AT_UAV_SWEEP}: {one:.2f} s with one UAV, {four:.2f} s with "
         f"{UAVS_AT_USER_SWEEP} ({100 * (one - four) / one:.0f} % lower).",
-        *notes]
-    result.settings = {"scenario": BASE, "uav_counts": list(UAV_COUNTS), "users_at_uav_sweep": USERS_AT_UAV_SWEEP,
-                       "user_counts": list(USER_COUNTS), "uavs_at_user_sweep": UAVS_AT_USER_SWEEP,
-                       "methods": [LABELS[m] for m in methods], "episodes": ctx.budget.episodes}
+        *notes,
+    ]
+    result.settings = {
+        "scenario": BASE,
+        "uav_counts": list(UAV_COUNTS),
+        "users_at_uav_sweep": USERS_AT_UAV_SWEEP,
+        "user_counts": list(USER_COUNTS),
+        "uavs_at_user_sweep": UAVS_AT_USER_SWEEP,
+        "methods": [LABELS[m] for m in methods],
+        "episodes": ctx.budget.episodes,
+    }
     if "offline" in shown:
-        result.settings["offline"] = (f"the first {min(ctx.budget.fleet_offline_episodes, ctx.budget.episodes)} "
-                                      f"episodes planned one by one, {ctx.budget.offline_iterations} Adam steps")
+        result.settings["offline"] = (
+            f"the first {min(ctx.budget.fleet_offline_episodes, ctx.budget.episodes)} "
+            f"episodes planned one by one, {ctx.budget.offline_iterations} Adam steps"
+        )
     if "mappo" in methods:
-        result.settings["mappo_training"] = (f"one training per point (seed {TRAIN_SEED}), {ctx.train_steps:,} "
-                                             f"steps, bottleneck reward, {MAPPO_NET}; the separation shield at "
-                                             "evaluation (docs/model.md#separation-shield)")
+        result.settings["mappo_training"] = (
+            f"one training per point (seed {TRAIN_SEED}), {ctx.train_steps:,} "
+            f"steps, bottleneck reward, {MAPPO_NET}; the separation shield at "
+            "evaluation (docs/model.md#separation-shield)"
+        )
     if "transfer" in methods:
-        result.settings["transfer"] = (f"the policy trained at {point_label(TRANSFER_POINT)} ({BASE}) flown at "
-                                       "every point without retraining")
+        result.settings["transfer"] = (
+            f"the policy trained at {point_label(TRANSFER_POINT)} ({BASE}) flown at every point without retraining"
+        )
     return result

@@ -44,13 +44,16 @@ def run(ctx: Context) -> ExperimentResult:
     shown = "gh"
     try:
         trained = ctx.train_all(random_three_users(), methods=("llara",), seeds=1)[("llara", 0)]
-        runs["llara"] = ctx.eval_run(scenario, "trained", "evaluate ARPO-LLaRA (random 3-user) on multi-batch",
-                                     trained=trained)
+        runs["llara"] = ctx.eval_run(
+            scenario, "trained", "evaluate ARPO-LLaRA (random 3-user) on multi-batch", trained=trained
+        )
         ctx.policy_dir(*trained)
         shown = "llara"
-        notes.append(f"ARPO-LLaRA was trained on random 3-user layouts (seed 0, {ctx.train_steps:,} steps); "
-                     f"on its own training distribution it reaches "
-                     f"{np.mean(trained[1]['evaluation']['latency_s']):.2f} s.")
+        notes.append(
+            f"ARPO-LLaRA was trained on random 3-user layouts (seed 0, {ctx.train_steps:,} steps); "
+            f"on its own training distribution it reaches "
+            f"{np.mean(trained[1]['evaluation']['latency_s']):.2f} s."
+        )
     except MissingComponent as exc:
         notes.append(f"ARPO-LLaRA left out, the figure shows ARPO-GH: {exc}")
     try:
@@ -70,12 +73,28 @@ def run(ctx: Context) -> ExperimentResult:
     fig = blank_figure("double", 3.0)
     ax_top = fig.add_axes((0.07, 0.3, 0.36, 0.62))
     for b, users in enumerate(scenario.fixed_user_sets):
-        draw_layout(ax_top, users, scenario.area, scenario.uav.start, marker_color=BATCH_COLORS[b],
-                    label=f"batch {b + 1}")
-    ax_top.plot(trajectory[:, 0], trajectory[:, 1], color=METHOD_COLORS[shown], marker=".", ms=2.5, lw=1.0,
-                label=METHOD_LABELS[shown])
-    ax_top.scatter([trajectory[-1, 0]], [trajectory[-1, 1]], color="#d62728", edgecolor="k", lw=0.4, s=40,
-                   zorder=6, label="final position")
+        draw_layout(
+            ax_top, users, scenario.area, scenario.uav.start, marker_color=BATCH_COLORS[b], label=f"batch {b + 1}"
+        )
+    ax_top.plot(
+        trajectory[:, 0],
+        trajectory[:, 1],
+        color=METHOD_COLORS[shown],
+        marker=".",
+        ms=2.5,
+        lw=1.0,
+        label=METHOD_LABELS[shown],
+    )
+    ax_top.scatter(
+        [trajectory[-1, 0]],
+        [trajectory[-1, 1]],
+        color="#d62728",
+        edgecolor="k",
+        lw=0.4,
+        s=40,
+        zorder=6,
+        label="final position",
+    )
     legend_below(ax_top)
     ax_top.set_title("(a) Top view of the UAV horizontal trajectory")
 
@@ -100,21 +119,35 @@ def run(ctx: Context) -> ExperimentResult:
     colorbar = fig.colorbar(points, cax=fig.add_axes((0.96, 0.25, 0.012, 0.5)))
     colorbar.set_label("Time slot", fontsize=7)
     colorbar.ax.tick_params(labelsize=6)
-    result = ExperimentResult(NAME, TITLE, figures=[save_figure(fig, ctx.out, f"{NAME}/fig9_multi_round")],
-                              csvs=[write_csv(ctx.out, f"{NAME}/multi_round.csv", rows)], notes=notes)
-    result.tables.append({
-        "title": "Latency per batch (s, mean ± 95 % CI)",
-        "columns": ["method", *[f"batch {b + 1}" for b in range(len(scenario.fixed_user_sets))]],
-        "rows": [[METHOD_LABELS[m], *[pm(r) for r in rows if r["method"] == m]] for m in evaluations],
-    })
-    result.settings = {"scenario": "multi-batch", "trajectory_shown": METHOD_LABELS[shown],
-                       "training_scenario": "random.yaml with num_users = 3",
-                       "training_resources": ctx.training_resources(random_three_users()).objective.resources,
-                       "episodes": ctx.budget.episodes}
+    result = ExperimentResult(
+        NAME,
+        TITLE,
+        figures=[save_figure(fig, ctx.out, f"{NAME}/fig9_multi_round")],
+        csvs=[write_csv(ctx.out, f"{NAME}/multi_round.csv", rows)],
+        notes=notes,
+    )
+    result.tables.append(
+        {
+            "title": "Latency per batch (s, mean ± 95 % CI)",
+            "columns": ["method", *[f"batch {b + 1}" for b in range(len(scenario.fixed_user_sets))]],
+            "rows": [[METHOD_LABELS[m], *[pm(r) for r in rows if r["method"] == m]] for m in evaluations],
+        }
+    )
+    result.settings = {
+        "scenario": "multi-batch",
+        "trajectory_shown": METHOD_LABELS[shown],
+        "training_scenario": "random.yaml with num_users = 3",
+        "training_resources": ctx.training_resources(random_three_users()).objective.resources,
+        "episodes": ctx.budget.episodes,
+    }
     if ctx.resources == "path" and "llara" in evaluations:
-        result.notes.append("Resources: path-aware on multi-batch for every method, but ARPO-LLaRA trained with ARPO "
-                            "at the start pose: its random training layouts would need a path-aware ARPO solve for "
-                            "every new episode (laenet train refuses path resources on random layouts).")
-    result.notes.append("The paper states no numbers for this figure; it shows that the UAV serves the batches in "
-                        "turn and moves on from where each batch ended.")
+        result.notes.append(
+            "Resources: path-aware on multi-batch for every method, but ARPO-LLaRA trained with ARPO "
+            "at the start pose: its random training layouts would need a path-aware ARPO solve for "
+            "every new episode (laenet train refuses path resources on random layouts)."
+        )
+    result.notes.append(
+        "The paper states no numbers for this figure; it shows that the UAV serves the batches in "
+        "turn and moves on from where each batch ended."
+    )
     return result

@@ -12,15 +12,19 @@ from typing import Any
 from laenet.experiments.common import ExperimentResult
 from laenet.files import atomic_write_text
 
-PAPER = ("Efficient Onboard Vision-Language Inference in UAV-Enabled Low-Altitude Economy Networks via "
-         "LLM-Enhanced Optimization")
+PAPER = (
+    "Efficient Onboard Vision-Language Inference in UAV-Enabled Low-Altitude Economy Networks via "
+    "LLM-Enhanced Optimization"
+)
 ORDER = ("convergence", "trajectories", "zeta", "multi_round", "power_bandwidth", "resolution", "complexity", "fleet")
 
-AGREES = ("Two verdicts per row. 'trend agrees': the direction matches (the sign of a gain, the sense of a "
-          "trend; for the learning-speed rows, only when the 95 % CI over training seeds of the difference "
-          "excludes 0). 'value within tolerance': our number is within the tolerance given in the last column "
-          "of the paper's number (±10 % unless said otherwise). '—': no verdict of that kind applies (no "
-          "direction to compare, no number to match, or not resolved).")
+AGREES = (
+    "Two verdicts per row. 'trend agrees': the direction matches (the sign of a gain, the sense of a "
+    "trend; for the learning-speed rows, only when the 95 % CI over training seeds of the difference "
+    "excludes 0). 'value within tolerance': our number is within the tolerance given in the last column "
+    "of the paper's number (±10 % unless said otherwise). '—': no verdict of that kind applies (no "
+    "direction to compare, no number to match, or not resolved)."
+)
 
 # headlines of the studies of docs/results.md "Beyond the paper" (laenet sweep, modest budgets)
 BEYOND_THE_PAPER = (
@@ -52,7 +56,7 @@ DIFFERENCES = (
     "fading, the PPO budget); laenet fixes these choices and docs/model.md explains them. Every number here "
     "comes from that fixed model, so agreement in trends matters more than agreement in digits.",
     "ARPO fixes (r, P) once per episode at the UAV's initial position, as §IV of the paper does (\"given the "
-    "initial UAV position at the start of the uplink session, ARPO chooses slot-invariant (r, P)\"). The ζ "
+    'initial UAV position at the start of the uplink session, ARPO chooses slot-invariant (r, P)"). The ζ '
     "sweep has the paper's shape on a compressed ζ axis, and the cause is not identified. Ruled out by "
     "recomputation with laenet solve (dist-i at 2 MHz, 0.1 W): the pose (solving ARPO at the users' "
     "centroid at 50 m lowers ΣP, 0.031 W against 0.061 W at the start at ζ = 100; a farther pose raises it, "
@@ -101,20 +105,41 @@ def figure_ref(result: ExperimentResult) -> str:
 
 
 def comparison_rows(results: list[ExperimentResult]) -> list[list[str]]:
-    return [[figure_ref(r), c.quantity, c.paper, c.ours, _verdict(c.trend), _verdict(c.value),
-             c.tolerance if c.value is not None else "—", c.setting + (f" ({c.note})" if c.note else "")]
-            for r in results for c in r.comparisons]
+    return [
+        [
+            figure_ref(r),
+            c.quantity,
+            c.paper,
+            c.ours,
+            _verdict(c.trend),
+            _verdict(c.value),
+            c.tolerance if c.value is not None else "—",
+            c.setting + (f" ({c.note})" if c.note else ""),
+        ]
+        for r in results
+        for c in r.comparisons
+    ]
 
 
-COMPARISON_COLUMNS = ["figure", "quantity", "paper", "ours", "trend agrees", "value within tolerance", "tolerance",
-                      "setting"]
+COMPARISON_COLUMNS = [
+    "figure",
+    "quantity",
+    "paper",
+    "ours",
+    "trend agrees",
+    "value within tolerance",
+    "tolerance",
+    "setting",
+]
 VERDICT_COLUMNS = (4, 5)
 
 
 def ran_line(r: ExperimentResult) -> str:
     """Wall time of the experiment and the run time of the runs it used (its trainings ran before it)."""
-    return (f"Ran in {r.seconds:.0f} s of wall time after its prefetched runs; its {r.runs} runs took "
-            f"{r.run_seconds:.0f} s of run time when they were executed.")
+    return (
+        f"Ran in {r.seconds:.0f} s of wall time after its prefetched runs; its {r.runs} runs took "
+        f"{r.run_seconds:.0f} s of run time when they were executed."
+    )
 
 
 NUMBERS_TITLE = "The paper's numbers next to ours"
@@ -149,13 +174,32 @@ def _history_rows(history: list[dict[str, Any]]) -> list[list[str]]:
 
 
 def write_markdown(out: Path, results: list[ExperimentResult], history: list[dict[str, Any]]) -> Path:
-    lines = [f"# Reproduction of “{PAPER}”", "", "Last invocation:", "", *_meta_lines(history[-1]), "",
-             "Every invocation into this folder (each experiment section says which budget made it):", "",
-             *_md_table(HISTORY_COLUMNS, _history_rows(history)), "",
-             "Contents:", "", *[f"- [{t}](#{a})" for t, a in contents(results)], "",
-             f"## {NUMBERS_TITLE}", "", AGREES, "",
-             *_md_table(COMPARISON_COLUMNS, comparison_rows(results)), "",
-             f"## {DIFFERENCES_TITLE}", "", *[f"- {d}" for d in DIFFERENCES], ""]
+    lines = [
+        f"# Reproduction of “{PAPER}”",
+        "",
+        "Last invocation:",
+        "",
+        *_meta_lines(history[-1]),
+        "",
+        "Every invocation into this folder (each experiment section says which budget made it):",
+        "",
+        *_md_table(HISTORY_COLUMNS, _history_rows(history)),
+        "",
+        "Contents:",
+        "",
+        *[f"- [{t}](#{a})" for t, a in contents(results)],
+        "",
+        f"## {NUMBERS_TITLE}",
+        "",
+        AGREES,
+        "",
+        *_md_table(COMPARISON_COLUMNS, comparison_rows(results)),
+        "",
+        f"## {DIFFERENCES_TITLE}",
+        "",
+        *[f"- {d}" for d in DIFFERENCES],
+        "",
+    ]
     for r in results:
         lines += [f"## {r.title}", ""]
         if r.status != "ok":
@@ -163,8 +207,11 @@ def write_markdown(out: Path, results: list[ExperimentResult], history: list[dic
             continue
         lines += [ran_line(r) + " Settings: " + ", ".join(f"{k} = {v}" for k, v in r.settings.items()), ""]
         lines += [f"![{Path(f).name}]({f}.png)" for f in r.figures] + [""]
-        lines += ["Figures as PDF: " + ", ".join(f"[{Path(f).name}.pdf]({f}.pdf)" for f in r.figures),
-                  "CSV: " + ", ".join(f"[{Path(c).name}]({c})" for c in r.csvs), ""]
+        lines += [
+            "Figures as PDF: " + ", ".join(f"[{Path(f).name}.pdf]({f}.pdf)" for f in r.figures),
+            "CSV: " + ", ".join(f"[{Path(c).name}]({c})" for c in r.csvs),
+            "",
+        ]
         for table in r.tables:
             lines += [f"**{table['title']}**", "", *_md_table(table["columns"], table["rows"]), ""]
         lines += [f"- {n}" for n in r.notes] + ([""] if r.notes else [])
@@ -209,23 +256,29 @@ def _html_table(columns: list[str], rows: list[list[str]], verdict_columns: tupl
 
 def write_html(out: Path, results: list[ExperimentResult], history: list[dict[str, Any]]) -> Path:
     esc = html.escape
-    parts = [f"<h1>Reproduction of “{esc(PAPER)}”</h1>", "<p>Last invocation:</p>",
-             "<ul>" + "".join(f"<li>{esc(k)}: {esc(str(v))}</li>" for k, v in history[-1].items()) + "</ul>",
-             "<p>Every invocation into this folder (each experiment section says which budget made it):</p>",
-             _html_table(HISTORY_COLUMNS, _history_rows(history)),
-             "<p>Contents:</p><ul>" + "".join(f'<li><a href="#{a}">{esc(t)}</a></li>'
-                                              for t, a in contents(results)) + "</ul>",
-             _html_heading(NUMBERS_TITLE), f"<p>{esc(AGREES)}</p>",
-             _html_table(COMPARISON_COLUMNS, comparison_rows(results), verdict_columns=VERDICT_COLUMNS),
-             _html_heading(DIFFERENCES_TITLE),
-             "<ul>" + "".join(f"<li>{esc(d)}</li>" for d in DIFFERENCES) + "</ul>"]
+    parts = [
+        f"<h1>Reproduction of “{esc(PAPER)}”</h1>",
+        "<p>Last invocation:</p>",
+        "<ul>" + "".join(f"<li>{esc(k)}: {esc(str(v))}</li>" for k, v in history[-1].items()) + "</ul>",
+        "<p>Every invocation into this folder (each experiment section says which budget made it):</p>",
+        _html_table(HISTORY_COLUMNS, _history_rows(history)),
+        "<p>Contents:</p><ul>"
+        + "".join(f'<li><a href="#{a}">{esc(t)}</a></li>' for t, a in contents(results))
+        + "</ul>",
+        _html_heading(NUMBERS_TITLE),
+        f"<p>{esc(AGREES)}</p>",
+        _html_table(COMPARISON_COLUMNS, comparison_rows(results), verdict_columns=VERDICT_COLUMNS),
+        _html_heading(DIFFERENCES_TITLE),
+        "<ul>" + "".join(f"<li>{esc(d)}</li>" for d in DIFFERENCES) + "</ul>",
+    ]
     for r in results:
         parts.append(_html_heading(r.title))
         if r.status != "ok":
             parts.append(f'<p class="failed">Not reproduced: {esc(r.error)}</p>')
             continue
-        parts.append(f"<p>{esc(ran_line(r))} Settings: "
-                     + esc(", ".join(f"{k} = {v}" for k, v in r.settings.items())) + "</p>")
+        parts.append(
+            f"<p>{esc(ran_line(r))} Settings: " + esc(", ".join(f"{k} = {v}" for k, v in r.settings.items())) + "</p>"
+        )
         for fig in r.figures:
             data = base64.b64encode((out / f"{fig}.png").read_bytes()).decode()
             parts.append(f'<img alt="{esc(Path(fig).name)}" src="data:image/png;base64,{data}">')
@@ -233,10 +286,13 @@ def write_html(out: Path, results: list[ExperimentResult], history: list[dict[st
             parts.append(f"<h3>{esc(table['title'])}</h3>" + _html_table(table["columns"], table["rows"]))
         if r.notes:
             parts.append("<ul>" + "".join(f"<li>{esc(n)}</li>" for n in r.notes) + "</ul>")
-        parts.append("<p>CSV (next to this report): " + ", ".join(f'<a href="{esc(c)}">{esc(c)}</a>' for c in r.csvs)
-                     + "</p>")
-    page = (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>laenet reproduction</title>'
-            f"<style>{STYLE}</style><script>{CHECK_SCRIPT}</script></head><body>{''.join(parts)}</body></html>\n")
+        parts.append(
+            "<p>CSV (next to this report): " + ", ".join(f'<a href="{esc(c)}">{esc(c)}</a>' for c in r.csvs) + "</p>"
+        )
+    page = (
+        f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>laenet reproduction</title>'
+        f"<style>{STYLE}</style><script>{CHECK_SCRIPT}</script></head><body>{''.join(parts)}</body></html>\n"
+    )
     path = out / "report.html"
     atomic_write_text(path, page)
     return path

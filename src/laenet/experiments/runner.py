@@ -27,9 +27,10 @@ from laenet.experiments.executor import Executor, Run
 from laenet.experiments.report import write_report
 from laenet.resources import RESOURCE_CHOICES
 
-RESOURCE_MODES = {"start": "start: (r, P) by ARPO at the start pose (the paper)",
-                  "path": "path: (r, P) by path-aware ARPO for the path flown (beyond the paper, "
-                          "docs/model.md#resource-modes)"}
+RESOURCE_MODES = {
+    "start": "start: (r, P) by ARPO at the start pose (the paper)",
+    "path": "path: (r, P) by path-aware ARPO for the path flown (beyond the paper, docs/model.md#resource-modes)",
+}
 
 
 @dataclass
@@ -79,13 +80,24 @@ def machine_description() -> str:
             cpu = next((line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")), cpu)
     except OSError:
         pass
-    return (f"{platform.node()}: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-            f"torch {torch.__version__}")
+    return (
+        f"{platform.node()}: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"torch {torch.__version__}"
+    )
 
 
-def reproduce(out: Path, budget: str | Budget = "full", only: Sequence[str] | None = None, seeds: int | None = None,
-              workers: int | None = None, ray_address: str | None = None, llara_reward: str = "risk_aware",
-              progress: Progress | None = None, command: str = "", resources: str = "start") -> Reproduction:
+def reproduce(
+    out: Path,
+    budget: str | Budget = "full",
+    only: Sequence[str] | None = None,
+    seeds: int | None = None,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    llara_reward: str = "risk_aware",
+    progress: Progress | None = None,
+    command: str = "",
+    resources: str = "start",
+) -> Reproduction:
     """Run the experiments ``only`` (default: all) with ``budget`` (a name or a :class:`Budget`) and the resource
     mode ``resources`` (``start``: the paper; ``path``: docs/model.md#resource-modes) into ``out`` and write the
     report."""
@@ -102,8 +114,15 @@ def reproduce(out: Path, budget: str | Budget = "full", only: Sequence[str] | No
         raise LaenetError(f"--resources: expected {' or '.join(RESOURCE_CHOICES)}, got '{resources}'")
     out.mkdir(parents=True, exist_ok=True)
     executor = Executor(out / "cache", workers=workers or os.cpu_count() or 1, ray_address=ray_address)
-    ctx = Context(out=out, budget=plan, executor=executor, seeds=seeds or plan.seeds, llara_reward=llara_reward,
-                  progress=progress, resources=resources)
+    ctx = Context(
+        out=out,
+        budget=plan,
+        executor=executor,
+        seeds=seeds or plan.seeds,
+        llara_reward=llara_reward,
+        progress=progress,
+        resources=resources,
+    )
     load = os.getloadavg()[0]
     began = time.perf_counter()
     results = []
@@ -126,14 +145,18 @@ def reproduce(out: Path, budget: str | Budget = "full", only: Sequence[str] | No
     seconds = time.perf_counter() - began
     meta: dict[str, Any] = {
         "command": command or f"laenet reproduce --budget {plan.name} --out {out}",
-        "budget": plan.name, "seeds": ctx.seeds, "llara_reward": llara_reward, "resources": RESOURCE_MODES[resources],
-        "executor": executor.backend, "machine": machine_description(),
+        "budget": plan.name,
+        "seeds": ctx.seeds,
+        "llara_reward": llara_reward,
+        "resources": RESOURCE_MODES[resources],
+        "executor": executor.backend,
+        "machine": machine_description(),
         "load average at start (1 min)": f"{load:.1f}",
         "finished": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "wall time": f"{seconds:.0f} s ({seconds / 60:.1f} min)",
         "runs": f"{executor.executed} executed ({executor.run_seconds:.0f} s of run time), "
-                f"{executor.cached} from the cache of earlier invocations"
-                + (f", {executor.reused} reused within this one" if executor.reused else ""),
+        f"{executor.cached} from the cache of earlier invocations"
+        + (f", {executor.reused} reused within this one" if executor.reused else ""),
         "experiments in this invocation": ", ".join(names),
     }
     md, page = write_report(out, meta)
@@ -152,8 +175,12 @@ def run_experiment(ctx: Context, name: str) -> ExperimentResult:
     except Exception as exc:  # a bug in one experiment must not cost the others
         log = ctx.folder(name) / "error.log"
         log.write_text(traceback.format_exc())
-        result = ExperimentResult(name, module.TITLE, status="failed",
-                                  error=f"{type(exc).__name__}: {exc} (traceback in {log.relative_to(ctx.out)})")
+        result = ExperimentResult(
+            name,
+            module.TITLE,
+            status="failed",
+            error=f"{type(exc).__name__}: {exc} (traceback in {log.relative_to(ctx.out)})",
+        )
     result.seconds = time.perf_counter() - began
     result.run_seconds = sum(ctx.executor.used.values())
     result.runs = len(ctx.executor.used)

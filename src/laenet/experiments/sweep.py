@@ -45,10 +45,21 @@ from laenet.scenario import PRESETS, Scenario, User, parse_scenario
 BUILTIN_METHODS = ("rp", "rp-arpo", "gh", "hover", "offline")
 LEARNED_METHODS = ("ppo", "llara")
 POLICY_FILES = ("policy.pt", "config.json", "metrics.csv")
-METRICS = ("latency_mean_s", "latency_ci95_s", "objective_mean", "objective_ci95", "sum_power_w", "unfinished",
-           "bound_s", "objective_bound")
-PLOTTED = (("objective_mean", "objective_ci95", "objective"), ("latency_mean_s", "latency_ci95_s", "latency (s)"),
-           ("sum_power_w", None, "sum of powers (W)"))
+METRICS = (
+    "latency_mean_s",
+    "latency_ci95_s",
+    "objective_mean",
+    "objective_ci95",
+    "sum_power_w",
+    "unfinished",
+    "bound_s",
+    "objective_bound",
+)
+PLOTTED = (
+    ("objective_mean", "objective_ci95", "objective"),
+    ("latency_mean_s", "latency_ci95_s", "latency (s)"),
+    ("sum_power_w", None, "sum of powers (W)"),
+)
 COLORS = {**METHOD_COLORS, "hover": "#8c564b"}
 _STEP = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)(?:\[(\*|\d+)\])?")
 
@@ -110,7 +121,7 @@ def _set_path(data: dict[str, Any], path: str, value: Any) -> None:
         following: list[Any] = []
         for node in nodes:
             if not isinstance(node, dict) or name not in node:
-                raise LaenetError(f"--set {path}: the scenario has no field '{'.'.join(steps[:i + 1])}'")
+                raise LaenetError(f"--set {path}: the scenario has no field '{'.'.join(steps[: i + 1])}'")
             if index is None:
                 if last:
                     node[name] = value
@@ -164,8 +175,17 @@ class SweepSpec:
     points: list[dict[str, Any]] = field(default_factory=list)
 
 
-def build_spec(scenario: Scenario, sets: Sequence[str], methods: Sequence[str], resources: Sequence[str] | None,
-               episodes: int, seeds: int, train_steps: int, offline_iterations: int, command: str = "") -> SweepSpec:
+def build_spec(
+    scenario: Scenario,
+    sets: Sequence[str],
+    methods: Sequence[str],
+    resources: Sequence[str] | None,
+    episodes: int,
+    seeds: int,
+    train_steps: int,
+    offline_iterations: int,
+    command: str = "",
+) -> SweepSpec:
     """Parse and validate everything before any run: paths, values, methods, every point's scenario."""
     settings = [parse_setting(s) for s in sets]
     if resources:
@@ -183,8 +203,10 @@ def build_spec(scenario: Scenario, sets: Sequence[str], methods: Sequence[str], 
             name = s.path.removeprefix("reward.")
             allowed = REWARD_PARAMETERS["risk_aware"]
             if name not in allowed:
-                raise LaenetError(f"--set {s.path}: the built-in rewards have the parameters "
-                                  f"{', '.join('reward.' + k for k in allowed)}")
+                raise LaenetError(
+                    f"--set {s.path}: the built-in rewards have the parameters "
+                    f"{', '.join('reward.' + k for k in allowed)}"
+                )
             low, high = allowed[name]
             for v in s.values:
                 if isinstance(v, bool) or not isinstance(v, int | float) or not low <= v <= high:
@@ -193,8 +215,10 @@ def build_spec(scenario: Scenario, sets: Sequence[str], methods: Sequence[str], 
         raise LaenetError("--methods: give at least one method")
     for m in methods:
         if m not in (*BUILTIN_METHODS, *LEARNED_METHODS) and not (Path(m) / "policy.pt").is_file():
-            raise LaenetError(f"--methods: '{m}' is neither one of {', '.join((*BUILTIN_METHODS, *LEARNED_METHODS))} "
-                              "nor a training run directory with policy.pt")
+            raise LaenetError(
+                f"--methods: '{m}' is neither one of {', '.join((*BUILTIN_METHODS, *LEARNED_METHODS))} "
+                "nor a training run directory with policy.pt"
+            )
     spec = SweepSpec(scenario, settings, list(methods), episodes, seeds, train_steps, offline_iterations, command)
     for values in itertools.product(*(s.values for s in settings)):
         assignment = dict(zip(paths, values))
@@ -212,8 +236,11 @@ def _runs(ctx: Context, spec: SweepSpec) -> list[tuple[dict[str, Any], str, int,
         scenario = point_scenario(spec.scenario, assignment)
         reward = {k.removeprefix("reward."): v for k, v in assignment.items() if k.startswith("reward.")}
         where = ", ".join(f"{k}={v}" for k, v in assignment.items())
-        bound = Run(bound_task, {"scenario": scenario_params(scenario), "episodes": spec.episodes, "seed": EVAL_SEED},
-                    f"bound at {where}")
+        bound = Run(
+            bound_task,
+            {"scenario": scenario_params(scenario), "episodes": spec.episodes, "seed": EVAL_SEED},
+            f"bound at {where}",
+        )
         for method in spec.methods:
             for seed in range(spec.seeds if method in LEARNED_METHODS else 1):
                 label = f"{method} at {where}" + (f", seed {seed}" if method in LEARNED_METHODS else "")
@@ -224,10 +251,18 @@ def _runs(ctx: Context, spec: SweepSpec) -> list[tuple[dict[str, Any], str, int,
                 elif method in BUILTIN_METHODS:
                     run = ctx.eval_run(scenario, method, label)
                 else:
-                    run = Run(evaluate_task, {"scenario": scenario_params(scenario), "policy": "trained",
-                                              "trained_run": str(Path(method).resolve()), "episodes": spec.episodes,
-                                              "seed": EVAL_SEED}, label,
-                              {"policy_files": pack_dir(Path(method), POLICY_FILES)})
+                    run = Run(
+                        evaluate_task,
+                        {
+                            "scenario": scenario_params(scenario),
+                            "policy": "trained",
+                            "trained_run": str(Path(method).resolve()),
+                            "episodes": spec.episodes,
+                            "seed": EVAL_SEED,
+                        },
+                        label,
+                        {"policy_files": pack_dir(Path(method), POLICY_FILES)},
+                    )
                 rows.append((assignment, method, seed, run, bound))
     return rows
 
@@ -251,8 +286,10 @@ class LineProgress:
 
     def run_done(self, run: Run, cached: bool) -> None:
         self.done += 1
-        sys.stderr.write(f"sweep: [{self.done}/{self.total}] {'cached' if cached else 'done'}: {run.label} "
-                         f"({time.perf_counter() - self.began:.0f} s)\n")
+        sys.stderr.write(
+            f"sweep: [{self.done}/{self.total}] {'cached' if cached else 'done'}: {run.label} "
+            f"({time.perf_counter() - self.began:.0f} s)\n"
+        )
         sys.stderr.flush()
 
 
@@ -260,11 +297,16 @@ def _metrics(result: dict[str, Any], bound: dict[str, Any]) -> dict[str, Any]:
     evaluation = result.get("evaluation", result)
     latency, objective = np.asarray(evaluation["latency_s"]), np.asarray(evaluation["objective"])
     return {
-        "policy": evaluation["policy"], "episodes": evaluation["episodes"],
-        "latency_mean_s": float(latency.mean()), "latency_ci95_s": confidence_half_width(latency),
-        "objective_mean": float(objective.mean()), "objective_ci95": confidence_half_width(objective),
-        "sum_power_w": float(np.mean(evaluation["sum_power_w"])), "unfinished": int(np.sum(evaluation["unfinished"])),
-        "bound_s": float(np.mean(bound["bound_s"])), "objective_bound": float(np.mean(bound["objective_bound"])),
+        "policy": evaluation["policy"],
+        "episodes": evaluation["episodes"],
+        "latency_mean_s": float(latency.mean()),
+        "latency_ci95_s": confidence_half_width(latency),
+        "objective_mean": float(objective.mean()),
+        "objective_ci95": confidence_half_width(objective),
+        "sum_power_w": float(np.mean(evaluation["sum_power_w"])),
+        "unfinished": int(np.sum(evaluation["unfinished"])),
+        "bound_s": float(np.mean(bound["bound_s"])),
+        "objective_bound": float(np.mean(bound["objective_bound"])),
         "bound_violations": int(np.sum(objective < np.asarray(bound["objective_bound"]))),
     }
 
@@ -287,8 +329,13 @@ def _figures(out: Path, spec: SweepSpec, rows: list[dict[str, Any]]) -> list[str
             for method, rest in groups:
                 means, cis = [], []
                 for v in setting.values:
-                    sel = [r for r in rows if r["method"] == method and _label(r[setting.path]) == _label(v)
-                           and tuple(_label(r[o]) for o in others) == rest]
+                    sel = [
+                        r
+                        for r in rows
+                        if r["method"] == method
+                        and _label(r[setting.path]) == _label(v)
+                        and tuple(_label(r[o]) for o in others) == rest
+                    ]
                     vals = np.array([r[metric] for r in sel])
                     means.append(vals.mean() if len(vals) else np.nan)
                     if len(vals) > 1:
@@ -297,11 +344,22 @@ def _figures(out: Path, spec: SweepSpec, rows: list[dict[str, Any]]) -> list[str
                         cis.append(sel[0][ci] if sel and ci else 0.0)
                 base = method if method in COLORS else Path(method).name
                 label = METHOD_LABELS.get(base, base) + (f" ({', '.join(rest)})" if rest else "")
-                ax.errorbar(xs, means, yerr=cis, marker="o", ms=3, capsize=2, lw=1.0, label=label,
-                            color=COLORS.get(base) if not rest else None)
+                ax.errorbar(
+                    xs,
+                    means,
+                    yerr=cis,
+                    marker="o",
+                    ms=3,
+                    capsize=2,
+                    lw=1.0,
+                    label=label,
+                    color=COLORS.get(base) if not rest else None,
+                )
             if metric == "objective_mean":
-                bounds = [np.mean([r["objective_bound"] for r in rows if _label(r[setting.path]) == _label(v)])
-                          for v in setting.values]
+                bounds = [
+                    np.mean([r["objective_bound"] for r in rows if _label(r[setting.path]) == _label(v)])
+                    for v in setting.values
+                ]
                 ax.plot(xs, bounds, ls=":", color="k", lw=1.0, label="objective bound (mean)")
             ax.set(xlabel=setting.path, ylabel=name)
             if not numeric:
@@ -313,25 +371,40 @@ def _figures(out: Path, spec: SweepSpec, rows: list[dict[str, Any]]) -> list[str
     return files
 
 
-def _report(out: Path, spec: SweepSpec, rows: list[dict[str, Any]], figures: list[str], executor: Executor,
-            seconds: float) -> Path:
+def _report(
+    out: Path, spec: SweepSpec, rows: list[dict[str, Any]], figures: list[str], executor: Executor, seconds: float
+) -> Path:
     lines = [f"# Sweep of {spec.scenario.name}", ""]
     if spec.command:
         lines += [f"Command: `{spec.command}`", ""]
-    lines += [f"Grid: {' x '.join(f'{s.path} in {list(s.values)}' for s in spec.settings)} "
-              f"({len(spec.points)} points); methods {', '.join(spec.methods)}; {spec.episodes} episodes per "
-              f"evaluation (common random numbers, seeds {EVAL_SEED}..{EVAL_SEED + spec.episodes - 1}); "
-              f"{spec.seeds} training seed(s) of {spec.train_steps} steps for ppo/llara; "
-              f"{executor.executed} runs executed, {executor.cached} read from the cache, {seconds:.0f} s.", ""]
+    lines += [
+        f"Grid: {' x '.join(f'{s.path} in {list(s.values)}' for s in spec.settings)} "
+        f"({len(spec.points)} points); methods {', '.join(spec.methods)}; {spec.episodes} episodes per "
+        f"evaluation (common random numbers, seeds {EVAL_SEED}..{EVAL_SEED + spec.episodes - 1}); "
+        f"{spec.seeds} training seed(s) of {spec.train_steps} steps for ppo/llara; "
+        f"{executor.executed} runs executed, {executor.cached} read from the cache, {seconds:.0f} s.",
+        "",
+    ]
     paths = [s.path for s in spec.settings]
     header = [*paths, "method", "seed", "latency (s)", "objective", "objective bound", "sum P (W)", "unfinished"]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
-        lines.append("| " + " | ".join([*(_label(r[p]) for p in paths), r["method"], str(r["seed"]),
-                                        f"{r['latency_mean_s']:.3f} ± {r['latency_ci95_s']:.3f}",
-                                        f"{r['objective_mean']:.3f} ± {r['objective_ci95']:.3f}",
-                                        f"{r['objective_bound']:.3f}", f"{r['sum_power_w']:.4f}",
-                                        str(r["unfinished"])]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [
+                    *(_label(r[p]) for p in paths),
+                    r["method"],
+                    str(r["seed"]),
+                    f"{r['latency_mean_s']:.3f} ± {r['latency_ci95_s']:.3f}",
+                    f"{r['objective_mean']:.3f} ± {r['objective_ci95']:.3f}",
+                    f"{r['objective_bound']:.3f}",
+                    f"{r['sum_power_w']:.4f}",
+                    str(r["unfinished"]),
+                ]
+            )
+            + " |"
+        )
     lines += ["", *(f"![{f}]({f})" for f in figures), ""]
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines))
@@ -343,9 +416,17 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int = 1, ray_address: str | N
     began = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     executor = Executor(out / "cache", workers=workers, ray_address=ray_address)
-    budget = BUDGETS["quick"].__class__(**{**vars(BUDGETS["quick"]), "name": "sweep", "train_steps": spec.train_steps,
-                                           "episodes": spec.episodes, "offline_iterations": spec.offline_iterations,
-                                           "eval_every": max(spec.train_steps // 4096, 1), "curve_episodes": 8})
+    budget = BUDGETS["quick"].__class__(
+        **{
+            **vars(BUDGETS["quick"]),
+            "name": "sweep",
+            "train_steps": spec.train_steps,
+            "episodes": spec.episodes,
+            "offline_iterations": spec.offline_iterations,
+            "eval_every": max(spec.train_steps // 4096, 1),
+            "curve_episodes": 8,
+        }
+    )
     ctx = Context(out=out, budget=budget, executor=executor, seeds=spec.seeds, resources=None)
     table = _runs(ctx, spec)
     runs = [run for *_, run, _ in table] + [bound for *_, bound in table]
@@ -357,10 +438,23 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int = 1, ray_address: str | N
     n = len(table)
     rows = []
     for (assignment, method, seed, _, _), result, bound in zip(table, results[:n], results[n:]):
-        rows.append({**{k: (_label(v) if isinstance(v, list | dict) else v) for k, v in assignment.items()},
-                     "method": method, "seed": seed, **_metrics(result, bound)})
+        rows.append(
+            {
+                **{k: (_label(v) if isinstance(v, list | dict) else v) for k, v in assignment.items()},
+                "method": method,
+                "seed": seed,
+                **_metrics(result, bound),
+            }
+        )
     csv_file = write_csv(out, "results.csv", rows)
     figures = _figures(out, spec, rows)
     report = _report(out, spec, rows, figures, executor, time.perf_counter() - began)
-    return {"out": str(out), "rows": len(rows), "csv": str(out / csv_file), "figures": figures,
-            "report_md": str(report), "executed": executor.executed, "cached": executor.cached}
+    return {
+        "out": str(out),
+        "rows": len(rows),
+        "csv": str(out / csv_file),
+        "figures": figures,
+        "report_md": str(report),
+        "executed": executor.executed,
+        "cached": executor.cached,
+    }

@@ -22,8 +22,15 @@ import numpy as np
 from laenet.scenario import Scenario, parse_scenario
 
 POLICY_FILES = ("policy.pt", "config.json", "metrics.csv")
-HISTORY_FIELDS = ("iteration", "global_step", "episodes", "episode_latency_s", "eval_latency_s",
-                  "episode_return", "wall_s")
+HISTORY_FIELDS = (
+    "iteration",
+    "global_step",
+    "episodes",
+    "episode_latency_s",
+    "eval_latency_s",
+    "episode_return",
+    "wall_s",
+)
 
 
 def scenario_params(scenario: Scenario) -> dict[str, Any]:
@@ -61,12 +68,19 @@ def _reward(params: dict[str, Any], workdir: Path) -> Any:
 
 def _evaluation_json(result: Any) -> dict[str, Any]:
     return {
-        "policy": result.policy, "episodes": result.episodes, "seed": result.seed,
-        "latency_s": result.latency_s.tolist(), "objective": result.objective.tolist(),
-        "sum_power_w": result.sum_power_w.tolist(), "unfinished": result.unfinished.tolist(),
-        "batch_index": result.batch_index.tolist(), "trajectory": result.trajectory.tolist(),
-        "users": result.users.tolist(), "separation_violations": result.separation_violations.tolist(),
-        "uav_latency_s": result.uav_latency_s.tolist(), "uav_users": result.uav_users.tolist(),
+        "policy": result.policy,
+        "episodes": result.episodes,
+        "seed": result.seed,
+        "latency_s": result.latency_s.tolist(),
+        "objective": result.objective.tolist(),
+        "sum_power_w": result.sum_power_w.tolist(),
+        "unfinished": result.unfinished.tolist(),
+        "batch_index": result.batch_index.tolist(),
+        "trajectory": result.trajectory.tolist(),
+        "users": result.users.tolist(),
+        "separation_violations": result.separation_violations.tolist(),
+        "uav_latency_s": result.uav_latency_s.tolist(),
+        "uav_users": result.uav_users.tolist(),
     }
 
 
@@ -100,8 +114,10 @@ def bound_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str,
     from laenet.offline import latency_bound, objective_bound
 
     scenario = _scenario(params["scenario"])
-    return {"bound_s": np.asarray(latency_bound(scenario, params["episodes"], params["seed"])).tolist(),
-            "objective_bound": np.asarray(objective_bound(scenario, params["episodes"], params["seed"])).tolist()}
+    return {
+        "bound_s": np.asarray(latency_bound(scenario, params["episodes"], params["seed"])).tolist(),
+        "objective_bound": np.asarray(objective_bound(scenario, params["episodes"], params["seed"])).tolist(),
+    }
 
 
 def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
@@ -121,19 +137,33 @@ def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str,
         resume = (run_dir / CHECKPOINT_FILE).is_file()
         if run_dir.exists() and not resume:
             shutil.rmtree(run_dir)  # an attempt that died before its first checkpoint
-        result = train(scenario, _reward(params, Path(tmp)), config, out_dir=run_dir, progress=False,
-                       resume=resume, run_info={"reward": params.get("reward", "reward.py")}, label=params["label"])
+        result = train(
+            scenario,
+            _reward(params, Path(tmp)),
+            config,
+            out_dir=run_dir,
+            progress=False,
+            resume=resume,
+            run_info={"reward": params.get("reward", "reward.py")},
+            label=params["label"],
+        )
         files = pack_dir(run_dir, POLICY_FILES)
         shutil.rmtree(run_dir)
     if scenario.objective.resources == "path":
         from laenet.offline import learned_path_resources
 
         learned_path_resources(result.policy, scenario)
-    evaluation = evaluate_policy(scenario, result.policy, episodes=params["evaluate"]["episodes"],
-                                 seed=params["evaluate"]["seed"])
-    return {"policy": result.policy.name, "wall_s": result.wall_s, "resumed": resume, "files": files,
-            "history": [{k: row[k] for k in HISTORY_FIELDS if k in row} for row in result.history],
-            "evaluation": _evaluation_json(evaluation)}
+    evaluation = evaluate_policy(
+        scenario, result.policy, episodes=params["evaluate"]["episodes"], seed=params["evaluate"]["seed"]
+    )
+    return {
+        "policy": result.policy.name,
+        "wall_s": result.wall_s,
+        "resumed": resume,
+        "files": files,
+        "history": [{k: row[k] for k in HISTORY_FIELDS if k in row} for row in result.history],
+        "evaluation": _evaluation_json(evaluation),
+    }
 
 
 def _median_time(call: Any, repeats: int) -> tuple[float, list[float]]:
@@ -152,8 +182,10 @@ def timing_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str
 
     n, zeta = params["users"], params["zeta"]
     base = _scenario(params["scenario"]).with_updates(num_users=n)
-    problems = [ResourceProblem.from_scenario(base, users=base.episode_users(params["seed"] + i))
-                for i in range(params["instances"])]
+    problems = [
+        ResourceProblem.from_scenario(base, users=base.episode_users(params["seed"] + i))
+        for i in range(params["instances"])
+    ]
     cycle = itertools.cycle(problems)
 
     def one() -> None:
@@ -175,12 +207,19 @@ def timing_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str
     sigma2 = problems[0].sigma2
 
     def batched() -> None:
-        allocate_power(batch["payload"], batch["bandwidth"], batch["gain"], sigma2, batch["gamma"],
-                       batch["max_power"], zeta)
+        allocate_power(
+            batch["payload"], batch["bandwidth"], batch["gain"], sigma2, batch["gamma"], batch["max_power"], zeta
+        )
 
     batched()
     batch_s, _ = _median_time(batched, max(3, params["repeats"] // 4))
     instances = batch["payload"].shape[0]
-    return {"users": n, "arpo_s": single_s, "arpo_s_min": min(single_all), "batch_instances": instances,
-            "batch_s": batch_s, "batch_per_instance_s": batch_s / instances,
-            "machine": f"{platform.node()} / {platform.processor() or platform.machine()}"}
+    return {
+        "users": n,
+        "arpo_s": single_s,
+        "arpo_s_min": min(single_all),
+        "batch_instances": instances,
+        "batch_s": batch_s,
+        "batch_per_instance_s": batch_s / instances,
+        "machine": f"{platform.node()} / {platform.processor() or platform.machine()}",
+    }

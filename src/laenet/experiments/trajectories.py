@@ -42,8 +42,9 @@ METHODS = ("rp", "gh", "ppo", "llara")
 OFF_SCALE = 1.6  # the latency axis ends at 1.6 x the slowest method but RP; RP's bar is cut there
 
 
-def evaluate_distribution(ctx: Context, scenario: Scenario
-                          ) -> tuple[dict[str, list[dict[str, Any]]], float | None, list[str]]:
+def evaluate_distribution(
+    ctx: Context, scenario: Scenario
+) -> tuple[dict[str, list[dict[str, Any]]], float | None, list[str]]:
     """Evaluations per method (one per seed for the learned ones), the mean latency lower bound on the same
     episodes (None without the offline module) and notes on what was left out."""
     trained = ctx.train_all(scenario)
@@ -51,8 +52,11 @@ def evaluate_distribution(ctx: Context, scenario: Scenario
     notes = []
     try:
         runs["offline"] = ctx.eval_run(scenario, "offline", f"plan and evaluate Offline on {scenario.name}")
-        runs["bound"] = Run(bound_task, {"scenario": scenario_params(scenario), "episodes": ctx.budget.episodes,
-                                         "seed": EVAL_SEED}, f"latency lower bound on {scenario.name}")
+        runs["bound"] = Run(
+            bound_task,
+            {"scenario": scenario_params(scenario), "episodes": ctx.budget.episodes, "seed": EVAL_SEED},
+            f"latency lower bound on {scenario.name}",
+        )
     except MissingComponent as exc:
         notes.append(f"offline reference left out: {exc}")
     evaluations = {m: [r] for m, r in zip(runs, ctx.map(list(runs.values())))}
@@ -78,29 +82,52 @@ def run(ctx: Context) -> ExperimentResult:
         stats = {m: mean_ci(np.concatenate([e["latency_s"] for e in evs])) for m, evs in evaluations.items()}
         for method, evs in evaluations.items():
             latencies = np.concatenate([e["latency_s"] for e in evs])
-            rows.append({"distribution": name, "method": method, "samples": len(latencies),
-                         "latency_mean_s": stats[method][0], "latency_ci95_s": stats[method][1],
-                         "unfinished": int(sum(np.sum(e["unfinished"]) for e in evs)),
-                         "sum_power_w": float(np.mean(evs[0]["sum_power_w"]))})
+            rows.append(
+                {
+                    "distribution": name,
+                    "method": method,
+                    "samples": len(latencies),
+                    "latency_mean_s": stats[method][0],
+                    "latency_ci95_s": stats[method][1],
+                    "unfinished": int(sum(np.sum(e["unfinished"]) for e in evs)),
+                    "sum_power_w": float(np.mean(evs[0]["sum_power_w"])),
+                }
+            )
 
         fig, (ax_path, ax_bar) = figure("double", 3.0, ncols=2, gridspec_kw={"width_ratios": [1.1, 1.0]})
         draw_layout(ax_path, scenario.fixed_user_sets[0], scenario.area, scenario.uav.start)
         for method in (*METHODS, "offline"):
             if method in evaluations:
-                draw_path(ax_path, np.asarray(evaluations[method][0]["trajectory"]), METHOD_LABELS[method],
-                          METHOD_COLORS[method], dashed=method == "offline")
+                draw_path(
+                    ax_path,
+                    np.asarray(evaluations[method][0]["trajectory"]),
+                    METHOD_LABELS[method],
+                    METHOD_COLORS[method],
+                    dashed=method == "offline",
+                )
         legend_below(ax_path)
         ax_path.set_title(f"(a) UAV horizontal trajectory, distribution {roman}")
         shown = [m for m in (*METHODS, "offline") if m in stats]
         positions = np.arange(len(shown))
-        ax_bar.bar(positions, [stats[m][0] for m in shown], yerr=[stats[m][1] for m in shown], capsize=3,
-                   color=[METHOD_COLORS[m] for m in shown])
+        ax_bar.bar(
+            positions,
+            [stats[m][0] for m in shown],
+            yerr=[stats[m][1] for m in shown],
+            capsize=3,
+            color=[METHOD_COLORS[m] for m in shown],
+        )
         top = OFF_SCALE * max(stats[m][0] + stats[m][1] for m in shown if m != "rp")
         for x, m in zip(positions, shown):
             mean, ci = stats[m]
             clipped = mean + ci > top
-            ax_bar.text(x, min(mean + ci, 0.93 * top), f"{mean:.2f}" + (" ↑\n(off scale)" if clipped else ""),
-                        ha="center", va="bottom" if not clipped else "top", fontsize=6)
+            ax_bar.text(
+                x,
+                min(mean + ci, 0.93 * top),
+                f"{mean:.2f}" + (" ↑\n(off scale)" if clipped else ""),
+                ha="center",
+                va="bottom" if not clipped else "top",
+                fontsize=6,
+            )
         ax_bar.set_ylim(0, min(top, 1.1 * max(stats[m][0] + stats[m][1] for m in shown)))
         if bound is not None:
             ax_bar.axhline(bound, color="k", ls=":", lw=0.9, label=f"lower bound {bound:.2f} s")
@@ -112,38 +139,78 @@ def run(ctx: Context) -> ExperimentResult:
         result.figures.append(save_figure(fig, ctx.out, f"{NAME}/{stem}"))
 
         latency = {m: s[0] for m, s in stats.items()}
-        setting = (f"{name}, {ctx.budget.episodes} episodes per method and seed, {ctx.seeds} seed(s) × "
-                   f"{ctx.train_steps:,} PPO steps")
-        steps = [("gh", "rp", 27.4), ("ppo", "gh", 10.8), ("llara", "ppo", 11.7)] if name == "dist-i" \
+        setting = (
+            f"{name}, {ctx.budget.episodes} episodes per method and seed, {ctx.seeds} seed(s) × "
+            f"{ctx.train_steps:,} PPO steps"
+        )
+        steps = (
+            [("gh", "rp", 27.4), ("ppo", "gh", 10.8), ("llara", "ppo", 11.7)]
+            if name == "dist-i"
             else [("llara", "ppo", 11.7)]
+        )
         for method, baseline, paper in steps:
             ours = reduction_percent(latency[baseline], latency[method])
-            result.comparisons.append(Comparison(
-                f"distribution {roman}: latency reduction of {METHOD_LABELS[method]} vs {METHOD_LABELS[baseline]}",
-                f"{paper:g} %", f"{ours:.1f} %", setting, trend=ours > 0, value=within(ours, paper),
-                tolerance=TOLERANCE_TEXT))
+            result.comparisons.append(
+                Comparison(
+                    f"distribution {roman}: latency reduction of {METHOD_LABELS[method]} vs {METHOD_LABELS[baseline]}",
+                    f"{paper:g} %",
+                    f"{ours:.1f} %",
+                    setting,
+                    trend=ours > 0,
+                    value=within(ours, paper),
+                    tolerance=TOLERANCE_TEXT,
+                )
+            )
         if name == "dist-ii":
-            result.comparisons.append(Comparison(
-                "distribution II: ARPO-GH below RP, ARPO-PPO below ARPO-GH", "yes (no numbers given)",
-                f"GH {fmt(latency['gh'], 's')} vs RP {fmt(latency['rp'], 's')}; PPO {fmt(latency['ppo'], 's')}",
-                setting, trend=latency["gh"] < latency["rp"] and latency["ppo"] < latency["gh"]))
+            result.comparisons.append(
+                Comparison(
+                    "distribution II: ARPO-GH below RP, ARPO-PPO below ARPO-GH",
+                    "yes (no numbers given)",
+                    f"GH {fmt(latency['gh'], 's')} vs RP {fmt(latency['rp'], 's')}; PPO {fmt(latency['ppo'], 's')}",
+                    setting,
+                    trend=latency["gh"] < latency["rp"] and latency["ppo"] < latency["gh"],
+                )
+            )
         if bound is not None:
             gap = {m: 100 * (latency[m] / latency["offline"] - 1) for m in ("gh", "ppo", "llara")}
             result.notes.append(
                 f"{name}: the offline plan (near-optimal reference) reaches {fmt(latency['offline'], 's')}; ARPO-GH is "
                 f"{gap['gh']:.1f} %, ARPO-PPO {gap['ppo']:.1f} % and ARPO-LLaRA {gap['llara']:.1f} % above it. No "
                 f"trajectory beats the lower bound of {fmt(bound, 's')} (mean over the same episodes, "
-                "laenet.offline.latency_bound).")
-            rows.append({"distribution": name, "method": "bound", "samples": ctx.budget.episodes,
-                         "latency_mean_s": bound, "latency_ci95_s": "", "unfinished": "", "sum_power_w": ""})
+                "laenet.offline.latency_bound)."
+            )
+            rows.append(
+                {
+                    "distribution": name,
+                    "method": "bound",
+                    "samples": ctx.budget.episodes,
+                    "latency_mean_s": bound,
+                    "latency_ci95_s": "",
+                    "unfinished": "",
+                    "sum_power_w": "",
+                }
+            )
     result.csvs.append(write_csv(ctx.out, f"{NAME}/latency.csv", rows))
-    result.tables.append({
-        "title": "Latency per method (s, mean ± 95 % CI)",
-        "columns": ["distribution", "method", "latency (s)", "unfinished uploads"],
-        "rows": [[r["distribution"], METHOD_LABELS.get(r["method"], "lower bound"),
-                  pm(r) if r["method"] != "bound" else f"{r['latency_mean_s']:.2f}", str(r["unfinished"])]
-                 for r in rows],
-    })
-    result.settings = {"episodes": ctx.budget.episodes, "seeds": ctx.seeds, "ppo_steps": ctx.train_steps,
-                       "offline_iterations": ctx.budget.offline_iterations, "llara_reward": ctx.llara_reward}
+    result.tables.append(
+        {
+            "title": "Latency per method (s, mean ± 95 % CI)",
+            "columns": ["distribution", "method", "latency (s)", "unfinished uploads"],
+            "rows": [
+                [
+                    r["distribution"],
+                    METHOD_LABELS.get(r["method"], "lower bound"),
+                    pm(r) if r["method"] != "bound" else f"{r['latency_mean_s']:.2f}",
+                    str(r["unfinished"]),
+                ]
+                for r in rows
+            ],
+        }
+    )
+    result.settings = {
+        "episodes": ctx.budget.episodes,
+        "seeds": ctx.seeds,
+        "ppo_steps": ctx.train_steps,
+        "offline_iterations": ctx.budget.offline_iterations,
+        "llara_reward": ctx.llara_reward,
+    }
     return result
