@@ -1,6 +1,6 @@
 """Wall time of one reward-design round: K candidates as code answers against the same K as structured ones.
 
-The same K rewards (the bottleneck reward, eq. 35 and variants of both, written in laenet's reward language)
+The same K rewards (the bottleneck reward, eq. 44 and variants of both, written in laenet's reward language)
 go through a round twice: as code answers (the Python that ``render`` writes, fenced like an LLM answer:
 checked in isolated children, each trained in an isolated child and scored by a fresh isolated process, the
 path of ``design-reward --answer code``) and as structured answers (parsed and built in this process, trained
@@ -31,7 +31,7 @@ from laenet.scenario import load_scenario
 
 
 def answers(k: int) -> list[dict]:
-    """K distinct structured answers: the bottleneck reward, eq. 35 and their variants."""
+    """K distinct structured answers: the bottleneck reward, eq. 44 and their variants."""
     out = []
     for i in range(k):
         if i % 2 == 0:

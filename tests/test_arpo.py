@@ -35,7 +35,7 @@ SIGMA2 = 1e-13
 
 
 def latency(payload: float, bandwidth: float, gain: float, power: float, gamma: float) -> float:
-    """T_n(P) = D / (B log2(1 + P h / sigma^2)) + Gamma, written out (eqs. 17-18)."""
+    """T_n(P) = D / (B log2(1 + P h / sigma^2)) + Gamma, written out (eqs. 22-23)."""
     return payload / (bandwidth * math.log2(1.0 + power * gain / SIGMA2)) + gamma
 
 
@@ -135,7 +135,7 @@ def test_zeta_zero_gives_full_power_and_tau_min() -> None:
 
 def power_slope(payload: float, bandwidth: float, gain: float, gamma: float, tau: float) -> float:
     """``|P_n'(tau)|`` of the least power meeting deadline tau, ``P_n(tau) = sigma^2/h (2^(a/s) - 1)``,
-    ``a = D/B``, ``s = tau - Gamma`` (eq. 18 solved for P), differentiated by hand."""
+    ``a = D/B``, ``s = tau - Gamma`` (eq. 23 solved for P, eq. 31a), differentiated by hand."""
     a, s = payload / bandwidth, tau - gamma
     return SIGMA2 / gain * math.log(2.0) * 2.0 ** (a / s) * a / s**2
 

@@ -1,4 +1,4 @@
-"""Channel, rate and latency (paper eqs. 3-17, docs/model.md#2-system-model-iii) against numbers worked out by hand.
+"""Channel, rate and latency (paper eqs. 3-11, 17-18, 22, docs/model.md#2-system-model-iii) against hand-worked numbers.
 
 Every expected value here is computed independently of :mod:`laenet.channel` / :mod:`laenet.latency`:
 with ``math`` from the formulas, by a plain slot-by-slot loop, by numerical integration or by Monte Carlo.

@@ -253,7 +253,7 @@ def test_bad_input_in_a_real_process(tmp_path: Path) -> None:
 
 
 def hand_latencies_dist_i(bandwidth: float = 1e6) -> list[float]:
-    """dist-i at the start pose, full power: beta = 1e-5 / d^2, SNR = 0.1 beta / 1e-13, eqs. 16-17."""
+    """dist-i at the start pose, full power: beta = 1e-5 / d^2, SNR = 0.1 beta / 1e-13, eqs. 5 and 8."""
     out = []
     for (x, y), m, side, speed in [
         ((-400, 350), 2, 1024, 19.7),

@@ -1,4 +1,4 @@
-"""Air-to-ground channel (eqs. 3-7, docs/model.md#22-channel-iii-c-channel-modeling), written once for numpy arrays
+"""Air-to-ground channel (eqs. 3-9, docs/model.md#22-channel-iii-c-channel-modeling), written once for numpy arrays
 and torch tensors.
 
 Every function takes arrays of one library (numpy or torch) and returns arrays of the same library, so ARPO
@@ -110,7 +110,7 @@ def los_probability(elevation_deg: Array, a: float, b: float) -> Array:
 
 
 def average_gain(distance: Array, elevation_deg: Array, p: ChannelParams) -> Array:
-    """Eqs. 5-6: LoS-averaged large-scale gain ``beta_bar = P_LoS beta_LoS + (1 - P_LoS) beta_NLoS``.
+    """Eq. 5: LoS-averaged large-scale gain ``beta_bar = P_LoS beta_LoS + (1 - P_LoS) beta_NLoS``.
 
     ``beta_NLoS`` reuses ``beta_LoS`` when both links have the same exponent and excess loss (the paper's preset),
     and a factor of 1 (0 dB excess loss) is not multiplied: the values are the same, with fewer operations.
@@ -136,18 +136,18 @@ def _large_scale_gain(distance: Array, beta0: float, exponent: float, excess: fl
 
 
 def gain_at(uav: Array, users: Array, p: ChannelParams) -> Array:
-    """``beta_bar_n`` for a UAV position against every user (mean of ``|h_n|^2``, eq. 7)."""
+    """``beta_bar_n`` for a UAV position against every user (mean of ``|h_n|^2``, eq. 6)."""
     distance, elevation = geometry(uav, users)
     return average_gain(distance, elevation, p)
 
 
 def snr(power: Array, gain: Array, sigma2: float) -> Array:
-    """Eq. 9: ``SNR = P |h|^2 / sigma^2``."""
+    """Eq. 8: ``SNR = P |h|^2 / sigma^2``."""
     return power * gain / sigma2
 
 
 def rate(power: Array, gain: Array, bandwidth: Array, sigma2: float) -> Array:
-    """Eq. 10: ``R = B log2(1 + SNR)`` in bit/s, for an instantaneous power gain ``|h|^2``."""
+    """Eq. 9: ``R = B log2(1 + SNR)`` in bit/s, for an instantaneous power gain ``|h|^2``."""
     xp = xp_of(gain)
     return bandwidth * xp.log2(1.0 + snr(power, gain, sigma2))
 

@@ -1,5 +1,5 @@
 """Small-scale fading draws for torch (docs/model.md#22-channel-iii-c-channel-modeling): the fading power
-``g = |h_hat|^2`` of eq. 7 that multiplies :func:`laenet.channel.gain_at`'s mean gain.
+``g = |h_hat|^2`` of eq. 6 that multiplies :func:`laenet.channel.gain_at`'s mean gain.
 
 The formulas shared with numpy (gain, rate, ergodic rate) live in :mod:`laenet.channel`; this module holds
 only what draws random numbers from torch streams or generators, so that ARPO and ``laenet solve`` run

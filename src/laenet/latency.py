@@ -1,4 +1,4 @@
-"""Latency of every user: uplink with a partially used last slot, VLM processing, downlink (eqs. 11-16).
+"""Latency of every user: uplink with a partially used last slot, VLM processing, downlink (eqs. 10-11, 18, 22).
 
 Like :mod:`laenet.channel`, each function works on numpy arrays and torch tensors alike.  The batched
 environment calls :func:`slot_transmission` once per slot; :func:`uplink_time` runs the same rule over a
@@ -78,10 +78,10 @@ def delivered_bits(rates: Array, tail_rate: Array, elapsed_s: Array, slot_s: flo
 
 
 def static_uplink_time(payload: Array, bandwidth: Array, power: Array, gain: Array, sigma2: float) -> Array:
-    """Eq. 17: ``D_n / (B_n log2(1 + P_n |h_n|^2 / sigma^2))`` for a channel held constant."""
+    """Eq. 22: ``D_n / (B_n log2(1 + P_n |h_n|^2 / sigma^2))`` for a channel held constant."""
     return payload / rate(power, gain, bandwidth, sigma2)
 
 
 def total_latency(uplink: Array, processing: Array, downlink: Array) -> Array:
-    """Eq. 16: ``T_total = T_up + T_proc + T_down``."""
+    """Eq. 18: ``T_total = T_up + T_proc + T_down``."""
     return uplink + processing + downlink

@@ -138,7 +138,7 @@ def rollout(actions: torch.Tensor, problem: PlanProblem) -> torch.Tensor:
 
 
 def mean_gain(positions: torch.Tensor, problem: PlanProblem) -> torch.Tensor:
-    """``beta_bar`` ``(..., N)`` of positions ``(..., 3)`` (eq. 3 with a smoothed horizontal distance)."""
+    """``beta_bar`` ``(..., N)`` of positions ``(..., 3)`` (eqs. 3-5 with a smoothed horizontal distance)."""
     diff = positions[..., None, :] - problem.users
     horizontal = torch.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2 + HORIZONTAL_EPS_M2)
     distance = torch.sqrt(horizontal**2 + diff[..., 2] ** 2)

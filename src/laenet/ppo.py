@@ -1,5 +1,5 @@
 """GAE-PPO for the trajectory MDP with a pluggable reward: ARPO-PPO (``bottleneck``) and ARPO-LLaRA
-(``risk_aware``, eq. 35), in the style of CleanRL's single-file ``ppo_continuous_action.py``.
+(``risk_aware``, eq. 44), in the style of CleanRL's single-file ``ppo_continuous_action.py``.
 
 Every step of the algorithm is in this file: separate 64-64 tanh actor and critic with orthogonal init, a
 state-independent log-std, observation normalisation and reward scaling by running statistics, rollouts of
@@ -760,7 +760,7 @@ def load_policy(run_dir: str | Path, device: str | torch.device = "cpu") -> PPOP
 
 # ----------------------------------------------------------------------------------------- the rewards
 def policy_name(reward_fn: RewardFn, label: str = "") -> str:
-    """``ppo`` for the bottleneck reward, ``llara`` for eq. 35, otherwise ``label`` or the function's name."""
+    """``ppo`` for the bottleneck reward, ``llara`` for eq. 44, otherwise ``label`` or the function's name."""
     for builtin, fn in BUILTIN_REWARDS.items():
         if reward_fn is fn:
             return POLICY_NAMES.get(builtin, builtin)

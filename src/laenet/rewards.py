@@ -1,4 +1,4 @@
-"""Reward API of the trajectory MDP (docs/model.md#rewards-v-c-eq-35) and the built-in rewards.
+"""Reward API of the trajectory MDP (docs/model.md#rewards-v-c-eq-44) and the built-in rewards.
 
 A reward is ``def reward(ctx: RewardContext) -> Tensor | tuple[Tensor, dict[str, Tensor]]``: it receives a
 batched step context and returns rewards of shape ``(E,)``, optionally with named components of shape
@@ -81,7 +81,7 @@ class RewardContext:
 
 
 def bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
-    """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (docs/model.md#rewards-v-c-eq-35); a fleet
+    """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (docs/model.md#rewards-v-c-eq-44); a fleet
     subtracts ``ctx.separation_penalty`` per separation violation (docs/model.md#fleet-k-uavs-beyond-the-paper)."""
     backlog = ctx.backlog_after.amax(dim=-1).neg_().div_(MBIT)
     if ctx.num_uavs == 1:
@@ -100,7 +100,7 @@ def value_at_risk(values: torch.Tensor, q: float) -> torch.Tensor:
 def risk_aware_reward(
     ctx: RewardContext, q: float = 0.75, mu: float = 0.5, gamma_d: float = 0.1
 ) -> tuple[torch.Tensor, Components]:
-    """Eq. 35, the paper's LLM-designed reward.
+    """Eq. 44, the paper's LLM-designed reward.
 
     ``-VaR_q(d[t+1]) + mu * sum_n min(d_n[t], alpha R_n[t]) + gamma_d * Delta dist[t]`` with backlogs in
     Mbit and ``Delta dist`` the decrease of the 3-D distance to the user with the largest ``d_n[t]`` (m, to
@@ -125,7 +125,7 @@ REWARD_PARAMETERS: dict[str, dict[str, tuple[float, float]]] = {
 
 
 def with_parameters(name: str, **parameters: float) -> RewardFn:
-    """A built-in reward with some parameters changed (eq. 35's ``q``, ``mu``, ``gamma_d``), checked."""
+    """A built-in reward with some parameters changed (eq. 44's ``q``, ``mu``, ``gamma_d``), checked."""
     allowed = REWARD_PARAMETERS.get(name, {})
     for key, value in parameters.items():
         if key not in allowed:

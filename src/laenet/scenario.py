@@ -223,7 +223,7 @@ class VLM(_Model):
         10.0,
         gt=0,
         le=1e9,
-        description="expected answer length E[|A_pred|] that sets T_proc = E[|A_pred|] / v(r) (eq. 15)",
+        description="expected answer length E[|A_pred|] that sets T_proc = E[|A_pred|] / v(r) (eq. 17)",
         json_schema_extra={"unit": "tokens"},
     )
     compression_ratio: float = Field(

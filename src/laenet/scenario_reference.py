@@ -49,11 +49,11 @@ SECTIONS: tuple[tuple[str, type[BaseModel], str], ...] = (
     (
         "channel",
         Channel,
-        "The air-to-ground channel of eqs. 3-10 (see [docs/model.md]"
+        "The air-to-ground channel of eqs. 3-9 (see [docs/model.md]"
         "(model.md#22-channel-iii-c-channel-modeling)). A field given as `null` or left out takes "
         "the preset's value.",
     ),
-    ("vlm", VLM, "The onboard vision-language model, entering only through its lookup tables (eqs. 15-17)."),
+    ("vlm", VLM, "The onboard vision-language model, entering only through its lookup tables (eqs. 7, 16-17)."),
     ("objective", Objective, "The weights of problem P0 (eq. 21)."),
     ("users[i]", User, "One ground user. The same fields describe `batches[b][i]` and `user_defaults`."),
 )

@@ -1,4 +1,4 @@
-"""VLM profiles: accuracy, decoding speed and payload per input resolution (eqs. 13-15,
+"""VLM profiles: accuracy, decoding speed and payload per input resolution (eqs. 7, 16-17,
 docs/model.md#24-vlm-inference-iii-d).
 
 A profile is a lookup table over the supported resolutions ``R^res = {r^(1), ..., r^(J)}``, sorted by
@@ -38,7 +38,7 @@ class VLMProfile:
         return int(self.side.shape[0])
 
     def processing_time(self, output_tokens: float) -> np.ndarray:
-        """Eq. 15: ``T_proc(r) = E[|A_pred|] / v(r)`` for every resolution, seconds, shape (J,)."""
+        """Eq. 17: ``T_proc(r) = E[|A_pred|] / v(r)`` for every resolution, seconds, shape (J,)."""
         return output_tokens / self.tokens_per_s
 
     def compressed(self, ratio: float) -> VLMProfile:
@@ -46,7 +46,7 @@ class VLMProfile:
         return self if ratio == 1 else replace(self, payload_bytes=self.payload_bytes / ratio)
 
     def payload_bits(self, queries: np.ndarray) -> np.ndarray:
-        """Eq. 8: ``D_n(r) = 8 * payload_bytes(r) * M_n`` bits, shape (..., J) for queries of any shape (...),
+        """Eq. 7: ``D_n(r) = 8 * payload_bytes(r) * M_n`` bits, shape (..., J) for queries of any shape (...),
         e.g. (N,) or (episodes, N)."""
         return 8.0 * np.asarray(queries, dtype=np.float64)[..., None] * self.payload_bytes
 

@@ -82,7 +82,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--llara-reward",
         default="risk_aware",
-        help="ARPO-LLaRA's reward: risk_aware (eq. 35, default) or FILE.py:FUNC "
+        help="ARPO-LLaRA's reward: risk_aware (eq. 44, default) or FILE.py:FUNC "
         "(e.g. DIR/best_reward.py:reward from design-reward)",
     )
     p.add_argument(

@@ -1,4 +1,4 @@
-"""Scoring candidate rewards (paper eq. 28, ``F_Eval``) and the reflection on their training (Eureka-style).
+"""Scoring candidate rewards (paper eq. 38, ``F_Eval``) and the reflection on their training (Eureka-style).
 
 A candidate is scored by what the paper optimises, never by its own reward: PPO is trained with it for a
 fixed budget (:class:`EvaluationConfig`), and the trained policy's mean episode latency ``max_n T_total_n``
@@ -79,7 +79,7 @@ HELDOUT_SPAN = 1 << 60
 
 @dataclass(frozen=True)
 class EvaluationConfig:
-    """The evaluation configuration ``Phi`` of eq. 28: training budget, held-out episodes, time limit."""
+    """The evaluation configuration ``Phi`` of eq. 38: training budget, held-out episodes, time limit."""
 
     train_steps: int = 16_384  # environment slots of one training, over all envs
     num_envs: int = 32
@@ -148,7 +148,7 @@ class TrainingOutcome:
 
 
 def held_out_episodes(job: TrainingJob) -> tuple[int, int]:
-    """``(episodes, first seed)`` of the held-out episodes that score a training (eq. 28), whichever way it
+    """``(episodes, first seed)`` of the held-out episodes that score a training (eq. 38), whichever way it
     was trained: the one source of the scoring seeds (the run's secret seed, else ``config.eval_seed``)."""
     seed = job.config.eval_seed if job.heldout_seed is None else job.heldout_seed
     return job.config.eval_episodes, seed
@@ -380,7 +380,7 @@ def score_policy(
 
 def train_candidate(job: TrainingJob, isolation: Isolation | None = None) -> TrainingOutcome:
     """Train PPO with the job's reward in isolated children and score the policy on the held-out episodes
-    (eq. 28) in a fresh one; an interrupted training found in the job's run folder is continued."""
+    (eq. 38) in a fresh one; an interrupted training found in the job's run folder is continued."""
     started = time.perf_counter()
     cfg = job.config
     try:

@@ -6,7 +6,7 @@ quantile ``q`` of the value-at-risk term.  :func:`render` writes a genome as the
 of an LLM answer (checks, candidate file, training, journal) and :func:`genome_of` reads it back from the code.
 
 :class:`EvolveDesigner` plays the designer's part in the loop of :mod:`laenet.design.loop`: the first round is
-the hand-made ``bottleneck`` reward, the paper's risk-aware reward (eq. 35) and random genomes; every later
+the hand-made ``bottleneck`` reward, the paper's risk-aware reward (eq. 44) and random genomes; every later
 round breeds offspring of the scored candidates it is shown (binary tournament on the score, uniform
 crossover, log-normal weight mutation, switching terms on and off, moving ``q``).  Its random numbers are
 seeded by the run seed and the request's key, so a resumed run breeds exactly the same offspring.  It is the
@@ -81,7 +81,7 @@ class Genome:
 
 
 BOTTLENECK = Genome.of({"max_backlog": 1.0})
-RISK_AWARE = Genome.of({"tail_backlog": 1.0, "throughput": 0.5, "approach": 0.1}, q=0.75)  # eq. 35 defaults
+RISK_AWARE = Genome.of({"tail_backlog": 1.0, "throughput": 0.5, "approach": 0.1}, q=0.75)  # eq. 44 defaults
 
 _HEADER = '''"""Evolved reward (laenet design-reward --designer evolve): {description}."""
 
@@ -206,10 +206,10 @@ class EvolveDesigner:
         return {}
 
     def initial(self, key: str, k: int) -> Proposal:
-        """The bottleneck reward, eq. 35 and random genomes."""
+        """The bottleneck reward, eq. 44 and random genomes."""
         rng = self._rng(key)
         genomes = [BOTTLENECK, RISK_AWARE][:k]
-        origins = ["seed: the hand-made bottleneck reward", "seed: the risk-aware reward of eq. 35"][:k]
+        origins = ["seed: the hand-made bottleneck reward", "seed: the risk-aware reward of eq. 44"][:k]
         while len(genomes) < k:
             genome = random_genome(rng)
             if genome not in genomes:

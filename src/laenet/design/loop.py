@@ -1,11 +1,11 @@
 """LLM-augmented reward design (paper §V-B, Algorithm 2): generate, check, train, score, refine, select.
 
 :func:`design_reward` runs Algorithm 2 with any :class:`Designer`: :class:`LLMDesigner` (an OpenAI-compatible
-model, eqs. 27 and 29) or :class:`laenet.design.evolve.EvolveDesigner` (the LLM-free baseline).
+model, eqs. 37 and 39) or :class:`laenet.design.evolve.EvolveDesigner` (the LLM-free baseline).
 
-1. Round 0 asks the designer for K candidates (``F_Gen``, eq. 27); round i > 0 shows it the scores of the
+1. Round 0 asks the designer for K candidates (``F_Gen``, eq. 37); round i > 0 shows it the scores of the
    previous round, the errors of its rejected candidates and the archive of the best so far (``F_Ref``,
-   eq. 29).
+   eq. 39).
 2. Every answer is checked (:mod:`laenet.design.sandbox`, in an isolated child); a rejected one is asked
    again, with the reason, up to ``retries`` times.  A structured answer (``answer="structured"``,
    :mod:`laenet.design.reward_language`) is parsed and validated in this process instead, its reward built
@@ -13,11 +13,11 @@ model, eqs. 27 and 29) or :class:`laenet.design.evolve.EvolveDesigner` (the LLM-
    compared with their latencies (with ``precheck``, a reward that prefers a slower flight is rejected).
 3. Every accepted candidate trains PPO on the training seed in an isolated child and is scored by its
    policy's mean latency on held-out episodes, computed by a fresh process that never imported it
-   (``F_Eval``, eq. 28, :mod:`laenet.design.evaluation`); a training that fails rejects it.  Nothing a
+   (``F_Eval``, eq. 38, :mod:`laenet.design.evaluation`); a training that fails rejects it.  Nothing a
    candidate's child reports is trusted (docs/model.md#trust-boundary).  Structured candidates run no model
    code: a round of them trains in one go (:mod:`laenet.design.round_training`), on the same held-out episodes.
 4. After the last round the ``finalists`` best of the archive are retrained on ``final_seeds`` seeds and the
-   lowest mean latency wins (eq. 30); the built-in ``bottleneck`` reward is trained with the same budget and
+   lowest mean latency wins (eq. 40); the built-in ``bottleneck`` reward is trained with the same budget and
    seeds as the baseline.  The winner is written as ``DIR/best_reward.py`` (function ``reward``).
 
 The output folder holds the journal: ``journal.jsonl`` (one JSON event a line: the settings, every request,
@@ -664,7 +664,7 @@ class _DesignRun:
         }
 
     def finalists(self, archive: Sequence[CandidateFeedback]) -> tuple[list[Finalist], Finalist]:
-        """The top of the archive and the baseline, trained on every final seed (eq. 30's scores)."""
+        """The top of the archive and the baseline, trained on every final seed (eq. 40's scores)."""
         cfg = self.config
         names = [c.name for c in archive[: cfg.finalists]]
         seeds = cfg.final_seed_list

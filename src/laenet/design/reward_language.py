@@ -5,7 +5,7 @@ A structured answer is a JSON object ``{"reasoning": ..., "terms": [...]}``; eac
 optional unit scaling (Mbit, km), up to :data:`MAX_TRANSFORMS` bounded unary transforms, a reduction over the
 users (max, min, mean, sum, the value at risk ``VaR_q``, the worst user's value) and a bounded weight.  The
 reward is the sum of the terms, and every term is a logged component.  ``bottleneck`` and the risk-aware
-reward of eq. 35 are both answers of this language (:data:`BOTTLENECK_ANSWER`, :func:`risk_aware_answer`).
+reward of eq. 44 are both answers of this language (:data:`BOTTLENECK_ANSWER`, :func:`risk_aware_answer`).
 
 The language exists three times, generated from the same tables: as the pydantic model :class:`RewardSpec`
 (the authority: the parent validates every answer with it, :func:`parse_answer`), as a JSON schema
@@ -276,9 +276,9 @@ BOTTLENECK_ANSWER = {
 
 
 def risk_aware_answer(q: float = 0.75, mu: float = 0.5, gamma_d: float = 0.1) -> dict[str, Any]:
-    """Eq. 35 as an answer: ``-VaR_q(d[t+1]) + mu sum_n min(d_n[t], alpha R_n[t]) + gamma_d Delta dist[t]``."""
+    """Eq. 44 as an answer: ``-VaR_q(d[t+1]) + mu sum_n min(d_n[t], alpha R_n[t]) + gamma_d Delta dist[t]``."""
     return {
-        "reasoning": "Eq. 35: the tail of the backlogs, the throughput and the approach to the worst user.",
+        "reasoning": "Eq. 44: the tail of the backlogs, the throughput and the approach to the worst user.",
         "terms": [
             _term("tail_backlog", -1.0, "backlog_after", "var", "mbit", q=q),
             _term("throughput", mu, "bits_sent", "sum", "mbit"),

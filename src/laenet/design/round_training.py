@@ -44,7 +44,7 @@ def job_reward(job: TrainingJob) -> RewardFn:
 
 def train_structured(job: TrainingJob) -> TrainingOutcome:
     """Train PPO with the job's built reward in this process, on one thread, and score the policy on the
-    held-out episodes (eq. 28); an interrupted training found in the job's run folder is continued."""
+    held-out episodes (eq. 38); an interrupted training found in the job's run folder is continued."""
     started = time.perf_counter()
     try:
         scenario = parse_scenario(job.scenario, f"scenario of training {job.key}")

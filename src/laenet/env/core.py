@@ -417,7 +417,7 @@ class BatchedUAVEnv:
     def _slot_channel(
         self, offset: torch.Tensor, keys: torch.Tensor, slot: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Distance, mean gain ``beta_bar`` and ``|h_n[t]|^2 = beta_bar g_n[t]`` (eqs. 3-7) of slot ``slot``
+        """Distance, mean gain ``beta_bar`` and ``|h_n[t]|^2 = beta_bar g_n[t]`` (eqs. 3-6) of slot ``slot``
         at the UAV-user offsets ``offset``; the fading is keyed by (episode seed, ``slot * N + n``), the episodes'
         part of the key (``keys``, :func:`laenet.fading.fading_keys`) computed once per episode."""
         dist, elevation = offset_geometry(offset)  # eq. 3 depends on the offset only
@@ -626,7 +626,7 @@ class BatchedUAVEnv:
         )
 
     def _finish(self, index: torch.Tensor) -> EpisodeResults:
-        """Per-user latencies of the episodes ``index`` (eq. 16 and the unfinished rule of
+        """Per-user latencies of the episodes ``index`` (eq. 18 and the unfinished rule of
         docs/model.md#23-uplink-iii-c-uplink-transmission-time)."""
         backlog = self.backlog.index_select(0, index)
         finished = backlog <= 0

@@ -54,7 +54,7 @@ def require_single_uav(scenario: Scenario, adapter: str) -> Scenario:
 
 
 def resolve_reward(reward: str | RewardFn | None) -> RewardFn | None:
-    """A reward function from a built-in name, ``FILE.py:FUNC`` or a callable (docs/model.md#rewards-v-c-eq-35)."""
+    """A reward function from a built-in name, ``FILE.py:FUNC`` or a callable (docs/model.md#rewards-v-c-eq-44)."""
     return load_reward(reward) if isinstance(reward, str) else reward
 
 

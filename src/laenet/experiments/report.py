@@ -38,7 +38,7 @@ BEYOND_THE_PAPER = (
     "RP readings (laenet sweep, 100 episodes, ζ = 0): GH beats our RP (random power and resolution) by 78 %, "
     "but RP's random walk with ARPO's full-power resources by 25.9 % on distribution I (paper: 27.4 %) and "
     "5.0 % on distribution II; a longer horizon instead of the tail rule changes RP by < 2 %.",
-    "Eq. 35's weights (q in {0.5, 0.75, 1}, mu in {0, 0.5, 2}, gamma_d in {0, 0.1, 1} on distributions I, II "
+    "Eq. 44's weights (q in {0.5, 0.75, 1}, mu in {0, 0.5, 2}, gamma_d in {0, 0.1, 1} on distributions I, II "
     "and random layouts, 3 seeds of 12 288 steps; 8 of them again at 65 536 steps): with gamma_d = 1 (a strong "
     "pull toward the most backlogged user) LLaRA beats ARPO-PPO by 4.5-5.6 % on random layouts at 12 288 steps "
     "and by 5 % on distribution I and 8 % on random layouts at 65 536 (95 % CIs over seeds below 0); the "

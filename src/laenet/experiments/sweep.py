@@ -2,7 +2,7 @@
 
 A ``--set PATH=V1,V2,...`` names a field by a dotted path into the scenario (``objective.zeta``,
 ``users[*].bandwidth_hz``, ``users[2].position``, ``channel.preset``) or a built-in reward parameter
-(``reward.q``, ``reward.mu``, ``reward.gamma_d``: eq. 35's weights, used by ``llara``).  The grid is the product
+(``reward.q``, ``reward.mu``, ``reward.gamma_d``: eq. 44's weights, used by ``llara``).  The grid is the product
 of the sets; every point's scenario is validated before anything runs.  Each point x method x seed is one cached
 :class:`~laenet.experiments.executor.Run` (an evaluation, or a training whose result carries the evaluation of
 the trained policy), so an interrupted sweep resumes and a second one is read from ``DIR/cache``.
