@@ -85,3 +85,18 @@ def test_every_named_laenet_object_resolves() -> None:
             assert _resolves(dotted), f"{path.relative_to(ROOT)}: {dotted} does not resolve"
             named += 1
     assert named > 50
+
+
+HISTORY = re.compile(r"\bissues? #?\d+|\b(?:first|second|third|fourth|fifth) pass\b|\bprevious stop\b", re.IGNORECASE)
+
+
+def test_user_docs_name_no_issue_numbers_or_passes() -> None:
+    """The README and docs/ describe the current state; how it came about belongs to CHANGELOG.md."""
+    docs = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    found = [
+        f"{path.relative_to(ROOT)}:{text.count(chr(10), 0, m.start()) + 1}: {m.group(0)!r}"
+        for path in docs
+        for text in [path.read_text()]
+        for m in HISTORY.finditer(text)
+    ]
+    assert not found, "history words in user docs (move them to CHANGELOG.md): " + "; ".join(found)
