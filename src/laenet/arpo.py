@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -620,7 +621,10 @@ class DeadlineSearch:
 
 
 def minimise_deadline_objective(
-    power_of: object, tau_min: np.ndarray, tau_max: np.ndarray, zeta: float
+    power_of: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    tau_min: np.ndarray,
+    tau_max: np.ndarray,
+    zeta: float,
 ) -> DeadlineSearch:
     """Global 1-D search of ``F(tau) = tau + zeta sum_n P_n(tau)`` over ``[tau_min, tau_max]`` per instance.
 

@@ -15,7 +15,7 @@ import sys
 from dataclasses import dataclass
 from functools import lru_cache
 from types import ModuleType
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 import scipy.special
@@ -163,11 +163,12 @@ def _rician_nodes(k: float, order: int = 24) -> tuple[np.ndarray, np.ndarray]:
 
 
 @lru_cache(maxsize=1)
-def _rayleigh_autograd(torch: ModuleType) -> Any:
+def _rayleigh_autograd(torch_module: ModuleType) -> Any:
     """The autograd function ``E_g[ln(1 + s g)] = e^{1/s} E1(1/s)`` for g ~ Exp(1), with its derivative, built on
     the torch module of the tensors it is handed (so this module never imports torch)."""
+    function: Any = torch_module.autograd.Function  # a base class from a module known only at run time
 
-    class RayleighErgodic(torch.autograd.Function):
+    class RayleighErgodic(function):
         @staticmethod
         def forward(ctx: Any, snr_mean: torch.Tensor) -> torch.Tensor:
             value = snr_mean.new_tensor(_rayleigh_ln(snr_mean.detach().cpu().double().numpy()))
@@ -180,10 +181,10 @@ def _rayleigh_autograd(torch: ModuleType) -> Any:
             # d/ds E[ln(1 + s g)] = E[g / (1 + s g)] = (1 - f/s) / s with f = e^{1/s}E1(1/s); for small s
             # (1/s >= 600, where the forward uses the asymptotic series) the series 1 - 2s + 6s^2 - 24s^3
             # avoids the cancellation in 1 - f/s.
-            safe = torch.where(s > 0, s, torch.ones_like(s))
+            safe = torch_module.where(s > 0, s, torch_module.ones_like(s))
             exact = (1.0 - value / safe) / safe
             series = 1.0 - 2.0 * s + 6.0 * s**2 - 24.0 * s**3
-            return grad * torch.where(s * 600.0 > 1.0, exact, series)
+            return grad * torch_module.where(s * 600.0 > 1.0, exact, series)
 
     return RayleighErgodic
 
@@ -200,20 +201,30 @@ def _rayleigh_ln(s: np.ndarray) -> np.ndarray:
 
 
 def ergodic_spectral_efficiency(snr_mean: Array, p: ChannelParams) -> Array:
-    """``E_g[log2(1 + SNR_mean g)]`` over the fading model of ``p`` (closed form for Rayleigh)."""
+    """``E_g[log2(1 + SNR_mean g)]`` in bit/s/Hz over the fading model of ``p`` (closed form for Rayleigh) for a
+    mean SNR (linear, not dB)."""
     xp = xp_of(snr_mean)
     if p.fading == "none":
         return xp.log2(1.0 + snr_mean)
+    if xp is np:
+        return cast(Array, _ergodic_efficiency_numpy(np.asarray(snr_mean), p))
+    return cast(Array, _ergodic_efficiency_torch(cast("torch.Tensor", snr_mean), xp, p))
+
+
+def _ergodic_efficiency_numpy(snr_mean: np.ndarray, p: ChannelParams) -> np.ndarray:
     if p.fading == "rayleigh":
-        if xp is not np:
-            return _rayleigh_autograd(xp).apply(snr_mean) / math.log(2.0)
         return _rayleigh_ln(snr_mean) / math.log(2.0)
     nodes, weights = _rician_nodes(p.rician_k)
-    if xp is np:
-        snr_mean = np.asarray(snr_mean)
-    else:  # the rule in the tensor's dtype and on its device
-        nodes, weights = snr_mean.new_tensor(nodes), snr_mean.new_tensor(weights)
-    return (xp.log2(1.0 + snr_mean[..., None] * nodes) * weights).sum(-1)
+    return (np.log2(1.0 + snr_mean[..., None] * nodes) * weights).sum(-1)
+
+
+def _ergodic_efficiency_torch(snr_mean: torch.Tensor, torch_module: ModuleType, p: ChannelParams) -> torch.Tensor:
+    if p.fading == "rayleigh":
+        return _rayleigh_autograd(torch_module).apply(snr_mean) / math.log(2.0)
+    nodes, weights = _rician_nodes(p.rician_k)  # the rule in the tensor's dtype and on its device
+    return (
+        torch_module.log2(1.0 + snr_mean[..., None] * snr_mean.new_tensor(nodes)) * snr_mean.new_tensor(weights)
+    ).sum(-1)
 
 
 def ergodic_rate(power: Array, mean_gain: Array, bandwidth: Array, p: ChannelParams) -> Array:

@@ -100,7 +100,7 @@ def _row_problems(i: int, row: object) -> list[str]:
         if c not in row:
             continue
         try:
-            value = float(row[c])  # type: ignore[arg-type]
+            value = float(row[c])
         except (TypeError, ValueError):
             problems.append(f"row {i}: {c} = {row[c]!r} is not a number")
             continue
