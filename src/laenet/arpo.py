@@ -12,6 +12,10 @@ Problem P1 at a fixed UAV pose: choose a resolution ``r_n`` and a power ``P_n`` 
 * :func:`generic_power_allocation`: P2 handed to scipy's SLSQP, the independent reference.
 * :func:`path_arpo`: the path-aware variant (beyond the paper, docs/model.md "Path-aware ARPO"): ``(r, P)``
   chosen for the per-slot rates of a known path, with a certified 1-D search over the deadline.
+
+Units everywhere: payloads D_n in bit, bandwidths B_n in Hz, gains h_n = beta_bar_n as linear power gains,
+the noise power sigma^2 and powers P_n in W, latencies, deadlines tau and Gamma_n = T_proc + T_down in s,
+zeta in s/W (the objective ``tau + zeta sum_n P_n`` is in s), rates in bit/s.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ MAX_ENUMERATION = 2_000_000
 
 @dataclass(frozen=True)
 class ResourceProblem:
-    """P1 at one UAV pose: per-user tables over the J resolutions, SI units."""
+    """P1 at one UAV pose: per-user tables over the J resolutions, SI units (bit, s, Hz, W; gains linear)."""
 
     payload_bits: np.ndarray  # (N, J)  D_n(r)
     processing_s: np.ndarray  # (J,)    T_proc(r)
@@ -53,7 +57,8 @@ class ResourceProblem:
     def at_pose(
         cls, users: UserArrays, profile: VLMProfile, output_tokens: float, channel: ChannelParams, pose: np.ndarray
     ) -> ResourceProblem:
-        """P1 with the gains at ``pose`` ``(3,)``, or at one pose per user ``(N, 3)`` (a fleet's serving UAVs)."""
+        """P1 with the gains at ``pose`` ``(3,)`` (m), or at one pose per user ``(N, 3)`` (a fleet's serving UAVs);
+        ``output_tokens`` is the expected answer length (tokens)."""
         pose = np.asarray(pose, dtype=np.float64)
         return cls(
             payload_bits=profile.payload_bits(users.queries),
@@ -89,11 +94,12 @@ class ResourceProblem:
         return int(self.gain.shape[0])
 
     def gamma(self, resolution: np.ndarray) -> np.ndarray:
-        """``Gamma_n = T_proc(r_n) + T_down_n``, the part of the latency that power cannot change."""
+        """``Gamma_n = T_proc(r_n) + T_down_n`` (s), the part of the latency that power cannot change, for a
+        resolution vector (indices) of shape (N,)."""
         return self.processing_s[resolution] + self.downlink_s
 
     def payload(self, resolution: np.ndarray) -> np.ndarray:
-        """``D_n(r_n)`` for a resolution vector (indices) of shape (N,)."""
+        """``D_n(r_n)`` (bit) for a resolution vector (indices) of shape (N,)."""
         return self.payload_bits[np.arange(self.n), resolution]
 
 
@@ -143,14 +149,18 @@ def min_latency(
     gamma: np.ndarray,
     max_power: np.ndarray,
 ) -> np.ndarray:
-    """``tau_min = max_n T_n(P_n^max)``: the smallest achievable worst latency, shape (...,)."""
+    """``tau_min = max_n T_n(P_n^max)`` (s): the smallest achievable worst latency, shape (...,); ``payload`` D_n
+    (bit), ``bandwidth`` B_n (Hz), ``gain`` h_n (linear power gain), ``sigma2`` (W), ``gamma`` Gamma_n (s),
+    ``max_power`` P_n^max (W)."""
     return (static_uplink_time(payload, bandwidth, max_power, gain, sigma2) + gamma).max(axis=-1)
 
 
 def power_for_deadline(
     tau: np.ndarray, payload: np.ndarray, bandwidth: np.ndarray, gain: np.ndarray, sigma2: float, gamma: np.ndarray
 ) -> np.ndarray:
-    """``P_n(tau) = sigma^2 / h_n (2^{D_n / (B_n (tau - Gamma_n))} - 1)``: least power meeting ``tau``."""
+    """``P_n(tau) = sigma^2 / h_n (2^{D_n / (B_n (tau - Gamma_n))} - 1)`` (W, eq. 31a): the least power meeting a
+    deadline ``tau`` (s); ``payload`` D_n (bit), ``bandwidth`` B_n (Hz), ``gain`` h_n (linear power gain), ``sigma2``
+    (W), ``gamma`` Gamma_n (s)."""
     return sigma2 / gain * np.expm1(LN2 * payload / (bandwidth * (tau[..., None] - gamma)))
 
 
@@ -223,7 +233,9 @@ def allocate_power(
     rtol: float = RTOL,
     max_iter: int = 200,
 ) -> PowerSolution:
-    """Proposition 1 for fixed resolutions, for a batch of instances (arrays ``(..., N)``).
+    """Proposition 1 for fixed resolutions, for a batch of instances (arrays ``(..., N)``): ``payload`` D_n (bit),
+    ``bandwidth`` B_n (Hz), ``gain`` h_n (linear power gain), ``sigma2`` (W), ``gamma`` Gamma_n (s),
+    ``max_power`` (W), ``zeta`` (s/W); ``rtol`` is relative.
 
     ``zeta = 0`` gives ``P = P^max`` and ``tau = tau_min``.  Otherwise ``F(tau) = tau + zeta sum_n P_n(tau)``
     is convex on ``[tau_min, inf)`` and ``tau*`` solves ``zeta sum_n |P_n'(tau)| = 1`` (the paper's
@@ -271,7 +283,8 @@ def allocate_power_single(
     rtol: float = RTOL,
     max_iter: int = 200,
 ) -> tuple[float, list[float]]:
-    """:func:`allocate_power` for one instance on Python floats: the same bracketed Newton-bisection.
+    """:func:`allocate_power` for one instance on Python floats (the same units): the same bracketed
+    Newton-bisection; returns ``(tau s, powers W)``.
 
     Numpy's per-call overhead dominates for a handful of users; this path solves one instance in tens of
     microseconds and is checked against the batched one in the tests.  Returns ``(tau*, P*)``.
@@ -343,7 +356,7 @@ def _allocation(problem: ResourceProblem, resolution: np.ndarray, zeta: float) -
 
 
 def arpo(problem: ResourceProblem, zeta: float) -> Allocation:
-    """Algorithm 1: smallest feasible resolutions, then Proposition 1 for the powers."""
+    """Algorithm 1: smallest feasible resolutions, then Proposition 1 for the powers; ``zeta`` in s/W."""
     return _allocation(problem, select_resolutions(problem), zeta)
 
 
@@ -368,7 +381,9 @@ def arpo_batch(
     sigma2: float,
     zeta: float,
 ) -> BatchAllocation:
-    """Algorithm 1 for a batch: tables ``(B, N, J)``, ``processing_s (J,)``, per-user arrays ``(B, N)``.
+    """Algorithm 1 for a batch: tables ``(B, N, J)``, ``processing_s (J,)``, per-user arrays ``(B, N)``:
+    ``payload_bits`` (bit), ``processing_s`` and ``downlink`` (s), ``bandwidth`` (Hz), ``max_power`` and ``sigma2``
+    (W), ``gain`` (linear power gain), ``zeta`` (s/W).
 
     Every user must have a feasible resolution (checked when the scenario is loaded).
     """
@@ -396,7 +411,8 @@ def candidate_resolutions(problem: ResourceProblem) -> list[np.ndarray]:
 
 
 def exact_solve(problem: ResourceProblem, zeta: float) -> Allocation:
-    """Global optimum of P1: every non-dominated resolution vector, each with the exact power solve."""
+    """Global optimum of P1: every non-dominated resolution vector, each with the exact power solve; ``zeta`` in
+    s/W."""
     choices = candidate_resolutions(problem)
     count = math.prod(len(c) for c in choices)
     if count > MAX_ENUMERATION:
@@ -419,7 +435,9 @@ def generic_power_allocation(
     max_power: np.ndarray,
     zeta: float,
 ) -> tuple[float, np.ndarray]:
-    """P2 solved by scipy's SLSQP: the independent reference for Proposition 1.
+    """P2 solved by scipy's SLSQP: the independent reference for Proposition 1; ``payload`` D_n (bit), ``bandwidth``
+    B_n (Hz), ``gain`` h_n (linear power gain), ``sigma2`` (W), ``gamma`` Gamma_n (s), ``max_power`` (W),
+    ``zeta`` (s/W); returns ``(tau s, powers W)``.
 
     Optimal powers span many orders of magnitude, so the variables are ``u_n = ln(P_n / P_n^max)`` and
     ``t = tau / tau_min``, with the objective divided by ``tau_min``.  The latency constraint ``T_n(P_n) <=
@@ -566,7 +584,8 @@ class SlotRates:
 def least_power(
     rates: SlotRates, payload: np.ndarray, uplink_deadline: np.ndarray, max_power: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``P_n(tau)``: the least power in ``(0, P^max]`` whose uplink ends by ``uplink_deadline`` (..., N).
+    """``P_n(tau)``: the least power in ``(0, P^max]`` (W) whose uplink of ``payload`` bits ends by
+    ``uplink_deadline`` (s) (..., N), on the path's ``rates``; ``max_power`` in W.
 
     The bits sent by the deadline grow with P, so ``x = ln(P / P^max)`` is bracketed: a few bisections,
     then the Illinois variant of regula falsi on ``ln bits(x) - ln D`` (smooth in x), always keeping a
@@ -626,7 +645,8 @@ def minimise_deadline_objective(
     tau_max: np.ndarray,
     zeta: float,
 ) -> DeadlineSearch:
-    """Global 1-D search of ``F(tau) = tau + zeta sum_n P_n(tau)`` over ``[tau_min, tau_max]`` per instance.
+    """Global 1-D search of ``F(tau) = tau + zeta sum_n P_n(tau)`` over ``[tau_min, tau_max]`` (s) per instance,
+    ``zeta`` in s/W.
 
     ``power_of(tau (G, ...))`` returns the brackets ``(lo, hi)`` ``(G, ..., N)`` of every ``P_n(tau)``.
     ``F`` need not be convex (slot boundaries make kinks), but every ``P_n`` is non-increasing, so on an
@@ -674,7 +694,8 @@ def minimise_deadline_objective(
 def path_power(
     rates: SlotRates, payload: np.ndarray, gamma: np.ndarray, max_power: np.ndarray, zeta: float
 ) -> DeadlineSearch:
-    """Powers for fixed resolutions on a known path: the minimum of ``tau + zeta sum_n P_n(tau)``.
+    """Powers (W) for fixed resolutions on a known path: the minimum of ``tau + zeta sum_n P_n(tau)``, for
+    ``payload`` (bit), ``gamma`` (s), ``max_power`` (W) and ``zeta`` (s/W).
 
     ``tau_min = max_n (T_up,n(P^max) + Gamma_n)``; ``zeta = 0`` gives ``P^max`` and ``tau_min`` (as in the
     start mode), otherwise :func:`minimise_deadline_objective` with :func:`least_power`.
@@ -702,7 +723,8 @@ def path_arpo(
     zeta: float,
 ) -> BatchAllocation:
     """Path-aware ARPO for a batch: the smallest feasible resolutions (as at the start pose), then the
-    powers of :func:`path_power` on the path's per-slot rates.  Tables ``(B, N, J)``, per user ``(B, N)``."""
+    powers of :func:`path_power` on the path's per-slot rates.  Tables ``(B, N, J)``, per user ``(B, N)``:
+    ``payload_bits`` (bit), ``processing_s`` and ``downlink`` (s), ``max_power`` (W), ``zeta`` (s/W)."""
     resolution = feasible.argmax(axis=-1)
     payload = np.take_along_axis(payload_bits, resolution[..., None], axis=-1)[..., 0]
     sol = path_power(rates, payload, processing_s[resolution] + downlink, max_power, zeta)

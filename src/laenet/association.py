@@ -79,9 +79,9 @@ def _lloyd(points: np.ndarray, weights: np.ndarray, centres: np.ndarray) -> tupl
 def weighted_kmeans(
     points: np.ndarray, weights: np.ndarray, num_clusters: int, seeds: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Demand-weighted k-means of ``points`` ``(k, N, 2)`` with ``weights`` ``(k, N)`` into ``num_clusters``
-    clusters: centroids ``(k, K, 2)`` (weighted means of their points) and labels ``(k, N)``; the best of
-    :data:`RESTARTS` k-means++ seedings drawn from episode ``seeds`` ``(k,)``."""
+    """Demand-weighted k-means of ``points`` ``(k, N, 2)`` (m) with ``weights`` ``(k, N)`` (any unit, e.g. bit) into
+    ``num_clusters`` clusters: centroids ``(k, K, 2)`` (weighted means of their points) and labels ``(k, N)``; the
+    best of :data:`RESTARTS` k-means++ seedings drawn from episode ``seeds`` ``(k,)``."""
     points, weights = np.asarray(points, dtype=np.float64), np.asarray(weights, dtype=np.float64)
     k, n = weights.shape
     index = torch.arange(RESTARTS * num_clusters).reshape(1, RESTARTS, num_clusters)
@@ -102,7 +102,7 @@ def weighted_kmeans(
 
 def match_clusters(centroids: np.ndarray, starts: np.ndarray) -> np.ndarray:
     """The UAV of each cluster ``(k, K)``: the one-to-one matching of least total horizontal distance from the
-    UAV starts ``(k, K, 3)`` to the centroids ``(k, K, 2)``."""
+    UAV starts ``(k, K, 3)`` to the centroids ``(k, K, 2)``, both in m."""
     cost = np.linalg.norm(centroids[:, :, None, :] - starts[:, None, :, :2], axis=-1)  # (k, cluster, UAV)
     uav_of = np.empty(cost.shape[:2], dtype=np.int64)
     for i in range(cost.shape[0]):
@@ -112,14 +112,16 @@ def match_clusters(centroids: np.ndarray, starts: np.ndarray) -> np.ndarray:
 
 
 def nearest_uav(positions: np.ndarray, starts: np.ndarray) -> np.ndarray:
-    """The UAV whose start is nearest (3-D) to each user ``(k, N)`` (the lower index on a tie)."""
+    """The UAV whose start (``starts`` ``(k, K, 3)``, m) is nearest (3-D) to each user (``positions`` ``(k, N, 3)``, m):
+    ``(k, N)``, the lower index on a tie."""
     return np.linalg.norm(positions[:, :, None, :] - starts[:, None, :, :], axis=-1).argmin(axis=-1)
 
 
 def associate(
     method: str | tuple[int, ...], positions: np.ndarray, weights: np.ndarray, starts: np.ndarray, seeds: np.ndarray
 ) -> np.ndarray:
-    """The serving UAV of every user ``(k, N)`` int64 for ``method`` (``kmeans``, ``nearest`` or a list)."""
+    """The serving UAV of every user ``(k, N)`` int64 for ``method`` (``kmeans``, ``nearest`` or a list), from user
+    ``positions`` ``(k, N, 3)`` (m), their ``weights`` ``(k, N)`` (bit) and the UAV ``starts`` ``(k, K, 3)`` (m)."""
     k, n = positions.shape[:2]
     num_uavs = starts.shape[1]
     if num_uavs == 1:
@@ -144,8 +146,9 @@ def session_association(
     starts: np.ndarray,
     seeds: np.ndarray,
 ) -> np.ndarray:
-    """The scenario's association for k sessions (user fields ``(k, N)``, fleet starts ``(k, K, 3)``): users
-    weighed by their payload ``D_n`` at ARPO's resolution (the smallest meeting ``A_min``), k-means keyed by
+    """The scenario's association for k sessions (user fields ``(k, N)``: ``queries`` a count, ``min_accuracy`` a
+    fraction, ``positions`` ``(k, N, 3)`` m; fleet ``starts`` ``(k, K, 3)`` m): users weighed by their payload
+    ``D_n`` (bit) at ARPO's resolution (the smallest meeting ``A_min``), k-means keyed by
     the episode seed for random layouts and by 0 for fixed ones (a fixed layout has one association)."""
     payload = profile.payload_bits(queries)
     feasible = profile.feasible(min_accuracy)
@@ -155,7 +158,7 @@ def session_association(
 
 
 def serving_starts(scenario: Scenario, users: tuple[User, ...] | list[User], seed: int = 0) -> np.ndarray:
-    """The start pose of every user's serving UAV ``(N, 3)`` in the session of episode ``seed`` (ARPO's pose)."""
+    """The start pose (m) of every user's serving UAV ``(N, 3)`` in the session of episode ``seed`` (ARPO's pose)."""
     arrays = users_to_arrays(users)
     starts = np.asarray([uav.start for uav in scenario.fleet], dtype=np.float64)
     serving = session_association(

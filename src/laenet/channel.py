@@ -73,17 +73,19 @@ class ChannelParams:
         )
 
     def reference_gain_db(self) -> float:
-        """LoS large-scale gain at 500 m in dB, the centre of the observation's gain feature."""
+        """LoS large-scale gain (dB) at ``REFERENCE_DISTANCE_M`` (500 m), the centre of the observation's gain
+        feature."""
         return 10.0 * math.log10(self.beta0 * REFERENCE_DISTANCE_M ** (-self.exp_los) * self.excess_los)
 
 
 def geometry(uav: Array, users: Array) -> tuple[Array, Array]:
-    """Eq. 3: 3-D distance ``d_n`` (m) and elevation ``theta_n`` in degrees (Al-Hourani's fit uses degrees)."""
+    """Eq. 3: 3-D distance ``d_n`` (m) and elevation ``theta_n`` in degrees (Al-Hourani's fit uses degrees) of a
+    UAV position ``uav`` (..., 1, 3) against user positions ``users`` (..., N, 3), both in m."""
     return offset_geometry(uav - users)
 
 
 def offset_geometry(offset: Array) -> tuple[Array, Array]:
-    """:func:`geometry` of the UAV-user offsets ``(q - w_n, z - h_n)`` (..., 3).
+    """:func:`geometry` of the UAV-user offsets ``(q - w_n, z - h_n)`` (..., 3) in m: ``(distance m, elevation deg)``.
 
     The sums of squares are accumulated in place (``+=`` works on arrays, tensors and scalars alike), so the
     step of the batched environment makes fewer temporaries; the arithmetic is the same.
@@ -100,7 +102,8 @@ def offset_geometry(offset: Array) -> tuple[Array, Array]:
 
 
 def los_probability(elevation_deg: Array, a: float, b: float) -> Array:
-    """Eq. 4: ``P_LoS = 1 / (1 + a exp(-b (theta - a)))`` with theta in degrees (in place on its temporaries)."""
+    """Eq. 4: ``P_LoS = 1 / (1 + a exp(-b (theta - a)))`` with the elevation theta in degrees, ``a`` (dimensionless)
+    and ``b`` (1/degree) the fit's parameters; computed in place on its temporaries."""
     xp = xp_of(elevation_deg)
     exponent = elevation_deg - a
     exponent *= -b
@@ -110,7 +113,8 @@ def los_probability(elevation_deg: Array, a: float, b: float) -> Array:
 
 
 def average_gain(distance: Array, elevation_deg: Array, p: ChannelParams) -> Array:
-    """Eq. 5: LoS-averaged large-scale gain ``beta_bar = P_LoS beta_LoS + (1 - P_LoS) beta_NLoS``.
+    """Eq. 5: LoS-averaged large-scale power gain ``beta_bar = P_LoS beta_LoS + (1 - P_LoS) beta_NLoS`` (linear,
+    not dB) at ``distance`` (m) and ``elevation_deg`` (degrees).
 
     ``beta_NLoS`` reuses ``beta_LoS`` when both links have the same exponent and excess loss (the paper's preset),
     and a factor of 1 (0 dB excess loss) is not multiplied: the values are the same, with fewer operations.
@@ -136,18 +140,21 @@ def _large_scale_gain(distance: Array, beta0: float, exponent: float, excess: fl
 
 
 def gain_at(uav: Array, users: Array, p: ChannelParams) -> Array:
-    """``beta_bar_n`` for a UAV position against every user (mean of ``|h_n|^2``, eq. 6)."""
+    """``beta_bar_n`` (linear power gain, the mean of ``|h_n|^2``, eq. 6) for a UAV position ``uav`` (..., 1, 3)
+    against every user ``users`` (..., N, 3), positions in m."""
     distance, elevation = geometry(uav, users)
     return average_gain(distance, elevation, p)
 
 
 def snr(power: Array, gain: Array, sigma2: float) -> Array:
-    """Eq. 8: ``SNR = P |h|^2 / sigma^2``."""
+    """Eq. 8: ``SNR = P |h|^2 / sigma^2`` (linear) for a power ``power`` (W), a power gain ``gain`` (linear) and
+    the noise power ``sigma2`` (W)."""
     return power * gain / sigma2
 
 
 def rate(power: Array, gain: Array, bandwidth: Array, sigma2: float) -> Array:
-    """Eq. 9: ``R = B log2(1 + SNR)`` in bit/s, for an instantaneous power gain ``|h|^2``."""
+    """Eq. 9: ``R = B log2(1 + SNR)`` in bit/s for a power ``power`` (W), an instantaneous power gain
+    ``gain = |h|^2`` (linear), a band ``bandwidth`` (Hz) and the noise power ``sigma2`` (W)."""
     xp = xp_of(gain)
     return bandwidth * xp.log2(1.0 + snr(power, gain, sigma2))
 
@@ -228,6 +235,7 @@ def _ergodic_efficiency_torch(snr_mean: torch.Tensor, torch_module: ModuleType, 
 
 
 def ergodic_rate(power: Array, mean_gain: Array, bandwidth: Array, p: ChannelParams) -> Array:
-    """``R_bar = E_g[B log2(1 + P beta_bar g / sigma^2)]`` in bit/s
+    """``R_bar = E_g[B log2(1 + P beta_bar g / sigma^2)]`` in bit/s for a power ``power`` (W), a mean power gain
+    ``mean_gain`` (linear) and a band ``bandwidth`` (Hz), averaged over the fading of ``p``
     (docs/model.md#23-uplink-iii-c-uplink-transmission-time, unfinished users)."""
     return bandwidth * ergodic_spectral_efficiency(snr(power, mean_gain, p.sigma2), p)

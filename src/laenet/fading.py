@@ -37,8 +37,8 @@ def fading_from_uniforms(u1: torch.Tensor, u2: torch.Tensor, p: ChannelParams) -
 def episode_fading(
     seed: torch.Tensor, key: torch.Tensor, p: ChannelParams, dtype: torch.dtype = torch.float64
 ) -> torch.Tensor:
-    """Fading power of the episodes ``seed`` at ``key = t * N + n`` (slot t, user n), from the counter-based
-    streams: the same numbers for every method, batch size and device (common random numbers,
+    """Fading power (linear, mean 1) of the episodes ``seed`` at ``key = t * N + n`` (slot t, user n), from the
+    counter-based streams: the same numbers for every method, batch size and device (common random numbers,
     docs/model.md#policies-and-the-evaluator)."""
     if p.fading == "none":
         return torch.ones(torch.broadcast_shapes(seed.shape, key.shape), dtype=dtype, device=key.device)
@@ -75,6 +75,7 @@ def sample_fading(
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float64,
 ) -> torch.Tensor:
-    """i.i.d. fading powers of the given shape drawn from a torch generator (see fading_from_uniforms)."""
+    """i.i.d. fading powers (linear, mean 1) of the given shape drawn from a torch generator (see
+    :func:`fading_from_uniforms`)."""
     u = torch.rand((2, *shape), device=device, dtype=dtype, generator=generator).clamp_min(1e-300)
     return fading_from_uniforms(u[0], u[1], p)

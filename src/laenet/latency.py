@@ -20,8 +20,8 @@ Array = TypeVar("Array", np.ndarray, "torch.Tensor")
 
 
 def slot_transmission(backlog: Array, rate: Array, slot_s: float) -> tuple[Array, Array, Array]:
-    """One slot of uplink: ``bits = min(d_n[t], alpha R_n[t])``
-    (docs/model.md#23-uplink-iii-c-uplink-transmission-time).
+    """One slot of uplink: ``bits = min(d_n[t], alpha R_n[t])`` for a ``backlog`` d_n[t] (bit), a ``rate``
+    R_n[t] (bit/s) and the slot length ``slot_s`` alpha (s) (docs/model.md#23-uplink-iii-c-uplink-transmission-time).
 
     Returns ``(bits_sent, backlog_after, time_used)`` where ``time_used`` is the part of the slot the user
     spends transmitting: ``alpha`` while data remain after the slot, ``d_n[t] / R_n[t]`` in the slot that
@@ -39,16 +39,18 @@ def slot_transmission(backlog: Array, rate: Array, slot_s: float) -> tuple[Array
 
 def unfinished_uplink_time(backlog: Array, ergodic_rate: Array, horizon_slots: int, slot_s: float) -> Array:
     """docs/model.md#23-uplink-iii-c-uplink-transmission-time: a user still uploading at the horizon gets ``alpha T +
-    d_n[T] / R_bar_n``."""
+    d_n[T] / R_bar_n`` seconds, for its ``backlog`` d_n[T] (bit), its ``ergodic_rate`` R_bar_n (bit/s) at the final
+    position, ``horizon_slots`` T slots of ``slot_s`` alpha (s)."""
     return slot_s * horizon_slots + backlog / ergodic_rate
 
 
 def uplink_time(rates: Array, payload: Array, slot_s: float, final_ergodic_rate: Array) -> tuple[Array, Array]:
-    """Eq. 11 (zero-based) over a rate sequence ``rates[..., t]``, t = 0 .. T-1.
+    """Eq. 11 (zero-based) over a rate sequence ``rates[..., t]`` (bit/s), t = 0 .. T-1, for a ``payload`` D_n
+    (bit), slots of ``slot_s`` alpha (s) and the ``final_ergodic_rate`` (bit/s) of the unfinished.
 
     ``T_up = alpha k + (D_n - sum_{tau<k} alpha R_n[tau]) / R_n[k]`` with k the first slot where the
     cumulative bits reach ``D_n``; users not done by the horizon follow :func:`unfinished_uplink_time`.
-    Returns ``(T_up, finished)``.
+    Returns ``(T_up, finished)``, ``T_up`` in seconds.
     """
     xp = xp_of(rates)
     horizon = rates.shape[-1]
@@ -63,8 +65,9 @@ def uplink_time(rates: Array, payload: Array, slot_s: float, final_ergodic_rate:
 
 
 def delivered_bits(rates: Array, tail_rate: Array, elapsed_s: Array, slot_s: float) -> Array:
-    """Bits sent in the first ``elapsed_s`` seconds at rates ``rates[..., t]`` (then ``tail_rate`` past the
-    horizon): ``sum_t clip(elapsed - alpha t, 0, alpha) R[t] + max(elapsed - alpha T, 0) R_tail``.
+    """Bits sent in the first ``elapsed_s`` seconds at rates ``rates[..., t]`` (bit/s; then ``tail_rate`` past the
+    horizon), slots of ``slot_s`` (s):
+    ``sum_t clip(elapsed - alpha t, 0, alpha) R[t] + max(elapsed - alpha T, 0) R_tail``.
 
     The inverse view of :func:`uplink_time`: an upload of ``D`` bits ends by ``elapsed_s`` exactly when this is
     at least ``D`` (the rates being positive); path-aware ARPO searches powers with it.
@@ -78,10 +81,11 @@ def delivered_bits(rates: Array, tail_rate: Array, elapsed_s: Array, slot_s: flo
 
 
 def static_uplink_time(payload: Array, bandwidth: Array, power: Array, gain: Array, sigma2: float) -> Array:
-    """Eq. 22: ``D_n / (B_n log2(1 + P_n |h_n|^2 / sigma^2))`` for a channel held constant."""
+    """Eq. 22: ``D_n / (B_n log2(1 + P_n |h_n|^2 / sigma^2))`` in seconds for a channel held constant: ``payload``
+    (bit), ``bandwidth`` (Hz), ``power`` (W), ``gain`` (linear power gain), ``sigma2`` (noise power, W)."""
     return payload / rate(power, gain, bandwidth, sigma2)
 
 
 def total_latency(uplink: Array, processing: Array, downlink: Array) -> Array:
-    """Eq. 18: ``T_total = T_up + T_proc + T_down``."""
+    """Eq. 18: ``T_total = T_up + T_proc + T_down``, all in seconds."""
     return uplink + processing + downlink

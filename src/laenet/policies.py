@@ -27,7 +27,8 @@ class Policy(Protocol):
     resources: ResourceMode
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
-        """Actions ``(E, 3)`` (a fleet: ``(E, K, 3)``) in [-1, 1] for the current slot of every episode."""
+        """Actions ``(E, 3)`` (a fleet: ``(E, K, 3)``) in [-1, 1] for the current slot of every episode; the env scales
+        them to at most ``alpha V_xy^max`` and ``alpha V_z^max`` metres per slot."""
         ...
 
 

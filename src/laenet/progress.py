@@ -20,7 +20,7 @@ def is_terminal(stream: TextIO | None = None) -> bool:
 
 
 def clock(seconds: float) -> str:
-    """``1:05:09`` / ``5:09`` from seconds."""
+    """``1:05:09`` / ``5:09`` from a duration ``seconds`` (s)."""
     minutes, secs = divmod(int(round(seconds)), 60)
     hours, minutes = divmod(minutes, 60)
     return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"

@@ -28,7 +28,7 @@ PathFn = Callable[..., np.ndarray]
 
 
 def straight_path(scenario: Scenario, start: np.ndarray, target: np.ndarray, uav: UAV | None = None) -> np.ndarray:
-    """Positions ``(k, T+1, 3)`` of flying from ``start`` ``(k, 3)`` at full speed (of ``uav``, by default the
+    """Positions ``(k, T+1, 3)`` (m) of flying from ``start`` ``(k, 3)`` (m) at full speed (of ``uav``, by default the
     scenario's) straight to ``target`` (xy and z independently, the last move stopping on it) and hovering."""
     uav = uav or scenario.uav
     slots = np.arange(scenario.horizon_slots + 1)[:, None]
@@ -49,8 +49,9 @@ def gh_path(
     batch: np.ndarray | None = None,
     serving: np.ndarray | None = None,
 ) -> np.ndarray:
-    """gh's path for users ``(k, N, 3)``: straight to their horizontal centroid at ``h_min``; a fleet's UAV
-    (``serving`` given, starts ``(k, K, 3)``) to its own users' centroid at its ``h_min``, or hovering if it
+    """gh's path (m) for users at ``(k, N, 3)`` (m) from ``start`` (m): straight to their horizontal centroid at
+    ``h_min``; a fleet's UAV (``serving`` given, starts ``(k, K, 3)``) to its own users' centroid at its ``h_min``,
+    or hovering if it
     serves nobody."""
     if serving is None:
         target = np.concatenate(
@@ -78,7 +79,7 @@ def hover_path(
     batch: np.ndarray | None = None,
     serving: np.ndarray | None = None,
 ) -> np.ndarray:
-    """hover's path: the start in every slot (``(k, T+1, 3)``, for a fleet ``(k, T+1, K, 3)``)."""
+    """hover's path: the start (m) in every slot (``(k, T+1, 3)``, for a fleet ``(k, T+1, K, 3)``)."""
     return np.repeat(start[:, None], scenario.horizon_slots + 1, axis=1)
 
 
@@ -99,8 +100,8 @@ def training_allocator(scenario: Scenario) -> PathAllocator | None:
 
 
 def path_rates(scenario: Scenario, users: dict[str, np.ndarray], positions: np.ndarray) -> SlotRates:
-    """Ergodic slot rates of UAV positions ``(k, T+1, 3)`` for users ``(k, N)``: slots 0..T-1 and the tail; a
-    fleet's positions ``(k, T+1, K, 3)`` give each user the path of its serving UAV (``users["serving"]``)."""
+    """Ergodic slot rates (bit/s) of UAV positions ``(k, T+1, 3)`` (m) for users ``(k, N)``: slots 0..T-1 and the
+    tail; a fleet's positions ``(k, T+1, K, 3)`` give each user the path of its serving UAV (``users["serving"]``)."""
     channel = ChannelParams.from_config(scenario.channel)
     own = (
         positions[:, :, None, :]
@@ -120,7 +121,8 @@ def path_rates(scenario: Scenario, users: dict[str, np.ndarray], positions: np.n
 
 
 def allocate_on_path(scenario: Scenario, users: dict[str, np.ndarray], positions: np.ndarray) -> BatchAllocation:
-    """Path-aware ARPO for k episodes whose UAV positions ``(k, T+1, 3)`` are known in advance."""
+    """Path-aware ARPO (powers W, deadlines s) for k episodes whose UAV positions ``(k, T+1, 3)`` (m) are known in
+    advance."""
     profile = scenario.profile()
     payload = profile.payload_bits(users["queries"])
     feasible = profile.feasible(users["min_accuracy"])

@@ -24,8 +24,9 @@ def _in_conflict(env: BatchedUAVEnv, action: torch.Tensor) -> torch.Tensor:
 
 
 def separation_shield(env: BatchedUAVEnv, action: torch.Tensor, halvings: int = 6) -> torch.Tensor:
-    """``action`` ``(E, K, 3)`` (``(E, 3)`` for one UAV, returned as given) with the moves that would break the
-    separation scaled back, in the environment's dtype."""
+    """``action`` ``(E, K, 3)`` (normalised moves in [-1, 1]; ``(E, 3)`` for one UAV, returned as given) with the
+    moves that would bring two UAVs closer than the scenario's ``min_separation_m`` (m) scaled back, halving at
+    most ``halvings`` times, in the environment's dtype."""
     if env.num_uavs == 1:
         return action
     joint = torch.as_tensor(action, dtype=env.dtype, device=env.device).clamp(-1.0, 1.0)

@@ -38,20 +38,22 @@ class VLMProfile:
         return int(self.side.shape[0])
 
     def processing_time(self, output_tokens: float) -> np.ndarray:
-        """Eq. 17: ``T_proc(r) = E[|A_pred|] / v(r)`` for every resolution, seconds, shape (J,)."""
+        """Eq. 17: ``T_proc(r) = E[|A_pred|] / v(r)`` in seconds for every resolution, shape (J,), with
+        ``output_tokens`` E[|A_pred|] (tokens) and the table's speeds v(r) (tokens/s)."""
         return output_tokens / self.tokens_per_s
 
     def compressed(self, ratio: float) -> VLMProfile:
-        """The profile with every image sent ``ratio`` times smaller than its table payload (1: itself)."""
+        """The profile with every image sent ``ratio`` (>= 1) times smaller than its table payload (1: itself)."""
         return self if ratio == 1 else replace(self, payload_bytes=self.payload_bytes / ratio)
 
     def payload_bits(self, queries: np.ndarray) -> np.ndarray:
-        """Eq. 7: ``D_n(r) = 8 * payload_bytes(r) * M_n`` bits, shape (..., J) for queries of any shape (...),
-        e.g. (N,) or (episodes, N)."""
+        """Eq. 7: ``D_n(r) = 8 * payload_bytes(r) * M_n`` in bits, shape (..., J), for numbers of queries ``queries``
+        M_n (a count) of any shape (...), e.g. (N,) or (episodes, N)."""
         return 8.0 * np.asarray(queries, dtype=np.float64)[..., None] * self.payload_bytes
 
     def feasible(self, min_accuracy: np.ndarray) -> np.ndarray:
-        """C1: mask (..., J) of the resolutions whose accuracy meets each user's ``A_n^min`` (any shape (...))."""
+        """C1: mask (..., J) of the resolutions whose accuracy meets each user's ``A_n^min`` (``min_accuracy``, a
+        fraction in [0, 1], any shape (...))."""
         return self.accuracy >= np.asarray(min_accuracy, dtype=np.float64)[..., None] - 1e-12
 
 
