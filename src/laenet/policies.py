@@ -74,7 +74,7 @@ class HoverPolicy:
     def path(
         self, users: np.ndarray, start: np.ndarray, batch: np.ndarray, serving: np.ndarray | None = None
     ) -> np.ndarray:
-        """The positions of every slot, known in advance: the start."""
+        """The positions (m) of every slot, known in advance: the start ``start`` (m)."""
         assert self.scenario is not None
         return hover_path(self.scenario, users, start)
 
@@ -93,8 +93,8 @@ class GeometricHeuristicPolicy(HoverPolicy):
     def path(
         self, users: np.ndarray, start: np.ndarray, batch: np.ndarray, serving: np.ndarray | None = None
     ) -> np.ndarray:
-        """The positions of every slot, known in advance: straight to (centroid, ``h_min``), each UAV of a fleet
-        to its own users'."""
+        """The positions (m) of every slot, known in advance, for users at ``users`` (m) and UAVs at ``start`` (m):
+        straight to (centroid, ``h_min``), each UAV of a fleet to its own users'."""
         assert self.scenario is not None
         return gh_path(self.scenario, users, start, serving=serving)
 
