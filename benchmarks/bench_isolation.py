@@ -38,8 +38,10 @@ from laenet.design.remote_reward import RemoteReward
 from laenet.design.sandbox import SandboxLimits, run_check
 from laenet.env.core import BatchedUAVEnv
 from laenet.evaluate import evaluate_policy
-from laenet.ppo import POLICY_FILE, PPOConfig, load_policy, train
 from laenet.rewards import bottleneck_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.policy_io import POLICY_FILE, load_policy
+from laenet.rl.trainer import train
 from laenet.scenario import load_scenario
 
 CALLS = 2000  # reward calls per timing of one call

@@ -22,8 +22,9 @@ from typing import Any
 import torch
 
 from laenet.experiments.fleet import fleet_scenario
-from laenet.ppo import PPOConfig, PPOTrainer
 from laenet.rewards import load_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.trainer import PPOTrainer
 from laenet.scenario import Scenario, load_scenario
 
 

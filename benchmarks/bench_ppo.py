@@ -44,8 +44,9 @@ from study_ppo import mean_ci, timed_training, to_target
 
 from laenet.env.core import BatchedUAVEnv
 from laenet.evaluate import evaluate_policy
-from laenet.ppo import PPOConfig, PPOTrainer
 from laenet.rewards import load_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.trainer import PPOTrainer
 from laenet.scenario import Scenario, load_scenario
 
 FINAL_EPISODES, FINAL_SEED = 200, 0

@@ -28,8 +28,10 @@ from laenet.evaluate import EvaluationResult, evaluate_policy
 from laenet.experiments.fleet import all_points, fleet_scenario
 from laenet.methods import make_policy
 from laenet.policies import Policy
-from laenet.ppo import PPOConfig, PPOTrainer, load_policy, train
 from laenet.rewards import load_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.policy_io import load_policy
+from laenet.rl.trainer import PPOTrainer, train
 from laenet.scenario import Scenario
 
 

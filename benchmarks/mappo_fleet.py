@@ -24,8 +24,10 @@ from study_ppo import mean_ci
 
 from laenet.evaluate import EvaluationResult, evaluate_policy
 from laenet.methods import make_policy
-from laenet.ppo import PPOConfig, load_policy, train
 from laenet.rewards import load_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.policy_io import load_policy
+from laenet.rl.trainer import train
 from laenet.scenario import load_scenario
 
 

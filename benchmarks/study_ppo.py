@@ -29,8 +29,9 @@ import torch
 from scipy import stats
 
 from laenet.evaluate import evaluate_policy
-from laenet.ppo import PPOConfig, PPOTrainer
 from laenet.rewards import load_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.trainer import PPOTrainer
 from laenet.scenario import load_scenario
 
 FINAL_EPISODES, FINAL_SEED = 200, 0

@@ -18,8 +18,9 @@ import argparse
 import torch
 
 from laenet.evaluate import evaluate_policy
-from laenet.ppo import PPOConfig, train
 from laenet.rewards import RewardContext, bottleneck_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.trainer import train
 from laenet.scenario import load_scenario
 
 MBIT = 1.0e6

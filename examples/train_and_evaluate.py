@@ -13,8 +13,10 @@ from pathlib import Path
 
 from laenet.evaluate import evaluate_policy
 from laenet.methods import make_policy
-from laenet.ppo import PPOConfig, load_policy, train
 from laenet.rewards import bottleneck_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.policy_io import load_policy
+from laenet.rl.trainer import train
 from laenet.scenario import load_scenario
 
 HERE = Path(__file__).resolve().parent

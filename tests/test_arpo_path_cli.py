@@ -27,8 +27,9 @@ from laenet.offline import (
     objective_bound,
     plan_batch,
 )
-from laenet.ppo import PPOConfig, train
 from laenet.rewards import bottleneck_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.trainer import train
 from laenet.scenario import load_scenario
 
 EPISODES = 16

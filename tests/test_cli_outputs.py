@@ -12,8 +12,9 @@ from cli_runner import run_cli
 
 from laenet import __version__
 from laenet.commands.reproduce import experiment_name
-from laenet.ppo import PPOConfig, train
 from laenet.rewards import bottleneck_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.trainer import train
 from laenet.scenario import load_scenario
 
 

@@ -20,8 +20,9 @@ from laenet.design.prompting import load_prompts
 from laenet.design.reference import INVERSION_MARGIN, agreement, reference_flights
 from laenet.design.reward_language import build_reward, gbnf_grammar, json_schema, parse_answer, render, spec_of
 from laenet.design.round_training import RoundRunner, train_structured
-from laenet.ppo import POLICY_FILE, train
 from laenet.rewards import bottleneck_reward, load_reward
+from laenet.rl.policy_io import POLICY_FILE
+from laenet.rl.trainer import train
 from laenet.scenario import load_scenario
 
 TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)

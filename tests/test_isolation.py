@@ -48,8 +48,10 @@ from laenet.design.loop import BEST_FILE, JOURNAL_FILE, DesignConfig, DesignResu
 from laenet.design.prompting import load_prompts
 from laenet.design.sandbox import MAX_ANSWER_CHARS, SandboxLimits, check_responses
 from laenet.evaluate import evaluate_policy
-from laenet.ppo import POLICY_FILE, PPOConfig, load_policy, train
 from laenet.rewards import bottleneck_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.policy_io import POLICY_FILE, load_policy
+from laenet.rl.trainer import train
 from laenet.scenario import load_scenario
 
 SECRET = "sk-laenet-canary-7f3a9c"

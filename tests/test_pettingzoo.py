@@ -13,8 +13,9 @@ from laenet.env.core import BatchedUAVEnv
 from laenet.env.gym_env import UAVInferenceEnv
 from laenet.env.pettingzoo import FleetParallelEnv, parallel_env
 from laenet.evaluate import evaluate_policy
-from laenet.ppo import PPOConfig, train
 from laenet.rewards import RewardContext, load_reward
+from laenet.rl.config import PPOConfig
+from laenet.rl.trainer import train
 from laenet.scenario import load_scenario
 
 

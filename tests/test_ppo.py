@@ -15,22 +15,16 @@ from laenet.env.core import BatchedUAVEnv
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.methods import make_policy
-from laenet.ppo import (
-    CHECKPOINT_FILE,
-    DIAGNOSTICS,
-    POLICY_FILE,
-    POLICY_NAMES,
-    Agent,
-    PPOConfig,
-    PPOPolicy,
-    PPOTrainer,
-    compute_gae,
-    load_policy,
-    ppo_gradients,
-    ppo_loss,
-    train,
-)
 from laenet.rewards import RewardContext, bottleneck_reward, risk_aware_reward, value_at_risk
+from laenet.rl.agent import Agent
+from laenet.rl.config import PPOConfig
+from laenet.rl.fast_grad import ppo_gradients
+from laenet.rl.gae import compute_gae
+from laenet.rl.loss import DIAGNOSTICS, Minibatch, ppo_loss
+from laenet.rl.policy_io import POLICY_FILE, PPOPolicy, load_policy
+from laenet.rl.reward_check import POLICY_NAMES
+from laenet.rl.rundir import CHECKPOINT_FILE
+from laenet.rl.trainer import PPOTrainer, RolloutBatch, train
 from laenet.scenario import Scenario, load_scenario
 from laenet.seeds import (
     EPISODE_SEED_MAX,
@@ -150,17 +144,8 @@ def test_ratio_is_exactly_one_on_the_first_minibatch(dist_i) -> None:
     rollout = trainer.collect_rollout()
     order = torch.randperm(config.batch_size, generator=torch.Generator().set_state(trainer.generator.get_state()))
     mb = order[: config.minibatch_size]
-    flat = lambda x: x.reshape(config.batch_size, *x.shape[2:])[mb]  # noqa: E731
-    terms = ppo_loss(
-        trainer.agent,
-        flat(rollout.obs),
-        flat(rollout.actions),
-        flat(rollout.logprobs),
-        flat(rollout.advantages),
-        flat(rollout.returns),
-        flat(rollout.values),
-        config,
-    )
+    batch = RolloutBatch(rollout, trainer.env.obs_dim, trainer.env.act_dim, trainer.num_uavs)
+    terms = ppo_loss(trainer.agent, batch.minibatch(mb), config)
     assert bool((terms.ratio == 1.0).all())
     assert float(terms.approx_kl) == 0.0 and float(terms.clip_fraction) == 0.0
 
@@ -587,21 +572,19 @@ def test_hand_written_gradient_is_autograds_gradient_of_the_loss(dist_i, clip_vl
     config = PPOConfig(num_envs=16, num_steps=32, num_minibatches=2, clip_vloss=clip_vloss, ent_coef=ent_coef)
     trainer = PPOTrainer(dist_i, bottleneck_reward, config)
     rollout = trainer.collect_rollout()
-    flat = lambda x: x.reshape(config.batch_size, *x.shape[2:]).to(torch.float64)  # noqa: E731
     agent = trainer.agent.to(torch.float64)
     with torch.no_grad():  # move the policy away from the rollout's, so that ratios are clipped on both sides
         for param in agent.parameters():
             param.add_(0.02 * torch.randn(param.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64))
-    batch = [
-        flat(x)
-        for x in (rollout.obs, rollout.actions, rollout.logprobs, rollout.advantages, rollout.returns, rollout.values)
-    ]
-    terms = ppo_loss(agent, *batch, config)
+    batch = RolloutBatch(rollout, trainer.env.obs_dim, trainer.env.act_dim, trainer.num_uavs)
+    rows = batch.minibatch(torch.arange(config.batch_size))
+    minibatch = Minibatch(*(None if x is None else x.to(torch.float64) for x in rows))
+    terms = ppo_loss(agent, minibatch, config)
     assert 0.05 < float(terms.clip_fraction) < 0.95  # both branches of the clipped surrogate are exercised
     agent.zero_grad()
     terms.loss.backward()
     with torch.no_grad():
-        grads, diagnostics = ppo_gradients(agent, *batch, config)
+        grads, diagnostics = ppo_gradients(agent, minibatch, config)
     for (name, param), grad in zip(agent.named_parameters(), grads, strict=True):
         torch.testing.assert_close(grad, param.grad, rtol=1e-9, atol=1e-12, msg=name)
     expected = torch.stack([getattr(terms, key).detach() for key in DIAGNOSTICS])
@@ -609,13 +592,16 @@ def test_hand_written_gradient_is_autograds_gradient_of_the_loss(dist_i, clip_vl
 
 
 # ------------------------------------------------------------------------------------------------- MAPPO
-@pytest.mark.parametrize("value_dim", [1, 2])
-def test_mappo_gradient_is_autograds_gradient_of_the_loss(value_dim: int) -> None:
-    # K = 2 UAVs share the actor (one row per UAV), the centralised critic sees a state of another size
+@pytest.mark.parametrize("value_dim, hidden_layers", [(1, 2), (2, 2), (2, 1), (1, 3)])
+def test_mappo_gradient_is_autograds_gradient_of_the_loss(value_dim: int, hidden_layers: int) -> None:
+    # K = 2 UAVs share the actor (one row per UAV), the centralised critic sees a state of another size; the
+    # hand-written gradient loops over the Linear layers, so it holds for nets of any depth
     n, k, obs_dim, state_dim = 64, 2, 11, 7
     gen = torch.Generator().manual_seed(3)
     randn = lambda *shape: torch.randn(*shape, generator=gen, dtype=torch.float64)  # noqa: E731
-    agent = Agent(obs_dim, 3, seed=5, state_dim=state_dim, value_dim=value_dim).to(torch.float64)
+    agent = Agent(obs_dim, 3, seed=5, state_dim=state_dim, value_dim=value_dim, hidden_layers=hidden_layers)
+    agent = agent.to(torch.float64)
+    assert sum(isinstance(layer, torch.nn.Linear) for layer in agent.critic) == hidden_layers + 1
     obs, state, actions = randn(n * k, obs_dim), randn(n, state_dim), randn(n * k, 3)
     with torch.no_grad():
         old_logprobs = agent.get_action_and_value(obs, actions, state=state)[1] + 0.3 * randn(n * k)
@@ -623,14 +609,13 @@ def test_mappo_gradient_is_autograds_gradient_of_the_loss(value_dim: int) -> Non
     returns = old_values + randn(*old_values.shape)
     advantages = randn(n * k)
     config = PPOConfig()
-    terms = ppo_loss(agent, obs, actions, old_logprobs, advantages, returns, old_values, config, state=state)
+    minibatch = Minibatch(obs, actions, old_logprobs, advantages, returns, old_values, state)
+    terms = ppo_loss(agent, minibatch, config)
     assert 0.05 < float(terms.clip_fraction) < 0.95
     agent.zero_grad()
     terms.loss.backward()
     with torch.no_grad():
-        grads, diagnostics = ppo_gradients(
-            agent, obs, actions, old_logprobs, advantages, returns, old_values, config, state=state
-        )
+        grads, diagnostics = ppo_gradients(agent, minibatch, config)
     for (name, param), grad in zip(agent.named_parameters(), grads, strict=True):
         torch.testing.assert_close(grad, param.grad, rtol=1e-9, atol=1e-12, msg=name)
     expected = torch.stack([getattr(terms, key).detach() for key in DIAGNOSTICS])

@@ -402,8 +402,9 @@ def one_torch_thread() -> Iterator[None]:
 def test_interrupted_training_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     from laenet.experiments.common import BUDGETS, Context
     from laenet.experiments.tasks import train_task
-    from laenet.ppo import PPOConfig, train
     from laenet.rewards import load_reward
+    from laenet.rl.config import PPOConfig
+    from laenet.rl.trainer import train
 
     ctx = Context(out=tmp_path, budget=BUDGETS["tiny"], executor=Executor(tmp_path / "cache"), seeds=1)
     run = ctx.train_run(load_scenario("dist-ii"), "llara", 0)

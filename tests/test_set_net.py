@@ -19,20 +19,14 @@ from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv
 from laenet.evaluate import evaluate_policy
 from laenet.experiments.fleet import fleet_scenario
 from laenet.policies import GeometricHeuristicPolicy
-from laenet.ppo import (
-    Agent,
-    PPOConfig,
-    PPOPolicy,
-    PPOTrainer,
-    SetActor,
-    SetAgent,
-    SetLayout,
-    autograd_gradients,
-    load_policy,
-    ppo_gradients,
-    train,
-)
 from laenet.rewards import load_reward
+from laenet.rl.agent import Agent
+from laenet.rl.config import PPOConfig
+from laenet.rl.fast_grad import autograd_gradients, ppo_gradients
+from laenet.rl.loss import Minibatch
+from laenet.rl.policy_io import PPOPolicy, load_policy
+from laenet.rl.set_agent import SetActor, SetAgent, SetLayout
+from laenet.rl.trainer import PPOTrainer, train
 from laenet.safety import separation_shield
 
 SMALL = PPOConfig(
@@ -140,10 +134,10 @@ def test_autograd_path_gives_the_hand_written_ppo_gradient() -> None:
     with torch.no_grad():
         old_logprobs = agent.get_action_and_value(obs, actions, state=state)[1] + 0.3 * randn(n * k)
         old_values = agent.get_value(state) + 0.3 * randn(n)
-    batch = (obs, actions, old_logprobs, randn(n * k), old_values + randn(n), old_values, PPOConfig())
-    grads, diagnostics = autograd_gradients(agent, *batch, state=state)
+    minibatch = Minibatch(obs, actions, old_logprobs, randn(n * k), old_values + randn(n), old_values, state)
+    grads, diagnostics = autograd_gradients(agent, minibatch, PPOConfig())
     with torch.no_grad():
-        expected, expected_diagnostics = ppo_gradients(agent, *batch, state=state)
+        expected, expected_diagnostics = ppo_gradients(agent, minibatch, PPOConfig())
     for grad, ref in zip(grads, expected, strict=True):
         torch.testing.assert_close(grad, ref.reshape(grad.shape), rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(diagnostics, expected_diagnostics, rtol=1e-12, atol=1e-14)

@@ -9,7 +9,7 @@ from pathlib import Path
 from laenet.errors import LaenetError, did_you_mean
 from laenet.offline import OfflinePolicy, learned_path_resources
 from laenet.policies import BUILTIN_POLICIES, Policy
-from laenet.ppo import load_policy
+from laenet.rl.policy_io import load_policy
 from laenet.scenario import Scenario
 
 

@@ -129,8 +129,9 @@ def run(args: argparse.Namespace) -> None:
     import torch
 
     from laenet.commands.common import scenario_with_overrides
-    from laenet.ppo import PPOConfig, train
     from laenet.rewards import load_reward
+    from laenet.rl.config import PPOConfig
+    from laenet.rl.trainer import train
     from laenet.scenario import parse_scenario
 
     torch.set_num_threads(args.threads)
@@ -228,7 +229,7 @@ def run_isolated(
     """``--isolated``: training and scoring in isolated children (laenet.design.evaluation.train_isolated)."""
     from laenet.design.evaluation import train_isolated
     from laenet.design.isolation import Isolation
-    from laenet.ppo import open_run_dir
+    from laenet.rl.rundir import open_run_dir
 
     if config.device != "cpu":
         raise LaenetError("--isolated trains on the CPU (--device cpu)")

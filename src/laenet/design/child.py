@@ -42,8 +42,12 @@ from laenet.design.sandbox import SandboxLimits, check_contexts, exercise, stati
 from laenet.env.core import BatchedUAVEnv
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
-from laenet.ppo import PPOConfig, PPOPolicy, RunningMeanStd, mlp, train
 from laenet.rewards import RewardFn, load_reward
+from laenet.rl.agent import mlp
+from laenet.rl.config import PPOConfig
+from laenet.rl.normalize import RunningMeanStd
+from laenet.rl.policy_io import PPOPolicy
+from laenet.rl.trainer import train
 from laenet.scenario import Scenario, parse_scenario
 
 PR_SET_PDEATHSIG = 1

@@ -53,7 +53,9 @@ from laenet.design.isolation import (
 )
 from laenet.design.sandbox import MAX_ANSWER_CHARS, default_isolation
 from laenet.errors import LaenetError
-from laenet.ppo import CHECKPOINT_FILE, POLICY_FILE, PPOConfig
+from laenet.rl.config import PPOConfig
+from laenet.rl.policy_io import POLICY_FILE
+from laenet.rl.rundir import CHECKPOINT_FILE
 from laenet.scenario import Scenario, parse_scenario
 
 # the candidates' trainings keep the layout they were calibrated with (64 slots per env and iteration, 8

@@ -28,8 +28,9 @@ from laenet.design.reward_language import build_reward, spec_of
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.offline import single_thread
-from laenet.ppo import CHECKPOINT_FILE, train
 from laenet.rewards import RewardFn, load_reward
+from laenet.rl.rundir import CHECKPOINT_FILE
+from laenet.rl.trainer import train
 from laenet.scenario import parse_scenario
 
 

@@ -221,7 +221,7 @@ class Context:
         return {"reward": path.name, "reward_function": function, "reward_source": path.read_text()}
 
     def ppo_config(self, seed: int) -> dict[str, Any]:
-        from laenet.ppo import PPOConfig
+        from laenet.rl.config import PPOConfig
 
         b = self.budget
         return PPOConfig(
@@ -238,7 +238,7 @@ class Context:
         """PPO environment slots per training run (the budget's, or PPOConfig's default)."""
         if self.budget.train_steps is not None:
             return self.budget.train_steps
-        from laenet.ppo import PPOConfig
+        from laenet.rl.config import PPOConfig
 
         return PPOConfig().total_steps
 

@@ -128,7 +128,9 @@ def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str,
     continues from its last checkpoint; the folder is removed once the result is packed.
     """
     from laenet.evaluate import evaluate_policy
-    from laenet.ppo import CHECKPOINT_FILE, PPOConfig, train
+    from laenet.rl.config import PPOConfig
+    from laenet.rl.rundir import CHECKPOINT_FILE
+    from laenet.rl.trainer import train
 
     scenario = _scenario(params["scenario"])
     config = PPOConfig.from_dict(params["ppo"])

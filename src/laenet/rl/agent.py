@@ -1,0 +1,126 @@
+"""The actor-critic networks: tanh MLPs with CleanRL's orthogonal init (:func:`mlp`) and :class:`Agent`, a
+Gaussian actor with a state-independent log-std and a separate critic."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))  # the constants of torch.distributions.Normal
+ENTROPY_CONSTANT = 0.5 + 0.5 * math.log(2 * math.pi)
+
+
+def layer_init(layer: nn.Linear, std: float, generator: torch.Generator) -> nn.Linear:
+    """Orthogonal weights with gain ``std`` and zero bias (CleanRL's ``layer_init``)."""
+    nn.init.orthogonal_(layer.weight, std, generator=generator)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def mlp(
+    in_dim: int, hidden: int, out_dim: int, out_std: float, generator: torch.Generator, hidden_layers: int = 2
+) -> nn.Sequential:
+    """``in -> hidden -> ... -> hidden -> out`` with ``hidden_layers`` tanh layers, orthogonal init (sqrt(2)
+    hidden, ``out_std`` output), the layers initialised in order from ``generator``."""
+    gain = math.sqrt(2.0)
+    layers: list[nn.Module] = []
+    for width in [in_dim] + [hidden] * (hidden_layers - 1):
+        layers += [layer_init(nn.Linear(width, hidden), gain, generator), nn.Tanh()]
+    return nn.Sequential(*layers, layer_init(nn.Linear(hidden, out_dim), out_std, generator))
+
+
+def linear_layers(net: nn.Sequential) -> list[nn.Linear]:
+    """The :class:`~torch.nn.Linear` layers of an :func:`mlp`, input first."""
+    return [layer for layer in net if isinstance(layer, nn.Linear)]
+
+
+def mlp_forward(net: nn.Sequential, x: torch.Tensor) -> list[torch.Tensor]:
+    """Every layer's output of an :func:`mlp` on rows ``x``: the tanh layers' ``h_1 ... h_L``, then the output."""
+    *hidden, last = linear_layers(net)
+    outputs = []
+    for layer in hidden:
+        x = torch.addmm(layer.bias, x, layer.weight.t()).tanh_()
+        outputs.append(x)
+    outputs.append(torch.addmm(last.bias, x, last.weight.t()))
+    return outputs
+
+
+class Agent(nn.Module):
+    """Separate actor (Gaussian mean, state-independent log-std) and critic.
+
+    For a fleet (MAPPO) the actor is shared by the UAVs and acts on each UAV's observation, the critic is
+    centralised: it sees the global state (``state_dim``) and gives one value per reward column
+    (``value_dim``: 1 for a team reward, K for rewards per UAV).  By default both see the observation and
+    the critic gives one value, the single-UAV agent.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: int = 64,
+        init_log_std: float = 0.0,
+        seed: int = 0,
+        state_dim: int | None = None,
+        value_dim: int = 1,
+        hidden_layers: int = 2,
+    ) -> None:
+        super().__init__()
+        generator = torch.Generator().manual_seed(seed)
+        critic_in = obs_dim if state_dim is None else state_dim
+        self.critic = mlp(critic_in, hidden, value_dim, 1.0, generator, hidden_layers)
+        self.actor_mean = mlp(obs_dim, hidden, act_dim, 0.01, generator, hidden_layers)
+        self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
+
+    def flatten_parameters(self) -> torch.Tensor:
+        """Move every parameter into one contiguous vector, in ``parameters()`` order, and return it; the
+        parameters become views of it, so that the optimiser and the gradient clipping act on one tensor."""
+        flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in self.parameters()]))
+        offset = 0
+        for module in self.modules():
+            for name, param in list(module.named_parameters(recurse=False)):
+                size = param.numel()
+                setattr(module, name, nn.Parameter(flat.detach()[offset : offset + size].view_as(param)))
+                offset += size
+        return flat
+
+    def get_value(self, state: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` values with one reward column, ``(B, value_dim)`` with several."""
+        value = mlp_forward(self.critic, state)[-1]
+        return value[:, 0] if value.shape[1] == 1 else value
+
+    def action_mean(self, obs: torch.Tensor) -> torch.Tensor:
+        """The Gaussian's mean ``(B, act_dim)`` for actor rows ``(B, obs_dim)``."""
+        return mlp_forward(self.actor_mean, obs)[-1]
+
+    def distribution(self, obs: torch.Tensor) -> Normal:
+        """The policy's Gaussian at actor rows ``obs`` (the reference that :meth:`get_action_and_value` writes out)."""
+        mean = self.action_mean(obs)
+        return Normal(mean, self.actor_logstd.expand_as(mean).exp())
+
+    def get_action_and_value(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+        state: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample (or score) actions: ``(action, log_prob, entropy, value)``; noise from ``generator``; the
+        value of ``state`` (default: of ``obs``).
+
+        The Gaussian's log-density and entropy are written out as :class:`torch.distributions.Normal`
+        computes them (the same operations, so the same numbers) without building the distribution and
+        checking its arguments on every minibatch.
+        """
+        mean = self.action_mean(obs)
+        log_std = self.actor_logstd.expand_as(mean)
+        std = log_std.exp()
+        if action is None:
+            noise = torch.randn(mean.shape, generator=generator, device=obs.device, dtype=obs.dtype)
+            action = mean + std * noise
+        log_prob = -((action - mean) ** 2) / (2 * std**2) - std.log() - LOG_SQRT_2PI
+        entropy = ENTROPY_CONSTANT + std.log()
+        return action, log_prob.sum(dim=1), entropy.sum(dim=1), self.get_value(obs if state is None else state)

@@ -1,0 +1,100 @@
+"""The PPO trainer's settings (:class:`PPOConfig`), checked when built."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from laenet import seeds
+from laenet.errors import LaenetError
+
+POLICY_NETS = ("mlp", "set")
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Hyper-parameters (defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy; ``total_steps`` from the
+    budget study, the batch layout, epochs and learning rate from the time-to-target study)."""
+
+    total_steps: int = 200_000  # environment slots over all envs
+    num_envs: int = 256
+    num_steps: int = 16  # slots per env and iteration; batch = num_envs * num_steps
+    learning_rate: float = 2e-3
+    anneal_lr: bool = True
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    num_minibatches: int = 4
+    update_epochs: int = 5
+    norm_adv: bool = True
+    clip_coef: float = 0.2
+    clip_vloss: bool = True
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: int = 64
+    init_log_std: float = 0.0
+    norm_obs: bool = True
+    obs_clip: float = 10.0
+    norm_reward: bool = True
+    reward_clip: float = 10.0
+    seed: int = 0
+    device: str = "cpu"
+    eval_every: int = 10  # iterations between evaluations (and after the last one)
+    eval_episodes: int = 32
+    eval_seed: int = 10_000
+    checkpoint_every: int = 10  # iterations between checkpoints written to the run directory
+    policy_net: str = "mlp"  # "mlp": flat 64-64 MLPs; "set": the permutation-invariant set network (SetAgent)
+
+    def __post_init__(self) -> None:
+        positive = (
+            "total_steps",
+            "num_envs",
+            "num_steps",
+            "num_minibatches",
+            "update_epochs",
+            "hidden",
+            "eval_every",
+            "eval_episodes",
+            "checkpoint_every",
+        )
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise LaenetError(f"PPO setting {name} must be at least 1, got {getattr(self, name)}")
+        if self.batch_size % self.num_minibatches:
+            raise LaenetError(
+                f"num_envs * num_steps = {self.batch_size} is not divisible by num_minibatches = {self.num_minibatches}"
+            )
+        if not 0 < self.gamma <= 1 or not 0 <= self.gae_lambda <= 1:
+            raise LaenetError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
+        if self.policy_net not in POLICY_NETS:
+            raise LaenetError(f"policy_net must be one of {', '.join(POLICY_NETS)}, got '{self.policy_net}'")
+        if self.learning_rate <= 0:
+            raise LaenetError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if not seeds.TRAINING_SEED_MIN <= self.seed <= seeds.TRAINING_SEED_MAX:
+            raise LaenetError(
+                f"PPO seed must lie in [{seeds.TRAINING_SEED_MIN}, {seeds.TRAINING_SEED_MAX}], got {self.seed}"
+            )
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        return self.batch_size // self.num_minibatches
+
+    @property
+    def num_iterations(self) -> int:
+        return max(1, self.total_steps // self.batch_size)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> PPOConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise LaenetError(f"unknown PPO settings: {', '.join(unknown)}")
+        return cls(**data)

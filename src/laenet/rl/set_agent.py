@@ -1,0 +1,181 @@
+"""The permutation-invariant set network (docs/model.md#set-network): :class:`SetAgent` for ``policy_net: set``,
+whose one policy serves any number of users and UAVs."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv
+from laenet.rl.agent import Agent, layer_init
+
+USER_TOKEN = FEATURES_PER_USER + 2  # a user's features, the served-by-me flag and t / T
+REMAINING_POWER = 2.0  # initial exponent of the remaining data in the set actor's attention (docs/results.md)
+
+
+@dataclass(frozen=True)
+class SetLayout:
+    """What the set network reads off the environment besides the observation: the number of UAVs (to split the
+    rows) and, per UAV, the geometry that turns a target offset into an action: ``area.size / (slot_s v_xy)``,
+    ``altitude_max / (slot_s v_z)`` and ``altitude_min / altitude_max`` (``(K, 3)``)."""
+
+    num_uavs: int
+    geometry: torch.Tensor
+
+    @classmethod
+    def of(cls, env: BatchedUAVEnv) -> SetLayout:
+        scenario = env.scenario
+        rows = [
+            [
+                scenario.area.size / (scenario.slot_s * uav.max_speed_xy),
+                uav.altitude[1] / (scenario.slot_s * uav.max_speed_z),
+                uav.altitude[0] / uav.altitude[1],
+            ]
+            for uav in env.fleet
+        ]
+        return cls(env.num_uavs, torch.tensor(rows, dtype=torch.float32, device=env.device))
+
+    def split_obs(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Actor rows ``(B, obs_dim)`` as user tokens ``(B, N, 8)`` (with the served-by-me flag, 1 for one UAV),
+        the other UAVs' offsets ``(B, K - 1, 3)`` and ``t / T`` ``(B, 1)``."""
+        rows, k, width = obs.shape[0], self.num_uavs, obs.shape[1]
+        if k == 1:
+            n = (width - 1) // FEATURES_PER_USER
+            users = obs[:, :-1].reshape(rows, n, FEATURES_PER_USER)
+            return torch.cat([users, users.new_ones(rows, n, 1)], dim=2), obs.new_zeros(rows, 0, 3), obs[:, -1:]
+        f = FEATURES_PER_USER + 1
+        n = (width - 1 - 3 * (k - 1)) // f
+        return obs[:, : f * n].reshape(rows, n, f), obs[:, f * n : -1].reshape(rows, k - 1, 3), obs[:, -1:]
+
+    def split_state(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Critic rows ``(B, state_dim)`` as user features ``(B, N, 7)``, each user's serving UAV as a one-hot
+        ``(B, N, K)``, the UAV positions ``(B, K, 3)`` (zeros for one UAV, whose state has none) and ``t / T``."""
+        rows, k, width = state.shape[0], self.num_uavs, state.shape[1]
+        if k == 1:
+            n = (width - 1) // FEATURES_PER_USER
+            users = state[:, :-1].reshape(rows, n, FEATURES_PER_USER)
+            return users, users.new_ones(rows, n, 1), state.new_zeros(rows, 1, 3), state[:, -1:]
+        g = FEATURES_PER_USER + k
+        n = (width - 1 - 3 * k) // g
+        users = state[:, : g * n].reshape(rows, n, g)
+        return (
+            users[..., :FEATURES_PER_USER],
+            users[..., FEATURES_PER_USER:],
+            state[:, g * n : -1].reshape(rows, k, 3),
+            state[:, -1:],
+        )
+
+
+def _mean_max(tokens: torch.Tensor) -> torch.Tensor:
+    """Mean and max pooling over the token axis: ``(B, M, H) -> (B, 2H)``, zeros for M = 0."""
+    if tokens.shape[1] == 0:
+        return tokens.new_zeros(tokens.shape[0], 2 * tokens.shape[2])
+    return torch.cat([tokens.mean(dim=1), tokens.amax(dim=1)], dim=1)
+
+
+class SetActor(nn.Module):
+    """The permutation-invariant actor (docs/model.md#set-network): the same weights for any N users and K UAVs.
+
+    A shared encoder maps each user token (its 7 features, the served-by-me flag, ``t / T``) to H features and
+    another each other UAV's offset; a context vector pools them (mean over the UAV's own users, mean and max
+    over all users, mean and max over the other UAVs, ``t / T``).  Attention over the UAV's own users with data
+    left (a UAV's latency depends on its own users only) gives a target point, the attention-weighted mean of
+    their offsets; the action is the move toward that point at full speed with the descent to ``altitude_min``
+    (with uniform weights, ARPO-GH's move to the centroid) plus a learned residual.  The attention logits are
+    a learned score plus ``remaining_power * log(remaining share of the user's data)`` (a learned exponent, 2
+    at the start); the scores and the residual start at zero, so the untrained actor flies toward the
+    centroid of its users weighted by the square of their remaining data (ARPO-GH's move at the first slot,
+    when every user has all of its data left).  A UAV whose users are all done has no target.
+    """
+
+    def __init__(self, hidden: int, act_dim: int, generator: torch.Generator) -> None:
+        super().__init__()
+        gain = math.sqrt(2.0)
+        self.user_in = layer_init(nn.Linear(USER_TOKEN, hidden), gain, generator)
+        self.user_hidden = layer_init(nn.Linear(hidden, hidden), gain, generator)
+        self.uav_in = layer_init(nn.Linear(3, hidden), gain, generator)
+        self.context = layer_init(nn.Linear(5 * hidden + 1, hidden), gain, generator)
+        self.attend = layer_init(nn.Linear(hidden, hidden), gain, generator)
+        self.score = layer_init(nn.Linear(hidden, 1), 0.0, generator)
+        self.remaining_power = nn.Parameter(torch.tensor(REMAINING_POWER))
+        self.head = layer_init(nn.Linear(2 * hidden, hidden), gain, generator)
+        self.out = layer_init(nn.Linear(hidden, act_dim), 0.01, generator)
+
+    def forward(self, obs: torch.Tensor, layout: SetLayout) -> torch.Tensor:
+        """Action means ``(B, act_dim)`` of actor rows ``(B, obs_dim)`` (env-major, UAV-minor for a fleet)."""
+        users, others, progress = layout.split_obs(obs)
+        rows, n = users.shape[:2]
+        phi = self.user_hidden(
+            self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)).tanh()
+        ).tanh()
+        own = users[..., FEATURES_PER_USER] > 0.5
+        own_mean = (phi * own[..., None]).sum(dim=1) / own.sum(dim=1, keepdim=True).clamp_min(1)
+        context = self.context(
+            torch.cat([own_mean, _mean_max(phi), _mean_max(self.uav_in(others).tanh()), progress], dim=1)
+        ).tanh()
+        remaining = users[..., FEATURES_PER_USER - 1]  # the share of the user's data not yet uploaded
+        logits = (
+            self.score((self.attend(phi) + context[:, None]).tanh())[..., 0]
+            + self.remaining_power * remaining.clamp_min(1e-30).log()
+        )
+        active = own & (remaining > 0)
+        has_own = active.any(dim=1, keepdim=True)
+        weight = torch.softmax(logits.masked_fill(~active & has_own, -math.inf), dim=1)
+        target = (weight[..., None] * users[..., :3]).sum(dim=1)  # UAV minus target point, normalised
+        residual = self.out(self.head(torch.cat([context, (weight[..., None] * phi).sum(dim=1)], dim=1)).tanh())
+        geometry = layout.geometry.repeat(rows // layout.num_uavs, 1)
+        toward = -target[:, :2] * geometry[:, :1]
+        toward = toward / toward.norm(dim=1, keepdim=True).clamp_min(1.0)
+        descend = ((geometry[:, 2:] - target[:, 2:]) * geometry[:, 1:2]).clamp(-1.0, 1.0)
+        return torch.cat([toward, descend], dim=1) * has_own + residual
+
+
+class SetCritic(nn.Module):
+    """The permutation-invariant critic: a shared encoder of each user (its 7 features relative to its serving
+    UAV, ``t / T``), its users pooled per UAV with the UAV's position into a UAV token, and the users and UAV
+    tokens pooled (mean and max) into one value."""
+
+    def __init__(self, hidden: int, generator: torch.Generator) -> None:
+        super().__init__()
+        gain = math.sqrt(2.0)
+        self.user_in = layer_init(nn.Linear(FEATURES_PER_USER + 1, hidden), gain, generator)
+        self.user_hidden = layer_init(nn.Linear(hidden, hidden), gain, generator)
+        self.uav_in = layer_init(nn.Linear(hidden + 3, hidden), gain, generator)
+        self.head = layer_init(nn.Linear(4 * hidden + 1, hidden), gain, generator)
+        self.out = layer_init(nn.Linear(hidden, 1), 1.0, generator)
+
+    def forward(self, state: torch.Tensor, layout: SetLayout) -> torch.Tensor:
+        """Values ``(B,)`` of critic rows ``(B, state_dim)``."""
+        users, member, uavs, progress = layout.split_state(state)
+        rows, n = users.shape[:2]
+        phi = self.user_hidden(
+            self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)).tanh()
+        ).tanh()
+        groups = torch.einsum("bnk,bnh->bkh", member, phi) / member.sum(dim=1).clamp_min(1.0)[..., None]
+        tokens = self.uav_in(torch.cat([groups, uavs], dim=2)).tanh()
+        return self.out(self.head(torch.cat([_mean_max(phi), _mean_max(tokens), progress], dim=1)).tanh())[:, 0]
+
+
+class SetAgent(Agent):
+    """:class:`Agent` with the set network (:class:`SetActor`, :class:`SetCritic`) for ``policy_net: set``; its
+    PPO gradient comes from autograd.  It reads raw observations (their features are already on unit scales:
+    the running normalisation is per position and would tie the weights to one N)."""
+
+    def __init__(
+        self, layout: SetLayout, act_dim: int, hidden: int = 64, init_log_std: float = 0.0, seed: int = 0
+    ) -> None:
+        nn.Module.__init__(self)
+        generator = torch.Generator().manual_seed(seed)
+        self.critic = SetCritic(hidden, generator)  # type: ignore[assignment]  # Agent's are MLPs
+        self.actor_mean = SetActor(hidden, act_dim, generator)  # type: ignore[assignment]
+        self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
+        self.layout = layout
+
+    def action_mean(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor_mean(obs, self.layout)
+
+    def get_value(self, state: torch.Tensor) -> torch.Tensor:
+        return self.critic(state, self.layout)
