@@ -286,13 +286,33 @@ def test_env_state_dict_restores_the_views_of_the_per_user_parameters() -> None:
     twin.load_state_dict(env.state_dict())
     for name in ("power", "bandwidth", "processing", "downlink"):
         assert getattr(twin, name).data_ptr() != getattr(env, name).data_ptr()
-        assert getattr(twin, name)._base is twin._per_user  # a view again, updated by automatic resets
+        assert getattr(twin, name)._base is twin.params.per_user  # a view again, updated by automatic resets
     generator = torch.Generator().manual_seed(0)
     for _ in range(60):  # several automatic resets (horizon 50) with new random layouts and ARPO powers
         action = torch.rand(4, 3, generator=generator, dtype=env.dtype) * 2 - 1
         a, b = env.step(action), twin.step(action)
         assert torch.equal(a.obs, b.obs) and torch.equal(a.reward, b.reward)
         assert torch.equal(env.power, twin.power) and torch.equal(env.users, twin.users)
+
+
+def test_env_state_of_an_earlier_version_is_refused() -> None:
+    env = BatchedUAVEnv(load_scenario("dist-i"), 2)
+    earlier = {key: value for key, value in env.state_dict().items() if key != "format"}  # unversioned: /1
+    with pytest.raises(ValueError, match="laenet-env-state/1 is of another version"):
+        env.load_state_dict(earlier)
+
+
+def test_cli_resume_refuses_a_checkpoint_of_an_earlier_version(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    config = {
+        "ppo": PPOConfig().to_dict(),
+        "reward": "bottleneck",
+        "scenario": load_scenario("dist-i").model_dump(mode="json"),
+    }
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    torch.save({"format": "laenet-ppo-checkpoint/3"}, tmp_path / CHECKPOINT_FILE)
+    code, _, err = run_cli(["train", "dist-i", "--out", str(tmp_path), "--resume"], capsys)
+    assert code == 2 and err.count("\n") == 1
+    assert "format laenet-ppo-checkpoint/3, this laenet reads laenet-ppo-checkpoint/4" in err
 
 
 def test_trained_policy_is_a_policy_for_the_evaluator(dist_i, tmp_path: Path) -> None:

@@ -20,9 +20,9 @@ The channel, latency and reward maths are those of :mod:`laenet.channel`, :mod:`
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from functools import cached_property
-from typing import Literal, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 import torch
@@ -94,7 +94,9 @@ class StepOutput:
     @cached_property
     def final_obs(self) -> torch.Tensor:
         """The last observation of episodes that ended (else = obs)."""
-        return self.obs if self.ended is None else self.obs.index_copy(0, self.ended, self.last_obs)
+        if self.ended is None or self.last_obs is None:
+            return self.obs
+        return self.obs.index_copy(0, self.ended, self.last_obs)
 
     @cached_property
     def final_state(self) -> torch.Tensor:
@@ -102,6 +104,88 @@ class StepOutput:
         if self.ended is None:
             return self.state
         return self.final_obs if self.last_state is None else self.state.index_copy(0, self.ended, self.last_state)
+
+
+@dataclass
+class _Rows:
+    """A dataclass of tensors with one row per episode (on dim 0, or the dim in ``ROW_DIM``) and one reset of rows
+    (:meth:`index_copy_`)."""
+
+    IN_CONTEXT: ClassVar[frozenset[str]] = frozenset()
+    ROW_DIM: ClassVar[dict[str, int]] = {}
+
+    def index_copy_(self, rows: torch.Tensor, new: _Rows) -> None:
+        """Rows ``rows`` of every field become the rows of ``new`` (of the same class, ``len(rows)`` rows).  The
+        fields in ``IN_CONTEXT`` (those a step's :class:`RewardContext` and outputs refer to) become new tensors;
+        the others are written in place."""
+        for field in fields(self):
+            name, dim = field.name, self.ROW_DIM.get(field.name, 0)
+            value, replacement = getattr(self, name), getattr(new, name)
+            if name in self.IN_CONTEXT:
+                setattr(self, name, value.index_copy(dim, rows, replacement))
+            else:
+                value.index_copy_(dim, rows, replacement)
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """The fields by name."""
+        return {field.name: getattr(self, field.name) for field in fields(self)}
+
+
+@dataclass
+class EpisodeParameters(_Rows):
+    """What stays fixed during R episodes, drawn when each starts: the users, their serving UAVs and ``(r, P)``."""
+
+    users: torch.Tensor  # (R, N, 3) user positions, m
+    users_soa: torch.Tensor  # (3, R, N) the same, coordinate-major (R = 1 when every episode has the same users)
+    payload: torch.Tensor  # (R, N) bit
+    max_power: torch.Tensor  # (R, N) W
+    resolution: torch.Tensor  # (R, N) long, the index of each user's resolution
+    obs_resources: torch.Tensor  # (R, N, 2) the observation's resource features: r_n / (J - 1), P_n / P^max
+    serving: torch.Tensor  # (R, N) long, the UAV serving each user
+    per_user: torch.Tensor  # (4, R, N) power W, bandwidth Hz, processing s, downlink s (gathered at once)
+
+    IN_CONTEXT = frozenset({"users", "payload", "serving"})
+    ROW_DIM = {"users_soa": 1, "per_user": 1}
+
+    @property
+    def power(self) -> torch.Tensor:
+        return self.per_user[0]
+
+    @property
+    def bandwidth(self) -> torch.Tensor:
+        return self.per_user[1]
+
+    @property
+    def processing(self) -> torch.Tensor:
+        return self.per_user[2]
+
+    @property
+    def downlink(self) -> torch.Tensor:
+        return self.per_user[3]
+
+
+@dataclass
+class EnvState(_Rows):
+    """The dynamic state of R episodes under way: where each is, what is left to upload and the channel of the
+    slot about to be played."""
+
+    seed: torch.Tensor  # (R,) long, the episode seed
+    batch: torch.Tensor  # (R,) long, which user batch is served (0 for single layouts)
+    fading_keys: torch.Tensor  # (S, R) the episodes' part of the fading streams' keys
+    fleet_pos: torch.Tensor  # (R, K, 3) UAV positions, m
+    violations: torch.Tensor  # (R,) long, pairs of UAVs closer than min_separation_m, summed over slots
+    t: torch.Tensor  # (R,) long, the slot
+    backlog: torch.Tensor  # (R, N) bit left to upload
+    elapsed: torch.Tensor  # (R, N) s of upload so far
+    dist: torch.Tensor  # (R, N) m, each user's distance to its serving UAV
+    mean_gain: torch.Tensor  # (R, N) beta_bar
+    gain: torch.Tensor  # (R, N) |h_n[t]|^2
+
+    IN_CONTEXT = frozenset({"fleet_pos", "backlog", "dist"})
+    ROW_DIM = {"fading_keys": 1}
+
+
+STATE_FORMAT = "laenet-env-state/2"  # /2: EnvState and EpisodeParameters (/1, unnamed: the state before them)
 
 
 class BatchedUAVEnv:
@@ -233,7 +317,7 @@ class BatchedUAVEnv:
             fleet_users = users if self.num_uavs == 1 else {**users, "serving": serving}
             resolution, power = self.allocator(fleet_users, self.single_or_fleet(start), seeds, batch)
         elif self.resources == "arpo":
-            pose = start[:, :1] if self.num_uavs == 1 else np.take_along_axis(start, serving[..., None], axis=1)
+            pose = np.take_along_axis(start, serving[..., None], axis=1)  # each user's serving UAV, (k, N, 3)
             gain = gain_at(pose, users["position"], self.channel)
             alloc = arpo_batch(
                 payload,
@@ -273,10 +357,9 @@ class BatchedUAVEnv:
 
     def _episode_parameters(
         self, seeds: torch.Tensor, batch: torch.Tensor, start: torch.Tensor | None
-    ) -> dict[str, torch.Tensor]:
-        """What stays fixed during k new episodes (:data:`_EPISODE_PARAMETERS`): the users, their serving UAVs,
-        ``(r, P)`` (ARPO at ``start`` (k, K, 3), by default the scenario's starts) and the observation's resource
-        features."""
+    ) -> EpisodeParameters:
+        """What stays fixed during k new episodes: the users, their serving UAVs, ``(r, P)`` (ARPO at ``start``
+        (k, K, 3), by default the scenario's starts) and the observation's resource features."""
         k = int(seeds.shape[0])
         seeds_np = seeds.cpu().numpy()
         users = self._draw_users(seeds_np, batch.cpu().numpy())
@@ -296,51 +379,48 @@ class BatchedUAVEnv:
             rows(res["power"]),
             rows(users["max_power_w"]),
         )
-        return {
-            "users": rows(users["position"], shape=(3,)),
-            "payload": rows(res["payload"]),
-            "power": power,
-            "max_power": max_power,
-            "bandwidth": rows(users["bandwidth_hz"]),
-            "processing": rows(res["processing"]),
-            "downlink": rows(users["downlink_s"]),
-            "resolution": resolution,
-            "obs_resources": torch.stack([resolution.to(self.dtype) / self._j_max, power / max_power], dim=-1),
-            "serving": rows(res["serving"], torch.int64),
-        }
+        positions = rows(users["position"], shape=(3,))
+        return EpisodeParameters(
+            users=positions,
+            users_soa=positions.permute(2, 0, 1),
+            payload=rows(res["payload"]),
+            max_power=max_power,
+            resolution=resolution,
+            obs_resources=torch.stack([resolution.to(self.dtype) / self._j_max, power / max_power], dim=-1),
+            serving=rows(res["serving"], torch.int64),
+            per_user=torch.stack(
+                [power, rows(users["bandwidth_hz"]), rows(res["processing"]), rows(users["downlink_s"])]
+            ),
+        )
 
     # ------------------------------------------------------------------------------------------- state
-    def state_dict(self) -> dict[str, torch.Tensor | int | None]:
+    def state_dict(self) -> dict[str, Any]:
         """The dynamic state (episodes under way, their parameters, the last slot's channel), tensors cloned;
         with :meth:`load_state_dict` an env built from the same scenario and settings continues bitwise."""
-        state: dict[str, torch.Tensor | int | None] = {"base_seed": self._base_seed}
-        for name in _STATE:
-            value = getattr(self, name)
-            state[name] = None if value is None else value.clone()
-        return state
+        return {
+            "format": STATE_FORMAT,
+            "base_seed": self._base_seed,
+            "state": {name: value.clone() for name, value in self.state.tensors().items()},
+            "params": {name: value.clone() for name, value in self.params.tensors().items()},
+            "trajectory": None if self.trajectory is None else self.trajectory.clone(),
+            "global_state": self.global_state.clone(),
+        }
 
-    def load_state_dict(self, state: dict[str, torch.Tensor | int | None]) -> None:
-        """Restore :meth:`state_dict`; the per-user parameters become views of ``_per_user`` again."""
-        if "fleet_pos" not in state and "pos" in state:  # saved before fleets: one UAV, no violations yet
-            pos = state["pos"]
-            assert isinstance(pos, torch.Tensor)
-            state = {
-                **state,
-                "fleet_pos": pos[:, None, :],
-                "violations": torch.zeros(pos.shape[0], dtype=torch.int64),
-                "serving": torch.zeros(pos.shape[0], self.num_users, dtype=torch.int64),
-                "global_state": None,
-            }
-        missing = sorted({"base_seed", *_STATE} - set(state))
-        if missing:
-            raise ValueError(f"environment state lacks {', '.join(missing)}")
-        self._base_seed = int(state["base_seed"])  # type: ignore[arg-type]
-        for name in _STATE:
-            value = state[name]
-            setattr(self, name, None if value is None else value.to(self.device).clone())  # type: ignore[union-attr]
-        for i, name in enumerate(_PER_USER):
-            setattr(self, name, self._per_user[i])
-        self._fading_keys = fading_keys(self.seed, self.channel)
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`; a state of another version is refused with one line."""
+        if state.get("format") != STATE_FORMAT:
+            found = state.get("format", "laenet-env-state/1")
+            raise ValueError(f"environment state {found} is of another version (this laenet reads {STATE_FORMAT})")
+
+        def restored(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+            return {name: value.to(self.device).clone() for name, value in tensors.items()}
+
+        self._base_seed = int(state["base_seed"])
+        self.state = EnvState(**restored(state["state"]))
+        self.params = EpisodeParameters(**restored(state["params"]))
+        trajectory = state["trajectory"]
+        self.trajectory = None if trajectory is None else trajectory.to(self.device).clone()
+        self.global_state = state["global_state"].to(self.device).clone()
 
     # ------------------------------------------------------------------------------------------- reset
     def reset(self, seed: int | None = None) -> torch.Tensor:
@@ -348,23 +428,30 @@ class BatchedUAVEnv:
         if seed is not None:
             self._base_seed = seed
         e = self.num_envs
-        self.seed = self._env_index + self._base_seed
-        self._fading_keys = fading_keys(self.seed, self.channel)
-        self.batch = torch.zeros(e, dtype=torch.int64, device=self.device)
-        for name, value in self._episode_parameters(self.seed, self.batch, start=None).items():
-            setattr(self, name, value)
-        self._per_user = torch.stack([getattr(self, name) for name in _PER_USER])  # one gather when episodes end
-        for i, name in enumerate(_PER_USER):
-            setattr(self, name, self._per_user[i])
-        self.fleet_pos = self._start.expand(e, self.num_uavs, 3).clone()
-        self.violations = torch.zeros(e, dtype=torch.int64, device=self.device)
-        self.t = torch.zeros(e, dtype=torch.int64, device=self.device)
-        self.backlog = self.payload.clone()
-        self.elapsed = torch.zeros_like(self.payload)
-        self._users_soa = (self.users[:1] if self._same_episodes else self.users).permute(2, 0, 1).contiguous()
-        offset_all = self._offsets(self.fleet_pos, self._users_soa)
-        offset = self._serving_offset(offset_all, self.serving)
-        self.dist, self.mean_gain, self.gain = self._slot_channel(offset, self._fading_keys, self.t)
+        episode_seed = self._env_index + self._base_seed
+        batch = torch.zeros(e, dtype=torch.int64, device=self.device)
+        params = self._episode_parameters(episode_seed, batch, start=None)
+        params.users_soa = (params.users[:1] if self._same_episodes else params.users).permute(2, 0, 1).contiguous()
+        fleet_pos = self._start.expand(e, self.num_uavs, 3).clone()
+        keys = fading_keys(episode_seed, self.channel)
+        t = torch.zeros(e, dtype=torch.int64, device=self.device)
+        offset_all = self._offsets(fleet_pos, params.users_soa)
+        offset = self._serving_offset(offset_all, params.serving)
+        dist, mean_gain, gain = self._slot_channel(offset, keys, t)
+        self.params = params
+        self.state = EnvState(
+            seed=episode_seed,
+            batch=batch,
+            fading_keys=keys,
+            fleet_pos=fleet_pos,
+            violations=torch.zeros(e, dtype=torch.int64, device=self.device),
+            t=t,
+            backlog=params.payload.clone(),
+            elapsed=torch.zeros_like(params.payload),
+            dist=dist,
+            mean_gain=mean_gain,
+            gain=gain,
+        )
         self.trajectory = (
             torch.zeros(e, self.horizon + 1, *self.pos.shape[1:], dtype=self.dtype, device=self.device)
             if self.record_trajectory
@@ -375,15 +462,90 @@ class BatchedUAVEnv:
         obs, self.global_state = self._observe(
             offset_all,
             offset,
-            self.fleet_pos,
-            self.serving,
-            self.obs_resources,
-            self.gain,
-            self.backlog,
-            self.payload,
-            self.t,
+            fleet_pos,
+            params.serving,
+            params.obs_resources,
+            gain,
+            self.state.backlog,
+            params.payload,
+            t,
         )
         return obs
+
+    # The episodes' state as read by policies, adapters and tests: views of ``state`` and ``params``.
+    @property
+    def seed(self) -> torch.Tensor:
+        """``(E,)`` the episode seeds."""
+        return self.state.seed
+
+    @property
+    def batch(self) -> torch.Tensor:
+        """``(E,)`` the user batch each env serves."""
+        return self.state.batch
+
+    @property
+    def t(self) -> torch.Tensor:
+        """``(E,)`` the slot each env is about to play."""
+        return self.state.t
+
+    @property
+    def fleet_pos(self) -> torch.Tensor:
+        """``(E, K, 3)`` UAV positions, m."""
+        return self.state.fleet_pos
+
+    @fleet_pos.setter
+    def fleet_pos(self, value: torch.Tensor) -> None:
+        self.state.fleet_pos = value
+
+    @property
+    def backlog(self) -> torch.Tensor:
+        """``(E, N)`` bit left to upload."""
+        return self.state.backlog
+
+    @property
+    def elapsed(self) -> torch.Tensor:
+        """``(E, N)`` s of upload so far."""
+        return self.state.elapsed
+
+    @property
+    def gain(self) -> torch.Tensor:
+        """``(E, N)`` the channel gains ``|h_n[t]|^2`` of the slot about to be played."""
+        return self.state.gain
+
+    @property
+    def users(self) -> torch.Tensor:
+        """``(E, N, 3)`` user positions, m."""
+        return self.params.users
+
+    @property
+    def payload(self) -> torch.Tensor:
+        """``(E, N)`` bit each user uploads."""
+        return self.params.payload
+
+    @property
+    def serving(self) -> torch.Tensor:
+        """``(E, N)`` long, the UAV serving each user."""
+        return self.params.serving
+
+    @property
+    def power(self) -> torch.Tensor:
+        """``(E, N)`` transmit power, W."""
+        return self.params.power
+
+    @property
+    def bandwidth(self) -> torch.Tensor:
+        """``(E, N)`` uplink bandwidth, Hz."""
+        return self.params.bandwidth
+
+    @property
+    def processing(self) -> torch.Tensor:
+        """``(E, N)`` VLM processing time, s."""
+        return self.params.processing
+
+    @property
+    def downlink(self) -> torch.Tensor:
+        """``(E, N)`` downlink time, s."""
+        return self.params.downlink
 
     def single_or_fleet(self, fleet: ArrayT) -> ArrayT:
         """Per-UAV rows ``(E, K, ...)`` as the single-UAV contract has them: ``(E, ...)`` for one UAV, unchanged for
@@ -526,34 +688,39 @@ class BatchedUAVEnv:
         The channel and observation of slot t+1 and, for the episodes that end, the first slot of the next
         episode are computed together, on E + k rows.
         """
-        backlog_before, dist_before, fleet_before, slot = self.backlog, self.dist, self.fleet_pos, self.t
-        slot_rate = rate(self.power, self.gain, self.bandwidth, self.channel.sigma2)
+        state, params = self.state, self.params
+        backlog_before, dist_before, fleet_before, slot = state.backlog, state.dist, state.fleet_pos, state.t
+        slot_rate = rate(params.power, state.gain, params.bandwidth, self.channel.sigma2)
         bits_sent, backlog_after, used = slot_transmission(backlog_before, slot_rate, self.slot_s)
-        self.backlog, self.elapsed = backlog_after, self.elapsed + used
-        self.fleet_pos, self.t = self.next_positions(action), slot + 1
-        gap, violations = self.separation(self.fleet_pos)
-        if self.num_uavs > 1:
-            self.violations = self.violations + violations
+        state.backlog, state.elapsed = backlog_after, state.elapsed + used
+        state.fleet_pos, state.t = self.next_positions(action), slot + 1
+        gap, violations = self.separation(state.fleet_pos)
+        state.violations = state.violations + violations
         finished = backlog_after <= 0
         terminated = finished.all(dim=1)
-        truncated = (self.t >= self.horizon) & ~terminated
+        truncated = (state.t >= self.horizon) & ~terminated
         index = (terminated | truncated).nonzero()[:, 0]
         new = self._next_episodes(index) if index.shape[0] > 0 else None
-        fleet_pos, keys, t, backlog = self.fleet_pos, self._fading_keys, self.t, backlog_after
-        users_soa, payload, obs_resources, serving = self._users_soa, self.payload, self.obs_resources, self.serving
+        fleet_pos, keys, t, backlog = state.fleet_pos, state.fading_keys, state.t, backlog_after
+        users_soa, payload, obs_resources, serving = (
+            params.users_soa,
+            params.payload,
+            params.obs_resources,
+            params.serving,
+        )
         if self._same_episodes:  # the same in every row: broadcast one
             payload, obs_resources, serving = payload[:1], obs_resources[:1], serving[:1]
         if new is not None:
-            fleet_pos, t, backlog = (
-                torch.cat([value, new[name]])
-                for name, value in (("fleet_pos", fleet_pos), ("t", t), ("backlog", backlog))
-            )
-            keys = torch.cat([keys, new["fading_keys"]], dim=1)
-            if not self._same_episodes:
-                users_soa = torch.cat([users_soa, new["users"].permute(2, 0, 1)], dim=1)
-                payload = torch.cat([payload, new["payload"]])
-                obs_resources = torch.cat([obs_resources, new["obs_resources"]])
-                serving = torch.cat([serving, new["serving"]])
+            new_state, new_params = new
+            fleet_pos = torch.cat([fleet_pos, new_state.fleet_pos])
+            t = torch.cat([t, new_state.t])
+            backlog = torch.cat([backlog, new_state.backlog])
+            keys = torch.cat([keys, new_state.fading_keys], dim=1)
+            if new_params is not None:
+                users_soa = torch.cat([users_soa, new_params.users_soa], dim=1)
+                payload = torch.cat([payload, new_params.payload])
+                obs_resources = torch.cat([obs_resources, new_params.obs_resources])
+                serving = torch.cat([serving, new_params.serving])
         offset_all = self._offsets(fleet_pos, users_soa)
         offset = self._serving_offset(offset_all, serving)
         dist, mean_gain, gain = self._slot_channel(offset, keys, t)
@@ -561,7 +728,7 @@ class BatchedUAVEnv:
             offset_all, offset, fleet_pos, serving, obs_resources, gain, backlog, payload, t
         )
         e = self.num_envs
-        self.dist, self.mean_gain, self.gain, obs, state = (
+        state.dist, state.mean_gain, state.gain, obs, global_state = (
             dist[:e],
             mean_gain[:e],
             gain[:e],
@@ -569,20 +736,20 @@ class BatchedUAVEnv:
             state_rows[:e],
         )
         if self.trajectory is not None:
-            self.trajectory[self._env_index, self.t] = self.pos
+            self.trajectory[self._env_index, state.t] = self.pos
 
         ctx = RewardContext(
             backlog_before=backlog_before,
             backlog_after=backlog_after,
             bits_sent=bits_sent,
             rate=slot_rate,
-            payload=self.payload,
+            payload=params.payload,
             finished=finished,
             uav_before=self.single_or_fleet(fleet_before),
             uav_after=self.pos,
-            users=self.users,
+            users=params.users,
             dist_before=dist_before,
-            dist_after=self.dist,
+            dist_after=state.dist,
             slot=slot,
             slot_s=self.slot_s,
             horizon_slots=self.horizon,
@@ -591,12 +758,13 @@ class BatchedUAVEnv:
             num_uavs=self.num_uavs,
             min_separation_m=self.min_separation_m,
             separation_penalty=self.scenario.separation_penalty,
-            serving=self.serving,
+            serving=params.serving,
             uav_gap=gap,
             separation_violations=violations,
         )
+        components: dict[str, torch.Tensor] = {}
         if self.reward_fn is None:
-            reward, components = torch.zeros(self.num_envs, dtype=self.dtype, device=self.device), {}
+            reward = torch.zeros(self.num_envs, dtype=self.dtype, device=self.device)
         else:
             reward, components = split_reward(self.reward_fn(ctx), self.num_envs, num_uavs=self.num_uavs)
 
@@ -606,11 +774,13 @@ class BatchedUAVEnv:
             # obs and state are rows of this step's own new tensors: the next episodes' first rows go in place
             last_obs = obs.index_select(0, index)
             obs.index_copy_(0, index, obs_rows[e:])
-            if self.num_uavs > 1:
-                last_state = state.index_select(0, index)
-                state.index_copy_(0, index, state_rows[e:])
-            self._start_next(index, new, dist[e:], mean_gain[e:], gain[e:])
-        self.global_state = state
+            if self.num_uavs > 1:  # one UAV's global state is its observation (the same tensor), written above
+                last_state = global_state.index_select(0, index)
+                global_state.index_copy_(0, index, state_rows[e:])
+            new_state, new_params = new
+            new_state.dist, new_state.mean_gain, new_state.gain = dist[e:], mean_gain[e:], gain[e:]
+            self._start_next(index, new_state, new_params)
+        self.global_state = global_state
         return StepOutput(
             obs=obs,
             reward=reward,
@@ -619,7 +789,7 @@ class BatchedUAVEnv:
             truncated=truncated,
             ctx=ctx,
             episodes=episodes,
-            state=state,
+            state=global_state,
             ended=ended,
             last_obs=last_obs,
             last_state=last_state,
@@ -628,12 +798,13 @@ class BatchedUAVEnv:
     def _finish(self, index: torch.Tensor) -> EpisodeResults:
         """Per-user latencies of the episodes ``index`` (eq. 16 and the unfinished rule of
         docs/model.md#23-uplink-iii-c-uplink-transmission-time)."""
-        backlog = self.backlog.index_select(0, index)
+        state, params = self.state, self.params
+        backlog = state.backlog.index_select(0, index)
         finished = backlog <= 0
-        power, bandwidth, processing, downlink = self._per_user.index_select(1, index).unbind(0)
-        uplink = self.elapsed.index_select(0, index)
+        power, bandwidth, processing, downlink = params.per_user.index_select(1, index).unbind(0)
+        uplink = state.elapsed.index_select(0, index)
         if not bool(finished.all()):  # the ergodic tail only when some user has data left
-            mean_gain = self.mean_gain.index_select(0, index)
+            mean_gain = state.mean_gain.index_select(0, index)
             ergodic = torch.as_tensor(  # numpy: the same function without the torch path's autograd wrapper
                 ergodic_rate(power.cpu().numpy(), mean_gain.cpu().numpy(), bandwidth.cpu().numpy(), self.channel),
                 dtype=self.dtype,
@@ -643,21 +814,16 @@ class BatchedUAVEnv:
         total = total_latency(uplink, processing, downlink)
         latency = total.max(dim=1).values
         sum_power = power.sum(dim=1)
-        length = self.t.index_select(0, index)
+        length = state.t.index_select(0, index)
         trajectory = None
         if self.trajectory is not None:
             trajectory = [self.trajectory[i, : int(n) + 1].clone() for i, n in zip(index.tolist(), length.tolist())]
-        serving = self.serving.index_select(0, index)
-        if self.num_uavs == 1:  # the one UAV serves everyone: its latency is the episode's
-            uav_latency, uav_users = latency[:, None], torch.full_like(serving[:, :1], self.num_users)
-        else:
-            per_uav = torch.zeros(serving.shape[0], self.num_uavs, dtype=total.dtype, device=self.device)
-            uav_latency = per_uav.scatter_reduce(1, serving, total, "amax")
-            uav_users = per_uav.to(torch.int64).scatter_add(1, serving, torch.ones_like(serving))
+        serving = params.serving.index_select(0, index)
+        per_uav = torch.zeros(serving.shape[0], self.num_uavs, dtype=total.dtype, device=self.device)
         return EpisodeResults(
             env_index=index,
-            seed=self.seed.index_select(0, index),
-            batch_index=self.batch.index_select(0, index),
+            seed=state.seed.index_select(0, index),
+            batch_index=state.batch.index_select(0, index),
             latency_s=latency,
             uplink_s=uplink,
             total_s=total,
@@ -665,105 +831,63 @@ class BatchedUAVEnv:
             unfinished=(~finished).sum(dim=1),
             sum_power_w=sum_power,
             objective=latency + self.zeta * sum_power,
-            resolution_index=self.resolution.index_select(0, index),
+            resolution_index=params.resolution.index_select(0, index),
             power_w=power,
-            users=self.users.index_select(0, index),
+            users=params.users.index_select(0, index),
             length=length,
             trajectory=trajectory,
-            separation_violations=self.violations.index_select(0, index),
+            separation_violations=state.violations.index_select(0, index),
             serving=serving,
-            uav_latency_s=uav_latency,
-            uav_users=uav_users,
+            uav_latency_s=per_uav.scatter_reduce(1, serving, total, "amax"),
+            uav_users=per_uav.to(torch.int64).scatter_add(1, serving, torch.ones_like(serving)),
         )
 
-    def _next_episodes(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
-        """First state of the episodes that follow the ones ending in the envs ``index`` (k rows).
+    def _next_episodes(self, index: torch.Tensor) -> tuple[EnvState, EpisodeParameters | None]:
+        """First state of the episodes that follow the ones ending in the envs ``index`` (k rows; their channel is
+        filled in by :meth:`step`), and their parameters (None where every episode has the same).
 
         Env e plays the episodes with seeds ``seed + e``, ``seed + e + E``, ``seed + e + 2E``, ... whatever
         the order in which its episodes end, so every method sees the same episodes.  With ``batches:``, the
         next batch is served from the last position.
         """
         k = int(index.shape[0])
-        seed = self.seed.index_select(0, index) + self.num_envs
-        new = {"seed": seed, "fading_keys": fading_keys(seed, self.channel), "t": torch.zeros_like(seed)}
+        state = self.state
+        seed = state.seed.index_select(0, index) + self.num_envs
+        batch = state.batch.index_select(0, index)
         start = None
+        params = None
         if self._same_episodes:
-            new["payload"] = self.payload[:1].expand(k, -1)
+            payload = self.params.payload[:1].expand(k, -1)
         else:
-            batch = self.batch.index_select(0, index)
             if self._num_batches > 1:
                 batch = (batch + 1) % self._num_batches
                 if bool((batch > 0).any()):
-                    start = torch.where((batch > 0)[:, None, None], self.fleet_pos.index_select(0, index), self._start)
-            new["batch"] = batch
-            new.update(self._episode_parameters(seed, batch, start))
-        new["fleet_pos"] = self._start.expand(k, self.num_uavs, 3) if start is None else start
-        new["backlog"] = new["payload"]
-        return new
+                    start = torch.where((batch > 0)[:, None, None], state.fleet_pos.index_select(0, index), self._start)
+            params = self._episode_parameters(seed, batch, start)
+            payload = params.payload
+        zeros = torch.zeros_like(payload)
+        new = EnvState(
+            seed=seed,
+            batch=batch,
+            fading_keys=fading_keys(seed, self.channel),
+            fleet_pos=self._start.expand(k, self.num_uavs, 3) if start is None else start,
+            violations=torch.zeros_like(seed),
+            t=torch.zeros_like(seed),
+            backlog=payload,
+            elapsed=zeros,
+            dist=zeros,  # the channel of the first slot: computed by step with the other rows
+            mean_gain=zeros,
+            gain=zeros,
+        )
+        return new, params
 
-    def _start_next(
-        self,
-        index: torch.Tensor,
-        new: dict[str, torch.Tensor],
-        dist: torch.Tensor,
-        mean_gain: torch.Tensor,
-        gain: torch.Tensor,
-    ) -> None:
+    def _start_next(self, index: torch.Tensor, new: EnvState, params: EpisodeParameters | None) -> None:
         """Automatic reset: the envs ``index`` continue with the episodes ``new`` at their first slot."""
-        self.seed.index_copy_(0, index, new["seed"])
-        self._fading_keys.index_copy_(1, index, new["fading_keys"])
-        if not self._same_episodes:
-            self.batch.index_copy_(0, index, new["batch"])
-            for name in _EPISODE_PARAMETERS:
-                if name in _PARAMETERS_IN_CONTEXT:
-                    setattr(self, name, getattr(self, name).index_copy(0, index, new[name]))
-                elif name not in _PER_USER:
-                    getattr(self, name).index_copy_(0, index, new[name])
-            self._per_user.index_copy_(1, index, torch.stack([new[name] for name in _PER_USER]))
-            self._users_soa.index_copy_(1, index, new["users"].permute(2, 0, 1))
-        self.fleet_pos = self.fleet_pos.index_copy(0, index, new["fleet_pos"])
-        self.violations.index_fill_(0, index, 0)
-        self.backlog = self.backlog.index_copy(0, index, new["payload"])
-        self.dist = self.dist.index_copy(0, index, dist)
-        self.mean_gain.index_copy_(0, index, mean_gain)
-        self.gain.index_copy_(0, index, gain)
-        self.t.index_fill_(0, index, 0)
-        self.elapsed.index_fill_(0, index, 0.0)
+        self.state.index_copy_(index, new)
+        if params is not None:
+            self.params.index_copy_(index, params)
         if self.trajectory is not None:
-            self.trajectory[index, 0] = self.single_or_fleet(new["fleet_pos"])
-
-
-_EPISODE_PARAMETERS = (
-    "users",
-    "payload",
-    "power",
-    "max_power",
-    "bandwidth",
-    "processing",
-    "downlink",
-    "resolution",
-    "obs_resources",
-    "serving",
-)
-_PARAMETERS_IN_CONTEXT = ("users", "payload", "serving")  # episode parameters that a step's RewardContext refers to
-_PER_USER = ("power", "bandwidth", "processing", "downlink")  # views of one (4, E, N) tensor
-_STATE = (
-    "seed",
-    "batch",
-    *(name for name in _EPISODE_PARAMETERS if name not in _PER_USER),
-    "_per_user",
-    "fleet_pos",
-    "violations",
-    "t",
-    "backlog",
-    "elapsed",
-    "_users_soa",
-    "dist",
-    "mean_gain",
-    "gain",
-    "trajectory",
-    "global_state",
-)
+            self.trajectory[index, 0] = self.single_or_fleet(new.fleet_pos)
 
 
 def random_layout(scenario: Scenario, seeds: torch.Tensor) -> dict[str, np.ndarray]:

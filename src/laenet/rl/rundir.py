@@ -22,7 +22,8 @@ from laenet.rl.policy_io import POLICY_FILE, PPOPolicy
 CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.json"
-CHECKPOINT_FORMAT = "laenet-ppo-checkpoint/3"  # /2: the environment's own state_dict; /3: Adam on one vector
+# /2: the environment's own state_dict; /3: Adam on one vector; /4: the environment's typed state (laenet-env-state/2)
+CHECKPOINT_FORMAT = "laenet-ppo-checkpoint/4"
 RUN_FILES = (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, POLICY_FILE, "tensorboard")
 
 
