@@ -20,9 +20,7 @@ The channel, latency and reward maths are those of :mod:`laenet.channel`, :mod:`
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, fields
-from functools import cached_property
-from typing import Any, ClassVar, Literal, TypeVar
+from typing import Any, Literal, TypeVar, overload
 
 import numpy as np
 import torch
@@ -31,6 +29,7 @@ from laenet import streams
 from laenet.arpo import arpo_batch
 from laenet.association import session_association
 from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, offset_geometry, rate
+from laenet.env.state import STATE_FORMAT, EnvState, EpisodeParameters, EpisodeResults, StepOutput
 from laenet.fading import fading_keys, slot_fading
 from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
 from laenet.rewards import RewardContext, RewardFn, split_reward
@@ -46,146 +45,23 @@ FEATURES_PER_USER = 7
 GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/model.md#choices)
 
 
-@dataclass(frozen=True)
-class EpisodeResults:
-    """Results of the episodes that ended in one step (k of them); tensors on the env's device."""
+class _Field:
+    """An attribute of :class:`BatchedUAVEnv` that is a field of its ``state`` or ``params`` (read and written)."""
 
-    env_index: torch.Tensor  # (k,)
-    seed: torch.Tensor  # (k,) episode seed
-    batch_index: torch.Tensor  # (k,) which user batch was served (0 for single layouts)
-    latency_s: torch.Tensor  # (k,) max_n T_total_n
-    uplink_s: torch.Tensor  # (k, N) T_up
-    total_s: torch.Tensor  # (k, N) T_total
-    finished: torch.Tensor  # (k, N) bool, upload done within the horizon
-    unfinished: torch.Tensor  # (k,) number of users not done by the horizon
-    sum_power_w: torch.Tensor  # (k,)
-    objective: torch.Tensor  # (k,) latency + zeta * sum P
-    resolution_index: torch.Tensor  # (k, N)
-    power_w: torch.Tensor  # (k, N)
-    users: torch.Tensor  # (k, N, 3)
-    length: torch.Tensor  # (k,) slots played
-    trajectory: list[torch.Tensor] | None  # k tensors (length + 1, 3), for K > 1 (length + 1, K, 3), if recording
-    separation_violations: torch.Tensor  # (k,) pairs of UAVs closer than min_separation_m, summed over slots
-    serving: torch.Tensor  # (k, N) long, the UAV serving each user
-    uav_latency_s: torch.Tensor  # (k, K) max T_total over each UAV's users (0 for a UAV serving nobody)
-    uav_users: torch.Tensor  # (k, K) long, users served by each UAV
+    def __init__(self, part: Literal["state", "params"], name: str) -> None:
+        self.part, self.name = part, name
 
-    def __len__(self) -> int:
-        return int(self.env_index.shape[0])
+    @overload
+    def __get__(self, env: None, owner: type) -> _Field: ...
 
+    @overload
+    def __get__(self, env: BatchedUAVEnv, owner: type | None = None) -> torch.Tensor: ...
 
-@dataclass(frozen=True)
-class StepOutput:
-    """One step of every env.  ``final_obs`` and ``final_state`` are built when first read, from the last
-    observations of the episodes that ended (most steps' readers never need them)."""
+    def __get__(self, env: BatchedUAVEnv | None, owner: type | None = None) -> torch.Tensor | _Field:
+        return self if env is None else getattr(getattr(env, self.part), self.name)
 
-    obs: torch.Tensor  # (E, obs_dim) float32 ((E, K, obs_dim) for K > 1), after automatic resets
-    reward: torch.Tensor  # (E,) team rewards, or (E, K) per UAV when the reward gives them
-    components: dict[str, torch.Tensor]
-    terminated: torch.Tensor  # (E,) bool
-    truncated: torch.Tensor  # (E,) bool
-    ctx: RewardContext
-    episodes: EpisodeResults | None
-    state: torch.Tensor  # (E, state_dim) float32 global state after automatic resets (= obs for K = 1)
-    ended: torch.Tensor | None = None  # (k,) the envs whose episode ended, None if none did
-    last_obs: torch.Tensor | None = None  # (k, ...) their episodes' last observations
-    last_state: torch.Tensor | None = None  # (k, state_dim) and global states
-
-    @cached_property
-    def final_obs(self) -> torch.Tensor:
-        """The last observation of episodes that ended (else = obs)."""
-        if self.ended is None or self.last_obs is None:
-            return self.obs
-        return self.obs.index_copy(0, self.ended, self.last_obs)
-
-    @cached_property
-    def final_state(self) -> torch.Tensor:
-        """``(E, state_dim)``: the last global state of episodes that ended (else = state)."""
-        if self.ended is None:
-            return self.state
-        return self.final_obs if self.last_state is None else self.state.index_copy(0, self.ended, self.last_state)
-
-
-@dataclass
-class _Rows:
-    """A dataclass of tensors with one row per episode (on dim 0, or the dim in ``ROW_DIM``) and one reset of rows
-    (:meth:`index_copy_`)."""
-
-    IN_CONTEXT: ClassVar[frozenset[str]] = frozenset()
-    ROW_DIM: ClassVar[dict[str, int]] = {}
-
-    def index_copy_(self, rows: torch.Tensor, new: _Rows) -> None:
-        """Rows ``rows`` of every field become the rows of ``new`` (of the same class, ``len(rows)`` rows).  The
-        fields in ``IN_CONTEXT`` (those a step's :class:`RewardContext` and outputs refer to) become new tensors;
-        the others are written in place."""
-        for field in fields(self):
-            name, dim = field.name, self.ROW_DIM.get(field.name, 0)
-            value, replacement = getattr(self, name), getattr(new, name)
-            if name in self.IN_CONTEXT:
-                setattr(self, name, value.index_copy(dim, rows, replacement))
-            else:
-                value.index_copy_(dim, rows, replacement)
-
-    def tensors(self) -> dict[str, torch.Tensor]:
-        """The fields by name."""
-        return {field.name: getattr(self, field.name) for field in fields(self)}
-
-
-@dataclass
-class EpisodeParameters(_Rows):
-    """What stays fixed during R episodes, drawn when each starts: the users, their serving UAVs and ``(r, P)``."""
-
-    users: torch.Tensor  # (R, N, 3) user positions, m
-    users_soa: torch.Tensor  # (3, R, N) the same, coordinate-major (R = 1 when every episode has the same users)
-    payload: torch.Tensor  # (R, N) bit
-    max_power: torch.Tensor  # (R, N) W
-    resolution: torch.Tensor  # (R, N) long, the index of each user's resolution
-    obs_resources: torch.Tensor  # (R, N, 2) the observation's resource features: r_n / (J - 1), P_n / P^max
-    serving: torch.Tensor  # (R, N) long, the UAV serving each user
-    per_user: torch.Tensor  # (4, R, N) power W, bandwidth Hz, processing s, downlink s (gathered at once)
-
-    IN_CONTEXT = frozenset({"users", "payload", "serving"})
-    ROW_DIM = {"users_soa": 1, "per_user": 1}
-
-    @property
-    def power(self) -> torch.Tensor:
-        return self.per_user[0]
-
-    @property
-    def bandwidth(self) -> torch.Tensor:
-        return self.per_user[1]
-
-    @property
-    def processing(self) -> torch.Tensor:
-        return self.per_user[2]
-
-    @property
-    def downlink(self) -> torch.Tensor:
-        return self.per_user[3]
-
-
-@dataclass
-class EnvState(_Rows):
-    """The dynamic state of R episodes under way: where each is, what is left to upload and the channel of the
-    slot about to be played."""
-
-    seed: torch.Tensor  # (R,) long, the episode seed
-    batch: torch.Tensor  # (R,) long, which user batch is served (0 for single layouts)
-    fading_keys: torch.Tensor  # (S, R) the episodes' part of the fading streams' keys
-    fleet_pos: torch.Tensor  # (R, K, 3) UAV positions, m
-    violations: torch.Tensor  # (R,) long, pairs of UAVs closer than min_separation_m, summed over slots
-    t: torch.Tensor  # (R,) long, the slot
-    backlog: torch.Tensor  # (R, N) bit left to upload
-    elapsed: torch.Tensor  # (R, N) s of upload so far
-    dist: torch.Tensor  # (R, N) m, each user's distance to its serving UAV
-    mean_gain: torch.Tensor  # (R, N) beta_bar
-    gain: torch.Tensor  # (R, N) |h_n[t]|^2
-
-    IN_CONTEXT = frozenset({"fleet_pos", "backlog", "dist"})
-    ROW_DIM = {"fading_keys": 1}
-
-
-STATE_FORMAT = "laenet-env-state/2"  # /2: EnvState and EpisodeParameters (/1, unnamed: the state before them)
+    def __set__(self, env: BatchedUAVEnv, value: torch.Tensor) -> None:
+        setattr(getattr(env, self.part), self.name, value)
 
 
 class BatchedUAVEnv:
@@ -472,80 +348,21 @@ class BatchedUAVEnv:
         )
         return obs
 
-    # The episodes' state as read by policies, adapters and tests: views of ``state`` and ``params``.
-    @property
-    def seed(self) -> torch.Tensor:
-        """``(E,)`` the episode seeds."""
-        return self.state.seed
-
-    @property
-    def batch(self) -> torch.Tensor:
-        """``(E,)`` the user batch each env serves."""
-        return self.state.batch
-
-    @property
-    def t(self) -> torch.Tensor:
-        """``(E,)`` the slot each env is about to play."""
-        return self.state.t
-
-    @property
-    def fleet_pos(self) -> torch.Tensor:
-        """``(E, K, 3)`` UAV positions, m."""
-        return self.state.fleet_pos
-
-    @fleet_pos.setter
-    def fleet_pos(self, value: torch.Tensor) -> None:
-        self.state.fleet_pos = value
-
-    @property
-    def backlog(self) -> torch.Tensor:
-        """``(E, N)`` bit left to upload."""
-        return self.state.backlog
-
-    @property
-    def elapsed(self) -> torch.Tensor:
-        """``(E, N)`` s of upload so far."""
-        return self.state.elapsed
-
-    @property
-    def gain(self) -> torch.Tensor:
-        """``(E, N)`` the channel gains ``|h_n[t]|^2`` of the slot about to be played."""
-        return self.state.gain
-
-    @property
-    def users(self) -> torch.Tensor:
-        """``(E, N, 3)`` user positions, m."""
-        return self.params.users
-
-    @property
-    def payload(self) -> torch.Tensor:
-        """``(E, N)`` bit each user uploads."""
-        return self.params.payload
-
-    @property
-    def serving(self) -> torch.Tensor:
-        """``(E, N)`` long, the UAV serving each user."""
-        return self.params.serving
-
-    @property
-    def power(self) -> torch.Tensor:
-        """``(E, N)`` transmit power, W."""
-        return self.params.power
-
-    @property
-    def bandwidth(self) -> torch.Tensor:
-        """``(E, N)`` uplink bandwidth, Hz."""
-        return self.params.bandwidth
-
-    @property
-    def processing(self) -> torch.Tensor:
-        """``(E, N)`` VLM processing time, s."""
-        return self.params.processing
-
-    @property
-    def downlink(self) -> torch.Tensor:
-        """``(E, N)`` downlink time, s."""
-        return self.params.downlink
+    # The episodes' state as policies, adapters and tests read it: fields of ``state`` and ``params``.
+    seed = _Field("state", "seed")  # (E,) episode seeds
+    batch = _Field("state", "batch")  # (E,) the user batch each env serves
+    t = _Field("state", "t")  # (E,) the slot each env is about to play
+    fleet_pos = _Field("state", "fleet_pos")  # (E, K, 3) UAV positions, m
+    backlog = _Field("state", "backlog")  # (E, N) bit left to upload
+    elapsed = _Field("state", "elapsed")  # (E, N) s of upload so far
+    gain = _Field("state", "gain")  # (E, N) |h_n[t]|^2 of the slot about to be played
+    users = _Field("params", "users")  # (E, N, 3) user positions, m
+    payload = _Field("params", "payload")  # (E, N) bit each user uploads
+    serving = _Field("params", "serving")  # (E, N) long, the UAV serving each user
+    power = _Field("params", "power")  # (E, N) transmit power, W
+    bandwidth = _Field("params", "bandwidth")  # (E, N) Hz
+    processing = _Field("params", "processing")  # (E, N) VLM processing time, s
+    downlink = _Field("params", "downlink")  # (E, N) downlink time, s
 
     def single_or_fleet(self, fleet: ArrayT) -> ArrayT:
         """Per-UAV rows ``(E, K, ...)`` as the single-UAV contract has them: ``(E, ...)`` for one UAV, unchanged for
