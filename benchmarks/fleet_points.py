@@ -3,9 +3,10 @@
 Each ``--policy`` is a training run directory (a policy trained once, flown at every point: the transfer
 reading), ``prior:NET`` (the untrained actor of ``--policy-net NET``, seed 0, e.g. the set network's
 remaining-weighted target) or ``train:STEPS`` (a set-network training of STEPS slots at every point, seed 0,
-the per-point reading; ``--ppo`` sets its PPO fields).  Per point and policy: the mean latency with its 95 %
-interval, the paired difference to ARPO-GH with its 95 % t-interval, separation violations and the training
-wall and CPU seconds; one JSON line per (point, policy), then nothing else.
+the per-point reading; ``--ppo`` sets its PPO fields over the set network's defaults).  Per point and policy:
+the mean latency with its 95 % interval, the paired difference to ARPO-GH with its 95 % t-interval, separation
+violations, and for a training its wall and CPU seconds and its validation latency (the trainer's evaluation
+episodes) at the start and the end; one JSON line per (point, policy), then nothing else.
 
     python benchmarks/fleet_points.py --policy RUN_DIR --policy prior:set --episodes 1000 \
         [--points 1x16,2x16,3x16,4x16,4x4,4x8,4x32,4x64]
@@ -36,16 +37,21 @@ from laenet.scenario import Scenario
 def policy_for(spec: str, scenario: Scenario, ppo: dict[str, Any], scratch: Path) -> tuple[Policy, dict[str, Any]]:
     """The policy named by ``spec`` at ``scenario`` and what its making cost (``ppo``: PPOConfig fields)."""
     if spec.startswith("prior:"):
-        config = PPOConfig(**{**ppo, "policy_net": spec.split(":", 1)[1], "num_envs": 8})
+        config = PPOConfig.for_net(**{**ppo, "policy_net": spec.split(":", 1)[1], "num_envs": 8})
         return PPOTrainer(scenario, load_reward("bottleneck"), config).policy(), {}
     if spec.startswith("train:"):
-        config = PPOConfig(
+        config = PPOConfig.for_net(
             **{**ppo, "total_steps": int(spec.split(":", 1)[1]), "policy_net": "set", "eval_every": 10**9}
         )
         c0, w0 = time.process_time(), time.perf_counter()
         run_dir = scratch / f"{scenario.name}-{spec.replace(':', '')}"
         result = train(scenario, load_reward("bottleneck"), config, out_dir=run_dir, progress=False, overwrite=True)
-        return result.policy, {"train_cpu_s": time.process_time() - c0, "train_wall_s": time.perf_counter() - w0}
+        return result.policy, {
+            "train_cpu_s": time.process_time() - c0,
+            "train_wall_s": time.perf_counter() - w0,
+            "validation_start_s": result.initial_eval_latency_s,
+            "validation_final_s": result.final_eval_latency_s,
+        }
     return load_policy(spec), {}
 
 
@@ -70,14 +76,16 @@ def main() -> None:
     parser.add_argument(
         "--ppo",
         type=json.loads,
-        default={"hidden": 32},
-        help='PPOConfig fields of prior: and train: as JSON (default {"hidden": 32})',
+        default={},
+        help="PPOConfig fields of prior: and train: as JSON, over the net's defaults (PPOConfig.for_net)",
     )
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--runs", default=None, help="keep the train: run directories here (default: a scratch folder)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     points = [tuple(int(v) for v in p.split("x")) for p in args.points.split(",")]
-    with tempfile.TemporaryDirectory() as scratch:
+    with tempfile.TemporaryDirectory() as temporary:
+        scratch = args.runs or temporary
         for k, n in points:
             scenario = fleet_scenario(k, n)
             gh = evaluate_policy(scenario, make_policy("gh", scenario), args.episodes, args.seed)

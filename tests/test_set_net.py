@@ -16,9 +16,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv
+from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.experiments.fleet import fleet_scenario
 from laenet.policies import GeometricHeuristicPolicy
+from laenet.policy_nets import NET_DEFAULTS
 from laenet.ppo import (
     Agent,
     PPOConfig,
@@ -101,11 +103,10 @@ def remaining_weighted_action(env: BatchedUAVEnv) -> torch.Tensor:
 
 @pytest.mark.parametrize(("uavs", "users"), [(1, 4), (1, 16), (2, 8), (4, 16), (4, 64), (3, 5)])
 def test_one_set_of_weights_for_any_n_and_k_starts_at_the_remaining_weighted_centroid(uavs: int, users: int) -> None:
-    # the same actor for every (K, N); with its residual at zero its mean is remaining_weighted_action (float32),
-    # which at the first slot is ARPO-GH's action
+    # the same actor for every (K, N); untrained (its residual's output layer starts at zero) its mean is
+    # remaining_weighted_action (float32), which at the first slot is ARPO-GH's action
     actor = SetActor(16, 3, torch.Generator().manual_seed(0))
-    with torch.no_grad():
-        actor.out.weight.zero_()
+    assert not actor.out.weight.any() and not actor.out.bias.any()
     env = BatchedUAVEnv(fleet_scenario(uavs, users), 6, seed=11)
     obs = env.reset()
     gh = GeometricHeuristicPolicy(env.scenario)
@@ -121,8 +122,6 @@ def test_one_set_of_weights_for_any_n_and_k_starts_at_the_remaining_weighted_cen
 
 
 def test_set_agent_with_a_reward_per_uav_is_refused() -> None:
-    from laenet.errors import LaenetError
-
     def per_uav(ctx):
         return torch.zeros(ctx.slot.shape[0], ctx.num_uavs, dtype=torch.float64)
 
@@ -165,10 +164,17 @@ def test_set_policy_trains_saves_and_flies_other_fleets(tmp_path: Path) -> None:
         PPOConfig(**{**SMALL.to_dict(), "policy_net": "mlp"}),
         progress=False,
     ).policy
-    from laenet.errors import LaenetError
-
     with pytest.raises(LaenetError, match="policy-net set"):
         evaluate_policy(fleet_scenario(2, 7), mlp, 2, 0)
+
+
+def test_each_net_gets_its_own_defaults_under_the_given_fields() -> None:
+    assert PPOConfig.for_net() == PPOConfig()  # the MLP: the class defaults, as before
+    assert PPOConfig.for_net(policy_net="mlp", seed=3) == PPOConfig(seed=3)
+    config = PPOConfig.for_net(policy_net="set", learning_rate=1e-3)
+    assert (config.hidden, config.learning_rate, config.init_log_std) == (32, 1e-3, -1.0)
+    with pytest.raises(LaenetError, match="policy_net must be one of"):
+        PPOConfig.for_net(policy_net="cnn")
 
 
 def test_set_policy_trains_with_one_uav() -> None:
@@ -207,7 +213,11 @@ def test_cli_trains_a_set_policy_and_evaluates_it_on_other_users_and_uavs(tmp_pa
         "--quiet",
     )
     assert code == 0, err
-    assert json.loads((run_dir / "config.json").read_text())["ppo"]["policy_net"] == "set"
+    saved = json.loads((run_dir / "config.json").read_text())["ppo"]
+    assert {k: saved[k] for k in ("policy_net", "hidden", "learning_rate", "init_log_std")} == {
+        "policy_net": "set",
+        **NET_DEFAULTS["set"],
+    }  # the set network's own defaults, not the MLP's
     code, out, err = run_cli(capsys, "evaluate", "fleet-random", "--policy", str(run_dir), "--episodes", "2", "--json")
     assert code == 0, err
     assert "warning" not in err  # other users, UAVs and area: all read off the scenario by the set network

@@ -40,6 +40,7 @@ from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.files import atomic_write_bytes
+from laenet.policy_nets import NET_DEFAULTS, POLICY_NETS
 from laenet.progress import ProgressLines, is_terminal
 from laenet.resources import training_allocator
 from laenet.rewards import BUILTIN_REWARDS, RewardContext, RewardFn, RewardOutput, split_reward
@@ -55,7 +56,6 @@ POLICY_FORMAT = "laenet-ppo-policy/1"
 CHECKPOINT_FORMAT = "laenet-ppo-checkpoint/3"  # /2: the environment's own state_dict; /3: Adam on one vector
 RUN_FILES = (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, POLICY_FILE, "tensorboard")
 POLICY_NAMES = {"bottleneck": "ppo", "risk_aware": "llara"}
-POLICY_NETS = ("mlp", "set")
 
 
 # ------------------------------------------------------------------------------------------------ config
@@ -137,6 +137,16 @@ class PPOConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def for_net(cls, **given: Any) -> PPOConfig:
+        """A config of the given fields over the defaults of their ``policy_net`` (:data:`NET_DEFAULTS`)
+        over the class defaults: what a user who names a net but not its width, learning rate or
+        initial log-std gets."""
+        net = given.get("policy_net", cls.policy_net)
+        if net not in NET_DEFAULTS:
+            raise LaenetError(f"policy_net must be one of {', '.join(POLICY_NETS)}, got '{net}'")
+        return cls(**{**NET_DEFAULTS[net], **given})
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PPOConfig:
@@ -405,7 +415,7 @@ class SetActor(nn.Module):
         self.score = layer_init(nn.Linear(hidden, 1), 0.0, generator)
         self.remaining_power = nn.Parameter(torch.tensor(REMAINING_POWER))
         self.head = layer_init(nn.Linear(2 * hidden, hidden), gain, generator)
-        self.out = layer_init(nn.Linear(hidden, act_dim), 0.01, generator)
+        self.out = layer_init(nn.Linear(hidden, act_dim), 0.0, generator)
 
     def forward(self, obs: torch.Tensor, layout: SetLayout) -> torch.Tensor:
         """Action means ``(B, act_dim)`` of actor rows ``(B, obs_dim)`` (env-major, UAV-minor for a fleet)."""

@@ -21,6 +21,7 @@ from laenet.commands.common import (
     with_resources,
 )
 from laenet.errors import LaenetError
+from laenet.policy_nets import POLICY_NETS
 
 ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
 TRAINING_OPTIONS = {
@@ -75,10 +76,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--policy-net",
-        choices=("mlp", "set"),
+        choices=POLICY_NETS,
         default=None,
         help="mlp: flat MLPs over the observation (default); set: the permutation-invariant set network, "
-        "whose one policy serves any number of users and UAVs (docs/model.md#set-network)",
+        "whose one policy serves any number of users and UAVs, trained with its own defaults (hidden width 32, "
+        "learning rate 5e-4, initial log-std -1: laenet.policy_nets.NET_DEFAULTS; docs/model.md#set-network)",
     )
     add_resources_argument(p)
     p.add_argument("--threads", type=threads_int, default=1, help=f"torch CPU threads ({threads_int}, default 1)")
@@ -162,7 +164,7 @@ def run(args: argparse.Namespace) -> None:
             raise LaenetError("--reward is required (bottleneck, risk_aware or FILE.py:FUNC)")
         reward_fn = None if args.isolated else load_reward(args.reward)
         reward_spec = absolute_reward_spec(args.reward)
-        config = PPOConfig(**given)
+        config = PPOConfig.for_net(**given)
         scenario = with_resources(scenario_with_overrides(args.scenario), args.resources)
         if scenario.objective.resources == "path" and scenario.layout == "random":
             raise LaenetError(

@@ -34,6 +34,7 @@ from laenet.experiments.common import (
 from laenet.experiments.executor import Run
 from laenet.experiments.tasks import bound_task, scenario_params
 from laenet.offline import fixed_layout
+from laenet.policy_nets import NET_DEFAULTS
 from laenet.scenario import Scenario, load_scenario
 
 NAME = "fleet"
@@ -45,9 +46,7 @@ USER_COUNTS = (4, 8, 16, 32, 64)
 UAVS_AT_USER_SWEEP = 4
 BASELINES = ("rp", "hover", "gh")
 TRAIN_SEED = 0  # one MAPPO training per point, as the sweeps of the paper's figures train one policy per point
-# the set network with a smaller step and exploration noise, which keep its remaining-weighted start
-# (docs/results.md#a-learned-fleet-policy-ahead-of-arpo-gh-the-set-network)
-MAPPO_NET = {"policy_net": "set", "hidden": 32, "learning_rate": 5e-4, "init_log_std": -1.0}
+MAPPO_NET = {"policy_net": "set", **NET_DEFAULTS["set"]}  # the set network with its own defaults (PPOConfig.for_net)
 TRANSFER_POINT = (UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)  # fleet-random itself: where the transfer policy trains
 LABELS = {
     "rp": "RP",
