@@ -401,7 +401,9 @@ class SetActor(nn.Module):
     a learned score plus ``remaining_power * log(remaining share of the user's data)`` (a learned exponent, 2
     at the start); the scores and the residual start at zero, so the untrained actor flies toward the
     centroid of its users weighted by the square of their remaining data (ARPO-GH's move at the first slot,
-    when every user has all of its data left).  A UAV whose users are all done has no target.
+    when every user has all of its data left).  The residual acts only while the UAV has two or more users
+    with data left: with one, the move straight toward it (ARPO-GH's) is the whole action, whatever the
+    weights; a UAV whose users are all done has no target and hovers.
     """
 
     def __init__(self, hidden: int, act_dim: int, generator: torch.Generator) -> None:
@@ -436,6 +438,7 @@ class SetActor(nn.Module):
         )
         active = own & (remaining > 0)
         has_own = active.any(dim=1, keepdim=True)
+        several = active.sum(dim=1, keepdim=True) > 1  # with one user left the move toward it is the whole action
         weight = torch.softmax(logits.masked_fill(~active & has_own, -math.inf), dim=1)
         target = (weight[..., None] * users[..., :3]).sum(dim=1)  # UAV minus target point, normalised
         residual = self.out(self.head(torch.cat([context, (weight[..., None] * phi).sum(dim=1)], dim=1)).tanh())
@@ -443,7 +446,7 @@ class SetActor(nn.Module):
         toward = -target[:, :2] * geometry[:, :1]
         toward = toward / toward.norm(dim=1, keepdim=True).clamp_min(1.0)
         descend = ((geometry[:, 2:] - target[:, 2:]) * geometry[:, 1:2]).clamp(-1.0, 1.0)
-        return torch.cat([toward, descend], dim=1) * has_own + residual
+        return torch.cat([toward, descend], dim=1) * has_own + residual * several
 
 
 class SetCritic(nn.Module):
