@@ -121,6 +121,29 @@ def test_one_set_of_weights_for_any_n_and_k_starts_at_the_remaining_weighted_cen
         obs = env.step(expected).obs
 
 
+@pytest.mark.parametrize("seed", [1, 2])
+def test_with_one_user_left_any_weights_fly_arpo_gh_s_move(seed: int) -> None:
+    # K = 4, N = 4: one user per UAV, so the residual is off and any actor flies ARPO-GH's move while the
+    # user has data left (afterwards ARPO-GH flies on to the centroid and the set actor hovers)
+    env = BatchedUAVEnv(fleet_scenario(4, 4), 16, seed=seed)
+    assert int(torch.stack([(env.serving == k).sum(dim=1) for k in range(4)]).max()) == 1
+    agent = SetAgent(SetLayout.of(env), 3, hidden=8, seed=seed)
+    with torch.no_grad():  # far from the untrained start: residual, scores and exponent all moved
+        for p in agent.parameters():
+            p.add_(0.5 * torch.randn(p.shape, generator=torch.Generator().manual_seed(seed + p.numel())))
+    gh = GeometricHeuristicPolicy(env.scenario)
+    obs = env.reset()
+    for _ in range(30):
+        action = gh.act(obs, env)
+        with torch.no_grad():
+            mean = agent.action_mean(obs.reshape(-1, env.obs_dim)).view(action.shape)
+        own = env.serving[:, None, :] == torch.arange(4)[None, :, None]
+        left = (own & (env.backlog[:, None] > 0)).any(dim=2)
+        np.testing.assert_allclose(mean.double()[left].numpy(), action[left].numpy(), atol=1e-6)
+        np.testing.assert_array_equal(mean[~left].numpy(), 0.0)
+        obs = env.step(action).obs
+
+
 def test_set_agent_with_a_reward_per_uav_is_refused() -> None:
     def per_uav(ctx):
         return torch.zeros(ctx.slot.shape[0], ctx.num_uavs, dtype=torch.float64)

@@ -383,10 +383,17 @@ class SetLayout:
 
 
 def _mean_max(tokens: torch.Tensor) -> torch.Tensor:
-    """Mean and max pooling over the token axis: ``(B, M, H) -> (B, 2H)``, zeros for M = 0."""
+    """Mean and max pooling over the token axis: ``(B, M, H) -> (B, 2H)``, zeros for M = 0.  The max by
+    ``max(dim)``, whose backward scatters to the arg-max (``amax``'s compares every token with the max)."""
     if tokens.shape[1] == 0:
         return tokens.new_zeros(tokens.shape[0], 2 * tokens.shape[2])
-    return torch.cat([tokens.mean(dim=1), tokens.amax(dim=1)], dim=1)
+    return torch.cat([tokens.mean(dim=1), tokens.max(dim=1).values], dim=1)
+
+
+def _pool(weight: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+    """The weighted sum of the tokens: ``(B, M)``, ``(B, M, H) -> (B, H)``, by one batched matrix product (no
+    ``(B, M, H)`` temporary, forward or backward)."""
+    return torch.bmm(weight[:, None], tokens)[:, 0]
 
 
 class SetActor(nn.Module):
@@ -427,7 +434,8 @@ class SetActor(nn.Module):
             self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)).tanh()
         ).tanh()
         own = users[..., FEATURES_PER_USER] > 0.5
-        own_mean = (phi * own[..., None]).sum(dim=1) / own.sum(dim=1, keepdim=True).clamp_min(1)
+        own_share = own.to(phi.dtype) / own.sum(dim=1, keepdim=True).clamp_min(1)
+        own_mean = _pool(own_share, phi)
         context = self.context(
             torch.cat([own_mean, _mean_max(phi), _mean_max(self.uav_in(others).tanh()), progress], dim=1)
         ).tanh()
@@ -440,8 +448,8 @@ class SetActor(nn.Module):
         has_own = active.any(dim=1, keepdim=True)
         several = active.sum(dim=1, keepdim=True) > 1  # with one user left the move toward it is the whole action
         weight = torch.softmax(logits.masked_fill(~active & has_own, -math.inf), dim=1)
-        target = (weight[..., None] * users[..., :3]).sum(dim=1)  # UAV minus target point, normalised
-        residual = self.out(self.head(torch.cat([context, (weight[..., None] * phi).sum(dim=1)], dim=1)).tanh())
+        target = _pool(weight, users[..., :3])  # UAV minus target point, normalised
+        residual = self.out(self.head(torch.cat([context, _pool(weight, phi)], dim=1)).tanh())
         geometry = layout.geometry.repeat(rows // layout.num_uavs, 1)
         toward = -target[:, :2] * geometry[:, :1]
         toward = toward / toward.norm(dim=1, keepdim=True).clamp_min(1.0)
