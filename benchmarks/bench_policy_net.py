@@ -8,21 +8,30 @@ the policy's forward passes) and of the update seconds, both in CPU seconds of t
 seconds, the env slots per CPU second of a whole iteration, and the parameter count.
 
     python benchmarks/bench_policy_net.py [--points dist-i,1x16,4x16,4x64] [--iterations 3] [--hidden 64 32]
+        [--baseline OLD/src/laenet/ppo.py]
+
+``--baseline`` runs another version's trainer module (e.g. ``git show REF:src/laenet/ppo.py > old_ppo.py``)
+beside this one's, in the same process and interleaved the same way, as nets named ``NET:HIDDEN@baseline``: old
+and new side by side under the same load.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import statistics
+import sys
 import time
+from types import ModuleType
 from typing import Any
 
 import torch
 
+from laenet import ppo
 from laenet.experiments.fleet import fleet_scenario
-from laenet.ppo import PPOConfig, PPOTrainer
+from laenet.ppo import PPOConfig
 from laenet.rewards import load_reward
 from laenet.scenario import Scenario, load_scenario
 
@@ -32,6 +41,17 @@ def scenario_of(point: str) -> Scenario:
         k, n = (int(v) for v in point.split("x"))
         return fleet_scenario(k, n)
     return load_scenario(point)
+
+
+def load_baseline(path: str) -> ModuleType:
+    """The trainer module in ``path``, importing the rest of laenet from this tree."""
+    spec = importlib.util.spec_from_file_location("baseline_ppo", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"--baseline: cannot load {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
 
 
 def timed(call: Any) -> tuple[Any, float, float]:
@@ -46,17 +66,20 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--nets", default="mlp:64,set:64,set:32", help="NET:HIDDEN pairs")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--baseline", default=None, help="another version's ppo.py, run beside this one's")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    versions = {"": ppo, **({"@baseline": load_baseline(args.baseline)} if args.baseline else {})}
     report: dict[str, Any] = {"load_at_start": os.getloadavg(), "threads": args.threads, "points": []}
     for point in args.points.split(","):
         scenario = scenario_of(point)
         nets = [tuple(spec.split(":")) for spec in args.nets.split(",")]
         trainers = {
-            f"{net}:{hidden}": PPOTrainer(
+            f"{net}:{hidden}{tag}": module.PPOTrainer(
                 scenario, load_reward("bottleneck"), PPOConfig(policy_net=net, hidden=int(hidden), eval_every=10**9)
             )
             for net, hidden in nets
+            for tag, module in versions.items()
         }
         times: dict[str, dict[str, list[float]]] = {
             name: {"rollout_cpu_s": [], "rollout_wall_s": [], "update_cpu_s": [], "update_wall_s": []}
