@@ -383,11 +383,13 @@ class SetLayout:
 
 
 def _mean_max(tokens: torch.Tensor) -> torch.Tensor:
-    """Mean and max pooling over the token axis: ``(B, M, H) -> (B, 2H)``, zeros for M = 0.  The max by
-    ``max(dim)``, whose backward scatters to the arg-max (``amax``'s compares every token with the max)."""
+    """Mean and max pooling over the token axis: ``(B, M, H) -> (B, 2H)``, zeros for M = 0.  Under autograd
+    the max is ``max(dim)``, whose backward scatters to the arg-max (``amax``'s compares every token with the
+    max); without it ``amax``, several times faster forward (the same values)."""
     if tokens.shape[1] == 0:
         return tokens.new_zeros(tokens.shape[0], 2 * tokens.shape[2])
-    return torch.cat([tokens.mean(dim=1), tokens.max(dim=1).values], dim=1)
+    peak = tokens.max(dim=1).values if tokens.requires_grad else tokens.amax(dim=1)
+    return torch.cat([tokens.mean(dim=1), peak], dim=1)
 
 
 def _pool(weight: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
