@@ -16,12 +16,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv
+from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.experiments.fleet import fleet_scenario
 from laenet.policies import GeometricHeuristicPolicy
 from laenet.rewards import load_reward
 from laenet.rl.agent import Agent
-from laenet.rl.config import PPOConfig
+from laenet.rl.config import NET_DEFAULTS, PPOConfig
 from laenet.rl.fast_grad import autograd_gradients, ppo_gradients
 from laenet.rl.loss import Minibatch
 from laenet.rl.policy_io import PPOPolicy, load_policy
@@ -95,11 +96,10 @@ def remaining_weighted_action(env: BatchedUAVEnv) -> torch.Tensor:
 
 @pytest.mark.parametrize(("uavs", "users"), [(1, 4), (1, 16), (2, 8), (4, 16), (4, 64), (3, 5)])
 def test_one_set_of_weights_for_any_n_and_k_starts_at_the_remaining_weighted_centroid(uavs: int, users: int) -> None:
-    # the same actor for every (K, N); with its residual at zero its mean is remaining_weighted_action (float32),
-    # which at the first slot is ARPO-GH's action
+    # the same actor for every (K, N); untrained (its residual's output layer starts at zero) its mean is
+    # remaining_weighted_action (float32), which at the first slot is ARPO-GH's action
     actor = SetActor(16, 3, torch.Generator().manual_seed(0))
-    with torch.no_grad():
-        actor.out.weight.zero_()
+    assert not actor.out.weight.any() and not actor.out.bias.any()
     env = BatchedUAVEnv(fleet_scenario(uavs, users), 6, seed=11)
     obs = env.reset()
     gh = GeometricHeuristicPolicy(env.scenario)
@@ -114,9 +114,30 @@ def test_one_set_of_weights_for_any_n_and_k_starts_at_the_remaining_weighted_cen
         obs = env.step(expected).obs
 
 
-def test_set_agent_with_a_reward_per_uav_is_refused() -> None:
-    from laenet.errors import LaenetError
+@pytest.mark.parametrize("seed", [1, 2])
+def test_with_one_user_left_any_weights_fly_arpo_gh_s_move(seed: int) -> None:
+    # K = 4, N = 4: one user per UAV, so the residual is off and any actor flies ARPO-GH's move while the
+    # user has data left (afterwards ARPO-GH flies on to the centroid and the set actor hovers)
+    env = BatchedUAVEnv(fleet_scenario(4, 4), 16, seed=seed)
+    assert int(torch.stack([(env.serving == k).sum(dim=1) for k in range(4)]).max()) == 1
+    agent = SetAgent(SetLayout.of(env), 3, hidden=8, seed=seed)
+    with torch.no_grad():  # far from the untrained start: residual, scores and exponent all moved
+        for p in agent.parameters():
+            p.add_(0.5 * torch.randn(p.shape, generator=torch.Generator().manual_seed(seed + p.numel())))
+    gh = GeometricHeuristicPolicy(env.scenario)
+    obs = env.reset()
+    for _ in range(30):
+        action = gh.act(obs, env)
+        with torch.no_grad():
+            mean = agent.action_mean(obs.reshape(-1, env.obs_dim)).view(action.shape)
+        own = env.serving[:, None, :] == torch.arange(4)[None, :, None]
+        left = (own & (env.backlog[:, None] > 0)).any(dim=2)
+        np.testing.assert_allclose(mean.double()[left].numpy(), action[left].numpy(), atol=1e-6)
+        np.testing.assert_array_equal(mean[~left].numpy(), 0.0)
+        obs = env.step(action).obs
 
+
+def test_set_agent_with_a_reward_per_uav_is_refused() -> None:
     def per_uav(ctx):
         return torch.zeros(ctx.slot.shape[0], ctx.num_uavs, dtype=torch.float64)
 
@@ -159,10 +180,17 @@ def test_set_policy_trains_saves_and_flies_other_fleets(tmp_path: Path) -> None:
         PPOConfig(**{**SMALL.to_dict(), "policy_net": "mlp"}),
         progress=False,
     ).policy
-    from laenet.errors import LaenetError
-
     with pytest.raises(LaenetError, match="policy-net set"):
         evaluate_policy(fleet_scenario(2, 7), mlp, 2, 0)
+
+
+def test_each_net_gets_its_own_defaults_under_the_given_fields() -> None:
+    assert PPOConfig.for_net() == PPOConfig()  # the MLP: the class defaults, as before
+    assert PPOConfig.for_net(policy_net="mlp", seed=3) == PPOConfig(seed=3)
+    config = PPOConfig.for_net(policy_net="set", learning_rate=1e-3)
+    assert (config.hidden, config.learning_rate, config.init_log_std) == (32, 1e-3, -1.0)
+    with pytest.raises(LaenetError, match="policy_net must be one of"):
+        PPOConfig.for_net(policy_net="cnn")
 
 
 def test_set_policy_trains_with_one_uav() -> None:
@@ -201,7 +229,11 @@ def test_cli_trains_a_set_policy_and_evaluates_it_on_other_users_and_uavs(tmp_pa
         "--quiet",
     )
     assert code == 0, err
-    assert json.loads((run_dir / "config.json").read_text())["ppo"]["policy_net"] == "set"
+    saved = json.loads((run_dir / "config.json").read_text())["ppo"]
+    assert {k: saved[k] for k in ("policy_net", "hidden", "learning_rate", "init_log_std")} == {
+        "policy_net": "set",
+        **NET_DEFAULTS["set"],
+    }  # the set network's own defaults, not the MLP's
     code, out, err = run_cli(capsys, "evaluate", "fleet-random", "--policy", str(run_dir), "--episodes", "2", "--json")
     assert code == 0, err
     assert "warning" not in err  # other users, UAVs and area: all read off the scenario by the set network

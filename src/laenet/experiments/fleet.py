@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 from matplotlib import ticker
 
 from laenet.env.core import BatchedUAVEnv
@@ -34,6 +35,7 @@ from laenet.experiments.common import (
 from laenet.experiments.executor import Run
 from laenet.experiments.tasks import bound_task, scenario_params
 from laenet.offline import fixed_layout
+from laenet.rl.config import NET_DEFAULTS
 from laenet.scenario import Scenario, load_scenario
 
 NAME = "fleet"
@@ -45,9 +47,7 @@ USER_COUNTS = (4, 8, 16, 32, 64)
 UAVS_AT_USER_SWEEP = 4
 BASELINES = ("rp", "hover", "gh")
 TRAIN_SEED = 0  # one MAPPO training per point, as the sweeps of the paper's figures train one policy per point
-# the set network with a smaller step and exploration noise, which keep its remaining-weighted start
-# (docs/results.md#a-learned-fleet-policy-ahead-of-arpo-gh-the-set-network)
-MAPPO_NET = {"policy_net": "set", "hidden": 32, "learning_rate": 5e-4, "init_log_std": -1.0}
+MAPPO_NET = {"policy_net": "set", **NET_DEFAULTS["set"]}  # the set network with its own defaults (PPOConfig.for_net)
 TRANSFER_POINT = (UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)  # fleet-random itself: where the transfer policy trains
 LABELS = {
     "rp": "RP",
@@ -89,8 +89,10 @@ def point_label(point: tuple[int, int]) -> str:
 def episode_layout(scenario: Scenario, seed: int) -> Scenario:
     """Episode ``seed`` of a random-layout fleet as a fixed layout: its users and their association to the UAVs
     (a fixed layout's k-means would draw its own), so that a plan for it flies the evaluator's episode ``seed``."""
-    serving = BatchedUAVEnv(scenario, 1, seed=seed).serving[0].tolist()
-    return fixed_layout(scenario, seed).with_updates(association=serving)
+    serving = BatchedUAVEnv(scenario, 1, seed=seed).state_dict()["serving"]  # (1, N), set per episode
+    if not isinstance(serving, torch.Tensor):
+        raise TypeError(f"a fleet's state holds its users' serving UAVs as a tensor, not {type(serving)}")
+    return fixed_layout(scenario, seed).with_updates(association=serving[0].tolist())
 
 
 def offline_runs(ctx: Context, point: tuple[int, int]) -> list[Run]:

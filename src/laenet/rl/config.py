@@ -9,7 +9,15 @@ from typing import Any
 from laenet import seeds
 from laenet.errors import LaenetError
 
-POLICY_NETS = ("mlp", "set")
+POLICY_NETS = ("mlp", "set")  # mlp: flat MLPs over the observation; set: the permutation-invariant set network
+# each net's defaults for the PPO fields where it differs from the class defaults, applied by PPOConfig.for_net
+# (what `laenet train --policy-net NET` and the fleet experiment use): the set network trains with a smaller
+# width, step and exploration noise, which keep its remaining-weighted start
+# (docs/results.md#a-learned-fleet-policy-ahead-of-arpo-gh-the-set-network)
+NET_DEFAULTS: dict[str, dict[str, Any]] = {
+    "mlp": {},
+    "set": {"hidden": 32, "learning_rate": 5e-4, "init_log_std": -1.0},
+}
 
 
 @dataclass(frozen=True)
@@ -90,6 +98,16 @@ class PPOConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def for_net(cls, **given: Any) -> PPOConfig:
+        """A config of the given fields over the defaults of their ``policy_net`` (:data:`NET_DEFAULTS`)
+        over the class defaults: what a user who names a net but not its width, learning rate or
+        initial log-std gets."""
+        net = given.get("policy_net", cls.policy_net)
+        if net not in NET_DEFAULTS:
+            raise LaenetError(f"policy_net must be one of {', '.join(POLICY_NETS)}, got '{net}'")
+        return cls(**{**NET_DEFAULTS[net], **given})
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PPOConfig:

@@ -14,7 +14,7 @@ POLICY_NAMES = {"bottleneck": "ppo", "risk_aware": "llara"}
 
 
 def policy_name(reward_fn: RewardFn, label: str = "") -> str:
-    """``ppo`` for the bottleneck reward, ``llara`` for eq. 35, otherwise ``label`` or the function's name."""
+    """``ppo`` for the bottleneck reward, ``llara`` for eq. 44, otherwise ``label`` or the function's name."""
     for builtin, fn in BUILTIN_REWARDS.items():
         if reward_fn is fn:
             return POLICY_NAMES.get(builtin, builtin)

@@ -70,10 +70,19 @@ class SetLayout:
 
 
 def _mean_max(tokens: torch.Tensor) -> torch.Tensor:
-    """Mean and max pooling over the token axis: ``(B, M, H) -> (B, 2H)``, zeros for M = 0."""
+    """Mean and max pooling over the token axis: ``(B, M, H) -> (B, 2H)``, zeros for M = 0.  Under autograd
+    the max is ``max(dim)``, whose backward scatters to the arg-max (``amax``'s compares every token with the
+    max); without it ``amax``, several times faster forward (the same values)."""
     if tokens.shape[1] == 0:
         return tokens.new_zeros(tokens.shape[0], 2 * tokens.shape[2])
-    return torch.cat([tokens.mean(dim=1), tokens.amax(dim=1)], dim=1)
+    peak = tokens.max(dim=1).values if tokens.requires_grad else tokens.amax(dim=1)
+    return torch.cat([tokens.mean(dim=1), peak], dim=1)
+
+
+def _pool(weight: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+    """The weighted sum of the tokens: ``(B, M)``, ``(B, M, H) -> (B, H)``, by one batched matrix product (no
+    ``(B, M, H)`` temporary, forward or backward)."""
+    return torch.bmm(weight[:, None], tokens)[:, 0]
 
 
 class SetActor(nn.Module):
@@ -88,7 +97,9 @@ class SetActor(nn.Module):
     a learned score plus ``remaining_power * log(remaining share of the user's data)`` (a learned exponent, 2
     at the start); the scores and the residual start at zero, so the untrained actor flies toward the
     centroid of its users weighted by the square of their remaining data (ARPO-GH's move at the first slot,
-    when every user has all of its data left).  A UAV whose users are all done has no target.
+    when every user has all of its data left).  The residual acts only while the UAV has two or more users
+    with data left: with one, the move straight toward it (ARPO-GH's) is the whole action, whatever the
+    weights; a UAV whose users are all done has no target and hovers.
     """
 
     def __init__(self, hidden: int, act_dim: int, generator: torch.Generator) -> None:
@@ -102,7 +113,7 @@ class SetActor(nn.Module):
         self.score = layer_init(nn.Linear(hidden, 1), 0.0, generator)
         self.remaining_power = nn.Parameter(torch.tensor(REMAINING_POWER))
         self.head = layer_init(nn.Linear(2 * hidden, hidden), gain, generator)
-        self.out = layer_init(nn.Linear(hidden, act_dim), 0.01, generator)
+        self.out = layer_init(nn.Linear(hidden, act_dim), 0.0, generator)
 
     def forward(self, obs: torch.Tensor, layout: SetLayout) -> torch.Tensor:
         """Action means ``(B, act_dim)`` of actor rows ``(B, obs_dim)`` (env-major, UAV-minor for a fleet)."""
@@ -112,7 +123,8 @@ class SetActor(nn.Module):
             self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)).tanh()
         ).tanh()
         own = users[..., FEATURES_PER_USER] > 0.5
-        own_mean = (phi * own[..., None]).sum(dim=1) / own.sum(dim=1, keepdim=True).clamp_min(1)
+        own_share = own.to(phi.dtype) / own.sum(dim=1, keepdim=True).clamp_min(1)
+        own_mean = _pool(own_share, phi)
         context = self.context(
             torch.cat([own_mean, _mean_max(phi), _mean_max(self.uav_in(others).tanh()), progress], dim=1)
         ).tanh()
@@ -123,14 +135,15 @@ class SetActor(nn.Module):
         )
         active = own & (remaining > 0)
         has_own = active.any(dim=1, keepdim=True)
+        several = active.sum(dim=1, keepdim=True) > 1  # with one user left the move toward it is the whole action
         weight = torch.softmax(logits.masked_fill(~active & has_own, -math.inf), dim=1)
-        target = (weight[..., None] * users[..., :3]).sum(dim=1)  # UAV minus target point, normalised
-        residual = self.out(self.head(torch.cat([context, (weight[..., None] * phi).sum(dim=1)], dim=1)).tanh())
+        target = _pool(weight, users[..., :3])  # UAV minus target point, normalised
+        residual = self.out(self.head(torch.cat([context, _pool(weight, phi)], dim=1)).tanh())
         geometry = layout.geometry.repeat(rows // layout.num_uavs, 1)
         toward = -target[:, :2] * geometry[:, :1]
         toward = toward / toward.norm(dim=1, keepdim=True).clamp_min(1.0)
         descend = ((geometry[:, 2:] - target[:, 2:]) * geometry[:, 1:2]).clamp(-1.0, 1.0)
-        return torch.cat([toward, descend], dim=1) * has_own + residual
+        return torch.cat([toward, descend], dim=1) * has_own + residual * several
 
 
 class SetCritic(nn.Module):

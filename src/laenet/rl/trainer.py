@@ -1,5 +1,5 @@
 """GAE-PPO for the trajectory MDP with a pluggable reward: ARPO-PPO (``bottleneck``) and ARPO-LLaRA
-(``risk_aware``, eq. 35), read top to bottom like CleanRL's ``ppo_continuous_action.py``.
+(``risk_aware``, eq. 44), read top to bottom like CleanRL's ``ppo_continuous_action.py``.
 
 :class:`PPOTrainer` holds one run; :meth:`PPOTrainer.run_iteration` is the algorithm: rollouts of
 ``num_steps`` slots in ``num_envs`` batched episodes (:class:`laenet.env.core.BatchedUAVEnv`, no per-env
