@@ -19,25 +19,28 @@ MAX_INPUT_BYTES = 10 * 1024 * 1024
 MAX_YAML_EVENTS = 100_000
 
 
-def read_text_file(path: Path, source: str | None = None) -> str:
+def read_text_file(path: Path, source: str | None = None, max_bytes: int = MAX_INPUT_BYTES) -> str:
     """The text of a user's input file; a :class:`LaenetError` naming ``source`` (default: the path) if it is
-    missing, unreadable, larger than :data:`MAX_INPUT_BYTES` or not UTF-8."""
+    missing, unreadable, larger than ``max_bytes`` (default :data:`MAX_INPUT_BYTES`) or not UTF-8."""
     source = source or str(path)
     try:
         with open(path, "rb") as handle:
-            data = handle.read(MAX_INPUT_BYTES + 1)
+            data = handle.read(max_bytes + 1)
     except OSError as exc:
         raise LaenetError(f"{source}: cannot read file ({exc.strerror or exc})") from None
-    if len(data) > MAX_INPUT_BYTES:
-        raise LaenetError(
-            f"{source}: file larger than {MAX_INPUT_BYTES // (1024 * 1024)} MB; input files are capped at that size"
-        )
+    if len(data) > max_bytes:
+        raise LaenetError(f"{source}: file larger than {_size(max_bytes)}; input files are capped at that size")
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise LaenetError(
             f"{source}: not a UTF-8 text file (byte 0x{data[exc.start]:02x} at offset {exc.start})"
         ) from None
+
+
+def _size(n: int) -> str:
+    """``n`` bytes as ``10 MB`` or ``256 KB`` (binary units)."""
+    return f"{n >> 20} MB" if n >= 1 << 20 and n % (1 << 20) == 0 else f"{n >> 10} KB"
 
 
 _Base: type = getattr(yaml, "CSafeLoader", yaml.SafeLoader)

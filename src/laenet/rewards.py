@@ -8,8 +8,8 @@ written against it.  Bits are converted to Mbit and distances stay in metres in 
 
 from __future__ import annotations
 
-import importlib.util
 import math
+import types
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -144,31 +144,84 @@ def with_parameters(name: str, **parameters: float) -> RewardFn:
     return reward
 
 
+MAX_REWARD_BYTES = 256 * 1024  # a reward file beyond this is refused unread (4 bytes per character of the
+# longest answer design-reward accepts, 65,536 characters, so every reward it writes loads)
+
+
+@dataclass(frozen=True)
+class RewardRef:
+    """A user reward ``FILE.py:FUNC``: the function ``function`` of the Python file ``file``.
+
+    The one parser of such references (:meth:`parse`) and the one reader of their file (:meth:`read`, at
+    most :data:`MAX_REWARD_BYTES`, UTF-8); every error is a :class:`LaenetError` of one line naming the file.
+    """
+
+    file: Path
+    function: str
+
+    @staticmethod
+    def is_ref(spec: str) -> bool:
+        """Whether ``spec`` names a user file (``FILE.py:FUNC``) rather than a built-in reward."""
+        return ":" in spec
+
+    @classmethod
+    def parse(cls, spec: str) -> RewardRef:
+        """``FILE.py:FUNC`` split at its last colon (a Windows drive letter stays in the file name)."""
+        file_name, _, function = spec.rpartition(":")
+        if not file_name or not function.isidentifier():
+            raise LaenetError(f"reward '{spec}': expected FILE.py:FUNC with FUNC a Python function name")
+        return cls(Path(file_name), function)
+
+    def __str__(self) -> str:
+        return f"{self.file}:{self.function}"
+
+    @property
+    def label(self) -> str:
+        """The reference without the file's directories, as reports show it."""
+        return f"{self.file.name}:{self.function}"
+
+    def absolute(self) -> RewardRef:
+        """The same reference with an absolute file path (valid from any working directory)."""
+        return RewardRef(self.file.resolve(), self.function)
+
+    def read(self) -> str:
+        """The file's source: it must exist, hold at most :data:`MAX_REWARD_BYTES` and be UTF-8."""
+        source = f"reward file '{self.file}'"
+        if not self.file.is_file():
+            raise LaenetError(f"{source} does not exist")
+        return read_text_file(self.file, source, MAX_REWARD_BYTES)
+
+    def load(self) -> RewardFn:
+        """The function, from the file's module executed in this process (after :meth:`read`'s checks)."""
+        source = self.read()
+        module = types.ModuleType(f"laenet_user_reward_{self.file.stem}")
+        module.__file__ = str(self.file)
+        try:
+            exec(compile(source, str(self.file), "exec"), module.__dict__)
+        except Exception as exc:  # a user file may fail in any way; report it as the user's error
+            raise LaenetError(f"reward file '{self.file}' failed to load: {type(exc).__name__}: {exc}") from None
+        func = getattr(module, self.function, None)
+        if not callable(func):
+            raise LaenetError(f"reward file '{self.file}' has no function '{self.function}'")
+        return func
+
+
 def load_reward(spec: str) -> RewardFn:
-    """A built-in reward by name, or ``FILE.py:FUNC`` from a user file; errors name the problem."""
+    """A built-in reward by name, or ``FILE.py:FUNC`` from a user file (:class:`RewardRef`); errors name the
+    problem."""
     if spec in BUILTIN_REWARDS:
         return BUILTIN_REWARDS[spec]
-    if ":" not in spec:
+    if not RewardRef.is_ref(spec):
         raise LaenetError(
             f"reward '{spec}'{did_you_mean(spec, BUILTIN_REWARDS)}: expected one of "
             f"{', '.join(BUILTIN_REWARDS)} or FILE.py:FUNC"
         )
-    file_name, func_name = spec.rsplit(":", 1)
-    path = Path(file_name)
-    if not path.is_file():
-        raise LaenetError(f"reward file '{file_name}' does not exist")
-    read_text_file(path, f"reward file '{file_name}'")  # size cap and UTF-8 before Python reads it
-    module_spec = importlib.util.spec_from_file_location(f"laenet_user_reward_{path.stem}", path)
-    assert module_spec is not None and module_spec.loader is not None
-    module = importlib.util.module_from_spec(module_spec)
-    try:
-        module_spec.loader.exec_module(module)
-    except Exception as exc:  # a user file may fail in any way; report it as the user's error
-        raise LaenetError(f"reward file '{file_name}' failed to load: {type(exc).__name__}: {exc}") from None
-    func = getattr(module, func_name, None)
-    if not callable(func):
-        raise LaenetError(f"reward file '{file_name}' has no function '{func_name}'")
-    return func
+    return RewardRef.parse(spec).load()
+
+
+def reward_label(spec: str) -> str:
+    """The name of a reward in reports: the built-in name, or ``FILE.py:FUNC`` without directories."""
+    return RewardRef.parse(spec).label if RewardRef.is_ref(spec) else spec
 
 
 def split_reward(

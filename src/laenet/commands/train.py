@@ -101,20 +101,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.usage = p.format_usage().removeprefix("usage: ").rstrip().replace("[--reward REWARD]", "--reward REWARD")
 
 
-def reward_label(spec: str) -> str:
-    """The name of a reward spec in reports: the built-in name, or ``FILE.py:FUNC`` without directories."""
-    if ":" not in spec:
-        return spec
-    file_name, func = spec.rsplit(":", 1)
-    return f"{Path(file_name).name}:{func}"
-
-
 def absolute_reward_spec(spec: str) -> str:
     """A user reward ``FILE.py:FUNC`` with an absolute file path, so ``--resume`` works from anywhere."""
-    if ":" not in spec:
-        return spec
-    file_name, func = spec.rsplit(":", 1)
-    return f"{Path(file_name).resolve()}:{func}"
+    from laenet.rewards import RewardRef
+
+    return str(RewardRef.parse(spec).absolute()) if RewardRef.is_ref(spec) else spec
 
 
 def saved_run(run_dir: Path) -> dict[str, Any]:
@@ -130,7 +121,7 @@ def run(args: argparse.Namespace) -> None:
 
     from laenet.commands.common import scenario_with_overrides
     from laenet.ppo import PPOConfig, train
-    from laenet.rewards import load_reward
+    from laenet.rewards import load_reward, reward_label
     from laenet.scenario import parse_scenario
 
     torch.set_num_threads(args.threads)

@@ -43,7 +43,7 @@ from laenet.env.core import BatchedUAVEnv
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.ppo import PPOConfig, PPOPolicy, RunningMeanStd, mlp, train
-from laenet.rewards import RewardFn, load_reward
+from laenet.rewards import RewardFn, RewardRef, load_reward
 from laenet.scenario import Scenario, parse_scenario
 
 PR_SET_PDEATHSIG = 1
@@ -124,7 +124,7 @@ def candidate_module(request: Mapping[str, Any]) -> RewardFn:
     folder = Path(tempfile.mkdtemp(prefix="laenet-candidate-"))
     path = folder / f"{request['label']}.py"
     path.write_text(str(request["code"]), encoding="utf-8")
-    return load_reward(f"{path}:{request['function']}")
+    return RewardRef(path, str(request["function"])).load()
 
 
 def reward_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds: Mapping[str, int]) -> None:

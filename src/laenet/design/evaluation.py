@@ -51,9 +51,10 @@ from laenet.design.isolation import (
     read_regular_file,
     sanitise,
 )
-from laenet.design.sandbox import MAX_ANSWER_CHARS, default_isolation
+from laenet.design.sandbox import default_isolation
 from laenet.errors import LaenetError
 from laenet.ppo import CHECKPOINT_FILE, POLICY_FILE, PPOConfig
+from laenet.rewards import RewardRef
 from laenet.scenario import Scenario, parse_scenario
 
 # the candidates' trainings keep the layout they were calibrated with (64 slots per env and iteration, 8
@@ -63,7 +64,6 @@ ROLLOUT_SLOTS = TRAINING_LAYOUT["num_steps"]  # slots per env and PPO iteration
 CONSTANT_SPREAD = 0.02  # a component whose range over training is below 2 % of its mean magnitude is constant
 DOMINANT_SHARE = 0.8  # a component with 80 % of the reward's magnitude dominates it
 MIN_POINTS_FOR_TREND = 3
-MAX_CODE_CHARS = MAX_ANSWER_CHARS  # a reward file longer than an accepted answer is refused
 MAX_COMPONENTS = 32  # statistics a training child may report back
 MAX_SERIES = 10_000
 MAX_NAME_CHARS = 64
@@ -167,21 +167,13 @@ class IsolatedTraining:
 
 
 def reward_source(reward: str, code: str | None) -> tuple[str | None, str]:
-    """``(code, function)`` of a reward spec: None for a built-in, else the code (read from ``FILE.py``
-    unless given, at most :data:`MAX_CODE_CHARS` long) and the function name."""
-    if ":" not in reward:
+    """``(code, function)`` of a reward: None and the name for a built-in, else the candidate's ``code`` when
+    given (an accepted answer, bounded by the sandbox) or the source of ``FILE.py`` (:meth:`RewardRef.read`)
+    and the function's name."""
+    if not RewardRef.is_ref(reward):
         return None, reward
-    file_name, function = reward.rsplit(":", 1)
-    if code is None:
-        path = Path(file_name)
-        try:
-            with open(path, encoding="utf-8") as handle:
-                code = handle.read(MAX_CODE_CHARS + 1)
-        except (OSError, UnicodeDecodeError) as exc:
-            raise LaenetError(f"reward file '{file_name}' cannot be read ({exc})") from None
-    if len(code) > MAX_CODE_CHARS:
-        raise LaenetError(f"reward file '{file_name}' is longer than {MAX_CODE_CHARS} characters")
-    return code, function
+    ref = RewardRef.parse(reward)
+    return (ref.read() if code is None else code), ref.function
 
 
 def _components(value: Any) -> dict[str, list[float]] | None:

@@ -54,7 +54,7 @@ def unpack_dir(files: dict[str, str], path: Path) -> Path:
 
 
 def _reward(params: dict[str, Any], workdir: Path) -> Any:
-    from laenet.rewards import load_reward, with_parameters
+    from laenet.rewards import RewardRef, load_reward, with_parameters
 
     source = params.get("reward_source")
     if params.get("reward_parameters"):
@@ -63,7 +63,7 @@ def _reward(params: dict[str, Any], workdir: Path) -> Any:
         return load_reward(params["reward"])
     file = workdir / "reward.py"
     file.write_text(source)
-    return load_reward(f"{file}:{params['reward_function']}")
+    return RewardRef(file, params["reward_function"]).load()
 
 
 def _evaluation_json(result: Any) -> dict[str, Any]:
