@@ -17,11 +17,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from laenet.errors import LaenetError  # noqa: E402
 from laenet.evaluate import confidence_half_width  # noqa: E402
 from laenet.experiments.executor import Executor, Run, RunListener  # noqa: E402
 from laenet.experiments.tasks import evaluate_task, scenario_params, train_task, unpack_dir  # noqa: E402
 from laenet.files import atomic_write_text  # noqa: E402
+from laenet.rewards import RewardRef  # noqa: E402
 from laenet.scenario import Scenario, load_scenario  # noqa: E402
 
 SINGLE_COLUMN_IN = 3.5
@@ -98,20 +98,6 @@ BUDGETS = {
 
 EVAL_SEED = 0  # evaluator episodes 0, 1, ... for every method (common random numbers)
 CURVE_SEED = 10_000  # episodes of the learning curves (disjoint from the evaluation episodes)
-
-
-class MissingComponent(LaenetError):
-    """A part of the project an experiment needs is not there (yet)."""
-
-
-def require(module: str, what: str) -> None:
-    """Fail the experiment with one clear line when ``module`` cannot be imported."""
-    import importlib
-
-    try:
-        importlib.import_module(module)
-    except ImportError as exc:
-        raise MissingComponent(f"{what} needs {module}, which is not available ({exc})") from None
 
 
 @dataclass
@@ -212,13 +198,10 @@ class Context:
     def reward_params(self, method: str) -> dict[str, Any]:
         """The reward of ``ppo`` / ``llara`` as run parameters (a user file travels as its source)."""
         spec = REWARDS[method] if method == "ppo" else self.llara_reward
-        if ":" not in spec:
+        if not RewardRef.is_ref(spec):
             return {"reward": spec}
-        file_name, function = spec.rsplit(":", 1)
-        path = Path(file_name)
-        if not path.is_file():
-            raise LaenetError(f"--llara-reward: file '{file_name}' does not exist")
-        return {"reward": path.name, "reward_function": function, "reward_source": path.read_text()}
+        ref = RewardRef.parse(spec)
+        return {"reward": ref.file.name, "reward_function": ref.function, "reward_source": ref.read()}
 
     def ppo_config(self, seed: int) -> dict[str, Any]:
         from laenet.ppo import PPOConfig
@@ -246,7 +229,6 @@ class Context:
         """PPO (``ppo``: bottleneck reward) or LLaRA (``llara``) on ``scenario`` with seed ``seed``; the
         final policy is evaluated on the evaluator's episodes of the same scenario.  ``label`` names the
         run in the progress display (default: method, scenario and seed)."""
-        require("laenet.ppo", f"training {METHOD_LABELS[method]}")
         scenario = self.training_resources(scenario)
         params: dict[str, Any] = {
             "scenario": scenario_params(scenario),
@@ -292,7 +274,6 @@ class Context:
         }
         attachments: dict[str, Any] = {}
         if policy == "offline":
-            require("laenet.offline", "the offline planner")
             params["offline_iterations"] = self.budget.offline_iterations
         if trained is not None:
             params["policy"] = "trained"
@@ -418,10 +399,6 @@ def sweep_policy(ctx: Context) -> SweepPolicy:
     available (ARPO-GH otherwise, saying why)."""
     if ctx.budget.sweep_policy != "llara":
         return SweepPolicy("gh", f"ARPO-GH (the {ctx.budget.name} budget sweeps with the heuristic trajectory)")
-    try:
-        require("laenet.ppo", "ARPO-LLaRA in the sweeps")
-    except MissingComponent as exc:
-        return SweepPolicy("gh", f"ARPO-GH ({exc})")
     return SweepPolicy("llara", f"ARPO-LLaRA trained at every point (seed {SWEEP_SEED}, {ctx.train_steps:,} steps)")
 
 

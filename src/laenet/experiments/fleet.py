@@ -23,11 +23,9 @@ from laenet.experiments.common import (
     METHOD_COLORS,
     Context,
     ExperimentResult,
-    MissingComponent,
     figure,
     mean_ci,
     pm,
-    require,
     save_figure,
     write_csv,
 )
@@ -119,12 +117,11 @@ def mappo_run(ctx: Context, point: tuple[int, int]) -> Run:
 
 def mappo_runs(ctx: Context) -> dict[tuple[int, int], Run]:
     """The MAPPO training of every point."""
-    require("laenet.ppo", "the shared MAPPO policy")
     return {p: mappo_run(ctx, p) for p in all_points()}
 
 
 def prefetch(ctx: Context) -> list[Run]:
-    return list(mappo_runs(ctx).values())  # MissingComponent: the experiment says so itself
+    return list(mappo_runs(ctx).values())
 
 
 def _statistics(evaluation: dict[str, Any], bound: dict[str, Any]) -> dict[str, Any]:
@@ -154,10 +151,9 @@ def pooled(evaluations: list[dict[str, Any]]) -> dict[str, Any]:
     return {key: [v for e in evaluations for v in e[key]] for key in POOLED}
 
 
-def evaluate_points(ctx: Context) -> tuple[dict[tuple[tuple[int, int], str], dict[str, Any]], list[str]]:
+def evaluate_points(ctx: Context) -> dict[tuple[tuple[int, int], str], dict[str, Any]]:
     """Every method's evaluation and the bound at every point, all submitted at once: ``{(point, method):
-    result}`` (``offline``: the episodes planned) and notes on what was left out."""
-    notes: list[str] = []
+    result}`` (``offline``: the episodes planned)."""
     groups: dict[tuple[tuple[int, int], str], list[Run]] = {}
     for point in all_points():
         scenario = fleet_scenario(*point)
@@ -176,32 +172,24 @@ def evaluate_points(ctx: Context) -> tuple[dict[tuple[tuple[int, int], str], dic
                 f"latency lower bound at {point_label(point)}",
             )
         ]
-    for method, make in (
-        ("offline", lambda: {p: offline_runs(ctx, p) for p in all_points()}),
-        ("mappo", lambda: {p: [r] for p, r in mappo_runs(ctx).items()}),
-    ):
-        try:
-            groups.update({(p, method): runs for p, runs in make().items()})
-        except MissingComponent as exc:
-            notes.append(f"{LABELS[method]} left out: {exc}.")
+    groups.update({(p, "offline"): offline_runs(ctx, p) for p in all_points()})
+    groups.update({(p, "mappo"): [r] for p, r in mappo_runs(ctx).items()})
     results = ctx.map_groups(groups)
     for (point, method), runs in groups.items():
         if method == "mappo":
             ctx.policy_dir(runs[0], results[(point, method)][0])
-    if (TRANSFER_POINT, "mappo") in groups:  # the policy of fleet-random itself, flown at every point
-        trained = (groups[(TRANSFER_POINT, "mappo")][0], results[(TRANSFER_POINT, "mappo")][0])
-        transfer = {
-            (p, "transfer"): [
-                ctx.eval_run(
-                    fleet_scenario(*p), "trained", f"evaluate {LABELS['transfer']} at {point_label(p)}", trained=trained
-                )
-            ]
-            for p in all_points()
-        }
-        results.update(ctx.map_groups(transfer))
-    return {
-        key: pooled(r) if key[1] == "offline" else r[0].get("evaluation", r[0]) for key, r in results.items()
-    }, notes
+    # the policy of fleet-random itself, flown at every point
+    trained = (groups[(TRANSFER_POINT, "mappo")][0], results[(TRANSFER_POINT, "mappo")][0])
+    transfer = {
+        (p, "transfer"): [
+            ctx.eval_run(
+                fleet_scenario(*p), "trained", f"evaluate {LABELS['transfer']} at {point_label(p)}", trained=trained
+            )
+        ]
+        for p in all_points()
+    }
+    results.update(ctx.map_groups(transfer))
+    return {key: pooled(r) if key[1] == "offline" else r[0].get("evaluation", r[0]) for key, r in results.items()}
 
 
 def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
@@ -312,7 +300,7 @@ def tables(rows: list[dict[str, Any]], methods: list[str]) -> list[dict[str, Any
 
 
 def run(ctx: Context) -> ExperimentResult:
-    evaluations, notes = evaluate_points(ctx)
+    evaluations = evaluate_points(ctx)
     methods = [m for m in (*BASELINES, "mappo", "transfer") if any(key[1] == m for key in evaluations)]
     if any(key[1] == "offline" for key in evaluations):  # ARPO-GH on the episodes planned, for the comparison
         planned = len(next(e for key, e in evaluations.items() if key[1] == "offline")["latency_s"])
@@ -347,7 +335,6 @@ def run(ctx: Context) -> ExperimentResult:
         "episodes for every method.",
         f"ARPO-GH at N = {USERS_AT_UAV_SWEEP}: {one:.2f} s with one UAV, {four:.2f} s with "
         f"{UAVS_AT_USER_SWEEP} ({100 * (one - four) / one:.0f} % lower).",
-        *notes,
     ]
     result.settings = {
         "scenario": BASE,

@@ -16,7 +16,6 @@ from laenet.experiments.common import (
     METHOD_LABELS,
     Context,
     ExperimentResult,
-    MissingComponent,
     blank_figure,
     mean_ci,
     pm,
@@ -41,25 +40,18 @@ def run(ctx: Context) -> ExperimentResult:
     scenario = load_scenario("multi-batch")
     notes: list[str] = []
     runs = {"gh": ctx.eval_run(scenario, "gh", "evaluate ARPO-GH on multi-batch")}
-    shown = "gh"
-    try:
-        trained = ctx.train_all(random_three_users(), methods=("llara",), seeds=1)[("llara", 0)]
-        runs["llara"] = ctx.eval_run(
-            scenario, "trained", "evaluate ARPO-LLaRA (random 3-user) on multi-batch", trained=trained
-        )
-        ctx.policy_dir(*trained)
-        shown = "llara"
-        notes.append(
-            f"ARPO-LLaRA was trained on random 3-user layouts (seed 0, {ctx.train_steps:,} steps); "
-            f"on its own training distribution it reaches "
-            f"{np.mean(trained[1]['evaluation']['latency_s']):.2f} s."
-        )
-    except MissingComponent as exc:
-        notes.append(f"ARPO-LLaRA left out, the figure shows ARPO-GH: {exc}")
-    try:
-        runs["offline"] = ctx.eval_run(scenario, "offline", "plan and evaluate Offline on multi-batch")
-    except MissingComponent as exc:
-        notes.append(f"offline reference left out: {exc}")
+    trained = ctx.train_all(random_three_users(), methods=("llara",), seeds=1)[("llara", 0)]
+    runs["llara"] = ctx.eval_run(
+        scenario, "trained", "evaluate ARPO-LLaRA (random 3-user) on multi-batch", trained=trained
+    )
+    ctx.policy_dir(*trained)
+    shown = "llara"
+    notes.append(
+        f"ARPO-LLaRA was trained on random 3-user layouts (seed 0, {ctx.train_steps:,} steps); "
+        f"on its own training distribution it reaches "
+        f"{np.mean(trained[1]['evaluation']['latency_s']):.2f} s."
+    )
+    runs["offline"] = ctx.eval_run(scenario, "offline", "plan and evaluate Offline on multi-batch")
     evaluations = dict(zip(runs, ctx.map(list(runs.values()))))
 
     rows: list[dict[str, Any]] = []

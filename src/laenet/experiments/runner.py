@@ -22,7 +22,7 @@ import torch
 
 from laenet.errors import LaenetError
 from laenet.experiments import EXPERIMENTS
-from laenet.experiments.common import BUDGETS, Budget, Context, ExperimentResult, MissingComponent, Progress
+from laenet.experiments.common import BUDGETS, Budget, Context, ExperimentResult, Progress
 from laenet.experiments.executor import Executor, Run
 from laenet.experiments.report import write_report
 from laenet.resources import RESOURCE_CHOICES
@@ -56,10 +56,7 @@ def prefetch_runs(ctx: Context, names: Sequence[str]) -> list[Run]:
     for name in names:
         module = importlib.import_module(f"laenet.experiments.{name}")
         if hasattr(module, "prefetch"):
-            try:
-                runs.extend(module.prefetch(ctx))
-            except MissingComponent:
-                pass  # the experiment itself reports what is missing
+            runs.extend(module.prefetch(ctx))
     return runs
 
 
@@ -170,8 +167,6 @@ def run_experiment(ctx: Context, name: str) -> ExperimentResult:
     ctx.executor.used.clear()
     try:
         result = module.run(ctx)
-    except MissingComponent as exc:
-        result = ExperimentResult(name, module.TITLE, status="failed", error=str(exc))
     except Exception as exc:  # a bug in one experiment must not cost the others
         log = ctx.folder(name) / "error.log"
         log.write_text(traceback.format_exc())

@@ -20,7 +20,6 @@ from laenet.experiments.common import (
     Comparison,
     Context,
     ExperimentResult,
-    MissingComponent,
     figure,
     fmt,
     mean_ci,
@@ -42,30 +41,24 @@ METHODS = ("rp", "gh", "ppo", "llara")
 OFF_SCALE = 1.6  # the latency axis ends at 1.6 x the slowest method but RP; RP's bar is cut there
 
 
-def evaluate_distribution(
-    ctx: Context, scenario: Scenario
-) -> tuple[dict[str, list[dict[str, Any]]], float | None, list[str]]:
-    """Evaluations per method (one per seed for the learned ones), the mean latency lower bound on the same
-    episodes (None without the offline module) and notes on what was left out."""
+def evaluate_distribution(ctx: Context, scenario: Scenario) -> tuple[dict[str, list[dict[str, Any]]], float]:
+    """Evaluations per method (one per seed for the learned ones) and the mean latency lower bound on the same
+    episodes."""
     trained = ctx.train_all(scenario)
     runs = {m: ctx.eval_run(scenario, m, f"evaluate {METHOD_LABELS[m]} on {scenario.name}") for m in ("rp", "gh")}
-    notes = []
-    try:
-        runs["offline"] = ctx.eval_run(scenario, "offline", f"plan and evaluate Offline on {scenario.name}")
-        runs["bound"] = Run(
-            bound_task,
-            {"scenario": scenario_params(scenario), "episodes": ctx.budget.episodes, "seed": EVAL_SEED},
-            f"latency lower bound on {scenario.name}",
-        )
-    except MissingComponent as exc:
-        notes.append(f"offline reference left out: {exc}")
+    runs["offline"] = ctx.eval_run(scenario, "offline", f"plan and evaluate Offline on {scenario.name}")
+    runs["bound"] = Run(
+        bound_task,
+        {"scenario": scenario_params(scenario), "episodes": ctx.budget.episodes, "seed": EVAL_SEED},
+        f"latency lower bound on {scenario.name}",
+    )
     evaluations = {m: [r] for m, r in zip(runs, ctx.map(list(runs.values())))}
-    bound = evaluations.pop("bound", None)
+    bound = evaluations.pop("bound")
     for method in ("ppo", "llara"):
         evaluations[method] = [trained[(method, s)][1]["evaluation"] for s in range(ctx.seeds)]
         for seed in range(ctx.seeds):
             ctx.policy_dir(*trained[(method, seed)])
-    return evaluations, None if bound is None else float(np.mean(bound[0]["bound_s"])), notes
+    return evaluations, float(np.mean(bound[0]["bound_s"]))
 
 
 def prefetch(ctx: Context) -> list[Run]:
@@ -77,8 +70,7 @@ def run(ctx: Context) -> ExperimentResult:
     rows: list[dict[str, Any]] = []
     for name, (roman, stem) in DISTRIBUTIONS.items():
         scenario = load_scenario(name)
-        evaluations, bound, notes = evaluate_distribution(ctx, scenario)
-        result.notes.extend(f"{name}: {n}" for n in notes)
+        evaluations, bound = evaluate_distribution(ctx, scenario)
         stats = {m: mean_ci(np.concatenate([e["latency_s"] for e in evs])) for m, evs in evaluations.items()}
         for method, evs in evaluations.items():
             latencies = np.concatenate([e["latency_s"] for e in evs])
