@@ -25,10 +25,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
-from scipy import stats
 
-from laenet.evaluate import evaluate_policy
+from laenet.evaluate import confidence_half_width, evaluate_policy
 from laenet.ppo import PPOConfig, PPOTrainer
 from laenet.rewards import load_reward
 from laenet.scenario import load_scenario
@@ -291,8 +291,7 @@ def mean_ci(values: list[float]) -> dict[str, float | int]:
     mean = statistics.fmean(values)
     if len(values) < 2:
         return {"mean": mean, "ci95": math.nan, "n": 1}
-    half = stats.t.ppf(0.975, len(values) - 1) * statistics.stdev(values) / math.sqrt(len(values))
-    return {"mean": mean, "ci95": half, "n": len(values)}
+    return {"mean": mean, "ci95": confidence_half_width(np.asarray(values)), "n": len(values)}
 
 
 def timed_training(trainer: PPOTrainer, eval_every: int = 1) -> list[tuple[int, float, float, float]]:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from cli_runner import run_cli
 
 from laenet.cli import main
 from laenet.commands.common import MAX_EPISODES
@@ -336,12 +337,6 @@ def test_training_on_a_random_layout(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- CLI
-def run_cli(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-        raise SystemExit(0)
-    out, err = capsys.readouterr()
-    return int(exc.value.code or 0), out, err
 
 
 @pytest.mark.parametrize(
@@ -361,7 +356,7 @@ def test_cli_bad_reward_exits_2_and_writes_nothing(
     if body is not None:
         reward_file.write_text(body)
     run_dir = tmp_path / "run"
-    code, out, err = run_cli(["train", "dist-i", "--reward", f"{reward_file}:reward", "--out", str(run_dir)], capsys)
+    code, out, err = run_cli(capsys, "train", "dist-i", "--reward", f"{reward_file}:reward", "--out", str(run_dir))
     assert code == 2
     assert err.count("\n") == 1 and message in err
     assert not run_dir.exists()
@@ -396,17 +391,17 @@ def test_cli_train_resume_and_interrupt(
         return original(self)
 
     monkeypatch.setattr(PPOTrainer, "run_iteration", interrupt_second)
-    code, _, err = run_cli(args, capsys)
+    code, _, err = run_cli(capsys, *args)
     assert code == 130 and err.count("\n") == 1 and "--resume" in err
     assert torch.load(run_dir / CHECKPOINT_FILE, weights_only=True)["iteration"] == 1
     monkeypatch.setattr(PPOTrainer, "run_iteration", original)
 
-    code, _, err = run_cli(args, capsys)
+    code, _, err = run_cli(capsys, *args)
     assert code == 2 and "not empty" in err
-    code, _, err = run_cli([*args, "--resume", "--steps", "1024"], capsys)
+    code, _, err = run_cli(capsys, *args, "--resume", "--steps", "1024")
     assert code == 2 and "--steps" in err
 
-    code, out, _ = run_cli([*args, "--resume", "--json"], capsys)
+    code, out, _ = run_cli(capsys, *args, "--resume", "--json")
     assert code == 0
     summary = json.loads(out)
     assert summary["policy"] == "llara" and summary["iterations"] == 3
@@ -446,16 +441,16 @@ def test_a_run_killed_before_its_first_checkpoint_starts_afresh(
         main(args)
     assert (run_dir / "config.json").is_file() and not (run_dir / CHECKPOINT_FILE).exists()
     monkeypatch.setattr(PPOTrainer, "run_iteration", original)
-    code, _, err = run_cli(args, capsys)
+    code, _, err = run_cli(capsys, *args)
     assert code == 0
     assert err.count("\n") == 1 and "stopped before its first checkpoint; starting afresh" in err
     assert load_policy(run_dir).name == "ppo"
-    code, _, err = run_cli(args, capsys)  # a finished run is kept ...
+    code, _, err = run_cli(capsys, *args)  # a finished run is kept ...
     assert code == 2 and "not empty" in err and "--overwrite" in err
-    code, _, err = run_cli([*args, "--overwrite"], capsys)  # ... unless asked
+    code, _, err = run_cli(capsys, *args, "--overwrite")  # ... unless asked
     assert code == 0 and "(--overwrite); starting afresh" in err
     (run_dir / "notes.txt").write_text("mine")  # a folder with files of the user's is never emptied
-    code, _, err = run_cli([*args, "--overwrite"], capsys)
+    code, _, err = run_cli(capsys, *args, "--overwrite")
     assert code == 2 and "not empty" in err and (run_dir / "notes.txt").exists()
 
 
@@ -494,7 +489,7 @@ def test_cli_resume_needs_a_checkpoint(tmp_path: Path, capsys: pytest.CaptureFix
             }
         )
     )
-    code, _, err = run_cli(["train", "dist-i", "--out", str(tmp_path), "--resume"], capsys)
+    code, _, err = run_cli(capsys, "train", "dist-i", "--out", str(tmp_path), "--resume")
     assert code == 2 and "no checkpoint" in err
 
 
@@ -533,20 +528,18 @@ def test_cli_tensorboard_without_the_package_exits_2_before_writing(
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tensorboard" else real(name, *a))
     run_dir = tmp_path / "run"
     code, out, err = run_cli(
-        [
-            "train",
-            "dist-i",
-            "--reward",
-            "bottleneck",
-            "--steps",
-            "256",
-            "--envs",
-            "4",
-            "--out",
-            str(run_dir),
-            "--tensorboard",
-        ],
         capsys,
+        "train",
+        "dist-i",
+        "--reward",
+        "bottleneck",
+        "--steps",
+        "256",
+        "--envs",
+        "4",
+        "--out",
+        str(run_dir),
+        "--tensorboard",
     )
     assert (code, out) == (2, "")
     assert err.count("\n") == 1 and "pip install 'laenet[tensorboard]'" in err
@@ -689,24 +682,22 @@ def test_cli_trains_mappo_on_fleet_2_and_its_run_directory_is_a_policy(
 ) -> None:
     run_dir = tmp_path / "run"
     code, out, _ = run_cli(
-        [
-            "train",
-            "fleet-2",
-            "--reward",
-            reward,
-            "--steps",
-            "256",
-            "--envs",
-            "8",
-            "--out",
-            str(run_dir),
-            "--quiet",
-            "--json",
-        ],
         capsys,
+        "train",
+        "fleet-2",
+        "--reward",
+        reward,
+        "--steps",
+        "256",
+        "--envs",
+        "8",
+        "--out",
+        str(run_dir),
+        "--quiet",
+        "--json",
     )
     assert code == 0 and json.loads(out)["policy"] == POLICY_NAMES[reward]
-    code, out, _ = run_cli(["evaluate", "fleet-2", "--policy", str(run_dir), "--episodes", "4", "--json"], capsys)
+    code, out, _ = run_cli(capsys, "evaluate", "fleet-2", "--policy", str(run_dir), "--episodes", "4", "--json")
     summary = json.loads(out)
     assert code == 0 and summary["num_uavs"] == 2 and len(summary["per_uav"]) == 2
     assert summary["separation_violations"] >= 0 and math.isfinite(summary["latency_mean_s"])

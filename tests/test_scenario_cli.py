@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from cli_runner import run_cli
 
 from laenet.cli import main
 from laenet.errors import ScenarioError
@@ -168,13 +169,6 @@ def write_case(tmp_path: Path, name: str) -> Path:
     return scenario
 
 
-def run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    with pytest.raises(SystemExit) as exc:
-        main(args)
-    out, err = capsys.readouterr()
-    return int(exc.value.code), out, err
-
-
 def assert_one_line_error(err: str, *needles: str) -> None:
     assert err.endswith("\n") and err.count("\n") == 1, f"expected one line on stderr, got {err!r}"
     assert "Traceback" not in err
@@ -189,7 +183,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
     scenario = write_case(tmp_path, name)
     before = sorted(os.listdir(tmp_path))
     monkeypatch.chdir(tmp_path)
-    code, out, err = run_cli(["solve", scenario.name, "--json"], capsys)
+    code, out, err = run_cli(capsys, "solve", scenario.name, "--json")
     assert code == 2
     assert out == ""
     assert_one_line_error(err, scenario.name, *BAD_INPUTS[name][2])
@@ -200,7 +194,7 @@ def test_missing_scenario_file(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.chdir(tmp_path)
-    code, out, err = run_cli(["solve", "no-such-scenario.yaml", "--json"], capsys)
+    code, out, err = run_cli(capsys, "solve", "no-such-scenario.yaml", "--json")
     assert (code, out) == (2, "")
     assert_one_line_error(err, "no-such-scenario.yaml", "not found")
     assert os.listdir(tmp_path) == []
@@ -229,7 +223,7 @@ def test_bad_command_line_is_one_line_exit_2(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     monkeypatch.chdir(tmp_path)
-    code, out, err = run_cli(args, capsys)
+    code, out, err = run_cli(capsys, *args)
     assert (code, out) == (2, "")
     assert_one_line_error(err, *needles)
     assert os.listdir(tmp_path) == []
