@@ -37,13 +37,13 @@ import torch
 from laenet.arpo import ResourceProblem, SlotRates, arpo, least_power, minimise_deadline_objective
 from laenet.association import session_association
 from laenet.channel import ChannelParams, average_gain, ergodic_rate, los_probability
-from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode, random_layout
+from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
 from laenet.fading import episode_fading
 from laenet.policies import Policy
 from laenet.resources import PathAllocator, allocate_on_path, gh_path, path_rates
-from laenet.scenario import Scenario, User, users_to_arrays
+from laenet.scenario import Scenario, User, random_layout, users_to_arrays
 
 DTYPE = torch.float64
 INIT_SPEED_FRACTION = 0.99  # starts are squashed from at most this fraction of full speed (tanh stays responsive)

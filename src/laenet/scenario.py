@@ -15,7 +15,7 @@ import typing
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -23,6 +23,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from laenet.errors import LaenetError, ScenarioError, did_you_mean
 from laenet.files import parse_yaml, read_text_file
 from laenet.vlm import VLMProfile, load_profile
+
+if TYPE_CHECKING:
+    import torch
 
 
 class _Model(BaseModel):
@@ -468,14 +471,42 @@ class Scenario(_Model):
             return self.fixed_user_sets[0]
         import torch
 
-        from laenet.env.core import random_layout
-
         layout = random_layout(self, torch.tensor([seed]))
         fields = ("queries", "min_accuracy", "bandwidth_hz", "max_power_w", "downlink_s")
         return tuple(
             User(position=tuple(layout["position"][0, n].tolist()), **{f: layout[f][0, n].item() for f in fields})
             for n in range(layout["position"].shape[1])
         )
+
+
+def random_layout(scenario: Scenario, seeds: torch.Tensor) -> dict[str, np.ndarray]:
+    """Users of ``layout: random`` episodes (docs/scenario.md): uniform in the area, the first
+    ``round(high_demand_fraction * N)`` high-demand; fields ``(k, N)``, positions ``(k, N, 3)``."""
+    import torch  # here, not above: laenet solve and scenario checks run without torch
+
+    from laenet import streams
+
+    assert scenario.num_users is not None
+    n = scenario.num_users
+    index = torch.arange(n)[None, :]
+    seeds = seeds.cpu()[:, None]
+    ux = streams.uniform(seeds, streams.LAYOUT, 2 * index).numpy()
+    uy = streams.uniform(seeds, streams.LAYOUT, 2 * index + 1).numpy()
+    (x0, x1), (y0, y1) = scenario.area.x, scenario.area.y
+    position = np.stack([x0 + (x1 - x0) * ux, y0 + (y1 - y0) * uy, np.zeros_like(ux)], axis=-1)
+    defaults = scenario.user_defaults or User(position=(0.0, 0.0, 0.0))
+    n_high = int(round(scenario.high_demand_fraction * n))
+    high = np.arange(n) < n_high
+    k = position.shape[0]
+    full = {
+        name: np.full((k, n), float(getattr(defaults, name))) for name in ("bandwidth_hz", "max_power_w", "downlink_s")
+    }
+    full["queries"] = np.broadcast_to(np.where(high, HIGH_DEMAND["queries"], LOW_DEMAND["queries"]), (k, n)) * 1.0
+    full["min_accuracy"] = (
+        np.broadcast_to(np.where(high, HIGH_DEMAND["min_accuracy"], LOW_DEMAND["min_accuracy"]), (k, n)) * 1.0
+    )
+    full["position"] = position
+    return full
 
 
 @dataclass(frozen=True)

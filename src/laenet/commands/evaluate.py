@@ -189,7 +189,7 @@ def plot_episode(scenario: object, result: object, path: Path, seed: int) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from laenet.experiments.drawing import draw_layout, draw_path, legend_below
+    from laenet.drawing import draw_layout, draw_path, legend_below
 
     fig, ax = plt.subplots(figsize=(4.5, 5.0))
     user_sets = scenario.fixed_user_sets or [scenario.episode_users(seed)]

@@ -225,8 +225,8 @@ def _plot(scenario: Any, plan: Any, result: Any, path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from laenet.drawing import draw_layout, draw_path, legend_below
     from laenet.errors import LaenetError
-    from laenet.experiments.drawing import draw_layout, draw_path, legend_below
 
     trajectory = plan.trajectory
     paths = [trajectory] if trajectory.ndim == 2 else list(trajectory.swapaxes(0, 1))  # one per UAV of a fleet

@@ -34,7 +34,7 @@ from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, o
 from laenet.fading import fading_keys, slot_fading
 from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
 from laenet.rewards import RewardContext, RewardFn, split_reward
-from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, users_to_arrays
+from laenet.scenario import Scenario, random_layout, users_to_arrays
 
 ResourceMode = Literal["arpo", "random"]
 # (users (k, N) fields, start (k, 3), seeds (k,), batch (k,)) -> (resolution (k, N), power (k, N)): resources
@@ -764,29 +764,3 @@ _STATE = (
     "trajectory",
     "global_state",
 )
-
-
-def random_layout(scenario: Scenario, seeds: torch.Tensor) -> dict[str, np.ndarray]:
-    """Users of ``layout: random`` episodes (docs/scenario.md): uniform in the area, the first
-    ``round(high_demand_fraction * N)`` high-demand; fields ``(k, N)``, positions ``(k, N, 3)``."""
-    assert scenario.num_users is not None
-    n = scenario.num_users
-    index = torch.arange(n)[None, :]
-    seeds = seeds.cpu()[:, None]
-    ux = streams.uniform(seeds, streams.LAYOUT, 2 * index).numpy()
-    uy = streams.uniform(seeds, streams.LAYOUT, 2 * index + 1).numpy()
-    (x0, x1), (y0, y1) = scenario.area.x, scenario.area.y
-    position = np.stack([x0 + (x1 - x0) * ux, y0 + (y1 - y0) * uy, np.zeros_like(ux)], axis=-1)
-    defaults = scenario.user_defaults or User(position=(0.0, 0.0, 0.0))
-    n_high = int(round(scenario.high_demand_fraction * n))
-    high = np.arange(n) < n_high
-    k = position.shape[0]
-    full = {
-        name: np.full((k, n), float(getattr(defaults, name))) for name in ("bandwidth_hz", "max_power_w", "downlink_s")
-    }
-    full["queries"] = np.broadcast_to(np.where(high, HIGH_DEMAND["queries"], LOW_DEMAND["queries"]), (k, n)) * 1.0
-    full["min_accuracy"] = (
-        np.broadcast_to(np.where(high, HIGH_DEMAND["min_accuracy"], LOW_DEMAND["min_accuracy"]), (k, n)) * 1.0
-    )
-    full["position"] = position
-    return full

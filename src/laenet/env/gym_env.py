@@ -224,7 +224,7 @@ class UAVInferenceEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
-        from laenet.experiments.drawing import draw_layout, draw_path
+        from laenet.drawing import draw_layout, draw_path
 
         fig = Figure(figsize=(5, 5), dpi=80)
         canvas = FigureCanvasAgg(fig)

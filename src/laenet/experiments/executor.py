@@ -61,7 +61,7 @@ class Run:
         return hashlib.sha256(text.encode()).hexdigest()[:KEY_LENGTH]
 
 
-NOT_MODEL_CODE = ("commands", "design", "experiments")  # ... whose files do not change a run's result
+NOT_MODEL_CODE = ("commands", "design", "experiments", "drawing.py")  # ... whose files do not change a run's result
 MODEL_CODE_IN_EXPERIMENTS = ("tasks.py",)
 
 

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from laenet.drawing import draw_layout, legend_below
 from laenet.experiments.common import (
     METHOD_COLORS,
     METHOD_LABELS,
@@ -23,7 +24,6 @@ from laenet.experiments.common import (
     save_figure,
     write_csv,
 )
-from laenet.experiments.drawing import draw_layout, legend_below
 from laenet.experiments.executor import Run
 from laenet.scenario import load_scenario
 

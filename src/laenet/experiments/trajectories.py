@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from laenet.drawing import draw_layout, draw_path, legend_below
 from laenet.experiments.common import (
     EVAL_SEED,
     METHOD_COLORS,
@@ -29,7 +30,6 @@ from laenet.experiments.common import (
     within,
     write_csv,
 )
-from laenet.experiments.drawing import draw_layout, draw_path, legend_below
 from laenet.experiments.executor import Run
 from laenet.experiments.tasks import bound_task, scenario_params
 from laenet.scenario import Scenario, load_scenario
