@@ -32,8 +32,9 @@ from pathlib import Path
 
 import torch
 
+from laenet.design.bwrap import CHILD_ENV
 from laenet.design.evaluation import EvaluationConfig, score_policy, train_isolated
-from laenet.design.isolation import CHILD_ENV, Isolation, bwrap_problem
+from laenet.design.isolation import Isolation, bwrap_problem
 from laenet.design.remote_reward import RemoteReward
 from laenet.design.sandbox import SandboxLimits, run_check
 from laenet.env.core import BatchedUAVEnv

@@ -20,7 +20,18 @@ ROOT = Path(laenet.__file__).parent
 
 # lowest first; a module belongs to the first layer with a prefix naming it or a package above it
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("base", ("laenet", "laenet.errors", "laenet.files", "laenet.progress", "laenet.seeds", "laenet.streams")),
+    (
+        "base",
+        (
+            "laenet",
+            "laenet.errors",
+            "laenet.files",
+            "laenet.parallel",
+            "laenet.progress",
+            "laenet.seeds",
+            "laenet.streams",
+        ),
+    ),
     (
         "model",
         (
@@ -56,9 +67,14 @@ def within(module: str, prefix: str) -> bool:
     return module == prefix or module.startswith(prefix + ".")
 
 
+def names(module: str, prefix: str) -> bool:
+    """Whether ``prefix`` of :data:`LAYERS` names ``module`` (``laenet`` names only the package itself)."""
+    return module == prefix if prefix == "laenet" else within(module, prefix)
+
+
 def layer_of(module: str) -> int:
-    """Index of the module's layer: the longest prefix that names it decides (``laenet`` itself is base)."""
-    matches = [(len(p), i) for i, (_, prefixes) in enumerate(LAYERS) for p in prefixes if within(module, p)]
+    """Index of the module's layer: the longest prefix that names it decides."""
+    matches = [(len(p), i) for i, (_, prefixes) in enumerate(LAYERS) for p in prefixes if names(module, p)]
     if not matches:
         raise AssertionError(f"{module} belongs to no layer: add it to LAYERS in tests/test_imports.py")
     return max(matches)[1]
@@ -164,5 +180,6 @@ def test_the_checks_find_a_lazy_cycle_and_an_upward_import() -> None:
     assert layer_of("laenet.env.gym_env") < layer_of("laenet.experiments.common")
     assert layer_of("laenet.rl.trainer") == layer_of("laenet.ppo") == layer_of("laenet.methods")
     assert layer_of("laenet.env") > layer_of("laenet")
-    with pytest.raises(AssertionError, match="belongs to no layer"):
-        layer_of("elsewhere.module")
+    for unknown in ("elsewhere.module", "laenet.new_module"):
+        with pytest.raises(AssertionError, match="belongs to no layer"):
+            layer_of(unknown)

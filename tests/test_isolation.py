@@ -30,23 +30,15 @@ from cli_runner import run_cli as cli
 from openai_stub import GOOD_MAX_BACKLOG, OpenAIStub
 
 from laenet.commands.design_reward import print_report
+from laenet.design.bwrap import SANDBOX_UID
+from laenet.design.cgroups import cgroup_layout, remove_stale_cgroups
 from laenet.design.evaluation import HELDOUT_FILE, EvaluationConfig, LocalRunner, heldout_seed, score_policy
-from laenet.design.isolation import (
-    SANDBOX_UID,
-    ChildExit,
-    Isolation,
-    bwrap_problem,
-    cgroup_layout,
-    finite_number,
-    plain_text,
-    read_regular_file,
-    remove_stale_cgroups,
-    sanitise,
-)
+from laenet.design.isolation import ChildExit, Isolation, bwrap_problem
 from laenet.design.llm import LLMClient, LLMConfig
 from laenet.design.loop import BEST_FILE, JOURNAL_FILE, DesignConfig, DesignResult, LLMDesigner, design_reward
 from laenet.design.prompting import load_prompts
 from laenet.design.sandbox import MAX_ANSWER_CHARS, SandboxLimits, check_responses
+from laenet.design.untrusted import finite_number, plain_text, read_regular_file, sanitise
 from laenet.evaluate import evaluate_policy
 from laenet.ppo import POLICY_FILE, PPOConfig, load_policy, train
 from laenet.rewards import bottleneck_reward
@@ -711,7 +703,7 @@ def test_isolation_works_from_an_interpreter_under_tmp(isolation, tmp_path):
         "\n".join(p for p in sys.path if p.startswith("/") and "site-packages" in p or p.endswith("/src")) + "\n"
     )
     probe = (
-        "from laenet.design.isolation import Isolation, _python_paths\n"
+        "from laenet.design.bwrap import _python_paths\nfrom laenet.design.isolation import Isolation\n"
         "assert any(p.startswith('/tmp/') for p in _python_paths()), _python_paths()\n"
         "print(Isolation('bwrap').probe())\n"
     )

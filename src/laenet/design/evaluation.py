@@ -23,6 +23,7 @@ prompt reports: each component's share of the reward, and flags for a constant o
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import os
@@ -35,7 +36,7 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypedDict
 
 from laenet.design.isolation import (
     EXIT_GRACE_S,
@@ -44,22 +45,29 @@ from laenet.design.isolation import (
     ChildLimits,
     Isolation,
     Mode,
-    finite_number,
-    hand_over,
     memory_file,
-    plain_text,
-    read_regular_file,
-    sanitise,
 )
 from laenet.design.sandbox import default_isolation
+from laenet.design.untrusted import finite_number, hand_over, plain_text, read_regular_file, sanitise
 from laenet.errors import LaenetError
+from laenet.parallel import check_workers, connect_ray, ray_completed
 from laenet.ppo import CHECKPOINT_FILE, POLICY_FILE, PPOConfig
 from laenet.rewards import RewardRef
 from laenet.scenario import Scenario, parse_scenario
 
+
+class TrainingLayout(TypedDict):
+    """The rollout and update layout of a candidate's training (fields of :class:`PPOConfig`)."""
+
+    num_steps: int
+    num_minibatches: int
+    update_epochs: int
+    learning_rate: float
+
+
 # the candidates' trainings keep the layout they were calibrated with (64 slots per env and iteration, 8
 # minibatches, 10 epochs, learning rate 3e-4), not laenet train's default (docs/model.md#gae-ppo-v-a-gae-ppo-strategy)
-TRAINING_LAYOUT = {"num_steps": 64, "num_minibatches": 8, "update_epochs": 10, "learning_rate": 3e-4}
+TRAINING_LAYOUT = TrainingLayout(num_steps=64, num_minibatches=8, update_epochs=10, learning_rate=3e-4)
 ROLLOUT_SLOTS = TRAINING_LAYOUT["num_steps"]  # slots per env and PPO iteration
 CONSTANT_SPREAD = 0.02  # a component whose range over training is below 2 % of its mean magnitude is constant
 DOMINANT_SHARE = 0.8  # a component with 80 % of the reward's magnitude dominates it
@@ -453,9 +461,7 @@ class LocalRunner:
     checkpoints stay)."""
 
     def __init__(self, workers: int, isolation: Isolation | None = None) -> None:
-        if workers < 1:
-            raise LaenetError(f"--workers must be at least 1, got {workers}")
-        self.workers = workers
+        self.workers = check_workers(workers)
         self.isolation = isolation or default_isolation()
 
     def run(self, jobs: Sequence[TrainingJob], on_done: OnDone) -> dict[str, TrainingOutcome]:
@@ -491,27 +497,17 @@ class RayRunner:
 
     def __init__(self, address: str, isolation: Isolation | None = None) -> None:
         self._mode = (isolation or default_isolation()).mode
-        try:
-            import ray
-        except ImportError:
-            raise LaenetError(f"--ray-address {address}: Ray is not installed (pip install 'laenet[ray]')") from None
-        self._ray = ray
-        try:
-            ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, include_dashboard=False)
-        except Exception as exc:  # Ray raises many kinds of errors for an unusable address
-            raise LaenetError(f"cannot connect to Ray at '{address}': {type(exc).__name__}: {exc}") from None
-        self._task = ray.remote(num_cpus=1, max_retries=0)(_train_on_ray)
-        self._pending: list[Any] = []
+        self._ray = connect_ray(address)
+        self._task = self._ray.remote(num_cpus=1, max_retries=0)(_train_on_ray)
 
     def run(self, jobs: Sequence[TrainingJob], on_done: OnDone) -> dict[str, TrainingOutcome]:
         ray = self._ray
         refs = {self._task.remote(replace(job, run_dir=None), self._mode): job for job in jobs}
-        self._pending = list(refs)
         outcomes: dict[str, TrainingOutcome] = {}
         try:
-            while self._pending:
-                done, self._pending = ray.wait(self._pending, num_returns=1)
-                for ref in done:
+            # stopped early (an interrupt, a failing on_done): the trainings still running are killed
+            with contextlib.closing(ray_completed(ray, list(refs), force=True)) as completed:
+                for ref in completed:
                     job = refs[ref]
                     try:
                         outcome = ray.get(ref)
@@ -528,10 +524,7 @@ class RayRunner:
         return outcomes
 
     def close(self) -> None:
-        """Cancel the trainings still running and disconnect from the cluster (a ``local`` one ends)."""
-        for ref in self._pending:
-            self._ray.cancel(ref, force=True)
-        self._pending = []
+        """Disconnect from the cluster (a ``local`` one ends); :meth:`run` cancels what it leaves running."""
         self._ray.shutdown()
 
 

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from laenet.design.isolation import plain_text
+from laenet.design.untrusted import plain_text
 from laenet.errors import LaenetError
 from laenet.rewards import RewardContext, RewardFn, RewardOutput, split_reward
 

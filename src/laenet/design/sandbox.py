@@ -42,8 +42,9 @@ from pathlib import Path
 
 import torch
 
-from laenet.design.isolation import ChildLimits, Isolation, plain_text
+from laenet.design.isolation import ChildLimits, Isolation
 from laenet.design.samples import sample_contexts
+from laenet.design.untrusted import plain_text
 from laenet.errors import LaenetError
 from laenet.rewards import RewardContext
 
@@ -696,13 +697,14 @@ def _tensor_problem(value: object, num_envs: int, subject: str) -> str | None:
 
 def _output_problem(output: object, num_envs: int) -> str | None:
     """What is wrong with a reward's output for a batch of ``num_envs`` episodes, or None."""
-    components: object = {}
+    components: dict[object, object] = {}
     if isinstance(output, tuple):
         if len(output) != 2:
             return f"returned a tuple of {len(output)} items, expected (rewards, components)"
-        output, components = output
-        if not isinstance(components, dict):
-            return f"returned components of type {type(components).__name__}, expected a dict of tensors"
+        output, returned = output
+        if not isinstance(returned, dict):
+            return f"returned components of type {type(returned).__name__}, expected a dict of tensors"
+        components = returned
     if problem := _tensor_problem(output, num_envs, "returned"):
         return problem
     for name, value in components.items():

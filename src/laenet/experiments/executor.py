@@ -19,6 +19,7 @@ not part of its key (e.g. the files of a trained policy, identified by the key o
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import functools
 import hashlib
 import json
@@ -28,10 +29,10 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
-from laenet.errors import LaenetError
 from laenet.files import atomic_write_text
+from laenet.parallel import check_workers, connect_ray, ray_completed
 
 Task = Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]]
 Outcome = Callable[[], tuple[dict[str, Any], float]]  # the result of a run and its seconds, or its exception
@@ -112,8 +113,7 @@ class Executor:
     ``used`` maps the key of every run asked for since it was last cleared to the seconds that run took."""
 
     def __init__(self, cache_dir: Path, workers: int = 1, ray_address: str | None = None) -> None:
-        if workers < 1:
-            raise LaenetError(f"--workers must be at least 1, got {workers}")
+        check_workers(workers)
         self.cache_dir = Path(cache_dir)
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         self.workers = min(workers, os.cpu_count() or 1)
@@ -135,10 +135,6 @@ class Executor:
 
     def cache_path(self, run: Run) -> Path:
         return self.cache_dir / f"{run.key}.json"
-
-    def cached_result(self, run: Run) -> dict[str, Any] | None:
-        entry = self._cached_entry(run)
-        return None if entry is None else entry["result"]
 
     def _cached_entry(self, run: Run) -> dict[str, Any] | None:
         path = self.cache_path(run)
@@ -189,8 +185,10 @@ class Executor:
             if listener is not None:
                 listener.run_done(run, cached=False)
         if failures:
-            run, exc = failures[0]
-            raise RunFailed(f"{len(failures)} run(s) failed; '{run.label}': {type(exc).__name__}: {exc}") from exc
+            failed, error = failures[0]
+            raise RunFailed(
+                f"{len(failures)} run(s) failed; '{failed.label}': {type(error).__name__}: {error}"
+            ) from error
         return [results[run.key] for run in runs]
 
     def _execute_all(self, runs: list[Run]) -> Iterator[tuple[Run, Outcome]]:
@@ -230,24 +228,14 @@ class Executor:
             raise
 
     def _execute_ray(self, runs: list[Run]) -> Iterator[tuple[Run, Outcome]]:
-        try:
-            import ray
-        except ImportError:
-            raise LaenetError("--ray-address needs Ray: pip install 'laenet[ray]'") from None
-        if not ray.is_initialized():
-            ray.init(address=self.ray_address, log_to_driver=False)
+        assert self.ray_address is not None
+        ray = connect_ray(self.ray_address)
         if self._ray_task is None:
             self._ray_task = ray.remote(num_cpus=1)(_execute_on_ray)
         refs = {self._ray_task.remote(run.task, run.params, run.attachments): run for run in runs}
-        waiting = list(refs)
-        try:
-            while waiting:
-                done, waiting = ray.wait(waiting, num_returns=1)
-                yield refs[done[0]], functools.partial(ray.get, done[0])
-        except BaseException:
-            for ref in waiting:
-                ray.cancel(ref)
-            raise
+        with contextlib.closing(ray_completed(ray, list(refs))) as completed:  # stopped early: the rest cancelled
+            for ref in completed:
+                yield refs[ref], cast(Outcome, functools.partial(ray.get, ref))
 
     def close(self) -> None:
         if self._pool is not None:
