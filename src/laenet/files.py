@@ -46,7 +46,7 @@ def _size(n: int) -> str:
 _Base: type = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
-class StrictLoader(_Base):  # type: ignore[misc, valid-type]
+class StrictLoader(_Base):
     """YAML's safe loader refusing duplicate keys (the last one would silently win)."""
 
     def construct_mapping(self, node: yaml.Node, deep: bool = False) -> dict[Any, Any]:

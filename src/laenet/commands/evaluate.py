@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from laenet.commands.common import (
     add_resources_argument,
@@ -19,6 +19,10 @@ from laenet.commands.common import (
     with_resources,
 )
 from laenet.errors import LaenetError
+
+if TYPE_CHECKING:
+    from laenet.evaluate import EvaluationResult
+    from laenet.scenario import Scenario
 
 PROGRESS_FROM_EPISODES = 500
 
@@ -74,8 +78,9 @@ def run(args: argparse.Namespace) -> None:
         progress=not args.as_json and args.episodes >= PROGRESS_FROM_EPISODES,
     )
     summary = {**result.summary(), "resources": scenario.objective.resources}
-    if getattr(policy, "resource_candidates", None):
-        summary["resource_candidates"] = policy.resource_candidates
+    candidates = getattr(policy, "resource_candidates", None)  # set for learned policies with path resources
+    if candidates:
+        summary["resource_candidates"] = candidates
     if args.plot is not None:
         plot_episode(scenario, result, args.plot, args.seed)
     if args.as_json:
@@ -182,7 +187,7 @@ def warn_if_trained_elsewhere(run_dir: Path, scenario: Any) -> None:
         )
 
 
-def plot_episode(scenario: object, result: object, path: Path, seed: int) -> None:
+def plot_episode(scenario: Scenario, result: EvaluationResult, path: Path, seed: int) -> None:
     """Top view of episode 0: the UAV path over the users (stars: high demand, triangles: low demand)."""
     import matplotlib
 

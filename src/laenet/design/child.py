@@ -30,7 +30,7 @@ import resource
 import signal
 import sys
 import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -142,7 +142,7 @@ def reward_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channe
 
 
 # ----------------------------------------------------------------------------------------------- train
-def component_series(history: list[Mapping[str, Any]]) -> dict[str, list[float]]:
+def component_series(history: Sequence[Mapping[str, Any]]) -> dict[str, list[float]]:
     """Each reward component's per-episode sum, one value per training iteration that finished episodes."""
     names = list(dict.fromkeys(key[len("reward/") :] for row in history for key in row if key.startswith("reward/")))
     return {

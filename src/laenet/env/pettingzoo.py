@@ -86,7 +86,7 @@ class FleetParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
     """The K UAVs of one scenario as PettingZoo agents; arguments as :class:`laenet.env.gym_env.UAVInferenceEnv`
     (``render_mode="ansi"`` describes the slot in text)."""
 
-    metadata = {"name": "laenet_fleet_v0", "render_modes": ["ansi"], "is_parallelizable": True}
+    metadata: dict[str, Any] = {"name": "laenet_fleet_v0", "render_modes": ["ansi"], "is_parallelizable": True}
 
     def __init__(
         self,

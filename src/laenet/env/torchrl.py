@@ -408,7 +408,7 @@ def train_ppo(
         sample_log_prob=(*group, "sample_log_prob"),
     )
     loss_module.make_value_estimator(gamma=config.gamma, lmbda=config.gae_lambda)
-    estimator: GAE = loss_module.value_estimator  # type: ignore[assignment]
+    estimator: GAE = loss_module.value_estimator
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.learning_rate, eps=1e-5)
     iterations = config.num_iterations
     collector = Collector(

@@ -16,6 +16,7 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.typing import RcKeyType  # noqa: E402
 
 from laenet.evaluate import confidence_half_width  # noqa: E402
 from laenet.experiments.executor import Executor, Run, RunListener  # noqa: E402
@@ -309,7 +310,7 @@ def reduction_percent(baseline: float, method: float) -> float:
 
 
 # ------------------------------------------------------------------------------------------ output
-STYLE = {
+STYLE: dict[RcKeyType, Any] = {
     "font.size": 8,
     "axes.labelsize": 8,
     "legend.fontsize": 7,

@@ -112,10 +112,10 @@ def run(ctx: Context) -> ExperimentResult:
     for method in ("rp", "gh"):
         ax.axhline(flat[method][0], color=METHOD_COLORS[method], ls="--", label=METHOD_LABELS[method])
     for method in ("ppo", "llara"):
-        x, ys = curves[method]
-        mean, std = ys.mean(axis=0), ys.std(axis=0)
+        x, seeds_y = curves[method]
+        mean, std = seeds_y.mean(axis=0), seeds_y.std(axis=0)
         ax.plot(x, mean, color=METHOD_COLORS[method], label=METHOD_LABELS[method])
-        if len(ys) > 1:
+        if len(seeds_y) > 1:
             ax.fill_between(x, mean - std, mean + std, color=METHOD_COLORS[method], alpha=0.2, lw=0)
     ax.set_xlim(0, x_max)
     if x_max >= 10_000:

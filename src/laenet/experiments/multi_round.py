@@ -7,9 +7,10 @@ never seen these users; without PPO it is ARPO-GH.  ARPO-GH and the offline plan
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
+from mpl_toolkits.mplot3d.axes3d import Axes3D
 
 from laenet.drawing import draw_layout, legend_below
 from laenet.experiments.common import (
@@ -90,7 +91,7 @@ def run(ctx: Context) -> ExperimentResult:
     legend_below(ax_top)
     ax_top.set_title("(a) Top view of the UAV horizontal trajectory")
 
-    ax_3d = fig.add_axes((0.45, 0.06, 0.44, 0.88), projection="3d")
+    ax_3d = cast(Axes3D, fig.add_axes((0.45, 0.06, 0.44, 0.88), projection="3d"))
     slots = np.arange(len(trajectory))
     ax_3d.plot(trajectory[:, 0], trajectory[:, 1], trajectory[:, 2], color="0.6", lw=0.8)
     points = ax_3d.scatter(trajectory[:, 0], trajectory[:, 1], trajectory[:, 2], c=slots, cmap="viridis", s=6)

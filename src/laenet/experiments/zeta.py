@@ -66,12 +66,12 @@ def run(ctx: Context) -> ExperimentResult:
     rows: list[dict[str, Any]] = []
     for z, (sc, _) in points.items():
         static = arpo(ResourceProblem.from_scenario(sc), float(z))
-        latency, ci = mean_ci(results[z]["latency_s"])
+        mean_s, ci_s = mean_ci(results[z]["latency_s"])
         rows.append(
             {
                 "zeta": z,
-                "latency_mean_s": latency,
-                "latency_ci95_s": ci,
+                "latency_mean_s": mean_s,
+                "latency_ci95_s": ci_s,
                 "sum_power_w": float(np.mean(results[z]["sum_power_w"])),
                 "objective_mean": float(np.mean(results[z]["objective"])),
                 "arpo_tau_s": static.tau_s,
