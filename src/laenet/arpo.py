@@ -556,11 +556,6 @@ class SlotRates:
         slot, tail = self.rates(power)
         return uplink_time(slot, np.broadcast_to(payload, tail.shape), self.slot_s, tail)[0]
 
-    def meets(self, power: np.ndarray, payload: np.ndarray, uplink_deadline: np.ndarray) -> np.ndarray:
-        """Whether an upload of ``payload`` bits at ``power`` ends by ``uplink_deadline`` (all ``(..., N)``)."""
-        slot, tail = self.rates(power)
-        return delivered_bits(slot, tail, np.maximum(uplink_deadline, 0.0), self.slot_s) >= payload
-
 
 def least_power(
     rates: SlotRates, payload: np.ndarray, uplink_deadline: np.ndarray, max_power: np.ndarray

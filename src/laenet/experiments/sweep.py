@@ -45,16 +45,6 @@ from laenet.scenario import PRESETS, Scenario, User, parse_scenario
 BUILTIN_METHODS = ("rp", "rp-arpo", "gh", "hover", "offline")
 LEARNED_METHODS = ("ppo", "llara")
 POLICY_FILES = ("policy.pt", "config.json", "metrics.csv")
-METRICS = (
-    "latency_mean_s",
-    "latency_ci95_s",
-    "objective_mean",
-    "objective_ci95",
-    "sum_power_w",
-    "unfinished",
-    "bound_s",
-    "objective_bound",
-)
 PLOTTED = (
     ("objective_mean", "objective_ci95", "objective"),
     ("latency_mean_s", "latency_ci95_s", "latency (s)"),
