@@ -63,7 +63,7 @@ def test_a_file_at_the_limit_loads(tmp_path: Path) -> None:
 
 
 def reproduction_reward(spec: str) -> dict[str, str]:
-    """The parameters ``laenet reproduce --llara-reward SPEC`` gives its ARPO-LLaRA trainings."""
+    """The parameters ``laenet reproduce --llara-reward FILE.py:FUNC`` gives its ARPO-LLaRA trainings."""
     context = Context(Path("unused"), BUDGETS["tiny"], cast(Executor, None), seeds=1, llara_reward=spec)
     return context.reward_params("llara")
 
