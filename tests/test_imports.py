@@ -18,7 +18,7 @@ import laenet
 
 ROOT = Path(laenet.__file__).parent
 
-# lowest first; a module belongs to the first layer with a prefix naming it or a package above it
+# lowest first; a module belongs to the layer of the longest prefix naming it or a package above it
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     (
         "base",
@@ -30,6 +30,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
             "laenet.progress",
             "laenet.seeds",
             "laenet.streams",
+            "laenet.validation",
         ),
     ),
     (

@@ -11,17 +11,17 @@ plain arrays of :class:`UserArrays`.
 
 from __future__ import annotations
 
-import typing
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from laenet.errors import LaenetError, ScenarioError, did_you_mean
 from laenet.files import parse_yaml, read_text_file
+from laenet.validation import describe_error
 from laenet.vlm import VLMProfile, load_profile
 
 if TYPE_CHECKING:
@@ -556,58 +556,6 @@ def resolve_scenario_path(spec: str | Path) -> Path:
     raise ScenarioError(f"{spec}: file not found{hint} (built-in scenarios: {', '.join(builtin_scenarios())})")
 
 
-def _format_loc(loc: tuple[object, ...]) -> str:
-    parts: list[str] = []
-    for item in loc:
-        if isinstance(item, int):
-            parts.append(f"[{item}]")
-        else:
-            parts.append(("." if parts else "") + str(item))
-    return "".join(parts) or "(top level)"
-
-
-def _inner_model(annotation: object) -> type[BaseModel] | None:
-    """The model class inside an annotation such as ``tuple[User, ...] | None``."""
-    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-        return annotation
-    for arg in typing.get_args(annotation):
-        model = _inner_model(arg)
-        if model is not None:
-            return model
-    return None
-
-
-def _fields_at(loc: tuple[object, ...]) -> list[str]:
-    """The valid field names of the mapping at ``loc`` (list indices skipped), for "did you mean"."""
-    model: type[BaseModel] | None = Scenario
-    for item in loc:
-        if isinstance(item, int):
-            continue
-        field = model.model_fields.get(str(item)) if model is not None else None
-        model = _inner_model(field.annotation) if field is not None else None
-        if model is None:
-            return []
-    return list(model.model_fields) if model is not None else []
-
-
-def _describe(error: Any) -> str:
-    """One pydantic error as ``field.path: reason``."""
-    loc = tuple(x for x in error["loc"] if not (isinstance(x, str) and x.startswith("function-after")))
-    if error["type"] == "extra_forbidden":
-        key, parent = (str(loc[-1]), loc[:-1]) if loc else ("?", ())
-        where = f"{_format_loc(parent)}: " if parent else ""
-        return f"{where}unknown field '{key}'{did_you_mean(key, _fields_at(parent))}"
-    msg = str(error["msg"]).removeprefix("Value error, ")
-    value = error.get("input")
-    if (
-        isinstance(value, (bool, int, float, str))
-        and error["type"] not in ("value_error", "assertion_error")
-        and len(repr(value)) <= 40
-    ):
-        msg = f"{msg}, got {value!r}"
-    return f"{_format_loc(loc)}: {msg}" if loc else msg
-
-
 def parse_scenario(data: object, source: str) -> Scenario:
     """Validate a scenario mapping; every problem becomes one line of a ScenarioError naming ``source``."""
     if not isinstance(data, dict):
@@ -615,7 +563,7 @@ def parse_scenario(data: object, source: str) -> Scenario:
     try:
         scenario = Scenario.model_validate(data)
     except ValidationError as exc:
-        lines = [line for err in exc.errors() for line in _describe(err).splitlines()]
+        lines = [line for err in exc.errors() for line in describe_error(err, Scenario).splitlines()]
         raise ScenarioError("\n".join(f"{source}: {line}" for line in lines)) from None
     try:
         profile = scenario.profile()
