@@ -14,7 +14,6 @@ import json
 import re
 import shutil
 import subprocess
-import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import redirect_stdout
@@ -269,33 +268,29 @@ def test_multi_round_with_path_resources_says_how_it_trained(tmp_path: Path) -> 
     assert any(n.startswith("Resources: path-aware on multi-batch") for n in result["notes"])
 
 
-def test_missing_component_fails_only_that_experiment(
+def test_a_failing_experiment_fails_only_itself(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.setitem(sys.modules, "laenet.ppo", None)  # as if ppo.py were not there
+    from laenet.experiments import convergence
+
+    def broken(ctx: object) -> None:
+        raise RuntimeError("a bug in the convergence experiment")
+
+    monkeypatch.setattr(convergence, "run", broken)
     with pytest.raises(SystemExit) as exit_info:
         main(
-            [
-                "reproduce",
-                "--budget",
-                "tiny",
-                "--workers",
-                "1",
-                "--json",
-                "--only",
-                "convergence",
-                "multi_round",
-                "--out",
-                str(tmp_path),
-            ]
+            ["reproduce", "--budget", "tiny", "--workers", "1", "--json", "--only", "convergence", "zeta"]
+            + ["--out", str(tmp_path)]
         )
     assert exit_info.value.code == 1
     captured = capsys.readouterr()
     assert "convergence not reproduced" in captured.err
     summary = json.loads(captured.out)
     assert summary["experiments"]["convergence"]["status"] == "failed"
-    assert "laenet.ppo" in summary["experiments"]["convergence"]["error"]
-    assert summary["experiments"]["multi_round"]["status"] == "ok"  # falls back to ARPO-GH
+    error = summary["experiments"]["convergence"]["error"]
+    assert error.startswith("RuntimeError: a bug in the convergence experiment (traceback in convergence/error.log")
+    assert "a bug in the convergence experiment" in (tmp_path / "convergence" / "error.log").read_text()
+    assert summary["experiments"]["zeta"]["status"] == "ok"
     assert "Not reproduced" in (tmp_path / "report.md").read_text()
 
 
