@@ -1,6 +1,6 @@
 """Time to a good policy: a study of PPO batch layouts and epochs on laenet's batched env, printed as JSON.
 
-Each configuration (a set of :class:`~laenet.ppo.PPOConfig` overrides of the defaults) is trained for
+Each configuration (a set of :class:`~laenet.rl.config.PPOConfig` overrides of the defaults) is trained for
 ``--steps`` environment steps with ``--seeds`` seeds.  After every iteration the mean action is evaluated
 on ``--curve-episodes`` episodes from seed 10 000 (time not counted).  Reported per configuration, as the
 mean and a 95 % t-interval over seeds: final curve latency, latency on 200 evaluator episodes (seed 0),
@@ -25,10 +25,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
-from scipy import stats
 
-from laenet.evaluate import evaluate_policy
+from laenet.evaluate import confidence_half_width, evaluate_policy
 from laenet.rewards import load_reward
 from laenet.rl.config import PPOConfig
 from laenet.rl.trainer import PPOTrainer
@@ -292,8 +292,7 @@ def mean_ci(values: list[float]) -> dict[str, float | int]:
     mean = statistics.fmean(values)
     if len(values) < 2:
         return {"mean": mean, "ci95": math.nan, "n": 1}
-    half = stats.t.ppf(0.975, len(values) - 1) * statistics.stdev(values) / math.sqrt(len(values))
-    return {"mean": mean, "ci95": half, "n": len(values)}
+    return {"mean": mean, "ci95": confidence_half_width(np.asarray(values)), "n": len(values)}
 
 
 def timed_training(trainer: PPOTrainer, eval_every: int = 1) -> list[tuple[int, float, float, float]]:

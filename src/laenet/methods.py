@@ -1,5 +1,5 @@
 """Every method of the comparisons by name (§VII-C): the baselines of :mod:`laenet.policies`, the offline plan
-of :mod:`laenet.offline` and trained runs of :mod:`laenet.ppo` — one factory, so that ``laenet evaluate
+of :mod:`laenet.offline` and trained runs of :mod:`laenet.rl` — one factory, so that ``laenet evaluate
 --policy NAME``, ``optimize-trajectory --compare`` and the experiments build the same policy from the same name."""
 
 from __future__ import annotations

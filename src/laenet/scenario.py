@@ -11,18 +11,21 @@ plain arrays of :class:`UserArrays`.
 
 from __future__ import annotations
 
-import typing
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from laenet.errors import LaenetError, ScenarioError, did_you_mean
 from laenet.files import parse_yaml, read_text_file
+from laenet.validation import describe_error
 from laenet.vlm import VLMProfile, load_profile
+
+if TYPE_CHECKING:
+    import torch
 
 
 class _Model(BaseModel):
@@ -468,14 +471,42 @@ class Scenario(_Model):
             return self.fixed_user_sets[0]
         import torch
 
-        from laenet.env.core import random_layout
-
         layout = random_layout(self, torch.tensor([seed]))
         fields = ("queries", "min_accuracy", "bandwidth_hz", "max_power_w", "downlink_s")
         return tuple(
             User(position=tuple(layout["position"][0, n].tolist()), **{f: layout[f][0, n].item() for f in fields})
             for n in range(layout["position"].shape[1])
         )
+
+
+def random_layout(scenario: Scenario, seeds: torch.Tensor) -> dict[str, np.ndarray]:
+    """Users of ``layout: random`` episodes (docs/scenario.md): uniform in the area, the first
+    ``round(high_demand_fraction * N)`` high-demand; fields ``(k, N)``, positions ``(k, N, 3)``."""
+    import torch  # here, not above: laenet solve and scenario checks run without torch
+
+    from laenet import streams
+
+    assert scenario.num_users is not None
+    n = scenario.num_users
+    index = torch.arange(n)[None, :]
+    seeds = seeds.cpu()[:, None]
+    ux = streams.uniform(seeds, streams.LAYOUT, 2 * index).numpy()
+    uy = streams.uniform(seeds, streams.LAYOUT, 2 * index + 1).numpy()
+    (x0, x1), (y0, y1) = scenario.area.x, scenario.area.y
+    position = np.stack([x0 + (x1 - x0) * ux, y0 + (y1 - y0) * uy, np.zeros_like(ux)], axis=-1)
+    defaults = scenario.user_defaults or User(position=(0.0, 0.0, 0.0))
+    n_high = int(round(scenario.high_demand_fraction * n))
+    high = np.arange(n) < n_high
+    k = position.shape[0]
+    full = {
+        name: np.full((k, n), float(getattr(defaults, name))) for name in ("bandwidth_hz", "max_power_w", "downlink_s")
+    }
+    full["queries"] = np.broadcast_to(np.where(high, HIGH_DEMAND["queries"], LOW_DEMAND["queries"]), (k, n)) * 1.0
+    full["min_accuracy"] = (
+        np.broadcast_to(np.where(high, HIGH_DEMAND["min_accuracy"], LOW_DEMAND["min_accuracy"]), (k, n)) * 1.0
+    )
+    full["position"] = position
+    return full
 
 
 @dataclass(frozen=True)
@@ -525,58 +556,6 @@ def resolve_scenario_path(spec: str | Path) -> Path:
     raise ScenarioError(f"{spec}: file not found{hint} (built-in scenarios: {', '.join(builtin_scenarios())})")
 
 
-def _format_loc(loc: tuple[object, ...]) -> str:
-    parts: list[str] = []
-    for item in loc:
-        if isinstance(item, int):
-            parts.append(f"[{item}]")
-        else:
-            parts.append(("." if parts else "") + str(item))
-    return "".join(parts) or "(top level)"
-
-
-def _inner_model(annotation: object) -> type[BaseModel] | None:
-    """The model class inside an annotation such as ``tuple[User, ...] | None``."""
-    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-        return annotation
-    for arg in typing.get_args(annotation):
-        model = _inner_model(arg)
-        if model is not None:
-            return model
-    return None
-
-
-def _fields_at(loc: tuple[object, ...]) -> list[str]:
-    """The valid field names of the mapping at ``loc`` (list indices skipped), for "did you mean"."""
-    model: type[BaseModel] | None = Scenario
-    for item in loc:
-        if isinstance(item, int):
-            continue
-        field = model.model_fields.get(str(item)) if model is not None else None
-        model = _inner_model(field.annotation) if field is not None else None
-        if model is None:
-            return []
-    return list(model.model_fields) if model is not None else []
-
-
-def _describe(error: Any) -> str:
-    """One pydantic error as ``field.path: reason``."""
-    loc = tuple(x for x in error["loc"] if not (isinstance(x, str) and x.startswith("function-after")))
-    if error["type"] == "extra_forbidden":
-        key, parent = (str(loc[-1]), loc[:-1]) if loc else ("?", ())
-        where = f"{_format_loc(parent)}: " if parent else ""
-        return f"{where}unknown field '{key}'{did_you_mean(key, _fields_at(parent))}"
-    msg = str(error["msg"]).removeprefix("Value error, ")
-    value = error.get("input")
-    if (
-        isinstance(value, (bool, int, float, str))
-        and error["type"] not in ("value_error", "assertion_error")
-        and len(repr(value)) <= 40
-    ):
-        msg = f"{msg}, got {value!r}"
-    return f"{_format_loc(loc)}: {msg}" if loc else msg
-
-
 def parse_scenario(data: object, source: str) -> Scenario:
     """Validate a scenario mapping; every problem becomes one line of a ScenarioError naming ``source``."""
     if not isinstance(data, dict):
@@ -584,7 +563,7 @@ def parse_scenario(data: object, source: str) -> Scenario:
     try:
         scenario = Scenario.model_validate(data)
     except ValidationError as exc:
-        lines = [line for err in exc.errors() for line in _describe(err).splitlines()]
+        lines = [line for err in exc.errors() for line in describe_error(err, Scenario).splitlines()]
         raise ScenarioError("\n".join(f"{source}: {line}" for line in lines)) from None
     try:
         profile = scenario.profile()

@@ -30,7 +30,7 @@ import resource
 import signal
 import sys
 import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +42,7 @@ from laenet.design.sandbox import SandboxLimits, check_contexts, exercise, stati
 from laenet.env.core import BatchedUAVEnv
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
-from laenet.rewards import RewardFn, load_reward
+from laenet.rewards import RewardFn, RewardRef, load_reward
 from laenet.rl.agent import mlp
 from laenet.rl.config import PPOConfig
 from laenet.rl.normalize import RunningMeanStd
@@ -128,7 +128,7 @@ def candidate_module(request: Mapping[str, Any]) -> RewardFn:
     folder = Path(tempfile.mkdtemp(prefix="laenet-candidate-"))
     path = folder / f"{request['label']}.py"
     path.write_text(str(request["code"]), encoding="utf-8")
-    return load_reward(f"{path}:{request['function']}")
+    return RewardRef(path, str(request["function"])).load()
 
 
 def reward_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds: Mapping[str, int]) -> None:
@@ -146,7 +146,7 @@ def reward_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channe
 
 
 # ----------------------------------------------------------------------------------------------- train
-def component_series(history: list[Mapping[str, Any]]) -> dict[str, list[float]]:
+def component_series(history: Sequence[Mapping[str, Any]]) -> dict[str, list[float]]:
     """Each reward component's per-episode sum, one value per training iteration that finished episodes."""
     names = list(dict.fromkeys(key[len("reward/") :] for row in history for key in row if key.startswith("reward/")))
     return {

@@ -3,7 +3,7 @@
 A structured answer is data: its reward is built from laenet's own building blocks
 (:func:`laenet.design.reward_language.build_reward`) and runs no model-written code, so it needs none of
 the isolated children of the code path (a check child, a training child and a scoring child per candidate).
-:class:`RoundRunner` trains every candidate x seed of a round with laenet's trainer (:func:`laenet.ppo.train`,
+:class:`RoundRunner` trains every candidate x seed of a round with laenet's trainer (:func:`laenet.rl.trainer.train`,
 one thread each, the candidates' layout of :class:`~laenet.design.evaluation.EvaluationConfig`) and scores
 each policy with the common evaluator on the held-out episodes of
 :func:`~laenet.design.evaluation.held_out_episodes`, the same episodes as the code path.  With one worker the

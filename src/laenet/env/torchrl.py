@@ -254,7 +254,7 @@ class TorchRLPolicy:
 # ------------------------------------------------------------------------------- TorchRL's PPO / MAPPO
 @dataclass(frozen=True)
 class TorchRLPPOConfig:
-    """TorchRL PPO settings; the defaults are laenet's :class:`laenet.ppo.PPOConfig` where both have the
+    """TorchRL PPO settings; the defaults are laenet's :class:`laenet.rl.config.PPOConfig` where both have the
     setting (budget, envs x slots, minibatches, epochs, learning rate and its linear decay, gamma, lambda, clip,
     64-64 tanh networks, gradient clipping)."""
 
@@ -408,7 +408,7 @@ def train_ppo(
         sample_log_prob=(*group, "sample_log_prob"),
     )
     loss_module.make_value_estimator(gamma=config.gamma, lmbda=config.gae_lambda)
-    estimator: GAE = loss_module.value_estimator  # type: ignore[assignment]
+    estimator: GAE = loss_module.value_estimator
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.learning_rate, eps=1e-5)
     iterations = config.num_iterations
     collector = Collector(

@@ -7,16 +7,17 @@ never seen these users; without PPO it is ARPO-GH.  ARPO-GH and the offline plan
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
+from mpl_toolkits.mplot3d.axes3d import Axes3D
 
+from laenet.drawing import draw_layout, legend_below
 from laenet.experiments.common import (
     METHOD_COLORS,
     METHOD_LABELS,
     Context,
     ExperimentResult,
-    MissingComponent,
     blank_figure,
     mean_ci,
     pm,
@@ -24,7 +25,6 @@ from laenet.experiments.common import (
     save_figure,
     write_csv,
 )
-from laenet.experiments.drawing import draw_layout, legend_below
 from laenet.experiments.executor import Run
 from laenet.scenario import load_scenario
 
@@ -41,25 +41,18 @@ def run(ctx: Context) -> ExperimentResult:
     scenario = load_scenario("multi-batch")
     notes: list[str] = []
     runs = {"gh": ctx.eval_run(scenario, "gh", "evaluate ARPO-GH on multi-batch")}
-    shown = "gh"
-    try:
-        trained = ctx.train_all(random_three_users(), methods=("llara",), seeds=1)[("llara", 0)]
-        runs["llara"] = ctx.eval_run(
-            scenario, "trained", "evaluate ARPO-LLaRA (random 3-user) on multi-batch", trained=trained
-        )
-        ctx.policy_dir(*trained)
-        shown = "llara"
-        notes.append(
-            f"ARPO-LLaRA was trained on random 3-user layouts (seed 0, {ctx.train_steps:,} steps); "
-            f"on its own training distribution it reaches "
-            f"{np.mean(trained[1]['evaluation']['latency_s']):.2f} s."
-        )
-    except MissingComponent as exc:
-        notes.append(f"ARPO-LLaRA left out, the figure shows ARPO-GH: {exc}")
-    try:
-        runs["offline"] = ctx.eval_run(scenario, "offline", "plan and evaluate Offline on multi-batch")
-    except MissingComponent as exc:
-        notes.append(f"offline reference left out: {exc}")
+    trained = ctx.train_all(random_three_users(), methods=("llara",), seeds=1)[("llara", 0)]
+    runs["llara"] = ctx.eval_run(
+        scenario, "trained", "evaluate ARPO-LLaRA (random 3-user) on multi-batch", trained=trained
+    )
+    ctx.policy_dir(*trained)
+    shown = "llara"
+    notes.append(
+        f"ARPO-LLaRA was trained on random 3-user layouts (seed 0, {ctx.train_steps:,} steps); "
+        f"on its own training distribution it reaches "
+        f"{np.mean(trained[1]['evaluation']['latency_s']):.2f} s."
+    )
+    runs["offline"] = ctx.eval_run(scenario, "offline", "plan and evaluate Offline on multi-batch")
     evaluations = dict(zip(runs, ctx.map(list(runs.values()))))
 
     rows: list[dict[str, Any]] = []
@@ -98,7 +91,7 @@ def run(ctx: Context) -> ExperimentResult:
     legend_below(ax_top)
     ax_top.set_title("(a) Top view of the UAV horizontal trajectory")
 
-    ax_3d = fig.add_axes((0.45, 0.06, 0.44, 0.88), projection="3d")
+    ax_3d = cast(Axes3D, fig.add_axes((0.45, 0.06, 0.44, 0.88), projection="3d"))
     slots = np.arange(len(trajectory))
     ax_3d.plot(trajectory[:, 0], trajectory[:, 1], trajectory[:, 2], color="0.6", lw=0.8)
     points = ax_3d.scatter(trajectory[:, 0], trajectory[:, 1], trajectory[:, 2], c=slots, cmap="viridis", s=6)
