@@ -4,7 +4,12 @@ the round trained in one go, resume, and the readable reward file."""
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -260,3 +265,71 @@ def test_no_answer_crashes_the_parent():
     for name in HOSTILE:
         parsed = parse_answer(STRUCTURED[name])
         assert parsed.spec is None and parsed.reason, name
+
+
+POOL_SCRIPT = """
+import json, time
+from laenet.design.evaluation import EvaluationConfig, TrainingJob
+from laenet.design.round_training import RoundRunner
+
+# an empty scenario is refused at once: the pool's two workers start, and no training runs
+jobs = [TrainingJob(f"c/s{s}", "c", s, "bottleneck", {}, EvaluationConfig()) for s in (0, 1)]
+runner = RoundRunner(2)
+outcomes = runner.run(jobs, lambda outcome: None)
+print(json.dumps(sorted(o.error for o in outcomes.values())), flush=True)
+time.sleep(600)
+"""
+
+
+def process_states() -> dict[int, tuple[str, int]]:
+    """``pid: (state, parent pid)`` of every process, from /proc."""
+    states = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # ended meanwhile
+            continue
+        states[int(stat.parent.name)] = (fields[0], int(fields[1]))
+    return states
+
+
+def descendants(pid: int) -> set[int]:
+    """Every process below ``pid``."""
+    states = process_states()
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, (_, parent) in states.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def alive(pids: set[int]) -> set[int]:
+    """The processes of ``pids`` that still run (a zombie has ended)."""
+    states = process_states()
+    return {pid for pid in pids if pid in states and states[pid][0] != "Z"}
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs Linux's /proc")
+def test_the_worker_pool_ends_with_a_killed_design_process():
+    """SIGKILL leaves the design process no chance to stop its pool (SIGTERM, without a handler in laenet,
+    ends it the same way); the workers and the forkserver end by themselves."""
+    process = subprocess.Popen(
+        [sys.executable, "-c", POOL_SCRIPT],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    try:
+        errors = json.loads(process.stdout.readline())
+        assert len(errors) == 2 and all(e.startswith("training failed: scenario of") for e in errors)
+        below = descendants(process.pid)
+        assert len(below) >= 3  # the forkserver and two workers
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while alive(below) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not alive(below), f"processes of the killed run still run: {sorted(alive(below))}"
+    finally:
+        process.kill()
+        process.wait()

@@ -8,19 +8,24 @@ one thread each, the candidates' layout of :class:`~laenet.design.evaluation.Eva
 each policy with the common evaluator on the held-out episodes of
 :func:`~laenet.design.evaluation.held_out_episodes`, the same episodes as the code path.  With one worker the
 trainings run in this process, one after the other; with more, in a pool of that many worker processes
-started once per design run.  Each training depends only on its own job (seeded generators, one thread), so
-it is bit for bit the training it would be alone.  Built-in rewards (the baseline) train the same way.
+started once per design run, which end with the design process even when it is killed.  Each training
+depends only on its own job (seeded generators, one thread), so it is bit for bit the training it would be
+alone.  Built-in rewards (the baseline) train the same way.
 """
 
 from __future__ import annotations
 
 import math
 import multiprocessing
+import os
+import select
 import shutil
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
+from typing import Any
 
 from laenet.design.child import component_series
 from laenet.design.evaluation import OnDone, TrainingJob, TrainingOutcome, held_out_episodes
@@ -87,10 +92,9 @@ def train_structured(job: TrainingJob) -> TrainingOutcome:
             error="the trained policy's latency is not finite",
             wall_s=time.perf_counter() - started,
         )
-    curve = [float(row["eval_latency_s"]) for row in result.history if "eval_latency_s" in row]
-    components = {
-        name: [v for v in values if math.isfinite(v)] for name, values in component_series(result.history).items()
-    }
+    history: list[Mapping[str, Any]] = list(result.history)
+    curve = [float(row["eval_latency_s"]) for row in history if "eval_latency_s" in row]
+    components = {name: [v for v in values if math.isfinite(v)] for name, values in component_series(history).items()}
     return TrainingOutcome(
         job.key,
         job.candidate,
@@ -101,6 +105,39 @@ def train_structured(job: TrainingJob) -> TrainingOutcome:
         wall_s=time.perf_counter() - started,
         heldout_episodes=episodes,
     )
+
+
+PARENT_POLL_S = 0.5  # how often a worker looks for its design process where pidfd_open is missing
+
+
+def end_with(design_pid: int) -> None:
+    """Pool worker initialiser: end this worker as soon as the design process ``design_pid`` ends, even by
+    SIGTERM or SIGKILL.  A worker's parent is the forkserver, which lives as long as its workers do, so the
+    worker watches the design process itself: a thread waits on its pidfd (Linux), else polls it every
+    :data:`PARENT_POLL_S` s.  A worker whose design process is already gone ends at once."""
+    try:
+        watched = os.pidfd_open(design_pid)
+    except ProcessLookupError:
+        os._exit(1)
+    except (AttributeError, OSError):  # no pidfd_open on this platform or kernel
+        watcher = threading.Thread(target=_poll_until_gone, args=(design_pid,), daemon=True)
+    else:
+        watcher = threading.Thread(target=_wait_until_readable, args=(watched,), daemon=True)
+    watcher.start()
+
+
+def _wait_until_readable(pidfd: int) -> None:
+    select.select([pidfd], [], [])  # a pidfd is readable once its process has ended
+    os._exit(1)
+
+
+def _poll_until_gone(pid: int) -> None:
+    while True:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            os._exit(1)
+        time.sleep(PARENT_POLL_S)
 
 
 class RoundRunner:
@@ -126,7 +163,9 @@ class RoundRunner:
             # make a fork unsafe), so that the workers start without importing torch again
             context = multiprocessing.get_context("forkserver")
             context.set_forkserver_preload([__name__])
-            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=context)
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.workers, mp_context=context, initializer=end_with, initargs=(os.getpid(),)
+            )
         futures: list[Future[TrainingOutcome]] = [self._pool.submit(train_structured, job) for job in jobs]
         try:
             for future in as_completed(futures):
