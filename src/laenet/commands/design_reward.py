@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from laenet.commands.common import (
     add_scenario_argument,
@@ -243,12 +243,12 @@ def insights_text(value: str | None) -> str | None:
     return value
 
 
-def answer_form(args: argparse.Namespace) -> str:
+def answer_form(args: argparse.Namespace) -> Literal["code", "structured"]:
     """``--answer``, defaulting to structured for a local model (small models fail at code, and the grammar
     of llama.cpp makes every answer valid) and to code for a remote endpoint (the paper's method, and a
     capable model writes rewards the language cannot express)."""
     if args.answer is not None:
-        return str(args.answer)
+        return "code" if args.answer == "code" else "structured"  # argparse's choices
     return "structured" if args.local_model is not None else "code"
 
 
@@ -462,7 +462,7 @@ def run(args: argparse.Namespace) -> None:
     from contextlib import nullcontext
 
     from laenet.commands.common import scenario_with_overrides
-    from laenet.design.evaluation import EvaluationConfig, make_runner
+    from laenet.design.evaluation import EvaluationConfig, Runner, make_runner
     from laenet.design.isolation import Isolation
     from laenet.design.loop import DesignConfig, design_reward
     from laenet.design.round_training import RoundRunner
@@ -491,6 +491,8 @@ def run(args: argparse.Namespace) -> None:
     server = make_local_server(args, out_dir)
     designer = make_designer(args, scenario, out_dir, server)
     workers = args.workers or os.cpu_count() or 1
+    runner: Runner
+    round_runner: RoundRunner | None
     if answer == "structured":  # no model code runs: no isolation, a round trains in one go
         if args.ray_address:
             raise LaenetError("--ray-address trains code answers; structured ones train here in one go")

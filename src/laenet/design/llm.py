@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import openai
-from openai.types.chat import ChatCompletion
+from openai.types.chat import ChatCompletion, ChatCompletionUserMessageParam
 
 from laenet.errors import LaenetError
 
@@ -292,15 +292,15 @@ class LLMClient:
         cfg = self.config
         words = " ".join(f"w{i}" for i in range(CALIBRATION_WORDS))
         nonce = time.time_ns()  # first, so that no cached prompt prefix shortens the measurement
-        messages = [{"role": "user", "content": f"{nonce} {words}\nRepeat the words above, separated by spaces."}]
-        prompt = self.estimate_tokens(messages)
+        content = f"{nonce} {words}\nRepeat the words above, separated by spaces."
+        prompt = self.estimate_tokens([{"role": "user", "content": content}])
         start = time.monotonic()
         first = last = None
         chunks = 0
         try:
             stream = self._client.chat.completions.create(
                 model=cfg.model,
-                messages=messages,
+                messages=[ChatCompletionUserMessageParam(role="user", content=content)],
                 max_tokens=CALIBRATION_TOKENS,
                 temperature=0.0,
                 stream=True,

@@ -23,7 +23,7 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from laenet.design.llm import LLMClient, LLMConfig, Speed
 from laenet.errors import LaenetError
@@ -124,7 +124,7 @@ class LocalModelServer:
     def base_url(self) -> str:
         return f"http://127.0.0.1:{self.port}/v1"
 
-    def config(self, **settings: object) -> LLMConfig:
+    def config(self, **settings: Any) -> LLMConfig:
         """The client configuration for this server (``settings`` as for :class:`LLMConfig`)."""
         if self.timeout_s is not None:
             settings["timeout_s"] = self.timeout_s
@@ -135,7 +135,7 @@ class LocalModelServer:
             ask_n=False,
             context_tokens=self.context_tokens,
             **settings,
-        )  # type: ignore[arg-type]
+        )
 
     def command(self) -> list[str]:
         command = [

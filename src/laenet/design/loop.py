@@ -365,8 +365,18 @@ def round_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
+class ProgressReport(Protocol):
+    """What the loop reports while it runs (the command's bar or lines, or :class:`Progress`)."""
+
+    def begin(self, title: str, total: int) -> None: ...
+
+    def step(self, text: str) -> None: ...
+
+    def message(self, text: str) -> None: ...
+
+
 class Progress:
-    """What the loop reports while it runs; the default reports nothing."""
+    """The default :class:`ProgressReport`: reports nothing."""
 
     def begin(self, title: str, total: int) -> None:
         """A stage of ``total`` steps starts (e.g. the trainings of a round)."""
@@ -437,7 +447,7 @@ class _DesignRun:
         config: DesignConfig,
         journal: Journal,
         runner: Runner,
-        progress: Progress,
+        progress: ProgressReport,
         check_workers: int | None,
         isolation: Isolation | None,
         round_runner: Runner,
@@ -766,7 +776,7 @@ def design_reward(
     out_dir: str | Path,
     runner: Runner,
     resume: bool = False,
-    progress: Progress | None = None,
+    progress: ProgressReport | None = None,
     check_workers: int | None = None,
     isolation: Isolation | None = None,
     round_runner: Runner | None = None,

@@ -346,7 +346,9 @@ def refinement_messages(
     if not feedback:
         raise ValueError("refinement needs the feedback of at least one candidate")
     prompts = prompts or load_prompts()
-    scored = sorted((c for c in feedback if c.latency_s is not None), key=lambda c: c.latency_s)
+    scored = sorted(
+        (c for c in feedback if c.latency_s is not None), key=lambda c: math.inf if c.latency_s is None else c.latency_s
+    )
     failed = [c for c in feedback if c.error is not None]
     score_lines = [f"{rank}. {c.name}: {c.latency_s:.3f} s{_reference_note(c)}" for rank, c in enumerate(scored, 1)]
     score_lines += [f"- {c.name}: no score (see below)" for c in failed]

@@ -27,7 +27,7 @@ import re
 import textwrap
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypeAlias
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -180,10 +180,16 @@ REDUCTION_MEANINGS = {
 }
 _REDUCE_METHODS = {"max": "amax", "min": "amin", "mean": "mean", "sum": "sum"}
 
-FieldName = Literal[tuple(FIELDS)]  # type: ignore[valid-type]
-UnitName = Literal[tuple(UNITS)]  # type: ignore[valid-type]
-TransformName = Literal[tuple(TRANSFORMS)]  # type: ignore[valid-type]
-ReductionName = Literal[(*USER_REDUCTIONS, "none")]  # type: ignore[valid-type]
+if TYPE_CHECKING:  # a type checker sees plain names; pydantic validates (and the schema lists) the tables' keys
+    FieldName: TypeAlias = str
+    UnitName: TypeAlias = str
+    TransformName: TypeAlias = str
+    ReductionName: TypeAlias = str
+else:
+    FieldName = Literal[tuple(FIELDS)]
+    UnitName = Literal[tuple(UNITS)]
+    TransformName = Literal[tuple(TRANSFORMS)]
+    ReductionName = Literal[(*USER_REDUCTIONS, "none")]
 
 
 # ---------------------------------------------------------------------------------------------- model
@@ -435,9 +441,10 @@ def render(spec: RewardSpec) -> str:
     blocks: list[Callable[..., Any]] = []
     for term in spec.terms:
         block = FIELDS[term.field].block
-        used = [block] if block is not None else []
+        used: list[Callable[..., Any]] = [block] if block is not None else []
         used += [TRANSFORMS[name] for name in term.transforms]
-        used += {"var": [value_at_risk], "worst": [worst_user]}.get(term.reduce, [])
+        reduction_blocks: dict[str, list[Callable[..., Any]]] = {"var": [value_at_risk], "worst": [worst_user]}
+        used += reduction_blocks.get(term.reduce, [])
         blocks += [b for b in used if b not in blocks]
     constants = ["MBIT = 1000000.0", "KM = 1000.0"] + ([f"CLIP = {CLIP!r}"] if clip in blocks else [])
     reasoning = "".join(c if c.isprintable() else " " for c in spec.reasoning).strip() or "(none)"
