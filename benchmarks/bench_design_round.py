@@ -5,29 +5,62 @@ go through a round twice: as code answers (the Python that ``render`` writes, fe
 checked in isolated children, each trained in an isolated child and scored by a fresh isolated process, the
 path of ``design-reward --answer code``) and as structured answers (parsed and built in this process, trained
 and scored by :class:`laenet.design.round_training.RoundRunner`, the path of ``--answer structured``), with
-the same number of workers.  It prints one JSON object: both wall times, their ratio, and each candidate's
-latency on both paths (the same held-out episodes), and the load average at the end.
+the same number of workers.  The structured round runs twice with the same runner: the first round of a
+design run, which pays the process's one-time costs (importing ``torch._dynamo``, which torch's optimiser
+does at its first use), and the next one, which does not (a code candidate's children pay them every time).
+It prints one JSON object: the wall times, their ratios, each candidate's latency on both paths (the same
+held-out episodes; ``same_latency`` also covers the second structured round), and the load average at the end.
 
     python benchmarks/bench_design_round.py [--candidates 8] [--train-steps 20000] [--workers 2]
+
+With ``--profile`` it runs only the structured round, in this process under cProfile, and prints where its
+time goes instead: PPO's rollouts and updates, the evaluations of the latency curve during training, the
+held-out scoring, the run folder's files (each written with an fsync) and the rest.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import inspect
 import json
 import os
 import platform
+import pstats
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
+from laenet import ppo
 from laenet.design.evaluation import EvaluationConfig, LocalRunner, TrainingJob
 from laenet.design.reward_language import parse_answer, render, risk_aware_answer, spec_of
 from laenet.design.round_training import RoundRunner
 from laenet.design.sandbox import SandboxLimits, check_responses, default_isolation
+from laenet.evaluate import evaluate_policy
+from laenet.files import atomic_write_bytes
 from laenet.scenario import load_scenario
+
+
+def structured_jobs(texts: list[str], scenario_json: dict, config: EvaluationConfig, folder: Path) -> list[TrainingJob]:
+    """The trainings of a round of structured answers (parsed here, as the loop does)."""
+    parsed = [parse_answer(text) for text in texts]
+    assert all(p.spec is not None for p in parsed)
+    return [
+        TrainingJob(
+            key=f"c{i}/s0",
+            candidate=f"c{i}",
+            seed=0,
+            reward=f"c{i}.py:reward",
+            scenario=scenario_json,
+            config=config,
+            spec=p.spec.to_json(),
+            run_dir=str(folder / f"run{i}"),
+        )
+        for i, p in enumerate(parsed)
+        if p.spec is not None
+    ]
 
 
 def answers(k: int) -> list[dict]:
@@ -65,12 +98,46 @@ def answers(k: int) -> list[dict]:
     return out
 
 
+# the parts --profile reports, by their code objects (cumulative time); "held-out scoring" is the calls of
+# evaluate_policy that are not the curve's (PPOTrainer.evaluate)
+PROFILED = {
+    "trainings (laenet.ppo.train)": ppo.train,
+    "PPO rollouts": ppo.PPOTrainer.collect_rollout,
+    "PPO updates": ppo.PPOTrainer.update,
+    "latency curve (evaluations during training)": ppo.PPOTrainer.evaluate,
+    "every evaluate_policy": evaluate_policy,
+    "run folder files (atomic writes, fsync)": atomic_write_bytes,
+    "checkpoint snapshots (state_dict copies)": ppo.PPOTrainer.state_dict,
+    "the optimiser's first import of torch._dynamo": torch.optim.Optimizer.__init__,
+}
+
+
+def profile_structured(jobs: list[TrainingJob]) -> dict[str, float]:
+    """Seconds of the structured round (one worker, this process) in each part of :data:`PROFILED`."""
+    profiler = cProfile.Profile()
+    started = time.perf_counter()
+    profiler.enable()
+    RoundRunner(1).run(jobs, lambda outcome: None)
+    profiler.disable()
+    total = time.perf_counter() - started
+    stats = pstats.Stats(profiler).stats  # type: ignore[attr-defined]  # the raw table: (file, line, name) -> times
+    parts = {"round (wall)": total}
+    for label, function in PROFILED.items():
+        code = inspect.unwrap(function).__code__
+        parts[label] = sum(
+            row[3] for key, row in stats.items() if key == (code.co_filename, code.co_firstlineno, code.co_name)
+        )
+    parts["held-out scoring"] = parts["every evaluate_policy"] - parts["latency curve (evaluations during training)"]
+    return {k: round(v, 3) for k, v in parts.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="dist-i")
     parser.add_argument("--candidates", type=int, default=8)
     parser.add_argument("--train-steps", type=int, default=20_000)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--profile", action="store_true", help="profile the structured round instead")
     args = parser.parse_args()
     torch.set_num_threads(1)
     scenario = load_scenario(args.scenario)
@@ -79,6 +146,22 @@ def main() -> None:
     texts = [json.dumps(s.to_json()) for s in specs]
     codes = [f"Reasoning.\n\n```python\n{render(s)}```\n" for s in specs]
     scenario_json = scenario.model_dump(mode="json")
+    if args.profile:
+        with tempfile.TemporaryDirectory(prefix="laenet-bench-round-") as folder:
+            parts = profile_structured(structured_jobs(texts, scenario_json, config, Path(folder)))
+        print(
+            json.dumps(
+                {
+                    "benchmark": "design_round_profile",
+                    "candidates": args.candidates,
+                    "train_steps": args.train_steps,
+                    "seconds": parts,
+                    "load_average": os.getloadavg(),
+                },
+                indent=1,
+            )
+        )
+        return
     isolation = default_isolation()
     limits = SandboxLimits(num_users=scenario.num_users_per_episode)
     with tempfile.TemporaryDirectory(prefix="laenet-bench-round-") as folder:
@@ -106,31 +189,20 @@ def main() -> None:
         code_outcomes = LocalRunner(args.workers, isolation).run(jobs, lambda outcome: None)
         code_s = time.perf_counter() - started
 
-        started = time.perf_counter()
-        parsed = [parse_answer(text) for text in texts]
-        assert all(p.spec is not None for p in parsed)
-        jobs = [
-            TrainingJob(
-                key=f"c{i}/s0",
-                candidate=f"c{i}",
-                seed=0,
-                reward=f"c{i}.py:reward",
-                scenario=scenario_json,
-                config=config,
-                spec=p.spec.to_json(),
-                run_dir=str(base / "structured" / f"run{i}"),
-            )
-            for i, p in enumerate(parsed)
-            if p.spec is not None
-        ]
+        # the first structured round of a design run, then the next one (the same runner, as in the loop: the
+        # process and its pool have paid their one-time costs, e.g. torch._dynamo, imported by the first optimiser)
         runner = RoundRunner(args.workers)
+        structured_s, outcomes = [], []
         try:
-            structured_outcomes = runner.run(jobs, lambda outcome: None)
+            for round_index in range(2):
+                started = time.perf_counter()
+                jobs = structured_jobs(texts, scenario_json, config, base / f"structured{round_index}")
+                outcomes.append(runner.run(jobs, lambda outcome: None))
+                structured_s.append(time.perf_counter() - started)
         finally:
             runner.close()
-        structured_s = time.perf_counter() - started
     latencies = {
-        key: {"code": code_outcomes[key].latency_s, "structured": structured_outcomes[key].latency_s}
+        key: {"code": code_outcomes[key].latency_s, "structured": outcomes[0][key].latency_s}
         for key in sorted(code_outcomes)
     }
     print(
@@ -143,10 +215,13 @@ def main() -> None:
                 "workers": args.workers,
                 "machine": platform.machine(),
                 "code_round_s": round(code_s, 2),
-                "structured_round_s": round(structured_s, 2),
-                "ratio": round(code_s / structured_s, 2),
+                "structured_round_s": round(structured_s[0], 2),
+                "ratio": round(code_s / structured_s[0], 2),
+                "structured_next_round_s": round(structured_s[1], 2),
+                "ratio_next_round": round(code_s / structured_s[1], 2),
                 "load_average": os.getloadavg(),
-                "same_latency": all(v["code"] == v["structured"] for v in latencies.values()),
+                "same_latency": all(v["code"] == v["structured"] for v in latencies.values())
+                and all(outcomes[1][key].latency_s == v["structured"] for key, v in latencies.items()),
                 "latency_s": latencies,
             },
             indent=1,

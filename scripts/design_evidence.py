@@ -8,9 +8,10 @@ baseline on the same final seeds, trainings) and the mean over the runs with the
 Student-t 95 % interval.  With ``--against GROUP`` every group is also compared with that group (e.g. the
 evolve designer) seed by seed: the mean of the paired differences of the best latencies, with its interval.
 The wall time of a run is the time from its ``heldout.key`` (written when the run starts) to its
-``summary.json`` (written when it ends): a resumed run's is wrong.
+``summary.json`` (written when it ends): a resumed run's is wrong.  ``--save FILE`` writes the records read
+from the folders (a JSON list), and ``--records FILE`` adds such a list: runs whose folders are gone.
 
-    python scripts/design_evidence.py RUN_DIR... [--against evolve/-/code] [--json]
+    python scripts/design_evidence.py [RUN_DIR...] [--records FILE] [--save FILE] [--against evolve/-/code] [--json]
 """
 
 from __future__ import annotations
@@ -111,11 +112,17 @@ def shown(value: dict[str, float | int] | None, digits: int = 2) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="folders of finished design-reward runs")
+    parser.add_argument("runs", nargs="*", type=Path, help="folders of finished design-reward runs")
+    parser.add_argument("--records", type=Path, action="append", default=[], help="a JSON list of run records")
+    parser.add_argument("--save", type=Path, help="write the records of the folders to this JSON file")
     parser.add_argument("--against", help="group to compare with seed by seed, e.g. evolve/-/code")
     parser.add_argument("--json", action="store_true", help="print the table as one JSON object")
     args = parser.parse_args()
     records = [run_record(folder) for folder in args.runs if (folder / SUMMARY_FILE).is_file()]
+    if args.save:
+        args.save.write_text(json.dumps(records, indent=1) + "\n")
+    for file in args.records:
+        records += json.loads(file.read_text())
     table = group_table(records, args.against)
     if args.json:
         print(json.dumps(table, indent=1))
@@ -124,7 +131,8 @@ def main() -> None:
         print(f"## {name}")
         for run in entry["runs"]:
             print(
-                f"  seed {run['seed']}: valid {' / '.join(run['valid_per_round'])}, trained {run['trained']}, "
+                f"  seed {run['seed']} ({run['run']}): valid {' / '.join(run['valid_per_round'])}, "
+                f"trained {run['trained']}, "
                 f"tokens {run['prompt_tokens']} + {run['completion_tokens']}, requests {run['request_s']:.0f} s, "
                 f"wall {run['wall_s']:.0f} s, best {run['best']} {run['best_latency_s']:.3f} s, "
                 f"bottleneck {run['bottleneck_latency_s']:.3f} s, trainings {run['trainings']}"
