@@ -2,11 +2,12 @@
 with real models).
 
 Reads the ``summary.json`` and ``journal.jsonl`` of finished ``laenet design-reward`` runs and groups them by
-designer, model and answer format (from the journal's settings).  Per group it prints each run (loop seed,
-valid answers / answers per round, tokens, time in requests, wall time, best latency, the ``bottleneck``
-baseline on the same final seeds, trainings) and the mean over the runs with the half width of the
-Student-t 95 % interval.  With ``--against GROUP`` every group is also compared with that group (e.g. the
-evolve designer) seed by seed: the mean of the paired differences of the best latencies, with its interval.
+designer, model and answer format (from the journal's settings); over a group's trained candidates it also
+gives Kendall's tau between their agreement on the reference flights and minus their latency.  Per group it
+prints each run (loop seed, valid answers / answers per round, tokens, time in requests, wall time, best
+latency, the ``bottleneck`` baseline on the same final seeds, trainings) and the mean over the runs with the
+half width of the Student-t 95 % interval.  With ``--against GROUP`` every group is also compared with that
+group (e.g. the evolve designer) seed by seed: the mean of the paired differences of the best latencies.
 The wall time of a run is the time from its ``heldout.key`` (written when the run starts) to its
 ``summary.json`` (written when it ends): a resumed run's is wrong.  ``--save FILE`` writes the records read
 from the folders (a JSON list), and ``--records FILE`` adds such a list: runs whose folders are gone.
@@ -23,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.stats
 
 from laenet.design.evaluation import HELDOUT_FILE
 from laenet.design.loop import JOURNAL_FILE, SUMMARY_FILE
@@ -52,6 +54,12 @@ def run_record(folder: Path) -> dict[str, Any]:
         "best_latency_s": summary["best"]["latency_s"] if summary["best"] else None,
         "bottleneck_latency_s": summary["baseline"]["latency_s"] if summary["baseline"] else None,
         "trainings": summary["trainings"],
+        "agreement_latency": [
+            [c["agreement"], c["latency_s"]]
+            for r in summary["rounds"]
+            for c in r["candidates"]
+            if c.get("agreement") is not None and c["latency_s"] is not None
+        ],
     }
 
 
@@ -91,6 +99,10 @@ def group_table(records: list[dict[str, Any]], against: str | None) -> dict[str,
                 if r["best_latency_s"] is not None and r["bottleneck_latency_s"] is not None
             ]
         )
+        pairs = [pair for r in runs for pair in r.get("agreement_latency", [])]
+        if len(pairs) >= 3:  # does the agreement on the reference flights (before training) predict the score?
+            tau = scipy.stats.kendalltau([a for a, _ in pairs], [-latency for _, latency in pairs])
+            entry["agreement_vs_minus_latency"] = {"tau": float(tau.statistic), "p": float(tau.pvalue), "n": len(pairs)}
         if against and name != against:
             paired = [
                 r["best_latency_s"] - reference[r["seed"]]
@@ -138,7 +150,9 @@ def main() -> None:
                 f"bottleneck {run['bottleneck_latency_s']:.3f} s, trainings {run['trainings']}"
             )
         for key, value in entry.items():
-            if key != "runs":
+            if key == "agreement_vs_minus_latency":
+                print(f"  {key}: Kendall tau {value['tau']:.2f} (p = {value['p']:.2g}, {value['n']} candidates)")
+            elif key != "runs":
                 print(f"  {key}: {shown(value, 0 if key.endswith('tokens') else 3)}")
 
 

@@ -22,8 +22,8 @@ from laenet.design.prompting import (
 )
 from laenet.design.samples import sample_contexts
 from laenet.design.sandbox import (
+    CheckResult,
     SandboxLimits,
-    check_code,
     check_response,
     check_responses,
     extract_code,
@@ -177,23 +177,64 @@ def test_bad_settings_are_user_errors():
 
 
 # ------------------------------------------------------------------------------------------- checking
-@pytest.mark.parametrize("name", ["good_max_backlog", "good_throughput", "good_json"])
-def test_good_candidates_pass(name):
-    result = check_response(CANDIDATES[name], LIMITS)
+GOOD = ["good_max_backlog", "good_throughput", "good_json"]
+BAD = [
+    ("syntax_error", "static", "syntax error line 4: "),
+    ("imports_os", "static", "forbidden import 'os'"),
+    ("nan", "runtime", "returned NaN on the 'last uploads' sample"),
+    ("wrong_shape", "runtime", "returned shape (8, 4), expected (8,)"),
+]
+RUNTIME = [
+    ("def reward(ctx):\n    return ctx.rate.sum(-1).long()", "returned dtype torch.int64"),
+    ("def reward(ctx):\n    return 1.0", "returned float, expected a torch tensor of shape (8,)"),
+    (
+        "def reward(ctx):\n    return ctx.rate.sum(-1).squeeze()",
+        "returned shape (), expected (1,) on the 'single env'",
+    ),
+    ("def reward(ctx):\n    return (ctx.rate.sum(-1), {'x': ctx.rate})", "component 'x' returned shape (8, 4)"),
+    ("def reward(ctx):\n    r = ctx.rate.sum(-1)\n    return r, {'x': r / 0}", "component 'x' returned inf"),
+    ("def reward(ctx):\n    return ctx.rate.sum(-1), [1]", "returned components of type list"),
+    ("def reward(ctx):\n    return ctx.rate.sum(-1), {}, 1", "returned a tuple of 3 items"),
+    (
+        "def reward(ctx):\n    ctx.backlog_after.clamp_(min=1.0)\n    return ctx.rate.sum(-1)",
+        "modified ctx.backlog_after in place",
+    ),
+    ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.slot_s.shape", "raised AttributeError: "),
+    ("def reward(ctx):\n    x = [1]\n    return x[3]", "raised IndexError: list index out of range (line 3)"),
+    (
+        "import torch\nT = torch.ones(2)[5]\ndef reward(ctx):\n    return ctx.rate.sum(-1)",
+        "failed when its module ran: IndexError",
+    ),
+]
+ORDINARY = (
+    '"""A reward."""\nfrom __future__ import annotations\nimport math\nimport torch\n'
+    "import torch.nn.functional as F\nfrom torch import Tensor\nSCALE: float = 1.0e-6\n\n"
+    "def helper(x: Tensor) -> Tensor:\n    return F.relu(x)\n\n"
+    "def reward(ctx: RewardContext, weight: float = 0.5) -> tuple[Tensor, dict[str, Tensor]]:\n"
+    "    _eps = 1e-9\n    r = -helper(ctx.backlog_after).max(dim=-1).values * SCALE * weight\n"
+    '    return r + math.log(1.0) + _eps, {"r": r}\n'
+)
+
+
+@pytest.fixture(scope="module")
+def checked() -> dict[str, CheckResult]:
+    """The verdicts of every candidate of the checking tests below, from one call of check_responses: each in
+    an isolated check child of its own, two at a time (the order of the answers is kept: the keys)."""
+    answers = {name: CANDIDATES[name] for name in GOOD + [name for name, _, _ in BAD]}
+    answers |= {code: f"```python\n{code}\n```" for code, _ in RUNTIME}
+    answers[ORDINARY] = f"```python\n{ORDINARY}```"
+    return dict(zip(answers, check_responses(list(answers.values()), LIMITS, workers=2)))
+
+
+@pytest.mark.parametrize("name", GOOD)
+def test_good_candidates_pass(name, checked):
+    result = checked[name]
     assert result.ok and result.stage == "passed" and result.reason == "" and "def reward" in result.code
 
 
-@pytest.mark.parametrize(
-    "name, stage, reason",
-    [
-        ("syntax_error", "static", "syntax error line 4: "),
-        ("imports_os", "static", "forbidden import 'os'"),
-        ("nan", "runtime", "returned NaN on the 'last uploads' sample"),
-        ("wrong_shape", "runtime", "returned shape (8, 4), expected (8,)"),
-    ],
-)
-def test_bad_candidates_are_rejected_with_the_reason(name, stage, reason):
-    result = check_response(CANDIDATES[name], LIMITS)
+@pytest.mark.parametrize("name, stage, reason", BAD)
+def test_bad_candidates_are_rejected_with_the_reason(name, stage, reason, checked):
+    result = checked[name]
     assert not result.ok and result.stage == stage and reason in result.reason, result.reason
 
 
@@ -259,46 +300,14 @@ def test_static_rules(code, reason):
     assert problem is not None and reason in problem, problem
 
 
-def test_static_rules_accept_ordinary_reward_code():
-    code = (
-        '"""A reward."""\nfrom __future__ import annotations\nimport math\nimport torch\n'
-        "import torch.nn.functional as F\nfrom torch import Tensor\nSCALE: float = 1.0e-6\n\n"
-        "def helper(x: Tensor) -> Tensor:\n    return F.relu(x)\n\n"
-        "def reward(ctx: RewardContext, weight: float = 0.5) -> tuple[Tensor, dict[str, Tensor]]:\n"
-        "    _eps = 1e-9\n    r = -helper(ctx.backlog_after).max(dim=-1).values * SCALE * weight\n"
-        '    return r + math.log(1.0) + _eps, {"r": r}\n'
-    )
-    assert static_check(code) is None
-    assert check_code(code, LIMITS).ok
+def test_static_rules_accept_ordinary_reward_code(checked):
+    assert static_check(ORDINARY) is None
+    assert checked[ORDINARY].ok and checked[ORDINARY].code == ORDINARY
 
 
-@pytest.mark.parametrize(
-    "code, reason",
-    [
-        ("def reward(ctx):\n    return ctx.rate.sum(-1).long()", "returned dtype torch.int64"),
-        ("def reward(ctx):\n    return 1.0", "returned float, expected a torch tensor of shape (8,)"),
-        (
-            "def reward(ctx):\n    return ctx.rate.sum(-1).squeeze()",
-            "returned shape (), expected (1,) on the 'single env'",
-        ),
-        ("def reward(ctx):\n    return (ctx.rate.sum(-1), {'x': ctx.rate})", "component 'x' returned shape (8, 4)"),
-        ("def reward(ctx):\n    r = ctx.rate.sum(-1)\n    return r, {'x': r / 0}", "component 'x' returned inf"),
-        ("def reward(ctx):\n    return ctx.rate.sum(-1), [1]", "returned components of type list"),
-        ("def reward(ctx):\n    return ctx.rate.sum(-1), {}, 1", "returned a tuple of 3 items"),
-        (
-            "def reward(ctx):\n    ctx.backlog_after.clamp_(min=1.0)\n    return ctx.rate.sum(-1)",
-            "modified ctx.backlog_after in place",
-        ),
-        ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.slot_s.shape", "raised AttributeError: "),
-        ("def reward(ctx):\n    x = [1]\n    return x[3]", "raised IndexError: list index out of range (line 3)"),
-        (
-            "import torch\nT = torch.ones(2)[5]\ndef reward(ctx):\n    return ctx.rate.sum(-1)",
-            "failed when its module ran: IndexError",
-        ),
-    ],
-)
-def test_runtime_output_checks(code, reason):
-    result = check_code(code, LIMITS)
+@pytest.mark.parametrize("code, reason", RUNTIME)
+def test_runtime_output_checks(code, reason, checked):
+    result = checked[code]
     assert not result.ok and result.stage == "runtime" and reason in result.reason, result.reason
 
 
@@ -319,11 +328,10 @@ def test_extract_code_from_the_answer_formats():
     assert (result.ok, result.stage, result.code) == (False, "extract", "") and "no code found" in result.reason
 
 
-def test_check_responses_keeps_the_order():
-    names = ["good_max_backlog", "imports_os", "wrong_shape", "good_json"]
-    results = check_responses([CANDIDATES[n] for n in names], LIMITS, workers=2)
-    assert [r.ok for r in results] == [True, False, False, True]
-    assert results[1].stage == "static" and results[2].stage == "runtime"
+def test_check_responses_keeps_the_order(checked):
+    """The verdicts of the batch above, in the order of its answers (each answer's own reason)."""
+    assert [r.ok for r in checked.values()] == [True] * len(GOOD) + [False] * (len(BAD) + len(RUNTIME)) + [True]
+    assert [r.stage for r in list(checked.values())[len(GOOD) : len(GOOD) + 2]] == ["static", "static"]
 
 
 def test_write_reward_module_is_loadable(tmp_path):

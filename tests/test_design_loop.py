@@ -15,6 +15,7 @@ import pytest
 import torch
 from cli_runner import run_cli as cli
 from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
+from processes import alive, descendants
 
 from laenet.cli import main
 from laenet.design.evaluation import (
@@ -40,6 +41,7 @@ from laenet.design.evolve import (
 from laenet.design.llm import LLMClient, LLMConfig
 from laenet.design.loop import BEST_FILE, JOURNAL_FILE, DesignConfig, LLMDesigner, Progress, design_reward
 from laenet.design.prompting import CandidateFeedback, load_prompts
+from laenet.design.round_training import RoundRunner
 from laenet.design.samples import sample_contexts
 from laenet.design.sandbox import static_check
 from laenet.errors import LaenetError
@@ -76,14 +78,14 @@ ROUND0_REASONS = {
     "r0c6": ("runtime", "returned shape (8, 4), expected (8,)"),
 }
 # round 0: 8 answers, then one repair per rejected slot (1..6): slot 1 is fixed, the others answer without code;
-# round 1: 8 answers, 6 rejected, each repaired without code
+# round 1: 8 answers, 6 rejected without code (each bad code has its verdict in round 0; the six answers differ, so
+# that no repair prompt is the cached one of another), each repaired without code
 SCRIPT = (
     [CANDIDATES[n] for n in ROUND0]
     + [CANDIDATES["good_json"]]
     + [NO_CODE] * 5
     + [GOOD_VARIANT, CRASHES_IN_TRAINING]
-    + [CANDIDATES[n] for n in ("syntax_error", "imports_os", "nan", "wrong_shape", "infinite_loop")]
-    + [NO_CODE]
+    + [f"{NO_CODE} (slot {slot})" for slot in range(2, 8)]
     + [NO_CODE] * 6
 )
 STUB_MODEL = "stub-model"
@@ -285,31 +287,6 @@ def test_killed_mid_round_and_resumed_gives_the_same_result(llm_run, tmp_path):
     assert (out_dir / BEST_FILE).read_text().split("\n", 3)[3] == (result.best_file).read_text().split("\n", 3)[3]
 
 
-def descendants(pid: int) -> list[int]:
-    """Every process below ``pid`` (from /proc)."""
-    parents = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        parents[int(stat.parent.name)] = int(fields[1])
-    found, frontier = [], [pid]
-    while frontier:
-        children = [child for child, parent in parents.items() if parent in frontier]
-        found += children
-        frontier = children
-    return found
-
-
-def alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
-
-
 # ------------------------------------------------------------------------------------ evolve designer
 EVOLVE = DesignConfig(candidates=2, rounds=2, retries=0, finalists=1, final_seeds=1, evaluation=TINY)
 
@@ -505,12 +482,11 @@ def test_cli_choices_and_user_errors(capsys, tmp_path, monkeypatch):
 
 def test_resume_with_other_settings_is_refused(scenario, tmp_path):
     config = DesignConfig(candidates=1, rounds=1, retries=0, final_seeds=1, evaluation=TINY)
-    result = design_reward(scenario, NoCodeDesigner(), config, tmp_path, make_runner(1, None))
+    # no candidate has code to run: the baseline, a built-in reward, trains in this process
+    result = design_reward(scenario, NoCodeDesigner(), config, tmp_path, RoundRunner(1))
     assert result.best.name == "bottleneck"  # no candidate survived: the baseline stands
     with pytest.raises(LaenetError, match=r"these differ: config.candidates: 1 then, 2 now"):
-        design_reward(
-            scenario, NoCodeDesigner(), replace(config, candidates=2), tmp_path, make_runner(1, None), resume=True
-        )
+        design_reward(scenario, NoCodeDesigner(), replace(config, candidates=2), tmp_path, RoundRunner(1), resume=True)
 
 
 class NoCodeDesigner(EvolveDesigner):

@@ -17,6 +17,7 @@ import scipy.stats
 import torch
 from cli_runner import run_cli
 from openai_stub import HOSTILE, STRUCTURED, OpenAIStub
+from processes import alive, descendants
 
 from laenet.design.evaluation import EvaluationConfig, TrainingJob
 from laenet.design.llm import Constraint, LLMClient, LLMConfig
@@ -281,34 +282,6 @@ time.sleep(600)
 """
 
 
-def process_states() -> dict[int, tuple[str, int]]:
-    """``pid: (state, parent pid)`` of every process, from /proc."""
-    states = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:  # ended meanwhile
-            continue
-        states[int(stat.parent.name)] = (fields[0], int(fields[1]))
-    return states
-
-
-def descendants(pid: int) -> set[int]:
-    """Every process below ``pid``."""
-    states = process_states()
-    found, frontier = set(), {pid}
-    while frontier:
-        frontier = {child for child, (_, parent) in states.items() if parent in frontier} - found
-        found |= frontier
-    return found
-
-
-def alive(pids: set[int]) -> set[int]:
-    """The processes of ``pids`` that still run (a zombie has ended)."""
-    states = process_states()
-    return {pid for pid in pids if pid in states and states[pid][0] != "Z"}
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="needs Linux's /proc")
 def test_the_worker_pool_ends_with_a_killed_design_process():
     """SIGKILL leaves the design process no chance to stop its pool (SIGTERM, without a handler in laenet,
@@ -327,9 +300,9 @@ def test_the_worker_pool_ends_with_a_killed_design_process():
         process.send_signal(signal.SIGKILL)
         process.wait(timeout=30)
         deadline = time.monotonic() + 30
-        while alive(below) and time.monotonic() < deadline:
+        while any(alive(pid) for pid in below) and time.monotonic() < deadline:
             time.sleep(0.2)
-        assert not alive(below), f"processes of the killed run still run: {sorted(alive(below))}"
+        assert not [pid for pid in below if alive(pid)], "processes of the killed run still run"
     finally:
         process.kill()
         process.wait()
