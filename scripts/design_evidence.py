@@ -46,9 +46,9 @@ def run_record(folder: Path) -> dict[str, Any]:
         "execute_rate": summary["execute_rate"],
         "trained": summary["trained"],
         "answers": summary["answers"],
-        "prompt_tokens": usage["prompt_tokens"],
-        "completion_tokens": usage["completion_tokens"],
-        "request_s": usage["seconds"],
+        "prompt_tokens": usage.get("prompt_tokens", 0),  # no usage: the evolve designer asks no model
+        "completion_tokens": usage.get("completion_tokens", 0),
+        "request_s": usage.get("seconds", 0.0),
         "wall_s": (folder / SUMMARY_FILE).stat().st_mtime - (folder / HELDOUT_FILE).stat().st_mtime,
         "best": summary["best"]["name"] if summary["best"] else None,
         "best_latency_s": summary["best"]["latency_s"] if summary["best"] else None,
