@@ -44,6 +44,8 @@ class PPOPolicy:
         self.obs_dim = obs_dim  # of the training scenario (the set network takes any)
         self.policy_net = policy_net
         self.device = next(actor_mean.parameters()).device
+        # with path resources: the (r, P) candidates of the path it flies (laenet.methods.make_policy)
+        self.resource_candidates: dict[str, float] | None = None
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         """The mean action; a fleet's joint action goes through the separation shield
