@@ -303,7 +303,9 @@ def test_env_state_of_an_earlier_version_is_refused() -> None:
         env.load_state_dict(earlier)
 
 
-def test_cli_resume_refuses_a_checkpoint_of_an_earlier_version(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_cli_resume_refuses_a_checkpoint_of_an_earlier_version(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     config = {
         "ppo": PPOConfig().to_dict(),
         "reward": "bottleneck",
@@ -311,7 +313,7 @@ def test_cli_resume_refuses_a_checkpoint_of_an_earlier_version(tmp_path: Path, c
     }
     (tmp_path / "config.json").write_text(json.dumps(config))
     torch.save({"format": "laenet-ppo-checkpoint/3"}, tmp_path / CHECKPOINT_FILE)
-    code, _, err = run_cli(["train", "dist-i", "--out", str(tmp_path), "--resume"], capsys)
+    code, _, err = run_cli(capsys, "train", "dist-i", "--out", str(tmp_path), "--resume")
     assert code == 2 and err.count("\n") == 1
     assert "format laenet-ppo-checkpoint/3, this laenet reads laenet-ppo-checkpoint/4" in err
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import torch
 from matplotlib import ticker
 
 from laenet.env.core import BatchedUAVEnv
@@ -87,9 +86,7 @@ def point_label(point: tuple[int, int]) -> str:
 def episode_layout(scenario: Scenario, seed: int) -> Scenario:
     """Episode ``seed`` of a random-layout fleet as a fixed layout: its users and their association to the UAVs
     (a fixed layout's k-means would draw its own), so that a plan for it flies the evaluator's episode ``seed``."""
-    serving = BatchedUAVEnv(scenario, 1, seed=seed).state_dict()["serving"]  # (1, N), set per episode
-    if not isinstance(serving, torch.Tensor):
-        raise TypeError(f"a fleet's state holds its users' serving UAVs as a tensor, not {type(serving)}")
+    serving = BatchedUAVEnv(scenario, 1, seed=seed).params.serving  # (1, N), drawn per episode
     return fixed_layout(scenario, seed).with_updates(association=serving[0].tolist())
 
 
