@@ -27,7 +27,7 @@ import numpy as np
 import scipy.stats
 
 from laenet.design.evaluation import HELDOUT_FILE
-from laenet.design.loop import JOURNAL_FILE, SUMMARY_FILE
+from laenet.design.journal import JOURNAL_FILE, SUMMARY_FILE
 from laenet.experiments.common import mean_ci
 
 

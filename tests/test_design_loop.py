@@ -38,8 +38,9 @@ from laenet.design.evolve import (
     random_genome,
     render,
 )
+from laenet.design.journal import BEST_FILE, JOURNAL_FILE
 from laenet.design.llm import LLMClient, LLMConfig
-from laenet.design.loop import BEST_FILE, JOURNAL_FILE, DesignConfig, LLMDesigner, Progress, design_reward
+from laenet.design.loop import DesignConfig, LLMDesigner, Progress, design_reward
 from laenet.design.prompting import CandidateFeedback, load_prompts
 from laenet.design.round_training import RoundRunner
 from laenet.design.samples import sample_contexts

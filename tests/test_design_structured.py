@@ -20,8 +20,9 @@ from openai_stub import HOSTILE, STRUCTURED, OpenAIStub
 from processes import alive, descendants
 
 from laenet.design.evaluation import EvaluationConfig, TrainingJob
+from laenet.design.journal import JOURNAL_FILE
 from laenet.design.llm import Constraint, LLMClient, LLMConfig
-from laenet.design.loop import JOURNAL_FILE, DesignConfig, LLMDesigner, design_reward
+from laenet.design.loop import DesignConfig, LLMDesigner, design_reward
 from laenet.design.prompting import load_prompts
 from laenet.design.reference import INVERSION_MARGIN, agreement, reference_flights
 from laenet.design.reward_language import build_reward, gbnf_grammar, json_schema, parse_answer, render, spec_of

@@ -34,8 +34,9 @@ from laenet.design.bwrap import SANDBOX_UID
 from laenet.design.cgroups import cgroup_layout, remove_stale_cgroups
 from laenet.design.evaluation import HELDOUT_FILE, EvaluationConfig, LocalRunner, heldout_seed, score_policy
 from laenet.design.isolation import ChildExit, Isolation, bwrap_problem
+from laenet.design.journal import BEST_FILE, JOURNAL_FILE, DesignResult
 from laenet.design.llm import LLMClient, LLMConfig
-from laenet.design.loop import BEST_FILE, JOURNAL_FILE, DesignConfig, DesignResult, LLMDesigner, design_reward
+from laenet.design.loop import DesignConfig, LLMDesigner, design_reward
 from laenet.design.prompting import load_prompts
 from laenet.design.sandbox import MAX_ANSWER_CHARS, SandboxLimits, check_responses
 from laenet.design.untrusted import finite_number, plain_text, read_regular_file, sanitise

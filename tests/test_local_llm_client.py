@@ -19,6 +19,7 @@ from test_design_loop import alive
 
 from laenet.design import local_server
 from laenet.design.evaluation import EvaluationConfig, LocalRunner
+from laenet.design.journal import BEST_FILE, JOURNAL_FILE
 from laenet.design.llm import (
     CHARS_PER_TOKEN,
     MESSAGE_TOKENS,
@@ -29,7 +30,7 @@ from laenet.design.llm import (
     LLMContextError,
     LLMEndpointError,
 )
-from laenet.design.loop import BEST_FILE, JOURNAL_FILE, DesignConfig, LLMDesigner, design_reward
+from laenet.design.loop import DesignConfig, LLMDesigner, design_reward
 from laenet.design.prompting import baseline_code, context_fields, initial_messages, load_prompts
 from laenet.design.samples import sample_contexts
 from laenet.design.sandbox import check_code, check_response

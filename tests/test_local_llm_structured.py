@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 from test_local_llm import shipped_model
 
+from laenet.design.journal import BEST_FILE, JOURNAL_FILE
 from laenet.design.local_server import server_installed
-from laenet.design.loop import BEST_FILE, JOURNAL_FILE
 from laenet.design.reward_language import parse_answer, render
 
 pytestmark = [pytest.mark.local_llm, pytest.mark.timeout(3600)]
