@@ -9,15 +9,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from laenet.arpo import (
-    SEARCH_RTOL,
-    ResourceProblem,
-    SlotRates,
-    allocate_power,
-    least_power,
-    path_power,
-    select_resolutions,
-)
+from laenet.arpo import ResourceProblem, allocate_power, select_resolutions
+from laenet.arpo_path import SEARCH_RTOL, SlotRates, least_power, path_power
 from laenet.channel import ChannelParams, gain_at
 from laenet.env.core import BatchedUAVEnv
 from laenet.latency import delivered_bits, uplink_time

@@ -46,7 +46,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
             "laenet.drawing",
         ),
     ),
-    ("optim", ("laenet.arpo", "laenet.association", "laenet.resources")),
+    ("optim", ("laenet.arpo", "laenet.arpo_path", "laenet.association", "laenet.resources")),
     ("env", ("laenet.env", "laenet.policies", "laenet.safety", "laenet.evaluate", "laenet.offline")),
     ("rl", ("laenet.rl", "laenet.ppo", "laenet.methods")),
     ("design", ("laenet.design",)),

@@ -13,7 +13,7 @@ import dataclasses
 import numpy as np
 import torch
 
-from laenet.arpo import SlotRates, least_power, minimise_deadline_objective
+from laenet.arpo_path import SlotRates, least_power, minimise_deadline_objective
 from laenet.association import session_association
 from laenet.channel import ChannelParams, los_probability
 from laenet.errors import LaenetError
@@ -203,7 +203,7 @@ def objective_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndar
     ``P_n^LB(tau)`` is the least power with which user n could finish by tau on :func:`bound_channel`'s
     envelope (the least over its feasible resolutions): a method with latency L and powers P has
     ``T_n(P_n) <= L`` on rates no higher than the envelope's, so ``P_n >= P_n^LB(L)``.  The minimum over tau
-    is the certified lower end of :func:`laenet.arpo.minimise_deadline_objective`.  ``zeta = 0`` gives
+    is the certified lower end of :func:`laenet.arpo_path.minimise_deadline_objective`.  ``zeta = 0`` gives
     :func:`latency_bound`.
     """
     zeta = scenario.objective.zeta

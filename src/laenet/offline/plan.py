@@ -26,7 +26,8 @@ import math
 import numpy as np
 import torch
 
-from laenet.arpo import ResourceProblem, SlotRates, arpo
+from laenet.arpo import ResourceProblem, arpo
+from laenet.arpo_path import SlotRates
 from laenet.channel import ChannelParams, average_gain, ergodic_rate
 from laenet.fading import episode_fading
 from laenet.resources import allocate_on_path, path_rates
