@@ -49,6 +49,18 @@ from laenet.scenario import load_scenario
 
 SECRET = "sk-laenet-canary-7f3a9c"
 TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)
+# an LLM design run whose endpoint nothing answers: what must be refused before anything is asked
+LLM_DESIGN = (
+    "design-reward",
+    "dist-i",
+    "--designer",
+    "llm",
+    "--base-url",
+    "http://127.0.0.1:9/v1",
+    "--model",
+    "m",
+    "--quiet",
+)
 
 
 class Recording(Isolation):
@@ -676,20 +688,7 @@ def test_a_broken_or_old_bubblewrap_is_named_as_the_cause(no_bwrap, monkeypatch,
         bwrap_problem.cache_clear()
         fake_bwrap(tools / "broken", "0.8.0", "echo 'bwrap: No permissions to create new namespace' >&2; exit 1")
         monkeypatch.setenv("PATH", str(tools / "broken"))
-        code, out, err = cli(
-            capsys,
-            "design-reward",
-            "dist-i",
-            "--out",
-            str(tmp_path / "d"),
-            "--designer",
-            "llm",
-            "--base-url",
-            "http://127.0.0.1:9/v1",
-            "--model",
-            "m",
-            "--quiet",
-        )
+        code, out, err = cli(capsys, *LLM_DESIGN, "--out", str(tmp_path / "d"))
     finally:
         shutil.rmtree(tools)
     assert code == 2 and err.count("\n") == 1, err
@@ -715,20 +714,7 @@ def test_isolation_works_from_an_interpreter_under_tmp(isolation, tmp_path):
 
 
 def test_llm_design_and_isolated_training_refuse_without_bubblewrap(no_bwrap, capsys, tmp_path):
-    code, out, err = cli(
-        capsys,
-        "design-reward",
-        "dist-i",
-        "--out",
-        str(tmp_path / "d"),
-        "--designer",
-        "llm",
-        "--base-url",
-        "http://127.0.0.1:9/v1",
-        "--model",
-        "m",
-        "--quiet",
-    )
+    code, out, err = cli(capsys, *LLM_DESIGN, "--out", str(tmp_path / "d"))
     assert code == 2 and out == "" and err.count("\n") == 1
     assert "bubblewrap (bwrap) is not installed" in err and "apt-get install bubblewrap" in err
     assert "--no-isolation (unsafe)" in err and not (tmp_path / "d").exists()

@@ -132,6 +132,20 @@ def test_smollm2_designs_rewards_through_the_real_server_and_resumes_without_cal
     assert (out / SERVER_LOG).read_text(errors="replace") == log  # replayed: no server was started
     assert json.loads((out / SUMMARY_FILE).read_text())["best"] == summary["best"]
 
+    assert_best_reward_trains(best, tmp_path / "policy")
+
+
+def test_a_file_the_server_cannot_load_ends_with_one_line(model_file, tmp_path):
+    broken = tmp_path / "broken.gguf"
+    broken.write_bytes(b"GGUF" + bytes(64))
+    run = design(broken, tmp_path / "design")
+    assert run.returncode == 2 and run.stdout == ""
+    assert run.stderr.count("\n") == 1 and "the local model server exited with code" in run.stderr
+    assert (tmp_path / "design" / SERVER_LOG).is_file()
+
+
+def assert_best_reward_trains(best: Path, out: Path) -> None:
+    """``laenet train --reward BEST:reward`` (a short training in a fresh process) succeeds and saves a policy."""
     trained = subprocess.run(
         [
             sys.executable,
@@ -147,7 +161,7 @@ def test_smollm2_designs_rewards_through_the_real_server_and_resumes_without_cal
             "16",
             "--quiet",
             "--out",
-            str(tmp_path / "policy"),
+            str(out),
         ],
         capture_output=True,
         text=True,
@@ -155,13 +169,4 @@ def test_smollm2_designs_rewards_through_the_real_server_and_resumes_without_cal
         env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
     assert trained.returncode == 0, trained.stderr[-2000:]
-    assert (tmp_path / "policy" / "policy.pt").is_file()
-
-
-def test_a_file_the_server_cannot_load_ends_with_one_line(model_file, tmp_path):
-    broken = tmp_path / "broken.gguf"
-    broken.write_bytes(b"GGUF" + bytes(64))
-    run = design(broken, tmp_path / "design")
-    assert run.returncode == 2 and run.stdout == ""
-    assert run.stderr.count("\n") == 1 and "the local model server exited with code" in run.stderr
-    assert (tmp_path / "design" / SERVER_LOG).is_file()
+    assert (out / "policy.pt").is_file()

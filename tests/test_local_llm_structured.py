@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from test_local_llm import shipped_model
+from test_local_llm import assert_best_reward_trains, shipped_model
 
 from laenet.design.journal import BEST_FILE, JOURNAL_FILE
 from laenet.design.local_server import server_installed
@@ -123,27 +123,4 @@ def test_structured_answers_from_a_real_small_model_are_mostly_valid_and_train(m
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert json.loads(resumed.stdout) == summary  # nothing changes
     best = out / BEST_FILE
-    trained = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "laenet.cli",
-            "train",
-            "dist-i",
-            "--reward",
-            f"{best}:reward",
-            "--steps",
-            "1024",
-            "--envs",
-            "16",
-            "--quiet",
-            "--out",
-            str(tmp_path / "policy"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
-    assert trained.returncode == 0, trained.stderr[-2000:]
-    assert (tmp_path / "policy" / "policy.pt").is_file()
+    assert_best_reward_trains(best, tmp_path / "policy")
