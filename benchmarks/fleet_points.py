@@ -3,10 +3,10 @@
 Each ``--policy`` is a training run directory (a policy trained once, flown at every point: the transfer
 reading), ``prior:NET`` (the untrained actor of ``--policy-net NET``, seed 0, e.g. the set network's
 remaining-weighted target) or ``train:STEPS`` (a set-network training of STEPS slots at every point, seed 0,
-the per-point reading; ``--ppo`` sets its PPO fields over the set network's defaults).  Per point and policy:
-the mean latency with its 95 % interval, the paired difference to ARPO-GH with its 95 % t-interval, separation
-violations, and for a training its wall and CPU seconds and its validation latency (the trainer's evaluation
-episodes) at the start and the end; one JSON line per (point, policy), then nothing else.
+with ``--reward``, the per-point reading; ``--ppo`` sets its PPO fields over the set network's defaults).  Per
+point and policy: the mean latency with its 95 % interval, the paired difference to ARPO-GH with its 95 %
+t-interval, separation violations, and for a training its wall and CPU seconds and its validation latency (the
+trainer's evaluation episodes) at the start and the end; one JSON line per (point, policy), then nothing else.
 
     python benchmarks/fleet_points.py --policy RUN_DIR --policy prior:set --episodes 1000 \
         [--points 1x16,2x16,3x16,4x16,4x4,4x8,4x32,4x64]
@@ -36,8 +36,11 @@ from laenet.rl.trainer import PPOTrainer, train
 from laenet.scenario import Scenario
 
 
-def policy_for(spec: str, scenario: Scenario, ppo: dict[str, Any], scratch: Path) -> tuple[Policy, dict[str, Any]]:
-    """The policy named by ``spec`` at ``scenario`` and what its making cost (``ppo``: PPOConfig fields)."""
+def policy_for(
+    spec: str, scenario: Scenario, ppo: dict[str, Any], reward: str, scratch: Path
+) -> tuple[Policy, dict[str, Any]]:
+    """The policy named by ``spec`` at ``scenario`` and what its making cost (``ppo``: PPOConfig fields;
+    ``reward``: the reward of ``train:``, e.g. ``bottleneck`` or ``uav_bottleneck``)."""
     if spec.startswith("prior:"):
         config = PPOConfig.for_net(**{**ppo, "policy_net": spec.split(":", 1)[1], "num_envs": 8})
         return PPOTrainer(scenario, load_reward("bottleneck"), config).policy(), {}
@@ -47,7 +50,7 @@ def policy_for(spec: str, scenario: Scenario, ppo: dict[str, Any], scratch: Path
         )
         c0, w0 = time.process_time(), time.perf_counter()
         run_dir = scratch / f"{scenario.name}-{spec.replace(':', '')}"
-        result = train(scenario, load_reward("bottleneck"), config, out_dir=run_dir, progress=False, overwrite=True)
+        result = train(scenario, load_reward(reward), config, out_dir=run_dir, progress=False, overwrite=True)
         return result.policy, {
             "train_cpu_s": time.process_time() - c0,
             "train_wall_s": time.perf_counter() - w0,
@@ -81,6 +84,7 @@ def main() -> None:
         default={},
         help="PPOConfig fields of prior: and train: as JSON, over the net's defaults (PPOConfig.for_net)",
     )
+    parser.add_argument("--reward", default="bottleneck", help="the reward of train: (default: bottleneck)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--runs", default=None, help="keep the train: run directories here (default: a scratch folder)")
     args = parser.parse_args()
@@ -94,9 +98,10 @@ def main() -> None:
             row = {"uavs": k, "users": n, "episodes": args.episodes, "load": os.getloadavg()[0]}
             print(json.dumps({**row, "policy": "gh", **described(gh, gh)}), flush=True)
             for spec in args.policy:
-                policy, cost = policy_for(spec, scenario, args.ppo, Path(scratch))
+                policy, cost = policy_for(spec, scenario, args.ppo, args.reward, Path(scratch))
                 result = evaluate_policy(scenario, policy, args.episodes, args.seed)
-                print(json.dumps({**row, "policy": spec, **described(result, gh), **cost}), flush=True)
+                trained = {"reward": args.reward} if spec.startswith("train:") else {}
+                print(json.dumps({**row, "policy": spec, **trained, **described(result, gh), **cost}), flush=True)
 
 
 if __name__ == "__main__":

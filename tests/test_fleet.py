@@ -339,6 +339,31 @@ def test_rewards_per_uav_and_the_separation_penalty() -> None:
             assert b.ctx.separation_penalty == 3.0
 
 
+def test_uav_bottleneck_gives_each_uav_its_own_users_worst_backlog_and_its_violations() -> None:
+    scenario = crowded_fleet().with_updates(separation_penalty=2.5)
+    env = BatchedUAVEnv(scenario, 3, seed=2, reward_fn=load_reward("uav_bottleneck"))
+    obs, violations = env.reset(), 0
+    for slot in range(6):  # hovering, UAVs 0 and 1 are 30 m apart under the 60 m rule
+        out = env.step(fleet_actions(env) if slot % 2 else HoverPolicy().act(obs, env))
+        obs, ctx = out.obs, out.ctx
+        violations += int(ctx.separation_violations.sum())
+        assert out.reward.shape == (3, 3)
+        for e in range(3):
+            for k in range(3):
+                mine = [float(ctx.backlog_after[e, n]) for n in range(env.num_users) if int(ctx.serving[e, n]) == k]
+                near = sum(float(ctx.uav_gap[e, k, j]) < 60.0 for j in range(3) if j != k)
+                expected = -max(mine, default=0.0) / 1e6 - 2.5 * near
+                assert float(out.reward[e, k]) == pytest.approx(expected, rel=1e-12, abs=1e-12)
+        team = load_reward("bottleneck")(ctx)[1]["max_backlog"]
+        torch.testing.assert_close(out.components["max_backlog"].amin(dim=1), team)  # the team's worst UAV
+        assert torch.equal(-out.components["separation"].sum(dim=1) / 2.5, 2 * ctx.separation_violations.double())
+    assert violations > 0
+    single = BatchedUAVEnv(load_scenario("dist-i"), 2, seed=0, reward_fn=load_reward("uav_bottleneck"))
+    action = torch.zeros(2, 3, dtype=torch.float64)
+    expected = BatchedUAVEnv(load_scenario("dist-i"), 2, seed=0, reward_fn=load_reward("bottleneck")).step(action)
+    assert torch.equal(single.step(action).reward, expected.reward)  # one UAV: the bottleneck reward
+
+
 # ------------------------------------------------------------------------------------ baselines, evaluator
 def first_uav_only(scenario: Scenario) -> Scenario:
     data = scenario.model_dump()

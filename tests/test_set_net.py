@@ -137,12 +137,42 @@ def test_with_one_user_left_any_weights_fly_arpo_gh_s_move(seed: int) -> None:
         obs = env.step(action).obs
 
 
-def test_set_agent_with_a_reward_per_uav_is_refused() -> None:
-    def per_uav(ctx):
-        return torch.zeros(ctx.slot.shape[0], ctx.num_uavs, dtype=torch.float64)
+def permute_uavs(state: torch.Tensor, n: int, k: int, order: torch.Tensor) -> torch.Tensor:
+    """Global-state rows ``(B, state_dim)`` of a K-UAV fleet with the UAVs renumbered: UAV ``order[j]`` becomes
+    UAV ``j`` (the users' one-hot serving columns and the UAV position blocks reordered)."""
+    rows = state.shape[0]
+    users = state[:, : (FEATURES_PER_USER + k) * n].reshape(rows, n, FEATURES_PER_USER + k)
+    users = torch.cat([users[..., :FEATURES_PER_USER], users[..., FEATURES_PER_USER:][..., order]], dim=2)
+    uavs = state[:, (FEATURES_PER_USER + k) * n : -1].reshape(rows, k, 3)[:, order]
+    return torch.cat([users.reshape(rows, -1), uavs.reshape(rows, -1), state[:, -1:]], dim=1)
 
-    with pytest.raises(LaenetError, match="team reward"):
-        PPOTrainer(fleet_scenario(2, 4), per_uav, SMALL)
+
+def test_per_uav_critic_follows_the_uavs_and_ignores_the_order_of_the_users() -> None:
+    n, k = 9, 3
+    env = BatchedUAVEnv(fleet_scenario(k, n), 5, seed=4)
+    obs = env.reset()
+    for _ in range(3):
+        obs = env.step(GeometricHeuristicPolicy(env.scenario).act(obs, env)).obs
+    agent = SetAgent(SetLayout.of(env), 3, hidden=8, seed=2, per_uav=True)
+    state = env.global_state
+    value = agent.get_value(state)
+    assert value.shape == (5, k)
+    assert not torch.allclose(value[:, 0], value[:, 1])  # each UAV its own value
+    order = torch.tensor([2, 0, 1])
+    torch.testing.assert_close(agent.get_value(permute_uavs(state, n, k, order)), value[:, order])
+    users = torch.randperm(n, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(agent.get_value(permute_users(state, n, FEATURES_PER_USER + k, users)), value)
+
+
+def test_set_net_trains_on_a_reward_per_uav_and_its_policy_flies_any_fleet(tmp_path: Path) -> None:
+    trainer = PPOTrainer(fleet_scenario(3, 6), load_reward("uav_bottleneck"), SMALL)
+    rollout = trainer.collect_rollout()
+    assert rollout.values.shape == rollout.advantages.shape == (SMALL.num_steps, SMALL.num_envs, 3)
+    assert not torch.equal(rollout.advantages[..., 0], rollout.advantages[..., 1])  # credit per UAV
+    result = train(fleet_scenario(3, 6), load_reward("uav_bottleneck"), SMALL, out_dir=tmp_path / "run", progress=False)
+    latency = evaluate_policy(fleet_scenario(2, 11), load_policy(tmp_path / "run"), 3, 0).latency_s
+    np.testing.assert_array_equal(latency, evaluate_policy(fleet_scenario(2, 11), result.policy, 3, 0).latency_s)
+    assert np.isfinite(latency).all()
 
 
 def test_autograd_path_gives_the_hand_written_ppo_gradient() -> None:

@@ -90,6 +90,21 @@ def bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
     return backlog + separation, {"max_backlog": backlog, "separation": separation}
 
 
+def uav_bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
+    """The bottleneck reward per UAV (docs/model.md#rewards-per-uav): UAV k gets ``-max d_n[t+1]`` over its own
+    users in Mbit (0 once they are all done), minus ``ctx.separation_penalty`` per separation violation it is
+    part of; ``(E, K)`` for a fleet, the bottleneck reward itself for one UAV.  A user's latency depends on its
+    serving UAV only, so each UAV's column is the part of the team objective its moves decide."""
+    if ctx.num_uavs == 1:
+        return bottleneck_reward(ctx)
+    e, k = ctx.backlog_after.shape[0], ctx.num_uavs
+    own = torch.zeros(e, k, dtype=ctx.backlog_after.dtype, device=ctx.backlog_after.device)
+    backlog = own.scatter_reduce_(1, ctx.serving, ctx.backlog_after, reduce="amax").neg_().div_(MBIT)
+    near = (ctx.uav_gap < ctx.min_separation_m) & ~torch.eye(k, dtype=torch.bool, device=ctx.uav_gap.device)
+    separation = -ctx.separation_penalty * near.sum(dim=2).to(backlog.dtype)
+    return backlog + separation, {"max_backlog": backlog, "separation": separation}
+
+
 def value_at_risk(values: torch.Tensor, q: float) -> torch.Tensor:
     """Empirical q-quantile ``inf{tau : (1/N) sum_n 1{v_n <= tau} >= q}`` along the last axis."""
     n = values.shape[-1]
@@ -117,7 +132,11 @@ def risk_aware_reward(
     return tail + throughput + approach + separation, {**components, "separation": separation}
 
 
-BUILTIN_REWARDS: dict[str, RewardFn] = {"bottleneck": bottleneck_reward, "risk_aware": risk_aware_reward}
+BUILTIN_REWARDS: dict[str, RewardFn] = {
+    "bottleneck": bottleneck_reward,
+    "risk_aware": risk_aware_reward,
+    "uav_bottleneck": uav_bottleneck_reward,
+}
 # the parameters of the built-in rewards (``reward.q`` etc. in ``laenet sweep``) and their admissible ranges
 REWARD_PARAMETERS: dict[str, dict[str, tuple[float, float]]] = {
     "risk_aware": {"q": (1e-9, 1.0), "mu": (0.0, math.inf), "gamma_d": (0.0, math.inf)},

@@ -46,7 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--reward",
         default=None,
-        help="bottleneck (ARPO-PPO), risk_aware (eq. 44, ARPO-LLaRA) or FILE.py:FUNC (required, except with "
+        help="bottleneck (ARPO-PPO), risk_aware (eq. 44, ARPO-LLaRA), uav_bottleneck (a fleet's bottleneck reward "
+        "per UAV) or FILE.py:FUNC (required, except with "
         "--resume); a file is your own, trusted code and runs in this process, unless --isolated",
     )
     p.add_argument(

@@ -149,19 +149,21 @@ class SetActor(nn.Module):
 class SetCritic(nn.Module):
     """The permutation-invariant critic: a shared encoder of each user (its 7 features relative to its serving
     UAV, ``t / T``), its users pooled per UAV with the UAV's position into a UAV token, and the users and UAV
-    tokens pooled (mean and max) into one value."""
+    tokens pooled (mean and max) into one value; ``per_uav``, one value per UAV (for rewards per UAV,
+    docs/model.md#rewards-per-uav), each from the pooled context and the UAV's own token."""
 
-    def __init__(self, hidden: int, generator: torch.Generator) -> None:
+    def __init__(self, hidden: int, generator: torch.Generator, per_uav: bool = False) -> None:
         super().__init__()
         gain = math.sqrt(2.0)
+        self.per_uav = per_uav
         self.user_in = layer_init(nn.Linear(FEATURES_PER_USER + 1, hidden), gain, generator)
         self.user_hidden = layer_init(nn.Linear(hidden, hidden), gain, generator)
         self.uav_in = layer_init(nn.Linear(hidden + 3, hidden), gain, generator)
-        self.head = layer_init(nn.Linear(4 * hidden + 1, hidden), gain, generator)
+        self.head = layer_init(nn.Linear((5 if per_uav else 4) * hidden + 1, hidden), gain, generator)
         self.out = layer_init(nn.Linear(hidden, 1), 1.0, generator)
 
     def forward(self, state: torch.Tensor, layout: SetLayout) -> torch.Tensor:
-        """Values ``(B,)`` of critic rows ``(B, state_dim)``."""
+        """Values ``(B,)`` of critic rows ``(B, state_dim)``, ``(B, K)`` with ``per_uav``."""
         users, member, uavs, progress = layout.split_state(state)
         rows, n = users.shape[:2]
         phi = self.user_hidden(
@@ -169,20 +171,32 @@ class SetCritic(nn.Module):
         ).tanh()
         groups = torch.einsum("bnk,bnh->bkh", member, phi) / member.sum(dim=1).clamp_min(1.0)[..., None]
         tokens = self.uav_in(torch.cat([groups, uavs], dim=2)).tanh()
-        return self.out(self.head(torch.cat([_mean_max(phi), _mean_max(tokens), progress], dim=1)).tanh())[:, 0]
+        context = torch.cat([_mean_max(phi), _mean_max(tokens), progress], dim=1)
+        if not self.per_uav:
+            return self.out(self.head(context).tanh())[:, 0]
+        k = tokens.shape[1]
+        per_uav = torch.cat([context[:, None].expand(rows, k, context.shape[1]), tokens], dim=2)
+        return self.out(self.head(per_uav).tanh())[..., 0]
 
 
 class SetAgent(Agent):
     """:class:`Agent` with the set network (:class:`SetActor`, :class:`SetCritic`) for ``policy_net: set``; its
     PPO gradient comes from autograd.  It reads raw observations (their features are already on unit scales:
-    the running normalisation is per position and would tie the weights to one N)."""
+    the running normalisation is per position and would tie the weights to one N).  ``per_uav``: the critic
+    gives one value per UAV, for rewards per UAV."""
 
     def __init__(
-        self, layout: SetLayout, act_dim: int, hidden: int = 64, init_log_std: float = 0.0, seed: int = 0
+        self,
+        layout: SetLayout,
+        act_dim: int,
+        hidden: int = 64,
+        init_log_std: float = 0.0,
+        seed: int = 0,
+        per_uav: bool = False,
     ) -> None:
         nn.Module.__init__(self)
         generator = torch.Generator().manual_seed(seed)
-        self.critic = SetCritic(hidden, generator)  # type: ignore[assignment]  # Agent's are MLPs
+        self.critic = SetCritic(hidden, generator, per_uav)  # type: ignore[assignment]  # Agent's are MLPs
         self.actor_mean = SetActor(hidden, act_dim, generator)  # type: ignore[assignment]
         self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
         self.layout = layout

@@ -129,14 +129,15 @@ class PPOTrainer:
         self.centralised = self.num_uavs > 1  # the critic reads the global state, not the observation
         self.reward_columns = validate_reward(scenario, reward_fn, self.name) if self.centralised else 1
         self.set_net = config.policy_net == "set"
-        if self.set_net and self.reward_columns != 1:
-            raise LaenetError(
-                f"policy_net set takes a team reward; reward {self.name} gives one per UAV (use it with policy_net mlp)"
-            )
         self.agent = (
-            SetAgent(SetLayout.of(self.env), self.env.act_dim, config.hidden, config.init_log_std, config.seed).to(
-                self.device
-            )
+            SetAgent(
+                SetLayout.of(self.env),
+                self.env.act_dim,
+                config.hidden,
+                config.init_log_std,
+                config.seed,
+                per_uav=self.reward_columns > 1,
+            ).to(self.device)
             if self.set_net
             else Agent(
                 self.env.obs_dim,
