@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,7 @@ from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, g
 from laenet.env.core import BatchedUAVEnv
 from laenet.errors import LaenetError
 from laenet.evaluate import evaluate_policy
+from laenet.experiments.fleet import fleet_scenario
 from laenet.offline import OfflinePolicy, OptimiserSettings, latency_bound, plan_fleet
 from laenet.policies import GeometricHeuristicPolicy, HoverPolicy, RandomPolicy
 from laenet.resources import gh_path, path_rates
@@ -362,6 +364,35 @@ def test_uav_bottleneck_gives_each_uav_its_own_users_worst_backlog_and_its_viola
     action = torch.zeros(2, 3, dtype=torch.float64)
     expected = BatchedUAVEnv(load_scenario("dist-i"), 2, seed=0, reward_fn=load_reward("bottleneck")).step(action)
     assert torch.equal(single.step(action).reward, expected.reward)  # one UAV: the bottleneck reward
+
+
+def test_the_ablation_s_uplink_time_rewards_sum_to_the_episode_s_upload_times() -> None:
+    # benchmarks/fleet_rewards.py: -1 per slot while some user uploads, the used part of the last slot
+    rewards = Path(__file__).parents[1] / "benchmarks" / "fleet_rewards.py"
+    scenario = fleet_scenario(3, 10)
+    team_env, uav_env = (
+        BatchedUAVEnv(scenario, 4, seed=5, reward_fn=load_reward(f"{rewards}:{name}"))
+        for name in ("uplink_time", "uplink_time_per_uav")
+    )
+    team, per_uav, ended = torch.zeros(4, dtype=torch.float64), torch.zeros(4, 3, dtype=torch.float64), []
+    obs = team_env.reset()
+    uav_env.reset()
+    while len(ended) < 4:
+        action = GeometricHeuristicPolicy(scenario).act(obs, team_env)
+        a, b = team_env.step(action), uav_env.step(action)
+        obs, team, per_uav = a.obs, team + a.reward, per_uav + b.reward
+        if a.episodes is not None:
+            for i, env in enumerate(a.episodes.env_index.tolist()):
+                done = a.episodes
+                assert bool(done.finished[i].all()) and int(done.separation_violations[i]) == 0
+                uplink = done.uplink_s[i] / scenario.slot_s
+                own = [
+                    float(uplink[done.serving[i] == k].max()) if (done.serving[i] == k).any() else 0.0 for k in range(3)
+                ]
+                assert float(team[env]) == pytest.approx(-float(uplink.max()), rel=1e-9)
+                np.testing.assert_allclose(per_uav[env].numpy(), -np.array(own), rtol=1e-9)
+                ended.append(env)
+                team[env], per_uav[env] = 0.0, 0.0
 
 
 # ------------------------------------------------------------------------------------ baselines, evaluator
