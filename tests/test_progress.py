@@ -94,6 +94,7 @@ def test_reproduce_prints_a_line_per_run(tmp_path: Path) -> None:
     assert found[-1][2] == "100" and "[reproduce] zeta: ok" in text
 
 
+@pytest.mark.slow  # a whole design run with its isolated children (about 50 s); the CI's slow step runs it
 def test_design_reward_prints_a_line_per_training(tmp_path: Path) -> None:
     text = run_to_file(
         tmp_path,
