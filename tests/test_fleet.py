@@ -381,18 +381,18 @@ def test_the_ablation_s_uplink_time_rewards_sum_to_the_episode_s_upload_times() 
         action = GeometricHeuristicPolicy(scenario).act(obs, team_env)
         a, b = team_env.step(action), uav_env.step(action)
         obs, team, per_uav = a.obs, team + a.reward, per_uav + b.reward
-        if a.episodes is not None:
-            for i, env in enumerate(a.episodes.env_index.tolist()):
-                done = a.episodes
+        done = a.episodes
+        if done is not None:
+            for i, e in enumerate(done.env_index.tolist()):
                 assert bool(done.finished[i].all()) and int(done.separation_violations[i]) == 0
                 uplink = done.uplink_s[i] / scenario.slot_s
                 own = [
                     float(uplink[done.serving[i] == k].max()) if (done.serving[i] == k).any() else 0.0 for k in range(3)
                 ]
-                assert float(team[env]) == pytest.approx(-float(uplink.max()), rel=1e-9)
-                np.testing.assert_allclose(per_uav[env].numpy(), -np.array(own), rtol=1e-9)
-                ended.append(env)
-                team[env], per_uav[env] = 0.0, 0.0
+                assert float(team[e]) == pytest.approx(-float(uplink.max()), rel=1e-9)
+                np.testing.assert_allclose(per_uav[e].numpy(), -np.array(own), rtol=1e-9)
+                ended.append(e)
+                team[e], per_uav[e] = 0.0, 0.0
 
 
 # ------------------------------------------------------------------------------------ baselines, evaluator
