@@ -137,6 +137,44 @@ def test_with_one_user_left_any_weights_fly_arpo_gh_s_move(seed: int) -> None:
         obs = env.step(action).obs
 
 
+def test_an_along_residual_changes_the_speed_of_the_move_and_never_turns_it(tmp_path: Path) -> None:
+    env = BatchedUAVEnv(fleet_scenario(3, 12), 6, seed=5)
+    obs = env.reset()
+    for _ in range(5):
+        obs = env.step(remaining_weighted_action(env)).obs
+    rows, layout = obs.reshape(-1, env.obs_dim), SetLayout.of(env)
+    base = env.single_or_fleet(remaining_weighted_action(env)).reshape(-1, 3).float()
+    actors = {}
+    for residual in ("free", "along"):
+        actor = SetActor(16, 3, torch.Generator().manual_seed(0), residual)
+        assert actor.out.out_features == (3 if residual == "free" else 2)
+        with torch.no_grad():  # a residual well away from its zero start
+            for p in (actor.out.weight, actor.out.bias):
+                p.add_(0.3 * torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+            actors[residual] = actor(rows, layout) - base
+    across = lambda change: change[:, 0] * base[:, 1] - change[:, 1] * base[:, 0]  # noqa: E731
+    moving = base[:, :2].norm(dim=1) > 0.5
+    assert bool(moving.any()) and float(across(actors["free"])[moving].abs().max()) > 1e-3
+    np.testing.assert_allclose(across(actors["along"])[moving].numpy(), 0.0, atol=1e-5)
+    assert float(actors["along"][moving, :2].norm(dim=1).max()) > 1e-3  # it does change the speed
+    config = PPOConfig(**{**SMALL.to_dict(), "set_residual": "along"})
+    result = train(fleet_scenario(2, 5), load_reward("bottleneck"), config, out_dir=tmp_path / "run", progress=False)
+    loaded = load_policy(tmp_path / "run")
+    assert loaded.actor_mean.residual == "along"
+    np.testing.assert_array_equal(
+        evaluate_policy(fleet_scenario(3, 9), loaded, 3, 0).latency_s,
+        evaluate_policy(fleet_scenario(3, 9), result.policy, 3, 0).latency_s,
+    )
+    with pytest.raises(LaenetError, match="set_residual must be one of free, along"):
+        PPOConfig(set_residual="sideways")
+    trainer = PPOTrainer(fleet_scenario(2, 5), load_reward("bottleneck"), SMALL)
+    checkpoint = trainer.state_dict()
+    del checkpoint["config"]["set_residual"]  # written before the residual could be restricted: free
+    PPOTrainer(fleet_scenario(2, 5), load_reward("bottleneck"), SMALL).load_state_dict(checkpoint)
+    with pytest.raises(LaenetError, match=r"other PPO settings \(set_residual\)"):
+        PPOTrainer(fleet_scenario(2, 5), load_reward("bottleneck"), config).load_state_dict(checkpoint)
+
+
 def permute_uavs(state: torch.Tensor, n: int, k: int, order: torch.Tensor) -> torch.Tensor:
     """Global-state rows ``(B, state_dim)`` of a K-UAV fleet with the UAVs renumbered: UAV ``order[j]`` becomes
     UAV ``j`` (the users' one-hot serving columns and the UAV position blocks reordered)."""
@@ -198,6 +236,9 @@ def test_set_policy_trains_saves_and_flies_other_fleets(tmp_path: Path) -> None:
     result = train(fleet_scenario(2, 6), load_reward("bottleneck"), SMALL, out_dir=tmp_path / "run", progress=False)
     loaded = load_policy(tmp_path / "run")
     assert loaded.policy_net == "set" and loaded.obs_rms is None
+    state = result.policy.state_dict()
+    assert state.pop("set_residual") == "free"  # a file written before the residual could be restricted
+    assert PPOPolicy.from_state_dict(state).actor_mean.residual == "free"
     for uavs, users in ((1, 3), (2, 6), (4, 20)):
         scenario = fleet_scenario(uavs, users)
         a = evaluate_policy(scenario, result.policy, 3, 0)

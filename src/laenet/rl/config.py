@@ -10,6 +10,9 @@ from laenet import seeds
 from laenet.errors import LaenetError
 
 POLICY_NETS = ("mlp", "set")  # mlp: flat MLPs over the observation; set: the permutation-invariant set network
+# the set actor's learned residual (docs/model.md#set-network): free, any correction of the move; along, a change
+# of speed along the move toward the attended point and of the climb only
+SET_RESIDUALS = ("free", "along")
 # each net's defaults for the PPO fields where it differs from the class defaults, applied by PPOConfig.for_net
 # (what `laenet train --policy-net NET` and the fleet experiment use): the set network trains with a smaller
 # width, step and exploration noise, which keep its remaining-weighted start
@@ -53,6 +56,7 @@ class PPOConfig:
     eval_seed: int = 10_000
     checkpoint_every: int = 10  # iterations between checkpoints written to the run directory
     policy_net: str = "mlp"  # "mlp": flat 64-64 MLPs; "set": the permutation-invariant set network (SetAgent)
+    set_residual: str = "free"  # the set actor's residual, one of SET_RESIDUALS
 
     def __post_init__(self) -> None:
         positive = (
@@ -77,6 +81,8 @@ class PPOConfig:
             raise LaenetError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.gamma}, {self.gae_lambda}")
         if self.policy_net not in POLICY_NETS:
             raise LaenetError(f"policy_net must be one of {', '.join(POLICY_NETS)}, got '{self.policy_net}'")
+        if self.set_residual not in SET_RESIDUALS:
+            raise LaenetError(f"set_residual must be one of {', '.join(SET_RESIDUALS)}, got '{self.set_residual}'")
         if self.learning_rate <= 0:
             raise LaenetError(f"learning_rate must be > 0, got {self.learning_rate}")
         if not seeds.TRAINING_SEED_MIN <= self.seed <= seeds.TRAINING_SEED_MAX:

@@ -67,13 +67,15 @@ class PPOPolicy:
 
     def state_dict(self) -> dict[str, Any]:
         actor: Any = self.actor_mean
-        out, first = (actor.out, actor.user_in) if self.policy_net == "set" else (actor[-1], actor[0])
+        set_net = self.policy_net == "set"
+        act_dim, first = (actor.act_dim, actor.user_in) if set_net else (actor[-1].out_features, actor[0])
         return {
             "format": POLICY_FORMAT,
             "name": self.name,
             "obs_dim": self.obs_dim,
             "policy_net": self.policy_net,
-            "act_dim": int(out.out_features),
+            **({"set_residual": actor.residual} if set_net else {}),
+            "act_dim": int(act_dim),
             "hidden": int(first.out_features),
             "actor_mean": {k: v.detach().cpu().clone() for k, v in self.actor_mean.state_dict().items()},
             "obs_rms": None
@@ -86,8 +88,9 @@ class PPOPolicy:
     def from_state_dict(cls, state: Mapping[str, Any], device: str | torch.device = "cpu") -> PPOPolicy:
         device = torch.device(device)
         policy_net = state.get("policy_net", "mlp")  # files written before the set network hold an MLP
+        residual = state.get("set_residual", "free")  # and those before the residual could be restricted, a free one
         actor: nn.Module = (
-            SetActor(state["hidden"], state["act_dim"], torch.Generator())
+            SetActor(state["hidden"], state["act_dim"], torch.Generator(), residual)
             if policy_net == "set"
             else mlp(state["obs_dim"], state["hidden"], state["act_dim"], 0.01, torch.Generator())
         )

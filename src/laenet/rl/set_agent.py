@@ -99,12 +99,14 @@ class SetActor(nn.Module):
     centroid of its users weighted by the square of their remaining data (ARPO-GH's move at the first slot,
     when every user has all of its data left).  The residual acts only while the UAV has two or more users
     with data left: with one, the move straight toward it (ARPO-GH's) is the whole action, whatever the
-    weights; a UAV whose users are all done has no target and hovers.
+    weights; a UAV whose users are all done has no target and hovers.  ``residual="along"`` restricts the
+    residual's horizontal part to the direction of the move toward the target (a change of speed, no turn).
     """
 
-    def __init__(self, hidden: int, act_dim: int, generator: torch.Generator) -> None:
+    def __init__(self, hidden: int, act_dim: int, generator: torch.Generator, residual: str = "free") -> None:
         super().__init__()
         gain = math.sqrt(2.0)
+        self.act_dim, self.residual = act_dim, residual
         self.user_in = layer_init(nn.Linear(USER_TOKEN, hidden), gain, generator)
         self.user_hidden = layer_init(nn.Linear(hidden, hidden), gain, generator)
         self.uav_in = layer_init(nn.Linear(3, hidden), gain, generator)
@@ -113,7 +115,7 @@ class SetActor(nn.Module):
         self.score = layer_init(nn.Linear(hidden, 1), 0.0, generator)
         self.remaining_power = nn.Parameter(torch.tensor(REMAINING_POWER))
         self.head = layer_init(nn.Linear(2 * hidden, hidden), gain, generator)
-        self.out = layer_init(nn.Linear(hidden, act_dim), 0.0, generator)
+        self.out = layer_init(nn.Linear(hidden, act_dim - (residual == "along")), 0.0, generator)
 
     def forward(self, obs: torch.Tensor, layout: SetLayout) -> torch.Tensor:
         """Action means ``(B, act_dim)`` of actor rows ``(B, obs_dim)`` (env-major, UAV-minor for a fleet)."""
@@ -142,6 +144,9 @@ class SetActor(nn.Module):
         geometry = layout.geometry.repeat(rows // layout.num_uavs, 1)
         toward = -target[:, :2] * geometry[:, :1]
         toward = toward / toward.norm(dim=1, keepdim=True).clamp_min(1.0)
+        if self.residual == "along":  # one output for the speed along the move, one for the climb
+            heading = toward / toward.norm(dim=1, keepdim=True).clamp_min(1e-12)
+            residual = torch.cat([residual[:, :1] * heading, residual[:, 1:]], dim=1)
         descend = ((geometry[:, 2:] - target[:, 2:]) * geometry[:, 1:2]).clamp(-1.0, 1.0)
         return torch.cat([toward, descend], dim=1) * has_own + residual * several
 
@@ -183,7 +188,7 @@ class SetAgent(Agent):
     """:class:`Agent` with the set network (:class:`SetActor`, :class:`SetCritic`) for ``policy_net: set``; its
     PPO gradient comes from autograd.  It reads raw observations (their features are already on unit scales:
     the running normalisation is per position and would tie the weights to one N).  ``per_uav``: the critic
-    gives one value per UAV, for rewards per UAV."""
+    gives one value per UAV, for rewards per UAV; ``residual``: the actor's (:class:`SetActor`)."""
 
     def __init__(
         self,
@@ -193,11 +198,12 @@ class SetAgent(Agent):
         init_log_std: float = 0.0,
         seed: int = 0,
         per_uav: bool = False,
+        residual: str = "free",
     ) -> None:
         nn.Module.__init__(self)
         generator = torch.Generator().manual_seed(seed)
         self.critic = SetCritic(hidden, generator, per_uav)  # type: ignore[assignment]  # Agent's are MLPs
-        self.actor_mean = SetActor(hidden, act_dim, generator)  # type: ignore[assignment]
+        self.actor_mean = SetActor(hidden, act_dim, generator, residual)  # type: ignore[assignment]
         self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
         self.layout = layout
 

@@ -137,6 +137,7 @@ class PPOTrainer:
                 config.init_log_std,
                 config.seed,
                 per_uav=self.reward_columns > 1,
+                residual=config.set_residual,
             ).to(self.device)
             if self.set_net
             else Agent(
@@ -375,7 +376,8 @@ class PPOTrainer:
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        saved = {"policy_net": "mlp", **state["config"]}  # checkpoints written before the set network
+        # checkpoints written before the set network, and before its residual could be restricted
+        saved = {"policy_net": "mlp", "set_residual": "free", **state["config"]}
         if saved != self.config.to_dict():
             changed = sorted(k for k, v in self.config.to_dict().items() if saved.get(k) != v)
             raise LaenetError(f"checkpoint was written with other PPO settings ({', '.join(changed)})")
