@@ -157,11 +157,12 @@ def session_association(
     return associate(scenario.association, positions, demand, starts, layout_seeds)
 
 
-def serving_starts(scenario: Scenario, users: tuple[User, ...] | list[User], seed: int = 0) -> np.ndarray:
-    """The start pose (m) of every user's serving UAV ``(N, 3)`` in the session of episode ``seed`` (ARPO's pose)."""
+def session_serving(scenario: Scenario, users: tuple[User, ...] | list[User], seed: int = 0) -> np.ndarray:
+    """The serving UAV of every user ``(N,)`` in the session of episode ``seed`` (:func:`session_association` of
+    one session)."""
     arrays = users_to_arrays(users)
     starts = np.asarray([uav.start for uav in scenario.fleet], dtype=np.float64)
-    serving = session_association(
+    return session_association(
         scenario,
         scenario.profile(),
         arrays.queries[None],
@@ -170,4 +171,9 @@ def serving_starts(scenario: Scenario, users: tuple[User, ...] | list[User], see
         starts[None],
         np.array([seed]),
     )[0]
-    return starts[serving]
+
+
+def serving_starts(scenario: Scenario, users: tuple[User, ...] | list[User], seed: int = 0) -> np.ndarray:
+    """The start pose (m) of every user's serving UAV ``(N, 3)`` in the session of episode ``seed`` (ARPO's pose)."""
+    starts = np.asarray([uav.start for uav in scenario.fleet], dtype=np.float64)
+    return starts[session_serving(scenario, users, seed)]

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from laenet.arpo import ResourceProblem, arpo
-from laenet.association import session_association
+from laenet.association import session_serving
 from laenet.offline.plan import (
     DTYPE,
     BatchPlan,
@@ -20,7 +20,7 @@ from laenet.offline.plan import (
     unsquash,
     user_latency,
 )
-from laenet.scenario import Scenario, User, users_to_arrays
+from laenet.scenario import Scenario, User
 
 
 # ------------------------------------------------------------------------------------------------ fleets
@@ -62,16 +62,7 @@ def plan_fleet(
     latency plus the penalty.  A UAV that serves nobody hovers."""
     fleet, n = scenario.fleet, len(users)
     starts = np.asarray([uav.start for uav in fleet], dtype=np.float64)
-    arrays = users_to_arrays(users)
-    serving = session_association(
-        scenario,
-        scenario.profile(),
-        arrays.queries[None],
-        arrays.min_accuracy[None],
-        arrays.position[None],
-        starts[None],
-        np.zeros(1, dtype=np.int64),
-    )[0]
+    serving = session_serving(scenario, users)
     alloc = arpo(ResourceProblem.from_scenario(scenario, users=users, pose=starts[serving]), scenario.objective.zeta)
     problems: dict[int, tuple[np.ndarray, PlanProblem]] = {}  # UAV -> (its users, its plan problem)
     actions, names = [], []
