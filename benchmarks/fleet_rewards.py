@@ -25,13 +25,6 @@ def _used(ctx: RewardContext) -> torch.Tensor:
     return slot_transmission(ctx.backlog_before, ctx.rate, ctx.slot_s)[2] / ctx.slot_s
 
 
-def _near(ctx: RewardContext) -> torch.Tensor:
-    """``(E, K)``: the other UAVs closer than the separation rule after the move."""
-    k = ctx.num_uavs
-    near = (ctx.uav_gap < ctx.min_separation_m) & ~torch.eye(k, dtype=torch.bool, device=ctx.uav_gap.device)
-    return near.sum(dim=2).to(ctx.backlog_after.dtype)
-
-
 def uplink_time(ctx: RewardContext) -> torch.Tensor:
     """``(E,)``: minus the slot's uploading time of the fleet, minus the separation penalty per violation."""
     used = _used(ctx).amax(dim=-1)
@@ -40,6 +33,5 @@ def uplink_time(ctx: RewardContext) -> torch.Tensor:
 
 def uplink_time_per_uav(ctx: RewardContext) -> torch.Tensor:
     """``(E, K)``: per UAV, minus the slot's uploading time of its own users and its separation penalty."""
-    used = _used(ctx)
-    own = used.new_zeros(used.shape[0], ctx.num_uavs).scatter_reduce_(1, ctx.serving, used, reduce="amax")
-    return -own - ctx.separation_penalty * _near(ctx)
+    own = ctx.per_uav_max(_used(ctx))
+    return -own - ctx.separation_penalty * ctx.uav_violations.to(own.dtype)

@@ -79,6 +79,19 @@ class RewardContext:
         """(E, K, 3) positions of every UAV at the end of the slot, for every K."""
         return self.uav_after if self.uav_after.ndim == 3 else self.uav_after[:, None, :]
 
+    def per_uav_max(self, values: torch.Tensor) -> torch.Tensor:
+        """(E, K) the largest of the non-negative per-user ``values`` (E, N) over each UAV's own users, 0 for a
+        UAV that serves nobody."""
+        own = values.new_zeros(values.shape[0], self.num_uavs)
+        return own.scatter_reduce_(1, self.serving, values, reduce="amax")
+
+    @property
+    def uav_violations(self) -> torch.Tensor:
+        """(E, K) long: the other UAVs closer than ``min_separation_m`` to each UAV after the move (a pair counts
+        for both of its UAVs)."""
+        others = ~torch.eye(self.num_uavs, dtype=torch.bool, device=self.uav_gap.device)
+        return ((self.uav_gap < self.min_separation_m) & others).sum(dim=2)
+
 
 def bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
     """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (docs/model.md#rewards-v-c-eq-44); a fleet
@@ -97,11 +110,8 @@ def uav_bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]
     serving UAV only, so each UAV's column is the part of the team objective its moves decide."""
     if ctx.num_uavs == 1:
         return bottleneck_reward(ctx)
-    e, k = ctx.backlog_after.shape[0], ctx.num_uavs
-    own = torch.zeros(e, k, dtype=ctx.backlog_after.dtype, device=ctx.backlog_after.device)
-    backlog = own.scatter_reduce_(1, ctx.serving, ctx.backlog_after, reduce="amax").neg_().div_(MBIT)
-    near = (ctx.uav_gap < ctx.min_separation_m) & ~torch.eye(k, dtype=torch.bool, device=ctx.uav_gap.device)
-    separation = -ctx.separation_penalty * near.sum(dim=2).to(backlog.dtype)
+    backlog = ctx.per_uav_max(ctx.backlog_after).neg_().div_(MBIT)
+    separation = -ctx.separation_penalty * ctx.uav_violations.to(backlog.dtype)
     return backlog + separation, {"max_backlog": backlog, "separation": separation}
 
 
