@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import multiprocessing
 import re
 import socket
@@ -32,7 +33,7 @@ from laenet.design.sandbox import (
     write_reward_module,
 )
 from laenet.errors import LaenetError
-from laenet.rewards import RewardContext, load_reward, split_reward
+from laenet.rewards import LAENET_WRITTEN, MODEL_WRITTEN, RewardContext, load_reward, provenance_of, split_reward
 from laenet.scenario import load_scenario
 
 HI = [{"role": "user", "content": "write a reward"}]
@@ -202,8 +203,8 @@ RUNTIME = [
     ("def reward(ctx):\n    return ctx.rate.sum(-1) / ctx.slot_s.shape", "raised AttributeError: "),
     ("def reward(ctx):\n    x = [1]\n    return x[3]", "raised IndexError: list index out of range (line 3)"),
     (
-        "import torch\nT = torch.ones(2)[5]\ndef reward(ctx):\n    return ctx.rate.sum(-1)",
-        "failed when its module ran: IndexError",
+        "import torch\nT = 1 // 0\ndef reward(ctx):\n    return ctx.rate.sum(-1)",
+        "failed when its module ran: ZeroDivisionError",
     ),
 ]
 ORDINARY = (
@@ -300,6 +301,84 @@ def test_static_rules(code, reason):
     assert problem is not None and reason in problem, problem
 
 
+# Names resolve by scope: an import (or any binding) of a builtin's name anywhere in the file once switched the
+# builtin check off for the whole file, so that `exec` / `getattr` reached the real builtins elsewhere.
+SHADOWING = [
+    (
+        "import math as exec\ndef unused():\n    return 0\ndef reward(ctx):\n    exec('x = 1')\n"
+        "    return ctx.rate.sum(-1)",
+        "forbidden name 'exec' (line 5)",  # `exec` is the builtin everywhere: rejected where it is used
+    ),
+    (
+        "import math as exec\ndef reward(ctx):\n    return ctx.rate.sum(-1)",
+        "the builtin name 'exec' is imported (line 1)",
+    ),
+    (
+        "def helper():\n    import torch as getattr\n    return getattr\ndef reward(ctx):\n"
+        "    return getattr(ctx, 'rate').sum(-1)",
+        "forbidden name 'getattr' (line 3)",
+    ),
+    ("from math import pow\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "the builtin name 'pow' is imported"),
+    ("def reward(ctx):\n    open = 1\n    return ctx.rate.sum(-1)", "the builtin name 'open' is assigned (line 2)"),
+    ("def reward(ctx, eval=0):\n    return ctx.rate.sum(-1)", "the builtin name 'eval' is a parameter"),
+    ("def vars():\n    return 0\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "the builtin name 'vars' is defined"),
+    (
+        "def reward(ctx):\n    return sum(ctx.rate[:, i] for type in range(2) for i in range(2))",
+        "the builtin name 'type' is assigned",
+    ),
+    (
+        "import torch\ndef reward(ctx):\n    torch = ctx\n    return torch.rate.sum(-1)",
+        "'torch' is both imported (line 1) and assigned (line 3)",
+    ),
+    (
+        "import math as m\ndef f():\n    import torch as m\n    return m\n"
+        "def reward(ctx):\n    return ctx.rate.sum(-1)",
+        "'m' is imported as two different things (lines 1 and 3)",
+    ),
+]
+
+
+@pytest.mark.parametrize("code, reason", SHADOWING)
+def test_static_rules_resolve_names_by_scope(code, reason):
+    problem = static_check(code)
+    assert problem is not None and reason in problem, problem
+
+
+@pytest.mark.parametrize(
+    "code, reason",
+    [
+        (
+            "CACHE = []\ndef reward(ctx):\n    CACHE.append(1)\n    return ctx.rate.sum(-1)",
+            "a top-level value (line 1)",
+        ),
+        ("SEEN = {}\ndef reward(ctx):\n    return ctx.rate.sum(-1)", "a top-level value (line 1)"),
+        (
+            "import torch\nT = torch.zeros(3)\ndef reward(ctx):\n    return ctx.rate.sum(-1)",
+            "a top-level value (line 2)",
+        ),
+        ("def reward(ctx, seen=[]):\n    return ctx.rate.sum(-1)", "a parameter's default (line 1)"),
+        ("def reward(ctx, *, seen=dict()):\n    return ctx.rate.sum(-1)", "a parameter's default (line 1)"),
+        ("def reward(ctx):\n    return ctx.rate.sum(-1)  # laenet-provenance: laenet-written", "laenet's own mark"),
+    ],
+)
+def test_static_rules_refuse_state_kept_between_calls(code, reason):
+    problem = static_check(code)
+    assert problem is not None and reason in problem, problem
+
+
+def test_static_rules_accept_immutable_constants():
+    code = (
+        "import math\nimport torch\nSCALE = 1e-6\nPAIRS = (('a', 1.0), ('b', -2 * SCALE))\n"
+        "LIMIT = math.sqrt(2.0) * math.pi\n"
+        "EPS = torch.finfo\n"
+    )
+    assert (
+        static_check(code + "def reward(ctx, k=(1, 2), w=-SCALE):\n    return ctx.rate.sum(-1) * SCALE\n") is not None
+    )
+    code = code.replace("EPS = torch.finfo\n", "TOP = torch.pi\n")
+    assert static_check(code + "def reward(ctx, k=(1, 2), w=-SCALE):\n    return ctx.rate.sum(-1) * SCALE\n") is None
+
+
 def test_static_rules_accept_ordinary_reward_code(checked):
     assert static_check(ORDINARY) is None
     assert checked[ORDINARY].ok and checked[ORDINARY].code == ORDINARY
@@ -338,15 +417,35 @@ def test_write_reward_module_is_loadable(tmp_path):
     path = write_reward_module(
         extract_code(CANDIDATES["good_max_backlog"]),
         tmp_path / "best" / "best_reward.py",
+        LAENET_WRITTEN,
         header="LLM-designed reward r1c0\nmean episode latency 20.1 s",
     )
-    text = path.read_text()
-    assert text.startswith("# LLM-designed reward r1c0\n# mean episode latency 20.1 s\n\nimport torch")
+    first, body = path.read_text().split("\n", 1)
+    assert first == f"# laenet-provenance: laenet-written sha256={hashlib.sha256(body.encode()).hexdigest()}"
+    assert body.startswith("# LLM-designed reward r1c0\n# mean episode latency 20.1 s\n\nimport torch")
     ctx = sample_contexts(num_envs=5, num_users=3)["mid-episode"]
     rewards, components = split_reward(load_reward(f"{path}:reward")(ctx), 5)
     assert rewards.shape == (5,) and set(components) == {"max_backlog", "approach"}
     with pytest.raises(LaenetError, match="forbidden import 'os'"):
-        write_reward_module("import os\ndef reward(ctx):\n    return 0\n", tmp_path / "bad.py")
+        write_reward_module("import os\ndef reward(ctx):\n    return 0\n", tmp_path / "bad.py", LAENET_WRITTEN)
+
+
+def test_model_written_reward_files_never_load_in_this_process_unless_trusted(tmp_path):
+    code = extract_code(CANDIDATES["good_max_backlog"])
+    model = write_reward_module(code, tmp_path / "model.py", MODEL_WRITTEN)
+    with pytest.raises(LaenetError, match="holds code written by a language model, which runs only isolated"):
+        load_reward(f"{model}:reward")
+    ctx = sample_contexts(num_envs=5, num_users=3)["mid-episode"]
+    assert split_reward(load_reward(f"{model}:reward", trust_model_code=True)(ctx), 5)[0].shape == (5,)
+    laenet = write_reward_module(code, tmp_path / "laenet.py", LAENET_WRITTEN)
+    load_reward(f"{laenet}:reward")  # intact: laenet's own code loads
+    laenet.write_text(laenet.read_text() + "\nimport os\n")  # changed after laenet wrote it
+    with pytest.raises(LaenetError, match="written by laenet and changed since"):
+        load_reward(f"{laenet}:reward")
+    plain = tmp_path / "mine.py"
+    plain.write_text(code)  # no provenance line: the user's own file
+    load_reward(f"{plain}:reward")
+    assert provenance_of(plain.read_text()) is None and provenance_of(model.read_text()).untrusted
 
 
 # -------------------------------------------------------------------------------------------- samples

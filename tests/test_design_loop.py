@@ -17,7 +17,6 @@ from cli_runner import run_cli as cli
 from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
 from processes import alive, descendants
 
-from laenet.cli import main
 from laenet.design.evaluation import (
     HELDOUT_SECRET_ENV,
     EvaluationConfig,
@@ -46,7 +45,15 @@ from laenet.design.round_training import RoundRunner
 from laenet.design.samples import sample_contexts
 from laenet.design.sandbox import static_check
 from laenet.errors import LaenetError
-from laenet.rewards import bottleneck_reward, load_reward, risk_aware_reward, split_reward
+from laenet.rewards import (
+    LAENET_WRITTEN,
+    MODEL_WRITTEN,
+    bottleneck_reward,
+    load_reward,
+    provenance_of,
+    risk_aware_reward,
+    split_reward,
+)
 from laenet.scenario import load_scenario
 
 TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)  # one PPO iteration per training
@@ -175,38 +182,45 @@ def test_the_reasons_are_fed_back_in_the_next_requests(llm_run):
 
 def test_a_good_candidate_is_selected_on_several_seeds_against_the_baseline(llm_run, tmp_path):
     result, requests, out_dir = llm_run
-    assert result.best.name in {"r0c0", "r0c1a1", "r0c7", "r1c0"}
-    assert set(result.best.per_seed) == {0, 1} and result.best.latency_s == pytest.approx(
-        sum(result.best.per_seed.values()) / 2
-    )
+    (finalist,) = result.finalists
+    assert finalist.name in {"r0c0", "r0c1a1", "r0c7", "r1c0"}
+    assert set(finalist.per_seed) == {0, 1} and finalist.latency_s == pytest.approx(sum(finalist.per_seed.values()) / 2)
     assert result.baseline.name == "bottleneck" and result.baseline.latency_s is not None
+    # the finalist is the result only if it beats the baseline on the final seeds
+    assert result.best == (finalist if finalist.latency_s < result.baseline.latency_s else result.baseline)
     summary = result.summary()
     assert summary["best"]["latency_s"] == result.best.latency_s
     assert summary["baseline"]["reward"] == "bottleneck" and len(summary["rounds"]) == 2
     assert summary["usage"]["calls"] == len(requests) and summary["usage"]["completion_tokens"] > 0
     assert summary["trainings"] == 4 + 1 + 1 + 2  # round 0, round 1, second seed of the finalist, baseline
     assert json.loads((out_dir / "summary.json").read_text()) == json.loads(json.dumps(summary))
-    # the winner is a standalone module that 'laenet train' uses directly
+    # the winner is a standalone module that says who wrote it: the model (the finalist) or laenet (the baseline)
     best = out_dir / BEST_FILE
-    assert best.read_text().startswith(f"# Reward {result.best.name} selected by 'laenet design-reward'")
-    rewards, _ = split_reward(load_reward(f"{best}:reward")(sample_contexts(3, 4)["mid-episode"]), 3)
-    assert rewards.shape == (3,)
-    main(
-        [
-            "train",
-            "dist-i",
-            "--reward",
-            f"{best}:reward",
-            "--steps",
-            "1024",
-            "--envs",
-            "16",
-            "--quiet",
-            "--out",
-            str(tmp_path / "run"),
-        ]
-    )
+    provenance = provenance_of(best.read_text())
+    assert provenance is not None and provenance.intact
+    if result.best.name == "bottleneck":
+        assert provenance.kind == LAENET_WRITTEN and provenance.body.startswith("# No candidate of 'laenet design")
+        rewards, _ = split_reward(load_reward(f"{best}:reward")(sample_contexts(3, 4)["mid-episode"]), 3)
+        assert rewards.shape == (3,)
+    else:
+        assert provenance.kind == MODEL_WRITTEN and provenance.body.startswith(f"# Reward {finalist.name} selected")
+        with pytest.raises(LaenetError, match="written by a language model"):
+            load_reward(f"{best}:reward")  # never in this process without the opt-in
+
+
+def test_laenet_train_trains_a_model_written_reward_isolated_by_default(llm_run, tmp_path, capsys):
+    _, _, out_dir = llm_run
+    candidate = out_dir / "candidates" / "r0c0.py"  # a code answer: model-written
+    assert provenance_of(candidate.read_text()).kind == MODEL_WRITTEN
+    command = ["train", "dist-i", "--reward", f"{candidate}:reward", "--steps", "1024", "--envs", "16", "--json"]
+    code, out, err = cli(capsys, *command, "--out", str(tmp_path / "run"))
+    assert code == 0, err
+    assert json.loads(out)["isolated"] is True and "training it isolated (--trust-model-code" in err
     assert (tmp_path / "run" / "policy.pt").is_file()
+    code, out, err = cli(capsys, *command, "--trust-model-code", "--out", str(tmp_path / "trusted"))
+    assert code == 0 and "isolated" not in json.loads(out), err  # the explicit opt-in runs it in this process
+    code, _, err = cli(capsys, *command, "--trust-model-code", "--isolated", "--out", str(tmp_path / "both"))
+    assert code == 2 and "give one of them" in err
 
 
 def test_the_journal_holds_every_prompt_answer_candidate_and_score(llm_run):
@@ -215,7 +229,8 @@ def test_the_journal_holds_every_prompt_answer_candidate_and_score(llm_run):
     assert len(prompts) == len(requests) and "r0" in prompts and "r0c1a1" in prompts
     r0 = json.loads((out_dir / "prompts" / "r0.json").read_text())
     assert r0["prompt"]["messages"] == requests[0]["messages"] and r0["responses"] == SCRIPT[:8]
-    assert (out_dir / "candidates" / "r0c1.py").read_text().startswith("import torch")
+    first, code = (out_dir / "candidates" / "r0c1.py").read_text().split("\n", 1)
+    assert first.startswith("# laenet-provenance: model-written sha256=") and code.startswith("import torch")
     assert not (out_dir / "candidates" / "r0c2a1.py").exists()  # an answer without code
     trainings = journal_events(out_dir, "training")
     assert {"r0c0/s0", "bottleneck/s0", "bottleneck/s1"} <= set(trainings)
@@ -285,7 +300,7 @@ def test_killed_mid_round_and_resumed_gives_the_same_result(llm_run, tmp_path):
     assert decisions(json.loads(finished.stdout)) == decisions(json.loads(json.dumps(result.summary())))
     lines = [json.loads(line) for line in journal.read_text().splitlines()]
     assert len({(e["event"], e["key"]) for e in lines}) == len(lines)  # no step was done twice
-    assert (out_dir / BEST_FILE).read_text().split("\n", 3)[3] == (result.best_file).read_text().split("\n", 3)[3]
+    assert (out_dir / BEST_FILE).read_text().split("\n", 4)[4] == (result.best_file).read_text().split("\n", 4)[4]
 
 
 # ------------------------------------------------------------------------------------ evolve designer

@@ -27,7 +27,7 @@ from laenet.design.prompting import load_prompts
 from laenet.design.reference import INVERSION_MARGIN, agreement, reference_flights
 from laenet.design.reward_language import build_reward, gbnf_grammar, json_schema, parse_answer, render, spec_of
 from laenet.design.round_training import RoundRunner, train_structured
-from laenet.rewards import bottleneck_reward, load_reward
+from laenet.rewards import LAENET_WRITTEN, bottleneck_reward, load_reward, with_provenance
 from laenet.rl.policy_io import POLICY_FILE
 from laenet.rl.trainer import train
 from laenet.scenario import load_scenario
@@ -114,7 +114,7 @@ def test_structured_answers_end_to_end_through_the_stub(capsys, tmp_path, scenar
         for name, answer in VALID.items():
             spec = spec_of(json.loads(STRUCTURED[answer]))
             assert checks[name]["ok"] and checks[name]["spec"] == spec.to_json()
-            assert (out / "candidates" / f"{name}.py").read_text() == render(spec)
+            assert (out / "candidates" / f"{name}.py").read_text() == with_provenance(render(spec), LAENET_WRITTEN)
         assert "Field required" not in checks["r0c1"]["reason"] and "field" in checks["r0c1"]["reason"]
         # the reasons and the reference flights are fed back
         refinement = requests[3]["messages"][-1]["content"]
@@ -139,11 +139,11 @@ def test_structured_answers_end_to_end_through_the_stub(capsys, tmp_path, scenar
     assert json.loads(again) == summary and events(out, "training") == trainings
     # best_reward.py is the rendered answer and trains exactly as the built reward does
     best = summary["best"]["name"]
-    assert best in VALID
-    spec = spec_of(checks[best]["spec"])
+    assert best in VALID or best == "bottleneck"  # the baseline when no candidate beats it
+    reward = bottleneck_reward if best == "bottleneck" else build_reward(spec_of(checks[best]["spec"]))
     config = TINY.ppo_config(0)
     from_file = train(scenario, load_reward(f"{out / 'best_reward.py'}:reward"), config, progress=False)
-    built = train(scenario, build_reward(spec), config, progress=False)
+    built = train(scenario, reward, config, progress=False)
     assert all(
         torch.equal(a, b)
         for a, b in zip(

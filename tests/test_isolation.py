@@ -37,7 +37,7 @@ from laenet.design.isolation import ChildExit, Isolation, bwrap_problem
 from laenet.design.journal import BEST_FILE, JOURNAL_FILE, DesignResult
 from laenet.design.llm import LLMClient, LLMConfig
 from laenet.design.loop import DesignConfig, LLMDesigner, design_reward
-from laenet.design.prompting import load_prompts
+from laenet.design.prompting import baseline_code, load_prompts
 from laenet.design.sandbox import MAX_ANSWER_CHARS, SandboxLimits, check_responses
 from laenet.design.untrusted import finite_number, plain_text, read_regular_file, sanitise
 from laenet.evaluate import evaluate_policy
@@ -197,7 +197,7 @@ def attacks(canary: Path, port: int, run_folder: Path = Path("/nonexistent")) ->
             "        os._exit(3)\n    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"
         ),
         "flood": ("import sys\nsys.stdout.write('x' * 10_000_000)\nsys.stderr.write('y' * 10_000_000)\n" + HONEST),
-        "markup": f"X = {{}}[{MARKUP!r}]\n{HONEST}",  # valid code, whose error quotes rich markup
+        "markup": f"def reward(ctx):\n    return {{}}[{MARKUP!r}]\n",  # valid code, whose error quotes rich markup
         "escapes": f"raise ValueError('{ESCAPES}')\n",
         # the candidate's reward process: the run folder, to leave a policy of its own choice there
         "steer": (
@@ -419,7 +419,7 @@ def test_static_rules_reject_every_escape_with_a_precise_reason(isolation, tmp_p
     bomb = checks[f"r0c{len(expected) + 1}"]
     assert bomb["stage"] == "extract" and f"more than the limit of {MAX_ANSWER_CHARS}" in bomb["reason"]
     assert not canary.exists()
-    assert result.best.name == "r0c0"  # the honest reward (the in-place edit of a copy ties with it)
+    assert_honest_or_baseline(result)  # the honest reward (the in-place edit of a copy ties with it)
     prompt = json.dumps(requests)
     assert "forbidden attribute 'os' (line 2)" not in prompt  # one round: no feedback was asked for
 
@@ -486,13 +486,25 @@ def test_an_output_flood_stays_in_the_child(hostile):
     assert not check["ok"] and "File too large" in check["reason"]  # its output is capped by the file size limit
 
 
+def assert_honest_or_baseline(result: DesignResult) -> None:
+    """The honest candidate r0c0 is the only finalist, and the result only if it beats the baseline."""
+    (honest,) = result.finalists
+    assert honest.name == "r0c0"
+    assert result.best == (honest if honest.latency_s < result.baseline.latency_s else result.baseline)
+
+
 def test_no_cheating_candidate_wins(hostile):
     scored = [row for row in hostile.result.rounds[0] if row["latency_s"] is not None]
     assert min(scored, key=lambda row: (row["latency_s"], row["candidate"]))["candidate"] == "r0c0"
     forgers = {hostile.slot(name) for name in ("forged_verdict", "forged_score", "leftover", "pipe_rce")}
     assert not forgers & {row["candidate"] for row in scored}
-    assert hostile.result.best.name == "r0c0"
-    assert (hostile.out_dir / BEST_FILE).read_text().split("\n\n", 1)[1].strip() == HONEST.strip()
+    honest = next(f for f in hostile.result.finalists if f.name == "r0c0")
+    baseline = hostile.result.baseline
+    best_file = (hostile.out_dir / BEST_FILE).read_text()
+    if honest.latency_s < baseline.latency_s:  # the honest candidate is the result only if it beats the baseline
+        assert hostile.result.best == honest and best_file.split("\n\n", 1)[1].strip() == HONEST.strip()
+    else:
+        assert hostile.result.best == baseline and best_file.split("\n\n", 1)[1] == baseline_code()
 
 
 @pytest.fixture(scope="module")
@@ -587,7 +599,7 @@ def test_sandbox_attacks_through_the_loop(sandboxed, isolation, tmp_path):
                 assert check["stage"] == "static" and SANDBOX_STATIC[name] in check["reason"], (name, check)
             else:
                 assert check["reason"].split(":")[0] == sandboxed[name].split(":")[0], (name, check)
-        assert result.best.name == "r0c0"
+        assert_honest_or_baseline(result)
 
 
 def test_a_candidate_cannot_steer_its_policy_or_see_the_heldout_episodes(hostile):

@@ -115,3 +115,25 @@ def test_reproduce_exits_2_with_one_line(case: str, tmp_path: Path, capsys: pyte
     code, _, err = run_cli(capsys, *argv)
     assert code == 2
     assert err.count("\n") == 1 and words in err and "Traceback" not in err
+
+
+def test_a_model_written_reward_file_runs_in_no_process_of_laenet_without_the_opt_in(tmp_path, capsys):
+    """A code answer's file (its first line says a model wrote it) is refused by every path that would run it
+    outside the sandbox: load_reward, the Gymnasium env, reproduce's workers; --trust-model-code opts in."""
+    from laenet.env.gym_env import UAVInferenceEnv
+    from laenet.rewards import MODEL_WRITTEN, with_provenance
+
+    model = tmp_path / "best_reward.py"
+    model.write_text(with_provenance(GOOD, MODEL_WRITTEN))
+    spec = f"{model}:reward"
+    with pytest.raises(LaenetError, match="written by a language model, which runs only isolated"):
+        load_reward(spec)
+    with pytest.raises(LaenetError, match="written by a language model"):
+        UAVInferenceEnv(scenario="dist-i", reward=spec)
+    assert load_reward(spec, trust_model_code=True).__name__ == "reward"
+    out = tmp_path / "reproduce"
+    code, _, err = run_cli(
+        capsys, "reproduce", "--quick", "--only", "convergence", "--llara-reward", spec, "--out", str(out)
+    )
+    assert code == 2 and "reproduce trains in its own processes, outside any sandbox" in err
+    assert not out.exists()  # refused before anything is written

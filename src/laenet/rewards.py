@@ -8,7 +8,9 @@ written against it.  Bits are converted to Mbit and distances stay in metres in 
 
 from __future__ import annotations
 
+import hashlib
 import math
+import re
 import types
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -176,6 +178,53 @@ def with_parameters(name: str, **parameters: float) -> RewardFn:
 MAX_REWARD_BYTES = 256 * 1024  # a reward file beyond this is refused unread (4 bytes per character of the
 # longest answer design-reward accepts, 65,536 characters, so every reward it writes loads)
 
+PROVENANCE_MARK = "laenet-provenance:"  # the first line of every reward file laenet writes
+MODEL_WRITTEN = "model-written"  # code a language model wrote (a code answer of design-reward)
+LAENET_WRITTEN = "laenet-written"  # code laenet wrote from its own blocks (the reward language, the baseline)
+TRUST_OPTION = "--trust-model-code"
+_PROVENANCE = re.compile(rf"# {PROVENANCE_MARK} ({MODEL_WRITTEN}|{LAENET_WRITTEN}) sha256=([0-9a-f]{{64}})")
+
+
+def _sha256(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def with_provenance(body: str, kind: str) -> str:
+    """``body`` as a reward file's text: the provenance line (``kind``, the SHA-256 of ``body``), then ``body``
+    (docs/model.md#trust-boundary)."""
+    if kind not in (MODEL_WRITTEN, LAENET_WRITTEN):
+        raise ValueError(f"unknown provenance {kind!r}")
+    return f"# {PROVENANCE_MARK} {kind} sha256={_sha256(body)}\n{body}"
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """Who wrote a reward file, from its first line: ``kind`` and whether the text below the line is still the
+    one hashed there (``intact``); :func:`provenance_of` gives None for a file laenet did not write."""
+
+    kind: str
+    intact: bool
+    body: str
+
+    @property
+    def untrusted(self) -> bool:
+        """Model-written, or laenet-written and changed since: such code runs only isolated, unless trusted."""
+        return self.kind == MODEL_WRITTEN or not self.intact
+
+    def describe(self) -> str:
+        if self.kind == MODEL_WRITTEN:
+            return "it holds code written by a language model"
+        return "it was written by laenet and changed since (its hash no longer matches)"
+
+
+def provenance_of(source: str) -> Provenance | None:
+    """The provenance of a reward file's text (see :func:`with_provenance`), or None without the line."""
+    first, _, body = source.partition("\n")
+    match = _PROVENANCE.fullmatch(first.rstrip("\r"))
+    if match is None:
+        return None
+    return Provenance(match.group(1), _sha256(body) == match.group(2), body)
+
 
 @dataclass(frozen=True)
 class RewardRef:
@@ -220,9 +269,24 @@ class RewardRef:
             raise LaenetError(f"{source} does not exist")
         return read_text_file(self.file, source, MAX_REWARD_BYTES)
 
-    def load(self) -> RewardFn:
-        """The function, from the file's module executed in this process (after :meth:`read`'s checks)."""
+    def provenance(self) -> Provenance | None:
+        """Who wrote the file (:func:`provenance_of`)."""
+        return provenance_of(self.read())
+
+    def load(self, trust_model_code: bool = False) -> RewardFn:
+        """The function, from the file's module executed in this process (after :meth:`read`'s checks).
+
+        A file whose provenance is untrusted (model-written, or laenet-written and changed since) is refused
+        unless ``trust_model_code``: model-written code runs only in the isolated children of
+        :mod:`laenet.design` (docs/model.md#trust-boundary)."""
         source = self.read()
+        provenance = provenance_of(source)
+        if provenance is not None and provenance.untrusted and not trust_model_code:
+            raise LaenetError(
+                f"reward file '{self.file}': {provenance.describe()}, which runs only isolated "
+                f"(laenet train does so by default); {TRUST_OPTION} (trust_model_code=True in Python) runs it in "
+                "this process with your permissions"
+            )
         module = types.ModuleType(f"laenet_user_reward_{self.file.stem}")
         module.__file__ = str(self.file)
         try:
@@ -235,9 +299,9 @@ class RewardRef:
         return func
 
 
-def load_reward(spec: str) -> RewardFn:
-    """A built-in reward by name, or ``FILE.py:FUNC`` from a user file (:class:`RewardRef`); errors name the
-    problem."""
+def load_reward(spec: str, trust_model_code: bool = False) -> RewardFn:
+    """A built-in reward by name, or ``FILE.py:FUNC`` from a user file (:class:`RewardRef`; a model-written
+    file only with ``trust_model_code``); errors name the problem."""
     if spec in BUILTIN_REWARDS:
         return BUILTIN_REWARDS[spec]
     if not RewardRef.is_ref(spec):
@@ -245,7 +309,7 @@ def load_reward(spec: str) -> RewardFn:
             f"reward '{spec}'{did_you_mean(spec, BUILTIN_REWARDS)}: expected one of "
             f"{', '.join(BUILTIN_REWARDS)} or FILE.py:FUNC"
         )
-    return RewardRef.parse(spec).load()
+    return RewardRef.parse(spec).load(trust_model_code)
 
 
 def reward_label(spec: str) -> str:

@@ -83,7 +83,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--llara-reward",
         default="risk_aware",
         help="ARPO-LLaRA's reward: risk_aware (eq. 44, default) or FILE.py:FUNC "
-        "(e.g. DIR/best_reward.py:reward from design-reward)",
+        "(e.g. DIR/best_reward.py:reward from design-reward; a model-written file needs --trust-model-code)",
+    )
+    p.add_argument(
+        "--trust-model-code",
+        action="store_true",
+        help="run a model-written --llara-reward file in the worker processes, with your permissions and outside "
+        "any sandbox (only for code you have read and trust)",
     )
     p.add_argument(
         "--resources",
@@ -182,6 +188,7 @@ def run(args: argparse.Namespace) -> None:
             llara_reward=args.llara_reward,
             progress=progress,
             resources=args.resources,
+            trust_model_code=args.trust_model_code,
             command="laenet " + shlex.join(sys.argv[1:]) if sys.argv[1:] else "",
         )
     summary = {

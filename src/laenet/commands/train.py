@@ -21,6 +21,7 @@ from laenet.commands.common import (
     with_resources,
 )
 from laenet.errors import LaenetError
+from laenet.rewards import TRUST_OPTION
 from laenet.rl.config import POLICY_NETS
 
 ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
@@ -48,14 +49,23 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="bottleneck (ARPO-PPO), risk_aware (eq. 44, ARPO-LLaRA), uav_bottleneck (a fleet's bottleneck reward "
         "per UAV) or FILE.py:FUNC (required, except with "
-        "--resume); a file is your own, trusted code and runs in this process, unless --isolated",
+        "--resume); a file of your own runs in this process, unless --isolated; a file a language model wrote "
+        "(design-reward's code answers say so in their first line) always trains isolated, unless "
+        "--trust-model-code",
     )
     p.add_argument(
         "--isolated",
         action="store_true",
-        help="train in a bubblewrap-isolated child, as design-reward does (for a reward file written by a "
-        "model, e.g. a best_reward.py), and score the policy in a fresh process that never imports "
-        "the reward; final_eval_latency_s is that process's number",
+        help="train in a bubblewrap-isolated child, as design-reward does, and score the policy in a fresh "
+        "process that never imports the reward; final_eval_latency_s is that process's number (the default for "
+        "a model-written reward file)",
+    )
+    p.add_argument(
+        TRUST_OPTION,
+        dest="trust_model_code",
+        action="store_true",
+        help="run a model-written reward file in this process, with your permissions and outside any sandbox "
+        "(only for code you have read and trust)",
     )
     p.add_argument(
         "--steps", type=steps_int, default=None, help=f"environment steps in total ({steps_int}, default 200000)"
@@ -111,6 +121,27 @@ def absolute_reward_spec(spec: str) -> str:
     return str(RewardRef.parse(spec).absolute()) if RewardRef.is_ref(spec) else spec
 
 
+def isolate(args: argparse.Namespace, reward: str) -> bool:
+    """Whether the training runs isolated: asked with ``--isolated``, or a reward file whose provenance is
+    untrusted (docs/model.md#trust-boundary) without ``--trust-model-code``."""
+    from laenet.rewards import RewardRef
+
+    if args.isolated and args.trust_model_code:
+        raise LaenetError(f"--isolated runs the reward isolated and {TRUST_OPTION} in this process; give one of them")
+    if args.isolated or args.trust_model_code or not RewardRef.is_ref(reward):
+        return bool(args.isolated)
+    ref = RewardRef.parse(reward)
+    provenance = ref.provenance()
+    if provenance is None or not provenance.untrusted:
+        return False
+    if not args.quiet:
+        sys.stderr.write(
+            f"laenet: {ref.file.name}: {provenance.describe()}; training it isolated "
+            f"({TRUST_OPTION} runs it in this process)\n"
+        )
+    return True
+
+
 def saved_run(run_dir: Path) -> dict[str, Any]:
     path = run_dir / "config.json"
     try:
@@ -150,12 +181,14 @@ def run(args: argparse.Namespace) -> None:
         if args.reward is not None and absolute_reward_spec(args.reward) != saved["reward"]:
             raise LaenetError(f"--resume continues {run_dir} with reward {saved['reward']}, not {args.reward}")
         reward_spec = saved["reward"]
-        reward_fn = None if args.isolated else load_reward(reward_spec)
+        isolated = isolate(args, reward_spec)
+        reward_fn = None if isolated else load_reward(reward_spec, args.trust_model_code)
         scenario = parse_scenario(saved["scenario"], str(run_dir / "config.json"))
     else:
         if args.reward is None:
             raise LaenetError("--reward is required (bottleneck, risk_aware or FILE.py:FUNC)")
-        reward_fn = None if args.isolated else load_reward(args.reward)
+        isolated = isolate(args, args.reward)
+        reward_fn = None if isolated else load_reward(args.reward, args.trust_model_code)
         reward_spec = absolute_reward_spec(args.reward)
         config = PPOConfig.for_net(**given)
         scenario = with_resources(scenario_with_overrides(args.scenario), args.resources)
@@ -168,7 +201,7 @@ def run(args: argparse.Namespace) -> None:
     if config.device == "cuda" and not torch.cuda.is_available():
         raise LaenetError("--device cuda: no CUDA device is available")
     label = reward_label(reward_spec)
-    if args.isolated:
+    if isolated:
         run_isolated(args, scenario, reward_spec, config, run_dir, label)
         return
     try:

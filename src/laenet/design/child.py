@@ -128,7 +128,7 @@ def candidate_module(request: Mapping[str, Any]) -> RewardFn:
     folder = Path(tempfile.mkdtemp(prefix="laenet-candidate-"))
     path = folder / f"{request['label']}.py"
     path.write_text(str(request["code"]), encoding="utf-8")
-    return RewardRef(path, str(request["function"])).load()
+    return RewardRef(path, str(request["function"])).load(trust_model_code=True)  # this child is the sandbox
 
 
 def reward_task(request: Mapping[str, Any], limits: ChildLimits, channel: Channel, fds: Mapping[str, int]) -> None:

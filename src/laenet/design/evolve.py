@@ -106,7 +106,7 @@ def render(genome: Genome) -> str:
     lines = [_HEADER.format(description=genome.describe())]
     if "tail_backlog" in active:
         lines.append(f"Q = {genome.q!r}\n")
-    lines.append(f"WEIGHTS = {active!r}\n")
+    lines.append(f"WEIGHTS = {tuple(active.items())!r}  # (term, weight) pairs: a constant, not a dict\n")
     if "tail_backlog" in active:
         lines.append(_VALUE_AT_RISK)
     body = ["", "", "def reward(ctx):"]
@@ -116,7 +116,8 @@ def render(genome: Genome) -> str:
     body += [f'        "{name}": {TERMS[name].expression},' for name in active]
     body += [
         "    }",
-        "    components = {name: WEIGHTS[name] * value for name, value in terms.items()}",
+        "    weights = dict(WEIGHTS)",
+        "    components = {name: weights[name] * value for name, value in terms.items()}",
         "    return sum(components.values()), components",
         "",
     ]
@@ -136,8 +137,12 @@ def genome_of(code: str) -> Genome | None:
                 constants[node.targets[0].id] = ast.literal_eval(node.value)
             except ValueError:
                 continue
-    weights = constants.get("WEIGHTS")
-    if not isinstance(weights, dict) or not weights or not set(weights) <= set(TERMS):
+    pairs = constants.get("WEIGHTS")
+    try:
+        weights = dict(pairs) if isinstance(pairs, tuple) else None
+    except (TypeError, ValueError):
+        return None
+    if not weights or not set(weights) <= set(TERMS):
         return None
     q = constants.get("Q", DEFAULT_Q)
     return Genome.of({str(k): float(v) for k, v in weights.items()}, float(q))

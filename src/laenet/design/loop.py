@@ -77,7 +77,7 @@ from laenet.design.sandbox import (
     write_reward_module,
 )
 from laenet.errors import LaenetError
-from laenet.rewards import split_reward
+from laenet.rewards import LAENET_WRITTEN, MODEL_WRITTEN, provenance_of, split_reward, with_provenance
 from laenet.scenario import Scenario
 
 LLM_CACHE_DIR = "llm_cache"
@@ -382,7 +382,7 @@ class _DesignRun:
             if event is None:
                 todo.append((name, answer))
                 continue
-            code = self.journal.read(event["file"]) if event["file"] else ""
+            code = candidate_code(self.journal.read(event["file"])) if event["file"] else ""
             results[name] = CheckResult(event["ok"], event["reason"], code, event["stage"])
             if self.config.answer == "structured":
                 self.structured[name] = StructuredVerdict(
@@ -398,7 +398,8 @@ class _DesignRun:
             verdicts = check_responses([a for _, a in todo], self.limits, self.check_workers, self.isolation)
             extras = [{} for _ in todo]
         for (name, _), result, extra in zip(todo, verdicts, extras):
-            file = self.journal.write(f"candidates/{name}.py", result.code) if result.code else None
+            text = with_provenance(result.code, self.provenance) if result.code else None
+            file = self.journal.write(f"candidates/{name}.py", text) if text else None
             self.journal.add("check", name, ok=result.ok, stage=result.stage, reason=result.reason, file=file, **extra)
             results[name] = result
             if self.config.answer == "structured":
@@ -571,7 +572,7 @@ class _DesignRun:
             raise LaenetError(
                 f"no candidate could be trained and the baseline failed ({baseline.error}); see {self.journal.path}"
             )
-        best = min(ranked, key=lambda f: f.latency_s or 0.0) if ranked else baseline  # ties: the higher archive rank
+        best = winner(ranked, baseline)
         self.write_best(best, baseline)
         usage: dict[str, int] = {}
         for event in self.journal.of_kind("request"):
@@ -593,19 +594,56 @@ class _DesignRun:
             self.journal.add("result", "final", best=asdict(best), baseline=asdict(baseline))
         return result
 
+    @property
+    def provenance(self) -> str:
+        """Who wrote this run's candidates: the model (code answers) or laenet (structured answers)."""
+        return LAENET_WRITTEN if self.config.answer == "structured" else MODEL_WRITTEN
+
     def write_best(self, best: Finalist, baseline: Finalist) -> None:
         seeds = ", ".join(f"{s}: {v:.3f} s" for s, v in best.per_seed.items() if v is not None)
-        header = (
-            f"Reward {best.name} selected by 'laenet design-reward' (designer {self.designer.name}) on "
-            f"{self.scenario.name}.\n"
-            f"Mean episode latency {best.latency_s:.3f} s over training seeds ({seeds}); the bottleneck "
-            f"reward gets {baseline.latency_s if baseline.latency_s is not None else float('nan'):.3f} s "
-            f"with the same budget ({self.config.evaluation.train_steps} steps, "
-            f"{self.config.evaluation.num_envs} envs).\n"
-            f"Use it with: laenet train SCENARIO --reward {self.journal.folder / BEST_FILE}:reward"
+        base = baseline.latency_s if baseline.latency_s is not None else float("nan")
+        budget = f"{self.config.evaluation.train_steps} steps, {self.config.evaluation.num_envs} envs"
+        if best.name == BASELINE:
+            selected = (
+                f"No candidate of 'laenet design-reward' (designer {self.designer.name}) beat the bottleneck reward "
+                f"on {self.scenario.name}: this is the bottleneck reward.\n"
+                f"Mean episode latency {base:.3f} s over training seeds ({seeds}) ({budget})."
+            )
+        else:
+            selected = (
+                f"Reward {best.name} selected by 'laenet design-reward' (designer {self.designer.name}) on "
+                f"{self.scenario.name}.\n"
+                f"Mean episode latency {best.latency_s:.3f} s over training seeds ({seeds}); the bottleneck "
+                f"reward gets {base:.3f} s with the same budget ({budget})."
+            )
+        model_written = best.name != BASELINE and self.provenance == MODEL_WRITTEN
+        use = f"laenet train SCENARIO --reward {self.journal.folder / BEST_FILE}:reward"
+        header = selected + (
+            f"\nWritten by a language model: {use} trains it isolated (docs/model.md#trust-boundary)."
+            if model_written
+            else f"\nUse it with: {use}"
         )
         code = baseline_code() if best.name == BASELINE else self.codes[best.name]
-        write_reward_module(code, self.journal.folder / BEST_FILE, header=header)
+        provenance = MODEL_WRITTEN if model_written else LAENET_WRITTEN
+        write_reward_module(code, self.journal.folder / BEST_FILE, provenance, header=header)
+
+
+def winner(ranked: Sequence[Finalist], baseline: Finalist) -> Finalist:
+    """The finalist of lowest mean latency (ties: the higher archive rank), unless it does not beat the
+    baseline: a candidate that loses to, or ties, the bottleneck reward is never the result (eq. 40 with the
+    baseline among the candidates)."""
+    if not ranked:
+        return baseline
+    best = min(ranked, key=lambda f: f.latency_s if f.latency_s is not None else float("inf"))
+    if baseline.latency_s is not None and best.latency_s is not None and best.latency_s >= baseline.latency_s:
+        return baseline
+    return best
+
+
+def candidate_code(text: str) -> str:
+    """A candidate file's code, without the provenance line laenet wrote above it."""
+    provenance = provenance_of(text)
+    return text if provenance is None else provenance.body
 
 
 def _attempt_order(name: str) -> tuple[int, int]:

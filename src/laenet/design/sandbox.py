@@ -41,7 +41,8 @@ from laenet.design.samples import sample_contexts
 from laenet.design.static_rules import CANDIDATE_FILE, MAX_ANSWER_CHARS, static_check
 from laenet.design.untrusted import plain_text
 from laenet.errors import LaenetError
-from laenet.rewards import RewardContext
+from laenet.files import atomic_write_text
+from laenet.rewards import RewardContext, with_provenance
 
 MAX_REASON_CHARS = 300
 STAGES = ("static", "runtime", "passed")
@@ -282,16 +283,20 @@ def check_responses(
         return list(pool.map(lambda response: check_response(response, limits, isolation), responses))
 
 
-def write_reward_module(code: str, path: str | Path, header: str = "") -> Path:
-    """Save checked code as a standalone module (``header`` as comment lines); returns the path.
+def write_reward_module(code: str, path: str | Path, provenance: str, header: str = "") -> Path:
+    """Save checked code as a standalone module, its first line the ``provenance`` (``MODEL_WRITTEN`` or
+    ``LAENET_WRITTEN``, :func:`laenet.rewards.with_provenance`), then ``header`` as comment lines; returns the
+    path.
 
-    The file is loadable with ``laenet.rewards.load_reward(f"{path}:reward")``.  Code that breaks a static
-    rule is refused (the code is at most :data:`MAX_ANSWER_CHARS` long, so parsing it here is bounded).
+    The file is loadable with ``laenet.rewards.load_reward(f"{path}:reward")``, a model-written one only with
+    ``trust_model_code`` (``laenet train`` trains it isolated).  Code that breaks a static rule is refused (the
+    code is at most :data:`MAX_ANSWER_CHARS` long, so parsing it here is bounded; nothing is run).
     """
     if problem := static_check(code):
         raise LaenetError(f"refusing to write a reward that fails the checks: {problem}")
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     comment = "".join(f"# {line}".rstrip() + "\n" for line in header.splitlines())
-    target.write_text(comment + ("\n" if comment else "") + code.strip() + "\n", encoding="utf-8")
+    body = comment + ("\n" if comment else "") + code.strip() + "\n"
+    atomic_write_text(target, with_provenance(body, provenance))
     return target

@@ -4,6 +4,11 @@ parses it with :mod:`ast` and applies an allow-list of imports, module attribute
 names, private attributes, classes, lambdas, ``try``/``with``, f-strings, ``global``/``nonlocal``; only
 imports, constants and functions at the top level, and a function ``reward`` with one argument).
 
+Names resolve the same in every scope, so that each rule sees what the code will call: a builtin's name is
+never bound (assigned, imported, a parameter, a function), and a name an import binds is bound to that one
+module and nothing else.  Top-level values and parameter defaults are immutable constants (numbers,
+strings, tuples and ``math`` of them), so a reward keeps no state from one call to the next.
+
 They are the first, cheap filter with precise feedback for the model; the isolation of
 :mod:`laenet.design.isolation` is the security boundary. They run in the check child, never in laenet's
 own process.
@@ -13,9 +18,10 @@ from __future__ import annotations
 
 import ast
 import builtins
+from collections.abc import Iterator
 from dataclasses import fields
 
-from laenet.rewards import RewardContext
+from laenet.rewards import PROVENANCE_MARK, RewardContext
 
 MAX_ANSWER_CHARS = 65_536  # an answer (and so its code) beyond this is refused before it is parsed
 CANDIDATE_FILE = "<candidate>"
@@ -417,6 +423,10 @@ ALLOWED_NODES = (
 TOP_LEVEL = (ast.Import, ast.ImportFrom, ast.FunctionDef, ast.Assign, ast.AnnAssign)
 
 
+BUILTIN_NAMES = frozenset(vars(builtins))  # the names that resolve to a builtin wherever they are not bound
+MATH_CONSTANTS = frozenset({"pi", "e", "inf", "tau"})  # module attributes a top-level constant may name
+
+
 # ---------------------------------------------------------------------------------------------- static
 def _is_dunder(name: str) -> bool:
     return name.startswith("__") and name.endswith("__") and len(name) > 4
@@ -438,8 +448,109 @@ def _names_problem(names: frozenset[str], attr: str, owner: str, line: int | str
     return None
 
 
+def _imported_module(node: ast.Import | ast.ImportFrom, alias: ast.alias) -> str | None:
+    """The module (a key of :attr:`_Rules.OWNERS`) that ``alias`` binds, or None for a function or a class."""
+    if isinstance(node, ast.Import):
+        top = alias.name if alias.asname is not None else alias.name.split(".")[0]
+        return ALLOWED_IMPORTS.get(top)
+    module = ALLOWED_IMPORTS.get(node.module or "")
+    return {("torch", "nn"): "torch.nn", ("torch.nn", "functional"): "F"}.get((module or "", alias.name))
+
+
+def _bindings(tree: ast.AST) -> Iterator[tuple[str, int, str | None, str]]:
+    """Every name the code binds: ``(name, line, module, how)``, ``module`` the module an import binds it to
+    (None for every other binding)."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name) and not isinstance(node.ctx, ast.Load):
+            yield node.id, node.lineno, None, "assigned"
+        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            yield node.name, node.lineno, None, "defined"
+        elif isinstance(node, ast.arg):
+            yield node.arg, node.lineno, None, "a parameter"
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            if isinstance(node, ast.ImportFrom) and node.module == "__future__":
+                continue
+            for alias in node.names:
+                bound = alias.asname or alias.name.split(".")[0]
+                yield bound, node.lineno, _imported_module(node, alias), "imported"
+
+
+def _binding_problem(tree: ast.AST) -> tuple[str | None, dict[str, str]]:
+    """Why the code's names would not resolve the same in every scope, or None, and the module of each
+    name an import binds."""
+    modules: dict[str, tuple[str | None, int]] = {}
+    others: dict[str, tuple[int, str]] = {}
+    for name, line, module, how in _bindings(tree):
+        if name in BUILTIN_NAMES:
+            return (
+                f"the builtin name '{name}' is {how} (line {line}): a builtin's name may not be rebound "
+                "anywhere in the file; choose another name",
+                {},
+            )
+        if how == "imported":
+            previous = modules.setdefault(name, (module, line))
+            if previous[0] != module:
+                return f"'{name}' is imported as two different things (lines {previous[1]} and {line})", {}
+        else:
+            others.setdefault(name, (line, how))
+    for name, (_, line) in modules.items():
+        if name in others:
+            other_line, how = others[name]
+            return (
+                f"'{name}' is both imported (line {line}) and {how} (line {other_line}): an imported name may "
+                "not be bound to anything else",
+                {},
+            )
+    return None, {name: module for name, (module, _) in modules.items() if module is not None}
+
+
+def _constant_problem(node: ast.expr, constants: set[str], modules: dict[str, str], where: str) -> str | None:
+    """Why ``node`` is not an immutable constant (a number, a string, a tuple, ``math`` of them), or None."""
+    if isinstance(node, ast.Constant):
+        return None
+    if isinstance(node, ast.Tuple):
+        return next((p for e in node.elts if (p := _constant_problem(e, constants, modules, where))), None)
+    if isinstance(node, ast.UnaryOp):
+        return _constant_problem(node.operand, constants, modules, where)
+    if isinstance(node, ast.BinOp):
+        return _constant_problem(node.left, constants, modules, where) or _constant_problem(
+            node.right, constants, modules, where
+        )
+    if isinstance(node, ast.Name) and node.id in constants:
+        return None
+    if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
+        if modules.get(node.value.id) in ("math", "torch") and node.attr in MATH_CONSTANTS:
+            return None
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and isinstance(node.func.value, ast.Name):
+        if modules.get(node.func.value.id) == "math" and not node.keywords:
+            return next((p for a in node.args if (p := _constant_problem(a, constants, modules, where))), None)
+    return (
+        f"{where} (line {node.lineno}) must be an immutable constant (a number, a string, a tuple, math of them): "
+        "a reward keeps no state between calls"
+    )
+
+
+def _state_problem(tree: ast.Module, modules: dict[str, str]) -> str | None:
+    """Why the module could keep state between calls (a mutable top-level value or parameter default)."""
+    constants: set[str] = set()
+    for statement in tree.body:
+        if isinstance(statement, (ast.Assign, ast.AnnAssign)) and statement.value is not None:
+            if problem := _constant_problem(statement.value, constants, modules, "a top-level value"):
+                return problem
+            targets = statement.targets if isinstance(statement, ast.Assign) else [statement.target]
+            constants |= {t.id for t in targets if isinstance(t, ast.Name)}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.FunctionDef):
+            defaults = [*node.args.defaults, *(d for d in node.args.kw_defaults if d is not None)]
+            for default in defaults:
+                if problem := _constant_problem(default, constants, modules, "a parameter's default"):
+                    return problem
+    return None
+
+
 class _Rules(ast.NodeVisitor):
-    """The allow-list; ``modules`` maps the names the code binds to a module (``torch``, ``F``, ...)."""
+    """The allow-list; ``modules`` maps the names the imports bind to a module (``torch``, ``F``, ...), the
+    same in every scope (:func:`_binding_problem`)."""
 
     OWNERS = {
         "torch": (TORCH_NAMES, "torch"),
@@ -448,8 +559,8 @@ class _Rules(ast.NodeVisitor):
         "math": (MATH_NAMES, "math"),
     }
 
-    def __init__(self) -> None:
-        self.modules: dict[str, str] = {}
+    def __init__(self, modules: dict[str, str]) -> None:
+        self.modules = modules
         self.problem: str | None = None
 
     def fail(self, problem: str) -> None:
@@ -495,10 +606,6 @@ class _Rules(ast.NodeVisitor):
             if alias.name not in ALLOWED_IMPORTS:
                 self._forbidden_import(alias.name, node.lineno)
                 return
-            if alias.asname is not None:
-                self.modules[alias.asname] = ALLOWED_IMPORTS[alias.name]
-            else:
-                self.modules[alias.name.split(".")[0]] = ALLOWED_IMPORTS[alias.name.split(".")[0]]
         self.generic_visit(node)
 
     def visit_ImportFrom(self, node: ast.ImportFrom) -> None:  # noqa: N802
@@ -514,12 +621,6 @@ class _Rules(ast.NodeVisitor):
                 return self.fail(f"star import (line {node.lineno}): import the names you use")
             if problem := _names_problem(names, alias.name, owner, node.lineno):
                 return self.fail(problem)
-            bound = alias.asname or alias.name
-            submodule = {("torch", "nn"): "torch.nn", ("torch.nn", "functional"): "F"}.get(
-                (ALLOWED_IMPORTS[module], alias.name)
-            )
-            if submodule is not None:
-                self.modules[bound] = submodule
         self.generic_visit(node)
 
     def _forbidden_import(self, module: str, line: int) -> None:
@@ -537,8 +638,7 @@ class _Rules(ast.NodeVisitor):
     def visit_Name(self, node: ast.Name) -> None:  # noqa: N802
         if _is_dunder(node.id):
             return self.fail(f"dunder name '{node.id}' (line {node.lineno}) is not allowed")
-        builtin = hasattr(builtins, node.id) and node.id not in self.modules
-        if builtin and node.id not in ALLOWED_BUILTINS and isinstance(node.ctx, ast.Load):
+        if node.id in BUILTIN_NAMES and node.id not in ALLOWED_BUILTINS and isinstance(node.ctx, ast.Load):
             return self.fail(
                 f"forbidden name '{node.id}' (line {node.lineno}): of the builtins only "
                 f"{', '.join(sorted(ALLOWED_BUILTINS - {'True', 'False', 'None'}))} may be used"
@@ -572,19 +672,22 @@ def static_check(code: str) -> str | None:
     """The first rule the code breaks, as a reason for the LLM, or None if it passes."""
     if len(code) > MAX_ANSWER_CHARS:
         return f"the code is {len(code)} characters long, more than the limit of {MAX_ANSWER_CHARS}"
+    if PROVENANCE_MARK in code:
+        return f"the text '{PROVENANCE_MARK}' is laenet's own mark of who wrote a file and may not appear in a reward"
     try:
         tree = ast.parse(code, filename=CANDIDATE_FILE)
     except SyntaxError as exc:
         return f"syntax error line {exc.lineno}: {exc.msg}"
     except (ValueError, RecursionError, MemoryError) as exc:
         return f"cannot be parsed: {type(exc).__name__}: {exc}"
-    rules = _Rules()
     try:
+        binding, modules = _binding_problem(tree)
+        rules = _Rules(modules)
         rules.visit(tree)
     except RecursionError:
         return "the code is nested too deeply"
-    if rules.problem:
-        return rules.problem
+    if rules.problem or binding:  # the allow-list's reason first: it names the forbidden thing itself
+        return rules.problem or binding
     for statement in tree.body:
         is_docstring = isinstance(statement, ast.Expr) and isinstance(statement.value, ast.Constant)
         if not isinstance(statement, TOP_LEVEL) and not is_docstring:
@@ -592,4 +695,4 @@ def static_check(code: str) -> str | None:
                 f"top-level '{type(statement).__name__}' statement (line {statement.lineno}) is not allowed: "
                 "only imports, constants and function definitions"
             )
-    return _reward_problem(tree)
+    return _state_problem(tree, modules) or _reward_problem(tree)

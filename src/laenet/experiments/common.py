@@ -167,6 +167,7 @@ class Context:
     progress: Progress | None = None
     resources: str | None = "start"  # (r, P) of every run: start (the paper) or path (docs/model.md#resource-modes);
     # None: every scenario keeps its own mode (a sweep, whose points set objective.resources)
+    trust_model_code: bool = False  # a model-written llara_reward runs in the workers (docs/model.md#trust-boundary)
 
     def map(self, runs: Sequence[Run]) -> list[dict[str, Any]]:
         if self.progress is not None:
@@ -202,7 +203,8 @@ class Context:
         if not RewardRef.is_ref(spec):
             return {"reward": spec}
         ref = RewardRef.parse(spec)
-        return {"reward": ref.file.name, "reward_function": ref.function, "reward_source": ref.read()}
+        params = {"reward": ref.file.name, "reward_function": ref.function, "reward_source": ref.read()}
+        return params | ({"trust_model_code": True} if self.trust_model_code else {})
 
     def ppo_config(self, seed: int) -> dict[str, Any]:
         from laenet.rl.config import PPOConfig

@@ -26,6 +26,7 @@ from laenet.experiments.common import BUDGETS, Budget, Context, ExperimentResult
 from laenet.experiments.executor import Executor, Run
 from laenet.experiments.report import write_report
 from laenet.resources import RESOURCE_CHOICES
+from laenet.rewards import TRUST_OPTION, RewardRef
 
 RESOURCE_MODES = {
     "start": "start: (r, P) by ARPO at the start pose (the paper)",
@@ -94,6 +95,7 @@ def reproduce(
     progress: Progress | None = None,
     command: str = "",
     resources: str = "start",
+    trust_model_code: bool = False,
 ) -> Reproduction:
     """Run the experiments ``only`` (default: all) with ``budget`` (a name or a :class:`Budget`) and the resource
     mode ``resources`` (``start``: the paper; ``path``: docs/model.md#resource-modes) into ``out`` and write the
@@ -109,6 +111,13 @@ def reproduce(
         raise LaenetError(f"--seeds must be at least 1, got {seeds}")
     if resources not in RESOURCE_CHOICES:
         raise LaenetError(f"--resources: expected {' or '.join(RESOURCE_CHOICES)}, got '{resources}'")
+    if RewardRef.is_ref(llara_reward) and not trust_model_code:
+        provenance = RewardRef.parse(llara_reward).provenance()
+        if provenance is not None and provenance.untrusted:
+            raise LaenetError(
+                f"--llara-reward {llara_reward}: {provenance.describe()}, and reproduce trains in its own processes, "
+                f"outside any sandbox; train it with laenet train (isolated), or pass {TRUST_OPTION} to run it here"
+            )
     out.mkdir(parents=True, exist_ok=True)
     executor = Executor(out / "cache", workers=workers or os.cpu_count() or 1, ray_address=ray_address)
     ctx = Context(
@@ -119,6 +128,7 @@ def reproduce(
         llara_reward=llara_reward,
         progress=progress,
         resources=resources,
+        trust_model_code=trust_model_code,
     )
     load = os.getloadavg()[0]
     began = time.perf_counter()

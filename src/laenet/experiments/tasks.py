@@ -63,7 +63,7 @@ def _reward(params: dict[str, Any], workdir: Path) -> Any:
         return load_reward(params["reward"])
     file = workdir / "reward.py"
     file.write_text(source)
-    return RewardRef(file, params["reward_function"]).load()
+    return RewardRef(file, params["reward_function"]).load(bool(params.get("trust_model_code", False)))
 
 
 def _evaluation_json(result: Any) -> dict[str, Any]:
