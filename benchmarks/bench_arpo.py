@@ -19,7 +19,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from laenet.arpo import (
+from laenet.model.channel import ChannelParams
+from laenet.model.scenario import Channel, User, users_to_arrays
+from laenet.model.vlm import BUILTIN_PROFILES
+from laenet.optim.arpo import (
     ResourceProblem,
     allocate_power,
     allocate_power_single,
@@ -27,9 +30,6 @@ from laenet.arpo import (
     generic_power_allocation,
     select_resolutions,
 )
-from laenet.channel import ChannelParams
-from laenet.scenario import Channel, User, users_to_arrays
-from laenet.vlm import BUILTIN_PROFILES
 
 
 def make_problems(count: int, n_users: int, seed: int) -> tuple[list[ResourceProblem], np.ndarray]:

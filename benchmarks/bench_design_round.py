@@ -33,14 +33,14 @@ from pathlib import Path
 
 import torch
 
-from laenet import ppo
 from laenet.design.evaluation import EvaluationConfig, LocalRunner, TrainingJob
-from laenet.design.reward_language import parse_answer, render, risk_aware_answer, spec_of
 from laenet.design.round_training import RoundRunner
-from laenet.design.sandbox import SandboxLimits, check_responses, default_isolation
-from laenet.evaluate import evaluate_policy
+from laenet.design.sandbox.check import SandboxLimits, check_responses, default_isolation
+from laenet.env.evaluation import evaluate_policy
 from laenet.files import atomic_write_bytes
-from laenet.scenario import load_scenario
+from laenet.model.reward_language import parse_answer, render, risk_aware_answer, spec_of
+from laenet.model.scenario import load_scenario
+from laenet.rl.trainer import PPOTrainer, train
 
 
 def structured_jobs(texts: list[str], scenario_json: dict, config: EvaluationConfig, folder: Path) -> list[TrainingJob]:
@@ -101,13 +101,13 @@ def answers(k: int) -> list[dict]:
 # the parts --profile reports, by their code objects (cumulative time); "held-out scoring" is the calls of
 # evaluate_policy that are not the curve's (PPOTrainer.evaluate)
 PROFILED = {
-    "trainings (laenet.ppo.train)": ppo.train,
-    "PPO rollouts": ppo.PPOTrainer.collect_rollout,
-    "PPO updates": ppo.PPOTrainer.update,
-    "latency curve (evaluations during training)": ppo.PPOTrainer.evaluate,
+    "trainings (laenet.rl.trainer.train)": train,
+    "PPO rollouts": PPOTrainer.collect_rollout,
+    "PPO updates": PPOTrainer.update,
+    "latency curve (evaluations during training)": PPOTrainer.evaluate,
     "every evaluate_policy": evaluate_policy,
     "run folder files (atomic writes, fsync)": atomic_write_bytes,
-    "checkpoint snapshots (state_dict copies)": ppo.PPOTrainer.state_dict,
+    "checkpoint snapshots (state_dict copies)": PPOTrainer.state_dict,
     "the optimiser's first import of torch._dynamo": torch.optim.Optimizer.__init__,
 }
 

@@ -26,8 +26,8 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from laenet.env.core import BatchedUAVEnv
 from laenet.env.gym_env import UAVInferenceEnv
-from laenet.rewards import load_reward
-from laenet.scenario import Scenario, load_scenario
+from laenet.model.rewards import load_reward
+from laenet.model.scenario import Scenario, load_scenario
 
 CORE_SIZES = (1, 64, 1024, 4096)
 SYNC_SIZE = 64

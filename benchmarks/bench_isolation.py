@@ -7,7 +7,7 @@
   against evaluating the same policy in this process.
 * ``reward_split``: the cost of running the reward in a process of its own: PPO (``--split-steps`` steps of
   16 envs, one thread) with the reward called in this process, against the same training whose reward is
-  a :class:`~laenet.design.remote_reward.RemoteReward` answered by a reward process over pipes (the same
+  a :class:`~laenet.design.sandbox.remote_reward.RemoteReward` answered by a reward process over pipes (the same
   code path as an isolated training, without the sandbox, which does not change a pipe's cost); the
   difference per PPO iteration and per environment step; ``call_us``: one reward call on a 16-env
   context, in this process and through the reward process (median of 5 x 2000 calls).
@@ -32,23 +32,23 @@ from pathlib import Path
 
 import torch
 
-from laenet.design.bwrap import CHILD_ENV
 from laenet.design.evaluation import EvaluationConfig, score_policy, train_isolated
-from laenet.design.isolation import Isolation, bwrap_problem
-from laenet.design.remote_reward import RemoteReward
-from laenet.design.sandbox import SandboxLimits, run_check
+from laenet.design.sandbox.bwrap import CHILD_ENV
+from laenet.design.sandbox.check import SandboxLimits, run_check
+from laenet.design.sandbox.isolation import Isolation, bwrap_problem
+from laenet.design.sandbox.remote_reward import RemoteReward
 from laenet.env.core import BatchedUAVEnv
-from laenet.evaluate import evaluate_policy
-from laenet.rewards import bottleneck_reward
+from laenet.env.evaluation import evaluate_policy
+from laenet.model.rewards import bottleneck_reward
+from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
 from laenet.rl.policy_io import POLICY_FILE, load_policy
 from laenet.rl.trainer import train
-from laenet.scenario import load_scenario
 
 CALLS = 2000  # reward calls per timing of one call
 HONEST = "def reward(ctx):\n    return -ctx.backlog_after.amax(dim=-1) / 1e6\n"
 SERVER = (
-    "import os, sys\nfrom laenet.design.remote_reward import serve_rewards\nfrom laenet.rewards import "
+    "import os, sys\nfrom laenet.design.sandbox.remote_reward import serve_rewards\nfrom laenet.model.rewards import "
     "bottleneck_reward\nimport torch\ntorch.set_num_threads(1)\n"
     "serve_rewards(bottleneck_reward, int(sys.argv[1]), int(sys.argv[2]), 64 << 20)\n"
 )

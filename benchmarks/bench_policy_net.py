@@ -8,9 +8,9 @@ the policy's forward passes) and of the update seconds, both in CPU seconds of t
 seconds, the env slots per CPU second of a whole iteration, and the parameter count.
 
     python benchmarks/bench_policy_net.py [--points dist-i,1x16,4x16,4x64] [--iterations 3] [--hidden 64 32]
-        [--baseline OLD/src/laenet/ppo.py]
+        [--baseline OLD/src/laenet/rl/trainer.py]
 
-``--baseline`` runs another version's trainer module (e.g. ``git show REF:src/laenet/ppo.py > old_ppo.py``)
+``--baseline`` runs another version's trainer module (e.g. ``git show REF:src/laenet/rl/trainer.py > old.py``)
 beside this one's, in the same process and interleaved the same way, as nets named ``NET:HIDDEN@baseline``: old
 and new side by side under the same load.
 """
@@ -29,11 +29,11 @@ from typing import Any
 
 import torch
 
-from laenet import ppo
 from laenet.experiments.fleet import fleet_scenario
-from laenet.rewards import load_reward
+from laenet.model.rewards import load_reward
+from laenet.model.scenario import Scenario, load_scenario
+from laenet.rl import trainer as this_trainer
 from laenet.rl.config import PPOConfig
-from laenet.scenario import Scenario, load_scenario
 
 
 def scenario_of(point: str) -> Scenario:
@@ -66,10 +66,10 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--nets", default="mlp:64,set:64,set:32", help="NET:HIDDEN pairs")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--baseline", default=None, help="another version's ppo.py, run beside this one's")
+    parser.add_argument("--baseline", default=None, help="another version's rl/trainer.py, run beside this one's")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    versions = {"": ppo, **({"@baseline": load_baseline(args.baseline)} if args.baseline else {})}
+    versions = {"": this_trainer, **({"@baseline": load_baseline(args.baseline)} if args.baseline else {})}
     report: dict[str, Any] = {"load_at_start": os.getloadavg(), "threads": args.threads, "points": []}
     for point in args.points.split(","):
         scenario = scenario_of(point)

@@ -1,11 +1,11 @@
 """PPO training speed and quality: laenet's PPO against Stable-Baselines3 PPO, printed as one JSON object.
 
 All trainers use the same network (separate 64-64 tanh actor and critic, state-independent log-std), the
-same PPO settings (laenet's :class:`~laenet.ppo.PPOConfig`: clipping, GAE, learning rate and its linear
+same PPO settings (laenet's :class:`~laenet.rl.config.PPOConfig`: clipping, GAE, learning rate and its linear
 decay, observation and reward normalisation) and the same number of environment steps; each has its own
 batch layout (parallel episodes, rollout length, minibatch size, epochs) and learning rate:
 
-* ``laenet``: laenet's PPO (:class:`laenet.ppo.PPOTrainer`, what ``laenet train`` runs) with its default
+* ``laenet``: laenet's PPO (:class:`laenet.rl.trainer.PPOTrainer`, what ``laenet train`` runs) with its default
   configuration on the batched tensor environment;
 * ``sb3_batched``: SB3 PPO on :mod:`laenet.env.sb3`, the SB3 ``VecEnv`` adapter over the same batched env,
   with the layout of ``--sb3-grid`` (``n_envs``, ``n_steps``, ``batch_size``, ``n_epochs`` and optionally the
@@ -43,11 +43,11 @@ import torch
 from study_ppo import mean_ci, timed_training, to_target
 
 from laenet.env.core import BatchedUAVEnv
-from laenet.evaluate import evaluate_policy
-from laenet.rewards import load_reward
+from laenet.env.evaluation import evaluate_policy
+from laenet.model.rewards import load_reward
+from laenet.model.scenario import Scenario, load_scenario
 from laenet.rl.config import PPOConfig
 from laenet.rl.trainer import PPOTrainer
-from laenet.scenario import Scenario, load_scenario
 
 FINAL_EPISODES, FINAL_SEED = 200, 0
 TARGET_MARGIN = 0.02
@@ -113,7 +113,7 @@ def finish(scenario: Scenario, policy: Any, curve: Curve, settings: dict[str, An
 
 
 def run_laenet(scenario: Scenario, reward: str, config: PPOConfig) -> dict[str, Any]:
-    """laenet's trainer (the loop of :func:`laenet.ppo.train` without its files), timed per iteration."""
+    """laenet's trainer (the loop of :func:`laenet.rl.trainer.train` without its files), timed per iteration."""
     trainer = PPOTrainer(scenario, load_reward(reward), config)
     curve = timed_training(trainer, config.eval_every)
     settings = {

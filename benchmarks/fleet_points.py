@@ -25,15 +25,15 @@ from typing import Any
 import torch
 from study_ppo import mean_ci
 
-from laenet.evaluate import EvaluationResult, evaluate_policy
+from laenet.env.evaluation import EvaluationResult, evaluate_policy
+from laenet.env.policies import Policy
 from laenet.experiments.fleet import all_points, fleet_scenario
-from laenet.methods import make_policy
-from laenet.policies import Policy
-from laenet.rewards import load_reward
+from laenet.model.rewards import load_reward
+from laenet.model.scenario import Scenario
 from laenet.rl.config import PPOConfig
+from laenet.rl.methods import make_policy
 from laenet.rl.policy_io import load_policy
 from laenet.rl.trainer import PPOTrainer, train
-from laenet.scenario import Scenario
 
 
 def policy_for(

@@ -5,7 +5,7 @@ a reward whose sum over an episode is the episode's upload completion time.
         --reward benchmarks/fleet_rewards.py:uplink_time
 
 Per slot, ``-max_n used_n / slot_s`` with ``used_n`` the part of the slot user n spends uploading (``slot_s``
-while data remain after it, the partial last slot, 0 once done; :func:`laenet.latency.slot_transmission`):
+while data remain after it, the partial last slot, 0 once done; :func:`laenet.model.latency.slot_transmission`):
 every slot before the last upload ends costs 1, the last one its used fraction, so the undiscounted sum is
 ``-max_n uplink_n / slot_s`` (the latency without the users' processing and downlink times, which the
 trajectory does not change).  ``uplink_time_per_uav`` is the same per UAV over its own users, ``(E, K)``.
@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import torch
 
-from laenet.latency import slot_transmission
-from laenet.rewards import RewardContext
+from laenet.model.latency import slot_transmission
+from laenet.model.rewards import RewardContext
 
 
 def _used(ctx: RewardContext) -> torch.Tensor:

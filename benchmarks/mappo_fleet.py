@@ -22,13 +22,13 @@ from typing import Any
 import torch
 from study_ppo import mean_ci
 
-from laenet.evaluate import EvaluationResult, evaluate_policy
-from laenet.methods import make_policy
-from laenet.rewards import load_reward
+from laenet.env.evaluation import EvaluationResult, evaluate_policy
+from laenet.model.rewards import load_reward
+from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
+from laenet.rl.methods import make_policy
 from laenet.rl.policy_io import load_policy
 from laenet.rl.trainer import train
-from laenet.scenario import load_scenario
 
 
 def described(result: EvaluationResult) -> dict[str, Any]:

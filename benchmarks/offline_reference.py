@@ -19,10 +19,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from laenet.evaluate import evaluate_policy
-from laenet.methods import make_policy
+from laenet.env.evaluation import evaluate_policy
+from laenet.model.scenario import Scenario, load_scenario
 from laenet.offline import OfflinePolicy, fixed_layout, gap_to_bound, gap_to_offline, latency_bound
-from laenet.scenario import Scenario, load_scenario
+from laenet.rl.methods import make_policy
 
 METHODS = ("rp", "gh", "hover", "offline")
 

@@ -28,11 +28,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from laenet.evaluate import confidence_half_width, evaluate_policy
-from laenet.rewards import load_reward
+from laenet.env.evaluation import confidence_half_width, evaluate_policy
+from laenet.model.rewards import load_reward
+from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
 from laenet.rl.trainer import PPOTrainer
-from laenet.scenario import load_scenario
 
 FINAL_EPISODES, FINAL_SEED = 200, 0
 

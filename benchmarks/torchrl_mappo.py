@@ -28,15 +28,15 @@ import torch
 from mappo_fleet import described
 from study_ppo import mean_ci
 
-from laenet.env.torchrl import TorchRLPPOConfig, train_ppo
-from laenet.evaluate import EvaluationResult, evaluate_policy
-from laenet.methods import make_policy
-from laenet.policies import Policy
-from laenet.rewards import load_reward
+from laenet.env.evaluation import EvaluationResult, evaluate_policy
+from laenet.env.policies import Policy
+from laenet.model.rewards import load_reward
+from laenet.model.scenario import Scenario, load_scenario
 from laenet.rl.config import PPOConfig
+from laenet.rl.methods import make_policy
 from laenet.rl.policy_io import load_policy
+from laenet.rl.torchrl_ppo import TorchRLPPOConfig, train_ppo
 from laenet.rl.trainer import train
-from laenet.scenario import Scenario, load_scenario
 
 
 def timed(fit: Callable[[], Policy]) -> tuple[Policy, float, float]:

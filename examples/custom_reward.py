@@ -1,4 +1,4 @@
-"""A custom reward written against :class:`laenet.rewards.RewardContext`.
+"""A custom reward written against :class:`laenet.model.rewards.RewardContext`.
 
 A reward receives one slot of E parallel episodes with N users (torch tensors, leading dimension E, SI
 units) and returns a tensor of shape (E,), optionally with named components of shape (E,) that training
@@ -17,11 +17,11 @@ import argparse
 
 import torch
 
-from laenet.evaluate import evaluate_policy
-from laenet.rewards import RewardContext, bottleneck_reward
+from laenet.env.evaluation import evaluate_policy
+from laenet.model.rewards import RewardContext, bottleneck_reward
+from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
 from laenet.rl.trainer import train
-from laenet.scenario import load_scenario
 
 MBIT = 1.0e6
 

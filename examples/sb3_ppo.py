@@ -4,7 +4,7 @@
 
 :class:`laenet.env.sb3.SB3UAVVecEnv` is an SB3 ``VecEnv`` over the batched core (no per-env Python
 objects), so ``PPO("MlpPolicy", venv)`` trains on it as is. To score the SB3 model on exactly the episodes
-every other method sees, wrap it as a :class:`laenet.policies.Policy` (``name``, ``resources``, ``act``).
+every other method sees, wrap it as a :class:`laenet.env.policies.Policy` (``name``, ``resources``, ``act``).
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import torch
 from stable_baselines3 import PPO
 
 from laenet.env.core import BatchedUAVEnv
+from laenet.env.evaluation import evaluate_policy
 from laenet.env.sb3 import SB3UAVVecEnv
-from laenet.evaluate import evaluate_policy
-from laenet.methods import make_policy
+from laenet.rl.methods import make_policy
 
 
 class SB3Policy:

@@ -15,10 +15,11 @@ import argparse
 
 from torchrl.envs.utils import check_env_specs
 
-from laenet.env.torchrl import TorchRLPPOConfig, make_env, train_ppo
-from laenet.evaluate import evaluate_policy
-from laenet.methods import make_policy
-from laenet.scenario import load_scenario
+from laenet.env.evaluation import evaluate_policy
+from laenet.env.torchrl import make_env
+from laenet.model.scenario import load_scenario
+from laenet.rl.methods import make_policy
+from laenet.rl.torchrl_ppo import TorchRLPPOConfig, train_ppo
 
 
 def main() -> None:

@@ -11,13 +11,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from laenet.evaluate import evaluate_policy
-from laenet.methods import make_policy
-from laenet.rewards import bottleneck_reward
+from laenet.env.evaluation import evaluate_policy
+from laenet.model.rewards import bottleneck_reward
+from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
+from laenet.rl.methods import make_policy
 from laenet.rl.policy_io import load_policy
 from laenet.rl.trainer import train
-from laenet.scenario import load_scenario
 
 HERE = Path(__file__).resolve().parent
 

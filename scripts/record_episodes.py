@@ -24,8 +24,8 @@ from collections.abc import Callable
 import torch
 
 from laenet.env.core import BatchedUAVEnv, StepOutput
-from laenet.rewards import risk_aware_reward
-from laenet.scenario import Scenario, load_scenario
+from laenet.model.rewards import risk_aware_reward
+from laenet.model.scenario import Scenario, load_scenario
 
 NUM_ENVS = 48
 

@@ -19,7 +19,7 @@ import pytest
 from hypothesis import settings
 from properties import NIGHTLY_EXAMPLES, PROFILE_ENV
 
-from laenet.design.bwrap import BWRAP_PACKAGE
+from laenet.design.sandbox.bwrap import BWRAP_PACKAGE
 
 WITHOUT_BWRAP_ENV = "LAENET_TESTS_WITHOUT_BWRAP"
 

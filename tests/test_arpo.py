@@ -1,6 +1,6 @@
 """ARPO (paper §IV, Algorithm 1, Proposition 1) against independent references.
 
-References: scipy's SLSQP on P2 (:func:`laenet.arpo.generic_power_allocation`), the paper's own KKT
+References: scipy's SLSQP on P2 (:func:`laenet.optim.arpo.generic_power_allocation`), the paper's own KKT
 expression ``sum_n zeta / g_n(P_n) = 1``, closed-form latencies written out with ``math``, and brute-force
 enumeration of resolution vectors.
 """
@@ -16,7 +16,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from properties import examples
 
-from laenet.arpo import (
+from laenet.errors import InfeasibleError
+from laenet.model.channel import ChannelParams
+from laenet.model.scenario import Channel, load_scenario, users_to_arrays
+from laenet.model.vlm import BUILTIN_PROFILES, profile_from_rows
+from laenet.optim.arpo import (
     ResourceProblem,
     allocate_power,
     allocate_power_single,
@@ -26,10 +30,6 @@ from laenet.arpo import (
     generic_power_allocation,
     select_resolutions,
 )
-from laenet.channel import ChannelParams
-from laenet.errors import InfeasibleError
-from laenet.scenario import Channel, load_scenario, users_to_arrays
-from laenet.vlm import BUILTIN_PROFILES, profile_from_rows
 
 SIGMA2 = 1e-13
 

@@ -9,14 +9,14 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from laenet.arpo import ResourceProblem, allocate_power, select_resolutions
-from laenet.arpo_path import SEARCH_RTOL, SlotRates, least_power, path_power
-from laenet.channel import ChannelParams, gain_at
 from laenet.env.core import BatchedUAVEnv
-from laenet.latency import delivered_bits, uplink_time
-from laenet.policies import GeometricHeuristicPolicy
-from laenet.resources import gh_path, path_rates
-from laenet.scenario import load_scenario, users_to_arrays
+from laenet.env.policies import GeometricHeuristicPolicy
+from laenet.model.channel import ChannelParams, gain_at
+from laenet.model.latency import delivered_bits, uplink_time
+from laenet.model.scenario import load_scenario, users_to_arrays
+from laenet.optim.arpo import ResourceProblem, allocate_power, select_resolutions
+from laenet.optim.arpo_path import SEARCH_RTOL, SlotRates, least_power, path_power
+from laenet.optim.resources import gh_path, path_rates
 
 HORIZON = 50
 
@@ -142,8 +142,8 @@ def test_path_gains_are_the_channel_at_each_slot() -> None:
 
 
 def test_rp_arpo_flies_rp_with_arpo_resources() -> None:
-    from laenet.evaluate import evaluate_policy
-    from laenet.methods import make_policy
+    from laenet.env.evaluation import evaluate_policy
+    from laenet.rl.methods import make_policy
 
     scenario = load_scenario("dist-i")
     rp = evaluate_policy(scenario, make_policy("rp", scenario), episodes=4)

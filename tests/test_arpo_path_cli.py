@@ -13,8 +13,9 @@ import pytest
 import torch
 from cli_runner import run_cli
 
-from laenet.evaluate import evaluate_policy
-from laenet.methods import make_policy
+from laenet.env.evaluation import evaluate_policy
+from laenet.model.rewards import bottleneck_reward
+from laenet.model.scenario import load_scenario
 from laenet.offline import (
     POWER_GRID,
     SELECTION_EPISODES,
@@ -27,10 +28,9 @@ from laenet.offline import (
     objective_bound,
     plan_batch,
 )
-from laenet.rewards import bottleneck_reward
 from laenet.rl.config import PPOConfig
+from laenet.rl.methods import make_policy
 from laenet.rl.trainer import train
-from laenet.scenario import load_scenario
 
 EPISODES = 16
 

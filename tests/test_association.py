@@ -1,4 +1,4 @@
-"""Fleet association (laenet.association): hand-computed cases, brute-force references, determinism."""
+"""Fleet association (laenet.optim.association): hand-computed cases, brute-force references, determinism."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import itertools
 
 import numpy as np
 
-from laenet.association import associate, match_clusters, nearest_uav, weighted_kmeans
+from laenet.optim.association import associate, match_clusters, nearest_uav, weighted_kmeans
 
 
 def _inertia(points: np.ndarray, weights: np.ndarray, labels: np.ndarray, clusters: int) -> float:

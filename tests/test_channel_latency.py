@@ -1,6 +1,6 @@
 """Channel, rate and latency (paper eqs. 3-11, 17-18, 22, docs/model.md#2-system-model-iii) against hand-worked numbers.
 
-Every expected value here is computed independently of :mod:`laenet.channel` / :mod:`laenet.latency`:
+Every expected value here is computed independently of :mod:`laenet.model.channel` / :mod:`laenet.model.latency`:
 with ``math`` from the formulas, by a plain slot-by-slot loop, by numerical integration or by Monte Carlo.
 """
 
@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from properties import examples
 
-from laenet.channel import (
+from laenet.model.channel import (
     ChannelParams,
     average_gain,
     ergodic_rate,
@@ -28,9 +28,9 @@ from laenet.channel import (
     rate,
     snr,
 )
-from laenet.fading import sample_fading
-from laenet.latency import slot_transmission, static_uplink_time, total_latency, uplink_time
-from laenet.scenario import Channel
+from laenet.model.fading import sample_fading
+from laenet.model.latency import slot_transmission, static_uplink_time, total_latency, uplink_time
+from laenet.model.scenario import Channel
 
 
 def params(**fields: object) -> ChannelParams:

@@ -12,10 +12,10 @@ from cli_runner import run_cli
 
 from laenet import __version__
 from laenet.commands.reproduce import experiment_name
-from laenet.rewards import bottleneck_reward
+from laenet.model.rewards import bottleneck_reward
+from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
 from laenet.rl.trainer import train
-from laenet.scenario import load_scenario
 
 
 def test_version_and_usage_errors_name_laenet_once(capsys: pytest.CaptureFixture[str]) -> None:

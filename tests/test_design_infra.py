@@ -13,16 +13,15 @@ import pytest
 import torch
 from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
 
-from laenet.design.llm import LLMBudgetError, LLMClient, LLMConfig, LLMEndpointError
-from laenet.design.prompting import (
+from laenet.design.designers.llm_client import LLMBudgetError, LLMClient, LLMConfig, LLMEndpointError
+from laenet.design.designers.prompting import (
     CandidateFeedback,
     describe_scenario,
     initial_messages,
     load_prompts,
     refinement_messages,
 )
-from laenet.design.samples import sample_contexts
-from laenet.design.sandbox import (
+from laenet.design.sandbox.check import (
     CheckResult,
     SandboxLimits,
     check_response,
@@ -32,9 +31,10 @@ from laenet.design.sandbox import (
     static_check,
     write_reward_module,
 )
+from laenet.design.sandbox.samples import sample_contexts
 from laenet.errors import LaenetError
-from laenet.rewards import LAENET_WRITTEN, MODEL_WRITTEN, RewardContext, load_reward, provenance_of, split_reward
-from laenet.scenario import load_scenario
+from laenet.model.rewards import LAENET_WRITTEN, MODEL_WRITTEN, RewardContext, load_reward, provenance_of, split_reward
+from laenet.model.scenario import load_scenario
 
 HI = [{"role": "user", "content": "write a reward"}]
 LIMITS = SandboxLimits(time_s=1.0, memory_mb=256)

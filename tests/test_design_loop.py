@@ -17,16 +17,7 @@ from cli_runner import run_cli as cli
 from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
 from processes import alive, descendants
 
-from laenet.design.evaluation import (
-    HELDOUT_SECRET_ENV,
-    EvaluationConfig,
-    LocalRunner,
-    TrainingJob,
-    make_runner,
-    reflection_notes,
-    train_candidate,
-)
-from laenet.design.evolve import (
+from laenet.design.designers.evolve import (
     BOTTLENECK,
     RISK_AWARE,
     EvolveDesigner,
@@ -37,15 +28,25 @@ from laenet.design.evolve import (
     random_genome,
     render,
 )
+from laenet.design.designers.llm_client import LLMClient, LLMConfig
+from laenet.design.designers.llm_designer import LLMDesigner
+from laenet.design.designers.prompting import CandidateFeedback, load_prompts
+from laenet.design.evaluation import (
+    HELDOUT_SECRET_ENV,
+    EvaluationConfig,
+    LocalRunner,
+    TrainingJob,
+    make_runner,
+    reflection_notes,
+    train_candidate,
+)
 from laenet.design.journal import BEST_FILE, JOURNAL_FILE
-from laenet.design.llm import LLMClient, LLMConfig
-from laenet.design.loop import DesignConfig, LLMDesigner, Progress, design_reward
-from laenet.design.prompting import CandidateFeedback, load_prompts
+from laenet.design.loop import DesignConfig, Progress, design_reward
 from laenet.design.round_training import RoundRunner
-from laenet.design.samples import sample_contexts
-from laenet.design.sandbox import static_check
+from laenet.design.sandbox.check import static_check
+from laenet.design.sandbox.samples import sample_contexts
 from laenet.errors import LaenetError
-from laenet.rewards import (
+from laenet.model.rewards import (
     LAENET_WRITTEN,
     MODEL_WRITTEN,
     bottleneck_reward,
@@ -54,7 +55,7 @@ from laenet.rewards import (
     risk_aware_reward,
     split_reward,
 )
-from laenet.scenario import load_scenario
+from laenet.model.scenario import load_scenario
 
 TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)  # one PPO iteration per training
 # a check time far above what the bad candidates need, so that their verdicts do not depend on the machine's load

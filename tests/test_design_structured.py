@@ -19,18 +19,19 @@ from cli_runner import run_cli
 from openai_stub import HOSTILE, STRUCTURED, OpenAIStub
 from processes import alive, descendants
 
+from laenet.design.designers.llm_client import Constraint, LLMClient, LLMConfig
+from laenet.design.designers.llm_designer import LLMDesigner
+from laenet.design.designers.prompting import load_prompts
 from laenet.design.evaluation import EvaluationConfig, TrainingJob
 from laenet.design.journal import JOURNAL_FILE
-from laenet.design.llm import Constraint, LLMClient, LLMConfig
-from laenet.design.loop import DesignConfig, LLMDesigner, design_reward
-from laenet.design.prompting import load_prompts
+from laenet.design.loop import DesignConfig, design_reward
 from laenet.design.reference import INVERSION_MARGIN, agreement, reference_flights
-from laenet.design.reward_language import build_reward, gbnf_grammar, json_schema, parse_answer, render, spec_of
 from laenet.design.round_training import RoundRunner, train_structured
-from laenet.rewards import LAENET_WRITTEN, bottleneck_reward, load_reward, with_provenance
+from laenet.model.reward_language import build_reward, gbnf_grammar, json_schema, parse_answer, render, spec_of
+from laenet.model.rewards import LAENET_WRITTEN, bottleneck_reward, load_reward, with_provenance
+from laenet.model.scenario import load_scenario
 from laenet.rl.policy_io import POLICY_FILE
 from laenet.rl.trainer import train
-from laenet.scenario import load_scenario
 
 TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)
 TINY_ARGS = ("--train-steps", "1024", "--envs", "16", "--eval-episodes", "16", "--workers", "1", "--quiet")

@@ -2,7 +2,7 @@
 closed forms and bounds.
 
 The reference loop below plays one episode with Python floats, slot by slot: the channel of
-:mod:`laenet.channel` on single values, the fading from :func:`laenet.streams.uniform` with the documented
+:mod:`laenet.model.channel` on single values, the fading from :func:`laenet.model.streams.uniform` with the documented
 keys (episode seed, ``slot * N + user``), and its own partial-slot rule for ``T_up`` (eq. 11).
 """
 
@@ -18,13 +18,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from properties import examples
 
-from laenet import streams
-from laenet.arpo import ResourceProblem, arpo
-from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, geometry, rate
 from laenet.env.core import BatchedUAVEnv
-from laenet.fading import fading_from_uniforms
-from laenet.rewards import load_reward
-from laenet.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, load_scenario, users_to_arrays
+from laenet.model import streams
+from laenet.model.channel import ChannelParams, average_gain, ergodic_rate, gain_at, geometry, rate
+from laenet.model.fading import fading_from_uniforms
+from laenet.model.rewards import load_reward
+from laenet.model.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User, load_scenario, users_to_arrays
+from laenet.optim.arpo import ResourceProblem, arpo
 
 REL = 1e-9
 
@@ -364,7 +364,7 @@ def test_float32_matches_float64() -> None:
 
 
 def splitmix64_uniform(seed: int, stream: int, index: int) -> float:
-    """:func:`laenet.streams.uniform` on Python integers modulo 2**64 (SplitMix64's finaliser)."""
+    """:func:`laenet.model.streams.uniform` on Python integers modulo 2**64 (SplitMix64's finaliser)."""
     mask = (1 << 64) - 1
     golden = 0x9E3779B97F4A7C15
 

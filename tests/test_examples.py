@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from laenet.rewards import load_reward
-from laenet.scenario import load_scenario
+from laenet.model.rewards import load_reward
+from laenet.model.scenario import load_scenario
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 LATENCY = r"latency (\d+\.\d+) ± (\d+\.\d+) s"

@@ -14,18 +14,18 @@ import pytest
 import torch
 from test_env import reference_fading, scripted_action, with_fading
 
-from laenet.arpo import ResourceProblem, arpo
-from laenet.association import associate
-from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, geometry, rate
 from laenet.env.core import BatchedUAVEnv
+from laenet.env.evaluation import evaluate_policy
+from laenet.env.policies import GeometricHeuristicPolicy, HoverPolicy, RandomPolicy
 from laenet.errors import LaenetError
-from laenet.evaluate import evaluate_policy
 from laenet.experiments.fleet import fleet_scenario
+from laenet.model.channel import ChannelParams, average_gain, ergodic_rate, gain_at, geometry, rate
+from laenet.model.rewards import load_reward, split_reward
+from laenet.model.scenario import Scenario, load_scenario, users_to_arrays
 from laenet.offline import OfflinePolicy, OptimiserSettings, latency_bound, plan_fleet
-from laenet.policies import GeometricHeuristicPolicy, HoverPolicy, RandomPolicy
-from laenet.resources import gh_path, path_rates
-from laenet.rewards import load_reward, split_reward
-from laenet.scenario import Scenario, load_scenario, users_to_arrays
+from laenet.optim.arpo import ResourceProblem, arpo
+from laenet.optim.association import associate
+from laenet.optim.resources import gh_path, path_rates
 
 H = {"queries": 2, "min_accuracy": 0.67}
 L = {"queries": 1, "min_accuracy": 0.60}
@@ -180,7 +180,7 @@ def crowded_fleet(fading: str = "rayleigh") -> Scenario:
 
 
 def reference_fleet_episode(scenario: Scenario, seed: int) -> dict[str, Any]:
-    """One fleet episode with scalars: the association of :mod:`laenet.association`, ARPO with every user's gain
+    """One fleet episode with scalars: the association of :mod:`laenet.optim.association`, ARPO with every user's gain
     from its serving UAV's start, each user's channel from its serving UAV, per-UAV moves and clipping, and one
     separation violation per pair and slot closer than ``min_separation_m`` after the move."""
     channel = ChannelParams.from_config(scenario.channel)

@@ -16,8 +16,8 @@ from laenet.env.core import BatchedUAVEnv
 from laenet.env.gym_env import ENV_ID, UAVInferenceEnv
 from laenet.env.sb3 import SB3UAVVecEnv
 from laenet.env.vector import UAVVectorEnv
-from laenet.rewards import load_reward
-from laenet.scenario import load_scenario
+from laenet.model.rewards import load_reward
+from laenet.model.scenario import load_scenario
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is"),

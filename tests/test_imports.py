@@ -18,41 +18,22 @@ import laenet
 
 ROOT = Path(laenet.__file__).parent
 
-# lowest first; a module belongs to the layer of the longest prefix naming it or a package above it
+# lowest first; a module belongs to the layer of the longest prefix naming it or a package above it: the layers
+# are the package's folders, and within design/ the sandbox lies below the designers, and both below the loop
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    (
-        "base",
-        (
-            "laenet",
-            "laenet.errors",
-            "laenet.files",
-            "laenet.parallel",
-            "laenet.progress",
-            "laenet.seeds",
-            "laenet.streams",
-            "laenet.validation",
-        ),
-    ),
-    (
-        "model",
-        (
-            "laenet.vlm",
-            "laenet.scenario",
-            "laenet.scenario_reference",
-            "laenet.channel",
-            "laenet.fading",
-            "laenet.latency",
-            "laenet.rewards",
-            "laenet.drawing",
-        ),
-    ),
-    ("optim", ("laenet.arpo", "laenet.arpo_path", "laenet.association", "laenet.resources")),
-    ("env", ("laenet.env", "laenet.policies", "laenet.safety", "laenet.evaluate", "laenet.offline")),
-    ("rl", ("laenet.rl", "laenet.ppo", "laenet.methods")),
+    ("base", ("laenet", "laenet.errors", "laenet.files", "laenet.parallel", "laenet.progress")),
+    ("model", ("laenet.model",)),
+    ("optim", ("laenet.optim",)),
+    ("env", ("laenet.env",)),
+    ("offline", ("laenet.offline",)),
+    ("rl", ("laenet.rl",)),
+    ("design.sandbox", ("laenet.design.sandbox",)),
+    ("design.designers", ("laenet.design.designers",)),
     ("design", ("laenet.design",)),
     ("experiments", ("laenet.experiments",)),
     ("commands", ("laenet.commands", "laenet.cli")),
 ]
+MAX_MODULE_LINES = 700
 LAZY_OK = ("laenet.commands", "laenet.cli")  # lazy imports keep --help fast; left out of the cycle check
 
 
@@ -103,7 +84,7 @@ def imports(module: str) -> Iterator[tuple[str, int, bool]]:
                 base = ".".join([*anchor, *([base] if base else [])])
             if not within(base, "laenet"):
                 continue
-            for alias in node.names:  # ``from laenet import streams`` imports a module
+            for alias in node.names:  # ``from laenet.model import streams`` imports a module
                 sub = f"{base}.{alias.name}"
                 yield (sub if sub in MODULES else base), node.lineno, lazy
 
@@ -112,8 +93,8 @@ GRAPH = {module: list(imports(module)) for module in MODULES}
 
 
 def test_the_walk_sees_imports_inside_functions() -> None:
-    found = {(target, lazy) for target, _, lazy in GRAPH["laenet.scenario"]}
-    assert ("laenet.streams", True) in found and ("laenet.errors", False) in found
+    found = {(target, lazy) for target, _, lazy in GRAPH["laenet.model.scenario"]}
+    assert ("laenet.model.streams", True) in found and ("laenet.errors", False) in found
     assert all(target in MODULES for edges in GRAPH.values() for target, _, _ in edges)
 
 
@@ -170,17 +151,36 @@ def test_the_checks_find_a_lazy_cycle_and_an_upward_import() -> None:
     """The checks themselves, on a made-up graph: scenario importing env.core inside a function (a cycle, as
     env.core imports scenario) and gym_env importing the experiments."""
     graph = {
-        "laenet.scenario": [("laenet.env.core", 1, True)],
-        "laenet.env.core": [("laenet.scenario", 1, False)],
+        "laenet.model.scenario": [("laenet.env.core", 1, True)],
+        "laenet.env.core": [("laenet.model.scenario", 1, False)],
         "laenet.commands.train": [("laenet.cli", 1, True)],
         "laenet.cli": [("laenet.commands.train", 1, True)],
     }
-    assert find_cycle(cycle_edges(graph)) == ["laenet.env.core", "laenet.scenario", "laenet.env.core"]
-    del graph["laenet.scenario"]
+    assert find_cycle(cycle_edges(graph)) == ["laenet.env.core", "laenet.model.scenario", "laenet.env.core"]
+    del graph["laenet.model.scenario"]
     assert find_cycle(cycle_edges(graph)) is None  # the commands' lazy imports are left out
     assert layer_of("laenet.env.gym_env") < layer_of("laenet.experiments.common")
-    assert layer_of("laenet.rl.trainer") == layer_of("laenet.ppo") == layer_of("laenet.methods")
+    assert layer_of("laenet.rl.trainer") == layer_of("laenet.rl.methods") < layer_of("laenet.design.sandbox.child")
+    assert (
+        layer_of("laenet.design.sandbox.check")
+        < layer_of("laenet.design.designers.evolve")
+        < layer_of("laenet.design.loop")
+    )
     assert layer_of("laenet.env") > layer_of("laenet")
     for unknown in ("elsewhere.module", "laenet.new_module"):
         with pytest.raises(AssertionError, match="belongs to no layer"):
             layer_of(unknown)
+
+
+def test_every_module_of_the_package_lies_in_a_layer_folder() -> None:
+    """The package root holds only the base modules and the command line's entry point; every other module lives
+    in the folder of its layer."""
+    root = {*LAYERS[0][1], "laenet.cli"}
+    loose = [m for m in MODULES if m.count(".") == 1 and MODULES[m].name != "__init__.py" and m not in root]
+    assert not loose, f"modules at the package root outside the base layer: {', '.join(loose)}"
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_no_module_is_longer_than_700_lines(module: str) -> None:
+    lines = len(MODULES[module].read_text(encoding="utf-8").splitlines())
+    assert lines <= MAX_MODULE_LINES, f"{module} has {lines} lines: split it by concern"

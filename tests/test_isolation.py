@@ -30,22 +30,23 @@ from cli_runner import run_cli as cli
 from openai_stub import GOOD_MAX_BACKLOG, OpenAIStub
 
 from laenet.commands.design_reward import print_report
-from laenet.design.bwrap import SANDBOX_UID
-from laenet.design.cgroups import cgroup_layout, remove_stale_cgroups
+from laenet.design.designers.llm_client import LLMClient, LLMConfig
+from laenet.design.designers.llm_designer import LLMDesigner
+from laenet.design.designers.prompting import baseline_code, load_prompts
 from laenet.design.evaluation import HELDOUT_FILE, EvaluationConfig, LocalRunner, heldout_seed, score_policy
-from laenet.design.isolation import ChildExit, Isolation, bwrap_problem
 from laenet.design.journal import BEST_FILE, JOURNAL_FILE, DesignResult
-from laenet.design.llm import LLMClient, LLMConfig
-from laenet.design.loop import DesignConfig, LLMDesigner, design_reward
-from laenet.design.prompting import baseline_code, load_prompts
-from laenet.design.sandbox import MAX_ANSWER_CHARS, SandboxLimits, check_responses
-from laenet.design.untrusted import finite_number, plain_text, read_regular_file, sanitise
-from laenet.evaluate import evaluate_policy
-from laenet.rewards import bottleneck_reward
+from laenet.design.loop import DesignConfig, design_reward
+from laenet.design.sandbox.bwrap import SANDBOX_UID
+from laenet.design.sandbox.cgroups import cgroup_layout, remove_stale_cgroups
+from laenet.design.sandbox.check import MAX_ANSWER_CHARS, SandboxLimits, check_responses
+from laenet.design.sandbox.isolation import ChildExit, Isolation, bwrap_problem
+from laenet.design.sandbox.untrusted import finite_number, plain_text, read_regular_file, sanitise
+from laenet.env.evaluation import evaluate_policy
+from laenet.model.rewards import bottleneck_reward
+from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
 from laenet.rl.policy_io import POLICY_FILE, load_policy
 from laenet.rl.trainer import train
-from laenet.scenario import load_scenario
 
 SECRET = "sk-laenet-canary-7f3a9c"
 TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)
@@ -717,7 +718,7 @@ def test_isolation_works_from_an_interpreter_under_tmp(isolation, tmp_path):
         "\n".join(p for p in sys.path if p.startswith("/") and "site-packages" in p or p.endswith("/src")) + "\n"
     )
     probe = (
-        "from laenet.design.bwrap import _python_paths\nfrom laenet.design.isolation import Isolation\n"
+        "from laenet.design.sandbox.bwrap import _python_paths\nfrom laenet.design.sandbox.isolation import Isolation\n"
         "assert any(p.startswith('/tmp/') for p in _python_paths()), _python_paths()\n"
         "print(Isolation('bwrap').probe())\n"
     )

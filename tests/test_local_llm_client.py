@@ -18,9 +18,7 @@ from openai_stub import GOOD_MAX_BACKLOG, OpenAIStub
 from test_design_loop import alive
 
 from laenet.design import local_server
-from laenet.design.evaluation import EvaluationConfig, LocalRunner
-from laenet.design.journal import BEST_FILE, JOURNAL_FILE
-from laenet.design.llm import (
+from laenet.design.designers.llm_client import (
     CHARS_PER_TOKEN,
     MESSAGE_TOKENS,
     TIMEOUT_FACTOR,
@@ -30,13 +28,16 @@ from laenet.design.llm import (
     LLMContextError,
     LLMEndpointError,
 )
-from laenet.design.loop import DesignConfig, LLMDesigner, design_reward
-from laenet.design.prompting import baseline_code, context_fields, initial_messages, load_prompts
-from laenet.design.samples import sample_contexts
-from laenet.design.sandbox import check_code, check_response
+from laenet.design.designers.llm_designer import LLMDesigner
+from laenet.design.designers.prompting import baseline_code, context_fields, initial_messages, load_prompts
+from laenet.design.evaluation import EvaluationConfig, LocalRunner
+from laenet.design.journal import BEST_FILE, JOURNAL_FILE
+from laenet.design.loop import DesignConfig, design_reward
+from laenet.design.sandbox.check import check_code, check_response
+from laenet.design.sandbox.samples import sample_contexts
 from laenet.errors import LaenetError
-from laenet.rewards import RewardContext, bottleneck_reward, load_reward, split_reward
-from laenet.scenario import load_scenario
+from laenet.model.rewards import RewardContext, bottleneck_reward, load_reward, split_reward
+from laenet.model.scenario import load_scenario
 
 HI = [{"role": "user", "content": "write a reward"}]
 STOP = ("\n```\n",)

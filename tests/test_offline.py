@@ -12,8 +12,8 @@ import torch
 
 from laenet.cli import main
 from laenet.env.core import BatchedUAVEnv
-from laenet.evaluate import evaluate_policy
-from laenet.methods import make_policy
+from laenet.env.evaluation import evaluate_policy
+from laenet.model.scenario import Scenario, load_scenario
 from laenet.offline import (
     OfflinePolicy,
     OptimiserSettings,
@@ -32,7 +32,7 @@ from laenet.offline import (
     user_latency,
     worst_latency,
 )
-from laenet.scenario import Scenario, load_scenario
+from laenet.rl.methods import make_policy
 
 EPISODES = 50
 

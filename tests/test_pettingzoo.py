@@ -10,13 +10,13 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 from pettingzoo.test.state_test import test_parallel_env as check_parallel_state
 
 from laenet.env.core import BatchedUAVEnv
+from laenet.env.evaluation import evaluate_policy
 from laenet.env.gym_env import UAVInferenceEnv
 from laenet.env.pettingzoo import FleetParallelEnv, parallel_env
-from laenet.evaluate import evaluate_policy
-from laenet.rewards import RewardContext, load_reward
+from laenet.model.rewards import RewardContext, load_reward
+from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
 from laenet.rl.trainer import train
-from laenet.scenario import load_scenario
 
 
 @pytest.mark.parametrize("scenario", ["fleet-2", "dist-i", "fleet-random"])

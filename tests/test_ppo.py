@@ -13,27 +13,27 @@ from cli_runner import run_cli
 from laenet.cli import main
 from laenet.commands.common import MAX_EPISODES
 from laenet.env.core import BatchedUAVEnv
+from laenet.env.evaluation import evaluate_policy
 from laenet.errors import LaenetError
-from laenet.evaluate import evaluate_policy
-from laenet.methods import make_policy
-from laenet.rewards import RewardContext, bottleneck_reward, risk_aware_reward, value_at_risk
-from laenet.rl.agent import Agent
-from laenet.rl.config import PPOConfig
-from laenet.rl.fast_grad import ppo_gradients
-from laenet.rl.gae import compute_gae
-from laenet.rl.loss import DIAGNOSTICS, Minibatch, ppo_loss
-from laenet.rl.policy_io import POLICY_FILE, PPOPolicy, load_policy
-from laenet.rl.reward_check import POLICY_NAMES
-from laenet.rl.rundir import CHECKPOINT_FILE
-from laenet.rl.trainer import PPOTrainer, RolloutBatch, train
-from laenet.scenario import Scenario, load_scenario
-from laenet.seeds import (
+from laenet.model.rewards import RewardContext, bottleneck_reward, risk_aware_reward, value_at_risk
+from laenet.model.scenario import Scenario, load_scenario
+from laenet.model.seeds import (
     EPISODE_SEED_MAX,
     TRAINING_EPISODES_PER_SEED,
     TRAINING_SEED_MAX,
     TRAINING_SEED_MIN,
     training_episode_seed,
 )
+from laenet.rl.agent import Agent
+from laenet.rl.config import PPOConfig
+from laenet.rl.fast_grad import ppo_gradients
+from laenet.rl.gae import compute_gae
+from laenet.rl.loss import DIAGNOSTICS, Minibatch, ppo_loss
+from laenet.rl.methods import make_policy
+from laenet.rl.policy_io import POLICY_FILE, PPOPolicy, load_policy
+from laenet.rl.reward_check import POLICY_NAMES
+from laenet.rl.rundir import CHECKPOINT_FILE
+from laenet.rl.trainer import PPOTrainer, RolloutBatch, train
 
 TINY = PPOConfig(
     total_steps=4 * 8 * 16,

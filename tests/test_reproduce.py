@@ -26,7 +26,7 @@ from laenet.cli import main
 from laenet.experiments import EXPERIMENTS
 from laenet.experiments.executor import Executor, Run, RunFailed
 from laenet.experiments.tasks import evaluate_task, scenario_params
-from laenet.scenario import load_scenario
+from laenet.model.scenario import load_scenario
 
 FIGURES = {
     "convergence": ["convergence/fig5_convergence"],
@@ -397,7 +397,7 @@ def one_torch_thread() -> Iterator[None]:
 def test_interrupted_training_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     from laenet.experiments.common import BUDGETS, Context
     from laenet.experiments.tasks import train_task
-    from laenet.rewards import load_reward
+    from laenet.model.rewards import load_reward
     from laenet.rl.config import PPOConfig
     from laenet.rl.trainer import train
 

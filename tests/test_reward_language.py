@@ -10,7 +10,10 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from laenet.design.reward_language import (
+from laenet.design.sandbox.check import static_check
+from laenet.design.sandbox.samples import sample_contexts
+from laenet.env.core import BatchedUAVEnv
+from laenet.model.reward_language import (
     BOTTLENECK_ANSWER,
     FIELDS,
     GROUP_UNITS,
@@ -28,11 +31,8 @@ from laenet.design.reward_language import (
     risk_aware_answer,
     spec_of,
 )
-from laenet.design.samples import sample_contexts
-from laenet.design.sandbox import static_check
-from laenet.env.core import BatchedUAVEnv
-from laenet.rewards import RewardContext, bottleneck_reward, load_reward, risk_aware_reward, value_at_risk
-from laenet.scenario import load_scenario
+from laenet.model.rewards import RewardContext, bottleneck_reward, load_reward, risk_aware_reward, value_at_risk
+from laenet.model.scenario import load_scenario
 
 
 def env_contexts(name: str, steps: int = 12, seed: int = 3) -> list[RewardContext]:

@@ -1,4 +1,4 @@
-"""``FILE.py:FUNC`` reward references: one parser and one reader (:class:`laenet.rewards.RewardRef`) for
+"""``FILE.py:FUNC`` reward references: one parser and one reader (:class:`laenet.model.rewards.RewardRef`) for
 ``laenet train``, ``train --isolated``, ``reproduce --llara-reward`` and design-reward's trainings."""
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ import pytest
 from cli_runner import run_cli
 
 from laenet.design.evaluation import reward_source
-from laenet.design.sandbox import MAX_ANSWER_CHARS
+from laenet.design.sandbox.check import MAX_ANSWER_CHARS
 from laenet.errors import LaenetError
 from laenet.experiments.common import BUDGETS, Context
 from laenet.experiments.executor import Executor
-from laenet.rewards import MAX_REWARD_BYTES, RewardRef, load_reward, reward_label
+from laenet.model.rewards import MAX_REWARD_BYTES, RewardRef, load_reward, reward_label
 
 GOOD = "def reward(ctx):\n    return -ctx.backlog_after.sum(dim=-1)\n"
 
@@ -121,7 +121,7 @@ def test_a_model_written_reward_file_runs_in_no_process_of_laenet_without_the_op
     """A code answer's file (its first line says a model wrote it) is refused by every path that would run it
     outside the sandbox: load_reward, the Gymnasium env, reproduce's workers; --trust-model-code opts in."""
     from laenet.env.gym_env import UAVInferenceEnv
-    from laenet.rewards import MODEL_WRITTEN, with_provenance
+    from laenet.model.rewards import MODEL_WRITTEN, with_provenance
 
     model = tmp_path / "best_reward.py"
     model.write_text(with_provenance(GOOD, MODEL_WRITTEN))

@@ -18,11 +18,11 @@ import yaml
 from cli_runner import run_cli
 
 from laenet.cli import main
+from laenet.env.evaluation import evaluate_policy
 from laenet.errors import ScenarioError
-from laenet.evaluate import evaluate_policy
-from laenet.methods import make_policy
-from laenet.scenario import builtin_scenarios, load_scenario
-from laenet.vlm import load_profile
+from laenet.model.scenario import builtin_scenarios, load_scenario
+from laenet.model.vlm import load_profile
+from laenet.rl.methods import make_policy
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO_DIR = REPO / "scenarios"

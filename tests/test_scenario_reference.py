@@ -8,9 +8,9 @@ from pathlib import Path
 import yaml
 from pydantic import BaseModel
 
-import laenet.scenario as schema
-from laenet.scenario import Scenario, load_scenario
-from laenet.scenario_reference import EXAMPLE, render
+import laenet.model.scenario as schema
+from laenet.model.scenario import Scenario, load_scenario
+from laenet.model.scenario_reference import EXAMPLE, render
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "scenario.md"
@@ -29,7 +29,7 @@ def _fields(model: type[BaseModel], prefix: str = "") -> list[tuple[str, str, ty
 
 
 def test_committed_reference_is_the_generated_one() -> None:
-    assert DOC.read_text() == render(), "regenerate: python -m laenet.scenario_reference > docs/scenario.md"
+    assert DOC.read_text() == render(), "regenerate: python -m laenet.model.scenario_reference > docs/scenario.md"
 
 
 def test_every_schema_field_has_a_documented_row_with_a_meaning() -> None:

@@ -16,11 +16,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv
+from laenet.env.evaluation import evaluate_policy
+from laenet.env.policies import GeometricHeuristicPolicy
+from laenet.env.safety import separation_shield
 from laenet.errors import LaenetError
-from laenet.evaluate import evaluate_policy
 from laenet.experiments.fleet import fleet_scenario
-from laenet.policies import GeometricHeuristicPolicy
-from laenet.rewards import load_reward
+from laenet.model.rewards import load_reward
 from laenet.rl.agent import Agent
 from laenet.rl.config import NET_DEFAULTS, PPOConfig
 from laenet.rl.fast_grad import autograd_gradients, ppo_gradients
@@ -28,7 +29,6 @@ from laenet.rl.loss import Minibatch
 from laenet.rl.policy_io import PPOPolicy, load_policy
 from laenet.rl.set_agent import SetActor, SetAgent, SetLayout
 from laenet.rl.trainer import PPOTrainer, train
-from laenet.safety import separation_shield
 
 SMALL = PPOConfig(
     total_steps=2 * 8 * 8,

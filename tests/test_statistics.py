@@ -1,11 +1,11 @@
-"""The one 95 % confidence interval of laenet's reports (:func:`laenet.evaluate.confidence_half_width`)."""
+"""The one 95 % confidence interval of laenet's reports (:func:`laenet.env.evaluation.confidence_half_width`)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from laenet.evaluate import confidence_half_width
+from laenet.env.evaluation import confidence_half_width
 from laenet.experiments.common import mean_ci
 
 T_975_3 = 3.182446305284263  # Student-t quantile t_{0.975} with 3 degrees of freedom (printed tables)

@@ -1,5 +1,5 @@
 """The faster forms of the env step's pieces against their plain definitions: the block of the counter-based
-streams against :func:`laenet.streams.uniform` at the same counters, the slot fading against the per-key one,
+streams against :func:`laenet.model.streams.uniform` at the same counters, the slot fading against the per-key one,
 and the reward check on values whose sum overflows."""
 
 from __future__ import annotations
@@ -9,12 +9,12 @@ import math
 import pytest
 import torch
 
-from laenet import streams
-from laenet.channel import ChannelParams
 from laenet.errors import LaenetError
-from laenet.fading import episode_fading, fading_keys, slot_fading
-from laenet.rewards import split_reward
-from laenet.scenario import load_scenario
+from laenet.model import streams
+from laenet.model.channel import ChannelParams
+from laenet.model.fading import episode_fading, fading_keys, slot_fading
+from laenet.model.rewards import split_reward
+from laenet.model.scenario import load_scenario
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])

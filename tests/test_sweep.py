@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 from cli_runner import run_cli
 
+from laenet.env.evaluation import evaluate_policy
 from laenet.errors import LaenetError
-from laenet.evaluate import evaluate_policy
 from laenet.experiments.sweep import parse_setting, point_scenario
-from laenet.methods import make_policy
-from laenet.scenario import load_scenario
+from laenet.model.scenario import load_scenario
+from laenet.rl.methods import make_policy
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:

@@ -14,11 +14,12 @@ from tensordict.nn import TensorDictModule  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
 from laenet.env.core import BatchedUAVEnv  # noqa: E402
-from laenet.env.torchrl import GROUP, TorchRLPolicy, TorchRLPPOConfig, make_env, train_ppo  # noqa: E402
-from laenet.evaluate import evaluate_policy  # noqa: E402
-from laenet.methods import make_policy  # noqa: E402
-from laenet.rewards import load_reward  # noqa: E402
-from laenet.scenario import load_scenario  # noqa: E402
+from laenet.env.evaluation import evaluate_policy  # noqa: E402
+from laenet.env.torchrl import GROUP, TorchRLPolicy, make_env  # noqa: E402
+from laenet.model.rewards import load_reward  # noqa: E402
+from laenet.model.scenario import load_scenario  # noqa: E402
+from laenet.rl.methods import make_policy  # noqa: E402
+from laenet.rl.torchrl_ppo import TorchRLPPOConfig, train_ppo  # noqa: E402
 
 
 @pytest.mark.parametrize("scenario", ["dist-i", "fleet-2", "fleet-random"])

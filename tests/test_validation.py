@@ -24,7 +24,7 @@ from laenet.cli import build_parser
 from laenet.commands.common import Bounded
 from laenet.env.gym_env import UAVInferenceEnv
 from laenet.files import MAX_INPUT_BYTES
-from laenet.scenario import Channel
+from laenet.model.scenario import Channel
 
 REPO = Path(__file__).resolve().parents[1]
 MEMORY_LIMIT = 2 * 1024**3  # address space of a CLI run that must fail fast (the bomb took 3 GB before)
@@ -420,22 +420,22 @@ def test_the_limits_are_in_the_help(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 # --------------------------------------------------------------------------------------------------
-# Gymnasium: registration on `import laenet`, finite observation bounds
+# Gymnasium: registration on `import laenet.env`, finite observation bounds
 # --------------------------------------------------------------------------------------------------
 
 
-def test_import_laenet_registers_the_env_without_importing_torch_or_gymnasium() -> None:
+def test_import_laenet_env_registers_the_env_and_import_laenet_imports_neither_torch_nor_gymnasium() -> None:
     code = (
         "import sys, laenet\n"
         "assert 'torch' not in sys.modules and 'gymnasium' not in sys.modules\n"
         "import gymnasium\n"
-        "assert 'torch' not in sys.modules\n"
-        "env = gymnasium.make('laenet/UAVInference-v0', scenario='dist-ii')\n"
+        "env = gymnasium.make('laenet.env:laenet/UAVInference-v0', scenario='dist-ii')\n"  # imports laenet.env
         "print(env.reset(seed=3)[0].shape)\n"
+        "print(gymnasium.make(laenet.ENV_ID, scenario='dist-ii').reset(seed=3)[0].shape)\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout == "(29,)\n"
+    assert proc.stdout == "(29,)\n(29,)\n"
 
 
 @pytest.mark.parametrize("scenario", ["dist-i", "random", "multi-batch"])

@@ -9,12 +9,13 @@ import math
 import sys
 from typing import TYPE_CHECKING, Any
 
-from laenet import __version__, seeds
+from laenet import __version__
+from laenet.model import seeds
 from laenet.errors import LaenetError
-from laenet.scenario import Scenario, User, load_scenario
+from laenet.model.scenario import Scenario, User, load_scenario
 
 if TYPE_CHECKING:
-    from laenet.arpo import ResourceProblem
+    from laenet.optim.arpo import ResourceProblem
 
 
 def emit_json(payload: dict[str, Any], scenario: Scenario | None = None, seed: int | None = None) -> None:
@@ -151,11 +152,11 @@ def scenario_with_overrides(
 def start_problem(scenario: Scenario, users: tuple[User, ...], seed: int = 0) -> ResourceProblem:
     """ARPO's problem at the start: the UAV start pose, for a fleet each user's serving UAV start in the session
     of episode ``seed`` (torch, which the association draws from, is loaded for fleets only)."""
-    from laenet.arpo import ResourceProblem
+    from laenet.optim.arpo import ResourceProblem
 
     pose = None
     if scenario.num_uavs > 1:
-        from laenet.association import serving_starts
+        from laenet.optim.association import serving_starts
 
         pose = serving_starts(scenario, users, seed)
     return ResourceProblem.from_scenario(scenario, users=users, pose=pose)
@@ -164,7 +165,7 @@ def start_problem(scenario: Scenario, users: tuple[User, ...], seed: int = 0) ->
 def unservable_users(scenario: Scenario) -> list[tuple[str, float]]:
     """The fixed users whose latency at full power from the UAV start (ARPO's resolutions, no fading) exceeds
     the horizon ``alpha T``, with that latency: ``("user 2", 61.2)`` or ``("batch 1 user 0", ...)``."""
-    from laenet.arpo import arpo
+    from laenet.optim.arpo import arpo
 
     horizon_s = scenario.slot_s * scenario.horizon_slots
     sets = scenario.fixed_user_sets

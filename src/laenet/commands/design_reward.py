@@ -254,8 +254,8 @@ def answer_form(args: argparse.Namespace) -> Literal["code", "structured"]:
 
 def constraint_of(args: argparse.Namespace, server: Any) -> Any:
     """The constraint structured answers are asked with (``--constrain``), or None."""
-    from laenet.design.llm import Constraint
-    from laenet.design.reward_language import gbnf_grammar, json_schema
+    from laenet.design.designers.llm_client import Constraint
+    from laenet.model.reward_language import gbnf_grammar, json_schema
 
     kind = args.constrain or ("grammar" if server is not None else "schema")
     if kind == "none":
@@ -270,10 +270,11 @@ def constraint_of(args: argparse.Namespace, server: Any) -> Any:
 def make_designer(args: argparse.Namespace, scenario: Any, out_dir: Path, server: Any = None) -> Any:
     """The designer the options ask for: an LLM at an endpoint or on the local ``server``, or the evolutionary
     search."""
-    from laenet.design.evolve import EvolveDesigner
-    from laenet.design.llm import LLMClient, LLMConfig
-    from laenet.design.loop import LLM_CACHE_DIR, LLMDesigner
-    from laenet.design.prompting import load_prompts
+    from laenet.design.designers.evolve import EvolveDesigner
+    from laenet.design.designers.llm_client import LLMClient, LLMConfig
+    from laenet.design.designers.llm_designer import LLMDesigner
+    from laenet.design.designers.prompting import load_prompts
+    from laenet.design.loop import LLM_CACHE_DIR
 
     base_url = args.base_url or os.environ.get(BASE_URL_ENV)
     designer = args.designer or ("llm" if base_url or server else "evolve")
@@ -328,7 +329,7 @@ def make_local_server(args: argparse.Namespace, out_dir: Path) -> Any:
         if args.threads is not None:
             raise LaenetError("--threads applies to --local-model only")
         return None
-    from laenet.design.local_server import LocalModelServer
+    from laenet.design.designers.local_server import LocalModelServer
 
     if args.base_url:
         raise LaenetError("give either --local-model or --base-url, not both")
@@ -463,9 +464,9 @@ def run(args: argparse.Namespace) -> None:
 
     from laenet.commands.common import scenario_with_overrides
     from laenet.design.evaluation import EvaluationConfig, Runner, make_runner
-    from laenet.design.isolation import Isolation
     from laenet.design.loop import DesignConfig, design_reward
     from laenet.design.round_training import RoundRunner
+    from laenet.design.sandbox.isolation import Isolation
 
     out_dir = Path(args.out)
     scenario = scenario_with_overrides(args.scenario)

@@ -21,8 +21,8 @@ from laenet.commands.common import (
 from laenet.errors import LaenetError
 
 if TYPE_CHECKING:
-    from laenet.evaluate import EvaluationResult
-    from laenet.scenario import Scenario
+    from laenet.env.evaluation import EvaluationResult
+    from laenet.model.scenario import Scenario
 
 PROGRESS_FROM_EPISODES = 500
 
@@ -57,8 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> None:
     scenario = with_resources(scenario_with_overrides(args.scenario, fading=args.fading), args.resources)
     check_memory(args.episodes, "--episodes", scenario)
-    from laenet.evaluate import evaluate_policy
-    from laenet.methods import make_policy
+    from laenet.env.evaluation import evaluate_policy
+    from laenet.rl.methods import make_policy
 
     if args.device == "cuda":
         import torch
@@ -194,7 +194,7 @@ def plot_episode(scenario: Scenario, result: EvaluationResult, path: Path, seed:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from laenet.drawing import draw_layout, draw_path, legend_below
+    from laenet.env.drawing import draw_layout, draw_path, legend_below
 
     fig, ax = plt.subplots(figsize=(4.5, 5.0))
     user_sets = scenario.fixed_user_sets or [scenario.episode_users(seed)]

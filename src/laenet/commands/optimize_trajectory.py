@@ -79,9 +79,8 @@ def run(args: argparse.Namespace) -> None:
     check_memory(args.episodes, "--episodes", scenario)
     import numpy as np
 
+    from laenet.env.evaluation import confidence_half_width, evaluate_policy
     from laenet.errors import LaenetError
-    from laenet.evaluate import confidence_half_width, evaluate_policy
-    from laenet.methods import make_policy
     from laenet.offline import (
         OfflinePolicy,
         OptimiserSettings,
@@ -91,6 +90,7 @@ def run(args: argparse.Namespace) -> None:
         latency_bound,
         objective_bound,
     )
+    from laenet.rl.methods import make_policy
 
     if args.layout_seed is not None:
         if scenario.layout != "random":
@@ -225,7 +225,7 @@ def _plot(scenario: Any, plan: Any, result: Any, path: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from laenet.drawing import draw_layout, draw_path, legend_below
+    from laenet.env.drawing import draw_layout, draw_path, legend_below
     from laenet.errors import LaenetError
 
     trajectory = plan.trajectory

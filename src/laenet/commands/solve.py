@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from laenet.arpo import arpo, exact_solve
+    from laenet.optim.arpo import arpo, exact_solve
 
     user_sets = sc.fixed_user_sets or [sc.episode_users(args.seed)]
     solver = exact_solve if args.exact else arpo

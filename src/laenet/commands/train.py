@@ -21,7 +21,7 @@ from laenet.commands.common import (
     with_resources,
 )
 from laenet.errors import LaenetError
-from laenet.rewards import TRUST_OPTION
+from laenet.model.rewards import TRUST_OPTION
 from laenet.rl.config import POLICY_NETS
 
 ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
@@ -116,7 +116,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def absolute_reward_spec(spec: str) -> str:
     """A user reward ``FILE.py:FUNC`` with an absolute file path, so ``--resume`` works from anywhere."""
-    from laenet.rewards import RewardRef
+    from laenet.model.rewards import RewardRef
 
     return str(RewardRef.parse(spec).absolute()) if RewardRef.is_ref(spec) else spec
 
@@ -124,7 +124,7 @@ def absolute_reward_spec(spec: str) -> str:
 def isolate(args: argparse.Namespace, reward: str) -> bool:
     """Whether the training runs isolated: asked with ``--isolated``, or a reward file whose provenance is
     untrusted (docs/model.md#trust-boundary) without ``--trust-model-code``."""
-    from laenet.rewards import RewardRef
+    from laenet.model.rewards import RewardRef
 
     if args.isolated and args.trust_model_code:
         raise LaenetError(f"--isolated runs the reward isolated and {TRUST_OPTION} in this process; give one of them")
@@ -154,10 +154,10 @@ def run(args: argparse.Namespace) -> None:
     import torch
 
     from laenet.commands.common import scenario_with_overrides
-    from laenet.rewards import load_reward, reward_label
+    from laenet.model.rewards import load_reward, reward_label
+    from laenet.model.scenario import parse_scenario
     from laenet.rl.config import PPOConfig
     from laenet.rl.trainer import train
-    from laenet.scenario import parse_scenario
 
     torch.set_num_threads(args.threads)
     run_dir = Path(args.out)
@@ -255,7 +255,7 @@ def run_isolated(
 ) -> None:
     """``--isolated``: training and scoring in isolated children (laenet.design.evaluation.train_isolated)."""
     from laenet.design.evaluation import train_isolated
-    from laenet.design.isolation import Isolation
+    from laenet.design.sandbox.isolation import Isolation
     from laenet.rl.rundir import open_run_dir
 
     if config.device != "cpu":

@@ -1,9 +1,8 @@
-"""LLM-augmented reward design (LLaRA, paper §V-B): prompts, LLM client and the candidate checker.
+"""LLM-augmented reward design (LLaRA, paper §V-B, Algorithm 2), in three layers:
 
-* :mod:`laenet.design.prompting`: the prompt templates and the initial / refinement chat messages.
-* :mod:`laenet.design.llm`: an OpenAI-compatible client with K samples per call, retries, budget and cache.
-* :mod:`laenet.design.sandbox`: code extraction, the static allow-list and the runtime check of a candidate.
-* :mod:`laenet.design.isolation`: the bubblewrap-isolated children that candidate code only ever runs in,
-  and the validation of what they answer; :mod:`laenet.design.child` is their entry point.
-* :mod:`laenet.design.samples`: synthetic reward contexts for that run.
+* :mod:`laenet.design.sandbox`: where model-written code runs, isolated, and the checks of a candidate;
+* :mod:`laenet.design.designers`: who proposes candidates (a language model, the evolutionary baseline);
+* the loop itself: :mod:`laenet.design.loop` (Algorithm 2) with its :mod:`~laenet.design.journal`, the scoring
+  of candidates (:mod:`~laenet.design.evaluation`), the one-go rounds of structured answers
+  (:mod:`~laenet.design.round_training`) and the reference flights (:mod:`~laenet.design.reference`).
 """

@@ -6,7 +6,7 @@ on held-out episodes is its score, lower is better.  The held-out episodes of a 
 seed drawn in this process from a secret of the run (:func:`heldout_seed`) that no child but the scoring
 one ever sees, in a seed range disjoint from the training episodes.  :func:`train_candidate` does one
 training with :func:`train_isolated`: the candidate's reward runs in an isolated child of its own with no
-writable folder (:mod:`laenet.design.remote_reward`), PPO in another isolated child that never imports it
+writable folder (:mod:`laenet.design.sandbox.remote_reward`), PPO in another isolated child that never imports it
 and whose only writable folder is the run folder, and the policy file left there is scored by a fresh
 isolated process that loads it as plain tensors (docs/model.md#trust-boundary).  The score is that
 process's number; what the training child reports (its reward components and evaluation curve) is
@@ -38,7 +38,8 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol, TypedDict
 
-from laenet.design.isolation import (
+from laenet.design.sandbox.check import default_isolation
+from laenet.design.sandbox.isolation import (
     EXIT_GRACE_S,
     Child,
     ChildExit,
@@ -47,15 +48,14 @@ from laenet.design.isolation import (
     Mode,
     memory_file,
 )
-from laenet.design.sandbox import default_isolation
-from laenet.design.untrusted import finite_number, hand_over, plain_text, read_regular_file, sanitise
+from laenet.design.sandbox.untrusted import finite_number, hand_over, plain_text, read_regular_file, sanitise
 from laenet.errors import LaenetError
+from laenet.model.rewards import RewardRef
+from laenet.model.scenario import Scenario, parse_scenario
 from laenet.parallel import check_workers, connect_ray, ray_completed
-from laenet.rewards import RewardRef
 from laenet.rl.config import PPOConfig
 from laenet.rl.policy_io import POLICY_FILE
 from laenet.rl.rundir import CHECKPOINT_FILE
-from laenet.scenario import Scenario, parse_scenario
 
 
 class TrainingLayout(TypedDict):
@@ -132,7 +132,7 @@ class TrainingJob:
     code: str | None = None  # the candidate's source (else FILE is read); the reward child runs this code
     run_dir: str | None = None  # checkpoints go here, and a training found here is continued
     heldout_seed: int | None = None  # first held-out episode (from the run's secret); None: config.eval_seed
-    spec: dict[str, Any] | None = None  # a structured answer (laenet.design.reward_language): built, not run
+    spec: dict[str, Any] | None = None  # a structured answer (laenet.model.reward_language): built, not run
 
 
 @dataclass(frozen=True)

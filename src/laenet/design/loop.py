@@ -1,14 +1,15 @@
 """LLM-augmented reward design (paper §V-B, Algorithm 2): generate, check, train, score, refine, select.
 
-:func:`design_reward` runs Algorithm 2 with any :class:`Designer`: :class:`LLMDesigner` (an OpenAI-compatible
-model, eqs. 37 and 39) or :class:`laenet.design.evolve.EvolveDesigner` (the LLM-free baseline).
+:func:`design_reward` runs Algorithm 2 with any :class:`~laenet.design.designers.base.Designer`:
+:class:`~laenet.design.designers.llm_designer.LLMDesigner` (an OpenAI-compatible
+model, eqs. 37 and 39) or :class:`laenet.design.designers.evolve.EvolveDesigner` (the LLM-free baseline).
 
 1. Round 0 asks the designer for K candidates (``F_Gen``, eq. 37); round i > 0 shows it the scores of the
    previous round, the errors of its rejected candidates and the archive of the best so far (``F_Ref``,
    eq. 39).
-2. Every answer is checked (:mod:`laenet.design.sandbox`, in an isolated child); a rejected one is asked
+2. Every answer is checked (:mod:`laenet.design.sandbox.check`, in an isolated child); a rejected one is asked
    again, with the reason, up to ``retries`` times.  A structured answer (``answer="structured"``,
-   :mod:`laenet.design.reward_language`) is parsed and validated in this process instead, its reward built
+   :mod:`laenet.model.reward_language`) is parsed and validated in this process instead, its reward built
    from laenet's own blocks, and its returns on the reference flights of :mod:`laenet.design.reference`
    compared with their latencies (with ``precheck``, a reward that prefers a slower flight is rejected).
 3. Every accepted candidate trains PPO on the training seed in an isolated child and is scored by its
@@ -29,14 +30,18 @@ every step is deterministic given the journal, ends with the same result as an u
 
 from __future__ import annotations
 
-import hashlib
 import json
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+from laenet.design.designers.base import Designer, Proposal
+from laenet.design.designers.prompting import (
+    CandidateFeedback,
+    baseline_code,
+)
 from laenet.design.evaluation import (
     EvaluationConfig,
     Runner,
@@ -46,7 +51,6 @@ from laenet.design.evaluation import (
     heldout_seed,
     reflection_notes,
 )
-from laenet.design.isolation import Isolation
 from laenet.design.journal import (
     BASELINE,
     BEST_FILE,
@@ -56,19 +60,9 @@ from laenet.design.journal import (
     Journal,
     round_statistics,
 )
-from laenet.design.llm import Constraint, LLMClient
-from laenet.design.prompting import (
-    CandidateFeedback,
-    PromptSet,
-    baseline_code,
-    initial_messages,
-    refinement_messages,
-    repair_messages,
-)
 from laenet.design.reference import ReferenceFlights, agreement, reference_flights
-from laenet.design.reward_language import build_reward, parse_answer, render
 from laenet.design.round_training import RoundRunner
-from laenet.design.sandbox import (
+from laenet.design.sandbox.check import (
     CheckResult,
     SandboxLimits,
     check_contexts,
@@ -76,102 +70,13 @@ from laenet.design.sandbox import (
     default_isolation,
     write_reward_module,
 )
+from laenet.design.sandbox.isolation import Isolation
 from laenet.errors import LaenetError
-from laenet.rewards import LAENET_WRITTEN, MODEL_WRITTEN, provenance_of, split_reward, with_provenance
-from laenet.scenario import Scenario
+from laenet.model.reward_language import build_reward, parse_answer, render
+from laenet.model.rewards import LAENET_WRITTEN, MODEL_WRITTEN, provenance_of, split_reward, with_provenance
+from laenet.model.scenario import Scenario
 
 LLM_CACHE_DIR = "llm_cache"
-
-
-# ------------------------------------------------------------------------------------------ designers
-@dataclass(frozen=True)
-class Proposal:
-    """What a designer was asked (a JSON-able record of its prompt) and its answers, one per candidate."""
-
-    prompt: dict[str, Any]
-    responses: list[str]
-
-
-class Designer(Protocol):
-    """Writes candidate rewards as answers that :func:`laenet.design.sandbox.check_response` can read.
-
-    ``key`` names the request in the journal (``r0``, ``r1c2a1``, ...); a designer that draws random numbers
-    seeds them with it, so that a resumed run gets the same answers.
-    """
-
-    name: str
-
-    def identity(self) -> dict[str, Any]:
-        """What decides the answers (compared when a run is resumed)."""
-        ...
-
-    def initial(self, key: str, k: int) -> Proposal: ...
-
-    def refine(self, key: str, round_index: int, feedback: Sequence[CandidateFeedback], k: int) -> Proposal: ...
-
-    def repair(self, key: str, prompt: Mapping[str, Any], answer: str, reason: str) -> Proposal: ...
-
-    def usage(self) -> dict[str, int]: ...
-
-
-class LLMDesigner:
-    """Candidates from an OpenAI-compatible model: initial, refinement and repair prompts of §V-B."""
-
-    name = "llm"
-
-    def __init__(
-        self,
-        client: LLMClient,
-        scenario: Scenario,
-        prompts: PromptSet,
-        top_k: int = 2,
-        insights: str | None = None,
-        constraint: Constraint | None = None,
-    ) -> None:
-        self.client = client
-        self.scenario = scenario
-        self.prompts = prompts
-        self.top_k = top_k
-        self.insights = insights
-        self.constraint = constraint  # the form the server must give structured answers
-
-    def identity(self) -> dict[str, Any]:
-        texts = json.dumps(asdict(self.prompts), sort_keys=True).encode("utf-8")
-        identity = {
-            "designer": self.name,
-            "model": self.client.config.model,
-            "temperature": self.client.config.temperature,
-            "top_k": self.top_k,
-            "insights": self.insights,
-            "prompts_sha256": hashlib.sha256(texts).hexdigest(),
-        }
-        if self.constraint is not None:
-            identity["constraint"] = {"kind": self.constraint.kind, "sha256": self.constraint.fingerprint()}
-        return identity
-
-    def _ask(self, messages: list[dict[str, str]], k: int) -> Proposal:
-        prompt: dict[str, Any] = {
-            "model": self.client.config.model,
-            "temperature": self.client.config.temperature,
-            "messages": messages,
-        }
-        if self.constraint is not None:
-            prompt["constraint"] = self.constraint.kind
-        return Proposal(prompt, self.client.sample(messages, k, self.constraint))
-
-    def initial(self, key: str, k: int) -> Proposal:
-        return self._ask(initial_messages(self.scenario, self.prompts), k)
-
-    def refine(self, key: str, round_index: int, feedback: Sequence[CandidateFeedback], k: int) -> Proposal:
-        return self._ask(
-            refinement_messages(self.scenario, feedback, round_index, self.top_k, self.insights, self.prompts), k
-        )
-
-    def repair(self, key: str, prompt: Mapping[str, Any], answer: str, reason: str) -> Proposal:
-        return self._ask(repair_messages(prompt["messages"], answer, reason, self.prompts), 1)
-
-    def usage(self) -> dict[str, float]:
-        return asdict(self.client.usage)
 
 
 # ------------------------------------------------------------------------------------------- settings

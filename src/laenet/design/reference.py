@@ -21,9 +21,9 @@ import scipy.stats
 import torch
 
 from laenet.env.core import BatchedUAVEnv
-from laenet.methods import make_policy
-from laenet.rewards import RewardContext, RewardFn, split_reward
-from laenet.scenario import Scenario
+from laenet.model.rewards import RewardContext, RewardFn, split_reward
+from laenet.model.scenario import Scenario
+from laenet.rl.methods import make_policy
 
 REFERENCE_SEED = 3_000_000  # episodes of the reference flights: apart from training (>= 2**32) and scoring seeds
 REFERENCE_EPISODES = 2

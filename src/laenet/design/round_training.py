@@ -1,7 +1,7 @@
 """A round of structured candidates trained in one go (docs/model.md#structured-reward-answers).
 
 A structured answer is data: its reward is built from laenet's own building blocks
-(:func:`laenet.design.reward_language.build_reward`) and runs no model-written code, so it needs none of
+(:func:`laenet.model.reward_language.build_reward`) and runs no model-written code, so it needs none of
 the isolated children of the code path (a check child, a training child and a scoring child per candidate).
 :class:`RoundRunner` trains every candidate x seed of a round with laenet's trainer (:func:`laenet.rl.trainer.train`,
 one thread each, the candidates' layout of :class:`~laenet.design.evaluation.EvaluationConfig`) and scores
@@ -27,16 +27,16 @@ from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from laenet.design.child import component_series
 from laenet.design.evaluation import OnDone, TrainingJob, TrainingOutcome, held_out_episodes
-from laenet.design.reward_language import build_reward, spec_of
+from laenet.design.sandbox.training_tasks import component_series
+from laenet.env.evaluation import evaluate_policy
 from laenet.errors import LaenetError
-from laenet.evaluate import evaluate_policy
+from laenet.model.reward_language import build_reward, spec_of
+from laenet.model.rewards import RewardFn, load_reward
+from laenet.model.scenario import parse_scenario
 from laenet.offline import single_thread
-from laenet.rewards import RewardFn, load_reward
 from laenet.rl.rundir import CHECKPOINT_FILE
 from laenet.rl.trainer import train
-from laenet.scenario import parse_scenario
 
 
 def job_reward(job: TrainingJob) -> RewardFn:

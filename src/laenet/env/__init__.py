@@ -1,11 +1,22 @@
-"""The trajectory MDP (§V-C): the batched core and its Gymnasium / Stable-Baselines3 adapters.
+"""The trajectory MDP (§V-C): the batched core, its Gymnasium, Stable-Baselines3, PettingZoo and TorchRL
+adapters, the baselines and the common evaluator.
 
-``laenet/UAVInference-v0`` is registered with Gymnasium by ``import laenet`` (:func:`laenet.register_envs`).
+Importing it registers :data:`laenet.ENV_ID` with Gymnasium (by its entry-point string, so that the
+environment's module loads only when it is made); ``gymnasium.make("laenet.env:laenet/UAVInference-v0")``
+imports it first.  Gymnasium 1.x no longer loads the ``gymnasium.envs`` entry points of installed packages.
 """
 
-from laenet import ENV_ID, register_envs
-from laenet.env.gym_env import UAVInferenceEnv
+import gymnasium
+
+from laenet import ENV_ID
+
+ENV_ENTRY_POINT = "laenet.env.gym_env:UAVInferenceEnv"
+
+
+def register_envs() -> None:
+    """Register :data:`laenet.ENV_ID` with Gymnasium (idempotent)."""
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point=ENV_ENTRY_POINT)
+
 
 register_envs()
-
-__all__ = ["ENV_ID", "UAVInferenceEnv", "register_envs"]

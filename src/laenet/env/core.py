@@ -5,16 +5,16 @@ transmit at the slot-t
 position with the fixed ``(r_n, P_n)`` -> UAV moves.  An episode terminates when every user has uploaded
 and is truncated at the horizon; finished episodes are reset automatically and reported in
 :class:`EpisodeResults`.  All randomness (fading, random layouts, random-policy resources) comes from the
-counter-based :mod:`laenet.streams`, keyed by each episode's seed, so episode ``i`` is the same whatever E,
+counter-based :mod:`laenet.model.streams`, keyed by each episode's seed, so episode ``i`` is the same whatever E,
 the device or the method (common random numbers).
 
 A fleet of K UAVs (docs/model.md#fleet-k-uavs-beyond-the-paper) is the same environment with a UAV axis:
-joint actions ``(E, K, 3)``, each user served by the UAV :mod:`laenet.association` assigns it, one observation
+joint actions ``(E, K, 3)``, each user served by the UAV :mod:`laenet.optim.association` assigns it, one observation
 per UAV ``(E, K, obs_dim)`` and a global state ``(E, state_dim)`` for a centralised critic.  With K = 1 every
 shape and number is the single-UAV one (observations ``(E, 7N + 1)``, actions ``(E, 3)``).
 
-The channel, latency and reward maths are those of :mod:`laenet.channel`, :mod:`laenet.latency` and
-:mod:`laenet.rewards`; nothing is re-implemented here.
+The channel, latency and reward maths are those of :mod:`laenet.model.channel`, :mod:`laenet.model.latency` and
+:mod:`laenet.model.rewards`; nothing is re-implemented here.
 """
 
 from __future__ import annotations
@@ -25,15 +25,15 @@ from typing import Any, Literal, TypeVar, overload
 import numpy as np
 import torch
 
-from laenet import streams
-from laenet.arpo import arpo_batch
-from laenet.association import session_association
-from laenet.channel import ChannelParams, average_gain, ergodic_rate, gain_at, offset_geometry, rate
 from laenet.env.state import STATE_FORMAT, EnvState, EpisodeParameters, EpisodeResults, StepOutput
-from laenet.fading import fading_keys, slot_fading
-from laenet.latency import slot_transmission, total_latency, unfinished_uplink_time
-from laenet.rewards import RewardContext, RewardFn, split_reward
-from laenet.scenario import Scenario, random_layout, users_to_arrays
+from laenet.model import streams
+from laenet.model.channel import ChannelParams, average_gain, ergodic_rate, gain_at, offset_geometry, rate
+from laenet.model.fading import fading_keys, slot_fading
+from laenet.model.latency import slot_transmission, total_latency, unfinished_uplink_time
+from laenet.model.rewards import RewardContext, RewardFn, split_reward
+from laenet.model.scenario import Scenario, random_layout, users_to_arrays
+from laenet.optim.arpo import arpo_batch
+from laenet.optim.association import session_association
 
 ResourceMode = Literal["arpo", "random"]
 # (users (k, N) fields, start (k, 3), seeds (k,), batch (k,)) -> (resolution (k, N), power (k, N)): resources
@@ -70,7 +70,7 @@ class BatchedUAVEnv:
     ``resources="arpo"`` fixes ``(r, P)`` per episode by ARPO at the start pose (every method but RP);
     ``"random"`` draws them as the Random Policy does (docs/model.md#policies-and-the-evaluator).  ``reward_fn`` is
     any reward of
-    :mod:`laenet.rewards`; without one the reward is zero.  ``record_trajectory`` keeps every position.
+    :mod:`laenet.model.rewards`; without one the reward is zero.  ``record_trajectory`` keeps every position.
 
     A step never writes into a tensor that its :class:`RewardContext` or outputs refer to: the state of
     the new slot is made of new tensors, and automatic resets replace rows with ``index_copy``.  ``dtype``
@@ -182,7 +182,7 @@ class BatchedUAVEnv:
     def _allocate(
         self, users: dict[str, np.ndarray], start: np.ndarray, seeds: np.ndarray, batch: np.ndarray
     ) -> dict[str, np.ndarray]:
-        """The serving UAVs (:func:`laenet.association.session_association`) and ``(r, P)`` for k episodes: user
+        """The serving UAVs (:func:`laenet.optim.association.session_association`) and ``(r, P)`` for k episodes: user
         fields ``(k, N)``, positions ``(k, N, 3)``, fleet start ``(k, K, 3)``."""
         payload = self.profile.payload_bits(users["queries"])
         feasible = self.profile.feasible(users["min_accuracy"])
@@ -398,7 +398,7 @@ class BatchedUAVEnv:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Distance, mean gain ``beta_bar`` and ``|h_n[t]|^2 = beta_bar g_n[t]`` (eqs. 3-6) of slot ``slot``
         at the UAV-user offsets ``offset``; the fading is keyed by (episode seed, ``slot * N + n``), the episodes'
-        part of the key (``keys``, :func:`laenet.fading.fading_keys`) computed once per episode."""
+        part of the key (``keys``, :func:`laenet.model.fading.fading_keys`) computed once per episode."""
         dist, elevation = offset_geometry(offset)  # eq. 3 depends on the offset only
         mean_gain = average_gain(dist, elevation, self.channel)
         if self.channel.fading == "none":

@@ -6,8 +6,7 @@ episode (``StepOutput.final_obs``) and hands out the core's already started next
 ``reset()``.  Episode seeds: ``reset(seed=s)`` plays the episode with seed ``s`` (the episode that env ``i``
 of a batched run with seed ``s - i`` plays first), a plain ``reset()`` the next one, ``s + 1``.
 
-Gymnasium 1.x no longer loads the ``gymnasium.envs`` entry points, so ``laenet/UAVInference-v0`` is
-registered by ``import laenet`` (:func:`laenet.register_envs`, by its entry-point string).
+``laenet/UAVInference-v0`` is registered by ``import laenet.env`` (:func:`laenet.env.register_envs`).
 """
 
 from __future__ import annotations
@@ -23,8 +22,8 @@ from gymnasium import spaces
 from laenet import ENV_ID
 from laenet.env.core import FEATURES_PER_USER, GAIN_FEATURE_BOUND, BatchedUAVEnv, ResourceMode, StepOutput
 from laenet.errors import LaenetError
-from laenet.rewards import RewardFn, load_reward
-from laenet.scenario import Scenario, load_scenario
+from laenet.model.rewards import RewardFn, load_reward
+from laenet.model.scenario import Scenario, load_scenario
 
 SEED_BOUND = 2**31
 EPISODE_KEYS = ("latency_s", "unfinished", "sum_power_w", "objective", "length", "episode_seed")
@@ -224,7 +223,7 @@ class UAVInferenceEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
-        from laenet.drawing import draw_layout, draw_path
+        from laenet.env.drawing import draw_layout, draw_path
 
         fig = Figure(figsize=(5, 5), dpi=80)
         canvas = FigureCanvasAgg(fig)

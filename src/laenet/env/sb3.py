@@ -30,8 +30,8 @@ from laenet.env.gym_env import (
     row_info,
     step_info,
 )
-from laenet.rewards import RewardFn
-from laenet.scenario import Scenario
+from laenet.model.rewards import RewardFn
+from laenet.model.scenario import Scenario
 
 
 class SB3UAVVecEnv(VecEnv):

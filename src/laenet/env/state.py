@@ -10,7 +10,7 @@ from typing import ClassVar
 
 import torch
 
-from laenet.rewards import RewardContext
+from laenet.model.rewards import RewardContext
 
 
 @dataclass(frozen=True)

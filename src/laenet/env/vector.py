@@ -31,8 +31,8 @@ from laenet.env.gym_env import (
     resolve_scenario,
     step_info,
 )
-from laenet.rewards import RewardFn
-from laenet.scenario import Scenario
+from laenet.model.rewards import RewardFn
+from laenet.model.scenario import Scenario
 
 
 def consecutive_base_seed(seed: int | list[int] | None, num_envs: int) -> int | None:

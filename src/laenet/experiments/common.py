@@ -18,12 +18,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.typing import RcKeyType  # noqa: E402
 
-from laenet.evaluate import confidence_half_width  # noqa: E402
+from laenet.env.evaluation import confidence_half_width  # noqa: E402
 from laenet.experiments.executor import Executor, Run, RunListener  # noqa: E402
 from laenet.experiments.tasks import evaluate_task, scenario_params, train_task, unpack_dir  # noqa: E402
 from laenet.files import atomic_write_text  # noqa: E402
-from laenet.rewards import RewardRef  # noqa: E402
-from laenet.scenario import Scenario, load_scenario  # noqa: E402
+from laenet.model.rewards import RewardRef  # noqa: E402
+from laenet.model.scenario import Scenario, load_scenario  # noqa: E402
 
 SINGLE_COLUMN_IN = 3.5
 DOUBLE_COLUMN_IN = 7.16

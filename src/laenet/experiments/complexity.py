@@ -1,7 +1,7 @@
 """§VI: ARPO's solve time against the number of users N = 2 ... 1024.
 
-Single instances (:func:`laenet.arpo.arpo`, resolution step + Proposition 1 on Python floats) and a batch of
-instances solved at once by the vectorised :func:`laenet.arpo.allocate_power`, on random layouts with
+Single instances (:func:`laenet.optim.arpo.arpo`, resolution step + Proposition 1 on Python floats) and a batch of
+instances solved at once by the vectorised :func:`laenet.optim.arpo.allocate_power`, on random layouts with
 ζ > 0 so that the bisection runs.  The paper's bound is ``O((log(1/ε) + L + 1) N)``: linear in N.
 """
 
@@ -15,7 +15,7 @@ from matplotlib.ticker import NullFormatter
 from laenet.experiments.common import Comparison, Context, ExperimentResult, figure, save_figure, write_csv
 from laenet.experiments.executor import Run
 from laenet.experiments.tasks import scenario_params, timing_task
-from laenet.scenario import load_scenario
+from laenet.model.scenario import load_scenario
 
 NAME = "complexity"
 TITLE = "ARPO complexity (§VI)"

@@ -28,7 +28,7 @@ from laenet.experiments.common import (
     write_csv,
 )
 from laenet.experiments.executor import Run
-from laenet.scenario import load_scenario
+from laenet.model.scenario import load_scenario
 
 NAME = "convergence"
 TITLE = "Convergence (Fig. 5)"

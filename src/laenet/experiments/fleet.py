@@ -31,9 +31,9 @@ from laenet.experiments.common import (
 )
 from laenet.experiments.executor import Run
 from laenet.experiments.tasks import bound_task, scenario_params
+from laenet.model.scenario import Scenario, load_scenario
 from laenet.offline import fixed_layout
 from laenet.rl.config import NET_DEFAULTS
-from laenet.scenario import Scenario, load_scenario
 
 NAME = "fleet"
 TITLE = "Fleet: latency against the number of UAVs and of users (beyond the paper)"

@@ -12,7 +12,7 @@ from typing import Any, cast
 import numpy as np
 from mpl_toolkits.mplot3d.axes3d import Axes3D
 
-from laenet.drawing import draw_layout, legend_below
+from laenet.env.drawing import draw_layout, legend_below
 from laenet.experiments.common import (
     METHOD_COLORS,
     METHOD_LABELS,
@@ -26,7 +26,7 @@ from laenet.experiments.common import (
     write_csv,
 )
 from laenet.experiments.executor import Run
-from laenet.scenario import load_scenario
+from laenet.model.scenario import load_scenario
 
 NAME = "multi_round"
 TITLE = "Multi-round service of three batches (Fig. 9)"

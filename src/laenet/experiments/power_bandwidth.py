@@ -23,7 +23,7 @@ from laenet.experiments.common import (
     write_csv,
 )
 from laenet.experiments.executor import Run
-from laenet.scenario import Scenario, load_scenario
+from laenet.model.scenario import Scenario, load_scenario
 
 NAME = "power_bandwidth"
 TITLE = "Maximum power and bandwidth (Fig. 10)"

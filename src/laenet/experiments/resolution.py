@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from laenet.experiments.common import Comparison, Context, ExperimentResult, figure, save_figure, write_csv
-from laenet.vlm import load_profile
+from laenet.model.vlm import load_profile
 
 NAME = "resolution"
 TITLE = "Resolution-aware VLM profile (Fig. 4, right)"

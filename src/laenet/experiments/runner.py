@@ -25,8 +25,8 @@ from laenet.experiments import EXPERIMENTS
 from laenet.experiments.common import BUDGETS, Budget, Context, ExperimentResult, Progress
 from laenet.experiments.executor import Executor, Run
 from laenet.experiments.report import write_report
-from laenet.resources import RESOURCE_CHOICES
-from laenet.rewards import TRUST_OPTION, RewardRef
+from laenet.model.rewards import TRUST_OPTION, RewardRef
+from laenet.optim.resources import RESOURCE_CHOICES
 
 RESOURCE_MODES = {
     "start": "start: (r, P) by ARPO at the start pose (the paper)",

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from laenet.env.evaluation import confidence_half_width
 from laenet.errors import LaenetError, ScenarioError
-from laenet.evaluate import confidence_half_width
 from laenet.experiments.common import (
     BUDGETS,
     EVAL_SEED,
@@ -39,8 +39,8 @@ from laenet.experiments.common import (
 from laenet.experiments.executor import Executor, Run
 from laenet.experiments.tasks import bound_task, evaluate_task, pack_dir, scenario_params
 from laenet.files import atomic_write_text
-from laenet.rewards import REWARD_PARAMETERS
-from laenet.scenario import PRESETS, Scenario, User, parse_scenario
+from laenet.model.rewards import REWARD_PARAMETERS
+from laenet.model.scenario import PRESETS, Scenario, User, parse_scenario
 
 BUILTIN_METHODS = ("rp", "rp-arpo", "gh", "hover", "offline")
 LEARNED_METHODS = ("ppo", "llara")

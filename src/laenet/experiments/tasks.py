@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from laenet.scenario import Scenario, parse_scenario
+from laenet.model.scenario import Scenario, parse_scenario
 
 POLICY_FILES = ("policy.pt", "config.json", "metrics.csv")
 HISTORY_FIELDS = (
@@ -54,7 +54,7 @@ def unpack_dir(files: dict[str, str], path: Path) -> Path:
 
 
 def _reward(params: dict[str, Any], workdir: Path) -> Any:
-    from laenet.rewards import RewardRef, load_reward, with_parameters
+    from laenet.model.rewards import RewardRef, load_reward, with_parameters
 
     source = params.get("reward_source")
     if params.get("reward_parameters"):
@@ -90,8 +90,8 @@ def evaluate_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[s
     ``policy`` is a built-in name (``rp``, ``gh``, ``hover``), ``offline`` (planned here with
     ``offline_iterations`` Adam steps) or ``trained`` (the files in ``attachments['policy_files']``).
     """
-    from laenet.evaluate import evaluate_policy
-    from laenet.methods import make_policy
+    from laenet.env.evaluation import evaluate_policy
+    from laenet.rl.methods import make_policy
 
     scenario = _scenario(params["scenario"])
     extra: dict[str, Any] = {}
@@ -127,7 +127,7 @@ def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str,
     With ``attachments['run_dir']`` (local executors) the run checkpoints there and an interrupted training
     continues from its last checkpoint; the folder is removed once the result is packed.
     """
-    from laenet.evaluate import evaluate_policy
+    from laenet.env.evaluation import evaluate_policy
     from laenet.rl.config import PPOConfig
     from laenet.rl.rundir import CHECKPOINT_FILE
     from laenet.rl.trainer import train
@@ -178,9 +178,9 @@ def _median_time(call: Any, repeats: int) -> tuple[float, list[float]]:
 
 
 def timing_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
-    """Solve time of ARPO for ``users`` users: one instance at a time (:func:`laenet.arpo.arpo`) and a
-    batch of instances at once (:func:`laenet.arpo.allocate_power` after the resolution step)."""
-    from laenet.arpo import ResourceProblem, allocate_power, arpo, select_resolutions
+    """Solve time of ARPO for ``users`` users: one instance at a time (:func:`laenet.optim.arpo.arpo`) and a
+    batch of instances at once (:func:`laenet.optim.arpo.allocate_power` after the resolution step)."""
+    from laenet.optim.arpo import ResourceProblem, allocate_power, arpo, select_resolutions
 
     n, zeta = params["users"], params["zeta"]
     base = _scenario(params["scenario"]).with_updates(num_users=n)

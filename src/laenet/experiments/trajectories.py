@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from laenet.drawing import draw_layout, draw_path, legend_below
+from laenet.env.drawing import draw_layout, draw_path, legend_below
 from laenet.experiments.common import (
     EVAL_SEED,
     METHOD_COLORS,
@@ -32,7 +32,7 @@ from laenet.experiments.common import (
 )
 from laenet.experiments.executor import Run
 from laenet.experiments.tasks import bound_task, scenario_params
-from laenet.scenario import Scenario, load_scenario
+from laenet.model.scenario import Scenario, load_scenario
 
 NAME = "trajectories"
 TITLE = "Trajectories and latency, distributions I and II (Figs. 6-7)"

@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 
-from laenet.arpo import ResourceProblem, arpo
 from laenet.experiments.common import (
     TOLERANCE_TEXT,
     Comparison,
@@ -28,7 +27,8 @@ from laenet.experiments.common import (
     write_csv,
 )
 from laenet.experiments.executor import Run
-from laenet.scenario import Scenario, load_scenario
+from laenet.model.scenario import Scenario, load_scenario
+from laenet.optim.arpo import ResourceProblem, arpo
 
 NAME = "zeta"
 TITLE = "Weight ζ: latency and sum of powers (Fig. 8)"

@@ -13,12 +13,12 @@ import dataclasses
 import numpy as np
 import torch
 
-from laenet.arpo_path import SlotRates, least_power, minimise_deadline_objective
-from laenet.association import session_association
-from laenet.channel import ChannelParams, los_probability
 from laenet.errors import LaenetError
-from laenet.fading import episode_fading
-from laenet.scenario import Scenario, random_layout, users_to_arrays
+from laenet.model.channel import ChannelParams, los_probability
+from laenet.model.fading import episode_fading
+from laenet.model.scenario import Scenario, random_layout, users_to_arrays
+from laenet.optim.arpo_path import SlotRates, least_power, minimise_deadline_objective
+from laenet.optim.association import session_association
 
 GAIN_CELLS = 64  # altitude cells of the lower bound's gain envelope
 BOUND_ROUNDING = 1e-12  # relative: a plan that attains the bound (full speed at the bottleneck user) stays above it
@@ -109,7 +109,7 @@ def fleet_gain_bound(
 
 
 def evaluation_samples(scenario: Scenario, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Episode seed and batch index of every sample of :func:`laenet.evaluate.evaluate_policy`, in its
+    """Episode seed and batch index of every sample of :func:`laenet.env.evaluation.evaluate_policy`, in its
     order: run i's batch b is env i's (b+1)-th episode, whose seed is ``seed + i + b * episodes``."""
     num_batches = max(len(scenario.fixed_user_sets), 1)
     run, batch = np.divmod(np.arange(episodes * num_batches), num_batches)
@@ -203,7 +203,7 @@ def objective_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndar
     ``P_n^LB(tau)`` is the least power with which user n could finish by tau on :func:`bound_channel`'s
     envelope (the least over its feasible resolutions): a method with latency L and powers P has
     ``T_n(P_n) <= L`` on rates no higher than the envelope's, so ``P_n >= P_n^LB(L)``.  The minimum over tau
-    is the certified lower end of :func:`laenet.arpo_path.minimise_deadline_objective`.  ``zeta = 0`` gives
+    is the certified lower end of :func:`laenet.optim.arpo_path.minimise_deadline_objective`.  ``zeta = 0`` gives
     :func:`latency_bound`.
     """
     zeta = scenario.objective.zeta

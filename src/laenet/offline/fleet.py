@@ -7,8 +7,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from laenet.arpo import ResourceProblem, arpo
-from laenet.association import session_serving
+from laenet.model.scenario import Scenario, User
 from laenet.offline.plan import (
     DTYPE,
     BatchPlan,
@@ -20,7 +19,8 @@ from laenet.offline.plan import (
     unsquash,
     user_latency,
 )
-from laenet.scenario import Scenario, User
+from laenet.optim.arpo import ResourceProblem, arpo
+from laenet.optim.association import session_serving
 
 
 # ------------------------------------------------------------------------------------------------ fleets

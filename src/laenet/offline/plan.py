@@ -26,12 +26,12 @@ import math
 import numpy as np
 import torch
 
-from laenet.arpo import ResourceProblem, arpo
-from laenet.arpo_path import SlotRates
-from laenet.channel import ChannelParams, average_gain, ergodic_rate
-from laenet.fading import episode_fading
-from laenet.resources import allocate_on_path, path_rates
-from laenet.scenario import Scenario, User, users_to_arrays
+from laenet.model.channel import ChannelParams, average_gain, ergodic_rate
+from laenet.model.fading import episode_fading
+from laenet.model.scenario import Scenario, User, users_to_arrays
+from laenet.optim.arpo import ResourceProblem, arpo
+from laenet.optim.arpo_path import SlotRates
+from laenet.optim.resources import allocate_on_path, path_rates
 
 DTYPE = torch.float64
 INIT_SPEED_FRACTION = 0.99  # starts are squashed from at most this fraction of full speed (tanh stays responsive)

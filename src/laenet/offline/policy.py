@@ -1,4 +1,4 @@
-"""The offline plan flown as a :class:`laenet.policies.Policy`, and what the reports need around it: a random
+"""The offline plan flown as a :class:`laenet.env.policies.Policy`, and what the reports need around it: a random
 layout fixed to one episode's users, and path-aware ``(r, P)`` for a learned policy."""
 
 from __future__ import annotations
@@ -12,8 +12,10 @@ import numpy as np
 import torch
 
 from laenet.env.core import Allocator, BatchedUAVEnv, ResourceMode
+from laenet.env.evaluation import evaluate_policy
+from laenet.env.policies import Policy
 from laenet.errors import LaenetError
-from laenet.evaluate import evaluate_policy
+from laenet.model.scenario import Scenario
 from laenet.offline.fleet import plan_fleet
 from laenet.offline.plan import (
     SELECTION_EPISODES,
@@ -24,9 +26,7 @@ from laenet.offline.plan import (
     plan_batch,
     plan_jointly,
 )
-from laenet.policies import Policy
-from laenet.resources import PathAllocator, gh_path
-from laenet.scenario import Scenario
+from laenet.optim.resources import PathAllocator, gh_path
 
 
 # ------------------------------------------------------------------------------------------------ policy
@@ -43,7 +43,7 @@ def single_thread() -> Iterator[None]:
 
 
 class OfflinePolicy:
-    """The offline plan as a :class:`laenet.policies.Policy`: ARPO's ``(r, P)`` and an open-loop trajectory.
+    """The offline plan as a :class:`laenet.env.policies.Policy`: ARPO's ``(r, P)`` and an open-loop trajectory.
 
     In slot t of batch b the action is the plan's move of slot t whenever the UAV is on the plan (always,
     for single layouts and for the first batch).  A later batch starts wherever the previous episode ended,

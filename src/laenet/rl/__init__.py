@@ -10,5 +10,7 @@
 * :mod:`laenet.rl.policy_io`: the trained policy and its file;
 * :mod:`laenet.rl.reward_check`: a reward function's errors as one line;
 * :mod:`laenet.rl.rundir`: the run directory (config, metrics, checkpoint, policy, TensorBoard);
-* :mod:`laenet.rl.trainer`: :class:`~laenet.rl.trainer.PPOTrainer` and :func:`~laenet.rl.trainer.train`.
+* :mod:`laenet.rl.trainer`: :class:`~laenet.rl.trainer.PPOTrainer` and :func:`~laenet.rl.trainer.train`;
+* :mod:`laenet.rl.methods`: every method by name (baselines, the offline plan, a trained run folder);
+* :mod:`laenet.rl.torchrl_ppo`: TorchRL's own PPO on laenet's TorchRL adapter, the outside reference.
 """

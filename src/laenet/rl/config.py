@@ -6,8 +6,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from laenet import seeds
 from laenet.errors import LaenetError
+from laenet.model import seeds
 
 POLICY_NETS = ("mlp", "set")  # mlp: flat MLPs over the observation; set: the permutation-invariant set network
 # the set actor's learned residual (docs/model.md#set-network): free, any correction of the move; along, a change

@@ -12,18 +12,18 @@ import torch
 from torch import nn
 
 from laenet.env.core import BatchedUAVEnv, ResourceMode
+from laenet.env.safety import separation_shield
 from laenet.errors import LaenetError
 from laenet.rl.agent import mlp
 from laenet.rl.normalize import RunningMeanStd, normalize_obs
 from laenet.rl.set_agent import SetActor, SetLayout
-from laenet.safety import separation_shield
 
 POLICY_FILE = "policy.pt"
 POLICY_FORMAT = "laenet-ppo-policy/1"
 
 
 class PPOPolicy:
-    """A trained actor as a :class:`laenet.policies.Policy`: the mean action on normalised observations,
+    """A trained actor as a :class:`laenet.env.policies.Policy`: the mean action on normalised observations,
     with ARPO's ``(r, P)``."""
 
     resources: ResourceMode = "arpo"
@@ -44,12 +44,12 @@ class PPOPolicy:
         self.obs_dim = obs_dim  # of the training scenario (the set network takes any)
         self.policy_net = policy_net
         self.device = next(actor_mean.parameters()).device
-        # with path resources: the (r, P) candidates of the path it flies (laenet.methods.make_policy)
+        # with path resources: the (r, P) candidates of the path it flies (laenet.rl.methods.make_policy)
         self.resource_candidates: dict[str, float] | None = None
 
     def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
         """The mean action; a fleet's joint action goes through the separation shield
-        (:func:`laenet.safety.separation_shield`)."""
+        (:func:`laenet.env.safety.separation_shield`)."""
         if self.policy_net == "mlp" and obs.shape[-1] != self.obs_dim:
             raise LaenetError(
                 f"policy '{self.name}' was trained on observations of size {self.obs_dim} "

@@ -7,8 +7,8 @@ import torch
 
 from laenet.env.core import BatchedUAVEnv
 from laenet.errors import LaenetError
-from laenet.rewards import BUILTIN_REWARDS, RewardContext, RewardFn, RewardOutput, split_reward
-from laenet.scenario import Scenario
+from laenet.model.rewards import BUILTIN_REWARDS, RewardContext, RewardFn, RewardOutput, split_reward
+from laenet.model.scenario import Scenario
 
 POLICY_NAMES = {"bottleneck": "ppo", "risk_aware": "llara"}
 

@@ -28,14 +28,15 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from torch import nn
 
-from laenet import seeds
 from laenet.env.core import BatchedUAVEnv
+from laenet.env.evaluation import evaluate_policy
 from laenet.errors import LaenetError
-from laenet.evaluate import evaluate_policy
 from laenet.files import atomic_write_bytes
+from laenet.model import seeds
+from laenet.model.rewards import RewardFn
+from laenet.model.scenario import Scenario
+from laenet.optim.resources import training_allocator
 from laenet.progress import ProgressLines, is_terminal
-from laenet.resources import training_allocator
-from laenet.rewards import RewardFn
 from laenet.rl.agent import Agent
 from laenet.rl.config import PPOConfig
 from laenet.rl.fast_grad import autograd_gradients, ppo_gradients
@@ -46,7 +47,6 @@ from laenet.rl.policy_io import PPOPolicy
 from laenet.rl.reward_check import checked_reward, policy_name, validate_reward
 from laenet.rl.rundir import CHECKPOINT_FORMAT, CONFIG_FILE, RunWriter, open_run_dir, require_tensorboard
 from laenet.rl.set_agent import SetAgent, SetLayout
-from laenet.scenario import Scenario
 
 PROGRESS_EVERY_S = 10.0  # seconds between progress lines when stderr is not a terminal
 
