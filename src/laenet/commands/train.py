@@ -21,7 +21,6 @@ from laenet.commands.common import (
     with_resources,
 )
 from laenet.errors import LaenetError
-from laenet.rewards import TRUST_OPTION
 from laenet.rl.config import POLICY_NETS
 
 ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
@@ -61,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "a model-written reward file)",
     )
     p.add_argument(
-        TRUST_OPTION,
+        "--trust-model-code",  # laenet.rewards.TRUST_OPTION, named here without importing torch
         dest="trust_model_code",
         action="store_true",
         help="run a model-written reward file in this process, with your permissions and outside any sandbox "
@@ -124,7 +123,7 @@ def absolute_reward_spec(spec: str) -> str:
 def isolate(args: argparse.Namespace, reward: str) -> bool:
     """Whether the training runs isolated: asked with ``--isolated``, or a reward file whose provenance is
     untrusted (docs/model.md#trust-boundary) without ``--trust-model-code``."""
-    from laenet.rewards import RewardRef
+    from laenet.rewards import TRUST_OPTION, RewardRef
 
     if args.isolated and args.trust_model_code:
         raise LaenetError(f"--isolated runs the reward isolated and {TRUST_OPTION} in this process; give one of them")
