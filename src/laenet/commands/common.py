@@ -10,8 +10,8 @@ import sys
 from typing import TYPE_CHECKING, Any
 
 from laenet import __version__
-from laenet.model import seeds
 from laenet.errors import LaenetError
+from laenet.model import seeds
 from laenet.model.scenario import Scenario, User, load_scenario
 
 if TYPE_CHECKING:

@@ -16,7 +16,8 @@ and ``score`` tasks, which run laenet's code on a candidate's results, are
 :mod:`laenet.design.sandbox.training_tasks`.
 
 * ``train``: PPO in the run folder with a built-in reward or a
-  :class:`~laenet.design.sandbox.remote_reward.RemoteReward` (this process never imports a candidate); answers ``{"components", "latency_curve"}`` or ``{"error"}``.
+  :class:`~laenet.design.sandbox.remote_reward.RemoteReward` (this process never imports a candidate); answers
+  ``{"components", "latency_curve"}`` or ``{"error"}``.
   The policy stays in the run folder as ``policy.pt``.
 * ``score``: never imports a candidate; loads the policy file it is handed as a descriptor with
   ``torch.load(weights_only=True)`` into the project's own actor, checks its keys, shapes and values, and
