@@ -1,5 +1,5 @@
 """An outside MAPPO against laenet's: TorchRL's multi-agent PPO (shared actor, centralised critic, its MAPPO
-tutorial's shape: :func:`laenet.env.torchrl.train_ppo`) and laenet's PPO trainer (MAPPO for a fleet), both with
+tutorial's shape: :func:`laenet.rl.torchrl_ppo.train_ppo`) and laenet's PPO trainer (MAPPO for a fleet), both with
 laenet's default budget and settings and the same training seeds, then both and ``gh`` on the same evaluator
 episodes (common random numbers); prints one JSON object.
 

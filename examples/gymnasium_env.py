@@ -3,7 +3,7 @@
     python examples/gymnasium_env.py
 
 Importing :mod:`laenet.env` registers the id. Keyword arguments of ``gymnasium.make`` go to
-:class:`laenet.env.UAVInferenceEnv`: ``scenario`` (path, built-in name or Scenario), ``reward`` (built-in
+:class:`laenet.env.gym_env.UAVInferenceEnv`: ``scenario`` (path, built-in name or Scenario), ``reward`` (built-in
 name, ``FILE.py:FUNC`` or a callable), ``fading``, ``resources`` and ``render_mode``.
 """
 

@@ -4,7 +4,7 @@
 
 :func:`laenet.env.torchrl.make_env` is a TorchRL ``EnvBase`` with ``batch_size=[E]`` over the batched core: E
 episodes per step, automatic resets handed to TorchRL, laenet's episode seeds.  A fleet is the agent group
-``"agents"`` (MAPPO: ``--scenario fleet-2``).  :func:`laenet.env.torchrl.train_ppo` is TorchRL's collector, GAE
+``"agents"`` (MAPPO: ``--scenario fleet-2``).  :func:`laenet.rl.torchrl_ppo.train_ppo` is TorchRL's collector, GAE
 and ``ClipPPOLoss`` on it; :class:`laenet.env.torchrl.TorchRLPolicy` flies the trained actor on the episodes every
 other method sees.
 """

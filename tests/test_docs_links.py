@@ -76,9 +76,10 @@ def _resolves(dotted: str) -> bool:
 
 
 def test_every_named_laenet_object_resolves() -> None:
+    """Every ``laenet.a.b`` the docs and examples name exists; CHANGELOG.md, the history, names old ones too."""
     named = 0
     for path in tracked_text_files():
-        if path.suffix != ".md" and path.parent != ROOT / "examples":
+        if path.suffix != ".md" and path.parent != ROOT / "examples" or path.name == "CHANGELOG.md":
             continue
         for dotted in sorted(set(re.findall(r"\blaenet(?:\.[A-Za-z_]\w*)+", path.read_text(errors="replace")))):
             dotted = dotted.removesuffix(".py").removesuffix(".md")

@@ -15,8 +15,9 @@ from cli_runner import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv
+from laenet.env.core import BatchedUAVEnv
 from laenet.env.evaluation import evaluate_policy
+from laenet.env.observation import FEATURES_PER_USER
 from laenet.env.policies import GeometricHeuristicPolicy
 from laenet.env.safety import separation_shield
 from laenet.errors import LaenetError

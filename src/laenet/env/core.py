@@ -25,6 +25,7 @@ from typing import Any, Literal, TypeVar, overload
 import numpy as np
 import torch
 
+from laenet.env.observation import ObservationLayout
 from laenet.env.state import STATE_FORMAT, EnvState, EpisodeParameters, EpisodeResults, StepOutput
 from laenet.model import streams
 from laenet.model.channel import ChannelParams, average_gain, ergodic_rate, gain_at, offset_geometry, rate
@@ -41,8 +42,6 @@ ResourceMode = Literal["arpo", "random"]
 # of K > 1 the start is (k, K, 3) and the users carry "serving" (k, N), the index of each user's UAV
 Allocator = Callable[[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 ArrayT = TypeVar("ArrayT", torch.Tensor, np.ndarray)
-FEATURES_PER_USER = 7
-GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/model.md#choices)
 
 
 class _Field:
@@ -112,12 +111,11 @@ class BatchedUAVEnv:
         self.horizon = scenario.horizon_slots
         self.slot_s = scenario.slot_s
         self.zeta = scenario.objective.zeta
-        n, k = self.num_users, self.num_uavs
-        self.obs_dim = FEATURES_PER_USER * n + 1 if k == 1 else (FEATURES_PER_USER + 1) * n + 3 * (k - 1) + 1
-        self.state_dim = self.obs_dim if k == 1 else (FEATURES_PER_USER + k) * n + 3 * k + 1
+        k = self.num_uavs
+        self.observation = ObservationLayout.of(scenario, self.channel.reference_gain_db(), dtype, self.device)
+        self.obs_dim, self.state_dim = self.observation.obs_dim, self.observation.state_dim
         self.act_dim = 3
         self._processing = self.profile.processing_time(scenario.vlm.output_tokens)
-        self._gain_ref_db = self.channel.reference_gain_db()
         self._j_max = max(self.profile.num_resolutions - 1, 1)
         area = scenario.area
         self._lo = self._tensor([[area.x[0], area.y[0], uav.altitude[0]] for uav in self.fleet])  # (K, 3)
@@ -135,14 +133,7 @@ class BatchedUAVEnv:
             ]
         )
         self._xy_axes = torch.tensor([True, True, False], device=self.device)
-        self._obs_scale = self._tensor([[area.size, area.size, uav.altitude[1]] for uav in self.fleet])
-        self._obs_scale_first = self._obs_scale[0]  # one UAV's observation scale, (3,)
-        self._centre = self._tensor([(area.x[0] + area.x[1]) / 2, (area.y[0] + area.y[1]) / 2, 0.0])
         self._env_index = torch.arange(num_envs, device=self.device)
-        self._uav_index = torch.arange(k, device=self.device)
-        self._others = torch.tensor(
-            [[j for j in range(k) if j != i] for i in range(k)], dtype=torch.int64, device=self.device
-        ).reshape(k, k - 1)
         self._pairs = torch.ones(k, k, dtype=torch.bool, device=self.device).triu(1)
         self.max_speed_xy = max(uav.max_speed_xy for uav in self.fleet)
         self.max_speed_z = max(uav.max_speed_z for uav in self.fleet)
@@ -335,7 +326,7 @@ class BatchedUAVEnv:
         )
         if self.trajectory is not None:
             self.trajectory[:, 0] = self.pos
-        obs, self.global_state = self._observe(
+        obs, self.global_state = self.observation.observe(
             offset_all,
             offset,
             fleet_pos,
@@ -405,71 +396,6 @@ class BatchedUAVEnv:
             return dist, mean_gain, mean_gain
         return dist, mean_gain, slot_fading(keys, slot, self.num_users, self.channel, self.dtype).mul_(mean_gain)
 
-    def _observe(
-        self,
-        offset_all: torch.Tensor,
-        offset: torch.Tensor,
-        fleet_pos: torch.Tensor,
-        serving: torch.Tensor,
-        obs_resources: torch.Tensor,
-        gain: torch.Tensor,
-        backlog: torch.Tensor,
-        payload: torch.Tensor,
-        t: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Observations and global states (docs/model.md#trajectory-mdp-and-environment,
-        docs/model.md#fleet-k-uavs-beyond-the-paper) of R episodes from their UAV-user offsets, float32.
-
-        One UAV: per user then ``t / T``, and the state is the observation.  A fleet: UAV k sees every user
-        relative to itself with a served-by-me flag, the other UAVs relative to itself and ``t / T``; the state
-        holds every user relative to its serving UAV with a one-hot of that UAV, every UAV's position and ``t / T``.
-        """
-        rows, n, k = offset.shape[0], self.num_users, self.num_uavs
-        gain_db = (
-            gain.clamp_min(1e-30)
-            .log10_()
-            .mul_(10.0)
-            .sub_(self._gain_ref_db)
-            .div_(10.0)
-            .clamp_(-GAIN_FEATURE_BOUND, GAIN_FEATURE_BOUND)
-        )
-        progress = t.to(self.dtype) / self.horizon
-        if k == 1:
-            obs = torch.empty(rows, self.obs_dim, dtype=torch.float32, device=self.device)
-            per_user = obs[:, :-1].view(rows, n, FEATURES_PER_USER)  # each feature rounded once to float32
-            for axis in range(3):  # one (rows, N) feature at a time: copies with a short inner axis are slow
-                per_user[..., axis] = offset[..., axis] / self._obs_scale_first[axis]
-            per_user[..., 3] = obs_resources[..., 0]
-            per_user[..., 4] = obs_resources[..., 1]
-            per_user[..., 5] = gain_db
-            per_user[..., 6] = backlog / payload
-            obs[:, -1] = progress
-            return obs, obs
-        remaining = backlog / payload
-        f = FEATURES_PER_USER + 1
-        obs = torch.empty(rows, k, self.obs_dim, dtype=torch.float32, device=self.device)
-        per_user = obs[..., : f * n].view(rows, k, n, f)
-        per_user[..., :3] = offset_all / self._obs_scale[:, None, :]
-        per_user[..., 3:5] = obs_resources[:, None]
-        per_user[..., 5] = gain_db[:, None]
-        per_user[..., 6] = remaining[:, None]
-        per_user[..., 7] = serving[:, None, :] == self._uav_index[:, None]
-        others = fleet_pos[:, self._others] - fleet_pos[:, :, None, :]  # (R, K, K-1, 3)
-        obs[..., f * n : -1] = (others / self._obs_scale[:, None, :]).reshape(rows, k, 3 * (k - 1))
-        obs[..., -1] = progress[:, None]
-        g = FEATURES_PER_USER + k
-        state = torch.empty(rows, self.state_dim, dtype=torch.float32, device=self.device)
-        per_user = state[:, : g * n].view(rows, n, g)
-        serving_rows = serving.expand(rows, n)
-        per_user[..., :3] = offset / self._obs_scale[serving_rows]
-        per_user[..., 3:5] = obs_resources
-        per_user[..., 5] = gain_db
-        per_user[..., 6] = remaining
-        per_user[..., 7:] = serving_rows[..., None] == self._uav_index
-        state[:, g * n : -1] = ((fleet_pos - self._centre) / self._obs_scale).reshape(rows, 3 * k)
-        state[:, -1] = progress
-        return obs, state
-
     # -------------------------------------------------------------------------------------------- step
     def _joint_action(self, action: torch.Tensor) -> torch.Tensor:
         """Actions as ``(E, K, 3)``; one UAV also takes ``(E, 3)``."""
@@ -502,23 +428,100 @@ class BatchedUAVEnv:
         """Advance every episode by one slot with actions ``(E, K, 3)`` (``(E, 3)`` for one UAV) in [-1, 1]
         (clipped), each UAV's move clipped to the area and its altitude range.
 
-        The channel and observation of slot t+1 and, for the episodes that end, the first slot of the next
-        episode are computed together, on E + k rows.
+        The phases of a slot (docs/model.md#trajectory-mdp-and-environment): the users upload at the slot-t
+        channel (eqs. 10-11), the UAVs move (eqs. 42-43), the episodes that end are found, the channel and
+        observation of slot t+1 are made (for the episodes that end: of the next episode's first slot,
+        computed together on E + k rows), the reward is given on the slot's context, and the ended envs
+        continue with their next episodes.
         """
-        state, params = self.state, self.params
-        backlog_before, dist_before, fleet_before, slot = state.backlog, state.dist, state.fleet_pos, state.t
-        slot_rate = rate(params.power, state.gain, params.bandwidth, self.channel.sigma2)
-        bits_sent, backlog_after, used = slot_transmission(backlog_before, slot_rate, self.slot_s)
-        state.backlog, state.elapsed = backlog_after, state.elapsed + used
-        state.fleet_pos, state.t = self.next_positions(action), slot + 1
-        gap, violations = self.separation(state.fleet_pos)
-        state.violations = state.violations + violations
+        before = self.state
+        backlog_before, dist_before, fleet_before, slot = before.backlog, before.dist, before.fleet_pos, before.t
+        slot_rate, bits_sent, backlog_after = self._upload()
+        gap, violations = self._move(action)
         finished = backlog_after <= 0
         terminated = finished.all(dim=1)
-        truncated = (state.t >= self.horizon) & ~terminated
+        truncated = (self.state.t >= self.horizon) & ~terminated
         index = (terminated | truncated).nonzero()[:, 0]
         new = self._next_episodes(index) if index.shape[0] > 0 else None
-        fleet_pos, keys, t, backlog = state.fleet_pos, state.fading_keys, state.t, backlog_after
+        channel, obs_rows, state_rows = self._next_slot(new)
+        e = self.num_envs
+        obs, global_state = obs_rows[:e], state_rows[:e]
+        if self.trajectory is not None:
+            self.trajectory[self._env_index, self.state.t] = self.pos
+        ctx = RewardContext(
+            backlog_before=backlog_before,
+            backlog_after=backlog_after,
+            bits_sent=bits_sent,
+            rate=slot_rate,
+            payload=self.params.payload,
+            finished=finished,
+            uav_before=self.single_or_fleet(fleet_before),
+            uav_after=self.pos,
+            users=self.params.users,
+            dist_before=dist_before,
+            dist_after=self.state.dist,
+            slot=slot,
+            slot_s=self.slot_s,
+            horizon_slots=self.horizon,
+            max_speed_xy=self.max_speed_xy,
+            max_speed_z=self.max_speed_z,
+            num_uavs=self.num_uavs,
+            min_separation_m=self.min_separation_m,
+            separation_penalty=self.scenario.separation_penalty,
+            serving=self.params.serving,
+            uav_gap=gap,
+            separation_violations=violations,
+        )
+        components: dict[str, torch.Tensor] = {}
+        if self.reward_fn is None:
+            reward = torch.zeros(self.num_envs, dtype=self.dtype, device=self.device)
+        else:
+            reward, components = split_reward(self.reward_fn(ctx), self.num_envs, num_uavs=self.num_uavs)
+        episodes = last_obs = last_state = ended = None
+        if new is not None:
+            episodes, ended = self._finish(index), index
+            last_obs, last_state = self._continue_ended(index, new, channel, obs, global_state, obs_rows, state_rows)
+        self.global_state = global_state
+        return StepOutput(
+            obs=obs,
+            reward=reward,
+            components=components,
+            terminated=terminated,
+            truncated=truncated,
+            ctx=ctx,
+            episodes=episodes,
+            state=global_state,
+            ended=ended,
+            last_obs=last_obs,
+            last_state=last_state,
+        )
+
+    def _upload(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Phase 1: every user sends ``min(d_n[t], alpha R_n[t])`` at the slot-t channel (eqs. 10-11); the rates,
+        bits sent and backlogs after the slot (the state's backlog and elapsed upload time are updated)."""
+        state, params = self.state, self.params
+        slot_rate = rate(params.power, state.gain, params.bandwidth, self.channel.sigma2)
+        bits_sent, backlog_after, used = slot_transmission(state.backlog, slot_rate, self.slot_s)
+        state.backlog, state.elapsed = backlog_after, state.elapsed + used
+        return slot_rate, bits_sent, backlog_after
+
+    def _move(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Phase 2: every UAV moves (:meth:`next_positions`, eqs. 42-43) and the slot advances; the UAVs' gaps
+        and the separation violations of the move, which the state also counts."""
+        state = self.state
+        state.fleet_pos, state.t = self.next_positions(action), state.t + 1
+        gap, violations = self.separation(state.fleet_pos)
+        state.violations = state.violations + violations
+        return gap, violations
+
+    def _next_slot(
+        self, new: tuple[EnvState, EpisodeParameters | None] | None
+    ) -> tuple[tuple[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor, torch.Tensor]:
+        """Phase 4: the channel (distance, mean gain, gain) and the observation and global state of slot t+1 on
+        E rows, followed by the first slot of the ``new`` episodes (k rows) when some end; the state gets its E
+        rows of the channel."""
+        state, params = self.state, self.params
+        fleet_pos, keys, t, backlog = state.fleet_pos, state.fading_keys, state.t, state.backlog
         users_soa, payload, obs_resources, serving = (
             params.users_soa,
             params.payload,
@@ -541,76 +544,38 @@ class BatchedUAVEnv:
         offset_all = self._offsets(fleet_pos, users_soa)
         offset = self._serving_offset(offset_all, serving)
         dist, mean_gain, gain = self._slot_channel(offset, keys, t)
-        obs_rows, state_rows = self._observe(
+        obs_rows, state_rows = self.observation.observe(
             offset_all, offset, fleet_pos, serving, obs_resources, gain, backlog, payload, t
         )
         e = self.num_envs
-        state.dist, state.mean_gain, state.gain, obs, global_state = (
-            dist[:e],
-            mean_gain[:e],
-            gain[:e],
-            obs_rows[:e],
-            state_rows[:e],
-        )
-        if self.trajectory is not None:
-            self.trajectory[self._env_index, state.t] = self.pos
+        state.dist, state.mean_gain, state.gain = dist[:e], mean_gain[:e], gain[:e]
+        return (dist, mean_gain, gain), obs_rows, state_rows
 
-        ctx = RewardContext(
-            backlog_before=backlog_before,
-            backlog_after=backlog_after,
-            bits_sent=bits_sent,
-            rate=slot_rate,
-            payload=params.payload,
-            finished=finished,
-            uav_before=self.single_or_fleet(fleet_before),
-            uav_after=self.pos,
-            users=params.users,
-            dist_before=dist_before,
-            dist_after=state.dist,
-            slot=slot,
-            slot_s=self.slot_s,
-            horizon_slots=self.horizon,
-            max_speed_xy=self.max_speed_xy,
-            max_speed_z=self.max_speed_z,
-            num_uavs=self.num_uavs,
-            min_separation_m=self.min_separation_m,
-            separation_penalty=self.scenario.separation_penalty,
-            serving=params.serving,
-            uav_gap=gap,
-            separation_violations=violations,
-        )
-        components: dict[str, torch.Tensor] = {}
-        if self.reward_fn is None:
-            reward = torch.zeros(self.num_envs, dtype=self.dtype, device=self.device)
-        else:
-            reward, components = split_reward(self.reward_fn(ctx), self.num_envs, num_uavs=self.num_uavs)
-
-        episodes = last_obs = last_state = ended = None
-        if new is not None:
-            episodes, ended = self._finish(index), index
-            # obs and state are rows of this step's own new tensors: the next episodes' first rows go in place
-            last_obs = obs.index_select(0, index)
-            obs.index_copy_(0, index, obs_rows[e:])
-            if self.num_uavs > 1:  # one UAV's global state is its observation (the same tensor), written above
-                last_state = global_state.index_select(0, index)
-                global_state.index_copy_(0, index, state_rows[e:])
-            new_state, new_params = new
-            new_state.dist, new_state.mean_gain, new_state.gain = dist[e:], mean_gain[e:], gain[e:]
-            self._start_next(index, new_state, new_params)
-        self.global_state = global_state
-        return StepOutput(
-            obs=obs,
-            reward=reward,
-            components=components,
-            terminated=terminated,
-            truncated=truncated,
-            ctx=ctx,
-            episodes=episodes,
-            state=global_state,
-            ended=ended,
-            last_obs=last_obs,
-            last_state=last_state,
-        )
+    def _continue_ended(
+        self,
+        index: torch.Tensor,
+        new: tuple[EnvState, EpisodeParameters | None],
+        channel: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+        obs: torch.Tensor,
+        global_state: torch.Tensor,
+        obs_rows: torch.Tensor,
+        state_rows: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Phase 6, the automatic reset: the envs ``index`` continue with the ``new`` episodes, whose first rows
+        go into this step's own observation and state tensors; the ended episodes' last observations (and, for
+        a fleet, global states)."""
+        e = self.num_envs
+        last_obs = obs.index_select(0, index)
+        obs.index_copy_(0, index, obs_rows[e:])
+        last_state = None
+        if self.num_uavs > 1:  # one UAV's global state is its observation (the same tensor), written above
+            last_state = global_state.index_select(0, index)
+            global_state.index_copy_(0, index, state_rows[e:])
+        new_state, new_params = new
+        dist, mean_gain, gain = channel
+        new_state.dist, new_state.mean_gain, new_state.gain = dist[e:], mean_gain[e:], gain[e:]
+        self._start_next(index, new_state, new_params)
+        return last_obs, last_state
 
     def _finish(self, index: torch.Tensor) -> EpisodeResults:
         """Per-user latencies of the episodes ``index`` (eq. 18 and the unfinished rule of

@@ -20,7 +20,8 @@ import torch
 from gymnasium import spaces
 
 from laenet import ENV_ID
-from laenet.env.core import FEATURES_PER_USER, GAIN_FEATURE_BOUND, BatchedUAVEnv, ResourceMode, StepOutput
+from laenet.env.core import BatchedUAVEnv, ResourceMode, StepOutput
+from laenet.env.observation import FEATURES_PER_USER, GAIN_FEATURE_BOUND
 from laenet.errors import LaenetError
 from laenet.model.rewards import RewardFn, load_reward
 from laenet.model.scenario import Scenario, load_scenario

@@ -9,7 +9,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv
+from laenet.env.core import BatchedUAVEnv
+from laenet.env.observation import FEATURES_PER_USER
 from laenet.rl.agent import Agent, layer_init
 
 USER_TOKEN = FEATURES_PER_USER + 2  # a user's features, the served-by-me flag and t / T
