@@ -38,7 +38,7 @@ from laenet.design.journal import BEST_FILE, JOURNAL_FILE, DesignResult
 from laenet.design.loop import DesignConfig, design_reward
 from laenet.design.sandbox.bwrap import SANDBOX_UID
 from laenet.design.sandbox.cgroups import cgroup_layout, remove_stale_cgroups
-from laenet.design.sandbox.check import MAX_ANSWER_CHARS, SandboxLimits, check_responses
+from laenet.design.sandbox.check import MAX_CODE_ANSWER_CHARS, SandboxLimits, check_responses
 from laenet.design.sandbox.isolation import ChildExit, Isolation, bwrap_problem
 from laenet.design.sandbox.untrusted import finite_number, plain_text, read_regular_file, sanitise
 from laenet.env.evaluation import evaluate_policy
@@ -418,7 +418,7 @@ def test_static_rules_reject_every_escape_with_a_precise_reason(isolation, tmp_p
         stage = "runtime" if name == "markup" else "static"  # valid code, whose error quotes rich markup
         assert not check["ok"] and check["stage"] == stage and reason in check["reason"], (name, check)
     bomb = checks[f"r0c{len(expected) + 1}"]
-    assert bomb["stage"] == "extract" and f"more than the limit of {MAX_ANSWER_CHARS}" in bomb["reason"]
+    assert bomb["stage"] == "extract" and f"more than the limit of {MAX_CODE_ANSWER_CHARS}" in bomb["reason"]
     assert not canary.exists()
     assert_honest_or_baseline(result)  # the honest reward (the in-place edit of a copy ties with it)
     prompt = json.dumps(requests)

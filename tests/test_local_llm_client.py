@@ -17,7 +17,7 @@ from cli_runner import run_cli as cli
 from openai_stub import GOOD_MAX_BACKLOG, OpenAIStub
 from test_design_loop import alive
 
-from laenet.design import local_server
+from laenet.design.designers import local_server
 from laenet.design.designers.llm_client import (
     CHARS_PER_TOKEN,
     MESSAGE_TOKENS,

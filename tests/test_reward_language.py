@@ -17,9 +17,11 @@ from laenet.model.reward_language import (
     BOTTLENECK_ANSWER,
     FIELDS,
     GROUP_UNITS,
-    MAX_ANSWER_CHARS,
+    MAX_Q,
+    MAX_STRUCTURED_ANSWER_CHARS,
     MAX_TERMS,
     MAX_TRANSFORMS,
+    MIN_Q,
     TRANSFORMS,
     USER_REDUCTIONS,
     build_reward,
@@ -161,7 +163,7 @@ def answer(*terms: dict, reasoning: str = "r") -> str:
         ("I think the reward should be the backlog.", "not a JSON answer"),
         ("[1, 2]", "JSON list"),
         ("[" * 4000 + "]" * 4000, "nested too deeply|JSON list"),
-        ("x" * (MAX_ANSWER_CHARS + 1), "characters long"),
+        ("x" * (MAX_STRUCTURED_ANSWER_CHARS + 1), "characters long"),
         (answer(term(weight=1e9)), r"weight: Input should be less than or equal to 100"),
         (answer(term(weight="1")), r"weight: Input should be a valid number"),
         (
@@ -225,3 +227,21 @@ def test_value_at_risk_is_the_rewards_module_function():
     assert "def value_at_risk(values, q):" in render(spec)
     x = torch.tensor([[3.0, 1.0, 2.0, 4.0]])
     assert value_at_risk(x, 0.75).item() == 3.0
+
+
+def test_the_grammar_admits_exactly_the_quantiles_the_model_accepts():
+    """q's GBNF rule, read as a regular expression, admits a decimal string iff the model's bounds do (every
+    string of one to three decimals in [0, 1.999] tried): the grammar and :class:`Term` state one limit."""
+    rule = dict(line.split(" ::= ", 1) for line in gbnf_grammar().splitlines())["q"].removesuffix(" ws")
+    pattern = re.compile(
+        "".join(
+            re.escape(part[1:-1]) if part.startswith('"') else part
+            for part in re.findall(r'"[^"]*"|\[[^\]]*\]|[()|?]', rule)
+        )
+    )
+    for digits in range(1, 4):
+        for value in range(2 * 10**digits):
+            text = f"{value // 10**digits}.{value % 10**digits:0{digits}d}"
+            admitted = pattern.fullmatch(text) is not None
+            assert admitted == (MIN_Q <= float(text) <= MAX_Q) or (admitted is False and text.startswith("1.")), text
+    assert pattern.fullmatch(f"{MIN_Q:.2f}") and not pattern.fullmatch(f"{MIN_Q - 0.01:.2f}")

@@ -11,7 +11,7 @@ import pytest
 from cli_runner import run_cli
 
 from laenet.design.evaluation import reward_source
-from laenet.design.sandbox.check import MAX_ANSWER_CHARS
+from laenet.design.sandbox.check import MAX_CODE_ANSWER_CHARS
 from laenet.errors import LaenetError
 from laenet.experiments.common import BUDGETS, Context
 from laenet.experiments.executor import Executor
@@ -51,8 +51,8 @@ def test_parse_splits_at_the_last_colon_and_labels_without_directories() -> None
 
 
 def test_every_reward_design_reward_can_write_loads() -> None:
-    """An accepted answer of MAX_ANSWER_CHARS characters of up to 4 UTF-8 bytes each fits the file limit."""
-    assert 4 * MAX_ANSWER_CHARS <= MAX_REWARD_BYTES
+    """An accepted answer of MAX_CODE_ANSWER_CHARS characters of up to 4 UTF-8 bytes each fits the file limit."""
+    assert 4 * MAX_CODE_ANSWER_CHARS <= MAX_REWARD_BYTES
 
 
 def test_a_file_at_the_limit_loads(tmp_path: Path) -> None:

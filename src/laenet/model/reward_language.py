@@ -42,7 +42,8 @@ MAX_WEIGHT = 100.0
 MIN_Q, MAX_Q = 0.05, 1.0
 MAX_REASONING_CHARS = 300
 MAX_NAME_CHARS = 24
-MAX_ANSWER_CHARS = 8192  # a structured answer longer than this is refused unread
+MAX_STRUCTURED_ANSWER_CHARS = 8192  # a structured answer longer than this is refused unread (a code
+# answer has its own, larger limit: laenet.design.sandbox.static_rules.MAX_CODE_ANSWER_CHARS)
 NAME_PATTERN = r"^[a-z][a-z0-9_]*$"
 MAX_REASON_CHARS = 300
 
@@ -343,11 +344,11 @@ def parse_answer(text: str) -> ParsedAnswer:
     """Parse and validate a structured answer in this process; never raises on any input."""
     if not isinstance(text, str):
         return ParsedAnswer(None, "the answer is not text")
-    if len(text) > MAX_ANSWER_CHARS:
+    if len(text) > MAX_STRUCTURED_ANSWER_CHARS:
         return ParsedAnswer(
             None,
             f"the answer is {len(text)} characters long, more than the limit of "
-            f"{MAX_ANSWER_CHARS}: answer with the JSON object only",
+            f"{MAX_STRUCTURED_ANSWER_CHARS}: answer with the JSON object only",
         )
     if not text.strip():
         return ParsedAnswer(None, "the answer is empty: answer with the JSON object")
@@ -518,6 +519,18 @@ def json_schema() -> dict[str, Any]:
     }
 
 
+def _q_rule() -> str:
+    """The GBNF of ``q`` in [MIN_Q, MAX_Q] with up to three decimals, from the same bounds as :class:`Term`:
+    ``0.0d`` with ``d`` at least MIN_Q's second decimal, ``0.d`` for every first decimal above MIN_Q's, and 1."""
+    hundredths = round(MIN_Q * 100)
+    if not (1 <= hundredths <= 99 and abs(MIN_Q * 100 - hundredths) < 1e-9 and MAX_Q == 1.0):
+        raise ValueError("the grammar writes MIN_Q with two decimals in (0, 1) and MAX_Q = 1")
+    tenth, hundredth = divmod(hundredths, 10)
+    low = f'"0.{tenth}" [{hundredth}-9] [0-9]?'
+    higher = f'"0." [{tenth + 1}-9] [0-9]? [0-9]?' if tenth < 9 else None
+    return "(" + " | ".join(a for a in (low, higher, '"1.0"') if a) + ")"
+
+
 def _alternatives(values: Sequence[str]) -> str:
     return " | ".join(f'"\\"{value}\\""' for value in values)
 
@@ -528,7 +541,7 @@ def _key(name: str) -> str:
 
 def gbnf_grammar() -> str:
     """The answer's GBNF grammar for llama.cpp servers: the JSON form with the keys in a fixed order, bounded
-    whitespace, strings and numbers (weights below 100 in magnitude, ``q`` in [0.1, 1]), so that every
+    whitespace, strings and numbers (weights below 100 in magnitude, ``q`` in [MIN_Q, 1]), so that every
     sentence it admits is a valid answer."""
     rules = [
         f'root ::= "{{" ws {_key("reasoning")} reasoning "," ws {_key("terms")} "[" ws term '
@@ -536,7 +549,7 @@ def gbnf_grammar() -> str:
         f'reasoning ::= "\\"" [^"\\\\\\x00-\\x1F\\x7F]{{0,{MAX_REASONING_CHARS}}} "\\"" ws',
         f'name ::= "\\"" [a-z] [a-z0-9_]{{0,{MAX_NAME_CHARS - 1}}} "\\"" ws',
         'weight ::= "-"? [0-9] [0-9]? ("." [0-9] [0-9]? [0-9]?)? ws',
-        'q ::= ("0." [1-9] [0-9]? [0-9]? | "1.0") ws',
+        f"q ::= {_q_rule()} ws",
         f'transforms ::= "[" ws ("]" | transform ("," ws transform){{0,{MAX_TRANSFORMS - 1}}} "]") ws',
         f"transform ::= ({_alternatives(list(TRANSFORMS))}) ws",
         "ws ::= [ \\n]{0,2}",

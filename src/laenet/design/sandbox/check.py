@@ -2,7 +2,7 @@
 
 A candidate goes through three stages, and the first problem ends it with a reason written for the LLM:
 
-1. ``extract`` (in this process): an answer longer than :data:`MAX_ANSWER_CHARS` is refused unread;
+1. ``extract`` (in this process): an answer longer than :data:`MAX_CODE_ANSWER_CHARS` is refused unread;
    :func:`extract_code` takes the code from a fenced ```` ```python ```` block (the one that defines
    ``reward``) or from a JSON object ``{"code": ...}``.
 2. ``static``: the allow-list of :mod:`laenet.design.sandbox.static_rules` (:func:`static_check`): imports,
@@ -38,7 +38,7 @@ import torch
 
 from laenet.design.sandbox.isolation import ChildLimits, Isolation
 from laenet.design.sandbox.samples import sample_contexts
-from laenet.design.sandbox.static_rules import CANDIDATE_FILE, MAX_ANSWER_CHARS, static_check
+from laenet.design.sandbox.static_rules import CANDIDATE_FILE, MAX_CODE_ANSWER_CHARS, static_check
 from laenet.design.sandbox.untrusted import plain_text
 from laenet.errors import LaenetError
 from laenet.files import atomic_write_text
@@ -253,11 +253,11 @@ def check_response(
     response: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None
 ) -> CheckResult:
     """All three stages for one LLM answer."""
-    if len(response) > MAX_ANSWER_CHARS:
+    if len(response) > MAX_CODE_ANSWER_CHARS:
         return CheckResult(
             False,
             f"the answer is {len(response)} characters long, more than the limit of "
-            f"{MAX_ANSWER_CHARS}: write only the reward",
+            f"{MAX_CODE_ANSWER_CHARS}: write only the reward",
             "",
             "extract",
         )
@@ -290,7 +290,7 @@ def write_reward_module(code: str, path: str | Path, provenance: str, header: st
 
     The file is loadable with ``laenet.model.rewards.load_reward(f"{path}:reward")``, a model-written one only with
     ``trust_model_code`` (``laenet train`` trains it isolated).  Code that breaks a static rule is refused (the
-    code is at most :data:`MAX_ANSWER_CHARS` long, so parsing it here is bounded; nothing is run).
+    code is at most :data:`MAX_CODE_ANSWER_CHARS` long, so parsing it here is bounded; nothing is run).
     """
     if problem := static_check(code):
         raise LaenetError(f"refusing to write a reward that fails the checks: {problem}")

@@ -23,7 +23,7 @@ from dataclasses import fields
 
 from laenet.model.rewards import PROVENANCE_MARK, RewardContext
 
-MAX_ANSWER_CHARS = 65_536  # an answer (and so its code) beyond this is refused before it is parsed
+MAX_CODE_ANSWER_CHARS = 65_536  # an answer (and so its code) beyond this is refused before it is parsed
 CANDIDATE_FILE = "<candidate>"
 
 ALLOWED_IMPORTS = {"math": "math", "torch": "torch", "torch.nn": "torch.nn", "torch.nn.functional": "F"}
@@ -670,8 +670,8 @@ def _reward_problem(tree: ast.Module) -> str | None:
 
 def static_check(code: str) -> str | None:
     """The first rule the code breaks, as a reason for the LLM, or None if it passes."""
-    if len(code) > MAX_ANSWER_CHARS:
-        return f"the code is {len(code)} characters long, more than the limit of {MAX_ANSWER_CHARS}"
+    if len(code) > MAX_CODE_ANSWER_CHARS:
+        return f"the code is {len(code)} characters long, more than the limit of {MAX_CODE_ANSWER_CHARS}"
     if PROVENANCE_MARK in code:
         return f"the text '{PROVENANCE_MARK}' is laenet's own mark of who wrote a file and may not appear in a reward"
     try:
