@@ -112,7 +112,14 @@ class PPOTrainer:
     tensor and operation is the single-agent PPO's.
     """
 
-    def __init__(self, scenario: Scenario, reward_fn: RewardFn, config: PPOConfig, label: str = "") -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        reward_fn: RewardFn,
+        config: PPOConfig,
+        label: str = "",
+        initial_actor: Mapping[str, torch.Tensor] | None = None,
+    ) -> None:
         self.scenario = scenario
         self.config = config
         self.device = torch.device(config.device)
@@ -150,6 +157,8 @@ class PPOTrainer:
                 value_dim=self.reward_columns,
             ).to(self.device)
         )
+        if initial_actor is not None:  # a start of the actor's own, e.g. a cloned policy (laenet.rl.teacher)
+            self.agent.actor_mean.load_state_dict(initial_actor)
         self.flat_params = self.agent.flatten_parameters()
         self.optimizer = torch.optim.Adam(
             [self.flat_params], lr=config.learning_rate, eps=1e-5, fused=self.device.type in ("cpu", "cuda")
@@ -422,6 +431,7 @@ def train(
     label: str = "",
     overwrite: bool = False,
     tensorboard: bool = False,
+    initial_actor: Mapping[str, torch.Tensor] | None = None,
 ) -> TrainResult:
     """Train a PPO policy with ``reward_fn`` on ``scenario``.
 
@@ -433,13 +443,15 @@ def train(
     anything is written.  On KeyboardInterrupt the last completed iteration is checkpointed and the
     interrupt re-raised.  ``on_iteration`` receives each iteration's metrics row.  ``tensorboard`` also writes
     every metrics row as TensorBoard scalars to ``out_dir/tensorboard`` (needs the ``tensorboard`` package).
+    ``initial_actor``: the actor's weights to start from instead of its initialisation (a resumed run takes
+    them from its checkpoint).
     """
     if tensorboard:
         require_tensorboard()
     validate_reward(scenario, reward_fn, policy_name(reward_fn, label))
     run_dir = Path(out_dir) if out_dir is not None else None
     checkpoint = open_run_dir(run_dir, resume, overwrite) if run_dir is not None else None
-    trainer = PPOTrainer(scenario, reward_fn, config, label)
+    trainer = PPOTrainer(scenario, reward_fn, config, label, initial_actor)
     history: list[dict[str, Any]] = []
     wall_before = 0.0
     if checkpoint is not None:
