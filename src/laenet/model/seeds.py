@@ -2,7 +2,8 @@
 
 Every random draw of an episode is keyed by its seed (:mod:`laenet.model.streams`).  Evaluations and random layouts use
 the seeds a user names, in ``[EPISODE_SEED_MIN, EPISODE_SEED_MAX]`` plus
-their number of episodes; training runs play seeds from :func:`training_episode_seed`, at or above ``2**62``.
+their number of episodes; training runs play seeds from :func:`training_episode_seed`, at or above ``2**62``;
+the validation of a training (:data:`VALIDATION_SEED`) lies above both.
 """
 
 from __future__ import annotations
@@ -12,6 +13,10 @@ EPISODE_SEED_MAX = 2**62 - 2**32
 TRAINING_SEED_MIN, TRAINING_SEED_MAX = -(2**31), 2**31 - 1  # seeds of training runs
 TRAINING_EPISODES_PER_SEED = 2**29
 _TRAINING_EPISODES_START = 2**62
+# first episode of a training's validation (which of its policies to keep, laenet.rl.teacher): above every training
+# run's episodes and every episode an evaluation can name, so that the choice never sees an episode it is scored on
+VALIDATION_SEED = _TRAINING_EPISODES_START + 2**61
+VALIDATION_EPISODES_MAX = 2**32
 
 
 def training_episode_seed(training_seed: int) -> int:
