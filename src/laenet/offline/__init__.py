@@ -29,7 +29,7 @@ from laenet.offline.plan import (
     user_latency,
     worst_latency,
 )
-from laenet.offline.policy import OfflinePolicy, fixed_layout, learned_path_resources, single_thread
+from laenet.offline.policy import OfflinePolicy, episode_layout, fixed_layout, learned_path_resources, single_thread
 
 __all__ = [
     "POWER_GRID",
@@ -40,6 +40,7 @@ __all__ = [
     "OptimiserSettings",
     "PlanProblem",
     "SampledChannel",
+    "episode_layout",
     "fixed_layout",
     "gap_to_bound",
     "gap_to_offline",

@@ -157,6 +157,16 @@ def fixed_layout(scenario: Scenario, seed: int) -> Scenario:
     return Scenario.model_validate(data)
 
 
+def episode_layout(scenario: Scenario, seed: int) -> Scenario:
+    """Episode ``seed`` of a random-layout scenario as a fixed layout: its users and their association to the
+    UAVs (a fixed layout's k-means would draw its own), so that a plan for it flies the evaluator's episode
+    ``seed``; a fixed layout is returned as it is."""
+    if scenario.layout != "random":
+        return scenario
+    serving = BatchedUAVEnv(scenario, 1, seed=seed).params.serving  # (1, N), drawn per episode
+    return fixed_layout(scenario, seed).with_updates(association=serving[0].tolist())
+
+
 def learned_path_resources(policy: Policy, scenario: Scenario) -> dict[str, float]:
     """``resources: path`` for a learned policy, whose path is not known in advance: the better, by the mean
     objective on ``SELECTION_EPISODES`` draws of its own, of path-aware ARPO on the policy's own path over the
