@@ -21,7 +21,14 @@ from laenet.commands.common import (
     with_resources,
 )
 from laenet.errors import LaenetError
-from laenet.rl.config import POLICY_NETS
+from laenet.rl.config import POLICY_NETS, TEACHERS, TeacherConfig
+
+TEACHER_DEFAULTS = TeacherConfig()
+TEACHER_OPTIONS = {
+    "teacher_episodes": "episodes",
+    "dagger_rounds": "dagger_rounds",
+    "dagger_episodes": "dagger_episodes",
+}
 
 ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
 TRAINING_OPTIONS = {
@@ -91,6 +98,33 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="mlp: flat MLPs over the observation (default); set: the permutation-invariant set network, "
         "whose one policy serves any number of users and UAVs, trained with its own defaults (hidden width 32, "
         "learning rate 5e-4, initial log-std -1: laenet.rl.config.NET_DEFAULTS; docs/model.md#set-network)",
+    )
+    p.add_argument(
+        "--teacher",
+        choices=TEACHERS,
+        default=None,
+        help="offline: teach the set network with the offline plan before PPO (behaviour cloning on the plans "
+        "of sampled episodes, DAgger rounds relabelling the states the learner visits with the plan made again "
+        "from each, then PPO from the cloned actor); the policy kept is the one whose validation is best "
+        "(docs/model.md#a-teacher-for-the-set-network); needs --policy-net set",
+    )
+    p.add_argument(
+        "--teacher-episodes",
+        type=positive_int,
+        default=None,
+        help=f"training episodes planned and cloned ({positive_int}, default {TEACHER_DEFAULTS.episodes})",
+    )
+    p.add_argument(
+        "--dagger-rounds",
+        type=int,
+        default=None,
+        help=f"rounds relabelling the learner's own states (>= 0, default {TEACHER_DEFAULTS.dagger_rounds})",
+    )
+    p.add_argument(
+        "--dagger-episodes",
+        type=positive_int,
+        default=None,
+        help=f"episodes the learner flies per round ({positive_int}, default {TEACHER_DEFAULTS.dagger_episodes})",
     )
     add_resources_argument(p)
     p.add_argument("--threads", type=threads_int, default=1, help=f"torch CPU threads ({threads_int}, default 1)")
@@ -166,7 +200,7 @@ def run(args: argparse.Namespace) -> None:
     if args.resume and args.overwrite:
         raise LaenetError("--resume continues the run in --out and --overwrite replaces it; give one of them")
     if args.resume:
-        saved = saved_run(run_dir)
+        saved: dict[str, Any] = saved_run(run_dir)
         config = PPOConfig.from_dict(saved["ppo"])
         changed = [
             f"--{option.replace('_', '-')}"
@@ -196,12 +230,21 @@ def run(args: argparse.Namespace) -> None:
                 "--resources path: training needs a fixed layout (path-aware ARPO would run for every "
                 "new random episode)"
             )
+    teacher = teacher_config(args, saved if args.resume else None)
+    if teacher is not None and config.policy_net != "set":
+        raise LaenetError("--teacher trains the set network: add --policy-net set")
     check_memory(config.num_envs, "--envs", scenario, rollout_slots=config.num_steps)
     if config.device == "cuda" and not torch.cuda.is_available():
         raise LaenetError("--device cuda: no CUDA device is available")
     label = reward_label(reward_spec)
     if isolated:
+        if teacher is not None:
+            raise LaenetError("--teacher trains in this process; it is not available with --isolated")
         run_isolated(args, scenario, reward_spec, config, run_dir, label)
+        return
+    if teacher is not None:
+        assert reward_fn is not None
+        run_taught(args, scenario, reward_fn, reward_spec, config, teacher, run_dir, label)
         return
     try:
         assert reward_fn is not None
@@ -247,6 +290,87 @@ def run(args: argparse.Namespace) -> None:
             f"{result.initial_eval_latency_s:.3f} s -> {result.final_eval_latency_s:.3f} s after "
             f"{result.global_step} steps ({result.wall_s:.0f} s); policy in {run_dir}/policy.pt\n"
         )
+
+
+def teacher_config(args: argparse.Namespace, saved: dict[str, Any] | None) -> Any:
+    """The teacher's settings: the saved run's with ``--resume`` (the options must not differ from them), else
+    those of ``--teacher`` and its options; None without a teacher."""
+    given = {
+        field: getattr(args, option) for option, field in TEACHER_OPTIONS.items() if getattr(args, option) is not None
+    }
+    if saved is not None and "teacher" in saved:
+        teacher = TeacherConfig.from_dict(saved["teacher"])
+        changed = [
+            f"--{o.replace('_', '-')}"
+            for o, f in TEACHER_OPTIONS.items()
+            if f in given and given[f] != getattr(teacher, f)
+        ]
+        if changed:
+            raise LaenetError(
+                f"--resume continues {args.out} with its saved teacher; {', '.join(changed)} differ from it"
+            )
+        return teacher
+    if args.teacher is None:
+        if given:
+            raise LaenetError(f"--{next(iter(given)).replace('_', '-')} needs --teacher offline")
+        return None
+    if saved is not None:
+        raise LaenetError(f"--resume: {args.out} was trained without a teacher; leave --teacher out")
+    return TeacherConfig(teacher=args.teacher, **given)
+
+
+def run_taught(
+    args: argparse.Namespace,
+    scenario: Any,
+    reward_fn: Any,
+    reward_spec: str,
+    config: Any,
+    teacher: Any,
+    run_dir: Path,
+    label: str,
+) -> None:
+    """``--teacher``: the set network taught by the offline plan, then PPO (laenet.rl.teacher)."""
+    from laenet.rl.teacher import train_with_teacher
+
+    if args.tensorboard:
+        raise LaenetError("--tensorboard is not available with --teacher (its stages are in RUN_DIR/metrics.csv)")
+    try:
+        result = train_with_teacher(
+            [scenario],
+            reward_fn,
+            config,
+            teacher,
+            out_dir=run_dir,
+            progress=not args.quiet,
+            resume=args.resume,
+            overwrite=args.overwrite,
+            run_info={"reward": reward_spec, "scenario_spec": args.scenario},
+            label=label,
+        )
+    except KeyboardInterrupt:
+        sys.stderr.write(
+            f"laenet: interrupted; the last finished stage is saved in {run_dir} (continue with --resume)\n"
+        )
+        sys.exit(130)
+    validation = result.validation_s
+    summary = {
+        "run_dir": str(run_dir),
+        "policy": result.policy.name,
+        "reward": label,
+        "teacher": teacher.teacher,
+        "kept": result.kept,
+        "validation_latency_s": validation,
+        "validation_episodes": teacher.validation_episodes,
+        "plans": result.summary["plans"],
+    }
+    if args.as_json:
+        emit_json(summary, scenario=scenario, seed=config.seed)
+        return
+    stages = ", ".join(f"{stage} {latency:.3f} s" for stage, latency in validation.items())
+    sys.stdout.write(
+        f"taught {result.policy.name} on {scenario.name} with the offline plan: kept the {result.kept} policy "
+        f"(validation latency on {teacher.validation_episodes} episodes: {stages}); policy in {run_dir}/policy.pt\n"
+    )
 
 
 def run_isolated(

@@ -21,6 +21,8 @@ NET_DEFAULTS: dict[str, dict[str, Any]] = {
     "mlp": {},
     "set": {"hidden": 32, "learning_rate": 5e-4, "init_log_std": -1.0},
 }
+TEACHERS = ("offline",)  # who teaches the set network (laenet.rl.teacher): the offline plan (laenet.offline)
+ROUND_EPISODES = 2**20  # at most this many teacher episodes per round (each round has its own range of them)
 
 
 @dataclass(frozen=True)
@@ -121,4 +123,47 @@ class PPOConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise LaenetError(f"unknown PPO settings: {', '.join(unknown)}")
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class TeacherConfig:
+    """What the teacher of the set network does (laenet.rl.teacher; docs/model.md#a-teacher-for-the-set-network)."""
+
+    teacher: str = "offline"
+    episodes: int = 16  # training episodes planned and cloned (round 0)
+    dagger_rounds: int = 1  # rounds of relabelling the learner's own states
+    dagger_episodes: int = 8  # episodes the learner flies in each round, every state relabelled
+    plan_iterations: int = 400  # Adam steps of a sampled episode's plan (the experiment's offline plans: 400)
+    replan_iterations: int = 100  # Adam steps of the plan made again from a visited state
+    clone_steps: int = 2000  # Adam steps of behaviour cloning on all the data so far, after every round
+    learning_rate: float = 3e-3  # Adam's, for cloning
+    minibatch: int = 64  # states per cloning step (every UAV of a state with users left)
+    validation_episodes: int = 128  # from seeds.VALIDATION_SEED
+    fine_tune: bool = True  # PPO from the cloned actor afterwards
+
+    def __post_init__(self) -> None:
+        if self.teacher not in TEACHERS:
+            raise LaenetError(f"teacher must be one of {', '.join(TEACHERS)}, got '{self.teacher}'")
+        for name in ("episodes", "plan_iterations", "replan_iterations", "clone_steps", "minibatch"):
+            if getattr(self, name) < 1:
+                raise LaenetError(f"teacher setting {name} must be at least 1, got {getattr(self, name)}")
+        for name in ("dagger_rounds", "dagger_episodes"):
+            if getattr(self, name) < 0:
+                raise LaenetError(f"teacher setting {name} must be at least 0, got {getattr(self, name)}")
+        if max(self.episodes, self.dagger_episodes) > ROUND_EPISODES:
+            raise LaenetError(f"at most {ROUND_EPISODES} teacher episodes per round")
+        if not 1 <= self.validation_episodes <= seeds.VALIDATION_EPISODES_MAX:
+            raise LaenetError(f"validation_episodes must lie in [1, {seeds.VALIDATION_EPISODES_MAX}]")
+        if self.learning_rate <= 0:
+            raise LaenetError(f"the teacher's learning_rate must be > 0, got {self.learning_rate}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TeacherConfig:
+        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        if unknown:
+            raise LaenetError(f"unknown teacher settings: {', '.join(unknown)}")
         return cls(**data)
