@@ -4,6 +4,7 @@ bit for bit the single-UAV system, and the batched fleet environment against a p
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 from pathlib import Path
@@ -570,3 +571,68 @@ def test_fleet_batches_continue_from_where_every_uav_ended() -> None:
             assert torch.equal(next_path[0], path[-1])  # the next batch starts where every UAV ended
             nearest = (users[:, None, :] - path[-1][None]).norm(dim=-1).argmin(dim=1)
             assert torch.equal(serving, nearest)  # and is associated from there
+
+
+# ------------------------------------------------------------------------------------------------ marl-eval
+def _marl_eval_tools() -> Any:
+    """marl-eval's data tools, or a skip: its PyPI package pins pandas 1.4.4, which has no wheel for Python 3.11,
+    so it is installed here only by hand, without its pins (docs/model.md#marl-eval-layout)."""
+    return pytest.importorskip(
+        "marl_eval.utils.data_processing_utils",
+        reason="marl-eval (id-marl-eval) is not installed: its pins do not install on Python 3.11",
+    )
+
+
+def test_evaluate_json_of_a_fleet_writes_marl_eval_s_layout(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from cli_runner import run_cli
+
+    from laenet.env.marl_eval import check_layout
+
+    path = tmp_path / "marl.json"
+    code, out, err = run_cli(
+        capsys, "evaluate", "fleet-2", "--policy", "gh", "--episodes", "3", "--json", "--marl-eval", str(path)
+    )
+    assert code == 0, err
+    summary = json.loads(out)
+    written = json.loads(path.read_text())
+    assert summary["marl_eval"] == written
+    run = written["laenet"]["fleet-2"]["gh"]["0"]
+    assert list(run) == ["step_0", "absolute_metrics"] and run["step_0"]["step_count"] == 0
+    latencies = [e["latency_s"] for e in summary["per_episode"]]
+    assert run["step_0"]["latency_s"] == latencies == run["absolute_metrics"]["latency_s"]
+    assert run["step_0"]["negative_latency_s"] == [-v for v in latencies]
+    check_layout(written)
+    code, out, _ = run_cli(capsys, "evaluate", "dist-i", "--policy", "gh", "--episodes", "2", "--json")
+    assert code == 0 and "marl_eval" not in json.loads(out)  # one UAV: --json as before (--marl-eval still writes)
+
+
+def test_the_marl_eval_layout_is_checked_and_read_back_by_marl_eval() -> None:
+    from laenet.env.marl_eval import Entry, check_layout, layout
+
+    def entries(algorithms: tuple[str, ...]) -> list[Entry]:
+        return [
+            Entry(task, name, "0", {"latency_s": [1.0 + i, 2.0], "negative_latency_s": [-1.0 - i, -2.0]}, 10 * i)
+            for task in ("k1-n4", "k2-n8")
+            for i, name in enumerate(algorithms)
+        ]
+
+    data = layout(entries(("ARPO-GH", "ARPO-MAPPO (taught, one policy)")), environment="fleet-random")
+    assert set(data["fleet-random"]["k1-n4"]) == {"arpo-gh", "arpo-mappo (taught; one policy)"}  # no comma
+    check_layout(data)
+    ragged = layout(entries(("gh", "mappo")))
+    del ragged["laenet"]["k2-n8"]["mappo"]
+    with pytest.raises(ValueError, match="same algorithms"):
+        check_layout(ragged)
+    with pytest.raises(ValueError, match="given twice"):
+        layout(entries(("gh", "gh")))
+    tools = _marl_eval_tools()
+    from marl_eval.utils.diagnose_data_errors import DiagnoseData
+
+    processed = tools.data_process_pipeline(json.loads(json.dumps(data)), ["negative_latency_s"])
+    assert processed["extra"]["number_of_runs"] == 1 and processed["extra"]["number_of_steps"] == 1
+    assert processed["fleet-random"]["k1-n4"]["arpo-gh"]["0"]["step_0"]["mean_latency_s"] == 1.5
+    checks = DiagnoseData(data).check_data()
+    assert all(all(v for v in c.values() if isinstance(v, bool)) for c in checks.values()), checks
+    matrices = tools.create_matrices_for_rliable(processed, "fleet-random", ["negative_latency_s"])
+    score = next(key for key in matrices[0] if "negative_latency_s" in key)
+    assert matrices[0][score]["arpo-gh"].shape == (1, 2)  # runs x tasks, for rliable's aggregates

@@ -50,6 +50,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="FILE.png",
         help="draw the horizontal trajectory of episode 0 over the user layout",
     )
+    p.add_argument(
+        "--marl-eval",
+        type=Path,
+        default=None,
+        metavar="FILE.json",
+        help="also write the evaluation in marl-eval's JSON layout (environment laenet, task the scenario, "
+        "algorithm the policy, run its training seed; docs/model.md#marl-eval-layout); --json of a fleet "
+        "includes the same object as 'marl_eval'",
+    )
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -65,8 +74,9 @@ def run(args: argparse.Namespace) -> None:
 
         if not torch.cuda.is_available():
             raise LaenetError("--device cuda: no CUDA device is available to torch")
-    if args.plot is not None and not args.plot.resolve().parent.is_dir():
-        raise LaenetError(f"--plot {args.plot}: the folder {args.plot.resolve().parent} does not exist")
+    for option, path in (("--plot", args.plot), ("--marl-eval", args.marl_eval)):
+        if path is not None and not path.resolve().parent.is_dir():
+            raise LaenetError(f"{option} {path}: the folder {path.resolve().parent} does not exist")
     policy = make_policy(args.policy, scenario)
     warn_if_trained_elsewhere(Path(args.policy), scenario)
     result = evaluate_policy(
@@ -83,8 +93,15 @@ def run(args: argparse.Namespace) -> None:
         summary["resource_candidates"] = candidates
     if args.plot is not None:
         plot_episode(scenario, result, args.plot, args.seed)
+    fleet = scenario.num_uavs > 1
+    marl = marl_eval_json(Path(args.policy), scenario, result) if args.marl_eval or (args.as_json and fleet) else None
+    if args.marl_eval is not None:
+        from laenet.files import atomic_write_text
+
+        atomic_write_text(args.marl_eval, json.dumps(marl) + "\n")
     if args.as_json:
-        emit_json({**summary, **details_json(result)}, scenario=scenario, seed=args.seed)
+        extra = {"marl_eval": marl} if fleet else {}
+        emit_json({**summary, **details_json(result), **extra}, scenario=scenario, seed=args.seed)
         return
     from rich.console import Console
     from rich.table import Table
@@ -140,6 +157,23 @@ def details_json(result: Any) -> dict[str, Any]:
             )
         ],
     }
+
+
+def marl_eval_json(policy: Path, scenario: Scenario, result: EvaluationResult) -> dict[str, Any]:
+    """The evaluation in marl-eval's layout (:mod:`laenet.env.marl_eval`): one run, the training seed of a run
+    directory (0 for a built-in policy), logged at the slots it was trained for (0 for a built-in policy)."""
+    from laenet.env.marl_eval import Entry, episode_metrics, layout
+
+    run, steps = "0", 0
+    config = policy / "config.json"
+    if policy.is_dir() and config.is_file():
+        try:
+            ppo = json.loads(config.read_text())["ppo"]
+            run, steps = str(int(ppo["seed"])), int(ppo["total_steps"])
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+    entry = Entry(scenario.name, result.policy, run, episode_metrics(vars(result)), steps)
+    return layout([entry])
 
 
 # What a set-network policy reads off the scenario it flies (users, UAVs, geometry, channel relative to its
