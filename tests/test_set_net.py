@@ -21,6 +21,9 @@ from laenet.env.observation import FEATURES_PER_USER
 from laenet.env.policies import GeometricHeuristicPolicy
 from laenet.env.safety import separation_shield
 from laenet.errors import LaenetError
+from laenet.experiments import fleet
+from laenet.experiments.common import BUDGETS, Context
+from laenet.experiments.executor import Executor
 from laenet.experiments.fleet import fleet_scenario
 from laenet.model.rewards import load_reward
 from laenet.rl.agent import Agent
@@ -306,6 +309,13 @@ def test_cli_trains_a_set_policy_and_evaluates_it_on_other_users_and_uavs(tmp_pa
         "policy_net": "set",
         **NET_DEFAULTS["set"],
     }  # the set network's own defaults, not the MLP's
+    # ... the very settings the fleet experiment trains its set network with, at every budget and point
+    for budget in BUDGETS.values():
+        ctx = Context(tmp_path / budget.name, budget, Executor(tmp_path / budget.name / "cache"), seeds=1)
+        for run in (*fleet.mappo_runs(ctx).values(), fleet.one_policy_run(ctx), fleet.untrained_run(ctx, (1, 16))):
+            experiment = run.params["ppo"]
+            fields = ("policy_net", "hidden", "learning_rate", "init_log_std", "set_residual")
+            assert {k: experiment[k] for k in fields} == {k: saved[k] for k in fields}
     code, out, err = run_cli(capsys, "evaluate", "fleet-random", "--policy", str(run_dir), "--episodes", "2", "--json")
     assert code == 0, err
     assert "warning" not in err  # other users, UAVs and area: all read off the scenario by the set network

@@ -206,11 +206,14 @@ class Context:
         params = {"reward": ref.file.name, "reward_function": ref.function, "reward_source": ref.read()}
         return params | ({"trust_model_code": True} if self.trust_model_code else {})
 
-    def ppo_config(self, seed: int) -> dict[str, Any]:
+    def ppo_config(self, seed: int, policy_net: str = "mlp") -> dict[str, Any]:
+        """The budget's PPO settings for ``policy_net``, over that net's defaults (``PPOConfig.for_net``, what
+        ``laenet train --policy-net NET`` gets too)."""
         from laenet.rl.config import PPOConfig
 
         b = self.budget
-        return PPOConfig(
+        return PPOConfig.for_net(
+            policy_net=policy_net,
             total_steps=self.train_steps,
             eval_every=b.eval_every,
             eval_episodes=b.curve_episodes,

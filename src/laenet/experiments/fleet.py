@@ -12,12 +12,14 @@ first few episodes (a plan is for one layout, so each episode is planned on its 
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from typing import Any
 
 import numpy as np
 from matplotlib import ticker
 
-from laenet.env.core import BatchedUAVEnv
+from laenet.env.marl_eval import Entry, check_layout, episode_metrics, layout
 from laenet.experiments.common import (
     EVAL_SEED,
     METHOD_COLORS,
@@ -30,10 +32,11 @@ from laenet.experiments.common import (
     write_csv,
 )
 from laenet.experiments.executor import Run
-from laenet.experiments.tasks import bound_task, scenario_params
+from laenet.experiments.tasks import bound_task, scenario_params, teacher_task, untrained_task
+from laenet.files import atomic_write_text
 from laenet.model.scenario import Scenario, load_scenario
-from laenet.offline import fixed_layout
-from laenet.rl.config import NET_DEFAULTS
+from laenet.offline import episode_layout
+from laenet.rl.teacher import TeacherConfig
 
 NAME = "fleet"
 TITLE = "Fleet: latency against the number of UAVs and of users (beyond the paper)"
@@ -44,19 +47,46 @@ USER_COUNTS = (4, 8, 16, 32, 64)
 UAVS_AT_USER_SWEEP = 4
 BASELINES = ("rp", "hover", "gh")
 TRAIN_SEED = 0  # one MAPPO training per point, as the sweeps of the paper's figures train one policy per point
-MAPPO_NET = {"policy_net": "set", **NET_DEFAULTS["set"]}  # the set network with its own defaults (PPOConfig.for_net)
+POLICY_NET = "set"  # the set network, trained with its own defaults (PPOConfig.for_net, as laenet train's)
+# the teacher (laenet.rl.teacher) per budget, over TeacherConfig's defaults (the full budget's)
+TEACHER_BUDGETS: dict[str, dict[str, Any]] = {
+    "tiny": {
+        "episodes": 1,
+        "dagger_rounds": 1,
+        "dagger_episodes": 1,
+        "plan_iterations": 5,
+        "replan_iterations": 5,
+        "clone_steps": 10,
+        "validation_episodes": 2,
+    },
+    "quick": {"episodes": 16, "dagger_rounds": 1, "dagger_episodes": 8, "validation_episodes": 64},
+    "full": {},
+}
+ONE_POLICY_SHARE = 4  # the one policy takes this fraction of a point's teacher episodes from each point
 TRANSFER_POINT = (UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)  # fleet-random itself: where the transfer policy trains
 LABELS = {
     "rp": "RP",
     "hover": "Hover",
     "gh": "ARPO-GH",
-    "mappo": "ARPO-MAPPO",
-    "transfer": "ARPO-MAPPO (one policy)",
+    "untrained": "set actor (untrained)",
+    "mappo": "ARPO-MAPPO (taught)",
+    "transfer": "ARPO-MAPPO (taught; one policy)",
     "offline": "Offline",
     "bound": "lower bound",
 }
-COLORS = {**METHOD_COLORS, "hover": "#8c564b", "mappo": METHOD_COLORS["ppo"], "transfer": "#17becf"}
-COMPETITIVE = ("gh", "mappo", "transfer")  # drawn as their gap to the bound; RP and Hover in a panel of their own
+COLORS = {
+    **METHOD_COLORS,
+    "hover": "#8c564b",
+    "untrained": "#9467bd",
+    "mappo": METHOD_COLORS["ppo"],
+    "transfer": "#17becf",
+}
+COMPETITIVE = (
+    "gh",
+    "untrained",
+    "mappo",
+    "transfer",
+)  # drawn as their gap to the bound; RP and Hover in a panel of their own
 SWEEPS = {"uavs": "K (UAVs)", "users": "N (users)"}
 FINAL_EVALUATION_ONLY = 10**9  # PPO's eval_every: evaluate after the last iteration only
 
@@ -83,13 +113,6 @@ def point_label(point: tuple[int, int]) -> str:
     return f"K = {point[0]}, N = {point[1]}"
 
 
-def episode_layout(scenario: Scenario, seed: int) -> Scenario:
-    """Episode ``seed`` of a random-layout fleet as a fixed layout: its users and their association to the UAVs
-    (a fixed layout's k-means would draw its own), so that a plan for it flies the evaluator's episode ``seed``."""
-    serving = BatchedUAVEnv(scenario, 1, seed=seed).params.serving  # (1, N), drawn per episode
-    return fixed_layout(scenario, seed).with_updates(association=serving[0].tolist())
-
-
 def offline_runs(ctx: Context, point: tuple[int, int]) -> list[Run]:
     """The offline plan of each of the first ``fleet_offline_episodes`` evaluation episodes, planned one by one
     (a plan is for one layout) and flown on that episode's fading."""
@@ -101,22 +124,69 @@ def offline_runs(ctx: Context, point: tuple[int, int]) -> list[Run]:
     return runs
 
 
-def mappo_run(ctx: Context, point: tuple[int, int]) -> Run:
-    """MAPPO at ``point`` (the bottleneck reward: the fleet's team reward), evaluated once at the end of its
-    training (no learning curve: this experiment compares final policies)."""
-    run = ctx.train_run(fleet_scenario(*point), "ppo", TRAIN_SEED, label=f"train ARPO-MAPPO at {point_label(point)}")
-    params = {**run.params, "ppo": {**run.params["ppo"], "eval_every": FINAL_EVALUATION_ONLY, **MAPPO_NET}}
-    return Run(
-        run.task,
-        params,
-        run.label,
-        {k: v.replace(run.key, Run(run.task, params, "").key) for k, v in run.attachments.items()},
-    )
+def set_net_ppo(ctx: Context) -> dict[str, Any]:
+    """The set network's PPO settings at the budget (its defaults from ``PPOConfig.for_net``), evaluated once at
+    the end of a training (no learning curve: this experiment compares final policies)."""
+    return {**ctx.ppo_config(TRAIN_SEED, POLICY_NET), "eval_every": FINAL_EVALUATION_ONLY}
+
+
+def teacher_settings(ctx: Context, points: int) -> dict[str, Any]:
+    """The teacher at the budget; the one policy of ``points`` fleets takes 1 / ONE_POLICY_SHARE of a point's
+    episodes (planned, relabelled and validated) from each."""
+    teacher = TeacherConfig(**TEACHER_BUDGETS[ctx.budget.name])
+    if points > 1:
+
+        def share(value: int) -> int:
+            return max(1, value // ONE_POLICY_SHARE)
+
+        teacher = dataclasses.replace(
+            teacher,
+            episodes=share(teacher.episodes),
+            dagger_episodes=share(teacher.dagger_episodes),
+            validation_episodes=share(teacher.validation_episodes),
+        )
+    return teacher.to_dict()
+
+
+def teacher_run(ctx: Context, points: list[tuple[int, int]], label: str) -> Run:
+    """MAPPO with the set network taught by the offline plan (laenet.rl.teacher) on the fleets of ``points``,
+    fine-tuned with the bottleneck reward (the fleet's team reward) on the first; evaluated on the first."""
+    params = {
+        "scenarios": [scenario_params(ctx.training_resources(fleet_scenario(*p))) for p in points],
+        "reward": "bottleneck",
+        "label": "ppo",
+        "ppo": set_net_ppo(ctx),
+        "teacher": teacher_settings(ctx, len(points)),
+        "evaluate": {"episodes": ctx.budget.episodes, "seed": EVAL_SEED},
+    }
+    run = Run(teacher_task, params, label)
+    if ctx.executor.ray_address is None:  # checkpoints and plans on this machine: an interrupted run resumes
+        run.attachments["run_dir"] = str(ctx.out / "runs" / f"{run.key}.partial")
+        run.attachments["plan_cache"] = str(ctx.out / "plans")
+    return run
 
 
 def mappo_runs(ctx: Context) -> dict[tuple[int, int], Run]:
-    """The MAPPO training of every point."""
-    return {p: mappo_run(ctx, p) for p in all_points()}
+    """The taught MAPPO training of every point."""
+    return {p: teacher_run(ctx, [p], f"teach ARPO-MAPPO at {point_label(p)}") for p in all_points()}
+
+
+def one_policy_run(ctx: Context) -> Run:
+    """The one policy: taught on every point at once, fine-tuned at ``TRANSFER_POINT``."""
+    points = [TRANSFER_POINT, *(p for p in all_points() if p != TRANSFER_POINT)]
+    return teacher_run(ctx, points, f"teach {LABELS['transfer']} on every point")
+
+
+def untrained_run(ctx: Context, point: tuple[int, int]) -> Run:
+    """The untrained set actor (the start of every training) on the evaluator's episodes."""
+    params = {
+        "scenario": scenario_params(ctx.with_resources(fleet_scenario(*point))),
+        "reward": "bottleneck",
+        "ppo": set_net_ppo(ctx),
+        "episodes": ctx.budget.episodes,
+        "seed": EVAL_SEED,
+    }
+    return Run(untrained_task, params, f"evaluate the {LABELS['untrained']} at {point_label(point)}")
 
 
 def prefetch(ctx: Context) -> list[Run]:
@@ -150,9 +220,13 @@ def pooled(evaluations: list[dict[str, Any]]) -> dict[str, Any]:
     return {key: [v for e in evaluations for v in e[key]] for key in POOLED}
 
 
-def evaluate_points(ctx: Context) -> dict[tuple[tuple[int, int], str], dict[str, Any]]:
+Evaluations = dict[tuple[tuple[int, int], str], dict[str, Any]]
+
+
+def evaluate_points(ctx: Context) -> tuple[Evaluations, dict[Any, dict[str, Any]]]:
     """Every method's evaluation and the bound at every point, all submitted at once: ``{(point, method):
-    result}`` (``offline``: the episodes planned)."""
+    result}`` (``offline``: the episodes planned); and what each taught training recorded (``{point: ...}``,
+    ``"one policy"``: the one policy's)."""
     groups: dict[tuple[tuple[int, int], str], list[Run]] = {}
     for point in all_points():
         scenario = fleet_scenario(*point)
@@ -171,24 +245,39 @@ def evaluate_points(ctx: Context) -> dict[tuple[tuple[int, int], str], dict[str,
                 f"latency lower bound at {point_label(point)}",
             )
         ]
+        groups[(point, "untrained")] = [untrained_run(ctx, point)]
     groups.update({(p, "offline"): offline_runs(ctx, p) for p in all_points()})
     groups.update({(p, "mappo"): [r] for p, r in mappo_runs(ctx).items()})
     results = ctx.map_groups(groups)
     for (point, method), runs in groups.items():
         if method == "mappo":
             ctx.policy_dir(runs[0], results[(point, method)][0])
-    # the policy of fleet-random itself, flown at every point
-    trained = (groups[(TRANSFER_POINT, "mappo")][0], results[(TRANSFER_POINT, "mappo")][0])
+    # the one policy, taught on every point once (after the per-point runs, whose plans it reuses), at every point
+    one = one_policy_run(ctx)
+    one_result = ctx.map([one])[0]
+    ctx.policy_dir(one, one_result)
     transfer = {
         (p, "transfer"): [
             ctx.eval_run(
-                fleet_scenario(*p), "trained", f"evaluate {LABELS['transfer']} at {point_label(p)}", trained=trained
+                fleet_scenario(*p),
+                "trained",
+                f"evaluate {LABELS['transfer']} at {point_label(p)}",
+                trained=(one, one_result),
             )
         ]
         for p in all_points()
     }
     results.update(ctx.map_groups(transfer))
-    return {key: pooled(r) if key[1] == "offline" else r[0].get("evaluation", r[0]) for key, r in results.items()}
+    taught: dict[Any, dict[str, Any]] = {
+        key[0]: {k: v for k, v in r[0].items() if k not in ("files", "evaluation")}
+        for key, r in results.items()
+        if key[1] == "mappo"
+    }
+    taught["one policy"] = {k: v for k, v in one_result.items() if k not in ("files", "evaluation")}
+    evaluations = {
+        key: pooled(r) if key[1] == "offline" else r[0].get("evaluation", r[0]) for key, r in results.items()
+    }
+    return evaluations, taught
 
 
 def draw(ctx: Context, rows: list[dict[str, Any]], methods: list[str]) -> str:
@@ -298,9 +387,72 @@ def tables(rows: list[dict[str, Any]], methods: list[str]) -> list[dict[str, Any
     return out
 
 
+def paired(evaluations: Evaluations, point: tuple[int, int], method: str, other: str) -> tuple[float, float]:
+    """Mean and 95 % t-interval half width of ``method`` minus ``other``, episode by episode, at ``point``."""
+    a, b = (np.asarray(evaluations[(point, m)]["latency_s"]) for m in (method, other))
+    return mean_ci(a - b)
+
+
+def taught_table(evaluations: Evaluations, taught: dict[Any, dict[str, Any]]) -> dict[str, Any]:
+    """Per point: the taught policy and the one policy against the untrained set actor (paired, s), their gap to
+    the bound, which stage was kept, and what the teacher's plans cost."""
+    rows = []
+    for point in all_points():
+        info = taught[point]
+        bound = float(np.mean(evaluations[(point, "bound")]["bound_s"]))
+        cells = [point_label(point)]
+        for method in ("mappo", "transfer"):
+            mean, ci = paired(evaluations, point, method, "untrained")
+            latency = float(np.mean(evaluations[(point, method)]["latency_s"]))
+            cells += [f"{mean:+.3f} ± {ci:.3f}", f"{100 * (latency / bound - 1):.1f} %"]
+        one_minus, one_ci = paired(evaluations, point, "transfer", "mappo")
+        cost = info["teacher"]["plans"]
+        cells += [
+            f"{one_minus:+.3f} ± {one_ci:.3f}",
+            info["kept"],
+            f"{cost['episodes_planned']} × {cost['plan_s'] / max(cost['episodes_planned'], 1):.2f}",
+            f"{cost['replans']} × {cost['replan_s'] / max(cost['replans'], 1):.2f}",
+        ]
+        rows.append(cells)
+    return {
+        "title": "Taught MAPPO against the untrained set actor (paired over the episodes, s), gap to the bound, the "
+        "stage kept and the teacher's plans (count × wall s each)",
+        "columns": [
+            "point",
+            "per point − untrained",
+            "per point: gap to bound",
+            "one policy − untrained",
+            "one policy: gap to bound",
+            "one policy − per point",
+            "kept (per point)",
+            "episode plans",
+            "re-plans",
+        ],
+        "rows": rows,
+    }
+
+
+def marl_eval_entries(ctx: Context, evaluations: Evaluations, methods: list[str]) -> list[Entry]:
+    """Every method at every point as marl-eval runs (one run per method: the training seed, or 0)."""
+    entries = []
+    for point in all_points():
+        for method in methods:
+            trained = method in ("mappo", "transfer")
+            entries.append(
+                Entry(
+                    task=fleet_scenario(*point).name,
+                    algorithm=LABELS[method],
+                    run=str(TRAIN_SEED),
+                    metrics=episode_metrics(evaluations[(point, method)]),
+                    step_count=ctx.train_steps if trained else 0,
+                )
+            )
+    return entries
+
+
 def run(ctx: Context) -> ExperimentResult:
-    evaluations = evaluate_points(ctx)
-    methods = [m for m in (*BASELINES, "mappo", "transfer") if any(key[1] == m for key in evaluations)]
+    evaluations, taught = evaluate_points(ctx)
+    methods = [m for m in (*BASELINES, "untrained", "mappo", "transfer") if any(key[1] == m for key in evaluations)]
     if any(key[1] == "offline" for key in evaluations):  # ARPO-GH on the episodes planned, for the comparison
         planned = len(next(e for key, e in evaluations.items() if key[1] == "offline")["latency_s"])
         evaluations.update(
@@ -314,17 +466,26 @@ def run(ctx: Context) -> ExperimentResult:
             "users": point[1],
             "method": method,
             **_statistics(evaluations[(point, method)], evaluations[(point, "bound")]),
+            "kept": taught[point]["kept"]
+            if method == "mappo"
+            else taught["one policy"]["kept"]
+            if method == "transfer"
+            else "",
         }
         for sweep, points in sweep_points().items()
         for point in points
         for method in shown
     ]
+    marl = layout(marl_eval_entries(ctx, evaluations, methods), environment=BASE)
+    check_layout(marl)
+    (ctx.out / NAME).mkdir(parents=True, exist_ok=True)
+    atomic_write_text(ctx.out / NAME / "marl_eval.json", json.dumps(marl))
     result = ExperimentResult(
         NAME,
         TITLE,
         figures=[draw(ctx, rows, methods)],
         csvs=[write_csv(ctx.out, f"{NAME}/fleet.csv", rows)],
-        tables=tables(rows, methods),
+        tables=[*tables(rows, methods), taught_table(evaluations, taught)],
     )
     gh = {(r["uavs"], r["users"]): r["latency_mean_s"] for r in rows if r["method"] == "gh"}
     one, four = gh[(1, USERS_AT_UAV_SWEEP)], gh[(UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)]
@@ -334,6 +495,7 @@ def run(ctx: Context) -> ExperimentResult:
         "episodes for every method.",
         f"ARPO-GH at N = {USERS_AT_UAV_SWEEP}: {one:.2f} s with one UAV, {four:.2f} s with "
         f"{UAVS_AT_USER_SWEEP} ({100 * (one - four) / one:.0f} % lower).",
+        f"Every evaluation also in marl-eval's JSON layout: {NAME}/marl_eval.json (docs/model.md#marl-eval-layout).",
     ]
     result.settings = {
         "scenario": BASE,
@@ -343,20 +505,26 @@ def run(ctx: Context) -> ExperimentResult:
         "uavs_at_user_sweep": UAVS_AT_USER_SWEEP,
         "methods": [LABELS[m] for m in methods],
         "episodes": ctx.budget.episodes,
+        "marl_eval": f"{NAME}/marl_eval.json",
     }
     if "offline" in shown:
         result.settings["offline"] = (
             f"the first {min(ctx.budget.fleet_offline_episodes, ctx.budget.episodes)} "
             f"episodes planned one by one, {ctx.budget.offline_iterations} Adam steps"
         )
-    if "mappo" in methods:
-        result.settings["mappo_training"] = (
-            f"one training per point (seed {TRAIN_SEED}), {ctx.train_steps:,} "
-            f"steps, bottleneck reward, {MAPPO_NET}; the separation shield at "
-            "evaluation (docs/model.md#separation-shield)"
-        )
-    if "transfer" in methods:
-        result.settings["transfer"] = (
-            f"the policy trained at {point_label(TRANSFER_POINT)} ({BASE}) flown at every point without retraining"
-        )
+    ppo = set_net_ppo(ctx)
+    net = {k: ppo[k] for k in ("policy_net", "hidden", "learning_rate", "init_log_std")}
+    result.settings["mappo_training"] = (
+        f"one training per point (seed {TRAIN_SEED}): the set network {net} taught by the offline plan "
+        f"({teacher_settings(ctx, 1)}), then {ctx.train_steps:,} steps of PPO with the bottleneck reward, the stage "
+        "kept by its validation (docs/model.md#a-teacher-for-the-set-network); the separation shield at "
+        "evaluation (docs/model.md#separation-shield)"
+    )
+    result.settings["transfer"] = (
+        f"one policy taught on every point at once ({teacher_settings(ctx, len(all_points()))} per point), "
+        f"fine-tuned at {point_label(TRANSFER_POINT)} ({BASE}), flown at every point without retraining"
+    )
+    result.settings["kept"] = {point_label(p): taught[p]["kept"] for p in all_points()} | {
+        "one policy": taught["one policy"]["kept"]
+    }
     return result

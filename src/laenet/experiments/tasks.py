@@ -168,6 +168,67 @@ def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str,
     }
 
 
+def untrained_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
+    """The untrained actor of ``params['ppo']`` (the set network's remaining-weighted start: the start of a
+    training, docs/model.md#set-network) on the evaluator's episodes (``params['episodes']`` from
+    ``params['seed']``)."""
+    from laenet.env.evaluation import evaluate_policy
+    from laenet.model.rewards import load_reward
+    from laenet.rl.config import PPOConfig
+    from laenet.rl.trainer import PPOTrainer
+
+    scenario = _scenario(params["scenario"])
+    config = PPOConfig.from_dict({**params["ppo"], "num_envs": 1, "num_steps": 1, "num_minibatches": 1})
+    policy = PPOTrainer(scenario, load_reward(params["reward"]), config).policy()
+    return _evaluation_json(evaluate_policy(scenario, policy, episodes=params["episodes"], seed=params["seed"]))
+
+
+def teacher_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
+    """The set network taught by the offline plan, then fine-tuned with PPO (:func:`laenet.rl.teacher.
+    train_with_teacher`) on ``params['scenarios']`` (PPO on the first); the kept policy's files, what the
+    teacher recorded, and its evaluation (``params['evaluate']``) on the first scenario.
+
+    With ``attachments['run_dir']`` an interrupted run continues from its last finished stage; with
+    ``attachments['plan_cache']`` the sampled episodes' plans are shared with other runs (the same plans).
+    """
+    from laenet.env.evaluation import evaluate_policy
+    from laenet.rl.config import PPOConfig
+    from laenet.rl.teacher import STATE_FILE, TEACHER_DIR, TeacherConfig, train_with_teacher
+
+    scenarios = [_scenario(s) for s in params["scenarios"]]
+    cache = attachments.get("plan_cache")
+    with tempfile.TemporaryDirectory(prefix="laenet-teacher-") as tmp:
+        run_dir = Path(attachments.get("run_dir", Path(tmp) / "run"))
+        resume = (run_dir / TEACHER_DIR / STATE_FILE).is_file()
+        result = train_with_teacher(
+            scenarios,
+            _reward(params, Path(tmp)),
+            PPOConfig.from_dict(params["ppo"]),
+            TeacherConfig.from_dict(params["teacher"]),
+            out_dir=run_dir,
+            progress=False,
+            resume=resume,
+            overwrite=not resume,
+            run_info={"reward": params.get("reward", "reward.py")},
+            label=params["label"],
+            plan_cache=None if cache is None else Path(cache),
+        )
+        files = pack_dir(run_dir, POLICY_FILES)
+        shutil.rmtree(run_dir)
+    evaluation = evaluate_policy(
+        scenarios[0], result.policy, episodes=params["evaluate"]["episodes"], seed=params["evaluate"]["seed"]
+    )
+    return {
+        "policy": result.policy.name,
+        "kept": result.kept,
+        "validation_s": result.validation_s,
+        "teacher": result.summary,
+        "history": result.history,
+        "files": files,
+        "evaluation": _evaluation_json(evaluation),
+    }
+
+
 def _median_time(call: Any, repeats: int) -> tuple[float, list[float]]:
     times = []
     for _ in range(repeats):
