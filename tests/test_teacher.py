@@ -213,12 +213,15 @@ def test_a_teacher_needs_the_set_network_and_valid_settings() -> None:
         TeacherConfig(teacher="oracle")
 
 
+CLI_BASE = ("train", "fleet-2", "--reward", "bottleneck", "--steps", "256", "--envs", "8", "--quiet")
+
+
+@pytest.mark.slow  # the teacher's default cloning and validation: about 100 s on two shared cores
 def test_cli_train_with_a_teacher(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     run = tmp_path / "run"
-    base = ["train", "fleet-2", "--reward", "bottleneck", "--steps", "256", "--envs", "8", "--quiet"]
     code, out, err = run_cli(
         capsys,
-        *base,
+        *CLI_BASE,
         "--policy-net",
         "set",
         "--teacher",
@@ -239,10 +242,21 @@ def test_cli_train_with_a_teacher(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert saved["teacher"]["episodes"] == 1 and saved["teacher_result"]["kept"] == summary["kept"]
     code, out, err = run_cli(capsys, "evaluate", "fleet-2", "--policy", str(run), "--episodes", "2", "--json")
     assert code == 0 and "warning" not in err
-    code, _, err = run_cli(capsys, *base, "--teacher", "offline", "--out", str(tmp_path / "mlp"))
-    assert code == 2 and "--policy-net set" in err
-    code, _, err = run_cli(capsys, *base, "--policy-net", "set", "--dagger-rounds", "1", "--out", str(tmp_path / "x"))
+    code, _, err = run_cli(capsys, *CLI_BASE, "--resume", "--dagger-rounds", "2", "--out", str(run))
+    assert code == 2 and "--dagger-rounds" in err  # --resume keeps the saved teacher
+
+
+def test_cli_teacher_options_are_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(capsys, *CLI_BASE, "--teacher", "offline", "--out", str(tmp_path / "mlp"))
+    assert code == 2 and "--policy-net set" in err and err.count("\n") == 1
+    code, _, err = run_cli(
+        capsys, *CLI_BASE, "--policy-net", "set", "--dagger-rounds", "1", "--out", str(tmp_path / "x")
+    )
     assert code == 2 and "--teacher offline" in err
+    code, _, err = run_cli(
+        capsys, *CLI_BASE, "--policy-net", "set", "--teacher", "offline", "--isolated", "--out", str(tmp_path / "y")
+    )
+    assert code == 2 and "--isolated" in err
 
 
 def test_demonstrations_extend() -> None:
