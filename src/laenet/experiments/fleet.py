@@ -59,7 +59,15 @@ TEACHER_BUDGETS: dict[str, dict[str, Any]] = {
         "clone_steps": 10,
         "validation_episodes": 2,
     },
-    "quick": {"episodes": 16, "dagger_rounds": 1, "dagger_episodes": 8, "validation_episodes": 64},
+    "quick": {
+        "episodes": 8,
+        "dagger_rounds": 1,
+        "dagger_episodes": 4,
+        "plan_iterations": 100,
+        "replan_iterations": 50,
+        "clone_steps": 1000,
+        "validation_episodes": 64,
+    },
     "full": {},
 }
 ONE_POLICY_SHARE = 4  # the one policy takes this fraction of a point's teacher episodes from each point
