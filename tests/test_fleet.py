@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from marl_eval_check import marl_eval_tools, read_back
 from test_env import reference_fading, scripted_action, with_fading
 
 from laenet.env.core import BatchedUAVEnv
@@ -574,15 +575,6 @@ def test_fleet_batches_continue_from_where_every_uav_ended() -> None:
 
 
 # ------------------------------------------------------------------------------------------------ marl-eval
-def _marl_eval_tools() -> Any:
-    """marl-eval's data tools, or a skip: its PyPI package pins pandas 1.4.4, which has no wheel for Python 3.11,
-    so it is installed here only by hand, without its pins (docs/model.md#marl-eval-layout)."""
-    return pytest.importorskip(
-        "marl_eval.utils.data_processing_utils",
-        reason="marl-eval (id-marl-eval) is not installed: its pins do not install on Python 3.11",
-    )
-
-
 def test_evaluate_json_of_a_fleet_writes_marl_eval_s_layout(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from cli_runner import run_cli
 
@@ -625,14 +617,21 @@ def test_the_marl_eval_layout_is_checked_and_read_back_by_marl_eval() -> None:
         check_layout(ragged)
     with pytest.raises(ValueError, match="given twice"):
         layout(entries(("gh", "gh")))
-    tools = _marl_eval_tools()
-    from marl_eval.utils.diagnose_data_errors import DiagnoseData
-
-    processed = tools.data_process_pipeline(json.loads(json.dumps(data)), ["negative_latency_s"])
+    processed = read_back(data, "fleet-random")
     assert processed["extra"]["number_of_runs"] == 1 and processed["extra"]["number_of_steps"] == 1
     assert processed["fleet-random"]["k1-n4"]["arpo-gh"]["0"]["step_0"]["mean_latency_s"] == 1.5
-    checks = DiagnoseData(data).check_data()
-    assert all(all(v for v in c.values() if isinstance(v, bool)) for c in checks.values()), checks
-    matrices = tools.create_matrices_for_rliable(processed, "fleet-random", ["negative_latency_s"])
-    score = next(key for key in matrices[0] if "negative_latency_s" in key)
-    assert matrices[0][score]["arpo-gh"].shape == (1, 2)  # runs x tasks, for rliable's aggregates
+
+
+def test_marl_eval_reads_back_evaluate_json_of_a_fleet(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # what laenet evaluate --json prints for a fleet, fed to marl-eval's own tools: its diagnosis passes, its
+    # means are those of the episodes laenet evaluated
+    from cli_runner import run_cli
+
+    marl_eval_tools()
+    code, out, err = run_cli(capsys, "evaluate", "fleet-2", "--policy", "gh", "--episodes", "3", "--json")
+    assert code == 0, err
+    summary = json.loads(out)
+    processed = read_back(summary["marl_eval"], "laenet", metric="latency_s")
+    assert processed["laenet"]["fleet-2"]["gh"]["0"]["step_0"]["mean_latency_s"] == pytest.approx(
+        summary["latency_mean_s"], rel=1e-9
+    )

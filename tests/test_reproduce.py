@@ -155,6 +155,39 @@ def test_fleet_sweeps_uavs_and_users(reproduced: tuple[Path, dict[str, dict]]) -
     }
     result = json.loads((reproduced[0] / "fleet" / "result.json").read_text())
     assert "beyond the paper" in result["title"] and not result["comparisons"]
+    assert result["settings"]["marl_eval"] == "fleet/marl_eval.json"
+
+
+def test_fleet_writes_every_evaluation_in_marl_eval_s_layout(reproduced: tuple[Path, dict[str, dict]]) -> None:
+    # fleet/marl_eval.json: marl-eval's layout (laenet's check), every point a task and every evaluated method an
+    # algorithm with the episodes whose mean fleet.csv reports, the trained ones logged at their training slots
+    from laenet.env.marl_eval import check_layout
+
+    data = json.loads((reproduced[0] / "fleet" / "marl_eval.json").read_text())
+    check_layout(data)
+    assert list(data) == ["fleet-random"]
+    tasks = data["fleet-random"]
+    rows = read_csv(reproduced[0] / CSVS["fleet"])
+    points = {(int(r["uavs"]), int(r["users"])) for r in rows}
+    assert set(tasks) == {f"fleet-random-k{k}-n{n}" for k, n in points}
+    labels = {"rp": "rp", "hover": "hover", "gh": "arpo-gh", "untrained": "set actor (untrained)"}
+    labels |= {"mappo": "arpo-mappo (taught)", "transfer": "arpo-mappo (taught; one policy)"}
+    for row in rows:
+        if row["method"] not in labels:  # the offline plan and ARPO-GH on its episodes: the bound's comparison
+            continue
+        run = tasks[f"fleet-random-k{row['uavs']}-n{row['users']}"][labels[row["method"]]]["0"]
+        latency = run["step_0"]["latency_s"]
+        assert len(latency) == int(row["episodes"]) and run["absolute_metrics"]["latency_s"] == latency
+        assert float(np.mean(latency)) == pytest.approx(float(row["latency_mean_s"]), rel=1e-5)
+        assert (run["step_0"]["step_count"] > 0) == (row["method"] in ("mappo", "transfer"))
+    assert {a for algorithms in tasks.values() for a in algorithms} == set(labels.values())
+
+
+def test_marl_eval_reads_back_the_fleet_experiment_s_file(reproduced: tuple[Path, dict[str, dict]]) -> None:
+    from marl_eval_check import read_back
+
+    processed = read_back(json.loads((reproduced[0] / "fleet" / "marl_eval.json").read_text()), "fleet-random")
+    assert len(processed["extra"]["environment_list"]["fleet-random"]) == 8
 
 
 def test_report_puts_every_paper_number_next_to_ours(reproduced: tuple[Path, dict[str, dict]]) -> None:

@@ -264,6 +264,14 @@ def test_each_net_gets_its_own_defaults_under_the_given_fields() -> None:
     assert PPOConfig.for_net(policy_net="mlp", seed=3) == PPOConfig(seed=3)
     config = PPOConfig.for_net(policy_net="set", learning_rate=1e-3)
     assert (config.hidden, config.learning_rate, config.init_log_std) == (32, 1e-3, -1.0)
+    # the tuned ones of the set network's ablation (docs/results/set-network.md), not the trainer's 64 and 2e-3
+    assert PPOConfig.for_net(policy_net="set").to_dict() == {
+        **PPOConfig().to_dict(),
+        "policy_net": "set",
+        "hidden": 32,
+        "learning_rate": 5e-4,
+        "init_log_std": -1.0,
+    }
     with pytest.raises(LaenetError, match="policy_net must be one of"):
         PPOConfig.for_net(policy_net="cnn")
 
@@ -319,7 +327,11 @@ def test_cli_trains_a_set_policy_and_evaluates_it_on_other_users_and_uavs(tmp_pa
     code, out, err = run_cli(capsys, "evaluate", "fleet-random", "--policy", str(run_dir), "--episodes", "2", "--json")
     assert code == 0, err
     assert "warning" not in err  # other users, UAVs and area: all read off the scenario by the set network
-    assert json.loads(out)["latency_mean_s"] > 0
+    summary = json.loads(out)
+    assert summary["latency_mean_s"] > 0
+    (algorithm, runs), *others = summary["marl_eval"]["laenet"]["fleet-random"].items()
+    assert not others and algorithm == summary["policy"].lower() and list(runs) == ["0"]  # run: its training seed
+    assert runs["0"]["step_0"]["step_count"] == 512  # logged at the slots it was trained for
     code, _, err = run_cli(
         capsys, "train", "fleet-2", "--reward", "bottleneck", "--policy-net", "cnn", "--out", str(tmp_path / "bad")
     )
