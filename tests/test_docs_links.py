@@ -37,20 +37,46 @@ def test_no_reference_to_a_document_outside_the_repository() -> None:
             assert match is None, f"{path.relative_to(ROOT)}: '{match.group(0)}' refers outside the repository"
 
 
+DOCS = ROOT / "docs"
+# a Markdown page and an anchor: from the repository root (docs/...), relative to the page (../...), or to docs/
+PAGE_REF = re.compile(r"(?<![\w/.\-])((?:\.\./)*(?:[\w\-]+/)*[\w\-]+\.md)#([\w\-.%ζ]+)")
+
+
+def doc_pages() -> list[Path]:
+    """Every Markdown page under docs/, sub-folders (docs/results/) included."""
+    return sorted(DOCS.rglob("*.md"))
+
+
+def referenced_page(ref: str, source: Path) -> Path:
+    """The file a page reference names: from the repository root (``docs/...``), relative to the page that holds it
+    (a Markdown link in docs/), else a page of docs/ (a bare page name in a docstring) or a file at the root."""
+    if ref.startswith("docs/"):
+        return (ROOT / ref).resolve()
+    if source.suffix == ".md" and DOCS in source.parents:
+        return (source.parent / ref).resolve()
+    return (DOCS / ref).resolve() if (DOCS / ref).is_file() else (ROOT / ref).resolve()
+
+
 def test_every_docs_anchor_resolves() -> None:
-    docs = {name: anchors(ROOT / "docs" / name) for name in ("model.md", "scenario.md", "results.md")}
+    docs = {page.resolve(): anchors(page) for page in doc_pages()}
+    this = Path(__file__).resolve()
     checked = 0
     for path in tracked_text_files():
-        if not path.is_file():
+        if path.resolve() == this or not path.is_file():
             continue
         text = path.read_text(errors="replace")
-        here = path.name if path.parent == ROOT / "docs" else None
-        for doc, anchor in re.findall(r"(?:docs/)?\b(model\.md|scenario\.md|results\.md)#([\w\-.%ζ]+)", text):
-            assert anchor.rstrip(".") in docs[doc], f"{path.relative_to(ROOT)}: {doc}#{anchor} is not a heading"
+        for ref, anchor in PAGE_REF.findall(text):
+            page = referenced_page(ref, path)
+            where = f"{path.relative_to(ROOT)}: {ref}#{anchor}"
+            assert page.is_file() or DOCS in page.parents, f"{where}: no such file"
+            if DOCS not in page.parents:
+                continue  # a file outside docs/, such as the changelog
+            assert page in docs, f"{where}: {page.relative_to(ROOT)} is not a page of docs/"
+            assert anchor.rstrip(".") in docs[page], f"{where} is not a heading of {page.relative_to(ROOT)}"
             checked += 1
-        if here is not None:
+        if path.resolve() in docs:
             for anchor in re.findall(r"\]\(#([^)]+)\)", text):
-                assert anchor in docs[here], f"{path.name}: #{anchor} is not a heading"
+                assert anchor in docs[path.resolve()], f"{path.relative_to(ROOT)}: #{anchor} is not a heading"
                 checked += 1
     assert checked > 40
 
@@ -92,7 +118,7 @@ HISTORY = re.compile(r"\bissues? #?\d+|\b(?:first|second|third|fourth|fifth) pas
 
 def test_user_docs_name_no_issue_numbers_or_passes() -> None:
     """The README and docs/ describe the current state; how it came about belongs to CHANGELOG.md."""
-    docs = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    docs = [ROOT / "README.md", *doc_pages()]
     found = [
         f"{path.relative_to(ROOT)}:{text.count(chr(10), 0, m.start()) + 1}: {m.group(0)!r}"
         for path in docs
