@@ -31,7 +31,7 @@ def main() -> None:
     args = parser.parse_args()
 
     scenario = load_scenario(args.scenario)  # validated; errors name the file and the field
-    # Every PPO setting has a default (docs/model.md#gae-ppo-v-a-gae-ppo-strategy); total_steps is rounded
+    # Every PPO setting has a default (docs/llara.md#gae-ppo-v-a-gae-ppo-strategy); total_steps is rounded
     # down to whole iterations of num_envs * num_steps slots.
     config = PPOConfig(total_steps=args.steps, num_envs=32, num_steps=64, eval_every=5, seed=0)
     result = train(scenario, bottleneck_reward, config, out_dir=args.out, progress=False, label="bottleneck")

@@ -1,6 +1,6 @@
-"""Path-aware ARPO (docs/model.md "Path-aware ARPO"): against Proposition 1 where the path is a point, against a
-dense grid of deadlines on a moving path, the least-power brackets against eq. 11 itself, and gh's known path
-against the path the environment flies."""
+"""Path-aware ARPO (docs/beyond-the-paper.md "Path-aware ARPO"): against Proposition 1 where the path is a point,
+against a dense grid of deadlines on a moving path, the least-power brackets against eq. 11 itself, and gh's
+known path against the path the environment flies."""
 
 from __future__ import annotations
 

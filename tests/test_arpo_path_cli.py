@@ -1,4 +1,4 @@
-"""What path-aware resources must show (docs/model.md "Path-aware ARPO"): ``optimize-trajectory --resources
+"""What path-aware resources must show (docs/beyond-the-paper.md "Path-aware ARPO"): ``optimize-trajectory --resources
 path`` never worse than ``start`` and strictly better when power has a price and the users are far from the
 start; ``evaluate --policy gh --resources path`` never worse on the same episodes; the objective bound below
 every method in every episode, in both modes."""

@@ -1,5 +1,5 @@
-"""The batched environment (docs/model.md sections 2.3, the MDP and the evaluator) against a plain per-episode loop,
-closed forms and bounds.
+"""The batched environment (docs/model.md section 2.3, docs/mdp.md: the MDP and the evaluator) against a plain
+per-episode loop, closed forms and bounds.
 
 The reference loop below plays one episode with Python floats, slot by slot: the channel of
 :mod:`laenet.channel` on single values, the fading from :func:`laenet.streams.uniform` with the documented
@@ -75,7 +75,7 @@ def reference_resources(
     scenario: Scenario, users: list[User], start: tuple[float, float, float], seed: int, resources: str
 ) -> tuple[list[int], list[float]]:
     """ARPO at the start pose, or RP's uniform feasible resolution and power in (0, P_max]
-    (docs/model.md#policies-and-the-evaluator)."""
+    (docs/mdp.md#policies-and-the-evaluator)."""
     if resources == "arpo":
         alloc = arpo(
             ResourceProblem.from_scenario(scenario, users=tuple(users), pose=np.array(start)), scenario.objective.zeta
@@ -103,7 +103,7 @@ def reference_fading(channel: ChannelParams, seed: int, key: int) -> float:
 def reference_episode(
     scenario: Scenario, seed: int, start: tuple[float, float, float], batch: int = 0, resources: str = "arpo"
 ) -> Episode:
-    """One episode played slot by slot with scalars (docs/model.md sections 2.3 and the MDP)."""
+    """One episode played slot by slot with scalars (docs/model.md section 2.3 and docs/mdp.md)."""
     channel = ChannelParams.from_config(scenario.channel)
     profile = scenario.profile()
     users = reference_users(scenario, seed, batch)

@@ -1,4 +1,4 @@
-"""Fleets of K UAVs (docs/model.md#fleet-k-uavs-beyond-the-paper): the shipped scenarios, K = 1 written with ``uavs:``
+"""Fleets of K UAVs (docs/fleets.md#fleet-k-uavs-beyond-the-paper): the shipped scenarios, K = 1 written with ``uavs:``
 bit for bit the single-UAV system, and the batched fleet environment against a plain per-episode loop."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Imports run one way: every module of ``src/laenet`` imports only from its own layer or the layers below,
-and the modules import no cycle, counting imports inside functions (docs/model.md#layers-and-imports).
+and the modules import no cycle, counting imports inside functions (docs/beyond-the-paper.md#layers-and-imports).
 
 The commands (``laenet.commands``, ``laenet.cli``) import most of laenet inside their functions so that
 ``laenet --help`` stays fast; they are the top layer, so those imports cannot point upwards, and they are left

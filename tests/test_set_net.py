@@ -1,5 +1,5 @@
-"""The permutation-invariant set network (docs/model.md#set-network) and the separation shield
-(docs/model.md#separation-shield): invariance under user order, one set of weights for any N and K, the
+"""The permutation-invariant set network (docs/fleets.md#set-network) and the separation shield
+(docs/fleets.md#separation-shield): invariance under user order, one set of weights for any N and K, the
 untrained actor's mean against ARPO-GH, the autograd PPO gradient against the hand-written one, training,
 saving and transfer of a set policy, and a shield that leaves no pair of UAVs too close."""
 

@@ -1,4 +1,4 @@
-"""Path-aware ARPO (beyond the paper, docs/model.md "Path-aware ARPO"): ``(r, P)`` chosen for the per-slot
+"""Path-aware ARPO (beyond the paper, docs/beyond-the-paper.md "Path-aware ARPO"): ``(r, P)`` chosen for the per-slot
 rates of a known path (:class:`SlotRates`, eq. 11), with a certified 1-D search over the deadline
 (:func:`minimise_deadline_objective`); :func:`path_arpo` is the entry point, :func:`least_power` the power
 that meets a deadline on a path.

@@ -1,4 +1,4 @@
-"""Which UAV of a fleet serves each user (docs/model.md#fleet-k-uavs-beyond-the-paper), batched over episodes.
+"""Which UAV of a fleet serves each user (docs/fleets.md#fleet-k-uavs-beyond-the-paper), batched over episodes.
 
 Every user is served by one UAV for the whole session, fixed at session start together with ``(r, P)``:
 

@@ -28,7 +28,7 @@ if TYPE_CHECKING:
 Array = TypeVar("Array", np.ndarray, "torch.Tensor")
 
 REFERENCE_DISTANCE_M = 500.0  # distance whose LoS gain centres the observation's channel feature
-# (docs/model.md#trajectory-mdp-and-environment)
+# (docs/mdp.md#trajectory-mdp-and-environment)
 
 
 def xp_of(x: Any) -> ModuleType:

@@ -1,4 +1,4 @@
-"""The ``laenet`` command line (docs/model.md#policies-and-the-evaluator).
+"""The ``laenet`` command line (docs/mdp.md#policies-and-the-evaluator).
 
 Every command that reports numbers accepts ``--json`` and then prints one JSON object on stdout.  Exit
 status: 0 on success, 2 on a user error (one line on stderr), 1 on an internal error (with traceback).

@@ -1,9 +1,9 @@
-"""The common evaluator (docs/model.md#policies-and-the-evaluator): every method on the same episodes, with common
+"""The common evaluator (docs/mdp.md#policies-and-the-evaluator): every method on the same episodes, with common
 random numbers.
 
 Episode i uses seed ``base_seed + i`` for every method, so fading (and, for ``layout: random``, the users)
 are identical across methods.  For ``batches:`` scenarios one run serves every batch in turn from the last
-position; each batch counts as one sample of the latency.  Fleets (docs/model.md#fleet-k-uavs-beyond-the-paper)
+position; each batch counts as one sample of the latency.  Fleets (docs/fleets.md#fleet-k-uavs-beyond-the-paper)
 add the separation violations and per-UAV statistics.
 """
 
@@ -55,7 +55,7 @@ class EvaluationResult:
         return confidence_half_width(self.latency_s)
 
     def summary(self) -> dict[str, Any]:
-        """The JSON of ``laenet evaluate`` (docs/model.md#policies-and-the-evaluator)."""
+        """The JSON of ``laenet evaluate`` (docs/mdp.md#policies-and-the-evaluator)."""
         return {
             "policy": self.policy,
             "scenario": self.scenario,
@@ -93,7 +93,7 @@ def evaluate_policy(
     scenario: Scenario, policy: Policy, episodes: int = 100, seed: int = 0, device: str = "cpu", progress: bool = False
 ) -> EvaluationResult:
     """Run ``episodes`` episodes (all batches of each) of ``policy`` and collect the evaluator's statistics
-    (docs/model.md#policies-and-the-evaluator)."""
+    (docs/mdp.md#policies-and-the-evaluator)."""
     if episodes < 1:
         raise LaenetError(f"--episodes must be at least 1, got {episodes}")
     env = BatchedUAVEnv(

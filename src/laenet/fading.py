@@ -39,7 +39,7 @@ def episode_fading(
 ) -> torch.Tensor:
     """Fading power (linear, mean 1) of the episodes ``seed`` at ``key = t * N + n`` (slot t, user n), from the
     counter-based streams: the same numbers for every method, batch size and device (common random numbers,
-    docs/model.md#policies-and-the-evaluator)."""
+    docs/mdp.md#policies-and-the-evaluator)."""
     if p.fading == "none":
         return torch.ones(torch.broadcast_shapes(seed.shape, key.shape), dtype=dtype, device=key.device)
     u1 = streams.uniform(seed, streams.FADING, key, dtype)

@@ -15,7 +15,7 @@ from laenet.scenario import Scenario
 
 def make_policy(spec: str, scenario: Scenario) -> Policy:
     """A policy by name (``rp``, ``rp-arpo``, ``gh``, ``hover``, ``offline``) or a training run directory; with
-    path resources a trained policy gets its resource candidates (docs/model.md "Resource modes")."""
+    path resources a trained policy gets its resource candidates (docs/beyond-the-paper.md "Resource modes")."""
     if spec in ("rp", "rp-arpo"):
         return BUILTIN_POLICIES[spec]()
     if spec in BUILTIN_POLICIES:

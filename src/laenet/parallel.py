@@ -1,4 +1,4 @@
-"""What laenet's two job systems share (docs/model.md#two-job-systems): the worker count check and the Ray
+"""What laenet's two job systems share (docs/trust-boundary.md#two-job-systems): the worker count check and the Ray
 connection and result loop.
 
 :mod:`laenet.experiments.executor` runs the reproduction's trusted, deterministic, cached runs in a process

@@ -1,9 +1,9 @@
-"""Trajectory policies behind one interface (docs/model.md#policies-and-the-evaluator): ``rp``, ``gh``, ``hover`` and
+"""Trajectory policies behind one interface (docs/mdp.md#policies-and-the-evaluator): ``rp``, ``gh``, ``hover`` and
 learned ones.
 
 A policy declares how ``(r, P)`` are fixed per episode (``resources``: ``"arpo"`` or ``"random"``) and maps
 the batched observation (plus read access to the environment's state) to actions ``(E, 3)`` in [-1, 1], for a
-fleet of K UAVs ``(E, K, 3)`` (docs/model.md#fleet-k-uavs-beyond-the-paper); the built-ins work for any K.
+fleet of K UAVs ``(E, K, 3)`` (docs/fleets.md#fleet-k-uavs-beyond-the-paper); the built-ins work for any K.
 Learned policies (PPO, LLaRA) and the offline planner implement the same :class:`Policy` protocol, so the
 evaluator treats every method alike.
 """

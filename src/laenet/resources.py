@@ -1,10 +1,10 @@
-"""Resource modes (docs/model.md "Path-aware ARPO"): how ``(r, P)`` are fixed for a session.
+"""Resource modes (docs/beyond-the-paper.md "Path-aware ARPO"): how ``(r, P)`` are fixed for a session.
 
 ``start`` (the paper, default): ARPO at the UAV start pose, computed by the environment.  ``path``: path-aware
 ARPO (:func:`laenet.arpo_path.path_arpo`) on the per-slot ergodic rates of the path the UAV will fly, known in
 advance for ``gh`` and ``hover`` (deterministic, whatever the fading) and for an offline plan.
 :class:`PathAllocator` is the environment's allocator for such a path.  For a fleet
-(docs/model.md#fleet-k-uavs-beyond-the-paper) paths are ``(k, T+1, K, 3)`` and each user's rates come from its
+(docs/fleets.md#fleet-k-uavs-beyond-the-paper) paths are ``(k, T+1, K, 3)`` and each user's rates come from its
 serving UAV's path.
 """
 

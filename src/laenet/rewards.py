@@ -1,4 +1,4 @@
-"""Reward API of the trajectory MDP (docs/model.md#rewards-v-c-eq-44) and the built-in rewards.
+"""Reward API of the trajectory MDP (docs/llara.md#rewards-v-c-eq-44) and the built-in rewards.
 
 A reward is ``def reward(ctx: RewardContext) -> Tensor | tuple[Tensor, dict[str, Tensor]]``: it receives a
 batched step context and returns rewards of shape ``(E,)``, optionally with named components of shape
@@ -33,7 +33,7 @@ NO_TENSOR = torch.empty(0)  # default of the fleet fields; replaced by their sin
 class RewardContext:
     """One slot of E parallel episodes with N users, torch tensors with a leading env dimension, SI units.
 
-    A fleet of K > 1 UAVs (docs/model.md#fleet-k-uavs-beyond-the-paper) gives ``uav_before`` / ``uav_after``
+    A fleet of K > 1 UAVs (docs/fleets.md#fleet-k-uavs-beyond-the-paper) gives ``uav_before`` / ``uav_after``
     a UAV axis, ``(E, K, 3)``; ``fleet_before`` / ``fleet_after`` are ``(E, K, 3)`` for every K.  The user
     fields stay per user, ``dist_*`` to the serving UAV.
     """
@@ -96,8 +96,8 @@ class RewardContext:
 
 
 def bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
-    """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (docs/model.md#rewards-v-c-eq-44); a fleet
-    subtracts ``ctx.separation_penalty`` per separation violation (docs/model.md#fleet-k-uavs-beyond-the-paper)."""
+    """ARPO-PPO's hand-made reward: ``-max_n d_n[t+1]`` in Mbit (docs/llara.md#rewards-v-c-eq-44); a fleet
+    subtracts ``ctx.separation_penalty`` per separation violation (docs/fleets.md#fleet-k-uavs-beyond-the-paper)."""
     backlog = ctx.backlog_after.amax(dim=-1).neg_().div_(MBIT)
     if ctx.num_uavs == 1:
         return backlog, {"max_backlog": backlog}
@@ -106,7 +106,7 @@ def bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
 
 
 def uav_bottleneck_reward(ctx: RewardContext) -> tuple[torch.Tensor, Components]:
-    """The bottleneck reward per UAV (docs/model.md#rewards-per-uav): UAV k gets ``-max d_n[t+1]`` over its own
+    """The bottleneck reward per UAV (docs/fleets.md#rewards-per-uav): UAV k gets ``-max d_n[t+1]`` over its own
     users in Mbit (0 once they are all done), minus ``ctx.separation_penalty`` per separation violation it is
     part of; ``(E, K)`` for a fleet, the bottleneck reward itself for one UAV.  A user's latency depends on its
     serving UAV only, so each UAV's column is the part of the team objective its moves decide."""
@@ -191,7 +191,7 @@ def _sha256(text: str) -> str:
 
 def with_provenance(body: str, kind: str) -> str:
     """``body`` as a reward file's text: the provenance line (``kind``, the SHA-256 of ``body``), then ``body``
-    (docs/model.md#trust-boundary)."""
+    (docs/trust-boundary.md#trust-boundary)."""
     if kind not in (MODEL_WRITTEN, LAENET_WRITTEN):
         raise ValueError(f"unknown provenance {kind!r}")
     return f"# {PROVENANCE_MARK} {kind} sha256={_sha256(body)}\n{body}"
@@ -278,7 +278,7 @@ class RewardRef:
 
         A file whose provenance is untrusted (model-written, or laenet-written and changed since) is refused
         unless ``trust_model_code``: model-written code runs only in the isolated children of
-        :mod:`laenet.design` (docs/model.md#trust-boundary)."""
+        :mod:`laenet.design` (docs/trust-boundary.md#trust-boundary)."""
         source = self.read()
         provenance = provenance_of(source)
         if provenance is not None and provenance.untrusted and not trust_model_code:

@@ -1,4 +1,4 @@
-"""A separation shield for fleets (docs/model.md#separation-shield): joint actions made safe before a step.
+"""A separation shield for fleets (docs/fleets.md#separation-shield): joint actions made safe before a step.
 
 The shield keeps every pair of UAVs at least ``min_separation_m`` apart after the move, given that they are at
 the start of the slot: each UAV of a pair that would end too close has its action halved, up to ``halvings``

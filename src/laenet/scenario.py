@@ -249,7 +249,7 @@ class Objective(_Model):
     resources: Literal["start", "path"] = Field(
         "start",
         description="(r, P) fixed at the UAV start pose (the paper, §IV) or chosen for the path flown "
-        "(docs/model.md#path-aware-arpo-the-objective-bound-and-sweeps-beyond-the-paper)",
+        "(docs/beyond-the-paper.md#path-aware-arpo-the-objective-bound-and-sweeps-beyond-the-paper)",
     )
 
 
@@ -301,7 +301,7 @@ class Scenario(_Model):
         None,
         max_length=MAX_UAVS,
         description="a fleet of K UAVs (see `uavs[k]`), each field defaulting to `uav`'s; without it the fleet is "
-        "the single `uav` (docs/model.md#fleet-k-uavs-beyond-the-paper)",
+        "the single `uav` (docs/fleets.md#fleet-k-uavs-beyond-the-paper)",
     )
     min_separation_m: float = Field(
         10.0,

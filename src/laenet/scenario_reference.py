@@ -43,7 +43,7 @@ SECTIONS: tuple[tuple[str, type[BaseModel], str], ...] = (
     (
         "uavs[k]",
         FleetUAV,
-        "One UAV of a fleet (docs/model.md#fleet-k-uavs-beyond-the-paper): a field left out is "
+        "One UAV of a fleet (docs/fleets.md#fleet-k-uavs-beyond-the-paper): a field left out is "
         "taken from `uav`. Without `uavs` the fleet is the single `uav`.",
     ),
     (

@@ -1,4 +1,4 @@
-"""Episode seeds: the ranges users name and the ones training plays never meet (docs/model.md#seeds).
+"""Episode seeds: the ranges users name and the ones training plays never meet (docs/mdp.md#seeds).
 
 Every random draw of an episode is keyed by its seed (:mod:`laenet.streams`).  Evaluations and random layouts use
 the seeds a user names, in ``[EPISODE_SEED_MIN, EPISODE_SEED_MAX]`` plus
@@ -19,7 +19,7 @@ def training_episode_seed(training_seed: int) -> int:
 
     The runs' episodes lie in ``[2**62, 2**62 + 2**61)``, :data:`TRAINING_EPISODES_PER_SEED` per run, above
     every episode seed an evaluation can use (at most ``EPISODE_SEED_MAX`` plus its episodes, below
-    ``2**62``), so training never plays an evaluation episode (docs/model.md#seeds).
+    ``2**62``), so training never plays an evaluation episode (docs/mdp.md#seeds).
     """
     if not TRAINING_SEED_MIN <= training_seed <= TRAINING_SEED_MAX:
         raise ValueError(f"training seed must lie in [{TRAINING_SEED_MIN}, {TRAINING_SEED_MAX}], got {training_seed}")

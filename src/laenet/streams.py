@@ -2,7 +2,7 @@
 
 The environment draws fading, random layouts and random-policy resources from these streams instead of a
 stateful generator, so episode ``i`` of an evaluation sees the same fading whatever the method, the number
-of parallel environments or the device (common random numbers, docs/model.md#policies-and-the-evaluator), and a plain
+of parallel environments or the device (common random numbers, docs/mdp.md#policies-and-the-evaluator), and a plain
 per-episode loop can
 reproduce the batched environment exactly.  The mixer is SplitMix64's finaliser on int64 tensors.
 """

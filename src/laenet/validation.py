@@ -1,5 +1,5 @@
 """Pydantic's validation errors as one line each, ``field.path: reason``, in laenet's words (the scenario
-files' messages, docs/model.md#input-validation)."""
+files' messages, docs/mdp.md#input-validation)."""
 
 from __future__ import annotations
 

@@ -193,7 +193,7 @@ def add_resources_argument(parser: argparse.ArgumentParser) -> None:
         "--resources",
         choices=("start", "path"),
         default=None,
-        help="(r, P) at the start pose (the paper) or path-aware (docs/model.md); overrides the file",
+        help="(r, P) at the start pose (the paper) or path-aware (docs/beyond-the-paper.md); overrides the file",
     )
 
 

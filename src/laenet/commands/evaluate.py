@@ -1,4 +1,4 @@
-"""``laenet evaluate``: one policy on the common evaluation episodes (docs/model.md#policies-and-the-evaluator)."""
+"""``laenet evaluate``: one policy on the common evaluation episodes (docs/mdp.md#policies-and-the-evaluator)."""
 
 from __future__ import annotations
 
@@ -143,7 +143,7 @@ def details_json(result: Any) -> dict[str, Any]:
 
 
 # What a set-network policy reads off the scenario it flies (users, UAVs, geometry, channel relative to its
-# reference gain, slots): differences in these need no warning (docs/model.md#set-network)
+# reference gain, slots): differences in these need no warning (docs/fleets.md#set-network)
 SET_NET_HANDLES = frozenset(
     {
         "name",

@@ -96,7 +96,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=("start", "path"),
         default="start",
         help="(r, P) of every experiment: start (default, the paper: ARPO at the start pose) or path "
-        "(path-aware ARPO for the path flown, docs/model.md#resource-modes; Fig. 4 and the ARPO "
+        "(path-aware ARPO for the path flown, docs/beyond-the-paper.md#resource-modes; Fig. 4 and the ARPO "
         "timing are about ARPO itself and do not change)",
     )
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")

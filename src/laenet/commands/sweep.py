@@ -1,4 +1,4 @@
-"""``laenet sweep``: methods over a grid of scenario and reward settings (docs/model.md "Sweeps")."""
+"""``laenet sweep``: methods over a grid of scenario and reward settings (docs/beyond-the-paper.md "Sweeps")."""
 
 from __future__ import annotations
 

@@ -76,7 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=training_seed,
         default=None,
         help=f"seed of the networks, noise and training episodes ({training_seed}, default 0; training "
-        "episodes never coincide with evaluation episodes, docs/model.md#seeds)",
+        "episodes never coincide with evaluation episodes, docs/mdp.md#seeds)",
     )
     p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
     p.add_argument(
@@ -91,7 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="mlp: flat MLPs over the observation (default); set: the permutation-invariant set network, "
         "whose one policy serves any number of users and UAVs, trained with its own defaults (hidden width 32, "
-        "learning rate 5e-4, initial log-std -1: laenet.rl.config.NET_DEFAULTS; docs/model.md#set-network)",
+        "learning rate 5e-4, initial log-std -1: laenet.rl.config.NET_DEFAULTS; docs/fleets.md#set-network)",
     )
     add_resources_argument(p)
     p.add_argument("--threads", type=threads_int, default=1, help=f"torch CPU threads ({threads_int}, default 1)")
@@ -123,7 +123,7 @@ def absolute_reward_spec(spec: str) -> str:
 
 def isolate(args: argparse.Namespace, reward: str) -> bool:
     """Whether the training runs isolated: asked with ``--isolated``, or a reward file whose provenance is
-    untrusted (docs/model.md#trust-boundary) without ``--trust-model-code``."""
+    untrusted (docs/trust-boundary.md#trust-boundary) without ``--trust-model-code``."""
     from laenet.rewards import RewardRef
 
     if args.isolated and args.trust_model_code:

@@ -8,7 +8,7 @@ one ever sees, in a seed range disjoint from the training episodes.  :func:`trai
 training with :func:`train_isolated`: the candidate's reward runs in an isolated child of its own with no
 writable folder (:mod:`laenet.design.remote_reward`), PPO in another isolated child that never imports it
 and whose only writable folder is the run folder, and the policy file left there is scored by a fresh
-isolated process that loads it as plain tensors (docs/model.md#trust-boundary).  The score is that
+isolated process that loads it as plain tensors (docs/trust-boundary.md#trust-boundary).  The score is that
 process's number; what the training child reports (its reward components and evaluation curve) is
 validated and only shown to the designer.  A reward that breaks training (an exception, NaN, a timeout, a
 dead process, a limit) yields an outcome with ``error`` instead of a score.
@@ -68,7 +68,7 @@ class TrainingLayout(TypedDict):
 
 
 # the candidates' trainings keep the layout they were calibrated with (64 slots per env and iteration, 8
-# minibatches, 10 epochs, learning rate 3e-4), not laenet train's default (docs/model.md#gae-ppo-v-a-gae-ppo-strategy)
+# minibatches, 10 epochs, learning rate 3e-4), not laenet train's default (docs/llara.md#gae-ppo-v-a-gae-ppo-strategy)
 TRAINING_LAYOUT = TrainingLayout(num_steps=64, num_minibatches=8, update_epochs=10, learning_rate=3e-4)
 ROLLOUT_SLOTS = TRAINING_LAYOUT["num_steps"]  # slots per env and PPO iteration
 CONSTANT_SPREAD = 0.02  # a component whose range over training is below 2 % of its mean magnitude is constant
@@ -106,7 +106,7 @@ class EvaluationConfig:
             raise LaenetError(f"the training time limit must be positive, got {self.train_timeout_s} s")
 
     def ppo_config(self, seed: int) -> PPOConfig:
-        """PPO with :data:`TRAINING_LAYOUT`, the other defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy and
+        """PPO with :data:`TRAINING_LAYOUT`, the other defaults of docs/llara.md#gae-ppo-v-a-gae-ppo-strategy and
         this budget; a checkpoint after every iteration."""
         iterations = max(1, self.train_steps // (self.num_envs * ROLLOUT_SLOTS))
         return PPOConfig(
@@ -229,7 +229,7 @@ def heldout_secret(folder: Path) -> bytes:
 
 def heldout_seed(secret: bytes) -> int:
     """The first held-out episode of a run: ``2^40 + HMAC-SHA256(secret) mod 2^60``, an evaluation seed
-    (docs/model.md#seeds) that neither the training episodes nor any default evaluation of laenet uses."""
+    (docs/mdp.md#seeds) that neither the training episodes nor any default evaluation of laenet uses."""
     digest = hmac.new(secret, b"laenet held-out episodes", hashlib.sha256).digest()
     return HELDOUT_BASE + int.from_bytes(digest[:8], "big") % HELDOUT_SPAN
 

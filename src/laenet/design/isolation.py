@@ -1,7 +1,7 @@
 """Running laenet's own child entry points (:mod:`laenet.design.child`) isolated from this machine.
 
 Candidate reward code only ever runs inside such a child, and nothing that comes out of one is trusted
-(docs/model.md#trust-boundary).  :class:`Isolation` starts :mod:`laenet.design.launcher`, which joins the
+(docs/trust-boundary.md#trust-boundary).  :class:`Isolation` starts :mod:`laenet.design.launcher`, which joins the
 child's cgroups and a session keyring of its own, drops to an unprivileged uid when laenet runs as root, and
 ``exec``s ``python -I -m laenet.design.child TASK REQUEST_FD ANSWER_FD``:
 
@@ -273,7 +273,7 @@ class Isolation:
         hint = (
             INSTALL_HINT
             if "not installed" in problem or "too old" in problem
-            else "see docs/model.md#trust-boundary for what the isolation needs"
+            else "see docs/trust-boundary.md#trust-boundary for what the isolation needs"
         )
         raise LaenetError(f"{problem}: it isolates {why}; {hint}, or pass --no-isolation (unsafe)")
 

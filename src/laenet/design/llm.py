@@ -8,7 +8,7 @@ under a hash of (model, messages, temperature, sample index), so a rerun with th
 answers without any call.  Every failure is a :class:`~laenet.errors.LaenetError` with one line that names
 the endpoint.
 
-Requests are sized for the model (docs/model.md#llm-requests): ``max_tokens`` caps an answer, ``stop`` ends
+Requests are sized for the model (docs/llara.md#llm-requests): ``max_tokens`` caps an answer, ``stop`` ends
 it after the code block, and with ``context_tokens`` the prompt is counted (the server's tokenizer where it
 has one, llama-cpp-python's ``/extras/tokenize/count``, else :data:`CHARS_PER_TOKEN`) and refused with
 :class:`LLMContextError` when it does not fit together with the answer.  ``stream=True`` streams the answer:
@@ -18,7 +18,7 @@ timed-out request is not retried, for the same reason.  :meth:`LLMClient.calibra
 speed and derives the time limit of a request from it.
 
 A :class:`Constraint` makes the server enforce the form of the answer while it decodes
-(docs/model.md#structured-reward-answers): a JSON schema as ``response_format`` (OpenAI's structured outputs,
+(docs/llara.md#structured-reward-answers): a JSON schema as ``response_format`` (OpenAI's structured outputs,
 vLLM, Ollama, llama.cpp's servers) or a GBNF ``grammar`` (llama.cpp's servers).  An endpoint that refuses it
 (HTTP 400 or 422) ends the run with one line naming the alternatives.
 """

@@ -14,7 +14,7 @@ model, eqs. 37 and 39) or :class:`laenet.design.evolve.EvolveDesigner` (the LLM-
 3. Every accepted candidate trains PPO on the training seed in an isolated child and is scored by its
    policy's mean latency on held-out episodes, computed by a fresh process that never imported it
    (``F_Eval``, eq. 38, :mod:`laenet.design.evaluation`); a training that fails rejects it.  Nothing a
-   candidate's child reports is trusted (docs/model.md#trust-boundary).  Structured candidates run no model
+   candidate's child reports is trusted (docs/trust-boundary.md#trust-boundary).  Structured candidates run no model
    code: a round of them trains in one go (:mod:`laenet.design.round_training`), on the same held-out episodes.
 4. After the last round the ``finalists`` best of the archive are retrained on ``final_seeds`` seeds and the
    lowest mean latency wins (eq. 40); the built-in ``bottleneck`` reward is trained with the same budget and
@@ -619,7 +619,7 @@ class _DesignRun:
         model_written = best.name != BASELINE and self.provenance == MODEL_WRITTEN
         use = f"laenet train SCENARIO --reward {self.journal.folder / BEST_FILE}:reward"
         header = selected + (
-            f"\nWritten by a language model: {use} trains it isolated (docs/model.md#trust-boundary)."
+            f"\nWritten by a language model: {use} trains it isolated (docs/trust-boundary.md#trust-boundary)."
             if model_written
             else f"\nUse it with: {use}"
         )

@@ -7,7 +7,7 @@ name (``role.txt``, ``task.txt``, ``requirements.txt``, ``refinement.txt``, ``re
 placeholders an override may use are those of :data:`PLACEHOLDERS`.
 
 The compact prompt (``load_prompts(compact=True)``, for small models with a short context, see
-docs/model.md#llm-requests) replaces the task and the requirements by ``task_compact.txt`` and
+docs/llara.md#llm-requests) replaces the task and the requirements by ``task_compact.txt`` and
 ``requirements_compact.txt``: a short background, the fields of the reward context one line each, and a
 one-shot example of a complete answer (:func:`baseline_code`) instead of the system model and the sources.
 The structured prompt (``load_prompts(structured=True)``, for ``--answer structured``) replaces the role, the

@@ -8,7 +8,7 @@ between return and minus latency (1: the reward orders the flights exactly as th
 clearest inversion: of the pairs of flights of the same episode (same users, same fading) whose faster flight
 (by at least :data:`INVERSION_MARGIN`) gets the lower return, the one with the largest latency ratio.  A
 reward that prefers a slower flight to a faster one is told so in the refinement prompt, and with
-``--precheck`` it is rejected before training (docs/model.md#structured-reward-answers).
+``--precheck`` it is rejected before training (docs/llara.md#structured-reward-answers).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A typed reward language for LLM answers that cannot be invalid (docs/model.md#structured-reward-answers).
+"""A typed reward language for LLM answers that cannot be invalid (docs/llara.md#structured-reward-answers).
 
 A structured answer is a JSON object ``{"reasoning": ..., "terms": [...]}``; each term is
 ``weight * reduce(transforms(field / unit))``: a field of the step context (per user, or per episode), an
@@ -449,7 +449,7 @@ def render(spec: RewardSpec) -> str:
     constants = ["MBIT = 1000000.0", "KM = 1000.0"] + ([f"CLIP = {CLIP!r}"] if clip in blocks else [])
     reasoning = "".join(c if c.isprintable() else " " for c in spec.reasoning).strip() or "(none)"
     header = [
-        '"""Reward written in laenet\'s reward language (docs/model.md#structured-reward-answers):',
+        '"""Reward written in laenet\'s reward language (docs/llara.md#structured-reward-answers):',
         f'{spec.describe()}."""',
         "",
         *textwrap.wrap(f"reasoning given with it: {reasoning}", 100, initial_indent="# ", subsequent_indent="# "),

@@ -1,4 +1,4 @@
-"""A round of structured candidates trained in one go (docs/model.md#structured-reward-answers).
+"""A round of structured candidates trained in one go (docs/llara.md#structured-reward-answers).
 
 A structured answer is data: its reward is built from laenet's own building blocks
 (:func:`laenet.design.reward_language.build_reward`) and runs no model-written code, so it needs none of

@@ -1,4 +1,4 @@
-"""Reading what an untrusted child left behind or answered (docs/model.md#trust-boundary): regular files
+"""Reading what an untrusted child left behind or answered (docs/trust-boundary.md#trust-boundary): regular files
 only, bounded, never through a link; answers as plain single-line text and finite numbers."""
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The trajectory MDP of §V-C as a batched environment: E independent episodes stepped at once as tensors.
 
-Slot order (docs/model.md#trajectory-mdp-and-environment): observe (UAV position, fading of slot t) -> act -> users
+Slot order (docs/mdp.md#trajectory-mdp-and-environment): observe (UAV position, fading of slot t) -> act -> users
 transmit at the slot-t
 position with the fixed ``(r_n, P_n)`` -> UAV moves.  An episode terminates when every user has uploaded
 and is truncated at the horizon; finished episodes are reset automatically and reported in
@@ -8,7 +8,7 @@ and is truncated at the horizon; finished episodes are reset automatically and r
 counter-based :mod:`laenet.streams`, keyed by each episode's seed, so episode ``i`` is the same whatever E,
 the device or the method (common random numbers).
 
-A fleet of K UAVs (docs/model.md#fleet-k-uavs-beyond-the-paper) is the same environment with a UAV axis:
+A fleet of K UAVs (docs/fleets.md#fleet-k-uavs-beyond-the-paper) is the same environment with a UAV axis:
 joint actions ``(E, K, 3)``, each user served by the UAV :mod:`laenet.association` assigns it, one observation
 per UAV ``(E, K, obs_dim)`` and a global state ``(E, state_dim)`` for a centralised critic.  With K = 1 every
 shape and number is the single-UAV one (observations ``(E, 7N + 1)``, actions ``(E, 3)``).
@@ -37,12 +37,12 @@ from laenet.scenario import Scenario, random_layout, users_to_arrays
 
 ResourceMode = Literal["arpo", "random"]
 # (users (k, N) fields, start (k, 3), seeds (k,), batch (k,)) -> (resolution (k, N), power (k, N)): resources
-# chosen outside the environment, e.g. path-aware ARPO for a path known in advance (docs/model.md); for a fleet
-# of K > 1 the start is (k, K, 3) and the users carry "serving" (k, N), the index of each user's UAV
+# chosen outside the environment, e.g. path-aware ARPO for a path known in advance (docs/beyond-the-paper.md); for a
+# fleet of K > 1 the start is (k, K, 3) and the users carry "serving" (k, N), the index of each user's UAV
 Allocator = Callable[[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 ArrayT = TypeVar("ArrayT", torch.Tensor, np.ndarray)
 FEATURES_PER_USER = 7
-GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/model.md#choices)
+GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/mdp.md#choices)
 
 
 class _Field:
@@ -68,7 +68,7 @@ class BatchedUAVEnv:
     """E parallel episodes of one scenario.
 
     ``resources="arpo"`` fixes ``(r, P)`` per episode by ARPO at the start pose (every method but RP);
-    ``"random"`` draws them as the Random Policy does (docs/model.md#policies-and-the-evaluator).  ``reward_fn`` is
+    ``"random"`` draws them as the Random Policy does (docs/mdp.md#policies-and-the-evaluator).  ``reward_fn`` is
     any reward of
     :mod:`laenet.rewards`; without one the reward is zero.  ``record_trajectory`` keeps every position.
 
@@ -78,7 +78,7 @@ class BatchedUAVEnv:
 
     A fleet (``num_uavs`` K > 1) takes actions ``(E, K, 3)``, observes ``(E, K, obs_dim)`` and keeps the global
     state ``global_state`` ``(E, state_dim)``; ``fleet_pos`` is ``(E, K, 3)`` for every K, ``pos`` is ``(E, 3)``
-    for K = 1 and ``(E, K, 3)`` otherwise (docs/model.md#fleet-k-uavs-beyond-the-paper).
+    for K = 1 and ``(E, K, 3)`` otherwise (docs/fleets.md#fleet-k-uavs-beyond-the-paper).
     """
 
     def __init__(
@@ -366,7 +366,7 @@ class BatchedUAVEnv:
 
     def single_or_fleet(self, fleet: ArrayT) -> ArrayT:
         """Per-UAV rows ``(E, K, ...)`` as the single-UAV contract has them: ``(E, ...)`` for one UAV, unchanged for
-        a fleet (docs/model.md#fleet-k-uavs-beyond-the-paper)."""
+        a fleet (docs/fleets.md#fleet-k-uavs-beyond-the-paper)."""
         return fleet[:, 0] if self.num_uavs == 1 else fleet
 
     @property
@@ -417,8 +417,8 @@ class BatchedUAVEnv:
         payload: torch.Tensor,
         t: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Observations and global states (docs/model.md#trajectory-mdp-and-environment,
-        docs/model.md#fleet-k-uavs-beyond-the-paper) of R episodes from their UAV-user offsets, float32.
+        """Observations and global states (docs/mdp.md#trajectory-mdp-and-environment,
+        docs/fleets.md#fleet-k-uavs-beyond-the-paper) of R episodes from their UAV-user offsets, float32.
 
         One UAV: per user then ``t / T``, and the state is the observation.  A fleet: UAV k sees every user
         relative to itself with a served-by-me flag, the other UAVs relative to itself and ``t / T``; the state

@@ -1,4 +1,4 @@
-"""Gymnasium view of the trajectory MDP (§V-C, docs/model.md#trajectory-mdp-and-environment): one episode at a time.
+"""Gymnasium view of the trajectory MDP (§V-C, docs/mdp.md#trajectory-mdp-and-environment): one episode at a time.
 
 :class:`UAVInferenceEnv` is :class:`laenet.env.core.BatchedUAVEnv` with one env, numpy in and out.  The
 core resets an episode as soon as it ends; this wrapper returns the terminal observation of the finished
@@ -54,12 +54,12 @@ def require_single_uav(scenario: Scenario, adapter: str) -> Scenario:
 
 
 def resolve_reward(reward: str | RewardFn | None) -> RewardFn | None:
-    """A reward function from a built-in name, ``FILE.py:FUNC`` or a callable (docs/model.md#rewards-v-c-eq-44)."""
+    """A reward function from a built-in name, ``FILE.py:FUNC`` or a callable (docs/llara.md#rewards-v-c-eq-44)."""
     return load_reward(reward) if isinstance(reward, str) else reward
 
 
 def observation_space(env: BatchedUAVEnv) -> spaces.Box:
-    """docs/model.md#trajectory-mdp-and-environment observation: per user the UAV-user offset over the area size
+    """docs/mdp.md#trajectory-mdp-and-environment observation: per user the UAV-user offset over the area size
     and ``h_max`` (in [-1, 1]: both lie in the area, the users below the UAV), ``r_n / (J - 1)`` and
     ``P_n / P_n^max`` (in [0, 1]), the gain feature (clipped to +-:data:`GAIN_FEATURE_BOUND`), ``d_n / D_n`` (in
     [0, 1]); then ``t / T`` (in [0, 1])."""
@@ -69,13 +69,13 @@ def observation_space(env: BatchedUAVEnv) -> spaces.Box:
 
 
 def action_space() -> spaces.Box:
-    """docs/model.md#trajectory-mdp-and-environment action ``a in [-1, 1]^3`` (values outside are clipped by the
+    """docs/mdp.md#trajectory-mdp-and-environment action ``a in [-1, 1]^3`` (values outside are clipped by the
     environment)."""
     return spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
 
 
 def step_info(env: BatchedUAVEnv, out: StepOutput) -> dict[str, np.ndarray]:
-    """Per-env numpy arrays describing the slot just played (docs/model.md#trajectory-mdp-and-environment); ``ended``
+    """Per-env numpy arrays describing the slot just played (docs/mdp.md#trajectory-mdp-and-environment); ``ended``
     flags the envs whose
     episode ended in it.
 
@@ -139,7 +139,7 @@ class UAVInferenceEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     ``scenario``: a path, a built-in name (``dist-i``, ...) or a :class:`Scenario`; ``reward``: a built-in
     reward name, ``FILE.py:FUNC`` or a callable (default ``bottleneck``); ``fading`` overrides the
     scenario's fading model; ``resources``: ``"arpo"`` or ``"random"`` (RP's ``(r, P)``,
-    docs/model.md#policies-and-the-evaluator).
+    docs/mdp.md#policies-and-the-evaluator).
     ``render_mode="ansi"`` describes the slot in text, ``"rgb_array"`` draws the trajectory so far.
     """
 
@@ -195,7 +195,7 @@ class UAVInferenceEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return self.core.reset(seed=seed)[0].cpu().numpy()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """One slot (docs/model.md#trajectory-mdp-and-environment); the info carries :func:`step_info`'s keys, the
+        """One slot (docs/mdp.md#trajectory-mdp-and-environment); the info carries :func:`step_info`'s keys, the
         episode keys when it ends."""
         if self._episode_seed is None or self._ended:
             raise gymnasium.error.ResetNeeded("call reset() before step() and after an episode ends")

@@ -1,4 +1,4 @@
-"""PettingZoo view of the fleet MDP (docs/model.md#fleet-k-uavs-beyond-the-paper): the K UAVs of one episode
+"""PettingZoo view of the fleet MDP (docs/fleets.md#fleet-k-uavs-beyond-the-paper): the K UAVs of one episode
 as the agents of a ``ParallelEnv``, over :class:`laenet.env.core.BatchedUAVEnv` with one env.
 
 ``parallel_env(scenario=...)`` builds it.  Agents ``uav_0 ... uav_{K-1}`` act at once, each with its own
@@ -49,7 +49,7 @@ def _box(low: list[float], high: list[float]) -> spaces.Box:
 
 
 def fleet_observation_spaces(env: BatchedUAVEnv) -> list[spaces.Box]:
-    """The observation space of each UAV (docs/model.md#fleet-k-uavs-beyond-the-paper).  One UAV: the
+    """The observation space of each UAV (docs/fleets.md#fleet-k-uavs-beyond-the-paper).  One UAV: the
     single-UAV space.  A fleet, UAV k: per user the single-UAV features (bounds as there) and the
     served-by-me flag in {0, 1}; the other UAVs' offsets over (area size, area size, ``h_max`` of UAV k), whose
     height lies within +-max_j ``h_max`` of UAV j over ``h_max`` of UAV k; then ``t / T``."""
@@ -172,7 +172,7 @@ class FleetParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         dict[AgentID, bool],
         dict[AgentID, dict[str, Any]],
     ]:
-        """One slot for every UAV (docs/model.md#fleet-k-uavs-beyond-the-paper).  Every agent's info carries
+        """One slot for every UAV (docs/fleets.md#fleet-k-uavs-beyond-the-paper).  Every agent's info carries
         :func:`laenet.env.gym_env.step_info`'s keys and ``slot_separation_violations`` (pairs of UAVs closer
         than ``min_separation_m`` after this move); when the episode ends also its keys, the episode's
         ``separation_violations`` and the agent's own ``uav_latency_s`` and ``uav_users``."""

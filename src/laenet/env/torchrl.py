@@ -1,4 +1,4 @@
-"""TorchRL view of the trajectory MDP (docs/model.md#torchrl-adapter): :class:`BatchedUAVEnv` as an ``EnvBase``
+"""TorchRL view of the trajectory MDP (docs/mdp.md#torchrl-adapter): :class:`BatchedUAVEnv` as an ``EnvBase``
 with ``batch_size=[E]``, so TorchRL's collectors, losses and value estimators run on laenet's batched episodes.
 
 ``make_env(scenario, num_envs=E, seed=S)`` builds it (the optional extra ``torchrl``).  One UAV: keys
@@ -15,7 +15,7 @@ Automatic resets: the core begins an env's next episode in the step that ends th
 that TorchRL sends for the done envs (``step_and_maybe_reset``, what its collectors and ``rollout`` call) hands
 out the first observation of the episode the core has begun, with nothing recomputed.
 
-Seeds are laenet's (docs/model.md#seeds): the first ``reset()`` after ``make_env(seed=S)`` or ``set_seed(S)``
+Seeds are laenet's (docs/mdp.md#seeds): the first ``reset()`` after ``make_env(seed=S)`` or ``set_seed(S)``
 gives env i the episode seed ``S + i``, and env i then plays ``S + i + E``, ``S + i + 2E``, ..., the episodes of
 ``laenet evaluate --seed S --episodes E``.  A later full ``reset()`` without a new seed begins the E episodes
 after every seed begun so far.  :class:`TorchRLPolicy` runs a TorchRL actor in laenet's evaluator, and
@@ -378,7 +378,7 @@ def train_ppo(
     """TorchRL's PPO on the adapter (MAPPO for a fleet): :func:`ppo_modules`, its :class:`Collector` of
     ``num_envs x num_steps`` slots per iteration, :class:`GAE`, and ``update_epochs`` epochs of
     :class:`ClipPPOLoss` (normalised advantages, clipped value loss) over shuffled minibatches with Adam.
-    Training plays laenet's training episodes of ``config.seed`` (docs/model.md#seeds), as ``laenet train``, and
+    Training plays laenet's training episodes of ``config.seed`` (docs/mdp.md#seeds), as ``laenet train``, and
     seeds torch's global generator with it (initial weights, action noise, minibatch order), as TorchRL's
     scripts do."""
     torch.manual_seed(config.seed)

@@ -165,9 +165,11 @@ class Context:
     seeds: int
     llara_reward: str = "risk_aware"  # a built-in name or FILE.py:FUNC (e.g. design-reward's best_reward.py)
     progress: Progress | None = None
-    resources: str | None = "start"  # (r, P) of every run: start (the paper) or path (docs/model.md#resource-modes);
-    # None: every scenario keeps its own mode (a sweep, whose points set objective.resources)
-    trust_model_code: bool = False  # a model-written llara_reward runs in the workers (docs/model.md#trust-boundary)
+    resources: str | None = "start"  # (r, P) of every run: start (the paper) or path
+    # (docs/beyond-the-paper.md#resource-modes); None: every scenario keeps its own mode (a sweep, whose points
+    # set objective.resources)
+    # a model-written llara_reward runs in the workers (docs/trust-boundary.md#trust-boundary)
+    trust_model_code: bool = False
 
     def map(self, runs: Sequence[Run]) -> list[dict[str, Any]]:
         if self.progress is not None:

@@ -3,9 +3,9 @@
 Two sweeps on the evaluator's episodes (common random numbers: the same layouts and fading for every method):
 the latency against the number of UAVs K = 1 ... 4 at N = 16 users, and against N = 4 ... 64 at K = 4.  A
 fleet of K takes the first K UAVs of ``fleet-random`` (150 m above the corners of the area); every user is
-served by one UAV for the whole session (docs/model.md#fleet-k-uavs-beyond-the-paper).  Methods: RP, hover,
+served by one UAV for the whole session (docs/fleets.md#fleet-k-uavs-beyond-the-paper).  Methods: RP, hover,
 ARPO-GH (each UAV to the centroid of its own users), the shared-actor MAPPO policy (the set network,
-docs/model.md#set-network) trained at every point, the one policy trained at K = 4, N = 16 and flown at every
+docs/fleets.md#set-network) trained at every point, the one policy trained at K = 4, N = 16 and flown at every
 point without retraining (the transfer row), the per-episode latency lower bound, and the offline plan of the
 first few episodes (a plan is for one layout, so each episode is planned on its own).
 """
@@ -330,7 +330,7 @@ def run(ctx: Context) -> ExperimentResult:
     one, four = gh[(1, USERS_AT_UAV_SWEEP)], gh[(UAVS_AT_USER_SWEEP, USERS_AT_UAV_SWEEP)]
     result.notes += [
         "Beyond the paper: the paper serves four users with one UAV; these fleets are laenet's extension "
-        "(docs/model.md#fleet-k-uavs-beyond-the-paper), on random layouts drawn for every episode, the same "
+        "(docs/fleets.md#fleet-k-uavs-beyond-the-paper), on random layouts drawn for every episode, the same "
         "episodes for every method.",
         f"ARPO-GH at N = {USERS_AT_UAV_SWEEP}: {one:.2f} s with one UAV, {four:.2f} s with "
         f"{UAVS_AT_USER_SWEEP} ({100 * (one - four) / one:.0f} % lower).",
@@ -353,7 +353,7 @@ def run(ctx: Context) -> ExperimentResult:
         result.settings["mappo_training"] = (
             f"one training per point (seed {TRAIN_SEED}), {ctx.train_steps:,} "
             f"steps, bottleneck reward, {MAPPO_NET}; the separation shield at "
-            "evaluation (docs/model.md#separation-shield)"
+            "evaluation (docs/fleets.md#separation-shield)"
         )
     if "transfer" in methods:
         result.settings["transfer"] = (

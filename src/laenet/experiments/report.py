@@ -68,14 +68,14 @@ DIFFERENCES = (
     "with P = P^max, RP takes 29.38 ± 1.16 s on dist-i with no unfinished user (200 episodes), against "
     "57.77 ± 7.63 s and 70 unfinished users with the random power. Every gain over RP is therefore larger "
     "than the paper's.",
-    "The learned methods: PPO with the settings of docs/model.md, the budget shown and several seeds. In our quick and "
+    "The learned methods: PPO with the settings of docs/llara.md, the budget shown and several seeds. In our quick and "
     "full runs ARPO-PPO, trained long enough, matches the offline near-optimal plan and comes within 1-2 % of "
     "the latency lower bound on distribution I, so no method can beat it by the paper's 11.7-13.7 %; the "
     "paper reports one training run per method and no reference optimum. Fig. 5's last two rows judge "
     "learning speed and stability with 95 % CIs over the training seeds; the notes of Figs. 6-7 give every "
     "method's gap to the offline plan and to the bound.",
     "Latencies include Rayleigh fading drawn per slot and user, averaged over the evaluator's episodes with 95 % "
-    "confidence intervals (docs/model.md); the paper gives no intervals.",
+    "confidence intervals (docs/mdp.md); the paper gives no intervals.",
     *BEYOND_THE_PAPER,
 )
 

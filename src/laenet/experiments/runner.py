@@ -30,7 +30,8 @@ from laenet.rewards import TRUST_OPTION, RewardRef
 
 RESOURCE_MODES = {
     "start": "start: (r, P) by ARPO at the start pose (the paper)",
-    "path": "path: (r, P) by path-aware ARPO for the path flown (beyond the paper, docs/model.md#resource-modes)",
+    "path": "path: (r, P) by path-aware ARPO for the path flown "
+    "(beyond the paper, docs/beyond-the-paper.md#resource-modes)",
 }
 
 
@@ -98,8 +99,8 @@ def reproduce(
     trust_model_code: bool = False,
 ) -> Reproduction:
     """Run the experiments ``only`` (default: all) with ``budget`` (a name or a :class:`Budget`) and the resource
-    mode ``resources`` (``start``: the paper; ``path``: docs/model.md#resource-modes) into ``out`` and write the
-    report."""
+    mode ``resources`` (``start``: the paper; ``path``: docs/beyond-the-paper.md#resource-modes) into ``out`` and
+    write the report."""
     if isinstance(budget, str) and budget not in BUDGETS:
         raise LaenetError(f"unknown budget '{budget}' (choose from {', '.join(BUDGETS)})")
     plan = BUDGETS[budget] if isinstance(budget, str) else budget

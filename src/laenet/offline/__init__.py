@@ -1,5 +1,5 @@
 """Offline near-optimal trajectory and a latency lower bound: the reference every learned policy is measured
-against (docs/model.md "Offline planner and lower bound").
+against (docs/beyond-the-paper.md "Offline planner and lower bound").
 
 * :mod:`laenet.offline.plan`: the open-loop plan of one UAV (ARPO's ``(r, P)`` at the start, the waypoints
   optimised in advance on the ergodic rates), and its alternation with path-aware ARPO;

@@ -71,7 +71,7 @@ def fleet_gain_bound(
 ) -> np.ndarray:
     """:func:`reachable_gain_bound` ``(K, N, T+1)`` of every sample's users, each from the UAV that serves it.
 
-    One UAV: from the scenario start.  A fleet (docs/model.md#fleet-k-uavs-beyond-the-paper): a first batch's
+    One UAV: from the scenario start.  A fleet (docs/fleets.md#fleet-k-uavs-beyond-the-paper): a first batch's
     users are associated at the fleet's starts as the environment does, and each user's envelope is its serving
     UAV's (that UAV's start, speeds and altitudes); a later batch's association depends on where the method's
     UAVs ended, so its users get the largest envelope of any UAV (from anywhere, as for one UAV)."""
@@ -119,7 +119,7 @@ def evaluation_samples(scenario: Scenario, episodes: int, seed: int) -> tuple[np
 @dataclasses.dataclass(frozen=True)
 class BoundChannel:
     """The envelope of every evaluation sample: user fields ``(K, N)`` and :class:`SlotRates` on the best
-    reachable mean gains times the sample's own fading draws (docs/model.md)."""
+    reachable mean gains times the sample's own fading draws (docs/beyond-the-paper.md)."""
 
     fields: dict[str, np.ndarray]
     rates: SlotRates
@@ -178,7 +178,7 @@ def _resolution_tables(scenario: Scenario, fields: dict[str, np.ndarray]) -> lis
 
 
 def latency_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndarray:
-    """Per evaluation sample, a latency no trajectory and no feasible ``(r, P)`` can beat (docs/model.md).
+    """Per evaluation sample, a latency no trajectory and no feasible ``(r, P)`` can beat (docs/beyond-the-paper.md).
 
     In slot t user n's rate is at most ``B log2(1 + P^max G_n[t] g_n[t] / sigma^2)``: ``G_n[t]`` bounds the
     mean gain over the positions reachable by slot t (:func:`reachable_gain_bound`; from the scenario start,
@@ -198,7 +198,7 @@ def latency_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndarra
 
 def objective_bound(scenario: Scenario, episodes: int, seed: int = 0) -> np.ndarray:
     """Per evaluation sample, an objective ``latency + zeta sum_n P_n`` no trajectory and no feasible
-    ``(r, P)`` can beat: ``min_tau [tau + zeta sum_n P_n^LB(tau)]`` (docs/model.md "Objective bound").
+    ``(r, P)`` can beat: ``min_tau [tau + zeta sum_n P_n^LB(tau)]`` (docs/beyond-the-paper.md "Objective bound").
 
     ``P_n^LB(tau)`` is the least power with which user n could finish by tau on :func:`bound_channel`'s
     envelope (the least over its feasible resolutions): a method with latency L and powers P has

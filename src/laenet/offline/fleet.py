@@ -1,4 +1,4 @@
-"""The offline plan of a fleet of K UAVs (docs/model.md#fleet-k-uavs-beyond-the-paper): each UAV planned for its
+"""The offline plan of a fleet of K UAVs (docs/fleets.md#fleet-k-uavs-beyond-the-paper): each UAV planned for its
 own users by :func:`laenet.offline.plan.plan_batch`, then refined jointly when the plans break the separation
 rule."""
 
@@ -54,7 +54,7 @@ def _separation(
 def plan_fleet(
     scenario: Scenario, users: tuple[User, ...], settings: OptimiserSettings = OptimiserSettings()
 ) -> BatchPlan:
-    """The offline plan of a fleet (docs/model.md#fleet-k-uavs-beyond-the-paper): the association and ARPO of
+    """The offline plan of a fleet (docs/fleets.md#fleet-k-uavs-beyond-the-paper): the association and ARPO of
     the environment (every user's gain at its serving UAV's start, one deadline), each UAV planned for its own
     users by :func:`plan_batch` (the fleet's objective is the largest of theirs), then, when the plans break
     the separation rule, all K action sequences refined jointly by Adam on the log-sum-exp latency plus

@@ -1,4 +1,4 @@
-"""The offline near-optimal trajectory of one UAV (docs/model.md "Offline planner and lower bound").
+"""The offline near-optimal trajectory of one UAV (docs/beyond-the-paper.md "Offline planner and lower bound").
 
 The planner fixes ARPO's ``(r, P)`` at the start pose, exactly as the environment does with
 ``resources="arpo"``, and optimises the whole waypoint sequence in advance to minimise the worst user's
@@ -403,7 +403,7 @@ class SampledChannel:
 def plan_jointly(
     scenario: Scenario, users: tuple[User, ...], start: np.ndarray, settings: OptimiserSettings = OptimiserSettings()
 ) -> tuple[BatchPlan, list[float]]:
-    """Block coordinate descent on trajectory and resources (``resources: path``, docs/model.md).
+    """Block coordinate descent on trajectory and resources (``resources: path``, docs/beyond-the-paper.md).
 
     The ergodic model is certainty-equivalent: powers that make every user finish at the same planned time
     lose on the realised maximum under fading (a user still uploading when the plan flies on is left

@@ -10,7 +10,7 @@ from laenet import seeds
 from laenet.errors import LaenetError
 
 POLICY_NETS = ("mlp", "set")  # mlp: flat MLPs over the observation; set: the permutation-invariant set network
-# the set actor's learned residual (docs/model.md#set-network): free, any correction of the move; along, a change
+# the set actor's learned residual (docs/fleets.md#set-network): free, any correction of the move; along, a change
 # of speed along the move toward the attended point and of the climb only
 SET_RESIDUALS = ("free", "along")
 # each net's defaults for the PPO fields where it differs from the class defaults, applied by PPOConfig.for_net
@@ -25,7 +25,7 @@ NET_DEFAULTS: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True)
 class PPOConfig:
-    """Hyper-parameters (defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy; ``total_steps`` from the
+    """Hyper-parameters (defaults of docs/llara.md#gae-ppo-v-a-gae-ppo-strategy; ``total_steps`` from the
     budget study, the batch layout, epochs and learning rate from the time-to-target study)."""
 
     total_steps: int = 200_000  # environment slots over all envs

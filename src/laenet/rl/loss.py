@@ -47,7 +47,7 @@ class LossTerms:
 
 def ppo_loss(agent: Agent, mb: Minibatch, config: PPOConfig) -> LossTerms:
     """Clipped surrogate + (clipped) value loss - entropy bonus on one minibatch
-    (docs/model.md#gae-ppo-v-a-gae-ppo-strategy)."""
+    (docs/llara.md#gae-ppo-v-a-gae-ppo-strategy)."""
     _, logprob, entropy, value = agent.get_action_and_value(mb.obs, mb.actions, state=mb.states)
     logratio = logprob - mb.logprobs
     ratio = logratio.exp()

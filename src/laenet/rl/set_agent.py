@@ -1,4 +1,4 @@
-"""The permutation-invariant set network (docs/model.md#set-network): :class:`SetAgent` for ``policy_net: set``,
+"""The permutation-invariant set network (docs/fleets.md#set-network): :class:`SetAgent` for ``policy_net: set``,
 whose one policy serves any number of users and UAVs."""
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def _pool(weight: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
 
 
 class SetActor(nn.Module):
-    """The permutation-invariant actor (docs/model.md#set-network): the same weights for any N users and K UAVs.
+    """The permutation-invariant actor (docs/fleets.md#set-network): the same weights for any N users and K UAVs.
 
     A shared encoder maps each user token (its 7 features, the served-by-me flag, ``t / T``) to H features and
     another each other UAV's offset; a context vector pools them (mean over the UAV's own users, mean and max
@@ -155,7 +155,7 @@ class SetCritic(nn.Module):
     """The permutation-invariant critic: a shared encoder of each user (its 7 features relative to its serving
     UAV, ``t / T``), its users pooled per UAV with the UAV's position into a UAV token, and the users and UAV
     tokens pooled (mean and max) into one value; ``per_uav``, one value per UAV (for rewards per UAV,
-    docs/model.md#rewards-per-uav), each from the pooled context and the UAV's own token."""
+    docs/fleets.md#rewards-per-uav), each from the pooled context and the UAV's own token."""
 
     def __init__(self, hidden: int, generator: torch.Generator, per_uav: bool = False) -> None:
         super().__init__()

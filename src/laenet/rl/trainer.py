@@ -105,7 +105,7 @@ class RolloutBatch:
 class PPOTrainer:
     """The state of one PPO run (agent, optimiser, normalisers, generator, environments) and its steps.
 
-    With a fleet of K > 1 UAVs this is MAPPO (docs/model.md#mappo): the actor is shared by the UAVs (one row
+    With a fleet of K > 1 UAVs this is MAPPO (docs/fleets.md#mappo): the actor is shared by the UAVs (one row
     per UAV and env, on the UAV's own observation), the critic is centralised (the env's global state, one
     row per env) and GAE runs on the team reward, or on each UAV's reward when the reward gives one per UAV.
     With one UAV the critic reads the observation (the one UAV's global state is its observation) and every

@@ -1,6 +1,6 @@
 # Two UAVs, eight users: dist-i's users in the west; in the east two high-demand users near the second start and
 # dist-ii's two low-demand users in the north-east (beyond the paper,
-# docs/model.md#fleet-k-uavs-beyond-the-paper). The UAVs start at the two southern corners.
+# docs/fleets.md#fleet-k-uavs-beyond-the-paper). The UAVs start at the two southern corners.
 name: fleet-2
 area: {x: [-500, 500], y: [-500, 500]}
 uav:

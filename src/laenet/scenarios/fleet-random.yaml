@@ -1,5 +1,5 @@
 # Four UAVs over a 2 km x 2 km district, one at 150 m above each corner; 16 users drawn for every episode
-# (half high-demand), re-associated per episode (beyond the paper, docs/model.md#fleet-k-uavs-beyond-the-paper).
+# (half high-demand), re-associated per episode (beyond the paper, docs/fleets.md#fleet-k-uavs-beyond-the-paper).
 name: fleet-random
 area: {x: [-1000, 1000], y: [-1000, 1000]}
 uav:
