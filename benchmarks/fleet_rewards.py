@@ -1,5 +1,5 @@
-"""Rewards of the fleet ablation (docs/results.md#what-ppo-was-given-to-learn-from): the uplink time of the slot,
-a reward whose sum over an episode is the episode's upload completion time.
+"""Rewards of the fleet ablation (docs/results/set-network.md#what-ppo-was-given-to-learn-from): the uplink time of the
+slot, a reward whose sum over an episode is the episode's upload completion time.
 
     python benchmarks/fleet_points.py --points 1x16 --policy train:100000 \
         --reward benchmarks/fleet_rewards.py:uplink_time

@@ -1,4 +1,4 @@
-"""The offline reference table of docs/results.md ("Offline reference (issue 7)").
+"""The offline reference table of docs/results/offline.md ("Offline reference (issue 7)").
 
 Run ``python benchmarks/offline_reference.py [--episodes 100] [--layouts 20] [--out FILE]``: for dist-i,
 dist-ii, multi-batch and the random layouts of episode seeds 0..L-1 of ``random.yaml`` (each turned into a

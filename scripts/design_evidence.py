@@ -1,5 +1,5 @@
-"""Table of reward-design runs over loop seeds, with 95 % confidence intervals (docs/results.md, reward design
-with real models).
+"""Table of reward-design runs over loop seeds, with 95 % confidence intervals (docs/results/reward-design.md, reward
+design with real models).
 
 Reads the ``summary.json`` and ``journal.jsonl`` of finished ``laenet design-reward`` runs and groups them by
 designer, model and answer format (from the journal's settings); over a group's trained candidates it also

@@ -166,7 +166,7 @@ def test_torchrl_ppo_runs_and_changes_its_policy() -> None:
 @pytest.mark.slow
 def test_torchrl_ppo_beats_gh_on_dist_i() -> None:
     """TorchRL's PPO with laenet's default budget ends below gh on the evaluator's episodes (laenet's own PPO
-    reaches 10.85 s against gh's 12.41 s, docs/results.md)."""
+    reaches 10.85 s against gh's 12.41 s, docs/results/reproduction.md)."""
     sc = load_scenario("dist-i")
     torch.set_num_threads(1)
     result = train_ppo(sc, TorchRLPPOConfig(total_steps=200_000, seed=0))

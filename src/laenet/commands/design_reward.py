@@ -27,7 +27,7 @@ from laenet.progress import ProgressLines, is_terminal
 
 BASE_URL_ENV = "OPENAI_BASE_URL"
 LOCAL_CONTEXT = 8192  # SmolLM2's training context; llama-cpp-python's own default of 2048 is too small
-LOCAL_MAX_TOKENS = 1024  # a reward with a short reasoning takes 150-500 tokens (docs/results.md)
+LOCAL_MAX_TOKENS = 1024  # a reward with a short reasoning takes 150-500 tokens (docs/results/reward-design.md)
 REMOTE_MAX_TOKENS = 2048  # room for the full prompt's step-by-step reasoning
 REMOTE_TIMEOUT_S = 120.0
 STOP_AFTER_CODE = ("\n```\n",)  # the end of the first fenced block (the opening fence names the language)

@@ -46,7 +46,8 @@ from laenet.errors import LaenetError
 log = logging.getLogger(__name__)
 
 PLACEHOLDER_API_KEY = "not-needed"  # local servers ignore the key, the client library insists on one
-CHARS_PER_TOKEN = 2.8  # estimate without a tokenizer: SmolLM2 reads the prompts at 2.9-3.1 (docs/results.md)
+# estimate without a tokenizer: SmolLM2 reads the prompts at 2.9-3.1 (docs/results/reward-design.md)
+CHARS_PER_TOKEN = 2.8
 MESSAGE_TOKENS = 8  # what a chat template adds per message (role markers), on top of its content
 TOKENIZE_PATH = "/extras/tokenize/count"  # llama-cpp-python's tokenizer, beside /v1
 CALIBRATION_WORDS = 300  # the speed probe's prompt (about 300 tokens) ...

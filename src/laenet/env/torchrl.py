@@ -20,7 +20,7 @@ gives env i the episode seed ``S + i``, and env i then plays ``S + i + E``, ``S 
 ``laenet evaluate --seed S --episodes E``.  A later full ``reset()`` without a new seed begins the E episodes
 after every seed begun so far.  :class:`TorchRLPolicy` runs a TorchRL actor in laenet's evaluator, and
 :func:`train_ppo` is TorchRL's own PPO (MAPPO for a fleet, in the shape of TorchRL's multi-agent PPO tutorial)
-on the adapter: an outside reference for laenet's trainer (docs/results.md).
+on the adapter: an outside reference for laenet's trainer (docs/results/torchrl.md).
 """
 
 from __future__ import annotations

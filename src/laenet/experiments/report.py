@@ -26,7 +26,7 @@ AGREES = (
     "direction to compare, no number to match, or not resolved)."
 )
 
-# headlines of the studies of docs/results.md "Beyond the paper" (laenet sweep, modest budgets)
+# headlines of the studies of docs/results/beyond-the-paper.md "Beyond the paper" (laenet sweep, modest budgets)
 BEYOND_THE_PAPER = (
     "Path-aware resources (laenet sweep, Fig. 8 settings at 2 MHz, 50 episodes): with (r, P) chosen for the "
     "path flown, ARPO-GH's objective falls by 34-40 % on distribution I and 24-32 % on distribution II at "

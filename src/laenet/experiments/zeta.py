@@ -184,6 +184,7 @@ def run(ctx: Context) -> ExperimentResult:
         f"0.07 W already at ζ ≈ {z07:.0f} (τ* = {arpo(problem, z07).tau_s:.2f} s), where the paper needs ζ ≈ 1000. "
         "The shape (power falling, latency rising and flattening) is the paper's; why the ζ axis is compressed is "
         "not identified: solving ARPO nearer the users lowers ΣP, a farther pose or a larger payload raises it, and "
-        "no ζ > 0 reaches the paper's ≈ 0.20 W at the start pose (docs/results.md#the-ζ-axis-what-was-ruled-out)."
+        "no ζ > 0 reaches the paper's ≈ 0.20 W at the start pose "
+        "(docs/results/reproduction.md#the-ζ-axis-what-was-ruled-out)."
     )
     return result

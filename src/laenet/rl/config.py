@@ -16,7 +16,7 @@ SET_RESIDUALS = ("free", "along")
 # each net's defaults for the PPO fields where it differs from the class defaults, applied by PPOConfig.for_net
 # (what `laenet train --policy-net NET` and the fleet experiment use): the set network trains with a smaller
 # width, step and exploration noise, which keep its remaining-weighted start
-# (docs/results.md#a-learned-fleet-policy-ahead-of-arpo-gh-the-set-network)
+# (docs/results/set-network.md#a-learned-fleet-policy-ahead-of-arpo-gh-the-set-network)
 NET_DEFAULTS: dict[str, dict[str, Any]] = {
     "mlp": {},
     "set": {"hidden": 32, "learning_rate": 5e-4, "init_log_std": -1.0},

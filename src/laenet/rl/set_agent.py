@@ -13,7 +13,8 @@ from laenet.env.core import FEATURES_PER_USER, BatchedUAVEnv
 from laenet.rl.agent import Agent, layer_init
 
 USER_TOKEN = FEATURES_PER_USER + 2  # a user's features, the served-by-me flag and t / T
-REMAINING_POWER = 2.0  # initial exponent of the remaining data in the set actor's attention (docs/results.md)
+# initial exponent of the remaining data in the set actor's attention (docs/results/set-network.md)
+REMAINING_POWER = 2.0
 
 
 @dataclass(frozen=True)
