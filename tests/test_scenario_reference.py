@@ -21,7 +21,7 @@ def _fields(model: type[BaseModel], prefix: str = "") -> list[tuple[str, str, ty
     found = []
     for name, field in model.model_fields.items():
         found.append((prefix + name, name, model))
-        for inner in re.findall(r"laenet\.scenario\.(\w+)", str(field.annotation)):
+        for inner in re.findall(r"laenet\.model\.scenario\.(\w+)", str(field.annotation)):
             nested = getattr(schema, inner)
             if nested is not model and not any(p.startswith(prefix + name + ".") for p, _, _ in found):
                 found.extend(_fields(nested, prefix + name + "."))

@@ -1,5 +1,5 @@
 """The observation and the global state of the trajectory MDP (paper eq. 41,
-docs/model.md#trajectory-mdp-and-environment, docs/model.md#fleet-k-uavs-beyond-the-paper): what
+docs/mdp.md#trajectory-mdp-and-environment, docs/fleets.md#fleet-k-uavs-beyond-the-paper): what
 :class:`laenet.env.core.BatchedUAVEnv` hands the policy and a centralised critic each slot, built from the
 UAV-user offsets, the resources, the channel and the backlogs.
 """
@@ -13,7 +13,7 @@ import torch
 from laenet.model.scenario import Scenario
 
 FEATURES_PER_USER = 7
-GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/model.md#choices)
+GAIN_FEATURE_BOUND = 30.0  # the gain feature is clipped to +-300 dB around the reference (docs/mdp.md#choices)
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,7 @@ from laenet.model.scenario import (
 )
 from laenet.model.vlm import BUILTIN_PROFILES
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "custom_scenario.yaml"
+EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "custom_scenario.yaml"
 
 SECTIONS: tuple[tuple[str, type[BaseModel], str], ...] = (
     ("top level", Scenario, "The keys of the file itself."),
@@ -43,7 +43,7 @@ SECTIONS: tuple[tuple[str, type[BaseModel], str], ...] = (
     (
         "uavs[k]",
         FleetUAV,
-        "One UAV of a fleet (docs/model.md#fleet-k-uavs-beyond-the-paper): a field left out is "
+        "One UAV of a fleet (docs/fleets.md#fleet-k-uavs-beyond-the-paper): a field left out is "
         "taken from `uav`. Without `uavs` the fleet is the single `uav`.",
     ),
     (

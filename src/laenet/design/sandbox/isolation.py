@@ -1,8 +1,8 @@
 """Running laenet's own child entry points (:mod:`laenet.design.sandbox.child`) isolated from this machine.
 
 Candidate reward code only ever runs inside such a child, and nothing that comes out of one is trusted
-(docs/model.md#trust-boundary).  :class:`Isolation` starts :mod:`laenet.design.sandbox.launcher`, which joins the
-child's cgroups and a session keyring of its own, drops to an unprivileged uid when laenet runs as root, and
+(docs/trust-boundary.md#trust-boundary).  :class:`Isolation` starts :mod:`laenet.design.sandbox.launcher`, which
+joins the child's cgroups and a session keyring of its own, drops to an unprivileged uid when laenet runs as root, and
 ``exec``s ``python -I -m laenet.design.sandbox.child TASK REQUEST_FD ANSWER_FD``:
 
 * under bubblewrap (``mode="bwrap"``): every namespace unshared (user, network, pid, ipc, uts, cgroup), no
@@ -273,7 +273,7 @@ class Isolation:
         hint = (
             INSTALL_HINT
             if "not installed" in problem or "too old" in problem
-            else "see docs/model.md#trust-boundary for what the isolation needs"
+            else "see docs/trust-boundary.md#trust-boundary for what the isolation needs"
         )
         raise LaenetError(f"{problem}: it isolates {why}; {hint}, or pass --no-isolation (unsafe)")
 
