@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 
-TIMING = ("wall_s", "sps", "rollout_s", "update_s", "eval_s", "time_s")
+TIMING = ("wall_s", "steps_per_s", "sps", "rollout_s", "update_s", "eval_s", "time_s")
 SCENARIOS = ("dist-i", "dist-ii", "multi-batch", "fleet-2")
 
 
