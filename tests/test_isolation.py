@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import stat
@@ -39,9 +40,10 @@ from laenet.design.loop import DesignConfig, design_reward
 from laenet.design.sandbox.bwrap import SANDBOX_UID
 from laenet.design.sandbox.cgroups import cgroup_layout, remove_stale_cgroups
 from laenet.design.sandbox.check import MAX_CODE_ANSWER_CHARS, SandboxLimits, check_responses
-from laenet.design.sandbox.isolation import ChildExit, Isolation, bwrap_problem
+from laenet.design.sandbox.isolation import ChildExit, ChildLimits, Isolation, bwrap_problem
 from laenet.design.sandbox.untrusted import finite_number, plain_text, read_regular_file, sanitise
 from laenet.env.evaluation import evaluate_policy
+from laenet.errors import LaenetError
 from laenet.model.rewards import bottleneck_reward
 from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
@@ -571,6 +573,41 @@ def test_memory_and_processes_are_limited_for_the_whole_process_tree(sandboxed):
     assert "memory limit" in memory or ", 9" in memory or "[9" in memory, memory  # the OOM killer ended one
     forked = int(sandboxed["processes"].split("forked ")[1].split()[0])
     assert 0 < forked < 64
+
+
+TREE_FORKS = (  # three processes of 600 MB each at once: within each one's address space, beyond the tree's
+    "import os, time\npids = []\nfor i in range(3):\n    pid = os.fork()\n    if pid == 0:\n"
+    "        b = b'x' * (600 << 20)\n        time.sleep(4)\n        os._exit(0)\n"
+    "    pids.append(pid)\n    time.sleep(0.5)\n"
+    "raise ValueError('fork statuses ' + str([os.waitpid(p, 0)[1] for p in pids]))\n"
+)
+
+
+def test_the_memory_allowance_is_the_whole_trees_not_the_start_ups_plus_it(isolation):
+    """1536 MB for the tree: three forks of 600 MB fit each process's address space and the tree's start-up
+    limit (1536 + 768 MB), but not what the tree held when ready plus 1536 MB."""
+    if cgroup_layout()[0] is None:
+        pytest.skip(f"no cgroup for laenet's children here: {cgroup_layout()[1]}")
+    limits = SandboxLimits(time_s=60.0, memory_mb=1536, static_rules=False)
+    (result,) = check_responses([fenced(TREE_FORKS)], limits, 1, isolation)
+    statuses = re.search(r"fork statuses (\[[\d, ]*\])", result.reason)
+    assert "memory limit" in result.reason or 9 in json.loads(statuses.group(1)), result.reason  # OOM-killed
+
+
+def test_no_usable_cgroup_is_refused_unless_allowed(monkeypatch, capsys, tmp_path):
+    from laenet.design.sandbox import isolation as isolation_module
+
+    monkeypatch.setattr(isolation_module, "cgroup_layout", lambda: (None, "no cgroup v1 or v2 (test)"))
+    code, out, err = cli(capsys, *LLM_DESIGN, "--out", str(tmp_path / "d"))
+    assert code == 2 and err.count("\n") == 1 and not (tmp_path / "d").exists(), err
+    assert "no cgroup can cap the memory of an isolated child's process tree here (no cgroup v1 or v2 (test))" in err
+    assert "--allow-no-cgroup" in err
+    code, out, err = cli(capsys, *LLM_DESIGN, "--out", str(tmp_path / "d"), "--allow-no-cgroup")
+    assert code == 2 and "unreachable" in err, err  # past the refusal, to the endpoint that nothing answers
+    with pytest.raises(LaenetError, match="no cgroup can cap"):
+        Isolation("bwrap").run("probe", {}, ChildLimits(time_s=30.0))
+    end = Isolation("bwrap", allow_no_cgroup=True).run("probe", {}, ChildLimits(time_s=30.0))
+    assert end.ready and end.returncode == 0  # per-process limits only, as asked
 
 
 def test_cgroups_of_a_killed_laenet_are_removed():

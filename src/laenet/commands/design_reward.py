@@ -224,6 +224,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "children keep a cleared environment, limits and the JSON boundary, but can read your files "
         "and reach the network); never with a model you do not control",
     )
+    p.add_argument(
+        "--allow-no-cgroup",  # laenet.design.sandbox.cgroups.ALLOW_OPTION, named here without importing it
+        action="store_true",
+        help="run isolated children where no cgroup can cap the memory of their whole process tree (then "
+        "each of a child's processes may use its whole memory allowance); without it such a machine is refused",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in --out where it stopped")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
@@ -500,7 +506,9 @@ def run(args: argparse.Namespace) -> None:
         runner = round_runner = RoundRunner(workers)
         isolation = None
     else:
-        isolation = Isolation.require(unsafe_ok=args.no_isolation or designer.name == "evolve")
+        isolation = Isolation.require(
+            unsafe_ok=args.no_isolation or designer.name == "evolve", allow_no_cgroup=args.allow_no_cgroup
+        )
         runner, round_runner = make_runner(workers, args.ray_address, isolation), None
     progress = None if args.quiet else RichProgress() if is_terminal() else LineProgress()
     try:

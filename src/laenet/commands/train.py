@@ -60,6 +60,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "a model-written reward file)",
     )
     p.add_argument(
+        "--allow-no-cgroup",
+        action="store_true",
+        help="with an isolated training: run where no cgroup can cap the memory of the children's process trees "
+        "(each process then bounded on its own); without it such a machine is refused",
+    )
+    p.add_argument(
         "--trust-model-code",  # laenet.model.rewards.TRUST_OPTION, named here without importing torch
         dest="trust_model_code",
         action="store_true",
@@ -272,7 +278,7 @@ def run_isolated(
             None,
             config,
             run_dir.resolve(),
-            Isolation.require(),
+            Isolation.require(allow_no_cgroup=args.allow_no_cgroup),
             config.eval_episodes,
             config.eval_seed,
             ISOLATED_TIMEOUT_S,

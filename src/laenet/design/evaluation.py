@@ -498,7 +498,8 @@ class RayRunner:
     """
 
     def __init__(self, address: str, isolation: Isolation | None = None) -> None:
-        self._mode = (isolation or default_isolation()).mode
+        chosen = isolation or default_isolation()
+        self._mode = (chosen.mode, chosen.allow_no_cgroup)
         self._ray = connect_ray(address)
         self._task = self._ray.remote(num_cpus=1, max_retries=0)(_train_on_ray)
 
@@ -530,8 +531,8 @@ class RayRunner:
         self._ray.shutdown()
 
 
-def _train_on_ray(job: TrainingJob, mode: Mode) -> TrainingOutcome:
-    return train_candidate(job, Isolation(mode))
+def _train_on_ray(job: TrainingJob, mode: tuple[Mode, bool]) -> TrainingOutcome:
+    return train_candidate(job, Isolation(*mode))
 
 
 def make_runner(workers: int, ray_address: str | None, isolation: Isolation | None = None) -> Runner:

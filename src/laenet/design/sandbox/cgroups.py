@@ -1,6 +1,8 @@
 """The cgroups of isolated children (:mod:`laenet.design.sandbox.isolation`): where laenet may create them on this
-machine (cgroup v1 or v2, memory and pids controllers), and one per child, whose every process is killed
-when the child ends."""
+machine (cgroup v1 or v2, memory and pids controllers), and one per child, whose memory limit is lowered to
+what its tree holds when it is ready plus its allowance before any candidate code runs, and whose every
+process is killed when the child ends.  Where no usable cgroup exists, isolated children are refused
+(:data:`NO_CGROUP_HINT`) unless the caller allows the per-process limits alone."""
 
 from __future__ import annotations
 
@@ -16,6 +18,11 @@ from pathlib import Path
 from laenet.errors import LaenetError
 
 CGROUP_PREFIX = "laenet-"
+ALLOW_OPTION = "--allow-no-cgroup"
+NO_CGROUP_HINT = (
+    "without one, a child's memory is bounded per process only (each of its processes may use the whole "
+    f"allowance); pass {ALLOW_OPTION} to accept that"
+)
 
 
 @dataclass(frozen=True)
@@ -149,6 +156,29 @@ class ChildCgroup:
         except OSError as exc:
             self.remove()
             raise LaenetError(f"cannot set up the cgroup {exc.filename} of a child ({exc.strerror})") from None
+
+    def cap(self, allowance: int) -> bool:
+        """Lower the memory limit to what the tree is charged now plus ``allowance`` bytes (called once the
+        child is ready and before it runs candidate code, so that the allowance is the whole tree's); False
+        where the kernel refuses (the tree already holds more than the start-up limit allowed)."""
+        folder = self.folders[0] if self.layout.version == 2 else self._memory_folder()
+        usage_file = "memory.usage_in_bytes" if self.layout.version == 1 else "memory.current"
+        try:
+            limit = int((folder / usage_file).read_text()) + allowance
+            if self.layout.version == 1:  # the limit first: memsw may never be below it
+                _write(folder / "memory.limit_in_bytes", limit)
+                if (folder / "memory.memsw.limit_in_bytes").exists():
+                    _write(folder / "memory.memsw.limit_in_bytes", limit)
+            else:
+                _write(folder / "memory.max", limit)
+        except (OSError, ValueError):  # EBUSY: more is charged than the new limit, and none of it reclaimable
+            return False
+        return True
+
+    def _memory_folder(self) -> Path:
+        return next(
+            folder for (controller, _), folder in zip(self.layout.parents, self.folders) if controller == "memory"
+        )
 
     @property
     def procs(self) -> list[str]:

@@ -111,7 +111,7 @@ def main(argv: list[str]) -> None:
         envelope = json.loads(request.read(MAX_REQUEST_BYTES).decode("utf-8"))
     limits = ChildLimits(**envelope["limits"])
     limit_process(limits)
-    channel = Channel(int(fd))
+    channel = Channel(int(fd), int(envelope["fds"]["go"]))
     TASKS[task](envelope["request"], limits, channel, envelope["fds"])
 
 

@@ -12,20 +12,27 @@ import signal
 from collections.abc import Mapping
 from typing import Any
 
-from laenet.design.sandbox.isolation import READY, ChildLimits
+from laenet.design.sandbox.isolation import GO, READY, ChildLimits
 
 PR_SET_PDEATHSIG = 1
 PROCESSES_PER_UID = 1024  # RLIMIT_NPROC counts every process of the (unprivileged) uid on the machine
 
 
 class Channel:
-    """The answer pipe: the ready byte, then one JSON object."""
+    """The answer pipe: the ready byte, then one JSON object; and the parent's go byte, awaited after ready."""
 
-    def __init__(self, fd: int) -> None:
+    def __init__(self, fd: int, go_fd: int) -> None:
         self.fd = fd
+        self.go_fd = go_fd
 
     def ready(self) -> None:
+        """Say that the child is ready, and wait until the parent has capped its tree's memory (its go byte);
+        without it, end here: no candidate code runs uncapped."""
         os.write(self.fd, READY)
+        go = os.read(self.go_fd, 1)
+        os.close(self.go_fd)
+        if go != GO:
+            os._exit(1)
 
     def answer(self, data: Mapping[str, Any]) -> None:
         payload = json.dumps(data, allow_nan=False).encode("utf-8")

@@ -14,13 +14,15 @@ child's cgroups and a session keyring of its own, drops to an unprivileged uid w
   request and any other input as read-only descriptors (no path of the parent's), stdout and stderr into a
   log file of the parent's, a process group and cgroups of its own whose every process is killed when the
   child ends, times out or is stopped, and the limits of :class:`ChildLimits`: memory and processes of the
-  whole tree by cgroup where the machine has one for laenet (:func:`cgroup_layout`), and hard rlimits the
-  child sets on itself before it runs any candidate code.
+  whole tree by cgroup (:func:`cgroup_layout`; a machine without one is refused unless
+  ``allow_no_cgroup``), and hard rlimits the child sets on itself before it runs any candidate code.
 
 The child answers on a pipe: one byte when it is ready (its start-up, importing torch, is not charged to
-the candidate), then one JSON object, read with a size cap.  ``mode="none"`` (``--no-isolation``) keeps the
-separate process, the cleared environment, the cgroups, the limits and the JSON boundary but not the
-namespaces nor the unprivileged uid: it is unsafe for code written by a model.
+the candidate); the parent then lowers the tree's memory limit to what it holds plus
+:attr:`ChildLimits.memory_mb` and only then sends the go byte on a second pipe, which the child waits for
+before it runs candidate code; then the child's one JSON object, read with a size cap.  ``mode="none"``
+(``--no-isolation``) keeps the separate process, the cleared environment, the cgroups, the limits and the
+JSON boundary but not the namespaces nor the unprivileged uid: it is unsafe for code written by a model.
 
 :mod:`laenet.design.sandbox.bwrap` builds bubblewrap's command line, :mod:`laenet.design.sandbox.cgroups` the
 cgroups, and :mod:`laenet.design.sandbox.untrusted` checks what a child leaves behind and answers.
@@ -38,7 +40,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -54,25 +56,27 @@ from laenet.design.sandbox.bwrap import (
     bwrap_plan,
     bwrap_version,
 )
-from laenet.design.sandbox.cgroups import ChildCgroup, cgroup_layout
+from laenet.design.sandbox.cgroups import NO_CGROUP_HINT, ChildCgroup, cgroup_layout
 from laenet.design.sandbox.untrusted import plain_text
 from laenet.errors import LaenetError
 
 CHILD_MODULE = "laenet.design.sandbox.child"
 LAUNCHER = str(Path(__file__).with_name("launcher.py"))
 READY = b"R"
+GO = b"G"  # the parent's answer to READY: the tree's memory limit is set, candidate code may run
 MAX_RESULT_BYTES = 1 << 20  # a child's JSON answer beyond this is not read
 EXIT_GRACE_S = 5.0  # how long a child that closed its answer pipe may take to exit before it is killed
 MAX_LOG_BYTES = 4096  # the tail of a child's log shown when the child itself fails to start
-STARTUP_MEMORY_MB = 768  # what a ready child (interpreter, torch, laenet) may hold besides memory_mb
+STARTUP_MEMORY_MB = 768  # what a starting child (interpreter, torch, laenet) may hold besides memory_mb, until ready
 Mode = Literal["bwrap", "none"]
 
 
 @dataclass(frozen=True)
 class ChildLimits:
-    """What one child may use: wall and CPU time after it is ready; memory beyond its start-up (the whole
-    process tree by cgroup, and as address space per process); size of any file it writes; processes and
-    threads of its tree (cgroup; else a per-uid rlimit); size of its private ``/tmp``; the start-up allowance."""
+    """What one child may use: wall and CPU time after it is ready; memory beyond what it holds when ready
+    (the whole process tree by cgroup, and as address space per process); size of any file it writes;
+    processes and threads of its tree (cgroup; else a per-uid rlimit); size of its private ``/tmp``; the
+    start-up allowance."""
 
     time_s: float
     memory_mb: int = 1024
@@ -150,11 +154,17 @@ class Child:
         self._private = tempfile.TemporaryDirectory(prefix="laenet-child-")
         self._log_file = Path(self._private.name) / "log.txt"
         self.stopped = False
-        layout, _ = cgroup_layout()
+        layout, why = cgroup_layout()
+        if layout is None and not isolation.allow_no_cgroup:
+            _close_all(fds.values())
+            self._private.cleanup()
+            raise LaenetError(no_cgroup_problem(why))
         memory = (limits.memory_mb + STARTUP_MEMORY_MB) << 20
         self.cgroup = ChildCgroup(layout, memory, limits.processes) if layout is not None else None
         handed = dict(fds)
         try:
+            go_read, self._go = os.pipe()
+            handed["go"] = go_read
             request_fd = memory_file(
                 "laenet-request",
                 json.dumps({"task": task, "limits": limits.to_json(), "fds": handed, "request": request}).encode(
@@ -213,11 +223,18 @@ class Child:
             isolation._running.add(self)
 
     def _cleanup_setup(self, handed: Mapping[str, int]) -> None:
-        if hasattr(self, "_read_end"):
-            _close(self._read_end)
+        for name in ("_read_end", "_go"):
+            if hasattr(self, name):
+                _close(getattr(self, name))
         if self.cgroup is not None:
             self.cgroup.remove()
         self._private.cleanup()
+
+    def _close_go(self) -> None:
+        """Close the go pipe once (a descriptor closed twice may by then be another child's)."""
+        fd, self._go = self._go, -1
+        if fd >= 0:
+            _close(fd)
 
     def kill(self, stopped: bool = False) -> None:
         """Kill the child's process group (and, through its pid namespace, everything it started)."""
@@ -229,8 +246,18 @@ class Child:
 
     def wait(self) -> ChildExit:
         """The child's ready byte and answer within its limits, then its end; every process of it is killed."""
+        capped = True
+
+        def go() -> bool:
+            nonlocal capped
+            capped = self.cgroup is None or self.cgroup.cap(self.limits.memory_mb << 20)
+            if capped:
+                _write_all(self._go, GO)
+            self._close_go()
+            return capped
+
         try:
-            ready, timed_out, data, too_long = _converse(self._read_end, self.limits)
+            ready, timed_out, data, too_long = _converse(self._read_end, self.limits, go)
             if not timed_out:
                 self.process.wait(EXIT_GRACE_S)  # a child that has answered exits on its own
         except subprocess.TimeoutExpired:
@@ -239,7 +266,9 @@ class Child:
             self.kill()
             self.process.wait()
             _close(self._read_end)
+            self._close_go()
             oom, pids = self.cgroup.events() if self.cgroup is not None else (False, False)
+            oom = oom or not capped
             if self.cgroup is not None:
                 self.cgroup.remove()
             with self.isolation._lock:
@@ -255,21 +284,33 @@ class Child:
 class Isolation:
     """Starts children in ``mode`` and kills the ones still running on :meth:`close`."""
 
-    def __init__(self, mode: Mode = "bwrap") -> None:
+    def __init__(self, mode: Mode = "bwrap", allow_no_cgroup: bool = False) -> None:
         if mode not in ("bwrap", "none"):
             raise ValueError(f"unknown isolation mode {mode!r}")
         self.mode = mode
+        self.allow_no_cgroup = allow_no_cgroup  # start children where no cgroup caps their process tree
         self._running: set[Child] = set()
         self._lock = threading.Lock()
 
     @classmethod
-    def require(cls, unsafe_ok: bool = False, why: str = "running code written by a language model") -> Isolation:
-        """bubblewrap isolation, or ``mode="none"`` where it cannot run and ``unsafe_ok``; else a LaenetError."""
+    def require(
+        cls,
+        unsafe_ok: bool = False,
+        why: str = "running code written by a language model",
+        allow_no_cgroup: bool = False,
+    ) -> Isolation:
+        """bubblewrap isolation, or ``mode="none"`` where it cannot run and ``unsafe_ok``; else a LaenetError.
+        A machine without a usable cgroup is refused too, unless ``allow_no_cgroup`` (or ``unsafe_ok``, for
+        laenet's own code)."""
+        allow_no_cgroup = allow_no_cgroup or unsafe_ok
+        layout, reason = cgroup_layout()
+        if layout is None and not allow_no_cgroup:
+            raise LaenetError(no_cgroup_problem(reason))
         problem = bwrap_problem()
         if problem is None:
-            return cls("bwrap")
+            return cls("bwrap", allow_no_cgroup)
         if unsafe_ok:
-            return cls("none")
+            return cls("none", allow_no_cgroup)
         hint = (
             INSTALL_HINT
             if "not installed" in problem or "too old" in problem
@@ -320,6 +361,11 @@ class Isolation:
             child.kill()
 
 
+def no_cgroup_problem(reason: str) -> str:
+    """The one line that refuses isolated children on a machine without a usable cgroup."""
+    return f"no cgroup can cap the memory of an isolated child's process tree here ({reason}); {NO_CGROUP_HINT}"
+
+
 def memory_file(name: str, data: bytes) -> int:
     """A read-only descriptor of an anonymous in-memory file holding ``data``."""
     fd = os.memfd_create(name, os.MFD_CLOEXEC)
@@ -339,9 +385,22 @@ def _close(fd: int) -> None:
         pass
 
 
-def _converse(fd: int, limits: ChildLimits) -> tuple[bool, bool, bytes, bool]:
-    """Wait for the ready byte (``startup_s``), then for the end of the answer or ``time_s``: whether it
-    was ready, whether it then timed out, the bytes after the ready byte, and whether they were too many."""
+def _close_all(fds: Any) -> None:
+    for fd in fds:
+        _close(fd)
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    try:
+        os.write(fd, data)
+    except OSError:  # the child is gone: its end is seen when the answer pipe closes
+        pass
+
+
+def _converse(fd: int, limits: ChildLimits, go: Callable[[], bool]) -> tuple[bool, bool, bytes, bool]:
+    """Wait for the ready byte (``startup_s``), call ``go`` (which lets the child run; False: it may not),
+    then wait for the end of the answer or ``time_s``: whether it was ready, whether it then timed out, the
+    bytes after the ready byte, and whether they were too many."""
     selector = selectors.DefaultSelector()
     selector.register(fd, selectors.EVENT_READ)
     data = bytearray()
@@ -361,6 +420,8 @@ def _converse(fd: int, limits: ChildLimits) -> tuple[bool, bool, bytes, bool]:
                 ready = chunk[:1] == READY
                 if not ready:
                     return False, False, b"", False
+                if not go():
+                    return True, False, b"", False
                 chunk = chunk[1:]
                 deadline = time.monotonic() + limits.time_s
             data += chunk
@@ -397,7 +458,7 @@ def bwrap_problem() -> str | None:
     if version[:2] < MIN_BWRAP:
         return f"bubblewrap {'.'.join(map(str, version))} is too old (--disable-userns and --size need 0.8)"
     try:
-        end = Isolation("bwrap").probe()
+        end = Isolation("bwrap", allow_no_cgroup=True).probe()  # the probe runs no candidate code
     except LaenetError as exc:
         return str(exc)
     if end is not None:
