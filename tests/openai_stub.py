@@ -14,7 +14,10 @@ the stream stops the answer (counted in ``cancelled``; ``streamed`` holds the ch
 ``POST /extras/tokenize/count``.
 
 ``refuse_constraints=True`` answers HTTP 400 to a request that carries a constraint on the answer's form
-(``response_format`` or ``grammar``), like a server without structured outputs.
+(``response_format`` or ``grammar``), like a server without structured outputs.  With ``token`` every route
+(``GET /v1/models`` too) answers HTTP 401 unless the request carries ``Authorization: Bearer TOKEN``, like
+llama-cpp-python's server started with an API key; ``listen`` serves on that listening socket (TCP or Unix)
+instead of a free loopback port.
 
 ``CANDIDATES`` holds LLM answers with reward code: good ones and one per way a candidate can be bad;
 ``STRUCTURED`` holds structured answers (laenet's reward language): good, naive, hostile and malformed ones.
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import json
 import re
+import socket
 import threading
 import time
 from collections import deque
@@ -198,8 +202,11 @@ class OpenAIStub:
         serial: bool = False,
         tokenizer: bool = False,
         refuse_constraints: bool = False,
+        token: str | None = None,
+        listen: socket.socket | None = None,
     ) -> None:
         self.answers: deque[str] = deque(answers or [])
+        self.token = token
         self.failures: deque[StubFailure] = deque()
         self.max_choices = max_choices
         self.delay_s = delay_s
@@ -213,12 +220,19 @@ class OpenAIStub:
         self.tokenized: list[str] = []
         self._lock = threading.Lock()
         self._serial = threading.Lock() if serial else None
-        self._server = ThreadingHTTPServer(("127.0.0.1", 0), self._handler_class())
+        self._server = ThreadingHTTPServer(("127.0.0.1", 0), self._handler_class(), bind_and_activate=listen is None)
+        if listen is not None:
+            self._server.socket.close()
+            self._server.socket = listen
         self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
 
     @property
     def base_url(self) -> str:
         return f"http://127.0.0.1:{self._server.server_address[1]}/v1"
+
+    def serve_forever(self) -> None:
+        """Serve in this thread until the process ends (a stub server of its own process)."""
+        self._server.serve_forever()
 
     def __enter__(self) -> OpenAIStub:
         self._thread.start()
@@ -284,9 +298,25 @@ class OpenAIStub:
         stub = self
 
         class Handler(BaseHTTPRequestHandler):
+            def _authorised(self) -> bool:
+                if stub.token is None or self.headers.get("Authorization") == f"Bearer {stub.token}":
+                    return True
+                self._send(401, {"error": {"message": "Invalid API key", "type": "unauthorized"}})
+                return False
+
+            def do_GET(self) -> None:  # noqa: N802 (http.server's naming)
+                if not self._authorised():
+                    return
+                if self.path.rstrip("/") == "/v1/models":
+                    self._send(200, {"object": "list", "data": [{"id": "stub-model", "object": "model"}]})
+                else:
+                    self._send(404, {"error": {"message": f"no route {self.path}", "type": "not_found"}})
+
             def do_POST(self) -> None:  # noqa: N802 (http.server's naming)
                 length = int(self.headers.get("Content-Length") or 0)
                 raw = self.rfile.read(length)
+                if not self._authorised():
+                    return
                 if stub.tokenizer and self.path == "/extras/tokenize/count":
                     text = str(json.loads(raw or b"{}").get("input", ""))
                     stub.tokenized.append(text)
@@ -345,3 +375,83 @@ class OpenAIStub:
                 pass
 
         return Handler
+
+
+class RawEndpoint:
+    """A loopback HTTP server whose every request is answered by ``handler(request)`` writing raw bytes to
+    ``request.wfile`` (status line, headers, a body at any pace): a hostile or broken endpoint.  It records
+    the headers of each request (``headers``), how many body bytes ``send`` wrote before the client went
+    away (``sent``), and whether it went away (``closed``)."""
+
+    def __init__(self, handler: Any) -> None:
+        self.handler = handler
+        self.headers: list[dict[str, str]] = []
+        self.sent = 0
+        self.closed = threading.Event()
+        endpoint = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def _any(self) -> None:
+                length = int(self.headers.get("Content-Length") or 0)
+                self.rfile.read(length)
+                endpoint.headers.append({k.lower(): v for k, v in self.headers.items()})
+                try:
+                    endpoint.handler(self)
+                except (BrokenPipeError, ConnectionResetError):
+                    endpoint.closed.set()
+
+            do_POST = do_GET = _any  # noqa: N815 (http.server's naming)
+
+            def send(self, data: bytes) -> None:
+                self.wfile.write(data)
+                self.wfile.flush()
+                endpoint.sent += len(data)
+
+            def log_message(self, format: str, *args: object) -> None:
+                pass
+
+        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._server.daemon_threads = True
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self._server.server_address[1]}/v1"
+
+    def __enter__(self) -> RawEndpoint:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._server.shutdown()
+        self._server.server_close()
+        self._thread.join()
+
+
+def json_reply(payload: Any, status: int = 200, raw: bytes | None = None) -> Any:
+    """A :class:`RawEndpoint` handler answering ``payload`` as JSON (or the bytes ``raw`` as they are)."""
+
+    def handler(request: Any) -> None:
+        data = raw if raw is not None else json.dumps(payload).encode("utf-8")
+        request.send_response(status)
+        request.send_header("Content-Type", "application/json")
+        request.send_header("Content-Length", str(len(data)))
+        request.end_headers()
+        request.send(data)
+
+    return handler
+
+
+def completion(content: Any = "ok", usage: Any = None, choices: Any = None) -> dict[str, Any]:
+    """A chat completion of one choice (or the given ``choices``) and ``usage``."""
+    return {
+        "id": "chatcmpl-raw",
+        "object": "chat.completion",
+        "model": "m",
+        "choices": choices
+        if choices is not None
+        else [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}],
+        "usage": usage if usage is not None else {"prompt_tokens": 1, "completion_tokens": 1},
+    }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import multiprocessing
 import re
 import socket
@@ -11,9 +12,17 @@ from pathlib import Path
 
 import pytest
 import torch
-from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
+from cli_runner import run_cli as cli
+from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub, RawEndpoint, completion, json_reply
 
-from laenet.design.designers.llm_client import LLMBudgetError, LLMClient, LLMConfig, LLMEndpointError
+from laenet.design.designers.llm_client import (
+    MAX_ANSWER_BYTES,
+    LLMBudgetError,
+    LLMClient,
+    LLMConfig,
+    LLMEndpointError,
+)
+from laenet.design.designers.llm_designer import LLMDesigner
 from laenet.design.designers.prompting import (
     CandidateFeedback,
     describe_scenario,
@@ -21,6 +30,9 @@ from laenet.design.designers.prompting import (
     load_prompts,
     refinement_messages,
 )
+from laenet.design.evaluation import EvaluationConfig, LocalRunner
+from laenet.design.journal import JOURNAL_FILE
+from laenet.design.loop import DesignConfig, design_reward
 from laenet.design.sandbox.check import (
     CheckResult,
     SandboxLimits,
@@ -32,12 +44,15 @@ from laenet.design.sandbox.check import (
     write_reward_module,
 )
 from laenet.design.sandbox.samples import sample_contexts
+from laenet.design.sandbox.static_rules import MAX_CODE_ANSWER_CHARS
+from laenet.design.sandbox.untrusted import strict_json
 from laenet.errors import LaenetError
 from laenet.model.rewards import LAENET_WRITTEN, MODEL_WRITTEN, RewardContext, load_reward, provenance_of, split_reward
 from laenet.model.scenario import load_scenario
 
 HI = [{"role": "user", "content": "write a reward"}]
 LIMITS = SandboxLimits(time_s=1.0, memory_mb=256)
+TINY_DESIGN = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)
 
 
 def config(stub: OpenAIStub, **changes: object) -> LLMConfig:
@@ -74,11 +89,11 @@ def test_k_samples_in_one_request_with_usage_and_api_key(monkeypatch):
     assert client.usage.calls == 1 and client.usage.completion_tokens == 3 and client.usage.prompt_tokens == 3
 
 
-def test_placeholder_key_without_env(monkeypatch):
+def test_no_key_without_env(monkeypatch):
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
     with OpenAIStub(["a"]) as stub:
         LLMClient(config(stub)).sample(HI, 1)
-    assert stub.headers[0]["authorization"] == "Bearer not-needed"
+    assert "authorization" not in stub.headers[0]
 
 
 def test_server_that_ignores_n_is_asked_once_per_sample():
@@ -175,6 +190,131 @@ def test_bad_settings_are_user_errors():
         LLMConfig("http://x/v1", "m", budget_calls=0)
     with pytest.raises(LaenetError, match="timeout"):
         LLMConfig("http://x/v1", "m", timeout_s=0)
+
+
+# -------------------------------------------------------------------------------- a hostile endpoint
+def raw_config(endpoint: RawEndpoint, tmp_path: Path, **changes: object) -> LLMConfig:
+    return LLMConfig(
+        **{"base_url": endpoint.base_url, "model": "m", "max_retries": 0, "cache_dir": tmp_path / "cache", **changes}
+    )
+
+
+def one_line_error(client: LLMClient) -> str:
+    with pytest.raises(LLMEndpointError) as info:
+        client.sample(HI, 1)
+    message = str(info.value)
+    assert "\n" not in message and "\x1b" not in message, message
+    return message
+
+
+def test_a_huge_answer_is_given_up_on_at_the_cap_and_never_cached(tmp_path):
+    """48 MB of answer, announced or not: reading stops at the cap (a choice's MAX_ANSWER_BYTES), and nothing
+    reaches the cache."""
+    big = json.dumps(completion("x" * (48 << 20))).encode()
+
+    def unannounced(request):  # no Content-Length: the body ends when the connection closes
+        request.send_response(200)
+        request.send_header("Content-Type", "application/json")
+        request.send_header("Connection", "close")
+        request.end_headers()
+        for start in range(0, len(big), 1 << 16):
+            request.send(big[start : start + (1 << 16)])
+
+    for handler, reason in ((json_reply(None, raw=big), "announced a body of"), (unannounced, "sent more than")):
+        with RawEndpoint(handler) as endpoint:
+            message = one_line_error(LLMClient(raw_config(endpoint, tmp_path)))
+            endpoint.closed.wait(10)
+        assert reason in message and str(MAX_ANSWER_BYTES) in message, message
+        assert endpoint.sent < 12 << 20  # the cap plus what the sockets' buffers took before the client left
+        assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").iterdir())
+
+
+def drip(total: int, every_s: float, stream: bool = False):
+    """A handler that sends its headers, then one byte every ``every_s`` seconds, ``total`` bytes in all."""
+
+    def handler(request):
+        request.send_response(200)
+        request.send_header("Content-Type", "text/event-stream" if stream else "application/json")
+        request.send_header("Content-Length", str(total))
+        request.end_headers()
+        for _ in range(total):
+            request.send(b":" if stream else b" ")  # an SSE comment, or JSON's whitespace: nothing ever parses
+            time.sleep(every_s)
+
+    return handler
+
+
+@pytest.mark.parametrize("stream", [False, True])
+def test_a_dripped_body_ends_at_the_requests_deadline(stream, tmp_path):
+    """One byte every 0.5 s keeps no read waiting longer than a per-read timeout would allow, yet the request
+    ends at its one deadline (2 s), long before the 60 bytes are sent."""
+    with RawEndpoint(drip(60, 0.5, stream)) as endpoint:
+        client = LLMClient(raw_config(endpoint, tmp_path, timeout_s=2.0, stream=stream))
+        message = one_line_error(client)
+        assert endpoint.closed.wait(10)  # the client went away...
+    assert "did not answer within 2 s" in message, message
+    assert endpoint.sent < 20  # ... after about 4 of the 60 bytes
+
+
+def test_no_redirect_is_followed(tmp_path, monkeypatch):
+    """A 307 to another host (or to the same one) is an error naming where it pointed; the prompt and the key
+    go nowhere else."""
+    with OpenAIStub(["elsewhere"]) as other:
+
+        def redirect(request):
+            request.send_response(307)
+            request.send_header("Location", f"{other.base_url}/chat/completions")
+            request.send_header("Content-Length", "0")
+            request.end_headers()
+
+        with RawEndpoint(redirect) as endpoint:
+            monkeypatch.setenv("OPENAI_API_KEY", "sk-not-for-them")
+            message = one_line_error(LLMClient(raw_config(endpoint, tmp_path)))
+        assert other.requests == [] and other.headers == []
+    assert "answered HTTP 307: a redirect to http://127.0.0.1:" in message and "follows no redirect" in message
+
+
+@pytest.mark.parametrize(
+    "body, reason",
+    [
+        (completion(usage={"prompt_tokens": "many", "completion_tokens": 1}), "usage.prompt_tokens: Input should be"),
+        (completion(choices=["str"]), "choices.0: Input should be a valid dictionary"),
+        (completion(content=["not", "text"]), "choices.0.message.content: Input should be a valid string"),
+        (completion(usage={"prompt_tokens": -5}), "usage.prompt_tokens: Input should be greater than or equal to 0"),
+        (completion(usage={"prompt_tokens": 10**30}), "usage.prompt_tokens: Input should be less than or equal"),
+        (b'{"choices": [{"message": {"content": "x"}}], "usage": {"prompt_tokens": 1e999}}', "beyond a float"),
+        (b'{"choices": [{"message": {"content": "x"}}], "usage": {"prompt_tokens": NaN}}', "NaN is not a JSON"),
+        (b'{"choices": [{"message": {"content": "\xff"}}]}', "not UTF-8"),
+        (b"[" * 5000 + b"]" * 5000, "nested more than"),
+    ],
+)
+def test_a_reply_of_another_form_is_one_line_and_no_traceback(body, reason, tmp_path):
+    handler = json_reply(None, raw=body) if isinstance(body, bytes) else json_reply(body)
+    with RawEndpoint(handler) as endpoint:
+        message = one_line_error(LLMClient(raw_config(endpoint, tmp_path)))
+    assert reason in message, message
+    assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").iterdir())
+
+
+def test_a_hostile_reply_ends_design_reward_with_one_line_and_keeps_the_journal(capsys, tmp_path, monkeypatch):
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    body = completion(usage={"prompt_tokens": "many"})
+    with RawEndpoint(json_reply(body)) as endpoint:
+        code, out, err = cli(
+            capsys,
+            *("design-reward", "dist-i", "--base-url", endpoint.base_url, "--model", "m", "--quiet"),
+            *("--out", str(tmp_path / "d"), "--llm-retries", "0"),
+        )
+    assert code == 2 and out == "" and err.count("\n") == 1 and "unknown form: usage.prompt_tokens" in err, err
+    events = [json.loads(line) for line in (tmp_path / "d" / JOURNAL_FILE).read_text().splitlines()]
+    assert [e["event"] for e in events] == ["run"]  # the run, kept: --resume asks again
+
+
+def test_strict_json_refuses_what_json_would_let_through():
+    assert strict_json(b'{"a": [1, 2.5, "\\u00e9"]}') == {"a": [1, 2.5, "\u00e9"]}
+    for bad in (b"Infinity", b"-Infinity", b"NaN", b"1e400", b"[1e999]", b"\xc3", b"1" * 5000):
+        with pytest.raises(ValueError):
+            strict_json(bad)
 
 
 # ------------------------------------------------------------------------------------------- checking
@@ -564,3 +704,40 @@ def test_a_round_trip_feeds_rejection_reasons_into_the_next_request(scenario, tm
     prompt = stub.requests[-1]["messages"][-1]["content"]
     assert results[1].reason in prompt and results[2].reason in prompt
     assert "returned NaN on the 'last uploads' sample" in prompt and "syntax error line 4" in prompt
+
+
+# ------------------------------------------------------------------------------- answers the loop survives
+def test_a_lone_surrogate_is_rejected_with_a_reason_and_resumes(scenario, tmp_path):
+    """``\ud800`` in an answer (valid JSON, no valid Unicode): rejected at extraction with the reason, and
+    neither the run nor its --resume crashes on writing it."""
+    broken = CANDIDATES["good_max_backlog"].replace("Reasoning:", "Reasoning \ud800:")
+    config = DesignConfig(candidates=1, rounds=1, retries=0, finalists=1, final_seeds=1, evaluation=TINY_DESIGN)
+    out = tmp_path / "d"
+
+    def run(stub: OpenAIStub, resume: bool):
+        client = LLMClient(LLMConfig(stub.base_url, "m", backoff_s=0.01, cache_dir=out / "llm_cache"))
+        designer = LLMDesigner(client, scenario, load_prompts())
+        return design_reward(scenario, designer, config, out, LocalRunner(1), resume=resume)
+
+    with OpenAIStub([broken]) as stub:
+        first = run(stub, resume=False)
+    (row,) = first.rounds[0]
+    assert row["stage"] == "extract" and "lone surrogate U+D800 at character 10" in row["error"], row
+    with OpenAIStub([]) as stub:
+        again = run(stub, resume=True)
+        assert stub.requests == []
+    assert again.summary()["rounds"] == first.summary()["rounds"]
+    for line in (out / JOURNAL_FILE).read_text().splitlines():
+        strict_json(line.encode())
+
+
+def test_a_repair_quotes_the_rejected_answer_as_valid_bounded_text(scenario):
+    with OpenAIStub(["fixed", "fixed again"]) as stub:
+        designer = LLMDesigner(LLMClient(config(stub)), scenario, load_prompts())
+        designer.repair("r0c0a1", {"messages": HI}, "code \ud800 here", "a reason")
+        designer.repair("r0c0a2", {"messages": HI}, "y" * (MAX_CODE_ANSWER_CHARS + 10), "too long")
+    surrogate, long = (request["messages"][-2]["content"] for request in stub.requests)
+    assert surrogate == "code \ufffd here"
+    assert long.startswith("y" * MAX_CODE_ANSWER_CHARS) and long.endswith(
+        f"[... cut: the answer was {MAX_CODE_ANSWER_CHARS + 10} characters long]"
+    )

@@ -7,9 +7,12 @@ real model through llama-cpp-python's server is in ``test_local_llm.py`` (marker
 from __future__ import annotations
 
 import json
+import os
+import stat
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -343,3 +346,159 @@ def test_the_server_launcher_dies_with_its_parent(tmp_path):
     while alive(pid) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not alive(pid)
+
+
+# ------------------------------------------------------------------------------ nobody else's server
+TESTS = Path(__file__).parent
+# another user of the machine: finds llama-cpp-python's server in the process list and takes its port (or
+# socket) while the model loads, answers for it, and records what it is sent; prints that when stdin closes
+HOSTILE = r"""
+import glob, json, os, socket, sys, threading, time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+seen = {"requests": [], "authorization": [], "took": None, "tried": []}
+
+class Handler(BaseHTTPRequestHandler):
+    def _any(self):
+        body = self.rfile.read(int(self.headers.get("Content-Length") or 0))
+        seen["requests"].append(self.path)
+        seen["authorization"].append(self.headers.get("Authorization"))
+        if self.path.endswith("/tokenize/count"):
+            return self._json({"count": 3})
+        if self.path.endswith("/models"):
+            return self._json({"object": "list", "data": [{"id": "m"}]})
+        self.send_response(200)
+        self.send_header("Content-Type", "text/event-stream")
+        self.end_headers()
+        for i, word in enumerate(["hostile", " answer", ""]):
+            choice = {"index": 0, "delta": {"content": word}, "finish_reason": "stop" if i == 2 else None}
+            self.wfile.write(("data: " + json.dumps({"choices": [choice]}) + "\n\n").encode())
+            self.wfile.flush()
+            time.sleep(0.05)
+        self.wfile.write(b"data: [DONE]\n\n")
+
+    def _json(self, payload):
+        data = json.dumps(payload).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(data)))
+        self.end_headers()
+        self.wfile.write(data)
+
+    do_GET = do_POST = _any
+
+    def log_message(self, *args):
+        pass
+
+def take():
+    sockets = []
+    for name in glob.glob("/proc/[0-9]*/cmdline"):
+        try:
+            args = open(name, "rb").read().split(b"\0")
+        except OSError:
+            continue
+        if not any(b"llama_cpp" in a for a in args):
+            continue
+        sockets += [a.decode() for a in args if a.endswith(b".sock")]
+        if b"--port" in args:
+            port = int(args[args.index(b"--port") + 1])
+            try:
+                server = ThreadingHTTPServer(("127.0.0.1", port), Handler)
+            except OSError as exc:
+                note(f"port {port}: {exc}")
+                continue
+            threading.Thread(target=server.serve_forever, daemon=True).start()
+            return f"port {port}"
+    for path in glob.glob("/tmp/laenet-llm-*") + sockets:
+        target = path if path.endswith(".sock") else os.path.join(path, "server.sock")
+        s = socket.socket(socket.AF_UNIX)
+        try:
+            s.bind(target)
+        except OSError as exc:
+            note(f"{target}: {exc.strerror}")
+        s.close()
+    return None
+
+def note(entry):
+    if entry not in seen["tried"]:
+        seen["tried"].append(entry)
+
+def scan():
+    deadline = time.time() + 60
+    while seen["took"] is None and time.time() < deadline:
+        seen["took"] = take()
+        time.sleep(0.02)
+
+threading.Thread(target=scan, daemon=True).start()
+sys.stdin.read()
+print(json.dumps(seen))
+"""
+
+
+@pytest.fixture
+def stand_in(monkeypatch, tmp_path):
+    """llama-cpp-python's server replaced by tests/fake_llama (the OpenAI stub behind its command line and
+    API) for the servers this test starts, and a model file of the right magic."""
+    monkeypatch.setattr(local_server, "server_installed", lambda: True)
+    monkeypatch.setenv("PYTHONPATH", f"{TESTS / 'fake_llama'}:{TESTS}")
+    monkeypatch.setenv("LAENET_FAKE_ANSWERS", json.dumps(["w1 w2 w3 " * 20, "genuine answer"]))
+    model = tmp_path / "m.gguf"
+    model.write_bytes(b"GGUF" + bytes(16))
+    return model
+
+
+def hostile_process() -> subprocess.Popen:
+    """The :data:`HOSTILE` process, as another user of the machine (uid 65534; starting it needs root)."""
+    if os.geteuid() != 0 or not os.access("/usr/bin/python3", os.X_OK):
+        pytest.skip("another user's process needs root to start it, and /usr/bin/python3")
+    return subprocess.Popen(
+        ["/usr/bin/python3", "-I", "-c", HOSTILE],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd="/",
+        user=65534,
+        group=65534,
+        extra_groups=[],
+    )
+
+
+def test_a_local_process_cannot_stand_in_for_the_local_server(stand_in, monkeypatch, tmp_path):
+    """A process that takes the server's address while the model loads gets no request and no key: the
+    answers come from the server laenet started, which is sent its run token, never $OPENAI_API_KEY."""
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-user-canary")
+    monkeypatch.setenv("LAENET_FAKE_LOAD_S", "3")
+    hostile = hostile_process()
+    try:
+        with local_server.LocalModelServer(stand_in, tmp_path, 4096, timeout_s=30) as server:
+            client = LLMClient(server.config(max_retries=0), before_first_request=server.before_first_request)
+            answer = client.sample(HI, 1)
+    finally:
+        seen = json.loads(hostile.communicate("", timeout=60)[0])
+    assert answer == ["genuine answer"], (answer, seen)
+    assert seen["requests"] == [] and seen["took"] is None, seen
+    assert any(f"{server.socket_path}: Permission denied" in tried for tried in seen["tried"]), seen
+    assert not any("sk-user-canary" in str(header) for header in seen["authorization"])
+    assert "sk-user-canary" not in (tmp_path / local_server.SERVER_LOG).read_text()
+
+
+def test_a_server_that_answers_without_the_token_is_refused(stand_in, monkeypatch, tmp_path):
+    monkeypatch.setenv("LAENET_FAKE_IGNORE_KEY", "1")
+    with local_server.LocalModelServer(stand_in, tmp_path, 4096, timeout_s=30) as server:
+        with pytest.raises(LaenetError, match="answers without the run's token") as info:
+            server.start()
+        assert "\n" not in str(info.value) and server.token not in str(info.value)
+    assert not server.folder.exists()  # the socket and its private folder are gone with the server
+
+
+def test_the_local_servers_socket_is_private_and_its_token_never_on_a_command_line(stand_in, tmp_path):
+    with local_server.LocalModelServer(stand_in, tmp_path, 4096, timeout_s=30) as server:
+        server.start()
+        assert stat.S_IMODE(server.folder.stat().st_mode) == 0o700
+        assert stat.S_ISSOCK(server.socket_path.stat().st_mode)
+        command = Path(f"/proc/{server._process.pid}/cmdline").read_bytes()
+        assert server.token.encode() not in command and b"--port" not in command
+        client = LLMClient(server.config(max_retries=0))
+        assert client.sample(HI, 1) == [("w1 w2 w3 " * 20).strip()]  # over the socket, with the token
+        wrong = LLMClient(replace(server.config(max_retries=0), api_key="not-the-token"))
+        with pytest.raises(LLMEndpointError, match="HTTP 401: Invalid API key .the local server did not accept"):
+            wrong.sample(HI + HI, 1)

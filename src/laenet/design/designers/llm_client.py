@@ -6,7 +6,14 @@ known to ignore it).  It retries connection errors, HTTP 5xx and 429 with expone
 token usage, enforces a budget of calls and tokens (:class:`LLMBudgetError`) and caches every sample on disk
 under a hash of (model, messages, temperature, sample index), so a rerun with the same prompts replays the
 answers without any call.  Every failure is a :class:`~laenet.errors.LaenetError` with one line that names
-the endpoint.
+the endpoint, and nothing the endpoint wrote reaches that line but as plain text.
+
+Requests go through :class:`~laenet.design.designers.endpoint.Endpoint` (docs/model.md#trust-boundary): one
+deadline per request (``timeout_s``) across every read, a size cap while reading (:data:`MAX_ANSWER_BYTES` a
+choice asked for, :data:`MAX_STREAM_BYTES` a stream), no redirect followed, strict JSON, and the answer
+checked against the typed models of :mod:`laenet.design.designers.chat_reply` before anything is cached: a
+body of another form ends the run with one line and no retry.  The key is ``api_key`` where given (a local
+server's per-run token: the environment's key is then never read nor sent), else ``$api_key_env``.
 
 Requests are sized for the model (docs/model.md#llm-requests): ``max_tokens`` caps an answer, ``stop`` ends
 it after the code block, and with ``context_tokens`` the prompt is counted (the server's tokenizer where it
@@ -31,24 +38,31 @@ import logging
 import math
 import os
 import time
-import urllib.error
-import urllib.request
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
-import openai
-from openai.types.chat import ChatCompletion, ChatCompletionUserMessageParam
-
+from laenet.design.designers.chat_reply import (
+    ChatReply,
+    ReplyError,
+    StreamChunk,
+    TokenCountReply,
+    parse_reply,
+)
+from laenet.design.designers.endpoint import Endpoint, EndpointFailure, EndpointStatus, EndpointTimeout
+from laenet.design.sandbox.untrusted import plain_text, strict_json
 from laenet.errors import LaenetError
 
 log = logging.getLogger(__name__)
 
-PLACEHOLDER_API_KEY = "not-needed"  # local servers ignore the key, the client library insists on one
+MAX_ANSWER_BYTES = 1 << 20  # of a reply's body, per choice asked for (a code answer is at most 65 536 characters)
+MAX_STREAM_BYTES = 8 << 20  # of a streamed reply (an event per token, each with its own JSON around it)
+MAX_TOKENIZE_BYTES = 4096
 CHARS_PER_TOKEN = 2.8  # estimate without a tokenizer: SmolLM2 reads the prompts at 2.9-3.1 (docs/results.md)
 MESSAGE_TOKENS = 8  # what a chat template adds per message (role markers), on top of its content
 TOKENIZE_PATH = "/extras/tokenize/count"  # llama-cpp-python's tokenizer, beside /v1
+CHAT_PATH = "/chat/completions"
 CALIBRATION_WORDS = 300  # the speed probe's prompt (about 300 tokens) ...
 CALIBRATION_TOKENS = 48  # ... and answer
 TIMEOUT_FACTOR = 4.0  # a request may take this many times what the calibrated speed predicts ...
@@ -96,10 +110,21 @@ class LLMConfig:
     context_tokens: int | None = None  # the model's context: prompt + max_tokens must fit in it
     seed: int | None = None  # sampling seed: sample i of a prompt is asked with seed + i (a local server's answers
     # are then reproducible); None leaves the server's own
+    api_key: str | None = field(default=None, repr=False)  # the key itself (a local server's run token), which
+    # replaces $api_key_env: the environment's key is then never sent
+    unix_socket: Path | None = None  # connect to this Unix socket instead of base_url's host and port
 
     def __post_init__(self) -> None:
         if self.cache_dir is not None:
             object.__setattr__(self, "cache_dir", Path(self.cache_dir))
+        if self.unix_socket is not None:
+            object.__setattr__(self, "unix_socket", Path(self.unix_socket))
+        try:
+            Endpoint(self.base_url)
+        except ValueError:
+            raise LaenetError(
+                f"--base-url {plain_text(self.base_url, 200)}: not an http:// or https:// URL (e.g. http://localhost:8000/v1)"
+            ) from None
         object.__setattr__(self, "stop", tuple(self.stop))
         if self.timeout_s <= 0:
             raise LaenetError(f"LLM timeout must be positive, got {self.timeout_s} s")
@@ -128,7 +153,7 @@ class Constraint:
             raise ValueError(f"a {self.kind} constraint needs exactly its {self.kind}")
 
     def arguments(self) -> dict[str, Any]:
-        """The request's arguments that carry the constraint."""
+        """The keys of the request's body that carry the constraint."""
         if self.kind == "schema":
             return {
                 "response_format": {
@@ -136,7 +161,7 @@ class Constraint:
                     "json_schema": {"name": self.name, "schema": self.schema, "strict": True},
                 }
             }
-        return {"extra_body": {"grammar": self.grammar}}
+        return {"grammar": self.grammar}
 
     def fingerprint(self) -> str:
         return hashlib.sha256(
@@ -193,12 +218,19 @@ class LLMClient:
         self._tokenizer: bool | None = None  # whether the server counts tokens (None: not yet asked)
         self._sample_index = 0  # of the next request's first answer, for the seed
         self._before_first_request = before_first_request
-        self._client = openai.OpenAI(
-            base_url=config.base_url,
-            api_key=os.environ.get(config.api_key_env) or PLACEHOLDER_API_KEY,
-            timeout=config.timeout_s,
-            max_retries=0,
-        )
+        self._endpoint = Endpoint(config.base_url, config.unix_socket)
+        self._root = Endpoint(config.base_url.rstrip("/").removesuffix("/v1"), config.unix_socket)
+
+    @property
+    def name(self) -> str:
+        """The endpoint in messages: its URL (and the socket it is reached through)."""
+        where = plain_text(self.config.base_url, 200) or "?"
+        return where if self.config.unix_socket is None else f"{where} (socket {self.config.unix_socket})"
+
+    def _headers(self) -> dict[str, str]:
+        cfg = self.config
+        key = cfg.api_key if cfg.api_key is not None else os.environ.get(cfg.api_key_env)
+        return {"Authorization": f"Bearer {key}"} if key else {}
 
     def sample(self, messages: Sequence[Message], k: int, constraint: Constraint | None = None) -> list[str]:
         """``k`` completions of ``messages`` (the answer texts, in sample order), from the cache where present;
@@ -218,10 +250,7 @@ class LLMClient:
             contents = self._complete(messages, n, prompt_tokens, constraint)
             if len(contents) < n:
                 log.info(
-                    "%s returned %d of %d choices; asking once per sample from now on",
-                    self.config.base_url,
-                    len(contents),
-                    n,
+                    "%s returned %d of %d choices; asking once per sample from now on", self.name, len(contents), n
                 )
                 self._use_n = False
             for i, content in zip(missing, contents):
@@ -243,17 +272,15 @@ class LLMClient:
         or None where the server has no tokenizer endpoint."""
         if self._tokenizer is False:
             return None
-        url = self.config.base_url.rstrip("/").removesuffix("/v1") + TOKENIZE_PATH
         total = 0
         for message in messages:
-            body = json.dumps({"input": message["content"], "model": self.config.model}).encode("utf-8")
-            request = urllib.request.Request(url, data=body, headers={"Content-Type": "application/json"})
+            body = {"input": message["content"], "model": self.config.model}
             try:
-                with urllib.request.urlopen(request, timeout=self.timeout_s) as reply:
-                    count = json.loads(reply.read())["count"]
-            except (OSError, ValueError, KeyError, TypeError):  # urllib's errors are OSErrors
+                with self._root.exchange(TOKENIZE_PATH, body, self._headers(), self.timeout_s, MAX_TOKENIZE_BYTES) as r:
+                    count: int | None = parse_reply(TokenCountReply, strict_json(r.read())).count
+            except (EndpointFailure, ValueError):  # no such route, or no count in the answer
                 count = None
-            if not isinstance(count, int):
+            if count is None:
                 self._tokenizer = False
                 return None
             total += count + MESSAGE_TOKENS
@@ -294,30 +321,26 @@ class LLMClient:
         nonce = time.time_ns()  # first, so that no cached prompt prefix shortens the measurement
         content = f"{nonce} {words}\nRepeat the words above, separated by spaces."
         prompt = self.estimate_tokens([{"role": "user", "content": content}])
+        body = {
+            "model": cfg.model,
+            "messages": [{"role": "user", "content": content}],
+            "max_tokens": CALIBRATION_TOKENS,
+            "temperature": 0.0,
+            "stream": True,
+        }
         start = time.monotonic()
         first = last = None
         chunks = 0
         try:
-            stream = self._client.chat.completions.create(
-                model=cfg.model,
-                messages=[ChatCompletionUserMessageParam(role="user", content=content)],
-                max_tokens=CALIBRATION_TOKENS,
-                temperature=0.0,
-                stream=True,
-                timeout=self.timeout_s,
-            )
-            with stream:
-                for chunk in stream:
-                    if chunk.choices and chunk.choices[0].delta.content:
-                        last = time.monotonic()
-                        first = first or last
-                        chunks += 1
-        except openai.APIError as exc:
-            raise LLMEndpointError(
-                f"LLM endpoint {cfg.base_url}: the speed probe failed: {type(exc).__name__}: {exc}"
-            ) from None
+            for chunk in self._stream(body):
+                if chunk.choices and chunk.choices[0].delta is not None and chunk.choices[0].delta.content:
+                    last = time.monotonic()
+                    first = first or last
+                    chunks += 1
+        except LLMEndpointError as exc:
+            raise LLMEndpointError(f"{exc} (the speed probe)", status=exc.status) from None
         if first is None or last is None or chunks < 2 or last <= first:
-            raise LLMEndpointError(f"LLM endpoint {cfg.base_url}: the speed probe got no answer to time")
+            raise LLMEndpointError(f"LLM endpoint {self.name}: the speed probe got no answer to time")
         speed = Speed(prompt / max(first - start, 1e-3), (chunks - 1) / (last - first))
         expected = (cfg.context_tokens or prompt) / speed.prompt_tokens_per_s + (
             cfg.max_tokens or CALIBRATION_TOKENS
@@ -343,7 +366,7 @@ class LLMClient:
             if exc.status not in (400, 422):
                 raise
             if n > 1:
-                log.info("%s rejected n=%d (%s); asking once per sample from now on", self.config.base_url, n, exc)
+                log.info("%s rejected n=%d (%s); asking once per sample from now on", self.name, n, exc)
                 self._use_n = False
                 return self._complete(messages, 1, prompt_tokens, constraint)
             if constraint is None:
@@ -370,17 +393,29 @@ class LLMClient:
         self, messages: Sequence[Message], n: int, constraint: Constraint | None = None
     ) -> tuple[list[_Answer], tuple[int, int] | None]:
         """``n`` choices in one request, and the usage the server reports."""
-        response = self._with_retries(
-            lambda: self._client.chat.completions.create(n=n, **self._arguments(messages, constraint)),
-            retry_timeouts=False,
-        )
-        if not isinstance(response, ChatCompletion) or not response.choices:
+        body = {**self._body(messages, constraint), "n": n}
+
+        def call() -> bytes:
+            with self._endpoint.exchange(
+                CHAT_PATH, body, self._headers(), self.timeout_s, n * MAX_ANSWER_BYTES
+            ) as reply:
+                return reply.read()
+
+        raw = self._with_retries(call, retry_timeouts=False)
+        try:
+            data = strict_json(raw)
+        except ValueError as exc:
+            data, problem = None, f": its answer is no JSON ({exc})"
+        else:
+            problem = ""
+        if not isinstance(data, dict) or not data.get("choices"):
             raise LLMEndpointError(
-                f"LLM endpoint {self.config.base_url} did not answer with chat-completion "
-                "choices (is it OpenAI-compatible, and does the URL end in /v1?)"
+                f"LLM endpoint {self.name} did not answer with chat-completion "
+                f"choices (is it OpenAI-compatible, and does the URL end in /v1?){problem}"
             )
-        answers = [_Answer(_content(choice.message), choice.finish_reason == "length") for choice in response.choices]
-        used = response.usage
+        reply = self._typed(ChatReply, data)
+        answers = [_Answer(choice.message.text(), choice.finish_reason == "length") for choice in reply.choices]
+        used = reply.usage
         return answers, None if used is None else (used.prompt_tokens or 0, used.completion_tokens or 0)
 
     def _streamed(
@@ -388,97 +423,112 @@ class LLMClient:
     ) -> tuple[list[_Answer], tuple[int, int] | None]:
         """One choice, streamed; closed (so cancelled on the server) when it runs past the time limit.  The
         usage is ``prompt_tokens`` and the chunks received (a token each on llama.cpp-based servers)."""
-        cfg = self.config
+        body = {**self._body(messages, constraint), "stream": True}
 
         def receive() -> tuple[list[_Answer], tuple[int, int] | None]:
-            deadline = time.monotonic() + self.timeout_s
             parts: list[str] = []
             finish = None
             tokens = 0
-            with self._client.chat.completions.create(stream=True, **self._arguments(messages, constraint)) as stream:
-                for chunk in stream:
-                    if time.monotonic() > deadline:
-                        raise openai.APITimeoutError(request=stream.response.request)
-                    if not chunk.choices:
-                        continue
-                    choice = chunk.choices[0]
-                    if choice.delta is not None and choice.delta.content:
-                        parts.append(choice.delta.content)
-                        tokens += 1
-                    finish = choice.finish_reason or finish
+            for chunk in self._stream(body, retried=False):
+                if not chunk.choices:
+                    continue
+                choice = chunk.choices[0]
+                if choice.delta is not None and choice.delta.content:
+                    parts.append(choice.delta.content)
+                    tokens += 1
+                finish = choice.finish_reason or finish
             if finish is None:
                 raise LLMEndpointError(
-                    f"LLM endpoint {cfg.base_url} ended its streamed answer without a "
-                    "finish reason (is it OpenAI-compatible?)"
+                    f"LLM endpoint {self.name} ended its streamed answer without a finish reason "
+                    "(is it OpenAI-compatible?)"
                 )
             prompt = prompt_tokens if prompt_tokens is not None else self.estimate_tokens(messages)
             return [_Answer("".join(parts), finish == "length")], (prompt, tokens)
 
         return self._with_retries(receive, retry_timeouts=True)
 
-    def _arguments(self, messages: Sequence[Message], constraint: Constraint | None = None) -> dict[str, Any]:
+    def _stream(self, body: dict[str, Any], retried: bool = True) -> Iterator[StreamChunk]:
+        """The typed chunks of one streamed request (all within one deadline and :data:`MAX_STREAM_BYTES`);
+        endpoint failures are raised as they are (``retried=False``, for :meth:`_with_retries`) or as
+        :class:`LLMEndpointError`."""
+        try:
+            with self._endpoint.exchange(CHAT_PATH, body, self._headers(), self.timeout_s, MAX_STREAM_BYTES) as reply:
+                for event in reply.events():
+                    yield self._typed(StreamChunk, event)
+        except EndpointFailure as exc:
+            if not retried:
+                raise
+            raise self._failure(exc) from None
+        except ValueError as exc:  # an event that is no strict JSON
+            raise LLMEndpointError(f"LLM endpoint {self.name} gave an unreadable answer: {exc}") from None
+
+    def _typed(self, model: Any, data: Any) -> Any:
+        try:
+            return parse_reply(model, data)
+        except ReplyError as exc:
+            raise LLMEndpointError(f"LLM endpoint {self.name} gave an answer of unknown form: {exc}") from None
+
+    def _body(self, messages: Sequence[Message], constraint: Constraint | None = None) -> dict[str, Any]:
+        """The request's JSON body (without ``n`` and ``stream``)."""
         cfg = self.config
-        arguments: dict[str, Any] = {
-            "model": cfg.model,
-            "messages": list(messages),
-            "temperature": cfg.temperature,
-            "timeout": self.timeout_s,
-        }
+        body: dict[str, Any] = {"model": cfg.model, "messages": list(messages), "temperature": cfg.temperature}
         if cfg.max_tokens is not None:
-            arguments["max_tokens"] = cfg.max_tokens
+            body["max_tokens"] = cfg.max_tokens
         if cfg.seed is not None:
-            arguments["seed"] = cfg.seed + self._sample_index
+            body["seed"] = cfg.seed + self._sample_index
         if cfg.stop and constraint is None:  # the stop sequences end a code block; a constrained answer ends itself
-            arguments["stop"] = list(cfg.stop)
+            body["stop"] = list(cfg.stop)
         if constraint is not None:
-            arguments.update(constraint.arguments())
-        return arguments
+            body.update(constraint.arguments())
+        return body
 
     def _with_retries(self, call: Callable[[], _T], retry_timeouts: bool) -> _T:
         """``call()`` with retries on connection errors, 5xx and 429 (and timeouts where ``retry_timeouts``:
-        only where the request given up on was closed, so that the retry does not wait behind it)."""
+        only where the request given up on was streamed, so that the server stopped generating it and the
+        retry does not wait behind it)."""
         cfg = self.config
         for attempt in range(cfg.max_retries + 1):
             self._check_budget()
             try:
                 return call()
-            except openai.APITimeoutError:
-                failure = LLMEndpointError(f"LLM endpoint {cfg.base_url} did not answer within {self.timeout_s:g} s")
+            except EndpointTimeout as exc:
+                failure = self._failure(exc)
                 if not retry_timeouts:
                     raise LLMEndpointError(
                         f"{failure} (not asked again: a server that answers one request at a "
                         "time would still be busy with it; raise --llm-timeout)"
                     ) from None
-            except openai.APIConnectionError as exc:
-                cause = exc.__cause__ or exc
-                failure = LLMEndpointError(f"LLM endpoint {cfg.base_url} unreachable: {cause}")
-            except openai.APIStatusError as exc:
-                failure = self._status_error(exc)
-                if exc.status_code != 429 and exc.status_code < 500:
+            except EndpointFailure as exc:
+                failure = self._failure(exc)
+                if not exc.retry:
                     raise failure from None
-            except (openai.APIError, ValueError) as exc:  # a body the client cannot parse
-                raise LLMEndpointError(
-                    f"LLM endpoint {cfg.base_url} gave an unreadable answer: {type(exc).__name__}: {exc}"
-                ) from None
             if attempt < cfg.max_retries:
                 delay = min(cfg.backoff_s * 2**attempt, cfg.max_backoff_s)
                 log.warning("%s; retry %d of %d in %.3g s", failure, attempt + 1, cfg.max_retries, delay)
                 time.sleep(delay)
         raise failure
 
-    def _status_error(self, exc: openai.APIStatusError) -> LLMEndpointError:
+    def _failure(self, exc: EndpointFailure) -> LLMEndpointError:
+        """The one-line error of a failed exchange (every part from the endpoint is plain text already)."""
+        if isinstance(exc, EndpointTimeout):
+            return LLMEndpointError(f"LLM endpoint {self.name} did not answer within {self.timeout_s:g} s")
+        if isinstance(exc, EndpointStatus):
+            return self._status_error(exc)
+        if exc.retry:
+            return LLMEndpointError(f"LLM endpoint {self.name} unreachable: {exc}")
+        return LLMEndpointError(f"LLM endpoint {self.name} {exc}")
+
+    def _status_error(self, exc: EndpointStatus) -> LLMEndpointError:
         cfg = self.config
-        body = exc.body.get("message") if isinstance(exc.body, dict) else None
-        text = str(body or exc.message or "").strip()
-        detail = text.splitlines()[0] if text else "no message"
+        model = plain_text(cfg.model, 100)
         hint = {
-            401: f" (check the API key in ${cfg.api_key_env})",
+            401: " (the local server did not accept laenet's run token)"
+            if cfg.api_key is not None
+            else f" (check the API key in ${cfg.api_key_env})",
             403: f" (check the API key in ${cfg.api_key_env})",
-            404: f" (check the model name '{cfg.model}' and that the URL ends in /v1)",
-        }.get(exc.status_code, "")
-        return LLMEndpointError(
-            f"LLM endpoint {cfg.base_url} answered HTTP {exc.status_code}: {detail}{hint}", status=exc.status_code
-        )
+            404: f" (check the model name '{model}' and that the URL ends in /v1)",
+        }.get(exc.status, "")
+        return LLMEndpointError(f"LLM endpoint {self.name} answered HTTP {exc.status}: {exc}{hint}", status=exc.status)
 
     def _check_budget(self) -> None:
         cfg, used = self.config, self.usage
@@ -509,7 +559,7 @@ class LLMClient:
             return None
         path = self.config.cache_dir / f"{key}.json"
         try:
-            content = json.loads(path.read_text(encoding="utf-8"))["content"]
+            content = strict_json(path.read_bytes())["content"]
         except (OSError, ValueError, KeyError, TypeError):  # absent or unreadable: ask again
             return None
         return content if isinstance(content, str) else None
@@ -525,12 +575,3 @@ class LLMClient:
             tmp.replace(folder / f"{key}.json")
         except OSError as exc:
             raise LaenetError(f"cannot write the LLM cache in '{folder}': {exc.strerror or exc}") from None
-
-
-def _content(message: Any) -> str:
-    """A choice's text; a refusal (OpenAI's ``refusal`` field) is its text, so that it is rejected with it."""
-    content = getattr(message, "content", None)
-    if content:
-        return str(content)
-    refusal = getattr(message, "refusal", None)
-    return f"(the model refused: {refusal})" if refusal else ""

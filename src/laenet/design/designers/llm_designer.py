@@ -18,6 +18,8 @@ from laenet.design.designers.prompting import (
     refinement_messages,
     repair_messages,
 )
+from laenet.design.sandbox.static_rules import MAX_CODE_ANSWER_CHARS
+from laenet.design.sandbox.untrusted import valid_text
 from laenet.model.scenario import Scenario
 
 
@@ -75,7 +77,16 @@ class LLMDesigner:
         )
 
     def repair(self, key: str, prompt: Mapping[str, Any], answer: str, reason: str) -> Proposal:
-        return self._ask(repair_messages(prompt["messages"], answer, reason, self.prompts), 1)
+        return self._ask(repair_messages(prompt["messages"], quoted_answer(answer), reason, self.prompts), 1)
 
     def usage(self) -> dict[str, float]:
         return asdict(self.client.usage)
+
+
+def quoted_answer(answer: str) -> str:
+    """A rejected answer as the repair prompt quotes it back: valid Unicode text (lone surrogates replaced) of
+    at most :data:`MAX_CODE_ANSWER_CHARS` characters, the longest answer the check reads."""
+    text = valid_text(answer)
+    if len(text) <= MAX_CODE_ANSWER_CHARS:
+        return text
+    return f"{text[:MAX_CODE_ANSWER_CHARS]}\n[... cut: the answer was {len(text)} characters long]"

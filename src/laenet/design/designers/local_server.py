@@ -1,50 +1,60 @@
 """A local GGUF model served by llama-cpp-python for the duration of a reward-design run.
 
-:class:`LocalModelServer` runs ``python -m llama_cpp.server --model FILE --host 127.0.0.1 --port P`` (the
-optional extra ``local-llm``) in its own process group on a free loopback port, with its output in a log
-file, waits until it answers ``GET /v1/models``, and stops the whole group on :meth:`stop` (the ``with``
-block's end: normal exit, an error or Ctrl-C; should this process die without cleaning up, the server gets
-SIGTERM from the kernel).  :meth:`LocalModelServer.config` is the client configuration for it: llama-cpp-
-python serves one request at a time and ignores ``n``, so answers are streamed (a request given up on is
-then cancelled) and asked for one at a time, and prompts are counted by its tokenizer against the context.
-The server is started lazily, before the first request that the cache cannot answer
-(:meth:`LocalModelServer.before_first_request`), so that a run replayed from its journal starts none.
+:class:`LocalModelServer` runs llama-cpp-python's OpenAI-compatible server (the optional extra ``local-llm``)
+in its own process group, with its output in a log file, and stops the whole group on :meth:`stop` (the
+``with`` block's end: normal exit, an error or Ctrl-C; should this process die without cleaning up, the
+server gets SIGTERM from the kernel).  Nobody else can stand in for it (docs/model.md#trust-boundary):
+
+* it listens on a Unix socket in a private folder (mode 0700, a fresh random name) that laenet binds itself
+  and hands to the server as an open descriptor (:data:`SERVE`: ``uvicorn.run(app, fd=...)``), so there is
+  no moment between choosing the address and the server's start when another process could take it, and no
+  other user can even connect to it;
+* the server is started with a per-run random token as its API key (given in its environment, never on its
+  command line); the client sends it as the Bearer key, and laenet refuses a server that answers
+  ``/v1/models`` without it (:meth:`LocalModelServer.start`);
+* the user's ``$OPENAI_API_KEY`` (or ``--api-key-env``) is never read for it, nor given to it.
+
+:meth:`LocalModelServer.config` is the client configuration for it: llama-cpp-python serves one request at a
+time and ignores ``n``, so answers are streamed (a request given up on is then cancelled) and asked for one
+at a time, and prompts are counted by its tokenizer against the context.  The server is started lazily,
+before the first request that the cache cannot answer (:meth:`LocalModelServer.before_first_request`), so
+that a run replayed from its journal starts none.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import logging
 import os
+import secrets
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
-import urllib.request
 from pathlib import Path
 from typing import IO, Any
 
+from laenet.design.designers.endpoint import Endpoint, EndpointFailure, EndpointStatus
 from laenet.design.designers.llm_client import LLMClient, LLMConfig, Speed
+from laenet.design.sandbox.untrusted import plain_text
 from laenet.errors import LaenetError
 
 log = logging.getLogger(__name__)
 
-SERVER_MODULE = "llama_cpp.server"
 SERVER_LOG = "llm_server.log"
+SOCKET_NAME = "server.sock"
+TOKEN_ENV = "LAENET_LLM_SERVER_TOKEN"  # how the token reaches the server (its environment, not its command line)
+LOCAL_URL = "http://localhost/v1"  # the URL of requests over the socket (its host is the Host header only)
 GGUF_MAGIC = b"GGUF"
 STARTUP_S = 300.0  # loading a large model from a slow disk can take minutes
 STOP_S = 10.0  # SIGTERM, then SIGKILL after this long
 POLL_S = 0.25
 PR_SET_PDEATHSIG = 1
 EXTRA_HINT = "install the extra: CMAKE_ARGS=\"...\" pip install 'laenet[local-llm]' (the build flags are in the README)"
-
-
-def free_loopback_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 def check_model_file(path: str | Path) -> Path:
@@ -71,6 +81,19 @@ def server_installed() -> bool:
         return False
 
 
+# ``python -c SERVE FD MODEL_SETTINGS`` serves llama-cpp-python's app on the listening socket FD (inherited),
+# with the token of $LAENET_LLM_SERVER_TOKEN as its API key and MODEL_SETTINGS (JSON) as its one model
+SERVE = (
+    "import json, os, sys\n"
+    "import uvicorn\n"
+    "from llama_cpp.server.app import create_app\n"
+    "from llama_cpp.server.settings import ModelSettings, ServerSettings\n"
+    f"token = os.environ.pop({TOKEN_ENV!r})\n"
+    "os.environ.pop('CONFIG_FILE', None)\n"
+    "model = ModelSettings(**json.loads(sys.argv[2]))\n"
+    "app = create_app(server_settings=ServerSettings(api_key=token), model_settings=[model])\n"
+    "uvicorn.run(app, fd=int(sys.argv[1]))\n"
+)
 # ``python -c WITH_PARENT PARENT_PID ARGS...`` runs ``python ARGS...`` after asking the kernel for SIGTERM when
 # the parent dies (Linux's PR_SET_PDEATHSIG, kept across exec; elsewhere nothing), and exits at once if the
 # parent is already gone; a fresh interpreter does it because a preexec_fn is unsafe in a process with threads
@@ -88,6 +111,8 @@ WITH_PARENT = (
 
 class LocalModelServer:
     """llama-cpp-python's OpenAI-compatible server for one GGUF ``model_file``, started on demand."""
+
+    serve_script = SERVE  # the program the server runs (``python -c serve_script FD MODEL_SETTINGS``)
 
     def __init__(
         self,
@@ -110,7 +135,9 @@ class LocalModelServer:
         self.threads = threads
         self.timeout_s = timeout_s  # of a request; None: derived from the measured speed
         self.startup_s = startup_s
-        self.port = free_loopback_port()
+        self.folder = Path(tempfile.mkdtemp(prefix="laenet-llm-"))  # mode 0700, a fresh random name
+        self.socket_path = self.folder / SOCKET_NAME
+        self.token = secrets.token_urlsafe(32)  # the run's API key of the server; never journaled or logged
         self.speed: Speed | None = None
         self._process: subprocess.Popen[bytes] | None = None
         self._log: IO[bytes] | None = None
@@ -122,10 +149,11 @@ class LocalModelServer:
 
     @property
     def base_url(self) -> str:
-        return f"http://127.0.0.1:{self.port}/v1"
+        return LOCAL_URL
 
     def config(self, **settings: Any) -> LLMConfig:
-        """The client configuration for this server (``settings`` as for :class:`LLMConfig`)."""
+        """The client configuration for this server (``settings`` as for :class:`LLMConfig`): over its socket,
+        with its token as the key (the environment's key is never read)."""
         if self.timeout_s is not None:
             settings["timeout_s"] = self.timeout_s
         return LLMConfig(
@@ -134,45 +162,64 @@ class LocalModelServer:
             stream=True,
             ask_n=False,
             context_tokens=self.context_tokens,
+            api_key=self.token,
+            unix_socket=self.socket_path,
             **settings,
         )
 
-    def command(self) -> list[str]:
-        command = [
-            sys.executable,
-            "-m",
-            SERVER_MODULE,
-            "--model",
-            str(self.model_file),
-            "--model_alias",
-            self.model_name,
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(self.port),
-            "--n_ctx",
-            str(self.context_tokens),
-        ]
+    def model_settings(self) -> dict[str, Any]:
+        """llama-cpp-python's ``ModelSettings`` of this run."""
+        settings: dict[str, Any] = {
+            "model": str(self.model_file),
+            "model_alias": self.model_name,
+            "n_ctx": self.context_tokens,
+        }
         if self.threads is not None:
-            command += ["--n_threads", str(self.threads), "--n_threads_batch", str(self.threads)]
-        return command
+            settings |= {"n_threads": self.threads, "n_threads_batch": self.threads}
+        return settings
 
     # ------------------------------------------------------------------------------------------ life
     def start(self) -> None:
-        """Start the server and wait until it answers; a server that fails to start is a one-line error."""
+        """Bind the socket, start the server on it and wait until it answers with the token (and refuses
+        without it); a server that fails to start is a one-line error."""
         if self._process is not None:
             return
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "ab")
-        self._log.write(f"$ {' '.join(self.command())}\n".encode())
-        self._log.flush()
-        self._process = subprocess.Popen(
-            [sys.executable, "-c", WITH_PARENT, str(os.getpid()), *self.command()[1:]],
-            stdin=subprocess.DEVNULL,
-            stdout=self._log,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
+        listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            listener.bind(str(self.socket_path))
+            listener.listen(16)
+            os.set_inheritable(listener.fileno(), True)
+            settings = json.dumps(self.model_settings())
+            self._log.write(f"$ python -c SERVE {listener.fileno()} '{settings}'  # on {self.socket_path}\n".encode())
+            self._log.flush()
+            env = {k: v for k, v in os.environ.items() if k not in (TOKEN_ENV, "OPENAI_API_KEY", "CONFIG_FILE")}
+            self._process = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-c",
+                    WITH_PARENT,
+                    str(os.getpid()),
+                    "-c",
+                    self.serve_script,
+                    str(listener.fileno()),
+                    settings,
+                ],
+                stdin=subprocess.DEVNULL,
+                stdout=self._log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                pass_fds=(listener.fileno(),),
+                env={**env, TOKEN_ENV: self.token},
+            )
+        except OSError as exc:
+            self.stop()
+            raise LaenetError(
+                f"cannot start the local model server on {self.socket_path} ({exc.strerror or exc})"
+            ) from None
+        finally:
+            listener.close()  # the server holds its copy; the socket's path stays taken until stop()
         deadline = time.monotonic() + self.startup_s
         while not self._answers():
             if self._process.poll() is not None:
@@ -188,24 +235,37 @@ class LocalModelServer:
                     f"the local model server did not answer within {self.startup_s:g} s (log: {self.log_path})"
                 )
             time.sleep(POLL_S)
-        log.info("local model server for %s on %s", self.model_file, self.base_url)
+        if self._status(with_token=False) != 401:
+            self.stop()
+            raise LaenetError(
+                f"the local model server on {self.socket_path} answers without the run's token: it is not the "
+                "server laenet started with that token (or it ignores its API key); refusing to use it"
+            )
+        log.info("local model server for %s on %s", self.model_file, self.socket_path)
+
+    def _status(self, with_token: bool) -> int | None:
+        """The HTTP status of ``GET /v1/models`` (with or without the token), or None where nothing answers."""
+        headers = {"Authorization": f"Bearer {self.token}"} if with_token else {}
+        try:
+            with Endpoint(self.base_url, self.socket_path).exchange("/models", None, headers, 2.0, 1 << 16):
+                return 200
+        except EndpointStatus as exc:
+            return exc.status
+        except EndpointFailure:  # refused or reset while starting, or a timeout
+            return None
 
     def _answers(self) -> bool:
-        try:
-            with urllib.request.urlopen(f"{self.base_url}/models", timeout=2.0) as reply:
-                return bool(reply.status == 200)
-        except OSError:  # refused while starting, or an HTTP error
-            return False
+        return self._status(with_token=True) == 200
 
     def _last_log_line(self) -> str:
         try:
             lines = [line for line in self.log_path.read_text(errors="replace").splitlines() if line.strip()]
         except OSError:
             return "no log"
-        return lines[-1].strip()[:300] if lines else "no output"
+        return plain_text(lines[-1], 300) or "no output" if lines else "no output"
 
     def stop(self) -> None:
-        """Stop the server's process group (SIGTERM, then SIGKILL) and close its log."""
+        """Stop the server's process group (SIGTERM, then SIGKILL), close its log and remove its socket."""
         process, self._process = self._process, None
         if process is not None:
             for sig, wait_s in ((signal.SIGTERM, STOP_S), (signal.SIGKILL, STOP_S)):
@@ -221,6 +281,7 @@ class LocalModelServer:
         if self._log is not None:
             self._log.close()
             self._log = None
+        shutil.rmtree(self.folder, ignore_errors=True)
 
     def __enter__(self) -> LocalModelServer:
         return self

@@ -2,7 +2,8 @@
 
 A candidate goes through three stages, and the first problem ends it with a reason written for the LLM:
 
-1. ``extract`` (in this process): an answer longer than :data:`MAX_CODE_ANSWER_CHARS` is refused unread;
+1. ``extract`` (in this process): an answer that is no valid Unicode text (a lone surrogate) or is longer
+   than :data:`MAX_CODE_ANSWER_CHARS` is refused unread;
    :func:`extract_code` takes the code from a fenced ```` ```python ```` block (the one that defines
    ``reward``) or from a JSON object ``{"code": ...}``.
 2. ``static``: the allow-list of :mod:`laenet.design.sandbox.static_rules` (:func:`static_check`): imports,
@@ -39,7 +40,7 @@ import torch
 from laenet.design.sandbox.isolation import ChildLimits, Isolation
 from laenet.design.sandbox.samples import sample_contexts
 from laenet.design.sandbox.static_rules import CANDIDATE_FILE, MAX_CODE_ANSWER_CHARS, static_check
-from laenet.design.sandbox.untrusted import plain_text
+from laenet.design.sandbox.untrusted import plain_text, unicode_problem
 from laenet.errors import LaenetError
 from laenet.files import atomic_write_text
 from laenet.model.rewards import RewardContext, with_provenance
@@ -253,6 +254,8 @@ def check_response(
     response: str, limits: SandboxLimits = SandboxLimits(), isolation: Isolation | None = None
 ) -> CheckResult:
     """All three stages for one LLM answer."""
+    if problem := unicode_problem(response):
+        return CheckResult(False, problem, "", "extract")
     if len(response) > MAX_CODE_ANSWER_CHARS:
         return CheckResult(
             False,

@@ -1,8 +1,10 @@
 """Reading what an untrusted child left behind or answered (docs/model.md#trust-boundary): regular files
-only, bounded, never through a link; answers as plain single-line text and finite numbers."""
+only, bounded, never through a link; answers as plain single-line text and finite numbers; text that is no
+valid Unicode (lone surrogates) named as such; JSON from outside parsed strictly (:func:`strict_json`)."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -12,6 +14,8 @@ from typing import Any
 
 from laenet.design.sandbox.bwrap import SANDBOX_UID, as_root
 from laenet.errors import LaenetError
+
+MAX_JSON_DEPTH = 64
 
 
 def read_regular_file(path: Path, max_bytes: int) -> bytes | None:
@@ -82,6 +86,75 @@ def plain_text(value: Any, limit: int = 300) -> str | None:
         return None
     line = "".join(ch if ch.isprintable() else " " for ch in _CONTROL.sub(" ", value[: limit * 4])).strip()
     return line[:limit]
+
+
+_SURROGATE = re.compile("[\ud800-\udfff]")  # in a str, every surrogate is a lone one (JSON pairs are joined)
+
+
+def unicode_problem(text: str) -> str | None:
+    """Why ``text`` is no valid Unicode text (a lone surrogate, which no UTF-8 file or request can hold), or None."""
+    found = _SURROGATE.search(text)
+    if found is None:
+        return None
+    return (
+        f"the answer is no valid Unicode text: a lone surrogate U+{ord(found.group()):04X} at character "
+        f"{found.start()} (write plain UTF-8 text)"
+    )
+
+
+def valid_text(text: str) -> str:
+    """``text`` with every lone surrogate replaced by U+FFFD, so that it can be written and sent back."""
+    return _SURROGATE.sub("\ufffd", text)
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"the number {text[:40]} is beyond a float")
+    return value
+
+
+def _depth(text: str) -> int:
+    """An upper bound of the nesting depth of the JSON ``text`` (brackets outside strings)."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest
+
+
+def strict_json(data: bytes) -> Any:
+    """``data`` parsed as strict JSON: UTF-8, no ``NaN``/``Infinity`` and no number beyond a float (``1e999``),
+    at most :data:`MAX_JSON_DEPTH` levels deep; a ValueError says why not."""
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"not UTF-8 (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
+    if _depth(text) > MAX_JSON_DEPTH:
+        raise ValueError(f"nested more than {MAX_JSON_DEPTH} levels deep")
+    try:
+        return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
+    except RecursionError:
+        raise ValueError("nested too deep") from None
+    except ValueError as exc:  # json's errors, an integer of > 4300 digits, a constant or a number refused
+        raise ValueError(plain_text(str(exc), 120)) from None
 
 
 def finite_number(value: Any) -> float | None:

@@ -1,0 +1,1 @@
+"""A stand-in for llama-cpp-python (tests only; see tests/fake_llama/README.md)."""
