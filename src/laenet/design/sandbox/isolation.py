@@ -19,8 +19,9 @@ child's cgroups and a session keyring of its own, drops to an unprivileged uid w
 
 The child answers on a pipe: one byte when it is ready (its start-up, importing torch, is not charged to
 the candidate); the parent then lowers the tree's memory limit to what it holds plus
-:attr:`ChildLimits.memory_mb` and only then sends the go byte on a second pipe, which the child waits for
-before it runs candidate code; then the child's one JSON object, read with a size cap.  ``mode="none"``
+:attr:`ChildLimits.memory_mb` (and :data:`TREE_SLACK_MB`) and only then sends the go byte on a second pipe,
+which the child waits for before it runs candidate code; then the child's one JSON object, read with a size
+cap.  ``mode="none"``
 (``--no-isolation``) keeps the separate process, the cleared environment, the cgroups, the limits and the
 JSON boundary but not the namespaces nor the unprivileged uid: it is unsafe for code written by a model.
 
@@ -68,6 +69,9 @@ MAX_RESULT_BYTES = 1 << 20  # a child's JSON answer beyond this is not read
 EXIT_GRACE_S = 5.0  # how long a child that closed its answer pipe may take to exit before it is killed
 MAX_LOG_BYTES = 4096  # the tail of a child's log shown when the child itself fails to start
 STARTUP_MEMORY_MB = 768  # what a starting child (interpreter, torch, laenet) may hold besides memory_mb, until ready
+TREE_SLACK_MB = 64  # what the tree may hold beyond memory_mb once ready: the kernel memory and page cache that a
+# process's growth brings along, so that one process meets its address-space limit (a MemoryError it can
+# report) before the tree's limit (the OOM killer)
 Mode = Literal["bwrap", "none"]
 
 
@@ -250,7 +254,7 @@ class Child:
 
         def go() -> bool:
             nonlocal capped
-            capped = self.cgroup is None or self.cgroup.cap(self.limits.memory_mb << 20)
+            capped = self.cgroup is None or self.cgroup.cap((self.limits.memory_mb + TREE_SLACK_MB) << 20)
             if capped:
                 _write_all(self._go, GO)
             self._close_go()
