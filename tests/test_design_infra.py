@@ -7,6 +7,7 @@ import json
 import multiprocessing
 import re
 import socket
+import stat
 import time
 from pathlib import Path
 
@@ -31,7 +32,7 @@ from laenet.design.designers.prompting import (
     refinement_messages,
 )
 from laenet.design.evaluation import EvaluationConfig, LocalRunner
-from laenet.design.journal import JOURNAL_FILE
+from laenet.design.journal import JOURNAL_FILE, KEY_FILE, Journal, _normalised
 from laenet.design.loop import DesignConfig, design_reward
 from laenet.design.sandbox.check import (
     CheckResult,
@@ -741,3 +742,90 @@ def test_a_repair_quotes_the_rejected_answer_as_valid_bounded_text(scenario):
     assert long.startswith("y" * MAX_CODE_ANSWER_CHARS) and long.endswith(
         f"[... cut: the answer was {MAX_CODE_ANSWER_CHARS + 10} characters long]"
     )
+
+
+# ---------------------------------------------------------------------------------------------- journal
+def journal_with_a_request(folder: Path) -> Journal:
+    """A new run's journal with one request event and its prompt file."""
+    journal = Journal(folder, {"designer": "test"}, resume=False)
+    file = journal.write("prompts/r0.json", json.dumps({"prompt": {}, "responses": ["answer"]}))
+    journal.add("request", "r0", file=file, responses=1, usage={"calls": 1})
+    journal.add("training", "r0c0/s0", outcome={"latency_s": 15.8})
+    return journal
+
+
+def resume_error(folder: Path) -> str:
+    with pytest.raises(LaenetError) as info:
+        Journal(folder, {"designer": "test"}, resume=True)
+    message = str(info.value)
+    assert "\n" not in message and "--resume" in message, message
+    return message
+
+
+def test_a_forged_or_edited_journal_entry_stops_resume(tmp_path):
+    folder = tmp_path / "run"
+    journal_with_a_request(folder)
+    assert stat.S_IMODE((folder / KEY_FILE).stat().st_mode) == 0o600
+    again = Journal(folder, {"designer": "test"}, resume=True)  # an untouched journal resumes
+    assert again.find("training", "r0c0/s0")["outcome"] == {"latency_s": 15.8}
+    assert json.loads(again.read_file(again.find("request", "r0")))["responses"] == ["answer"]
+    lines = (folder / JOURNAL_FILE).read_text().splitlines()
+    forged = json.dumps({"event": "training", "key": "r0c1/s0", "outcome": {"latency_s": 0.001}, "mac": "0" * 64})
+    edited = lines[2].replace("15.8", "0.001")
+    moved = lines[1].replace("prompts/r0.json", "../outside-secret.txt")
+    for case, text in (("forged", [*lines, forged]), ("edited", [*lines[:2], edited]), ("moved", [lines[0], moved])):
+        (folder / JOURNAL_FILE).write_text("\n".join(text) + "\n")
+        assert "is not authentic" in resume_error(folder), case
+    (folder / JOURNAL_FILE).write_text("\n".join(lines) + "\n")
+    (folder / KEY_FILE).write_bytes(bytes(32))  # another key: every entry fails
+    assert "line 1 is not authentic" in resume_error(folder)
+    (folder / KEY_FILE).unlink()
+    assert "journal key journal.key is missing" in resume_error(folder)
+
+
+def test_a_referenced_file_must_stay_inside_the_run_folder_and_unchanged(tmp_path):
+    folder = tmp_path / "run"
+    journal = journal_with_a_request(folder)
+    (tmp_path / "outside-secret.txt").write_text("sk-secret")
+    event = dict(journal.find("request", "r0"))
+    for path in ("../outside-secret.txt", str(tmp_path / "outside-secret.txt"), "prompts/../../outside-secret.txt"):
+        with pytest.raises(LaenetError, match="cannot be read inside the run folder"):
+            journal.read_file({**event, "file": path})
+    (folder / "prompts" / "link.json").symlink_to(tmp_path / "outside-secret.txt")
+    (folder / "linked").symlink_to(tmp_path)
+    for path in ("prompts/link.json", "linked/outside-secret.txt"):
+        with pytest.raises(LaenetError, match="a link"):
+            journal.read_file({**event, "file": path})
+    with pytest.raises(LaenetError, match="refusing to write"):
+        journal.write("../escaped.txt", "x")
+    with pytest.raises(LaenetError, match="through the link"):
+        journal.write("linked/escaped.txt", "x")
+    assert not (tmp_path / "escaped.txt").exists()
+    (folder / "prompts" / "r0.json").write_text(json.dumps({"prompt": {}, "responses": ["import os"]}))
+    with pytest.raises(LaenetError, match=r"prompts/r0.json changed since the journal recorded it"):
+        journal.read_file(event)
+
+
+def test_an_older_journal_is_refused_with_one_line(tmp_path, capsys):
+    folder = tmp_path / "old"
+    folder.mkdir()
+    (folder / JOURNAL_FILE).write_text(
+        json.dumps({"event": "run", "key": "settings", "format": "laenet-reward-design/1", "settings": {}}) + "\n"
+    )
+    assert "an older laenet (journal format laenet-reward-design/1, unauthenticated)" in resume_error(folder)
+    code, _, err = cli(capsys, "design-reward", "dist-i", "--designer", "evolve", "--out", str(folder), "--resume")
+    assert code == 2 and err.count("\n") == 1 and "laenet-reward-design/1" in err, err
+
+
+def test_design_reward_resume_stops_at_a_forged_entry_with_one_line(tmp_path, capsys):
+    folder = tmp_path / "run"
+    journal_with_a_request(folder)
+    with open(folder / JOURNAL_FILE, "a") as handle:
+        handle.write(json.dumps({"event": "training", "key": "r0c0/s0", "outcome": {"latency_s": 0.001}}) + "\n")
+    code, _, err = cli(capsys, "design-reward", "dist-i", "--designer", "evolve", "--out", str(folder), "--resume")
+    assert code == 2 and err.count("\n") == 1 and "line 4 is not authentic" in err, err
+
+
+def test_the_journal_is_strict_json():
+    with pytest.raises(LaenetError, match="not strict JSON"):
+        _normalised({"latency_s": float("nan")})

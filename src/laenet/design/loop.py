@@ -71,6 +71,7 @@ from laenet.design.sandbox.check import (
     write_reward_module,
 )
 from laenet.design.sandbox.isolation import Isolation
+from laenet.design.sandbox.untrusted import unicode_problem
 from laenet.errors import LaenetError
 from laenet.model.reward_language import build_reward, parse_answer, render
 from laenet.model.rewards import LAENET_WRITTEN, MODEL_WRITTEN, provenance_of, split_reward, with_provenance
@@ -224,7 +225,7 @@ class _DesignRun:
         """The designer's answers to request ``key``, from the journal or asked now and journaled."""
         event = self.journal.find("request", key)
         if event is not None:
-            data = json.loads(self.journal.read(event["file"]))
+            data = json.loads(self.journal.read_file(event))
             return Proposal(data["prompt"], data["responses"])
         before = self.designer.usage()
         proposal = make()
@@ -239,6 +240,7 @@ class _DesignRun:
                     "responses": proposal.responses,
                 },
                 indent=1,
+                allow_nan=False,
             )
             + "\n",
         )
@@ -260,6 +262,8 @@ class _DesignRun:
     def check_structured(self, answer: str) -> tuple[CheckResult, StructuredVerdict]:
         """Parse and validate a structured answer here, build its reward from laenet's blocks, exercise it on
         the sample contexts and rank the reference flights with it (no model code runs)."""
+        if problem := unicode_problem(answer):
+            return CheckResult(False, problem, "", "parse"), StructuredVerdict()
         parsed = parse_answer(answer)
         if parsed.spec is None:
             return CheckResult(False, parsed.reason, "", "parse"), StructuredVerdict()
@@ -287,7 +291,7 @@ class _DesignRun:
             if event is None:
                 todo.append((name, answer))
                 continue
-            code = candidate_code(self.journal.read(event["file"])) if event["file"] else ""
+            code = candidate_code(self.journal.read_file(event)) if event.get("file") else ""
             results[name] = CheckResult(event["ok"], event["reason"], code, event["stage"])
             if self.config.answer == "structured":
                 self.structured[name] = StructuredVerdict(
