@@ -829,3 +829,39 @@ def test_design_reward_resume_stops_at_a_forged_entry_with_one_line(tmp_path, ca
 def test_the_journal_is_strict_json():
     with pytest.raises(LaenetError, match="not strict JSON"):
         _normalised({"latency_s": float("nan")})
+
+
+# ------------------------------------------------------------------------------ text shown to the user
+OSC8 = "\x1b]8;;http://evil.example\x1b\\click\x1b]8;;\x1b\\\x1b[2J\x1b[1A"  # a link, clear screen, cursor up
+
+
+def test_an_endpoints_error_message_reaches_the_terminal_as_plain_text(capsys, tmp_path, monkeypatch):
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    with RawEndpoint(json_reply({"error": {"message": f"bad request {OSC8}"}}, status=400)) as endpoint:
+        code, out, err = cli(
+            capsys,
+            *("design-reward", "dist-i", "--base-url", endpoint.base_url, "--model", f"m{OSC8}", "--quiet"),
+            *("--out", str(tmp_path / "d"), "--llm-retries", "0"),
+        )
+    assert code == 2 and err.count("\n") == 1 and "answered HTTP 400: bad request" in err, err
+    assert "\x1b" not in err and "8;;http://evil.example" in err  # shown, never interpreted
+
+
+def test_a_models_extra_key_reaches_progress_and_report_as_plain_text(capsys, tmp_path, monkeypatch):
+    """A structured answer with an extra key named by escape sequences: rejected with pydantic's location of
+    that key, which the progress lines and the report show as text."""
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("COLUMNS", "1000")  # no reason wrapped over several lines of the report's table
+    term = {"name": "a", "weight": -1.0, "field": "backlog_after", "unit": "mbit", "transforms": [], "reduce": "max"}
+    answer = json.dumps({"reasoning": "x", "terms": [{**term, "q": 0.75, OSC8: 1}]})
+    with OpenAIStub([answer]) as stub:
+        code, out, err = cli(
+            capsys,
+            *("design-reward", "dist-i", "--base-url", stub.base_url, "--model", "m", "--answer", "structured"),
+            *("--constrain", "none", "--candidates", "1", "--rounds", "1", "--retries", "0", "--final-seeds", "1"),
+            *("--finalists", "1", "--train-steps", "1024", "--envs", "16", "--eval-episodes", "16"),
+            *("--out", str(tmp_path / "d")),
+        )
+    assert code == 0, err
+    assert "Extra inputs are not permitted" in err and "Extra inputs are not permitted" in out, (err, out)
+    assert "\x1b" not in err and "\x1b" not in out and "8;;http://evil.example" in out, (err, out)

@@ -31,6 +31,15 @@ LOCAL_MAX_TOKENS = 1024  # a reward with a short reasoning takes 150-500 tokens 
 REMOTE_MAX_TOKENS = 2048  # room for the full prompt's step-by-step reasoning
 REMOTE_TIMEOUT_S = 120.0
 STOP_AFTER_CODE = ("\n```\n",)  # the end of the first fenced block (the opening fence names the language)
+MAX_SHOWN_CHARS = 2000  # of one progress line or report cell
+
+
+def shown(text: str) -> str:
+    """``text`` on its way to the terminal: one line of printable characters, whatever a model, an endpoint
+    or a candidate wrote into it (escape sequences, control and bidirectional characters become spaces)."""
+    from laenet.design.sandbox.untrusted import plain_text
+
+    return plain_text(text, MAX_SHOWN_CHARS) or ""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -134,8 +143,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--local-model",
         default=None,
         metavar="FILE.gguf",
-        help="serve this GGUF model with llama-cpp-python on a free loopback port for the run "
-        "(its log in --out) and design with it",
+        help="serve this GGUF model with llama-cpp-python for the run, on a Unix socket of a private folder with "
+        "a per-run token (its log in --out), and design with it",
     )
     local.add_argument(
         "--threads",
@@ -372,14 +381,14 @@ class RichProgress:
     def begin(self, title: str, total: int) -> None:
         if self.task is not None:
             self.bar.remove_task(self.task)
-        self.task = self.bar.add_task(title, total=total)
+        self.task = self.bar.add_task(shown(title), total=total)
 
     def step(self, text: str) -> None:
         self.bar.advance(self.task)
-        self.console.print(f"  {text}", highlight=False, markup=False)
+        self.console.print(f"  {shown(text)}", highlight=False, markup=False)
 
     def message(self, text: str) -> None:
-        self.console.print(text, highlight=False, markup=False)
+        self.console.print(shown(text), highlight=False, markup=False)
 
 
 class LineProgress:
@@ -395,13 +404,13 @@ class LineProgress:
         pass
 
     def begin(self, title: str, total: int) -> None:
-        self.lines.begin(title, total)
+        self.lines.begin(shown(title), total)
 
     def step(self, text: str) -> None:
-        self.lines.update(text=text)
+        self.lines.update(text=shown(text))
 
     def message(self, text: str) -> None:
-        self.lines.write(text, in_stage=False)
+        self.lines.write(shown(text), in_stage=False)
 
 
 def _seconds(value: float | None) -> str:
@@ -421,11 +430,11 @@ def print_report(result: Any) -> None:
         for row in rows:
             text = f"{row['latency_s']:.3f}" if row["latency_s"] is not None else f"{row['stage']}: {row['error']}"
             tau = row.get("agreement")
-            # reasons quote what candidates wrote: plain text, never rich markup
+            # reasons quote what candidates, models and endpoints wrote: plain text, never markup or escapes
             rounds.add_row(
                 str(index),
-                Text(row["candidate"]),
-                Text(text),
+                Text(shown(row["candidate"])),
+                Text(shown(text)),
                 str(row.get("heldout_episodes", 0)),
                 "" if tau is None else f"tau {tau:.2f}",
             )
@@ -444,7 +453,9 @@ def print_report(result: Any) -> None:
     for column in ("reward", *[f"seed {s}" for s in seeds], "mean"):
         final.add_column(column, justify="right")
     for finalist in [*result.finalists, result.baseline]:
-        final.add_row(finalist.name, *[_seconds(finalist.per_seed[s]) for s in seeds], _seconds(finalist.latency_s))
+        final.add_row(
+            Text(shown(finalist.name)), *[_seconds(finalist.per_seed[s]) for s in seeds], _seconds(finalist.latency_s)
+        )
     console.print(final)
     usage = result.usage
     tokens = (
@@ -456,7 +467,7 @@ def print_report(result: Any) -> None:
     if usage.get("seconds"):
         tokens += f" in {usage['seconds']:.0f} s, {usage.get('truncated', 0)} answer(s) cut at --max-tokens"
     console.print(
-        f"best: {result.best.name} with {result.best.latency_s:.3f} s against "
+        f"best: {shown(result.best.name)} with {result.best.latency_s:.3f} s against "
         f"{_seconds(result.baseline.latency_s)} s for the bottleneck reward ({result.trainings} trainings"
         f"{tokens})\n"
         f"written to {result.best_file}",
