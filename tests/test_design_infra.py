@@ -711,7 +711,7 @@ def test_a_round_trip_feeds_rejection_reasons_into_the_next_request(scenario, tm
 def test_a_lone_surrogate_is_rejected_with_a_reason_and_resumes(scenario, tmp_path):
     """``\ud800`` in an answer (valid JSON, no valid Unicode): rejected at extraction with the reason, and
     neither the run nor its --resume crashes on writing it."""
-    broken = CANDIDATES["good_max_backlog"].replace("Reasoning:", "Reasoning \ud800:")
+    broken = CANDIDATES["good_max_backlog"].replace('"""Negative', '"""\ud800 Negative')  # in the code itself
     config = DesignConfig(candidates=1, rounds=1, retries=0, finalists=1, final_seeds=1, evaluation=TINY_DESIGN)
     out = tmp_path / "d"
 
@@ -723,7 +723,8 @@ def test_a_lone_surrogate_is_rejected_with_a_reason_and_resumes(scenario, tmp_pa
     with OpenAIStub([broken]) as stub:
         first = run(stub, resume=False)
     (row,) = first.rounds[0]
-    assert row["stage"] == "extract" and "lone surrogate U+D800 at character 10" in row["error"], row
+    where = f"lone surrogate U+D800 at character {broken.index(chr(0xD800))}"
+    assert row["stage"] == "extract" and where in row["error"], row
     with OpenAIStub([]) as stub:
         again = run(stub, resume=True)
         assert stub.requests == []

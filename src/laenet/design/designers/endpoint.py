@@ -169,7 +169,12 @@ class Endpoint:
         watchdog = _Watchdog(connection, deadline)
         try:
             payload = None if body is None else json.dumps(body, allow_nan=False).encode("utf-8")
-            sent = {"User-Agent": USER_AGENT, "Accept": "application/json, text/event-stream", **headers}
+            sent = {
+                "User-Agent": USER_AGENT,
+                "Accept": "application/json, text/event-stream",
+                "Connection": "close",  # one request per connection: nothing of one answer lingers into the next
+                **headers,
+            }
             if payload is not None:
                 sent["Content-Type"] = "application/json"
             try:

@@ -123,7 +123,8 @@ class LLMConfig:
             Endpoint(self.base_url)
         except ValueError:
             raise LaenetError(
-                f"--base-url {plain_text(self.base_url, 200)}: not an http:// or https:// URL (e.g. http://localhost:8000/v1)"
+                f"--base-url {plain_text(self.base_url, 200)}: not an http:// or https:// URL "
+                "(e.g. http://localhost:8000/v1)"
             ) from None
         object.__setattr__(self, "stop", tuple(self.stop))
         if self.timeout_s <= 0:

@@ -247,7 +247,8 @@ class LocalModelServer:
         """The HTTP status of ``GET /v1/models`` (with or without the token), or None where nothing answers."""
         headers = {"Authorization": f"Bearer {self.token}"} if with_token else {}
         try:
-            with Endpoint(self.base_url, self.socket_path).exchange("/models", None, headers, 2.0, 1 << 16):
+            with Endpoint(self.base_url, self.socket_path).exchange("/models", None, headers, 2.0, 1 << 16) as reply:
+                reply.read()
                 return 200
         except EndpointStatus as exc:
             return exc.status
