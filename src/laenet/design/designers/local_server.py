@@ -35,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import weakref
 from pathlib import Path
 from typing import IO, Any
 
@@ -112,8 +113,6 @@ WITH_PARENT = (
 class LocalModelServer:
     """llama-cpp-python's OpenAI-compatible server for one GGUF ``model_file``, started on demand."""
 
-    serve_script = SERVE  # the program the server runs (``python -c serve_script FD MODEL_SETTINGS``)
-
     def __init__(
         self,
         model_file: str | Path,
@@ -136,6 +135,7 @@ class LocalModelServer:
         self.timeout_s = timeout_s  # of a request; None: derived from the measured speed
         self.startup_s = startup_s
         self.folder = Path(tempfile.mkdtemp(prefix="laenet-llm-"))  # mode 0700, a fresh random name
+        self._remove_folder = weakref.finalize(self, shutil.rmtree, str(self.folder), True)  # also if never started
         self.socket_path = self.folder / SOCKET_NAME
         self.token = secrets.token_urlsafe(32)  # the run's API key of the server; never journaled or logged
         self.speed: Speed | None = None
@@ -202,7 +202,7 @@ class LocalModelServer:
                     WITH_PARENT,
                     str(os.getpid()),
                     "-c",
-                    self.serve_script,
+                    SERVE,
                     str(listener.fileno()),
                     settings,
                 ],
@@ -282,7 +282,7 @@ class LocalModelServer:
         if self._log is not None:
             self._log.close()
             self._log = None
-        shutil.rmtree(self.folder, ignore_errors=True)
+        self._remove_folder()  # the socket and its folder: a stopped server is not started again
 
     def __enter__(self) -> LocalModelServer:
         return self
