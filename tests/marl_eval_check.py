@@ -1,4 +1,4 @@
-"""Reading laenet's marl-eval files back with marl-eval itself (docs/model.md#marl-eval-layout).
+"""Reading laenet's marl-eval files back with marl-eval itself (docs/fleets.md#marl-eval-layout).
 
 ``id-marl-eval`` on PyPI pins pandas 1.4.4, which has no wheel for Python 3.11 and no longer builds from source
 here, so ``pip install id-marl-eval`` fails; its data tools (``marl_eval.utils``) need only numpy and colorama,

@@ -1,4 +1,4 @@
-"""The offline plan as a teacher of the set network (docs/model.md#a-teacher-for-the-set-network): the re-plan
+"""The offline plan as a teacher of the set network (docs/fleets.md#a-teacher-for-the-set-network): the re-plan
 from a state against the planner run by hand, cloning that reaches the teacher's actions, DAgger relabelling the
 learner's own states, the keep rule, the run folder, resuming, and ``laenet train --teacher``."""
 

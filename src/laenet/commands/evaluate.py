@@ -1,4 +1,4 @@
-"""``laenet evaluate``: one policy on the common evaluation episodes (docs/model.md#policies-and-the-evaluator)."""
+"""``laenet evaluate``: one policy on the common evaluation episodes (docs/mdp.md#policies-and-the-evaluator)."""
 
 from __future__ import annotations
 
@@ -56,7 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="FILE.json",
         help="also write the evaluation in marl-eval's JSON layout (environment laenet, task the scenario, "
-        "algorithm the policy, run its training seed; docs/model.md#marl-eval-layout); --json of a fleet "
+        "algorithm the policy, run its training seed; docs/fleets.md#marl-eval-layout); --json of a fleet "
         "includes the same object as 'marl_eval'",
     )
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object")
@@ -177,7 +177,7 @@ def marl_eval_json(policy: Path, scenario: Scenario, result: EvaluationResult) -
 
 
 # What a set-network policy reads off the scenario it flies (users, UAVs, geometry, channel relative to its
-# reference gain, slots): differences in these need no warning (docs/model.md#set-network)
+# reference gain, slots): differences in these need no warning (docs/fleets.md#set-network)
 SET_NET_HANDLES = frozenset(
     {
         "name",

@@ -67,6 +67,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "a model-written reward file)",
     )
     p.add_argument(
+        "--allow-no-cgroup",
+        action="store_true",
+        help="with an isolated training: run where no cgroup can cap the memory of the children's process trees "
+        "(each process then bounded on its own); without it such a machine is refused",
+    )
+    p.add_argument(
         "--trust-model-code",  # laenet.model.rewards.TRUST_OPTION, named here without importing torch
         dest="trust_model_code",
         action="store_true",
@@ -82,7 +88,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=training_seed,
         default=None,
         help=f"seed of the networks, noise and training episodes ({training_seed}, default 0; training "
-        "episodes never coincide with evaluation episodes, docs/model.md#seeds)",
+        "episodes never coincide with evaluation episodes, docs/mdp.md#seeds)",
     )
     p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
     p.add_argument(
@@ -97,7 +103,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="mlp: flat MLPs over the observation (default); set: the permutation-invariant set network, "
         "whose one policy serves any number of users and UAVs, trained with its own defaults (hidden width 32, "
-        "learning rate 5e-4, initial log-std -1: laenet.rl.config.NET_DEFAULTS; docs/model.md#set-network)",
+        "learning rate 5e-4, initial log-std -1: laenet.rl.config.NET_DEFAULTS; docs/fleets.md#set-network)",
     )
     p.add_argument(
         "--teacher",
@@ -106,7 +112,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="offline: teach the set network with the offline plan before PPO (behaviour cloning on the plans "
         "of sampled episodes, DAgger rounds relabelling the states the learner visits with the plan made again "
         "from each, then PPO from the cloned actor); the policy kept is the one whose validation is best "
-        "(docs/model.md#a-teacher-for-the-set-network); needs --policy-net set",
+        "(docs/fleets.md#a-teacher-for-the-set-network); needs --policy-net set",
     )
     p.add_argument(
         "--teacher-episodes",
@@ -156,7 +162,7 @@ def absolute_reward_spec(spec: str) -> str:
 
 def isolate(args: argparse.Namespace, reward: str) -> bool:
     """Whether the training runs isolated: asked with ``--isolated``, or a reward file whose provenance is
-    untrusted (docs/model.md#trust-boundary) without ``--trust-model-code``."""
+    untrusted (docs/trust-boundary.md#trust-boundary) without ``--trust-model-code``."""
     from laenet.model.rewards import TRUST_OPTION, RewardRef
 
     if args.isolated and args.trust_model_code:
@@ -396,7 +402,7 @@ def run_isolated(
             None,
             config,
             run_dir.resolve(),
-            Isolation.require(),
+            Isolation.require(allow_no_cgroup=args.allow_no_cgroup),
             config.eval_episodes,
             config.eval_seed,
             ISOLATED_TIMEOUT_S,

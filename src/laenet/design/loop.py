@@ -15,7 +15,7 @@ model, eqs. 37 and 39) or :class:`laenet.design.designers.evolve.EvolveDesigner`
 3. Every accepted candidate trains PPO on the training seed in an isolated child and is scored by its
    policy's mean latency on held-out episodes, computed by a fresh process that never imported it
    (``F_Eval``, eq. 38, :mod:`laenet.design.evaluation`); a training that fails rejects it.  Nothing a
-   candidate's child reports is trusted (docs/model.md#trust-boundary).  Structured candidates run no model
+   candidate's child reports is trusted (docs/trust-boundary.md#trust-boundary).  Structured candidates run no model
    code: a round of them trains in one go (:mod:`laenet.design.round_training`), on the same held-out episodes.
 4. After the last round the ``finalists`` best of the archive are retrained on ``final_seeds`` seeds and the
    lowest mean latency wins (eq. 40); the built-in ``bottleneck`` reward is trained with the same budget and
@@ -71,6 +71,7 @@ from laenet.design.sandbox.check import (
     write_reward_module,
 )
 from laenet.design.sandbox.isolation import Isolation
+from laenet.design.sandbox.untrusted import unicode_problem
 from laenet.errors import LaenetError
 from laenet.model.reward_language import build_reward, parse_answer, render
 from laenet.model.rewards import LAENET_WRITTEN, MODEL_WRITTEN, provenance_of, split_reward, with_provenance
@@ -224,7 +225,7 @@ class _DesignRun:
         """The designer's answers to request ``key``, from the journal or asked now and journaled."""
         event = self.journal.find("request", key)
         if event is not None:
-            data = json.loads(self.journal.read(event["file"]))
+            data = json.loads(self.journal.read_file(event))
             return Proposal(data["prompt"], data["responses"])
         before = self.designer.usage()
         proposal = make()
@@ -239,6 +240,7 @@ class _DesignRun:
                     "responses": proposal.responses,
                 },
                 indent=1,
+                allow_nan=False,
             )
             + "\n",
         )
@@ -260,6 +262,8 @@ class _DesignRun:
     def check_structured(self, answer: str) -> tuple[CheckResult, StructuredVerdict]:
         """Parse and validate a structured answer here, build its reward from laenet's blocks, exercise it on
         the sample contexts and rank the reference flights with it (no model code runs)."""
+        if problem := unicode_problem(answer):
+            return CheckResult(False, problem, "", "parse"), StructuredVerdict()
         parsed = parse_answer(answer)
         if parsed.spec is None:
             return CheckResult(False, parsed.reason, "", "parse"), StructuredVerdict()
@@ -287,7 +291,7 @@ class _DesignRun:
             if event is None:
                 todo.append((name, answer))
                 continue
-            code = candidate_code(self.journal.read(event["file"])) if event["file"] else ""
+            code = candidate_code(self.journal.read_file(event)) if event.get("file") else ""
             results[name] = CheckResult(event["ok"], event["reason"], code, event["stage"])
             if self.config.answer == "structured":
                 self.structured[name] = StructuredVerdict(
@@ -524,7 +528,7 @@ class _DesignRun:
         model_written = best.name != BASELINE and self.provenance == MODEL_WRITTEN
         use = f"laenet train SCENARIO --reward {self.journal.folder / BEST_FILE}:reward"
         header = selected + (
-            f"\nWritten by a language model: {use} trains it isolated (docs/model.md#trust-boundary)."
+            f"\nWritten by a language model: {use} trains it isolated (docs/trust-boundary.md#trust-boundary)."
             if model_written
             else f"\nUse it with: {use}"
         )

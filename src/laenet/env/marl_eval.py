@@ -1,4 +1,4 @@
-"""Evaluations in marl-eval's JSON layout (docs/model.md#marl-eval-layout), so that laenet's fleets can be
+"""Evaluations in marl-eval's JSON layout (docs/fleets.md#marl-eval-layout), so that laenet's fleets can be
 aggregated as MARL benchmarks are (interquartile means, bootstrap confidence intervals, probability of
 improvement: InstaDeep's ``marl-eval``, Gorsane et al. 2022, on top of ``rliable``).
 

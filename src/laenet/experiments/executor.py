@@ -62,7 +62,7 @@ class Run:
         return hashlib.sha256(text.encode()).hexdigest()[:KEY_LENGTH]
 
 
-NOT_MODEL_CODE = ("commands", "design", "experiments", "drawing.py")  # ... whose files do not change a run's result
+NOT_MODEL_CODE = ("commands", "design", "experiments", "env/drawing.py")  # ... whose files do not change a result
 MODEL_CODE_IN_EXPERIMENTS = ("tasks.py",)
 
 
@@ -74,9 +74,8 @@ def code_fingerprint() -> str:
     digest = hashlib.sha256()
     for path in sorted(p for p in root.rglob("*") if p.suffix in (".py", ".yaml", ".csv") and p.is_file()):
         relative = path.relative_to(root)
-        if relative.parts[0] in NOT_MODEL_CODE and relative.as_posix() not in {
-            f"experiments/{name}" for name in MODEL_CODE_IN_EXPERIMENTS
-        }:
+        left_out = relative.parts[0] in NOT_MODEL_CODE or relative.as_posix() in NOT_MODEL_CODE
+        if left_out and relative.as_posix() not in {f"experiments/{name}" for name in MODEL_CODE_IN_EXPERIMENTS}:
             continue
         digest.update(relative.as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
     return digest.hexdigest()[:KEY_LENGTH]

@@ -170,7 +170,7 @@ def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str,
 
 def untrained_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str, Any]:
     """The untrained actor of ``params['ppo']`` (the set network's remaining-weighted start: the start of a
-    training, docs/model.md#set-network) on the evaluator's episodes (``params['episodes']`` from
+    training, docs/fleets.md#set-network) on the evaluator's episodes (``params['episodes']`` from
     ``params['seed']``)."""
     from laenet.env.evaluation import evaluate_policy
     from laenet.model.rewards import load_reward

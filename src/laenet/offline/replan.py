@@ -1,4 +1,4 @@
-"""The offline plan as a teacher of a learned policy (docs/model.md#a-teacher-for-the-set-network): the plan of a
+"""The offline plan as a teacher of a learned policy (docs/fleets.md#a-teacher-for-the-set-network): the plan of a
 sampled episode, and the plan made again from a state under way (DAgger's relabelling).
 
 A state under way is an episode of a :class:`laenet.env.core.BatchedUAVEnv` in slot t: where each UAV is, what

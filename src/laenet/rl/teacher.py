@@ -1,4 +1,4 @@
-"""Learning from the offline planner (docs/model.md#a-teacher-for-the-set-network).
+"""Learning from the offline planner (docs/fleets.md#a-teacher-for-the-set-network).
 
 The set actor (:class:`laenet.rl.set_agent.SetActor`) is taught by the offline plan of :mod:`laenet.offline`:
 
