@@ -41,7 +41,7 @@ from laenet.design.evaluation import (
     train_candidate,
 )
 from laenet.design.journal import BEST_FILE, JOURNAL_FILE
-from laenet.design.loop import DesignConfig, Progress, design_reward
+from laenet.design.loop import DesignConfig, design_reward
 from laenet.design.round_training import RoundRunner
 from laenet.design.sandbox.check import static_check
 from laenet.design.sandbox.samples import sample_contexts
@@ -56,6 +56,7 @@ from laenet.model.rewards import (
     split_reward,
 )
 from laenet.model.scenario import load_scenario
+from laenet.progress import Progress
 
 TINY = EvaluationConfig(train_steps=1024, num_envs=16, eval_episodes=16)  # one PPO iteration per training
 # a check time far above what the bad candidates need, so that their verdicts do not depend on the machine's load
@@ -312,9 +313,11 @@ class InterruptAfter(Progress):
     """Ctrl-C after ``trainings`` finished trainings."""
 
     def __init__(self, trainings: int) -> None:
+        super().__init__("design-reward", enabled=False)
         self.left = trainings
 
-    def step(self, text: str) -> None:
+    def advance(self, text: str = "", *, done: int | None = None, cached: bool = False) -> None:
+        super().advance(text, done=done, cached=cached)
         if "/s" in text.split(":")[0]:
             self.left -= 1
             if self.left == 0:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from laenet.progress import ProgressLines, clock, is_terminal
+from laenet.progress import Progress, clock, is_terminal
 
 LINE = r"\[{job}\] {stage}: (\d+)/(\d+) \((\d+) %\), \d+:\d\d elapsed, ETA (\d+:\d\d|\?)"
 
@@ -23,10 +23,10 @@ def test_clock_and_terminal_detection() -> None:
 
 def test_lines_every_unit_with_counts_and_a_zero_eta_at_the_end() -> None:
     out = io.StringIO()
-    lines = ProgressLines("job", stream=out)
+    lines = Progress("job", live=False, stream=out)
     lines.begin("stage", 3)
     for text in ("a", "b", "c"):
-        lines.update(text=text)
+        lines.advance(text)
     rows = out.getvalue().splitlines()
     assert len(rows) == 3
     found = [re.match(LINE.format(job="job", stage="stage") + r": (\w)$", r).groups() for r in rows]
@@ -40,12 +40,55 @@ def test_lines_every_unit_with_counts_and_a_zero_eta_at_the_end() -> None:
 
 def test_rate_limited_lines_keep_the_first_and_the_last() -> None:
     out = io.StringIO()
-    lines = ProgressLines("job", every_s=3600, stream=out)
+    lines = Progress("job", every_s=3600, live=False, stream=out)
     lines.begin("iterations", 50, done=10)  # resumed: 10 of 50 already done
     for done in range(11, 51):
-        lines.update(done)
+        lines.advance(done=done)
     rows = out.getvalue().splitlines()
     assert [re.search(r"(\d+)/50", r).group(1) for r in rows] == ["11", "50"]
+
+
+def test_runs_found_on_disk_are_counted_and_left_out_of_the_eta() -> None:
+    out = io.StringIO()
+    lines = Progress("reproduce", live=False, stream=out)
+    lines.begin("zeta")  # the total grows as the experiment submits runs
+    lines.add_total(2)
+    lines.add_total(1)
+    lines.advance("cached: a", cached=True)
+    lines.advance("done: b")
+    lines.finish("ok")
+    rows = out.getvalue().splitlines()
+    assert rows[0] == "[reproduce] zeta: starting"
+    assert re.match(LINE.format(job="reproduce", stage="zeta") + r": cached: a \(1 cached\)$", rows[1])
+    assert re.match(r"\[reproduce\] zeta: 2/3 \(67 %\), \d+:\d\d elapsed, ETA \d+:\d\d: done: b \(1 cached\)$", rows[2])
+    assert rows[3] == "[reproduce] zeta: ok"
+
+
+def test_every_text_is_cleaned_and_a_disabled_reporter_prints_nothing() -> None:
+    out = io.StringIO()
+    shown = Progress("job", live=False, clean=lambda text: text.replace("\x1b", " "), stream=out)
+    shown.begin("st\x1bage", 1)
+    shown.advance("a\x1b[2Jb")
+    shown.message("m\x1b")
+    assert "\x1b" not in out.getvalue() and "[job] st age: 1/1" in out.getvalue()
+    silent = io.StringIO()
+    quiet = Progress("job", enabled=False, stream=silent)
+    with quiet:
+        quiet.begin("stage", 2)
+        quiet.advance("a")
+        quiet.message("b")
+        quiet.finish("ok")
+    assert silent.getvalue() == "" and quiet.done == 1
+
+
+def test_the_live_bar_keeps_messages_and_units_when_asked() -> None:
+    out = io.StringIO()
+    with Progress("design-reward", live=True, keep_units=True, stream=out) as bar:
+        bar.begin("round 0: training 2 reward(s)", 2)
+        bar.advance("r0c0: 12.5 s")
+        bar.message("round 0: 2 of 2 answer(s) valid")
+    text = out.getvalue()
+    assert "r0c0: 12.5 s" in text and "round 0: 2 of 2 answer(s) valid" in text
 
 
 def run_to_file(tmp_path: Path, *argv: str) -> str:

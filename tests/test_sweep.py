@@ -41,7 +41,7 @@ def test_zeta_sweep_writes_rows_figures_report_and_caches(tmp_path: Path, capsys
     assert code == 0, err
     first = json.loads(stdout)
     assert first["executed"] == 6 and first["cached"] == 0  # 2 points x 2 methods + 2 bounds
-    assert "sweep: [6/6]" in err  # progress lines for logs
+    assert "[sweep] runs: 6/6 (100 %)" in err  # progress lines for logs
     rows = read_rows(out / "results.csv")
     assert len(rows) == 4
     assert {

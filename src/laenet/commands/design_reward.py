@@ -23,7 +23,7 @@ from laenet.commands.common import (
     workers_int,
 )
 from laenet.errors import LaenetError
-from laenet.progress import ProgressLines, is_terminal
+from laenet.progress import Progress
 
 BASE_URL_ENV = "OPENAI_BASE_URL"
 LOCAL_CONTEXT = 8192  # SmolLM2's training context; llama-cpp-python's own default of 2048 is too small
@@ -353,66 +353,6 @@ def make_local_server(args: argparse.Namespace, out_dir: Path) -> Any:
     )
 
 
-class RichProgress:
-    """The loop's progress as a rich bar per stage and a line per finished step, on stderr."""
-
-    def __init__(self) -> None:
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.console = Console(stderr=True)
-        self.bar = Progress(
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=self.console,
-            transient=True,
-        )
-        self.task: Any = None
-
-    def __enter__(self) -> RichProgress:
-        self.bar.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.bar.stop()
-
-    def begin(self, title: str, total: int) -> None:
-        if self.task is not None:
-            self.bar.remove_task(self.task)
-        self.task = self.bar.add_task(shown(title), total=total)
-
-    def step(self, text: str) -> None:
-        self.bar.advance(self.task)
-        self.console.print(f"  {shown(text)}", highlight=False, markup=False)
-
-    def message(self, text: str) -> None:
-        self.console.print(shown(text), highlight=False, markup=False)
-
-
-class LineProgress:
-    """The same events as :class:`RichProgress` as plain lines on stderr (for logs), with counts and an ETA."""
-
-    def __init__(self) -> None:
-        self.lines = ProgressLines("design-reward")
-
-    def __enter__(self) -> LineProgress:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        pass
-
-    def begin(self, title: str, total: int) -> None:
-        self.lines.begin(shown(title), total)
-
-    def step(self, text: str) -> None:
-        self.lines.update(text=shown(text))
-
-    def message(self, text: str) -> None:
-        self.lines.write(shown(text), in_stage=False)
-
-
 def _seconds(value: float | None) -> str:
     return "failed" if value is None else f"{value:.3f}"
 
@@ -521,9 +461,9 @@ def run(args: argparse.Namespace) -> None:
             unsafe_ok=args.no_isolation or designer.name == "evolve", allow_no_cgroup=args.allow_no_cgroup
         )
         runner, round_runner = make_runner(workers, args.ray_address, isolation), None
-    progress = None if args.quiet else RichProgress() if is_terminal() else LineProgress()
+    progress = Progress("design-reward", keep_units=True, enabled=not args.quiet, clean=shown)
     try:
-        with server or nullcontext(), progress or nullcontext():
+        with server or nullcontext(), progress:
             result = design_reward(
                 scenario,
                 designer,

@@ -18,7 +18,7 @@ from laenet.commands.common import (
     scenario_with_overrides,
     with_resources,
 )
-from laenet.progress import ProgressLines, is_terminal
+from laenet.progress import Progress
 
 BASELINES = ("rp", "gh", "hover")
 
@@ -104,59 +104,54 @@ def run(args: argparse.Namespace) -> None:
         raise LaenetError(f"--plot {args.plot}: the folder {args.plot.resolve().parent} does not exist")
     settings = OptimiserSettings() if args.iterations is None else OptimiserSettings(iterations=args.iterations)
     compared = (*BASELINES, *args.policy_dir) if args.compare else ()
-    lines = None if is_terminal() else ProgressLines("optimize-trajectory")
-    if lines is not None:
-        lines.begin("steps", 3 + len(compared))
-    plan = OfflinePolicy.plan(scenario, settings)
-    if lines is not None:
-        lines.update(text=f"planned in {plan.runtime_s:.1f} s, planned latency {plan.planned_latency_s:.3f} s")
-    result = evaluate_policy(scenario, plan, episodes=args.episodes, seed=args.seed)
-    if lines is not None:
-        lines.update(text=f"evaluated the plan on {args.episodes} episodes: {result.latency_mean_s:.3f} s")
-    bound = latency_bound(scenario, args.episodes, args.seed)
-    objective_lb = objective_bound(scenario, args.episodes, args.seed)
-    if lines is not None:
-        lines.update(text=f"lower bound {bound.mean():.3f} s")
-    out: dict[str, Any] = {
-        "scenario": scenario.name,
-        "policy": plan.name,
-        "episodes": args.episodes,
-        "seed": args.seed,
-        "latency_s": result.latency_mean_s,
-        "latency_ci95_s": result.latency_ci95_s,
-        "bound_s": float(bound.mean()),
-        "bound_ci95_s": confidence_half_width(bound),
-        "planned_latency_s": plan.planned_latency_s,
-        "runtime_s": plan.runtime_s,
-        "unfinished": int(result.unfinished.sum()),
-        "objective_mean": float(result.objective.mean()),
-        "objective": float(result.objective.mean()),
-        "objective_ci95": confidence_half_width(result.objective),
-        "objective_bound": float(objective_lb.mean()),
-        "objective_bound_ci95": confidence_half_width(objective_lb),
-        "resources": scenario.objective.resources,
-        "planned_objective": plan.planned_objective(scenario.objective.zeta),
-        "alternation": plan.histories,
-        "sum_power_w": float(result.sum_power_w.mean()),
-        "batches": [
-            {
-                "planned_latency_s": b.planned_latency_s,
-                "completion_slot": b.completion_slot,
-                "start": b.start_name,
-                "separation_violations": b.separation_violations,
-            }
-            for b in plan.batches
-        ],
-        "separation_violations": int(result.separation_violations.sum()),
-        "trajectory": plan.trajectory.tolist(),
-    }
-    evaluated = []
-    for spec in compared:
-        evaluated.append(
-            (spec, evaluate_policy(scenario, make_policy(spec, scenario), episodes=args.episodes, seed=args.seed))
-        )
-        if lines is not None:
-            lines.update(text=f"evaluated {spec}: {evaluated[-1][1].latency_mean_s:.3f} s")
+    with Progress("optimize-trajectory") as progress:
+        progress.begin("steps", 3 + len(compared))
+        plan = OfflinePolicy.plan(scenario, settings)
+        progress.advance(text=f"planned in {plan.runtime_s:.1f} s, planned latency {plan.planned_latency_s:.3f} s")
+        result = evaluate_policy(scenario, plan, episodes=args.episodes, seed=args.seed)
+        progress.advance(text=f"evaluated the plan on {args.episodes} episodes: {result.latency_mean_s:.3f} s")
+        bound = latency_bound(scenario, args.episodes, args.seed)
+        objective_lb = objective_bound(scenario, args.episodes, args.seed)
+        progress.advance(text=f"lower bound {bound.mean():.3f} s")
+        out: dict[str, Any] = {
+            "scenario": scenario.name,
+            "policy": plan.name,
+            "episodes": args.episodes,
+            "seed": args.seed,
+            "latency_s": result.latency_mean_s,
+            "latency_ci95_s": result.latency_ci95_s,
+            "bound_s": float(bound.mean()),
+            "bound_ci95_s": confidence_half_width(bound),
+            "planned_latency_s": plan.planned_latency_s,
+            "runtime_s": plan.runtime_s,
+            "unfinished": int(result.unfinished.sum()),
+            "objective_mean": float(result.objective.mean()),
+            "objective": float(result.objective.mean()),
+            "objective_ci95": confidence_half_width(result.objective),
+            "objective_bound": float(objective_lb.mean()),
+            "objective_bound_ci95": confidence_half_width(objective_lb),
+            "resources": scenario.objective.resources,
+            "planned_objective": plan.planned_objective(scenario.objective.zeta),
+            "alternation": plan.histories,
+            "sum_power_w": float(result.sum_power_w.mean()),
+            "batches": [
+                {
+                    "planned_latency_s": b.planned_latency_s,
+                    "completion_slot": b.completion_slot,
+                    "start": b.start_name,
+                    "separation_violations": b.separation_violations,
+                }
+                for b in plan.batches
+            ],
+            "separation_violations": int(result.separation_violations.sum()),
+            "trajectory": plan.trajectory.tolist(),
+        }
+        evaluated = []
+        for spec in compared:
+            evaluated.append(
+                (spec, evaluate_policy(scenario, make_policy(spec, scenario), episodes=args.episodes, seed=args.seed))
+            )
+            progress.advance(text=f"evaluated {spec}: {evaluated[-1][1].latency_mean_s:.3f} s")
     rows = [
         {
             "policy": spec,

@@ -5,12 +5,10 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
-from collections.abc import Sequence
-from typing import Any
 
 from laenet.commands.common import emit_json, positive_int, workers_int
 from laenet.experiments import EXPERIMENTS
-from laenet.progress import ProgressLines
+from laenet.progress import Progress, is_terminal
 
 FIGURE_EXPERIMENTS = {
     "fig4": "resolution",
@@ -103,81 +101,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-class RichProgress:
-    """One bar per experiment: runs done of runs submitted, the run that finished last, cache hits."""
-
-    def __init__(self, bar: Any) -> None:
-        self.bar = bar
-        self.task: Any = None
-        self.done = 0
-        self.total = 0
-        self.hits = 0
-
-    def begin(self, name: str) -> None:
-        self.done = self.total = self.hits = 0
-        self.task = self.bar.add_task(name, total=None, last="starting")
-
-    def submitted(self, runs: Sequence[Any]) -> None:
-        self.total += len({r.key for r in runs})
-        self.bar.update(
-            self.task, total=self.total, last=f"{self.total - self.done} to go, e.g. {runs[0].label}" if runs else ""
-        )
-
-    def run_done(self, run: Any, cached: bool) -> None:
-        self.done += 1
-        self.hits += cached
-        hits = f" ({self.hits} cached)" if self.hits else ""
-        self.bar.update(self.task, completed=self.done, last=f"{'cached' if cached else 'done'}: {run.label}{hits}")
-
-    def finish(self, status: str) -> None:
-        self.bar.update(self.task, total=max(self.total, 1), completed=max(self.total, 1), last=status)
-
-
-class LineProgress:
-    """The same events as :class:`RichProgress` as plain lines (for logs): a line per finished run with the
-    runs done of runs submitted, the cache hits and an ETA, and a line per finished experiment."""
-
-    def __init__(self) -> None:
-        self.lines = ProgressLines("reproduce")
-        self.hits = 0
-
-    def begin(self, name: str) -> None:
-        self.lines.begin(name, 0)
-        self.hits = 0
-        self.lines.write("starting")
-
-    def submitted(self, runs: Sequence[Any]) -> None:
-        self.lines.set_total((self.lines.total or 0) + len({r.key for r in runs}))
-
-    def run_done(self, run: Any, cached: bool) -> None:
-        self.hits += cached
-        hits = f" ({self.hits} cached)" if self.hits else ""
-        self.lines.update(text=f"{'cached' if cached else 'done'}: {run.label}{hits}", instant=cached)
-
-    def finish(self, status: str) -> None:
-        self.lines.write(status)
-
-
 def run(args: argparse.Namespace) -> None:
     from pathlib import Path
 
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from laenet.experiments import runner
 
     budget = args.budget or ("quick" if args.quick else "full")
-    console = Console(stderr=True)
-    columns = (
-        TextColumn("{task.description:<16}"),
-        BarColumn(bar_width=20),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("{task.fields[last]}"),
-    )
-    live = console.is_terminal and not args.as_json
-    with Progress(*columns, console=console, disable=not live) as bar:
-        progress = RichProgress(bar) if live else None if console.is_terminal else LineProgress()
+    # a bar in a terminal, lines in a log; nothing but the JSON where a terminal asked for --json
+    with Progress("reproduce", enabled=not (args.as_json and is_terminal())) as progress:
         result = runner.reproduce(
             Path(args.out),
             budget=budget,
@@ -205,6 +138,7 @@ def run(args: argparse.Namespace) -> None:
             for r in result.results
         },
     }
+    console = Console(stderr=True)
     if args.as_json:
         emit_json(summary)
     else:

@@ -35,7 +35,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Any, Literal
 
 from laenet.design.designers.base import Designer, Proposal
 from laenet.design.designers.prompting import (
@@ -76,6 +76,7 @@ from laenet.errors import LaenetError
 from laenet.model.reward_language import build_reward, parse_answer, render
 from laenet.model.rewards import LAENET_WRITTEN, MODEL_WRITTEN, provenance_of, split_reward, with_provenance
 from laenet.model.scenario import Scenario
+from laenet.progress import Progress
 
 LLM_CACHE_DIR = "llm_cache"
 
@@ -114,29 +115,6 @@ class DesignConfig:
     @property
     def final_seed_list(self) -> list[int]:
         return [self.seed + i for i in range(self.final_seeds)]
-
-
-class ProgressReport(Protocol):
-    """What the loop reports while it runs (the command's bar or lines, or :class:`Progress`)."""
-
-    def begin(self, title: str, total: int) -> None: ...
-
-    def step(self, text: str) -> None: ...
-
-    def message(self, text: str) -> None: ...
-
-
-class Progress:
-    """The default :class:`ProgressReport`: reports nothing."""
-
-    def begin(self, title: str, total: int) -> None:
-        """A stage of ``total`` steps starts (e.g. the trainings of a round)."""
-
-    def step(self, text: str) -> None:
-        """One step of the current stage is done."""
-
-    def message(self, text: str) -> None:
-        """A line worth showing (a round's scores, the winner)."""
 
 
 # ------------------------------------------------------------------------------------------------ loop
@@ -198,7 +176,7 @@ class _DesignRun:
         config: DesignConfig,
         journal: Journal,
         runner: Runner,
-        progress: ProgressReport,
+        progress: Progress,
         check_workers: int | None,
         isolation: Isolation | None,
         round_runner: Runner,
@@ -315,7 +293,7 @@ class _DesignRun:
                 self.structured[name] = StructuredVerdict(**extra)
             tau = extra.get("agreement")
             shown = f"; agreement tau {tau:.2f}" if tau is not None else ""
-            self.progress.step(f"{name}: " + ("accepted" if result.ok else f"rejected ({result.reason})") + shown)
+            self.progress.advance(f"{name}: " + ("accepted" if result.ok else f"rejected ({result.reason})") + shown)
         for name, result in results.items():
             self.codes[name] = result.code
         return results
@@ -355,7 +333,7 @@ class _DesignRun:
         def done(outcome: TrainingOutcome) -> None:
             self.journal.add("training", outcome.key, outcome=outcome.to_json())
             score = f"{outcome.latency_s:.3f} s" if outcome.latency_s is not None else outcome.error
-            self.progress.step(f"{outcome.key}: {score}")
+            self.progress.advance(f"{outcome.key}: {score}")
 
         outcomes.update(self.runner.run(todo, done))
         return outcomes
@@ -568,7 +546,7 @@ def design_reward(
     out_dir: str | Path,
     runner: Runner,
     resume: bool = False,
-    progress: ProgressReport | None = None,
+    progress: Progress | None = None,
     check_workers: int | None = None,
     isolation: Isolation | None = None,
     round_runner: Runner | None = None,
@@ -592,7 +570,15 @@ def design_reward(
         if isolation is None and config.answer == "code":
             isolation = default_isolation()
         return _DesignRun(
-            scenario, designer, config, journal, runner, progress or Progress(), check_workers, isolation, round_runner
+            scenario,
+            designer,
+            config,
+            journal,
+            runner,
+            progress or Progress("design-reward", enabled=False),
+            check_workers,
+            isolation,
+            round_runner,
         ).run()
     finally:
         runner.close()

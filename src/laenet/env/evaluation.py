@@ -16,12 +16,12 @@ from typing import Any
 import numpy as np
 import scipy.stats
 import torch
-from rich.progress import Progress
 
 from laenet.env.core import BatchedUAVEnv
 from laenet.env.policies import Policy
 from laenet.errors import LaenetError
 from laenet.model.scenario import Scenario
+from laenet.progress import LINE_EVERY_S, Progress
 
 
 @dataclass(frozen=True)
@@ -110,15 +110,15 @@ def evaluate_policy(
     collected: list[list[Any]] = [[] for _ in range(episodes)]
     remaining = episodes * num_batches
     max_steps = scenario.horizon_slots * num_batches
-    with Progress(transient=True, disable=not progress) as bar:
-        task = bar.add_task(f"evaluating {policy.name}", total=remaining)
+    with Progress("evaluate", every_s=LINE_EVERY_S, enabled=progress) as bar:
+        bar.begin(f"evaluating {policy.name}", remaining)
         with torch.no_grad():
             for _ in range(max_steps):
                 out = env.step(policy.act(obs, env))
                 obs = out.obs
                 if out.episodes is not None:
                     remaining -= _collect(out.episodes, collected, num_batches)
-                    bar.update(task, completed=episodes * num_batches - remaining)
+                    bar.advance(done=episodes * num_batches - remaining)
                 if remaining == 0:
                     break
     return _result(scenario, policy, episodes, seed, collected)

@@ -8,7 +8,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import matplotlib
 
@@ -19,11 +19,12 @@ import numpy as np  # noqa: E402
 from matplotlib.typing import RcKeyType  # noqa: E402
 
 from laenet.env.evaluation import confidence_half_width  # noqa: E402
-from laenet.experiments.executor import Executor, Run, RunListener  # noqa: E402
+from laenet.experiments.executor import Executor, Run  # noqa: E402
 from laenet.experiments.tasks import evaluate_task, scenario_params, train_task, unpack_dir  # noqa: E402
 from laenet.files import atomic_write_text  # noqa: E402
 from laenet.model.rewards import RewardRef  # noqa: E402
 from laenet.model.scenario import Scenario, load_scenario  # noqa: E402
+from laenet.progress import Progress  # noqa: E402
 
 SINGLE_COLUMN_IN = 3.5
 DOUBLE_COLUMN_IN = 7.16
@@ -144,17 +145,6 @@ class ExperimentResult:
         return cls(**data)
 
 
-class Progress(RunListener, Protocol):
-    """What the display is told: an experiment (or the prefetch stage) begins, runs are submitted and done,
-    the experiment ends with a status.  The command draws it with rich."""
-
-    def begin(self, name: str) -> None: ...
-
-    def submitted(self, runs: Sequence[Run]) -> None: ...
-
-    def finish(self, status: str) -> None: ...
-
-
 @dataclass
 class Context:
     """Everything an experiment needs: the output folder, the budget, the executor, the settings."""
@@ -172,9 +162,15 @@ class Context:
     trust_model_code: bool = False
 
     def map(self, runs: Sequence[Run]) -> list[dict[str, Any]]:
-        if self.progress is not None:
-            self.progress.submitted(runs)
-        return self.executor.map(runs, self.progress)
+        """The runs' results (:meth:`Executor.map`), each finished run a unit of the current stage's progress."""
+        if self.progress is None:
+            return self.executor.map(runs)
+        self.progress.add_total(len({r.key for r in runs}))
+        return self.executor.map(runs, self._run_done)
+
+    def _run_done(self, run: Run, cached: bool) -> None:
+        assert self.progress is not None
+        self.progress.advance(f"{'cached' if cached else 'done'}: {run.label}", cached=cached)
 
     def map_groups(self, groups: dict[Any, list[Run]]) -> dict[Any, list[dict[str, Any]]]:
         """:meth:`map` over groups of runs at once (one submission, so all run in parallel)."""

@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, cast
+from typing import Any, cast
 
 from laenet.files import atomic_write_text
 from laenet.parallel import check_workers, connect_ray, ray_completed
@@ -83,10 +83,6 @@ def code_fingerprint() -> str:
 
 class RunFailed(Exception):
     """One or more runs raised; the others of the same call were still finished and cached."""
-
-
-class RunListener(Protocol):
-    def run_done(self, run: Run, cached: bool) -> None: ...
 
 
 def _init_worker() -> None:
@@ -153,8 +149,9 @@ class Executor:
         self.used[run.key] = seconds
         self._done_here.add(run.key)
 
-    def map(self, runs: Sequence[Run], listener: RunListener | None = None) -> list[dict[str, Any]]:
-        """Results of ``runs`` in their order; cached ones are read, the others executed in parallel."""
+    def map(self, runs: Sequence[Run], on_done: Callable[[Run, bool], None] | None = None) -> list[dict[str, Any]]:
+        """Results of ``runs`` in their order; cached ones are read, the others executed in parallel;
+        ``on_done(run, cached)`` is told of each finished run."""
         results: dict[str, dict[str, Any]] = {}
         pending: dict[str, Run] = {}
         for run in runs:
@@ -168,8 +165,8 @@ class Executor:
                     self.reused += 1
                 else:
                     self.cached += 1
-                if listener is not None:
-                    listener.run_done(run, cached=True)
+                if on_done is not None:
+                    on_done(run, True)
             else:
                 pending[run.key] = run
         failures: list[tuple[Run, Exception]] = []
@@ -181,8 +178,8 @@ class Executor:
                 continue
             self._store(run, result, seconds)
             results[run.key] = result
-            if listener is not None:
-                listener.run_done(run, cached=False)
+            if on_done is not None:
+                on_done(run, False)
         if failures:
             failed, error = failures[0]
             raise RunFailed(

@@ -22,11 +22,12 @@ import torch
 
 from laenet.errors import LaenetError
 from laenet.experiments import EXPERIMENTS
-from laenet.experiments.common import BUDGETS, Budget, Context, ExperimentResult, Progress
+from laenet.experiments.common import BUDGETS, Budget, Context, ExperimentResult
 from laenet.experiments.executor import Executor, Run
 from laenet.experiments.report import write_report
 from laenet.model.rewards import TRUST_OPTION, RewardRef
 from laenet.optim.resources import RESOURCE_CHOICES
+from laenet.progress import Progress
 
 RESOURCE_MODES = {
     "start": "start: (r, P) by ARPO at the start pose (the paper)",

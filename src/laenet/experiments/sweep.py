@@ -14,7 +14,6 @@ from __future__ import annotations
 import copy
 import itertools
 import re
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -41,6 +40,7 @@ from laenet.experiments.tasks import bound_task, evaluate_task, pack_dir, scenar
 from laenet.files import atomic_write_text
 from laenet.model.rewards import REWARD_PARAMETERS
 from laenet.model.scenario import PRESETS, Scenario, User, parse_scenario
+from laenet.progress import Progress
 
 BUILTIN_METHODS = ("rp", "rp-arpo", "gh", "hover", "offline")
 LEARNED_METHODS = ("ppo", "llara")
@@ -257,32 +257,6 @@ def _runs(ctx: Context, spec: SweepSpec) -> list[tuple[dict[str, Any], str, int,
     return rows
 
 
-class LineProgress:
-    """Progress as plain lines on stderr (what a log keeps): one per finished run."""
-
-    def __init__(self, total: int) -> None:
-        self.total = total
-        self.done = 0
-        self.began = time.perf_counter()
-
-    def submitted(self, runs: Sequence[Run]) -> None:
-        pass
-
-    def begin(self, name: str) -> None:
-        pass
-
-    def finish(self, status: str) -> None:
-        pass
-
-    def run_done(self, run: Run, cached: bool) -> None:
-        self.done += 1
-        sys.stderr.write(
-            f"sweep: [{self.done}/{self.total}] {'cached' if cached else 'done'}: {run.label} "
-            f"({time.perf_counter() - self.began:.0f} s)\n"
-        )
-        sys.stderr.flush()
-
-
 def _metrics(result: dict[str, Any], bound: dict[str, Any]) -> dict[str, Any]:
     evaluation = result.get("evaluation", result)
     latency, objective = np.asarray(evaluation["latency_s"]), np.asarray(evaluation["objective"])
@@ -420,9 +394,12 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int = 1, ray_address: str | N
     ctx = Context(out=out, budget=budget, executor=executor, seeds=spec.seeds, resources=None)
     table = _runs(ctx, spec)
     runs = [run for *_, run, _ in table] + [bound for *_, bound in table]
-    progress = LineProgress(len({r.key for r in runs}))
     try:
-        results = executor.map(runs, progress)
+        with Progress("sweep") as progress:
+            ctx.progress = progress
+            progress.begin("runs")
+            results = ctx.map(runs)
+            progress.finish(f"{len(results)} runs")
     finally:
         executor.close()
     n = len(table)

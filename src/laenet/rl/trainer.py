@@ -24,8 +24,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from torch import nn
 
 from laenet.env.core import BatchedUAVEnv
@@ -36,7 +34,7 @@ from laenet.model import seeds
 from laenet.model.rewards import RewardFn
 from laenet.model.scenario import Scenario
 from laenet.optim.resources import training_allocator
-from laenet.progress import ProgressLines, is_terminal
+from laenet.progress import LINE_EVERY_S, Progress
 from laenet.rl.agent import Agent
 from laenet.rl.config import PPOConfig
 from laenet.rl.fast_grad import autograd_gradients, ppo_gradients
@@ -47,8 +45,6 @@ from laenet.rl.policy_io import PPOPolicy
 from laenet.rl.reward_check import checked_reward, policy_name, validate_reward
 from laenet.rl.rundir import CHECKPOINT_FORMAT, CONFIG_FILE, RunWriter, open_run_dir, require_tensorboard
 from laenet.rl.set_agent import SetAgent, SetLayout
-
-PROGRESS_EVERY_S = 10.0  # seconds between progress lines when stderr is not a terminal
 
 
 @dataclass
@@ -463,28 +459,14 @@ def train(
         return {**trainer.state_dict(), "history": list(history), "wall_s": wall_before + time.perf_counter() - start}
 
     last = snapshot()
-    columns = (
-        TextColumn(f"training {trainer.name}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        TextColumn("{task.fields[status]}"),
-    )
     try:
         if not history:
             history.append({"iteration": 0, "global_step": 0, "wall_s": 0.0, "eval_latency_s": trainer.evaluate()})
             last = snapshot()
             if writer is not None:
                 writer.metrics(history)
-        live = progress and is_terminal()
-        lines = ProgressLines(f"train {trainer.name}", every_s=PROGRESS_EVERY_S) if progress and not live else None
-        if lines is not None:
-            lines.begin("iterations", config.num_iterations, done=trainer.iteration)
-        with Progress(*columns, disable=not live, console=Console(stderr=True)) as bar:
-            task = bar.add_task(
-                "train", total=config.num_iterations, completed=trainer.iteration, status=_status(history)
-            )
+        with Progress(f"train {trainer.name}", every_s=LINE_EVERY_S, enabled=progress) as bar:
+            bar.begin("iterations", config.num_iterations, done=trainer.iteration)
             while trainer.iteration < config.num_iterations:
                 row: dict[str, Any] = trainer.run_iteration()
                 if trainer.iteration % config.eval_every == 0 or trainer.iteration == config.num_iterations:
@@ -498,9 +480,7 @@ def train(
                         writer.checkpoint(last)
                 if on_iteration is not None:
                     on_iteration(row)
-                bar.update(task, completed=trainer.iteration, status=_status(history))
-                if lines is not None:
-                    lines.update(trainer.iteration, f"step {trainer.global_step}, {_status(history)}")
+                bar.advance(f"step {trainer.global_step}, {_status(history)}", done=trainer.iteration)
     except KeyboardInterrupt:
         if writer is not None:
             writer.checkpoint(last)

@@ -1,5 +1,5 @@
-"""Typed models of what an OpenAI-compatible endpoint answers (docs/trust-boundary.md#trust-boundary): a chat completion,
-one chunk of a streamed one, and a token count.
+"""Typed models of what an OpenAI-compatible endpoint answers (docs/trust-boundary.md#trust-boundary): a chat
+completion, one chunk of a streamed one, and a token count.
 
 Only the fields laenet reads are modelled, strictly (a string is a string, a count a non-negative integer
 below :data:`MAX_TOKEN_COUNT`, no coercion); other keys are ignored.  :func:`parse_reply` turns a body that

@@ -1,4 +1,5 @@
-"""The HTTP exchange with an OpenAI-compatible endpoint, bounded in bytes and time (docs/trust-boundary.md#trust-boundary).
+"""The HTTP exchange with an OpenAI-compatible endpoint, bounded in bytes and time
+(docs/trust-boundary.md#trust-boundary).
 
 :class:`Endpoint` sends one JSON request (``POST``, or ``GET`` without a body) over a fresh connection (the
 standard library's :mod:`http.client`: TCP, TLS with the system's certificates, an ``https_proxy`` /
