@@ -101,6 +101,19 @@ def test_train_usage_shows_the_reward_as_required(capsys: pytest.CaptureFixture[
     assert code == 0 and "--reward REWARD" in usage and "[--reward REWARD]" not in usage and "--resume" in usage
 
 
+def test_train_help_states_the_trainer_s_own_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    from laenet.rl.config import PPOConfig
+
+    code, out, _ = run_cli(capsys, "train", "--help")
+    text = " ".join(out.split())  # argparse wraps the help
+    config = PPOConfig()
+    assert code == 0
+    assert f"environment steps in total (1 to 268435456, default {config.total_steps})" in text
+    assert f"parallel episodes (1 to 16384, default {config.num_envs})" in text
+    assert f"iterations between deterministic evaluations (1 to 1000000, default {config.eval_every})" in text
+    assert "trained with its own defaults (hidden 32, learning_rate 0.0005, init_log_std -1:" in text
+
+
 def test_train_and_optimize_json_carry_version_hash_and_seed(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

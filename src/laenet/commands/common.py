@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import math
@@ -16,6 +17,15 @@ from laenet.model.scenario import Scenario, User, load_scenario
 
 if TYPE_CHECKING:
     from laenet.optim.arpo import ResourceProblem
+
+
+def config_default(config: type, name: str) -> Any:
+    """The default of the dataclass ``config``'s field ``name``: where every CLI default and its help come from."""
+    found = {f.name: f for f in dataclasses.fields(config)}[name]
+    if found.default is not dataclasses.MISSING:
+        return found.default
+    assert found.default_factory is not dataclasses.MISSING, f"{config.__name__}.{name} has no default"
+    return found.default_factory()
 
 
 def emit_json(payload: dict[str, Any], scenario: Scenario | None = None, seed: int | None = None) -> None:

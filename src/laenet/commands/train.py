@@ -12,6 +12,7 @@ from laenet.commands.common import (
     add_resources_argument,
     add_scenario_argument,
     check_memory,
+    config_default,
     emit_json,
     envs_int,
     positive_int,
@@ -21,7 +22,7 @@ from laenet.commands.common import (
     with_resources,
 )
 from laenet.errors import LaenetError
-from laenet.rl.config import POLICY_NETS
+from laenet.rl.config import NET_DEFAULTS, POLICY_NETS, PPOConfig
 
 ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
 TRAINING_OPTIONS = {
@@ -34,7 +35,13 @@ TRAINING_OPTIONS = {
 }
 
 
+def _default(option: str) -> Any:
+    """The PPO default behind ``--option`` (:data:`TRAINING_OPTIONS`)."""
+    return config_default(PPOConfig, TRAINING_OPTIONS[option])
+
+
 def register(sub: argparse._SubParsersAction) -> None:
+    set_defaults = ", ".join(f"{name} {value:g}" for name, value in NET_DEFAULTS["set"].items())
     p = sub.add_parser(
         "train",
         help="train a PPO trajectory policy with a reward (ARPO-PPO / ARPO-LLaRA)",
@@ -73,30 +80,38 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(only for code you have read and trust)",
     )
     p.add_argument(
-        "--steps", type=steps_int, default=None, help=f"environment steps in total ({steps_int}, default 200000)"
+        "--steps",
+        type=steps_int,
+        default=None,
+        help=f"environment steps in total ({steps_int}, default {_default('steps')})",
     )
-    p.add_argument("--envs", type=envs_int, default=None, help=f"parallel episodes ({envs_int}, default 256)")
+    p.add_argument(
+        "--envs", type=envs_int, default=None, help=f"parallel episodes ({envs_int}, default {_default('envs')})"
+    )
     p.add_argument(
         "--seed",
         type=training_seed,
         default=None,
-        help=f"seed of the networks, noise and training episodes ({training_seed}, default 0; training "
-        "episodes never coincide with evaluation episodes, docs/mdp.md#seeds)",
+        help=f"seed of the networks, noise and training episodes ({training_seed}, default {_default('seed')}; "
+        "training episodes never coincide with evaluation episodes, docs/mdp.md#seeds)",
     )
-    p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
+    p.add_argument(
+        "--device", choices=("cpu", "cuda"), default=None, help=f"torch device (default {_default('device')})"
+    )
     p.add_argument(
         "--eval-every",
         type=positive_int,
         default=None,
-        help=f"iterations between deterministic evaluations ({positive_int}, default 10)",
+        help=f"iterations between deterministic evaluations ({positive_int}, default {_default('eval_every')})",
     )
     p.add_argument(
         "--policy-net",
         choices=POLICY_NETS,
         default=None,
-        help="mlp: flat MLPs over the observation (default); set: the permutation-invariant set network, "
-        "whose one policy serves any number of users and UAVs, trained with its own defaults (hidden width 32, "
-        "learning rate 5e-4, initial log-std -1: laenet.rl.config.NET_DEFAULTS; docs/fleets.md#set-network)",
+        help="mlp: flat MLPs over the observation; set: the permutation-invariant "
+        "set network, whose one policy serves any number of users and UAVs, trained with its own defaults "
+        f"({set_defaults}: laenet.rl.config.NET_DEFAULTS; docs/fleets.md#set-network) (default "
+        f"{_default('policy_net')})",
     )
     add_resources_argument(p)
     p.add_argument("--threads", type=threads_int, default=1, help=f"torch CPU threads ({threads_int}, default 1)")
