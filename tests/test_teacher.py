@@ -14,6 +14,7 @@ import torch
 from cli_runner import run_cli
 
 from laenet.env.core import BatchedUAVEnv
+from laenet.env.evaluation import evaluate_policy
 from laenet.env.policies import GeometricHeuristicPolicy
 from laenet.errors import LaenetError
 from laenet.experiments.fleet import fleet_scenario
@@ -266,3 +267,29 @@ def test_demonstrations_extend() -> None:
     both = empty.extended(one).extended(one)
     assert len(empty) == 0 and len(both) == 2 and both.obs.shape == (2, 2, env.obs_dim)
     assert as_policy("x", untrained_actor(env), env).policy_net == "set"
+
+
+def test_ppo_fine_tuning_starts_from_the_given_actor() -> None:
+    # train(..., initial_actor=...) evaluates and trains the given actor, not the seed's initialisation: its first
+    # curve point is the given actor's; given the seed's own initial actor it is the plain run's, bit for bit
+    from laenet.rl.trainer import train
+
+    scenario, reward = fleet_scenario(2, 4), load_reward("bottleneck")
+    env = BatchedUAVEnv(scenario, 1)
+    plain = train(scenario, reward, SMALL, progress=False)
+    own = SetAgent(SetLayout.of(env), 3, SMALL.hidden, SMALL.init_log_std, SMALL.seed).actor_mean.state_dict()
+    same = train(scenario, reward, SMALL, progress=False, initial_actor=own)
+    timing = {"wall_s", "rollout_s", "update_s", "steps_per_s"}
+
+    def untimed(history: list[dict[str, float]]) -> list[dict[str, float]]:
+        return [{k: v for k, v in row.items() if k not in timing} for row in history]
+
+    assert untimed(same.history) == untimed(plain.history)
+    other = SetAgent(SetLayout.of(env), 3, SMALL.hidden, 2.0, 99).actor_mean
+    with torch.no_grad():
+        for weight in other.parameters():
+            weight.mul_(3.0)  # far from any initialisation
+    started = train(scenario, reward, SMALL, progress=False, initial_actor=other.state_dict())
+    first = evaluate_policy(scenario, as_policy("start", other, env), SMALL.eval_episodes, SMALL.eval_seed)
+    assert started.history[0]["eval_latency_s"] == pytest.approx(first.latency_mean_s, rel=1e-9)
+    assert started.history[0]["eval_latency_s"] != plain.history[0]["eval_latency_s"]
