@@ -87,15 +87,15 @@ def design(model_file: Path, out: Path, *extra: str) -> subprocess.CompletedProc
     )
 
 
-def server_processes(port: int) -> list[int]:
-    """Processes running llama-cpp-python's server on ``port`` (from /proc)."""
+def server_processes(marker: str) -> list[int]:
+    """Processes whose command line holds ``marker`` (llama-cpp-python's server holds its settings), from /proc."""
     found = []
     for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
         try:
             args = cmdline.read_bytes().split(b"\0")
         except OSError:
             continue
-        if b"llama_cpp.server" in args and str(port).encode() in args:
+        if marker.encode() in args:
             found.append(int(cmdline.parent.name))
     return found
 
@@ -120,8 +120,10 @@ def test_smollm2_designs_rewards_through_the_real_server_and_resumes_without_cal
     usage = summary["usage"]
     assert usage["calls"] == 2 * 2 + (len(rows) - 4) and usage["completion_tokens"] > 0
     log = (out / SERVER_LOG).read_text(errors="replace")
-    port = int(log.split("--port ", 1)[1].split()[0])
-    assert "answer tokens/s" in log and server_processes(port) == []  # measured, then stopped
+    started = next(line for line in log.splitlines() if line.startswith("$ python -c SERVE "))
+    settings, socket_path = started.split(" '", 1)[1].rsplit("'  # on ", 1)
+    assert "answer tokens/s" in log and '"model"' in settings  # measured
+    assert server_processes(settings) == [] and not Path(socket_path).exists()  # then stopped, its socket gone
     best = out / BEST_FILE
     ast.parse(best.read_text())
 
