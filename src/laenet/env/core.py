@@ -19,7 +19,7 @@ The channel, latency and reward maths are those of :mod:`laenet.model.channel`, 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Literal, TypeVar, overload
 
 import numpy as np
@@ -75,6 +75,10 @@ class BatchedUAVEnv:
     the new slot is made of new tensors, and automatic resets replace rows with ``index_copy``.  ``dtype``
     ``torch.float32`` is faster and about 1e-6 accurate; the default float64 is the reference.
 
+    ``seed`` is the first episode's seed (env i plays ``seed + i``, then ``seed + i + E``, ...); a list of G seeds
+    splits the E envs into G groups of E / G consecutive envs, group g playing the episodes of an env of E / G
+    rows seeded ``seed[g]`` (the members of a population, docs/model.md#a-population-trained-at-once).
+
     A fleet (``num_uavs`` K > 1) takes actions ``(E, K, 3)``, observes ``(E, K, obs_dim)`` and keeps the global
     state ``global_state`` ``(E, state_dim)``; ``fleet_pos`` is ``(E, K, 3)`` for every K, ``pos`` is ``(E, 3)``
     for K = 1 and ``(E, K, 3)`` otherwise (docs/model.md#fleet-k-uavs-beyond-the-paper).
@@ -85,7 +89,7 @@ class BatchedUAVEnv:
         scenario: Scenario,
         num_envs: int,
         *,
-        seed: int = 0,
+        seed: int | Sequence[int] = 0,
         device: str | torch.device = "cpu",
         resources: ResourceMode = "arpo",
         reward_fn: RewardFn | None = None,
@@ -147,7 +151,7 @@ class BatchedUAVEnv:
             else {}
         )
         self._num_batches = len(self._user_sets) if scenario.batches is not None else 1
-        self._base_seed = seed
+        self._base_seed = self._group_seeds(seed)
         self._cached = self._fixed_resources()
         # One fixed layout with ARPO's (r, P) from the fixed start: every episode has the same users and
         # resources, so an automatic reset only changes the seed and the dynamic state.
@@ -282,20 +286,36 @@ class BatchedUAVEnv:
         def restored(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
             return {name: value.to(self.device).clone() for name, value in tensors.items()}
 
-        self._base_seed = int(state["base_seed"])
+        self._base_seed = self._group_seeds(state["base_seed"])
         self.state = EnvState(**restored(state["state"]))
         self.params = EpisodeParameters(**restored(state["params"]))
+        users = self.params.users[:1] if self._same_episodes else self.params.users
+        self.params.users_soa = users.permute(2, 0, 1).contiguous()  # one row for identical episodes, as reset's
         trajectory = state["trajectory"]
         self.trajectory = None if trajectory is None else trajectory.to(self.device).clone()
         self.global_state = state["global_state"].to(self.device).clone()
 
     # ------------------------------------------------------------------------------------------- reset
-    def reset(self, seed: int | None = None) -> torch.Tensor:
-        """Start E new episodes; episode i of env i gets seed ``seed + i`` (default: the constructor's seed)."""
+    def _group_seeds(self, seed: int | Sequence[int]) -> int | list[int]:
+        """``seed`` checked: an int, or a list of G seeds with G dividing E (see the class)."""
+        groups = int(seed) if isinstance(seed, int | np.integer) else [int(s) for s in seed]
+        if isinstance(groups, list) and (not groups or self.num_envs % len(groups)):
+            raise ValueError(f"{len(groups)} seed groups do not divide {self.num_envs} envs")
+        return groups
+
+    @property
+    def _group_envs(self) -> int:
+        """Envs per seed group: E, or E / G with G seeds."""
+        return self.num_envs if isinstance(self._base_seed, int) else self.num_envs // len(self._base_seed)
+
+    def reset(self, seed: int | Sequence[int] | None = None) -> torch.Tensor:
+        """Start E new episodes; episode i of env i gets seed ``seed + i`` (default: the constructor's seed; with
+        G seeds, env i of group g gets ``seed[g] + i``)."""
         if seed is not None:
-            self._base_seed = seed
-        e = self.num_envs
-        episode_seed = self._env_index + self._base_seed
+            self._base_seed = self._group_seeds(seed)
+        e, rows = self.num_envs, self._group_envs
+        first = self._base_seed if isinstance(self._base_seed, list) else [self._base_seed]
+        episode_seed = torch.tensor(first, device=self.device).repeat_interleave(rows) + self._env_index % rows
         batch = torch.zeros(e, dtype=torch.int64, device=self.device)
         params = self._episode_parameters(episode_seed, batch, start=None)
         params.users_soa = (params.users[:1] if self._same_episodes else params.users).permute(2, 0, 1).contiguous()
@@ -628,13 +648,14 @@ class BatchedUAVEnv:
         """First state of the episodes that follow the ones ending in the envs ``index`` (k rows; their channel is
         filled in by :meth:`step`), and their parameters (None where every episode has the same).
 
-        Env e plays the episodes with seeds ``seed + e``, ``seed + e + E``, ``seed + e + 2E``, ... whatever
+        Env e plays the episodes with seeds ``seed + e``, ``seed + e + E``, ``seed + e + 2E``, ... (E: the envs of
+        its seed group) whatever
         the order in which its episodes end, so every method sees the same episodes.  With ``batches:``, the
         next batch is served from the last position.
         """
         k = int(index.shape[0])
         state = self.state
-        seed = state.seed.index_select(0, index) + self.num_envs
+        seed = state.seed.index_select(0, index) + self._group_envs
         batch = state.batch.index_select(0, index)
         start = None
         params = None

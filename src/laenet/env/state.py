@@ -4,9 +4,10 @@ ended in it (:class:`EpisodeResults`); rows are episodes, tensors on the env's d
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from functools import cached_property
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import torch
 
@@ -153,3 +154,48 @@ class EnvState(_Rows):
 
 
 STATE_FORMAT = "laenet-env-state/2"  # /2: EnvState and EpisodeParameters (/1, unnamed: the state before them)
+
+
+def _row_dims(part: str) -> dict[str, int]:
+    return (EnvState if part == "state" else EpisodeParameters).ROW_DIM
+
+
+def group_state(state: dict[str, Any], group: int, groups: int) -> dict[str, Any]:
+    """The part of a :meth:`~laenet.env.core.BatchedUAVEnv.state_dict` of G = ``groups`` seed groups that is group
+    ``group``'s: the state of an env of its E / G rows seeded with its seed (tensors are views).  A field that
+    holds one row for every env (the users of identical episodes) is kept whole."""
+    num_envs = state["state"]["seed"].shape[0]
+    rows = num_envs // groups
+    seeds = state["base_seed"]
+
+    def part(tensor: torch.Tensor, dim: int = 0) -> torch.Tensor:
+        return tensor.narrow(dim, group * rows, rows) if tensor.shape[dim] == num_envs else tensor
+
+    return {
+        "format": state["format"],
+        "base_seed": seeds[group] if isinstance(seeds, list) else seeds,
+        **{
+            name: {key: part(value, _row_dims(name).get(key, 0)) for key, value in state[name].items()}
+            for name in ("state", "params")
+        },
+        "trajectory": None if state["trajectory"] is None else part(state["trajectory"]),
+        "global_state": part(state["global_state"]),
+    }
+
+
+def stack_group_states(states: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The state of one env whose seed groups are the envs of ``states`` (the inverse of :func:`group_state`;
+    the env re-derives the users' coordinate-major copy on loading)."""
+    first = states[0]
+    return {
+        "format": first["format"],
+        "base_seed": [int(s["base_seed"]) for s in states],
+        **{
+            name: {
+                key: torch.cat([s[name][key] for s in states], dim=_row_dims(name).get(key, 0)) for key in first[name]
+            }
+            for name in ("state", "params")
+        },
+        "trajectory": None if first["trajectory"] is None else torch.cat([s["trajectory"] for s in states]),
+        "global_state": torch.cat([s["global_state"] for s in states]),
+    }
