@@ -40,7 +40,7 @@ from laenet.env.evaluation import evaluate_policy
 from laenet.files import atomic_write_bytes
 from laenet.model.reward_language import parse_answer, render, risk_aware_answer, spec_of
 from laenet.model.scenario import load_scenario
-from laenet.rl.trainer import PPOTrainer, train
+from laenet.rl.trainer import PPOTrainer, train_population
 
 
 def structured_jobs(texts: list[str], scenario_json: dict, config: EvaluationConfig, folder: Path) -> list[TrainingJob]:
@@ -101,13 +101,13 @@ def answers(k: int) -> list[dict]:
 # the parts --profile reports, by their code objects (cumulative time); "held-out scoring" is the calls of
 # evaluate_policy that are not the curve's (PPOTrainer.evaluate)
 PROFILED = {
-    "trainings (laenet.rl.trainer.train)": train,
+    "trainings (laenet.rl.trainer.train_population)": train_population,
     "PPO rollouts": PPOTrainer.collect_rollout,
     "PPO updates": PPOTrainer.update,
     "latency curve (evaluations during training)": PPOTrainer.evaluate,
     "every evaluate_policy": evaluate_policy,
     "run folder files (atomic writes, fsync)": atomic_write_bytes,
-    "checkpoint snapshots (state_dict copies)": PPOTrainer.state_dict,
+    "checkpoint snapshots (member state copies)": PPOTrainer.member_states,
     "the optimiser's first import of torch._dynamo": torch.optim.Optimizer.__init__,
 }
 

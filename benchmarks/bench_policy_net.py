@@ -36,6 +36,12 @@ from laenet.rl import trainer as this_trainer
 from laenet.rl.config import PPOConfig
 
 
+def parameter_count(trainer: Any) -> int:
+    """One member's parameters: a population trainer's row of stacked weights, or an older trainer's module."""
+    agent = trainer.agent
+    return int(agent.flat.shape[1]) if hasattr(agent, "flat") else sum(p.numel() for p in agent.parameters())
+
+
 def scenario_of(point: str) -> Scenario:
     if "x" in point and point.replace("x", "").isdigit():
         k, n = (int(v) for v in point.split("x"))
@@ -100,7 +106,7 @@ def main() -> None:
                 {
                     "point": point,
                     "net": name,
-                    "parameters": sum(p.numel() for p in trainer.agent.parameters()),
+                    "parameters": parameter_count(trainer),
                     **median,
                     "slots_per_cpu_s": batch / (median["rollout_cpu_s"] + median["update_cpu_s"]),
                 }

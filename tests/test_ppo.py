@@ -26,14 +26,15 @@ from laenet.model.seeds import (
 )
 from laenet.rl.agent import Agent
 from laenet.rl.config import PPOConfig
-from laenet.rl.fast_grad import ppo_gradients
 from laenet.rl.gae import compute_gae
 from laenet.rl.loss import DIAGNOSTICS, Minibatch, ppo_loss
 from laenet.rl.methods import make_policy
 from laenet.rl.policy_io import POLICY_FILE, PPOPolicy, load_policy
+from laenet.rl.population import PopulationAgent
 from laenet.rl.reward_check import POLICY_NAMES
+from laenet.rl.rollout import RolloutBatch
 from laenet.rl.rundir import CHECKPOINT_FILE
-from laenet.rl.trainer import PPOTrainer, RolloutBatch, train
+from laenet.rl.trainer import PPOTrainer, train
 
 TINY = PPOConfig(
     total_steps=4 * 8 * 16,
@@ -128,10 +129,10 @@ def test_rollout_bootstraps_truncated_and_not_terminated_episodes(dist_i) -> Non
     scenario = dist_i.with_updates(horizon_slots=17)  # some episodes end before slot 17, others are cut
     config = PPOConfig(num_envs=16, num_steps=40, num_minibatches=4, norm_reward=False)
     trainer = PPOTrainer(scenario, lambda ctx: torch.ones(ctx.slot.shape[0], dtype=torch.float64), config)
-    value_head = trainer.agent.critic[-1]
+    weights = trainer.agent.parameters(grad=False)
     with torch.no_grad():  # V == 0.25 everywhere
-        value_head.weight.zero_()
-        value_head.bias.fill_(0.25)
+        weights["critic.4.weight"].zero_()
+        weights["critic.4.bias"].fill_(0.25)
     rollout = trainer.collect_rollout()
     bootstrapped = rollout.rewards == torch.tensor(1.0 + config.gamma * 0.25, dtype=torch.float32)
     assert bool(((rollout.rewards == 1.0) | bootstrapped).all())
@@ -143,10 +144,10 @@ def test_ratio_is_exactly_one_on_the_first_minibatch(dist_i) -> None:
     config = PPOConfig(num_envs=16, num_steps=32, num_minibatches=4)
     trainer = PPOTrainer(dist_i, bottleneck_reward, config)
     rollout = trainer.collect_rollout()
-    order = torch.randperm(config.batch_size, generator=torch.Generator().set_state(trainer.generator.get_state()))
+    order = torch.randperm(config.batch_size, generator=torch.Generator().set_state(trainer.generators[0].get_state()))
     mb = order[: config.minibatch_size]
     batch = RolloutBatch(rollout, trainer.env.obs_dim, trainer.env.act_dim, trainer.num_uavs)
-    terms = ppo_loss(trainer.agent, batch.minibatch(mb), config)
+    terms = ppo_loss(trainer.agent, batch.minibatch(mb[None]), config)
     assert bool((terms.ratio == 1.0).all())
     assert float(terms.approx_kl) == 0.0 and float(terms.clip_fraction) == 0.0
 
@@ -391,7 +392,7 @@ def test_cli_train_resume_and_interrupt(
     original = PPOTrainer.run_iteration
     calls = {"n": 0}
 
-    def interrupt_second(self: PPOTrainer) -> dict:
+    def interrupt_second(self: PPOTrainer) -> list[dict]:
         calls["n"] += 1
         if calls["n"] == 2:
             raise KeyboardInterrupt
@@ -440,7 +441,7 @@ def test_a_run_killed_before_its_first_checkpoint_starts_afresh(
     ]
     original = PPOTrainer.run_iteration
 
-    def killed(self: PPOTrainer) -> dict:
+    def killed(self: PPOTrainer) -> list[dict]:
         raise Killed
 
     monkeypatch.setattr(PPOTrainer, "run_iteration", killed)
@@ -582,61 +583,72 @@ def test_log_prob_and_entropy_are_those_of_the_normal_distribution() -> None:
     assert torch.equal(value, agent.get_value(obs))
 
 
-@pytest.mark.parametrize("clip_vloss, ent_coef", [(True, 0.0), (False, 0.01)])
-def test_hand_written_gradient_is_autograds_gradient_of_the_loss(dist_i, clip_vloss: bool, ent_coef: float) -> None:
-    config = PPOConfig(num_envs=16, num_steps=32, num_minibatches=2, clip_vloss=clip_vloss, ent_coef=ent_coef)
-    trainer = PPOTrainer(dist_i, bottleneck_reward, config)
-    rollout = trainer.collect_rollout()
-    agent = trainer.agent.to(torch.float64)
-    with torch.no_grad():  # move the policy away from the rollout's, so that ratios are clipped on both sides
-        for param in agent.parameters():
-            param.add_(0.02 * torch.randn(param.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64))
-    batch = RolloutBatch(rollout, trainer.env.obs_dim, trainer.env.act_dim, trainer.num_uavs)
-    rows = batch.minibatch(torch.arange(config.batch_size))
-    minibatch = Minibatch(*(None if x is None else x.to(torch.float64) for x in rows))
-    terms = ppo_loss(agent, minibatch, config)
-    assert 0.05 < float(terms.clip_fraction) < 0.95  # both branches of the clipped surrogate are exercised
-    agent.zero_grad()
-    terms.loss.backward()
+def reference_loss(agent: Agent, mb: Minibatch, config: PPOConfig) -> torch.Tensor:
+    """CleanRL's loss of one agent on one member's minibatch, written with torch.distributions.Normal and the
+    agent's nn.Linear modules: the independent reference of the population's loss and its gradient."""
+    obs, actions, old_logprobs, advantages, returns, old_values, states = mb
+    mean = agent.actor_mean(obs)
+    dist = torch.distributions.Normal(mean, agent.actor_logstd.expand_as(mean).exp())
+    logratio = dist.log_prob(actions).sum(1) - old_logprobs
+    ratio = logratio.exp()
+    if config.norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    eps = config.clip_coef
+    policy_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - eps, 1 + eps)).mean()
+    value = agent.critic(obs if states is None else states)
+    value = value.reshape(returns.shape)
+    if config.clip_vloss:
+        clipped = old_values + torch.clamp(value - old_values, -eps, eps)
+        value_loss = 0.5 * torch.max((value - returns) ** 2, (clipped - returns) ** 2).mean()
+    else:
+        value_loss = 0.5 * ((value - returns) ** 2).mean()
+    return policy_loss - config.ent_coef * dist.entropy().sum(1).mean() + config.vf_coef * value_loss
+
+
+@pytest.mark.parametrize(
+    "clip_vloss, ent_coef, value_dim, hidden_layers",
+    [(True, 0.0, 1, 2), (False, 0.01, 1, 2), (True, 0.0, 2, 2), (True, 0.01, 1, 1), (True, 0.0, 2, 3)],
+)
+def test_population_gradient_is_each_members_gradient_of_the_reference_loss(
+    clip_vloss: bool, ent_coef: float, value_dim: int, hidden_layers: int
+) -> None:
+    # three members, K = 2 UAVs sharing each actor (one row per UAV), a centralised critic on a state of another
+    # size: autograd through the batched forward and loss gives each member the gradient of its own loss
+    p, n, k, obs_dim, state_dim = 3, 48, 2, 11, 7
+    gen = torch.Generator().manual_seed(3)
+    randn = lambda *shape: torch.randn(*shape, generator=gen, dtype=torch.float64)  # noqa: E731
+    agents = [
+        Agent(obs_dim, 3, seed=s, state_dim=state_dim, value_dim=value_dim, hidden_layers=hidden_layers).double()
+        for s in (5, 6, 7)
+    ]
     with torch.no_grad():
-        grads, diagnostics = ppo_gradients(agent, minibatch, config)
-    for (name, param), grad in zip(agent.named_parameters(), grads, strict=True):
-        torch.testing.assert_close(grad, param.grad, rtol=1e-9, atol=1e-12, msg=name)
-    expected = torch.stack([getattr(terms, key).detach() for key in DIAGNOSTICS])
-    torch.testing.assert_close(diagnostics, expected, rtol=1e-12, atol=1e-14)
+        for agent in agents:
+            agent.actor_logstd.copy_(0.3 * randn(1, 3))
+    population = PopulationAgent(agents)
+    obs, state, actions = randn(p, n * k, obs_dim), randn(p, n, state_dim), randn(p, n * k, 3)
+    with torch.no_grad():
+        _, logprobs, _, values = population.get_action_and_value(obs, actions, state=state)
+    old_logprobs = logprobs + 0.3 * randn(*logprobs.shape)
+    old_values = values + 0.3 * randn(*values.shape)
+    minibatch = Minibatch(
+        obs, actions, old_logprobs, randn(p, n * k), old_values + randn(*values.shape), old_values, state
+    )
+    config = PPOConfig(clip_vloss=clip_vloss, ent_coef=ent_coef)
+    terms = ppo_loss(population, minibatch, config, population.parameters(grad=True))
+    assert bool(((terms.clip_fraction > 0.05) & (terms.clip_fraction < 0.95)).all())  # both branches exercised
+    (grad,) = torch.autograd.grad(terms.loss.sum(), population.flat)
+    for m, agent in enumerate(agents):
+        loss = reference_loss(agent, Minibatch(*(x[m] for x in minibatch)), config)
+        torch.testing.assert_close(terms.loss[m], loss.detach(), rtol=1e-12, atol=1e-14)
+        expected = torch.autograd.grad(loss, list(agent.parameters()))
+        for (name, _), want, got in zip(
+            agent.named_parameters(), expected, population.views(grad).values(), strict=True
+        ):
+            torch.testing.assert_close(got[m], want, rtol=1e-10, atol=1e-13, msg=name)
+    assert terms.diagnostics().shape == (p, len(DIAGNOSTICS))
 
 
 # ------------------------------------------------------------------------------------------------- MAPPO
-@pytest.mark.parametrize("value_dim, hidden_layers", [(1, 2), (2, 2), (2, 1), (1, 3)])
-def test_mappo_gradient_is_autograds_gradient_of_the_loss(value_dim: int, hidden_layers: int) -> None:
-    # K = 2 UAVs share the actor (one row per UAV), the centralised critic sees a state of another size; the
-    # hand-written gradient loops over the Linear layers, so it holds for nets of any depth
-    n, k, obs_dim, state_dim = 64, 2, 11, 7
-    gen = torch.Generator().manual_seed(3)
-    randn = lambda *shape: torch.randn(*shape, generator=gen, dtype=torch.float64)  # noqa: E731
-    agent = Agent(obs_dim, 3, seed=5, state_dim=state_dim, value_dim=value_dim, hidden_layers=hidden_layers)
-    agent = agent.to(torch.float64)
-    assert sum(isinstance(layer, torch.nn.Linear) for layer in agent.critic) == hidden_layers + 1
-    obs, state, actions = randn(n * k, obs_dim), randn(n, state_dim), randn(n * k, 3)
-    with torch.no_grad():
-        old_logprobs = agent.get_action_and_value(obs, actions, state=state)[1] + 0.3 * randn(n * k)
-        old_values = agent.get_value(state) + 0.3 * randn(*agent.get_value(state).shape)
-    returns = old_values + randn(*old_values.shape)
-    advantages = randn(n * k)
-    config = PPOConfig()
-    minibatch = Minibatch(obs, actions, old_logprobs, advantages, returns, old_values, state)
-    terms = ppo_loss(agent, minibatch, config)
-    assert 0.05 < float(terms.clip_fraction) < 0.95
-    agent.zero_grad()
-    terms.loss.backward()
-    with torch.no_grad():
-        grads, diagnostics = ppo_gradients(agent, minibatch, config)
-    for (name, param), grad in zip(agent.named_parameters(), grads, strict=True):
-        torch.testing.assert_close(grad, param.grad, rtol=1e-9, atol=1e-12, msg=name)
-    expected = torch.stack([getattr(terms, key).detach() for key in DIAGNOSTICS])
-    torch.testing.assert_close(diagnostics, expected, rtol=1e-12, atol=1e-14)
-
-
 def test_one_uav_written_as_a_fleet_trains_bit_for_bit_the_single_uav_policy(dist_i) -> None:
     data = dist_i.model_dump()
     data["uavs"] = [dict(data["uav"])]
@@ -652,12 +664,13 @@ def test_mappo_on_fleet_2_shares_one_actor_and_resumes_bitwise(tmp_path: Path) -
     fleet = load_scenario("fleet-2")
     config = PPOConfig(**{**TINY.to_dict(), "checkpoint_every": 3})
     trainer = PPOTrainer(fleet, bottleneck_reward, config)
-    assert trainer.agent.actor_mean[0].in_features == trainer.env.obs_dim  # one UAV's observation
-    assert trainer.agent.critic[0].in_features == trainer.env.state_dim != trainer.env.obs_dim
+    assert trainer.agent.template.actor_mean[0].in_features == trainer.env.obs_dim  # one UAV's observation
+    assert trainer.agent.template.critic[0].in_features == trainer.env.state_dim != trainer.env.obs_dim
     rollout = trainer.collect_rollout()
-    assert rollout.logprobs.shape == (config.num_steps, config.num_envs, 2)
-    assert rollout.states.shape == (config.num_steps, config.num_envs, trainer.env.state_dim)
-    assert rollout.values.shape == rollout.rewards.shape == (config.num_steps, config.num_envs)  # team reward
+    shape = (config.num_steps, 1, config.num_envs)  # slots, members, envs
+    assert rollout.logprobs.shape == (*shape, 2)
+    assert rollout.states.shape == (*shape, trainer.env.state_dim)
+    assert rollout.values.shape == rollout.rewards.shape == shape  # team reward
     straight = train(fleet, bottleneck_reward, config, progress=False)
     resumed = interrupted_then_resumed(fleet, config, tmp_path / "run", stop_at=2)
     assert_same_parameters(straight.policy.actor_mean, resumed.policy.actor_mean)
@@ -676,10 +689,10 @@ def test_mappo_with_rewards_per_uav_has_a_value_per_uav() -> None:
         return -ctx.backlog_after.max(dim=1).values[:, None].expand(-1, ctx.num_uavs) / 1e6
 
     trainer = PPOTrainer(fleet, per_uav, TINY, label="per_uav")
-    assert trainer.agent.critic[-1].out_features == 2
+    assert trainer.agent.template.critic[-1].out_features == 2
     rollout = trainer.collect_rollout()
-    assert rollout.values.shape == rollout.advantages.shape == (TINY.num_steps, TINY.num_envs, 2)
-    stats = trainer.update(rollout)
+    assert rollout.values.shape == rollout.advantages.shape == (TINY.num_steps, 1, TINY.num_envs, 2)
+    (stats,) = trainer.update(rollout)
     assert all(math.isfinite(v) for v in stats.values())
 
 

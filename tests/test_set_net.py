@@ -1,6 +1,6 @@
 """The permutation-invariant set network (docs/model.md#set-network) and the separation shield
 (docs/model.md#separation-shield): invariance under user order, one set of weights for any N and K, the
-untrained actor's mean against ARPO-GH, the autograd PPO gradient against the hand-written one, training,
+untrained actor's mean against ARPO-GH, the population's PPO gradient against each member's alone, training,
 saving and transfer of a set policy, and a shield that leaves no pair of UAVs too close."""
 
 from __future__ import annotations
@@ -23,11 +23,10 @@ from laenet.env.safety import separation_shield
 from laenet.errors import LaenetError
 from laenet.experiments.fleet import fleet_scenario
 from laenet.model.rewards import load_reward
-from laenet.rl.agent import Agent
 from laenet.rl.config import NET_DEFAULTS, PPOConfig
-from laenet.rl.fast_grad import autograd_gradients, ppo_gradients
-from laenet.rl.loss import Minibatch
+from laenet.rl.loss import Minibatch, ppo_loss
 from laenet.rl.policy_io import PPOPolicy, load_policy
+from laenet.rl.population import PopulationAgent
 from laenet.rl.set_agent import SetActor, SetAgent, SetLayout
 from laenet.rl.trainer import PPOTrainer, train
 
@@ -206,7 +205,7 @@ def test_per_uav_critic_follows_the_uavs_and_ignores_the_order_of_the_users() ->
 def test_set_net_trains_on_a_reward_per_uav_and_its_policy_flies_any_fleet(tmp_path: Path) -> None:
     trainer = PPOTrainer(fleet_scenario(3, 6), load_reward("uav_bottleneck"), SMALL)
     rollout = trainer.collect_rollout()
-    assert rollout.values.shape == rollout.advantages.shape == (SMALL.num_steps, SMALL.num_envs, 3)
+    assert rollout.values.shape == rollout.advantages.shape == (SMALL.num_steps, 1, SMALL.num_envs, 3)
     assert not torch.equal(rollout.advantages[..., 0], rollout.advantages[..., 1])  # credit per UAV
     result = train(fleet_scenario(3, 6), load_reward("uav_bottleneck"), SMALL, out_dir=tmp_path / "run", progress=False)
     latency = evaluate_policy(fleet_scenario(2, 11), load_policy(tmp_path / "run"), 3, 0).latency_s
@@ -214,23 +213,50 @@ def test_set_net_trains_on_a_reward_per_uav_and_its_policy_flies_any_fleet(tmp_p
     assert np.isfinite(latency).all()
 
 
-def test_autograd_path_gives_the_hand_written_ppo_gradient() -> None:
-    # the set network trains through autograd_gradients; on the MLP agent it must match ppo_gradients
-    n, k, obs_dim, state_dim = 48, 2, 9, 6
+def test_population_of_set_agents_gives_each_member_its_own_ppo_gradient() -> None:
+    # the set network runs under vmap over the members; the reference is each member's module on its own rows,
+    # CleanRL's loss written with torch.distributions.Normal
+    env = BatchedUAVEnv(fleet_scenario(2, 5), 16, seed=3)
+    obs = env.reset()
+    for _ in range(4):
+        obs = env.step(GeometricHeuristicPolicy(env.scenario).act(obs, env)).obs
+    layout, p, n = SetLayout.of(env), 3, 16
+    agents = [SetAgent(layout, 3, hidden=8, seed=s, per_uav=True) for s in (1, 2, 3)]
     gen = torch.Generator().manual_seed(4)
-    randn = lambda *shape: torch.randn(*shape, generator=gen, dtype=torch.float64)  # noqa: E731
-    agent = Agent(obs_dim, 3, seed=2, state_dim=state_dim).to(torch.float64)
-    obs, state, actions = randn(n * k, obs_dim), randn(n, state_dim), randn(n * k, 3)
+    with torch.no_grad():  # move the zero-initialised heads away from zero, so that every weight has a gradient
+        for agent in agents:
+            for param in agent.parameters():
+                param.add_(0.1 * torch.randn(param.shape, generator=gen))
+    population = PopulationAgent(agents)
+    rows = obs.reshape(-1, obs.shape[-1]).float().expand(p, -1, -1)
+    state = env.global_state.float().expand(p, -1, -1)
+    actions = torch.randn(p, n * 2, 3, generator=gen)
     with torch.no_grad():
-        old_logprobs = agent.get_action_and_value(obs, actions, state=state)[1] + 0.3 * randn(n * k)
-        old_values = agent.get_value(state) + 0.3 * randn(n)
-    minibatch = Minibatch(obs, actions, old_logprobs, randn(n * k), old_values + randn(n), old_values, state)
-    grads, diagnostics = autograd_gradients(agent, minibatch, PPOConfig())
-    with torch.no_grad():
-        expected, expected_diagnostics = ppo_gradients(agent, minibatch, PPOConfig())
-    for grad, ref in zip(grads, expected, strict=True):
-        torch.testing.assert_close(grad, ref.reshape(grad.shape), rtol=1e-9, atol=1e-12)
-    torch.testing.assert_close(diagnostics, expected_diagnostics, rtol=1e-12, atol=1e-14)
+        _, logprobs, _, values = population.get_action_and_value(rows, actions, state=state)
+    old_logprobs = logprobs + 0.3 * torch.randn(logprobs.shape, generator=gen)
+    old_values = values + 0.3 * torch.randn(values.shape, generator=gen)
+    returns = old_values + torch.randn(values.shape, generator=gen)
+    minibatch = Minibatch(rows, actions, old_logprobs, torch.randn(p, n * 2, generator=gen), returns, old_values, state)
+    config = PPOConfig(policy_net="set")
+    terms = ppo_loss(population, minibatch, config, population.parameters(grad=True))
+    (grad,) = torch.autograd.grad(terms.loss.sum(), population.flat)
+    for m, agent in enumerate(agents):
+        mean = agent.action_mean(rows[m])
+        dist = torch.distributions.Normal(mean, agent.actor_logstd.expand_as(mean).exp())
+        ratio = (dist.log_prob(actions[m]).sum(1) - old_logprobs[m]).exp()
+        adv = minibatch.advantages[m]
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(0.8, 1.2)).mean()
+        value = agent.get_value(state[m])
+        clipped = old_values[m] + (value - old_values[m]).clamp(-0.2, 0.2)
+        value_loss = 0.5 * torch.max((value - returns[m]) ** 2, (clipped - returns[m]) ** 2).mean()
+        loss = policy_loss + 0.5 * value_loss
+        torch.testing.assert_close(terms.loss[m], loss.detach())
+        expected = torch.autograd.grad(loss, list(agent.parameters()))
+        for (name, _), want, got in zip(
+            agent.named_parameters(), expected, population.views(grad).values(), strict=True
+        ):
+            torch.testing.assert_close(got[m], want, rtol=1e-4, atol=1e-6, msg=name)
 
 
 def test_set_policy_trains_saves_and_flies_other_fleets(tmp_path: Path) -> None:
@@ -268,10 +294,11 @@ def test_each_net_gets_its_own_defaults_under_the_given_fields() -> None:
 def test_set_policy_trains_with_one_uav() -> None:
     # no other UAVs: their encoder gets a zero gradient and stays as it was
     trainer = PPOTrainer(fleet_scenario(1, 5), load_reward("bottleneck"), SMALL)
-    actor = trainer.agent.actor_mean
-    uav_before, user_before = actor.uav_in.weight.detach().clone(), actor.user_in.weight.detach().clone()
+    weights = trainer.agent.parameters(grad=False)
+    uav, user = weights["actor_mean.uav_in.weight"], weights["actor_mean.user_in.weight"]
+    uav_before, user_before = uav.clone(), user.clone()
     trainer.run_iteration()
-    assert torch.equal(actor.uav_in.weight, uav_before) and not torch.equal(actor.user_in.weight, user_before)
+    assert torch.equal(uav, uav_before) and not torch.equal(user, user_before)
 
 
 def test_policy_files_without_a_net_name_load_as_mlp(tmp_path: Path) -> None:

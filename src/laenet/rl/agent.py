@@ -32,20 +32,46 @@ def mlp(
     return nn.Sequential(*layers, layer_init(nn.Linear(hidden, out_dim), out_std, generator))
 
 
-def linear_layers(net: nn.Sequential) -> list[nn.Linear]:
-    """The :class:`~torch.nn.Linear` layers of an :func:`mlp`, input first."""
-    return [layer for layer in net if isinstance(layer, nn.Linear)]
+def mlp_layers(net: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The ``(weight, bias)`` of every :class:`~torch.nn.Linear` layer of an :func:`mlp`, input first."""
+    return [(layer.weight, layer.bias) for layer in net if isinstance(layer, nn.Linear)]
 
 
-def mlp_forward(net: nn.Sequential, x: torch.Tensor) -> list[torch.Tensor]:
-    """Every layer's output of an :func:`mlp` on rows ``x``: the tanh layers' ``h_1 ... h_L``, then the output."""
-    *hidden, last = linear_layers(net)
-    outputs = []
-    for layer in hidden:
-        x = torch.addmm(layer.bias, x, layer.weight.t()).tanh_()
-        outputs.append(x)
-    outputs.append(torch.addmm(last.bias, x, last.weight.t()))
-    return outputs
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``x W^T + b``: rows ``(B, in)`` with ``weight`` ``(out, in)``, or, with a member axis, rows ``(P, B, in)``
+    with ``weight`` ``(P, out, in)`` (one batched matrix product for P networks; each member's rows come out bit
+    for bit the same whatever the other members, ``tests/test_population.py``)."""
+    if weight.ndim == 2:
+        return torch.addmm(bias, x, weight.t())
+    if weight.shape[1] == 1:  # one output: a product and a sum per row (a batched matrix-vector product's
+        return (x * weight).sum(dim=2, keepdim=True) + bias[:, None]  # rounding would depend on P)
+    return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+
+
+def mlp_apply(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> torch.Tensor:
+    """The output of an :func:`mlp` given its layers' ``(weight, bias)``, input first (with a member axis: see
+    :func:`linear`)."""
+    *hidden, (weight, bias) = layers
+    for w, b in hidden:
+        x = linear(x, w, b).tanh()
+    return linear(x, weight, bias)
+
+
+def gaussian(
+    mean: torch.Tensor, log_std: torch.Tensor, action: torch.Tensor | None, noise: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(action, log_prob, entropy)`` of the diagonal Gaussian ``N(mean, exp(log_std)^2)`` over the last axis;
+    without ``action``, the sample ``mean + std * noise``.  The log-density and entropy are written out as
+    :class:`torch.distributions.Normal` computes them (the same operations, so the same numbers) without building
+    the distribution and checking its arguments on every minibatch."""
+    log_std = log_std.expand_as(mean)
+    std = log_std.exp()
+    if action is None:
+        assert noise is not None
+        action = mean + std * noise
+    log_prob = -((action - mean) ** 2) / (2 * std**2) - std.log() - LOG_SQRT_2PI
+    entropy = ENTROPY_CONSTANT + std.log()
+    return action, log_prob.sum(dim=-1), entropy.sum(dim=-1)
 
 
 class Agent(nn.Module):
@@ -75,26 +101,14 @@ class Agent(nn.Module):
         self.actor_mean = mlp(obs_dim, hidden, act_dim, 0.01, generator, hidden_layers)
         self.actor_logstd = nn.Parameter(torch.full((1, act_dim), float(init_log_std)))
 
-    def flatten_parameters(self) -> torch.Tensor:
-        """Move every parameter into one contiguous vector, in ``parameters()`` order, and return it; the
-        parameters become views of it, so that the optimiser and the gradient clipping act on one tensor."""
-        flat = nn.Parameter(torch.cat([p.detach().reshape(-1) for p in self.parameters()]))
-        offset = 0
-        for module in self.modules():
-            for name, param in list(module.named_parameters(recurse=False)):
-                size = param.numel()
-                setattr(module, name, nn.Parameter(flat.detach()[offset : offset + size].view_as(param)))
-                offset += size
-        return flat
-
     def get_value(self, state: torch.Tensor) -> torch.Tensor:
         """``(B,)`` values with one reward column, ``(B, value_dim)`` with several."""
-        value = mlp_forward(self.critic, state)[-1]
-        return value[:, 0] if value.shape[1] == 1 else value
+        value = mlp_apply(mlp_layers(self.critic), state)
+        return value[..., 0] if value.shape[-1] == 1 else value
 
     def action_mean(self, obs: torch.Tensor) -> torch.Tensor:
         """The Gaussian's mean ``(B, act_dim)`` for actor rows ``(B, obs_dim)``."""
-        return mlp_forward(self.actor_mean, obs)[-1]
+        return mlp_apply(mlp_layers(self.actor_mean), obs)
 
     def distribution(self, obs: torch.Tensor) -> Normal:
         """The policy's Gaussian at actor rows ``obs`` (the reference that :meth:`get_action_and_value` writes out)."""
@@ -109,18 +123,10 @@ class Agent(nn.Module):
         state: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Sample (or score) actions: ``(action, log_prob, entropy, value)``; noise from ``generator``; the
-        value of ``state`` (default: of ``obs``).
-
-        The Gaussian's log-density and entropy are written out as :class:`torch.distributions.Normal`
-        computes them (the same operations, so the same numbers) without building the distribution and
-        checking its arguments on every minibatch.
-        """
+        value of ``state`` (default: of ``obs``)."""
         mean = self.action_mean(obs)
-        log_std = self.actor_logstd.expand_as(mean)
-        std = log_std.exp()
+        noise = None
         if action is None:
             noise = torch.randn(mean.shape, generator=generator, device=obs.device, dtype=obs.dtype)
-            action = mean + std * noise
-        log_prob = -((action - mean) ** 2) / (2 * std**2) - std.log() - LOG_SQRT_2PI
-        entropy = ENTROPY_CONSTANT + std.log()
-        return action, log_prob.sum(dim=1), entropy.sum(dim=1), self.get_value(obs if state is None else state)
+        action, log_prob, entropy = gaussian(mean, self.actor_logstd, action, noise)
+        return action, log_prob, entropy, self.get_value(obs if state is None else state)

@@ -43,6 +43,7 @@ class PPOConfig:
     ent_coef: float = 0.0
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
+    target_kl: float | None = None  # a member ends an update early when its epoch ends above this approximate KL
     hidden: int = 64
     init_log_std: float = 0.0
     norm_obs: bool = True
@@ -83,6 +84,8 @@ class PPOConfig:
             raise LaenetError(f"policy_net must be one of {', '.join(POLICY_NETS)}, got '{self.policy_net}'")
         if self.set_residual not in SET_RESIDUALS:
             raise LaenetError(f"set_residual must be one of {', '.join(SET_RESIDUALS)}, got '{self.set_residual}'")
+        if self.target_kl is not None and not self.target_kl > 0:
+            raise LaenetError(f"target_kl must be > 0 (or None), got {self.target_kl}")
         if self.learning_rate <= 0:
             raise LaenetError(f"learning_rate must be > 0, got {self.learning_rate}")
         if not seeds.TRAINING_SEED_MIN <= self.seed <= seeds.TRAINING_SEED_MAX:

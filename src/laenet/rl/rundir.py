@@ -22,9 +22,10 @@ from laenet.rl.policy_io import POLICY_FILE, PPOPolicy
 CHECKPOINT_FILE = "checkpoint.pt"
 METRICS_FILE = "metrics.csv"
 CONFIG_FILE = "config.json"
+STOPPED_FILE = "stopped.txt"  # why a member of a population stopped (its reward failed), one line
 # /2: the environment's own state_dict; /3: Adam on one vector; /4: the environment's typed state (laenet-env-state/2)
 CHECKPOINT_FORMAT = "laenet-ppo-checkpoint/4"
-RUN_FILES = (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, POLICY_FILE, "tensorboard")
+RUN_FILES = (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, POLICY_FILE, STOPPED_FILE, "tensorboard")
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
@@ -77,6 +78,14 @@ class RunWriter:
 
     def policy(self, policy: PPOPolicy) -> None:
         atomic_torch_save(policy.state_dict(), self.run_dir / POLICY_FILE)
+
+    def stopped(self, reason: str | None) -> None:
+        """Record why the run stopped (None: it goes on, the record of an earlier stop is removed)."""
+        path = self.run_dir / STOPPED_FILE
+        if reason is None:
+            path.unlink(missing_ok=True)
+        else:
+            atomic_write_bytes(path, (reason + "\n").encode())
 
     def close(self) -> None:
         if self.tensorboard is not None:

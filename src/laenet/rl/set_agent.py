@@ -86,6 +86,13 @@ def _pool(weight: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
     return torch.bmm(weight[:, None], tokens)[:, 0]
 
 
+def _one_output(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """A layer of one output on rows ``(..., H)``, as a product and a sum: ``(...)``.  A matrix product with one
+    output column rounds differently when it is batched over members (:func:`torch.func.vmap`), this does not
+    (docs/model.md#a-population-trained-at-once)."""
+    return (x * layer.weight[0]).sum(dim=-1) + layer.bias[0]
+
+
 class SetActor(nn.Module):
     """The permutation-invariant actor (docs/model.md#set-network): the same weights for any N users and K UAVs.
 
@@ -133,7 +140,7 @@ class SetActor(nn.Module):
         ).tanh()
         remaining = users[..., FEATURES_PER_USER - 1]  # the share of the user's data not yet uploaded
         logits = (
-            self.score((self.attend(phi) + context[:, None]).tanh())[..., 0]
+            _one_output(self.score, (self.attend(phi) + context[:, None]).tanh())
             + self.remaining_power * remaining.clamp_min(1e-30).log()
         )
         active = own & (remaining > 0)
@@ -179,10 +186,10 @@ class SetCritic(nn.Module):
         tokens = self.uav_in(torch.cat([groups, uavs], dim=2)).tanh()
         context = torch.cat([_mean_max(phi), _mean_max(tokens), progress], dim=1)
         if not self.per_uav:
-            return self.out(self.head(context).tanh())[:, 0]
+            return _one_output(self.out, self.head(context).tanh())
         k = tokens.shape[1]
         per_uav = torch.cat([context[:, None].expand(rows, k, context.shape[1]), tokens], dim=2)
-        return self.out(self.head(per_uav).tanh())[..., 0]
+        return _one_output(self.out, self.head(per_uav).tanh())
 
 
 class SetAgent(Agent):
