@@ -11,6 +11,7 @@ from typing import NamedTuple
 import torch
 
 from laenet.rl.config import PPOConfig
+from laenet.rl.normalize import variance
 from laenet.rl.population import PopulationAgent
 
 DIAGNOSTICS = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
@@ -59,7 +60,9 @@ def ppo_loss(
     ratio = logratio.exp()
     advantages = mb.advantages
     if config.norm_adv:  # over each member's rows
-        advantages = (advantages - advantages.mean(dim=1, keepdim=True)) / (advantages.std(dim=1, keepdim=True) + 1e-8)
+        advantages = (advantages - advantages.mean(dim=1, keepdim=True)) / (
+            variance(advantages, 1).sqrt()[:, None] + 1e-8
+        )
     policy_loss = torch.max(
         -advantages * ratio, -advantages * ratio.clamp(1.0 - config.clip_coef, 1.0 + config.clip_coef)
     ).mean(dim=1)

@@ -10,6 +10,14 @@ from typing import Any
 import torch
 
 
+def variance(x: torch.Tensor, dim: int, unbiased: bool = True) -> torch.Tensor:
+    """The variance along ``dim`` in two passes (the mean, then the mean square deviation).  ``torch.var``'s
+    rounding of one row depends on how many rows it reduces at once; a mean's does not, so each member's
+    variance is the same whatever the other members (docs/model.md#a-population-trained-at-once)."""
+    deviation = x - x.mean(dim=dim, keepdim=True)
+    return deviation.square().sum(dim=dim) / (x.shape[dim] - unbiased)
+
+
 class RunningMeanStd:
     """Running mean and variance of a stream of batches (parallel Welford, as Gymnasium's wrappers).
 
@@ -32,7 +40,7 @@ class RunningMeanStd:
         """Fold in a batch ``(B, *shape)`` (``(P, B, *shape)`` with members)."""
         x = x.to(torch.float64)
         dim = 0 if self.members is None else 1
-        batch_mean, batch_var, batch_count = x.mean(dim=dim), x.var(dim=dim, unbiased=False), x.shape[dim]
+        batch_mean, batch_var, batch_count = x.mean(dim=dim), variance(x, dim, unbiased=False), x.shape[dim]
         delta = batch_mean - self.mean
         total = self.count + batch_count
         self.mean = self.mean + delta * batch_count / total

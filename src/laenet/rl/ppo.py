@@ -39,7 +39,7 @@ from laenet.rl.agent import Agent
 from laenet.rl.config import PPOConfig
 from laenet.rl.gae import compute_gae
 from laenet.rl.loss import DIAGNOSTICS, ppo_loss
-from laenet.rl.normalize import RewardScaler, RunningMeanStd, normalize_obs
+from laenet.rl.normalize import RewardScaler, RunningMeanStd, normalize_obs, variance
 from laenet.rl.policy_io import PPOPolicy
 from laenet.rl.population import PopulationAgent, member_optimizer_state, stack_optimizer_states
 from laenet.rl.reward_check import checked_reward, policy_name, validate_reward
@@ -423,8 +423,8 @@ class PPOTrainer:
         means = (sums / steps.clamp_min(1)).tolist()
         returns = rollout.returns.transpose(0, 1).reshape(p, -1)
         values = rollout.values.transpose(0, 1).reshape(p, -1)
-        var_returns = returns.var(dim=1).tolist()
-        var_error = (returns - values).var(dim=1).tolist()
+        var_returns = variance(returns, 1).tolist()
+        var_error = variance(returns - values, 1).tolist()
         log_std = self.agent.log_std().tolist()
         stats = []
         for m in range(p):
