@@ -5,11 +5,13 @@ stops alone; the env's seed groups and the per-member statistics underneath."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
 import pytest
 import torch
+from cli_runner import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -225,3 +227,62 @@ def test_per_member_statistics_are_each_members_own(members: int, rows: int, bat
     restacked = RunningMeanStd((3,), device, members)
     restacked.load_member_states([together.member_state(m) for m in range(members)])
     assert torch.equal(restacked.mean, together.mean) and torch.equal(restacked.count, together.count)
+
+
+# ------------------------------------------------------------------------------------------ laenet train
+def test_cli_trains_seeds_together_and_one_after_the_other_to_the_same_files(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    args = ["train", "dist-i", "--reward", "bottleneck", "--steps", "384", "--envs", "8", "--quiet", "--json"]
+    code, out, _ = run_cli(capsys, *args, "--seeds", "0-1,5", "--out", str(tmp_path / "together"))
+    summary = json.loads(out)
+    assert code == 0 and summary["population"] is True and [r["seed"] for r in summary["runs"]] == [0, 1, 5]
+    code, _, _ = run_cli(capsys, *args, "--seeds", "0-1,5", "--population", "off", "--out", str(tmp_path / "apart"))
+    assert code == 0
+    for seed in (0, 1, 5):
+        together, apart = tmp_path / "together" / f"seed-{seed}", tmp_path / "apart" / f"seed-{seed}"
+        assert (together / POLICY_FILE).read_bytes() == (apart / POLICY_FILE).read_bytes()
+        assert json.loads((together / "config.json").read_text())["ppo"]["seed"] == seed
+    # an interrupted population resumes from every seed's checkpoint
+    original = PPOTrainer.run_iteration
+    calls = {"n": 0}
+
+    def interrupt_second(self: PPOTrainer) -> list[dict]:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return original(self)
+
+    monkeypatch.setattr(PPOTrainer, "run_iteration", interrupt_second)
+    code, _, err = run_cli(capsys, *args, "--seeds", "0-1,5", "--out", str(tmp_path / "resumed"))
+    assert code == 130 and err.count("\n") == 1 and "--resume" in err
+    monkeypatch.setattr(PPOTrainer, "run_iteration", original)
+    code, _, _ = run_cli(capsys, *args, "--seeds", "0-1,5", "--out", str(tmp_path / "resumed"), "--resume")
+    assert code == 0
+    for seed in (0, 1, 5):
+        resumed = tmp_path / "resumed" / f"seed-{seed}" / POLICY_FILE
+        assert resumed.read_bytes() == (tmp_path / "together" / f"seed-{seed}" / POLICY_FILE).read_bytes()
+    code, _, err = run_cli(capsys, *args, "--seeds", "0-1", "--seed", "3", "--out", str(tmp_path / "x"))
+    assert code == 2 and err.count("\n") == 1 and "--seeds" in err
+    code, _, err = run_cli(capsys, *args, "--seeds", "3-1", "--out", str(tmp_path / "x"))
+    assert code == 2 and "FIRST-LAST" in err
+
+
+def test_cli_a_seed_whose_reward_fails_stops_alone_with_exit_status_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    reward = tmp_path / "late_nan.py"
+    reward.write_text(  # the members' calls alternate (seed 0, seed 1) after one check each: call 20 is seed 1's
+        "from laenet.model.rewards import bottleneck_reward\n\n"
+        "CALLS = [0]\n\n"
+        "def reward(ctx):\n"
+        "    CALLS[0] += 1\n"
+        "    value = bottleneck_reward(ctx)[0]\n"
+        "    return value * float('nan') if CALLS[0] == 20 else value\n"
+    )
+    out = tmp_path / "runs"
+    args = ["--steps", "256", "--envs", "8", "--seeds", "0-1", "--out", str(out), "--quiet"]
+    code, _, err = run_cli(capsys, "train", "dist-i", "--reward", f"{reward}:reward", *args)
+    assert code == 2 and err.count("\n") == 1 and "seed(s) 1 stopped" in err and "NaN" in err
+    assert (out / "seed-0" / POLICY_FILE).is_file() and not (out / "seed-0" / STOPPED_FILE).exists()
+    assert not (out / "seed-1" / POLICY_FILE).exists() and "NaN" in (out / "seed-1" / STOPPED_FILE).read_text()

@@ -24,6 +24,33 @@ from laenet.errors import LaenetError
 from laenet.rl.config import POLICY_NETS
 
 ISOLATED_TIMEOUT_S = 7 * 24 * 3600.0  # an isolated training has no time limit of its own in practice
+MAX_SEEDS = 1024  # runs of one --seeds
+
+
+def seed_list(text: str) -> list[int]:
+    """``--seeds``: ``0-7`` or ``0,3,5`` (or both, ``0-3,9``): distinct training seeds."""
+    out: list[int] = []
+    for part in text.split(","):
+        low, sep, high = part.strip().partition("-")
+        if sep and low:  # a range; "-3" alone is one negative seed
+            first, last = training_seed(low), training_seed(high)
+            if last < first or last - first >= MAX_SEEDS:
+                raise argparse.ArgumentTypeError(
+                    f"expected a range FIRST-LAST of at most {MAX_SEEDS} seeds, got '{part}'"
+                )
+            out.extend(range(first, last + 1))
+        else:
+            out.append(training_seed(part.strip()))
+    if len(set(out)) != len(out) or len(out) > MAX_SEEDS:
+        raise argparse.ArgumentTypeError(f"expected at most {MAX_SEEDS} distinct seeds, got '{text}'")
+    return out
+
+
+def seed_folder(seed: int) -> str:
+    """The run folder of one seed of ``--seeds`` under ``--out``."""
+    return f"seed-{seed}"
+
+
 TRAINING_OPTIONS = {
     "steps": "total_steps",
     "envs": "num_envs",
@@ -76,6 +103,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help=f"seed of the networks, noise and training episodes ({training_seed}, default 0; training "
         "episodes never coincide with evaluation episodes, docs/model.md#seeds)",
+    )
+    p.add_argument(
+        "--seeds",
+        type=seed_list,
+        default=None,
+        help="train several seeds, e.g. 0-7 or 0,3,5: one run folder per seed, OUT/seed-N (instead of --seed)",
+    )
+    p.add_argument(
+        "--population",
+        choices=("on", "off"),
+        default="on",
+        help="with --seeds: on trains the seeds at once, as one population in one batched update "
+        "(docs/model.md#a-population-trained-at-once); off one after the other (default on)",
     )
     p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="torch device (default cpu)")
     p.add_argument(
@@ -159,7 +199,12 @@ def run(args: argparse.Namespace) -> None:
     from laenet.rl.trainer import train
 
     torch.set_num_threads(args.threads)
-    run_dir = Path(args.out)
+    seeds = args.seeds
+    if seeds is not None and args.seed is not None:
+        raise LaenetError("--seed trains one seed and --seeds several; give one of them")
+    run_dir = Path(args.out) if seeds is None else Path(args.out) / seed_folder(seeds[0])
+    if seeds is not None:
+        args.seed = seeds[0]
     given = {
         field: getattr(args, option) for option, field in TRAINING_OPTIONS.items() if getattr(args, option) is not None
     }
@@ -196,10 +241,17 @@ def run(args: argparse.Namespace) -> None:
                 "--resources path: training needs a fixed layout (path-aware ARPO would run for every "
                 "new random episode)"
             )
-    check_memory(config.num_envs, "--envs", scenario, rollout_slots=config.num_steps)
+    together = 1 if seeds is None or args.population == "off" else len(seeds)
+    check_memory(together * config.num_envs, "--envs", scenario, rollout_slots=config.num_steps)
     if config.device == "cuda" and not torch.cuda.is_available():
         raise LaenetError("--device cuda: no CUDA device is available")
     label = reward_label(reward_spec)
+    if seeds is not None:
+        if isolated:
+            raise LaenetError("--seeds trains in this process; train an isolated reward one --seed at a time")
+        assert reward_fn is not None
+        run_seeds(args, scenario, reward_fn, reward_spec, config, seeds, label)
+        return
     if isolated:
         run_isolated(args, scenario, reward_spec, config, run_dir, label)
         return
@@ -246,6 +298,98 @@ def run(args: argparse.Namespace) -> None:
             f"trained {result.policy.name} on {scenario.name}: evaluation latency "
             f"{result.initial_eval_latency_s:.3f} s -> {result.final_eval_latency_s:.3f} s after "
             f"{result.global_step} steps ({result.wall_s:.0f} s); policy in {run_dir}/policy.pt\n"
+        )
+
+
+def run_seeds(
+    args: argparse.Namespace, scenario: Any, reward_fn: Any, reward_spec: str, config: Any, seeds: list[int], label: str
+) -> None:
+    """``--seeds``: one run per seed in ``OUT/seed-N``, as one population or (``--population off``) one after the
+    other; a seed that stops (its reward fails) is reported after the others' results, with exit status 2."""
+    from laenet.rl.trainer import Member, MemberStopped, TrainResult, train, train_population
+
+    out = Path(args.out)
+    dirs = [out / seed_folder(seed) for seed in seeds]
+    info = {"reward": reward_spec, "scenario_spec": args.scenario}
+    configs = [type(config).from_dict({**config.to_dict(), "seed": seed}) for seed in seeds]
+    if args.resume:
+        for seed, run_dir, own in zip(seeds, dirs, configs, strict=True):
+            saved = saved_run(run_dir)
+            if saved["ppo"] != own.to_dict() or saved["reward"] != reward_spec:
+                raise LaenetError(f"--resume: {run_dir} holds another run than seed {seed} of {out}")
+    results: list[TrainResult | MemberStopped] = []
+    try:
+        if args.population == "on":
+            results = train_population(
+                scenario,
+                [Member(reward_fn, seed, label) for seed in seeds],
+                config,
+                out_dirs=dirs,
+                progress=not args.quiet,
+                resume=args.resume,
+                run_info=[info] * len(seeds),
+                overwrite=args.overwrite,
+                tensorboard=args.tensorboard,
+            )
+        else:
+            for run_dir, own in zip(dirs, configs, strict=True):
+                try:
+                    result: TrainResult | MemberStopped = train(
+                        scenario,
+                        reward_fn,
+                        own,
+                        out_dir=run_dir,
+                        progress=not args.quiet,
+                        resume=args.resume,
+                        overwrite=args.overwrite,
+                        tensorboard=args.tensorboard,
+                        run_info=info,
+                        label=label,
+                    )
+                except LaenetError as exc:  # a reward that fails during training: this seed stops, the next starts
+                    if not (run_dir / "stopped.txt").is_file():
+                        raise
+                    result = MemberStopped(str(exc), 0, [], own, run_dir)
+                results.append(result)
+    except KeyboardInterrupt:
+        sys.stderr.write(
+            f"laenet: interrupted; the last completed iteration of every seed is saved in {out}/seed-*/checkpoint.pt "
+            "(continue with --resume)\n"
+        )
+        sys.exit(130)
+    runs = [
+        {
+            "seed": seed,
+            "run_dir": str(run_dir),
+            "policy": result.policy.name,
+            "iterations": result.iterations,
+            "steps": result.global_step,
+            "wall_s": result.wall_s,
+            "initial_eval_latency_s": result.initial_eval_latency_s,
+            "final_eval_latency_s": result.final_eval_latency_s,
+        }
+        if isinstance(result, TrainResult)
+        else {"seed": seed, "run_dir": str(run_dir), "stopped": result.reason}
+        for seed, run_dir, result in zip(seeds, dirs, results, strict=True)
+    ]
+    finished = [run for run in runs if "stopped" not in run]
+    if args.as_json:
+        emit_json(
+            {"out": str(out), "reward": label, "population": args.population == "on", "runs": runs}, scenario=scenario
+        )
+    else:
+        for run in finished:
+            sys.stdout.write(
+                f"seed {run['seed']}: evaluation latency {run['initial_eval_latency_s']:.3f} s -> "
+                f"{run['final_eval_latency_s']:.3f} s after {run['steps']} steps; "
+                f"policy in {run['run_dir']}/policy.pt\n"
+            )
+    stopped = [run for run in runs if "stopped" in run]
+    if stopped:
+        names = ", ".join(str(run["seed"]) for run in stopped)
+        raise LaenetError(
+            f"seed(s) {names} stopped ({stopped[0]['stopped']}); {len(finished)} of {len(runs)} finished, "
+            f"the stopped ones keep their last checkpoint in {out}"
         )
 
 
