@@ -18,6 +18,8 @@ from hypothesis import strategies as st
 from laenet.env.core import BatchedUAVEnv
 from laenet.env.state import group_state, stack_group_states
 from laenet.errors import LaenetError
+from laenet.experiments.common import BUDGETS, Context
+from laenet.experiments.executor import Executor, RunFailed
 from laenet.model.rewards import RewardContext, bottleneck_reward, risk_aware_reward
 from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
@@ -286,3 +288,29 @@ def test_cli_a_seed_whose_reward_fails_stops_alone_with_exit_status_2(
     assert code == 2 and err.count("\n") == 1 and "seed(s) 1 stopped" in err and "NaN" in err
     assert (out / "seed-0" / POLICY_FILE).is_file() and not (out / "seed-0" / STOPPED_FILE).exists()
     assert not (out / "seed-1" / POLICY_FILE).exists() and "NaN" in (out / "seed-1" / STOPPED_FILE).read_text()
+
+
+# --------------------------------------------------------------------------------------- laenet reproduce
+def test_the_executor_trains_the_runs_of_one_configuration_as_one_population(tmp_path: Path) -> None:
+    def context(name: str, population: bool, llara: str = "risk_aware") -> Context:
+        executor = Executor(tmp_path / name / "cache", workers=1, population=population)
+        return Context(out=tmp_path / name, budget=BUDGETS["tiny"], executor=executor, seeds=2, llara_reward=llara)
+
+    scenario = load_scenario("dist-ii")
+    together = context("together", True)
+    runs = list(together.training_runs(scenario).values())  # ppo and llara, seeds 0 and 1
+    assert [len(unit) for unit in together.executor.units(runs)] == [4]
+    assert [len(unit) for unit in Executor(tmp_path / "two", workers=2).units(runs)] == [2, 2]  # both workers busy
+    apart = context("apart", False)
+    assert [len(unit) for unit in apart.executor.units(runs)] == [1, 1, 1, 1]
+    for a, b in zip(together.map(runs), apart.map(list(apart.training_runs(scenario).values())), strict=True):
+        assert a["files"]["policy.pt"] == b["files"]["policy.pt"]
+        assert a["evaluation"] == b["evaluation"]
+        assert [r["eval_latency_s"] for r in a["history"]] == [r["eval_latency_s"] for r in b["history"]]
+    # a reward that fails its check fails its own runs; the others of the population are cached
+    broken = tmp_path / "broken.py"
+    broken.write_text("def reward(ctx):\n    raise ValueError('no reward here')\n")
+    failing = context("failing", True, f"{broken}:reward")
+    with pytest.raises(RunFailed, match=r"2 run\(s\) failed; .*no reward here"):
+        failing.map(list(failing.training_runs(scenario).values()))
+    assert failing.executor.executed == 2

@@ -80,6 +80,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run on a Ray cluster (e.g. 'auto' or ray://HOST:10001); needs pip install 'laenet[ray]'",
     )
     p.add_argument(
+        "--population",
+        choices=("on", "off"),
+        default="on",
+        help="on (default) trains the seeds and rewards of one training configuration at once, as one population "
+        "(docs/model.md#a-population-trained-at-once; the same results); off one training at a time",
+    )
+    p.add_argument(
         "--llara-reward",
         default="risk_aware",
         help="ARPO-LLaRA's reward: risk_aware (eq. 44, default) or FILE.py:FUNC "
@@ -185,6 +192,7 @@ def run(args: argparse.Namespace) -> None:
             seeds=args.seeds,
             workers=args.workers,
             ray_address=args.ray_address,
+            population=args.population == "on",
             llara_reward=args.llara_reward,
             progress=progress,
             resources=args.resources,

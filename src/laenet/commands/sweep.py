@@ -68,6 +68,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="output folder (its cache/ is reused)")
     p.add_argument("--workers", type=workers_int, default=1, help=f"local worker processes ({workers_int}, default 1)")
     p.add_argument("--ray-address", default=None, help="run on a Ray cluster (e.g. 'auto')")
+    p.add_argument(
+        "--population",
+        choices=("on", "off"),
+        default="on",
+        help="on (default) trains the ppo/llara runs of one scenario and training setting at once, their seeds and "
+        "rewards as one population (docs/model.md#a-population-trained-at-once; the same results); off one at a time",
+    )
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=run)
 
@@ -91,7 +98,9 @@ def run(args: argparse.Namespace) -> None:
         args.offline_iterations,
         command="laenet " + shlex.join(sys.argv[1:]) if sys.argv[1:] else "",
     )
-    summary = run_sweep(spec, args.out, workers=args.workers, ray_address=args.ray_address)
+    summary = run_sweep(
+        spec, args.out, workers=args.workers, ray_address=args.ray_address, population=args.population == "on"
+    )
     if args.as_json:
         emit_json(summary)
     else:

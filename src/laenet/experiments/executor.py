@@ -10,6 +10,11 @@ it stopped and a second one reuses everything.  Runs execute
   unchanged on a cluster (every node needs ``laenet`` installed; results come back to the driver, so no
   shared file system is needed).
 
+Runs of a task with a :class:`Population` (the trainings, :func:`laenet.experiments.tasks.train_population_task`)
+whose parameters differ only where the population allows (a training's seed and reward) execute locally as one
+call, a population trained at once (docs/model.md#a-population-trained-at-once); each is cached as its own run,
+with the same result as alone.
+
 Tasks must be deterministic functions of their parameters and of the model code: the cache and the equality
 of local and Ray results rely on it.  A run's key therefore also covers :func:`code_fingerprint`, so cached
 results never outlive a change of the code that computed them.  ``attachments`` travel with a run but are
@@ -35,8 +40,28 @@ from laenet.files import atomic_write_text
 from laenet.parallel import check_workers, connect_ray, ray_completed
 
 Task = Callable[[dict[str, Any], dict[str, Any]], dict[str, Any]]
+# several runs of one task at once: one result, or the exception of that run, per run
+BatchTask = Callable[[list[dict[str, Any]], list[dict[str, Any]]], list[dict[str, Any] | Exception]]
 Outcome = Callable[[], tuple[dict[str, Any], float]]  # the result of a run and its seconds, or its exception
 KEY_LENGTH = 20
+MAX_POPULATION = 32  # runs of one call at most
+
+
+@dataclass(frozen=True)
+class Population:
+    """How the runs of one task execute together: ``key(params)`` is equal for runs that may share one call of
+    ``task`` (None: this run executes alone), and ``task`` gives each run the result it would have alone."""
+
+    key: Callable[[dict[str, Any]], str | None]
+    task: BatchTask
+
+
+POPULATIONS: dict[str, Population] = {}  # by task name (register_population)
+
+
+def register_population(task: Task, population: Population) -> None:
+    """Let the runs of ``task`` execute as populations."""
+    POPULATIONS[f"{task.__module__}.{task.__qualname__}"] = population
 
 
 @dataclass(frozen=True)
@@ -102,6 +127,25 @@ def _execute(task: Task, params: dict[str, Any], attachments: dict[str, Any]) ->
     return task(params, attachments), time.perf_counter() - began
 
 
+def _execute_batch(
+    task: BatchTask, params: list[dict[str, Any]], attachments: list[dict[str, Any]]
+) -> tuple[list[dict[str, Any] | Exception], float]:
+    began = time.perf_counter()
+    return task(params, attachments), time.perf_counter() - began
+
+
+def _member(results: list[dict[str, Any] | Exception], seconds: float, index: int) -> Outcome:
+    """Run ``index`` of a population's call: its result and its share of the seconds, or its exception."""
+
+    def outcome() -> tuple[dict[str, Any], float]:
+        result = results[index]
+        if isinstance(result, Exception):
+            raise result
+        return result, seconds / len(results)
+
+    return outcome
+
+
 def _execute_on_ray(task: Task, params: dict[str, Any], attachments: dict[str, Any]) -> tuple[dict[str, Any], float]:
     _init_worker()
     return _execute(task, params, attachments)
@@ -110,14 +154,18 @@ def _execute_on_ray(task: Task, params: dict[str, Any], attachments: dict[str, A
 class Executor:
     """Runs :class:`Run` s with caching; ``executed`` and ``cached`` count what happened (``cached``: runs
     finished by an earlier invocation; ``reused``: runs this invocation executed and was asked for again).
-    ``used`` maps the key of every run asked for since it was last cleared to the seconds that run took."""
+    ``used`` maps the key of every run asked for since it was last cleared to the seconds that run took.
+    ``population=False`` executes every run alone."""
 
-    def __init__(self, cache_dir: Path, workers: int = 1, ray_address: str | None = None) -> None:
+    def __init__(
+        self, cache_dir: Path, workers: int = 1, ray_address: str | None = None, population: bool = True
+    ) -> None:
         check_workers(workers)
         self.cache_dir = Path(cache_dir)
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         self.workers = min(workers, os.cpu_count() or 1)
         self.ray_address = ray_address
+        self.population = population
         self.executed = 0
         self.cached = 0
         self.reused = 0
@@ -197,31 +245,80 @@ class Executor:
         if self.ray_address is not None:
             yield from self._execute_ray(runs)
         elif self.workers == 1:
-            yield from self._execute_here(runs)
+            yield from self._execute_here(self.units(runs))
         else:
-            yield from self._execute_pool(runs)
+            yield from self._execute_pool(self.units(runs))
 
-    def _execute_here(self, runs: list[Run]) -> Iterator[tuple[Run, Outcome]]:
+    def units(self, runs: list[Run]) -> list[list[Run]]:
+        """The calls that execute ``runs``: one run each, or the runs of one :class:`Population` key together
+        (at most :data:`MAX_POPULATION`, and split further while there are fewer calls than workers)."""
+        groups: dict[tuple[str, str], list[Run]] = {}
+        units: list[list[Run]] = []
+        for run in runs:
+            population = POPULATIONS.get(run.task_name) if self.population else None
+            key = None if population is None else population.key(run.params)
+            if key is None:
+                units.append([run])
+            else:
+                groups.setdefault((run.task_name, key), []).append(run)
+        for group in groups.values():
+            units.extend(group[i : i + MAX_POPULATION] for i in range(0, len(group), MAX_POPULATION))
+        while len(units) < self.workers and max(len(unit) for unit in units) > 1:
+            largest = max(units, key=len)
+            units.remove(largest)
+            half = (len(largest) + 1) // 2
+            units += [largest[:half], largest[half:]]
+        return units
+
+    def _execute_here(self, units: list[list[Run]]) -> Iterator[tuple[Run, Outcome]]:
         """In this process, with one torch thread as in the workers (small networks run fastest so)."""
         import torch
 
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
-            for run in runs:
-                yield run, functools.partial(_execute, run.task, run.params, run.attachments)
+            for unit in units:
+                if len(unit) == 1:
+                    run = unit[0]
+                    yield run, functools.partial(_execute, run.task, run.params, run.attachments)
+                    continue
+                try:
+                    results, seconds = _execute_batch(*self._batch(unit))
+                except Exception as exc:  # the whole call failed: each of its runs did
+                    results, seconds = [exc] * len(unit), 0.0
+                for i, run in enumerate(unit):
+                    yield run, _member(results, seconds, i)
         finally:
             torch.set_num_threads(threads)
 
-    def _execute_pool(self, runs: list[Run]) -> Iterator[tuple[Run, Outcome]]:
+    @staticmethod
+    def _batch(unit: list[Run]) -> tuple[BatchTask, list[dict[str, Any]], list[dict[str, Any]]]:
+        return POPULATIONS[unit[0].task_name].task, [run.params for run in unit], [run.attachments for run in unit]
+
+    def _execute_pool(self, units: list[list[Run]]) -> Iterator[tuple[Run, Outcome]]:
         if self._pool is None:
             self._pool = concurrent.futures.ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker
             )
-        futures = {self._pool.submit(_execute, run.task, run.params, run.attachments): run for run in runs}
+        futures: dict[concurrent.futures.Future[Any], list[Run]] = {}
+        for unit in units:
+            if len(unit) == 1:
+                run = unit[0]
+                futures[self._pool.submit(_execute, run.task, run.params, run.attachments)] = unit
+            else:
+                futures[self._pool.submit(_execute_batch, *self._batch(unit))] = unit
         try:
             for future in concurrent.futures.as_completed(futures):
-                yield futures[future], future.result
+                unit = futures[future]
+                if len(unit) == 1:
+                    yield unit[0], future.result
+                    continue
+                try:
+                    results, seconds = future.result()
+                except Exception as exc:  # the whole call failed (e.g. a worker died): each of its runs did
+                    results, seconds = [exc] * len(unit), 0.0
+                for i, run in enumerate(unit):
+                    yield run, _member(results, seconds, i)
         except BaseException:
             for future in futures:
                 future.cancel()

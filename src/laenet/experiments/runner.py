@@ -91,6 +91,7 @@ def reproduce(
     seeds: int | None = None,
     workers: int | None = None,
     ray_address: str | None = None,
+    population: bool = True,
     llara_reward: str = "risk_aware",
     progress: Progress | None = None,
     command: str = "",
@@ -119,7 +120,9 @@ def reproduce(
                 f"outside any sandbox; train it with laenet train (isolated), or pass {TRUST_OPTION} to run it here"
             )
     out.mkdir(parents=True, exist_ok=True)
-    executor = Executor(out / "cache", workers=workers or os.cpu_count() or 1, ray_address=ray_address)
+    executor = Executor(
+        out / "cache", workers=workers or os.cpu_count() or 1, ray_address=ray_address, population=population
+    )
     ctx = Context(
         out=out,
         budget=plan,

@@ -401,11 +401,13 @@ def _report(
     return path
 
 
-def run_sweep(spec: SweepSpec, out: Path, workers: int = 1, ray_address: str | None = None) -> dict[str, Any]:
+def run_sweep(
+    spec: SweepSpec, out: Path, workers: int = 1, ray_address: str | None = None, population: bool = True
+) -> dict[str, Any]:
     """Run (or read from the cache) every row of the sweep, then write the CSV, figures and report."""
     began = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    executor = Executor(out / "cache", workers=workers, ray_address=ray_address)
+    executor = Executor(out / "cache", workers=workers, ray_address=ray_address, population=population)
     budget = BUDGETS["quick"].__class__(
         **{
             **vars(BUDGETS["quick"]),

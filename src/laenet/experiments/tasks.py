@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import itertools
+import json
 import platform
 import shutil
 import statistics
@@ -19,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from laenet.errors import LaenetError
+from laenet.experiments.executor import Population, register_population
 from laenet.model.scenario import Scenario, parse_scenario
 
 POLICY_FILES = ("policy.pt", "config.json", "metrics.csv")
@@ -125,32 +128,82 @@ def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str,
     policy (``params['evaluate']``: episodes and seed) on the training scenario.
 
     With ``attachments['run_dir']`` (local executors) the run checkpoints there and an interrupted training
-    continues from its last checkpoint; the folder is removed once the result is packed.
+    continues from its last checkpoint; the folder is removed once the result is packed.  A training is a
+    population of one (:func:`train_population_task`), and its result is the same in a population.
     """
-    from laenet.env.evaluation import evaluate_policy
-    from laenet.rl.config import PPOConfig
-    from laenet.rl.rundir import CHECKPOINT_FILE
-    from laenet.rl.trainer import train
+    (result,) = train_population_task([params], [attachments])
+    if isinstance(result, Exception):
+        raise result
+    return result
 
-    scenario = _scenario(params["scenario"])
-    config = PPOConfig.from_dict(params["ppo"])
+
+REWARD_PARAMS = ("reward", "reward_source", "reward_function", "reward_parameters", "trust_model_code")
+
+
+def train_population_key(params: dict[str, Any]) -> str:
+    """Trainings that differ only in their seed and reward (and label) train as one population."""
+    shared = {k: v for k, v in params.items() if k not in (*REWARD_PARAMS, "label")}
+    shared["ppo"] = {k: v for k, v in params["ppo"].items() if k != "seed"}
+    return json.dumps(shared, sort_keys=True)
+
+
+def train_population_task(
+    params: list[dict[str, Any]], attachments: list[dict[str, Any]]
+) -> list[dict[str, Any] | Exception]:
+    """:func:`train_task` of several trainings with one :func:`train_population_key`, trained at once
+    (:func:`laenet.rl.trainer.train_population`, docs/model.md#a-population-trained-at-once): each gets the
+    result of its training alone, or the exception that ended it (a reward that fails stops only its own)."""
+    from laenet.rl.config import PPOConfig
+    from laenet.rl.reward_check import validate_reward
+    from laenet.rl.rundir import CHECKPOINT_FILE
+    from laenet.rl.trainer import Member, MemberStopped, train_population
+
+    scenario = _scenario(params[0]["scenario"])
+    out: list[dict[str, Any] | Exception | None] = [None] * len(params)
     with tempfile.TemporaryDirectory(prefix="laenet-train-") as tmp:
-        run_dir = Path(attachments.get("run_dir", Path(tmp) / "run"))
-        resume = (run_dir / CHECKPOINT_FILE).is_file()
-        if run_dir.exists() and not resume:
-            shutil.rmtree(run_dir)  # an attempt that died before its first checkpoint
-        result = train(
-            scenario,
-            _reward(params, Path(tmp)),
-            config,
-            out_dir=run_dir,
-            progress=False,
-            resume=resume,
-            run_info={"reward": params.get("reward", "reward.py")},
-            label=params["label"],
-        )
-        files = pack_dir(run_dir, POLICY_FILES)
-        shutil.rmtree(run_dir)
+        members, runs = [], []
+        for i, (run, attached) in enumerate(zip(params, attachments, strict=True)):
+            workdir = Path(tmp) / str(i)
+            workdir.mkdir()
+            try:
+                reward = _reward(run, workdir)
+                validate_reward(scenario, reward, run["label"])
+            except Exception as exc:  # a reward that cannot load or fails its check: this run fails
+                out[i] = exc
+                continue
+            run_dir = Path(attached.get("run_dir", workdir / "run"))
+            resume = (run_dir / CHECKPOINT_FILE).is_file()
+            if run_dir.exists() and not resume:
+                shutil.rmtree(run_dir)  # an attempt that died before its first checkpoint
+            members.append(Member(reward, int(run["ppo"]["seed"]), run["label"]))
+            runs.append((i, run_dir, resume))
+        if members:
+            results = train_population(
+                scenario,
+                members,
+                PPOConfig.from_dict(params[runs[0][0]]["ppo"]),
+                out_dirs=[run_dir for _, run_dir, _ in runs],
+                progress=False,
+                resume=[resume for _, _, resume in runs],
+                run_info=[{"reward": params[i].get("reward", "reward.py")} for i, _, _ in runs],
+            )
+            for (i, run_dir, resume), result in zip(runs, results, strict=True):
+                if isinstance(result, MemberStopped):
+                    out[i] = LaenetError(result.reason)
+                    continue
+                files = pack_dir(run_dir, POLICY_FILES)
+                shutil.rmtree(run_dir)
+                out[i] = _trained(params[i], scenario, result, files, resume)
+    assert all(result is not None for result in out)
+    return [result for result in out if result is not None]
+
+
+def _trained(
+    params: dict[str, Any], scenario: Scenario, result: Any, files: dict[str, str], resume: bool
+) -> dict[str, Any]:
+    """A training's result: its policy files and history, and the evaluation of the final policy."""
+    from laenet.env.evaluation import evaluate_policy
+
     if scenario.objective.resources == "path":
         from laenet.offline import learned_path_resources
 
@@ -166,6 +219,9 @@ def train_task(params: dict[str, Any], attachments: dict[str, Any]) -> dict[str,
         "history": [{k: row[k] for k in HISTORY_FIELDS if k in row} for row in result.history],
         "evaluation": _evaluation_json(evaluation),
     }
+
+
+register_population(train_task, Population(train_population_key, train_population_task))
 
 
 def _median_time(call: Any, repeats: int) -> tuple[float, list[float]]:
