@@ -76,8 +76,9 @@ class RolloutBatch:
         """The minibatch of each member's (slot, env) pairs ``pairs`` ``(P, rows)``: actor rows one per UAV,
         critic rows one per pair."""
         members, rows = pairs.shape
-        picked = self.packed.gather(1, pairs[..., None].expand(members, rows, self.packed.shape[2]))
-        field = dict(zip(self.names, picked.split(self.widths, dim=2), strict=True))
+        offsets = torch.arange(members, device=pairs.device)[:, None] * self.size  # member m's rows in the flat view
+        picked = self.packed.view(members * self.size, -1).index_select(0, (pairs + offsets).reshape(-1))
+        field = dict(zip(self.names, picked.view(members, rows, -1).split(self.widths, dim=2), strict=True))
         return Minibatch(
             obs=field["obs"].reshape(members, -1, self.obs_dim),
             actions=field["actions"].reshape(members, -1, self.act_dim),
