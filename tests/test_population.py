@@ -16,6 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from laenet.env.core import BatchedUAVEnv
+from laenet.env.evaluation import evaluate_policy
 from laenet.env.state import group_state, stack_group_states
 from laenet.errors import LaenetError
 from laenet.experiments.common import BUDGETS, Context
@@ -314,3 +315,17 @@ def test_the_executor_trains_the_runs_of_one_configuration_as_one_population(tmp
     with pytest.raises(RunFailed, match=r"2 run\(s\) failed; .*no reward here"):
         failing.map(list(failing.training_runs(scenario).values()))
     assert failing.executor.executed == 2
+
+
+@pytest.mark.parametrize("name, net", [("dist-i", "mlp"), ("fleet-2", "mlp"), ("fleet-2", "set")])
+def test_the_learning_curve_is_the_evaluator_of_the_policy_it_saves(name: str, net: str) -> None:
+    # the curve evaluates the members side by side on one env; each number is its policy's on the evaluator
+    scenario = load_scenario(name)
+    config = PPOConfig.for_net(**{**TINY.to_dict(), "policy_net": net, "hidden": 16})
+    results = train_population(
+        scenario, [Member(bottleneck_reward, 0), Member(risk_aware_reward, 1)], config, progress=False
+    )
+    for result in results:
+        assert isinstance(result, TrainResult)
+        alone = evaluate_policy(scenario, result.policy, config.eval_episodes, config.eval_seed)
+        assert result.final_eval_latency_s == alone.latency_mean_s

@@ -10,6 +10,7 @@ add the separation violations and per-UAV statistics.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,7 +32,7 @@ class EvaluationResult:
     policy: str
     scenario: str
     episodes: int
-    seed: int
+    seed: int | list[int]  # the first episode's, or each seed group's (BatchedUAVEnv)
     latency_s: np.ndarray
     objective: np.ndarray
     sum_power_w: np.ndarray
@@ -90,10 +91,16 @@ def confidence_half_width(values: np.ndarray, level: float = 0.95) -> float:
 
 
 def evaluate_policy(
-    scenario: Scenario, policy: Policy, episodes: int = 100, seed: int = 0, device: str = "cpu", progress: bool = False
+    scenario: Scenario,
+    policy: Policy,
+    episodes: int = 100,
+    seed: int | Sequence[int] = 0,
+    device: str = "cpu",
+    progress: bool = False,
 ) -> EvaluationResult:
     """Run ``episodes`` episodes (all batches of each) of ``policy`` and collect the evaluator's statistics
-    (docs/model.md#policies-and-the-evaluator)."""
+    (docs/model.md#policies-and-the-evaluator); a list of G seeds plays G groups of episodes / G episodes, each
+    from its seed (the members of a population on their common episodes, BatchedUAVEnv)."""
     if episodes < 1:
         raise LaenetError(f"--episodes must be at least 1, got {episodes}")
     env = BatchedUAVEnv(
@@ -152,7 +159,7 @@ def _collect(ep: Any, collected: list[list[Any]], num_batches: int) -> int:
 
 
 def _result(
-    scenario: Scenario, policy: Policy, episodes: int, seed: int, collected: list[list[dict[str, Any]]]
+    scenario: Scenario, policy: Policy, episodes: int, seed: int | Sequence[int], collected: list[list[dict[str, Any]]]
 ) -> EvaluationResult:
     rows = [r for runs in collected for r in runs]
     first = collected[0]
@@ -161,7 +168,7 @@ def _result(
         policy=policy.name,
         scenario=scenario.name,
         episodes=episodes,
-        seed=seed,
+        seed=seed if isinstance(seed, int) else list(seed),
         latency_s=np.array([r["latency"] for r in rows]),
         objective=np.array([r["objective"] for r in rows]),
         sum_power_w=np.array([r["sum_power"] for r in rows]),

@@ -14,7 +14,7 @@ from torch import nn
 from laenet.env.core import BatchedUAVEnv, ResourceMode
 from laenet.env.safety import separation_shield
 from laenet.errors import LaenetError
-from laenet.rl.agent import mlp
+from laenet.rl.agent import mlp, mlp_apply, mlp_layers
 from laenet.rl.normalize import RunningMeanStd, normalize_obs
 from laenet.rl.set_agent import SetActor, SetLayout
 
@@ -58,10 +58,13 @@ class PPOPolicy:
             )
         with torch.no_grad():
             x = normalize_obs(obs.to(self.device), self.obs_rms, self.obs_clip)
+            rows = x.reshape(-1, x.shape[-1])
             if self.policy_net == "set":
-                mean = self.actor_mean(x.reshape(-1, x.shape[-1]), SetLayout.of(env)).view(*x.shape[:-1], -1)
-            else:
-                mean = self.actor_mean(x)
+                mean = self.actor_mean(rows, SetLayout.of(env))
+            else:  # the trainer's forward (a population of one), so that its evaluations are this policy's
+                layers = [(w[None], b[None]) for w, b in mlp_layers(self.actor_mean)]  # type: ignore[arg-type]  # an mlp
+                mean = mlp_apply(layers, rows[None])[0]
+            mean = mean.view(*x.shape[:-1], -1)
         action = mean.clamp(-1.0, 1.0).to(obs.device)
         return separation_shield(env, action)  # a fleet's joint action; one UAV's is returned as given
 

@@ -27,8 +27,9 @@ from typing import Any
 
 import torch
 
-from laenet.env.core import BatchedUAVEnv
+from laenet.env.core import BatchedUAVEnv, ResourceMode
 from laenet.env.evaluation import evaluate_policy
+from laenet.env.safety import separation_shield
 from laenet.env.state import group_state, stack_group_states
 from laenet.errors import LaenetError
 from laenet.model import seeds
@@ -436,10 +437,17 @@ class PPOTrainer:
 
     def evaluate(self, member: int = 0) -> float:
         """Mean latency of member ``member``'s deterministic policy on the fixed evaluation episodes."""
-        result = evaluate_policy(
-            self.scenario, self.policy(member), self.config.eval_episodes, self.config.eval_seed, str(self.device)
-        )
-        return result.latency_mean_s
+        return self.evaluate_members([member])[0]
+
+    def evaluate_members(self, members: Sequence[int]) -> list[float]:
+        """:meth:`evaluate` of each of ``members``, all on one env (the members' policies side by side on the
+        same evaluation episodes): each the number of its :meth:`policy` on the evaluator alone."""
+        episodes = self.config.eval_episodes
+        policy = _MembersPolicy(self, list(members))
+        seed = self.config.eval_seed if len(members) == 1 else [self.config.eval_seed] * len(members)
+        result = evaluate_policy(self.scenario, policy, episodes * len(members), seed, str(self.device))
+        per_member = result.latency_s.reshape(len(members), -1)  # env-major rows: member m's episodes together
+        return [float(row.mean()) for row in per_member]
 
     # ------------------------------------------------------------------------------------ checkpoints
     def member_states(self) -> list[dict[str, Any]]:
@@ -526,3 +534,35 @@ class PPOTrainer:
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.load_member_states([state])
+
+
+class _MembersPolicy:
+    """The deterministic policies of some members of a population acting side by side: the envs of member
+    ``members[i]`` are rows ``i E .. (i + 1) E - 1``; what :class:`~laenet.rl.policy_io.PPOPolicy` does with each
+    member's actor and statistics."""
+
+    resources: ResourceMode = "arpo"
+
+    def __init__(self, trainer: PPOTrainer, members: list[int]) -> None:
+        self.name = "population"
+        self.trainer, self.members = trainer, members
+        index = torch.tensor(members, device=trainer.device)
+        self.params = {name: value.index_select(0, index) for name, value in trainer.agent.parameters(False).items()}
+        self.actors = [trainer.agent.member_actor(m) for m in members] if trainer.set_net else []
+        rms = trainer.obs_rms
+        self.rms = None
+        if rms is not None:
+            self.rms = RunningMeanStd((trainer.env.obs_dim,), trainer.device, len(members))
+            self.rms.load_member_states([rms.member_state(m) for m in members])
+
+    def act(self, obs: torch.Tensor, env: BatchedUAVEnv) -> torch.Tensor:
+        rows = obs.reshape(len(self.members), -1, obs.shape[-1])
+        x = normalize_obs(rows, self.rms, self.trainer.config.obs_clip)
+        with torch.no_grad():
+            if self.actors:  # the set network member by member, as PPOPolicy (vmap's rounding differs)
+                layout = SetLayout.of(env)
+                mean = torch.stack([actor(part, layout) for actor, part in zip(self.actors, x, strict=True)])
+            else:
+                mean = self.trainer.agent.action_mean(x, self.params)
+        action = mean.clamp(-1.0, 1.0).reshape(*obs.shape[:-1], -1).to(obs.device)
+        return separation_shield(env, action)

@@ -217,9 +217,9 @@ def _train(
         return
     trainer = PPOTrainer(scenario, None, config, members=[run.member for run in going])
     if any(run.checkpoint is not None for run in going):  # members without one start afresh
-        fresh = trainer.member_states()
+        initial = trainer.member_states()
         trainer.load_member_states(
-            [fresh[m] if run.checkpoint is None else run.checkpoint for m, run in enumerate(going)]
+            [initial[m] if run.checkpoint is None else run.checkpoint for m, run in enumerate(going)]
         )
 
     def snapshot(states: list[dict[str, Any]]) -> None:
@@ -229,25 +229,26 @@ def _train(
                 run.last = {**state, "history": list(run.history), "wall_s": run.wall_before + wall}
                 run.checkpoint = run.last
 
-    for m, run in enumerate(going):
-        if not run.history:
-            run.history.append({"iteration": 0, "global_step": 0, "wall_s": 0.0, "eval_latency_s": trainer.evaluate(m)})
-            if run.writer is not None:
-                run.writer.metrics(run.history)
+    unevaluated = [m for m, run in enumerate(going) if not run.history]
+    for m, latency in zip(unevaluated, trainer.evaluate_members(unevaluated) if unevaluated else [], strict=True):
+        run = going[m]
+        run.history.append({"iteration": 0, "global_step": 0, "wall_s": 0.0, "eval_latency_s": latency})
+        if run.writer is not None:
+            run.writer.metrics(run.history)
     snapshot(trainer.member_states())
     while trainer.iteration < until and any(run.stopped is None for run in going):
         rows = trainer.run_iteration()
-        wall = time.perf_counter() - started
-        for m, (run, row) in enumerate(zip(going, rows, strict=True)):
-            if run.stopped is not None:
-                continue
-            if m in trainer.stopped:
+        for m, run in enumerate(going):
+            if run.stopped is None and m in trainer.stopped:
                 _stop(run, trainer.stopped[m])
-                continue
-            if trainer.iteration % config.eval_every == 0 or trainer.iteration == config.num_iterations:
-                row["eval_latency_s"] = trainer.evaluate(m)
-            row["wall_s"] = run.wall_before + wall
-            run.history.append(row)
+        on = [m for m, run in enumerate(going) if run.stopped is None]
+        if on and (trainer.iteration % config.eval_every == 0 or trainer.iteration == config.num_iterations):
+            for m, latency in zip(on, trainer.evaluate_members(on), strict=True):
+                rows[m]["eval_latency_s"] = latency
+        wall = time.perf_counter() - started
+        for m in on:
+            rows[m]["wall_s"] = going[m].wall_before + wall
+            going[m].history.append(rows[m])
         snapshot(trainer.member_states())
         for run, row in zip(going, rows, strict=True):
             if run.stopped is not None:
