@@ -82,8 +82,9 @@ def header(part: str) -> dict[str, Any]:
 
 
 def extracted(revision: str, folder: Path) -> Path:
-    """The ``src`` folder of ``revision`` of this repository, extracted into ``folder`` with its benchmarks."""
-    command = ["git", "-C", str(REPO), "archive", revision, "src", "benchmarks"]
+    """The ``src`` folder of ``revision`` of the repository (``LAENET_REPO``, default this script's), extracted
+    into ``folder`` with its benchmarks."""
+    command = ["git", "-C", os.environ.get("LAENET_REPO", str(REPO)), "archive", revision, "src", "benchmarks"]
     archive = subprocess.run(command, check=True, capture_output=True)
     subprocess.run(["tar", "-x", "-C", str(folder)], input=archive.stdout, check=True)
     return folder / "src"
