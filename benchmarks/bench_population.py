@@ -6,6 +6,7 @@
     python benchmarks/bench_population.py autograd [--before REV]   # laenet train dist-i before/after autograd
     python benchmarks/bench_population.py distribution [--seeds 16] # final latencies: population vs trainer before
     python benchmarks/bench_population.py memory [--members 1 8 32 128]
+    python benchmarks/bench_population.py nets [--members 8 --rows 256]   # batched products, vmap, a loop
 
 * ``round``: the structured round of ``bench_design_round.py`` (8 rewards of the reward language on dist-i, 20 000
   steps each) trained by :class:`~laenet.design.round_training.RoundRunner` with the code of ``--before`` (today's:
@@ -24,6 +25,9 @@
 * ``distribution``: the design layout at 20 000 steps on ``--seeds`` seeds: the trainer of ``--before`` (each seed
   alone) against one population of all seeds with this tree; the final latencies on 100 held-out episodes are
   compared by a two-sided Mann-Whitney U test, Welch's t-test and a Kolmogorov-Smirnov test.
+* ``nets``: one forward (no graph) and one forward and backward of P actors, three ways: the population's
+  (batched products for the MLP, vmap for the set network), ``torch.func.vmap`` over ``functional_call``, and a
+  loop over the members' modules.
 * ``memory``: the peak resident memory of a process that builds a population of P members (dist-i, the design
   round's layout) and trains it two iterations, a fresh process per P, with the seconds per iteration.
 
@@ -352,6 +356,72 @@ def part_memory(args: argparse.Namespace) -> dict[str, Any]:
     return report
 
 
+def part_nets(args: argparse.Namespace) -> dict[str, Any]:
+    """Forward (no graph) and forward + backward of P members' actors three ways (:func:`time_nets`)."""
+    import torch
+
+    torch.set_num_threads(1)
+    report = header("nets") | {"members": args.members, "rows": args.rows, "repeats": args.repeats}
+    report["points"] = [time_nets(net, args.members, args.rows, args.repeats) for net in ("mlp", "set")]
+    report["load_at_end"] = os.getloadavg()
+    return report
+
+
+def time_nets(net: str, members: int, rows: int, repeats: int) -> dict[str, Any]:
+    """The population's forward (batched products for the MLP, vmap for the set network), torch.func.vmap over
+    functional_call of one member's module, and a loop over the members' modules: median milliseconds of
+    ``repeats`` interleaved timings."""
+    import torch
+    from torch.func import functional_call, stack_module_state, vmap
+
+    from laenet.env.core import BatchedUAVEnv
+    from laenet.experiments.fleet import fleet_scenario
+    from laenet.rl.agent import Agent
+    from laenet.rl.population import PopulationAgent
+    from laenet.rl.set_agent import SetAgent, SetLayout
+
+    layout = None
+    if net == "mlp":
+        agents: list[Any] = [Agent(29, 3, 64, seed=s) for s in range(members)]
+        x = torch.randn(members, rows, 29)
+    else:
+        env = BatchedUAVEnv(fleet_scenario(2, 8), rows // 2, seed=0)
+        layout = SetLayout.of(env)
+        agents = [SetAgent(layout, 3, 32, -1.0, seed=s) for s in range(members)]
+        x = env.reset().float().reshape(1, rows, -1).expand(members, -1, -1).contiguous()
+    population = PopulationAgent(agents)
+    stacked, _ = stack_module_state(agents)
+    actor = {k.removeprefix("actor_mean."): v for k, v in stacked.items() if k.startswith("actor_mean.")}
+    module = agents[0].actor_mean
+
+    def member(p: dict[str, torch.Tensor], own: torch.Tensor) -> torch.Tensor:
+        return functional_call(module, p, (own,) if layout is None else (own, layout))
+
+    ways = {
+        "population": lambda grad: population.action_mean(x, population.parameters(grad)),
+        "vmap": lambda grad: vmap(member)(actor if grad else {k: v.detach() for k, v in actor.items()}, x),
+        "loop": lambda grad: torch.stack([a.action_mean(x[m]) for m, a in enumerate(agents)]),
+    }
+    times: dict[str, dict[str, list[float]]] = {way: {"forward": [], "backward": []} for way in ways}
+    for _ in range(repeats):
+        for way, call in ways.items():
+            with torch.no_grad():
+                began = time.perf_counter()
+                call(False)
+                times[way]["forward"].append(time.perf_counter() - began)
+            began = time.perf_counter()
+            call(True).square().sum().backward()
+            times[way]["backward"].append(time.perf_counter() - began)
+    return {
+        "net": net,
+        **{
+            f"{way}_{what}_ms": round(1e3 * statistics.median(values), 3)
+            for way, parts in times.items()
+            for what, values in parts.items()
+        },
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="part", required=True)
@@ -372,6 +442,10 @@ def main() -> None:
     p.add_argument("--before", default=BEFORE)
     p.add_argument("--seeds", type=int, default=16)
     p.add_argument("--train-steps", type=int, default=20_000)
+    p = sub.add_parser("nets")
+    p.add_argument("--members", type=int, default=8)
+    p.add_argument("--rows", type=int, default=256)
+    p.add_argument("--repeats", type=int, default=30)
     p = sub.add_parser("memory")
     p.add_argument("--members", type=int, nargs="+", default=[1, 8, 32, 128])
     args = parser.parse_args()
@@ -381,6 +455,7 @@ def main() -> None:
         "autograd": part_autograd,
         "distribution": part_distribution,
         "memory": part_memory,
+        "nets": part_nets,
     }[args.part]
     print(json.dumps(part(args), indent=1))
 

@@ -15,6 +15,8 @@ from cli_runner import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from laenet.design.evaluation import EvaluationConfig, TrainingJob
+from laenet.design.round_training import split_round
 from laenet.env.core import BatchedUAVEnv
 from laenet.env.evaluation import evaluate_policy
 from laenet.env.state import group_state, stack_group_states
@@ -329,3 +331,16 @@ def test_the_learning_curve_is_the_evaluator_of_the_policy_it_saves(name: str, n
         assert isinstance(result, TrainResult)
         alone = evaluate_policy(scenario, result.policy, config.eval_episodes, config.eval_seed)
         assert result.final_eval_latency_s == alone.latency_mean_s
+
+
+def test_a_round_splits_into_populations_of_one_scenario_and_configuration() -> None:
+    dist_i, dist_ii = (load_scenario(name).model_dump(mode="json") for name in ("dist-i", "dist-ii"))
+    config, other = EvaluationConfig(), EvaluationConfig(train_steps=4096)
+
+    def job(key: str, scenario: dict, evaluation: EvaluationConfig) -> TrainingJob:
+        return TrainingJob(key, key, 0, "bottleneck", scenario, evaluation)
+
+    jobs = [job(f"a{i}", dist_i, config) for i in range(5)] + [job("b", dist_ii, config), job("c", dist_i, other)]
+    keys = [[j.key for j in part] for part in split_round(jobs, 2)]
+    assert keys == [["a0", "a1", "a2"], ["a3", "a4"], ["b"], ["c"]]
+    assert [[j.key for j in part] for part in split_round(jobs, 1)] == [["a0", "a1", "a2", "a3", "a4"], ["b"], ["c"]]
