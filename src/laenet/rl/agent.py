@@ -4,6 +4,7 @@ Gaussian actor with a state-independent log-std and a separate critic."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 from torch import nn
@@ -48,12 +49,41 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.T
     return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
 
 
+class Tanh(torch.autograd.Function):
+    """``tanh(x) = 2 sigmoid(2x) - 1`` (within 2e-7 of ``torch.tanh`` in float32), its gradient
+    ``1 - tanh(x)^2`` from the output as ``torch.tanh``'s.  On the development VM ``torch.tanh`` of a
+    ``(8, 256, 64)`` float32 tensor takes about 1 ms and ``torch.sigmoid`` 0.12 ms: the hidden layers' tanh was
+    the update's largest elementwise cost.  Paired, in one process (``benchmarks/bench_tanh.py 20``, one thread,
+    load 1.4-4.2, ``benchmarks/results/population_tanh_paired.json``), torch.tanh's iteration time over this
+    one's: 1.20x [1.08, 1.33] at 8 members of the default layout, 1.09x [0.98, 1.21] at 8 of the design
+    round's, 1.05x [1.02, 1.09] at one of the default, 0.94x [0.84, 1.06] at one of the design round's (an
+    earlier 8-pair run: 0.90x [0.83, 0.98]; the Function's Python overhead on small tensors, a hypothesis)."""
+
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(2.0 * x).mul_(2.0).sub_(1.0)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: Any, output: torch.Tensor) -> None:
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        (output,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(grad, output)
+
+
+def tanh(x: torch.Tensor) -> torch.Tensor:
+    """:class:`Tanh` (without a graph, its forward alone)."""
+    return Tanh.apply(x) if x.requires_grad else Tanh.forward(x)
+
+
 def mlp_apply(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> torch.Tensor:
     """The output of an :func:`mlp` given its layers' ``(weight, bias)``, input first (with a member axis: see
-    :func:`linear`)."""
+    :func:`linear`); the hidden activations by :func:`tanh`."""
     *hidden, (weight, bias) = layers
     for w, b in hidden:
-        x = linear(x, w, b).tanh()
+        x = tanh(linear(x, w, b))
     return linear(x, weight, bias)
 
 
@@ -63,14 +93,14 @@ def gaussian(
     """``(action, log_prob, entropy)`` of the diagonal Gaussian ``N(mean, exp(log_std)^2)`` over the last axis;
     without ``action``, the sample ``mean + std * noise``.  The log-density and entropy are written out as
     :class:`torch.distributions.Normal` computes them (the same operations, so the same numbers) without building
-    the distribution and checking its arguments on every minibatch."""
-    log_std = log_std.expand_as(mean)
+    the distribution and checking its arguments on every minibatch (the standard deviation of the one
+    ``log_std`` row broadcast over the rows: the same values)."""
     std = log_std.exp()
     if action is None:
         assert noise is not None
         action = mean + std * noise
     log_prob = -((action - mean) ** 2) / (2 * std**2) - std.log() - LOG_SQRT_2PI
-    entropy = ENTROPY_CONSTANT + std.log()
+    entropy = (ENTROPY_CONSTANT + std.log()).expand_as(mean)
     return action, log_prob.sum(dim=-1), entropy.sum(dim=-1)
 
 
