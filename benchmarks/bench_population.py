@@ -1,5 +1,5 @@
 """A population trained at once against its members trained one at a time, each part one JSON object
-(docs/results.md#a-population-trained-at-once).
+(docs/results/speed.md#a-population-trained-at-once).
 
     python benchmarks/bench_population.py round [--repeats 2]       # a design round of 8 candidates x 20 000 steps
     python benchmarks/bench_population.py seeds [--seeds 8]         # laenet train dist-i --seeds 0-7, default budget

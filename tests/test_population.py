@@ -1,4 +1,4 @@
-"""A population trained at once (docs/model.md#a-population-trained-at-once): members do not interact, a member
+"""A population trained at once (docs/llara.md#a-population-trained-at-once): members do not interact, a member
 is its training alone, a population of one is the trainer before the population axis (within float tolerance:
 autograd replaced a hand-derived backward), a crash or Ctrl-C resumes bit for bit, a member whose reward fails
 stops alone; the env's seed groups and the per-member statistics underneath."""

@@ -1,6 +1,7 @@
 """laenet: UAV-enabled LAENets with onboard VLM inference (system model, ARPO, LLaRA).
 
-The package is laid out as its layers, each importing only from those below it (docs/model.md#layers-and-imports):
+The package is laid out as its layers, each importing only from those below it
+(docs/beyond-the-paper.md#layers-and-imports):
 :mod:`laenet.model` (the system model), :mod:`laenet.optim` (ARPO and the resources), :mod:`laenet.env` (the
 MDP, its adapters, the baselines and the evaluator), :mod:`laenet.offline` (the offline plan and bound),
 :mod:`laenet.rl` (PPO), :mod:`laenet.design` (LLM reward design and its sandbox), :mod:`laenet.experiments`

@@ -1,4 +1,4 @@
-"""``laenet sweep``: methods over a grid of scenario and reward settings (docs/model.md "Sweeps")."""
+"""``laenet sweep``: methods over a grid of scenario and reward settings (docs/beyond-the-paper.md "Sweeps")."""
 
 from __future__ import annotations
 
@@ -73,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=("on", "off"),
         default="on",
         help="on (default) trains the ppo/llara runs of one scenario and training setting at once, their seeds and "
-        "rewards as one population (docs/model.md#a-population-trained-at-once; the same results); off one at a time",
+        "rewards as one population (docs/llara.md#a-population-trained-at-once; the same results); off one at a time",
     )
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")
     p.set_defaults(func=run)

@@ -1,11 +1,11 @@
-"""A round of structured candidates trained in one go (docs/model.md#structured-reward-answers).
+"""A round of structured candidates trained in one go (docs/llara.md#structured-reward-answers).
 
 A structured answer is data: its reward is built from laenet's own building blocks
 (:func:`laenet.model.reward_language.build_reward`) and runs no model-written code, so it needs none of
 the isolated children of the code path (a check child, a training child and a scoring child per candidate).
 :class:`RoundRunner` trains the candidates x seeds of a round with laenet's trainer as populations
 (:func:`laenet.rl.trainer.train_population`, one thread each, the candidates' layout of
-:class:`~laenet.design.evaluation.EvaluationConfig`, docs/model.md#a-population-trained-at-once) and scores each
+:class:`~laenet.design.evaluation.EvaluationConfig`, docs/llara.md#a-population-trained-at-once) and scores each
 policy with the common evaluator on the held-out episodes of :func:`~laenet.design.evaluation.held_out_episodes`,
 the same episodes as the code path.  With one worker the round is one population in this process; with more,
 the round is split into that many populations, trained in a pool of worker processes started once per design

@@ -1,6 +1,6 @@
 """The trajectory MDP of §V-C as a batched environment: E independent episodes stepped at once as tensors.
 
-Slot order (docs/model.md#trajectory-mdp-and-environment): observe (UAV position, fading of slot t) -> act -> users
+Slot order (docs/mdp.md#trajectory-mdp-and-environment): observe (UAV position, fading of slot t) -> act -> users
 transmit at the slot-t
 position with the fixed ``(r_n, P_n)`` -> UAV moves.  An episode terminates when every user has uploaded
 and is truncated at the horizon; finished episodes are reset automatically and reported in
@@ -8,7 +8,7 @@ and is truncated at the horizon; finished episodes are reset automatically and r
 counter-based :mod:`laenet.model.streams`, keyed by each episode's seed, so episode ``i`` is the same whatever E,
 the device or the method (common random numbers).
 
-A fleet of K UAVs (docs/model.md#fleet-k-uavs-beyond-the-paper) is the same environment with a UAV axis:
+A fleet of K UAVs (docs/fleets.md#fleet-k-uavs-beyond-the-paper) is the same environment with a UAV axis:
 joint actions ``(E, K, 3)``, each user served by the UAV :mod:`laenet.optim.association` assigns it, one observation
 per UAV ``(E, K, obs_dim)`` and a global state ``(E, state_dim)`` for a centralised critic.  With K = 1 every
 shape and number is the single-UAV one (observations ``(E, 7N + 1)``, actions ``(E, 3)``).
@@ -67,7 +67,7 @@ class BatchedUAVEnv:
     """E parallel episodes of one scenario.
 
     ``resources="arpo"`` fixes ``(r, P)`` per episode by ARPO at the start pose (every method but RP);
-    ``"random"`` draws them as the Random Policy does (docs/model.md#policies-and-the-evaluator).  ``reward_fn`` is
+    ``"random"`` draws them as the Random Policy does (docs/mdp.md#policies-and-the-evaluator).  ``reward_fn`` is
     any reward of
     :mod:`laenet.model.rewards`; without one the reward is zero.  ``record_trajectory`` keeps every position.
 
@@ -77,11 +77,11 @@ class BatchedUAVEnv:
 
     ``seed`` is the first episode's seed (env i plays ``seed + i``, then ``seed + i + E``, ...); a list of G seeds
     splits the E envs into G groups of E / G consecutive envs, group g playing the episodes of an env of E / G
-    rows seeded ``seed[g]`` (the members of a population, docs/model.md#a-population-trained-at-once).
+    rows seeded ``seed[g]`` (the members of a population, docs/llara.md#a-population-trained-at-once).
 
     A fleet (``num_uavs`` K > 1) takes actions ``(E, K, 3)``, observes ``(E, K, obs_dim)`` and keeps the global
     state ``global_state`` ``(E, state_dim)``; ``fleet_pos`` is ``(E, K, 3)`` for every K, ``pos`` is ``(E, 3)``
-    for K = 1 and ``(E, K, 3)`` otherwise (docs/model.md#fleet-k-uavs-beyond-the-paper).
+    for K = 1 and ``(E, K, 3)`` otherwise (docs/fleets.md#fleet-k-uavs-beyond-the-paper).
     """
 
     def __init__(
@@ -377,7 +377,7 @@ class BatchedUAVEnv:
 
     def single_or_fleet(self, fleet: ArrayT) -> ArrayT:
         """Per-UAV rows ``(E, K, ...)`` as the single-UAV contract has them: ``(E, ...)`` for one UAV, unchanged for
-        a fleet (docs/model.md#fleet-k-uavs-beyond-the-paper)."""
+        a fleet (docs/fleets.md#fleet-k-uavs-beyond-the-paper)."""
         return fleet[:, 0] if self.num_uavs == 1 else fleet
 
     @property
@@ -448,7 +448,7 @@ class BatchedUAVEnv:
         """Advance every episode by one slot with actions ``(E, K, 3)`` (``(E, 3)`` for one UAV) in [-1, 1]
         (clipped), each UAV's move clipped to the area and its altitude range.
 
-        The phases of a slot (docs/model.md#trajectory-mdp-and-environment): the users upload at the slot-t
+        The phases of a slot (docs/mdp.md#trajectory-mdp-and-environment): the users upload at the slot-t
         channel (eqs. 10-11), the UAVs move (eqs. 42-43), the episodes that end are found, the channel and
         observation of slot t+1 are made (for the episodes that end: of the next episode's first slot,
         computed together on E + k rows), the reward is given on the slot's context, and the ended envs

@@ -151,7 +151,7 @@ def train_population_task(
     params: list[dict[str, Any]], attachments: list[dict[str, Any]]
 ) -> list[dict[str, Any] | Exception]:
     """:func:`train_task` of several trainings with one :func:`train_population_key`, trained at once
-    (:func:`laenet.rl.trainer.train_population`, docs/model.md#a-population-trained-at-once): each gets the
+    (:func:`laenet.rl.trainer.train_population`, docs/llara.md#a-population-trained-at-once): each gets the
     result of its training alone, or the exception that ended it (a reward that fails stops only its own)."""
     from laenet.rl.config import PPOConfig
     from laenet.rl.reward_check import validate_reward

@@ -10,13 +10,13 @@ from laenet.errors import LaenetError
 from laenet.model import seeds
 
 POLICY_NETS = ("mlp", "set")  # mlp: flat MLPs over the observation; set: the permutation-invariant set network
-# the set actor's learned residual (docs/model.md#set-network): free, any correction of the move; along, a change
+# the set actor's learned residual (docs/fleets.md#set-network): free, any correction of the move; along, a change
 # of speed along the move toward the attended point and of the climb only
 SET_RESIDUALS = ("free", "along")
 # each net's defaults for the PPO fields where it differs from the class defaults, applied by PPOConfig.for_net
 # (what `laenet train --policy-net NET` and the fleet experiment use): the set network trains with a smaller
 # width, step and exploration noise, which keep its remaining-weighted start
-# (docs/results.md#a-learned-fleet-policy-ahead-of-arpo-gh-the-set-network)
+# (docs/results/set-network.md#a-learned-fleet-policy-ahead-of-arpo-gh-the-set-network)
 NET_DEFAULTS: dict[str, dict[str, Any]] = {
     "mlp": {},
     "set": {"hidden": 32, "learning_rate": 5e-4, "init_log_std": -1.0},
@@ -25,7 +25,7 @@ NET_DEFAULTS: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True)
 class PPOConfig:
-    """Hyper-parameters (defaults of docs/model.md#gae-ppo-v-a-gae-ppo-strategy; ``total_steps`` from the
+    """Hyper-parameters (defaults of docs/llara.md#gae-ppo-v-a-gae-ppo-strategy; ``total_steps`` from the
     budget study, the batch layout, epochs and learning rate from the time-to-target study)."""
 
     total_steps: int = 200_000  # environment slots over all envs

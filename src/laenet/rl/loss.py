@@ -53,7 +53,7 @@ def ppo_loss(
     agent: PopulationAgent, mb: Minibatch, config: PPOConfig, params: dict[str, torch.Tensor] | None = None
 ) -> LossTerms:
     """Clipped surrogate + (clipped) value loss - entropy bonus of every member on its minibatch
-    (docs/model.md#gae-ppo-v-a-gae-ppo-strategy); ``params``: the agent's parameters to differentiate
+    (docs/llara.md#gae-ppo-v-a-gae-ppo-strategy); ``params``: the agent's parameters to differentiate
     (:meth:`~laenet.rl.population.PopulationAgent.parameters`)."""
     _, logprob, entropy, value = agent.get_action_and_value(mb.obs, mb.actions, state=mb.states, params=params)
     logratio = logprob - mb.logprobs

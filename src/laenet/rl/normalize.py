@@ -13,7 +13,7 @@ import torch
 def variance(x: torch.Tensor, dim: int, unbiased: bool = True) -> torch.Tensor:
     """The variance along ``dim`` in two passes (the mean, then the mean square deviation).  ``torch.var``'s
     rounding of one row depends on how many rows it reduces at once; a mean's does not, so each member's
-    variance is the same whatever the other members (docs/model.md#a-population-trained-at-once)."""
+    variance is the same whatever the other members (docs/llara.md#a-population-trained-at-once)."""
     deviation = x - x.mean(dim=dim, keepdim=True)
     return deviation.square().sum(dim=dim) / (x.shape[dim] - unbiased)
 

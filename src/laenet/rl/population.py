@@ -1,5 +1,5 @@
 """P actor-critics of one architecture as one set of tensors with a leading member axis
-(docs/model.md#a-population-trained-at-once): :class:`PopulationAgent`.
+(docs/llara.md#a-population-trained-at-once): :class:`PopulationAgent`.
 
 Member m's parameters are row m of one ``(P, n)`` matrix (:attr:`PopulationAgent.flat`), in the order and under
 the names of its :class:`~laenet.rl.agent.Agent` (or :class:`~laenet.rl.set_agent.SetAgent`), initialised

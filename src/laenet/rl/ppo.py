@@ -1,6 +1,6 @@
 """GAE-PPO for the trajectory MDP with a pluggable reward: ARPO-PPO (``bottleneck``) and ARPO-LLaRA
 (``risk_aware``, eq. 44), read top to bottom like CleanRL's ``ppo_continuous_action.py``, for a population of
-P members at once (docs/model.md#a-population-trained-at-once); one run is a population of one.
+P members at once (docs/llara.md#a-population-trained-at-once); one run is a population of one.
 
 :class:`PPOTrainer` holds the members' state; :meth:`PPOTrainer.run_iteration` is the algorithm: rollouts of
 ``num_steps`` slots in ``num_envs`` batched episodes per member, all members' episodes one
@@ -57,7 +57,7 @@ class PPOTrainer:
     their steps; ``PPOTrainer(scenario, reward_fn, config, label)`` is one run, ``members`` a population that
     shares ``config`` but for each member's seed and reward.
 
-    With a fleet of K > 1 UAVs this is MAPPO (docs/model.md#mappo): the actor is shared by the UAVs (one row
+    With a fleet of K > 1 UAVs this is MAPPO (docs/fleets.md#mappo): the actor is shared by the UAVs (one row
     per UAV and env, on the UAV's own observation), the critic is centralised (the env's global state, one
     row per env) and GAE runs on the team reward, or on each UAV's reward when the reward gives one per UAV.
     With one UAV the critic reads the observation (the one UAV's global state is its observation) and every

@@ -153,7 +153,7 @@ def train_ppo(
     """TorchRL's PPO on the adapter (MAPPO for a fleet): :func:`ppo_modules`, its :class:`Collector` of
     ``num_envs x num_steps`` slots per iteration, :class:`GAE`, and ``update_epochs`` epochs of
     :class:`ClipPPOLoss` (normalised advantages, clipped value loss) over shuffled minibatches with Adam.
-    Training plays laenet's training episodes of ``config.seed`` (docs/model.md#seeds), as ``laenet train``, and
+    Training plays laenet's training episodes of ``config.seed`` (docs/mdp.md#seeds), as ``laenet train``, and
     seeds torch's global generator with it (initial weights, action noise, minibatch order), as TorchRL's
     scripts do."""
     torch.manual_seed(config.seed)

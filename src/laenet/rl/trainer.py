@@ -1,5 +1,5 @@
 """Training runs and their folders: :func:`train` (one run) and :func:`train_population` (P runs trained at once
-by one :class:`~laenet.rl.ppo.PPOTrainer`, docs/model.md#a-population-trained-at-once), each run with its own run
+by one :class:`~laenet.rl.ppo.PPOTrainer`, docs/llara.md#a-population-trained-at-once), each run with its own run
 directory (:mod:`laenet.rl.rundir`), learning curve and checkpoints, resumable alone or together.
 
 A population continues from its members' checkpoints; members that stopped at different iterations (a crash
