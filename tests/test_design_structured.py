@@ -22,7 +22,7 @@ from processes import alive, descendants
 from laenet.design.designers.llm_client import Constraint, LLMClient, LLMConfig
 from laenet.design.designers.llm_designer import LLMDesigner
 from laenet.design.designers.prompting import load_prompts
-from laenet.design.evaluation import EvaluationConfig, TrainingJob
+from laenet.design.evaluation import HELDOUT_SECRET_ENV, EvaluationConfig, TrainingJob
 from laenet.design.journal import JOURNAL_FILE
 from laenet.design.loop import DesignConfig, design_reward
 from laenet.design.reference import INVERSION_MARGIN, agreement, reference_flights
@@ -152,6 +152,35 @@ def test_structured_answers_end_to_end_through_the_stub(capsys, tmp_path, scenar
         )
     )
     assert from_file.history[-1]["eval_latency_s"] == built.history[-1]["eval_latency_s"]
+
+
+def test_population_off_trains_one_candidate_at_a_time_with_the_same_results(capsys, tmp_path, monkeypatch):
+    """``--population off`` trains every job alone, ``on`` a round's jobs in one call; the outcomes are the same."""
+    from laenet.design import round_training
+
+    monkeypatch.setenv(HELDOUT_SECRET_ENV, "population")  # the same held-out episodes in both runs
+    sizes: dict[str, list[int]] = {"on": [], "off": []}
+    outcomes = {}
+    for mode in ("on", "off"):
+        real = round_training.train_round
+
+        def counted(jobs, mode=mode, real=real):
+            sizes[mode].append(len(jobs))
+            return real(jobs)
+
+        monkeypatch.setattr(round_training, "train_round", counted)
+        out = tmp_path / mode
+        with OpenAIStub(list(SCRIPT)) as stub:
+            code, stdout, err = run_cli(capsys, *design_args(out, stub, "--population", mode))
+        monkeypatch.setattr(round_training, "train_round", real)
+        assert code == 0, err
+        outcomes[mode] = {k: e["outcome"] for k, e in events(out, "training").items()}
+    assert sizes["off"] and set(sizes["off"]) == {1}
+    assert max(sizes["on"]) > 1 and sum(sizes["on"]) == sum(sizes["off"]) == len(outcomes["on"])
+    assert outcomes["on"].keys() == outcomes["off"].keys()
+    for key, outcome in outcomes["on"].items():
+        assert outcome["latency_s"] is not None and outcome.pop("wall_s") >= 0 and outcomes["off"][key].pop("wall_s")
+        assert outcome == outcomes["off"][key], key  # latency, curve and components, bit for bit
 
 
 def test_the_grammar_is_sent_to_llama_cpp_servers_streamed_or_not():

@@ -222,6 +222,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"trainings at a time on this machine ({workers_int}, default: number of CPUs)",
     )
     ev.add_argument(
+        "--population",
+        choices=("on", "off"),
+        default="on",
+        help="with --answer structured: on (default) trains a round's candidates x seeds at once, as populations "
+        "(one per worker; docs/llara.md#a-population-trained-at-once; the same results); off one at a time",
+    )
+    ev.add_argument(
         "--ray-address",
         default=None,
         help="train on the Ray cluster at this address ('local' starts one; default $RAY_ADDRESS)",
@@ -514,7 +521,7 @@ def run(args: argparse.Namespace) -> None:
     if answer == "structured":  # no model code runs: no isolation, a round trains in one go
         if args.ray_address:
             raise LaenetError("--ray-address trains code answers; structured ones train here in one go")
-        runner = round_runner = RoundRunner(workers)
+        runner = round_runner = RoundRunner(workers, population=args.population == "on")
         isolation = None
     else:
         isolation = Isolation.require(
