@@ -7,6 +7,7 @@
     python benchmarks/bench_population.py distribution [--seeds 16] # final latencies: population vs trainer before
     python benchmarks/bench_population.py memory [--members 1 8 32 128]
     python benchmarks/bench_population.py nets [--members 8 --rows 256]   # batched products, vmap, a loop
+    python benchmarks/bench_population.py profile [--members 8 --iterations 3]   # where an iteration's time goes
 
 * ``round``: the structured round of ``bench_design_round.py`` (8 rewards of the reward language on dist-i, 20 000
   steps each) trained by :class:`~laenet.design.round_training.RoundRunner` with the code of ``--before`` (today's:
@@ -28,6 +29,9 @@
 * ``nets``: one forward (no graph) and one forward and backward of P actors, three ways: the population's
   (batched products for the MLP, vmap for the set network), ``torch.func.vmap`` over ``functional_call``, and a
   loop over the members' modules.
+* ``profile``: cProfile over ``--iterations`` iterations of a population of ``--members`` (dist-i, the design round's
+  layout, one torch thread) after one unprofiled iteration: the seconds of the rollout, the update and autograd's
+  backward inside it, and the functions of largest own time (cProfile's overhead included).
 * ``memory``: the peak resident memory of a process that builds a population of P members (dist-i, the design
   round's layout) and trains it two iterations, a fresh process per P, with the seconds per iteration.
 
@@ -422,6 +426,49 @@ def time_nets(net: str, members: int, rows: int, repeats: int) -> dict[str, Any]
     }
 
 
+def part_profile(args: argparse.Namespace) -> dict[str, Any]:
+    import cProfile
+    import pstats
+
+    import torch
+
+    from laenet.design.evaluation import EvaluationConfig
+    from laenet.model.rewards import bottleneck_reward
+    from laenet.model.scenario import load_scenario
+    from laenet.rl.ppo import PPOTrainer
+    from laenet.rl.rollout import Member
+
+    torch.set_num_threads(1)
+    report = header("profile") | {"members": args.members, "iterations": args.iterations}
+    config = EvaluationConfig(train_steps=20_000).ppo_config(0)
+    members = [Member(bottleneck_reward, s) for s in range(args.members)]
+    trainer = PPOTrainer(load_scenario("dist-i"), None, config, members=members)
+    trainer.run_iteration()
+    profile = cProfile.Profile()
+    profile.enable()
+    for _ in range(args.iterations):
+        trainer.run_iteration()
+    profile.disable()
+    stats = pstats.Stats(profile).stats  # type: ignore[attr-defined]
+
+    def seconds(name: str, cumulative: bool) -> float:
+        return sum(v[3] if cumulative else v[2] for k, v in stats.items() if k[2] == name)
+
+    total = sum(v[2] for v in stats.values())
+    report["seconds"] = {
+        "total": total,
+        "collect_rollout": seconds("collect_rollout", True),
+        "update": seconds("update", True),
+        "autograd_backward": seconds("<method 'run_backward' of 'torch._C._EngineBase' objects>", False),
+    }
+    top = sorted(stats.items(), key=lambda item: -item[1][2])[:12]
+    report["largest_own_time"] = [
+        {"function": f"{k[0]}:{k[1]}({k[2]})", "calls": v[1], "seconds": v[2]} for k, v in top
+    ]
+    report["load_at_end"] = os.getloadavg()
+    return report
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="part", required=True)
@@ -448,6 +495,9 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=30)
     p = sub.add_parser("memory")
     p.add_argument("--members", type=int, nargs="+", default=[1, 8, 32, 128])
+    p = sub.add_parser("profile")
+    p.add_argument("--members", type=int, default=8)
+    p.add_argument("--iterations", type=int, default=3)
     args = parser.parse_args()
     part = {
         "round": part_round,
@@ -456,6 +506,7 @@ def main() -> None:
         "distribution": part_distribution,
         "memory": part_memory,
         "nets": part_nets,
+        "profile": part_profile,
     }[args.part]
     print(json.dumps(part(args), indent=1))
 
