@@ -47,7 +47,7 @@ from laenet.env.evaluation import evaluate_policy
 from laenet.model.rewards import load_reward
 from laenet.model.scenario import Scenario, load_scenario
 from laenet.rl.config import PPOConfig
-from laenet.rl.trainer import PPOTrainer
+from laenet.rl.ppo import PPOTrainer
 
 FINAL_EPISODES, FINAL_SEED = 200, 0
 TARGET_MARGIN = 0.02

@@ -44,8 +44,9 @@ from laenet.offline.replan import PlanCost, replan_moves
 from laenet.rl.config import PPOConfig, TeacherConfig
 from laenet.rl.methods import make_policy
 from laenet.rl.policy_io import load_policy
+from laenet.rl.ppo import PPOTrainer
 from laenet.rl.teacher import train_with_teacher
-from laenet.rl.trainer import PPOTrainer, train
+from laenet.rl.trainer import train
 
 
 def policy_for(

@@ -32,7 +32,7 @@ from laenet.env.evaluation import confidence_half_width, evaluate_policy
 from laenet.model.rewards import load_reward
 from laenet.model.scenario import load_scenario
 from laenet.rl.config import PPOConfig
-from laenet.rl.trainer import PPOTrainer
+from laenet.rl.ppo import PPOTrainer
 
 FINAL_EPISODES, FINAL_SEED = 200, 0
 

@@ -258,6 +258,10 @@ def test_cli_teacher_options_are_checked(tmp_path: Path, capsys: pytest.CaptureF
         capsys, *CLI_BASE, "--policy-net", "set", "--teacher", "offline", "--isolated", "--out", str(tmp_path / "y")
     )
     assert code == 2 and "--isolated" in err
+    code, _, err = run_cli(
+        capsys, *CLI_BASE, "--policy-net", "set", "--teacher", "offline", "--seeds", "0-1", "--out", str(tmp_path / "z")
+    )
+    assert code == 2 and "--seeds" in err and err.count("\n") == 1
 
 
 def test_demonstrations_extend() -> None:
