@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -26,11 +28,11 @@ from laenet.design.designers.evolve import (
     genome_of,
     mutate,
     random_genome,
-    render,
 )
 from laenet.design.designers.llm_client import LLMClient, LLMConfig
 from laenet.design.designers.llm_designer import LLMDesigner
 from laenet.design.designers.prompting import CandidateFeedback, load_prompts
+from laenet.design.designers.terms import spec_of_answer
 from laenet.design.evaluation import (
     HELDOUT_SECRET_ENV,
     EvaluationConfig,
@@ -46,6 +48,14 @@ from laenet.design.round_training import RoundRunner
 from laenet.design.sandbox.check import static_check
 from laenet.design.sandbox.samples import sample_contexts
 from laenet.errors import LaenetError
+from laenet.model.reward_language import (
+    BOTTLENECK_ANSWER,
+    build_reward,
+    parse_answer,
+    render,
+    risk_aware_answer,
+    spec_of,
+)
 from laenet.model.rewards import (
     LAENET_WRITTEN,
     MODEL_WRITTEN,
@@ -305,7 +315,9 @@ def test_killed_mid_round_and_resumed_gives_the_same_result(llm_run, tmp_path):
 
 
 # ------------------------------------------------------------------------------------ evolve designer
-EVOLVE = DesignConfig(candidates=2, rounds=2, retries=0, finalists=1, final_seeds=1, evaluation=TINY)
+EVOLVE = DesignConfig(
+    candidates=2, rounds=2, retries=0, finalists=1, final_seeds=1, evaluation=TINY, answer="structured"
+)
 
 
 class InterruptAfter(Progress):
@@ -321,69 +333,130 @@ class InterruptAfter(Progress):
                 raise KeyboardInterrupt
 
 
-@pytest.mark.slow  # over two minutes: run by .ci/run after the default suite
 def test_evolve_designer_runs_the_loop_offline_and_survives_ctrl_c(scenario, tmp_path):
-    uninterrupted = design_reward(scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "a", LocalRunner(2))
+    """Evolve's candidates are structured answers: validated, trained in one go in this process, journaled as
+    data; an interrupted run resumes bit for bit."""
+    uninterrupted = design_reward(scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "a", RoundRunner(1))
     assert uninterrupted.designer == "evolve" and uninterrupted.usage == {}
     rows = uninterrupted.rounds
     assert [r["candidate"] for r in rows[0]] == ["r0c0", "r0c1"] and all(r["latency_s"] for r in rows[1])
-    # round 0 is seeded with the bottleneck reward: same code path, same seed, same score as the baseline
+    # round 0 is seeded with the bottleneck reward: it trains as the baseline does, to the same score
     assert rows[0][0]["latency_s"] == uninterrupted.baseline.per_seed[0]
-    assert genome_of((tmp_path / "a" / "candidates" / "r0c1.py").read_text()) == RISK_AWARE
+    checks = journal_events(tmp_path / "a", "check")
+    assert genome_of(spec_of(checks["r0c1"]["spec"])) == RISK_AWARE
+    assert spec_of(checks["r0c1"]["spec"]).terms == spec_of(risk_aware_answer()).terms
+    assert all(e["ok"] and e["stage"] == "passed" and e["agreement"] is not None for e in checks.values())
+    first = (tmp_path / "a" / "candidates" / "r0c1.py").read_text()
+    assert provenance_of(first).kind == LAENET_WRITTEN and "def reward(ctx):" in first  # laenet wrote the file
 
     with pytest.raises(KeyboardInterrupt):
         design_reward(
-            scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "b", LocalRunner(2), progress=InterruptAfter(3)
+            scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "b", RoundRunner(1), progress=InterruptAfter(3)
         )
     assert len(journal_events(tmp_path / "b", "training")) == 3
-    resumed = design_reward(scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "b", LocalRunner(2), resume=True)
+    resumed = design_reward(scenario, EvolveDesigner(seed=0), EVOLVE, tmp_path / "b", RoundRunner(1), resume=True)
     assert comparable(resumed.summary()) == comparable(uninterrupted.summary())
+    for name in ("r0", "r1"):  # the same candidates, asked once
+        assert (tmp_path / "a" / "prompts" / f"{name}.json").read_text() == (
+            tmp_path / "b" / "prompts" / f"{name}.json"
+        ).read_text()
 
 
-def test_evolve_genomes_render_to_checked_code_and_back():
+def test_evolve_genomes_are_reward_specs():
     ctx = sample_contexts(num_envs=5, num_users=4)["mid-episode"]
-    namespace: dict = {}
-    exec(render(BOTTLENECK), namespace)
-    assert torch.equal(namespace["reward"](ctx)[0], bottleneck_reward(ctx)[0])
-    exec(render(RISK_AWARE), namespace)
-    assert torch.allclose(namespace["reward"](ctx)[0], risk_aware_reward(ctx)[0])
+    assert BOTTLENECK.spec().terms == spec_spec(BOTTLENECK_ANSWER).terms
+    assert torch.equal(build_reward(BOTTLENECK.spec())(ctx)[0], bottleneck_reward(ctx)[0])
+    assert torch.allclose(build_reward(RISK_AWARE.spec())(ctx)[0], risk_aware_reward(ctx)[0])
     rng = np.random.default_rng(3)
     for _ in range(30):
         genome = mutate(crossover(random_genome(rng), random_genome(rng), rng), rng)
-        code = render(genome)
-        assert static_check(code) is None and genome_of(code) == genome
-        rewards, components = split_reward(load_reward_from(code)(ctx), 5)
+        spec = genome.spec()
+        parsed = parse_answer(json.dumps(spec.to_json()))  # the answer text validates like a model's
+        assert parsed.spec == spec and genome_of(spec) == genome
+        assert static_check(render(spec)) is None  # its readable file passes the sandbox's rules
+        rewards, components = split_reward(build_reward(spec)(ctx), 5)
         assert set(components) == set(genome.active) and torch.isfinite(rewards).all()
-    assert genome_of(GOOD_MAX_BACKLOG) is None
+        for term in spec.terms:  # each gene's weight keeps its sign: costs negative, bonuses positive
+            assert (term.weight < 0) == (term.name in ("max_backlog", "tail_backlog", "mean_backlog", "slot_penalty"))
+    assert (
+        genome_of(spec_spec({"reasoning": "", "terms": [{**BOTTLENECK_ANSWER["terms"][0], "reduce": "sum"}]})) is None
+    )
     assert Genome.of({"max_backlog": 1.23456, "approach": 0.0}, q=0.5) == Genome((("max_backlog", 1.23),), 0.75)
 
 
-def load_reward_from(code: str):
-    namespace: dict = {}
-    exec(code, namespace)
-    return namespace["reward"]
+def spec_spec(answer: dict):
+    return spec_of(answer)
 
 
 def test_evolve_offspring_are_new_and_reproducible():
     designer = EvolveDesigner(seed=7)
     first = designer.initial("r0", 4)
-    assert first.responses[0].startswith("seed: the hand-made bottleneck reward")
+    assert json.loads(first.responses[0])["reasoning"].startswith("seed: the hand-made bottleneck reward")
     feedback = [
-        CandidateFeedback(f"r0c{i}", genome_of_answer(a), latency_s=20.0 - i) for i, a in enumerate(first.responses)
+        CandidateFeedback(f"r0c{i}", a, latency_s=20.0 - i, language="json") for i, a in enumerate(first.responses)
     ]
     one = designer.refine("r1", 0, feedback, 4)
     assert one == EvolveDesigner(seed=7).refine("r1", 0, feedback, 4)
     assert one != EvolveDesigner(seed=8).refine("r1", 0, feedback, 4)
     assert [p["name"] for p in one.prompt["pool"]] == ["r0c3", "r0c2", "r0c1", "r0c0"]  # best first
-    parents = {genome_of(genome_of_answer(a)) for a in first.responses}
-    children = [genome_of(genome_of_answer(a)) for a in one.responses]
-    assert len(set(children)) == 4 and not parents & set(children)
+    parents = {genome_of(spec_of_answer(a)) for a in first.responses}
+    children = [genome_of(spec_of_answer(a)) for a in one.responses]
+    assert len(set(children)) == 4 and not parents & set(children) and None not in children
     repaired = designer.repair("r1c0a1", one.prompt, one.responses[0], "training failed")
     assert len(repaired.responses) == 1 and "replacement" in repaired.prompt["operator"]
 
 
-def genome_of_answer(answer: str) -> str:
-    return answer.split("```python\n", 1)[1].rsplit("```", 1)[0]
+# ---------------------------------------------------------------------------------------- numeric search
+NUMERIC_TINY = ["--train-steps", "512", "--envs", "8", "--eval-episodes", "8", "--workers", "1", "--quiet"]
+
+
+def numeric_args(out: Path, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "laenet.cli",
+        "design-reward",
+        "dist-i",
+        "--designer",
+        "numeric",
+        "--out",
+        str(out),
+        "--candidates",
+        "3",
+        "--rounds",
+        "3",
+        "--finalists",
+        "1",
+        "--final-seeds",
+        "1",
+        *NUMERIC_TINY,
+        "--json",
+        *extra,
+    ]
+
+
+@pytest.mark.slow  # two design runs in processes of their own (about 70 s)
+def test_a_killed_numeric_run_resumes_with_the_same_candidates(tmp_path):
+    env = {**os.environ, HELDOUT_SECRET_ENV: "numeric-resume", "OMP_NUM_THREADS": "1"}
+    whole = subprocess.run(numeric_args(tmp_path / "whole"), capture_output=True, text=True, env=env, timeout=600)
+    assert whole.returncode == 0, whole.stderr
+    out = tmp_path / "killed"
+    process = subprocess.Popen(numeric_args(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    deadline = time.monotonic() + 300
+    journal = out / JOURNAL_FILE
+    while '"key": "r1c0/s0"' not in (journal.read_text() if journal.exists() else ""):  # inside round 1
+        assert process.poll() is None and time.monotonic() < deadline, process.stderr.read()
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert "r2" not in journal_events(out, "request")
+    resumed = subprocess.run(numeric_args(out, "--resume"), capture_output=True, text=True, env=env, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    for key in ("r0", "r1", "r2"):  # round 2's request was made after the kill, from the journal: the same
+        a = json.loads((tmp_path / "whole" / "prompts" / f"{key}.json").read_text())
+        b = json.loads((out / "prompts" / f"{key}.json").read_text())
+        assert a["responses"] == b["responses"] and a["prompt"] == b["prompt"]
+    assert json.loads(resumed.stdout)["best"] == json.loads(whole.stdout)["best"]
 
 
 # ------------------------------------------------------------------------------ evaluation, reflection
@@ -498,16 +571,18 @@ def test_cli_choices_and_user_errors(capsys, tmp_path, monkeypatch):
 
 
 def test_resume_with_other_settings_is_refused(scenario, tmp_path):
-    config = DesignConfig(candidates=1, rounds=1, retries=0, final_seeds=1, evaluation=TINY)
+    config = DesignConfig(candidates=1, rounds=1, retries=0, final_seeds=1, evaluation=TINY, answer="structured")
     # no candidate has code to run: the baseline, a built-in reward, trains in this process
     result = design_reward(scenario, NoCodeDesigner(), config, tmp_path, RoundRunner(1))
     assert result.best.name == "bottleneck"  # no candidate survived: the baseline stands
+    with pytest.raises(LaenetError, match=r"designer evolve answers structured"):
+        design_reward(scenario, EvolveDesigner(), replace(config, answer="code"), tmp_path / "x", RoundRunner(1))
     with pytest.raises(LaenetError, match=r"these differ: config.candidates: 1 then, 2 now"):
         design_reward(scenario, NoCodeDesigner(), replace(config, candidates=2), tmp_path, RoundRunner(1), resume=True)
 
 
 class NoCodeDesigner(EvolveDesigner):
-    """Answers without code: every candidate is rejected before training."""
+    """Answers that are no reward: every candidate is rejected before training."""
 
     def initial(self, key, k):
         proposal = super().initial(key, k)
@@ -520,6 +595,16 @@ def test_ray_runner_trains_on_a_local_cluster(scenario, tmp_path, monkeypatch):
     monkeypatch.setenv("RAY_ADDRESS", "local")
     runner = make_runner(1, None)
     config = DesignConfig(candidates=1, rounds=1, retries=0, finalists=1, final_seeds=1, evaluation=TINY)
-    local = design_reward(scenario, EvolveDesigner(), config, tmp_path / "local", LocalRunner(1))
-    on_ray = design_reward(scenario, EvolveDesigner(), config, tmp_path / "ray", runner)
+    local = design_reward(scenario, GoodCodeDesigner(), config, tmp_path / "local", LocalRunner(1))
+    on_ray = design_reward(scenario, GoodCodeDesigner(), config, tmp_path / "ray", runner)
     assert comparable(on_ray.summary()) == comparable(local.summary())
+
+
+class GoodCodeDesigner(NoCodeDesigner):
+    """Answers with one good code reward (a model's answer, trained in isolated children)."""
+
+    answer_kind = None
+
+    def initial(self, key, k):
+        proposal = super().initial(key, k)
+        return type(proposal)(proposal.prompt, [CANDIDATES["good_max_backlog"]] * k)

@@ -187,9 +187,9 @@ def test_cli_rejects_inconsistent_answer_options(capsys, tmp_path):
         "--designer",
         "evolve",
         "--answer",
-        "structured",
+        "code",
     )
-    assert code == 2 and "evolve writes code answers" in err
+    assert code == 2 and "evolve writes answers in the reward language; drop --answer code" in err
 
 
 def test_precheck_rejects_a_reward_that_prefers_a_slower_flight(scenario, tmp_path):

@@ -182,7 +182,7 @@ def answer(*terms: dict, reasoning: str = "r") -> str:
         (answer(term(name="Bad Name")), "name: String should match pattern"),
         (answer(term(), term()), "term names must differ"),
         (answer(term(weight=0.0)), "every weight is zero"),
-        (answer(*[term(name=f"t{i}") for i in range(MAX_TERMS + 1)]), "at most 6 items"),
+        (answer(*[term(name=f"t{i}") for i in range(MAX_TERMS + 1)]), f"at most {MAX_TERMS} items"),
         (answer(term(code="import os")), "code: Extra inputs are not permitted"),
         ('{"reasoning": "r"}', "terms: Field required"),
         (answer(term(), reasoning="x" * 400), "reasoning: String should have at most 300 characters"),

@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import hmac
+import math
 import os
 import secrets
 import shutil
@@ -148,6 +149,7 @@ class TrainingOutcome:
     latency_curve: list[float] = field(default_factory=list)  # deterministic evaluations during training
     wall_s: float = 0.0
     heldout_episodes: int = 0  # held-out episodes that scored it (0 when it was not scored)
+    term_stats: dict[str, dict[str, float | None]] = field(default_factory=dict)  # term_statistics of its training
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -442,6 +444,42 @@ def reflection_notes(components: Mapping[str, Sequence[float]]) -> list[str]:
             note += "; it dominates the reward, the other terms barely matter"
         notes.append(note)
     return notes
+
+
+def term_statistics(history: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float | None]]:
+    """Each reward component's statistics over a training (what the hybrid designer shows the model): over the
+    iterations that finished episodes, the mean and the spread (the population standard deviation) of the
+    component's per-episode sum, and its Pearson correlation with the mean latency of those episodes
+    (``episode_latency_s``; None with fewer than 2 such iterations or a constant series)."""
+    names = list(dict.fromkeys(key[len("reward/") :] for row in history for key in row if key.startswith("reward/")))
+    stats: dict[str, dict[str, float | None]] = {}
+    for name in names[:MAX_COMPONENTS]:
+        pairs = [
+            (float(row[f"reward/{name}"]), float(row["episode_latency_s"]))
+            for row in history
+            if f"reward/{name}" in row and "episode_latency_s" in row
+        ]
+        pairs = [(v, t) for v, t in pairs if math.isfinite(v) and math.isfinite(t)]
+        if not pairs:
+            continue
+        values = [v for v, _ in pairs]
+        mean = sum(values) / len(values)
+        spread = math.sqrt(sum((v - mean) ** 2 for v in values) / len(values))
+        stats[name] = {"mean": mean, "spread": spread, "correlation": _pearson(pairs)}
+    return stats
+
+
+def _pearson(pairs: Sequence[tuple[float, float]]) -> float | None:
+    if len(pairs) < 2:
+        return None
+    mx = sum(x for x, _ in pairs) / len(pairs)
+    my = sum(y for _, y in pairs) / len(pairs)
+    sxy = sum((x - mx) * (y - my) for x, y in pairs)
+    sxx = sum((x - mx) ** 2 for x, _ in pairs)
+    syy = sum((y - my) ** 2 for _, y in pairs)
+    if sxx <= 0 or syy <= 0:
+        return None
+    return max(-1.0, min(1.0, sxy / math.sqrt(sxx * syy)))
 
 
 # -------------------------------------------------------------------------------------------- runners

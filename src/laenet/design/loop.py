@@ -37,11 +37,9 @@ from functools import partial
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-from laenet.design.designers.base import Designer, Proposal
-from laenet.design.designers.prompting import (
-    CandidateFeedback,
-    baseline_code,
-)
+from laenet.design.answer_kinds import AnswerKind, CodeAnswers, StructuredAnswers
+from laenet.design.designers.base import Designer, Proposal, candidate_key, slot_of
+from laenet.design.designers.prompting import CandidateFeedback, baseline_code
 from laenet.design.evaluation import (
     EvaluationConfig,
     Runner,
@@ -60,20 +58,12 @@ from laenet.design.journal import (
     Journal,
     round_statistics,
 )
-from laenet.design.reference import ReferenceFlights, agreement, reference_flights
+from laenet.design.reference import reference_flights
 from laenet.design.round_training import RoundRunner
-from laenet.design.sandbox.check import (
-    CheckResult,
-    SandboxLimits,
-    check_contexts,
-    check_responses,
-    default_isolation,
-    write_reward_module,
-)
+from laenet.design.sandbox.check import CheckResult, SandboxLimits, default_isolation, write_reward_module
 from laenet.design.sandbox.isolation import Isolation
 from laenet.errors import LaenetError
-from laenet.model.reward_language import build_reward, parse_answer, render
-from laenet.model.rewards import LAENET_WRITTEN, MODEL_WRITTEN, provenance_of, split_reward, with_provenance
+from laenet.model.rewards import LAENET_WRITTEN, MODEL_WRITTEN, provenance_of, with_provenance
 from laenet.model.scenario import Scenario
 
 LLM_CACHE_DIR = "llm_cache"
@@ -139,10 +129,6 @@ class Progress:
 
 
 # ------------------------------------------------------------------------------------------------ loop
-def _candidate_id(round_index: int, slot: int, attempt: int) -> str:
-    return f"r{round_index}c{slot}" + (f"a{attempt}" if attempt else "")
-
-
 def _feedback(name: str, code: str, outcome: TrainingOutcome, **shown: Any) -> CandidateFeedback:
     if outcome.latency_s is None:
         return CandidateFeedback(name, code, error=outcome.error or "training failed", **shown)
@@ -153,6 +139,7 @@ def _feedback(name: str, code: str, outcome: TrainingOutcome, **shown: Any) -> C
         components=outcome.components,
         latency_curve=outcome.latency_curve,
         notes=reflection_notes(outcome.components),
+        term_stats=outcome.term_stats,
         **shown,
     )
 
@@ -175,18 +162,6 @@ def _row(
     }
 
 
-@dataclass(frozen=True)
-class StructuredVerdict:
-    """What the check of a structured answer found besides its verdict: the answer as data, its returns on
-    the reference flights, their rank agreement with latency and its clearest inversion (None for answers
-    that did not parse)."""
-
-    spec: dict[str, Any] | None = None
-    agreement: float | None = None
-    inversion: str | None = None
-    returns: list[float] | None = None
-
-
 class _DesignRun:
     """One run of Algorithm 2 over a journal; every step is recalled from the journal when it is there."""
 
@@ -196,27 +171,18 @@ class _DesignRun:
         designer: Designer,
         config: DesignConfig,
         journal: Journal,
-        runner: Runner,
         progress: ProgressReport,
-        check_workers: int | None,
-        isolation: Isolation | None,
-        round_runner: Runner,
+        answers: AnswerKind,
     ) -> None:
         self.scenario = scenario
         self.designer = designer
         self.config = config
         self.journal = journal
-        self.runner = round_runner if config.answer == "structured" else runner
-        self.structured: dict[str, StructuredVerdict] = {}
-        self._flights: ReferenceFlights | None = None
+        self.answers = answers
         self.progress = progress
-        self.check_workers = check_workers
-        self.isolation = isolation
-        self.limits = SandboxLimits(
-            time_s=config.check_time_s, num_users=scenario.num_users_per_episode, static_rules=config.static_rules
-        )
         self.scenario_json = scenario.model_dump(mode="json")
         self.codes: dict[str, str] = {}
+        self.population: list[CandidateFeedback] = []  # every candidate of every round so far, in order
         self.heldout_seed = heldout_seed(heldout_secret(journal.folder))  # never in a request to a candidate
 
     # ---------------------------------------------------------------------------------------- steps
@@ -225,10 +191,12 @@ class _DesignRun:
         event = self.journal.find("request", key)
         if event is not None:
             data = json.loads(self.journal.read(event["file"]))
-            return Proposal(data["prompt"], data["responses"])
+            return Proposal(data["prompt"], data["responses"], event.get("note"))
         before = self.designer.usage()
         proposal = make()
         after = self.designer.usage()
+        if proposal.note is not None:
+            self.progress.message(proposal.note)
         file = self.journal.write(
             f"prompts/{key}.json",
             json.dumps(
@@ -248,38 +216,13 @@ class _DesignRun:
             file=file,
             responses=len(proposal.responses),
             usage={k: after[k] - before.get(k, 0) for k in after},
+            **({"note": proposal.note} if proposal.note is not None else {}),
         )
         return proposal
 
-    def flights(self) -> ReferenceFlights:
-        """The reference flights, flown once per run when a structured answer first needs them."""
-        if self._flights is None:
-            self._flights = reference_flights(self.scenario, self.config.evaluation.ppo_config(self.config.seed).gamma)
-        return self._flights
-
-    def check_structured(self, answer: str) -> tuple[CheckResult, StructuredVerdict]:
-        """Parse and validate a structured answer here, build its reward from laenet's blocks, exercise it on
-        the sample contexts and rank the reference flights with it (no model code runs)."""
-        parsed = parse_answer(answer)
-        if parsed.spec is None:
-            return CheckResult(False, parsed.reason, "", "parse"), StructuredVerdict()
-        reward = build_reward(parsed.spec)
-        code = render(parsed.spec)
-        data = parsed.spec.to_json()
-        for label, ctx in check_contexts(self.limits).items():
-            try:
-                split_reward(reward(ctx), ctx.rate.shape[0], f"the reward on the '{label}' sample")
-            except LaenetError as exc:
-                return CheckResult(False, str(exc), code, "runtime"), StructuredVerdict(data)
-        found = agreement(reward, self.flights())
-        verdict = StructuredVerdict(data, found.tau, found.inversion, found.returns)
-        if self.config.precheck and found.inversion is not None:
-            return CheckResult(False, f"precheck: {found.inversion}", code, "precheck"), verdict
-        return CheckResult(True, "", code, "passed"), verdict
-
     def check(self, answers: Sequence[tuple[str, str]]) -> dict[str, CheckResult]:
-        """Check ``(candidate id, answer)`` pairs (code answers in parallel, isolated; structured ones here),
-        recording each verdict and code file."""
+        """Check ``(candidate id, answer)`` pairs with the run's answer kind, recording each verdict, what the
+        check found and the code file."""
         results: dict[str, CheckResult] = {}
         todo = []
         for name, answer in answers:
@@ -289,26 +232,15 @@ class _DesignRun:
                 continue
             code = candidate_code(self.journal.read(event["file"])) if event["file"] else ""
             results[name] = CheckResult(event["ok"], event["reason"], code, event["stage"])
-            if self.config.answer == "structured":
-                self.structured[name] = StructuredVerdict(
-                    event.get("spec"), event.get("agreement"), event.get("inversion"), event.get("returns")
-                )
+            self.answers.remember(name, event)
         if todo:
             self.progress.begin(f"checking {len(todo)} candidate(s)", len(todo))
-        if self.config.answer == "structured":
-            checked = [self.check_structured(answer) for _, answer in todo]
-            verdicts = [result for result, _ in checked]
-            extras = [asdict(extra) for _, extra in checked]
-        else:
-            verdicts = check_responses([a for _, a in todo], self.limits, self.check_workers, self.isolation)
-            extras = [{} for _ in todo]
-        for (name, _), result, extra in zip(todo, verdicts, extras):
-            text = with_provenance(result.code, self.provenance) if result.code else None
+        for (name, _), (result, extra) in zip(todo, self.answers.check([a for _, a in todo])):
+            text = with_provenance(result.code, self.answers.provenance) if result.code else None
             file = self.journal.write(f"candidates/{name}.py", text) if text else None
             self.journal.add("check", name, ok=result.ok, stage=result.stage, reason=result.reason, file=file, **extra)
             results[name] = result
-            if self.config.answer == "structured":
-                self.structured[name] = StructuredVerdict(**extra)
+            self.answers.remember(name, extra)
             tau = extra.get("agreement")
             shown = f"; agreement tau {tau:.2f}" if tau is not None else ""
             self.progress.step(f"{name}: " + ("accepted" if result.ok else f"rejected ({result.reason})") + shown)
@@ -322,7 +254,7 @@ class _DesignRun:
         file = (self.journal.folder / "candidates" / f"{candidate}.py").resolve()
         reward = BASELINE if code is None else f"{file}:reward"
         key = f"{candidate}/s{seed}"
-        spec = self.structured[candidate].spec if candidate in self.structured else None
+        spec = None if code is None else self.answers.spec(candidate)
         return TrainingJob(
             key=key,
             candidate=candidate,
@@ -353,7 +285,7 @@ class _DesignRun:
             score = f"{outcome.latency_s:.3f} s" if outcome.latency_s is not None else outcome.error
             self.progress.step(f"{outcome.key}: {score}")
 
-        outcomes.update(self.runner.run(todo, done))
+        outcomes.update(self.answers.runner.run(todo, done))
         return outcomes
 
     # ---------------------------------------------------------------------------------------- rounds
@@ -366,12 +298,12 @@ class _DesignRun:
             key,
             partial(self.designer.initial, key, cfg.candidates)
             if index == 0
-            else partial(self.designer.refine, key, index - 1, feedback, cfg.candidates),
+            else partial(self.designer.refine, key, index - 1, feedback, cfg.candidates, tuple(self.population)),
         )
         if len(proposal.responses) != cfg.candidates:
             raise LaenetError(f"request {key} gave {len(proposal.responses)} answers, expected {cfg.candidates}")
         latest = {
-            slot: (_candidate_id(index, slot, 0), proposal.prompt, answer)
+            slot: (candidate_key(index, slot, 0), proposal.prompt, answer)
             for slot, answer in enumerate(proposal.responses)
         }
         verdicts = self.check([(name, answer) for name, _, answer in latest.values()])
@@ -382,7 +314,7 @@ class _DesignRun:
                 break
             for slot in rejected:
                 name, prompt, answer = latest[slot]
-                new = _candidate_id(index, slot, attempt)
+                new = candidate_key(index, slot, attempt)
                 repaired = self.ask(new, partial(self.designer.repair, new, prompt, answer, verdicts[name].reason))
                 latest[slot] = (new, repaired.prompt, repaired.responses[0])
                 attempts.append(new)
@@ -412,17 +344,8 @@ class _DesignRun:
         return results, rows
 
     def shown(self, name: str, code: str) -> dict[str, Any]:
-        """How a candidate is shown to the designer: its code, or a structured answer's JSON with its
-        agreement and inversion on the reference flights."""
-        extra = self.structured.get(name)
-        if extra is None:
-            return {"code": code, "agreement": None, "inversion": None}
-        return {
-            "code": json.dumps(extra.spec) if extra.spec is not None else "",
-            "language": "json",
-            "agreement": extra.agreement,
-            "inversion": extra.inversion,
-        }
+        """How a candidate is shown to the designer (the answer kind's view of it)."""
+        return self.answers.shown(name, code)
 
     def finalists(self, archive: Sequence[CandidateFeedback]) -> tuple[list[Finalist], Finalist]:
         """The top of the archive and the baseline, trained on every final seed (eq. 40's scores)."""
@@ -451,6 +374,7 @@ class _DesignRun:
         for index in range(cfg.rounds):
             results, rows = self.round(index, feedback)
             rounds.append(rows)
+            self.population += results
             scored.update({c.name: c for c in results if c.latency_s is not None})
             archive = sorted(scored.values(), key=lambda c: (c.latency_s, c.name))[: cfg.archive_size]
             in_round = {c.name for c in results}
@@ -499,11 +423,6 @@ class _DesignRun:
             self.journal.add("result", "final", best=asdict(best), baseline=asdict(baseline))
         return result
 
-    @property
-    def provenance(self) -> str:
-        """Who wrote this run's candidates: the model (code answers) or laenet (structured answers)."""
-        return LAENET_WRITTEN if self.config.answer == "structured" else MODEL_WRITTEN
-
     def write_best(self, best: Finalist, baseline: Finalist) -> None:
         seeds = ", ".join(f"{s}: {v:.3f} s" for s, v in best.per_seed.items() if v is not None)
         base = baseline.latency_s if baseline.latency_s is not None else float("nan")
@@ -521,7 +440,7 @@ class _DesignRun:
                 f"Mean episode latency {best.latency_s:.3f} s over training seeds ({seeds}); the bottleneck "
                 f"reward gets {base:.3f} s with the same budget ({budget})."
             )
-        model_written = best.name != BASELINE and self.provenance == MODEL_WRITTEN
+        model_written = best.name != BASELINE and self.answers.provenance == MODEL_WRITTEN
         use = f"laenet train SCENARIO --reward {self.journal.folder / BEST_FILE}:reward"
         header = selected + (
             f"\nWritten by a language model: {use} trains it isolated (docs/model.md#trust-boundary)."
@@ -553,8 +472,7 @@ def candidate_code(text: str) -> str:
 
 def _attempt_order(name: str) -> tuple[int, int]:
     """``r1c2`` < ``r1c2a1`` < ``r1c3``: by slot, then attempt."""
-    slot, _, attempt = name.split("c", 1)[1].partition("a")
-    return int(slot), int(attempt or 0)
+    return slot_of(name), int(name.split("c", 1)[1].partition("a")[2] or 0)
 
 
 def design_reward(
@@ -582,14 +500,25 @@ def design_reward(
         "config": asdict(config),
         "ppo": config.evaluation.ppo_config(config.seed).to_dict(),
     }
+    kind = getattr(designer, "answer_kind", None)
+    if kind is not None and kind != config.answer:
+        runner.close()
+        raise LaenetError(f"designer {designer.name} answers {kind}: DesignConfig(answer={kind!r})")
     round_runner = round_runner or RoundRunner(1)
     try:
         journal = Journal(Path(out_dir), settings, resume)
-        if isolation is None and config.answer == "code":
-            isolation = default_isolation()
-        return _DesignRun(
-            scenario, designer, config, journal, runner, progress or Progress(), check_workers, isolation, round_runner
-        ).run()
+        limits = SandboxLimits(
+            time_s=config.check_time_s, num_users=scenario.num_users_per_episode, static_rules=config.static_rules
+        )
+        answers: AnswerKind
+        if config.answer == "structured":
+            gamma = config.evaluation.ppo_config(config.seed).gamma
+            answers = StructuredAnswers(
+                round_runner, limits, partial(reference_flights, scenario, gamma), config.precheck
+            )
+        else:
+            answers = CodeAnswers(runner, limits, check_workers, isolation or default_isolation())
+        return _DesignRun(scenario, designer, config, journal, progress or Progress(), answers).run()
     finally:
         runner.close()
         round_runner.close()

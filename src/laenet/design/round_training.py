@@ -27,7 +27,7 @@ from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from laenet.design.evaluation import OnDone, TrainingJob, TrainingOutcome, held_out_episodes
+from laenet.design.evaluation import OnDone, TrainingJob, TrainingOutcome, held_out_episodes, term_statistics
 from laenet.design.sandbox.training_tasks import component_series
 from laenet.env.evaluation import evaluate_policy
 from laenet.errors import LaenetError
@@ -105,6 +105,7 @@ def train_structured(job: TrainingJob) -> TrainingOutcome:
         latency_curve=[v for v in curve if math.isfinite(v)],
         wall_s=time.perf_counter() - started,
         heldout_episodes=episodes,
+        term_stats=term_statistics(history),
     )
 
 

@@ -36,7 +36,7 @@ from laenet.model.rewards import MBIT, RewardContext, value_at_risk
 
 KM = 1.0e3
 CLIP = 10.0  # the bound of the clip transform
-MAX_TERMS = 6
+MAX_TERMS = 8  # room for every named term of the searches' vocabulary at once (7)
 MAX_TRANSFORMS = 2  # the depth bound: at most this many unary transforms per term
 MAX_WEIGHT = 100.0
 MIN_Q, MAX_Q = 0.05, 1.0
@@ -276,9 +276,31 @@ def _term(
     }
 
 
+# The named terms: the vocabulary that the built-in rewards' answers and the designers' searches share (weight
+# +1 or -1: the sign of the term's effect; a designer scales it).  laenet.model.rewards spells the built-ins out
+# for speed, and tests/test_reward_language.py ties each of them, bit for bit, to its answer here.
+NAMED_TERMS: dict[str, dict[str, Any]] = {
+    "max_backlog": _term("max_backlog", -1.0, "backlog_after", "max", "mbit"),  # bottleneck
+    "tail_backlog": _term("tail_backlog", -1.0, "backlog_after", "var", "mbit"),  # eq. 44's VaR_q
+    "mean_backlog": _term("mean_backlog", -1.0, "backlog_after", "mean", "mbit"),
+    "throughput": _term("throughput", 1.0, "bits_sent", "sum", "mbit"),  # eq. 44's mu term
+    "approach": _term("approach", 1.0, "dist_decrease", "worst"),  # eq. 44's gamma_d term
+    "finished_bonus": _term("finished_bonus", 1.0, "finished_now", "sum"),  # a bonus per finished upload
+    "slot_penalty": _term("slot_penalty", -1.0, "per_slot", "none"),  # a cost per slot
+    "separation": _term("separation", -1.0, "separation", "none"),  # the fleet variants' penalty
+}
+
+
+def named_term(name: str, scale: float = 1.0, q: float | None = None) -> dict[str, Any]:
+    """The named term ``name`` of :data:`NAMED_TERMS` with its weight times ``scale`` (and ``q`` for a VaR)."""
+    base = NAMED_TERMS[name]
+    term = {**base, "transforms": list(base["transforms"]), "weight": base["weight"] * scale}
+    return term if q is None else {**term, "q": q}
+
+
 BOTTLENECK_ANSWER = {
     "reasoning": "The worst user's remaining data decides the latency: minus the largest backlog, in Mbit.",
-    "terms": [_term("max_backlog", -1.0, "backlog_after", "max", "mbit")],
+    "terms": [named_term("max_backlog")],
 }
 
 
@@ -286,17 +308,13 @@ def risk_aware_answer(q: float = 0.75, mu: float = 0.5, gamma_d: float = 0.1) ->
     """Eq. 44 as an answer: ``-VaR_q(d[t+1]) + mu sum_n min(d_n[t], alpha R_n[t]) + gamma_d Delta dist[t]``."""
     return {
         "reasoning": "Eq. 44: the tail of the backlogs, the throughput and the approach to the worst user.",
-        "terms": [
-            _term("tail_backlog", -1.0, "backlog_after", "var", "mbit", q=q),
-            _term("throughput", mu, "bits_sent", "sum", "mbit"),
-            _term("approach", gamma_d, "dist_decrease", "worst"),
-        ],
+        "terms": [named_term("tail_backlog", q=q), named_term("throughput", mu), named_term("approach", gamma_d)],
     }
 
 
 def fleet_answer(answer: Mapping[str, Any]) -> dict[str, Any]:
     """``answer`` with the separation penalty of the built-in rewards' fleet variant added."""
-    return {**answer, "terms": [*answer["terms"], _term("separation", -1.0, "separation", "none")]}
+    return {**answer, "terms": [*answer["terms"], named_term("separation")]}
 
 
 # ---------------------------------------------------------------------------------------------- parse

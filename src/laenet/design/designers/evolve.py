@@ -1,21 +1,21 @@
-"""The LLM-free designer: an evolutionary search over weighted sums of built-in reward terms.
+"""The LLM-free designer: an evolutionary search over weighted sums of the reward language's named terms.
 
-A :class:`Genome` is a non-negative weight per term of :data:`TERMS` (zero switches a term off) and the
-quantile ``q`` of the value-at-risk term.  :func:`render` writes a genome as the Python source of a
-``reward(ctx)`` with the weights as module constants, so an evolved candidate goes through exactly the path
-of an LLM answer (checks, candidate file, training, journal) and :func:`genome_of` reads it back from the code.
+A :class:`Genome` is a non-negative weight per gene of :data:`~laenet.design.designers.terms.GENES` (zero
+switches a gene off) and the quantile ``q`` of the value-at-risk gene.  :meth:`Genome.spec` makes it a
+:class:`~laenet.model.reward_language.RewardSpec`, so an evolved candidate is a structured answer like any
+other: validated, built from laenet's own blocks, trained in one go with its round and journaled as data
+(docs/model.md#structured-reward-answers); :func:`genome_of` reads a genome back from a spec.
 
 :class:`EvolveDesigner` plays the designer's part in the loop of :mod:`laenet.design.loop`: the first round is
 the hand-made ``bottleneck`` reward, the paper's risk-aware reward (eq. 44) and random genomes; every later
 round breeds offspring of the scored candidates it is shown (binary tournament on the score, uniform
-crossover, log-normal weight mutation, switching terms on and off, moving ``q``).  Its random numbers are
+crossover, log-normal weight mutation, switching genes on and off, moving ``q``).  Its random numbers are
 seeded by the run seed and the request's key, so a resumed run breeds exactly the same offspring.  It is the
-baseline that an LLM designer has to beat with the same budget.
+baseline that the other designers have to beat with the same budget.
 """
 
 from __future__ import annotations
 
-import ast
 import math
 import zlib
 from collections.abc import Mapping, Sequence
@@ -26,154 +26,104 @@ import numpy as np
 
 from laenet.design.designers.base import Proposal
 from laenet.design.designers.prompting import CandidateFeedback
+from laenet.design.designers.terms import (
+    GENES,
+    OBJECTIVE_GENES,
+    Gene,
+    gene_of,
+    make_spec,
+    rounded,
+    spec_of_answer,
+    spec_text,
+    with_weight,
+)
+from laenet.model.reward_language import RewardSpec
 
-
-@dataclass(frozen=True)
-class Term:
-    """A reward term: its source expression (a tensor of shape (E,)), and the range random weights come from."""
-
-    expression: str
-    low: float
-    high: float
-
-
-TERMS: dict[str, Term] = {
-    "max_backlog": Term("-ctx.backlog_after.max(dim=-1).values / MBIT", 0.2, 2.0),
-    "tail_backlog": Term("-value_at_risk(ctx.backlog_after, Q) / MBIT", 0.2, 2.0),
-    "mean_backlog": Term("-ctx.backlog_after.mean(dim=-1) / MBIT", 0.2, 2.0),
-    "throughput": Term("ctx.bits_sent.sum(dim=-1) / MBIT", 0.05, 1.0),
-    "approach": Term("(ctx.dist_before.gather(-1, worst) - ctx.dist_after.gather(-1, worst))[..., 0]", 0.01, 0.3),
-    "finished_bonus": Term("(ctx.finished & (ctx.backlog_before > 0)).sum(dim=-1).to(ctx.rate.dtype)", 0.5, 20.0),
-    "slot_penalty": Term("-torch.ones_like(ctx.rate[:, 0])", 0.1, 5.0),
-}
-OBJECTIVE_TERMS = ("max_backlog", "tail_backlog", "mean_backlog", "slot_penalty")  # a genome keeps one of them
 QUANTILES = (0.5, 0.75, 1.0)
 DEFAULT_Q = 0.75
-SWITCH_PROBABILITY = 1.0 / len(TERMS)
+SWITCH_PROBABILITY = 1.0 / len(GENES)
 MUTATE_PROBABILITY = 0.5
 WEIGHT_SIGMA = 0.5  # log-normal step of a weight mutation
 QUANTILE_PROBABILITY = 0.3
 CROSSOVER_PROBABILITY = 0.5
 FRESH_TRIES = 50  # attempts at an offspring not seen before
+VAR_GENE = "tail_backlog"
 
 
 @dataclass(frozen=True)
 class Genome:
-    """Weights of the terms (absent or zero: off) and the VaR quantile."""
+    """Weights of the genes (absent or zero: off) and the VaR quantile."""
 
     weights: tuple[tuple[str, float], ...]
     q: float = DEFAULT_Q
 
     @classmethod
     def of(cls, weights: Mapping[str, float], q: float = DEFAULT_Q) -> Genome:
-        """A genome with the terms in :data:`TERMS` order, zero weights dropped, 3 significant digits, and
-        ``q`` at its default when the VaR term is off (where it means nothing)."""
-        kept = tuple((name, float(f"{weights[name]:.3g}")) for name in TERMS if weights.get(name, 0.0) > 0)
-        return cls(kept, q if "tail_backlog" in dict(kept) else DEFAULT_Q)
+        """A genome with the genes in :data:`GENES` order, zero weights dropped, 3 significant digits, and
+        ``q`` at its default when the VaR gene is off (where it means nothing)."""
+        kept = tuple((name, rounded(weights[name])) for name in GENES if weights.get(name, 0.0) > 0)
+        return cls(kept, q if VAR_GENE in dict(kept) else DEFAULT_Q)
 
     @property
     def active(self) -> dict[str, float]:
         return dict(self.weights)
 
     def describe(self) -> str:
-        parts = [f"{w:g}*{name}" + (f"(q={self.q:g})" if name == "tail_backlog" else "") for name, w in self.weights]
+        parts = [f"{w:g}*{name}" + (f"(q={self.q:g})" if name == VAR_GENE else "") for name, w in self.weights]
         return " + ".join(parts)
+
+    def spec(self, reasoning: str = "") -> RewardSpec:
+        """The genome as a reward-language answer: one term per active gene, its weight scaled."""
+        terms = [with_weight(GENES[name].term, w, q=self.q) for name, w in self.weights]
+        return make_spec(terms, reasoning or f"evolved: {self.describe()}")
 
 
 BOTTLENECK = Genome.of({"max_backlog": 1.0})
 RISK_AWARE = Genome.of({"tail_backlog": 1.0, "throughput": 0.5, "approach": 0.1}, q=0.75)  # eq. 44 defaults
 
-_HEADER = '''"""Evolved reward (laenet design-reward --designer evolve): {description}."""
 
-import math
-
-import torch
-
-MBIT = 1.0e6
-'''
-_VALUE_AT_RISK = '''
-
-def value_at_risk(values, q):
-    """Empirical q-quantile along the last axis: inf{tau : (1/N) sum_n 1{v_n <= tau} >= q}."""
-    k = max(1, math.ceil(q * values.shape[-1] - 1e-12))
-    return values.sort(dim=-1).values[..., k - 1]
-'''
-
-
-def render(genome: Genome) -> str:
-    """The genome as the source of a standalone ``reward(ctx)`` returning ``(rewards, components)``."""
-    active = genome.active
-    lines = [_HEADER.format(description=genome.describe())]
-    if "tail_backlog" in active:
-        lines.append(f"Q = {genome.q!r}\n")
-    lines.append(f"WEIGHTS = {tuple(active.items())!r}  # (term, weight) pairs: a constant, not a dict\n")
-    if "tail_backlog" in active:
-        lines.append(_VALUE_AT_RISK)
-    body = ["", "", "def reward(ctx):"]
-    if "approach" in active:
-        body.append("    worst = ctx.backlog_before.argmax(dim=-1, keepdim=True)  # the bottleneck user")
-    body.append("    terms = {")
-    body += [f'        "{name}": {TERMS[name].expression},' for name in active]
-    body += [
-        "    }",
-        "    weights = dict(WEIGHTS)",
-        "    components = {name: weights[name] * value for name, value in terms.items()}",
-        "    return sum(components.values()), components",
-        "",
-    ]
-    return "".join(lines) + "\n".join(body)
-
-
-def genome_of(code: str) -> Genome | None:
-    """The genome of code written by :func:`render`, or None for any other code."""
-    try:
-        tree = ast.parse(code)
-    except SyntaxError:
+def genome_of(spec: RewardSpec | None) -> Genome | None:
+    """The genome of a spec made of genes only (each at most once), or None for any other spec."""
+    if spec is None:
         return None
-    constants = {}
-    for node in tree.body:
-        if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
-            try:
-                constants[node.targets[0].id] = ast.literal_eval(node.value)
-            except ValueError:
-                continue
-    pairs = constants.get("WEIGHTS")
-    try:
-        weights = dict(pairs) if isinstance(pairs, tuple) else None
-    except (TypeError, ValueError):
-        return None
-    if not weights or not set(weights) <= set(TERMS):
-        return None
-    q = constants.get("Q", DEFAULT_Q)
-    return Genome.of({str(k): float(v) for k, v in weights.items()}, float(q))
+    weights: dict[str, float] = {}
+    q = DEFAULT_Q
+    for term in spec.terms:
+        gene = gene_of(term)
+        if gene is None or term.transforms != gene.term.transforms or gene.name in weights:
+            return None
+        weights[gene.name] = abs(term.weight)
+        if gene.name == VAR_GENE:
+            q = term.q
+    return Genome.of(weights, q) if weights else None
 
 
-def _log_uniform(rng: np.random.Generator, term: Term) -> float:
-    return float(math.exp(rng.uniform(math.log(term.low), math.log(term.high))))
+def _log_uniform(rng: np.random.Generator, gene: Gene) -> float:
+    return float(math.exp(rng.uniform(math.log(gene.low), math.log(gene.high))))
 
 
 def _with_objective(weights: dict[str, float], rng: np.random.Generator) -> dict[str, float]:
-    if not any(weights.get(name, 0.0) > 0 for name in OBJECTIVE_TERMS):
-        name = OBJECTIVE_TERMS[int(rng.integers(len(OBJECTIVE_TERMS)))]
-        weights[name] = _log_uniform(rng, TERMS[name])
+    if not any(weights.get(name, 0.0) > 0 for name in OBJECTIVE_GENES):
+        name = OBJECTIVE_GENES[int(rng.integers(len(OBJECTIVE_GENES)))]
+        weights[name] = _log_uniform(rng, GENES[name])
     return weights
 
 
 def random_genome(rng: np.random.Generator) -> Genome:
-    """Each term on with probability 1/2 and a log-uniform weight, ``q`` uniform over :data:`QUANTILES`."""
-    weights = {name: _log_uniform(rng, term) for name, term in TERMS.items() if rng.random() < 0.5}
+    """Each gene on with probability 1/2 and a log-uniform weight, ``q`` uniform over :data:`QUANTILES`."""
+    weights = {name: _log_uniform(rng, gene) for name, gene in GENES.items() if rng.random() < 0.5}
     return Genome.of(_with_objective(weights, rng), float(rng.choice(QUANTILES)))
 
 
 def mutate(genome: Genome, rng: np.random.Generator) -> Genome:
-    """Switch terms on or off, rescale active weights log-normally, sometimes move ``q``."""
+    """Switch genes on or off, rescale active weights log-normally, sometimes move ``q``."""
     weights = genome.active
-    for name, term in TERMS.items():
+    for name, gene in GENES.items():
         if rng.random() < SWITCH_PROBABILITY:
             if name in weights:
                 del weights[name]
             else:
-                weights[name] = _log_uniform(rng, term)
+                weights[name] = _log_uniform(rng, gene)
         elif name in weights and rng.random() < MUTATE_PROBABILITY:
             weights[name] *= float(math.exp(rng.normal(0.0, WEIGHT_SIGMA)))
     q = genome.q
@@ -183,20 +133,21 @@ def mutate(genome: Genome, rng: np.random.Generator) -> Genome:
 
 
 def crossover(a: Genome, b: Genome, rng: np.random.Generator) -> Genome:
-    """Each term's weight (or its absence) and ``q`` from either parent with equal probability."""
+    """Each gene's weight (or its absence) and ``q`` from either parent with equal probability."""
     wa, wb = a.active, b.active
-    weights = {name: (wa if rng.random() < 0.5 else wb).get(name, 0.0) for name in TERMS}
+    weights = {name: (wa if rng.random() < 0.5 else wb).get(name, 0.0) for name in GENES}
     return Genome.of(_with_objective(weights, rng), a.q if rng.random() < 0.5 else b.q)
 
 
-def _fenced(genome: Genome, origin: str) -> str:
-    return f"{origin}: {genome.describe()}\n\n```python\n{render(genome)}```\n"
+def _answer(genome: Genome, origin: str) -> str:
+    return spec_text(genome.spec(f"{origin}: {genome.describe()}"))
 
 
 class EvolveDesigner:
-    """Genetic search over :data:`TERMS` weightings, with the interface of an LLM designer."""
+    """Genetic search over :data:`GENES` weightings, with the interface of every designer."""
 
     name = "evolve"
+    answer_kind = "structured"  # its answers are the reward language's
 
     def __init__(self, seed: int = 0) -> None:
         self.seed = seed
@@ -221,15 +172,22 @@ class EvolveDesigner:
                 genomes.append(genome)
                 origins.append("seed: random genome")
         prompt = {"designer": self.name, "operator": "initial population", "seed": self.seed}
-        return Proposal(prompt, [_fenced(g, o) for g, o in zip(genomes, origins)])
+        return Proposal(prompt, [_answer(g, o) for g, o in zip(genomes, origins)])
 
-    def refine(self, key: str, round_index: int, feedback: Sequence[CandidateFeedback], k: int) -> Proposal:
+    def refine(
+        self,
+        key: str,
+        round_index: int,
+        feedback: Sequence[CandidateFeedback],
+        k: int,
+        population: Sequence[CandidateFeedback] = (),
+    ) -> Proposal:
         """``k`` offspring of the scored candidates of ``feedback``, none a copy of a parent or a sibling."""
         scored = sorted((c for c in feedback if c.latency_s is not None), key=lambda c: (c.latency_s, c.name))
         pool = [
             {"name": c.name, "latency_s": c.latency_s, "genome": _genome_json(g)}
             for c in scored
-            if (g := genome_of(c.code)) is not None
+            if (g := genome_of(spec_of_answer(c.code))) is not None
         ]
         prompt = {
             "designer": self.name,
@@ -257,7 +215,7 @@ class EvolveDesigner:
                 if child not in seen:
                     break
             seen.add(child)
-            answers.append(_fenced(child, origin))
+            answers.append(_answer(child, origin))
         return answers
 
     @staticmethod

@@ -15,6 +15,7 @@ from laenet.design.designers.prompting import (
     CandidateFeedback,
     PromptSet,
     initial_messages,
+    population_messages,
     refinement_messages,
     repair_messages,
 )
@@ -69,9 +70,23 @@ class LLMDesigner:
     def initial(self, key: str, k: int) -> Proposal:
         return self._ask(initial_messages(self.scenario, self.prompts), k)
 
-    def refine(self, key: str, round_index: int, feedback: Sequence[CandidateFeedback], k: int) -> Proposal:
+    def refine(
+        self,
+        key: str,
+        round_index: int,
+        feedback: Sequence[CandidateFeedback],
+        k: int,
+        population: Sequence[CandidateFeedback] = (),
+    ) -> Proposal:
         return self._ask(
             refinement_messages(self.scenario, feedback, round_index, self.top_k, self.insights, self.prompts), k
+        )
+
+    def restructure(self, round_index: int, population: Sequence[CandidateFeedback], k: int, shown: int) -> Proposal:
+        """``k`` structural changes of the population's best rewards (the hybrid designer's request): the
+        ``shown`` best with their scores, agreement and term statistics (:func:`population_messages`)."""
+        return self._ask(
+            population_messages(self.scenario, population, round_index, shown, self.insights, self.prompts), k
         )
 
     def repair(self, key: str, prompt: Mapping[str, Any], answer: str, reason: str) -> Proposal:

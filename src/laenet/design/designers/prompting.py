@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import ast
 import inspect
+import json
 import math
 import re
 import textwrap
@@ -39,7 +40,7 @@ from string import Template
 import numpy as np
 
 from laenet.errors import LaenetError
-from laenet.model.reward_language import example_answer, language_description
+from laenet.model.reward_language import MAX_TERMS, MAX_TRANSFORMS, example_answer, language_description
 from laenet.model.rewards import MBIT as REWARD_MBIT
 from laenet.model.rewards import RewardContext, bottleneck_reward
 from laenet.model.scenario import HIGH_DEMAND, LOW_DEMAND, Scenario, User
@@ -55,12 +56,13 @@ PLACEHOLDERS: dict[str, frozenset[str]] = {
     "task": TASK_PLACEHOLDERS,
     "requirements": frozenset(),
     "refinement": frozenset({"round", "scores", "top_candidates", "rejected", "insights", "top_k"}),
+    "population": frozenset({"round", "population", "others", "rejected", "insights"}),
     "repair": frozenset({"reason"}),
     "task_compact": TASK_PLACEHOLDERS,
     "requirements_compact": frozenset(),
     "role_structured": frozenset(),
     "task_structured": TASK_PLACEHOLDERS,
-    "requirements_structured": frozenset(),
+    "requirements_structured": frozenset({"max_terms", "max_transforms"}),
 }
 COMPACT = {"task": "task_compact", "requirements": "requirements_compact"}  # the compact prompt's templates
 STRUCTURED = {"role": "role_structured", "task": "task_structured", "requirements": "requirements_structured"}
@@ -77,6 +79,7 @@ class PromptSet:
     requirements: str
     refinement: str
     repair: str
+    population: str = ""
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,8 @@ class CandidateFeedback:
     language: str = "python"  # of ``code``: "json" for a structured answer
     agreement: float | None = None  # Kendall's tau of its returns on the reference flights with minus latency
     inversion: str | None = None  # the clearest pair of reference flights it ranks against their latencies
+    term_stats: Mapping[str, Mapping[str, float | None]] = field(default_factory=dict)  # per component: its
+    # mean, spread and correlation with the episode latency over training (evaluation.term_statistics)
 
     def __post_init__(self) -> None:
         if (self.latency_s is None) == (self.error is None):
@@ -155,7 +160,10 @@ def load_prompts(override_dir: str | Path | None = None, compact: bool = False, 
             except (OSError, UnicodeDecodeError) as exc:
                 raise LaenetError(f"prompt file {path}: cannot read it ({exc})") from None
     variant = STRUCTURED if structured else COMPACT if compact else {}
-    chosen = {name: texts[variant.get(name, name)] for name in ("role", "task", "requirements", "refinement", "repair")}
+    chosen = {
+        name: texts[variant.get(name, name)]
+        for name in ("role", "task", "requirements", "refinement", "repair", "population")
+    }
     return PromptSet(**chosen)
 
 
@@ -273,7 +281,8 @@ def _task(prompts: PromptSet, scenario: Scenario) -> str:
             "example_json": example_answer(),
         },
     )
-    return task + "\n" + _fill(prompts.requirements, {})
+    limits = {"max_terms": str(MAX_TERMS), "max_transforms": str(MAX_TRANSFORMS)}
+    return task + "\n" + _fill(prompts.requirements, limits)
 
 
 def initial_messages(scenario: Scenario, prompts: PromptSet | None = None) -> list[Message]:
@@ -368,6 +377,70 @@ def refinement_messages(
     return [
         {"role": "system", "content": _fill(prompts.role, {})},
         {"role": "user", "content": _task(prompts, scenario) + "\n" + refinement},
+    ]
+
+
+def _terms_json(candidate: CandidateFeedback) -> str:
+    """A structured candidate's terms as compact JSON (its reasoning left out), or its code."""
+    try:
+        data = json.loads(candidate.code)
+    except ValueError:
+        return candidate.code.strip()
+    return json.dumps(data.get("terms", data)) if isinstance(data, dict) else candidate.code.strip()
+
+
+def _statistic(value: float | None, signed: bool = False) -> str:
+    if value is None:
+        return "n/a"
+    return f"{value:+.2f}" if signed else _fmt(value)
+
+
+def _population_block(rank: int, total: int, candidate: CandidateFeedback) -> str:
+    assert candidate.latency_s is not None
+    tau = (
+        f"; agreement with the reference flights: Kendall tau {candidate.agreement:.2f}"
+        if candidate.agreement is not None
+        else ""
+    )
+    lines = [f"## {candidate.name}: {candidate.latency_s:.3f} s (rank {rank} of {total}{tau})", _terms_json(candidate)]
+    if candidate.term_stats:
+        lines.append("Terms over training (per-episode sum: mean, spread, correlation with the episode latency):")
+        lines += [
+            f"- {name}: mean {_statistic(s.get('mean'))}, spread {_statistic(s.get('spread'))}, "
+            f"correlation {_statistic(s.get('correlation'), signed=True)}"
+            for name, s in candidate.term_stats.items()
+        ]
+    return "\n".join(lines)
+
+
+def population_messages(
+    scenario: Scenario,
+    population: Sequence[CandidateFeedback],
+    round_index: int,
+    shown: int = 4,
+    insights: str | None = None,
+    prompts: PromptSet | None = None,
+) -> list[Message]:
+    """The chat messages that ask for a structural change of the population's best rewards (the hybrid
+    designer): the ``shown`` best candidates with their terms, scores, agreement on the reference flights and
+    term statistics, the others' scores in one line, and the rejected ones with their reasons."""
+    prompts = prompts or load_prompts(structured=True)
+    scored = sorted((c for c in population if c.latency_s is not None), key=lambda c: (c.latency_s, c.name))
+    failed = [c for c in population if c.error is not None][-shown:]
+    others = ", ".join(f"{c.name} {c.latency_s:.2f} s" for c in scored[shown:])
+    values = {
+        "round": str(round_index),
+        "population": "\n\n".join(_population_block(r, len(scored), c) for r, c in enumerate(scored[:shown], 1))
+        or "No candidate could be trained yet.",
+        "others": f"Other scores: {others}." if others else "",
+        "rejected": ("## Rejected or failed candidates\n" + "\n".join(f"- {c.name}: {c.error}" for c in failed))
+        if failed
+        else "",
+        "insights": f"## Human insights\n{insights.strip()}" if insights and insights.strip() else "",
+    }
+    return [
+        {"role": "system", "content": _fill(prompts.role, {})},
+        {"role": "user", "content": _task(prompts, scenario) + "\n" + _fill(prompts.population, values)},
     ]
 
 
