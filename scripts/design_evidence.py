@@ -1,18 +1,24 @@
-"""Table of reward-design runs over loop seeds, with 95 % confidence intervals (docs/results.md, reward design
-with real models).
+"""Table and figure of reward-design runs over loop seeds, with 95 % confidence intervals (docs/results.md,
+reward design with real models; the designers compared).
 
 Reads the ``summary.json`` and ``journal.jsonl`` of finished ``laenet design-reward`` runs and groups them by
-designer, model and answer format (from the journal's settings); over a group's trained candidates it also
-gives Kendall's tau between their agreement on the reference flights and minus their latency.  Per group it
-prints each run (loop seed, valid answers / answers per round, tokens, time in requests, wall time, best
-latency, the ``bottleneck`` baseline on the same final seeds, trainings) and the mean over the runs with the
-half width of the Student-t 95 % interval.  With ``--against GROUP`` every group is also compared with that
-group (e.g. the evolve designer) seed by seed: the mean of the paired differences of the best latencies.
-The wall time of a run is the time from its ``heldout.key`` (written when the run starts) to its
-``summary.json`` (written when it ends): a resumed run's is wrong.  ``--save FILE`` writes the records read
-from the folders (a JSON list), and ``--records FILE`` adds such a list: runs whose folders are gone.
+scenario and designer (from the journal's settings: ``evolve``, ``numeric``, ``hybrid/MODEL/share S``,
+``llm/MODEL/ANSWER``); over a group's trained candidates it also gives Kendall's tau between their agreement on
+the reference flights and minus their latency.  Per group it prints each run (loop seed, valid answers /
+answers per round, tokens, time in requests, wall time, best latency, the ``bottleneck`` baseline on the same
+final seeds, trainings, endpoint failures) and the mean over the runs with the half width of the Student-t
+95 % interval.  With ``--against GROUP`` every group is also compared with that group of the same scenario
+(e.g. ``evolve``) seed by seed: the mean of the paired differences of the best latencies, and the trainings
+each run needed until a round candidate scored at or below that group's final best of the same seed (its
+``trainings_to_reach``; the round scores are single-seed scores of the round seed, the final best a mean
+over the final seeds).  ``--figure FILE`` draws the best round score so far against the trainings, the mean
+over the seeds of each group, one panel per scenario.  The wall time of a run is the time from its
+``heldout.key`` (written when the run starts) to its ``summary.json`` (written when it ends): a resumed run's
+is wrong.  ``--save FILE`` writes the records read from the folders (a JSON list), and ``--records FILE`` adds
+such a list: runs whose folders are gone.
 
-    python scripts/design_evidence.py [RUN_DIR...] [--records FILE] [--save FILE] [--against evolve/-/code] [--json]
+    python scripts/design_evidence.py [RUN_DIR...] [--records FILE] [--save FILE] [--against evolve] \\
+        [--figure FILE.png] [--json]
 """
 
 from __future__ import annotations
@@ -27,26 +33,54 @@ import numpy as np
 import scipy.stats
 
 from laenet.design.evaluation import HELDOUT_FILE
-from laenet.design.journal import JOURNAL_FILE, SUMMARY_FILE
+from laenet.design.journal import BASELINE, JOURNAL_FILE, SUMMARY_FILE
 from laenet.experiments.common import mean_ci
+
+
+def group_name(settings: dict[str, Any]) -> str:
+    """A run's group: its designer, with the model and the share or answer kind where it has them."""
+    designer = settings["designer"]
+    name = designer["designer"]
+    if name == "hybrid":
+        return f"hybrid/{designer['model']['model']}/share {designer['llm_share']:g}"
+    if name == "llm":
+        return f"llm/{designer.get('model', '-')}/{settings['config']['answer']}"
+    return str(name)
+
+
+def best_so_far(journal: list[dict[str, Any]]) -> list[float | None]:
+    """After each training of the run (in the order they finished), the best round score so far (None before
+    the first): the trainings of the final selection and of the baseline add no new round score."""
+    seed = int(journal[0]["settings"]["config"]["seed"])
+    curve: list[float | None] = []
+    best: float | None = None
+    for event in journal:
+        if event["event"] != "training":
+            continue
+        outcome = event["outcome"]
+        in_round = outcome["candidate"] != BASELINE and outcome["key"] == f"{outcome['candidate']}/s{seed}"
+        if in_round and outcome["latency_s"] is not None:
+            best = outcome["latency_s"] if best is None else min(best, outcome["latency_s"])
+        curve.append(best)
+    return curve
 
 
 def run_record(folder: Path) -> dict[str, Any]:
     """The numbers of one finished design run in ``folder``."""
     summary = json.loads((folder / SUMMARY_FILE).read_text())
-    with open(folder / JOURNAL_FILE, encoding="utf-8") as journal:
-        settings = json.loads(journal.readline())["settings"]
-    designer = settings["designer"]
+    journal = [json.loads(line) for line in (folder / JOURNAL_FILE).read_text(encoding="utf-8").splitlines()]
+    settings = journal[0]["settings"]
     usage = summary["usage"]
     return {
         "run": folder.name,
-        "group": f"{designer['designer']}/{designer.get('model', '-')}/{settings['config']['answer']}",
+        "scenario": settings["scenario"]["name"],
+        "group": group_name(settings),
         "seed": settings["config"]["seed"],
         "valid_per_round": [f"{r['valid']}/{r['answers']}" for r in summary["rounds"]],
         "execute_rate": summary["execute_rate"],
         "trained": summary["trained"],
         "answers": summary["answers"],
-        "prompt_tokens": usage.get("prompt_tokens", 0),  # no usage: the evolve designer asks no model
+        "prompt_tokens": usage.get("prompt_tokens", 0),  # no usage: the searches ask no model
         "completion_tokens": usage.get("completion_tokens", 0),
         "request_s": usage.get("seconds", 0.0),
         "wall_s": (folder / SUMMARY_FILE).stat().st_mtime - (folder / HELDOUT_FILE).stat().st_mtime,
@@ -54,6 +88,8 @@ def run_record(folder: Path) -> dict[str, Any]:
         "best_latency_s": summary["best"]["latency_s"] if summary["best"] else None,
         "bottleneck_latency_s": summary["baseline"]["latency_s"] if summary["baseline"] else None,
         "trainings": summary["trainings"],
+        "endpoint_failures": sum(1 for e in journal if e["event"] == "request" and e.get("note")),
+        "best_so_far": best_so_far(journal),
         "agreement_latency": [
             [c["agreement"], c["latency_s"]]
             for r in summary["rounds"]
@@ -72,6 +108,11 @@ def interval(values: Sequence[float | None]) -> dict[str, float | int] | None:
     return {"mean": mean, "ci95": half, "n": len(finite)}
 
 
+def trainings_to_reach(curve: Sequence[float | None], target: float) -> int | None:
+    """The number of trainings after which the best round score so far is at or below ``target``."""
+    return next((i + 1 for i, v in enumerate(curve) if v is not None and v <= target), None)
+
+
 MEASURES = (
     "execute_rate",
     "prompt_tokens",
@@ -80,18 +121,19 @@ MEASURES = (
     "wall_s",
     "best_latency_s",
     "bottleneck_latency_s",
+    "trainings",
 )
 
 
 def group_table(records: list[dict[str, Any]], against: str | None) -> dict[str, Any]:
-    """Per group: its runs, the mean and interval of each measure, and the paired comparisons."""
+    """Per scenario and group: its runs, the mean and interval of each measure, and the paired comparisons."""
     groups: dict[str, list[dict[str, Any]]] = {}
-    for record in sorted(records, key=lambda r: (r["group"], r["seed"])):
-        groups.setdefault(record["group"], []).append(record)
-    reference = {r["seed"]: r["best_latency_s"] for r in groups.get(against, [])} if against else {}
+    for record in sorted(records, key=lambda r: (r.get("scenario", "-"), r["group"], r["seed"])):
+        groups.setdefault(f"{record.get('scenario', '-')}: {record['group']}", []).append(record)
     table = {}
     for name, runs in groups.items():
-        entry: dict[str, Any] = {"runs": runs, **{m: interval([r[m] for r in runs]) for m in MEASURES}}
+        scenario = runs[0].get("scenario", "-")
+        entry: dict[str, Any] = {"runs": runs, **{m: interval([r.get(m) for r in runs]) for m in MEASURES}}
         entry["best_minus_bottleneck_s"] = interval(
             [
                 r["best_latency_s"] - r["bottleneck_latency_s"]
@@ -103,13 +145,21 @@ def group_table(records: list[dict[str, Any]], against: str | None) -> dict[str,
         if len(pairs) >= 3:  # does the agreement on the reference flights (before training) predict the score?
             tau = scipy.stats.kendalltau([a for a, _ in pairs], [-latency for _, latency in pairs])
             entry["agreement_vs_minus_latency"] = {"tau": float(tau.statistic), "p": float(tau.pvalue), "n": len(pairs)}
-        if against and name != against:
+        reference = {r["seed"]: r for r in groups.get(f"{scenario}: {against}", [])} if against else {}
+        if reference:
             paired = [
-                r["best_latency_s"] - reference[r["seed"]]
+                r["best_latency_s"] - reference[r["seed"]]["best_latency_s"]
                 for r in runs
-                if r["best_latency_s"] is not None and reference.get(r["seed"]) is not None
+                if r["best_latency_s"] is not None and reference.get(r["seed"], {}).get("best_latency_s") is not None
             ]
-            entry[f"best_minus_{against}_s"] = interval(paired)
+            entry[f"best_minus_{against}_s"] = interval(paired) if name != f"{scenario}: {against}" else None
+            reach = []
+            for r in runs:
+                ref = reference.get(r["seed"])
+                if ref is not None and ref["best_latency_s"] is not None and "best_so_far" in r:
+                    needed = trainings_to_reach(r["best_so_far"], ref["best_latency_s"])
+                    reach.append({"seed": r["seed"], "trainings": needed, "of_reference": ref["trainings"]})
+            entry[f"trainings_to_reach_{against}"] = reach
         table[name] = entry
     return table
 
@@ -122,12 +172,39 @@ def shown(value: dict[str, float | int] | None, digits: int = 2) -> str:
     return f"{value['mean']:.{digits}f} ± {value['ci95']:.{digits}f} (n={value['n']})"
 
 
+def figure(records: list[dict[str, Any]], path: Path) -> None:
+    """Best round score so far against trainings: the mean over the seeds of each group, a panel per scenario."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = sorted({r.get("scenario", "-") for r in records})
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(6 * len(scenarios), 4), squeeze=False)
+    for ax, scenario in zip(axes[0], scenarios):
+        groups: dict[str, list[list[float | None]]] = {}
+        for r in records:
+            if r.get("scenario", "-") == scenario and r.get("best_so_far"):
+                groups.setdefault(r["group"], []).append(r["best_so_far"])
+        for group, curves in sorted(groups.items()):
+            length = min(len(c) for c in curves)
+            values = np.array([[np.nan if v is None else v for v in c[:length]] for c in curves], dtype=float)
+            ax.plot(np.arange(1, length + 1), np.nanmean(values, axis=0), label=f"{group} ({len(curves)} seeds)")
+        ax.set_title(scenario)
+        ax.set_xlabel("trainings")
+        ax.set_ylabel("best round score so far (s)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("runs", nargs="*", type=Path, help="folders of finished design-reward runs")
     parser.add_argument("--records", type=Path, action="append", default=[], help="a JSON list of run records")
     parser.add_argument("--save", type=Path, help="write the records of the folders to this JSON file")
-    parser.add_argument("--against", help="group to compare with seed by seed, e.g. evolve/-/code")
+    parser.add_argument("--against", help="group to compare with seed by seed, e.g. evolve")
+    parser.add_argument("--figure", type=Path, help="draw the best score so far against trainings (PNG, PDF, SVG)")
     parser.add_argument("--json", action="store_true", help="print the table as one JSON object")
     args = parser.parse_args()
     records = [run_record(folder) for folder in args.runs if (folder / SUMMARY_FILE).is_file()]
@@ -136,6 +213,8 @@ def main() -> None:
     for file in args.records:
         records += json.loads(file.read_text())
     table = group_table(records, args.against)
+    if args.figure:
+        figure(records, args.figure)
     if args.json:
         print(json.dumps(table, indent=1))
         return
@@ -147,11 +226,17 @@ def main() -> None:
                 f"trained {run['trained']}, "
                 f"tokens {run['prompt_tokens']} + {run['completion_tokens']}, requests {run['request_s']:.0f} s, "
                 f"wall {run['wall_s']:.0f} s, best {run['best']} {run['best_latency_s']:.3f} s, "
-                f"bottleneck {run['bottleneck_latency_s']:.3f} s, trainings {run['trainings']}"
+                f"bottleneck {run['bottleneck_latency_s']:.3f} s, trainings {run['trainings']}, "
+                f"endpoint failures {run.get('endpoint_failures', 0)}"
             )
         for key, value in entry.items():
             if key == "agreement_vs_minus_latency":
                 print(f"  {key}: Kendall tau {value['tau']:.2f} (p = {value['p']:.2g}, {value['n']} candidates)")
+            elif key.startswith("trainings_to_reach"):
+                print(
+                    f"  {key}: "
+                    + ", ".join(f"seed {v['seed']}: {v['trainings']} of {v['of_reference']}" for v in value)
+                )
             elif key != "runs":
                 print(f"  {key}: {shown(value, 0 if key.endswith('tokens') else 3)}")
 

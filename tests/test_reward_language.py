@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 
@@ -22,6 +23,7 @@ from laenet.model.reward_language import (
     MAX_TERMS,
     MAX_TRANSFORMS,
     MIN_Q,
+    NAMED_TERMS,
     TRANSFORMS,
     USER_REDUCTIONS,
     build_reward,
@@ -33,7 +35,14 @@ from laenet.model.reward_language import (
     risk_aware_answer,
     spec_of,
 )
-from laenet.model.rewards import RewardContext, bottleneck_reward, load_reward, risk_aware_reward, value_at_risk
+from laenet.model.rewards import (
+    RewardContext,
+    bottleneck_reward,
+    load_reward,
+    risk_aware_reward,
+    uav_bottleneck_reward,
+    value_at_risk,
+)
 from laenet.model.scenario import load_scenario
 
 
@@ -70,6 +79,23 @@ def test_the_built_in_rewards_are_answers_of_the_language(q, mu, gamma_d):
         torch.testing.assert_close(parts["tail_backlog"], wanted["tail_backlog"], rtol=0, atol=0)
         torch.testing.assert_close(parts["approach"], wanted["approach"], rtol=0, atol=0)
         assert set(parts) == {"tail_backlog", "throughput", "approach", "separation"}
+
+
+def test_every_built_in_reward_is_checked_against_the_language():
+    """The vocabulary exists once: each built-in of laenet.model.rewards is an answer of the language (bottleneck
+    and its fleet variant bit for bit, eq. 44 to the last bits: see above), and so is each UAV's column of
+    uav_bottleneck: the language's max_backlog term on the backlogs of that UAV's users alone."""
+    max_backlog = build_reward(spec_of(BOTTLENECK_ANSWER))
+    for ctx in all_contexts():
+        rewards, parts = uav_bottleneck_reward(ctx)
+        if ctx.num_uavs == 1:
+            assert torch.equal(rewards, max_backlog(ctx)[0]) and torch.equal(rewards, bottleneck_reward(ctx)[0])
+            continue
+        for k in range(ctx.num_uavs):
+            own = dataclasses.replace(ctx, backlog_after=torch.where(ctx.serving == k, ctx.backlog_after, 0.0))
+            assert torch.equal(parts["max_backlog"][:, k], max_backlog(own)[0]), k
+        assert torch.equal(parts["separation"], -ctx.separation_penalty * ctx.uav_violations.double())
+    assert set(NAMED_TERMS) >= {t["name"] for t in risk_aware_answer()["terms"]} | {"max_backlog", "separation"}
 
 
 def test_the_fleet_terms_by_hand():

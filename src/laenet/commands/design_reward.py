@@ -383,7 +383,7 @@ def make_local_server(args: argparse.Namespace, out_dir: Path) -> Any:
     designer = designer_name(args)
     if designer in ("evolve", "numeric") or (designer == "hybrid" and args.llm_share == 0):
         what = f"--designer {designer}" + (" --llm-share 0" if designer == "hybrid" else "")
-        raise LaenetError(f"{what} asks no model: drop it to design with the local model, or drop --local-model")
+        raise LaenetError(f"{what} asks no model: drop {what} to design with the local model, or drop --local-model")
     return LocalModelServer(
         str(local_model_file(args.local_model)),
         out_dir,
