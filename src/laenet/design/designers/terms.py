@@ -1,5 +1,6 @@
 """The reward vocabulary of the LLM-free searches: the genes (named terms of the reward language with the range
-their weights are drawn from) and the term shapes that the numeric search tunes (docs/model.md#designers-evolve-the-numeric-search-the-hybrid).
+their weights are drawn from) and the term shapes that the numeric search tunes
+(docs/model.md#designers-evolve-the-numeric-search-the-hybrid).
 
 Every candidate of every designer is a :class:`~laenet.model.reward_language.RewardSpec`.  A term's *shape* is
 what a weight does not change: its field, unit, transforms, reduction and the sign of its weight.  The
