@@ -252,3 +252,16 @@ def test_designer_options_are_checked(capsys, tmp_path, monkeypatch):
     code, _, err = run_cli(capsys, "design-reward", "dist-i", "--designer", "numeric", "--answer", "code", *out)
     assert code == 2 and "drop --answer code" in err
     assert not (tmp_path / "d").exists()
+
+
+def test_the_help_states_the_hybrids_default_share():
+    import argparse
+
+    from laenet.commands import design_reward
+    from laenet.design.designers.hybrid import DEFAULT_LLM_SHARE
+
+    parser = argparse.ArgumentParser()
+    design_reward.register(parser.add_subparsers())
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    text = sub.choices["design-reward"]._option_string_actions["--llm-share"].help
+    assert f"default {DEFAULT_LLM_SHARE:g};" in text

@@ -95,7 +95,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--prompts-dir",
         default=None,
         help="folder with replacements for role.txt, task.txt, requirements.txt, refinement.txt, "
-        "repair.txt, task_compact.txt, requirements_compact.txt",
+        "repair.txt, task_compact.txt, requirements_compact.txt, the *_structured.txt prompts and "
+        "population.txt (the hybrid's)",
     )
     llm.add_argument(
         "--prompt",
