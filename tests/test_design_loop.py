@@ -333,6 +333,7 @@ class InterruptAfter(Progress):
                 raise KeyboardInterrupt
 
 
+@pytest.mark.slow  # about 10 s on a quiet machine, 40 s on a loaded one: run by .ci/run after the default suite
 def test_evolve_designer_runs_the_loop_offline_and_survives_ctrl_c(scenario, tmp_path):
     """Evolve's candidates are structured answers: validated, trained in one go in this process, journaled as
     data; an interrupted run resumes bit for bit."""
@@ -556,7 +557,7 @@ def test_unreachable_endpoint_is_one_line_and_exit_2(capsys, tmp_path, monkeypat
 def test_cli_choices_and_user_errors(capsys, tmp_path, monkeypatch):
     monkeypatch.delenv("OPENAI_BASE_URL", raising=False)
     code, _, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "d"), "--designer", "llm")
-    assert code == 2 and "needs an endpoint" in err
+    assert code == 2 and "--designer llm needs a model: --base-url URL" in err
     monkeypatch.setenv("OPENAI_BASE_URL", "http://127.0.0.1:9/v1")
     code, _, err = cli(capsys, "design-reward", "dist-i", "--out", str(tmp_path / "d"))
     assert code == 2 and "needs --model" in err  # an endpoint in the environment selects the LLM designer
