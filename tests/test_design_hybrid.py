@@ -71,6 +71,9 @@ def test_term_statistics_by_hand():
     # cov = sum (x - 1.5)(y - 1.5) = 1.5*0.5 ... = 3; sxx = syy = 5: r = 0.6
     assert term_statistics(rows)["x"]["correlation"] == pytest.approx(0.6)
     assert term_statistics([{"reward/x": 1.0, "episode_latency_s": 2.0}])["x"]["correlation"] is None
+    # the bits an episode uploads in all are its payload: a constant up to rounding, whatever the latency
+    noisy = [{"reward/sent": 70.16 + e, "episode_latency_s": t} for e, t in ((0.0, 20.0), (1.4e-14, 15.0), (0.0, 12.0))]
+    assert term_statistics(noisy)["sent"] == {"mean": pytest.approx(70.16), "spread": 0.0, "correlation": None}
 
 
 def test_the_population_prompt_shows_specs_scores_agreement_and_term_statistics(scenario):

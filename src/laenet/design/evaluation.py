@@ -75,6 +75,7 @@ ROLLOUT_SLOTS = TRAINING_LAYOUT["num_steps"]  # slots per env and PPO iteration
 CONSTANT_SPREAD = 0.02  # a component whose range over training is below 2 % of its mean magnitude is constant
 DOMINANT_SHARE = 0.8  # a component with 80 % of the reward's magnitude dominates it
 MIN_POINTS_FOR_TREND = 3
+CONSTANT_RELATIVE = 1e-9  # a term statistic's spread below this share of the mean's magnitude is rounding noise
 MAX_COMPONENTS = 32  # statistics a training child may report back
 MAX_SERIES = 10_000
 MAX_NAME_CHARS = 64
@@ -450,7 +451,8 @@ def term_statistics(history: Sequence[Mapping[str, Any]]) -> dict[str, dict[str,
     """Each reward component's statistics over a training (what the hybrid designer shows the model): over the
     iterations that finished episodes, the mean and the spread (the population standard deviation) of the
     component's per-episode sum, and its Pearson correlation with the mean latency of those episodes
-    (``episode_latency_s``; None with fewer than 2 such iterations or a constant series)."""
+    (``episode_latency_s``; None with fewer than 2 such iterations or a constant series: one whose spread is
+    below :data:`CONSTANT_RELATIVE` of its magnitude, rounding noise, reported as 0)."""
     names = list(dict.fromkeys(key[len("reward/") :] for row in history for key in row if key.startswith("reward/")))
     stats: dict[str, dict[str, float | None]] = {}
     for name in names[:MAX_COMPONENTS]:
@@ -465,6 +467,9 @@ def term_statistics(history: Sequence[Mapping[str, Any]]) -> dict[str, dict[str,
         values = [v for v, _ in pairs]
         mean = sum(values) / len(values)
         spread = math.sqrt(sum((v - mean) ** 2 for v in values) / len(values))
+        if spread <= CONSTANT_RELATIVE * max(1.0, abs(mean)):  # rounding noise of a constant (e.g. the bits an
+            stats[name] = {"mean": mean, "spread": 0.0, "correlation": None}  # episode uploads in all)
+            continue
         stats[name] = {"mean": mean, "spread": spread, "correlation": _pearson(pairs)}
     return stats
 
