@@ -18,7 +18,7 @@ is wrong.  ``--save FILE`` writes the records read from the folders (a JSON list
 such a list: runs whose folders are gone.
 
     python scripts/design_evidence.py [RUN_DIR...] [--records FILE] [--save FILE] [--against evolve] \\
-        [--figure FILE.png] [--json]
+        [--figure FILE.png] [--json | --markdown]
 """
 
 from __future__ import annotations
@@ -172,6 +172,39 @@ def shown(value: dict[str, float | int] | None, digits: int = 2) -> str:
     return f"{value['mean']:.{digits}f} ± {value['ci95']:.{digits}f} (n={value['n']})"
 
 
+def markdown(table: dict[str, Any], against: str | None) -> str:
+    """The table as Markdown: a row per scenario and group, the seeds' values in brackets."""
+    head = [
+        "scenario: group",
+        "runs",
+        "best latency (s)",
+        f"best minus {against} (s), paired by seed" if against else "",
+        f"trainings to reach {against}'s final best" if against else "",
+        "best minus bottleneck (s)",
+        "tokens (prompt + completion) a run",
+        "wall time a run (s)",
+    ]
+    head = [h for h in head if h]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def seeds(runs: list[dict[str, Any]], key: str, digits: int = 2) -> str:
+        return ", ".join("-" if r.get(key) is None else f"{r[key]:.{digits}f}" for r in runs)
+
+    for name, entry in table.items():
+        runs = entry["runs"]
+        row = [name, str(len(runs)), f"{shown(entry['best_latency_s'])} ({seeds(runs, 'best_latency_s')})"]
+        if against:
+            row.append(shown(entry.get(f"best_minus_{against}_s")))
+            reach = entry.get(f"trainings_to_reach_{against}", [])
+            row.append(", ".join(f"{v['trainings'] or 'not'} of {v['of_reference']}" for v in reach) or "-")
+        row.append(shown(entry["best_minus_bottleneck_s"]))
+        tokens = [f"{r['prompt_tokens']} + {r['completion_tokens']}" for r in runs]
+        row.append(", ".join(tokens) if any(r["prompt_tokens"] for r in runs) else "none")
+        row.append(seeds(runs, "wall_s", 0))
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
 def figure(records: list[dict[str, Any]], path: Path) -> None:
     """Best round score so far against trainings: the mean over the seeds of each group, a panel per scenario."""
     import matplotlib
@@ -206,6 +239,7 @@ def main() -> None:
     parser.add_argument("--against", help="group to compare with seed by seed, e.g. evolve")
     parser.add_argument("--figure", type=Path, help="draw the best score so far against trainings (PNG, PDF, SVG)")
     parser.add_argument("--json", action="store_true", help="print the table as one JSON object")
+    parser.add_argument("--markdown", action="store_true", help="print the summary table as Markdown")
     args = parser.parse_args()
     records = [run_record(folder) for folder in args.runs if (folder / SUMMARY_FILE).is_file()]
     if args.save:
@@ -217,6 +251,9 @@ def main() -> None:
         figure(records, args.figure)
     if args.json:
         print(json.dumps(table, indent=1))
+        return
+    if args.markdown:
+        print(markdown(table, args.against))
         return
     for name, entry in table.items():
         print(f"## {name}")
