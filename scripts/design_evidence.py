@@ -205,6 +205,30 @@ def markdown(table: dict[str, Any], against: str | None) -> str:
     return "\n".join(lines)
 
 
+def full_budget(folder: Path) -> str:
+    """The winners trained at the full budget: ``laenet evaluate --json`` outputs named
+    ``SCENARIO-LABEL-sSEED.eval.json`` in ``folder``, as Markdown: per scenario and reward the mean latency over
+    the training seeds with its 95 % interval, and the difference to ``bottleneck`` paired by seed."""
+    scores: dict[tuple[str, str], dict[int, float]] = {}
+    for file in sorted(folder.glob("*.eval.json")):
+        stem = file.name.removesuffix(".eval.json")
+        rest, _, seed = stem.rpartition("-s")
+        scenario = "-".join(rest.split("-")[:2])
+        label = rest[len(scenario) + 1 :]
+        scores.setdefault((scenario, label), {})[int(seed)] = json.loads(file.read_text())["latency_mean_s"]
+    lines = ["| scenario | reward | seeds | latency (s), mean over seeds | minus bottleneck (s), paired by seed |"]
+    lines.append("|---|---|---|---|---|")
+    for (scenario, label), by_seed in sorted(scores.items()):
+        base = scores.get((scenario, BASELINE), {})
+        paired = [v - base[s] for s, v in by_seed.items() if s in base] if label != BASELINE else []
+        values = ", ".join(f"{by_seed[s]:.3f}" for s in sorted(by_seed))
+        lines.append(
+            f"| {scenario} | {label} | {len(by_seed)} | {shown(interval(list(by_seed.values())), 3)} ({values}) "
+            f"| {shown(interval(paired), 3) if paired else '-'} |"
+        )
+    return "\n".join(lines)
+
+
 def figure(records: list[dict[str, Any]], path: Path) -> None:
     """Best round score so far against trainings: the mean over the seeds of each group, a panel per scenario."""
     import matplotlib
@@ -240,7 +264,11 @@ def main() -> None:
     parser.add_argument("--figure", type=Path, help="draw the best score so far against trainings (PNG, PDF, SVG)")
     parser.add_argument("--json", action="store_true", help="print the table as one JSON object")
     parser.add_argument("--markdown", action="store_true", help="print the summary table as Markdown")
+    parser.add_argument("--full", type=Path, help="folder of full-budget evaluations: print their table and stop")
     args = parser.parse_args()
+    if args.full:
+        print(full_budget(args.full))
+        return
     records = [run_record(folder) for folder in args.runs if (folder / SUMMARY_FILE).is_file()]
     if args.save:
         args.save.write_text(json.dumps(records, indent=1) + "\n")
