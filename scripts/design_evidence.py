@@ -65,6 +65,26 @@ def best_so_far(journal: list[dict[str, Any]]) -> list[float | None]:
     return curve
 
 
+def scores_by_source(folder: Path, journal: list[dict[str, Any]]) -> dict[str, list[float | None]]:
+    """A hybrid run's round scores by who wrote the slot (``model`` or ``numeric``: each round request's
+    ``sources``; a slot's score is its last attempt's, None when none trained); empty for the other designers."""
+    seed = int(journal[0]["settings"]["config"]["seed"])
+    scores = {
+        e["outcome"]["candidate"]: e["outcome"]["latency_s"]
+        for e in journal
+        if e["event"] == "training" and e["key"] == f"{e['outcome']['candidate']}/s{seed}"
+    }
+    out: dict[str, list[float | None]] = {}
+    for event in journal:
+        if event["event"] != "request" or "c" in event["key"]:  # a round's request (a repair's key is r1c2a1)
+            continue
+        for slot, source in enumerate(json.loads((folder / event["file"]).read_text())["prompt"].get("sources", [])):
+            name = f"{event['key']}c{slot}"
+            attempts = sorted(k for k in scores if k == name or k.startswith(f"{name}a"))
+            out.setdefault(source, []).append(scores[attempts[-1]] if attempts else None)
+    return out
+
+
 def run_record(folder: Path) -> dict[str, Any]:
     """The numbers of one finished design run in ``folder``."""
     summary = json.loads((folder / SUMMARY_FILE).read_text())
@@ -90,6 +110,7 @@ def run_record(folder: Path) -> dict[str, Any]:
         "trainings": summary["trainings"],
         "endpoint_failures": sum(1 for e in journal if e["event"] == "request" and e.get("note")),
         "best_so_far": best_so_far(journal),
+        "scores_by_source": scores_by_source(folder, journal),
         "agreement_latency": [
             [c["agreement"], c["latency_s"]]
             for r in summary["rounds"]
@@ -183,6 +204,7 @@ def markdown(table: dict[str, Any], against: str | None) -> str:
         "best minus bottleneck (s)",
         "tokens (prompt + completion) a run",
         "wall time a run (s)",
+        "round scores (s) of the model's / the search's candidates: mean (best), all seeds",
     ]
     head = [h for h in head if h]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -201,6 +223,13 @@ def markdown(table: dict[str, Any], against: str | None) -> str:
         tokens = [f"{r['prompt_tokens']} + {r['completion_tokens']}" for r in runs]
         row.append(", ".join(tokens) if any(r["prompt_tokens"] for r in runs) else "none")
         row.append(seeds(runs, "wall_s", 0))
+        by_source = [
+            [v for r in runs for v in r.get("scores_by_source", {}).get(source, []) if v is not None]
+            for source in ("model", "numeric")
+        ]
+        row.append(
+            " / ".join(f"{np.mean(v):.2f} ({min(v):.2f}; {len(v)})" for v in by_source) if all(by_source) else "-"
+        )
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
