@@ -1,5 +1,5 @@
-"""Table and figure of reward-design runs over loop seeds, with 95 % confidence intervals (docs/results.md,
-reward design with real models; the designers compared).
+"""Table and figure of reward-design runs over loop seeds, with 95 % confidence intervals
+(docs/results/reward-design.md: reward design with real models; the designers compared).
 
 Reads the ``summary.json`` and ``journal.jsonl`` of finished ``laenet design-reward`` runs and groups them by
 scenario and designer (from the journal's settings: ``evolve``, ``numeric``, ``hybrid/MODEL/share S``,

@@ -1,7 +1,7 @@
 """The two kinds of answer a designer gives the reward-design loop, as two strategies behind one interface.
 
 :class:`CodeAnswers` are Python rewards a language model wrote: checked in isolated children (static rules,
-a limited run on sample contexts), trained and scored in isolated children too (docs/model.md#trust-boundary).
+a limited run on sample contexts), trained and scored in isolated children too (docs/trust-boundary.md#trust-boundary).
 :class:`StructuredAnswers` are answers of the reward language (:mod:`laenet.model.reward_language`), from a
 model or from laenet's own searches: parsed and validated in this process, built from laenet's own blocks,
 ranked on the reference flights (:mod:`laenet.design.reference`) and trained a round in one go
@@ -20,6 +20,7 @@ from laenet.design.evaluation import Runner
 from laenet.design.reference import ReferenceFlights, agreement
 from laenet.design.sandbox.check import CheckResult, SandboxLimits, check_contexts, check_responses
 from laenet.design.sandbox.isolation import Isolation
+from laenet.design.sandbox.untrusted import unicode_problem
 from laenet.errors import LaenetError
 from laenet.model.reward_language import build_reward, parse_answer, render
 from laenet.model.rewards import LAENET_WRITTEN, MODEL_WRITTEN, split_reward
@@ -115,6 +116,8 @@ class StructuredAnswers:
     def check_one(self, answer: str) -> tuple[CheckResult, StructuredVerdict]:
         """Parse and validate a structured answer here, build its reward from laenet's blocks, exercise it on
         the sample contexts and rank the reference flights with it (no model code runs)."""
+        if problem := unicode_problem(answer):
+            return CheckResult(False, problem, "", "parse"), StructuredVerdict()
         parsed = parse_answer(answer)
         if parsed.spec is None:
             return CheckResult(False, parsed.reason, "", "parse"), StructuredVerdict()

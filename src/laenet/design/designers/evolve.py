@@ -4,7 +4,7 @@ A :class:`Genome` is a non-negative weight per gene of :data:`~laenet.design.des
 switches a gene off) and the quantile ``q`` of the value-at-risk gene.  :meth:`Genome.spec` makes it a
 :class:`~laenet.model.reward_language.RewardSpec`, so an evolved candidate is a structured answer like any
 other: validated, built from laenet's own blocks, trained in one go with its round and journaled as data
-(docs/model.md#structured-reward-answers); :func:`genome_of` reads a genome back from a spec.
+(docs/llara.md#structured-reward-answers); :func:`genome_of` reads a genome back from a spec.
 
 :class:`EvolveDesigner` plays the designer's part in the loop of :mod:`laenet.design.loop`: the first round is
 the hand-made ``bottleneck`` reward, the paper's risk-aware reward (eq. 44) and random genomes; every later
