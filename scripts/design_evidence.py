@@ -15,10 +15,14 @@ over the final seeds).  ``--figure FILE`` draws the best round score so far agai
 over the seeds of each group, one panel per scenario.  The wall time of a run is the time from its
 ``heldout.key`` (written when the run starts) to its ``summary.json`` (written when it ends): a resumed run's
 is wrong.  ``--save FILE`` writes the records read from the folders (a JSON list), and ``--records FILE`` adds
-such a list: runs whose folders are gone.
+such a list: runs whose folders are gone.  For a hybrid run the plain listing also says how many of the
+search's candidates of each round hold a term shape the model introduced, and which of them the winner holds.
+``--full`` tabulates the winners trained at the full budget against ``bottleneck``, paired by seed (``--save``
+then writes their records).
 
     python scripts/design_evidence.py [RUN_DIR...] [--records FILE] [--save FILE] [--against evolve] \\
         [--figure FILE.png] [--json | --markdown]
+    python scripts/design_evidence.py --full FOLDER_OR_RECORDS [--save FILE]
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from typing import Any
 import numpy as np
 import scipy.stats
 
+from laenet.design.designers.terms import GENES, shape_of, spec_of_answer
 from laenet.design.evaluation import HELDOUT_FILE
 from laenet.design.journal import BASELINE, JOURNAL_FILE, SUMMARY_FILE
 from laenet.experiments.common import mean_ci
@@ -85,6 +90,39 @@ def scores_by_source(folder: Path, journal: list[dict[str, Any]]) -> dict[str, l
     return out
 
 
+def model_shapes(folder: Path, journal: list[dict[str, Any]], best: str | None) -> dict[str, Any]:
+    """What the search of a hybrid run took up from the model: per round, how many of the search's candidates
+    hold a term shape (:func:`~laenet.design.designers.terms.shape_of`, no gene's) that the model's answers of
+    an earlier round introduced, and the model's shapes in the winner (a round candidate ``rRcS``); empty for
+    the other designers."""
+    genes = {shape_of(gene.term) for gene in GENES.values()}
+    introduced: set[str] = set()
+    per_round: list[str] = []
+    answers: dict[str, tuple[str, Any]] = {}
+    for event in journal:
+        if event["event"] != "request" or "c" in event["key"]:  # a round's request, not a repair's
+            continue
+        prompt = json.loads((folder / event["file"]).read_text())
+        sources = prompt["prompt"].get("sources")
+        if sources is None or prompt["prompt"].get("designer") != "hybrid":
+            return {}
+        specs = [spec_of_answer(text) for text in prompt["responses"]]
+        searched = [spec for spec, source in zip(specs, sources) if source == "numeric" and spec is not None]
+        held = sum(1 for spec in searched if any(shape_of(t) in introduced for t in spec.terms))
+        per_round.append(f"{held}/{len(searched)}")
+        for slot, (spec, source) in enumerate(zip(specs, sources)):
+            answers[f"{event['key']}c{slot}"] = (source, spec)
+        for spec, source in zip(specs, sources):
+            if source == "model" and spec is not None:
+                introduced |= {shape_of(t) for t in spec.terms} - genes
+    source, spec = answers.get(best or "", (None, None))
+    return {
+        "search_holding_model_shapes": per_round,
+        "winner_source": source,
+        "winner_model_shapes": [] if spec is None else [shape_of(t) for t in spec.terms if shape_of(t) in introduced],
+    }
+
+
 def run_record(folder: Path) -> dict[str, Any]:
     """The numbers of one finished design run in ``folder``."""
     summary = json.loads((folder / SUMMARY_FILE).read_text())
@@ -111,6 +149,7 @@ def run_record(folder: Path) -> dict[str, Any]:
         "endpoint_failures": sum(1 for e in journal if e["event"] == "request" and e.get("note")),
         "best_so_far": best_so_far(journal),
         "scores_by_source": scores_by_source(folder, journal),
+        "model_shapes": model_shapes(folder, journal, summary["best"]["name"] if summary["best"] else None),
         "agreement_latency": [
             [c["agreement"], c["latency_s"]]
             for r in summary["rounds"]
@@ -234,17 +273,42 @@ def markdown(table: dict[str, Any], against: str | None) -> str:
     return "\n".join(lines)
 
 
-def full_budget(folder: Path) -> str:
-    """The winners trained at the full budget: ``laenet evaluate --json`` outputs named
-    ``SCENARIO-LABEL-sSEED.eval.json`` in ``folder``, as Markdown: per scenario and reward the mean latency over
-    the training seeds with its 95 % interval, and the difference to ``bottleneck`` paired by seed."""
-    scores: dict[tuple[str, str], dict[int, float]] = {}
-    for file in sorted(folder.glob("*.eval.json")):
+def full_records(source: Path) -> list[dict[str, Any]]:
+    """The full-budget evaluations: from a folder, each ``laenet evaluate --json`` output named
+    ``SCENARIO-LABEL-sSEED.eval.json`` (with its training's ``.train.json`` beside it, when there), or a JSON
+    list saved from such a folder with ``--save``."""
+    if source.is_file():
+        return list(json.loads(source.read_text()))
+    records = []
+    for file in sorted(source.glob("*.eval.json")):
         stem = file.name.removesuffix(".eval.json")
         rest, _, seed = stem.rpartition("-s")
         scenario = "-".join(rest.split("-")[:2])
-        label = rest[len(scenario) + 1 :]
-        scores.setdefault((scenario, label), {})[int(seed)] = json.loads(file.read_text())["latency_mean_s"]
+        evaluation = json.loads(file.read_text())
+        train = source / f"{stem}.train.json"
+        training = json.loads(train.read_text()) if train.is_file() and train.stat().st_size else {}
+        records.append(
+            {
+                "run": stem,
+                "scenario": scenario,
+                "label": rest[len(scenario) + 1 :],
+                "seed": int(seed),
+                "latency_mean_s": evaluation["latency_mean_s"],
+                "latency_ci95_s": evaluation["latency_ci95_s"],
+                "episodes": evaluation["episodes"],
+                "steps": training.get("steps"),
+                "train_wall_s": training.get("wall_s"),
+            }
+        )
+    return records
+
+
+def full_budget(records: list[dict[str, Any]]) -> str:
+    """The winners trained at the full budget as Markdown: per scenario and reward the mean latency over the
+    training seeds with its 95 % interval, and the difference to ``bottleneck`` paired by seed."""
+    scores: dict[tuple[str, str], dict[int, float]] = {}
+    for record in records:
+        scores.setdefault((record["scenario"], record["label"]), {})[int(record["seed"])] = record["latency_mean_s"]
     lines = ["| scenario | reward | seeds | latency (s), mean over seeds | minus bottleneck (s), paired by seed |"]
     lines.append("|---|---|---|---|---|")
     for (scenario, label), by_seed in sorted(scores.items()):
@@ -293,10 +357,17 @@ def main() -> None:
     parser.add_argument("--figure", type=Path, help="draw the best score so far against trainings (PNG, PDF, SVG)")
     parser.add_argument("--json", action="store_true", help="print the table as one JSON object")
     parser.add_argument("--markdown", action="store_true", help="print the summary table as Markdown")
-    parser.add_argument("--full", type=Path, help="folder of full-budget evaluations: print their table and stop")
+    parser.add_argument(
+        "--full",
+        type=Path,
+        help="folder of full-budget evaluations (or their records saved with --save): print their table and stop",
+    )
     args = parser.parse_args()
     if args.full:
-        print(full_budget(args.full))
+        full = full_records(args.full)
+        if args.save:
+            args.save.write_text(json.dumps(full, indent=1) + "\n")
+        print(full_budget(full))
         return
     records = [run_record(folder) for folder in args.runs if (folder / SUMMARY_FILE).is_file()]
     if args.save:
@@ -323,6 +394,12 @@ def main() -> None:
                 f"bottleneck {run['bottleneck_latency_s']:.3f} s, trainings {run['trainings']}, "
                 f"endpoint failures {run.get('endpoint_failures', 0)}"
             )
+            if shapes := run.get("model_shapes"):
+                print(
+                    f"    search candidates holding a shape the model introduced, per round: "
+                    f"{', '.join(shapes['search_holding_model_shapes'])}; the winner ({shapes['winner_source']}) "
+                    f"holds {shapes['winner_model_shapes'] or 'none'}"
+                )
         for key, value in entry.items():
             if key == "agreement_vs_minus_latency":
                 print(f"  {key}: Kendall tau {value['tau']:.2f} (p = {value['p']:.2g}, {value['n']} candidates)")
