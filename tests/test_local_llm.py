@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from laenet.design.designers.local_server import SERVER_LOG, server_installed
+from laenet.design.designers.local_server import SERVE, SERVER_LOG, server_installed
 from laenet.design.journal import BEST_FILE, JOURNAL_FILE, SUMMARY_FILE
 
 pytestmark = [pytest.mark.local_llm, pytest.mark.timeout(3600)]
@@ -87,17 +87,25 @@ def design(model_file: Path, out: Path, *extra: str) -> subprocess.CompletedProc
     )
 
 
-def server_processes(port: int) -> list[int]:
-    """Processes running llama-cpp-python's server on ``port`` (from /proc)."""
+def server_processes(settings: str) -> list[int]:
+    """Processes running laenet's serve script with these model settings (from /proc): the server, or the
+    helper that execs it."""
     found = []
     for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
         try:
             args = cmdline.read_bytes().split(b"\0")
         except OSError:
             continue
-        if b"llama_cpp.server" in args and str(port).encode() in args:
+        if SERVE.encode() in args and settings.encode() in args:
             found.append(int(cmdline.parent.name))
     return found
+
+
+def served(log: str) -> tuple[str, Path]:
+    """The model settings and the socket of the server a run's log says it started (its ``$ python -c SERVE FD
+    'SETTINGS'  # on SOCKET`` line)."""
+    line = next(line for line in log.splitlines() if line.startswith("$ python -c SERVE "))
+    return line.split("'", 2)[1], Path(line.rsplit("# on ", 1)[1].strip())
 
 
 def events(out: Path) -> list[dict]:
@@ -120,8 +128,9 @@ def test_smollm2_designs_rewards_through_the_real_server_and_resumes_without_cal
     usage = summary["usage"]
     assert usage["calls"] == 2 * 2 + (len(rows) - 4) and usage["completion_tokens"] > 0
     log = (out / SERVER_LOG).read_text(errors="replace")
-    port = int(log.split("--port ", 1)[1].split()[0])
-    assert "answer tokens/s" in log and server_processes(port) == []  # measured, then stopped
+    settings, socket_path = served(log)
+    assert "answer tokens/s" in log  # measured
+    assert server_processes(settings) == [] and not socket_path.exists()  # then stopped, its socket removed
     best = out / BEST_FILE
     ast.parse(best.read_text())
 
