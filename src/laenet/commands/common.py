@@ -80,6 +80,7 @@ MAX_STEPS = 2**28
 MAX_COUNT = 1_000_000
 
 positive_int = Bounded(int, 1, MAX_COUNT)
+count_int = Bounded(int, 0, MAX_COUNT)
 episodes_int = Bounded(int, 1, MAX_EPISODES)
 envs_int = Bounded(int, 1, MAX_ENVS)
 steps_int = Bounded(int, 1, MAX_STEPS)

@@ -13,6 +13,7 @@ from laenet.commands.common import (
     add_scenario_argument,
     check_memory,
     config_default,
+    count_int,
     emit_json,
     envs_int,
     positive_int,
@@ -177,9 +178,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--dagger-rounds",
-        type=int,
+        type=count_int,
         default=None,
-        help=f"rounds relabelling the learner's own states (>= 0, default {TEACHER_DEFAULTS.dagger_rounds})",
+        help=f"rounds relabelling the learner's own states ({count_int}, default {TEACHER_DEFAULTS.dagger_rounds})",
     )
     p.add_argument(
         "--dagger-episodes",
