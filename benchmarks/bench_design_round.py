@@ -33,9 +33,11 @@ from pathlib import Path
 
 import torch
 
-from laenet.design.evaluation import EvaluationConfig, LocalRunner, TrainingJob
+from laenet.design.config import EvaluationConfig
+from laenet.design.evaluation import LocalRunner, TrainingJob
 from laenet.design.round_training import RoundRunner
-from laenet.design.sandbox.check import SandboxLimits, check_responses, default_isolation
+from laenet.design.sandbox.check import check_responses, default_isolation
+from laenet.design.sandbox.limits import SandboxLimits
 from laenet.env.evaluation import evaluate_policy
 from laenet.files import atomic_write_bytes
 from laenet.model.reward_language import parse_answer, render, risk_aware_answer, spec_of

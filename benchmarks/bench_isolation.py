@@ -46,14 +46,16 @@ from pathlib import Path
 
 import torch
 
+from laenet.design.config import EvaluationConfig
 from laenet.design.designers.endpoint import Endpoint
 from laenet.design.designers.llm_client import LLMClient, LLMConfig
-from laenet.design.evaluation import EvaluationConfig, score_policy, train_isolated
+from laenet.design.evaluation import score_policy, train_isolated
 from laenet.design.journal import Journal
 from laenet.design.sandbox.bwrap import CHILD_ENV
 from laenet.design.sandbox.cgroups import ChildCgroup, cgroup_layout
-from laenet.design.sandbox.check import SandboxLimits, run_check
+from laenet.design.sandbox.check import run_check
 from laenet.design.sandbox.isolation import Isolation, bwrap_problem
+from laenet.design.sandbox.limits import SandboxLimits
 from laenet.design.sandbox.remote_reward import RemoteReward
 from laenet.env.core import BatchedUAVEnv
 from laenet.env.evaluation import evaluate_policy

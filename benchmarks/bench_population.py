@@ -136,7 +136,7 @@ from pathlib import Path
 import torch
 sys.path.insert(0, sys.argv[1])
 from bench_design_round import answers, structured_jobs
-from laenet.design.evaluation import EvaluationConfig
+from laenet.design.config import EvaluationConfig
 from laenet.design.round_training import RoundRunner
 from laenet.model.reward_language import spec_of
 from laenet.model.scenario import load_scenario
@@ -279,7 +279,7 @@ def part_autograd(args: argparse.Namespace) -> dict[str, Any]:
 DISTRIBUTION_SCRIPT = """
 import json, sys, torch
 torch.set_num_threads(1)
-from laenet.design.evaluation import EvaluationConfig
+from laenet.design.config import EvaluationConfig
 from laenet.env.evaluation import evaluate_policy
 from laenet.model.rewards import bottleneck_reward
 from laenet.model.scenario import load_scenario
@@ -323,7 +323,7 @@ def part_distribution(args: argparse.Namespace) -> dict[str, Any]:
 MEMORY_SCRIPT = """
 import json, resource, sys, time, torch
 torch.set_num_threads(1)
-from laenet.design.evaluation import EvaluationConfig
+from laenet.design.config import EvaluationConfig
 from laenet.model.rewards import bottleneck_reward
 from laenet.model.scenario import load_scenario
 from laenet.rl.ppo import PPOTrainer
@@ -432,7 +432,7 @@ def part_profile(args: argparse.Namespace) -> dict[str, Any]:
 
     import torch
 
-    from laenet.design.evaluation import EvaluationConfig
+    from laenet.design.config import EvaluationConfig
     from laenet.model.rewards import bottleneck_reward
     from laenet.model.scenario import load_scenario
     from laenet.rl.ppo import PPOTrainer

@@ -16,7 +16,7 @@ import numpy as np
 import scipy.stats
 import torch
 
-from laenet.design.evaluation import EvaluationConfig
+from laenet.design.config import EvaluationConfig
 from laenet.model.rewards import bottleneck_reward
 from laenet.model.scenario import load_scenario
 from laenet.rl import agent

@@ -114,6 +114,23 @@ def test_train_help_states_the_trainer_s_own_defaults(capsys: pytest.CaptureFixt
     assert "trained with its own defaults (hidden 32, learning_rate 0.0005, init_log_std -1:" in text
 
 
+def test_design_reward_s_defaults_are_the_loop_s_own() -> None:
+    from laenet.cli import build_parser
+    from laenet.design.config import DesignConfig, EvaluationConfig
+
+    args = build_parser().parse_args(["design-reward", "dist-i", "--out", "d"])
+    loop, evaluation = DesignConfig(), EvaluationConfig()
+    given = (args.candidates, args.rounds, args.retries, args.finalists, args.final_seeds, args.seed)
+    assert given == (loop.candidates, loop.rounds, loop.retries, loop.finalists, loop.final_seeds, loop.seed)
+    assert args.check_timeout == loop.check_time_s
+    assert (args.train_steps, args.envs, args.eval_episodes, args.train_timeout) == (
+        evaluation.train_steps,
+        evaluation.num_envs,
+        evaluation.eval_episodes,
+        evaluation.train_timeout_s,
+    )
+
+
 def test_train_and_optimize_json_carry_version_hash_and_seed(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from openai_stub import STRUCTURED, OpenAIStub
 
+from laenet.design.config import DesignConfig, EvaluationConfig
 from laenet.design.designers import local_models
 from laenet.design.designers.evolve import RISK_AWARE, random_genome
 from laenet.design.designers.hybrid import HybridDesigner, model_slots
@@ -22,9 +23,9 @@ from laenet.design.designers.llm_designer import LLMDesigner
 from laenet.design.designers.numeric import NumericSearch, Scored, SearchState, encode
 from laenet.design.designers.prompting import CandidateFeedback, load_prompts, population_messages
 from laenet.design.designers.terms import GENES, shape_of, spec_of_answer, structure_key
-from laenet.design.evaluation import HELDOUT_SECRET_ENV, EvaluationConfig, term_statistics
+from laenet.design.evaluation import HELDOUT_SECRET_ENV, term_statistics
 from laenet.design.journal import JOURNAL_FILE
-from laenet.design.loop import DesignConfig, design_reward
+from laenet.design.loop import design_reward
 from laenet.design.round_training import RoundRunner
 from laenet.errors import LaenetError
 from laenet.model.reward_language import MAX_TERMS, json_schema, spec_of

@@ -16,6 +16,7 @@ import torch
 from cli_runner import run_cli as cli
 from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub, RawEndpoint, completion, json_reply
 
+from laenet.design.config import DesignConfig, EvaluationConfig
 from laenet.design.designers.llm_client import (
     MAX_ANSWER_BYTES,
     LLMBudgetError,
@@ -31,12 +32,11 @@ from laenet.design.designers.prompting import (
     load_prompts,
     refinement_messages,
 )
-from laenet.design.evaluation import EvaluationConfig, LocalRunner
+from laenet.design.evaluation import LocalRunner
 from laenet.design.journal import JOURNAL_FILE, KEY_FILE, Journal, _normalised
-from laenet.design.loop import DesignConfig, design_reward
+from laenet.design.loop import design_reward
 from laenet.design.sandbox.check import (
     CheckResult,
-    SandboxLimits,
     check_response,
     check_responses,
     extract_code,
@@ -44,6 +44,7 @@ from laenet.design.sandbox.check import (
     static_check,
     write_reward_module,
 )
+from laenet.design.sandbox.limits import SandboxLimits
 from laenet.design.sandbox.samples import sample_contexts
 from laenet.design.sandbox.static_rules import MAX_CODE_ANSWER_CHARS
 from laenet.design.sandbox.untrusted import strict_json

@@ -19,6 +19,7 @@ from cli_runner import run_cli as cli
 from openai_stub import CANDIDATES, GOOD_MAX_BACKLOG, OpenAIStub
 from processes import alive, descendants
 
+from laenet.design.config import DesignConfig, EvaluationConfig
 from laenet.design.designers.evolve import (
     BOTTLENECK,
     RISK_AWARE,
@@ -35,7 +36,6 @@ from laenet.design.designers.prompting import CandidateFeedback, load_prompts
 from laenet.design.designers.terms import spec_of_answer
 from laenet.design.evaluation import (
     HELDOUT_SECRET_ENV,
-    EvaluationConfig,
     LocalRunner,
     TrainingJob,
     make_runner,
@@ -43,7 +43,7 @@ from laenet.design.evaluation import (
     train_candidate,
 )
 from laenet.design.journal import BEST_FILE, JOURNAL_FILE
-from laenet.design.loop import DesignConfig, design_reward
+from laenet.design.loop import design_reward
 from laenet.design.round_training import RoundRunner
 from laenet.design.sandbox.check import static_check
 from laenet.design.sandbox.samples import sample_contexts

@@ -19,12 +19,13 @@ from cli_runner import run_cli
 from openai_stub import HOSTILE, STRUCTURED, OpenAIStub
 from processes import alive, descendants
 
+from laenet.design.config import DesignConfig, EvaluationConfig
 from laenet.design.designers.llm_client import Constraint, LLMClient, LLMConfig
 from laenet.design.designers.llm_designer import LLMDesigner
 from laenet.design.designers.prompting import load_prompts
-from laenet.design.evaluation import HELDOUT_SECRET_ENV, EvaluationConfig, TrainingJob
+from laenet.design.evaluation import HELDOUT_SECRET_ENV, TrainingJob
 from laenet.design.journal import JOURNAL_FILE
-from laenet.design.loop import DesignConfig, design_reward
+from laenet.design.loop import design_reward
 from laenet.design.reference import INVERSION_MARGIN, agreement, reference_flights
 from laenet.design.round_training import RoundRunner, train_structured
 from laenet.model.reward_language import build_reward, gbnf_grammar, json_schema, parse_answer, render, spec_of
@@ -302,7 +303,8 @@ def test_no_answer_crashes_the_parent():
 
 POOL_SCRIPT = """
 import json, time
-from laenet.design.evaluation import EvaluationConfig, TrainingJob
+from laenet.design.config import EvaluationConfig
+from laenet.design.evaluation import TrainingJob
 from laenet.design.round_training import RoundRunner
 
 # an empty scenario is refused at once: the pool's two workers start, and no training runs

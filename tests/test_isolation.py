@@ -31,16 +31,18 @@ from cli_runner import run_cli as cli
 from openai_stub import GOOD_MAX_BACKLOG, OpenAIStub
 
 from laenet.commands.design_reward import print_report
+from laenet.design.config import DesignConfig, EvaluationConfig
 from laenet.design.designers.llm_client import LLMClient, LLMConfig
 from laenet.design.designers.llm_designer import LLMDesigner
 from laenet.design.designers.prompting import baseline_code, load_prompts
-from laenet.design.evaluation import HELDOUT_FILE, EvaluationConfig, LocalRunner, heldout_seed, score_policy
+from laenet.design.evaluation import HELDOUT_FILE, LocalRunner, heldout_seed, score_policy
 from laenet.design.journal import BEST_FILE, JOURNAL_FILE, DesignResult
-from laenet.design.loop import DesignConfig, design_reward
+from laenet.design.loop import design_reward
 from laenet.design.sandbox.bwrap import SANDBOX_UID
 from laenet.design.sandbox.cgroups import cgroup_layout, remove_stale_cgroups
-from laenet.design.sandbox.check import MAX_CODE_ANSWER_CHARS, SandboxLimits, check_responses
+from laenet.design.sandbox.check import MAX_CODE_ANSWER_CHARS, check_responses
 from laenet.design.sandbox.isolation import ChildExit, ChildLimits, Isolation, bwrap_problem
+from laenet.design.sandbox.limits import SandboxLimits
 from laenet.design.sandbox.untrusted import finite_number, plain_text, read_regular_file, sanitise
 from laenet.env.evaluation import evaluate_policy
 from laenet.errors import LaenetError

@@ -25,8 +25,9 @@ from laenet.commands.design_reward import print_report, shown
 from laenet.design.designers.llm_client import MAX_STREAM_BYTES, LLMClient, LLMConfig, LLMEndpointError
 from laenet.design.journal import JOURNAL_FILE, KEY_FILE, DesignResult, Finalist, Journal
 from laenet.design.sandbox.cgroups import cgroup_layout
-from laenet.design.sandbox.check import SandboxLimits, check_responses
+from laenet.design.sandbox.check import check_responses
 from laenet.design.sandbox.isolation import bwrap_problem
+from laenet.design.sandbox.limits import SandboxLimits
 from laenet.errors import LaenetError
 
 HI = [{"role": "user", "content": "write a reward"}]

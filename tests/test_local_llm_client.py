@@ -20,6 +20,7 @@ from cli_runner import run_cli as cli
 from openai_stub import GOOD_MAX_BACKLOG, OpenAIStub
 from test_design_loop import alive
 
+from laenet.design.config import DesignConfig, EvaluationConfig
 from laenet.design.designers import local_server
 from laenet.design.designers.llm_client import (
     CHARS_PER_TOKEN,
@@ -33,9 +34,9 @@ from laenet.design.designers.llm_client import (
 )
 from laenet.design.designers.llm_designer import LLMDesigner
 from laenet.design.designers.prompting import baseline_code, context_fields, initial_messages, load_prompts
-from laenet.design.evaluation import EvaluationConfig, LocalRunner
+from laenet.design.evaluation import LocalRunner
 from laenet.design.journal import BEST_FILE, JOURNAL_FILE
-from laenet.design.loop import DesignConfig, design_reward
+from laenet.design.loop import design_reward
 from laenet.design.sandbox.check import check_code, check_response
 from laenet.design.sandbox.samples import sample_contexts
 from laenet.errors import LaenetError

@@ -15,7 +15,8 @@ from cli_runner import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from laenet.design.evaluation import EvaluationConfig, TrainingJob
+from laenet.design.config import EvaluationConfig
+from laenet.design.evaluation import TrainingJob
 from laenet.design.round_training import split_round
 from laenet.env.core import BatchedUAVEnv
 from laenet.env.evaluation import evaluate_policy

@@ -12,6 +12,7 @@ from typing import Any, Literal
 from laenet.commands.common import (
     Bounded,
     add_scenario_argument,
+    config_default,
     emit_json,
     envs_int,
     episodes_int,
@@ -24,6 +25,7 @@ from laenet.commands.common import (
     training_seed,
     workers_int,
 )
+from laenet.design.config import DesignConfig, EvaluationConfig
 from laenet.errors import LaenetError
 from laenet.progress import Progress
 
@@ -176,60 +178,83 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--max-tokens is "
         f"refused (default {LOCAL_CONTEXT} with --local-model, unchecked otherwise)",
     )
+
+    def loop_default(name: str) -> Any:
+        return config_default(DesignConfig, name)
+
+    def eval_default(name: str) -> Any:
+        return config_default(EvaluationConfig, name)
+
     loop = p.add_argument_group("loop")
     loop.add_argument(
-        "--candidates", type=positive_int, default=4, help=f"K, candidates per round ({positive_int}, default 4)"
+        "--candidates",
+        type=positive_int,
+        default=loop_default("candidates"),
+        help=f"K, candidates per round ({positive_int}, default {loop_default('candidates')})",
     )
-    loop.add_argument("--rounds", type=positive_int, default=2, help=f"I, rounds ({positive_int}, default 2)")
+    loop.add_argument(
+        "--rounds",
+        type=positive_int,
+        default=loop_default("rounds"),
+        help=f"I, rounds ({positive_int}, default {loop_default('rounds')})",
+    )
     loop.add_argument(
         "--retries",
         type=retries_int,
-        default=1,
-        help=f"re-asks of a rejected candidate with the reason, per candidate ({retries_int}, default 1)",
+        default=loop_default("retries"),
+        help=f"re-asks of a rejected candidate with the reason, per candidate ({retries_int}, default "
+        f"{loop_default('retries')})",
     )
     loop.add_argument(
         "--finalists",
         type=positive_int,
-        default=2,
-        help=f"best candidates retrained on every final seed ({positive_int}, default 2)",
+        default=loop_default("finalists"),
+        help=f"best candidates retrained on every final seed ({positive_int}, default {loop_default('finalists')})",
     )
     loop.add_argument(
         "--final-seeds",
         type=positive_int,
-        default=3,
-        help=f"training seeds of the final selection ({positive_int}, default 3)",
+        default=loop_default("final_seeds"),
+        help=f"training seeds of the final selection ({positive_int}, default {loop_default('final_seeds')})",
     )
     loop.add_argument(
         "--seed",
         type=training_seed,
-        default=0,
-        help=f"training seed of the rounds, first final seed ({training_seed}, default 0)",
+        default=loop_default("seed"),
+        help=f"training seed of the rounds, first final seed ({training_seed}, default {loop_default('seed')})",
     )
     loop.add_argument(
         "--check-timeout",
         type=seconds_float,
-        default=2.0,
-        help=f"seconds a candidate may run on the sample contexts of the sandbox check ({seconds_float}, default 2)",
+        default=loop_default("check_time_s"),
+        help=f"seconds a candidate may run on the sample contexts of the sandbox check ({seconds_float}, default "
+        f"{loop_default('check_time_s'):g})",
     )
     ev = p.add_argument_group("evaluation of a candidate")
     ev.add_argument(
         "--train-steps",
         type=steps_int,
-        default=16_384,
-        help=f"PPO environment steps per training ({steps_int}, default 16384)",
+        default=eval_default("train_steps"),
+        help=f"PPO environment steps per training ({steps_int}, default {eval_default('train_steps')})",
     )
-    ev.add_argument("--envs", type=envs_int, default=32, help=f"parallel episodes of PPO ({envs_int}, default 32)")
+    ev.add_argument(
+        "--envs",
+        type=envs_int,
+        default=eval_default("num_envs"),
+        help=f"parallel episodes of PPO ({envs_int}, default {eval_default('num_envs')})",
+    )
     ev.add_argument(
         "--eval-episodes",
         type=episodes_int,
-        default=100,
-        help=f"held-out episodes that score a policy ({episodes_int}, default 100)",
+        default=eval_default("eval_episodes"),
+        help=f"held-out episodes that score a policy ({episodes_int}, default {eval_default('eval_episodes')})",
     )
     ev.add_argument(
         "--train-timeout",
         type=seconds_float,
-        default=1800.0,
-        help=f"seconds one training may take before it counts as failed ({seconds_float}, default 1800)",
+        default=eval_default("train_timeout_s"),
+        help=f"seconds one training may take before it counts as failed ({seconds_float}, default "
+        f"{eval_default('train_timeout_s'):g})",
     )
     ev.add_argument(
         "--workers",
@@ -483,8 +508,8 @@ def run(args: argparse.Namespace) -> None:
     from contextlib import nullcontext
 
     from laenet.commands.common import scenario_with_overrides
-    from laenet.design.evaluation import EvaluationConfig, Runner, make_runner
-    from laenet.design.loop import DesignConfig, design_reward
+    from laenet.design.evaluation import Runner, make_runner
+    from laenet.design.loop import design_reward
     from laenet.design.round_training import RoundRunner
     from laenet.design.sandbox.isolation import Isolation
 

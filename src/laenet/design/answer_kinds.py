@@ -18,8 +18,9 @@ from typing import Any, Protocol
 
 from laenet.design.evaluation import Runner
 from laenet.design.reference import ReferenceFlights, agreement
-from laenet.design.sandbox.check import CheckResult, SandboxLimits, check_contexts, check_responses
+from laenet.design.sandbox.check import CheckResult, check_contexts, check_responses
 from laenet.design.sandbox.isolation import Isolation
+from laenet.design.sandbox.limits import SandboxLimits
 from laenet.design.sandbox.untrusted import unicode_problem
 from laenet.errors import LaenetError
 from laenet.model.reward_language import build_reward, parse_answer, render

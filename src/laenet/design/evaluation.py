@@ -37,8 +37,9 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol, TypedDict
+from typing import Any, Protocol
 
+from laenet.design.config import EvaluationConfig
 from laenet.design.sandbox.check import default_isolation
 from laenet.design.sandbox.isolation import (
     EXIT_GRACE_S,
@@ -58,20 +59,6 @@ from laenet.rl.config import PPOConfig
 from laenet.rl.policy_io import POLICY_FILE
 from laenet.rl.rundir import CHECKPOINT_FILE
 
-
-class TrainingLayout(TypedDict):
-    """The rollout and update layout of a candidate's training (fields of :class:`PPOConfig`)."""
-
-    num_steps: int
-    num_minibatches: int
-    update_epochs: int
-    learning_rate: float
-
-
-# the candidates' trainings keep the layout they were calibrated with (64 slots per env and iteration, 8
-# minibatches, 10 epochs, learning rate 3e-4), not laenet train's default (docs/llara.md#gae-ppo-v-a-gae-ppo-strategy)
-TRAINING_LAYOUT = TrainingLayout(num_steps=64, num_minibatches=8, update_epochs=10, learning_rate=3e-4)
-ROLLOUT_SLOTS = TRAINING_LAYOUT["num_steps"]  # slots per env and PPO iteration
 CONSTANT_SPREAD = 0.02  # a component whose range over training is below 2 % of its mean magnitude is constant
 DOMINANT_SHARE = 0.8  # a component with 80 % of the reward's magnitude dominates it
 MIN_POINTS_FOR_TREND = 3
@@ -87,38 +74,6 @@ HELDOUT_FILE = "heldout.key"  # the run's secret, in the design run's folder (mo
 HELDOUT_SECRET_ENV = "LAENET_HELDOUT_SECRET"  # a passphrase that fixes a new run's secret (to repeat a run)
 HELDOUT_BASE = 1 << 40  # held-out episodes start in [2^40, 2^40 + 2^60): evaluation seeds, none of laenet's defaults
 HELDOUT_SPAN = 1 << 60
-
-
-@dataclass(frozen=True)
-class EvaluationConfig:
-    """The evaluation configuration ``Phi`` of eq. 38: training budget, held-out episodes, time limit."""
-
-    train_steps: int = 16_384  # environment slots of one training, over all envs
-    num_envs: int = 32
-    eval_episodes: int = 100
-    eval_seed: int = 1_000_000  # held-out episodes eval_seed, ... of a job without a secret seed (heldout_seed)
-    curve_points: int = 8  # deterministic evaluations during training, for the latency curve
-    train_timeout_s: float = 1800.0
-
-    def __post_init__(self) -> None:
-        for name in ("train_steps", "num_envs", "eval_episodes", "curve_points"):
-            if getattr(self, name) < 1:
-                raise LaenetError(f"{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
-        if self.train_timeout_s <= 0:
-            raise LaenetError(f"the training time limit must be positive, got {self.train_timeout_s} s")
-
-    def ppo_config(self, seed: int) -> PPOConfig:
-        """PPO with :data:`TRAINING_LAYOUT`, the other defaults of docs/llara.md#gae-ppo-v-a-gae-ppo-strategy and
-        this budget; a checkpoint after every iteration."""
-        iterations = max(1, self.train_steps // (self.num_envs * ROLLOUT_SLOTS))
-        return PPOConfig(
-            total_steps=self.train_steps,
-            num_envs=self.num_envs,
-            seed=seed,
-            **TRAINING_LAYOUT,
-            eval_every=max(1, iterations // self.curve_points),
-            checkpoint_every=1,
-        )
 
 
 @dataclass(frozen=True)

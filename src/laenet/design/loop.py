@@ -32,16 +32,16 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from functools import partial
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from laenet.design.answer_kinds import AnswerKind, CodeAnswers, StructuredAnswers
+from laenet.design.config import DesignConfig
 from laenet.design.designers.base import Designer, Proposal, candidate_key, slot_of
 from laenet.design.designers.prompting import CandidateFeedback, baseline_code
 from laenet.design.evaluation import (
-    EvaluationConfig,
     Runner,
     TrainingJob,
     TrainingOutcome,
@@ -60,50 +60,15 @@ from laenet.design.journal import (
 )
 from laenet.design.reference import reference_flights
 from laenet.design.round_training import RoundRunner
-from laenet.design.sandbox.check import CheckResult, SandboxLimits, default_isolation, write_reward_module
+from laenet.design.sandbox.check import CheckResult, default_isolation, write_reward_module
 from laenet.design.sandbox.isolation import Isolation
+from laenet.design.sandbox.limits import SandboxLimits
 from laenet.errors import LaenetError
 from laenet.model.rewards import LAENET_WRITTEN, MODEL_WRITTEN, provenance_of, with_provenance
 from laenet.model.scenario import Scenario
 from laenet.progress import Progress
 
 LLM_CACHE_DIR = "llm_cache"
-
-
-# ------------------------------------------------------------------------------------------- settings
-@dataclass(frozen=True)
-class DesignConfig:
-    """The loop's settings: I rounds of K candidates, retries, archive, final selection, evaluation."""
-
-    candidates: int = 4  # K
-    rounds: int = 2  # I
-    retries: int = 1  # re-asks of a rejected answer, per candidate
-    archive_size: int = 4  # best candidates kept in view of the refinement
-    finalists: int = 2  # best of the archive retrained on every final seed
-    final_seeds: int = 3
-    seed: int = 0  # training seed of the rounds; the final seeds are seed, seed + 1, ...
-    check_time_s: float = SandboxLimits.time_s  # wall time of a candidate's run in the sandbox
-    static_rules: bool = True  # False only to show that the isolation holds without them (tests)
-    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
-    answer: Literal["code", "structured"] = "code"  # the form of the designer's answers
-    precheck: bool = False  # reject a structured candidate that ranks a slower reference flight higher
-
-    def __post_init__(self) -> None:
-        if self.answer not in ("code", "structured"):
-            raise LaenetError(f"--answer must be code or structured, got {self.answer!r}")
-        if self.precheck and self.answer != "structured":
-            raise LaenetError("--precheck needs --answer structured (code answers are only run isolated)")
-        for name in ("candidates", "rounds", "archive_size", "finalists", "final_seeds"):
-            if getattr(self, name) < 1:
-                raise LaenetError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
-        if self.retries < 0:
-            raise LaenetError(f"--retries must be >= 0, got {self.retries}")
-        if self.check_time_s <= 0:
-            raise LaenetError(f"--check-timeout must be positive, got {self.check_time_s}")
-
-    @property
-    def final_seed_list(self) -> list[int]:
-        return [self.seed + i for i in range(self.final_seeds)]
 
 
 # ------------------------------------------------------------------------------------------------ loop

@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 
 from laenet.design.sandbox.isolation import ChildLimits, Isolation
+from laenet.design.sandbox.limits import SandboxLimits
 from laenet.design.sandbox.samples import sample_contexts
 from laenet.design.sandbox.static_rules import CANDIDATE_FILE, MAX_CODE_ANSWER_CHARS, static_check
 from laenet.design.sandbox.untrusted import plain_text, unicode_problem
@@ -49,22 +50,6 @@ MAX_REASON_CHARS = 300
 STAGES = ("static", "runtime", "passed")
 _FENCE = re.compile(r"```[ \t]*([\w+-]*)[^\n]*\n(.*?)(?:```|\Z)", re.S)
 _DEFINES_REWARD = re.compile(r"^def\s+reward\s*\(", re.M)
-
-
-@dataclass(frozen=True)
-class SandboxLimits:
-    """Limits and sample sizes of the runtime check; ``num_users`` should be the scenario's N.
-
-    ``static_rules=False`` skips stage 2, so that tests can show that the isolation holds on its own.
-    """
-
-    time_s: float = 2.0  # wall time for the static rules, running the module and every call, once ready
-    memory_mb: int = 512  # address space the candidate may add to the ready process
-    startup_s: float = 300.0  # for starting the process (importing torch), not charged to the candidate
-    num_envs: int = 8
-    num_users: int = 4
-    seed: int = 0
-    static_rules: bool = True
 
 
 @dataclass(frozen=True)

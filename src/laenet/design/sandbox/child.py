@@ -37,9 +37,10 @@ from typing import Any
 
 import torch
 
-from laenet.design.sandbox.check import SandboxLimits, check_contexts, exercise, static_check
+from laenet.design.sandbox.check import check_contexts, exercise, static_check
 from laenet.design.sandbox.child_process import Channel, limit_candidate, limit_process
 from laenet.design.sandbox.isolation import ChildLimits
+from laenet.design.sandbox.limits import SandboxLimits
 from laenet.design.sandbox.remote_reward import serve_rewards
 from laenet.design.sandbox.training_tasks import score_task, train_task
 from laenet.model.rewards import RewardFn, RewardRef
