@@ -13,7 +13,7 @@ import importlib
 import sys
 
 from laenet import __version__
-from laenet.errors import LaenetError
+from laenet.errors import Interrupted, LaenetError
 
 COMMAND_MODULES = ("solve", "evaluate", "train", "design_reward", "optimize_trajectory", "reproduce", "sweep", "plot")
 
@@ -54,6 +54,9 @@ def main(argv: list[str] | None = None) -> None:
     except LaenetError as exc:
         sys.stderr.writelines(f"laenet: error: {line}\n" for line in str(exc).splitlines() or [""])
         sys.exit(2)
+    except Interrupted as exc:
+        sys.stderr.write(f"laenet: interrupted; {exc}\n")
+        sys.exit(130)
     except KeyboardInterrupt:
         sys.stderr.write("laenet: interrupted (finished work is kept; rerun with --resume where offered)\n")
         sys.exit(130)

@@ -10,6 +10,11 @@ class LaenetError(Exception):
     """An error caused by the user's input (a bad file, an impossible value); one line per problem."""
 
 
+class Interrupted(Exception):
+    """Ctrl-C during a command, with where its finished work is kept: the CLI prints it as one line and exits
+    with status 130."""
+
+
 class ScenarioError(LaenetError):
     """A scenario file that cannot be used, with the file, field path and reason in the message."""
 

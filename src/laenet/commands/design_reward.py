@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
 from typing import Any, Literal
 
@@ -26,7 +25,7 @@ from laenet.commands.common import (
     workers_int,
 )
 from laenet.design.config import DesignConfig, EvaluationConfig
-from laenet.errors import LaenetError
+from laenet.errors import Interrupted, LaenetError
 from laenet.progress import Progress
 
 DESIGNERS = ("llm", "hybrid", "numeric", "evolve")
@@ -563,11 +562,9 @@ def run(args: argparse.Namespace) -> None:
                 round_runner=round_runner,
             )
     except KeyboardInterrupt:
-        sys.stderr.write(
-            f"laenet: interrupted; finished work is kept in {out_dir} "
-            "(run the same command with --resume to continue)\n"
-        )
-        sys.exit(130)
+        raise Interrupted(
+            f"finished work is kept in {out_dir} (run the same command with --resume to continue)"
+        ) from None
     if args.as_json:
         emit_json(result.summary(), scenario=scenario, seed=args.seed)
     else:

@@ -22,7 +22,7 @@ from laenet.commands.common import (
     training_seed,
     with_resources,
 )
-from laenet.errors import LaenetError
+from laenet.errors import Interrupted, LaenetError
 from laenet.rl.config import NET_DEFAULTS, POLICY_NETS, TEACHERS, PPOConfig, TeacherConfig
 
 TEACHER_DEFAULTS = TeacherConfig()
@@ -337,11 +337,9 @@ def run(args: argparse.Namespace) -> None:
             label=label,
         )
     except KeyboardInterrupt:
-        sys.stderr.write(
-            f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
-            "(continue with --resume)\n"
-        )
-        sys.exit(130)
+        raise Interrupted(
+            f"the last completed iteration is saved in {run_dir}/checkpoint.pt (continue with --resume)"
+        ) from None
     summary = {
         "run_dir": str(run_dir),
         "policy": result.policy.name,
@@ -424,10 +422,7 @@ def run_taught(
             label=label,
         )
     except KeyboardInterrupt:
-        sys.stderr.write(
-            f"laenet: interrupted; the last finished stage is saved in {run_dir} (continue with --resume)\n"
-        )
-        sys.exit(130)
+        raise Interrupted(f"the last finished stage is saved in {run_dir} (continue with --resume)") from None
     validation = result.validation_s
     summary = {
         "run_dir": str(run_dir),
@@ -501,11 +496,10 @@ def run_seeds(
                     result = MemberStopped(str(exc), 0, [], own, run_dir)
                 results.append(result)
     except KeyboardInterrupt:
-        sys.stderr.write(
-            f"laenet: interrupted; the last completed iteration of every seed is saved in {out}/seed-*/checkpoint.pt "
-            "(continue with --resume)\n"
-        )
-        sys.exit(130)
+        raise Interrupted(
+            f"the last completed iteration of every seed is saved in {out}/seed-*/checkpoint.pt "
+            "(continue with --resume)"
+        ) from None
     runs = [
         {
             "seed": seed,
@@ -574,11 +568,9 @@ def run_isolated(
             resume=args.resume,
         )
     except KeyboardInterrupt:
-        sys.stderr.write(
-            f"laenet: interrupted; the last completed iteration is saved in {run_dir}/checkpoint.pt "
-            "(continue with --resume --isolated)\n"
-        )
-        sys.exit(130)
+        raise Interrupted(
+            f"the last completed iteration is saved in {run_dir}/checkpoint.pt (continue with --resume --isolated)"
+        ) from None
     if done.latency_s is None:
         raise LaenetError(f"isolated training of {label}: {done.error}")
     summary = {
