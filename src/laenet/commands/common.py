@@ -209,6 +209,12 @@ def add_resources_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_population_argument(parser: argparse._ActionsContainer, help: str) -> None:
+    """``--population on|off`` (default on: the trainings that can go together go as one population,
+    docs/llara.md#a-population-trained-at-once); ``help`` says what goes together for the command."""
+    parser.add_argument("--population", choices=("on", "off"), default="on", help=help)
+
+
 def with_resources(scenario: Scenario, resources: str | None) -> Scenario:
     """The scenario with ``objective.resources`` set from ``--resources`` (unchanged without it)."""
     return scenario if resources is None else scenario.with_resources(resources)

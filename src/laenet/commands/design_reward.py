@@ -10,6 +10,7 @@ from typing import Any, Literal
 
 from laenet.commands.common import (
     Bounded,
+    add_population_argument,
     add_scenario_argument,
     config_default,
     emit_json,
@@ -261,11 +262,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help=f"trainings at a time on this machine ({workers_int}, default: number of CPUs)",
     )
-    ev.add_argument(
-        "--population",
-        choices=("on", "off"),
-        default="on",
-        help="with --answer structured: on (default) trains a round's candidates x seeds at once, as populations "
+    add_population_argument(
+        ev,
+        "with --answer structured: on (default) trains a round's candidates x seeds at once, as populations "
         "(one per worker; docs/llara.md#a-population-trained-at-once; the same results); off one at a time",
     )
     ev.add_argument(

@@ -6,7 +6,7 @@ import argparse
 import shlex
 import sys
 
-from laenet.commands.common import emit_json, positive_int, workers_int
+from laenet.commands.common import add_population_argument, emit_json, positive_int, workers_int
 from laenet.experiments import EXPERIMENTS
 from laenet.progress import Progress, is_terminal
 
@@ -77,11 +77,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="run on a Ray cluster (e.g. 'auto' or ray://HOST:10001); needs pip install 'laenet[ray]'",
     )
-    p.add_argument(
-        "--population",
-        choices=("on", "off"),
-        default="on",
-        help="on (default) trains the seeds and rewards of one training configuration at once, as one population "
+    add_population_argument(
+        p,
+        "on (default) trains the seeds and rewards of one training configuration at once, as one population "
         "(docs/llara.md#a-population-trained-at-once; the same results); off one training at a time",
     )
     p.add_argument(

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from laenet.commands.common import (
+    add_population_argument,
     add_scenario_argument,
     check_memory,
     emit_json,
@@ -68,11 +69,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="output folder (its cache/ is reused)")
     p.add_argument("--workers", type=workers_int, default=1, help=f"local worker processes ({workers_int}, default 1)")
     p.add_argument("--ray-address", default=None, help="run on a Ray cluster (e.g. 'auto')")
-    p.add_argument(
-        "--population",
-        choices=("on", "off"),
-        default="on",
-        help="on (default) trains the ppo/llara runs of one scenario and training setting at once, their seeds and "
+    add_population_argument(
+        p,
+        "on (default) trains the ppo/llara runs of one scenario and training setting at once, their seeds and "
         "rewards as one population (docs/llara.md#a-population-trained-at-once; the same results); off one at a time",
     )
     p.add_argument("--json", dest="as_json", action="store_true", help="print one JSON object at the end")

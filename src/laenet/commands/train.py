@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from laenet.commands.common import (
+    add_population_argument,
     add_resources_argument,
     add_scenario_argument,
     check_memory,
@@ -139,11 +140,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="train several seeds, e.g. 0-7 or 0,3,5: one run folder per seed, OUT/seed-N (instead of --seed)",
     )
-    p.add_argument(
-        "--population",
-        choices=("on", "off"),
-        default="on",
-        help="with --seeds: on trains the seeds at once, as one population in one batched update "
+    add_population_argument(
+        p,
+        "with --seeds: on trains the seeds at once, as one population in one batched update "
         "(docs/llara.md#a-population-trained-at-once); off one after the other (default on)",
     )
     p.add_argument(
