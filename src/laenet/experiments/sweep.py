@@ -393,12 +393,12 @@ def run_sweep(
             "curve_episodes": 8,
         }
     )
-    ctx = Context(out=out, budget=budget, executor=executor, seeds=spec.seeds, resources=None)
+    progress = Progress("sweep")
+    ctx = Context(out=out, budget=budget, executor=executor, seeds=spec.seeds, progress=progress, resources=None)
     table = _runs(ctx, spec)
     runs = [run for *_, run, _ in table] + [bound for *_, bound in table]
     try:
-        with Progress("sweep") as progress:
-            ctx.progress = progress
+        with progress:
             progress.begin("runs")
             results = ctx.map(runs)
             progress.finish(f"{len(results)} runs")
