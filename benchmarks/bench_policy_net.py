@@ -7,24 +7,26 @@ hits both alike.  Reported per (point, net): the median over iterations of the r
 the policy's forward passes) and of the update seconds, both in CPU seconds of this process and in wall
 seconds, the env slots per CPU second of a whole iteration, and the parameter count.
 
-    python benchmarks/bench_policy_net.py [--points dist-i,1x16,4x16,4x64] [--iterations 3] [--hidden 64 32]
-        [--baseline OLD/src/laenet/rl/trainer.py]
+    python benchmarks/bench_policy_net.py [--points dist-i,1x16,4x16,4x64] [--iterations 3] [--nets mlp:64,set:32]
+        [--before REV --repeats 3]
 
-``--baseline`` runs another version's trainer module (e.g. ``git show REF:src/laenet/rl/trainer.py > old.py``)
-beside this one's, in the same process and interleaved the same way, as nets named ``NET:HIDDEN@baseline``: old
-and new side by side under the same load.
+``--before REV`` times another revision's trainer (its ``src`` extracted with ``git archive``) against this tree's:
+each side a fresh process running this script, the two alternated ``--repeats`` times so that load from other
+jobs hits both alike; each row then gives the median over the repeats of each side's medians, the nets of the
+revision named ``NET:HIDDEN@REV``.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
-from types import ModuleType
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -32,7 +34,7 @@ import torch
 from laenet.experiments.fleet import fleet_scenario
 from laenet.model.rewards import load_reward
 from laenet.model.scenario import Scenario, load_scenario
-from laenet.rl import trainer as this_trainer
+from laenet.rl import trainer as trainer_module
 from laenet.rl.config import PPOConfig
 
 
@@ -49,17 +51,6 @@ def scenario_of(point: str) -> Scenario:
     return load_scenario(point)
 
 
-def load_baseline(path: str) -> ModuleType:
-    """The trainer module in ``path``, importing the rest of laenet from this tree."""
-    spec = importlib.util.spec_from_file_location("baseline_ppo", path)
-    if spec is None or spec.loader is None:
-        raise SystemExit(f"--baseline: cannot load {path}")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
 def timed(call: Any) -> tuple[Any, float, float]:
     c0, w0 = time.process_time(), time.perf_counter()
     out = call()
@@ -72,20 +63,27 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--nets", default="mlp:64,set:64,set:32", help="NET:HIDDEN pairs")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--baseline", default=None, help="another version's rl/trainer.py, run beside this one's")
+    parser.add_argument("--before", default=None, help="a git revision whose trainer to time against this tree's")
+    parser.add_argument("--repeats", type=int, default=3, help="with --before: fresh processes per side")
     args = parser.parse_args()
+    if args.before:
+        print(json.dumps(paired(args), indent=2))
+        return
+    print(json.dumps(measure(args), indent=2))
+
+
+def measure(args: argparse.Namespace) -> dict[str, Any]:
+    """Every (point, net) of this process's laenet, interleaved iteration by iteration."""
     torch.set_num_threads(args.threads)
-    versions = {"": this_trainer, **({"@baseline": load_baseline(args.baseline)} if args.baseline else {})}
     report: dict[str, Any] = {"load_at_start": os.getloadavg(), "threads": args.threads, "points": []}
     for point in args.points.split(","):
         scenario = scenario_of(point)
         nets = [tuple(spec.split(":")) for spec in args.nets.split(",")]
         trainers = {
-            f"{net}:{hidden}{tag}": module.PPOTrainer(
+            f"{net}:{hidden}": trainer_module.PPOTrainer(
                 scenario, load_reward("bottleneck"), PPOConfig(policy_net=net, hidden=int(hidden), eval_every=10**9)
             )
             for net, hidden in nets
-            for tag, module in versions.items()
         }
         times: dict[str, dict[str, list[float]]] = {
             name: {"rollout_cpu_s": [], "rollout_wall_s": [], "update_cpu_s": [], "update_wall_s": []}
@@ -112,7 +110,45 @@ def main() -> None:
                 }
             )
     report["load_at_end"] = os.getloadavg()
-    print(json.dumps(report, indent=2))
+    return report
+
+
+def paired(args: argparse.Namespace) -> dict[str, Any]:
+    """This tree against ``args.before``, each side a fresh process of this script, alternated."""
+    repo = Path(__file__).resolve().parents[1]
+    flags = ["--points", args.points, "--nets", args.nets, "--iterations", str(args.iterations)]
+    flags += ["--threads", str(args.threads)]
+    runs: dict[str, list[dict[str, Any]]] = {"": [], f"@{args.before}": []}
+    loads = [os.getloadavg()]
+    with tempfile.TemporaryDirectory() as tmp:
+        archive = subprocess.run(
+            ["git", "-C", str(repo), "archive", args.before, "src"], check=True, capture_output=True
+        )
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
+        sources = {"": repo / "src", f"@{args.before}": Path(tmp) / "src"}
+        for _ in range(args.repeats):
+            for tag, src in sources.items():
+                env = {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": str(args.threads)}
+                out = subprocess.run(
+                    [sys.executable, __file__, *flags], check=True, capture_output=True, text=True, env=env
+                )
+                runs[tag].append(json.loads(out.stdout))
+                loads.append(os.getloadavg())
+    points = []
+    for tag, reports in runs.items():
+        for i, row in enumerate(reports[0]["points"]):
+            rows = [report["points"][i] for report in reports]
+            keys = [k for k, v in row.items() if isinstance(v, float)]
+            points.append(
+                {
+                    "point": row["point"],
+                    "net": row["net"] + tag,
+                    "parameters": row["parameters"],
+                    **{k: statistics.median(r[k] for r in rows) for k in keys},
+                    "update_wall_s_runs": [r["update_wall_s"] for r in rows],
+                }
+            )
+    return {"before": args.before, "repeats": args.repeats, "threads": args.threads, "loads": loads, "points": points}
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@
     python benchmarks/bench_population.py memory [--members 1 8 32 128]
     python benchmarks/bench_population.py nets [--members 8 --rows 256]   # batched products, vmap, a loop
     python benchmarks/bench_population.py profile [--members 8 --iterations 3]   # where an iteration's time goes
+    python benchmarks/bench_population.py compile [--members 8 --repeats 50]   # torch.compile of a gradient step
 
 * ``round``: the structured round of ``bench_design_round.py`` (8 rewards of the reward language on dist-i, 20 000
   steps each) trained by :class:`~laenet.design.round_training.RoundRunner` with the code of ``--before`` (today's:
@@ -32,6 +33,12 @@
 * ``profile``: cProfile over ``--iterations`` iterations of a population of ``--members`` (dist-i, the design round's
   layout, one torch thread) after one unprofiled iteration: the seconds of the rollout, the update and autograd's
   backward inside it, and the functions of largest own time (cProfile's overhead included).
+* ``compile``: one gradient step of the PPO loss (forward, loss, autograd's backward) of a population of
+  ``--members`` on a minibatch of its first rollout, eager against the loss compiled by ``torch.compile``
+  (Inductor's default mode), for the MLP in the design round's layout (dist-i) and the set network in the
+  default layout at K = 4, N = 16: the seconds of the first compiled call (the compilation) and the median
+  milliseconds of ``--repeats`` steps each way, interleaved; the compiled gradient must agree with the eager
+  one to 1e-4.
 * ``memory``: the peak resident memory of a process that builds a population of P members (dist-i, the design
   round's layout) and trains it two iterations, a fresh process per P, with the seconds per iteration.
 
@@ -426,6 +433,72 @@ def time_nets(net: str, members: int, rows: int, repeats: int) -> dict[str, Any]
     }
 
 
+def part_compile(args: argparse.Namespace) -> dict[str, Any]:
+    import torch
+
+    from laenet.design.config import EvaluationConfig
+    from laenet.experiments.fleet import fleet_scenario
+    from laenet.model.scenario import load_scenario
+    from laenet.rl.config import PPOConfig
+
+    torch.set_num_threads(1)
+    report = header("compile") | {"members": args.members, "repeats": args.repeats}
+    layouts = {
+        "mlp, dist-i, design round layout": (load_scenario("dist-i"), EvaluationConfig().ppo_config(0)),
+        "set, K = 4, N = 16, default layout": (fleet_scenario(4, 16), PPOConfig.for_net(policy_net="set")),
+    }
+    report["points"] = [
+        {"layout": name, **time_compiled(scenario, config, args.members, args.repeats)}
+        for name, (scenario, config) in layouts.items()
+    ]
+    report["load_at_end"] = os.getloadavg()
+    return report
+
+
+def time_compiled(scenario: Any, config: Any, members: int, repeats: int) -> dict[str, float]:
+    """Eager against compiled gradient steps of one minibatch of ``members`` (``part_compile``)."""
+    import torch
+
+    from laenet.model.rewards import bottleneck_reward
+    from laenet.rl.loss import ppo_loss
+    from laenet.rl.ppo import PPOTrainer
+    from laenet.rl.rollout import Member, RolloutBatch
+
+    trainer = PPOTrainer(scenario, None, config, members=[Member(bottleneck_reward, s) for s in range(members)])
+    batch = RolloutBatch(trainer.collect_rollout(), trainer.env.obs_dim, trainer.env.act_dim, trainer.num_uavs)
+    generator = torch.Generator().manual_seed(0)
+    order = torch.stack([torch.randperm(config.batch_size, generator=generator) for _ in range(members)])
+    minibatch = batch.minibatch(order[:, : config.minibatch_size])
+    agent = trainer.agent
+
+    def loss(flat: torch.Tensor) -> torch.Tensor:
+        return ppo_loss(agent, minibatch, config, agent.views(flat)).loss.sum()
+
+    def step(fn: Any) -> torch.Tensor:
+        (grad,) = torch.autograd.grad(fn(agent.flat), agent.flat)
+        return grad
+
+    compiled = torch.compile(loss)
+    began = time.perf_counter()
+    first = step(compiled)
+    compile_s = time.perf_counter() - began
+    torch.testing.assert_close(first, step(loss), rtol=1e-4, atol=1e-6)
+    times: dict[str, list[float]] = {"eager": [], "compiled": []}
+    for _ in range(repeats):
+        for way, fn in (("eager", loss), ("compiled", compiled)):
+            began = time.perf_counter()
+            step(fn)
+            times[way].append(time.perf_counter() - began)
+    eager, fast = (1e3 * statistics.median(times[way]) for way in ("eager", "compiled"))
+    return {
+        "compile_s": compile_s,
+        "eager_ms": eager,
+        "compiled_ms": fast,
+        "speed_up": eager / fast,
+        "steps_to_repay_compile": compile_s / max((eager - fast) / 1e3, 1e-9),
+    }
+
+
 def part_profile(args: argparse.Namespace) -> dict[str, Any]:
     import cProfile
     import pstats
@@ -495,6 +568,9 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=30)
     p = sub.add_parser("memory")
     p.add_argument("--members", type=int, nargs="+", default=[1, 8, 32, 128])
+    p = sub.add_parser("compile")
+    p.add_argument("--members", type=int, default=8)
+    p.add_argument("--repeats", type=int, default=50)
     p = sub.add_parser("profile")
     p.add_argument("--members", type=int, default=8)
     p.add_argument("--iterations", type=int, default=3)
@@ -507,6 +583,7 @@ def main() -> None:
         "memory": part_memory,
         "nets": part_nets,
         "profile": part_profile,
+        "compile": part_compile,
     }[args.part]
     print(json.dumps(part(args), indent=1))
 

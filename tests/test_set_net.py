@@ -218,8 +218,8 @@ def test_set_net_trains_on_a_reward_per_uav_and_its_policy_flies_any_fleet(tmp_p
 
 
 def test_population_of_set_agents_gives_each_member_its_own_ppo_gradient() -> None:
-    # the set network runs under vmap over the members; the reference is each member's module on its own rows,
-    # CleanRL's loss written with torch.distributions.Normal
+    # the set network's layers are batched over the members; the reference is each member's module on its own
+    # rows, CleanRL's loss written with torch.distributions.Normal
     env = BatchedUAVEnv(fleet_scenario(2, 5), 16, seed=3)
     obs = env.reset()
     for _ in range(4):
@@ -261,6 +261,71 @@ def test_population_of_set_agents_gives_each_member_its_own_ppo_gradient() -> No
             agent.named_parameters(), expected, population.views(grad).values(), strict=True
         ):
             torch.testing.assert_close(got[m], want, rtol=1e-4, atol=1e-6, msg=name)
+
+
+def reference_actor(actor: SetActor, obs: torch.Tensor, layout: SetLayout) -> torch.Tensor:
+    """The set actor written out for one network on rows ``(B, obs_dim)`` with its ``nn.Linear`` layers (the
+    docstring of :class:`SetActor`), the reference for its batched form."""
+    users, others, progress = layout.split_obs(obs)
+    rows, n = users.shape[:2]
+    tokens = torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)
+    phi = actor.user_hidden(actor.user_in(tokens).tanh()).tanh()
+    own = users[..., FEATURES_PER_USER] > 0.5
+    own_mean = (phi * own[..., None]).sum(dim=1) / own.sum(dim=1, keepdim=True).clamp_min(1)
+    uavs = actor.uav_in(others).tanh()
+
+    def mean_max(t: torch.Tensor) -> torch.Tensor:
+        return (
+            torch.cat([t.mean(dim=1), t.max(dim=1).values], dim=1) if t.shape[1] else t.new_zeros(rows, 2 * t.shape[2])
+        )
+
+    context = actor.context(torch.cat([own_mean, mean_max(phi), mean_max(uavs), progress], dim=1)).tanh()
+    remaining = users[..., FEATURES_PER_USER - 1]
+    logits = actor.score((actor.attend(phi) + context[:, None]).tanh())[..., 0]
+    logits = logits + actor.remaining_power * remaining.clamp_min(1e-30).log()
+    active = own & (remaining > 0)
+    has_own, several = active.any(dim=1, keepdim=True), active.sum(dim=1, keepdim=True) > 1
+    weight = torch.softmax(logits.masked_fill(~active & has_own, -float("inf")), dim=1)
+    target = (weight[..., None] * users[..., :3]).sum(dim=1)
+    residual = actor.out(actor.head(torch.cat([context, (weight[..., None] * phi).sum(dim=1)], dim=1)).tanh())
+    geometry = layout.geometry.repeat(rows // layout.num_uavs, 1)
+    toward = -target[:, :2] * geometry[:, :1]
+    toward = toward / toward.norm(dim=1, keepdim=True).clamp_min(1.0)
+    if actor.residual == "along":
+        heading = toward / toward.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        residual = torch.cat([residual[:, :1] * heading, residual[:, 1:]], dim=1)
+    descend = ((geometry[:, 2:] - target[:, 2:]) * geometry[:, 1:2]).clamp(-1.0, 1.0)
+    return torch.cat([toward, descend], dim=1) * has_own + residual * several
+
+
+@pytest.mark.parametrize("uavs, residual", [(1, "free"), (3, "free"), (3, "along")])
+def test_the_batched_set_network_is_its_written_out_form_and_each_member_its_own(uavs: int, residual: str) -> None:
+    # 8 envs: every member's rows start 16-byte aligned, as at the trainer's sizes (laenet.rl.agent.linear)
+    env = BatchedUAVEnv(fleet_scenario(uavs, 7), 8, seed=5)
+    obs = env.reset()
+    for _ in range(3):
+        obs = env.step(GeometricHeuristicPolicy(env.scenario).act(obs, env)).obs
+    layout = SetLayout.of(env)
+    agents = [SetAgent(layout, 3, hidden=8, seed=s, residual=residual) for s in (0, 1, 2)]
+    gen = torch.Generator().manual_seed(6)
+    with torch.no_grad():  # every weight away from its initial zero
+        for agent in agents:
+            for param in agent.parameters():
+                param.add_(0.2 * torch.randn(param.shape, generator=gen))
+    rows = obs.reshape(-1, obs.shape[-1]).float()
+    for agent in agents:
+        actor: SetActor = agent.actor_mean  # type: ignore[assignment]  # a SetAgent's actor is a SetActor
+        torch.testing.assert_close(agent.action_mean(rows), reference_actor(actor, rows, layout))
+    population = PopulationAgent(agents)
+    inputs = torch.stack([rows, rows.flip(0), rows * 0.5])  # each member its own rows
+    state = env.global_state.float()
+    states = torch.stack([state, state.flip(0), state * 0.5])
+    with torch.no_grad():  # bit for bit each member alone
+        means = population.action_mean(inputs, population.parameters(False))
+        values = population.get_value(states)
+        for m, agent in enumerate(agents):
+            assert torch.equal(means[m], agent.action_mean(inputs[m]))
+            assert torch.equal(values[m], agent.get_value(states[m]))
 
 
 def test_set_policy_trains_saves_and_flies_other_fleets(tmp_path: Path) -> None:

@@ -40,8 +40,11 @@ def mlp_layers(net: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor]]:
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """``x W^T + b``: rows ``(B, in)`` with ``weight`` ``(out, in)``, or, with a member axis, rows ``(P, B, in)``
-    with ``weight`` ``(P, out, in)`` (one batched matrix product for P networks; each member's rows come out bit
-    for bit the same whatever the other members, ``tests/test_population.py``)."""
+    with ``weight`` ``(P, out, in)`` (one batched matrix product for P networks).  Each member's rows come out
+    bit for bit the same whatever the other members where every member's block of ``x`` starts 16-byte aligned
+    (``B * in`` a multiple of 4 floats, as at the trainer's sizes; ``tests/test_population.py``): MKL's products
+    round by the alignment of their operands (on the development VM, ``addmm`` of the same ``(42, 9)`` rows gives
+    other last bits at an offset of 1-3 floats, the same at 4)."""
     if weight.ndim == 2:
         return torch.addmm(bias, x, weight.t())
     if weight.shape[1] == 1:  # one output: a product and a sum per row (a batched matrix-vector product's

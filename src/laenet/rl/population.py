@@ -4,8 +4,8 @@
 Member m's parameters are row m of one ``(P, n)`` matrix (:attr:`PopulationAgent.flat`), in the order and under
 the names of its :class:`~laenet.rl.agent.Agent` (or :class:`~laenet.rl.set_agent.SetAgent`), initialised
 exactly as that agent alone.  The MLP's layers are P matrix products in one batched call
-(:func:`laenet.rl.agent.linear`); the set network runs member by member under :func:`torch.func.vmap` over
-:func:`torch.func.functional_call` of its one definition.  Nothing mixes two rows: each member's outputs and
+(:func:`laenet.rl.agent.linear`), and so are the set network's (its one definition takes the member axis:
+:meth:`laenet.rl.set_agent.SetActor.members`).  Nothing mixes two rows: each member's outputs and
 gradients are those of its own network, and the optimiser steps each member's row as a parameter of its own
 (:attr:`PopulationAgent.member_parameters`), so one that stops keeps its weights and its Adam state.
 """
@@ -18,7 +18,6 @@ from typing import Any
 
 import torch
 from torch import nn
-from torch.func import functional_call, vmap
 
 from laenet.rl.agent import Agent, gaussian, mlp_apply
 from laenet.rl.set_agent import SetAgent
@@ -74,15 +73,9 @@ class PopulationAgent:
     def _net(self, net: str, params: Mapping[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
         if not self.set_net:
             return mlp_apply([(params[w], params[b]) for w, b in self._layers[net]], x)
-        module = getattr(self.template, net)
         prefix = net + "."
         own = {name[len(prefix) :]: value for name, value in params.items() if name.startswith(prefix)}
-        layout = self.template.layout
-
-        def member(p: dict[str, torch.Tensor], rows: torch.Tensor) -> torch.Tensor:
-            return functional_call(module, p, (rows, layout))
-
-        return vmap(member)(own, x)
+        return getattr(self.template, net).members(own, x, self.template.layout)
 
     def action_mean(self, obs: torch.Tensor, params: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """The Gaussians' means ``(P, R, act_dim)`` at actor rows ``(P, R, obs_dim)``."""

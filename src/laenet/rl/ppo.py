@@ -554,7 +554,6 @@ class _MembersPolicy:
         self.trainer, self.members = trainer, members
         index = torch.tensor(members, device=trainer.device)
         self.params = {name: value.index_select(0, index) for name, value in trainer.agent.parameters(False).items()}
-        self.actors = [trainer.agent.member_actor(m) for m in members] if trainer.set_net else []
         rms = trainer.obs_rms
         self.rms = None
         if rms is not None:
@@ -565,10 +564,6 @@ class _MembersPolicy:
         rows = obs.reshape(len(self.members), -1, obs.shape[-1])
         x = normalize_obs(rows, self.rms, self.trainer.config.obs_clip)
         with torch.no_grad():
-            if self.actors:  # the set network member by member, as PPOPolicy (vmap's rounding differs)
-                layout = SetLayout.of(env)
-                mean = torch.stack([actor(part, layout) for actor, part in zip(self.actors, x, strict=True)])
-            else:
-                mean = self.trainer.agent.action_mean(x, self.params)
+            mean = self.trainer.agent.action_mean(x, self.params)
         action = mean.clamp(-1.0, 1.0).reshape(*obs.shape[:-1], -1).to(obs.device)
         return separation_shield(env, action)

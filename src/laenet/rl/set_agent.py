@@ -4,6 +4,7 @@ whose one policy serves any number of users and UAVs."""
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -11,7 +12,7 @@ from torch import nn
 
 from laenet.env.core import BatchedUAVEnv
 from laenet.env.observation import FEATURES_PER_USER
-from laenet.rl.agent import Agent, layer_init
+from laenet.rl.agent import Agent, layer_init, linear
 
 USER_TOKEN = FEATURES_PER_USER + 2  # a user's features, the served-by-me flag and t / T
 # initial exponent of the remaining data in the set actor's attention (docs/results/set-network.md)
@@ -41,57 +42,83 @@ class SetLayout:
         return cls(env.num_uavs, torch.tensor(rows, dtype=torch.float32, device=env.device))
 
     def split_obs(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Actor rows ``(B, obs_dim)`` as user tokens ``(B, N, 8)`` (with the served-by-me flag, 1 for one UAV),
-        the other UAVs' offsets ``(B, K - 1, 3)`` and ``t / T`` ``(B, 1)``."""
-        rows, k, width = obs.shape[0], self.num_uavs, obs.shape[1]
+        """Actor rows ``(..., obs_dim)`` as user tokens ``(..., N, 8)`` (with the served-by-me flag, 1 for one UAV),
+        the other UAVs' offsets ``(..., K - 1, 3)`` and ``t / T`` ``(..., 1)``."""
+        lead, k, width = obs.shape[:-1], self.num_uavs, obs.shape[-1]
         if k == 1:
             n = (width - 1) // FEATURES_PER_USER
-            users = obs[:, :-1].reshape(rows, n, FEATURES_PER_USER)
-            return torch.cat([users, users.new_ones(rows, n, 1)], dim=2), obs.new_zeros(rows, 0, 3), obs[:, -1:]
+            users = obs[..., :-1].reshape(*lead, n, FEATURES_PER_USER)
+            flag = users.new_ones(*lead, n, 1)
+            return torch.cat([users, flag], dim=-1), obs.new_zeros(*lead, 0, 3), obs[..., -1:]
         f = FEATURES_PER_USER + 1
         n = (width - 1 - 3 * (k - 1)) // f
-        return obs[:, : f * n].reshape(rows, n, f), obs[:, f * n : -1].reshape(rows, k - 1, 3), obs[:, -1:]
+        return obs[..., : f * n].reshape(*lead, n, f), obs[..., f * n : -1].reshape(*lead, k - 1, 3), obs[..., -1:]
 
     def split_state(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Critic rows ``(B, state_dim)`` as user features ``(B, N, 7)``, each user's serving UAV as a one-hot
-        ``(B, N, K)``, the UAV positions ``(B, K, 3)`` (zeros for one UAV, whose state has none) and ``t / T``."""
-        rows, k, width = state.shape[0], self.num_uavs, state.shape[1]
+        """Critic rows ``(..., state_dim)`` as user features ``(..., N, 7)``, each user's serving UAV as a one-hot
+        ``(..., N, K)``, the UAV positions ``(..., K, 3)`` (zeros for one UAV, whose state has none) and ``t / T``."""
+        lead, k, width = state.shape[:-1], self.num_uavs, state.shape[-1]
         if k == 1:
             n = (width - 1) // FEATURES_PER_USER
-            users = state[:, :-1].reshape(rows, n, FEATURES_PER_USER)
-            return users, users.new_ones(rows, n, 1), state.new_zeros(rows, 1, 3), state[:, -1:]
+            users = state[..., :-1].reshape(*lead, n, FEATURES_PER_USER)
+            return users, users.new_ones(*lead, n, 1), state.new_zeros(*lead, 1, 3), state[..., -1:]
         g = FEATURES_PER_USER + k
         n = (width - 1 - 3 * k) // g
-        users = state[:, : g * n].reshape(rows, n, g)
+        users = state[..., : g * n].reshape(*lead, n, g)
         return (
             users[..., :FEATURES_PER_USER],
             users[..., FEATURES_PER_USER:],
-            state[:, g * n : -1].reshape(rows, k, 3),
-            state[:, -1:],
+            state[..., g * n : -1].reshape(*lead, k, 3),
+            state[..., -1:],
         )
 
 
+Params = Mapping[str, torch.Tensor]
+
+
+def _layer(params: Params, name: str, x: torch.Tensor) -> torch.Tensor:
+    """Layer ``name`` of every member on its rows: ``(P, ..., in) -> (P, ..., out)`` by one batched product
+    (:func:`laenet.rl.agent.linear`: each member's numbers its own)."""
+    weight, bias = params[f"{name}.weight"], params[f"{name}.bias"]
+    rows = linear(x.reshape(x.shape[0], -1, x.shape[-1]), weight, bias)
+    return rows.reshape(*x.shape[:-1], weight.shape[1])
+
+
+def _one_output(params: Params, name: str, x: torch.Tensor) -> torch.Tensor:
+    """A layer of one output on rows ``(P, ..., H)``, as a product and a sum: ``(P, ...)`` (a matrix product with
+    one output column would round differently with P, docs/llara.md#a-population-trained-at-once)."""
+    weight, bias = params[f"{name}.weight"], params[f"{name}.bias"]
+    shape = (x.shape[0],) + (1,) * (x.ndim - 2)
+    return (x * weight[:, 0].reshape(*shape, -1)).sum(dim=-1) + bias.reshape(shape)
+
+
 def _mean_max(tokens: torch.Tensor) -> torch.Tensor:
-    """Mean and max pooling over the token axis: ``(B, M, H) -> (B, 2H)``, zeros for M = 0.  Under autograd
-    the max is ``max(dim)``, whose backward scatters to the arg-max (``amax``'s compares every token with the
-    max); without it ``amax``, several times faster forward (the same values)."""
-    if tokens.shape[1] == 0:
-        return tokens.new_zeros(tokens.shape[0], 2 * tokens.shape[2])
-    peak = tokens.max(dim=1).values if tokens.requires_grad else tokens.amax(dim=1)
-    return torch.cat([tokens.mean(dim=1), peak], dim=1)
+    """Mean and max pooling over the token axis: ``(..., M, H) -> (..., 2H)``, zeros for M = 0.  Where gradients
+    are recorded the max is ``max(dim)``, whose backward scatters to the arg-max (``amax``'s compares every
+    token with the max); elsewhere ``amax``, several times faster forward (the same values)."""
+    if tokens.shape[-2] == 0:
+        return tokens.new_zeros(*tokens.shape[:-2], 2 * tokens.shape[-1])
+    peak = tokens.max(dim=-2).values if torch.is_grad_enabled() else tokens.amax(dim=-2)
+    return torch.cat([tokens.mean(dim=-2), peak], dim=-1)
 
 
 def _pool(weight: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
-    """The weighted sum of the tokens: ``(B, M)``, ``(B, M, H) -> (B, H)``, by one batched matrix product (no
-    ``(B, M, H)`` temporary, forward or backward)."""
-    return torch.bmm(weight[:, None], tokens)[:, 0]
+    """The weighted sum of the tokens: ``(..., M)``, ``(..., M, H) -> (..., H)``, by one batched matrix product
+    (no ``(..., M, H)`` temporary, forward or backward)."""
+    m, h = tokens.shape[-2:]
+    return torch.bmm(weight.reshape(-1, 1, m), tokens.reshape(-1, m, h)).reshape(*tokens.shape[:-2], h)
 
 
-def _one_output(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
-    """A layer of one output on rows ``(..., H)``, as a product and a sum: ``(...)``.  A matrix product with one
-    output column rounds differently when it is batched over members (:func:`torch.func.vmap`), this does not
-    (docs/llara.md#a-population-trained-at-once)."""
-    return (x * layer.weight[0]).sum(dim=-1) + layer.bias[0]
+def _encode_users(params: Params, users: torch.Tensor, progress: torch.Tensor) -> torch.Tensor:
+    """The shared user encoder of a set network: tokens ``(P, B, N, F)`` and ``t / T`` ``(P, B, 1)`` to
+    ``(P, B, N, H)``."""
+    tokens = torch.cat([users, progress[..., None, :].expand(*users.shape[:-1], 1)], dim=-1)
+    return _layer(params, "user_hidden", _layer(params, "user_in", tokens).tanh()).tanh()
+
+
+def own_parameters(module: nn.Module) -> dict[str, torch.Tensor]:
+    """A module's parameters as a population of one: each with a member axis of length 1 (views)."""
+    return {name: value[None] for name, value in module.named_parameters()}
 
 
 class SetActor(nn.Module):
@@ -128,36 +155,37 @@ class SetActor(nn.Module):
 
     def forward(self, obs: torch.Tensor, layout: SetLayout) -> torch.Tensor:
         """Action means ``(B, act_dim)`` of actor rows ``(B, obs_dim)`` (env-major, UAV-minor for a fleet)."""
+        return self.members(own_parameters(self), obs[None], layout)[0]
+
+    def members(self, params: Params, obs: torch.Tensor, layout: SetLayout) -> torch.Tensor:
+        """The action means ``(P, B, act_dim)`` of P actors of this architecture: ``params`` by this module's
+        names with a member axis first (:func:`own_parameters` for this one), actor rows ``(P, B, obs_dim)``."""
         users, others, progress = layout.split_obs(obs)
-        rows, n = users.shape[:2]
-        phi = self.user_hidden(
-            self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)).tanh()
-        ).tanh()
+        phi = _encode_users(params, users, progress)
         own = users[..., FEATURES_PER_USER] > 0.5
-        own_share = own.to(phi.dtype) / own.sum(dim=1, keepdim=True).clamp_min(1)
+        own_share = own.to(phi.dtype) / own.sum(dim=-1, keepdim=True).clamp_min(1)
         own_mean = _pool(own_share, phi)
-        context = self.context(
-            torch.cat([own_mean, _mean_max(phi), _mean_max(self.uav_in(others).tanh()), progress], dim=1)
-        ).tanh()
+        uavs = _layer(params, "uav_in", others).tanh()
+        context = _layer(params, "context", torch.cat([own_mean, _mean_max(phi), _mean_max(uavs), progress], -1)).tanh()
         remaining = users[..., FEATURES_PER_USER - 1]  # the share of the user's data not yet uploaded
-        logits = (
-            _one_output(self.score, (self.attend(phi) + context[:, None]).tanh())
-            + self.remaining_power * remaining.clamp_min(1e-30).log()
-        )
+        power = params["remaining_power"].reshape(-1, *(1,) * (remaining.ndim - 1))
+        attended = (_layer(params, "attend", phi) + context[..., None, :]).tanh()
+        logits = _one_output(params, "score", attended) + power * remaining.clamp_min(1e-30).log()
         active = own & (remaining > 0)
-        has_own = active.any(dim=1, keepdim=True)
-        several = active.sum(dim=1, keepdim=True) > 1  # with one user left the move toward it is the whole action
-        weight = torch.softmax(logits.masked_fill(~active & has_own, -math.inf), dim=1)
+        has_own = active.any(dim=-1, keepdim=True)
+        several = active.sum(dim=-1, keepdim=True) > 1  # with one user left the move toward it is the whole action
+        weight = torch.softmax(logits.masked_fill(~active & has_own, -math.inf), dim=-1)
         target = _pool(weight, users[..., :3])  # UAV minus target point, normalised
-        residual = self.out(self.head(torch.cat([context, _pool(weight, phi)], dim=1)).tanh())
-        geometry = layout.geometry.repeat(rows // layout.num_uavs, 1)
-        toward = -target[:, :2] * geometry[:, :1]
-        toward = toward / toward.norm(dim=1, keepdim=True).clamp_min(1.0)
+        hidden = _layer(params, "head", torch.cat([context, _pool(weight, phi)], dim=-1)).tanh()
+        residual = _layer(params, "out", hidden)
+        geometry = layout.geometry.repeat(obs.shape[-2] // layout.num_uavs, 1)
+        toward = -target[..., :2] * geometry[:, :1]
+        toward = toward / toward.norm(dim=-1, keepdim=True).clamp_min(1.0)
         if self.residual == "along":  # one output for the speed along the move, one for the climb
-            heading = toward / toward.norm(dim=1, keepdim=True).clamp_min(1e-12)
-            residual = torch.cat([residual[:, :1] * heading, residual[:, 1:]], dim=1)
-        descend = ((geometry[:, 2:] - target[:, 2:]) * geometry[:, 1:2]).clamp(-1.0, 1.0)
-        return torch.cat([toward, descend], dim=1) * has_own + residual * several
+            heading = toward / toward.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+            residual = torch.cat([residual[..., :1] * heading, residual[..., 1:]], dim=-1)
+        descend = ((geometry[:, 2:] - target[..., 2:]) * geometry[:, 1:2]).clamp(-1.0, 1.0)
+        return torch.cat([toward, descend], dim=-1) * has_own + residual * several
 
 
 class SetCritic(nn.Module):
@@ -178,19 +206,20 @@ class SetCritic(nn.Module):
 
     def forward(self, state: torch.Tensor, layout: SetLayout) -> torch.Tensor:
         """Values ``(B,)`` of critic rows ``(B, state_dim)``, ``(B, K)`` with ``per_uav``."""
+        return self.members(own_parameters(self), state[None], layout)[0]
+
+    def members(self, params: Params, state: torch.Tensor, layout: SetLayout) -> torch.Tensor:
+        """The values ``(P, B)`` (``(P, B, K)`` with ``per_uav``) of P critics of this architecture on critic rows
+        ``(P, B, state_dim)``; ``params`` as :meth:`SetActor.members`'."""
         users, member, uavs, progress = layout.split_state(state)
-        rows, n = users.shape[:2]
-        phi = self.user_hidden(
-            self.user_in(torch.cat([users, progress[:, None].expand(rows, n, 1)], dim=2)).tanh()
-        ).tanh()
-        groups = torch.einsum("bnk,bnh->bkh", member, phi) / member.sum(dim=1).clamp_min(1.0)[..., None]
-        tokens = self.uav_in(torch.cat([groups, uavs], dim=2)).tanh()
-        context = torch.cat([_mean_max(phi), _mean_max(tokens), progress], dim=1)
+        phi = _encode_users(params, users, progress)
+        groups = torch.einsum("...nk,...nh->...kh", member, phi) / member.sum(dim=-2).clamp_min(1.0)[..., None]
+        tokens = _layer(params, "uav_in", torch.cat([groups, uavs], dim=-1)).tanh()
+        context = torch.cat([_mean_max(phi), _mean_max(tokens), progress], dim=-1)
         if not self.per_uav:
-            return _one_output(self.out, self.head(context).tanh())
-        k = tokens.shape[1]
-        per_uav = torch.cat([context[:, None].expand(rows, k, context.shape[1]), tokens], dim=2)
-        return _one_output(self.out, self.head(per_uav).tanh())
+            return _one_output(params, "out", _layer(params, "head", context).tanh())
+        per_uav = torch.cat([context[..., None, :].expand(*tokens.shape[:-1], context.shape[-1]), tokens], dim=-1)
+        return _one_output(params, "out", _layer(params, "head", per_uav).tanh())
 
 
 class SetAgent(Agent):
