@@ -32,7 +32,9 @@
   loop over the members' modules.
 * ``profile``: cProfile over ``--iterations`` iterations of a population of ``--members`` (dist-i, the design round's
   layout, one torch thread) after one unprofiled iteration: the seconds of the rollout, the update and autograd's
-  backward inside it, and the functions of largest own time (cProfile's overhead included).
+  backward inside it, and the functions of largest own time (cProfile's overhead included); then one more
+  update under ``torch.profiler``: the operators of largest own time, and the share of the batched matrix
+  products (``baddbmm`` forward, ``bmm`` backward) with their floating-point rate.
 * ``compile``: one gradient step of the PPO loss (forward, loss, autograd's backward) of a population of
   ``--members`` on a minibatch of its first rollout, eager against the loss compiled by ``torch.compile``
   (Inductor's default mode), for the MLP in the design round's layout (dist-i) and the set network in the
@@ -538,8 +540,41 @@ def part_profile(args: argparse.Namespace) -> dict[str, Any]:
     report["largest_own_time"] = [
         {"function": f"{k[0]}:{k[1]}({k[2]})", "calls": v[1], "seconds": v[2]} for k, v in top
     ]
+    report["update_operators"] = operator_profile(trainer, config, args.members)
     report["load_at_end"] = os.getloadavg()
     return report
+
+
+def operator_profile(trainer: Any, config: Any, members: int) -> dict[str, Any]:
+    """One update of ``trainer`` under ``torch.profiler``: operators by own time, and the matrix products' share
+    and rate (their floating-point operations counted from the layer shapes of the MLP agent)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    rollout = trainer.collect_rollout()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        trainer.update(rollout)
+    events = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    total_us = sum(e.self_cpu_time_total for e in events)
+    products_us = sum(e.self_cpu_time_total for e in events if e.key in ("aten::baddbmm", "aten::bmm", "aten::addmm"))
+    # every layer of actor and critic with more than one output (one output is a product and a sum): forward
+    # 2 B in out, the weight's gradient as much again, the input's too but for a first layer (its input, the
+    # observation, needs none)
+    weights = {n: p.shape for n, p in trainer.agent.views(trainer.agent.flat.detach()).items() if n.endswith("weight")}
+    flops_per_step = sum(
+        (4 if name.endswith(".0.weight") else 6) * config.minibatch_size * members * shape[1] * shape[2]
+        for name, shape in weights.items()
+        if shape[1] > 1
+    )
+    steps = config.update_epochs * config.num_minibatches
+    return {
+        "total_s": total_us / 1e6,
+        "matrix_products_s": products_us / 1e6,
+        "matrix_products_share": products_us / total_us,
+        "matrix_products_gflop_per_s": flops_per_step * steps / (products_us * 1e3),
+        "largest_own_time": [
+            {"operator": e.key, "calls": e.count, "seconds": e.self_cpu_time_total / 1e6} for e in events[:15]
+        ],
+    }
 
 
 def main() -> None:

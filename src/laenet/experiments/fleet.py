@@ -198,7 +198,11 @@ def untrained_run(ctx: Context, point: tuple[int, int]) -> Run:
 
 
 def prefetch(ctx: Context) -> list[Run]:
-    return list(mappo_runs(ctx).values())
+    """The taught trainings, the largest point first: a point's training costs about in proportion to K N (the
+    actor's user tokens; docs/results/speed.md#laenet-reproduce---quick), and the workers take the runs in order,
+    so the longest should not be the last to start."""
+    runs = mappo_runs(ctx)
+    return [runs[p] for p in sorted(runs, key=lambda p: -p[0] * p[1])]
 
 
 def _statistics(evaluation: dict[str, Any], bound: dict[str, Any]) -> dict[str, Any]:
