@@ -5,10 +5,11 @@ each ``--policy-net``, a trainer with the default batch layout (256 envs x 16 sl
 runs ``--iterations`` PPO iterations, the nets interleaved iteration by iteration so that load from other jobs
 hits both alike.  Reported per (point, net): the median over iterations of the rollout seconds (env steps plus
 the policy's forward passes) and of the update seconds, both in CPU seconds of this process and in wall
-seconds, the env slots per CPU second of a whole iteration, and the parameter count.
+seconds, the update's wall seconds of every iteration (with ``--compile`` the first one holds the compilation),
+the env slots per CPU second of a whole iteration, and the parameter count.
 
     python benchmarks/bench_policy_net.py [--points dist-i,1x16,4x16,4x64] [--iterations 3] [--nets mlp:64,set:32]
-        [--before REV --repeats 3]
+        [--before REV --repeats 3] [--compile]
 
 ``--before REV`` times another revision's trainer (its ``src`` extracted with ``git archive``) against this tree's:
 each side a fresh process running this script, the two alternated ``--repeats`` times so that load from other
@@ -63,6 +64,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--nets", default="mlp:64,set:64,set:32", help="NET:HIDDEN pairs")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--compile", action="store_true", help="train with PPOConfig.compile (torch.compile)")
     parser.add_argument("--before", default=None, help="a git revision whose trainer to time against this tree's")
     parser.add_argument("--repeats", type=int, default=3, help="with --before: fresh processes per side")
     args = parser.parse_args()
@@ -81,7 +83,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         nets = [tuple(spec.split(":")) for spec in args.nets.split(",")]
         trainers = {
             f"{net}:{hidden}": trainer_module.PPOTrainer(
-                scenario, load_reward("bottleneck"), PPOConfig(policy_net=net, hidden=int(hidden), eval_every=10**9)
+                scenario,
+                load_reward("bottleneck"),
+                PPOConfig(policy_net=net, hidden=int(hidden), eval_every=10**9, compile=args.compile),
             )
             for net, hidden in nets
         }
@@ -106,6 +110,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
                     "net": name,
                     "parameters": parameter_count(trainer),
                     **median,
+                    "update_wall_s_iterations": times[name]["update_wall_s"],
                     "slots_per_cpu_s": batch / (median["rollout_cpu_s"] + median["update_cpu_s"]),
                 }
             )

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from cli_runner import run_cli
+from cli_runner import ctrl_c_at_iteration, run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -251,19 +251,9 @@ def test_cli_trains_seeds_together_and_one_after_the_other_to_the_same_files(
         assert (together / POLICY_FILE).read_bytes() == (apart / POLICY_FILE).read_bytes()
         assert json.loads((together / "config.json").read_text())["ppo"]["seed"] == seed
     # an interrupted population resumes from every seed's checkpoint
-    original = PPOTrainer.run_iteration
-    calls = {"n": 0}
-
-    def interrupt_second(self: PPOTrainer) -> list[dict]:
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return original(self)
-
-    monkeypatch.setattr(PPOTrainer, "run_iteration", interrupt_second)
-    code, _, err = run_cli(capsys, *args, "--seeds", "0-1,5", "--out", str(tmp_path / "resumed"))
+    with ctrl_c_at_iteration(monkeypatch):
+        code, _, err = run_cli(capsys, *args, "--seeds", "0-1,5", "--out", str(tmp_path / "resumed"))
     assert code == 130 and err.count("\n") == 1 and "--resume" in err
-    monkeypatch.setattr(PPOTrainer, "run_iteration", original)
     code, _, _ = run_cli(capsys, *args, "--seeds", "0-1,5", "--out", str(tmp_path / "resumed"), "--resume")
     assert code == 0
     for seed in (0, 1, 5):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from cli_runner import run_cli
+from cli_runner import ctrl_c_at_iteration, run_cli
 
 from laenet.cli import main
 from laenet.commands.common import MAX_EPISODES
@@ -390,20 +390,10 @@ def test_cli_train_resume_and_interrupt(
         str(run_dir),
         "--quiet",
     ]
-    original = PPOTrainer.run_iteration
-    calls = {"n": 0}
-
-    def interrupt_second(self: PPOTrainer) -> list[dict]:
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return original(self)
-
-    monkeypatch.setattr(PPOTrainer, "run_iteration", interrupt_second)
-    code, _, err = run_cli(capsys, *args)
+    with ctrl_c_at_iteration(monkeypatch):
+        code, _, err = run_cli(capsys, *args)
     assert code == 130 and err.count("\n") == 1 and "--resume" in err
     assert torch.load(run_dir / CHECKPOINT_FILE, weights_only=True)["iteration"] == 1
-    monkeypatch.setattr(PPOTrainer, "run_iteration", original)
 
     code, _, err = run_cli(capsys, *args)
     assert code == 2 and "not empty" in err
@@ -417,6 +407,25 @@ def test_cli_train_resume_and_interrupt(
     config = json.loads((run_dir / "config.json").read_text())
     assert config["reward"] == "risk_aware" and config["ppo"]["num_envs"] == 8
     assert load_policy(run_dir).name == "llara"
+
+
+def test_cli_compile_trains_the_eager_policy_within_float_tolerance_and_resumes_with_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # --compile: torch.compile of the loss and its gradient; the same algorithm, so the same policy up to the
+    # compiled kernels' rounding, and a run interrupted and resumed keeps the setting of its checkpoint
+    def args(out: Path) -> list[str]:
+        return ["train", "dist-i", "--reward", "bottleneck", "--steps", "384", "--envs", "8", "--out", str(out)]
+
+    eager, compiled = tmp_path / "eager", tmp_path / "compiled"
+    assert run_cli(capsys, *args(eager), "--quiet")[0] == 0
+    with ctrl_c_at_iteration(monkeypatch):
+        assert run_cli(capsys, *args(compiled), "--quiet", "--compile")[0] == 130
+    assert json.loads((compiled / "config.json").read_text())["ppo"]["compile"] is True
+    assert run_cli(capsys, *args(compiled), "--quiet", "--resume")[0] == 0
+    a, b = load_policy(eager).actor_mean.state_dict(), load_policy(compiled).actor_mean.state_dict()
+    for name in a:
+        torch.testing.assert_close(b[name], a[name], rtol=1e-4, atol=1e-5, msg=name)
 
 
 class Killed(BaseException):

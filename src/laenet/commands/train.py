@@ -68,6 +68,7 @@ TRAINING_OPTIONS = {
     "device": "device",
     "eval_every": "eval_every",
     "policy_net": "policy_net",
+    "compile": "compile",
 }
 
 
@@ -159,6 +160,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "set network, whose one policy serves any number of users and UAVs, trained with its own defaults "
         f"({set_defaults}: laenet.rl.config.NET_DEFAULTS; docs/fleets.md#set-network) (default "
         f"{_default('policy_net')})",
+    )
+    p.add_argument(
+        "--compile",
+        action="store_const",
+        const=True,
+        default=None,
+        help="torch.compile the PPO loss and its gradient: the first update waits for the compilation (on 2 "
+        "cores about 10 s for the MLP, 2 min for the set network), the later ones are faster (1.6x for the "
+        "MLP, 2.3x for the set network in docs/llara.md#compiling-the-update); needs a C++ compiler",
     )
     p.add_argument(
         "--teacher",

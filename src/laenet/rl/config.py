@@ -60,6 +60,8 @@ class PPOConfig:
     checkpoint_every: int = 10  # iterations between checkpoints written to the run directory
     policy_net: str = "mlp"  # "mlp": flat 64-64 MLPs; "set": the permutation-invariant set network (SetAgent)
     set_residual: str = "free"  # the set actor's residual, one of SET_RESIDUALS
+    # torch.compile the loss and its gradient (docs/llara.md#compiling-the-update): slower first iteration
+    compile: bool = False
 
     def __post_init__(self) -> None:
         positive = (

@@ -39,7 +39,7 @@ from laenet.optim.resources import training_allocator
 from laenet.rl.agent import Agent
 from laenet.rl.config import PPOConfig
 from laenet.rl.gae import compute_gae
-from laenet.rl.loss import DIAGNOSTICS, ppo_loss
+from laenet.rl.loss import DIAGNOSTICS, Minibatch, ppo_loss
 from laenet.rl.normalize import RewardScaler, RunningMeanStd, normalize_obs, variance
 from laenet.rl.policy_io import PPOPolicy
 from laenet.rl.population import PopulationAgent, member_optimizer_state, stack_optimizer_states
@@ -49,7 +49,7 @@ from laenet.rl.rundir import CHECKPOINT_FORMAT
 from laenet.rl.set_agent import SetAgent, SetLayout
 
 # settings added after checkpoints were written: their value in an older checkpoint
-SETTINGS_SINCE = {"policy_net": "mlp", "set_residual": "free", "target_kl": None}
+SETTINGS_SINCE = {"policy_net": "mlp", "set_residual": "free", "target_kl": None, "compile": False}
 
 
 class PPOTrainer:
@@ -115,6 +115,7 @@ class PPOTrainer:
             fused=self.device.type in ("cpu", "cuda"),
         )
         self.generators = [torch.Generator(device=self.device).manual_seed(m.seed) for m in self.members]
+        self.minibatch_loss = torch.compile(self._minibatch_loss) if config.compile else self._minibatch_loss
         norm_obs = config.norm_obs and not self.set_net  # the set network reads raw features (SetAgent)
         self.obs_rms = RunningMeanStd((self.env.obs_dim,), self.device, p) if norm_obs else None
         self.state_rms = (
@@ -406,14 +407,13 @@ class PPOTrainer:
             mask = torch.tensor(learning, dtype=torch.float32, device=self.device)[:, None]
             for start in range(0, cfg.batch_size, cfg.minibatch_size):
                 minibatch = batch.minibatch(orders[:, start : start + cfg.minibatch_size])
-                terms = ppo_loss(self.agent, minibatch, cfg, self.agent.parameters(grad=True))
-                (grad,) = torch.autograd.grad(terms.loss.sum(), self.agent.flat)
+                loss, diagnostics = self.minibatch_loss(self.agent.flat, minibatch)
+                (grad,) = torch.autograd.grad(loss, self.agent.flat)
                 norms = torch.linalg.vector_norm(grad, dim=1, keepdim=True)  # each member's own clipping
                 grad.mul_((cfg.max_grad_norm / (norms + 1e-6)).clamp(max=1.0))
                 for m, parameter in enumerate(self.agent.member_parameters):
                     parameter.grad = grad[m] if learning[m] else None
                 self.optimizer.step()
-                diagnostics = terms.diagnostics()
                 sums += diagnostics * mask
                 steps += mask
             if cfg.target_kl is not None:  # CleanRL's early stop, on the epoch's last minibatch, per member
@@ -440,6 +440,13 @@ class PPOTrainer:
             row["log_std"] = log_std[m]
             stats.append(row)
         return stats
+
+    def _minibatch_loss(self, flat: torch.Tensor, minibatch: Minibatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """The sum of the members' PPO losses on a minibatch as a function of the stacked parameters ``flat``
+        (what autograd differentiates; compiled by ``torch.compile`` with ``config.compile``), and the
+        :data:`~laenet.rl.loss.DIAGNOSTICS` ``(P, 5)``."""
+        terms = ppo_loss(self.agent, minibatch, self.config, self.agent.views(flat))
+        return terms.loss.sum(), terms.diagnostics()
 
     def evaluate(self, member: int = 0) -> float:
         """Mean latency of member ``member``'s deterministic policy on the fixed evaluation episodes."""
