@@ -167,8 +167,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         const=True,
         default=None,
         help="torch.compile the PPO loss and its gradient: the first update waits for the compilation (on 2 "
-        "cores about 10 s for the MLP, 2 min for the set network), the later ones are faster (1.6x for the "
-        "MLP, 2.3x for the set network in docs/llara.md#compiling-the-update); needs a C++ compiler",
+        "cores 10-20 s for the MLP, 40-120 s for the set network), the later ones are faster (1.6x for the "
+        "MLP, 2.0-2.3x for the set network in docs/llara.md#compiling-the-update); needs a C++ compiler",
     )
     p.add_argument(
         "--teacher",
