@@ -11,7 +11,8 @@ the env slots per CPU second of a whole iteration, and the parameter count.
     python benchmarks/bench_policy_net.py [--points dist-i,1x16,4x16,4x64] [--iterations 3] [--nets mlp:64,set:32]
         [--before REV --repeats 3] [--compile]
 
-``--before REV`` times another revision's trainer (its ``src`` extracted with ``git archive``) against this tree's:
+``--before REV`` times another revision's trainer (its ``src`` extracted with ``git archive`` by
+``bench_population.extracted``) against this tree's:
 each side a fresh process running this script, the two alternated ``--repeats`` times so that load from other
 jobs hits both alike; each row then gives the median over the repeats of each side's medians, the nets of the
 revision named ``NET:HIDDEN@REV``.
@@ -31,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from bench_population import extracted
 
 from laenet.experiments.fleet import fleet_scenario
 from laenet.model.rewards import load_reward
@@ -126,11 +128,7 @@ def paired(args: argparse.Namespace) -> dict[str, Any]:
     runs: dict[str, list[dict[str, Any]]] = {"": [], f"@{args.before}": []}
     loads = [os.getloadavg()]
     with tempfile.TemporaryDirectory() as tmp:
-        archive = subprocess.run(
-            ["git", "-C", str(repo), "archive", args.before, "src"], check=True, capture_output=True
-        )
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
-        sources = {"": repo / "src", f"@{args.before}": Path(tmp) / "src"}
+        sources = {"": repo / "src", f"@{args.before}": extracted(args.before, Path(tmp))}
         for _ in range(args.repeats):
             for tag, src in sources.items():
                 env = {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": str(args.threads)}

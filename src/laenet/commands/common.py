@@ -28,6 +28,15 @@ def config_default(config: type, name: str) -> Any:
     return found.default_factory()
 
 
+def add_config_argument(
+    group: argparse._ActionsContainer, flag: str, kind: Any, config: type, name: str, what: str, fmt: str = ""
+) -> None:
+    """``flag`` of type ``kind`` whose default is ``config``'s field ``name`` (:func:`config_default`), its help
+    ``what (KIND, default D)`` with the default formatted by ``fmt``."""
+    default = config_default(config, name)
+    group.add_argument(flag, type=kind, default=default, help=f"{what} ({kind}, default {default:{fmt}})")
+
+
 def emit_json(payload: dict[str, Any], scenario: Scenario | None = None, seed: int | None = None) -> None:
     """Print one JSON object on stdout (the ``--json`` contract), led by the laenet version and, where the
     command has them, the hash of the scenario it ran and its seed."""

@@ -10,9 +10,9 @@ from typing import Any, Literal
 
 from laenet.commands.common import (
     Bounded,
+    add_config_argument,
     add_population_argument,
     add_scenario_argument,
-    config_default,
     emit_json,
     envs_int,
     episodes_int,
@@ -179,82 +179,51 @@ def register(sub: argparse._SubParsersAction) -> None:
         f"refused (default {LOCAL_CONTEXT} with --local-model, unchecked otherwise)",
     )
 
-    def loop_default(name: str) -> Any:
-        return config_default(DesignConfig, name)
-
-    def eval_default(name: str) -> Any:
-        return config_default(EvaluationConfig, name)
-
     loop = p.add_argument_group("loop")
-    loop.add_argument(
-        "--candidates",
-        type=positive_int,
-        default=loop_default("candidates"),
-        help=f"K, candidates per round ({positive_int}, default {loop_default('candidates')})",
-    )
-    loop.add_argument(
-        "--rounds",
-        type=positive_int,
-        default=loop_default("rounds"),
-        help=f"I, rounds ({positive_int}, default {loop_default('rounds')})",
-    )
-    loop.add_argument(
+    add_config_argument(loop, "--candidates", positive_int, DesignConfig, "candidates", "K, candidates per round")
+    add_config_argument(loop, "--rounds", positive_int, DesignConfig, "rounds", "I, rounds")
+    add_config_argument(
+        loop,
         "--retries",
-        type=retries_int,
-        default=loop_default("retries"),
-        help=f"re-asks of a rejected candidate with the reason, per candidate ({retries_int}, default "
-        f"{loop_default('retries')})",
+        retries_int,
+        DesignConfig,
+        "retries",
+        "re-asks of a rejected candidate with the reason, per candidate",
     )
-    loop.add_argument(
-        "--finalists",
-        type=positive_int,
-        default=loop_default("finalists"),
-        help=f"best candidates retrained on every final seed ({positive_int}, default {loop_default('finalists')})",
+    add_config_argument(
+        loop, "--finalists", positive_int, DesignConfig, "finalists", "best candidates retrained on every final seed"
     )
-    loop.add_argument(
-        "--final-seeds",
-        type=positive_int,
-        default=loop_default("final_seeds"),
-        help=f"training seeds of the final selection ({positive_int}, default {loop_default('final_seeds')})",
+    add_config_argument(
+        loop, "--final-seeds", positive_int, DesignConfig, "final_seeds", "training seeds of the final selection"
     )
-    loop.add_argument(
-        "--seed",
-        type=training_seed,
-        default=loop_default("seed"),
-        help=f"training seed of the rounds, first final seed ({training_seed}, default {loop_default('seed')})",
+    add_config_argument(
+        loop, "--seed", training_seed, DesignConfig, "seed", "training seed of the rounds, first final seed"
     )
-    loop.add_argument(
+    add_config_argument(
+        loop,
         "--check-timeout",
-        type=seconds_float,
-        default=loop_default("check_time_s"),
-        help=f"seconds a candidate may run on the sample contexts of the sandbox check ({seconds_float}, default "
-        f"{loop_default('check_time_s'):g})",
+        seconds_float,
+        DesignConfig,
+        "check_time_s",
+        "seconds a candidate may run on the sample contexts of the sandbox check",
+        "g",
     )
     ev = p.add_argument_group("evaluation of a candidate")
-    ev.add_argument(
-        "--train-steps",
-        type=steps_int,
-        default=eval_default("train_steps"),
-        help=f"PPO environment steps per training ({steps_int}, default {eval_default('train_steps')})",
+    add_config_argument(
+        ev, "--train-steps", steps_int, EvaluationConfig, "train_steps", "PPO environment steps per training"
     )
-    ev.add_argument(
-        "--envs",
-        type=envs_int,
-        default=eval_default("num_envs"),
-        help=f"parallel episodes of PPO ({envs_int}, default {eval_default('num_envs')})",
+    add_config_argument(ev, "--envs", envs_int, EvaluationConfig, "num_envs", "parallel episodes of PPO")
+    add_config_argument(
+        ev, "--eval-episodes", episodes_int, EvaluationConfig, "eval_episodes", "held-out episodes that score a policy"
     )
-    ev.add_argument(
-        "--eval-episodes",
-        type=episodes_int,
-        default=eval_default("eval_episodes"),
-        help=f"held-out episodes that score a policy ({episodes_int}, default {eval_default('eval_episodes')})",
-    )
-    ev.add_argument(
+    add_config_argument(
+        ev,
         "--train-timeout",
-        type=seconds_float,
-        default=eval_default("train_timeout_s"),
-        help=f"seconds one training may take before it counts as failed ({seconds_float}, default "
-        f"{eval_default('train_timeout_s'):g})",
+        seconds_float,
+        EvaluationConfig,
+        "train_timeout_s",
+        "seconds one training may take before it counts as failed",
+        "g",
     )
     ev.add_argument(
         "--workers",
